@@ -1,0 +1,41 @@
+"""`lmuav`: one command-line tool for every service and job. Each feature adds its sub-app here."""
+
+from __future__ import annotations
+
+import logging
+import sys
+
+import typer
+from rich.console import Console
+
+from lmuav.errors import UserError
+
+app = typer.Typer(
+    help="Flying ground control points: light-marker UAV, observer pipeline, GCP store, landing recognition.",
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    add_completion=False,
+)
+err_console = Console(stderr=True)
+
+
+def _register() -> None:
+    """Sub-apps and commands of each feature (imported here so `lmuav --help` lists everything)."""
+
+
+_register()
+
+
+def main() -> None:
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    try:
+        app()
+    except UserError as exc:
+        err_console.print(f"[bold red]error:[/] {exc}")
+        sys.exit(2)
+    except KeyboardInterrupt:
+        sys.exit(130)
+
+
+if __name__ == "__main__":
+    main()

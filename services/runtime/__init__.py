@@ -1,0 +1,1 @@
+"""What every service stands on: the Zenoh bus, typed publish/subscribe, heartbeats and the run loop."""

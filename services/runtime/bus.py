@@ -1,0 +1,192 @@
+"""Open a Zenoh session from a config file and publish/subscribe typed messages.
+
+The one-machine default is loopback only: every service is a Zenoh *client* of one router
+(``lmuav bus router``, started by ``lmuav up``) listening on tcp/127.0.0.1:7447, with
+multicast scouting off. A message that fails validation on receive is counted, logged once
+per key and reason, and dropped; the callback never raises into Zenoh.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import threading
+from collections import Counter
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, Generic, TypeVar
+
+import zenoh
+
+from lmuav.errors import UserError
+from schemas.base import Message, WireError
+from schemas.keys import message_for_key
+
+log = logging.getLogger("lmuav.bus")
+
+M = TypeVar("M", bound=Message)
+
+DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
+ENV_ROUTER = "LMUAV_ROUTER"
+"""Overrides the router endpoint (tests run each on its own port)."""
+
+
+class BusConfigError(UserError):
+    pass
+
+
+def router_endpoint() -> str:
+    return os.environ.get(ENV_ROUTER, DEFAULT_ROUTER)
+
+
+def client_config(endpoint: str | None = None) -> dict[str, Any]:
+    return {
+        "mode": "client",
+        "connect": {"endpoints": [endpoint or router_endpoint()]},
+        "scouting": {"multicast": {"enabled": False}},
+    }
+
+
+def router_config(endpoint: str | None = None) -> dict[str, Any]:
+    return {
+        "mode": "router",
+        "listen": {"endpoints": [endpoint or router_endpoint()]},
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": True}},
+    }
+
+
+def load_config(path: str | Path | None, endpoint: str | None = None) -> zenoh.Config:
+    """A zenoh.Config from a JSON5 file in deploy/, or the loopback client default."""
+    if path is None:
+        return zenoh.Config.from_json5(json.dumps(client_config(endpoint)))
+    path = Path(path)
+    try:
+        return zenoh.Config.from_file(str(path))
+    except FileNotFoundError as exc:
+        raise BusConfigError(f"{path}: Zenoh config file not found") from exc
+    except Exception as exc:  # zenoh raises ZError with the parser's words
+        raise BusConfigError(f"{path}: not a valid Zenoh config: {exc}") from exc
+
+
+class Bus:
+    """One Zenoh session with typed publishers and validating subscribers."""
+
+    def __init__(self, config: zenoh.Config | dict[str, Any] | None = None, name: str = "lmuav") -> None:
+        if config is None:
+            config = load_config(None)
+        elif isinstance(config, dict):
+            config = zenoh.Config.from_json5(json.dumps(config))
+        self.name = name
+        self.counters: Counter[str] = Counter()
+        self._logged: set[tuple[str, str]] = set()
+        self._lock = threading.Lock()
+        self._subscribers: list[Any] = []
+        self._publishers: dict[str, Any] = {}
+        try:
+            self.session = zenoh.open(config)
+        except Exception as exc:
+            raise BusConfigError(f"cannot open the Zenoh session ({exc})") from exc
+
+    def count(self, name: str, n: int = 1) -> None:
+        with self._lock:
+            self.counters[name] += n
+
+    def publish(self, key: str, message: Message) -> None:
+        pub = self._publishers.get(key)
+        if pub is None:
+            pub = self.session.declare_publisher(key)
+            self._publishers[key] = pub
+        pub.put(message.to_wire())
+        self.count("published")
+
+    def publisher(self, key: str, message_type: type[M]) -> TypedPublisher[M]:
+        return TypedPublisher(self, key, message_type)
+
+    def subscribe(
+        self,
+        key_expr: str,
+        callback: Callable[[str, Message], None],
+        message_type: type[Message] | None = None,
+    ) -> Any:
+        """Call ``callback(key, message)`` for each valid message; bad payloads are counted and dropped.
+
+        Without ``message_type`` the type is looked up from the concrete key (schemas.keys.TOPICS).
+        """
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            key = str(sample.key_expr)
+            mtype = message_type or message_for_key(key)
+            if mtype is None:
+                self._reject(key, "no schema is known for this key")
+                return
+            try:
+                msg = mtype.from_wire(sample.payload.to_bytes())
+            except (WireError, ValueError) as exc:
+                self._reject(key, str(exc).splitlines()[0])
+                return
+            self.count("received")
+            try:
+                callback(key, msg)
+            except Exception:  # a handler bug must not kill the Zenoh callback thread
+                self.count("handler_errors")
+                log.exception("handler for %s failed", key)
+
+        sub = self.session.declare_subscriber(key_expr, on_sample)
+        self._subscribers.append(sub)
+        return sub
+
+    def subscribe_raw(self, key_expr: str, callback: Callable[[str, bytes, int], None]) -> Any:
+        """Raw payloads with their key and Zenoh timestamp (ns, 0 when absent); for the recorder."""
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            ts = sample.timestamp
+            ns = int(ts.get_time().timestamp() * 1e9) if ts is not None else 0
+            try:
+                callback(str(sample.key_expr), sample.payload.to_bytes(), ns)
+            except Exception:
+                self.count("handler_errors")
+                log.exception("raw handler for %s failed", sample.key_expr)
+
+        sub = self.session.declare_subscriber(key_expr, on_sample)
+        self._subscribers.append(sub)
+        return sub
+
+    def _reject(self, key: str, reason: str) -> None:
+        self.count("rejected")
+        with self._lock:
+            first = (key, reason) not in self._logged
+            self._logged.add((key, reason))
+        if first:
+            log.warning("rejected a message on %s: %s", key, reason)
+
+    def close(self) -> None:
+        for sub in self._subscribers:
+            try:
+                sub.undeclare()
+            except Exception:  # already gone with the session
+                pass
+        self._subscribers.clear()
+        for pub in self._publishers.values():
+            try:
+                pub.undeclare()
+            except Exception:
+                pass
+        self._publishers.clear()
+        self.session.close()
+
+    def __enter__(self) -> Bus:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class TypedPublisher(Generic[M]):
+    def __init__(self, bus: Bus, key: str, message_type: type[M]) -> None:
+        self.bus, self.key, self.message_type = bus, key, message_type
+
+    def put(self, message: M) -> None:
+        if not isinstance(message, self.message_type):
+            raise TypeError(f"{self.key} carries {self.message_type.__name__}, not {type(message).__name__}")
+        self.bus.publish(self.key, message)

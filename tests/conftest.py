@@ -1,0 +1,38 @@
+"""Shared fixtures: paths to ../shared, a fresh Zenoh router per test on a free loopback port."""
+
+from __future__ import annotations
+
+import os
+import socket
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED = ROOT.parent / "shared"
+
+os.environ.setdefault("RERUN", "off")
+os.environ.setdefault("RERUN_TELEMETRY_ENABLED", "false")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def shared_dir() -> Path:
+    return SHARED
+
+
+@pytest.fixture
+def router(monkeypatch: pytest.MonkeyPatch):
+    """A Zenoh router in this process on a free 127.0.0.1 port; LMUAV_ROUTER points child processes at it."""
+    from services.runtime.bus import ENV_ROUTER, Bus, router_config
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    monkeypatch.setenv(ENV_ROUTER, endpoint)
+    bus = Bus(router_config(endpoint), name="test-router")
+    yield endpoint
+    bus.close()
