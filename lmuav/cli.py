@@ -21,6 +21,9 @@ err_console = Console(stderr=True)
 
 def _register() -> None:
     """Sub-apps and commands of each feature (imported here so `lmuav --help` lists everything)."""
+    from lmuav import launcher
+
+    launcher.register(app)
 
 
 _register()

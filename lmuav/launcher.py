@@ -1,0 +1,323 @@
+"""`lmuav up` and `lmuav status`: start a host role's services as separate OS processes.
+
+Every role first starts the bus router (``services.runtime.router``), waits until it accepts
+connections, then starts the role's services as Zenoh clients of it. A service that exits is
+restarted after a backoff that doubles on each quick crash (0.5 s up to 30 s) and resets once it
+has stayed up for ``STABLE_S``. Ctrl-C (or SIGTERM) stops the services, then the router.
+
+Each feature adds its service to ``ROLE_SERVICES`` (one line); the service module must follow
+the convention of docs/architecture.md (``main(argv)``, ``--config``, exits within 2 s of SIGTERM).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import logging
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Annotated, NamedTuple
+
+import zenoh
+
+from lmuav.errors import UserError
+from services.runtime.bus import router_endpoint
+
+log = logging.getLogger("lmuav.launcher")
+
+
+class ServiceSpec(NamedTuple):
+    name: str
+    module: str
+    """Run as ``python -m <module> [--config FILE] <args>``."""
+    args: tuple[str, ...] = ()
+
+
+ROUTER = ServiceSpec("router", "services.runtime.router")
+
+ROLE_SERVICES: dict[str, list[ServiceSpec]] = {
+    "lmuav": [],
+    "observer": [],
+    "ground": [
+        ServiceSpec("recorder", "services.recorder.service"),
+    ],
+}
+"""Services per host role, in start order; the router is started before them for every role."""
+
+ROLES: tuple[str, ...] = (*ROLE_SERVICES, "all")
+
+BACKOFF_INITIAL_S = 0.5
+BACKOFF_MAX_S = 30.0
+STABLE_S = 10.0
+STOP_GRACE_S = 3.0
+
+
+def services_for_role(role: str) -> list[ServiceSpec]:
+    """The router, then the role's services ('all': every role's, each name once)."""
+    if role not in ROLES:
+        raise UserError(f"unknown role {role!r}; choose one of {', '.join(ROLES)}")
+    roles = list(ROLE_SERVICES) if role == "all" else [role]
+    specs = [ROUTER]
+    for r in roles:
+        for spec in ROLE_SERVICES[r]:
+            if all(s.name != spec.name for s in specs):
+                specs.append(spec)
+    return specs
+
+
+def _config_endpoints(path: Path | None, section: str) -> list[str]:
+    if path is None:
+        return [router_endpoint()]
+    try:
+        endpoints = zenoh.Config.from_file(str(path)).get_json(f"{section}/endpoints")
+    except Exception as exc:
+        raise UserError(f"{path}: not a valid Zenoh config: {exc}") from exc
+    if isinstance(endpoints, dict):  # per-mode form {router: [...], peer: [...]}
+        endpoints = [e for v in endpoints.values() for e in v]
+    return list(endpoints or [])
+
+
+def _tcp_address(endpoint: str) -> tuple[str, int] | None:
+    proto, _, rest = endpoint.partition("/")
+    if proto != "tcp":
+        return None
+    host, _, port = rest.split("#")[0].rpartition(":")
+    return host.strip("[]"), int(port)
+
+
+def wait_for_endpoint(endpoint: str, timeout_s: float) -> bool:
+    """True once a TCP connect to ``endpoint`` succeeds (non-TCP endpoints: True at once)."""
+    address = _tcp_address(endpoint)
+    if address is None:
+        return True
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            with socket.create_connection(address, timeout=0.2):
+                return True
+        except OSError:
+            time.sleep(0.05)
+    return False
+
+
+def _die_with_parent() -> None:
+    """Children get SIGTERM if the launcher dies without stopping them (Linux prctl PR_SET_PDEATHSIG)."""
+    with contextlib.suppress(OSError):
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)
+
+
+@dataclass
+class Child:
+    spec: ServiceSpec
+    argv: list[str]
+    proc: subprocess.Popen[bytes] | None = None
+    started_at: float = 0.0
+    restarts: int = 0
+    backoff_s: float = BACKOFF_INITIAL_S
+    restart_at: float | None = None
+    pumps: list[threading.Thread] = field(default_factory=list)
+
+
+class Launcher:
+    """Starts, watches and stops one role's service processes."""
+
+    def __init__(
+        self,
+        specs: list[ServiceSpec],
+        config: Path | None = None,
+        router_config: Path | None = None,
+        start_router: bool = True,
+        out: IO[str] | None = None,
+    ) -> None:
+        self.config = config
+        self.router_config = router_config
+        self.out = out or sys.stderr
+        self._out_lock = threading.Lock()
+        self.stop_event = threading.Event()
+        self.children: list[Child] = []
+        for spec in specs:
+            if spec.name == ROUTER.name and not start_router:
+                continue
+            cfg = router_config if spec.name == ROUTER.name else config
+            argv = [sys.executable, "-m", spec.module]
+            if cfg is not None:
+                argv += ["--config", str(cfg)]
+            self.children.append(Child(spec, argv + list(spec.args)))
+
+    def say(self, name: str, line: str) -> None:
+        with self._out_lock:
+            self.out.write(f"{name:>12} | {line}\n")
+            self.out.flush()
+
+    def _pump(self, name: str, stream: IO[bytes]) -> None:
+        for raw in iter(stream.readline, b""):
+            self.say(name, raw.decode(errors="replace").rstrip())
+        stream.close()
+
+    def _spawn(self, child: Child) -> None:
+        proc = subprocess.Popen(
+            child.argv,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            start_new_session=True,  # Ctrl-C reaches the launcher only; it stops children in order
+            preexec_fn=_die_with_parent,
+        )
+        assert proc.stdout is not None
+        pump = threading.Thread(target=self._pump, args=(child.spec.name, proc.stdout), daemon=True)
+        pump.start()
+        child.proc, child.started_at, child.restart_at = proc, time.monotonic(), None
+        child.pumps = [pump]
+        self.say("launcher", f"started {child.spec.name} (pid {proc.pid}): {' '.join(child.argv[1:])}")
+
+    def start(self) -> None:
+        for child in self.children:
+            self._spawn(child)
+            if child.spec.name == ROUTER.name:
+                endpoints = _config_endpoints(self.router_config, "listen")
+                if endpoints and not wait_for_endpoint(endpoints[0], 10.0):
+                    self.say("launcher", f"router not listening on {endpoints[0]} after 10 s; starting the rest")
+
+    def poll(self) -> None:
+        """Notice exited children and restart them when their backoff has passed."""
+        now = time.monotonic()
+        for child in self.children:
+            if child.proc is not None and child.restart_at is None:
+                code = child.proc.poll()
+                if code is None:
+                    if now - child.started_at >= STABLE_S:
+                        child.backoff_s = BACKOFF_INITIAL_S
+                    continue
+                if now - child.started_at >= STABLE_S:
+                    child.backoff_s = BACKOFF_INITIAL_S
+                child.restart_at = now + child.backoff_s
+                self.say("launcher", f"{child.spec.name} exited with code {code}; restarting in {child.backoff_s:.1f} s")
+                child.backoff_s = min(child.backoff_s * 2, BACKOFF_MAX_S)
+            elif child.restart_at is not None and now >= child.restart_at:
+                child.restarts += 1
+                self._spawn(child)
+
+    def run(self) -> None:
+        self.start()
+        try:
+            while not self.stop_event.wait(0.1):
+                self.poll()
+        finally:
+            self.stop()
+
+    def stop(self) -> None:
+        """SIGTERM the services (then the router), SIGKILL what is left after the grace time."""
+        services = [c for c in self.children if c.spec.name != ROUTER.name]
+        routers = [c for c in self.children if c.spec.name == ROUTER.name]
+        for group in (services, routers):
+            running = [c for c in group if c.proc is not None and c.proc.poll() is None]
+            for c in running:
+                c.proc.send_signal(signal.SIGTERM)  # type: ignore[union-attr]
+            deadline = time.monotonic() + STOP_GRACE_S
+            for c in running:
+                assert c.proc is not None
+                try:
+                    c.proc.wait(max(0.0, deadline - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    self.say("launcher", f"{c.spec.name} ignored SIGTERM for {STOP_GRACE_S} s; killing it")
+                    c.proc.kill()
+                    c.proc.wait()
+            for c in group:
+                c.restart_at = None
+                for pump in c.pumps:
+                    pump.join(1.0)
+        self.say("launcher", "all services stopped")
+
+
+def up(role: str, config: Path | None, router_config: Path | None, start_router: bool = True) -> None:
+    for path in (config, router_config):
+        if path is not None and not path.is_file():
+            raise UserError(f"{path}: Zenoh config file not found")
+    launcher = Launcher(services_for_role(role), config, router_config, start_router)
+
+    def on_signal(_signum: int, _frame: object) -> None:
+        launcher.stop_event.set()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    launcher.say("launcher", f"role {role}: {', '.join(c.spec.name for c in launcher.children)} (pid {os.getpid()})")
+    launcher.run()
+
+
+def collect_heartbeats(config: Path | None, wait_s: float) -> list:
+    """Heartbeats heard within ``wait_s`` seconds, the latest per (host, service, pid)."""
+    from schemas.messages import Heartbeat
+    from services.runtime.bus import Bus, load_config
+
+    latest: dict[tuple[str, str, int], Heartbeat] = {}
+    lock = threading.Lock()
+
+    def on_beat(_key: str, beat: Heartbeat) -> None:
+        with lock:
+            latest[(beat.host, beat.service, beat.pid)] = beat
+
+    with Bus(load_config(config), name="lmuav-status") as bus:
+        bus.subscribe("system/*/heartbeat", on_beat, Heartbeat)
+        time.sleep(wait_s)
+    with lock:
+        return sorted(latest.values(), key=lambda b: (b.host, b.role, b.service, b.pid))
+
+
+def register(app) -> None:  # app: typer.Typer
+    import typer
+    from rich.console import Console
+    from rich.table import Table
+
+    @app.command("up")
+    def up_command(
+        role: Annotated[str, typer.Option("--role", help=f"host role: {' | '.join(ROLES)}")],
+        config: Annotated[
+            Path | None, typer.Option("--config", help="Zenoh client config for the services (JSON5)")
+        ] = None,
+        router_config: Annotated[
+            Path | None,
+            typer.Option("--router-config", help="Zenoh config of this host's router (default: loopback router)"),
+        ] = None,
+        no_router: Annotated[bool, typer.Option("--no-router", help="a router already runs on this host")] = False,
+    ) -> None:
+        """Start a host role's services as separate processes; restart crashed ones; Ctrl-C stops all."""
+        up(role, config, router_config, start_router=not no_router)
+
+    @app.command("status")
+    def status_command(
+        config: Annotated[Path | None, typer.Option("--config", help="Zenoh client config (JSON5)")] = None,
+        wait: Annotated[float, typer.Option("--wait", help="seconds to listen for heartbeats")] = 2.5,
+    ) -> None:
+        """A table of every service heard on the bus, from their heartbeats."""
+        beats = collect_heartbeats(config, wait)
+        console = Console()
+        if not beats:
+            console.print(f"no heartbeats within {wait:.1f} s (is `lmuav up` running?)")
+            raise typer.Exit(1)
+        now = time.time()
+        table = Table(title="lmuav services")
+        for col in ("service", "role", "host", "pid", "state", "uptime", "last seen", "counters"):
+            table.add_column(col, justify="right" if col in ("pid", "uptime", "last seen") else "left")
+        for b in beats:
+            counters = ", ".join(f"{k}={v}" for k, v in sorted(b.counters.items()))
+            age = now - b.t
+            table.add_row(
+                b.service, b.role, b.host, str(b.pid),
+                b.state if age < 3 else f"[red]silent[/] ({b.state})",
+                _duration(b.uptime_s), f"{age:.1f} s ago", counters,
+            )
+        console.print(table)
+
+
+def _duration(seconds: float) -> str:
+    seconds = int(seconds)
+    h, rem = divmod(seconds, 3600)
+    m, s = divmod(rem, 60)
+    return f"{h}:{m:02d}:{s:02d}" if h else f"{m}:{s:02d}"
