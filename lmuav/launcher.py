@@ -25,7 +25,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Annotated, NamedTuple
 
+import typer
 import zenoh
+from rich.console import Console
+from rich.table import Table
 
 from lmuav.errors import UserError
 from services.runtime.bus import router_endpoint
@@ -270,11 +273,7 @@ def collect_heartbeats(config: Path | None, wait_s: float) -> list:
         return sorted(latest.values(), key=lambda b: (b.host, b.role, b.service, b.pid))
 
 
-def register(app) -> None:  # app: typer.Typer
-    import typer
-    from rich.console import Console
-    from rich.table import Table
-
+def register(app: typer.Typer) -> None:
     @app.command("up")
     def up_command(
         role: Annotated[str, typer.Option("--role", help=f"host role: {' | '.join(ROLES)}")],
