@@ -11,7 +11,6 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared"
 
-os.environ.setdefault("RERUN", "off")
 os.environ.setdefault("RERUN_TELEMETRY_ENABLED", "false")
 
 

@@ -1,0 +1,24 @@
+"""Convert an MCAP recording into an .rrd file without a bus."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import rerun as rr
+
+from services.viz.rerun_log import RerunLogger
+from services.viz.service import APPLICATION_ID
+
+
+def mcap_to_rrd(mcap_path: str | Path, rrd_path: str | Path) -> dict[str, int]:
+    """Log every message of the recording to ``rrd_path``; returns counts per message type."""
+    from lmuav.mcaplog import iter_recorded
+
+    rec = rr.RecordingStream(APPLICATION_ID)
+    rec.save(str(rrd_path))
+    logger = RerunLogger(rec)
+    for key, _log_time_ns, message in iter_recorded(mcap_path):
+        logger.log_message(key, message)
+    rec.flush()
+    rec.disconnect()
+    return dict(logger.counts)
