@@ -50,6 +50,7 @@ ROLE_SERVICES: dict[str, list[ServiceSpec]] = {
     "observer": [],
     "ground": [
         ServiceSpec("recorder", "services.recorder.service"),
+        ServiceSpec("viz", "services.viz.service", ("--serve",)),
     ],
 }
 """Services per host role, in start order; the router is started before them for every role."""
