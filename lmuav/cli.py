@@ -21,9 +21,18 @@ err_console = Console(stderr=True)
 
 def _register() -> None:
     """Sub-apps and commands of each feature (imported here so `lmuav --help` lists everything)."""
+    from lmuav.code_cli import app as code_app
+
+    app.add_typer(code_app, name="code")
+    from lmuav.viz_cli import viz
+
+    app.command("viz")(viz)
     from lmuav import launcher
 
     launcher.register(app)
+    from lmuav.mcaplog import mcap_app
+
+    app.add_typer(mcap_app, name="mcap")
 
 
 _register()

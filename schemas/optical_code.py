@@ -7,6 +7,7 @@ Used by both ends: the target UAV encodes what its LEDs show, the observer decod
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass, field
 
 COLOUR_NAMES = ("white", "red", "green", "blue")
@@ -33,6 +34,9 @@ class CodeConfig:
             raise CodeError(f"digits must be three integers in 1..16, got {self.digits}")
         if len(self.resolution) != 3 or any(not (r > 0 and math.isfinite(r)) for r in self.resolution):
             raise CodeError(f"resolutions must be three positive numbers, got {self.resolution}")
+        lo, hi = self.height_range_m
+        if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+            raise CodeError(f"height range must be two finite numbers low < high, got {self.height_range_m}")
 
     @property
     def n_data(self) -> int:
@@ -89,11 +93,55 @@ def check_digit(data_digits: str) -> int:
     return sum(int(c) for c in data_digits) % 4
 
 
+@dataclass(frozen=True)
+class Encoding:
+    """Every intermediate of encoding one position, per component (lon, lat, h): L = q N + L'."""
+
+    integer: tuple[int, int, int]
+    low: tuple[int, int, int]
+    quotient: tuple[int, int, int]
+    sequence: str
+    """Check digit first, then d1..d18."""
+
+
+def encode_details(lon: float, lat: float, h: float, config: CodeConfig = DEFAULT_CODE) -> Encoding:
+    ints = quantise(lon, lat, h, config)
+    low = tuple(L % m for L, m in zip(ints, config.moduli, strict=True))
+    quotient = tuple(L // m for L, m in zip(ints, config.moduli, strict=True))
+    data = "".join(to_base4(v, n) for v, n in zip(low, config.digits, strict=True))
+    return Encoding(
+        integer=ints,
+        low=low,  # type: ignore[arg-type]
+        quotient=quotient,  # type: ignore[arg-type]
+        sequence=str(check_digit(data)) + data,
+    )
+
+
 def encode_position(lon: float, lat: float, h: float, config: CodeConfig = DEFAULT_CODE) -> str:
     """The 19-symbol sequence (check digit first) the LEDs show for a position."""
-    ints = quantise(lon, lat, h, config)
-    data = "".join(to_base4(L % m, n) for L, m, n in zip(ints, config.moduli, config.digits, strict=True))
-    return str(check_digit(data)) + data
+    return encode_details(lon, lat, h, config).sequence
+
+
+def symbols_of(sequence: str, config: CodeConfig = DEFAULT_CODE) -> list[int]:
+    """Symbol values in LED order (index 0 the direction/check LED)."""
+    validate_sequence(sequence, config)
+    return [int(c) for c in sequence]
+
+
+def sequence_of(symbols: list[int] | tuple[int, ...] | bytes, config: CodeConfig = DEFAULT_CODE) -> str:
+    """Inverse of ``symbols_of``."""
+    if any(not isinstance(v, int) or not 0 <= v <= 3 for v in symbols):
+        raise CodeError(f"symbols must be integers 0..3, got {list(symbols)}")
+    sequence = "".join(str(v) for v in symbols)
+    validate_sequence(sequence, config)
+    return sequence
+
+
+def parse_sequence(text: str, config: CodeConfig = DEFAULT_CODE) -> str:
+    """A sequence as people type it (``0 10223 111021 0331322``, ``0-10223-...``) -> 19 plain digits."""
+    sequence = re.sub(r"[\s_\-]", "", text)
+    validate_sequence(sequence, config)
+    return sequence
 
 
 def split_sequence(sequence: str, config: CodeConfig = DEFAULT_CODE) -> tuple[str, str, str, str]:
@@ -113,9 +161,11 @@ def validate_sequence(sequence: str, config: CodeConfig = DEFAULT_CODE) -> None:
         raise CodeError(f"sequence must be a string, got {type(sequence).__name__}")
     if len(sequence) != config.n_symbols:
         raise CodeError(f"sequence has {len(sequence)} symbols, {config.n_symbols} expected (check digit first)")
-    bad = [c for c in sequence if c not in "0123"]
-    if bad:
-        raise CodeError(f"sequence holds {bad[0]!r}; symbols are 0 white, 1 red, 2 green, 3 blue")
+    for i, c in enumerate(sequence):
+        if c not in "0123":
+            raise CodeError(
+                f"sequence symbol {i} is {c!r}; symbols are 0 white, 1 red, 2 green, 3 blue"
+            )
 
 
 def sequence_check_ok(sequence: str, config: CodeConfig = DEFAULT_CODE) -> bool:
