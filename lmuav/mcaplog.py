@@ -1,0 +1,343 @@
+"""MCAP files of bus traffic: write, read, inspect and salvage.
+
+Files hold one channel per Zenoh key (the topic is the key), schema encoding ``jsonschema``
+(``Message.json_schema()``, bytes as base64 with ``contentEncoding``) and message encoding
+``json``, in zstd chunks: what Foxglove opens. ``McapLogWriter.flush()`` closes the chunk in
+progress and fsyncs, so a writer flushed every half second loses at most that much to ``kill -9``;
+``recover`` rebuilds a valid file from every complete chunk of a truncated one.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Annotated
+
+import typer
+import zenoh
+from mcap.exceptions import EndOfFile, McapError
+from mcap.reader import make_reader
+from mcap.records import Channel, Schema
+from mcap.records import Message as McapMessage
+from mcap.stream_reader import StreamReader
+from mcap.writer import CompressionType, Writer
+from rich.console import Console
+from rich.table import Table
+
+from lmuav.errors import UserError
+from schemas.base import Message
+from schemas.messages import ALL_MESSAGES
+
+PROFILE = ""  # no ROS profile: plain JSON messages
+LIBRARY = "lmuav"
+
+MESSAGE_BY_SCHEMA: dict[str, type[Message]] = {m.full_schema_name(): m for m in ALL_MESSAGES}
+
+
+class McapFileError(UserError):
+    """An MCAP file that cannot be read as a recording (names the file and what is wrong)."""
+
+
+def message_type_for_schema(name: str) -> type[Message] | None:
+    return MESSAGE_BY_SCHEMA.get(name)
+
+
+class McapLogWriter:
+    """One MCAP file: a channel per key, a schema per message type, zstd chunks."""
+
+    def __init__(self, path: str | Path, chunk_size: int = 1 << 20) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._file: IO[bytes] = open(self.path, "wb")  # noqa: SIM115 - closed in close()
+        self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        self._writer.start(profile=PROFILE, library=LIBRARY)
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, int] = {}
+        self.messages = 0
+        self.unflushed = 0
+        self.closed = False
+
+    def _channel(self, key: str, mtype: type[Message]) -> int:
+        channel_id = self._channels.get(key)
+        if channel_id is None:
+            name = mtype.full_schema_name()
+            schema_id = self._schemas.get(name)
+            if schema_id is None:
+                schema_id = self._writer.register_schema(
+                    name=name, encoding="jsonschema", data=json.dumps(mtype.json_schema()).encode()
+                )
+                self._schemas[name] = schema_id
+            channel_id = self._writer.register_channel(topic=key, message_encoding="json", schema_id=schema_id)
+            self._channels[key] = channel_id
+        return channel_id
+
+    def write(self, key: str, message: Message, log_time_ns: int, publish_time_ns: int | None = None) -> None:
+        self.write_json(key, type(message), message.model_dump_json().encode(), log_time_ns, publish_time_ns)
+
+    def write_json(
+        self, key: str, mtype: type[Message], data: bytes, log_time_ns: int, publish_time_ns: int | None = None
+    ) -> None:
+        channel_id = self._channel(key, mtype)
+        self._writer.add_message(
+            channel_id=channel_id,
+            log_time=log_time_ns,
+            publish_time=publish_time_ns if publish_time_ns is not None else log_time_ns,
+            data=data,
+            sequence=self.messages,
+        )
+        self.messages += 1
+        self.unflushed += 1
+
+    @property
+    def size(self) -> int:
+        return self._file.tell()
+
+    def flush(self) -> None:
+        """Write the chunk in progress and fsync: everything written so far survives ``kill -9``."""
+        self._writer.flush()
+        os.fsync(self._file.fileno())
+        self.unflushed = 0
+
+    def close(self) -> None:
+        if self.closed:
+            return
+        self.closed = True
+        self._writer.finish()
+        self._file.flush()
+        os.fsync(self._file.fileno())
+        self._file.close()
+
+    def __enter__(self) -> McapLogWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _open(path: str | Path) -> IO[bytes]:
+    try:
+        return open(path, "rb")  # noqa: SIM115 - callers close it
+    except OSError as exc:
+        raise McapFileError(f"{path}: cannot open ({exc.strerror})") from exc
+
+
+def _matches(key: str, topics: list[zenoh.KeyExpr] | None) -> bool:
+    return topics is None or any(t.intersects(zenoh.KeyExpr(key)) for t in topics)
+
+
+def key_filter(topics: Iterable[str] | None) -> list[zenoh.KeyExpr] | None:
+    """Zenoh key expressions from user input; a malformed one is a UserError naming it."""
+    if not topics:
+        return None
+    exprs = []
+    for t in topics:
+        try:
+            exprs.append(zenoh.KeyExpr(t))
+        except Exception as exc:
+            raise UserError(f"--topics {t!r} is not a valid Zenoh key expression ({exc})") from exc
+    return exprs
+
+
+def iter_recorded(
+    path: str | Path, topics: Iterable[str] | None = None
+) -> Iterator[tuple[str, int, Message]]:
+    """``(key, log_time_ns, message)`` for every message of a recording, in log-time order.
+
+    ``topics`` are Zenoh key expressions (``observer/**``); a message that does not validate or a
+    truncated file raises McapFileError naming the file, the topic and the time.
+    """
+    exprs = key_filter(topics)
+    with _open(path) as f:
+        try:
+            reader = make_reader(f)
+            for schema, channel, msg in reader.iter_messages(log_time_order=True):
+                if not _matches(channel.topic, exprs):
+                    continue
+                mtype = message_type_for_schema(schema.name) if schema is not None else None
+                if mtype is None:
+                    raise McapFileError(
+                        f"{path}: topic {channel.topic} has schema {getattr(schema, 'name', None)!r} "
+                        "that no lmuav message has"
+                    )
+                try:
+                    message = mtype.model_validate_json(msg.data)
+                except ValueError as exc:
+                    raise McapFileError(
+                        f"{path}: message on {channel.topic} at log time {msg.log_time} ns does not validate "
+                        f"as {schema.name}: {str(exc).splitlines()[0]}"
+                    ) from exc
+                yield channel.topic, msg.log_time, message
+        except (McapError, EOFError, ValueError, OSError) as exc:
+            if isinstance(exc, McapFileError):
+                raise
+            raise McapFileError(
+                f"{path}: not a complete MCAP file ({type(exc).__name__}: {exc}); "
+                f"try `lmuav mcap recover {path}`"
+            ) from exc
+
+
+@dataclass
+class TopicInfo:
+    topic: str
+    schema: str
+    encoding: str
+    count: int = 0
+    first_ns: int | None = None
+    last_ns: int | None = None
+
+
+@dataclass
+class McapInfo:
+    path: Path
+    size: int
+    topics: dict[str, TopicInfo] = field(default_factory=dict)
+    complete: bool = True
+    problem: str | None = None
+
+    @property
+    def messages(self) -> int:
+        return sum(t.count for t in self.topics.values())
+
+    @property
+    def start_ns(self) -> int | None:
+        return min((t.first_ns for t in self.topics.values() if t.first_ns is not None), default=None)
+
+    @property
+    def end_ns(self) -> int | None:
+        return max((t.last_ns for t in self.topics.values() if t.last_ns is not None), default=None)
+
+
+def _scan(f: IO[bytes]) -> Iterator[Schema | Channel | McapMessage]:
+    """Schemas, channels and messages in file order, up to the first incomplete record."""
+    for record in StreamReader(f, validate_crcs=True).records:
+        if isinstance(record, Schema | Channel | McapMessage):
+            yield record
+
+
+def _describe(exc: BaseException) -> str:
+    if isinstance(exc, EndOfFile | EOFError):
+        return "the file ends inside a record (truncated)"
+    return f"{type(exc).__name__}: {exc}"
+
+
+def info(path: str | Path) -> McapInfo:
+    """Topics, message counts and time ranges; a truncated file is scanned up to where it breaks."""
+    size = Path(path).stat().st_size if Path(path).exists() else 0
+    result = McapInfo(Path(path), size)
+    schemas: dict[int, Schema] = {}
+    channels: dict[int, TopicInfo] = {}
+    with _open(path) as f:
+        try:
+            for record in _scan(f):
+                if isinstance(record, Schema):
+                    schemas[record.id] = record
+                elif isinstance(record, Channel):
+                    schema = schemas.get(record.schema_id)
+                    ti = result.topics.setdefault(
+                        record.topic,
+                        TopicInfo(record.topic, schema.name if schema else "", record.message_encoding),
+                    )
+                    channels[record.id] = ti
+                else:
+                    ti = channels[record.channel_id]
+                    ti.count += 1
+                    ti.first_ns = record.log_time if ti.first_ns is None else min(ti.first_ns, record.log_time)
+                    ti.last_ns = record.log_time if ti.last_ns is None else max(ti.last_ns, record.log_time)
+        except (McapError, EOFError, ValueError, OSError, KeyError) as exc:
+            result.complete = False
+            result.problem = _describe(exc)
+    return result
+
+
+@dataclass
+class RecoverReport:
+    source: Path
+    output: Path
+    messages: int
+    channels: int
+    complete: bool
+    problem: str | None
+
+
+def recover(source: str | Path, output: str | Path) -> RecoverReport:
+    """Copy every complete message of ``source`` (truncated or not) into a new valid MCAP file."""
+    source, output = Path(source), Path(output)
+    if source.resolve() == output.resolve():
+        raise UserError(f"{output}: recover writes a new file; choose an output other than the source")
+    problem: str | None = None
+    count = 0
+    with _open(source) as f, open(output, "wb") as out:
+        writer = Writer(out, compression=CompressionType.ZSTD)
+        writer.start(profile=PROFILE, library=LIBRARY)
+        schema_ids: dict[int, int] = {}
+        channel_ids: dict[int, int] = {}
+        try:
+            for record in _scan(f):
+                if isinstance(record, Schema):
+                    if record.id not in schema_ids:
+                        schema_ids[record.id] = writer.register_schema(record.name, record.encoding, record.data)
+                elif isinstance(record, Channel):
+                    if record.id not in channel_ids:
+                        channel_ids[record.id] = writer.register_channel(
+                            record.topic, record.message_encoding, schema_ids.get(record.schema_id, 0),
+                            record.metadata,
+                        )
+                elif record.channel_id in channel_ids:
+                    writer.add_message(
+                        channel_ids[record.channel_id], record.log_time, record.data, record.publish_time,
+                        record.sequence,
+                    )
+                    count += 1
+        except (McapError, EOFError, ValueError, OSError) as exc:
+            problem = _describe(exc)
+        writer.finish()
+    return RecoverReport(source, output, count, len(channel_ids), problem is None, problem)
+
+
+def format_ns(ns: int | None, clock: bool = False) -> str:
+    """UTC date and time of a nanosecond timestamp (``clock``: time of day only)."""
+    if ns is None:
+        return "-"
+    text = time.strftime("%H:%M:%S" if clock else "%Y-%m-%d %H:%M:%S", time.gmtime(ns / 1e9))
+    return text + f".{(ns % 10**9) // 10**6:03d}" + ("" if clock else " UTC")
+
+
+mcap_app = typer.Typer(help="Inspect and salvage MCAP recordings.", no_args_is_help=True)
+
+
+@mcap_app.command("info")
+def info_command(file: Annotated[Path, typer.Argument(help="an MCAP file")]) -> None:
+    """Topics, message counts and time range of a recording (truncated files too)."""
+    if not file.is_file():
+        raise UserError(f"{file}: no such file")
+    result = info(file)
+    console = Console()
+    table = Table(title=f"{file} ({result.size / 1e6:.1f} MB)")
+    for col in ("topic", "schema", "messages", "first", "last"):
+        table.add_column(col, justify="right" if col == "messages" else "left")
+    for t in sorted(result.topics.values(), key=lambda t: t.topic):
+        table.add_row(t.topic, t.schema, str(t.count), format_ns(t.first_ns, clock=True), format_ns(t.last_ns, clock=True))
+    console.print(table)
+    start, end = result.start_ns, result.end_ns
+    span = f"{(end - start) / 1e9:.3f} s" if start is not None and end is not None else "-"
+    console.print(f"{result.messages} messages, {format_ns(start)} .. {format_ns(end)} ({span})")
+    if not result.complete:
+        console.print(f"[yellow]incomplete:[/] {result.problem}; `lmuav mcap recover {file}` salvages it")
+
+
+@mcap_app.command("recover")
+def recover_command(
+    file: Annotated[Path, typer.Argument(help="a truncated or damaged MCAP file")],
+    out: Annotated[Path | None, typer.Option("--out", help="new file (default: FILE.recovered.mcap)")] = None,
+) -> None:
+    """Copy every complete message of a truncated MCAP file into a new valid file."""
+    if not file.is_file():
+        raise UserError(f"{file}: no such file")
+    out = out or file.with_suffix(".recovered.mcap")
+    report = recover(file, out)
+    state = "complete" if report.complete else f"salvaged up to the break ({report.problem})"
+    Console().print(f"{report.output}: {report.messages} messages on {report.channels} topics; source {state}")

@@ -1,0 +1,43 @@
+"""``python -m services.recorder.service``: record everything on the bus (``**``) to MCAP files."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+
+from services.recorder.recorder import Recorder
+from services.runtime.bus import Bus, load_config
+from services.runtime.service import ServiceRunner
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m services.recorder.service", description=__doc__)
+    parser.add_argument("--config", help="Zenoh client config (JSON5); default: loopback router")
+    parser.add_argument("--out-dir", default="recordings", help="folder for the MCAP files (default: ./recordings)")
+    parser.add_argument("--prefix", default="lmuav", help="file name prefix")
+    parser.add_argument("--max-mb", type=float, default=1024.0, help="start a new file past this size (MB)")
+    parser.add_argument("--flush-s", type=float, default=0.5, help="close the chunk and fsync this often (s)")
+    parser.add_argument("--key", default="**", help="key expression to record (default: everything)")
+    parser.add_argument("--exclude", action="append", default=[], help="key expression not to record (repeatable)")
+    parser.add_argument("--name", default="recorder", help="service name in heartbeats")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s recorder %(levelname)s %(message)s")
+
+    bus = Bus(load_config(args.config), name=args.name)
+    recorder = Recorder(
+        args.out_dir, prefix=args.prefix, max_bytes=int(args.max_mb * 1e6), flush_s=args.flush_s, exclude=args.exclude
+    )
+    runner = ServiceRunner(args.name, "ground", bus)
+    runner.extra_counters = recorder.snapshot
+    runner.install_signal_handlers()
+    bus.subscribe_raw(args.key, recorder.offer)
+    try:
+        runner.run()
+    finally:
+        bus.close()
+        recorder.close()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
