@@ -1,0 +1,325 @@
+"""From matched LEDs to a verified position: colours -> 19 symbols -> check -> L' -> quotient -> coordinates.
+
+Verification beyond the mod-4 check digit (which passes one random symbol error in four):
+
+- **Projection**: the decoded position, projected into the photo with the observer's pose,
+  must land on the matched array centre; the array's size in the image (PnP) must agree
+  with the decoded range. Both are tested for the neighbouring code cycles too, so a prior
+  that is off by more than half a cycle (the longitude cycle is about 10 m) still yields
+  the right quotient, and a cycle choice the evidence cannot settle is not accepted.
+- **Prior consistency**: the decoded position must lie within the link's plausible error of the prior.
+- **Symbol confidence**: every symbol's colour must be clear.
+
+``accepted`` is true only when every test passes; ``check_ok`` is reported on its own.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import time
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from lmuav.geometry import (
+    body_to_enu,
+    camera_matrix,
+    enu_to_geodetic,
+    geodetic_to_enu,
+    pose_rotation,
+    project_geodetic,
+)
+from schemas.led_template import LedTemplate
+from schemas.messages import DecodeResult, LightSpot, NodeMatches, TargetTelemetry
+from schemas.optical_code import DEFAULT_CODE, CodeConfig, CodeError, check_digit, recover_position
+from services.colour.classify import ClassifyConfig, classify_colours
+from services.colour.features import N_FEATURES, FeatureConfig, SpotPixelsError, spot_colour
+
+
+@dataclass(frozen=True)
+class VerifyConfig:
+    attitude_sigma_deg: float = 1.0
+    """Observer attitude uncertainty (the simulator's and a typical gimbal IMU's: 0.2-1 deg)."""
+    position_sigma_m: float = 0.05
+    """Observer position uncertainty (RTK)."""
+    centre_sigma_px: float = 1.0
+    range_rel_sigma: float = 0.04
+    """Relative uncertainty of the range measured from the array's size in the image."""
+    gate_sigma: float = 4.0
+    """Largest residual, in sigmas, that projection and range may show."""
+    prior_sigma_m: tuple[float, float, float] = (3.0, 3.0, 5.0)
+    """Expected error of the link's prior (east, north, up), used to weigh the code cycles."""
+    prior_gate_m: tuple[float, float] = (15.0, 30.0)
+    """Horizontal and vertical distance from the prior beyond which a decode is not believed."""
+    cycles_searched: int = 1
+    """Neighbouring code cycles tried on each axis."""
+    min_cycle_posterior: float = 0.99
+
+
+@dataclass(frozen=True)
+class DecodeConfig:
+    features: FeatureConfig = field(default_factory=FeatureConfig)
+    classify: ClassifyConfig = field(default_factory=ClassifyConfig)
+    verify: VerifyConfig = field(default_factory=VerifyConfig)
+    min_symbol_confidence: float = 0.3
+    fill_hidden_digit: bool = True
+    """One hidden data LED is filled from the check digit (results.md); check_ok is then null."""
+    min_filled_confidence: float = 0.5
+    """A filled decode has no check left, so its symbols must be clearer to be accepted."""
+
+
+@dataclass(frozen=True)
+class Verification:
+    lon: float
+    lat: float
+    h: float
+    quotient_offset: tuple[int, int, int]
+    cycle_posterior: float
+    projection_sigma: float | None
+    reprojection_px: float | None
+    range_sigma: float | None
+    prior_offset_m: tuple[float, float]
+    failures: tuple[str, ...]
+
+
+def prior_origin(prior: TargetTelemetry, template: LedTemplate) -> tuple[float, float, float]:
+    """The array origin's position from the antenna position the link sends, through the lever arm."""
+    arm = np.asarray(template.lever_arm_m, dtype=float)
+    if not arm.any() or prior.yaw is None:
+        return prior.lon, prior.lat, prior.h
+    enu = body_to_enu(arm[:2], prior.yaw, z_body=arm[2], pitch_deg=prior.pitch or 0.0, roll_deg=prior.roll or 0.0)
+    lon, lat, h = enu_to_geodetic(enu[0], prior.lon, prior.lat, prior.h)
+    return float(lon), float(lat), float(h)
+
+
+def _observed_range(matches: NodeMatches, template: LedTemplate, camera_k: np.ndarray, dist: np.ndarray) -> float | None:
+    """Camera-to-origin distance from the matched LEDs' layout (planar PnP)."""
+    obj, img = [], []
+    xy = template.xy_m()
+    for i, p in enumerate(matches.nodes_px):
+        if p is not None and i < len(xy):
+            obj.append((xy[i, 0], xy[i, 1], 0.0))
+            img.append(p)
+    if len(obj) < 4:
+        return None
+    ok, _rvec, tvec = cv2.solvePnP(
+        np.asarray(obj, np.float64), np.asarray(img, np.float64), camera_k, dist, flags=cv2.SOLVEPNP_IPPE
+    )
+    if not ok:
+        return None
+    return float(np.linalg.norm(tvec))
+
+
+def verify_position(
+    sequence: str,
+    matches: NodeMatches,
+    template: LedTemplate,
+    prior: tuple[float, float, float],
+    code: CodeConfig,
+    config: VerifyConfig,
+) -> Verification:
+    """Recover the position over the neighbouring code cycles and weigh each against projection, range and prior."""
+    roi = matches.roi
+    s = config.cycles_searched
+    offsets = list(itertools.product(range(-s, s + 1), repeat=3))
+    cands = [recover_position(sequence, *prior, config=code, quotient_offset=o) for o in offsets]
+    lon = np.array([c.lon for c in cands])
+    lat = np.array([c.lat for c in cands])
+    h = np.array([c.h for c in cands])
+    d_prior = geodetic_to_enu(lon, lat, h, *prior).reshape(-1, 3)
+    chi2 = ((d_prior / np.asarray(config.prior_sigma_m)) ** 2).sum(axis=1)
+    proj_sigma = range_sigma = reproj = None
+    proj_chi = range_chi = None
+    pose, camera = roi.pose, roi.camera
+    failures: list[str] = []
+    if pose is None or camera is None:
+        failures.append("no observer pose or camera to verify the position against")
+    elif matches.center_px is None:
+        failures.append("no matched array centre to verify the position against")
+    else:
+        rot = pose_rotation(pose)
+        cam = geodetic_to_enu(lon, lat, h, pose.lon, pose.lat, pose.h).reshape(-1, 3) @ rot.T
+        k, dist = camera_matrix(camera), np.asarray(camera.dist, float)
+        seen = cv2.undistortPoints(np.asarray(matches.center_px, np.float64).reshape(1, 1, 2), k, dist).reshape(2)
+        depth = np.where(cam[:, 2] > 1e-6, cam[:, 2], np.nan)
+        pred = cam[:, :2] / depth[:, None]
+        ang = np.linalg.norm(pred - seen, axis=1)
+        rng = np.linalg.norm(cam, axis=1)
+        sigma_ang = np.sqrt(
+            math.radians(config.attitude_sigma_deg) ** 2
+            + (config.position_sigma_m / rng) ** 2
+            + (config.centre_sigma_px / camera.fx) ** 2
+        )
+        proj_chi = np.where(np.isfinite(ang), ang / sigma_ang, np.inf)
+        chi2 = chi2 + proj_chi**2
+        observed = _observed_range(matches, template, k, dist)
+        if observed is not None:
+            range_chi = np.abs(observed - rng) / (config.range_rel_sigma * rng + config.position_sigma_m)
+            chi2 = chi2 + range_chi**2
+    best = int(np.nanargmin(chi2))
+    weights = np.exp(-(chi2 - chi2[best]) / 2)
+    posterior = float(1.0 / np.nansum(weights))
+    if proj_chi is not None:
+        proj_sigma = float(proj_chi[best])
+        px, _ = project_geodetic(lon[best], lat[best], h[best], pose, camera)
+        reproj = float(np.linalg.norm(px[0] - np.asarray(matches.center_px))) if np.isfinite(px).all() else None
+        if not proj_sigma <= config.gate_sigma:
+            failures.append(f"decoded position projects {reproj or float('nan'):.0f} px ({proj_sigma:.1f} sigma) from the array centre")
+    if range_chi is not None:
+        range_sigma = float(range_chi[best])
+        if not range_sigma <= config.gate_sigma:
+            failures.append(f"array size gives a range {range_sigma:.1f} sigma off the decoded one")
+    horiz = float(np.hypot(*d_prior[best, :2]))
+    vert = float(abs(d_prior[best, 2]))
+    if horiz > config.prior_gate_m[0] or vert > config.prior_gate_m[1]:
+        failures.append(f"decoded position is {horiz:.1f} m across and {vert:.1f} m up/down from the prior")
+    if posterior < config.min_cycle_posterior:
+        failures.append(f"code cycle ambiguous (posterior {posterior:.3f})")
+    return Verification(
+        lon=float(lon[best]),
+        lat=float(lat[best]),
+        h=float(h[best]),
+        quotient_offset=offsets[best],
+        cycle_posterior=posterior,
+        projection_sigma=proj_sigma,
+        reprojection_px=reproj,
+        range_sigma=range_sigma,
+        prior_offset_m=(horiz, vert),
+        failures=tuple(failures),
+    )
+
+
+def _disc_pixels(spot: LightSpot) -> np.ndarray:
+    r = max(1.0, math.sqrt(max(spot.area, 1.0) / math.pi))
+    ri = int(math.ceil(r))
+    ys, xs = np.mgrid[-ri : ri + 1, -ri : ri + 1]
+    keep = xs**2 + ys**2 <= r * r
+    return np.column_stack([xs[keep] + round(spot.x), ys[keep] + round(spot.y)])
+
+
+def led_features(matches: NodeMatches, config: FeatureConfig) -> tuple[list[int], np.ndarray]:
+    """Template indices with a matched spot, and their colour descriptors (paper 2.4.3)."""
+    roi = matches.roi
+    if roi.crop is None or roi.crop_origin is None or not roi.crop_width or not roi.crop_height:
+        raise SpotPixelsError("the ROI carries no crop to read colours from")
+    need = roi.crop_width * roi.crop_height * 3
+    if len(roi.crop) != need:
+        raise SpotPixelsError(f"ROI crop holds {len(roi.crop)} bytes, {roi.crop_width}x{roi.crop_height}x3 = {need} expected")
+    crop = np.frombuffer(roi.crop, np.uint8).reshape(roi.crop_height, roi.crop_width, 3)
+    indices, feats = [], []
+    for led, spot_index in enumerate(matches.spot_of_led):
+        if spot_index is None:
+            continue
+        if not 0 <= spot_index < len(roi.spots):
+            raise SpotPixelsError(f"LED {led} is matched to spot {spot_index}, but the ROI has {len(roi.spots)} spots")
+        spot = roi.spots[spot_index]
+        pixels = spot.pixels if spot.pixels else _disc_pixels(spot)
+        try:
+            colour = spot_colour(pixels, crop, roi.crop_origin, config)
+        except SpotPixelsError as exc:
+            raise SpotPixelsError(f"LED {led}: {exc}") from exc
+        indices.append(led)
+        feats.append(colour.features)
+    return indices, np.asarray(feats, dtype=np.float64).reshape(-1, N_FEATURES)
+
+
+def decode_matches(
+    matches: NodeMatches,
+    template: LedTemplate,
+    *,
+    code: CodeConfig = DEFAULT_CODE,
+    config: DecodeConfig = DecodeConfig(),
+) -> DecodeResult:
+    """Read, check, recover and verify the code of one frame's matched LEDs. Never raises on bad input."""
+    start = time.perf_counter()
+    roi = matches.roi
+    stage_ms = {**{f"roi.{k}": v for k, v in roi.ms.items()}, **{f"matcher.{k}": v for k, v in matches.ms.items()}}
+    result = DecodeResult(
+        frame=roi.frame,
+        vehicle=roi.vehicle,
+        observer=roi.observer,
+        index=roi.index,
+        t=roi.t,
+        status="error",
+        leds_detected=len(roi.spots),
+        roi=roi.roi,
+        nodes_px=list(matches.nodes_px) if matches.nodes_px else [None] * template.n_leds,
+        center_px=matches.center_px,
+        deployment_id=roi.prior.deployment_id if roi.prior else None,
+        pose=roi.pose,
+        camera=roi.camera,
+    )
+    try:
+        _decode_into(result, matches, template, code, config)
+    except (SpotPixelsError, CodeError, ValueError, cv2.error) as exc:
+        result.status, result.accepted = "error", False
+        result.reason = f"colour decoding failed: {exc}"
+    colour_ms = (time.perf_counter() - start) * 1000
+    stage_ms["colour"] = colour_ms
+    result.stage_ms = stage_ms
+    result.ms = _total_ms(roi.ms) + _total_ms(matches.ms) + colour_ms
+    return result
+
+
+def _total_ms(ms: dict[str, float]) -> float:
+    return float(ms["total"]) if "total" in ms else float(sum(ms.values()))
+
+
+def _decode_into(
+    result: DecodeResult, matches: NodeMatches, template: LedTemplate, code: CodeConfig, config: DecodeConfig
+) -> None:
+    roi = matches.roi
+    if matches.status in ("no_target", "error"):
+        result.status, result.reason = matches.status, matches.reason or roi.reason
+        return
+    n = template.n_leds
+    if n != code.n_symbols:
+        raise ValueError(f"template {template.name} has {n} LEDs but the code needs {code.n_symbols}")
+    spot_of_led = list(matches.spot_of_led) + [None] * (n - len(matches.spot_of_led))
+    hidden = [i for i, s in enumerate(spot_of_led[:n]) if s is None]
+    fill = config.fill_hidden_digit and len(hidden) == 1 and hidden[0] != 0
+    if hidden and not fill:
+        result.status = "too_few_leds"
+        result.reason = matches.reason or f"{len(hidden)} of {n} LEDs not matched (indices {hidden[:6]})"
+        return
+    indices, feats = led_features(matches.model_copy(update={"spot_of_led": spot_of_led[:n]}), config.features)
+    labels = classify_colours(feats, config.classify)
+    symbols = [0] * n
+    confidence = [0.0] * n
+    match_conf = list(matches.confidence) + [1.0] * (n - len(matches.confidence))
+    for led, sym, conf in zip(indices, labels.symbols, labels.confidence, strict=True):
+        symbols[led] = int(sym)
+        confidence[led] = float(min(conf, match_conf[led]))
+    if fill:
+        led = hidden[0]
+        others = sum(symbols[1:]) - symbols[led]
+        symbols[led] = (symbols[0] - others) % 4
+        confidence[led] = min(confidence[i] for i in indices)
+    sequence = "".join(str(s) for s in symbols)
+    result.sequence = sequence
+    result.symbol_confidence = [round(c, 4) for c in confidence]
+    result.status = "decoded"
+    result.check_ok = None if fill else symbols[0] == check_digit(sequence[1:])
+
+    failures: list[str] = []
+    if result.check_ok is False:
+        failures.append(f"check digit mismatch (shown {symbols[0]}, data give {check_digit(sequence[1:])})")
+    threshold = config.min_filled_confidence if fill else config.min_symbol_confidence
+    weakest = min(range(n), key=lambda i: confidence[i])
+    if confidence[weakest] < threshold:
+        failures.append(f"symbol {weakest} colour unclear (confidence {confidence[weakest]:.2f} < {threshold:.2f})")
+    if roi.prior is None:
+        failures.append("no telemetry prior to recover the position")
+        result.reason = "; ".join(failures)
+        return
+    verification = verify_position(sequence, matches, template, prior_origin(roi.prior, template), code, config.verify)
+    result.lon, result.lat, result.h = verification.lon, verification.lat, verification.h
+    result.reprojection_px = verification.reprojection_px
+    failures.extend(verification.failures)
+    result.accepted = not failures and result.check_ok is not False
+    if failures:
+        result.reason = "; ".join(failures)
+    elif fill:
+        result.reason = f"LED {hidden[0]} hidden, its digit filled from the check digit"

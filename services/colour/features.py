@@ -1,0 +1,120 @@
+"""Colour descriptors of one LED spot (paper 2.4.3): ring mask by successive erosion, fall back to the
+whole mask, then mean/median RGB, normalised chromaticity and HSV saturation/value.
+
+The rim is preferred because a WS2812 spot's core saturates towards white while its rim keeps the hue.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+FEATURE_NAMES = (
+    "mean_r", "mean_g", "mean_b",
+    "median_r", "median_g", "median_b",
+    "chroma_r", "chroma_g", "chroma_b",
+    "saturation", "value",
+)  # fmt: skip
+N_FEATURES = len(FEATURE_NAMES)
+CHROMA = slice(6, 9)
+SATURATION = 9
+VALUE = 10
+
+_CROSS = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
+
+
+@dataclass(frozen=True)
+class FeatureConfig:
+    ring_layers: int = 2
+    """Erosions that separate the rim from the core."""
+    min_ring_pixels: int = 4
+    """Fewer rim pixels than this -> statistics over the whole mask (the paper's fallback)."""
+    saturated_level: int = 250
+    """A pixel with every channel at or above this is clipped white and tells nothing of the hue."""
+    min_unsaturated_pixels: int = 3
+
+
+@dataclass(frozen=True)
+class SpotColour:
+    """The descriptor vector of one spot and where its pixels came from."""
+
+    features: np.ndarray
+    """(N_FEATURES,) in [0, 1], order FEATURE_NAMES."""
+    n_pixels: int
+    source: str
+    """'ring' or 'mask' (fallback)."""
+    saturated_fraction: float
+
+
+class SpotPixelsError(ValueError):
+    """A spot whose pixels cannot be read from the crop."""
+
+
+def ring_mask(mask: np.ndarray, layers: int, min_pixels: int) -> tuple[np.ndarray, str]:
+    """The outer ``layers`` pixels of ``mask`` peeled by successive erosion, or the whole mask when too few."""
+    mask = mask.astype(np.uint8)
+    core = mask
+    for _ in range(max(0, layers)):
+        core = cv2.erode(core, _CROSS, borderType=cv2.BORDER_CONSTANT, borderValue=0)
+        if not core.any():
+            break
+    ring = (mask > 0) & (core == 0)
+    if ring.sum() < min_pixels or not core.any():
+        return mask > 0, "mask"
+    return ring, "ring"
+
+
+def spot_bgr_pixels(
+    pixels: list[tuple[int, int]] | np.ndarray,
+    crop: np.ndarray,
+    crop_origin: tuple[int, int],
+    config: FeatureConfig,
+) -> tuple[np.ndarray, str]:
+    """BGR values (n, 3) of the spot's ring (or mask) pixels inside ``crop``."""
+    pts = np.asarray(pixels, dtype=np.int64).reshape(-1, 2)
+    if len(pts) == 0:
+        raise SpotPixelsError("spot has no pixels")
+    local = pts - np.asarray(crop_origin, dtype=np.int64)
+    h, w = crop.shape[:2]
+    inside = (local[:, 0] >= 0) & (local[:, 0] < w) & (local[:, 1] >= 0) & (local[:, 1] < h)
+    if not inside.any():
+        raise SpotPixelsError("spot pixels lie outside the ROI crop")
+    local = local[inside]
+    x0, y0 = local.min(axis=0)
+    x1, y1 = local.max(axis=0) + 1
+    # one pixel of border so erosion sees the mask edge
+    m = np.zeros((y1 - y0 + 2, x1 - x0 + 2), np.uint8)
+    m[local[:, 1] - y0 + 1, local[:, 0] - x0 + 1] = 1
+    ring, source = ring_mask(m, config.ring_layers, config.min_ring_pixels)
+    ys, xs = np.nonzero(ring)
+    return crop[ys + y0 - 1, xs + x0 - 1].reshape(-1, 3), source
+
+
+def colour_features(bgr: np.ndarray, config: FeatureConfig = FeatureConfig(), source: str = "mask") -> SpotColour:
+    """Descriptor of a set of BGR pixels; clipped-white pixels are left out when enough others remain."""
+    bgr = np.asarray(bgr, dtype=np.uint8).reshape(-1, 3)
+    if len(bgr) == 0:
+        raise SpotPixelsError("no pixels to describe")
+    saturated = (bgr >= config.saturated_level).all(axis=1)
+    use = bgr[~saturated] if (~saturated).sum() >= config.min_unsaturated_pixels else bgr
+    rgb = use[:, ::-1].astype(np.float64) / 255.0
+    mean = rgb.mean(axis=0)
+    median = np.median(rgb, axis=0)
+    chroma = mean / max(mean.sum(), 1e-9)
+    hsv = cv2.cvtColor(use.reshape(-1, 1, 3), cv2.COLOR_BGR2HSV).reshape(-1, 3).astype(np.float64)
+    sat = hsv[:, 1].mean() / 255.0
+    val = hsv[:, 2].mean() / 255.0
+    feats = np.concatenate([mean, median, chroma, [sat, val]])
+    return SpotColour(feats, len(use), source, float(saturated.mean()))
+
+
+def spot_colour(
+    pixels: list[tuple[int, int]] | np.ndarray,
+    crop: np.ndarray,
+    crop_origin: tuple[int, int],
+    config: FeatureConfig = FeatureConfig(),
+) -> SpotColour:
+    bgr, source = spot_bgr_pixels(pixels, crop, crop_origin, config)
+    return colour_features(bgr, config, source)

@@ -1,0 +1,112 @@
+"""Colour features and per-frame classification on synthetic spot pixels (saturated core, coloured rim)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from colour_scenes import RIM_BGR, render_spot
+
+from services.colour import ClassifyConfig, classify_colours, colour_features, ring_mask, spot_colour
+from services.colour.features import CHROMA, SATURATION, FeatureConfig
+
+
+def _disc(radius: int) -> np.ndarray:
+    ys, xs = np.mgrid[-radius - 2 : radius + 3, -radius - 2 : radius + 3]
+    return (xs**2 + ys**2 <= radius * radius).astype(np.uint8)
+
+
+def test_ring_mask_peels_the_rim_and_falls_back_for_tiny_spots():
+    mask = _disc(5)
+    ring, source = ring_mask(mask, layers=2, min_pixels=4)
+    assert source == "ring"
+    centre = mask.shape[0] // 2
+    assert not ring[centre, centre], "the core is not part of the ring"
+    assert ring[centre, centre + 5] and ring[centre, centre + 4]
+    assert not (ring & (mask == 0)).any()
+    tiny = np.zeros((5, 5), np.uint8)
+    tiny[2, 2] = tiny[2, 3] = 1
+    ring, source = ring_mask(tiny, layers=2, min_pixels=4)
+    assert source == "mask" and ring.sum() == 2
+
+
+def _spot_features(symbol: int, seed: int = 0, rim=None, radius=4.5, core=2.0):
+    rng = np.random.default_rng(seed)
+    crop = np.full((20, 20, 3), 50, np.uint8)
+    pixels = render_spot(crop, 10.0, 10.0, rim or RIM_BGR[symbol], radius, core, rng)
+    return spot_colour(pixels, crop, (0, 0))
+
+
+def test_rim_keeps_the_hue_that_the_saturated_core_loses():
+    red = _spot_features(1)
+    assert red.source == "ring"
+    assert red.features[CHROMA].argmax() == 0 and red.features[SATURATION] > 0.6
+    # the same spot described by all its pixels is washed out towards white by the core
+    rng = np.random.default_rng(0)
+    crop = np.full((20, 20, 3), 50, np.uint8)
+    pixels = render_spot(crop, 10.0, 10.0, RIM_BGR[1], 4.5, 2.0, rng)
+    whole = colour_features(crop[[p[1] for p in pixels], [p[0] for p in pixels]], FeatureConfig(saturated_level=256))
+    assert whole.features[SATURATION] < red.features[SATURATION]
+    white = _spot_features(0)
+    assert white.features[SATURATION] < 0.2
+
+
+def test_spot_outside_the_crop_is_a_clear_error():
+    crop = np.zeros((10, 10, 3), np.uint8)
+    with pytest.raises(ValueError, match="outside the ROI crop"):
+        spot_colour([(50, 50)], crop, (0, 0))
+
+
+def _frame(symbols, seed=0, gain=(1.0, 1.0, 1.0)):
+    rng = np.random.default_rng(seed)
+    feats = []
+    for i, s in enumerate(symbols):
+        rim = tuple(np.clip(np.asarray(RIM_BGR[s], float) * np.asarray(gain) * (0.8 + 0.2 * rng.random()), 0, 255))
+        feats.append(_spot_features(s, seed=seed * 100 + i, rim=rim).features)
+    return np.array(feats)
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_four_colour_frame_is_classified(seed):
+    symbols = np.random.default_rng(seed).integers(0, 4, 19)
+    symbols[:4] = [0, 1, 2, 3]
+    labels = classify_colours(_frame(symbols, seed))
+    assert labels.symbols.tolist() == symbols.tolist()
+    assert labels.confidence.min() > 0.5
+    assert labels.colours_present == (0, 1, 2, 3)
+
+
+def test_code_lacking_colours_decodes_where_the_papers_four_clusters_fail():
+    symbols = np.array([0, 1, 2, 1, 0, 0, 2, 2, 1, 0, 1, 2, 0, 1, 1, 2, 0, 2, 1])  # no blue
+    feats = _frame(symbols, seed=3)
+    ours = classify_colours(feats)
+    assert ours.symbols.tolist() == symbols.tolist()
+    assert 3 not in ours.colours_present
+    paper = classify_colours(feats, ClassifyConfig(mode="paper"))
+    assert 3 in paper.symbols.tolist(), "the paper's one-cluster-per-colour rule invents a blue"
+    two = np.array([0, 1] * 9 + [0])
+    assert classify_colours(_frame(two, seed=4)).symbols.tolist() == two.tolist()
+    single = np.zeros(19, int)
+    labels = classify_colours(_frame(single, seed=5))
+    assert labels.symbols.tolist() == single.tolist() and labels.colours_present == (0,)
+
+
+def test_white_balance_drift_between_frames_is_absorbed():
+    symbols = np.random.default_rng(9).integers(0, 4, 19)
+    symbols[:4] = [0, 1, 2, 3]
+    warm = classify_colours(_frame(symbols, seed=9, gain=(0.8, 1.0, 1.15)))  # BGR gains: less blue, more red
+    assert warm.symbols.tolist() == symbols.tolist()
+
+
+def test_an_ambiguous_spot_gets_a_low_confidence():
+    symbols = np.random.default_rng(2).integers(0, 4, 19)
+    symbols[:4] = [0, 1, 2, 3]
+    feats = _frame(symbols, seed=2)
+    feats[7] = _spot_features(0, rim=(150, 140, 235)).features  # pink: between white and red
+    labels = classify_colours(feats)
+    assert labels.confidence[7] < 0.3
+    assert np.delete(labels.confidence, 7).min() > 0.3
+
+
+def test_bad_feature_shape_is_refused():
+    with pytest.raises(ValueError, match="features must be"):
+        classify_colours(np.zeros((3, 4)))

@@ -1,0 +1,136 @@
+"""Decode, recovery and verification of synthetic NodeMatches."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from colour_scenes import RIM_BGR, TARGET, make_matches
+
+from lmuav.geometry import geodetic_to_enu
+from schemas.led_template import load_template
+from schemas.optical_code import encode_position, half_cycle_tolerance_m, recover_position
+from services.colour import decode_matches
+from services.colour.decode import DecodeConfig
+
+TEMPLATE = load_template()
+
+
+def _error_m(result, target=TARGET) -> float:
+    return float(np.linalg.norm(geodetic_to_enu(result.lon, result.lat, result.h, *target)))
+
+
+def test_clean_frame_decodes_to_the_encoded_position_and_is_accepted():
+    matches, sequence = make_matches(prior_offset_m=(1.5, -2.0, 3.0))
+    result = decode_matches(matches, TEMPLATE)
+    assert result.status == "decoded" and result.sequence == sequence
+    assert result.check_ok is True and result.accepted is True and result.reason is None
+    assert _error_m(result) < 0.01
+    assert result.reprojection_px < 5
+    line = result.result_line()
+    assert set(line) == {
+        "frame", "vehicle", "status", "leds_detected", "roi", "nodes_px", "sequence", "check_ok",
+        "accepted", "lon", "lat", "h", "center_px", "reason", "ms",
+    }  # fmt: skip
+    assert len(line["nodes_px"]) == 19 and line["ms"] > 0
+
+
+def test_projection_picks_the_cycle_when_the_prior_is_off_by_more_than_half_a_cycle():
+    half_lon = half_cycle_tolerance_m(TARGET[1])[0]
+    offset = (1.3 * half_lon, 0.5, 0.0)
+    matches, sequence = make_matches(prior_offset_m=offset)
+    naive = recover_position(sequence, matches.roi.prior.lon, matches.roi.prior.lat, matches.roi.prior.h)
+    assert abs(naive.lon - TARGET[0]) > 5e-5, "the plain prior rule lands in the wrong cycle"
+    result = decode_matches(matches, TEMPLATE)
+    assert result.accepted, result.reason
+    assert _error_m(result) < 0.01
+
+
+def test_check_digit_failure_is_reported_and_never_accepted():
+    matches, sequence = make_matches()
+    wrong = (int(sequence[5]) + 1) % 4
+    spot = matches.roi.spots[matches.spot_of_led[5]]
+    crop = np.frombuffer(matches.roi.crop, np.uint8).reshape(matches.roi.crop_height, matches.roi.crop_width, 3).copy()
+    ox, oy = matches.roi.crop_origin
+    for x, y in spot.pixels:
+        if tuple(crop[y - oy, x - ox]) != (255, 255, 255):
+            crop[y - oy, x - ox] = RIM_BGR[wrong]
+    matches.roi.crop = crop.tobytes()
+    result = decode_matches(matches, TEMPLATE)
+    assert result.status == "decoded" and result.sequence[5] == str(wrong)
+    assert result.check_ok is False and result.accepted is False
+    assert "check digit" in result.reason
+
+
+def test_error_that_passes_mod4_is_caught_by_projection_and_range():
+    true_seq = encode_position(*TARGET)
+    # top height digit +1 and top latitude digit -1: the check digit still passes
+    seq = list(true_seq)
+    seq[12] = str((int(seq[12]) + 1) % 4)
+    seq[6] = str((int(seq[6]) - 1) % 4)
+    wrong = "".join(seq)
+    assert sum(map(int, wrong[1:])) % 4 == int(wrong[0])
+    matches, _ = make_matches(wrong)
+    matches_true, _ = make_matches(true_seq)
+    matches.center_px, matches.nodes_px = matches_true.center_px, matches_true.nodes_px
+    result = decode_matches(matches, TEMPLATE)
+    assert result.sequence == wrong and result.check_ok is True
+    assert result.accepted is False
+    assert "projects" in result.reason or "range" in result.reason or "prior" in result.reason
+
+
+def test_one_hidden_data_led_is_filled_from_the_check_digit():
+    matches, sequence = make_matches(hidden=(9,))
+    result = decode_matches(matches, TEMPLATE)
+    assert result.status == "decoded" and result.sequence == sequence
+    assert result.check_ok is None
+    assert result.nodes_px[9] is None
+    assert result.accepted is True and "filled" in result.reason
+    strict = decode_matches(matches, TEMPLATE, config=DecodeConfig(fill_hidden_digit=False))
+    assert strict.status == "too_few_leds" and strict.accepted is False
+
+
+def test_hidden_check_led_or_two_hidden_leds_are_too_few():
+    for hidden in ((0,), (3, 11)):
+        matches, _ = make_matches(hidden=hidden)
+        result = decode_matches(matches, TEMPLATE)
+        assert result.status == "too_few_leds" and result.sequence is None and not result.accepted
+
+
+def test_unclear_symbol_blocks_acceptance():
+    matches, _ = make_matches(led_rim={4: (150, 140, 235)}, seed=1)  # pink: between white and red
+    result = decode_matches(matches, TEMPLATE)
+    assert result.status == "decoded" and not result.accepted
+    assert "symbol 4 colour unclear" in result.reason
+
+
+@pytest.mark.parametrize(
+    ("edit", "message"),
+    [
+        ({"crop": None}, "no crop"),
+        ({"crop": b"\x00" * 10}, "bytes"),
+    ],
+)
+def test_bad_roi_gives_status_error_with_a_reason(edit, message):
+    matches, _ = make_matches()
+    matches.roi = matches.roi.model_copy(update=edit)
+    result = decode_matches(matches, TEMPLATE)
+    assert result.status == "error" and message in result.reason and not result.accepted
+
+
+def test_bad_spot_index_and_upstream_status_pass_through():
+    matches, _ = make_matches()
+    matches.spot_of_led = [99] + matches.spot_of_led[1:]
+    result = decode_matches(matches, TEMPLATE)
+    assert result.status == "error" and "spot 99" in result.reason
+    matches, _ = make_matches()
+    matches.status, matches.reason = "no_target", "no telemetry within 2 s"
+    result = decode_matches(matches, TEMPLATE)
+    assert result.status == "no_target" and result.reason == "no telemetry within 2 s"
+
+
+def test_missing_pose_decodes_but_is_not_accepted():
+    matches, sequence = make_matches()
+    matches.roi.pose = None
+    result = decode_matches(matches, TEMPLATE)
+    assert result.status == "decoded" and result.sequence == sequence and result.check_ok
+    assert not result.accepted and "pose" in result.reason
