@@ -240,11 +240,25 @@ class Launcher:
         self.say("launcher", "all services stopped")
 
 
-def up(role: str, config: Path | None, router_config: Path | None, start_router: bool = True) -> None:
+def up(
+    role: str,
+    config: Path | None,
+    router_config: Path | None,
+    start_router: bool = True,
+    only: list[str] | None = None,
+) -> None:
     for path in (config, router_config):
         if path is not None and not path.is_file():
             raise UserError(f"{path}: Zenoh config file not found")
-    launcher = Launcher(services_for_role(role), config, router_config, start_router)
+    specs = services_for_role(role)
+    if only:
+        unknown = sorted(set(only) - {s.name for s in specs})
+        if unknown:
+            raise UserError(
+                f"--only {', '.join(unknown)}: not a service of role {role} ({', '.join(s.name for s in specs)})"
+            )
+        specs = [s for s in specs if s.name == ROUTER.name or s.name in only]
+    launcher = Launcher(specs, config, router_config, start_router)
 
     def on_signal(_signum: int, _frame: object) -> None:
         launcher.stop_event.set()
@@ -286,9 +300,12 @@ def register(app: typer.Typer) -> None:
             typer.Option("--router-config", help="Zenoh config of this host's router (default: loopback router)"),
         ] = None,
         no_router: Annotated[bool, typer.Option("--no-router", help="a router already runs on this host")] = False,
+        only: Annotated[
+            list[str] | None, typer.Option("--only", help="start just this service of the role (repeatable)")
+        ] = None,
     ) -> None:
         """Start a host role's services as separate processes; restart crashed ones; Ctrl-C stops all."""
-        up(role, config, router_config, start_router=not no_router)
+        up(role, config, router_config, start_router=not no_router, only=only)
 
     @app.command("status")
     def status_command(

@@ -76,7 +76,7 @@ class McapLogWriter:
         return channel_id
 
     def write(self, key: str, message: Message, log_time_ns: int, publish_time_ns: int | None = None) -> None:
-        self.write_json(key, type(message), message.model_dump_json().encode(), log_time_ns, publish_time_ns)
+        self.write_json(key, type(message), message.to_json_bytes(), log_time_ns, publish_time_ns)
 
     def write_json(
         self, key: str, mtype: type[Message], data: bytes, log_time_ns: int, publish_time_ns: int | None = None

@@ -15,6 +15,7 @@ import json
 import struct
 from typing import Any, ClassVar, Self
 
+import pydantic_core
 from pydantic import BaseModel, ConfigDict
 
 MAGIC = b"LMU1"
@@ -76,8 +77,16 @@ class Message(BaseModel):
         return cls.model_validate(data)
 
     def to_json_dict(self) -> dict[str, Any]:
-        """The JSON form used in MCAP files: bytes as base64 text."""
-        return self.model_dump(mode="json")
+        """The JSON form used in MCAP files: bytes as standard base64 text (RFC 4648 section 4).
+
+        pydantic's own JSON writes URL-safe base64, which JSON Schema's ``contentEncoding: base64``
+        and Foxglove do not read; validation accepts both alphabets.
+        """
+        return pydantic_core.to_jsonable_python(_standard_base64(self.model_dump(mode="python")))
+
+    def to_json_bytes(self) -> bytes:
+        """``to_json_dict`` serialised: one MCAP message body."""
+        return pydantic_core.to_json(_standard_base64(self.model_dump(mode="python")))
 
     @classmethod
     def from_json_bytes(cls, data: bytes | str) -> Self:
@@ -107,6 +116,16 @@ def _insert_blobs(value: Any, view: memoryview, offset: list[int]) -> Any:
         return {k: _insert_blobs(v, view, offset) for k, v in value.items()}
     if isinstance(value, list):
         return [_insert_blobs(v, view, offset) for v in value]
+    return value
+
+
+def _standard_base64(value: Any) -> Any:
+    if isinstance(value, bytes | bytearray | memoryview):
+        return base64.b64encode(value).decode()
+    if isinstance(value, dict):
+        return {k: _standard_base64(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_standard_base64(v) for v in value]
     return value
 
 
