@@ -1,0 +1,93 @@
+"""`lmuav up` starts a role's services as OS processes, restarts a killed one, stops all on Ctrl-C."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from lmuav.errors import UserError
+from lmuav.launcher import ROLE_SERVICES, ROUTER, services_for_role, wait_for_endpoint
+from schemas.messages import Heartbeat
+from services.runtime.bus import Bus, client_config
+from tests.conftest import free_port
+
+LMUAV = [sys.executable, "-m", "lmuav.cli"]
+
+
+def test_every_role_starts_the_router_first_and_names_are_unique() -> None:
+    for role in (*ROLE_SERVICES, "all"):
+        specs = services_for_role(role)
+        assert specs[0] == ROUTER
+        assert len({s.name for s in specs}) == len(specs)
+    assert {s.name for s in services_for_role("all")} >= {s.name for r in ROLE_SERVICES.values() for s in r}
+    with pytest.raises(UserError, match="unknown role"):
+        services_for_role("tractor")
+
+
+def test_unknown_role_or_service_is_one_line_error() -> None:
+    for args in (["--role", "tractor"], ["--role", "ground", "--only", "coffee"]):
+        result = subprocess.run([*LMUAV, "up", *args], capture_output=True, text=True, timeout=60)
+        assert result.returncode == 2
+        assert "Traceback" not in result.stderr and len(result.stderr.strip().splitlines()) <= 2, result.stderr
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
+def test_up_restarts_a_killed_service_and_ctrl_c_stops_all(tmp_path: Path) -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    env = {**os.environ, "LMUAV_ROUTER": endpoint}
+    up = subprocess.Popen(
+        [*LMUAV, "up", "--role", "ground", "--only", "recorder"], cwd=tmp_path, env=env,
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )
+    try:
+        assert wait_for_endpoint(endpoint, 15), "the launcher's router never listened"
+        pids: dict[str, set[int]] = {"recorder": set(), "router": set()}
+        changed = threading.Condition()
+
+        def on_beat(_key: str, beat: Heartbeat) -> None:
+            with changed:
+                pids.setdefault(beat.service, set()).add(beat.pid)
+                changed.notify_all()
+
+        with Bus(client_config(endpoint)) as bus:
+            bus.subscribe("system/*/heartbeat", on_beat, Heartbeat)
+            with changed:
+                assert changed.wait_for(lambda: pids["recorder"] and pids["router"], 15), pids
+            first = next(iter(pids["recorder"]))
+            os.kill(first, signal.SIGKILL)
+            with changed:
+                assert changed.wait_for(lambda: len(pids["recorder"]) == 2, 10), "recorder was not restarted"
+
+            status = subprocess.run([*LMUAV, "status", "--wait", "1.5"], env=env, capture_output=True, text=True,
+                                    timeout=60, cwd=tmp_path)
+            assert status.returncode == 0, status.stderr
+            assert "recorder" in status.stdout and "router" in status.stdout
+
+        children = pids["recorder"] | pids["router"]
+        t0 = time.monotonic()
+        up.send_signal(signal.SIGINT)
+        assert up.wait(10) == 0
+        assert time.monotonic() - t0 < 5
+        time.sleep(0.1)
+        assert not any(_alive(p) for p in children)
+        log = up.stdout.read()
+        assert "recorder exited with code -9; restarting" in log
+        assert list(tmp_path.glob("recordings/*.mcap"))
+    finally:
+        if up.poll() is None:
+            up.kill()
+            up.wait()
