@@ -214,9 +214,13 @@ class GcpObservation(Message):
     lon: float
     lat: float
     h: float
-    x_px: float
-    y_px: float
+    x_px: float | None = None
+    y_px: float | None = None
+    """Image point of the array origin (OpenCV convention: the top-left pixel's centre is 0, 0)."""
     quality: float = 1.0
+    observer: str = ""
+    outlier_reason: str | None = None
+    """Set when the consensus over the deployment's photos outvoted this photo's reading."""
 
 
 class ControlPoint(Message):
@@ -236,7 +240,11 @@ class ControlPoint(Message):
     n_photos: int = 0
     n_agree: int = 0
     confirmed: bool = False
+    reason: str | None = None
+    """Why the control point is not confirmed (None when it is)."""
     observations: list[GcpObservation] = Field(default_factory=list)
+    """The photos that agree with the consensus (the pixel observations an export writes)."""
+    outliers: list[GcpObservation] = Field(default_factory=list)
 
 
 class LandingMarker(Message):

@@ -1,0 +1,574 @@
+"""The GCP store: one SQLite file (WAL) holding every decode result, GCP observation, telemetry
+record and control point, with a versioned schema.
+
+Writes happen in transactions (``BEGIN IMMEDIATE``): a batch of messages, or one vehicle's
+consensus update (its control points and the roles of their photos), commits whole or not at
+all, so a writer killed at any instant leaves no half-written control point behind.
+Ingestion is idempotent: a decode result is identified by (observer, vehicle, frame), a GCP
+observation by (vehicle, frame), a telemetry record by (vehicle, t); a replayed message with
+the same content is counted as a duplicate and changes nothing.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import sqlite3
+import time
+from collections import Counter
+from collections.abc import Iterable, Iterator
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from lmuav.errors import UserError
+from schemas.base import Message
+from schemas.messages import ControlPoint, DecodeResult, GcpObservation, TargetTelemetry
+from schemas.optical_code import DEFAULT_CODE, CodeError, validate_sequence
+from services.gcp_store.consensus import ConsensusConfig, PhotoVote, vote
+from services.gcp_store.grouping import GroupingConfig, PhotoRef, TelemetryTrack, assign_groups
+
+log = logging.getLogger("lmuav.gcp_store")
+
+DEFAULT_DB = "lmuav-gcp.sqlite"
+ENV_DB = "LMUAV_GCP_DB"
+"""Overrides the default database path (``./lmuav-gcp.sqlite``)."""
+
+_V1 = """
+CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE decode_results (
+    id INTEGER PRIMARY KEY,
+    observer TEXT NOT NULL,
+    vehicle TEXT NOT NULL,
+    frame TEXT NOT NULL,
+    digest TEXT NOT NULL,
+    t REAL NOT NULL,
+    status TEXT NOT NULL,
+    sequence TEXT,
+    check_ok INTEGER,
+    accepted INTEGER NOT NULL,
+    lon REAL, lat REAL, h REAL,
+    deployment_id TEXT,
+    message TEXT NOT NULL,
+    source TEXT NOT NULL,
+    stored_at REAL NOT NULL,
+    UNIQUE (observer, vehicle, frame)
+);
+CREATE TABLE telemetry (
+    id INTEGER PRIMARY KEY,
+    vehicle TEXT NOT NULL,
+    t REAL NOT NULL,
+    lon REAL NOT NULL, lat REAL NOT NULL, h REAL NOT NULL,
+    deployment_id TEXT,
+    latched INTEGER NOT NULL,
+    shown_sequence TEXT,
+    fix TEXT NOT NULL,
+    source TEXT NOT NULL,
+    UNIQUE (vehicle, t)
+);
+CREATE TABLE control_points (
+    gcp_id TEXT PRIMARY KEY,
+    vehicle TEXT NOT NULL,
+    grouping TEXT NOT NULL,
+    deployment_id TEXT,
+    link_sequence TEXT,
+    sequence TEXT,
+    lon REAL, lat REAL, h REAL,
+    spread_m REAL NOT NULL,
+    n_photos INTEGER NOT NULL,
+    n_agree INTEGER NOT NULL,
+    confirmed INTEGER NOT NULL,
+    reason TEXT,
+    t_first REAL, t_last REAL,
+    digest TEXT NOT NULL,
+    revision INTEGER NOT NULL,
+    updated_at REAL NOT NULL
+);
+CREATE TABLE observations (
+    id INTEGER PRIMARY KEY,
+    vehicle TEXT NOT NULL,
+    frame TEXT NOT NULL,
+    observer TEXT NOT NULL,
+    decode_id INTEGER REFERENCES decode_results (id) ON DELETE CASCADE,
+    digest TEXT NOT NULL,
+    t REAL NOT NULL,
+    sequence TEXT NOT NULL,
+    symbol_confidence TEXT,
+    accepted INTEGER,
+    check_ok INTEGER,
+    quality REAL NOT NULL,
+    lon REAL NOT NULL, lat REAL NOT NULL, h REAL NOT NULL,
+    x_px REAL, y_px REAL,
+    deployment_id TEXT,
+    gcp_id TEXT REFERENCES control_points (gcp_id) ON DELETE SET NULL,
+    inlier INTEGER,
+    outlier_reason TEXT,
+    source TEXT NOT NULL,
+    UNIQUE (vehicle, frame, observer)
+);
+CREATE INDEX observations_vehicle ON observations (vehicle);
+CREATE INDEX observations_gcp ON observations (gcp_id);
+CREATE INDEX telemetry_vehicle_t ON telemetry (vehicle, t);
+CREATE INDEX control_points_vehicle ON control_points (vehicle)
+"""
+
+MIGRATIONS: tuple[tuple[int, str], ...] = ((1, _V1),)
+"""(schema version, SQL that takes the previous version to it); applied in order, each in one transaction."""
+
+
+class StoreError(UserError):
+    """The database cannot be opened or used; the message names the file."""
+
+
+@dataclass
+class IngestReport:
+    counts: Counter[str] = field(default_factory=Counter)
+    """new / duplicate / updated decode results, observations and telemetry; rejected."""
+    vehicles: set[str] = field(default_factory=set)
+    """Vehicles whose consensus may have changed."""
+    changed: list[str] = field(default_factory=list)
+    """Control points whose content changed (new, revised, or dropped ids are not listed)."""
+    problems: list[str] = field(default_factory=list)
+    """One line per rejected message (the first 20)."""
+
+    def merge(self, other: IngestReport) -> None:
+        self.counts.update(other.counts)
+        self.vehicles |= other.vehicles
+        self.changed.extend(g for g in other.changed if g not in self.changed)
+        self.problems.extend(other.problems[: max(0, 20 - len(self.problems))])
+
+    def reject(self, what: str) -> None:
+        self.counts["rejected"] += 1
+        if len(self.problems) < 20:
+            self.problems.append(what)
+
+
+@dataclass(frozen=True)
+class ControlPointRow:
+    """A control point as ``lmuav gcp list`` shows it."""
+
+    gcp_id: str
+    vehicle: str
+    grouping: str
+    deployment_id: str | None
+    sequence: str | None
+    lon: float | None
+    lat: float | None
+    h: float | None
+    spread_m: float
+    n_photos: int
+    n_agree: int
+    confirmed: bool
+    reason: str | None
+    link_sequence: str | None
+    revision: int
+
+
+def default_db_path() -> Path:
+    return Path(os.environ.get(ENV_DB, DEFAULT_DB))
+
+
+def _digest(message: Message) -> str:
+    return hashlib.blake2b(message.model_dump_json().encode(), digest_size=16).hexdigest()
+
+
+def _opt_bool(v: bool | None) -> int | None:
+    return None if v is None else int(v)
+
+
+class GcpStore:
+    """One connection to the store. Not shared between threads: each writer opens its own."""
+
+    def __init__(
+        self,
+        path: str | Path,
+        *,
+        synchronous: str = "FULL",
+        busy_timeout_s: float = 30.0,
+        migrations: tuple[tuple[int, str], ...] = MIGRATIONS,
+    ) -> None:
+        self.path = Path(path)
+        if synchronous not in ("FULL", "NORMAL"):
+            raise ValueError(f"synchronous must be FULL or NORMAL, got {synchronous!r}")
+        if self.path.parent and not self.path.parent.exists():
+            raise StoreError(f"{self.path}: folder {self.path.parent} does not exist")
+        try:
+            self.conn = sqlite3.connect(self.path, timeout=busy_timeout_s, isolation_level=None)
+            self.conn.execute("PRAGMA journal_mode=WAL")
+            self.conn.execute(f"PRAGMA synchronous={synchronous}")
+            self.conn.execute("PRAGMA foreign_keys=ON")
+            self._migrate(migrations)
+        except sqlite3.DatabaseError as exc:
+            raise StoreError(f"{self.path}: not a usable GCP store ({exc})") from exc
+
+    # --- schema -----------------------------------------------------------------------------
+    @property
+    def schema_version(self) -> int:
+        return int(self.conn.execute("PRAGMA user_version").fetchone()[0])
+
+    def _migrate(self, migrations: tuple[tuple[int, str], ...]) -> None:
+        known = migrations[-1][0]
+        current = self.schema_version
+        if current > known:
+            raise StoreError(
+                f"{self.path}: schema version {current} was written by a newer lmuav (this one knows up to {known})"
+            )
+        for version, sql in migrations:
+            if version <= current:
+                continue
+            with self.transaction():
+                for statement in (s.strip() for s in sql.split(";")):
+                    if statement:
+                        self.conn.execute(statement)
+                self.conn.execute(f"PRAGMA user_version={version}")
+            log.info("%s: schema migrated to version %d", self.path, version)
+
+    @contextmanager
+    def transaction(self) -> Iterator[sqlite3.Connection]:
+        """One write transaction; nested uses join the outer one."""
+        if self.conn.in_transaction:
+            yield self.conn
+            return
+        self.conn.execute("BEGIN IMMEDIATE")
+        try:
+            yield self.conn
+        except BaseException:
+            self.conn.execute("ROLLBACK")
+            raise
+        self.conn.execute("COMMIT")
+
+    def close(self) -> None:
+        self.conn.close()
+
+    def __enter__(self) -> GcpStore:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # --- settings ---------------------------------------------------------------------------
+    def consensus_config(self) -> ConsensusConfig:
+        row = self.conn.execute("SELECT value FROM meta WHERE key='consensus'").fetchone()
+        return ConsensusConfig(**json.loads(row[0])) if row else ConsensusConfig()
+
+    def set_consensus_config(self, config: ConsensusConfig) -> None:
+        with self.transaction():
+            self.conn.execute(
+                "INSERT INTO meta (key, value) VALUES ('consensus', ?) "
+                "ON CONFLICT (key) DO UPDATE SET value=excluded.value",
+                (json.dumps(asdict(config)),),
+            )
+
+    # --- ingestion ----------------------------------------------------------------------------
+    def ingest(
+        self,
+        messages: Iterable[Message],
+        source: str,
+        batch: int = 2000,
+        grouping: GroupingConfig | None = None,
+    ) -> IngestReport:
+        """Store messages (DecodeResult, GcpObservation, TargetTelemetry) and update the consensus.
+
+        Each ``batch`` of messages and the consensus of the vehicles it touched commit as one
+        transaction, so the control points always match the photos stored.
+        """
+        report = IngestReport()
+        chunk: list[Message] = []
+        for message in messages:
+            chunk.append(message)
+            if len(chunk) >= batch:
+                report.merge(self._ingest_chunk(chunk, source, grouping))
+                chunk = []
+        if chunk:
+            report.merge(self._ingest_chunk(chunk, source, grouping))
+        return report
+
+    def _ingest_chunk(self, messages: list[Message], source: str, grouping: GroupingConfig | None) -> IngestReport:
+        report = IngestReport()
+        now = time.time()
+        with self.transaction():
+            for message in messages:
+                if isinstance(message, DecodeResult):
+                    self._add_decode(message, source, now, report)
+                elif isinstance(message, GcpObservation):
+                    self._add_observation(message, source, report)
+                elif isinstance(message, TargetTelemetry):
+                    self._add_telemetry(message, source, report)
+                else:
+                    report.reject(f"{source}: {type(message).__name__} is not stored in the GCP store")
+            if report.vehicles:
+                report.changed = self._update(report.vehicles, grouping)
+        return report
+
+    def _add_decode(self, msg: DecodeResult, source: str, now: float, report: IngestReport) -> None:
+        digest = _digest(msg)
+        row = self.conn.execute(
+            "SELECT id, digest FROM decode_results WHERE observer=? AND vehicle=? AND frame=?",
+            (msg.observer, msg.vehicle, msg.frame),
+        ).fetchone()
+        if row is not None and row[1] == digest:
+            report.counts["decode_duplicate"] += 1
+            return
+        values = (
+            digest, msg.t, msg.status, msg.sequence, _opt_bool(msg.check_ok), int(msg.accepted),
+            msg.lon, msg.lat, msg.h, msg.deployment_id, msg.model_dump_json(), source, now,
+        )
+        if row is None:
+            cur = self.conn.execute(
+                "INSERT INTO decode_results (observer, vehicle, frame, digest, t, status, sequence, check_ok,"
+                " accepted, lon, lat, h, deployment_id, message, source, stored_at)"
+                " VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                (msg.observer, msg.vehicle, msg.frame, *values),
+            )
+            decode_id = int(cur.lastrowid)
+            report.counts["decode_new"] += 1
+        else:
+            decode_id = int(row[0])
+            self.conn.execute(
+                "UPDATE decode_results SET digest=?, t=?, status=?, sequence=?, check_ok=?, accepted=?, lon=?,"
+                " lat=?, h=?, deployment_id=?, message=?, source=?, stored_at=? WHERE id=?",
+                (*values, decode_id),
+            )
+            self.conn.execute("DELETE FROM observations WHERE decode_id=?", (decode_id,))
+            report.counts["decode_updated"] += 1
+        report.vehicles.add(msg.vehicle)
+        if msg.status != "decoded" or msg.sequence is None:
+            return
+        if msg.lon is None or msg.lat is None or msg.h is None:
+            report.counts["decode_without_position"] += 1
+            return
+        try:
+            validate_sequence(msg.sequence, DEFAULT_CODE)
+        except CodeError as exc:
+            report.reject(f"{source}: {msg.vehicle} {msg.frame}: {exc}; stored without a vote")
+            return
+        center = msg.center_px
+        # a decode of the same photo supersedes an observation message about it: it carries confidences
+        self.conn.execute(
+            "DELETE FROM observations WHERE vehicle=? AND frame=? AND decode_id IS NULL", (msg.vehicle, msg.frame)
+        )
+        self.conn.execute(
+            "INSERT INTO observations (vehicle, frame, observer, decode_id, digest, t, sequence, symbol_confidence,"
+            " accepted, check_ok, quality, lon, lat, h, x_px, y_px, deployment_id, source)"
+            " VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, 1.0, ?, ?, ?, ?, ?, ?, ?)",
+            (
+                msg.vehicle, msg.frame, msg.observer, decode_id, digest, msg.t, msg.sequence,
+                json.dumps(msg.symbol_confidence) if msg.symbol_confidence is not None else None,
+                int(msg.accepted), _opt_bool(msg.check_ok), msg.lon, msg.lat, msg.h,
+                center[0] if center else None, center[1] if center else None, msg.deployment_id, source,
+            ),
+        )
+
+    def _add_observation(self, msg: GcpObservation, source: str, report: IngestReport) -> None:
+        try:
+            validate_sequence(msg.sequence, DEFAULT_CODE)
+        except CodeError as exc:
+            report.reject(f"{source}: observation {msg.vehicle} {msg.frame}: {exc}")
+            return
+        digest = _digest(msg)
+        rows = self.conn.execute(
+            "SELECT id, digest, decode_id FROM observations WHERE vehicle=? AND frame=?", (msg.vehicle, msg.frame)
+        ).fetchall()
+        if any(r[2] is not None for r in rows):
+            report.counts["observation_superseded"] += 1
+            return
+        if rows and rows[0][1] == digest:
+            report.counts["observation_duplicate"] += 1
+            return
+        self.conn.execute("DELETE FROM observations WHERE vehicle=? AND frame=?", (msg.vehicle, msg.frame))
+        self.conn.execute(
+            "INSERT INTO observations (vehicle, frame, observer, digest, t, sequence, accepted, check_ok, quality,"
+            " lon, lat, h, x_px, y_px, deployment_id, source) VALUES (?, ?, '', ?, ?, ?, 1, 1, ?, ?, ?, ?, ?, ?, ?, ?)",
+            (
+                msg.vehicle, msg.frame, digest, msg.t, msg.sequence, msg.quality, msg.lon, msg.lat, msg.h,
+                msg.x_px, msg.y_px, msg.deployment_id, source,
+            ),
+        )
+        report.counts["observation_updated" if rows else "observation_new"] += 1
+        report.vehicles.add(msg.vehicle)
+
+    def _add_telemetry(self, msg: TargetTelemetry, source: str, report: IngestReport) -> None:
+        cur = self.conn.execute(
+            "INSERT OR IGNORE INTO telemetry (vehicle, t, lon, lat, h, deployment_id, latched, shown_sequence, fix,"
+            " source) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+            (
+                msg.vehicle, msg.t, msg.lon, msg.lat, msg.h, msg.deployment_id, int(msg.latched),
+                msg.shown_sequence, str(msg.fix), source,
+            ),
+        )
+        if cur.rowcount:
+            report.counts["telemetry_new"] += 1
+            report.vehicles.add(msg.vehicle)
+        else:
+            report.counts["telemetry_duplicate"] += 1
+
+    # --- consensus --------------------------------------------------------------------------------
+    def vehicles(self) -> list[str]:
+        rows = self.conn.execute(
+            "SELECT vehicle FROM observations UNION SELECT vehicle FROM control_points ORDER BY 1"
+        ).fetchall()
+        return [r[0] for r in rows]
+
+    def update_consensus(
+        self,
+        vehicles: Iterable[str] | None = None,
+        grouping: GroupingConfig | None = None,
+    ) -> list[ControlPoint]:
+        """Recompute the control points of these vehicles (all by default); returns those that changed."""
+        with self.transaction():
+            changed = self._update(vehicles if vehicles is not None else self.vehicles(), grouping)
+        return [self.control_point(g) for g in changed]
+
+    def _update(self, vehicles: Iterable[str], grouping: GroupingConfig | None) -> list[str]:
+        config = self.consensus_config()
+        changed: list[str] = []
+        for vehicle in sorted(set(vehicles)):
+            changed.extend(self._update_vehicle(vehicle, config, grouping or GroupingConfig()))
+        return changed
+
+    def _track(self, vehicle: str) -> TelemetryTrack:
+        rows = self.conn.execute(
+            "SELECT t, lon, lat, h, deployment_id, shown_sequence FROM telemetry WHERE vehicle=? ORDER BY t",
+            (vehicle,),
+        ).fetchall()
+        arr = np.array([r[:4] for r in rows], float).reshape(-1, 4)
+        return TelemetryTrack(arr[:, 0], arr[:, 1], arr[:, 2], arr[:, 3], [r[4] for r in rows], [r[5] for r in rows])
+
+    def _update_vehicle(self, vehicle: str, config: ConsensusConfig, grouping: GroupingConfig) -> list[str]:
+        with self.transaction():
+            rows = self.conn.execute(
+                "SELECT id, frame, t, sequence, symbol_confidence, accepted, check_ok, quality, lon, lat, h,"
+                " deployment_id FROM observations WHERE vehicle=? ORDER BY id",
+                (vehicle,),
+            ).fetchall()
+            refs = [PhotoRef(r[0], r[2], r[11], r[8], r[9], r[10]) for r in rows]
+            groups = assign_groups(vehicle, refs, self._track(vehicle), grouping)
+            members: dict[str, list[tuple]] = {}
+            for r in rows:
+                members.setdefault(groups[r[0]].gcp_id, []).append(r)
+            existing = {
+                g: (d, rev)
+                for g, d, rev in self.conn.execute(
+                    "SELECT gcp_id, digest, revision FROM control_points WHERE vehicle=?", (vehicle,)
+                )
+            }
+            changed: list[str] = []
+            now = time.time()
+            for gcp_id, obs in members.items():
+                group = groups[obs[0][0]]
+                votes = [
+                    PhotoVote(
+                        obs_id=r[0], frame=r[1], sequence=r[3],
+                        weight=r[7] * config.photo_weight(_bool(r[5]), _bool(r[6])),
+                        symbol_confidence=tuple(json.loads(r[4])) if r[4] else None,
+                        accepted=_bool(r[5]), lon=r[8], lat=r[9], h=r[10],
+                    )
+                    for r in obs
+                ]
+                result = vote(votes, config)
+                roles = sorted(
+                    [(o, 1, None) for o in result.inliers] + [(o, 0, why) for o, why in result.outliers.items()]
+                )
+                times = [r[2] for r in obs]
+                record = (
+                    vehicle, group.kind, group.deployment_id, group.link_sequence, result.sequence,
+                    result.lon, result.lat, result.h, round(result.spread_m, 6), len(obs), result.n_agree,
+                    int(result.confirmed), result.reason, min(times), max(times),
+                )
+                digest = hashlib.blake2b(json.dumps([record, roles]).encode(), digest_size=16).hexdigest()
+                if gcp_id in existing and existing[gcp_id][0] == digest:
+                    continue
+                revision = existing[gcp_id][1] + 1 if gcp_id in existing else 1
+                self.conn.execute(
+                    "INSERT INTO control_points (gcp_id, vehicle, grouping, deployment_id, link_sequence, sequence,"
+                    " lon, lat, h, spread_m, n_photos, n_agree, confirmed, reason, t_first, t_last, digest, revision,"
+                    " updated_at) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)"
+                    " ON CONFLICT (gcp_id) DO UPDATE SET vehicle=excluded.vehicle, grouping=excluded.grouping,"
+                    " deployment_id=excluded.deployment_id, link_sequence=excluded.link_sequence,"
+                    " sequence=excluded.sequence, lon=excluded.lon, lat=excluded.lat, h=excluded.h,"
+                    " spread_m=excluded.spread_m, n_photos=excluded.n_photos, n_agree=excluded.n_agree,"
+                    " confirmed=excluded.confirmed, reason=excluded.reason, t_first=excluded.t_first,"
+                    " t_last=excluded.t_last, digest=excluded.digest, revision=excluded.revision,"
+                    " updated_at=excluded.updated_at",
+                    (gcp_id, *record, digest, revision, now),
+                )
+                self.conn.executemany(
+                    "UPDATE observations SET gcp_id=?, inlier=?, outlier_reason=? WHERE id=?",
+                    [(gcp_id, inlier, why, obs_id) for obs_id, inlier, why in roles],
+                )
+                changed.append(gcp_id)
+            gone = [g for g in existing if g not in members]
+            self.conn.executemany("DELETE FROM control_points WHERE gcp_id=?", [(g,) for g in gone])
+        return changed
+
+    # --- queries ----------------------------------------------------------------------------------
+    def control_point_rows(self, confirmed_only: bool = False) -> list[ControlPointRow]:
+        sql = (
+            "SELECT gcp_id, vehicle, grouping, deployment_id, sequence, lon, lat, h, spread_m, n_photos, n_agree,"
+            " confirmed, reason, link_sequence, revision FROM control_points"
+        )
+        if confirmed_only:
+            sql += " WHERE confirmed=1"
+        rows = self.conn.execute(sql + " ORDER BY vehicle, t_first, gcp_id").fetchall()
+        return [ControlPointRow(*r[:11], bool(r[11]), *r[12:]) for r in rows]
+
+    def control_point(self, gcp_id: str) -> ControlPoint:
+        row = self.conn.execute(
+            "SELECT gcp_id, vehicle, deployment_id, sequence, lon, lat, h, spread_m, n_photos, n_agree, confirmed,"
+            " reason FROM control_points WHERE gcp_id=?",
+            (gcp_id,),
+        ).fetchone()
+        if row is None:
+            raise StoreError(f"{self.path}: no control point {gcp_id!r}")
+        inliers: list[GcpObservation] = []
+        outliers: list[GcpObservation] = []
+        for o in self.conn.execute(
+            "SELECT vehicle, frame, t, sequence, lon, lat, h, x_px, y_px, quality, deployment_id, inlier,"
+            " outlier_reason, observer FROM observations WHERE gcp_id=? ORDER BY t, frame",
+            (gcp_id,),
+        ):
+            obs = GcpObservation(
+                gcp_id=gcp_id, deployment_id=o[10], vehicle=o[0], frame=o[1], t=o[2], sequence=o[3],
+                lon=o[4], lat=o[5], h=o[6], x_px=o[7], y_px=o[8], quality=o[9], observer=o[13],
+                outlier_reason=o[12],
+            )
+            (inliers if o[11] else outliers).append(obs)
+        return ControlPoint(
+            gcp_id=row[0], vehicle=row[1], deployment_id=row[2], sequence=row[3] or "", lon=row[4], lat=row[5],
+            h=row[6], spread_m=row[7], n_photos=row[8], n_agree=row[9], confirmed=bool(row[10]), reason=row[11],
+            observations=inliers, outliers=outliers,
+        )
+
+    def control_points(self, confirmed_only: bool = True) -> list[ControlPoint]:
+        return [self.control_point(r.gcp_id) for r in self.control_point_rows(confirmed_only)]
+
+    def counts(self) -> dict[str, int]:
+        out = {}
+        for table in ("decode_results", "observations", "telemetry", "control_points"):
+            out[table] = int(self.conn.execute(f"SELECT COUNT(*) FROM {table}").fetchone()[0])
+        out["confirmed"] = int(self.conn.execute("SELECT COUNT(*) FROM control_points WHERE confirmed=1").fetchone()[0])
+        return out
+
+    def check(self) -> list[str]:
+        """Problems found by SQLite's integrity check and the store's own invariants (empty: all well)."""
+        problems = [r[0] for r in self.conn.execute("PRAGMA integrity_check") if r[0] != "ok"]
+        problems += [f"foreign key: {r}" for r in self.conn.execute("PRAGMA foreign_key_check")]
+        for gcp_id, n_photos, n_agree, confirmed, members, agreeing in self.conn.execute(
+            "SELECT c.gcp_id, c.n_photos, c.n_agree, c.confirmed, COUNT(o.id), COALESCE(SUM(o.inlier), 0)"
+            " FROM control_points c LEFT JOIN observations o ON o.gcp_id = c.gcp_id GROUP BY c.gcp_id"
+        ):
+            if members != n_photos or agreeing != n_agree:
+                problems.append(
+                    f"control point {gcp_id}: says {n_photos} photos / {n_agree} agreeing, holds {members} / {agreeing}"
+                )
+            if confirmed and n_agree < 1:
+                problems.append(f"control point {gcp_id}: confirmed without an agreeing photo")
+        return problems
+
+
+def _bool(v: int | None) -> bool | None:
+    return None if v is None else bool(v)
