@@ -33,6 +33,9 @@ def _register() -> None:
     from lmuav.mcaplog import mcap_app
 
     app.add_typer(mcap_app, name="mcap")
+    from lmuav.replay import replay_command
+
+    app.command("replay")(replay_command)
 
 
 _register()

@@ -8,9 +8,11 @@ per key and reason, and dropped; the callback never raises into Zenoh.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
+import re
 import threading
 from collections import Counter
 from collections.abc import Callable
@@ -86,7 +88,11 @@ class Bus:
         try:
             self.session = zenoh.open(config)
         except Exception as exc:
-            raise BusConfigError(f"cannot open the Zenoh session ({exc})") from exc
+            reason = re.sub(r"\s+at\s+\S+\.rs:\d+\.?", "", " ".join(str(exc).split())).strip()
+            hint = ""
+            if "Unable to connect" in reason:
+                hint = f"; is a router running there? (`lmuav up` starts one; {ENV_ROUTER} or --config choose it)"
+            raise BusConfigError(f"cannot open the Zenoh session: {reason}{hint}") from exc
 
     def count(self, name: str, n: int = 1) -> None:
         with self._lock:
@@ -162,16 +168,12 @@ class Bus:
 
     def close(self) -> None:
         for sub in self._subscribers:
-            try:
+            with contextlib.suppress(Exception):  # already gone with the session
                 sub.undeclare()
-            except Exception:  # already gone with the session
-                pass
         self._subscribers.clear()
         for pub in self._publishers.values():
-            try:
+            with contextlib.suppress(Exception):
                 pub.undeclare()
-            except Exception:
-                pass
         self._publishers.clear()
         self.session.close()
 

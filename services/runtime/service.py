@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import signal
@@ -63,7 +64,5 @@ class ServiceRunner:
                     tick()
                 self.stop_event.wait(tick_s)
         finally:
-            try:
+            with contextlib.suppress(Exception):  # the session may already be closing
                 self.bus.publish(key, self.heartbeat("stopping"))
-            except Exception:  # the session may already be closing
-                pass
