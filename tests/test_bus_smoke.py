@@ -7,7 +7,6 @@ import sys
 import threading
 import time
 
-from schemas import keys
 from schemas.messages import TargetTelemetry
 from services.runtime.bus import Bus
 
