@@ -33,6 +33,11 @@ def _register() -> None:
     from lmuav.mcaplog import mcap_app
 
     app.add_typer(mcap_app, name="mcap")
+    from lmuav.decode_cli import decode_command
+    from lmuav.eval_cli import eval_command
+
+    app.command("decode")(decode_command)
+    app.command("eval")(eval_command)
     from lmuav.replay import replay_command
 
     app.command("replay")(replay_command)

@@ -1,0 +1,100 @@
+"""`lmuav decode DATASET`: run the observer chain over a flight dataset and write results.jsonl (shared/spec/results.md)."""
+
+from __future__ import annotations
+
+import json
+import time
+from collections import Counter
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Console
+from rich.progress import (
+    BarColumn,
+    MofNCompleteColumn,
+    Progress,
+    TextColumn,
+    TimeElapsedColumn,
+    TimeRemainingColumn,
+)
+from rich.table import Table
+
+from lmuav.datasets import FlightDataset
+from lmuav.errors import UserError
+from schemas.messages import DecodeResult
+
+console = Console(stderr=True)
+
+
+def write_results(out: Path, batches: Iterable[list[DecodeResult]], total: int, label: str) -> Counter[str]:
+    """Write each frame's lines as they arrive, with a progress bar; returns status counts (and 'accepted')."""
+    counts: Counter[str] = Counter()
+    try:
+        fh = out.open("w", encoding="utf-8")
+    except OSError as exc:
+        raise UserError(f"{out}: cannot write the results: {exc.strerror or exc}") from exc
+    columns = (
+        TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[rate]}"),
+        TimeElapsedColumn(), TimeRemainingColumn(),
+    )  # fmt: skip
+    started = time.perf_counter()
+    with fh, Progress(*columns, console=console, transient=False) as progress:
+        task = progress.add_task(label, total=total, rate="")
+        for done, batch in enumerate(batches, start=1):
+            for result in batch:
+                fh.write(json.dumps(result.result_line(), separators=(",", ":")) + "\n")
+                counts[result.status] += 1
+                counts["accepted"] += bool(result.accepted)
+            fh.flush()
+            rate = done / max(time.perf_counter() - started, 1e-9)
+            progress.update(task, advance=1, rate=f"{rate:.1f} frames/s")
+    counts["_seconds"] = round(time.perf_counter() - started, 3)  # type: ignore[assignment]
+    return counts
+
+
+def print_summary(counts: Counter[str], frames: int, out: Path) -> None:
+    seconds = counts.pop("_seconds", 0.0)
+    table = Table(title=f"decode: {frames} frames in {seconds:.1f} s ({frames / max(seconds, 1e-9):.1f} frames/s)")
+    table.add_column("status")
+    table.add_column("lines", justify="right")
+    for status in ("decoded", "too_few_leds", "no_target", "error"):
+        table.add_row(status, str(counts.get(status, 0)))
+    table.add_row("accepted", str(counts.get("accepted", 0)))
+    console.print(table)
+    console.print(f"wrote {out}")
+
+
+def decode_command(
+    dataset: Annotated[Path, typer.Argument(help="LMUAV flight dataset (shared/spec/dataset.md)")],
+    out: Annotated[Path | None, typer.Option("--out", help="results file (default DATASET/results.jsonl)")] = None,
+    workers: Annotated[int, typer.Option("--workers", min=1, help="worker processes (default: the CPU cores)")] = 0,
+    bus: Annotated[bool, typer.Option("--bus", help="run over the bus through the roi, matcher and colour services")] = False,
+    observer: Annotated[str, typer.Option("--observer", help="observer id on the bus")] = "observer-1",
+) -> None:
+    """Decode every frame: ROI -> LED matching -> colours -> verified position; one results line per frame and target.
+
+    Exit status 1 when any frame errored (its line says why), 2 on bad input.
+    """
+    ds = FlightDataset.load(dataset, with_truth=False)
+    if not ds.frames:
+        raise UserError(f"{dataset / 'frames.jsonl'}: no frames to decode")
+    out = out or dataset / "results.jsonl"
+    if bus:
+        from lmuav.bus_chain import run_over_bus
+
+        batches = run_over_bus(ds, observer=observer, console=console)
+        label = "decode (bus)"
+    else:
+        from lmuav.pipeline import ChainConfig, default_workers, run_chain
+
+        n = workers or default_workers()
+        batches = run_chain(ds, workers=n, config=ChainConfig(observer=observer))
+        label = f"decode ({n} workers)"
+    counts = write_results(out, batches, len(ds.frames), label)
+    errors = counts.get("error", 0)
+    print_summary(counts, len(ds.frames), out)
+    if errors:
+        console.print(f"[bold red]{errors} line(s) with status error[/] (see their reason)")
+        raise typer.Exit(1)
