@@ -47,7 +47,9 @@ ROUTER = ServiceSpec("router", "services.runtime.router")
 
 ROLE_SERVICES: dict[str, list[ServiceSpec]] = {
     "lmuav": [],
-    "observer": [],
+    "observer": [
+        ServiceSpec("colour", "services.colour.service"),
+    ],
     "ground": [
         ServiceSpec("recorder", "services.recorder.service"),
         ServiceSpec("viz", "services.viz.service", ("--serve",)),

@@ -1,0 +1,96 @@
+"""Colour service: observer/*/matches -> decode_matches -> observer/<id>/decode.
+
+``python -m services.colour.service [--config ZENOH.json5] [--template FILE]``. Work runs on one
+thread behind a small queue, so Zenoh's callback thread never blocks; when decoding falls
+behind, the oldest waiting matches are dropped and counted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import queue
+import threading
+
+from schemas import keys
+from schemas.led_template import TemplateError, load_template
+from schemas.messages import NodeMatches
+from services.colour.decode import decode_matches
+from services.runtime.bus import Bus, load_config
+from services.runtime.service import ServiceRunner
+
+log = logging.getLogger("lmuav.colour")
+
+
+class ColourWorker:
+    """Decodes matches in order on its own thread and publishes each result."""
+
+    def __init__(self, bus: Bus, template, max_queue: int = 8) -> None:
+        self.bus, self.template = bus, template
+        self.inbox: queue.Queue[tuple[str, NodeMatches]] = queue.Queue(max_queue)
+        self.stop_event = threading.Event()
+        self.thread = threading.Thread(target=self._run, name="colour-worker", daemon=True)
+
+    def offer(self, key: str, matches: NodeMatches) -> None:
+        while True:
+            try:
+                self.inbox.put_nowait((key, matches))
+                return
+            except queue.Full:
+                try:
+                    self.inbox.get_nowait()
+                    self.bus.count("dropped")
+                except queue.Empty:
+                    pass
+
+    def _run(self) -> None:
+        while not self.stop_event.is_set():
+            try:
+                key, matches = self.inbox.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            observer = key.split("/")[1]
+            result = decode_matches(matches, self.template)
+            self.bus.count(f"decode_{result.status}")
+            if result.accepted:
+                self.bus.count("decode_accepted")
+            if result.status == "error":
+                log.warning("%s (%s): %s", result.frame, result.vehicle, result.reason)
+            self.bus.publish(keys.decode(observer), result)
+
+    def start(self) -> None:
+        self.thread.start()
+
+    def stop(self) -> None:
+        self.stop_event.set()
+        self.thread.join(1.0)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m services.colour.service", description=__doc__)
+    parser.add_argument("--config", help="Zenoh client config (JSON5); default: loopback router")
+    parser.add_argument("--template", help="LED template file (default: the project's lmuav-x4-19)")
+    parser.add_argument("--name", default="colour", help="service name in heartbeats")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s colour %(levelname)s %(message)s")
+    try:
+        template = load_template(args.template)
+    except TemplateError as exc:
+        log.error("%s", exc)
+        return 2
+    bus = Bus(load_config(args.config), name=args.name)
+    runner = ServiceRunner(args.name, "observer", bus)
+    runner.install_signal_handlers()
+    worker = ColourWorker(bus, template)
+    worker.start()
+    bus.subscribe("observer/*/matches", worker.offer, NodeMatches)
+    try:
+        runner.run()
+    finally:
+        worker.stop()
+        bus.close()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
