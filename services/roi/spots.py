@@ -1,0 +1,344 @@
+"""Light-spot detection in an ROI crop, behind an interface so a learned segmenter can replace it.
+
+The published pipeline segments LEDs with SAM3; its weights are not available here, so the
+default detector is classical and built for the same hard cases:
+
+- brightness is the per-pixel maximum over B, G, R, so blue and red LEDs are as bright as white ones;
+- local background (grey opening wider than a spot) is subtracted, which removes bright roofs,
+  sky, sun-lit ground and the broad glare halo that joins neighbouring LEDs;
+- seeds are local maxima of the background-free image smoothed at the expected spot scale, with a
+  suppression radius tied to the projected LED spacing (multi-scale through the prior's range);
+  saturated cores are flat, smoothing gives them one maximum at their centre;
+- touching spots are split by a watershed from those seeds, and each spot's mask keeps only
+  pixels above a fraction of its own peak, so a halo does not drag its centroid;
+- isolated glints far from the cluster the array forms are dropped (the array's radius in pixels
+  is known from the prior's range).
+
+A learned segmenter implements ``MaskSegmenter`` (a label image per crop) and is wrapped by
+``SegmenterDetector``; ``register_detector`` makes it selectable by name in ``RoiConfig``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import cv2
+import numpy as np
+
+
+@dataclass(frozen=True)
+class SpotScale:
+    """What the prior says about the spots' size in this crop (None: unknown)."""
+
+    spacing_px: float | None = None
+    """Smallest distance between two LED images, after foreshortening."""
+    array_radius_px: float | None = None
+    """Radius of the whole array's image."""
+    expected_spots: int | None = None
+    """How many LEDs the template has (to choose between candidate clusters)."""
+
+
+@dataclass
+class Spot:
+    """A light spot in crop pixel coordinates."""
+
+    x: float
+    y: float
+    area: int
+    peak: float
+    mean: float
+    bbox: tuple[int, int, int, int]
+    pixels: np.ndarray
+    """(N, 2) int32 (x, y) pixels of the mask."""
+    score: float
+    saturated: int = 0
+    """Pixels at 255 in the brightest channel."""
+
+
+class SpotDetector(Protocol):
+    name: str
+
+    def detect(self, crop_bgr: np.ndarray, scale: SpotScale) -> list[Spot]: ...
+
+
+class MaskSegmenter(Protocol):
+    """A learned instance segmenter (e.g. SAM with weights on disk): label image, 0 = background."""
+
+    name: str
+
+    def segment(self, crop_bgr: np.ndarray, scale: SpotScale) -> np.ndarray: ...
+
+
+def brightness(crop_bgr: np.ndarray) -> np.ndarray:
+    """Per-pixel max over the colour channels (the V of HSV), uint8."""
+    if crop_bgr.ndim == 2:
+        return crop_bgr
+    return cv2.max(cv2.max(crop_bgr[:, :, 0], crop_bgr[:, :, 1]), crop_bgr[:, :, 2])
+
+
+def spots_from_labels(labels: np.ndarray, value: np.ndarray, weight: np.ndarray | None = None, floor: np.ndarray | None = None) -> list[Spot]:
+    """One Spot per label > 0: weighted sub-pixel centroid, pixel list, area and intensity statistics.
+
+    ``value`` is the brightness the statistics report; ``weight`` (default ``value``) weighs the
+    centroid, minus the per-label ``floor`` (indexed by label) when given.
+    """
+    weight = value if weight is None else weight
+    ys, xs = np.nonzero(labels)
+    if len(xs) == 0:
+        return []
+    lab = labels[ys, xs]
+    order = np.argsort(lab, kind="stable")
+    ys, xs, lab = ys[order], xs[order], lab[order]
+    starts = np.flatnonzero(np.r_[True, lab[1:] != lab[:-1]])
+    ends = np.r_[starts[1:], len(lab)]
+    spots: list[Spot] = []
+    vals_all = value[ys, xs].astype(np.float32)
+    w_all = weight[ys, xs].astype(np.float32)
+    for s, e in zip(starts, ends, strict=True):
+        px, py = xs[s:e], ys[s:e]
+        vals = vals_all[s:e]
+        w = w_all[s:e]
+        if floor is not None:
+            w = np.maximum(w - floor[lab[s]], 0.0)
+        total = float(w.sum())
+        if total <= 0:
+            w = np.ones_like(w)
+            total = float(len(w))
+        spots.append(
+            Spot(
+                x=float((px * w).sum() / total),
+                y=float((py * w).sum() / total),
+                area=int(e - s),
+                peak=float(vals.max()),
+                mean=float(vals.mean()),
+                bbox=(int(px.min()), int(py.min()), int(px.max()) + 1, int(py.max()) + 1),
+                pixels=np.column_stack([px, py]).astype(np.int32),
+                score=1.0,
+                saturated=int((vals >= 255).sum()),
+            )
+        )
+    return spots
+
+
+def _odd(n: float) -> int:
+    n = max(1, int(round(n)))
+    return n if n % 2 else n + 1
+
+
+@dataclass(frozen=True)
+class ClassicalConfig:
+    default_spacing_px: float = 8.0
+    """Used when the prior gives no scale."""
+    min_contrast: float = 12.0
+    """A spot's peak must stand this far (0..255) above its local background."""
+    noise_k: float = 7.0
+    """... and this many robust sigmas of the crop's background-free noise."""
+    rel_peak: float = 0.10
+    """... and this fraction of the brightest spot in the crop."""
+    rel_mask: float = 0.25
+    """A spot's mask keeps pixels above this fraction of its own contrast."""
+    gate_slack: float = 1.4
+    """Spots farther than this many array radii (plus two spacings) from the cluster are glints."""
+    max_spot_spacings: float = 1.6
+    """A blob wider than this many spacings across after splitting is not an LED."""
+    coarse_above_px: int = 250_000
+    """Crops larger than this are searched coarse to fine: find the array's cluster on a reduced image,
+    then detect spots at full resolution in a window around each candidate."""
+    coarse_candidates: int = 3
+
+
+class ClassicalSpotDetector:
+    name = "classical"
+
+    def __init__(self, config: ClassicalConfig | None = None, **options: Any) -> None:
+        self.config = config or ClassicalConfig(**options)
+
+    def detect(self, crop_bgr: np.ndarray, scale: SpotScale) -> list[Spot]:
+        if crop_bgr.size == 0:
+            return []
+        h, w = crop_bgr.shape[:2]
+        if h * w <= self.config.coarse_above_px or not scale.array_radius_px:
+            return self._detect_full(crop_bgr, scale)
+        best: list[Spot] = []
+        best_key = (-1, -1.0)
+        for x0, y0, x1, y1 in self.candidate_windows(crop_bgr, scale):
+            spots = self._detect_full(crop_bgr[y0:y1, x0:x1], scale)
+            for spot in spots:
+                spot.x += x0
+                spot.y += y0
+                spot.bbox = (spot.bbox[0] + x0, spot.bbox[1] + y0, spot.bbox[2] + x0, spot.bbox[3] + y0)
+                spot.pixels = spot.pixels + np.array([x0, y0], np.int32)
+            want = scale.expected_spots or len(spots)
+            key = (min(len(spots), want), float(sum(s.score for s in spots)))
+            if key > best_key:
+                best, best_key = spots, key
+        return best
+
+    def candidate_windows(self, crop_bgr: np.ndarray, scale: SpotScale) -> list[tuple[int, int, int, int]]:
+        """Windows (x0, y0, x1, y1) around the brightest array-sized clusters, found on a reduced image."""
+        cfg = self.config
+        h, w = crop_bgr.shape[:2]
+        radius = float(scale.array_radius_px or 0.0)
+        spacing = scale.spacing_px or cfg.default_spacing_px
+        factor = max(1, int(min(radius / 5.0, math.sqrt(h * w / 60_000.0))))
+        small = brightness(cv2.resize(crop_bgr, (max(1, w // factor), max(1, h // factor)), interpolation=cv2.INTER_AREA))
+        r_small = max(1.0, radius / factor)
+        k_bg = _odd(np.clip(4 * r_small + 3, 5, 101))
+        background = cv2.morphologyEx(small, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_RECT, (k_bg, k_bg)))
+        energy = cv2.subtract(small, background).astype(np.float32)
+        k_sum = _odd(2 * r_small + 1)
+        energy = cv2.boxFilter(energy, -1, (k_sum, k_sum), normalize=False)
+        suppress = _odd(4 * r_small + 1)
+        peaks = (energy >= cv2.dilate(energy, cv2.getStructuringElement(cv2.MORPH_RECT, (suppress, suppress)))) & (energy > 0)
+        ys, xs = np.nonzero(peaks)
+        if len(xs) == 0:
+            return []
+        order = np.argsort(-energy[ys, xs])[: cfg.coarse_candidates]
+        top = energy[ys[order[0]], xs[order[0]]]
+        half = cfg.gate_slack * radius + 3 * spacing + 2 * factor + 4
+        windows = []
+        for i in order:
+            if energy[ys[i], xs[i]] < 0.25 * top:
+                break
+            cx, cy = (xs[i] + 0.5) * factor, (ys[i] + 0.5) * factor
+            windows.append((max(0, int(cx - half)), max(0, int(cy - half)), min(w, int(cx + half) + 1), min(h, int(cy + half) + 1)))
+        return windows
+
+    def _detect_full(self, crop_bgr: np.ndarray, scale: SpotScale) -> list[Spot]:
+        cfg = self.config
+        if crop_bgr.size == 0:
+            return []
+        spacing = scale.spacing_px if scale.spacing_px and math.isfinite(scale.spacing_px) else cfg.default_spacing_px
+        spacing = float(np.clip(spacing, 1.5, 200.0))
+        value = brightness(crop_bgr)
+
+        k_bg = _odd(np.clip(1.6 * spacing + 4, 7, 81))
+        background = cv2.morphologyEx(value, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_RECT, (k_bg, k_bg)))
+        contrast = cv2.subtract(value, background)
+
+        sigma = float(np.clip(0.18 * spacing, 0.6, 3.0))
+        smooth = cv2.GaussianBlur(contrast.astype(np.float32), (0, 0), sigma)
+        sample = contrast[:: max(1, contrast.shape[0] // 96), :: max(1, contrast.shape[1] // 96)].ravel()
+        med = float(np.median(sample))
+        noise = 1.4826 * float(np.median(np.abs(sample - med))) + 0.5
+        top = float(smooth.max())
+        threshold = max(cfg.min_contrast, med + cfg.noise_k * noise, cfg.rel_peak * top)
+        if top < threshold:
+            return []
+
+        nb = _odd(max(3.0, 0.55 * spacing))
+        local_max = cv2.dilate(smooth, cv2.getStructuringElement(cv2.MORPH_RECT, (nb, nb)))
+        seeds = ((smooth >= local_max) & (smooth >= threshold)).astype(np.uint8)
+        n_seeds, _, _, seed_xy = cv2.connectedComponentsWithStats(seeds, connectivity=8)
+        if n_seeds <= 1:
+            return []
+        seed_xy = seed_xy[1:]
+        seed_ix = np.rint(seed_xy).astype(int)
+        seed_peak = smooth[seed_ix[:, 1], seed_ix[:, 0]]
+
+        low = max(0.5 * cfg.min_contrast, 0.4 * threshold)
+        support = (smooth >= low).astype(np.uint8)
+        _, comp, comp_stats, _ = cv2.connectedComponentsWithStats(support, connectivity=8)
+        seed_comp = comp[seed_ix[:, 1], seed_ix[:, 0]]
+        spot_sigma = max(1.0, 0.3 * spacing)
+        max_extent = cfg.max_spot_spacings * spacing + 3
+        spots: list[Spot] = []
+        for c in np.unique(seed_comp[seed_comp > 0]):
+            x, y, w, h = (int(v) for v in comp_stats[c, :4])
+            sl = (slice(y, y + h), slice(x, x + w))
+            ys, xs = np.nonzero(comp[sl] == c)
+            mine = np.flatnonzero(seed_comp == c)
+            if len(mine) == 1:
+                owner = np.zeros(len(xs), int)
+            else:
+                # peak-based split: each pixel goes to the seed whose gaussian of its brightness is highest there
+                d2 = (xs[:, None] + x - seed_xy[mine, 0]) ** 2 + (ys[:, None] + y - seed_xy[mine, 1]) ** 2
+                owner = np.argmax(np.log(np.maximum(seed_peak[mine], 1e-3)) - d2 / (2 * spot_sigma**2), axis=1)
+            patch_smooth = smooth[sl][ys, xs]
+            patch_contrast = contrast[sl][ys, xs].astype(np.float32)
+            patch_value = value[sl][ys, xs]
+            for k, seed in enumerate(mine):
+                floor = cfg.rel_mask * seed_peak[seed]
+                sel = (owner == k) & (patch_smooth >= max(floor, low))
+                if not sel.any():
+                    continue
+                px, py = xs[sel] + x, ys[sel] + y
+                if max(px.max() - px.min(), py.max() - py.min()) + 1 > max_extent:
+                    continue
+                weight = np.maximum(patch_contrast[sel] - floor, 0.0)
+                if weight.sum() <= 0:
+                    weight = np.ones(len(px), np.float32)
+                vals = patch_value[sel]
+                total = float(weight.sum())
+                spots.append(
+                    Spot(
+                        x=float((px * weight).sum() / total),
+                        y=float((py * weight).sum() / total),
+                        area=len(px),
+                        peak=float(vals.max()),
+                        mean=float(vals.mean()),
+                        bbox=(int(px.min()), int(py.min()), int(px.max()) + 1, int(py.max()) + 1),
+                        pixels=np.column_stack([px, py]).astype(np.int32),
+                        score=float(seed_peak[seed] / threshold),
+                        saturated=int((vals >= 255).sum()),
+                    )
+                )
+        if scale.array_radius_px:
+            spots = gate_to_array(spots, cfg.gate_slack * scale.array_radius_px + 2 * spacing)
+        return spots
+
+
+def gate_to_array(spots: list[Spot], radius_px: float) -> list[Spot]:
+    """Keep the spots within ``radius_px`` of the densest cluster's centre (the array), drop far glints."""
+    if len(spots) < 3:
+        return spots
+    xy = np.array([[s.x, s.y] for s in spots])
+    d = np.linalg.norm(xy[:, None] - xy[None], axis=2)
+    counts = (d <= radius_px).sum(axis=1)
+    best = int(np.argmax(counts))
+    members = d[best] <= radius_px
+    centre = np.median(xy[members], axis=0)
+    keep = np.linalg.norm(xy - centre, axis=1) <= radius_px
+    return [s for s, k in zip(spots, keep, strict=True) if k]
+
+
+class SegmenterDetector:
+    """Adapts a MaskSegmenter to the SpotDetector interface (centroids and statistics from its masks)."""
+
+    def __init__(self, segmenter: MaskSegmenter) -> None:
+        self.segmenter = segmenter
+        self.name = segmenter.name
+
+    def detect(self, crop_bgr: np.ndarray, scale: SpotScale) -> list[Spot]:
+        labels = np.asarray(self.segmenter.segment(crop_bgr, scale))
+        if labels.shape != crop_bgr.shape[:2]:
+            raise ValueError(f"segmenter {self.name} returned a {labels.shape} label image for a {crop_bgr.shape[:2]} crop")
+        return spots_from_labels(labels.astype(np.int32), brightness(crop_bgr))
+
+
+@dataclass
+class _Registry:
+    factories: dict[str, Callable[..., SpotDetector]] = field(default_factory=dict)
+
+
+_REGISTRY = _Registry({"classical": ClassicalSpotDetector})
+
+
+def register_detector(name: str, factory: Callable[..., SpotDetector]) -> None:
+    """Make a detector selectable as ``RoiConfig(detector=name)``."""
+    _REGISTRY.factories[name] = factory
+
+
+def detector_names() -> list[str]:
+    return sorted(_REGISTRY.factories)
+
+
+def make_detector(name: str, **options: Any) -> SpotDetector:
+    try:
+        factory = _REGISTRY.factories[name]
+    except KeyError:
+        raise ValueError(f"unknown spot detector {name!r} (known: {', '.join(detector_names())})") from None
+    return factory(**options)
