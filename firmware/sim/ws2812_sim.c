@@ -20,6 +20,7 @@
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
+#include <termios.h>
 #include <time.h>
 #include <unistd.h>
 
@@ -206,7 +207,10 @@ static int pty_mode(void)
 {
     int slave;
     char name[256];
-    if (openpty(&pty_master, &slave, name, NULL, NULL) < 0) {
+    struct termios raw;
+    memset(&raw, 0, sizeof raw);
+    cfmakeraw(&raw); /* no echo, no line editing: the bytes are a binary protocol */
+    if (openpty(&pty_master, &slave, name, &raw, NULL) < 0) {
         perror("openpty");
         return 1;
     }
