@@ -1,0 +1,135 @@
+"""`lmuav sim flight`: write an LMUAV flight dataset (shared/spec/dataset.md) with ground truth."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from lmuav.datasets import write_jsonl
+from lmuav.errors import UserError
+from lmuav.sim.common import (
+    aerial_dir,
+    aerial_photos,
+    load_aerial,
+    prepare_output,
+    progress_bar,
+    write_image,
+    write_json,
+)
+from lmuav.sim.presets import camera_preset, difficulty_preset
+from lmuav.sim.render import FlightRenderer
+from lmuav.sim.scenario import TERRAINS, plan_flight
+from schemas.camera import CameraPose
+from schemas.dataset import FrameRecord, TelemetryRecord
+from schemas.led_template import DEFAULT_TEMPLATE_NAME, TemplateError, load_template
+from schemas.optical_code import DEFAULT_CODE
+
+
+@dataclass
+class FlightSummary:
+    out: Path
+    frames: int
+    in_view: int
+    control_points: int
+    telemetry: int
+    seconds: float
+    image_size: tuple[int, int]
+
+
+def _rounded_pose(pose: CameraPose) -> dict:
+    return {
+        "lon": round(pose.lon, 9),
+        "lat": round(pose.lat, 9),
+        "h": round(pose.h, 4),
+        "yaw": round(pose.yaw, 4),
+        "pitch": round(pose.pitch, 4),
+        "roll": round(pose.roll, 4),
+    }
+
+
+def simulate_flight(
+    out: Path,
+    seed: int = 0,
+    control_points: int = 23,
+    frames_per_point: int = 2,
+    terrain: str = "urban",
+    camera: str = "tele",
+    difficulty: str = "paper",
+    template: str | None = None,
+    scale: float = 1.0,
+    range_m: tuple[float, float] | None = None,
+    aerial: Path | None = None,
+    force: bool = False,
+    show_progress: bool = True,
+) -> FlightSummary:
+    if terrain not in TERRAINS:
+        raise UserError(f"unknown terrain {terrain!r}; choose one of {', '.join(TERRAINS)}")
+    if control_points < 1 or frames_per_point < 1:
+        raise UserError("--control-points and --frames-per-point must be at least 1")
+    cam = camera_preset(camera, scale)
+    preset = difficulty_preset(difficulty, range_m)
+    try:
+        tmpl = load_template(template)
+    except TemplateError as exc:
+        raise UserError(str(exc)) from exc
+    photos = aerial_photos(aerial_dir(aerial), TERRAINS[terrain].aerial_sets)
+
+    started = time.perf_counter()
+    root = np.random.SeedSequence(seed)
+    plan_seq, render_seq, frames_seq = root.spawn(3)
+    plan = plan_flight(
+        np.random.default_rng(plan_seq), terrain, preset, cam, tmpl, control_points, frames_per_point, len(photos), DEFAULT_CODE
+    )
+    out = prepare_output(out, "frames", force)
+    textures = [(load_aerial(p), gsd) for p, gsd in photos]
+    renderer = FlightRenderer(plan, cam, tmpl, preset, textures, np.random.default_rng(render_seq), scale)
+
+    manifest = {
+        "kind": "lmuav-flight",
+        "version": 1,
+        "camera": cam.model_dump(),
+        "led_template": DEFAULT_TEMPLATE_NAME if template in (None, DEFAULT_TEMPLATE_NAME) else tmpl.model_dump(),
+        "encoding": {"digits": list(DEFAULT_CODE.digits), "resolution": list(DEFAULT_CODE.resolution)},
+        "simulator": {
+            "seed": seed,
+            "terrain": terrain,
+            "camera": camera,
+            "scale": scale,
+            "difficulty": preset.name,
+            "range_m": list(preset.range_m),
+            "control_points": control_points,
+            "frames_per_point": frames_per_point,
+            "strip_azimuth_deg": round(plan.strip_azimuth_deg, 3),
+            "area_origin": [round(v, 9) for v in plan.origin],
+            "sun_elevation_deg": round(plan.sun_elevation_deg, 2),
+            "sun_azimuth_deg": round(plan.sun_azimuth_deg, 2),
+        },
+    }
+    write_json(out / "dataset.json", manifest)
+    write_jsonl(out / "telemetry.jsonl", [TelemetryRecord.model_validate(r) for r in plan.telemetry])
+
+    frames, truths = [], []
+    frame_seqs = frames_seq.spawn(len(plan.shots))
+    width = max(4, len(str(len(plan.shots))))
+    with progress_bar(f"rendering {len(plan.shots)} frames", len(plan.shots), show_progress) as advance:
+        for shot, seq in zip(plan.shots, frame_seqs, strict=True):
+            name = f"frames/{shot.index + 1:0{width}d}.jpg"
+            image, truth = renderer.render(shot, np.random.default_rng(seq))
+            write_image(out / name, image, renderer.sensor.jpeg_quality)
+            frames.append(FrameRecord(frame=name, t=round(shot.t, 3), camera=_rounded_pose(shot.measured_pose)))
+            truths.append({"frame": name, **truth})
+            advance()
+    write_jsonl(out / "frames.jsonl", frames)
+    write_jsonl(out / "truth.jsonl", truths)
+    return FlightSummary(
+        out=out,
+        frames=len(frames),
+        in_view=sum(t["in_view"] for t in truths),
+        control_points=control_points,
+        telemetry=len(plan.telemetry),
+        seconds=time.perf_counter() - started,
+        image_size=(cam.width, cam.height),
+    )
