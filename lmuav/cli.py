@@ -33,6 +33,12 @@ def _register() -> None:
     from lmuav.mcaplog import mcap_app
 
     app.add_typer(mcap_app, name="mcap")
+    from lmuav.sim.cli import sim_app
+
+    app.add_typer(sim_app, name="sim")
+    from lmuav.dataset_cli import dataset_app
+
+    app.add_typer(dataset_app, name="dataset")
     from lmuav.decode_cli import decode_command
     from lmuav.eval_cli import eval_command
 
