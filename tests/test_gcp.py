@@ -1,0 +1,301 @@
+"""GCP store: idempotent ingestion, consensus against single photos, exports read back by
+parsers written to each format's documentation (ODM's also reads ODM's own sample file)."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import random
+import re
+import sqlite3
+from pathlib import Path
+
+import pytest
+from pyproj import CRS, Transformer
+from typer.testing import CliRunner
+
+from lmuav.datasets import write_jsonl
+from schemas.messages import DecodeResult, GcpObservation, TargetTelemetry
+from schemas.optical_code import encode_position
+from services.gcp_store import exports
+from services.gcp_store.consensus import ConsensusConfig, PhotoVote, vote
+from services.gcp_store.evaluate import ErrorModel, evaluate, inject_errors, synthetic_flight
+from services.gcp_store.store import GcpStore, StoreError
+
+COPR = "data/aerial/copr"
+
+
+# --- a parser written to ODM's documented grammar ------------------------------------------------
+def parse_odm(text: str) -> tuple[CRS, list[dict]]:
+    """gcp_list.txt: a projection line (PROJ string, EPSG:code or 'WGS84 UTM <zone>[N|S]'), then lines of
+    ``geo_x geo_y geo_z im_x im_y image_name [gcp_name] [extras...]`` separated by tabs or spaces."""
+    lines = text.splitlines()
+    header = lines[0].strip()
+    if header.startswith("+proj="):
+        crs = CRS.from_proj4(header)
+    elif m := re.fullmatch(r"EPSG:(\d+)", header):
+        crs = CRS.from_epsg(int(m.group(1)))
+    elif m := re.fullmatch(r"WGS84 UTM (\d{1,2})([NS])", header):
+        crs = CRS.from_epsg((32600 if m.group(2) == "N" else 32700) + int(m.group(1)))
+    else:
+        raise ValueError(f"line 1: {header!r} is no projection ODM reads")
+    rows = []
+    for lineno, line in enumerate(lines[1:], start=2):
+        if not line.strip():
+            continue
+        f = line.split()
+        if len(f) < 6:
+            raise ValueError(f"line {lineno}: {len(f)} fields, at least 6 expected")
+        rows.append(
+            {
+                "x": float(f[0]), "y": float(f[1]), "z": float(f[2]) if f[2].lower() != "nan" else math.nan,
+                "im_x": float(f[3]), "im_y": float(f[4]), "image": f[5], "name": f[6] if len(f) > 6 else None,
+            }
+        )
+    return crs, rows
+
+
+def test_odm_parser_reads_the_real_file(shared_dir: Path) -> None:
+    crs, rows = parse_odm((shared_dir / COPR / "gcp_list.txt").read_text())
+    assert crs.to_epsg() == 32611 or crs.utm_zone == "11N"
+    assert len(rows) == 27 and all(r["name"] and r["image"].endswith(".jpg") for r in rows)
+    # the same targets in WGS84 (lon, lat order): every UTM point is one of them within a centimetre
+    # (the two files number the targets differently, so positions are compared, not names)
+    tf = Transformer.from_crs("EPSG:4326", crs, always_xy=True)
+    wgs = [ln.split() for ln in (shared_dir / COPR / "gcp_list_noimg.txt").read_text().splitlines()[1:] if ln.strip()]
+    utm = [tf.transform(float(w[1]), float(w[2])) for w in wgs]
+    for r in rows:
+        assert min(math.hypot(u[0] - r["x"], u[1] - r["y"]) for u in utm) < 0.01
+
+
+def _cp_at(lon: float, lat: float, h: float, gcp_id: str = "p1", n: int = 3):
+    from schemas.messages import ControlPoint
+
+    seq = encode_position(lon, lat, h)
+    obs = [
+        GcpObservation(gcp_id=gcp_id, vehicle="v", frame=f"frames/{gcp_id}_{i}.jpg", t=i, sequence=seq, lon=lon,
+                       lat=lat, h=h, x_px=100.25 + i, y_px=200.5 + i)
+        for i in range(n)
+    ]
+    return ControlPoint(gcp_id=gcp_id, vehicle="v", sequence=seq, lon=lon, lat=lat, h=h, n_photos=n, n_agree=n,
+                        confirmed=True, observations=obs)
+
+
+def test_odm_export_matches_the_real_file_and_parses_back(shared_dir: Path) -> None:
+    wgs = [ln.split() for ln in (shared_dir / COPR / "gcp_list_noimg.txt").read_text().splitlines()[1:] if ln.strip()]
+    points = [_cp_at(float(w[1]), float(w[2]), 12.5, gcp_id=w[0]) for w in wgs]
+    proj = exports.utm_for(points)
+    text = exports.odm(points, proj)
+    real_header = (shared_dir / COPR / "gcp_list.txt").read_text().splitlines()[0].strip()
+    assert text.splitlines()[0] == real_header
+    crs, rows = parse_odm(text)
+    assert len(rows) == 3 * len(points)
+    real = {(r["x"], r["y"]) for r in parse_odm((shared_dir / COPR / "gcp_list.txt").read_text())[1]}
+    back = Transformer.from_crs(crs, "EPSG:4326", always_xy=True)
+    for r in rows:
+        cp = next(p for p in points if p.gcp_id == r["name"])
+        lon, lat = back.transform(r["x"], r["y"])
+        assert abs(lon - cp.lon) < 1e-8 and abs(lat - cp.lat) < 1e-8 and r["z"] == 12.5
+        assert r["image"] in {Path(o.frame).name for o in cp.observations}
+        assert min(math.hypot(x - r["x"], y - r["y"]) for x, y in real) < 0.01
+    assert rows[0]["im_x"] == 100.25 and rows[0]["im_y"] == 200.5  # OpenCV pixels, as OpenSfM reads them
+
+
+def test_odm_southern_zone_and_named_epsg() -> None:
+    cp = _cp_at(151.2093, -33.8688, 40.0)
+    assert exports.utm_for([cp]).header == "+proj=utm +zone=56 +south +ellps=WGS84 +datum=WGS84 +units=m +no_defs"
+    crs, rows = parse_odm(exports.odm([cp], exports.named_crs("EPSG:4326")))
+    assert crs.to_epsg() == 4326 and rows[0]["x"] == pytest.approx(151.2093) and rows[0]["y"] == pytest.approx(-33.8688)
+    with pytest.raises(exports.ExportError, match="--crs 'EPSG:99999999'"):
+        exports.named_crs("EPSG:99999999")
+
+
+def test_metashape_pix4d_geojson_axis_order_and_pixels() -> None:
+    cp = _cp_at(114.35, 30.52, 55.0)
+    proj = exports.named_crs("EPSG:4326")
+    markers, projections = exports.metashape([cp], proj, 0.02)
+    rows = [r for r in csv.reader(io.StringIO(markers)) if r and not r[0].startswith("#")]
+    assert rows[0] == ["label", "x", "y", "z", "accuracy"]
+    assert float(rows[1][1]) == pytest.approx(114.35) and float(rows[1][2]) == pytest.approx(30.52)
+    prow = [r for r in csv.reader(io.StringIO(projections)) if r and not r[0].startswith("#")]
+    assert prow[1][:2] == ["p1_0.jpg", "p1"] and float(prow[1][2]) == pytest.approx(100.75)
+    gcps, marks = exports.pix4d([cp], proj, 0.02, 1.0)
+    g = next(csv.reader(io.StringIO(gcps)))
+    assert len(g) == 6 and float(g[1]) == pytest.approx(30.52) and float(g[2]) == pytest.approx(114.35)  # lat, lon
+    g_utm = next(csv.reader(io.StringIO(exports.pix4d([cp], exports.utm_for([cp]), 0.02, 1.0)[0])))
+    assert float(g_utm[1]) < 1e6 < float(g_utm[2])  # easting, northing
+    m = next(csv.reader(io.StringIO(marks)))
+    assert m[:2] == ["p1_0.jpg", "p1"] and float(m[3]) == pytest.approx(201.0) and len(m) == 5
+    gj = json.loads(exports.geojson([cp]))
+    assert gj["features"][0]["geometry"]["coordinates"] == [114.35, 30.52, 55.0]
+
+
+# --- store ------------------------------------------------------------------------------------
+def _flight(seed: int, model: ErrorModel, n_points: int = 23, photos: int = 8):
+    rng = random.Random(seed)
+    truth, times, telemetry = synthetic_flight(rng, n_points=n_points, photos_per_point=photos)
+    return truth, times, telemetry, inject_errors(truth, times, model, rng)
+
+
+def test_ingestion_is_idempotent(tmp_path: Path) -> None:
+    truth, times, telemetry, decodes = _flight(1, ErrorModel(), n_points=4)
+    with GcpStore(tmp_path / "g.sqlite") as store:
+        first = store.ingest(telemetry + decodes, "a")
+        snapshot = store.counts(), [r for r in store.control_point_rows()]
+        again = store.ingest(decodes + telemetry + decodes, "b")
+        assert first.counts["decode_new"] == len(decodes) and again.counts["decode_new"] == 0
+        assert again.counts["decode_duplicate"] == 2 * len(decodes) and again.changed == []
+        assert (store.counts(), store.control_point_rows()) == snapshot
+        # a corrected decode of the same photo replaces it, and is stored once
+        d = next(d for d in decodes if d.status == "decoded")
+        fixed = d.model_copy(update={"accepted": not d.accepted})
+        assert store.ingest([fixed, fixed], "c").counts["decode_updated"] == 1
+        assert store.counts()["decode_results"] == snapshot[0]["decode_results"]
+        # an observation message about a photo already decoded does not vote twice
+        obs = GcpObservation(gcp_id="x", vehicle=d.vehicle, frame=d.frame, t=d.t, sequence=d.sequence,
+                             lon=d.lon, lat=d.lat, h=d.h, x_px=1, y_px=2)
+        assert store.ingest([obs], "d").counts["observation_superseded"] == 1
+        assert store.check() == []
+
+
+def test_bad_messages_are_reported_and_nothing_is_lost(tmp_path: Path) -> None:
+    with GcpStore(tmp_path / "g.sqlite") as store:
+        bad = DecodeResult(frame="f1", vehicle="v", status="decoded", sequence="0123", lon=1, lat=2, h=3, t=1)
+        good = DecodeResult(frame="f2", vehicle="v", status="too_few_leds", t=2)
+        report = store.ingest([bad, good], "test")
+        assert report.counts["rejected"] == 1 and "f1" in report.problems[0] and "19 expected" in report.problems[0]
+        assert store.counts()["decode_results"] == 2 and store.counts()["observations"] == 0
+
+
+def test_schema_versions(tmp_path: Path) -> None:
+    path = tmp_path / "g.sqlite"
+    GcpStore(path).close()
+    with sqlite3.connect(path) as conn:
+        assert conn.execute("PRAGMA user_version").fetchone()[0] == 1
+        assert conn.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+    from services.gcp_store.store import MIGRATIONS
+
+    later = (*MIGRATIONS, (2, "ALTER TABLE control_points ADD COLUMN note TEXT"))
+    with GcpStore(path, migrations=later) as store:
+        assert store.schema_version == 2
+        store.conn.execute("SELECT note FROM control_points").fetchall()
+    with pytest.raises(StoreError, match="schema version 2 was written by a newer lmuav"):
+        GcpStore(path)
+    junk = tmp_path / "junk.sqlite"
+    junk.write_bytes(b"not a database at all" * 100)
+    with pytest.raises(StoreError, match="junk.sqlite: not a usable GCP store"):
+        GcpStore(junk)
+
+
+def test_vote_outvotes_symbol_errors_and_flags_outliers() -> None:
+    seq = encode_position(114.35, 30.52, 70.0)
+    wrong = str((int(seq[3]) + 1) % 4)
+    bad = seq[:3] + wrong + seq[4:]
+    worse = "".join(str((int(c) + 1) % 4) for c in seq)
+    photos = [PhotoVote(i, f"f{i}", seq, 1.0, lon=114.35, lat=30.52, h=70.0) for i in range(3)]
+    photos += [PhotoVote(3, "f3", bad, 0.5, lon=114.35, lat=30.52, h=70.0), PhotoVote(4, "f4", worse, 1.0)]
+    result = vote(photos, ConsensusConfig(min_agree=3))
+    assert result.confirmed and result.sequence == seq and result.n_agree == 4
+    assert set(result.outliers) == {4} and "19 symbols differ" in result.outliers[4]
+    assert not vote(photos[:2], ConsensusConfig(min_agree=3)).confirmed
+    # two photos showing the same code in another code cycle: outvoted by position
+    far = [PhotoVote(5 + i, "g", seq, 0.6, lon=114.3501, lat=30.52, h=70.0) for i in range(2)]
+    result = vote(photos[:3] + far, ConsensusConfig(min_agree=3))
+    assert result.confirmed and result.lon == 114.35 and set(result.outliers) == {5, 6}
+
+
+def test_consensus_beats_single_photos_on_a_simulated_flight(tmp_path: Path) -> None:
+    """Seeds 1-3 (tests); the reported figures use seeds >= 1000 (benchmarks/bench_gcp.py)."""
+    totals = {"right": 0, "wrong": 0, "n": 0, "single_wrong": 0}
+    for seed in (1, 2, 3):
+        truth, _, telemetry, decodes = _flight(seed, ErrorModel(p_symbol=0.03, p_confusion=0.1))
+        with GcpStore(tmp_path / f"s{seed}.sqlite") as store:
+            store.ingest(telemetry + decodes, "sim")
+            ev = evaluate(store, truth)
+        totals["right"] += ev.confirmed_right
+        totals["wrong"] += ev.confirmed_wrong
+        totals["n"] += ev.truth_points
+        totals["single_wrong"] += ev.single_wrong
+    assert totals["wrong"] == 0
+    assert totals["right"] >= 0.9 * totals["n"]
+    assert totals["single_wrong"] > 0  # single photos do go wrong at this error rate
+
+
+def test_deployment_ids_and_latched_code_group_photos(tmp_path: Path) -> None:
+    """Telemetry with deployment ids (the live path) groups photos; a changed latched code splits a deployment."""
+    lon, lat = 114.35, 30.52
+    seq_a, seq_b = encode_position(lon, lat, 70.0), encode_position(lon, lat, 75.0)
+    tel = [
+        TargetTelemetry(vehicle="v", t=100 + 0.2 * i, lon=lon, lat=lat, h=70, deployment_id="d7", latched=True,
+                        shown_sequence=seq_a if i < 25 else seq_b)
+        for i in range(50)
+    ]
+    decs = [
+        DecodeResult(frame=f"f{i}", vehicle="v", status="decoded", sequence=seq_a if i < 4 else seq_b, check_ok=True,
+                     accepted=True, lon=lon, lat=lat, h=70.0 if i < 4 else 75.0, t=100.5 + i, center_px=(5, 6))
+        for i in range(8)
+    ]
+    with GcpStore(tmp_path / "g.sqlite") as store:
+        store.ingest(tel + decs, "live")
+        rows = {r.gcp_id: r for r in store.control_point_rows()}
+    assert set(rows) == {"v_d7_1", "v_d7_2"}
+    assert rows["v_d7_1"].sequence == seq_a and rows["v_d7_2"].sequence == seq_b
+    assert all(r.confirmed and r.grouping == "deployment" and r.deployment_id == "d7" for r in rows.values())
+
+
+# --- CLI ------------------------------------------------------------------------------------------
+def _dataset(tmp_path: Path, seed: int) -> tuple[Path, list]:
+    truth, times, telemetry, decodes = _flight(seed, ErrorModel(p_symbol=0.02), n_points=5, photos=6)
+    root = tmp_path / "flight"
+    root.mkdir()
+    cam = {"model": "opencv", "width": 4000, "height": 3000, "fx": 2900, "fy": 2900, "cx": 2000, "cy": 1500,
+           "dist": [0, 0, 0, 0, 0]}
+    (root / "dataset.json").write_text(json.dumps({"kind": "lmuav-flight", "version": 1, "camera": cam}))
+    pose = {"lon": 114.35, "lat": 30.52, "h": 200.0, "yaw": 0.0, "pitch": -90.0, "roll": 0.0}
+    write_jsonl(root / "frames.jsonl", [{"frame": f, "t": t, "camera": pose} for f, t in times.items()])
+    write_jsonl(root / "telemetry.jsonl", [{"t": m.t, "vehicle": m.vehicle, "lon": m.lon, "lat": m.lat, "h": m.h,
+                                            "yaw": None} for m in telemetry])
+    write_jsonl(root / "truth.jsonl", truth)
+    lines = [d.result_line() for d in decodes]
+    with (root / "results.jsonl").open("w") as fh:
+        for line in lines:
+            fh.write(json.dumps(line) + "\n")
+        fh.write("{not json\n")
+    return root, truth
+
+
+def test_cli_ingest_list_export(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from lmuav.gcp_cli import app
+
+    root, truth = _dataset(tmp_path, 4)
+    db = tmp_path / "g.sqlite"
+    runner = CliRunner()
+    result = runner.invoke(app, ["ingest", str(root / "results.jsonl"), "--db", str(db)])
+    assert result.exit_code == 0, result.output
+    assert "results.jsonl:" in result.output and "not valid JSON" in result.output
+    again = runner.invoke(app, ["ingest", str(root / "results.jsonl"), "--dataset", str(root), "--db", str(db)])
+    assert again.exit_code == 0
+    with GcpStore(db) as store:
+        ev = evaluate(store, truth)
+        assert ev.confirmed_wrong == 0 and ev.confirmed_right >= 4
+        assert store.counts()["decode_results"] == len([t for t in truth if t.in_view])
+    listing = runner.invoke(app, ["list", "--db", str(db)], env={"COLUMNS": "250"})
+    assert listing.exit_code == 0 and "lmuav-1_h001" in listing.output and "confirmed" in listing.output
+    out = tmp_path / "gcp_list.txt"
+    assert runner.invoke(app, ["export", "--format", "odm", "--out", str(out), "--db", str(db)]).exit_code == 0
+    crs, rows = parse_odm(out.read_text())
+    assert crs.utm_zone == "50N" and len({r["name"] for r in rows}) >= 4
+    monkeypatch.chdir(tmp_path)
+    assert runner.invoke(app, ["export", "--format", "metashape", "--db", str(db)]).exit_code == 0
+    assert (tmp_path / "metashape_markers.csv").exists() and (tmp_path / "metashape_markers_projections.csv").exists()
+    assert runner.invoke(app, ["export", "--format", "pix4d", "--out", "p.csv", "--db", str(db)]).exit_code == 0
+    assert (tmp_path / "p_marks.csv").exists()
+    gj = runner.invoke(app, ["export", "--format", "geojson", "--db", str(db)])
+    assert json.loads(gj.stdout)["type"] == "FeatureCollection"
+    missing = runner.invoke(app, ["list", "--db", str(tmp_path / "nope.sqlite")])
+    assert missing.exit_code != 0 and "no GCP store here" in str(missing.exception)
+    bad_fmt = runner.invoke(app, ["export", "--format", "kml", "--db", str(db)])
+    assert "choose one of odm, metashape, pix4d, geojson" in str(bad_fmt.exception)
+    assert "lmuav-gcp.sqlite" in runner.invoke(app, ["list", "--help"]).output
