@@ -47,10 +47,15 @@ class Message(BaseModel):
         return schema
 
     def to_wire(self) -> bytes:
+        return b"".join(self.wire_parts())
+
+    def wire_parts(self) -> list[bytes]:
+        """The envelope as pieces (header, then each blob uncopied): the bus writes them straight
+        into a shared-memory buffer instead of joining them first."""
         blobs: list[bytes] = []
         header = _extract_blobs(self.model_dump(mode="python"), blobs)
         head = json.dumps({"schema": self.full_schema_name(), "data": header}, separators=(",", ":")).encode()
-        return b"".join([_HEADER.pack(MAGIC, len(head)), head, *blobs])
+        return [_HEADER.pack(MAGIC, len(head)) + head, *blobs]
 
     @classmethod
     def from_wire(cls, payload: bytes | bytearray | memoryview) -> Self:

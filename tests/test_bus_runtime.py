@@ -14,7 +14,7 @@ from pathlib import Path
 from lmuav.launcher import wait_for_endpoint
 from schemas import keys
 from schemas.base import _HEADER, MAGIC
-from schemas.messages import Heartbeat, TargetTelemetry
+from schemas.messages import CameraFrame, Heartbeat, TargetTelemetry
 from services.runtime.bus import Bus, client_config
 from tests.conftest import free_port
 
@@ -124,3 +124,36 @@ def test_router_service_stops_within_2_s_on_sigint_and_sigterm(tmp_path: Path) -
             assert seen.wait(3), "no router heartbeat"
         assert _stop_timed(proc, sig) < 2.0
         assert proc.returncode == 0
+
+
+FRAME_SENDER = """
+import time
+from schemas import keys
+from schemas.messages import CameraFrame
+from services.runtime.bus import Bus
+bus = Bus()
+time.sleep(0.5)
+for i in range(3):
+    image = bytes([i]) * (3 * 1000 * 1000)
+    bus.publish(keys.frame("obs-1"), CameraFrame(vehicle="obs-1", frame=str(i), index=i, t=i, encoding="jpeg",
+                                                 image=image))
+    time.sleep(0.1)
+print(bus.counters["published_shm"])
+time.sleep(0.3)
+bus.close()
+"""
+
+
+def test_frames_cross_processes_through_shared_memory_or_by_copy(router: str) -> None:
+    for shm_mb, expect_shm in (("256", True), ("0", False)):
+        got: list[CameraFrame] = []
+        with Bus() as bus:
+            bus.subscribe(keys.frame("obs-1"), lambda _k, m, got=got: got.append(m))
+            proc = subprocess.run([sys.executable, "-c", FRAME_SENDER], env={**os.environ, "LMUAV_SHM_MB": shm_mb},
+                                  timeout=30, capture_output=True, text=True)
+            assert proc.returncode == 0, proc.stderr
+            time.sleep(0.2)
+            assert [m.image == bytes([m.index]) * 3_000_000 for m in got] == [True] * 3
+            assert int(proc.stdout.split()[-1]) == (3 if expect_shm else 0)
+            if expect_shm:  # by copy, zenoh may still move big payloads through its own SHM pool
+                assert bus.counters["received_shm"] == 3

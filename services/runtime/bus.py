@@ -32,6 +32,10 @@ M = TypeVar("M", bound=Message)
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
 ENV_ROUTER = "LMUAV_ROUTER"
 """Overrides the router endpoint (tests run each on its own port)."""
+ENV_SHM_MB = "LMUAV_SHM_MB"
+"""Size of this process's Zenoh shared-memory pool in MB (default 256); 0 sends every payload by copy."""
+SHM_THRESHOLD = 64 * 1024
+"""Payloads at least this large (frames, ROI crops) go out through shared memory."""
 
 
 class BusConfigError(UserError):
@@ -85,6 +89,8 @@ class Bus:
         self._lock = threading.Lock()
         self._subscribers: list[Any] = []
         self._publishers: dict[str, Any] = {}
+        self._shm: Any = None
+        self._shm_mb = float(os.environ.get(ENV_SHM_MB, "256"))
         try:
             self.session = zenoh.open(config)
         except Exception as exc:
@@ -103,8 +109,38 @@ class Bus:
         if pub is None:
             pub = self.session.declare_publisher(key)
             self._publishers[key] = pub
-        pub.put(message.to_wire())
+        parts = message.wire_parts()
+        size = sum(len(p) for p in parts)
+        payload = self._shm_payload(parts, size) if size >= SHM_THRESHOLD else None
+        pub.put(payload if payload is not None else b"".join(parts))
         self.count("published")
+
+    def _shm_payload(self, parts: list[bytes], size: int) -> Any:
+        """The envelope written into a shared-memory buffer, or None (SHM off, pool full or absent).
+
+        Zenoh hands a SHM buffer to subscribers on this host by reference (through the router too)
+        and copies it only onto links to other hosts.
+        """
+        if self._shm_mb <= 0:
+            return None
+        try:
+            if self._shm is None:
+                self._shm = zenoh.shm.ShmProvider.default_backend(int(self._shm_mb * 1e6))
+            buf = self._shm.alloc(size, zenoh.shm.GarbageCollect(zenoh.shm.Defragment()))
+        except Exception as exc:  # no SHM on this host, or every buffer still held by readers
+            self.count("shm_fallback")
+            with self._lock:
+                first = ("shm", type(exc).__name__) not in self._logged
+                self._logged.add(("shm", type(exc).__name__))
+            if first:
+                log.info("shared memory unavailable (%s); sending by copy", str(exc).splitlines()[0] if str(exc) else exc)
+            return None
+        offset = 0
+        for part in parts:
+            buf[offset:offset + len(part)] = part
+            offset += len(part)
+        self.count("published_shm")
+        return buf
 
     def publisher(self, key: str, message_type: type[M]) -> TypedPublisher[M]:
         return TypedPublisher(self, key, message_type)
@@ -126,12 +162,15 @@ class Bus:
             if mtype is None:
                 self._reject(key, "no schema is known for this key")
                 return
+            payload = sample.payload
             try:
-                msg = mtype.from_wire(sample.payload.to_bytes())
+                msg = mtype.from_wire(payload.to_bytes())
             except (WireError, ValueError) as exc:
                 self._reject(key, str(exc).splitlines()[0])
                 return
             self.count("received")
+            if payload.as_shm() is not None:
+                self.count("received_shm")
             try:
                 callback(key, msg)
             except Exception:  # a handler bug must not kill the Zenoh callback thread
