@@ -58,7 +58,8 @@ class TargetTelemetry(Message):
     shown_lat: float | None = None
     shown_h: float | None = None
     """The array origin position that ``shown_sequence`` encodes."""
-    led_state: Literal["code", "no_fix", "link_lost", "off"] = "off"
+    led_state: Literal["code", "no_fix", "standby", "link_lost", "off"] = "off"
+    """standby: a good fix but the vehicle moves, so no code is shown (see services/telemetry)."""
 
     @field_validator("lon", "lat", "h", "t")
     @classmethod
