@@ -48,10 +48,12 @@ ROUTER = ServiceSpec("router", "services.runtime.router")
 ROLE_SERVICES: dict[str, list[ServiceSpec]] = {
     "lmuav": [],
     "observer": [
+        ServiceSpec("matcher", "services.matcher.service"),
         ServiceSpec("colour", "services.colour.service"),
     ],
     "ground": [
         ServiceSpec("recorder", "services.recorder.service"),
+        ServiceSpec("gcp_store", "services.gcp_store.service"),
         ServiceSpec("viz", "services.viz.service", ("--serve",)),
     ],
 }
