@@ -1,0 +1,214 @@
+"""The paper's matcher ablation (Table 1) on a flight dataset, with our full method beside it.
+
+For every in-view truth frame the ROI is extracted once (the real spot detector on the
+photo, or, with ``source="truth"``, the truth LED points plus noise and random extra
+spots), then each configuration matches it. As in the paper, frames with fewer light
+spots than the template has LEDs are left out of the accuracy. Accuracy is Eq. 9 with
+the outside scorer's rule (shared/spec/results.md, lmuav.evaluate.node_accuracy).
+"""
+
+from __future__ import annotations
+
+import math
+import statistics
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from rich.console import Console
+from rich.progress import Progress
+from rich.table import Table
+
+from lmuav.datasets import FlightDataset
+from lmuav.evaluate import Scored, node_accuracy
+from schemas.dataset import FlightTruth
+from schemas.led_template import LedTemplate
+from schemas.messages import LightSpot, NodeMatches, RoiResult
+from schemas.results import DecodeResultLine
+from services.matcher.match import MatchConfig, match_roi
+
+PAPER_ACCURACY: dict[str, float] = {
+    "RRWM": 0.5147,
+    "RRWM+RANSAC": 0.5288,
+    "two-stage RRWM": 0.9559,
+    "two-stage RRWM+RANSAC": 0.9803,
+}
+"""Table 1 of the published paper (38 real photos)."""
+
+CONFIGS: dict[str, MatchConfig] = {
+    "RRWM": MatchConfig.paper(two_stage=False, ransac=False),
+    "RRWM+RANSAC": MatchConfig.paper(two_stage=False, ransac=True),
+    "two-stage RRWM": MatchConfig.paper(two_stage=True, ransac=False),
+    "two-stage RRWM+RANSAC": MatchConfig.paper(two_stage=True, ransac=True),
+    "ours (full)": MatchConfig(),
+    "ours, no heading prior": MatchConfig(heading_prior=False),
+}
+
+
+@dataclass
+class AblationRow:
+    method: str
+    paper: float | None
+    accuracy: float | None
+    """Eq. 9 over the retained frames."""
+    right: int
+    total: int
+    frames: int
+    perfect: int
+    """Frames with every visible LED matched right."""
+    center_median_px: float | None
+    ms_median: float | None
+
+
+def _result_line(m: NodeMatches) -> DecodeResultLine:
+    return DecodeResultLine(
+        frame=m.roi.frame,
+        vehicle=m.roi.vehicle,
+        status="decoded" if m.status == "ok" else m.status,
+        leds_detected=len(m.roi.spots),
+        roi=m.roi.roi,
+        nodes_px=m.nodes_px,
+        sequence=None,
+        check_ok=None,
+        accepted=False,
+        lon=None,
+        lat=None,
+        h=None,
+        center_px=m.center_px,
+        reason=m.reason,
+        ms=m.ms.get("total", 0.0),
+    )
+
+
+def truth_roi(
+    truth: FlightTruth, template: LedTemplate, rng: np.random.Generator, *, noise_px: float = 0.3, extra: int = 3
+) -> RoiResult:
+    """An ROI whose spots are the visible truth LEDs with Gaussian noise and up to ``extra`` random extra spots."""
+    pts = np.array([p for p in truth.leds_px if p is not None], float)
+    spots = [LightSpot(x=x, y=y, area=4.0, peak=255.0, mean=200.0, bbox=(0, 0, 1, 1)) for x, y in pts + rng.normal(0, noise_px, pts.shape)]
+    if len(pts) >= 2:
+        d = np.linalg.norm(pts[:, None] - pts[None], axis=2)
+        np.fill_diagonal(d, np.inf)
+        spacing = float(d.min())
+        lo, hi = pts.min(axis=0) - 1.5 * spacing, pts.max(axis=0) + 1.5 * spacing
+        for _ in range(int(rng.integers(0, extra + 1))):
+            p = rng.uniform(lo, hi)
+            if np.min(np.linalg.norm(pts - p, axis=1)) > 0.6 * spacing:
+                spots.append(LightSpot(x=p[0], y=p[1], area=4.0, peak=255.0, mean=200.0, bbox=(0, 0, 1, 1)))
+    order = rng.permutation(len(spots))
+    return RoiResult(observer="truth", vehicle=truth.vehicle, frame=truth.frame, t=0.0, status="ok", spots=[spots[i] for i in order])
+
+
+def detected_rois(dataset: FlightDataset, template: LedTemplate, progress: Progress | None = None) -> list[tuple[FlightTruth, RoiResult]]:
+    """Run the real ROI extraction on every in-view truth frame (prior, pose and camera as the decoder has them)."""
+    from lmuav.pipeline import camera_frame
+    from services.frames.images import FrameImageError, decode_bgr, read_image_bytes
+    from services.roi import RoiConfig, extract_roi, select_prior
+    from services.roi.prior import telemetry_from_record
+
+    index = {f.frame: i for i, f in enumerate(dataset.frames)}
+    config = RoiConfig()
+    wanted = [t for t in dataset.truth or [] if t.in_view and t.frame in index]
+    task = progress.add_task("ROI extraction", total=len(wanted)) if progress else None
+    out = []
+    for truth in wanted:
+        i = index[truth.frame]
+        try:
+            data, encoding = read_image_bytes(dataset.image_path(truth.frame))
+            image = decode_bgr(data, encoding, truth.frame)
+        except FrameImageError:
+            continue
+        frame = camera_frame(dataset, i, data, encoding, config.observer)
+        choice = select_prior(dataset.telemetry, frame.t, truth.vehicle, config.max_gap_s)
+        prior = telemetry_from_record(choice.record) if choice.record is not None else None
+        out.append((truth, extract_roi(frame, prior, template, image=image, config=config, vehicle=truth.vehicle)))
+        if progress is not None and task is not None:
+            progress.advance(task)
+    return out
+
+
+def ablation_rows(
+    rois: list[tuple[FlightTruth, RoiResult]],
+    template: LedTemplate,
+    *,
+    configs: dict[str, MatchConfig] | None = None,
+    min_spots: int | None = None,
+) -> list[AblationRow]:
+    """Match every retained ROI with each configuration; one row per configuration."""
+    min_spots = template.n_leds if min_spots is None else min_spots
+    retained = [(t, r) for t, r in rois if r.status == "ok" and len(r.spots) >= min_spots]
+    rows = []
+    for name, config in (configs or CONFIGS).items():
+        items, centre_err, times = [], [], []
+        perfect = 0
+        for truth, roi in retained:
+            t0 = time.perf_counter()
+            m = match_roi(roi, template, config=config)
+            times.append((time.perf_counter() - t0) * 1e3)
+            scored = Scored(truth, _result_line(m))
+            items.append(scored)
+            right, total = node_accuracy([scored])
+            perfect += int(right == total)
+            if m.center_px is not None and truth.center_px is not None:
+                centre_err.append(math.dist(m.center_px, truth.center_px))
+        right, total = node_accuracy(items)
+        rows.append(
+            AblationRow(
+                method=name,
+                paper=PAPER_ACCURACY.get(name),
+                accuracy=right / total if total else None,
+                right=right,
+                total=total,
+                frames=len(retained),
+                perfect=perfect,
+                center_median_px=statistics.median(centre_err) if centre_err else None,
+                ms_median=statistics.median(times) if times else None,
+            )
+        )
+    return rows
+
+
+def ablation_table(rows: list[AblationRow], title: str) -> Table:
+    table = Table(title=title)
+    for col in ("Method", "Paper", "Ours", "right/visible", "frames all right", "center_px median", "ms median"):
+        table.add_column(col, justify="left" if col == "Method" else "right")
+    for r in rows:
+        table.add_row(
+            r.method,
+            "-" if r.paper is None else f"{100 * r.paper:.2f} %",
+            "-" if r.accuracy is None else f"{100 * r.accuracy:.2f} %",
+            f"{r.right}/{r.total}",
+            f"{r.perfect}/{r.frames}",
+            "-" if r.center_median_px is None else f"{r.center_median_px:.3f} px",
+            "-" if r.ms_median is None else f"{r.ms_median:.2f}",
+        )
+    return table
+
+
+def print_ablation(dataset_root: Path, console: Console, *, source: str = "detected", seed: int = 0) -> list[AblationRow]:
+    """Table 1 of the paper for a dataset, printed; ``source``: "detected" spots or "truth" points."""
+    from lmuav.pipeline import dataset_template
+
+    dataset = FlightDataset.load(dataset_root)
+    template = dataset_template(dataset)
+    if dataset.truth is None:
+        from lmuav.errors import UserError
+
+        raise UserError(f"{dataset_root}: no truth.jsonl; the ablation needs the true LED points")
+    if source == "truth":
+        rng = np.random.default_rng(seed)
+        rois = [(t, truth_roi(t, template, rng)) for t in dataset.truth if t.in_view]
+    else:
+        with Progress(console=console, transient=True) as progress:
+            rois = detected_rois(dataset, template, progress)
+    rows = ablation_rows(rois, template)
+    in_view = sum(1 for t in dataset.truth if t.in_view)
+    console.print(
+        ablation_table(
+            rows,
+            f"Table 1. Ablation of graph matching ({source} spots; {rows[0].frames if rows else 0} of {in_view} in-view frames "
+            f"with >= {template.n_leds} spots)",
+        )
+    )
+    return rows

@@ -1,0 +1,147 @@
+"""Template and observation graphs, the pairwise affinity matrix and the polar-angle constraint.
+
+Observed points are handled in "up" coordinates (x, -y): seen from above, the LED array
+maps into (x, -y) by an orientation-preserving transform, so signed angles and triangle
+areas are comparable with the template's (x right, y forward).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+
+
+def up_coordinates(px: np.ndarray) -> np.ndarray:
+    """Image pixels (x right, y down) -> (x, -y)."""
+    return np.column_stack([px[:, 0], -px[:, 1]])
+
+
+def median_pairwise_distance(points: np.ndarray) -> float:
+    d = np.linalg.norm(points[:, None] - points[None], axis=2)
+    return float(np.median(d[np.triu_indices(len(points), 1)]))
+
+
+def median_nearest_distance(points: np.ndarray) -> float:
+    d = np.linalg.norm(points[:, None] - points[None], axis=2)
+    np.fill_diagonal(d, np.inf)
+    return float(np.median(d.min(axis=1)))
+
+
+@dataclass(frozen=True)
+class Graph:
+    """2-D nodes with the length that normalises them."""
+
+    points: np.ndarray
+    """(n, 2) node coordinates as given."""
+    scale: float
+    """Median pairwise distance of ``points`` (the paper's), or their median nearest-neighbour distance."""
+
+    @classmethod
+    def of(cls, points: np.ndarray, *, nearest: bool = False) -> Graph:
+        p = np.asarray(points, float)
+        return cls(p, median_nearest_distance(p) if nearest else median_pairwise_distance(p))
+
+    @property
+    def normalised(self) -> np.ndarray:
+        return self.points / self.scale
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+
+@dataclass(frozen=True)
+class AffinityParams:
+    sigma: float = 0.1
+    """Gaussian width on edge-length differences, in normalised units."""
+    sigma_rel: float = 0.0
+    """Extra width proportional to the edge length (tolerates perspective foreshortening)."""
+    cutoff: float = 3.0
+    """Entries further than this many widths apart are zero (keeps K sparse)."""
+    rotation: float | None = None
+    """Predicted rotation (rad) from template to up coordinates: enables the edge-direction term."""
+    rotation_sigma: float = np.radians(25.0)
+    rotation_max: float = np.radians(60.0)
+    neighbours: int | None = None
+    """None: fully connected graphs (the paper); k: edges to each node's k nearest neighbours only."""
+
+
+def graph_edges(points: np.ndarray, neighbours: int | None) -> tuple[np.ndarray, np.ndarray]:
+    """Directed edges (both directions) of the complete graph, or of the symmetric k-nearest-neighbour graph."""
+    n = len(points)
+    if neighbours is None or neighbours >= n - 1:
+        return np.nonzero(~np.eye(n, dtype=bool))
+    d = np.linalg.norm(points[:, None] - points[None], axis=2)
+    np.fill_diagonal(d, np.inf)
+    nearest = np.argpartition(d, neighbours, axis=1)[:, :neighbours]
+    adj = np.zeros((n, n), dtype=bool)
+    adj[np.repeat(np.arange(n), neighbours), nearest.ravel()] = True
+    return np.nonzero(adj | adj.T)
+
+
+def wrap_angle(a: np.ndarray) -> np.ndarray:
+    """Angles to (-pi, pi]."""
+    return np.pi - np.mod(np.pi - a, 2 * np.pi)
+
+
+def pairwise_affinity(template: Graph, observed: Graph, params: AffinityParams) -> sp.csr_matrix:
+    """K over all template x observed candidates (row-major, candidate i*m+j).
+
+    K[(i,j),(k,l)] = exp(-((d_T(i,k) - d_O(j,l)) / w)^2) for edges (i,k) and (j,l) of the two
+    graphs (pairs that share a node are no edge: they conflict and stay zero, which
+    enforces one-to-one matching), with
+    w = sigma + sigma_rel * (d_T + d_O) / 2 on normalised lengths. With a predicted
+    rotation the entry is further weighted by the agreement of the edge directions.
+    Entries beyond the cut-off are dropped (K is sparse).
+    """
+    n, m = len(template), len(observed)
+    t, o = template.normalised, observed.normalised
+    ti, tk = graph_edges(t, params.neighbours)
+    oj, ol = graph_edges(o, params.neighbours)
+    dt, do = t[tk] - t[ti], o[ol] - o[oj]
+    a = np.hypot(dt[:, 0], dt[:, 1])
+    b = np.hypot(do[:, 0], do[:, 1])
+    z = (a[:, None] - b[None, :]) / (params.sigma + params.sigma_rel * 0.5 * (a[:, None] + b[None, :]))
+    near = np.abs(z) <= params.cutoff
+    if params.rotation is not None:
+        dth = wrap_angle(np.arctan2(do[:, 1], do[:, 0])[None, :] - np.arctan2(dt[:, 1], dt[:, 0])[:, None] - params.rotation)
+        near &= np.abs(dth) <= params.rotation_max
+        e, f = np.nonzero(near)
+        vals = np.exp(-(z[e, f] ** 2) - 0.5 * (dth[e, f] / params.rotation_sigma) ** 2)
+    else:
+        e, f = np.nonzero(near)
+        vals = np.exp(-(z[e, f] ** 2))
+    rows = ti[e] * m + oj[f]
+    cols = tk[e] * m + ol[f]
+    order = np.argsort(rows, kind="stable")
+    indptr = np.zeros(n * m + 1, dtype=np.int64)
+    np.cumsum(np.bincount(rows, minlength=n * m), out=indptr[1:])
+    return sp.csr_matrix((vals[order], cols[order], indptr), shape=(n * m, n * m))
+
+
+def restrict_candidates(affinity: sp.csr_matrix, allowed: np.ndarray, penalty: float) -> sp.csr_matrix:
+    """Scale every affinity entry touching a disallowed candidate by ``penalty`` (0 removes it)."""
+    weight = np.where(allowed.ravel(), 1.0, penalty)
+    row_of = np.repeat(np.arange(affinity.shape[0]), np.diff(affinity.indptr))
+    data = affinity.data * weight[row_of] * weight[affinity.indices]
+    return sp.csr_matrix((data, affinity.indices, affinity.indptr), shape=affinity.shape)
+
+
+def relative_polar_angles(points: np.ndarray, centre: np.ndarray, direction: np.ndarray) -> np.ndarray:
+    """Eq. 6-7: polar angle of each point about ``centre`` minus that of the direction point."""
+    theta = np.arctan2(points[:, 1] - centre[1], points[:, 0] - centre[0])
+    theta_d = np.arctan2(direction[1] - centre[1], direction[0] - centre[0])
+    return wrap_angle(theta - theta_d)
+
+
+def angular_consistency(phi_template: np.ndarray, phi_observed: np.ndarray, tau: float) -> np.ndarray:
+    """Eq. 8: (n, m) mask of candidates with |phi_T - phi_O| < tau (difference wrapped to (-pi, pi])."""
+    return np.abs(wrap_angle(phi_template[:, None] - phi_observed[None, :])) < tau
+
+
+def triangle_orientation(points: np.ndarray, triples: np.ndarray) -> np.ndarray:
+    """Sign of the signed area of each triangle (rows of point indices)."""
+    p, q, r = points[triples[:, 0]], points[triples[:, 1]], points[triples[:, 2]]
+    area = (q[:, 0] - p[:, 0]) * (r[:, 1] - p[:, 1]) - (q[:, 1] - p[:, 1]) * (r[:, 0] - p[:, 0])
+    return np.sign(area)

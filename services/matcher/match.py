@@ -1,0 +1,401 @@
+"""Which light spot is which LED: two-stage RRWM graph matching with RANSAC, and what we add to it.
+
+The published method (section 2.4.2): fully connected template and observation graphs
+normalised by their median pairwise distance, all template x spot candidates, a pairwise
+affinity on edge lengths with conflicts for one-to-one matching, RRWM and Hungarian
+discretisation; a RANSAC homography removes outliers; a second stage takes the direction
+point found by the first, penalises candidates whose polar angle about the centre
+relative to the direction point differs by tau or more (Eq. 6-8) and runs RRWM again.
+
+Our full method adds, each switchable in ``MatchConfig``:
+- symmetry hypotheses: the data LEDs are symmetric under a 180 deg turn and two mirrors,
+  so a first-stage solution may be any of those; every symmetric alternative of the
+  first-stage homography is verified by guided matching and scored;
+- orientation: seen from above the array is never mirrored (signs of triangle areas /
+  the homography's Jacobian), which removes the mirror alternatives;
+- a rotation prior from the telemetry heading and the observer pose (edge directions in
+  the affinity, and the hypotheses' score);
+- the stage-2 centre and direction point taken from the verified homography, so they
+  exist even when the direction LED is hidden and do not move with extra spots;
+- extra spots and missing LEDs: a partial assignment with per-LED confidence;
+- the homography refined on all inliers by guided matching, and the template origin's
+  pixel (``center_px``) from it, to sub-pixel accuracy.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from schemas.led_template import LedTemplate
+from schemas.messages import NodeMatches, RoiResult
+from services.matcher import homography as hg
+from services.matcher.graphs import (
+    AffinityParams,
+    Graph,
+    angular_consistency,
+    median_nearest_distance,
+    pairwise_affinity,
+    relative_polar_angles,
+    restrict_candidates,
+    up_coordinates,
+)
+from services.matcher.prior import predicted_rotation
+from services.matcher.rrwm import hungarian, rrwm
+
+
+@dataclass(frozen=True)
+class MatchConfig:
+    """Matcher settings. The default is our full method; ``paper()`` gives the published configurations."""
+
+    two_stage: bool = True
+    """Second RRWM with the direction-point angular constraint (Eq. 6-8)."""
+    ransac: bool = True
+    """RANSAC homography after the last RRWM, outliers removed."""
+    symmetry_hypotheses: bool = True
+    """Verify the symmetric alternatives of the first-stage solution (beyond the paper)."""
+    orientation: bool = True
+    """Reject mirrored solutions (beyond the paper)."""
+    heading_prior: bool = True
+    """Use the telemetry heading as a rotation prior when the ROI carries it (beyond the paper)."""
+    refine: bool = True
+    """Guided matching with all inliers and a least-squares homography (beyond the paper)."""
+    tau_deg: float = 20.0
+    angle_penalty: float = 0.0
+    """Factor on the affinities of candidates that violate Eq. 8 (0 discards them)."""
+    sigma: float = 0.1
+    sigma_rel: float = 0.08
+    cutoff: float = 3.0
+    neighbours: int | None = 6
+    nearest_scale: bool = True
+    """Normalise by the median nearest-neighbour distance, which extra spots hardly move (the paper: median pairwise)."""
+    """Graph edges: each node to its k nearest neighbours; None = fully connected (the paper's)."""
+    prior_sigma_deg: float = 25.0
+    prior_max_deg: float = 60.0
+    rrwm_alpha: float = 0.2
+    rrwm_beta: float = 30.0
+    rrwm_max_iter: int = 50
+    rrwm_sk_iter: int = 20
+    ransac_units: float = 0.35
+    """RANSAC reprojection threshold, in image lengths of one template unit."""
+    gate_units: float = 0.4
+    """Guided matching gate, in (foreshortened) image lengths of one template unit."""
+    min_spots: int = 4
+    duplicate_px: float = 0.25
+    """Spots whose centroids are closer than this are one spot."""
+    collinear_ratio: float = 0.03
+
+    @classmethod
+    def paper(cls, *, two_stage: bool, ransac: bool) -> MatchConfig:
+        """One of the four configurations of the paper's ablation (Table 1)."""
+        return cls(
+            two_stage=two_stage,
+            ransac=ransac,
+            symmetry_hypotheses=False,
+            orientation=False,
+            heading_prior=False,
+            refine=False,
+            sigma_rel=0.0,
+            neighbours=None,
+            nearest_scale=False,
+        )
+
+    @property
+    def name(self) -> str:
+        if self.symmetry_hypotheses or self.orientation or self.heading_prior or self.refine:
+            return "full"
+        return ("two-stage RRWM" if self.two_stage else "RRWM") + ("+RANSAC" if self.ransac else "")
+
+
+@dataclass
+class PointMatch:
+    """Result of matching points to the template, in plain arrays."""
+
+    status: str
+    reason: str | None = None
+    spot_of: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
+    """Template index -> spot index, -1 where unmatched."""
+    confidence: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    homography: np.ndarray | None = None
+    """Template units -> pixels."""
+    center_px: tuple[float, float] | None = None
+    ms: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass
+class _Hypothesis:
+    guided: hg.Guided
+    score: float
+
+
+def match_points(
+    spots_px: np.ndarray, template: LedTemplate, *, config: MatchConfig = MatchConfig(), rotation: float | None = None
+) -> PointMatch:
+    """Match (m, 2) clean pixel centroids to the template. ``rotation``: the prior from ``predicted_rotation``."""
+    ms: dict[str, float] = {}
+    t0 = time.perf_counter()
+    n = template.n_leds
+    spots_px = np.asarray(spots_px, float).reshape(-1, 2)
+    m = len(spots_px)
+    if m < config.min_spots:
+        return PointMatch("too_few_leds", f"{m} usable light spots, at least {config.min_spots} are needed")
+    if hg.spread_ratio(spots_px) < config.collinear_ratio:
+        return PointMatch("error", f"the {m} light spots lie on one line; no LED layout can be matched to them")
+    txy = template.xy_units()
+    up = up_coordinates(spots_px)
+    g_t, g_o = Graph.of(txy, nearest=config.nearest_scale), Graph.of(up, nearest=config.nearest_scale)
+    px_per_unit = median_nearest_distance(up) / median_nearest_distance(txy)
+    if not config.heading_prior:
+        rotation = None
+    params = AffinityParams(
+        sigma=config.sigma,
+        sigma_rel=config.sigma_rel,
+        cutoff=config.cutoff,
+        rotation=rotation,
+        rotation_sigma=math.radians(config.prior_sigma_deg),
+        rotation_max=math.radians(config.prior_max_deg),
+        neighbours=config.neighbours,
+    )
+    affinity = pairwise_affinity(g_t, g_o, params)
+    ms["affinity"] = _lap(t0)
+
+    def solve(k, allowed: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        soft = rrwm(
+            k,
+            n,
+            m,
+            alpha=config.rrwm_alpha,
+            beta=config.rrwm_beta,
+            max_iter=config.rrwm_max_iter,
+            sk_iter=config.rrwm_sk_iter,
+        )
+        return hungarian(soft, allowed), soft
+
+    t1 = time.perf_counter()
+    spot_of, soft = solve(affinity)
+    ms["stage1"] = _lap(t1)
+    ransac_px = config.ransac_units * px_per_unit
+
+    best: _Hypothesis | None = None
+    hyp_probability = 1.0
+    centre_t, centre_o = txy.mean(axis=0), up.mean(axis=0)
+    direction_o = up[spot_of[0]] if spot_of[0] >= 0 else None
+    if config.symmetry_hypotheses:
+        t2 = time.perf_counter()
+        best, hyp_probability = _verify_symmetries(spot_of, txy, spots_px, template, config, ransac_px, rotation)
+        ms["hypotheses"] = _lap(t2)
+        if best is not None:
+            h = best.guided.homography
+            centre_t = np.zeros(2)
+            centre_o = up_coordinates(hg.apply(h, centre_t[None]))[0]
+            direction_o = up_coordinates(hg.apply(h, txy[:1]))[0]
+
+    if config.two_stage and direction_o is not None:
+        t3 = time.perf_counter()
+        phi_t = relative_polar_angles(txy, centre_t, txy[0])
+        phi_o = relative_polar_angles(up, centre_o, direction_o)
+        allowed = angular_consistency(phi_t, phi_o, math.radians(config.tau_deg))
+        restricted = restrict_candidates(affinity, allowed, config.angle_penalty)
+        spot_of, soft = solve(restricted, allowed if config.angle_penalty == 0.0 else None)
+        ms["stage2"] = _lap(t3)
+
+    h = None
+    if config.ransac:
+        t4 = time.perf_counter()
+        spot_of, h = _ransac_filter(spot_of, txy, spots_px, ransac_px, refill=not config.refine, gate_units=config.gate_units)
+        ms["ransac"] = _lap(t4)
+
+    confidence = _soft_confidence(soft, spot_of)
+    if config.refine:
+        t5 = time.perf_counter()
+        candidates = [hg.guided_match(h, txy, spots_px, config.gate_units)] if h is not None else []
+        if best is not None:
+            candidates.append(best.guided)
+        scored = [
+            (_score(g, template, config, rotation), g)
+            for g in candidates
+            if g is not None and (not config.orientation or hg.preserves_orientation(g.homography, np.zeros(2)))
+        ]
+        if scored:
+            _, guided = max(scored, key=lambda s: s[0])
+            guided = hg.guided_match(guided.homography, txy, spots_px, config.gate_units, polish=True) or guided
+            h, spot_of = guided.homography, guided.spot_of
+            confidence = _geometric_confidence(guided, hyp_probability)
+            if config.orientation:
+                confidence *= _orientation_factor(txy, up, spot_of)
+        ms["refine"] = _lap(t5)
+
+    matched = int(np.sum(spot_of >= 0))
+    if h is None and config.ransac and matched >= 4:
+        h, _ = hg.fit(txy[spot_of >= 0], spots_px[spot_of[spot_of >= 0]])
+    center = None
+    if h is not None:
+        c = hg.apply(h, np.zeros((1, 2)))[0]
+        center = (float(c[0]), float(c[1])) if np.all(np.isfinite(c)) else None
+    ms["total"] = _lap(t0)
+    confidence = np.where(spot_of >= 0, confidence, 0.0)
+    reason = None if matched == n else f"{matched} of {n} LEDs matched"
+    return PointMatch("ok", reason, spot_of, confidence, h, center, ms)
+
+
+def _lap(t: float) -> float:
+    return (time.perf_counter() - t) * 1e3
+
+
+def _verify_symmetries(
+    spot_of: np.ndarray,
+    txy: np.ndarray,
+    spots_px: np.ndarray,
+    template: LedTemplate,
+    config: MatchConfig,
+    ransac_px: float,
+    rotation: float | None,
+) -> tuple[_Hypothesis | None, float]:
+    """Score each symmetric alternative of the first-stage homography; the best and its posterior probability."""
+    matched = spot_of >= 0
+    h1, _ = hg.fit(txy[matched], spots_px[spot_of[matched]], ransac_px=ransac_px)
+    if h1 is None:
+        return None, 0.0
+    hyps: list[_Hypothesis] = []
+    for sym in _symmetries(template):
+        s3 = np.eye(3)
+        s3[:2, :2] = sym.matrix
+        h = h1 @ s3
+        if config.orientation and not hg.preserves_orientation(h, np.zeros(2)):
+            continue
+        guided = hg.guided_match(h, txy, spots_px, config.gate_units, rounds=2)
+        if guided is None or (config.orientation and not hg.preserves_orientation(guided.homography, np.zeros(2))):
+            continue
+        hyps.append(_Hypothesis(guided, _score(guided, template, config, rotation)))
+    if not hyps:
+        return None, 0.0
+    scores = np.array([hyp.score for hyp in hyps])
+    weights = np.exp((scores - scores.max()) / 0.25)
+    best = int(np.argmax(scores))
+    return hyps[best], float(weights[best] / weights.sum())
+
+
+def _symmetries(template: LedTemplate) -> list[hg.Symmetry]:
+    key = id(template)
+    cached = _SYMMETRY_CACHE.get(key)
+    if cached is None or cached[0] is not template:
+        data = np.array([led.role == "data" for led in template.leds])
+        cached = (template, hg.template_symmetries(template.xy_units(), data))
+        _SYMMETRY_CACHE[key] = cached
+    return cached[1]
+
+
+_SYMMETRY_CACHE: dict[int, tuple[LedTemplate, list[hg.Symmetry]]] = {}
+
+
+def _score(guided: hg.Guided, template: LedTemplate, config: MatchConfig, rotation: float | None) -> float:
+    """Inliers, less their mean squared residual in gates, plus the log-likelihood of the rotation prior."""
+    ok = guided.spot_of >= 0
+    score = float(ok.sum()) - float(np.mean((guided.residual_px[ok] / guided.gate_px) ** 2)) if ok.any() else 0.0
+    if rotation is not None:
+        j = hg.jacobian(guided.homography, np.zeros(2))
+        fwd = j @ np.array([0.0, 1.0])
+        seen = math.atan2(-fwd[1], fwd[0]) - math.pi / 2
+        err = math.remainder(seen - rotation, 2 * math.pi)
+        score -= 0.5 * (err / math.radians(config.prior_sigma_deg)) ** 2
+    return score
+
+
+def _ransac_filter(
+    spot_of: np.ndarray, txy: np.ndarray, spots_px: np.ndarray, ransac_px: float, *, refill: bool, gate_units: float
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """Drop matches off the RANSAC homography; with ``refill`` give their nodes the nearest free spot in the gate."""
+    matched = np.flatnonzero(spot_of >= 0)
+    h, inl = hg.fit(txy[matched], spots_px[spot_of[matched]], ransac_px=ransac_px)
+    if h is None:
+        return spot_of, None
+    out = spot_of.copy()
+    out[matched[~inl]] = -1
+    if refill:
+        proj = hg.apply(h, txy)
+        gate = gate_units * hg.unit_px(h, np.zeros(2))
+        used = set(out[out >= 0].tolist())
+        for i in np.flatnonzero(out < 0):
+            d = np.linalg.norm(spots_px - proj[i], axis=1)
+            d[list(used)] = np.inf
+            j = int(np.argmin(d))
+            if d[j] <= gate:
+                out[i] = j
+                used.add(j)
+    return out, h
+
+
+def _soft_confidence(soft: np.ndarray, spot_of: np.ndarray) -> np.ndarray:
+    """The RRWM mass of each chosen candidate relative to its row."""
+    rows = soft.sum(axis=1)
+    conf = np.zeros(len(spot_of))
+    ok = (spot_of >= 0) & (rows > 0)
+    conf[ok] = soft[np.flatnonzero(ok), spot_of[ok]] / rows[ok]
+    return conf
+
+
+def _geometric_confidence(guided: hg.Guided, hyp_probability: float) -> np.ndarray:
+    """Residual in half-gates through a Gaussian, times the probability of the chosen symmetry hypothesis."""
+    r = guided.residual_px / (0.5 * guided.gate_px)
+    return np.exp(-0.5 * r**2) * hyp_probability
+
+
+def _orientation_factor(txy: np.ndarray, up: np.ndarray, spot_of: np.ndarray) -> float:
+    return hg.orientation_agreement(txy, up, spot_of)
+
+
+def clean_spots(points: np.ndarray, duplicate_px: float) -> tuple[np.ndarray, list[str]]:
+    """Indices of usable spots (finite, not a duplicate of an earlier one) and notes on what was dropped."""
+    points = np.asarray(points, float).reshape(-1, 2)
+    finite = np.all(np.isfinite(points), axis=1)
+    notes = []
+    if not finite.all():
+        notes.append(f"{int((~finite).sum())} spots with a non-finite centroid ignored")
+    keep: list[int] = []
+    duplicates = 0
+    for i in np.flatnonzero(finite):
+        if keep and np.min(np.linalg.norm(points[keep] - points[i], axis=1)) < duplicate_px:
+            duplicates += 1
+            continue
+        keep.append(int(i))
+    if duplicates:
+        notes.append(f"{duplicates} duplicate spots merged")
+    return np.array(keep, dtype=int), notes
+
+
+def match_roi(roi: RoiResult, template: LedTemplate, *, config: MatchConfig = MatchConfig()) -> NodeMatches:
+    """Match the ROI's light spots to the template. Never raises for bad input: the status says what went wrong."""
+    t0 = time.perf_counter()
+    n = template.n_leds
+    empty = {"spot_of_led": [None] * n, "confidence": [0.0] * n, "nodes_px": [None] * n}
+    if roi.status != "ok":
+        return NodeMatches(roi=roi, status=roi.status, reason=roi.reason, method=config.name, **empty)
+    try:
+        points = np.array([(s.x, s.y) for s in roi.spots], float).reshape(-1, 2)
+        kept, notes = clean_spots(points, config.duplicate_px)
+        rotation = predicted_rotation(roi, template) if config.heading_prior else None
+        result = match_points(points[kept], template, config=config, rotation=rotation)
+    except Exception as exc:  # a matcher bug must not take the chain down; the status names it
+        return NodeMatches(roi=roi, status="error", reason=f"matcher failed: {type(exc).__name__}: {exc}", method=config.name, **empty)
+    reason = "; ".join([r for r in [result.reason, *notes] if r]) or None
+    if result.status != "ok":
+        return NodeMatches(roi=roi, status=result.status, reason=reason, method=config.name, ms=result.ms, **empty)
+    spot_of = [int(kept[j]) if j >= 0 else None for j in result.spot_of]
+    nodes = [(float(points[j, 0]), float(points[j, 1])) if j is not None else None for j in spot_of]
+    ms = dict(result.ms)
+    ms["total"] = _lap(t0)
+    return NodeMatches(
+        roi=roi,
+        status="ok",
+        reason=reason,
+        spot_of_led=spot_of,
+        confidence=[float(c) for c in result.confidence],
+        nodes_px=nodes,
+        homography=result.homography.tolist() if result.homography is not None else None,
+        center_px=result.center_px,
+        method=config.name,
+        ms=ms,
+    )

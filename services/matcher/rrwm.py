@@ -1,0 +1,94 @@
+"""Reweighted random walks for graph matching (Cho, Lee and Lee, ECCV 2010) and Hungarian discretisation.
+
+Our own numpy RRWM instead of ``pygmtools.classic_solvers.rrwm``: the same iteration
+(random walk on the degree-normalised affinity, Sinkhorn-reweighted jump, L1
+normalisation), but with the Sinkhorn step in the linear domain (the inflated scores are
+bounded by exp(beta), so no log-sum-exp is needed) and no batch bookkeeping. At 19 x 30
+candidates it is several times faster than pygmtools and gives the same assignment
+(tests/test_matcher_rrwm.py compares both on random problems; benchmarks/bench_matcher.py
+times both).
+
+Candidate vectors are row-major: candidate ``i * n2 + j`` pairs template node i with
+observed node j.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+
+def sinkhorn(scores: np.ndarray, n_iter: int) -> np.ndarray:
+    """Alternate row and column normalisation of a non-negative (n1, n2) matrix.
+
+    The shorter side is normalised first, as pygmtools does. Rows and columns that are
+    entirely zero stay zero.
+    """
+    rows_first = scores.shape[0] <= scores.shape[1]
+    u = np.ones(scores.shape[0])
+    w = np.ones(scores.shape[1])
+    for k in range(n_iter):
+        if (k % 2 == 0) == rows_first:
+            u = 1.0 / (scores @ w + 1e-300)
+        else:
+            w = 1.0 / (scores.T @ u + 1e-300)
+    return u[:, None] * scores * w[None, :]
+
+
+def rrwm(
+    affinity: np.ndarray,
+    n1: int,
+    n2: int,
+    *,
+    alpha: float = 0.2,
+    beta: float = 30.0,
+    max_iter: int = 50,
+    sk_iter: int = 20,
+    tol: float = 1e-6,
+    x0: np.ndarray | None = None,
+) -> np.ndarray:
+    """Soft assignment (n1, n2) maximising x^T K x under one-to-one constraints.
+
+    ``affinity`` is the (n1*n2, n1*n2) symmetric non-negative matrix K (dense or
+    scipy.sparse) with zeros between conflicting candidates. ``alpha`` weighs the reweighted jump against the plain walk,
+    ``beta`` inflates the walk's scores before Sinkhorn (pygmtools' defaults). Stops when
+    the L1 change of the normalised walk falls under ``tol`` (pygmtools compares the
+    unnormalised walk with the normalised one, which rarely stops before ``max_iter``).
+    """
+    n = n1 * n2
+    if affinity.shape != (n, n):
+        raise ValueError(f"affinity is {affinity.shape}, expected ({n}, {n}) for {n1} x {n2} nodes")
+    degree = np.asarray(affinity.sum(axis=1)).ravel()
+    dmax = float(degree.max()) if n else 0.0
+    if dmax <= 0.0:
+        return np.zeros((n1, n2))
+    walk = affinity * (1.0 / (dmax + float(degree.min()) * 1e-5))
+    v = np.full(n, 1.0 / n) if x0 is None else np.asarray(x0, float).reshape(n) / max(float(np.sum(x0)), 1e-300)
+    for _ in range(max_iter):
+        w = walk @ v
+        total = w.sum()
+        if total <= 0.0:
+            break
+        w = w / total
+        peak = w.max()
+        jump = sinkhorn(np.exp(beta * (w / peak - 1.0)).reshape(n1, n2), sk_iter)
+        last = v
+        v = alpha * jump.reshape(n) + (1.0 - alpha) * w
+        v /= v.sum()
+        if np.abs(v - last).sum() < tol:
+            break
+    return v.reshape(n1, n2)
+
+
+def hungarian(soft: np.ndarray, allowed: np.ndarray | None = None) -> np.ndarray:
+    """Discretise a soft (n1, n2) assignment: for each row the matched column, or -1.
+
+    ``allowed`` (bool, same shape) marks candidates that may be chosen; a row whose
+    maximising column is not allowed stays unmatched.
+    """
+    n1, _ = soft.shape
+    rows, cols = linear_sum_assignment(soft, maximize=True)
+    out = np.full(n1, -1, dtype=int)
+    keep = soft[rows, cols] > 0 if allowed is None else allowed[rows, cols] & (soft[rows, cols] > 0)
+    out[rows[keep]] = cols[keep]
+    return out

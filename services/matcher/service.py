@@ -1,0 +1,101 @@
+"""Matcher service: observer/*/roi -> match_roi -> observer/<id>/matches.
+
+``python -m services.matcher.service [--config ZENOH.json5] [--template FILE] [--no-heading-prior]``.
+Matching runs on one thread behind a small queue so Zenoh's callback thread never blocks;
+when matching falls behind, the oldest waiting ROIs are dropped and counted (``dropped``).
+Counters in the heartbeat: ``match_<status>`` per result, ``match_partial`` for an ``ok``
+result with fewer LEDs than the template has.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import queue
+import threading
+
+from schemas import keys
+from schemas.led_template import LedTemplate, TemplateError, load_template
+from schemas.messages import RoiResult
+from services.matcher.match import MatchConfig, match_roi
+from services.runtime.bus import Bus, load_config
+from services.runtime.service import ServiceRunner
+
+log = logging.getLogger("lmuav.matcher")
+
+
+class MatchWorker:
+    """Matches ROIs in arrival order on its own thread and publishes each result."""
+
+    def __init__(self, bus: Bus, template: LedTemplate, config: MatchConfig, max_queue: int = 8) -> None:
+        self.bus, self.template, self.config = bus, template, config
+        self.inbox: queue.Queue[tuple[str, RoiResult]] = queue.Queue(max_queue)
+        self.stop_event = threading.Event()
+        self.thread = threading.Thread(target=self._run, name="matcher-worker", daemon=True)
+
+    def offer(self, key: str, roi: RoiResult) -> None:
+        while True:
+            try:
+                self.inbox.put_nowait((key, roi))
+                return
+            except queue.Full:
+                try:
+                    self.inbox.get_nowait()
+                    self.bus.count("dropped")
+                except queue.Empty:
+                    pass
+
+    def _run(self) -> None:
+        while not self.stop_event.is_set():
+            try:
+                key, roi = self.inbox.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            observer = key.split("/")[1]
+            matches = match_roi(roi, self.template, config=self.config)
+            self.bus.count(f"match_{matches.status}")
+            if matches.status == "ok" and any(s is None for s in matches.spot_of_led):
+                self.bus.count("match_partial")
+            if matches.status == "error":
+                log.warning("%s (%s): %s", roi.frame, roi.vehicle, matches.reason)
+            self.bus.publish(keys.matches(observer), matches)
+
+    def start(self) -> None:
+        self.thread.start()
+
+    def stop(self) -> None:
+        self.stop_event.set()
+        self.thread.join(1.0)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m services.matcher.service", description=__doc__)
+    parser.add_argument("--config", help="Zenoh client config (JSON5); default: loopback router")
+    parser.add_argument("--template", help="LED template file (default: the project's lmuav-x4-19)")
+    parser.add_argument("--name", default="matcher", help="service name in heartbeats")
+    parser.add_argument("--no-heading-prior", action="store_true", help="ignore the telemetry heading")
+    parser.add_argument("--tau", type=float, default=MatchConfig.tau_deg, help="angular threshold of Eq. 8, degrees")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s matcher %(levelname)s %(message)s")
+    try:
+        template = load_template(args.template)
+    except TemplateError as exc:
+        log.error("%s", exc)
+        return 2
+    config = MatchConfig(heading_prior=not args.no_heading_prior, tau_deg=args.tau)
+    bus = Bus(load_config(args.config), name=args.name)
+    runner = ServiceRunner(args.name, "observer", bus)
+    runner.install_signal_handlers()
+    worker = MatchWorker(bus, template, config)
+    worker.start()
+    bus.subscribe("observer/*/roi", worker.offer, RoiResult)
+    try:
+        runner.run()
+    finally:
+        worker.stop()
+        bus.close()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
