@@ -47,6 +47,9 @@ def _register() -> None:
     from lmuav.replay import replay_command
 
     app.command("replay")(replay_command)
+    from lmuav.roi_cli import register as register_roi
+
+    register_roi(app)
     from lmuav.gcp_cli import app as gcp_app
 
     app.add_typer(gcp_app, name="gcp")

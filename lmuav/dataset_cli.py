@@ -38,3 +38,8 @@ def check(
         console.print("[bold red]FAILED[/]")
         raise typer.Exit(1)
     console.print("[bold green]OK[/]")
+
+
+from lmuav.roi_cli import import_dji_command  # noqa: E402  (the frame sources' import, services/frames/dji.py)
+
+dataset_app.command("import-dji")(import_dji_command)

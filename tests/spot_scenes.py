@@ -23,6 +23,7 @@ class Scene:
     prior: TargetTelemetry
     leds_px: np.ndarray
     template: LedTemplate
+    center_px: np.ndarray
 
 
 def draw_spot(image: np.ndarray, x: float, y: float, sigma: float, colour: tuple[int, int, int], gain: float) -> None:
@@ -53,6 +54,7 @@ def make_scene(
     seed: int = 0,
     dist: tuple[float, ...] = (-0.05, 0.01, 0.0, 0.0, 0.0),
     gain: float = 3.0,
+    hidden: tuple[int, ...] = (),
 ) -> Scene:
     rng = np.random.default_rng(seed)
     template = load_template()
@@ -64,10 +66,13 @@ def make_scene(
     origin = ray / ray[2] * -range_m if ray[2] < 0 else ray * range_m
     leds_enu = origin + body_to_enu(template.xy_m(), heading)
     leds_px, _ = project_enu(leds_enu, rotation, camera)
+    center_px = project_enu(origin, rotation, camera)[0][0]
     image = np.clip(rng.normal(background, noise, (height, width, 3)), 0, 255).astype(np.uint8)
     spacing_px = template.min_spacing_units() * template.unit_m * f / range_m
     sigma = max(0.7, sigma_scale * spacing_px)
     for i, (x, y) in enumerate(leds_px):
+        if i in hidden:
+            continue
         draw_spot(image, x, y, sigma, COLOURS_BGR[i % 4], gain)
     for _ in range(glints):
         gx, gy = rng.uniform(20, width - 20), rng.uniform(20, height - 20)
@@ -85,4 +90,34 @@ def make_scene(
         pose_sigma_m=0.05,
         attitude_sigma_deg=0.5,
     )
-    return Scene(frame, image, prior, leds_px, template)
+    return Scene(frame, image, prior, leds_px, template, center_px)
+
+
+def write_dataset(root, scenes: list[Scene], *, telemetry_offset_s: float = 0.0) -> None:
+    """A small lmuav-flight dataset (spec layout) of synthetic scenes, one frame each, with truth."""
+    import json
+    from pathlib import Path
+
+    root = Path(root)
+    (root / "frames").mkdir(parents=True, exist_ok=True)
+    camera = scenes[0].frame.camera
+    (root / "dataset.json").write_text(
+        json.dumps({"kind": "lmuav-flight", "version": 1, "camera": camera.model_dump(mode="json"), "led_template": "lmuav-x4-19"})
+    )
+    frames, telemetry, truth = [], [], []
+    for i, sc in enumerate(scenes):
+        name = f"frames/{i:04d}.jpg"
+        t = 1000.0 + i
+        (root / name).write_bytes(sc.frame.image)
+        frames.append({"frame": name, "t": t, "camera": sc.frame.pose.model_dump(mode="json")})
+        p = sc.prior
+        telemetry.append({"t": t + telemetry_offset_s, "vehicle": p.vehicle, "lon": p.lon, "lat": p.lat, "h": p.h, "yaw": p.yaw})
+        centre = sc.center_px
+        truth.append(
+            {
+                "frame": name, "vehicle": p.vehicle, "in_view": True, "center_px": [float(centre[0]), float(centre[1])],
+                "leds_px": sc.leds_px.tolist(), "range_m": 40.0, "tags": {"terrain": "synthetic"},
+            }
+        )
+    for fname, lines in (("frames.jsonl", frames), ("telemetry.jsonl", telemetry), ("truth.jsonl", truth)):
+        (root / fname).write_text("".join(json.dumps(line) + "\n" for line in lines))

@@ -1,0 +1,130 @@
+"""ROI service: observer/*/frame + lmuav/*/telemetry -> extract_roi -> observer/<id>/roi.
+
+``python -m services.roi.service [--config ZENOH.json5] [--template FILE] [--vehicle ID ...]``.
+Telemetry is kept per vehicle (services.roi.prior.TelemetryHistory); each frame is processed
+for every target vehicle (those named with --vehicle, else every vehicle heard so far), on one
+worker thread behind a small queue so Zenoh's callback thread never blocks. When ROI extraction
+falls behind, the oldest waiting frames are dropped and counted. A frame that cannot be decoded
+or has no pose gives an RoiResult with status ``error`` and the reason; the service goes on.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import queue
+import threading
+
+from schemas import keys
+from schemas.led_template import LedTemplate, TemplateError, load_template
+from schemas.messages import CameraFrame, RoiResult, TargetTelemetry
+from services.frames.images import FrameImageError, decode_frame
+from services.roi.extract import RoiConfig, extract_roi
+from services.roi.prior import TelemetryHistory
+from services.runtime.bus import Bus, load_config
+from services.runtime.service import ServiceRunner
+
+log = logging.getLogger("lmuav.roi")
+
+
+class RoiWorker:
+    def __init__(self, bus: Bus, template: LedTemplate, config: RoiConfig, vehicles: list[str], max_queue: int = 4) -> None:
+        self.bus, self.template, self.config, self.vehicles = bus, template, config, vehicles
+        self.history = TelemetryHistory()
+        self.inbox: queue.Queue[tuple[str, CameraFrame]] = queue.Queue(max_queue)
+        self.stop_event = threading.Event()
+        self.thread = threading.Thread(target=self._run, name="roi-worker", daemon=True)
+
+    def on_telemetry(self, _key: str, record: TargetTelemetry) -> None:
+        self.history.add(record)
+        self.bus.count("telemetry")
+
+    def on_frame(self, key: str, frame: CameraFrame) -> None:
+        while True:
+            try:
+                self.inbox.put_nowait((key, frame))
+                return
+            except queue.Full:
+                try:
+                    self.inbox.get_nowait()
+                    self.bus.count("frames_dropped")
+                except queue.Empty:
+                    pass
+
+    def process(self, observer: str, frame: CameraFrame) -> list[RoiResult]:
+        config = RoiConfig(**{**self.config.__dict__, "observer": observer})
+        vehicles = self.vehicles or self.history.vehicles()
+        try:
+            image = decode_frame(frame)
+        except FrameImageError as exc:
+            image, bad_image = None, str(exc)
+        results = []
+        for vehicle in vehicles:
+            if image is None:
+                results.append(
+                    RoiResult(observer=observer, vehicle=vehicle, frame=frame.frame, index=frame.index, t=frame.t, status="error", reason=bad_image)
+                )
+                continue
+            choice = self.history.nearest(frame.t, vehicle, config.max_gap_s)
+            roi = extract_roi(frame, choice.record, self.template, image=image, config=config, vehicle=vehicle)
+            if choice.record is None:
+                roi.reason = choice.reason
+            results.append(roi)
+        if not vehicles:
+            self.bus.count("frames_without_targets")
+        return results
+
+    def _run(self) -> None:
+        while not self.stop_event.is_set():
+            try:
+                key, frame = self.inbox.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            observer = key.split("/")[1]
+            for roi in self.process(observer, frame):
+                self.bus.count(f"roi_{roi.status}")
+                if roi.status == "error":
+                    log.warning("%s (%s): %s", roi.frame, roi.vehicle, roi.reason)
+                self.bus.publish(keys.roi(observer), roi)
+
+    def start(self) -> None:
+        self.thread.start()
+
+    def stop(self) -> None:
+        self.stop_event.set()
+        self.thread.join(1.0)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m services.roi.service", description=__doc__)
+    parser.add_argument("--config", help="Zenoh client config (JSON5); default: loopback router")
+    parser.add_argument("--template", help="LED template file (default: the project's lmuav-x4-19)")
+    parser.add_argument("--vehicle", action="append", default=[], help="target vehicle id (repeat); default: every one heard")
+    parser.add_argument("--max-gap", type=float, default=RoiConfig.max_gap_s, help="telemetry farther than this (s) from a photo is no prior")
+    parser.add_argument("--prior-sigma", type=float, default=RoiConfig.prior_sigma_h_m, help="horizontal 1-sigma of the linked position (m)")
+    parser.add_argument("--name", default="roi", help="service name in heartbeats")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s roi %(levelname)s %(message)s")
+    try:
+        template = load_template(args.template)
+    except TemplateError as exc:
+        log.error("%s", exc)
+        return 2
+    config = RoiConfig(max_gap_s=args.max_gap, prior_sigma_h_m=args.prior_sigma, prior_sigma_v_m=1.5 * args.prior_sigma)
+    bus = Bus(load_config(args.config), name=args.name)
+    runner = ServiceRunner(args.name, "observer", bus)
+    runner.install_signal_handlers()
+    worker = RoiWorker(bus, template, config, args.vehicle)
+    worker.start()
+    bus.subscribe("lmuav/*/telemetry", worker.on_telemetry, TargetTelemetry)
+    bus.subscribe("observer/*/frame", worker.on_frame, CameraFrame)
+    try:
+        runner.run()
+    finally:
+        worker.stop()
+        bus.close()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

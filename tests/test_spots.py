@@ -1,0 +1,106 @@
+"""Light-spot detector: split touching spots, saturated cores, halos, bright backgrounds, glints, plug-in segmenters."""
+
+from __future__ import annotations
+
+import numpy as np
+from spot_scenes import draw_spot, make_scene
+
+from services.roi import RoiConfig, SegmenterDetector, SpotScale, extract_roi, register_detector
+from services.roi.spots import ClassicalSpotDetector, brightness
+
+
+def _canvas(value: int = 50, size: tuple[int, int] = (120, 160), noise: float = 2.0, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    return np.clip(rng.normal(value, noise, (*size, 3)), 0, 255).astype(np.uint8)
+
+
+def _nearest(spots, x: float, y: float) -> float:
+    return min(np.hypot(s.x - x, s.y - y) for s in spots)
+
+
+def test_touching_saturated_spots_joined_by_a_halo_are_split() -> None:
+    img = _canvas()
+    # a wide glare halo over both, then two saturated LEDs 6 px apart
+    yy, xx = np.mgrid[0:120, 0:160]
+    halo = 90.0 * np.exp(-((xx - 80.0) ** 2 + (yy - 60.0) ** 2) / (2 * 6.0**2))
+    img[:] = np.clip(img + halo[..., None], 0, 255).astype(np.uint8)
+    for x in (77.0, 83.0):
+        draw_spot(img, x, 60.3, 1.3, (255, 255, 255), 4.0)
+    spots = ClassicalSpotDetector().detect(img, SpotScale(spacing_px=6.0))
+    assert len(spots) == 2
+    assert _nearest(spots, 77.0, 60.3) < 0.35 and _nearest(spots, 83.0, 60.3) < 0.35
+    assert all(s.saturated > 0 and s.peak == 255 for s in spots)
+
+
+def test_flat_saturated_core_with_colour_rim_has_one_centred_spot() -> None:
+    img = _canvas()
+    draw_spot(img, 70.4, 50.7, 2.5, (40, 40, 255), 12.0)  # red LED, big clipped core
+    spots = ClassicalSpotDetector().detect(img, SpotScale(spacing_px=12.0))
+    assert len(spots) == 1
+    s = spots[0]
+    assert np.hypot(s.x - 70.4, s.y - 50.7) < 0.2
+    # the mask reaches the coloured rim (red above blue/green) that colour classification reads
+    rim = [img[y, x] for x, y in s.pixels if img[y, x].min() < 250]
+    assert rim and np.mean([p[2] - p[0] for p in rim]) > 40
+
+
+def test_bright_background_and_gradient_give_no_false_spots() -> None:
+    rows = np.linspace(150, 235, 120)[:, None, None]
+    img = np.clip(np.repeat(np.repeat(rows, 160, axis=1), 3, axis=2) + np.random.default_rng(1).normal(0, 2.5, (120, 160, 3)), 0, 255).astype(np.uint8)
+    assert ClassicalSpotDetector().detect(img, SpotScale(spacing_px=6.0)) == []
+    draw_spot(img, 100.0, 90.0, 1.2, (255, 255, 255), 3.0)  # an LED on the bright part
+    spots = ClassicalSpotDetector().detect(img, SpotScale(spacing_px=6.0))
+    assert len(spots) == 1 and _nearest(spots, 100.0, 90.0) < 0.3
+
+
+def test_dark_background_dim_blue_led_is_found() -> None:
+    img = _canvas(value=8, noise=1.5)
+    draw_spot(img, 40.0, 40.0, 1.0, (255, 255, 255), 3.0)
+    draw_spot(img, 60.0, 40.0, 1.0, (160, 30, 10), 0.5)  # a dim blue LED
+    spots = ClassicalSpotDetector().detect(img, SpotScale(spacing_px=8.0))
+    assert len(spots) == 2 and _nearest(spots, 60.0, 40.0) < 0.4
+    assert brightness(img)[40, 60] > 70
+
+
+def test_glints_far_from_the_array_are_dropped_and_hidden_leds_are_too_few() -> None:
+    scene = make_scene(range_m=40.0, f=1800.0, glints=0)
+    for gx, gy in ((30.0, 30.0), (600.0, 440.0), (40.0, 430.0)):
+        draw_spot(scene.image, gx, gy, 0.8, (255, 255, 255), 2.5)
+    roi = extract_roi(scene.frame, scene.prior, scene.template, image=scene.image)
+    assert roi.status == "ok" and len(roi.spots) == 19
+    # hide three LEDs: fewer spots than the template has LEDs -> too_few_leds, spots still passed on
+    hidden = make_scene(range_m=40.0, f=1800.0, hidden=(2, 7, 12))
+    roi = extract_roi(hidden.frame, hidden.prior, hidden.template, image=hidden.image)
+    assert roi.status == "too_few_leds" and len(roi.spots) == 16 and "16 light spots" in roi.reason
+
+
+def test_large_roi_is_searched_coarse_to_fine_with_the_same_result() -> None:
+    scene = make_scene(range_m=25.0, f=2400.0, width=1400, height=1100, offset_px=(-250.0, 180.0), glints=6, seed=3)
+    roi = extract_roi(scene.frame, scene.prior, scene.template, image=scene.image, config=RoiConfig(prior_sigma_h_m=2.0))
+    assert (roi.roi[2] - roi.roi[0]) * (roi.roi[3] - roi.roi[1]) > 250_000
+    assert roi.status == "ok" and len(roi.spots) == 19
+    spots = np.array([[s.x, s.y] for s in roi.spots])
+    assert np.median(np.linalg.norm(scene.leds_px[:, None] - spots[None], axis=2).min(axis=1)) < 0.3
+
+
+class ThresholdSegmenter:
+    """A stand-in for a learned segmenter: labels connected near-white pixels (the LEDs' clipped cores)."""
+
+    name = "threshold-test"
+
+    def segment(self, crop_bgr: np.ndarray, scale: SpotScale) -> np.ndarray:
+        import cv2
+
+        _, labels = cv2.connectedComponents((crop_bgr.min(axis=2) > 240).astype(np.uint8))
+        return labels
+
+
+def test_a_segmenter_plugs_in_behind_the_detector_interface() -> None:
+    register_detector("threshold-test", lambda: SegmenterDetector(ThresholdSegmenter()))
+    scene = make_scene(range_m=40.0, f=3000.0)
+    roi = extract_roi(scene.frame, scene.prior, scene.template, image=scene.image, config=RoiConfig(detector="threshold-test"))
+    assert roi.status == "ok" and len(roi.spots) == 19
+    try:
+        extract_roi(scene.frame, scene.prior, scene.template, image=scene.image, config=RoiConfig(detector="nope"))
+    except ValueError as exc:
+        assert "unknown spot detector 'nope'" in str(exc)
