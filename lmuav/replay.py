@@ -102,14 +102,23 @@ def replay_command(
     ] = None,
     config: Annotated[Path | None, typer.Option("--config", help="Zenoh client config (JSON5)")] = None,
     settle: Annotated[float, typer.Option("--settle", help="seconds to wait for routes before the first message")] = 0.5,
+    to_rerun: Annotated[
+        Path | None, typer.Option("--to-rerun", help="convert to this rerun .rrd file instead (no bus needed)")
+    ] = None,
 ) -> None:
     """Republish a recording onto the bus with its original timing (or scaled, or as fast as possible)."""
     if not log.is_file():
         raise UserError(f"{log}: no such file")
+    selected = [t.strip() for item in topics or [] for t in item.split(",") if t.strip()] or None
+    if to_rerun is not None:
+        from services.viz.convert import mcap_to_rrd
+
+        counts = mcap_to_rrd(log, to_rerun, selected)
+        typer.echo(f"{sum(counts.values())} messages written to {to_rerun}: " + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())))
+        return
     if fast and speed != 1.0:
         raise UserError("--speed and --fast exclude each other")
     next(iter_recorded(log), None)  # a broken file fails here, before the bus opens
-    selected = [t.strip() for item in topics or [] for t in item.split(",") if t.strip()] or None
     total = count_selected(log, selected)
     with Bus(load_config(config), name="lmuav-replay") as bus:
         time.sleep(settle)

@@ -127,3 +127,18 @@ def test_viz_service_streams_bus_to_rrd(router: str, tmp_path: Path) -> None:
         proc.wait(timeout=10)
     assert proc.returncode == 0
     _assert_contents(_read_rrd(path))
+
+
+def test_replay_to_rerun_converts_a_recording(tmp_path: Path) -> None:
+    from lmuav.mcaplog import McapLogWriter
+
+    log = tmp_path / "flight.mcap"
+    with McapLogWriter(log) as writer:
+        for i, (key, msg) in enumerate(_messages()):
+            writer.write(key, msg, log_time_ns=int(1.7e18) + i * 1_000_000)  # type: ignore[arg-type]
+    out = tmp_path / "flight.rrd"
+    proc = subprocess.run([sys.executable, "-m", "lmuav.cli", "replay", str(log), "--to-rerun", str(out)],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    assert "written to" in proc.stdout
+    _assert_contents(_read_rrd(out))
