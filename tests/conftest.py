@@ -14,6 +14,20 @@ SHARED = ROOT.parent / "shared"
 os.environ.setdefault("RERUN_TELEMETRY_ENABLED", "false")
 
 
+def _rerun_analytics_off() -> None:
+    """rerun reads $XDG_CONFIG_HOME/rerun/analytics.json; tests get one that opts out."""
+    import json
+    import tempfile
+
+    cfg = Path(tempfile.mkdtemp(prefix="lmuav-test-xdg-"))
+    (cfg / "rerun").mkdir()
+    (cfg / "rerun" / "analytics.json").write_text(json.dumps({"analytics_enabled": False}))
+    os.environ["XDG_CONFIG_HOME"] = str(cfg)
+
+
+_rerun_analytics_off()
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
