@@ -78,15 +78,15 @@ class LandingDifficulty:
 DIFFICULTIES: dict[str, LandingDifficulty] = {
     "easy": LandingDifficulty(
         "easy", (0.6, 6.0), (0.0, 30.0), (0.25, 0.35, 0.2, 0.2), 0.2, (0, 3), 0.0, 0.0, (1.0, 1.0), 0.0, 0,
-        0.03, 0.15, (0.4, 0.8), 0.0, (90, 95),
+        0.02, 0.15, (0.4, 0.8), 0.0, (90, 95),
     ),
     "paper": LandingDifficulty(
         "paper", (0.6, 12.0), (0.0, 68.0), (0.35, 0.25, 0.2, 0.2), 0.2, (2, 8), 0.4, 0.3, (1.5, 4.0), 0.2, 2,
-        0.06, 0.3, (0.5, 1.1), 0.05, (82, 95),
+        0.03, 0.3, (0.5, 1.1), 0.05, (82, 95),
     ),
     "hard": LandingDifficulty(
         "hard", (0.6, 12.0), (0.0, 68.0), (0.4, 0.2, 0.2, 0.2), 0.2, (6, 20), 0.6, 0.5, (2.0, 6.0), 0.4, 3,
-        0.1, 0.45, (0.5, 1.4), 0.12, (72, 92),
+        0.05, 0.45, (0.5, 1.4), 0.12, (72, 92),
     ),
 }
 
@@ -181,7 +181,7 @@ def _ground_texture(rng: np.random.Generator, photos: list[tuple[Path, float]], 
     tags = [path.parent.name]
     if indoor:  # a floor: the photo's texture desaturated and tinted, with tile joints
         grey = cv2.cvtColor(tex, cv2.COLOR_BGR2GRAY).astype(np.float32)
-        tint = rng.uniform(0.75, 1.05, 3).astype(np.float32)
+        tint = rng.uniform(0.92, 1.05, 3).astype(np.float32)
         tex = np.clip(grey[:, :, None] * 0.5 * tint + rng.uniform(60, 130), 0, 255).astype(np.uint8)
         tile_px = int(rng.uniform(0.3, 0.6) / gsd_m)
         for k in range(0, size, tile_px):

@@ -152,8 +152,8 @@ class FlightRenderer:
         wb = np.exp(rng.normal(0.0, d.wb_drift, 3)).astype(np.float32)
         veil = float(rng.uniform(*d.veiling_glare))
         psf = float(rng.uniform(*d.psf_sigma_px)) * max(self.scale, 0.5)
-        halo_ratio = float(rng.uniform(3.5, 6.0))
-        halo_frac = float(rng.uniform(0.03, 0.08))
+        halo_ratio = float(rng.uniform(2.5, 4.5))
+        halo_frac = float(rng.uniform(0.08, 0.16))
         flux100 = float(rng.uniform(*d.led_flux))
         nuis = {
             "nav_lights": bool(rng.random() < d.p_nav_lights),
@@ -309,7 +309,8 @@ class FlightRenderer:
         opaque_b = cv2.GaussianBlur(opaque, (0, 0), psf)
 
         emissive = np.zeros_like(lin)
-        flux_scale = flux100 * exposure * (100.0 / max(range_m, 1.0)) ** 2
+        # the ground keeps its level when pixels are binned, so a point source's energy in pixel units scales with area
+        flux_scale = flux100 * exposure * (100.0 / max(range_m, 1.0)) ** 2 * self.scale**2
         psf_px = (psf, psf * halo_ratio, halo_frac)
         # LED normal (body up) in camera ENU, for the emitters' angular falloff
         normal = to_cam(self._body_points(cp, shot, np.zeros((1, 2)), 1.0))[0] - to_cam(np.zeros((1, 3)))[0]
