@@ -17,7 +17,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--prefix", default="lmuav", help="file name prefix")
     parser.add_argument("--max-mb", type=float, default=1024.0, help="start a new file past this size (MB)")
     parser.add_argument("--flush-s", type=float, default=0.5, help="close the chunk and fsync this often (s)")
-    parser.add_argument("--key", default="**", help="key expression to record (default: everything)")
+    parser.add_argument("--key", action="append", help="key expression to record (repeatable; default: **)")
     parser.add_argument("--exclude", action="append", default=[], help="key expression not to record (repeatable)")
     parser.add_argument("--name", default="recorder", help="service name in heartbeats")
     args = parser.parse_args(argv)
@@ -30,7 +30,8 @@ def main(argv: list[str] | None = None) -> int:
     runner = ServiceRunner(args.name, "ground", bus)
     runner.extra_counters = recorder.snapshot
     runner.install_signal_handlers()
-    bus.subscribe_raw(args.key, recorder.offer)
+    for key in args.key or ["**"]:
+        bus.subscribe_raw(key, recorder.offer)
     try:
         runner.run()
     finally:

@@ -9,6 +9,7 @@ per key and reason, and dropped; the callback never raises into Zenoh.
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import json
 import logging
 import os
@@ -75,6 +76,29 @@ def load_config(path: str | Path | None, endpoint: str | None = None) -> zenoh.C
         raise BusConfigError(f"{path}: not a valid Zenoh config: {exc}") from exc
 
 
+_malloc_tuned = False
+
+
+def keep_large_allocations() -> None:
+    """Let glibc reuse freed heap memory for frame-sized buffers instead of fresh mmap pages.
+
+    glibc serves every allocation above its mmap threshold (at most 32 MB) with new pages, so
+    each copy of a 36 MB raw frame page-faults ~9000 times; raising the threshold made that copy
+    about 3x faster here (docs/benchmarks.md). Freed memory goes back to the OS past 512 MB.
+    """
+    global _malloc_tuned
+    if _malloc_tuned:
+        return
+    _malloc_tuned = True
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+    except OSError:  # not glibc: nothing to tune
+        return
+    m_trim_threshold, m_mmap_threshold = -1, -3
+    libc.mallopt(m_mmap_threshold, 256 << 20)
+    libc.mallopt(m_trim_threshold, 512 << 20)
+
+
 class Bus:
     """One Zenoh session with typed publishers and validating subscribers."""
 
@@ -83,6 +107,7 @@ class Bus:
             config = load_config(None)
         elif isinstance(config, dict):
             config = zenoh.Config.from_json5(json.dumps(config))
+        keep_large_allocations()
         self.name = name
         self.counters: Counter[str] = Counter()
         self._logged: set[tuple[str, str]] = set()
