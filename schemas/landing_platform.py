@@ -1,0 +1,211 @@
+"""Landing platform files (shared/spec/landing_platform.json): load and validate."""
+
+from __future__ import annotations
+
+import json
+from functools import cache
+from pathlib import Path
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+DEFAULT_PLATFORM_PATH = Path(__file__).with_name("landing_platform_default.json")
+DEFAULT_PLATFORM_NAME = "face-a3"
+MARKER_CODES: tuple[str, ...] = ("LEB", "LE", "REB", "RE", "N", "M")
+"""The six markers in the published method's order (Tables 2-6 enumerate pairs in this order)."""
+
+
+class PlatformError(ValueError):
+    """A platform file that cannot be used; the message names the file and the problem."""
+
+
+class LabTarget(BaseModel):
+    model_config = ConfigDict(extra="ignore")
+
+    L: float = Field(ge=0, le=100)
+    a: float = Field(ge=-128, le=127)
+    b: float = Field(ge=-128, le=127)
+
+
+class PlatformMarker(BaseModel):
+    model_config = ConfigDict(extra="ignore")
+
+    code: str
+    description: str = ""
+    lab_target: LabTarget
+    threshold: float = Field(gt=0)
+    print_srgb: tuple[int, int, int]
+    polygon_mm: list[tuple[float, float]] = Field(min_length=3)
+    area_mm2: float | None = None
+    centroid_mm: tuple[float, float] | None = None
+
+    @field_validator("print_srgb")
+    @classmethod
+    def _srgb_range(cls, v: tuple[int, int, int]) -> tuple[int, int, int]:
+        if any(not 0 <= c <= 255 for c in v):
+            raise ValueError("sRGB components must lie in 0..255")
+        return v
+
+    def polygon(self) -> np.ndarray:
+        return np.asarray(self.polygon_mm, dtype=float)
+
+    def polygon_area_mm2(self) -> float:
+        """Shoelace area of the printed polygon."""
+        x, y = self.polygon().T
+        return float(abs(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))) / 2)
+
+    def polygon_centroid_mm(self) -> tuple[float, float]:
+        x, y = self.polygon().T
+        xn, yn = np.roll(x, -1), np.roll(y, -1)
+        cross = x * yn - xn * y
+        a = cross.sum() / 2
+        return float(((x + xn) * cross).sum() / (6 * a)), float(((y + yn) * cross).sum() / (6 * a))
+
+
+class LandingPlatform(BaseModel):
+    """Six coloured markers on a white sheet; millimetres, origin at the sheet centre, x right, y up."""
+
+    model_config = ConfigDict(extra="ignore")
+
+    name: str
+    version: int = 1
+    description: str = ""
+    sheet_mm: tuple[float, float]
+    background_srgb: tuple[int, int, int] = (255, 255, 255)
+    unit_a_mm: float = Field(gt=0)
+    markers: list[PlatformMarker]
+
+    @model_validator(mode="after")
+    def _check_markers(self) -> LandingPlatform:
+        codes = [m.code for m in self.markers]
+        if sorted(codes) != sorted(MARKER_CODES):
+            raise ValueError(f"markers must be exactly {', '.join(MARKER_CODES)} once each, got {', '.join(codes)}")
+        self.markers.sort(key=lambda m: MARKER_CODES.index(m.code))
+        half_w, half_h = self.sheet_mm[0] / 2, self.sheet_mm[1] / 2
+        for m in self.markers:
+            p = m.polygon()
+            if np.any(np.abs(p[:, 0]) > half_w + 1e-6) or np.any(np.abs(p[:, 1]) > half_h + 1e-6):
+                raise ValueError(f"marker {m.code}: polygon leaves the {self.sheet_mm[0]:g} x {self.sheet_mm[1]:g} mm sheet")
+            if m.polygon_area_mm2() <= 0:
+                raise ValueError(f"marker {m.code}: polygon has no area")
+        return self
+
+    def marker(self, code: str) -> PlatformMarker:
+        return self.markers[MARKER_CODES.index(code)]
+
+    def centroids_mm(self) -> np.ndarray:
+        """(6, 2) marker centroids computed from the polygons, in MARKER_CODES order."""
+        return np.array([m.polygon_centroid_mm() for m in self.markers])
+
+    def areas_mm2(self) -> np.ndarray:
+        return np.array([m.polygon_area_mm2() for m in self.markers])
+
+
+def load_platform(source: str | Path | dict | None = None) -> LandingPlatform:
+    """Load a platform: None or the default name -> the project's copy; a path; or an inline object."""
+    if source is None or source == DEFAULT_PLATFORM_NAME:
+        return _default_platform()
+    if isinstance(source, dict):
+        try:
+            return LandingPlatform.model_validate(source)
+        except ValidationError as exc:
+            raise PlatformError(f"inline landing platform: {_first_error(exc)}") from exc
+    path = Path(source)
+    if not path.is_file():
+        raise PlatformError(f"{path}: no such landing platform file (and not the known name {DEFAULT_PLATFORM_NAME!r})")
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise PlatformError(f"{path}: not a readable JSON file: {exc}") from exc
+    try:
+        return LandingPlatform.model_validate(data)
+    except ValidationError as exc:
+        raise PlatformError(f"{path}: {_first_error(exc)}") from exc
+
+
+@cache
+def _default_platform() -> LandingPlatform:
+    return LandingPlatform.model_validate_json(DEFAULT_PLATFORM_PATH.read_text(encoding="utf-8"))
+
+
+def _first_error(exc: ValidationError) -> str:
+    err = exc.errors()[0]
+    loc = ".".join(str(p) for p in err["loc"]) or "(top level)"
+    return f"{loc}: {err['msg']}"
+
+
+class MarkerProfile(BaseModel):
+    """What the recogniser knows of one marker: Table 2 (colour) and Table 3 (shape) of the method."""
+
+    model_config = ConfigDict(extra="ignore")
+
+    code: str
+    a: float
+    """Target a* (Tl_a)."""
+    b: float
+    """Target b* (Tl_b)."""
+    threshold: float = Field(gt=0)
+    """Tl: the segmentation and candidate radius in the a*b* plane."""
+    hu: tuple[float, float, float, float, float, float, float]
+    """Reference log-scaled Hu moments, sign(h) ln|h|."""
+    hu_sigma: tuple[float, float, float, float, float, float, float] | None = None
+    """Spread of each moment; when given, D_Hu weighs each difference by 1/sigma (naive Bayes)."""
+    ab_cov: tuple[tuple[float, float], tuple[float, float]] | None = None
+    """Covariance of the marker's mean (a*, b*) over the training regions (calibration report only)."""
+
+
+class LandingProfile(BaseModel):
+    """A platform profile: colour targets, thresholds, Hu references and the 15/105/105 relation tables.
+
+    Relations enumerate the marker pairs (i < j) in MARKER_CODES order, P = (LEB-LE, LEB-REB, ...,
+    N-M); area relation k is area(P_k[0]) / area(P_k[1]); distance and angle relations run over
+    pairs of pairs (p < q) of P: d(P_p) / d(P_q) and ang(P_p) - ang(P_q), angles of the line from the
+    first to the second marker of a pair in image axes (x right, y down), degrees.
+    """
+
+    model_config = ConfigDict(extra="ignore")
+
+    name: str
+    source: str = ""
+    platform: str = DEFAULT_PLATFORM_NAME
+    markers: list[MarkerProfile]
+    area_ratio: list[float] = Field(min_length=15, max_length=15)
+    distance_ratio: list[float] = Field(min_length=105, max_length=105)
+    angle_deg: list[float] = Field(min_length=105, max_length=105)
+    area_threshold: float = Field(0.6, gt=0)
+    """ArT."""
+    distance_threshold: float = Field(0.55, gt=0)
+    """DT."""
+    angle_threshold_deg: float = Field(40.0, gt=0)
+    """AgT."""
+    min_region_px: int = Field(50, ge=1)
+    max_region_px: int = Field(80000, ge=1)
+    score_threshold: float = Field(0.5, ge=0, le=1)
+    notes: list[str] = Field(default_factory=list)
+
+    @model_validator(mode="after")
+    def _check(self) -> LandingProfile:
+        codes = [m.code for m in self.markers]
+        if sorted(codes) != sorted(MARKER_CODES):
+            raise ValueError(f"profile markers must be exactly {', '.join(MARKER_CODES)}, got {', '.join(codes)}")
+        self.markers.sort(key=lambda m: MARKER_CODES.index(m.code))
+        if self.min_region_px > self.max_region_px:
+            raise ValueError("min_region_px exceeds max_region_px")
+        return self
+
+    def marker(self, code: str) -> MarkerProfile:
+        return self.markers[MARKER_CODES.index(code)]
+
+
+def read_profile(path: str | Path) -> LandingProfile:
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError as exc:
+        raise PlatformError(f"{path}: no such landing profile file") from exc
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise PlatformError(f"{path}: not a readable JSON file: {exc}") from exc
+    try:
+        return LandingProfile.model_validate(data)
+    except ValidationError as exc:
+        raise PlatformError(f"{path}: {_first_error(exc)}") from exc

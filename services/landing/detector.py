@@ -1,0 +1,300 @@
+"""The landing-platform recogniser: multi-resolution retry around segmentation and recognition.
+
+Levels follow the method: the image scaled to 640 x 480, 1024 x 768 and 1707 x 1280 (long side,
+aspect kept), then the native image, stopping at the first level whose score reaches the profile's
+threshold (0.5). A JPEG is decoded straight at 1/2, 1/4 or 1/8 scale (libjpeg's DCT scaling) for the
+low levels, so a 2560 x 1944 photo is only fully decoded when the small levels fail.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from schemas.camera import CameraIntrinsics
+from schemas.landing_platform import MARKER_CODES, LandingPlatform, LandingProfile, load_platform
+from schemas.messages import LandingMarker
+from schemas.results import LandingMarkerResult, LandingResultLine
+from services.landing.profile import image_axes, load_profile
+from services.landing.recognize import Score, recognise
+from services.landing.segment import ab_lookup_table, segment
+
+LEVELS_LONG_SIDE: tuple[int, ...] = (640, 1024, 1707)
+MAX_PIXELS = 120_000_000
+"""Larger images are refused with a clear error instead of exhausting memory."""
+MIN_SIDE = 8
+
+
+class ImageError(ValueError):
+    """An image that cannot be decoded or used; the message says why."""
+
+
+@dataclass
+class MarkerHit:
+    centroid_px: tuple[float, float]
+    area_px: float
+    """In native-image pixels (the level's area times the squared scale)."""
+
+
+@dataclass
+class LandingDetection:
+    recognized: bool
+    score: float
+    center_px: tuple[float, float] | None = None
+    angle_deg: float | None = None
+    markers: dict[str, MarkerHit | None] = field(default_factory=lambda: dict.fromkeys(MARKER_CODES))
+    resolution: tuple[int, int] | None = None
+    """The level (width, height) that gave the result."""
+    image_size: tuple[int, int] | None = None
+    ms: float = 0.0
+    p_a: float = 0.0
+    p_b: float = 0.0
+    levels_tried: int = 0
+    regions: int = 0
+    distance_m: float | None = None
+    """Lens to N, from a planar PnP of the markers, when intrinsics are known and four markers are found."""
+    error: str | None = None
+
+    def result_line(self, image: str) -> LandingResultLine:
+        return LandingResultLine(
+            image=image, recognized=self.recognized, score=round(self.score, 4),
+            center_px=_round_pt(self.center_px), angle_deg=None if self.angle_deg is None else round(self.angle_deg, 2),
+            markers={
+                c: None if h is None else LandingMarkerResult(centroid_px=_round_pt(h.centroid_px), area_px=round(h.area_px, 1))
+                for c, h in self.markers.items()
+            },
+            resolution=self.resolution, ms=round(self.ms, 2),
+        )
+
+    def message_markers(self) -> dict[str, LandingMarker | None]:
+        return {
+            c: None if h is None else LandingMarker(code=c, centroid_px=h.centroid_px, area_px=h.area_px)
+            for c, h in self.markers.items()
+        }
+
+
+def _round_pt(p: tuple[float, float] | None) -> tuple[float, float] | None:
+    return None if p is None else (round(p[0], 2), round(p[1], 2))
+
+
+class ImageSource:
+    """Gives the image at each pyramid level; JPEG bytes are decoded at reduced scale where possible."""
+
+    def __init__(self, image: np.ndarray | bytes) -> None:
+        self._full: np.ndarray | None = None
+        self._data: np.ndarray | None = None
+        self._jpeg = False
+        if isinstance(image, np.ndarray):
+            self._full = _as_bgr(image)
+            h, w = self._full.shape[:2]
+        else:
+            if len(image) == 0:
+                raise ImageError("empty file")
+            self._data = np.frombuffer(image, np.uint8)
+            size = _header_size(image)
+            self._jpeg = image[:2] == b"\xff\xd8"
+            if size is None:
+                self._full = self._decode(cv2.IMREAD_COLOR)
+                h, w = self._full.shape[:2]
+            else:
+                w, h = size
+        if w * h > MAX_PIXELS:
+            raise ImageError(f"image of {w} x {h} px exceeds the {MAX_PIXELS // 1_000_000} MP limit")
+        if min(w, h) < MIN_SIDE:
+            raise ImageError(f"image of {w} x {h} px is too small (under {MIN_SIDE} px a side)")
+        self.width, self.height = w, h
+
+    def _decode(self, flag: int) -> np.ndarray:
+        img = cv2.imdecode(self._data, flag)
+        if img is None:
+            raise ImageError("not a decodable image (corrupt or unsupported format)")
+        return img
+
+    def full(self) -> np.ndarray:
+        if self._full is None:
+            self._full = self._decode(cv2.IMREAD_COLOR)
+            if self._full.shape[1] != self.width or self._full.shape[0] != self.height:
+                self.width, self.height = self._full.shape[1], self._full.shape[0]
+        return self._full
+
+    def level(self, size: tuple[int, int]) -> np.ndarray:
+        w, h = size
+        if (w, h) == (self.width, self.height):
+            return self.full()
+        if self._full is None and self._jpeg:
+            for factor, flag in ((8, cv2.IMREAD_REDUCED_COLOR_8), (4, cv2.IMREAD_REDUCED_COLOR_4), (2, cv2.IMREAD_REDUCED_COLOR_2)):
+                if self.width // factor >= w and self.height // factor >= h:
+                    reduced = self._decode(flag)
+                    if reduced.shape[1] == w and reduced.shape[0] == h:
+                        return reduced
+                    return cv2.resize(reduced, (w, h), interpolation=cv2.INTER_AREA)
+        return cv2.resize(self.full(), (w, h), interpolation=cv2.INTER_AREA)
+
+
+def _as_bgr(image: np.ndarray) -> np.ndarray:
+    if image.dtype != np.uint8:
+        if np.issubdtype(image.dtype, np.floating):
+            image = np.clip(np.nan_to_num(image) * (255.0 if image.max() <= 1.0 else 1.0), 0, 255).astype(np.uint8)
+        else:
+            image = np.clip(image, 0, 255).astype(np.uint8)
+    if image.ndim == 2:
+        return cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
+    if image.ndim == 3 and image.shape[2] == 4:
+        return cv2.cvtColor(image, cv2.COLOR_BGRA2BGR)
+    if image.ndim == 3 and image.shape[2] == 1:
+        return cv2.cvtColor(image[:, :, 0], cv2.COLOR_GRAY2BGR)
+    if image.ndim != 3 or image.shape[2] != 3:
+        raise ImageError(f"an image array must be H x W or H x W x 1/3/4, got shape {image.shape}")
+    return np.ascontiguousarray(image)
+
+
+def _header_size(data: bytes) -> tuple[int, int] | None:
+    """(width, height) from a PNG IHDR or a JPEG SOF header, or None when neither is found."""
+    if data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) >= 24:
+        w, h = struct.unpack(">II", data[16:24])
+        return int(w), int(h)
+    if data[:2] != b"\xff\xd8":
+        return None
+    i, n = 2, len(data)
+    while i + 9 < n:
+        if data[i] != 0xFF:
+            return None
+        marker = data[i + 1]
+        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
+            i += 2
+            continue
+        seg_len = struct.unpack(">H", data[i + 2:i + 4])[0]
+        if marker in (0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF):
+            h, w = struct.unpack(">HH", data[i + 5:i + 9])
+            return (int(w), int(h)) if w and h else None
+        i += 2 + seg_len
+    return None
+
+
+def level_sizes(width: int, height: int) -> list[tuple[int, int]]:
+    """The method's pyramid for this image: each level smaller than the image, then the image itself."""
+    long_side = max(width, height)
+    sizes = []
+    for side in LEVELS_LONG_SIDE:
+        if side < long_side:
+            s = side / long_side
+            sizes.append((max(1, round(width * s)), max(1, round(height * s))))
+    sizes.append((width, height))
+    return sizes
+
+
+class LandingDetector:
+    """Recognises the platform of one profile; stateless per image (safe to reuse)."""
+
+    def __init__(
+        self,
+        profile: LandingProfile | str | Path | None = None,
+        platform: LandingPlatform | None = None,
+        camera: CameraIntrinsics | None = None,
+        cast_correction: bool = True,
+    ) -> None:
+        self.cast_correction = cast_correction
+        self.platform = platform or load_platform()
+        self.profile = profile if isinstance(profile, LandingProfile) else load_profile(profile, self.platform)
+        self.table = ab_lookup_table(self.profile)
+        self.camera = camera
+        self._design_img = image_axes(self.platform.centroids_mm())
+
+    def detect(self, image: np.ndarray | bytes, camera: CameraIntrinsics | None = None) -> LandingDetection:
+        """Never raises for bad image content: unusable input gives ``recognized: False`` with ``error`` set."""
+        t0 = time.perf_counter()
+        try:
+            source = ImageSource(image)
+            det = self._detect(source)
+            det.image_size = (source.width, source.height)
+            cam = camera or self.camera
+            if cam is not None and det.recognized:
+                det.distance_m = self._distance(det, cam)
+        except ImageError as exc:
+            det = LandingDetection(recognized=False, score=0.0, error=str(exc))
+        det.ms = (time.perf_counter() - t0) * 1000
+        return det
+
+    def _detect(self, source: ImageSource) -> LandingDetection:
+        best: LandingDetection | None = None
+        sizes = level_sizes(source.width, source.height)
+        for n, size in enumerate(sizes, start=1):
+            img = source.level(size)
+            size = (img.shape[1], img.shape[0])
+            seg = segment(img, self.profile, self.table, cast_correction=self.cast_correction)
+            group, score, _ = recognise(seg.regions, self.profile)
+            det = self._result(group, score, seg.regions, size, source)
+            det.levels_tried = n
+            det.regions = len(seg.regions)
+            if best is None or det.score > best.score:
+                best = det
+            if det.recognized:
+                return det
+            if seg.raw_pixels == 0:  # no pixel of any marker colour: a larger level cannot find one either
+                break
+        assert best is not None
+        best.levels_tried = n
+        return best
+
+    def _result(self, group: dict[int, int], score: Score, regions, size: tuple[int, int], source: ImageSource) -> LandingDetection:
+        sx, sy = source.width / size[0], source.height / size[1]
+        markers: dict[str, MarkerHit | None] = dict.fromkeys(MARKER_CODES)
+        pts_img, pts_design = [], []
+        for r, i in sorted(group.items()):
+            reg = regions[i]
+            c = ((reg.centroid[0] + 0.5) * sx - 0.5, (reg.centroid[1] + 0.5) * sy - 0.5)
+            markers[MARKER_CODES[r]] = MarkerHit(c, reg.area * sx * sy)
+            pts_img.append(c)
+            pts_design.append(self._design_img[r])
+        det = LandingDetection(
+            recognized=score.score >= self.profile.score_threshold and len(group) >= 2,
+            score=score.score, markers=markers, resolution=size, p_a=score.p_a, p_b=score.p_b,
+        )
+        if len(group) >= 2:
+            centre, up = self._centre_and_up(np.array(pts_design), np.array(pts_img))
+            n_hit = markers["N"]
+            det.center_px = n_hit.centroid_px if n_hit is not None else centre
+            det.angle_deg = math.degrees(math.atan2(-(up[1] - centre[1]), up[0] - centre[0]))
+        return det
+
+    def _centre_and_up(self, design: np.ndarray, image: np.ndarray) -> tuple[tuple[float, float], tuple[float, float]]:
+        """Image points of the sheet origin (N) and of (0, a) (towards the eyebrows) from the markers found."""
+        probe = np.array([[0.0, 0.0], [0.0, -self.platform.unit_a_mm]])
+        if len(design) >= 4:
+            h, _ = cv2.findHomography(design, image, 0)
+            if h is not None:
+                p = cv2.perspectiveTransform(probe.reshape(-1, 1, 2), h).reshape(-1, 2)
+                return (float(p[0, 0]), float(p[0, 1])), (float(p[1, 0]), float(p[1, 1]))
+        if len(design) == 3:
+            a = cv2.getAffineTransform(design.astype(np.float32), image.astype(np.float32))
+            p = probe @ a[:, :2].T + a[:, 2]
+        else:
+            m, _ = cv2.estimateAffinePartial2D(design, image)
+            p = probe @ m[:, :2].T + m[:, 2] if m is not None else np.repeat(image.mean(0, keepdims=True), 2, 0)
+        return (float(p[0, 0]), float(p[0, 1])), (float(p[1, 0]), float(p[1, 1]))
+
+    def _distance(self, det: LandingDetection, camera: CameraIntrinsics) -> float | None:
+        found = [(r, h) for r, h in enumerate(det.markers.values()) if h is not None]
+        if len(found) < 4 or det.image_size is None:
+            return None
+        sx, sy = det.image_size[0] / camera.width, det.image_size[1] / camera.height
+        k = np.array([[camera.fx * sx, 0, camera.cx * sx], [0, camera.fy * sy, camera.cy * sy], [0, 0, 1.0]])
+        obj = np.array([[*self.platform.centroids_mm()[r], 0.0] for r, _ in found])
+        img = np.array([h.centroid_px for _, h in found])
+        ok, _, tvec = cv2.solvePnP(obj, img, k, np.asarray(camera.dist, float), flags=cv2.SOLVEPNP_IPPE)
+        if not ok:
+            return None
+        return float(np.linalg.norm(tvec)) / 1000.0
+
+
+def read_image_bytes(path: Path) -> bytes:
+    try:
+        return path.read_bytes()
+    except OSError as exc:
+        raise ImageError(f"cannot read: {exc.strerror or exc}") from exc

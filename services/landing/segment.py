@@ -1,0 +1,124 @@
+"""Feature extraction: CIELAB segmentation (Algorithm 1), opening, 8-connected regions and their features.
+
+Algorithm 1 only looks at a* and b*, so the per-pixel test is a 256 x 256 lookup table over
+OpenCV's 8-bit Lab (a* + 128, b* + 128): one table lookup per pixel, no per-pixel Python.
+
+The markers' colour discs overlap (LE and REB; M with the washed-out fringes of LEB and RE), so a
+pixel that passes the tests of several markers is given to the one it is nearest to (distance over
+Tl), and pixels where two such colour classes touch are left out of the foreground. Each region is
+then one colour class, and the blurred rim of a marker no longer merges into its neighbour's region.
+
+M's target lies only 3.6 units outside its own radius from grey, so a white-balance cast of a few
+a* units would turn a whole grey scene into M. With ``cast_correction`` the frame's neutral cast (the
+median a*, b* of its low-chroma pixels, at most MAX_CAST) is taken off before the tests: the table
+is shifted by it, which costs nothing per pixel.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from schemas.landing_platform import LandingProfile
+from services.landing.profile import log_hu
+
+OPENING_KERNEL = cv2.getStructuringElement(cv2.MORPH_RECT, (3, 3))
+MAX_CAST = 10
+NEUTRAL_CHROMA = 12
+
+
+def ab_lookup_table(profile: LandingProfile) -> np.ndarray:
+    """(65536,) uint8 indexed by (a8 << 8) | b8: 0 where no marker's Algorithm 1 test passes, else
+    1 + the marker the colour is nearest to (Dc / Tl) among those whose tests pass."""
+    a, b = np.meshgrid(np.arange(256) - 128.0, np.arange(256) - 128.0, indexing="ij")
+    nearest = np.full((256, 256), np.inf)
+    table = np.zeros((256, 256), np.uint8)
+    for r, m in enumerate(profile.markers):
+        da, db = np.abs(a - m.a), np.abs(b - m.b)
+        dc = np.hypot(da, db)
+        ok = (dc < m.threshold) & (da < m.threshold) & (db < m.threshold) & (dc / m.threshold < nearest)
+        table[ok] = r + 1
+        nearest[ok] = dc[ok] / m.threshold
+    return table.ravel()
+
+
+@dataclass
+class Region:
+    """A connected foreground region with the features the recogniser uses (level pixels)."""
+
+    area: float
+    centroid: tuple[float, float]
+    orientation_deg: float
+    bbox: tuple[int, int, int, int]
+    """x0, y0, x1, y1 (exclusive)."""
+    mean_a: float
+    mean_b: float
+    hu: np.ndarray
+
+
+@dataclass
+class Segmentation:
+    mask: np.ndarray
+    """Foreground after opening (uint8 0/1)."""
+    raw_pixels: int
+    """Foreground pixels before opening."""
+    regions: list[Region]
+
+
+def neutral_cast(lab: np.ndarray) -> tuple[int, int]:
+    """Median (a*, b*) of the frame's near-grey, well-exposed pixels, clipped to +-MAX_CAST."""
+    step = max(1, int(np.sqrt(lab.shape[0] * lab.shape[1] / 40000)))
+    sub = lab[::step, ::step].reshape(-1, 3).astype(np.int16)
+    a, b = sub[:, 1] - 128, sub[:, 2] - 128
+    grey = (np.abs(a) < NEUTRAL_CHROMA) & (np.abs(b) < NEUTRAL_CHROMA) & (sub[:, 0] > 40) & (sub[:, 0] < 250)
+    if grey.sum() < 0.05 * len(sub):
+        return 0, 0
+    return (int(np.clip(np.median(a[grey]), -MAX_CAST, MAX_CAST)), int(np.clip(np.median(b[grey]), -MAX_CAST, MAX_CAST)))
+
+
+def segment(bgr: np.ndarray, profile: LandingProfile, table: np.ndarray, *, cast_correction: bool = True,
+            max_regions: int = 400) -> Segmentation:
+    """Algorithm 1 for all markers, opening, 8-connected labelling and per-region features."""
+    lab = cv2.cvtColor(bgr, cv2.COLOR_BGR2Lab)
+    a8, b8 = lab[:, :, 1], lab[:, :, 2]
+    cast = neutral_cast(lab) if cast_correction else (0, 0)
+    if cast != (0, 0):
+        table = np.roll(table.reshape(256, 256), cast, axis=(0, 1)).ravel()
+    classes = table[(a8.astype(np.uint16) << 8) | b8]
+    raw = (classes != 0).view(np.uint8)
+    raw_pixels = int(np.count_nonzero(raw))
+    if raw_pixels == 0:
+        return Segmentation(raw, 0, [])
+    # class borders: a pixel whose right or lower neighbour is foreground of another class
+    border = np.zeros(classes.shape, bool)
+    right = (classes[:, :-1] != classes[:, 1:]) & (classes[:, :-1] != 0) & (classes[:, 1:] != 0)
+    below = (classes[:-1] != classes[1:]) & (classes[:-1] != 0) & (classes[1:] != 0)
+    border[:, :-1] |= right
+    border[:-1] |= below
+    # widened by one pixel so no 8-connected diagonal step leads from one class into another
+    border = cv2.dilate(border.view(np.uint8), OPENING_KERNEL).view(bool)
+    fg = raw.copy()
+    fg[border] = 0
+    mask = cv2.morphologyEx(fg, cv2.MORPH_OPEN, OPENING_KERNEL)
+    n, labels, stats, cents = cv2.connectedComponentsWithStats(mask, connectivity=8, ltype=cv2.CV_32S)
+    areas = stats[1:, cv2.CC_STAT_AREA]
+    keep = np.flatnonzero((areas >= profile.min_region_px) & (areas <= profile.max_region_px)) + 1
+    if len(keep) > max_regions:  # a pathological frame: keep the largest, the platform's markers are among them
+        keep = keep[np.argsort(-stats[keep, cv2.CC_STAT_AREA])[:max_regions]]
+    regions = []
+    for i in keep:
+        x, y, w, h, area = stats[i]
+        sub = labels[y:y + h, x:x + w] == i
+        sub8 = sub.view(np.uint8)
+        mom = cv2.moments(sub8, binaryImage=True)
+        orient = 0.5 * np.degrees(np.arctan2(2 * mom["mu11"], mom["mu20"] - mom["mu02"]))
+        mean_a = float(a8[y:y + h, x:x + w][sub].mean()) - 128.0 - cast[0]
+        mean_b = float(b8[y:y + h, x:x + w][sub].mean()) - 128.0 - cast[1]
+        regions.append(Region(
+            area=float(area), centroid=(float(cents[i, 0]), float(cents[i, 1])), orientation_deg=float(-orient),
+            bbox=(int(x), int(y), int(x + w), int(y + h)), mean_a=mean_a, mean_b=mean_b, hu=log_hu(mom),
+        ))
+    return Segmentation(mask, raw_pixels, regions)
+
