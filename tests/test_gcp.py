@@ -194,14 +194,18 @@ def test_vote_outvotes_symbol_errors_and_flags_outliers() -> None:
     wrong = str((int(seq[3]) + 1) % 4)
     bad = seq[:3] + wrong + seq[4:]
     worse = "".join(str((int(c) + 1) % 4) for c in seq)
-    photos = [PhotoVote(i, f"f{i}", seq, 1.0, lon=114.35, lat=30.52, h=70.0) for i in range(3)]
+    photos = [PhotoVote(i, f"f{i}", seq, 1.0, accepted=True, lon=114.35, lat=30.52, h=70.0) for i in range(3)]
     photos += [PhotoVote(3, "f3", bad, 0.5, lon=114.35, lat=30.52, h=70.0), PhotoVote(4, "f4", worse, 1.0)]
     result = vote(photos, ConsensusConfig(min_agree=3))
     assert result.confirmed and result.sequence == seq and result.n_agree == 4
     assert set(result.outliers) == {4} and "19 symbols differ" in result.outliers[4]
     assert not vote(photos[:2], ConsensusConfig(min_agree=3)).confirmed
+    unverified = [PhotoVote(p.obs_id, p.frame, p.sequence, p.weight, lon=p.lon, lat=p.lat, h=p.h) for p in photos]
+    assert vote(unverified, ConsensusConfig(min_agree=3)).reason == (
+        "0 agreeing photo(s) accepted by the decoder, 1 needed"
+    )
     # two photos showing the same code in another code cycle: outvoted by position
-    far = [PhotoVote(5 + i, "g", seq, 0.6, lon=114.3501, lat=30.52, h=70.0) for i in range(2)]
+    far = [PhotoVote(5 + i, "g", seq, 0.6, accepted=True, lon=114.3501, lat=30.52, h=70.0) for i in range(2)]
     result = vote(photos[:3] + far, ConsensusConfig(min_agree=3))
     assert result.confirmed and result.lon == 114.35 and set(result.outliers) == {5, 6}
 

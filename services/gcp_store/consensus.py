@@ -21,7 +21,7 @@ from schemas.optical_code import DEFAULT_CODE, CodeConfig, recover_position, seq
 
 @dataclass(frozen=True)
 class ConsensusConfig:
-    min_agree: int = 3
+    min_agree: int = 2
     """k: photos that must read each symbol's voted value (and agree with the voted code) to confirm."""
     max_differing_symbols: int = 1
     """A photo this many symbols off the voted code still agrees (its pixel observation is kept)."""
@@ -29,7 +29,7 @@ class ConsensusConfig:
     """Share of the group's photo weight the agreeing photos must carry."""
     min_symbol_share: float = 0.6
     """Every symbol's winning value must carry this share of that symbol's vote."""
-    min_accepted: int = 0
+    min_accepted: int = 1
     """Agreeing photos the decoder itself accepted (check digit + projection verification)."""
     position_tolerance_m: float = 0.05
     """Photos with the voted code whose position differs by more took another code cycle."""

@@ -25,11 +25,13 @@ from lmuav.geometry import geodetic_to_enu
 class GroupingConfig:
     telemetry_max_gap_s: float = 2.0
     """A photo takes the deployment of the telemetry record nearest in time within this gap."""
-    hover_speed_mps: float = 0.5
-    hover_window_s: float = 2.0
+    hover_speed_mps: float = 1.0
+    hover_window_s: float = 4.0
+    """Smoothing window: link positions carry metre-level noise at 5 Hz."""
     hover_min_duration_s: float = 3.0
-    hover_merge_gap_s: float = 3.0
-    hover_merge_distance_m: float = 3.0
+    hover_merge_gap_s: float = 10.0
+    hover_merge_distance_m: float = 8.0
+    """Stills this close in time and place are one hover (a gust or a noise burst broke it)."""
     cluster_radius_m: float = 15.0
     """Single-linkage distance for photos that have neither a deployment id nor a hover."""
 

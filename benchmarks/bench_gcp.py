@@ -1,0 +1,123 @@
+"""GCP store: consensus vs single-photo decoding on simulated flights, and ingest throughput.
+
+Consensus: the simulator's flight plan (``lmuav sim flight``'s geometry, timing and link
+telemetry with its drifting bias, hard setting, no images rendered) gives the truth; decode
+results come from that truth with colour errors injected at a hard rate (evaluate.ErrorModel
+below), and the store groups them by hovers found in the telemetry, as for a batch
+``lmuav gcp ingest results.jsonl --dataset``. Seeds >= 1000 (nothing was tuned on them).
+
+    .venv/bin/python -m benchmarks.bench_gcp [--seeds 1000-1009] [--frames-per-point 6] [--n 20000]
+"""
+
+from __future__ import annotations
+
+import argparse
+import random
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from lmuav.sim.presets import camera_preset, difficulty_preset
+from lmuav.sim.scenario import plan_flight
+from schemas.dataset import FlightTruth
+from schemas.led_template import load_template
+from schemas.messages import TargetTelemetry
+from services.gcp_store.evaluate import ErrorModel, evaluate, inject_errors, synthetic_flight
+from services.gcp_store.store import GcpStore
+
+HARD = ErrorModel(p_no_decode=0.25, p_symbol=0.015, p_confusion=0.12, p_verify_miss=0.3)
+"""Hard decoder errors: a quarter of the photos give no code, about 35 % of codes are wrong
+(paper setting measured 24 %), and 30 % of the wrong codes that pass the check digit slip past
+the other gates too."""
+
+
+def planned_flight(seed: int, frames_per_point: int, difficulty: str = "hard"):
+    """Truth, frame times and telemetry of a simulated flight, without rendering its images."""
+    seq = np.random.SeedSequence(seed).spawn(3)[0]
+    plan = plan_flight(
+        np.random.default_rng(seq), "urban", difficulty_preset(difficulty), camera_preset("tele"), load_template(),
+        23, frames_per_point, 4,
+    )
+    truth, times = [], {}
+    for shot in plan.shots:
+        cp = plan.control_points[shot.cp]
+        frame = f"frames/{shot.index + 1:04d}.jpg"
+        times[frame] = shot.t
+        truth.append(FlightTruth(frame=frame, vehicle="lmuav-1", in_view=shot.placement != "outside",
+                                 sequence=cp.sequence, lon=cp.lon, lat=cp.lat, h=cp.h, center_px=(2000.0, 1500.0)))
+    telemetry = [
+        TargetTelemetry(vehicle=r["vehicle"], t=r["t"], lon=r["lon"], lat=r["lat"], h=r["h"], yaw=r.get("yaw"))
+        for r in plan.telemetry
+    ]
+    return truth, times, telemetry
+
+
+def consensus_eval(seeds: list[int], frames_per_point: int, min_agree: int, tmp: Path) -> None:
+    total: dict[str, int] = {}
+    for seed in seeds:
+        truth, times, telemetry = planned_flight(seed, frames_per_point)
+        decodes = inject_errors(truth, times, HARD, random.Random(seed))
+        with GcpStore(tmp / f"eval{seed}.sqlite", synchronous="NORMAL") as store:
+            from services.gcp_store.consensus import ConsensusConfig
+
+            store.set_consensus_config(ConsensusConfig(min_agree=min_agree))
+            store.ingest(telemetry + decodes, "bench")
+            ev = evaluate(store, truth)
+        for k, v in ev.as_dict().items():
+            if isinstance(v, int):
+                total[k] = total.get(k, 0) + v
+        print(f"seed {seed}: {ev.as_dict()} {ev.wrong}")
+    n = total["truth_points"]
+    print(f"\nseeds {seeds[0]}-{seeds[-1]}, {frames_per_point} photos per point, k={min_agree}: {n} control points")
+    print(f"  consensus:    {total['consensus_confirmed_right']} right ({100 * total['consensus_confirmed_right'] / n:.1f} %),"
+          f" {total['consensus_confirmed_wrong']} wrong, {total['consensus_unconfirmed']} unconfirmed")
+    print(f"  single photo: {total['single_photo_right']} right ({100 * total['single_photo_right'] / n:.1f} %),"
+          f" {total['single_photo_wrong']} wrong, {total['single_photo_none']} without an accepted photo")
+    print(f"  accepted photos: {total['photos_accepted']}, wrong {total['photos_accepted_wrong']}")
+
+
+def ingest_bench(n: int, repeats: int, tmp: Path) -> None:
+    rng = random.Random(7)
+    messages = []
+    k = 0
+    while sum(1 for m in messages if not isinstance(m, TargetTelemetry)) < n:
+        truth, times, telemetry = synthetic_flight(rng, n_points=23, photos_per_point=8, vehicle=f"v{k}")
+        messages += telemetry + inject_errors(truth, times, ErrorModel(p_no_decode=0.0), rng)
+        k += 1
+    decodes = sum(1 for m in messages if not isinstance(m, TargetTelemetry))
+    for sync in ("FULL", "NORMAL"):
+        rates, dup_rates = [], []
+        for r in range(repeats):
+            path = tmp / f"ingest_{sync}_{r}.sqlite"
+            with GcpStore(path, synchronous=sync) as store:
+                t0 = time.perf_counter()
+                store.ingest(messages, "bench", batch=1000)
+                rates.append(decodes / (time.perf_counter() - t0))
+                t0 = time.perf_counter()
+                store.ingest(messages, "bench", batch=1000)
+                dup_rates.append(decodes / (time.perf_counter() - t0))
+        print(f"ingest synchronous={sync}: {decodes} decode results (+{len(messages) - decodes} telemetry),"
+              f" median {statistics.median(rates):.0f} obs/s (new, consensus included),"
+              f" {statistics.median(dup_rates):.0f} obs/s (replayed duplicates); runs {[round(x) for x in rates]}")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", default="1000-1009")
+    parser.add_argument("--frames-per-point", type=int, default=6)
+    parser.add_argument("--min-agree", type=int, default=2)
+    parser.add_argument("--n", type=int, default=20000, help="decode results for the ingest benchmark")
+    parser.add_argument("--repeats", type=int, default=3)
+    args = parser.parse_args()
+    a, _, b = args.seeds.partition("-")
+    seeds = list(range(int(a), int(b or a) + 1))
+    with tempfile.TemporaryDirectory() as tmp:
+        consensus_eval(seeds, args.frames_per_point, args.min_agree, Path(tmp))
+        ingest_bench(args.n, args.repeats, Path(tmp))
+
+
+if __name__ == "__main__":
+    main()
