@@ -46,7 +46,7 @@ class ServiceSpec(NamedTuple):
 ROUTER = ServiceSpec("router", "services.runtime.router")
 
 ROLE_SERVICES: dict[str, list[ServiceSpec]] = {
-    "lmuav": [],
+    "lmuav": [ServiceSpec("telemetry", "services.telemetry.service")],
     "observer": [
         ServiceSpec("matcher", "services.matcher.service"),
         ServiceSpec("colour", "services.colour.service"),
