@@ -82,11 +82,19 @@ def _result_line(m: NodeMatches) -> DecodeResultLine:
 
 
 def truth_roi(
-    truth: FlightTruth, template: LedTemplate, rng: np.random.Generator, *, noise_px: float = 0.3, extra: int = 3
+    truth: FlightTruth,
+    template: LedTemplate,
+    rng: np.random.Generator,
+    *,
+    noise_px: float = 0.3,
+    extra: int = 3,
 ) -> RoiResult:
     """An ROI whose spots are the visible truth LEDs with Gaussian noise and up to ``extra`` random extra spots."""
     pts = np.array([p for p in truth.leds_px if p is not None], float)
-    spots = [LightSpot(x=x, y=y, area=4.0, peak=255.0, mean=200.0, bbox=(0, 0, 1, 1)) for x, y in pts + rng.normal(0, noise_px, pts.shape)]
+    spots = [
+        LightSpot(x=x, y=y, area=4.0, peak=255.0, mean=200.0, bbox=(0, 0, 1, 1))
+        for x, y in pts + rng.normal(0, noise_px, pts.shape)
+    ]
     if len(pts) >= 2:
         d = np.linalg.norm(pts[:, None] - pts[None], axis=2)
         np.fill_diagonal(d, np.inf)
@@ -97,10 +105,19 @@ def truth_roi(
             if np.min(np.linalg.norm(pts - p, axis=1)) > 0.6 * spacing:
                 spots.append(LightSpot(x=p[0], y=p[1], area=4.0, peak=255.0, mean=200.0, bbox=(0, 0, 1, 1)))
     order = rng.permutation(len(spots))
-    return RoiResult(observer="truth", vehicle=truth.vehicle, frame=truth.frame, t=0.0, status="ok", spots=[spots[i] for i in order])
+    return RoiResult(
+        observer="truth",
+        vehicle=truth.vehicle,
+        frame=truth.frame,
+        t=0.0,
+        status="ok",
+        spots=[spots[i] for i in order],
+    )
 
 
-def detected_rois(dataset: FlightDataset, template: LedTemplate, progress: Progress | None = None) -> list[tuple[FlightTruth, RoiResult]]:
+def detected_rois(
+    dataset: FlightDataset, template: LedTemplate, progress: Progress | None = None
+) -> list[tuple[FlightTruth, RoiResult]]:
     """Run the real ROI extraction on every in-view truth frame (prior, pose and camera as the decoder has them)."""
     from lmuav.pipeline import camera_frame
     from services.frames.images import FrameImageError, decode_bgr, read_image_bytes
@@ -122,7 +139,9 @@ def detected_rois(dataset: FlightDataset, template: LedTemplate, progress: Progr
         frame = camera_frame(dataset, i, data, encoding, config.observer)
         choice = select_prior(dataset.telemetry, frame.t, truth.vehicle, config.max_gap_s)
         prior = telemetry_from_record(choice.record) if choice.record is not None else None
-        out.append((truth, extract_roi(frame, prior, template, image=image, config=config, vehicle=truth.vehicle)))
+        out.append(
+            (truth, extract_roi(frame, prior, template, image=image, config=config, vehicle=truth.vehicle))
+        )
         if progress is not None and task is not None:
             progress.advance(task)
     return out
@@ -171,7 +190,15 @@ def ablation_rows(
 
 def ablation_table(rows: list[AblationRow], title: str) -> Table:
     table = Table(title=title)
-    for col in ("Method", "Paper", "Ours", "right/visible", "frames all right", "center_px median", "ms median"):
+    for col in (
+        "Method",
+        "Paper",
+        "Ours",
+        "right/visible",
+        "frames all right",
+        "center_px median",
+        "ms median",
+    ):
         table.add_column(col, justify="left" if col == "Method" else "right")
     for r in rows:
         table.add_row(
@@ -186,7 +213,9 @@ def ablation_table(rows: list[AblationRow], title: str) -> Table:
     return table
 
 
-def print_ablation(dataset_root: Path, console: Console, *, source: str = "detected", seed: int = 0) -> list[AblationRow]:
+def print_ablation(
+    dataset_root: Path, console: Console, *, source: str = "detected", seed: int = 0
+) -> list[AblationRow]:
     """Table 1 of the paper for a dataset, printed; ``source``: "detected" spots or "truth" points."""
     from lmuav.pipeline import dataset_template
 

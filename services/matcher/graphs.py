@@ -105,7 +105,11 @@ def pairwise_affinity(template: Graph, observed: Graph, params: AffinityParams) 
     z = (a[:, None] - b[None, :]) / (params.sigma + params.sigma_rel * 0.5 * (a[:, None] + b[None, :]))
     near = np.abs(z) <= params.cutoff
     if params.rotation is not None:
-        dth = wrap_angle(np.arctan2(do[:, 1], do[:, 0])[None, :] - np.arctan2(dt[:, 1], dt[:, 0])[:, None] - params.rotation)
+        dth = wrap_angle(
+            np.arctan2(do[:, 1], do[:, 0])[None, :]
+            - np.arctan2(dt[:, 1], dt[:, 0])[:, None]
+            - params.rotation
+        )
         near &= np.abs(dth) <= params.rotation_max
         e, f = np.nonzero(near)
         vals = np.exp(-(z[e, f] ** 2) - 0.5 * (dth[e, f] / params.rotation_sigma) ** 2)

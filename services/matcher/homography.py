@@ -25,7 +25,10 @@ def jacobian(h: np.ndarray, point: np.ndarray) -> np.ndarray:
     u = (h[0, 0] * x + h[0, 1] * y + h[0, 2]) / w
     v = (h[1, 0] * x + h[1, 1] * y + h[1, 2]) / w
     return np.array(
-        [[(h[0, 0] - u * h[2, 0]) / w, (h[0, 1] - u * h[2, 1]) / w], [(h[1, 0] - v * h[2, 0]) / w, (h[1, 1] - v * h[2, 1]) / w]]
+        [
+            [(h[0, 0] - u * h[2, 0]) / w, (h[0, 1] - u * h[2, 1]) / w],
+            [(h[1, 0] - v * h[2, 0]) / w, (h[1, 1] - v * h[2, 1]) / w],
+        ]
     )
 
 
@@ -36,7 +39,13 @@ def preserves_orientation(h: np.ndarray, point: np.ndarray) -> bool:
 
 def unit_px(h: np.ndarray, point: np.ndarray) -> float:
     """Smallest image length (px) of one template unit at ``point`` (the foreshortened direction)."""
-    return float(np.linalg.svd(jacobian(h, point), compute_uv=False)[-1])
+    return _smaller_singular_value(jacobian(h, point))
+
+
+def _smaller_singular_value(j: np.ndarray) -> float:
+    frob = float(np.sum(j * j))
+    det = float(j[0, 0] * j[1, 1] - j[0, 1] * j[1, 0])
+    return math.sqrt(max(0.5 * (frob - math.sqrt(max(frob * frob - 4.0 * det * det, 0.0))), 0.0))
 
 
 def well_conditioned(h: np.ndarray | None) -> bool:
@@ -47,8 +56,11 @@ def spread_ratio(points: np.ndarray) -> float:
     """Second over first singular value of the centred points: ~0 for collinear sets."""
     if len(points) < 2:
         return 0.0
-    s = np.linalg.svd(points - points.mean(axis=0), compute_uv=False)
-    return float(s[1] / s[0]) if s[0] > 0 else 0.0
+    c = points - points.mean(axis=0)
+    sxx, syy, sxy = float(c[:, 0] @ c[:, 0]), float(c[:, 1] @ c[:, 1]), float(c[:, 0] @ c[:, 1])
+    half_trace, root = 0.5 * (sxx + syy), math.hypot(0.5 * (sxx - syy), sxy)
+    big, small = half_trace + root, max(half_trace - root, 0.0)
+    return math.sqrt(small / big) if big > 0 else 0.0
 
 
 def _normaliser(points: np.ndarray) -> np.ndarray:
@@ -77,7 +89,9 @@ def fit_dlt(template_xy: np.ndarray, image_px: np.ndarray) -> np.ndarray | None:
     return h / h[2, 2]
 
 
-def fit(template_xy: np.ndarray, image_px: np.ndarray, *, ransac_px: float | None = None) -> tuple[np.ndarray | None, np.ndarray]:
+def fit(
+    template_xy: np.ndarray, image_px: np.ndarray, *, ransac_px: float | None = None
+) -> tuple[np.ndarray | None, np.ndarray]:
     """Homography template -> image from >= 4 pairs; with ``ransac_px`` robustly. Returns (H or None, inlier mask)."""
     n = len(template_xy)
     none = np.zeros(n, dtype=bool)
@@ -111,7 +125,25 @@ class Guided:
     gate_px: float
 
 
-def _assign(h: np.ndarray, template_xy: np.ndarray, spots_px: np.ndarray, gate_px: float) -> np.ndarray | None:
+def _trimmed_fit(src: np.ndarray, dst: np.ndarray, inlier_px: float, rounds: int = 2) -> np.ndarray | None:
+    keep = np.ones(len(src), dtype=bool)
+    h = None
+    for _ in range(rounds):
+        h_new = fit_dlt(src[keep], dst[keep])
+        if h_new is None:
+            return h
+        h = h_new
+        r = np.linalg.norm(apply(h, src) - dst, axis=1)
+        new_keep = r <= max(inlier_px, 3.0 * float(np.median(r)))
+        if np.array_equal(new_keep, keep) or new_keep.sum() < 4:
+            break
+        keep = new_keep
+    return h
+
+
+def _assign(
+    h: np.ndarray, template_xy: np.ndarray, spots_px: np.ndarray, gate_px: float
+) -> np.ndarray | None:
     """One-to-one nearest assignment of projected template nodes to spots within the gate (-1: none)."""
     proj = apply(h, template_xy)
     if not np.all(np.isfinite(proj)):
@@ -137,8 +169,8 @@ def guided_match(
 ) -> Guided | None:
     """Project the template, assign spots one-to-one within the gate, refit H; repeat until stable.
 
-    Each refit is a RANSAC fit with the tight ``inlier_units`` threshold followed by a
-    least-squares fit on its inliers, so a few wrong assignments cannot bend H.
+    Each refit is a least-squares fit trimmed of the pairs off it by more than
+    ``inlier_units`` (and three median residuals), so a few wrong assignments cannot bend H.
     ``polish`` ends with OpenCV's Levenberg-Marquardt fit of the reprojection error on
     all matches. Gates and thresholds are in image lengths of one template unit.
     """
@@ -151,13 +183,12 @@ def guided_match(
         if spot_of is not None and np.array_equal(new, spot_of):
             break
         spot_of = new
-        src, dst = template_xy[matched], spots_px[new[matched]]
-        h_rob, inl = fit(src, dst, ransac_px=inlier_units * unit_px(h, np.zeros(2)))
-        if h_rob is None:
+        h_new = _trimmed_fit(
+            template_xy[matched], spots_px[new[matched]], inlier_units * unit_px(h, np.zeros(2))
+        )
+        if h_new is None:
             break
-        h = fit_dlt(src[inl], dst[inl]) if inl.sum() >= 5 else h_rob
-        if h is None:
-            h = h_rob
+        h = h_new
     spot_of = _assign(h, template_xy, spots_px, gate_units * unit_px(h, np.zeros(2)))
     if spot_of is None or not np.any(spot_of >= 0):
         return None
@@ -199,7 +230,9 @@ def template_symmetries(template_xy: np.ndarray, data: np.ndarray, tol: float = 
     return out
 
 
-def orientation_agreement(template_xy: np.ndarray, spots_up: np.ndarray, spot_of: np.ndarray, max_triples: int = 200) -> float:
+def orientation_agreement(
+    template_xy: np.ndarray, spots_up: np.ndarray, spot_of: np.ndarray, max_triples: int = 200
+) -> float:
     """Fraction of matched triangles whose signed area has the template's sign (1 = not mirrored).
 
     Triangles are taken over consecutive triples of the matched nodes in a fixed
@@ -210,7 +243,9 @@ def orientation_agreement(template_xy: np.ndarray, spots_up: np.ndarray, spot_of
         return 0.5
     rng = np.random.default_rng(len(idx))
     triples = idx[rng.integers(0, len(idx), size=(max_triples, 3))]
-    triples = triples[(triples[:, 0] != triples[:, 1]) & (triples[:, 1] != triples[:, 2]) & (triples[:, 0] != triples[:, 2])]
+    triples = triples[
+        (triples[:, 0] != triples[:, 1]) & (triples[:, 1] != triples[:, 2]) & (triples[:, 0] != triples[:, 2])
+    ]
     st = triangle_orientation(template_xy, triples)
     t = template_xy
     area = np.abs(

@@ -129,10 +129,15 @@ class PointMatch:
 class _Hypothesis:
     guided: hg.Guided
     score: float
+    tolerance_px: float
 
 
 def match_points(
-    spots_px: np.ndarray, template: LedTemplate, *, config: MatchConfig = MatchConfig(), rotation: float | None = None
+    spots_px: np.ndarray,
+    template: LedTemplate,
+    *,
+    config: MatchConfig = MatchConfig(),
+    rotation: float | None = None,
 ) -> PointMatch:
     """Match (m, 2) clean pixel centroids to the template. ``rotation``: the prior from ``predicted_rotation``."""
     ms: dict[str, float] = {}
@@ -143,7 +148,9 @@ def match_points(
     if m < config.min_spots:
         return PointMatch("too_few_leds", f"{m} usable light spots, at least {config.min_spots} are needed")
     if hg.spread_ratio(spots_px) < config.collinear_ratio:
-        return PointMatch("error", f"the {m} light spots lie on one line; no LED layout can be matched to them")
+        return PointMatch(
+            "error", f"the {m} light spots lie on one line; no LED layout can be matched to them"
+        )
     txy = template.xy_units()
     up = up_coordinates(spots_px)
     g_t, g_o = Graph.of(txy, nearest=config.nearest_scale), Graph.of(up, nearest=config.nearest_scale)
@@ -185,7 +192,9 @@ def match_points(
     direction_o = up[spot_of[0]] if spot_of[0] >= 0 else None
     if config.symmetry_hypotheses:
         t2 = time.perf_counter()
-        best, hyp_probability = _verify_symmetries(spot_of, txy, spots_px, template, config, ransac_px, rotation)
+        best, hyp_probability = _verify_symmetries(
+            spot_of, txy, spots_px, template, config, ransac_px, rotation
+        )
         ms["hypotheses"] = _lap(t2)
         if best is not None:
             h = best.guided.homography
@@ -205,23 +214,31 @@ def match_points(
     h = None
     if config.ransac:
         t4 = time.perf_counter()
-        spot_of, h = _ransac_filter(spot_of, txy, spots_px, ransac_px, refill=not config.refine, gate_units=config.gate_units)
+        spot_of, h = _ransac_filter(
+            spot_of, txy, spots_px, ransac_px, refill=not config.refine, gate_units=config.gate_units
+        )
         ms["ransac"] = _lap(t4)
 
     confidence = _soft_confidence(soft, spot_of)
     if config.refine:
         t5 = time.perf_counter()
-        candidates = [hg.guided_match(h, txy, spots_px, config.gate_units)] if h is not None else []
-        if best is not None:
-            candidates.append(best.guided)
-        scored = [
-            (_score(g, template, config, rotation), g)
+        candidates = [best.guided] if best is not None else []
+        if h is not None and (best is None or not np.array_equal(spot_of, best.guided.spot_of)):
+            candidates.append(hg.guided_match(h, txy, spots_px, config.gate_units))
+        kept = [
+            g
             for g in candidates
-            if g is not None and (not config.orientation or hg.preserves_orientation(g.homography, np.zeros(2)))
+            if g is not None
+            and (not config.orientation or hg.preserves_orientation(g.homography, np.zeros(2)))
         ]
+        tolerance = best.tolerance_px if best is not None else (_inlier_tolerance(kept) if kept else 1.0)
+        scored = [(_score(g, tolerance, config, rotation), g) for g in kept]
         if scored:
             _, guided = max(scored, key=lambda s: s[0])
-            guided = hg.guided_match(guided.homography, txy, spots_px, config.gate_units, polish=True) or guided
+            guided = (
+                hg.guided_match(guided.homography, txy, spots_px, config.gate_units, rounds=1, polish=True)
+                or guided
+            )
             h, spot_of = guided.homography, guided.spot_of
             confidence = _geometric_confidence(guided, hyp_probability)
             if config.orientation:
@@ -259,7 +276,7 @@ def _verify_symmetries(
     h1, _ = hg.fit(txy[matched], spots_px[spot_of[matched]], ransac_px=ransac_px)
     if h1 is None:
         return None, 0.0
-    hyps: list[_Hypothesis] = []
+    found: list[hg.Guided] = []
     for sym in _symmetries(template):
         s3 = np.eye(3)
         s3[:2, :2] = sym.matrix
@@ -267,11 +284,15 @@ def _verify_symmetries(
         if config.orientation and not hg.preserves_orientation(h, np.zeros(2)):
             continue
         guided = hg.guided_match(h, txy, spots_px, config.gate_units, rounds=2)
-        if guided is None or (config.orientation and not hg.preserves_orientation(guided.homography, np.zeros(2))):
+        if guided is None or (
+            config.orientation and not hg.preserves_orientation(guided.homography, np.zeros(2))
+        ):
             continue
-        hyps.append(_Hypothesis(guided, _score(guided, template, config, rotation)))
-    if not hyps:
+        found.append(guided)
+    if not found:
         return None, 0.0
+    tolerance = _inlier_tolerance(found)
+    hyps = [_Hypothesis(g, _score(g, tolerance, config, rotation), tolerance) for g in found]
     scores = np.array([hyp.score for hyp in hyps])
     weights = np.exp((scores - scores.max()) / 0.25)
     best = int(np.argmax(scores))
@@ -291,10 +312,22 @@ def _symmetries(template: LedTemplate) -> list[hg.Symmetry]:
 _SYMMETRY_CACHE: dict[int, tuple[LedTemplate, list[hg.Symmetry]]] = {}
 
 
-def _score(guided: hg.Guided, template: LedTemplate, config: MatchConfig, rotation: float | None) -> float:
-    """Inliers, less their mean squared residual in gates, plus the log-likelihood of the rotation prior."""
+def _inlier_tolerance(guided: list[hg.Guided]) -> float:
+    """Four times the median residual over all hypotheses' matches, at least 1 px: one scale for comparing them."""
+    r = np.concatenate([g.residual_px[g.spot_of >= 0] for g in guided])
+    return max(4.0 * float(np.median(r)), 1.0) if len(r) else 1.0
+
+
+def _score(guided: hg.Guided, tolerance_px: float, config: MatchConfig, rotation: float | None) -> float:
+    """Soft inlier count plus the log-likelihood of the rotation prior.
+
+    Each match counts 1 - (r / tolerance)^2 (at least 0): a spot that merely falls inside
+    the gate, like a glint near where a wrong hypothesis puts the direction LED, counts
+    next to nothing.
+    """
     ok = guided.spot_of >= 0
-    score = float(ok.sum()) - float(np.mean((guided.residual_px[ok] / guided.gate_px) ** 2)) if ok.any() else 0.0
+    r = guided.residual_px[ok]
+    score = float(np.sum(np.clip(1.0 - (r / tolerance_px) ** 2, 0.0, None)))
     if rotation is not None:
         j = hg.jacobian(guided.homography, np.zeros(2))
         fwd = j @ np.array([0.0, 1.0])
@@ -305,7 +338,13 @@ def _score(guided: hg.Guided, template: LedTemplate, config: MatchConfig, rotati
 
 
 def _ransac_filter(
-    spot_of: np.ndarray, txy: np.ndarray, spots_px: np.ndarray, ransac_px: float, *, refill: bool, gate_units: float
+    spot_of: np.ndarray,
+    txy: np.ndarray,
+    spots_px: np.ndarray,
+    ransac_px: float,
+    *,
+    refill: bool,
+    gate_units: float,
 ) -> tuple[np.ndarray, np.ndarray | None]:
     """Drop matches off the RANSAC homography; with ``refill`` give their nodes the nearest free spot in the gate."""
     matched = np.flatnonzero(spot_of >= 0)
@@ -379,10 +418,18 @@ def match_roi(roi: RoiResult, template: LedTemplate, *, config: MatchConfig = Ma
         rotation = predicted_rotation(roi, template) if config.heading_prior else None
         result = match_points(points[kept], template, config=config, rotation=rotation)
     except Exception as exc:  # a matcher bug must not take the chain down; the status names it
-        return NodeMatches(roi=roi, status="error", reason=f"matcher failed: {type(exc).__name__}: {exc}", method=config.name, **empty)
+        return NodeMatches(
+            roi=roi,
+            status="error",
+            reason=f"matcher failed: {type(exc).__name__}: {exc}",
+            method=config.name,
+            **empty,
+        )
     reason = "; ".join([r for r in [result.reason, *notes] if r]) or None
     if result.status != "ok":
-        return NodeMatches(roi=roi, status=result.status, reason=reason, method=config.name, ms=result.ms, **empty)
+        return NodeMatches(
+            roi=roi, status=result.status, reason=reason, method=config.name, ms=result.ms, **empty
+        )
     spot_of = [int(kept[j]) if j >= 0 else None for j in result.spot_of]
     nodes = [(float(points[j, 0]), float(points[j, 1])) if j is not None else None for j in spot_of]
     ms = dict(result.ms)

@@ -22,7 +22,9 @@ def predicted_rotation(roi: RoiResult, template: LedTemplate) -> float | None:
     if prior is None or prior.yaw is None or pose is None or camera is None or not math.isfinite(prior.yaw):
         return None
     centre = geodetic_to_enu(prior.lon, prior.lat, prior.h, pose.lon, pose.lat, pose.h).reshape(3)
-    ahead = body_to_enu([[0.0, template.unit_m]], prior.yaw, pitch_deg=prior.pitch or 0.0, roll_deg=prior.roll or 0.0)[0]
+    ahead = body_to_enu(
+        [[0.0, template.unit_m]], prior.yaw, pitch_deg=prior.pitch or 0.0, roll_deg=prior.roll or 0.0
+    )[0]
     px, depth = project_enu(np.stack([centre, centre + ahead]), pose_rotation(pose), camera)
     if not np.all(np.isfinite(px)) or np.any(depth <= 0):
         return None

@@ -63,7 +63,11 @@ def rrwm(
     if dmax <= 0.0:
         return np.zeros((n1, n2))
     walk = affinity * (1.0 / (dmax + float(degree.min()) * 1e-5))
-    v = np.full(n, 1.0 / n) if x0 is None else np.asarray(x0, float).reshape(n) / max(float(np.sum(x0)), 1e-300)
+    v = (
+        np.full(n, 1.0 / n)
+        if x0 is None
+        else np.asarray(x0, float).reshape(n) / max(float(np.sum(x0)), 1e-300)
+    )
     for _ in range(max_iter):
         w = walk @ v
         total = w.sum()

@@ -74,7 +74,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--template", help="LED template file (default: the project's lmuav-x4-19)")
     parser.add_argument("--name", default="matcher", help="service name in heartbeats")
     parser.add_argument("--no-heading-prior", action="store_true", help="ignore the telemetry heading")
-    parser.add_argument("--tau", type=float, default=MatchConfig.tau_deg, help="angular threshold of Eq. 8, degrees")
+    parser.add_argument(
+        "--tau", type=float, default=MatchConfig.tau_deg, help="angular threshold of Eq. 8, degrees"
+    )
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s matcher %(levelname)s %(message)s")
     try:

@@ -28,7 +28,11 @@ class SyntheticView:
 
 
 def view_homography(
-    rng: np.random.Generator, *, px_per_unit: float, tilt_deg: float, image_size: tuple[int, int] = (4000, 3000)
+    rng: np.random.Generator,
+    *,
+    px_per_unit: float,
+    tilt_deg: float,
+    image_size: tuple[int, int] = (4000, 3000),
 ) -> np.ndarray:
     """Template units -> pixels for a camera above the plane, tilted by ``tilt_deg``, random heading and position."""
     f = 3000.0
