@@ -146,11 +146,13 @@ class LedLink:
 class LedDriver:
     """Keeps the LED controller showing the wanted pattern and knows what it shows."""
 
-    def __init__(self, port: str, baud: int = BAUD, keepalive_s: float = 0.25, reconnect_s: float = 1.0) -> None:
+    def __init__(
+        self, port: str, baud: int = BAUD, keepalive_s: float = 0.25, reconnect_s: float = 1.0, brightness: int = 64
+    ) -> None:
         self.port, self.baud = port, baud
         self.keepalive_s, self.reconnect_s = keepalive_s, reconnect_s
         self.counters: Counter[str] = Counter()
-        self._wanted = Pattern(Mode.NO_FIX)
+        self._wanted = Pattern(Mode.NO_FIX, brightness)
         self._confirmed: Pattern | None = None
         self._confirmed_at = 0.0
         self._changed = threading.Event()

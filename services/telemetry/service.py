@@ -75,7 +75,7 @@ class TelemetryService:
         self.key = keys.telemetry(args.vehicle)
         self.core = TelemetryCore(self.config)
         self.source: Source = open_source(args.source, geoid_separation_m=args.geoid_separation_m)
-        self.driver = LedDriver(args.led_port, args.led_baud).start() if args.led_port else None
+        self.driver = LedDriver(args.led_port, args.led_baud, brightness=args.brightness).start() if args.led_port else None
         self.period = 1.0 / args.rate_hz
         self._next_publish = 0.0
         self._waiting_logged = False
