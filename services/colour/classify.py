@@ -3,12 +3,17 @@
 Paper 2.4.3: K-Means of all LEDs of one frame into four clusters, clusters named by their
 centres (white: bright and unsaturated, the others by dominant channel). Beyond the paper:
 
-- A code need not show all four colours (about 1.7 % of random codes lack one, and the
-  firmware may show fewer). Each K-Means centre is named by a hue rule relative to the
-  frame's white point, and clusters that get the same name merge, so a three-colour code
-  is not forced into four colours.
-- Every symbol gets a confidence from the margin between its own colour's centre and the
-  nearest other colour's centre, lowered where the LED's own hue disagrees with its cluster.
+- **Hue plane.** Clustering runs on the chromaticity of the light each LED adds (features.py),
+  as a point in the chromaticity plane around the frame's white point, its radius compressed
+  so that any clearly coloured spot lies on the unit circle. A WS2812 spot that is diluted by
+  blur or a bright background keeps its hue angle but loses radius, so in this plane the
+  four colours form compact clusters: white near the centre, red, green and blue 120 deg apart.
+- **Codes lacking colours.** About 1.7 % of random codes lack one of the four colours (the
+  firmware may show fewer). K-Means centres closer than ``merge_distance`` merge, and the
+  remaining clusters are named by a one-to-one assignment to the colours' hue directions, so
+  a three-colour code is not forced into four colours.
+- **Confidence.** Every symbol carries the margin between its own colour's centre and the
+  nearest other colour's centre, lowered where the LED's own hue names another colour.
 """
 
 from __future__ import annotations
@@ -22,22 +27,28 @@ from sklearn.cluster import KMeans
 from services.colour.features import CHROMA, N_FEATURES, SATURATION, VALUE
 
 WHITE, RED, GREEN, BLUE = 0, 1, 2, 3
-_PRIMARY_DIRECTIONS = np.eye(3) - 1.0 / 3.0
-"""Chromaticity directions from grey towards R, G and B (symbols 1, 2, 3)."""
+GREY = np.full(3, 1.0 / 3.0)
+_PLANE = np.array([[1.0, -1.0, 0.0], [1.0, 1.0, -2.0]]) / np.array([[np.sqrt(2.0)], [np.sqrt(6.0)]])
+"""Orthonormal basis of the chromaticity plane r + g + b = 1."""
+_PRIMARY_ANGLES = np.arctan2(*(_PLANE @ (np.eye(3) - 1.0 / 3.0)).T[:, ::-1].T)
+"""Hue angles of pure R, G, B in that plane."""
 
 
 @dataclass(frozen=True)
 class ClassifyConfig:
     n_clusters: int = 4
     mode: str = "merge"
-    """'merge': clusters named by hue and same-named clusters merged (codes lacking colours decode);
-    'paper': exactly four clusters, one per colour (white by brightness and saturation, the rest by channel)."""
-    white_saturation: float = 0.35
-    """Rim saturation below which a spot is white."""
-    white_chroma_radius: float = 0.08
-    """Chromaticity distance from the white point below which a spot is white."""
-    feature_weights: tuple[float, ...] = (0.5, 0.5, 0.5, 0.5, 0.5, 0.5, 2.0, 2.0, 2.0, 1.5, 0.25)
-    """Weight of each standardised feature in the K-Means space (chromaticity and saturation carry the colour)."""
+    """'merge': clusters in the hue plane, close ones merged, named one-to-one (codes lacking colours decode);
+    'paper': exactly four clusters of the paper's descriptors, one per colour (white by brightness and
+    saturation, the others by dominant channel)."""
+    colour_radius: float = 0.06
+    """Chromaticity distance from the white point at which a spot counts as fully coloured."""
+    white_radius: float = 0.45
+    """A cluster centre nearer the hue plane's centre than this (in units of colour_radius) is white."""
+    white_shift: float = 0.05
+    """Largest chromaticity offset of a white LED from grey (white-balance drift) used to find the white point."""
+    merge_distance: float = 0.35
+    """K-Means centres closer than this in the hue plane are one colour."""
     disagreement_factor: float = 0.3
     """Confidence multiplier of an LED whose own hue names another colour than its cluster."""
     n_init: int = 4
@@ -56,33 +67,46 @@ class ColourLabels:
     colours_present: tuple[int, ...]
 
 
-def hue_symbol(features: np.ndarray, white_point: np.ndarray, config: ClassifyConfig) -> tuple[int, float]:
-    """Colour of one descriptor by the hue rule, with a margin in [0, 1]."""
-    chroma = features[CHROMA]
-    sat = features[SATURATION]
-    v = chroma - white_point
-    radius = float(np.linalg.norm(v))
-    if sat < config.white_saturation or radius < config.white_chroma_radius:
-        margin = max(
-            (config.white_saturation - sat) / config.white_saturation,
-            (config.white_chroma_radius - radius) / config.white_chroma_radius,
-        )
-        return WHITE, float(np.clip(margin, 0.0, 1.0))
-    proj = _PRIMARY_DIRECTIONS @ v
-    order = np.argsort(proj)[::-1]
-    hue_margin = (proj[order[0]] - proj[order[1]]) / (radius + 1e-9)
-    white_margin = min(
-        (sat - config.white_saturation) / (1 - config.white_saturation),
-        (radius - config.white_chroma_radius) / config.white_chroma_radius,
-    )
+def hue_plane(features: np.ndarray, white_point: np.ndarray, colour_radius: float) -> np.ndarray:
+    """(n, 2): chromaticity relative to the white point, radius compressed to at most 1."""
+    rel = (features[:, CHROMA] - white_point) @ _PLANE.T
+    radius = np.linalg.norm(rel, axis=1, keepdims=True)
+    scale = np.minimum(radius / colour_radius, 1.0) / np.maximum(radius, 1e-12)
+    return rel * scale
+
+
+def name_point(p: np.ndarray, config: ClassifyConfig) -> tuple[int, float]:
+    """Colour of one hue-plane point, with a margin in [0, 1]."""
+    radius = float(np.linalg.norm(p))
+    if radius < config.white_radius:
+        return WHITE, (config.white_radius - radius) / config.white_radius
+    angle = np.arctan2(p[1], p[0])
+    gaps = np.abs(np.angle(np.exp(1j * (angle - _PRIMARY_ANGLES))))
+    order = np.argsort(gaps)
+    hue_margin = (gaps[order[1]] - gaps[order[0]]) / (2 * np.pi / 3)
+    white_margin = (radius - config.white_radius) / (1 - config.white_radius)
     return int(order[0]) + 1, float(np.clip(min(hue_margin, white_margin), 0.0, 1.0))
 
 
-def _standardise(features: np.ndarray, weights: np.ndarray) -> np.ndarray:
-    spread = features.std(axis=0)
-    # a feature that does not vary within the frame must not be blown up to noise
-    spread = np.maximum(spread, 0.02)
-    return (features - features.mean(axis=0)) / spread * weights
+def _name_clusters(centres: np.ndarray, config: ClassifyConfig) -> np.ndarray:
+    """One colour per cluster: white for the centre nearest the middle (if near enough), hues one-to-one."""
+    k = len(centres)
+    names = np.full(k, -1)
+    radius = np.linalg.norm(centres, axis=1)
+    white = int(np.argmin(radius))
+    coloured = list(range(k))
+    if radius[white] < config.white_radius:
+        names[white] = WHITE
+        coloured.remove(white)
+    if coloured:
+        angles = np.arctan2(centres[coloured, 1], centres[coloured, 0])
+        gaps = np.abs(np.angle(np.exp(1j * (angles[:, None] - _PRIMARY_ANGLES[None]))))
+        rows, cols = linear_sum_assignment(gaps)
+        for r, c in zip(rows, cols, strict=True):
+            names[coloured[r]] = c + 1
+        for r in set(range(len(coloured))) - set(rows.tolist()):  # more hue clusters than hues
+            names[coloured[r]] = int(np.argmin(gaps[r])) + 1
+    return names
 
 
 def _name_clusters_paper(centres: np.ndarray) -> np.ndarray:
@@ -94,11 +118,33 @@ def _name_clusters_paper(centres: np.ndarray) -> np.ndarray:
     names[white] = WHITE
     rest = [i for i in range(k) if i != white]
     if rest:
-        chroma = centres[rest][:, CHROMA]
-        rows, cols = linear_sum_assignment(-chroma)
+        rows, cols = linear_sum_assignment(-centres[rest][:, CHROMA])
         for r, c in zip(rows, cols, strict=True):
             names[rest[r]] = c + 1
     return names
+
+
+def _merge(space: np.ndarray, labels: np.ndarray, distance: float) -> np.ndarray:
+    """Merge the two nearest clusters while their centres are closer than ``distance``."""
+    labels = labels.copy()
+    while labels.max() > 0:
+        centres = np.array([space[labels == c].mean(axis=0) for c in range(labels.max() + 1)])
+        d = np.linalg.norm(centres[:, None] - centres[None], axis=2)
+        np.fill_diagonal(d, np.inf)
+        i, j = np.unravel_index(np.argmin(d), d.shape)
+        if d[i, j] >= distance:
+            break
+        i, j = min(i, j), max(i, j)
+        labels[labels == j] = i
+        labels[labels > j] -= 1
+    return labels
+
+
+def _kmeans(points: np.ndarray, k: int, config: ClassifyConfig) -> np.ndarray:
+    k = min(k, len(np.unique(points.round(9), axis=0)))
+    if k < 2:
+        return np.zeros(len(points), dtype=int)
+    return KMeans(n_clusters=k, n_init=config.n_init, random_state=config.random_state).fit(points).labels_
 
 
 def classify_colours(features: np.ndarray, config: ClassifyConfig = ClassifyConfig()) -> ColourLabels:
@@ -107,42 +153,36 @@ def classify_colours(features: np.ndarray, config: ClassifyConfig = ClassifyConf
     if feats.ndim != 2 or feats.shape[1] != N_FEATURES or len(feats) == 0:
         raise ValueError(f"features must be (n, {N_FEATURES}) with n >= 1, got {feats.shape}")
     n = len(feats)
-    grey = np.full(3, 1.0 / 3.0)
-    own = [hue_symbol(f, grey, config) for f in feats]
-    # the frame's white point: the chromaticity of its white LEDs (white balance drifts between frames)
-    whites = [i for i, (s, _) in enumerate(own) if s == WHITE]
-    white_point = feats[whites][:, CHROMA].mean(axis=0) if whites else grey
-    if whites:
-        own = [hue_symbol(f, white_point, config) for f in feats]
+    # the frame's white point: its least coloured LEDs (white balance drifts between frames)
+    whites = np.linalg.norm(feats[:, CHROMA] - GREY, axis=1) < config.white_shift
+    white_point = feats[whites][:, CHROMA].mean(axis=0) if whites.any() else GREY
+    plane = hue_plane(feats, white_point, config.colour_radius)
+    own = [name_point(p, config) for p in plane]
     hue_symbols = np.array([s for s, _ in own])
     hue_margin = np.array([m for _, m in own])
 
-    weights = np.asarray(config.feature_weights, dtype=np.float64)
-    space = _standardise(feats, weights)
-    k = min(config.n_clusters, n, len(np.unique(space.round(9), axis=0)))
-    if k >= 2:
-        km = KMeans(n_clusters=k, n_init=config.n_init, random_state=config.random_state).fit(space)
-        cluster = km.labels_
-    else:
-        cluster = np.zeros(n, dtype=int)
-    raw_centres = np.array([feats[cluster == c].mean(axis=0) for c in range(k)])
     if config.mode == "paper":
-        names = _name_clusters_paper(raw_centres)
+        space = (feats - feats.mean(axis=0)) / np.maximum(feats.std(axis=0), 1e-3)
+        labels = _kmeans(space, config.n_clusters, config)
+        centres = np.array([feats[labels == c].mean(axis=0) for c in range(labels.max() + 1)])
+        symbols = _name_clusters_paper(centres)[labels]
     else:
-        names = np.array([hue_symbol(c, white_point, config)[0] for c in raw_centres])
-    symbols = names[cluster]
+        space = plane
+        labels = _kmeans(space, config.n_clusters, config)
+        labels = _merge(space, labels, config.merge_distance)
+        centres = np.array([space[labels == c].mean(axis=0) for c in range(labels.max() + 1)])
+        symbols = _name_clusters(centres, config)[labels]
 
     present = tuple(sorted(set(symbols.tolist())))
-    centres = {c: space[symbols == c].mean(axis=0) for c in present}
+    colour_centres = {c: space[symbols == c].mean(axis=0) for c in present}
     confidence = np.ones(n)
     if len(present) > 1:
         for i in range(n):
-            d_own = np.linalg.norm(space[i] - centres[symbols[i]])
-            d_other = min(np.linalg.norm(space[i] - centres[c]) for c in present if c != symbols[i])
+            d_own = np.linalg.norm(space[i] - colour_centres[symbols[i]])
+            d_other = min(np.linalg.norm(space[i] - colour_centres[c]) for c in present if c != symbols[i])
             confidence[i] = max(0.0, (d_other - d_own) / (d_other + d_own + 1e-12))
     agree = hue_symbols == symbols
     confidence = np.where(agree, confidence, confidence * config.disagreement_factor)
-    # a single-colour frame has no contrast to measure: its confidence is the hue rule's own
-    if len(present) == 1:
+    if len(present) == 1:  # no contrast within the frame: the hue rule's own margin
         confidence = np.where(agree, hue_margin, 0.0)
-    return ColourLabels(symbols.astype(int), np.clip(confidence, 0.0, 1.0), hue_symbols, k, present)
+    return ColourLabels(symbols.astype(int), np.clip(confidence, 0.0, 1.0), hue_symbols, int(labels.max() + 1), present)

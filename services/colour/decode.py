@@ -63,7 +63,7 @@ class DecodeConfig:
     features: FeatureConfig = field(default_factory=FeatureConfig)
     classify: ClassifyConfig = field(default_factory=ClassifyConfig)
     verify: VerifyConfig = field(default_factory=VerifyConfig)
-    min_symbol_confidence: float = 0.3
+    min_symbol_confidence: float = 0.45
     fill_hidden_digit: bool = True
     """One hidden data LED is filled from the check digit (results.md); check_ok is then null."""
     min_filled_confidence: float = 0.5

@@ -2,6 +2,9 @@
 whole mask, then mean/median RGB, normalised chromaticity and HSV saturation/value.
 
 The rim is preferred because a WS2812 spot's core saturates towards white while its rim keeps the hue.
+Beyond the paper, the descriptors are taken of the light the LED *adds*: an LED's emission adds to
+the ground behind it, so over bright ground a red rim is only a little redder than its surroundings.
+The local background (median of a thin band just outside the spot) is subtracted first.
 """
 
 from __future__ import annotations
@@ -34,6 +37,11 @@ class FeatureConfig:
     saturated_level: int = 250
     """A pixel with every channel at or above this is clipped white and tells nothing of the hue."""
     min_unsaturated_pixels: int = 3
+    background_gap_px: int = 2
+    """The background band starts this far outside the spot's mask..."""
+    background_width_px: int = 2
+    """...and is this wide."""
+    subtract_background: bool = True
 
 
 @dataclass(frozen=True)
@@ -71,8 +79,8 @@ def spot_bgr_pixels(
     crop: np.ndarray,
     crop_origin: tuple[int, int],
     config: FeatureConfig,
-) -> tuple[np.ndarray, str]:
-    """BGR values (n, 3) of the spot's ring (or mask) pixels inside ``crop``."""
+) -> tuple[np.ndarray, str, np.ndarray | None]:
+    """BGR values (n, 3) of the spot's ring (or mask) pixels inside ``crop``, and the local background BGR."""
     pts = np.asarray(pixels, dtype=np.int64).reshape(-1, 2)
     if len(pts) == 0:
         raise SpotPixelsError("spot has no pixels")
@@ -82,23 +90,40 @@ def spot_bgr_pixels(
     if not inside.any():
         raise SpotPixelsError("spot pixels lie outside the ROI crop")
     local = local[inside]
-    x0, y0 = local.min(axis=0)
-    x1, y1 = local.max(axis=0) + 1
-    # one pixel of border so erosion sees the mask edge
-    m = np.zeros((y1 - y0 + 2, x1 - x0 + 2), np.uint8)
-    m[local[:, 1] - y0 + 1, local[:, 0] - x0 + 1] = 1
+    pad = 1 + config.background_gap_px + config.background_width_px
+    x0, y0 = local.min(axis=0) - pad
+    x1, y1 = local.max(axis=0) + 1 + pad
+    m = np.zeros((y1 - y0, x1 - x0), np.uint8)
+    m[local[:, 1] - y0, local[:, 0] - x0] = 1
     ring, source = ring_mask(m, config.ring_layers, config.min_ring_pixels)
     ys, xs = np.nonzero(ring)
-    return crop[ys + y0 - 1, xs + x0 - 1].reshape(-1, 3), source
+    values = crop[ys + y0, xs + x0].reshape(-1, 3)
+    background = None
+    if config.subtract_background:
+        inner = cv2.dilate(m, _CROSS, iterations=config.background_gap_px)
+        outer = cv2.dilate(inner, _CROSS, iterations=config.background_width_px)
+        band_y, band_x = np.nonzero(outer > inner)
+        band_x, band_y = band_x + x0, band_y + y0
+        inside = (band_x >= 0) & (band_x < w) & (band_y >= 0) & (band_y < h)
+        if inside.sum() >= 4:
+            background = np.median(crop[band_y[inside], band_x[inside]].reshape(-1, 3), axis=0)
+    return values, source, background
 
 
-def colour_features(bgr: np.ndarray, config: FeatureConfig = FeatureConfig(), source: str = "mask") -> SpotColour:
-    """Descriptor of a set of BGR pixels; clipped-white pixels are left out when enough others remain."""
+def colour_features(
+    bgr: np.ndarray,
+    config: FeatureConfig = FeatureConfig(),
+    source: str = "mask",
+    background: np.ndarray | None = None,
+) -> SpotColour:
+    """Descriptor of a set of BGR pixels (less ``background``); clipped-white pixels are left out when enough others remain."""
     bgr = np.asarray(bgr, dtype=np.uint8).reshape(-1, 3)
     if len(bgr) == 0:
         raise SpotPixelsError("no pixels to describe")
     saturated = (bgr >= config.saturated_level).all(axis=1)
     use = bgr[~saturated] if (~saturated).sum() >= config.min_unsaturated_pixels else bgr
+    if background is not None:
+        use = np.clip(use.astype(np.float64) - np.asarray(background, np.float64), 0, 255).astype(np.uint8)
     rgb = use[:, ::-1].astype(np.float64) / 255.0
     mean = rgb.mean(axis=0)
     median = np.median(rgb, axis=0)
@@ -116,5 +141,5 @@ def spot_colour(
     crop_origin: tuple[int, int],
     config: FeatureConfig = FeatureConfig(),
 ) -> SpotColour:
-    bgr, source = spot_bgr_pixels(pixels, crop, crop_origin, config)
-    return colour_features(bgr, config, source)
+    bgr, source, background = spot_bgr_pixels(pixels, crop, crop_origin, config)
+    return colour_features(bgr, config, source, background)
