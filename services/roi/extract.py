@@ -146,7 +146,13 @@ def extract_roi(
     try:
         spots = _detector(config).detect(
             crop,
-            SpotScale(spacing_px=geometry.min_spacing_px, array_radius_px=geometry.array_radius_px, expected_spots=template.n_leds),
+            SpotScale(
+                spacing_px=geometry.min_spacing_px,
+                array_radius_px=geometry.array_radius_px,
+                expected_spots=template.n_leds,
+                prior_xy=(geometry.center_px[0] - x0, geometry.center_px[1] - y0),
+                prior_sigma_px=geometry.sigma_px,
+            ),
         )
     except ValueError as exc:  # a plugged-in segmenter's bad output
         return done("error", f"{frame.frame}: spot detector {config.detector}: {exc}")

@@ -47,6 +47,8 @@ class RoiGeometry:
     min_spacing_px: float
     """Smallest LED spacing after foreshortening by the viewing angle."""
     array_radius_px: float
+    sigma_px: tuple[float, float]
+    """One-sigma uncertainty of the centre in x and y: the unclipped box's half size beyond the array, over k."""
 
 
 class OutsideImage(ValueError):
@@ -138,6 +140,8 @@ def project_roi(
 
     x0, y0 = px.min(axis=0) - margin_px
     x1, y1 = px.max(axis=0) + margin_px
+    half_x = max(1.0, (x1 - x0) / 2 - margin_px)
+    half_y = max(1.0, (y1 - y0) / 2 - margin_px)
     cx0, cy0 = max(0.0, math.floor(x0)), max(0.0, math.floor(y0))
     cx1, cy1 = min(float(camera.width), math.ceil(x1) + 1.0), min(float(camera.height), math.ceil(y1) + 1.0)
     if cx1 - cx0 < 1 or cy1 - cy0 < 1:
@@ -160,4 +164,8 @@ def project_roi(
         spacing_px=spacing_px,
         min_spacing_px=spacing_px * foreshortening,
         array_radius_px=template.extent_radius_m() * px_per_m,
+        sigma_px=(
+            max(1.0, (half_x - template.extent_radius_m() * px_per_m) / uncertainty.k),
+            max(1.0, (half_y - template.extent_radius_m() * px_per_m) / uncertainty.k),
+        ),
     )

@@ -39,6 +39,10 @@ class SpotScale:
     """Radius of the whole array's image."""
     expected_spots: int | None = None
     """How many LEDs the template has (to choose between candidate clusters)."""
+    prior_xy: tuple[float, float] | None = None
+    """The projected prior centre in crop pixels."""
+    prior_sigma_px: tuple[float, float] | None = None
+    """One-sigma uncertainty of that centre in x and y (pixels)."""
 
 
 @dataclass
@@ -147,7 +151,13 @@ class ClassicalConfig:
     coarse_above_px: int = 250_000
     """Crops larger than this are searched coarse to fine: find the array's cluster on a reduced image,
     then detect spots at full resolution in a window around each candidate."""
-    coarse_candidates: int = 3
+    coarse_candidates: int = 4
+    led_fraction: float = 0.78
+    """A spot's brightest pixel must reach this fraction of the ROI's brightest (LEDs are near clipping)."""
+    coarse_led_fraction: float = 0.9
+    min_blob_ratio: float = 0.12
+    """The weaker curvature of a peak must be at least this fraction of the stronger (edges are ~0)."""
+    """Pixels this close to the ROI's brightest count towards a cluster in the coarse search."""
 
 
 class ClassicalSpotDetector:
@@ -160,60 +170,72 @@ class ClassicalSpotDetector:
         if crop_bgr.size == 0:
             return []
         h, w = crop_bgr.shape[:2]
+        value = brightness(crop_bgr)
+        top = float(value.max())
+        led_floor = self.config.led_fraction * top
         if h * w <= self.config.coarse_above_px or not scale.array_radius_px:
-            return self._detect_full(crop_bgr, scale)
+            return self._detect_full(crop_bgr, value, scale, led_floor)
         best: list[Spot] = []
-        best_key = (-1, -1.0)
-        for x0, y0, x1, y1 in self.candidate_windows(crop_bgr, scale):
-            spots = self._detect_full(crop_bgr[y0:y1, x0:x1], scale)
+        best_key = -math.inf
+        want = scale.expected_spots or 0
+        for (x0, y0, x1, y1), prior_cost in self.candidate_windows(value, scale, self.config.coarse_led_fraction * top):
+            spots = self._detect_full(crop_bgr[y0:y1, x0:x1], value[y0:y1, x0:x1], scale, led_floor)
             for spot in spots:
                 spot.x += x0
                 spot.y += y0
                 spot.bbox = (spot.bbox[0] + x0, spot.bbox[1] + y0, spot.bbox[2] + x0, spot.bbox[3] + y0)
                 spot.pixels = spot.pixels + np.array([x0, y0], np.int32)
-            want = scale.expected_spots or len(spots)
-            key = (min(len(spots), want), float(sum(s.score for s in spots)))
+            # as many spots as the template has LEDs, and no more, near where the prior says
+            n = len(spots)
+            key = (min(n, want) if want else n) - 0.5 * max(0, n - want - 3) * bool(want) - prior_cost
             if key > best_key:
                 best, best_key = spots, key
         return best
 
-    def candidate_windows(self, crop_bgr: np.ndarray, scale: SpotScale) -> list[tuple[int, int, int, int]]:
-        """Windows (x0, y0, x1, y1) around the brightest array-sized clusters, found on a reduced image."""
+    def candidate_windows(self, value: np.ndarray, scale: SpotScale, led_floor: float) -> list[tuple[tuple[int, int, int, int], float]]:
+        """Windows around the densest clusters of LED-bright, locally contrasted pixels, with a prior cost.
+
+        The density is counted over the array's image size on a reduced grid and weighed by a gaussian
+        around the projected prior (crop centre and a third of its half size when the scale gives none).
+        """
         cfg = self.config
-        h, w = crop_bgr.shape[:2]
+        h, w = value.shape
         radius = float(scale.array_radius_px or 0.0)
         spacing = scale.spacing_px or cfg.default_spacing_px
-        factor = max(1, int(min(radius / 5.0, math.sqrt(h * w / 60_000.0))))
-        small = brightness(cv2.resize(crop_bgr, (max(1, w // factor), max(1, h // factor)), interpolation=cv2.INTER_AREA))
-        r_small = max(1.0, radius / factor)
-        k_bg = _odd(np.clip(4 * r_small + 3, 5, 101))
-        background = cv2.morphologyEx(small, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_RECT, (k_bg, k_bg)))
-        energy = cv2.subtract(small, background).astype(np.float32)
-        k_sum = _odd(2 * r_small + 1)
-        energy = cv2.boxFilter(energy, -1, (k_sum, k_sum), normalize=False)
-        suppress = _odd(4 * r_small + 1)
-        peaks = (energy >= cv2.dilate(energy, cv2.getStructuringElement(cv2.MORPH_RECT, (suppress, suppress)))) & (energy > 0)
+        k_bg = _odd(np.clip(1.6 * spacing + 4, 7, 81))
+        background = cv2.morphologyEx(value, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_RECT, (k_bg, k_bg)))
+        bright = cv2.compare(value, led_floor, cv2.CMP_GE) & cv2.compare(cv2.subtract(value, background), cfg.min_contrast * 2, cv2.CMP_GE)
+        factor = max(1, int(radius / 4.0))
+        density = cv2.resize(bright, (max(1, w // factor), max(1, h // factor)), interpolation=cv2.INTER_AREA).astype(np.float32)
+        k_sum = _odd(2 * radius / factor + 1)
+        density = cv2.boxFilter(density, -1, (k_sum, k_sum), normalize=False)
+        sh, sw = density.shape
+        yy, xx = np.mgrid[0:sh, 0:sw]
+        px, py = scale.prior_xy or (w / 2.0, h / 2.0)
+        sx, sy = scale.prior_sigma_px or (w / 6.0, h / 6.0)
+        sig_x, sig_y = max(1.0, sx / factor), max(1.0, sy / factor)
+        prior_cost = 0.5 * (((xx + 0.5) - px / factor) / sig_x) ** 2 + 0.5 * (((yy + 0.5) - py / factor) / sig_y) ** 2
+        score = density * np.exp(-0.5 * prior_cost)
+        suppress = _odd(4 * radius / factor + 1)
+        peaks = (score >= cv2.dilate(score, cv2.getStructuringElement(cv2.MORPH_RECT, (suppress, suppress)))) & (score > 0)
         ys, xs = np.nonzero(peaks)
         if len(xs) == 0:
             return []
-        order = np.argsort(-energy[ys, xs])[: cfg.coarse_candidates]
-        top = energy[ys[order[0]], xs[order[0]]]
-        half = cfg.gate_slack * radius + 3 * spacing + 2 * factor + 4
+        order = np.argsort(-score[ys, xs])[: cfg.coarse_candidates]
+        half = cfg.gate_slack * radius + 3 * spacing + factor + 4
         windows = []
         for i in order:
-            if energy[ys[i], xs[i]] < 0.25 * top:
-                break
             cx, cy = (xs[i] + 0.5) * factor, (ys[i] + 0.5) * factor
-            windows.append((max(0, int(cx - half)), max(0, int(cy - half)), min(w, int(cx + half) + 1), min(h, int(cy + half) + 1)))
+            box = (max(0, int(cx - half)), max(0, int(cy - half)), min(w, int(cx + half) + 1), min(h, int(cy + half) + 1))
+            windows.append((box, float(prior_cost[ys[i], xs[i]])))
         return windows
 
-    def _detect_full(self, crop_bgr: np.ndarray, scale: SpotScale) -> list[Spot]:
+    def _detect_full(self, crop_bgr: np.ndarray, value: np.ndarray, scale: SpotScale, led_floor: float) -> list[Spot]:
         cfg = self.config
         if crop_bgr.size == 0:
             return []
         spacing = scale.spacing_px if scale.spacing_px and math.isfinite(scale.spacing_px) else cfg.default_spacing_px
         spacing = float(np.clip(spacing, 1.5, 200.0))
-        value = brightness(crop_bgr)
 
         k_bg = _odd(np.clip(1.6 * spacing + 4, 7, 81))
         background = cv2.morphologyEx(value, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_RECT, (k_bg, k_bg)))
@@ -238,11 +260,14 @@ class ClassicalSpotDetector:
         seed_xy = seed_xy[1:]
         seed_ix = np.rint(seed_xy).astype(int)
         seed_peak = smooth[seed_ix[:, 1], seed_ix[:, 0]]
+        # an LED is among the brightest things in the ROI: its brightest pixel near the seed must reach the floor
+        seed_max = cv2.dilate(value, cv2.getStructuringElement(cv2.MORPH_RECT, (3, 3)))[seed_ix[:, 1], seed_ix[:, 0]]
+        seed_comp_ok = (seed_max >= led_floor) & self._is_blob(smooth, seed_ix)
 
         low = max(0.5 * cfg.min_contrast, 0.4 * threshold)
         support = (smooth >= low).astype(np.uint8)
         _, comp, comp_stats, _ = cv2.connectedComponentsWithStats(support, connectivity=8)
-        seed_comp = comp[seed_ix[:, 1], seed_ix[:, 0]]
+        seed_comp = np.where(seed_comp_ok, comp[seed_ix[:, 1], seed_ix[:, 0]], 0)
         spot_sigma = max(1.0, 0.3 * spacing)
         max_extent = cfg.max_spot_spacings * spacing + 3
         spots: list[Spot] = []
@@ -290,6 +315,21 @@ class ClassicalSpotDetector:
             spots = gate_to_array(spots, cfg.gate_slack * scale.array_radius_px + 2 * spacing)
         return spots
 
+
+    def _is_blob(self, smooth: np.ndarray, seed_ix: np.ndarray) -> np.ndarray:
+        """Peaks curved in every direction (Hessian eigenvalues both clearly negative): rejects seeds on
+        bright edges and lines, whose curvature along the ridge is nearly zero."""
+        h, w = smooth.shape
+        x = np.clip(seed_ix[:, 0], 1, w - 2)
+        y = np.clip(seed_ix[:, 1], 1, h - 2)
+        c = smooth[y, x]
+        dxx = smooth[y, x + 1] + smooth[y, x - 1] - 2 * c
+        dyy = smooth[y + 1, x] + smooth[y - 1, x] - 2 * c
+        dxy = 0.25 * (smooth[y + 1, x + 1] + smooth[y - 1, x - 1] - smooth[y + 1, x - 1] - smooth[y - 1, x + 1])
+        half_trace = 0.5 * (dxx + dyy)
+        root = np.sqrt(np.maximum(0.25 * (dxx - dyy) ** 2 + dxy**2, 0.0))
+        strong, weak = half_trace - root, half_trace + root
+        return (strong < 0) & (weak <= self.config.min_blob_ratio * strong)
 
 def gate_to_array(spots: list[Spot], radius_px: float) -> list[Spot]:
     """Keep the spots within ``radius_px`` of the densest cluster's centre (the array), drop far glints."""
