@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from functools import cache
 from pathlib import Path
 from typing import Literal
@@ -12,6 +13,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 DEFAULT_TEMPLATE_PATH = Path(__file__).with_name("led_template_default.json")
 DEFAULT_TEMPLATE_NAME = "lmuav-x4-19"
+MAX_LEVER_ARM_M = 3.0
+"""Larger offsets between the GNSS antenna and the LED array are a unit mistake (mm for m), not a drone."""
 
 
 class TemplateError(ValueError):
@@ -45,6 +48,10 @@ class LedTemplate(BaseModel):
 
     @model_validator(mode="after")
     def _check_layout(self) -> LedTemplate:
+        if any(not math.isfinite(v) or abs(v) > MAX_LEVER_ARM_M for v in self.lever_arm_m):
+            raise ValueError(f"lever_arm_m {self.lever_arm_m} must be finite metres within ±{MAX_LEVER_ARM_M}")
+        if any(not all(math.isfinite(v) for v in led.xy) for led in self.leds):
+            raise ValueError("LED positions must be finite numbers")
         idx = [led.index for led in self.leds]
         if sorted(idx) != list(range(len(idx))):
             raise ValueError(f"LED indices must be 0..{len(idx) - 1} each once, got {sorted(idx)}")
