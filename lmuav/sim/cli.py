@@ -39,6 +39,7 @@ def flight(
     range_m: str | None = typer.Option(None, "--range", help="Observer-target distance MIN,MAX in metres (overrides the preset)."),
     aerial: Path | None = typer.Option(None, help="Folder of aerial photos (default ../shared/data/aerial or $LMUAV_AERIAL)."),
     force: bool = typer.Option(False, "--force", help="Replace the contents of a non-empty OUT."),
+    workers: int = typer.Option(2, help="Render frames in this many processes (the result does not depend on it)."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar or summary."),
 ) -> None:
     """The paper's cross-flight-line experiment: frames, 5 Hz telemetry, the observer's measured poses, truth."""
@@ -46,7 +47,7 @@ def flight(
 
     summary = simulate_flight(
         out, seed, control_points, frames_per_point, terrain, camera, difficulty, template, scale,
-        _range(range_m), aerial, force, show_progress=not quiet,
+        _range(range_m), aerial, force, show_progress=not quiet, workers=workers,
     )
     if quiet:
         return

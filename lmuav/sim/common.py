@@ -79,6 +79,23 @@ def load_aerial(path: Path, reduce: int = 1) -> np.ndarray:
 # ---------------------------------------------------------------- ground plane seen by a camera
 
 
+def scale_camera(camera: CameraIntrinsics, scale: float) -> CameraIntrinsics:
+    """The same camera at a fraction of its resolution (same field of view; pixel centres stay consistent)."""
+    w, h = max(1, round(camera.width * scale)), max(1, round(camera.height * scale))
+    sx, sy = w / camera.width, h / camera.height
+    return camera.model_copy(
+        update={"width": w, "height": h, "fx": camera.fx * sx, "fy": camera.fy * sy,
+                "cx": (camera.cx + 0.5) * sx - 0.5, "cy": (camera.cy + 0.5) * sy - 0.5}
+    )
+
+
+def crop_camera(camera: CameraIntrinsics, x0: int, y0: int, x1: int, y1: int) -> CameraIntrinsics:
+    """The camera whose image is the crop [x0:x1, y0:y1] of this one's."""
+    return camera.model_copy(update={"width": x1 - x0, "height": y1 - y0, "cx": camera.cx - x0, "cy": camera.cy - y0})
+
+
+
+
 @dataclass(frozen=True)
 class GroundTexture:
     """A photo laid flat on the ground: its centre at ``centre_en`` (metres, the camera's ENU frame),
@@ -191,19 +208,20 @@ def add_sensor_noise(lin: np.ndarray, rng: np.random.Generator, sensor: Sensor) 
 
 
 class DisplayNoise:
-    """Cheap full-frame noise for display-encoded images: a pre-drawn Gaussian field, tiled with a random
-    offset each frame. Used where the image stays in sRGB (the background far from the target)."""
+    """Cheap full-frame noise for display-encoded images: a pre-drawn Gaussian field (a tile repeated over the
+    frame size plus a margin), cut at a random offset each frame. Used where the image stays in sRGB (the
+    background away from the target); sRGB's gamma roughly equalises shot noise, so one sigma fits all levels."""
 
-    def __init__(self, rng: np.random.Generator, sigma: float, tile: int = 1031) -> None:
-        self.field = (rng.standard_normal((tile, tile, 3)) * sigma).round().clip(-127, 127).astype(np.int16)
-        self.tile = tile
+    def __init__(self, rng: np.random.Generator, sigma: float, shape: tuple[int, int], tile: int = 1031, margin: int = 256) -> None:
+        cell = (rng.standard_normal((tile, tile, 3)) * sigma).round().clip(-127, 127).astype(np.int8)
+        h, w = shape[0] + margin, shape[1] + margin
+        self.field = np.tile(cell, (h // tile + 1, w // tile + 1, 1))[:h, :w]
+        self.margin = margin
 
     def apply(self, img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         h, w = img.shape[:2]
-        oy, ox = (int(v) for v in rng.integers(0, self.tile, 2))
-        reps = ((h + oy) // self.tile + 1, (w + ox) // self.tile + 1, 1)
-        noise = np.tile(self.field, reps)[oy:oy + h, ox:ox + w]
-        return np.clip(img.astype(np.int16) + noise, 0, 255).astype(np.uint8)
+        oy, ox = (int(v) for v in rng.integers(0, self.margin, 2))
+        return cv2.add(img, self.field[oy:oy + h, ox:ox + w], dtype=cv2.CV_8U)
 
 
 def encode_jpeg(img: np.ndarray, quality: int) -> bytes:

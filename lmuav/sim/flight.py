@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import multiprocessing
+import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,11 +23,22 @@ from lmuav.sim.common import (
 )
 from lmuav.sim.presets import camera_preset, difficulty_preset
 from lmuav.sim.render import FlightRenderer
-from lmuav.sim.scenario import TERRAINS, plan_flight
+from lmuav.sim.scenario import TERRAINS, FlightPlan, plan_flight
 from schemas.camera import CameraPose
 from schemas.dataset import FrameRecord, TelemetryRecord
 from schemas.led_template import DEFAULT_TEMPLATE_NAME, TemplateError, load_template
 from schemas.optical_code import DEFAULT_CODE
+
+_JOB: tuple[FlightRenderer, FlightPlan, Path] | None = None
+"""What the frame renderer needs, set before the worker processes are forked."""
+
+
+def _render_frame(job: tuple[int, np.random.SeedSequence, str]) -> dict:
+    index, seq, name = job
+    renderer, plan, out = _JOB
+    image, truth = renderer.render(plan.shots[index], np.random.default_rng(seq))
+    write_image(out / name, image, renderer.sensor.jpeg_quality)
+    return truth
 
 
 @dataclass
@@ -64,6 +77,7 @@ def simulate_flight(
     aerial: Path | None = None,
     force: bool = False,
     show_progress: bool = True,
+    workers: int = 2,
 ) -> FlightSummary:
     if terrain not in TERRAINS:
         raise UserError(f"unknown terrain {terrain!r}; choose one of {', '.join(TERRAINS)}")
@@ -112,16 +126,28 @@ def simulate_flight(
     write_jsonl(out / "telemetry.jsonl", [TelemetryRecord.model_validate(r) for r in plan.telemetry])
 
     frames, truths = [], []
-    frame_seqs = frames_seq.spawn(len(plan.shots))
     width = max(4, len(str(len(plan.shots))))
-    with progress_bar(f"rendering {len(plan.shots)} frames", len(plan.shots), show_progress) as advance:
-        for shot, seq in zip(plan.shots, frame_seqs, strict=True):
-            name = f"frames/{shot.index + 1:0{width}d}.jpg"
-            image, truth = renderer.render(shot, np.random.default_rng(seq))
-            write_image(out / name, image, renderer.sensor.jpeg_quality)
-            frames.append(FrameRecord(frame=name, t=round(shot.t, 3), camera=_rounded_pose(shot.measured_pose)))
-            truths.append({"frame": name, **truth})
-            advance()
+    names = [f"frames/{shot.index + 1:0{width}d}.jpg" for shot in plan.shots]
+    jobs = list(zip(range(len(plan.shots)), frames_seq.spawn(len(plan.shots)), names, strict=True))
+    global _JOB
+    _JOB = (renderer, plan, out)
+    workers = max(1, min(workers, len(jobs), os.cpu_count() or 1))
+    with progress_bar(f"rendering {len(jobs)} frames", len(jobs), show_progress) as advance:
+        if workers == 1:
+            results = (_render_frame(job) for job in jobs)
+            for shot, name, truth in zip(plan.shots, names, results, strict=True):
+                frames.append(FrameRecord(frame=name, t=round(shot.t, 3), camera=_rounded_pose(shot.measured_pose)))
+                truths.append({"frame": name, **truth})
+                advance()
+        else:
+            # fork: workers inherit the renderer (textures, noise field) without pickling; seeds are per frame,
+            # so the dataset does not depend on the number of workers
+            with multiprocessing.get_context("fork").Pool(workers) as pool:
+                for shot, name, truth in zip(plan.shots, names, pool.imap(_render_frame, jobs), strict=True):
+                    frames.append(FrameRecord(frame=name, t=round(shot.t, 3), camera=_rounded_pose(shot.measured_pose)))
+                    truths.append({"frame": name, **truth})
+                    advance()
+    _JOB = None
     write_jsonl(out / "frames.jsonl", frames)
     write_jsonl(out / "truth.jsonl", truths)
     return FlightSummary(

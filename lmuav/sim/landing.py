@@ -348,7 +348,8 @@ def render_one(index: int, seed: int, diff: LandingDifficulty, photos: list[tupl
         tags["motion_blur_px"] = length
     out = linear_to_srgb(lin)
     level = 0.2 if lighting != "shade" else 0.08
-    noise = DisplayNoise(rng, Sensor().display_sigma(level) * (1.8 if lighting in ("shade", "indoor") else 1.0), tile=509)
+    noise = DisplayNoise(rng, Sensor().display_sigma(level) * (1.8 if lighting in ("shade", "indoor") else 1.0),
+                         out.shape[:2], tile=257, margin=64)
     out = noise.apply(out, rng)
     quality = int(rng.integers(diff.jpeg_quality[0], diff.jpeg_quality[1] + 1))
     tags.update(jpeg_quality=quality, visible_markers=visible_count, blur_px=round(blur, 2))

@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 
 from lmuav.errors import UserError
+from lmuav.sim.common import scale_camera
 from schemas.camera import CameraIntrinsics
 
 CAMERAS: dict[str, CameraIntrinsics] = {
@@ -25,21 +26,7 @@ def camera_preset(name: str, scale: float = 1.0) -> CameraIntrinsics:
         raise UserError(f"unknown camera {name!r}; choose one of {', '.join(CAMERAS)}")
     if not 0.05 <= scale <= 1.0:
         raise UserError(f"--scale {scale} is outside 0.05..1")
-    cam = CAMERAS[name]
-    if scale == 1.0:
-        return cam
-    w, h = round(cam.width * scale), round(cam.height * scale)
-    sx, sy = w / cam.width, h / cam.height
-    return cam.model_copy(
-        update={
-            "width": w,
-            "height": h,
-            "fx": cam.fx * sx,
-            "fy": cam.fy * sy,
-            "cx": (cam.cx + 0.5) * sx - 0.5,
-            "cy": (cam.cy + 0.5) * sy - 0.5,
-        }
-    )
+    return CAMERAS[name] if scale == 1.0 else scale_camera(CAMERAS[name], scale)
 
 
 @dataclass(frozen=True)

@@ -22,8 +22,10 @@ from lmuav.sim.common import (
     GroundTexture,
     Sensor,
     add_sensor_noise,
+    crop_camera,
     linear_to_srgb,
     render_ground,
+    scale_camera,
     srgb_gain_lut,
     srgb_to_linear,
 )
@@ -115,7 +117,7 @@ class FlightRenderer:
         self.scale = scale
         self.led_spread = np.exp(rng.normal(0.0, 0.12, (template.n_leds, 3))).astype(np.float32)
         self.sensor = Sensor(jpeg_quality=int(rng.integers(difficulty.jpeg_quality[0], difficulty.jpeg_quality[1] + 1)))
-        self.display_noise = DisplayNoise(rng, self.sensor.display_sigma())
+        self.display_noise = DisplayNoise(rng, self.sensor.display_sigma(), (camera.height, camera.width))
         xy = template.xy_m()
         dist = np.linalg.norm(xy, axis=1)
         self.under_prop = np.array(
@@ -172,11 +174,9 @@ class FlightRenderer:
             rotation_deg=cp.texture_rotation_deg,
         )
         ground_z = cp.ground_h - pose.h
-        frame = render_ground(cam, rot, ground_z, texture)
-        frame = cv2.LUT(frame, srgb_gain_lut(exposure * wb, veil))
+        lut = srgb_gain_lut(exposure * wb, veil)
         kernel = _motion_kernel(nuis["motion_blur_px"], rng.uniform(0, 180)) if nuis["motion_blur_px"] > 0 else None
-        if kernel is not None:
-            frame = cv2.filter2D(frame, -1, kernel)
+        frame = self._background(rot, ground_z, texture, lut, kernel)
 
         # LEDs: where they are and which can be seen
         led_local = self._body_points(cp, shot, self.template.xy_m(), self.template.led_height_m)
@@ -191,17 +191,17 @@ class FlightRenderer:
         # the target region, rendered in linear light at full resolution
         roi = self._roi(cp, shot, to_cam, rot, psf * halo_ratio, nuis["motion_blur_px"])
         distractors: list[dict] = []
+        frame = self.display_noise.apply(frame, rng)
         if roi is not None:
             x0, y0, x1, y1 = roi
-            clean = frame[y0:y1, x0:x1].copy()
-            frame = self.display_noise.apply(frame, rng)
-            patch = self._render_target(
+            # the target region's ground again, at full resolution
+            clean = cv2.LUT(render_ground(crop_camera(cam, *roi), rot, ground_z, texture, step=8), lut)
+            if kernel is not None:
+                clean = cv2.filter2D(clean, -1, kernel)
+            frame[y0:y1, x0:x1] = self._render_target(
                 clean, roi, cp, shot, to_cam, rot, led_px, visible, range_m,
                 exposure, wb, psf, halo_ratio, halo_frac, flux100, nuis, kernel, rng, distractors,
             )
-            frame[y0:y1, x0:x1] = patch
-        else:
-            frame = self.display_noise.apply(frame, rng)
 
         center = origin_px[0] if origin_depth[0] > 0 and _inside(origin_px, cam)[0] else None
         truth = {
@@ -246,6 +246,17 @@ class FlightRenderer:
         return frame, truth
 
     # ------------------------------------------------------------------ pieces
+
+    def _background(self, rot, ground_z: float, texture: GroundTexture, lut: np.ndarray, kernel) -> np.ndarray:
+        """The whole frame's ground at half resolution (exposure, white balance, glare, motion blur), upscaled."""
+        cam = self.camera
+        small_cam = scale_camera(cam, 0.5)
+        small = cv2.LUT(render_ground(small_cam, rot, ground_z, texture), lut)
+        if kernel is not None:
+            half = cv2.resize(kernel, None, fx=0.5, fy=0.5, interpolation=cv2.INTER_AREA)
+            small = cv2.filter2D(small, -1, half / half.sum())
+        return cv2.resize(small, (cam.width, cam.height), interpolation=cv2.INTER_LINEAR)
+
 
     def _hidden_leds(self, cp: ControlPoint, shot: Shot, count: int) -> np.ndarray:
         """At oblique views the hub (battery, computer, GNSS mast) hides the inner LEDs on its far side."""
