@@ -111,12 +111,15 @@ def main() -> None:
     parser.add_argument("--min-agree", type=int, default=2)
     parser.add_argument("--n", type=int, default=20000, help="decode results for the ingest benchmark")
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--only", choices=("consensus", "ingest"), help="run one of the two parts")
     args = parser.parse_args()
     a, _, b = args.seeds.partition("-")
     seeds = list(range(int(a), int(b or a) + 1))
     with tempfile.TemporaryDirectory() as tmp:
-        consensus_eval(seeds, args.frames_per_point, args.min_agree, Path(tmp))
-        ingest_bench(args.n, args.repeats, Path(tmp))
+        if args.only != "ingest":
+            consensus_eval(seeds, args.frames_per_point, args.min_agree, Path(tmp))
+        if args.only != "consensus":
+            ingest_bench(args.n, args.repeats, Path(tmp))
 
 
 if __name__ == "__main__":

@@ -16,13 +16,15 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from lmuav.geometry import geodetic_to_enu
-from schemas.optical_code import DEFAULT_CODE, CodeConfig, recover_position, sequence_check_ok
+from schemas.optical_code import DEFAULT_CODE, CodeConfig, check_digit, recover_position, sequence_check_ok
 
 
 @dataclass(frozen=True)
 class ConsensusConfig:
     min_agree: int = 2
     """k: photos that must read each symbol's voted value (and agree with the voted code) to confirm."""
+    check_digit_fills: bool = True
+    """One symbol the photos leave undecided may be set by the check digit (the others being decided)."""
     max_differing_symbols: int = 1
     """A photo this many symbols off the voted code still agrees (its pixel observation is kept)."""
     min_agree_share: float = 0.5
@@ -109,12 +111,28 @@ def vote(photos: list[PhotoVote], config: ConsensusConfig, code: CodeConfig = DE
         conf = _confidences(p, n_sym)
         for i, c in enumerate(p.sequence):
             tally[i, int(c)] += p.weight * conf[i]
-    winners = tally.argmax(axis=1)
+    winners = [int(w) for w in tally.argmax(axis=1)]
     totals = tally.sum(axis=1)
-    shares = [float(tally[i, winners[i]] / totals[i]) if totals[i] > 0 else 0.0 for i in range(n_sym)]
-    sequence = "".join(str(int(w)) for w in winners)
 
-    support = [sum(1 for p in usable if p.sequence[i] == sequence[i]) for i in range(n_sym)]
+    def share(i: int) -> float:
+        return float(tally[i, winners[i]] / totals[i]) if totals[i] > 0 else 0.0
+
+    def support(i: int) -> int:
+        return sum(1 for p in usable if int(p.sequence[i]) == winners[i])
+
+    weak = [i for i in range(n_sym) if support(i) < config.min_agree or share(i) < config.min_symbol_share]
+    filled = None
+    if len(weak) == 1 and config.check_digit_fills:
+        # the other symbols are decided, so the check digit pins the undecided one
+        i = weak[0]
+        data = [w for j, w in enumerate(winners) if j != 0]
+        winners[i] = check_digit("".join(map(str, data))) if i == 0 else (
+            winners[0] - (sum(data) - winners[i])
+        ) % 4
+        filled = i
+    sequence = "".join(map(str, winners))
+    shares = [share(i) for i in range(n_sym)]
+
     agreeing: list[PhotoVote] = []
     for p in usable:
         diff = [i for i, (a, b) in enumerate(zip(p.sequence, sequence, strict=True)) if a != b]
@@ -136,14 +154,16 @@ def vote(photos: list[PhotoVote], config: ConsensusConfig, code: CodeConfig = DE
     n_accepted = sum(1 for p in inliers if p.accepted)
 
     reason = None
-    if not sequence_check_ok(sequence, code):
+    if len(weak) > 1 or (weak and not config.check_digit_fills):
+        i = min(weak, key=lambda j: (support(j), shares[j]))
+        reason = (
+            f"{len(weak)} symbols undecided (symbol {i}: read by {support(i)} photo(s), {shares[i]:.2f} of the vote;"
+            f" {config.min_agree} photos and {config.min_symbol_share:.2f} needed)"
+        )
+    elif filled is not None and support(filled) < 1:
+        reason = f"symbol {filled}: no photo reads the value its check digit implies"
+    elif not sequence_check_ok(sequence, code):
         reason = "voted code fails its check digit"
-    elif min(support) < config.min_agree:
-        weakest = int(np.argmin(support))
-        reason = f"symbol {weakest} read by {support[weakest]} photo(s), {config.min_agree} needed"
-    elif min(shares) < config.min_symbol_share:
-        weakest = int(np.argmin(shares))
-        reason = f"symbol {weakest} undecided ({shares[weakest]:.2f} of the vote)"
     elif len(inliers) < config.min_agree:
         reason = f"{len(inliers)} of {len(usable)} photo(s) agree, {config.min_agree} needed"
     elif agree_weight < config.min_agree_share * total_weight:
