@@ -40,6 +40,7 @@ METRIC_NAMES = {
     "Acc_final": "N_correct_pass / N_valid",
 }
 RANGE_BINS_M = (0.0, 50.0, 80.0, 110.0, 140.0, 170.0, math.inf)
+MAX_CONDITION_VALUES = 8
 NODE_TOLERANCE = 0.35
 """A node match is right within this fraction of the frame's smallest truth LED spacing (at least 1 px)."""
 
@@ -203,12 +204,17 @@ def evaluate(truth: list[FlightTruth], results: dict[tuple[str, str], DecodeResu
     order = {range_label(lo + 0.5): i for i, lo in enumerate(RANGE_BINS_M[:-1])}
     metrics["by_range"] = {k: _summary(v) for k, v in sorted(by_range.items(), key=lambda kv: order.get(kv[0], 99))}
     by_tag: dict[str, dict[str, list[Scored]]] = defaultdict(lambda: defaultdict(list))
+    float_tags: set[str] = set()
     for s in in_view:
         for key, value in s.truth.tags.items():
             if isinstance(value, dict | list):
                 continue
+            if isinstance(value, float):
+                float_tags.add(key)
             by_tag[key][str(value).lower()].append(s)
-    metrics["by_condition"] = {k: {v: _summary(items) for v, items in sorted(g.items())} for k, g in sorted(by_tag.items())}
+    # a condition is a tag with a few discrete values (terrain, nav_lights, ...), not a per-frame measurement
+    conditions = {k: g for k, g in by_tag.items() if len(g) <= MAX_CONDITION_VALUES and k not in float_tags}
+    metrics["by_condition"] = {k: {v: _summary(items) for v, items in sorted(g.items())} for k, g in sorted(conditions.items())}
     return metrics
 
 
