@@ -58,7 +58,10 @@ class Message(BaseModel):
         return [_HEADER.pack(MAGIC, len(head)) + head, *blobs]
 
     @classmethod
-    def from_wire(cls, payload: bytes | bytearray | memoryview) -> Self:
+    def from_wire(cls, payload: bytes | bytearray | memoryview, blobs: bytes | None = None) -> Self:
+        """Decode and validate an envelope. ``blobs``: the bytes fields when they travel apart from
+        the header (the bus sends one large blob as the Zenoh payload, the header as its
+        attachment); a blob that is all of ``blobs`` is used as it is, without a copy."""
         view = memoryview(payload)
         if len(view) < _HEADER.size:
             raise WireError(f"payload of {len(view)} bytes is shorter than the envelope header")
@@ -77,8 +80,10 @@ class Message(BaseModel):
         schema = head.get("schema")
         if schema != cls.full_schema_name():
             raise WireError(f"schema {schema!r} where {cls.full_schema_name()!r} was expected")
-        offset = [end]
-        data = _insert_blobs(head["data"], view, offset)
+        if blobs is None:
+            data = _insert_blobs(head["data"], payload, view, [end])
+        else:
+            data = _insert_blobs(head["data"], blobs, memoryview(blobs), [0])
         return cls.model_validate(data)
 
     def to_json_dict(self) -> dict[str, Any]:
@@ -109,18 +114,19 @@ def _extract_blobs(value: Any, blobs: list[bytes]) -> Any:
     return value
 
 
-def _insert_blobs(value: Any, view: memoryview, offset: list[int]) -> Any:
+def _insert_blobs(value: Any, source: Any, view: memoryview, offset: list[int]) -> Any:
     if isinstance(value, dict):
         if "$blob" in value and "len" in value and len(value) == 2:
             n = value["len"]
             if not isinstance(n, int) or n < 0 or offset[0] + n > len(view):
                 raise WireError("blob runs past the end of the payload")
-            blob = bytes(view[offset[0]:offset[0] + n])
+            whole = offset[0] == 0 and n == len(view) and isinstance(source, bytes)
+            blob = source if whole else bytes(view[offset[0]:offset[0] + n])
             offset[0] += n
             return blob
-        return {k: _insert_blobs(v, view, offset) for k, v in value.items()}
+        return {k: _insert_blobs(v, source, view, offset) for k, v in value.items()}
     if isinstance(value, list):
-        return [_insert_blobs(v, view, offset) for v in value]
+        return [_insert_blobs(v, source, view, offset) for v in value]
     return value
 
 

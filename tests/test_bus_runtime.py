@@ -33,8 +33,8 @@ from services.runtime.bus import Bus, client_config
 from tests.conftest import free_port
 bad = [bytes.fromhex(h) for h in sys.argv[1:]]
 bus = Bus()
-time.sleep(0.5)
 key = keys.telemetry("lmuav-1")
+assert bus.wait_for_subscribers(key, 10)
 for i in range(30):
     bus.session.put(key, bad[i % len(bad)])
     bus.publish(key, TargetTelemetry(vehicle="lmuav-1", t=1e9 + i, lon=114, lat=30, h=float(i)))
@@ -132,7 +132,7 @@ from schemas import keys
 from schemas.messages import CameraFrame
 from services.runtime.bus import Bus
 bus = Bus()
-time.sleep(0.5)
+assert bus.wait_for_subscribers(keys.frame("obs-1"), 10)
 for i in range(3):
     image = bytes([i]) * (3 * 1000 * 1000)
     bus.publish(keys.frame("obs-1"), CameraFrame(vehicle="obs-1", frame=str(i), index=i, t=i, encoding="jpeg",
@@ -152,7 +152,9 @@ def test_frames_cross_processes_through_shared_memory_or_by_copy(router: str) ->
             proc = subprocess.run([sys.executable, "-c", FRAME_SENDER], env={**os.environ, "LMUAV_SHM_MB": shm_mb},
                                   timeout=30, capture_output=True, text=True)
             assert proc.returncode == 0, proc.stderr
-            time.sleep(0.2)
+            deadline = time.monotonic() + 5
+            while len(got) < 3 and time.monotonic() < deadline:
+                time.sleep(0.05)
             assert [m.image == bytes([m.index]) * 3_000_000 for m in got] == [True] * 3
             assert int(proc.stdout.split()[-1]) == (3 if expect_shm else 0)
             if expect_shm:  # by copy, zenoh may still move big payloads through its own SHM pool

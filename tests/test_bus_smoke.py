@@ -16,7 +16,7 @@ from schemas import keys
 from schemas.messages import TargetTelemetry
 from services.runtime.bus import Bus
 bus = Bus()
-time.sleep(0.5)
+assert bus.wait_for_subscribers(keys.telemetry("lmuav-1"), 10)
 for i in range(20):
     bus.publish(keys.telemetry("lmuav-1"), TargetTelemetry(vehicle="lmuav-1", t=1e9 + i, lon=114, lat=30, h=50 + i))
     bus.session.put(keys.telemetry("lmuav-1"), b"garbage that is no envelope")

@@ -15,6 +15,7 @@ import logging
 import os
 import re
 import threading
+import time
 from collections import Counter
 from collections.abc import Callable
 from pathlib import Path
@@ -129,15 +130,35 @@ class Bus:
         with self._lock:
             self.counters[name] += n
 
-    def publish(self, key: str, message: Message) -> None:
+    def _publisher(self, key: str) -> Any:
         pub = self._publishers.get(key)
         if pub is None:
             pub = self.session.declare_publisher(key)
             self._publishers[key] = pub
+        return pub
+
+    def wait_for_subscribers(self, key: str, timeout_s: float) -> bool:
+        """True once some subscriber anywhere on the bus matches ``key`` (False after the timeout)."""
+        pub = self._publisher(key)
+        deadline = time.monotonic() + timeout_s
+        while not pub.matching_status:
+            if time.monotonic() >= deadline:
+                return False
+            time.sleep(0.02)
+        return True
+
+    def publish(self, key: str, message: Message) -> None:
+        pub = self._publisher(key)
         parts = message.wire_parts()
-        size = sum(len(p) for p in parts)
-        payload = self._shm_payload(parts, size) if size >= SHM_THRESHOLD else None
-        pub.put(payload if payload is not None else b"".join(parts))
+        if len(parts) == 2 and len(parts[1]) >= SHM_THRESHOLD:
+            # One large blob (a frame): header as the attachment, the blob alone as the payload,
+            # so the subscriber uses the received bytes as the field without slicing a copy.
+            blob = self._shm_payload(parts[1:], len(parts[1]))
+            pub.put(blob if blob is not None else parts[1], attachment=parts[0])
+        else:
+            size = sum(len(p) for p in parts)
+            payload = self._shm_payload(parts, size) if size >= SHM_THRESHOLD else None
+            pub.put(payload if payload is not None else b"".join(parts))
         self.count("published")
 
     def _shm_payload(self, parts: list[bytes], size: int) -> Any:
@@ -187,9 +208,12 @@ class Bus:
             if mtype is None:
                 self._reject(key, "no schema is known for this key")
                 return
-            payload = sample.payload
+            payload, attachment = sample.payload, sample.attachment
             try:
-                msg = mtype.from_wire(payload.to_bytes())
+                if attachment is None:
+                    msg = mtype.from_wire(payload.to_bytes())
+                else:
+                    msg = mtype.from_wire(attachment.to_bytes(), blobs=payload.to_bytes())
             except (WireError, ValueError) as exc:
                 self._reject(key, str(exc).splitlines()[0])
                 return
@@ -207,13 +231,18 @@ class Bus:
         return sub
 
     def subscribe_raw(self, key_expr: str, callback: Callable[[str, bytes, int], None]) -> Any:
-        """Raw payloads with their key and Zenoh timestamp (ns, 0 when absent); for the recorder."""
+        """Raw envelopes (as ``Message.to_wire`` makes them) with their key and Zenoh timestamp
+        (ns, 0 when absent); for the recorder."""
 
         def on_sample(sample: zenoh.Sample) -> None:
             ts = sample.timestamp
             ns = int(ts.get_time().timestamp() * 1e9) if ts is not None else 0
+            attachment = sample.attachment
+            payload = sample.payload.to_bytes()
+            if attachment is not None:  # header sent apart from a large blob: one envelope again
+                payload = attachment.to_bytes() + payload
             try:
-                callback(str(sample.key_expr), sample.payload.to_bytes(), ns)
+                callback(str(sample.key_expr), payload, ns)
             except Exception:
                 self.count("handler_errors")
                 log.exception("raw handler for %s failed", sample.key_expr)
