@@ -69,7 +69,8 @@ def publisher(spec: dict) -> None:
     """Child process: latency phase (paced), then throughput phase (back to back)."""
     bus = Bus(spec["config"], name="bench-pub")
     image = os.urandom(spec["size"])
-    time.sleep(1.0)  # routes
+    if not bus.wait_for_subscribers(KEY, 10):
+        raise SystemExit("no subscriber matched within 10 s")
     for i in range(spec["lat_n"]):
         bus.publish(KEY, frame(spec["size"], i, "lat", image))
         time.sleep(spec["interval"])
@@ -215,7 +216,9 @@ def _machine() -> str:
                 break
     except OSError:
         pass
-    return f"{cpu}, {os.cpu_count()} cores, Linux {platform.release()}, Python {platform.python_version()}"
+    load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
+    return (f"{cpu}, {os.cpu_count()} cores, Linux {platform.release()}, Python {platform.python_version()}; "
+            f"load average at start {load} (machine shared with other jobs)")
 
 
 def main(argv: list[str] | None = None) -> int:
