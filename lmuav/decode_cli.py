@@ -69,7 +69,7 @@ def print_summary(counts: Counter[str], frames: int, out: Path) -> None:
 def decode_command(
     dataset: Annotated[Path, typer.Argument(help="LMUAV flight dataset (shared/spec/dataset.md)")],
     out: Annotated[Path | None, typer.Option("--out", help="results file (default DATASET/results.jsonl)")] = None,
-    workers: Annotated[int, typer.Option("--workers", min=1, help="worker processes (default: the CPU cores)")] = 0,
+    workers: Annotated[int, typer.Option("--workers", min=0, help="worker processes (0: one per CPU core)")] = 0,
     bus: Annotated[bool, typer.Option("--bus", help="run over the bus through the roi, matcher and colour services")] = False,
     observer: Annotated[str, typer.Option("--observer", help="observer id on the bus")] = "observer-1",
 ) -> None:
