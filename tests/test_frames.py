@@ -1,0 +1,90 @@
+"""Frame sources (dataset folder, video through OpenCV) and the frames -> ROI services over a real Zenoh router."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+from spot_scenes import make_scene, write_dataset
+
+from schemas.messages import RoiResult
+from services.frames.sources import DatasetFrameSource, OpenCvSource
+from services.runtime.bus import Bus
+
+
+def _dataset(root: Path, n: int = 3, telemetry_offset_s: float = 0.0) -> None:
+    write_dataset(root, [make_scene(range_m=40.0, f=1800.0, offset_px=(10.0 * i, -5.0 * i), seed=i) for i in range(n)], telemetry_offset_s=telemetry_offset_s)
+
+
+def test_dataset_source_reports_bad_frames_and_goes_on(tmp_path: Path) -> None:
+    _dataset(tmp_path, n=3)
+    lines = (tmp_path / "frames.jsonl").read_text().splitlines()
+    nan_pose = json.loads(lines[0])
+    nan_pose["frame"] = "frames/nan.jpg"
+    lines.insert(1, json.dumps(nan_pose).replace('"yaw": 10.0', '"yaw": NaN'))
+    lines.insert(2, "{not json")
+    missing = json.loads(lines[0]) | {"frame": "frames/missing.jpg"}
+    lines.append(json.dumps(missing))
+    (tmp_path / "frames.jsonl").write_text("\n".join(lines) + "\n")
+    data = (tmp_path / "frames/0001.jpg").read_bytes()
+    (tmp_path / "frames/0001.jpg").write_bytes(data[: len(data) // 3])
+    items = list(DatasetFrameSource(tmp_path))
+    assert [i.frame is not None for i in items] == [True, False, False, False, True, False]
+    assert "NaN" in items[1].error and items[1].name == "frames/nan.jpg"
+    assert "not valid JSON" in items[2].error
+    assert "truncated JPEG" in items[3].error
+    assert "cannot read" in items[5].error and "missing.jpg" in items[5].error
+    assert items[0].frame.camera.fx == 1800.0 and items[0].frame.encoding == "jpeg"
+
+
+def test_video_file_source_yields_jpeg_frames(tmp_path: Path) -> None:
+    path = tmp_path / "clip.avi"
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (64, 48))
+    for i in range(5):
+        writer.write(np.full((48, 64, 3), 40 * i, np.uint8))
+    writer.release()
+    items = list(OpenCvSource(str(path)))
+    assert len(items) == 5 and all(i.frame is not None for i in items)
+    assert abs(items[1].frame.t - items[0].frame.t - 0.1) < 1e-6 and items[0].frame.frame == "clip.avi#000000"
+    decoded = cv2.imdecode(np.frombuffer(items[3].frame.image, np.uint8), cv2.IMREAD_COLOR)
+    assert decoded.shape == (48, 64, 3) and abs(int(decoded.mean()) - 120) < 4
+
+
+def test_frames_and_roi_services_over_the_bus(router: str, tmp_path: Path) -> None:
+    _dataset(tmp_path, n=3)
+    got: list[RoiResult] = []
+    done = threading.Event()
+    with Bus() as bus:
+
+        def on_roi(_key: str, roi: RoiResult) -> None:
+            got.append(roi)
+            if len(got) >= 3:
+                done.set()
+
+        bus.subscribe("observer/*/roi", on_roi, RoiResult)
+        roi_proc = subprocess.Popen([sys.executable, "-m", "services.roi.service", "--vehicle", "lmuav-1"], stderr=subprocess.PIPE, text=True)
+        time.sleep(2.0)
+        frames_proc = subprocess.Popen(
+            [sys.executable, "-m", "services.frames.service", "--dataset", str(tmp_path), "--with-telemetry", "--rate", "4"],
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        try:
+            assert done.wait(30), f"got {len(got)} ROI results"
+        finally:
+            for proc in (frames_proc, roi_proc):
+                proc.send_signal(signal.SIGTERM)
+            started = time.monotonic()
+            codes = [p.wait(10) for p in (frames_proc, roi_proc)]
+            stopped_in = time.monotonic() - started
+    assert codes == [0, 0] and stopped_in < 4.0
+    assert [r.status for r in got[:3]] == ["ok", "ok", "ok"]
+    assert all(len(r.spots) == 19 and r.crop is not None and r.prior is not None for r in got[:3])
+    assert got[0].frame == "frames/0000.jpg" and got[0].observer == "observer-1"
