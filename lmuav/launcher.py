@@ -48,6 +48,7 @@ ROUTER = ServiceSpec("router", "services.runtime.router")
 ROLE_SERVICES: dict[str, list[ServiceSpec]] = {
     "lmuav": [ServiceSpec("telemetry", "services.telemetry.service")],
     "observer": [
+        ServiceSpec("roi", "services.roi.service"),
         ServiceSpec("matcher", "services.matcher.service"),
         ServiceSpec("colour", "services.colour.service"),
     ],
