@@ -47,7 +47,7 @@ def _enu(p) -> np.ndarray:
 def test_hover_latch_one_code_per_hover_with_gnss_noise(tmp_path: Path) -> None:
     path = _plan(tmp_path, [
         {"hover_s": 6},
-        {"to": {"e": 30, "n": -10, "u": 5}, "speed_mps": 5},
+        {"to": {"e": 30, "n": -10, "u": 5}, "speed_mps": 8, "accel_mps2": 4},
         {"hover_s": 6},
         {"to": {"e": 0, "n": 20, "u": 0}, "speed_mps": 5},
         {"hover_s": 6},
@@ -70,6 +70,7 @@ def test_hover_latch_one_code_per_hover_with_gnss_noise(tmp_path: Path) -> None:
     first_code = next(i for i, r in enumerate(records) if r[1] == Mode.CODE)
     assert 19 <= first_code <= 22
     assert core.counters["deployments"] == 3
+    assert core.counters["jumps_refused"] == 0  # speeding up and braking at 2 m/s² is no GNSS jump
 
 
 def test_latched_code_recovers_the_hover_point_with_the_telemetry_prior(tmp_path: Path) -> None:

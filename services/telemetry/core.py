@@ -52,8 +52,8 @@ class GuardConfig:
     min_fix: FixQuality = FixQuality.rtk_fixed
     stale_s: float = 1.0
     max_speed_mps: float = 20.0
-    max_accel_mps2: float = 6.0
-    jump_margin_m: float = 0.5
+    max_accel_mps2: float = 10.0
+    jump_margin_m: float = 1.0
     jump_hold_s: float = 1.0
 
 

@@ -17,7 +17,8 @@ real time). The plan is flown as legs from an origin; GNSS noise, outages and ju
       ]
     }
 
-``to`` is an ENU offset in metres from the origin (e, n, u) or an absolute WGS84 point. ``outage_s`` reports no
+``to`` is an ENU offset in metres from the origin (e, n, u) or an absolute WGS84 point, flown at up to
+``speed_mps`` with ``accel_mps2`` (default 2) to speed up and brake. ``outage_s`` reports no
 fix while the vehicle holds still; ``glitch`` reports the position offset by (e, n, u) metres while the true
 position stays put. ``loop: true`` repeats the legs forever.
 """
@@ -75,6 +76,8 @@ class Leg(_Strict):
     hover_s: float | None = Field(default=None, gt=0)
     to: Target | None = None
     speed_mps: float = Field(default=3.0, gt=0)
+    accel_mps2: float = Field(default=2.0, gt=0)
+    """Speeding up and braking at this rate, as a flight controller does."""
     outage_s: float | None = Field(default=None, gt=0)
     glitch: Target | None = None
     duration_s: float = Field(default=0.5, gt=0)
@@ -129,6 +132,28 @@ def _target_enu(target: Target, origin: Geo, here: np.ndarray) -> np.ndarray:
     ])
 
 
+def _trapezoid(dist: float, v_max: float, accel: float, dt: float) -> list[tuple[float, float]]:
+    """(distance along, speed) every dt of a move that accelerates, cruises and brakes; ends at dist."""
+    v_peak = min(v_max, float(np.sqrt(accel * dist)))
+    t_ramp = v_peak / accel
+    d_ramp = 0.5 * accel * t_ramp**2
+    t_total = 2 * t_ramp + max(dist - 2 * d_ramp, 0.0) / v_peak if v_peak > 0 else 0.0
+    out = []
+    t = dt
+    while t < t_total:
+        if t < t_ramp:
+            along, speed = 0.5 * accel * t * t, accel * t
+        elif t > t_total - t_ramp:
+            left = t_total - t
+            along, speed = dist - 0.5 * accel * left * left, accel * left
+        else:
+            along, speed = d_ramp + v_peak * (t - t_ramp), v_peak
+        out.append((along, speed))
+        t += dt
+    out.append((dist, 0.0))
+    return out
+
+
 def fly(plan: FlightPlan, t0: float) -> list[PositionSample]:
     """Every sample of one pass through the plan, times from ``t0``."""
     dt = 1.0 / plan.rate_hz
@@ -155,10 +180,9 @@ def fly(plan: FlightPlan, t0: float) -> list[PositionSample]:
         if leg.to is not None:
             goal = _target_enu(leg.to, plan.origin, here)
             dist = float(np.linalg.norm(goal - here))
-            steps = max(1, int(np.ceil(dist / (leg.speed_mps * dt))))
             start = here.copy()
-            for i in range(1, steps + 1):
-                emit(start + (goal - start) * i / steps, np.zeros(3), fix, dist / (steps * dt))
+            for along, speed in _trapezoid(dist, leg.speed_mps, leg.accel_mps2, dt):
+                emit(start + (goal - start) * (along / dist if dist else 1.0), np.zeros(3), fix, speed)
             here = goal
         else:
             duration = leg.hover_s or leg.outage_s or leg.duration_s
