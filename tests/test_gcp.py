@@ -303,3 +303,32 @@ def test_cli_ingest_list_export(tmp_path: Path, monkeypatch: pytest.MonkeyPatch)
     bad_fmt = runner.invoke(app, ["export", "--format", "kml", "--db", str(db)])
     assert "choose one of odm, metashape, pix4d, geojson" in str(bad_fmt.exception)
     assert "lmuav-gcp.sqlite" in runner.invoke(app, ["list", "--help"]).output
+
+
+def test_cli_ingests_an_mcap_recording_idempotently(tmp_path: Path) -> None:
+    from lmuav.gcp_cli import app
+    from lmuav.mcaplog import McapLogWriter
+    from schemas import keys
+
+    truth, _, telemetry, decodes = _flight(5, ErrorModel(p_symbol=0.01), n_points=3, photos=5)
+    rec = tmp_path / "flight.mcap"
+    with McapLogWriter(rec) as writer:
+        for m in sorted(telemetry + decodes, key=lambda m: m.t):
+            key = keys.telemetry(m.vehicle) if isinstance(m, TargetTelemetry) else keys.decode("obs-1")
+            writer.write(key, m, int(m.t * 1e9))
+    db = tmp_path / "g.sqlite"
+    runner = CliRunner()
+    assert runner.invoke(app, ["ingest", str(rec), "--db", str(db)]).exit_code == 0
+    with GcpStore(db) as store:
+        before = store.counts()
+        assert before["decode_results"] == len(decodes) and before["telemetry"] == len(telemetry)
+        assert evaluate(store, truth).confirmed_right == 3
+    again = runner.invoke(app, ["ingest", str(rec), "--db", str(db)], env={"COLUMNS": "200"})
+    assert again.exit_code == 0
+    assert re.search(rf"decode results\W+0\W+{len(decodes)}\W+0", again.output), again.output
+    with GcpStore(db) as store:
+        assert store.counts() == before
+    truncated = tmp_path / "cut.mcap"
+    truncated.write_bytes(rec.read_bytes()[: rec.stat().st_size // 2])
+    cut = runner.invoke(app, ["ingest", str(truncated), "--db", str(db)])
+    assert cut.exit_code != 0 and "lmuav mcap recover" in str(cut.exception)

@@ -106,11 +106,11 @@ def vote(photos: list[PhotoVote], config: ConsensusConfig, code: CodeConfig = DE
     if not usable:
         return Consensus(None, False, "no photo with a full sequence", outliers=outliers)
 
+    readings = np.array([[int(c) for c in p.sequence] for p in usable])
+    weights = np.array([[p.weight * c for c in _confidences(p, n_sym)] for p in usable])
     tally = np.zeros((n_sym, 4))
-    for p in usable:
-        conf = _confidences(p, n_sym)
-        for i, c in enumerate(p.sequence):
-            tally[i, int(c)] += p.weight * conf[i]
+    for value in range(4):
+        tally[:, value] = np.where(readings == value, weights, 0.0).sum(axis=0)
     winners = [int(w) for w in tally.argmax(axis=1)]
     totals = tally.sum(axis=1)
 
@@ -118,7 +118,7 @@ def vote(photos: list[PhotoVote], config: ConsensusConfig, code: CodeConfig = DE
         return float(tally[i, winners[i]] / totals[i]) if totals[i] > 0 else 0.0
 
     def support(i: int) -> int:
-        return sum(1 for p in usable if int(p.sequence[i]) == winners[i])
+        return int(np.count_nonzero(readings[:, i] == winners[i]))
 
     weak = [i for i in range(n_sym) if support(i) < config.min_agree or share(i) < config.min_symbol_share]
     filled = None

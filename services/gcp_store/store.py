@@ -290,6 +290,7 @@ class GcpStore:
     def _ingest_chunk(self, messages: list[Message], source: str, grouping: GroupingConfig | None) -> IngestReport:
         report = IngestReport()
         now = time.time()
+        telemetry: list[TargetTelemetry] = []
         with self.transaction():
             for message in messages:
                 if isinstance(message, DecodeResult):
@@ -297,9 +298,11 @@ class GcpStore:
                 elif isinstance(message, GcpObservation):
                     self._add_observation(message, source, report)
                 elif isinstance(message, TargetTelemetry):
-                    self._add_telemetry(message, source, report)
+                    telemetry.append(message)
                 else:
                     report.reject(f"{source}: {type(message).__name__} is not stored in the GCP store")
+            if telemetry:
+                self._add_telemetry(telemetry, source, report)
             if report.vehicles:
                 report.changed = self._update(report.vehicles, grouping)
         return report
@@ -391,20 +394,21 @@ class GcpStore:
         report.counts["observation_updated" if rows else "observation_new"] += 1
         report.vehicles.add(msg.vehicle)
 
-    def _add_telemetry(self, msg: TargetTelemetry, source: str, report: IngestReport) -> None:
-        cur = self.conn.execute(
+    def _add_telemetry(self, messages: list[TargetTelemetry], source: str, report: IngestReport) -> None:
+        before = self.conn.total_changes
+        self.conn.executemany(
             "INSERT OR IGNORE INTO telemetry (vehicle, t, lon, lat, h, deployment_id, latched, shown_sequence, fix,"
             " source) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-            (
-                msg.vehicle, msg.t, msg.lon, msg.lat, msg.h, msg.deployment_id, int(msg.latched),
-                msg.shown_sequence, str(msg.fix), source,
-            ),
+            [
+                (m.vehicle, m.t, m.lon, m.lat, m.h, m.deployment_id, int(m.latched), m.shown_sequence, str(m.fix), source)
+                for m in messages
+            ],
         )
-        if cur.rowcount:
-            report.counts["telemetry_new"] += 1
-            report.vehicles.add(msg.vehicle)
-        else:
-            report.counts["telemetry_duplicate"] += 1
+        new = self.conn.total_changes - before
+        report.counts["telemetry_new"] += new
+        report.counts["telemetry_duplicate"] += len(messages) - new
+        if new:
+            report.vehicles.update(m.vehicle for m in messages)
 
     # --- consensus --------------------------------------------------------------------------------
     def vehicles(self) -> list[str]:
@@ -445,6 +449,8 @@ class GcpStore:
                 " deployment_id FROM observations WHERE vehicle=? ORDER BY id",
                 (vehicle,),
             ).fetchall()
+            if not rows and not self.conn.execute("SELECT 1 FROM control_points WHERE vehicle=?", (vehicle,)).fetchone():
+                return []  # telemetry only, nothing to group yet
             refs = [PhotoRef(r[0], r[2], r[11], r[8], r[9], r[10]) for r in rows]
             groups = assign_groups(vehicle, refs, self._track(vehicle), grouping)
             members: dict[str, list[tuple]] = {}
