@@ -44,9 +44,9 @@ def _telemetry(i: int) -> TargetTelemetry:
 def test_recorder_round_trip_with_schema_check(router: str, tmp_path: Path) -> None:
     frames = [
         CameraFrame(vehicle="obs-1", frame=f"frames/{i:04d}.jpg", index=i, t=1.7e9 + i, encoding="jpeg",
-                    image=bytes(range(256)) * (i + 1))
+                    image=bytes(range(256)) * (i + 1) * (400 if i == 4 else 1))
         for i in range(5)
-    ]
+    ]  # the last one is large enough to travel through shared memory, header apart
     with Bus() as bus:
         proc = _start_recorder(tmp_path, "--flush-s", "0.2")
         _wait_recording(bus, proc)
