@@ -30,6 +30,7 @@ from services.roi.prior import telemetry_from_record
 from services.runtime.bus import ENV_ROUTER, Bus, client_config
 
 CHAIN = ("roi", "matcher", "colour")
+RECORDER_DRAIN_S = 2.0
 WINDOW = 2
 """Frames in flight at once: enough to keep every stage busy, few enough that no queue drops one."""
 
@@ -113,6 +114,8 @@ def run_over_bus(
         stop.set()
         if bus is not None:
             bus.close()
+        if record_dir is not None:
+            time.sleep(RECORDER_DRAIN_S)  # the recorder writes what is still on its way before it is stopped
         launcher.stop()
         if previous is None:
             os.environ.pop(ENV_ROUTER, None)

@@ -44,6 +44,9 @@ def _register() -> None:
 
     app.command("decode")(decode_command)
     app.command("eval")(eval_command)
+    from lmuav.demo import demo_command
+
+    app.command("demo")(demo_command)
     from lmuav.replay import replay_command
 
     app.command("replay")(replay_command)

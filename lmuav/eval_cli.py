@@ -52,7 +52,7 @@ def print_tables(metrics: dict[str, Any], out: Console = console, title: str = "
     out.print(t3)
 
 
-def print_details(metrics: dict[str, Any], out: Console = console) -> None:
+def print_details(metrics: dict[str, Any], out: Console = console, conditions: bool = True) -> None:
     pe = metrics["position_error"]["accepted"]
     med = "-" if pe["median_m"] is None else f"{100 * pe['median_m']:.2f} cm"
     p95 = "-" if pe["p95_m"] is None else f"{100 * pe['p95_m']:.2f} cm"
@@ -61,7 +61,8 @@ def print_details(metrics: dict[str, Any], out: Console = console) -> None:
         f"{pe['over_1m']} over 1 m · statuses {metrics['status_counts']} · "
         f"out of view: {metrics['out_of_view']['accepted']} accepted of {metrics['out_of_view']['n']}"
     )
-    for name, groups in (("range", metrics["by_range"]), *((f"tag {k}", v) for k, v in metrics["by_condition"].items())):
+    tags = metrics["by_condition"].items() if conditions else ()
+    for name, groups in (("range", metrics["by_range"]), *((f"tag {k}", v) for k, v in tags)):
         table = Table(title=f"by {name}")
         for col in ("group", "N_all", "R_valid", "Acc_seq", "Acc_pass (check_ok)", "Acc_pass (accepted)", "Acc_final (accepted)", "nodes"):
             table.add_column(col, justify="right" if col != "group" else "left")
