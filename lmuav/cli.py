@@ -33,6 +33,9 @@ def _register() -> None:
     from lmuav.mcaplog import mcap_app
 
     app.add_typer(mcap_app, name="mcap")
+    from lmuav.landing_cli import landing_app
+
+    app.add_typer(landing_app, name="landing")
     from lmuav.sim.cli import sim_app
 
     app.add_typer(sim_app, name="sim")

@@ -46,7 +46,10 @@ class ServiceSpec(NamedTuple):
 ROUTER = ServiceSpec("router", "services.runtime.router")
 
 ROLE_SERVICES: dict[str, list[ServiceSpec]] = {
-    "lmuav": [ServiceSpec("telemetry", "services.telemetry.service")],
+    "lmuav": [
+        ServiceSpec("telemetry", "services.telemetry.service"),
+        ServiceSpec("landing", "services.landing.service"),
+    ],
     "observer": [
         ServiceSpec("roi", "services.roi.service"),
         ServiceSpec("matcher", "services.matcher.service"),

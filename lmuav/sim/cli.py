@@ -61,3 +61,22 @@ def flight(
     table.add_row("image size", f"{summary.image_size[0]}x{summary.image_size[1]}")
     table.add_row("render time", f"{summary.seconds:.1f} s ({summary.seconds / max(summary.frames, 1):.2f} s/frame)")
     console.print(table)
+
+
+@sim_app.command("landing")
+def landing(
+    out: Path = typer.Argument(..., help="Dataset folder to write (must be empty unless --force)."),
+    count: int = typer.Option(200, help="Images to render (about 20 % show no platform)."),
+    seed: int = typer.Option(100, help="Random seed; the same seed gives the same dataset."),
+    difficulty: str = typer.Option("paper", help="easy | paper (the published conditions) | hard"),
+    scale: float = typer.Option(1.0, help="Render at this fraction of 2560x1944 (same field of view)."),
+    aerial: Path | None = typer.Option(None, help="Folder of aerial photos (default ../shared/data/aerial or $LMUAV_AERIAL)."),
+    force: bool = typer.Option(False, "--force", help="Replace the contents of a non-empty OUT."),
+    workers: int = typer.Option(1, help="Render images in this many processes (the result does not depend on it)."),
+    quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
+) -> None:
+    """The landing platform seen by the LMUAV's downward camera: 0.6-12 m, 0-68 deg, four lightings, truth."""
+    from lmuav.sim.landing import simulate_landing
+
+    simulate_landing(out, count, seed, difficulty, aerial=aerial, workers=workers, force=force, scale=scale,
+                     show_progress=not quiet)
