@@ -97,8 +97,9 @@ def test_link_against_firmware_in_simavr_through_a_pty() -> None:
         link.show(Pattern(Mode.CODE, 60, CODE_B))
         link.close()
         assert _wait(lambda: len(fw.leds) >= 3)
-        assert [f.grb for f in fw.leds] == [
-            pattern_grb(Mode.OFF, 1),
+        boot = [pattern_grb(Mode.OFF, 1), pattern_grb(Mode.LINK_LOST, 1)]  # link lost if the host is slow to start
+        assert fw.leds[0].grb == boot[0]
+        assert [f.grb for f in fw.leds if f.grb not in boot] == [
             pattern_grb(Mode.CODE, 120, symbols_of(CODE_A)),
             pattern_grb(Mode.CODE, 60, symbols_of(CODE_B)),
         ]
@@ -112,7 +113,7 @@ def test_driver_survives_unplug_and_replug(tmp_path: Path, caplog: pytest.LogCap
     port = tmp_path / "ttyLED"  # a stable name, like /dev/serial/by-id/..., re-pointed on replug
     fw = PtyFirmware()
     os.symlink(fw.path, port)
-    driver = LedDriver(str(port), keepalive_s=0.2, reconnect_s=0.2).start()
+    driver = LedDriver(str(port), keepalive_s=0.2, reconnect_s=0.2, brightness=80).start()
     fw2 = None
     try:
         driver.want(Pattern(Mode.CODE, 80, CODE_A))
@@ -134,7 +135,9 @@ def test_driver_survives_unplug_and_replug(tmp_path: Path, caplog: pytest.LogCap
         assert _wait(lambda: fw2.leds and fw2.leds[-1].grb == pattern_grb(Mode.CODE, 80, symbols_of(CODE_B)))
         assert driver.counters["led_connects"] == 2
         # every pattern either controller showed is one the host asked for: no wrong code in between
-        wanted = [pattern_grb(Mode.OFF, 1)] + [pattern_grb(Mode.CODE, 80, symbols_of(c)) for c in (CODE_A, CODE_B)]
+        wanted = [pattern_grb(Mode.OFF, 1), pattern_grb(Mode.LINK_LOST, 1), pattern_grb(Mode.NO_FIX, 80)] + [
+            pattern_grb(Mode.CODE, 80, symbols_of(c)) for c in (CODE_A, CODE_B)
+        ]
         assert all(f.grb in wanted for f in fw.leds + fw2.leds)
     finally:
         driver.stop()

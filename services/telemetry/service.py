@@ -87,7 +87,12 @@ class TelemetryService:
         return out
 
     def step(self) -> None:
-        for sample in self.source.poll():
+        try:
+            samples = self.source.poll()
+        except Exception as exc:  # a plugin bug must not stop the telemetry: the core goes stale -> NO FIX
+            samples = []
+            self.source.fault("poll_errors", f"source failed: {exc!r}")
+        for sample in samples:
             self.core.update(sample)
         self.core.tick()
         wanted = self.core.wanted
