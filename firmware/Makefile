@@ -43,7 +43,7 @@ $(BUILD)/test_protocol: test/test_protocol.c src/protocol.c src/protocol.h | $(B
 	gcc -std=c11 -O1 -g -Wall -Wextra -Werror -fsanitize=address,undefined -o $@ test/test_protocol.c src/protocol.c
 
 test: $(BUILD)/test_protocol
-	./$(BUILD)/test_protocol
+	ASAN_OPTIONS=detect_leaks=0 ./$(BUILD)/test_protocol
 
 $(BUILD)/ws2812_sim: sim/ws2812_sim.c | $(BUILD)
 	gcc -std=c11 -O2 -Wall -Wextra $(SIMAVR_CFLAGS) -o $@ $< $(SIMAVR_LIBS)

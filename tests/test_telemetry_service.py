@@ -32,6 +32,7 @@ class Collector:
         self.lock = threading.Lock()
         bus.subscribe(keys.telemetry(vehicle), self._on_telemetry)
         bus.subscribe(keys.heartbeat(f"telemetry-{vehicle}"), lambda _k, m: self.heartbeats.append(m))
+        # the service runs as --name telemetry-<vehicle>, as one per vehicle would
 
     def _on_telemetry(self, _key: str, msg: TargetTelemetry) -> None:
         with self.lock:
@@ -52,7 +53,8 @@ def _start(tmp_path: Path, vehicle: str, led_port: str) -> subprocess.Popen:
     plan = tmp_path / "plan.json"
     plan.write_text(json.dumps(PLAN))
     return subprocess.Popen(
-        [sys.executable, "-m", "services.telemetry.service", "--vehicle", vehicle, "--source", f"plan:{plan}@2",
+        [sys.executable, "-m", "services.telemetry.service", "--vehicle", vehicle, "--name", f"telemetry-{vehicle}",
+         "--source", f"plan:{plan}@2",
          "--led-port", led_port, "--brightness", "40", "--hover-window", "1.5"],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
     )

@@ -31,6 +31,7 @@ DEMO_PLAN = Path(__file__).with_name("demo_flight.json")
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="python -m services.telemetry.service", description=__doc__.split("\n")[0])
     p.add_argument("--config", help="Zenoh JSON5 config (default: client of the local router)")
+    p.add_argument("--name", default="telemetry", help="service name in heartbeats (one per vehicle)")
     p.add_argument("--vehicle", default="lmuav-1", help="vehicle id in the key expressions")
     p.add_argument("--source", default=f"plan:{DEMO_PLAN}",
                    help="mavlink:URL, nmea:serial:DEV@BAUD, nmea:udp:HOST:PORT or plan:FILE[@RATE]")
@@ -133,7 +134,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         bus.close()
         return 2
-    runner = ServiceRunner(f"telemetry-{args.vehicle}", "lmuav", bus)
+    runner = ServiceRunner(args.name, "lmuav", bus)
     runner.extra_counters = service.counters
     runner.install_signal_handlers()
     log.info("telemetry for %s from %s, LEDs on %s", args.vehicle, args.source, args.led_port or "(none)")
