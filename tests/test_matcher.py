@@ -290,3 +290,17 @@ def test_roi_without_target_passes_its_status_through() -> None:
     roi = RoiResult(observer="o", vehicle="v", frame="f", t=0.0, status="no_target", reason="no prior")
     m = match_roi(roi, TEMPLATE)
     assert (m.status, m.reason) == ("no_target", "no prior")
+
+
+def test_glints_beside_leds_do_not_confuse_the_graphs_and_lose_the_final_choice() -> None:
+    rng = np.random.default_rng(27)
+    for _ in range(10):
+        view = random_view(TXY, rng, tilt_deg=(0, 20), n_extra=(0, 0), noise_px=0.2)
+        unit = hg.unit_px(view.homography, np.zeros(2))
+        near = rng.choice(np.arange(1, len(TXY)), size=4, replace=False)
+        glints = view.truth_px[near] + 0.25 * unit * np.column_stack([np.cos(a := rng.uniform(0, 6.3, 4)), np.sin(a)])
+        spots = np.vstack([view.spots_px, glints])
+        weights = np.r_[np.full(len(view.spots_px), 5.0), np.full(len(glints), 2.0)]
+        r = match_points(spots, TEMPLATE, weights=weights)
+        assert r.status == "ok"
+        assert np.array_equal(r.spot_of, view.truth_spot_of)

@@ -1,14 +1,15 @@
 """The paper's matcher ablation (Table 1) on a flight dataset, with our full method beside it.
 
 For every in-view truth frame the ROI is extracted once (the real spot detector on the
-photo, or, with ``source="truth"``, the truth LED points plus noise and random extra
-spots), then each configuration matches it. As in the paper, frames with fewer light
+photo, or, with ``source="truth"``, the truth LED points and the simulator's distractors
+plus noise), then each configuration matches it. As in the paper, frames with fewer light
 spots than the template has LEDs are left out of the accuracy. Accuracy is Eq. 9 with
 the outside scorer's rule (shared/spec/results.md, lmuav.evaluate.node_accuracy).
 """
 
 from __future__ import annotations
 
+import json
 import math
 import statistics
 import time
@@ -65,7 +66,7 @@ def _result_line(m: NodeMatches) -> DecodeResultLine:
     return DecodeResultLine(
         frame=m.roi.frame,
         vehicle=m.roi.vehicle,
-        status="decoded" if m.status == "ok" else m.status,
+        status="decoded",  # every retained frame counts in Eq. 9; a failed match has no node right
         leds_detected=len(m.roi.spots),
         roi=m.roi.roi,
         nodes_px=m.nodes_px,
@@ -81,38 +82,58 @@ def _result_line(m: NodeMatches) -> DecodeResultLine:
     )
 
 
-def truth_roi(
-    truth: FlightTruth,
-    template: LedTemplate,
-    rng: np.random.Generator,
-    *,
-    noise_px: float = 0.3,
-    extra: int = 3,
-) -> RoiResult:
-    """An ROI whose spots are the visible truth LEDs with Gaussian noise and up to ``extra`` random extra spots."""
-    pts = np.array([p for p in truth.leds_px if p is not None], float)
-    spots = [
-        LightSpot(x=x, y=y, area=4.0, peak=255.0, mean=200.0, bbox=(0, 0, 1, 1))
-        for x, y in pts + rng.normal(0, noise_px, pts.shape)
-    ]
-    if len(pts) >= 2:
-        d = np.linalg.norm(pts[:, None] - pts[None], axis=2)
-        np.fill_diagonal(d, np.inf)
-        spacing = float(d.min())
-        lo, hi = pts.min(axis=0) - 1.5 * spacing, pts.max(axis=0) + 1.5 * spacing
-        for _ in range(int(rng.integers(0, extra + 1))):
-            p = rng.uniform(lo, hi)
-            if np.min(np.linalg.norm(pts - p, axis=1)) > 0.6 * spacing:
-                spots.append(LightSpot(x=p[0], y=p[1], area=4.0, peak=255.0, mean=200.0, bbox=(0, 0, 1, 1)))
-    order = rng.permutation(len(spots))
-    return RoiResult(
-        observer="truth",
-        vehicle=truth.vehicle,
-        frame=truth.frame,
-        t=0.0,
-        status="ok",
-        spots=[spots[i] for i in order],
-    )
+def _nearest_spots(truth: FlightTruth, roi: RoiResult, template: LedTemplate) -> NodeMatches:
+    """The best any matcher could do with these spots: each truth LED gets its nearest spot."""
+    pts = np.array([(s.x, s.y) for s in roi.spots], float).reshape(-1, 2)
+    nodes: list[tuple[float, float] | None] = []
+    for p in truth.leds_px[: template.n_leds]:
+        if p is None or not len(pts):
+            nodes.append(None)
+            continue
+        j = int(np.argmin(np.linalg.norm(pts - np.asarray(p), axis=1)))
+        nodes.append((float(pts[j, 0]), float(pts[j, 1])))
+    return NodeMatches(roi=roi, status="ok", nodes_px=nodes)
+
+
+def truth_rois(dataset: FlightDataset, template: LedTemplate, *, seed: int = 0, noise_px: float = 0.3) -> list[tuple[FlightTruth, RoiResult]]:
+    """ROIs whose spots are the visible truth LEDs and the simulator's distractors (nav lights, glints), with noise.
+
+    Prior, measured pose and camera are the decoder's, so the heading prior works as on real spots.
+    """
+    from services.roi import RoiConfig, select_prior
+    from services.roi.prior import telemetry_from_record
+
+    rng = np.random.default_rng(seed)
+    frames = {f.frame: f for f in dataset.frames}
+    distractors: dict[tuple[str, str], list] = {}
+    truth_path = dataset.root / "truth.jsonl"
+    for line in truth_path.read_text(encoding="utf-8").splitlines():
+        if line.strip():
+            raw = json.loads(line)
+            distractors[(raw.get("frame"), raw.get("vehicle"))] = [d["px"] for d in raw.get("distractors_px") or [] if d.get("px")]
+    out = []
+    for truth in dataset.truth or []:
+        record = frames.get(truth.frame)
+        if not truth.in_view or record is None:
+            continue
+        pts = [p for p in truth.leds_px if p is not None] + distractors.get((truth.frame, truth.vehicle), [])
+        xy = np.array(pts, float).reshape(-1, 2) + rng.normal(0.0, noise_px, (len(pts), 2))
+        spots = [LightSpot(x=x, y=y, area=4.0, peak=255.0, mean=200.0, bbox=(0, 0, 1, 1)) for x, y in xy[rng.permutation(len(xy))]]
+        choice = select_prior(dataset.telemetry, record.t, truth.vehicle, RoiConfig.max_gap_s)
+        prior = telemetry_from_record(choice.record) if choice.record is not None else None
+        roi = RoiResult(
+            observer="truth",
+            vehicle=truth.vehicle,
+            frame=truth.frame,
+            t=record.t,
+            status="ok" if len(spots) >= template.n_leds else "too_few_leds",
+            prior=prior,
+            pose=record.camera,
+            camera=dataset.manifest.camera,
+            spots=spots,
+        )
+        out.append((truth, roi))
+    return out
 
 
 def detected_rois(
@@ -156,8 +177,22 @@ def ablation_rows(
 ) -> list[AblationRow]:
     """Match every retained ROI with each configuration; one row per configuration."""
     min_spots = template.n_leds if min_spots is None else min_spots
-    retained = [(t, r) for t, r in rois if r.status == "ok" and len(r.spots) >= min_spots]
-    rows = []
+    retained = [(t, r) for t, r in rois if r.status in ("ok", "too_few_leds") and len(r.spots) >= min_spots]
+    ceiling = [Scored(t, _result_line(_nearest_spots(t, r, template))) for t, r in retained]
+    right, total = node_accuracy(ceiling)
+    rows = [
+        AblationRow(
+            method="detection ceiling (nearest spot to each truth LED)",
+            paper=None,
+            accuracy=right / total if total else None,
+            right=right,
+            total=total,
+            frames=len(retained),
+            perfect=sum(int(a == b) for a, b in (node_accuracy([s]) for s in ceiling)),
+            center_median_px=None,
+            ms_median=None,
+        )
+    ]
     for name, config in (configs or CONFIGS).items():
         items, centre_err, times = [], [], []
         perfect = 0
@@ -226,8 +261,7 @@ def print_ablation(
 
         raise UserError(f"{dataset_root}: no truth.jsonl; the ablation needs the true LED points")
     if source == "truth":
-        rng = np.random.default_rng(seed)
-        rois = [(t, truth_roi(t, template, rng)) for t in dataset.truth if t.in_view]
+        rois = truth_rois(dataset, template, seed=seed)
     else:
         with Progress(console=console, transient=True) as progress:
             rois = detected_rois(dataset, template, progress)

@@ -87,6 +87,9 @@ class MatchConfig:
     duplicate_px: float = 0.25
     """Spots whose centroids are closer than this are one spot."""
     collinear_ratio: float = 0.03
+    declutter_units: float = 0.4
+    """Of spots closer than this (in median nearest-neighbour distances) only the heaviest enters the graphs;
+    all take part in the final guided matching (0: off, the paper)."""
 
     @classmethod
     def paper(cls, *, two_stage: bool, ransac: bool) -> MatchConfig:
@@ -101,6 +104,7 @@ class MatchConfig:
             sigma_rel=0.0,
             neighbours=None,
             nearest_scale=False,
+            declutter_units=0.0,
         )
 
     @property
@@ -138,19 +142,25 @@ def match_points(
     *,
     config: MatchConfig = MatchConfig(),
     rotation: float | None = None,
+    weights: np.ndarray | None = None,
 ) -> PointMatch:
-    """Match (m, 2) clean pixel centroids to the template. ``rotation``: the prior from ``predicted_rotation``."""
+    """Match (m, 2) clean pixel centroids to the template.
+
+    ``rotation``: the prior from ``predicted_rotation``; ``weights``: how LED-like each spot
+    is (e.g. its area), used to pick one spot of a tight cluster for the graphs.
+    """
     ms: dict[str, float] = {}
     t0 = time.perf_counter()
     n = template.n_leds
-    spots_px = np.asarray(spots_px, float).reshape(-1, 2)
-    m = len(spots_px)
+    all_px = np.asarray(spots_px, float).reshape(-1, 2)
+    m = len(all_px)
     if m < config.min_spots:
         return PointMatch("too_few_leds", f"{m} usable light spots, at least {config.min_spots} are needed")
-    if hg.spread_ratio(spots_px) < config.collinear_ratio:
-        return PointMatch(
-            "error", f"the {m} light spots lie on one line; no LED layout can be matched to them"
-        )
+    if hg.spread_ratio(all_px) < config.collinear_ratio:
+        return PointMatch("error", f"the {m} light spots lie on one line; no LED layout can be matched to them")
+    keep = _declutter(all_px, weights, config.declutter_units) if config.declutter_units > 0 else np.arange(m)
+    spots_px = all_px[keep]
+    m = len(spots_px)
     txy = template.xy_units()
     up = up_coordinates(spots_px)
     g_t, g_o = Graph.of(txy, nearest=config.nearest_scale), Graph.of(up, nearest=config.nearest_scale)
@@ -235,19 +245,20 @@ def match_points(
         scored = [(_score(g, tolerance, config, rotation), g) for g in kept]
         if scored:
             _, guided = max(scored, key=lambda s: s[0])
-            guided = (
-                hg.guided_match(guided.homography, txy, spots_px, config.gate_units, rounds=1, polish=True)
-                or guided
-            )
+            polished = hg.guided_match(guided.homography, txy, all_px, config.gate_units, rounds=2, polish=True)
+            if polished is not None:
+                guided = polished
+                keep = np.arange(len(all_px))
             h, spot_of = guided.homography, guided.spot_of
             confidence = _geometric_confidence(guided, hyp_probability)
             if config.orientation:
-                confidence *= _orientation_factor(txy, up, spot_of)
+                confidence *= _orientation_factor(txy, up_coordinates(all_px[keep]), spot_of)
         ms["refine"] = _lap(t5)
 
+    spot_of = np.where(spot_of >= 0, keep[np.maximum(spot_of, 0)], -1)
     matched = int(np.sum(spot_of >= 0))
     if h is None and config.ransac and matched >= 4:
-        h, _ = hg.fit(txy[spot_of >= 0], spots_px[spot_of[spot_of >= 0]])
+        h, _ = hg.fit(txy[spot_of >= 0], all_px[spot_of[spot_of >= 0]])
     center = None
     if h is not None:
         c = hg.apply(h, np.zeros((1, 2)))[0]
@@ -386,6 +397,19 @@ def _orientation_factor(txy: np.ndarray, up: np.ndarray, spot_of: np.ndarray) ->
     return hg.orientation_agreement(txy, up, spot_of)
 
 
+def _declutter(points: np.ndarray, weights: np.ndarray | None, units: float) -> np.ndarray:
+    """Indices of the spots kept for the graphs: heaviest first, none within ``units`` median NN distances of a kept one."""
+    d = np.linalg.norm(points[:, None] - points[None], axis=2)
+    np.fill_diagonal(d, np.inf)
+    radius = units * float(np.median(d.min(axis=1)))
+    order = np.argsort(-weights, kind="stable") if weights is not None else np.arange(len(points))
+    kept: list[int] = []
+    for i in order:
+        if not kept or d[i, kept].min() >= radius:
+            kept.append(int(i))
+    return np.sort(np.array(kept, dtype=int))
+
+
 def clean_spots(points: np.ndarray, duplicate_px: float) -> tuple[np.ndarray, list[str]]:
     """Indices of usable spots (finite, not a duplicate of an earlier one) and notes on what was dropped."""
     points = np.asarray(points, float).reshape(-1, 2)
@@ -406,17 +430,23 @@ def clean_spots(points: np.ndarray, duplicate_px: float) -> tuple[np.ndarray, li
 
 
 def match_roi(roi: RoiResult, template: LedTemplate, *, config: MatchConfig = MatchConfig()) -> NodeMatches:
-    """Match the ROI's light spots to the template. Never raises for bad input: the status says what went wrong."""
+    """Match the ROI's light spots to the template. Never raises for bad input: the status says what went wrong.
+
+    An ROI with fewer spots than LEDs (status ``too_few_leds``) is still matched when it has
+    ``min_spots``: the partial assignment, with its confidences, is the result (status ``ok``,
+    the reason says how many LEDs were matched); the decoder decides what it can read.
+    """
     t0 = time.perf_counter()
     n = template.n_leds
     empty = {"spot_of_led": [None] * n, "confidence": [0.0] * n, "nodes_px": [None] * n}
-    if roi.status != "ok":
+    if roi.status in ("no_target", "error") or (roi.status == "too_few_leds" and len(roi.spots) < config.min_spots):
         return NodeMatches(roi=roi, status=roi.status, reason=roi.reason, method=config.name, **empty)
     try:
         points = np.array([(s.x, s.y) for s in roi.spots], float).reshape(-1, 2)
         kept, notes = clean_spots(points, config.duplicate_px)
         rotation = predicted_rotation(roi, template) if config.heading_prior else None
-        result = match_points(points[kept], template, config=config, rotation=rotation)
+        areas = np.array([s.area * s.score for s in roi.spots], float)
+        result = match_points(points[kept], template, config=config, rotation=rotation, weights=areas[kept])
     except Exception as exc:  # a matcher bug must not take the chain down; the status names it
         return NodeMatches(
             roi=roi,
