@@ -258,7 +258,8 @@ class TelemetryCore:
     def _decide(self, array_enu: np.ndarray) -> None:
         enu = self.latch.mean if self.latch.latched else array_enu
         if not self.latch.latched and not self.config.live_code:
-            self._set(Wanted(Mode.STANDBY), "moving", "moving: no code shown until the vehicle hovers")
+            self._set(Wanted(Mode.STANDBY), "moving",
+                      f"no hover latched: no code until the vehicle holds still for {self.config.latch.window_s:.1f} s")
             return
         lon, lat, h = (float(v) for v in enu_to_geodetic(enu, *self.origin))  # type: ignore[misc]
         try:
