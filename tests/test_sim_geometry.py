@@ -68,3 +68,18 @@ def test_angles_round_trip(angles):
     rot = rotation_cam_from_enu(*angles)
     back = rotation_cam_from_enu(*rotation_to_angles(rot))
     assert np.allclose(rot, back, atol=1e-9)
+
+
+def test_distortion_fold_back_is_not_in_view():
+    """The wide lens' polynomial maps a direction 66 deg off axis back near the image centre; the simulator
+    must not count such a point as visible."""
+    from lmuav.sim.common import project_in_view
+    from lmuav.sim.presets import camera_preset
+
+    cam = camera_preset("wide")
+    rot = rotation_cam_from_enu(0.0, -90.0, 0.0)  # camera x = east, y = south, z = down
+    far_off_axis = np.array([[2.28, 0.0, -1.0], [0.2, 0.0, -1.0]])
+    px, _ = project_enu(far_off_axis, rot, cam)
+    assert 0 <= px[0, 0] < cam.width and 0 <= px[0, 1] < cam.height  # the raw model folds it into the image
+    _, ok = project_in_view(far_off_axis, rot, cam)
+    assert ok.tolist() == [False, True]

@@ -28,7 +28,7 @@ from rich.progress import (
 )
 
 from lmuav.errors import UserError
-from lmuav.geometry import camera_matrix
+from lmuav.geometry import camera_matrix, project_enu
 from schemas.camera import CameraIntrinsics
 
 ENV_AERIAL = "LMUAV_AERIAL"
@@ -105,6 +105,41 @@ class GroundTexture:
     gsd_m: float
     centre_en: tuple[float, float]
     rotation_deg: float
+
+
+@cache
+def _fov_radius(key: tuple) -> float:
+    """Largest normalised image radius (x/z, y/z) that the image's border reaches, with a small margin."""
+    w, h, fx, fy, cx, cy, *dist = key
+    border = np.array([[0, 0], [w - 1, 0], [0, h - 1], [w - 1, h - 1], [w / 2, 0], [w / 2, h - 1], [0, h / 2], [w - 1, h / 2]], float)
+    k = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]])
+    norm = cv2.undistortPoints(border.reshape(-1, 1, 2), k, np.asarray(dist, float)).reshape(-1, 2)
+    return float(np.linalg.norm(norm, axis=1).max()) * 1.05
+
+
+def in_field_of_view(points_enu, rotation: np.ndarray, camera: CameraIntrinsics) -> np.ndarray:
+    """Points in front of the camera whose direction lies within the image's field of view (plus 5 %)."""
+    cam = np.atleast_2d(np.asarray(points_enu, float)) @ rotation.T
+    key = (camera.width, camera.height, camera.fx, camera.fy, camera.cx, camera.cy, *camera.dist)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        radius = np.hypot(cam[:, 0] / cam[:, 2], cam[:, 1] / cam[:, 2])
+    return (cam[:, 2] > 1e-6) & (radius <= _fov_radius(key))
+
+
+def project_in_view(
+    points_enu, rotation: np.ndarray, camera: CameraIntrinsics, margin_px: float = 0.0
+) -> tuple[np.ndarray, np.ndarray]:
+    """lmuav.geometry.project_enu plus which points really land in the image (within ``margin_px`` of it).
+
+    A polynomial distortion model folds points far outside the field of view back into the image; those
+    are rejected by their undistorted radius, so a wide lens never "sees" what is behind its edge."""
+    pts = np.atleast_2d(np.asarray(points_enu, float))
+    px, _ = project_enu(pts, rotation, camera)
+    ok = in_field_of_view(pts, rotation, camera) & np.isfinite(px).all(axis=1)
+    x, y = np.nan_to_num(px[:, 0], nan=-1e9), np.nan_to_num(px[:, 1], nan=-1e9)
+    m = margin_px + 0.5
+    ok &= (x >= -m) & (y >= -m) & (x <= camera.width - 1 + m) & (y <= camera.height - 1 + m)
+    return px, ok
 
 
 def ground_maps(

@@ -289,7 +289,7 @@ def render_one(index: int, seed: int, diff: LandingDifficulty, photos: list[tupl
             k = int(rng.integers(len(xs)))
             gx, gy = xs[k] + window[1].start, ys[k] + window[0].start
             extent = max(window[1].stop - window[1].start, window[0].stop - window[0].start)
-            sig = extent * rng.uniform(0.05, 0.2)
+            sig = extent * rng.uniform(0.03, 0.1)
             yy, xx = np.ogrid[window[0], window[1]]
             blob = np.exp(-(((xx - gx) / sig) ** 2 + ((yy - gy) / (sig * rng.uniform(0.4, 1.0))) ** 2) / 2).astype(np.float32)
             tint = sun if sun.any() else sky

@@ -23,7 +23,9 @@ from lmuav.sim.common import (
     Sensor,
     add_sensor_noise,
     crop_camera,
+    in_field_of_view,
     linear_to_srgb,
+    project_in_view,
     render_ground,
     scale_camera,
     srgb_gain_lut,
@@ -175,21 +177,21 @@ class FlightRenderer:
         )
         ground_z = cp.ground_h - pose.h
         lut = srgb_gain_lut(exposure * wb, veil)
-        kernel = _motion_kernel(nuis["motion_blur_px"], rng.uniform(0, 180)) if nuis["motion_blur_px"] > 0 else None
-        frame = self._background(rot, ground_z, texture, lut, kernel)
+        blur_angle = float(rng.uniform(0, 180))
+        kernel = _motion_kernel(nuis["motion_blur_px"], blur_angle)
+        frame = self._background(rot, ground_z, texture, lut, _motion_kernel(nuis["motion_blur_px"] / 2, blur_angle))
 
         # LEDs: where they are and which can be seen
         led_local = self._body_points(cp, shot, self.template.xy_m(), self.template.led_height_m)
         led_cam = to_cam(led_local)
-        led_px, led_depth = project_enu(led_cam, rot, cam)
-        origin_px, origin_depth = project_enu(to_cam(np.zeros((1, 3))), rot, cam)
+        led_px, inside = project_in_view(led_cam, rot, cam)
+        origin_px, origin_inside = project_in_view(to_cam(np.zeros((1, 3))), rot, cam)
         range_m = float(np.linalg.norm(to_cam(np.zeros((1, 3)))[0]))
-        inside = _inside(led_px, cam) & (led_depth > 0)
         hidden = self._hidden_leds(cp, shot, nuis["hidden_leds"])
         visible = inside & ~hidden
 
         # the target region, rendered in linear light at full resolution
-        roi = self._roi(cp, shot, to_cam, rot, psf * halo_ratio, nuis["motion_blur_px"])
+        roi = self._roi(to_cam, rot, psf * halo_ratio, nuis["motion_blur_px"], led_px, visible)
         distractors: list[dict] = []
         frame = self.display_noise.apply(frame, rng)
         if roi is not None:
@@ -203,7 +205,7 @@ class FlightRenderer:
                 exposure, wb, psf, halo_ratio, halo_frac, flux100, nuis, kernel, rng, distractors,
             )
 
-        center = origin_px[0] if origin_depth[0] > 0 and _inside(origin_px, cam)[0] else None
+        center = origin_px[0] if origin_inside[0] else None
         truth = {
             "vehicle": "lmuav-1",
             "in_view": bool(visible.any()),
@@ -248,13 +250,13 @@ class FlightRenderer:
     # ------------------------------------------------------------------ pieces
 
     def _background(self, rot, ground_z: float, texture: GroundTexture, lut: np.ndarray, kernel) -> np.ndarray:
-        """The whole frame's ground at half resolution (exposure, white balance, glare, motion blur), upscaled."""
+        """The whole frame's ground at half resolution (exposure, white balance, glare, motion blur), upscaled;
+        ``kernel`` is the motion blur at half resolution."""
         cam = self.camera
         small_cam = scale_camera(cam, 0.5)
         small = cv2.LUT(render_ground(small_cam, rot, ground_z, texture), lut)
         if kernel is not None:
-            half = cv2.resize(kernel, None, fx=0.5, fy=0.5, interpolation=cv2.INTER_AREA)
-            small = cv2.filter2D(small, -1, half / half.sum())
+            small = cv2.filter2D(small, -1, kernel)
         return cv2.resize(small, (cam.width, cam.height), interpolation=cv2.INTER_LINEAR)
 
 
@@ -276,11 +278,12 @@ class FlightRenderer:
                 hidden[i] = True
         return hidden
 
-    def _roi(self, cp, shot, to_cam, rot, halo_px, blur_px):
+    def _roi(self, to_cam, rot, halo_px, blur_px, led_px, visible):
         """Pixel box around the target (airframe, glints near it, the glare halo), or None when outside."""
-        ring = np.column_stack([_circle(0.0, 0.0, 2.2, 32), np.zeros(32)])
-        px, depth = project_enu(to_cam(ring), rot, self.camera)
-        if (depth <= 0).any() or not np.isfinite(px).all():
+        ring = to_cam(np.column_stack([_circle(0.0, 0.0, 2.2, 32), np.zeros(32)]))
+        px, _ = project_enu(ring, rot, self.camera)
+        px = np.vstack([px[in_field_of_view(ring, rot, self.camera)], led_px[visible]])
+        if len(px) == 0:
             return None
         margin = int(4 * halo_px + blur_px + 6)
         x0 = max(0, int(np.floor(px[:, 0].min())) - margin)
@@ -366,12 +369,6 @@ class FlightRenderer:
         return linear_to_srgb(total)
 
 
-def _inside(px: np.ndarray, cam: CameraIntrinsics) -> np.ndarray:
-    ok = np.isfinite(px).all(axis=1)
-    x, y = np.nan_to_num(px[:, 0], nan=-1), np.nan_to_num(px[:, 1], nan=-1)
-    return ok & (x >= -0.5) & (y >= -0.5) & (x <= cam.width - 0.5) & (y <= cam.height - 0.5)
-
-
 def _coverage(px: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     """Anti-aliased coverage (0..1) of a polygon given in ROI pixels (centre of top-left pixel = (0, 0))."""
     mask = np.zeros(shape, np.uint8)
@@ -398,7 +395,10 @@ def _splat(img: np.ndarray, x: float, y: float, colour: np.ndarray, sigma: float
     img[ya:yb, xa:xb] += profile[..., None] * np.asarray(colour, np.float32)[None, None, :]
 
 
-def _motion_kernel(length: float, angle_deg: float) -> np.ndarray:
+def _motion_kernel(length: float, angle_deg: float) -> np.ndarray | None:
+    """A line of ``length`` pixels at that angle (None when shorter than a pixel and a half)."""
+    if length < 1.5:
+        return None
     n = int(math.ceil(length)) | 1
     k = np.zeros((n, n), np.float32)
     c = (n - 1) / 2

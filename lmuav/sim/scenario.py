@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 
 from lmuav.geometry import camera_matrix, enu_to_geodetic, geodetic_to_enu, rotation_cam_from_enu
+from lmuav.sim.common import project_in_view
 from lmuav.sim.presets import Difficulty
 from schemas.camera import CameraIntrinsics, CameraPose
 from schemas.led_template import LedTemplate
@@ -396,6 +397,8 @@ def _shots(rng, cps, origin, camera: CameraIntrinsics, template: LedTemplate, di
                 if placement != "outside" and off_nadir > difficulty.max_off_nadir_deg:
                     continue
                 cam_enu = cp.enu - rng_m * ray
+                if placement == "outside" and project_in_view(rng_m * ray, rot, camera, margin_px=r_px)[1][0]:
+                    continue  # a distorting lens can still show a point placed just past the edge
                 break
             else:
                 raise RuntimeError("could not place the observer; the difficulty preset is inconsistent")
