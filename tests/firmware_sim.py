@@ -32,6 +32,8 @@ class SimOutput:
     leds: list[LedFrame] = field(default_factory=list)
     tx: bytes = b""
     end_us: float = 0.0
+    wdtcsr: int = 0
+    """The watchdog control register at the end of the run."""
 
 
 def parse_led_line(line: str) -> LedFrame:
@@ -59,7 +61,8 @@ def run_script(steps: list[tuple[str, bytes | float]]) -> SimOutput:
         elif line.startswith("tx "):
             out.tx += bytes.fromhex(line.split()[2])
         elif line.startswith("ok "):
-            out.end_us = float(line.split()[1])
+            _, t, wdtcsr = line.split()
+            out.end_us, out.wdtcsr = float(t), int(wdtcsr, 16)
     return out
 
 

@@ -86,7 +86,9 @@ def test_simavr_link_lost_after_two_seconds_then_recovers_and_watchdog_holds() -
     t_code, t_lost = out.leds[1].t_us, out.leds[2].t_us
     assert abs((t_lost - t_code) - LINK_TIMEOUT_S * 1e6) <= 5_000  # ms tick and the 0.6 ms refresh
     replies = _replies(out.tx)
-    # one hello only: 2.7 s of run time without a watchdog reset
+    # the watchdog is armed to reset (WDE, not just interrupt) after 250 ms (WDP2)...
+    assert out.wdtcsr & 0x08 and not out.wdtcsr & 0x40 and out.wdtcsr & 0x27 == 0x04
+    # ...and the main loop keeps it fed: one hello only in 2.7 s of run time, no watchdog reset
     assert sum(isinstance(r, DeviceStatus) and seq == 0 for seq, r in replies) == 1
     status = [r for seq, r in replies if seq == 9][0]
     assert isinstance(status, DeviceStatus) and status.state == Mode.CODE and status.frames_ok == 1

@@ -8,7 +8,7 @@
  *                                      "pty PATH" and runs until stdin closes.
  *
  * Output lines (stdout): "leds T_US NBYTES HEX TIMING_ERRORS" on each WS2812 latch (low >= 50 us),
- * "tx T_US HEX" for UART bytes the firmware sent (script mode), "ok T_US".
+ * "tx T_US HEX" for UART bytes the firmware sent (script mode), "ok T_US WDTCSR" (watchdog register, hex).
  * TIMING_ERRORS counts pulses outside the WS2812 windows (T0H 0.19-0.5 us, T1H 0.56-1.0 us, bit period
  * 1.0-1.5 us within a byte) and a bit count that is no whole number of bytes.
  */
@@ -34,6 +34,7 @@
 #define CYC_US(c) ((double)(c) * 1e6 / F_CPU)
 #define LATCH_CYCLES (50ull * F_CPU / 1000000ull)
 #define MAX_BYTES 512
+#define WDTCSR_ADDR 0x60 /* ATmega328P watchdog control register (data space) */
 
 static avr_t *avr;
 
@@ -163,7 +164,7 @@ static int run_for(double ms)
         printf("\n");
         tx_len = 0;
     }
-    printf("ok %.1f\n", CYC_US(avr->cycle));
+    printf("ok %.1f %02x\n", CYC_US(avr->cycle), avr->data[WDTCSR_ADDR]);
     fflush(stdout);
     return 0;
 }
