@@ -22,7 +22,7 @@ from schemas.optical_code import encode_position
 from services.gcp_store import exports
 from services.gcp_store.consensus import ConsensusConfig, PhotoVote, vote
 from services.gcp_store.evaluate import ErrorModel, evaluate, inject_errors, synthetic_flight
-from services.gcp_store.store import GcpStore, StoreError
+from services.gcp_store.store import GcpStore, IngestReport, StoreError
 
 COPR = "data/aerial/copr"
 
@@ -169,19 +169,30 @@ def test_bad_messages_are_reported_and_nothing_is_lost(tmp_path: Path) -> None:
         assert store.counts()["decode_results"] == 2 and store.counts()["observations"] == 0
 
 
-def test_schema_versions(tmp_path: Path) -> None:
-    path = tmp_path / "g.sqlite"
-    GcpStore(path).close()
-    with sqlite3.connect(path) as conn:
-        assert conn.execute("PRAGMA user_version").fetchone()[0] == 1
-        assert conn.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+def test_schema_versions_and_migration(tmp_path: Path) -> None:
     from services.gcp_store.store import MIGRATIONS
 
-    later = (*MIGRATIONS, (2, "ALTER TABLE control_points ADD COLUMN note TEXT"))
+    path = tmp_path / "g.sqlite"
+    truth, _, telemetry, decodes = _flight(6, ErrorModel(p_symbol=0.0), n_points=2, photos=4)
+    with GcpStore(path, migrations=MIGRATIONS[:1]) as old:  # a store written by the first release
+        assert old.schema_version == 1
+        old.conn.execute("PRAGMA foreign_keys=OFF")
+        with old.transaction():  # the v1 consensus writer predates the inputs column: store rows by hand
+            old._add_telemetry(telemetry, "v1", IngestReport())
+            for d in decodes:
+                old._add_decode(d, "v1", 0.0, IngestReport())
+    with GcpStore(path) as store:
+        assert store.schema_version == MIGRATIONS[-1][0] == 2
+        assert store.counts()["decode_results"] == len(decodes)
+        store.update_consensus()
+        assert evaluate(store, truth).confirmed_right == 2 and store.check() == []
+    with sqlite3.connect(path) as conn:
+        assert conn.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+    later = (*MIGRATIONS, (3, "ALTER TABLE control_points ADD COLUMN note TEXT"))
     with GcpStore(path, migrations=later) as store:
-        assert store.schema_version == 2
+        assert store.schema_version == 3
         store.conn.execute("SELECT note FROM control_points").fetchall()
-    with pytest.raises(StoreError, match="schema version 2 was written by a newer lmuav"):
+    with pytest.raises(StoreError, match="schema version 3 was written by a newer lmuav"):
         GcpStore(path)
     junk = tmp_path / "junk.sqlite"
     junk.write_bytes(b"not a database at all" * 100)

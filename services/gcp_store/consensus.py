@@ -10,7 +10,6 @@ enough of the group's weight. Photos that disagree are kept but flagged as outli
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -193,7 +192,8 @@ def _confidences(photo: PhotoVote, n_sym: int) -> tuple[float, ...]:
     conf = photo.symbol_confidence
     if conf is None or len(conf) != n_sym:
         return (1.0,) * n_sym
-    return tuple(min(1.0, max(0.0, c)) if math.isfinite(c) else 0.0 for c in conf)
+    arr = np.asarray(conf, float)
+    return tuple(np.clip(np.where(np.isfinite(arr), arr, 0.0), 0.0, 1.0))
 
 
 def _vote_position(
@@ -212,14 +212,9 @@ def _vote_position(
     enu = geodetic_to_enu(
         [p.lon for p in placed], [p.lat for p in placed], [p.h for p in placed], ref.lon, ref.lat, ref.h
     ).reshape(-1, 3)
-    best: list[int] = []
-    best_weight = -1.0
-    for i in range(len(placed)):
-        members = [j for j in range(len(placed)) if np.linalg.norm(enu[j] - enu[i]) <= tolerance_m]
-        weight = sum(placed[j].weight for j in members)
-        if weight > best_weight + 1e-12:
-            best, best_weight = members, weight
-    chosen = [placed[j] for j in best]
+    near = np.linalg.norm(enu[:, None, :] - enu[None, :, :], axis=2) <= tolerance_m
+    weight = near @ np.array([p.weight for p in placed])
+    chosen = [placed[j] for j in np.flatnonzero(near[int(np.argmax(weight))])]
     position = (
         float(np.median([p.lon for p in chosen])),
         float(np.median([p.lat for p in chosen])),

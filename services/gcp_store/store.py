@@ -116,7 +116,13 @@ CREATE INDEX telemetry_vehicle_t ON telemetry (vehicle, t);
 CREATE INDEX control_points_vehicle ON control_points (vehicle)
 """
 
-MIGRATIONS: tuple[tuple[int, str], ...] = ((1, _V1),)
+_V2 = """
+ALTER TABLE control_points ADD COLUMN inputs TEXT
+"""
+"""v2: a digest of each control point's inputs (its photos and the consensus settings), so an
+update re-votes only the deployments that gained, lost or changed a photo."""
+
+MIGRATIONS: tuple[tuple[int, str], ...] = ((1, _V1), (2, _V2))
 """(schema version, SQL that takes the previous version to it); applied in order, each in one transaction."""
 
 
@@ -446,7 +452,7 @@ class GcpStore:
         with self.transaction():
             rows = self.conn.execute(
                 "SELECT id, frame, t, sequence, symbol_confidence, accepted, check_ok, quality, lon, lat, h,"
-                " deployment_id FROM observations WHERE vehicle=? ORDER BY id",
+                " deployment_id, digest FROM observations WHERE vehicle=? ORDER BY id",
                 (vehicle,),
             ).fetchall()
             if not rows and not self.conn.execute("SELECT 1 FROM control_points WHERE vehicle=?", (vehicle,)).fetchone():
@@ -457,15 +463,23 @@ class GcpStore:
             for r in rows:
                 members.setdefault(groups[r[0]].gcp_id, []).append(r)
             existing = {
-                g: (d, rev)
-                for g, d, rev in self.conn.execute(
-                    "SELECT gcp_id, digest, revision FROM control_points WHERE vehicle=?", (vehicle,)
+                g: (d, rev, inputs)
+                for g, d, rev, inputs in self.conn.execute(
+                    "SELECT gcp_id, digest, revision, inputs FROM control_points WHERE vehicle=?", (vehicle,)
                 )
             }
             changed: list[str] = []
             now = time.time()
+            settings = asdict(config)
             for gcp_id, obs in members.items():
                 group = groups[obs[0][0]]
+                inputs = hashlib.blake2b(
+                    json.dumps([group.kind, group.deployment_id, group.link_sequence, settings,
+                                [(r[0], r[12]) for r in obs]]).encode(),
+                    digest_size=16,
+                ).hexdigest()
+                if gcp_id in existing and existing[gcp_id][2] == inputs:
+                    continue
                 votes = [
                     PhotoVote(
                         obs_id=r[0], frame=r[1], sequence=r[3],
@@ -487,20 +501,21 @@ class GcpStore:
                 )
                 digest = hashlib.blake2b(json.dumps([record, roles]).encode(), digest_size=16).hexdigest()
                 if gcp_id in existing and existing[gcp_id][0] == digest:
+                    self.conn.execute("UPDATE control_points SET inputs=? WHERE gcp_id=?", (inputs, gcp_id))
                     continue
                 revision = existing[gcp_id][1] + 1 if gcp_id in existing else 1
                 self.conn.execute(
                     "INSERT INTO control_points (gcp_id, vehicle, grouping, deployment_id, link_sequence, sequence,"
                     " lon, lat, h, spread_m, n_photos, n_agree, confirmed, reason, t_first, t_last, digest, revision,"
-                    " updated_at) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)"
+                    " updated_at, inputs) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)"
                     " ON CONFLICT (gcp_id) DO UPDATE SET vehicle=excluded.vehicle, grouping=excluded.grouping,"
                     " deployment_id=excluded.deployment_id, link_sequence=excluded.link_sequence,"
                     " sequence=excluded.sequence, lon=excluded.lon, lat=excluded.lat, h=excluded.h,"
                     " spread_m=excluded.spread_m, n_photos=excluded.n_photos, n_agree=excluded.n_agree,"
                     " confirmed=excluded.confirmed, reason=excluded.reason, t_first=excluded.t_first,"
                     " t_last=excluded.t_last, digest=excluded.digest, revision=excluded.revision,"
-                    " updated_at=excluded.updated_at",
-                    (gcp_id, *record, digest, revision, now),
+                    " updated_at=excluded.updated_at, inputs=excluded.inputs",
+                    (gcp_id, *record, digest, revision, now, inputs),
                 )
                 self.conn.executemany(
                     "UPDATE observations SET gcp_id=?, inlier=?, outlier_reason=? WHERE id=?",
