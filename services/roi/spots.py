@@ -146,18 +146,19 @@ class ClassicalConfig:
     """A spot's mask keeps pixels above this fraction of its own contrast."""
     gate_slack: float = 1.4
     """Spots farther than this many array radii (plus two spacings) from the cluster are glints."""
-    max_spot_spacings: float = 1.6
-    """A blob wider than this many spacings across after splitting is not an LED."""
+    max_spot_spacings: float = 0.6
+    """A spot wider at half maximum than this many spacings (plus 4 px of blur) is not an LED
+    (the body's lights and glare patches are)."""
     coarse_above_px: int = 250_000
     """Crops larger than this are searched coarse to fine: find the array's cluster on a reduced image,
     then detect spots at full resolution in a window around each candidate."""
     coarse_candidates: int = 4
     led_fraction: float = 0.78
     """A spot's brightest pixel must reach this fraction of the ROI's brightest (LEDs are near clipping)."""
-    coarse_led_fraction: float = 0.9
+    coarse_led_fraction: float = 0.78
+    """Pixels this close to the ROI's brightest count towards a cluster in the coarse search."""
     min_blob_ratio: float = 0.12
     """The weaker curvature of a peak must be at least this fraction of the stronger (edges are ~0)."""
-    """Pixels this close to the ROI's brightest count towards a cluster in the coarse search."""
 
 
 class ClassicalSpotDetector:
@@ -193,41 +194,50 @@ class ClassicalSpotDetector:
         return best
 
     def candidate_windows(self, value: np.ndarray, scale: SpotScale, led_floor: float) -> list[tuple[tuple[int, int, int, int], float]]:
-        """Windows around the densest clusters of LED-bright, locally contrasted pixels, with a prior cost.
+        """Windows around the densest clusters of compact LED-bright blobs, each with its prior cost.
 
-        The density is counted over the array's image size on a reduced grid and weighed by a gaussian
-        around the projected prior (crop centre and a third of its half size when the scale gives none).
+        Blobs are connected pixels at least ``led_floor`` bright and clearly above the local
+        background, small and compact as an LED's image is (edges of bright roofs and cars are long,
+        wide areas are background). A blob's score is how many blobs lie within the array's radius of
+        it, weighed by a gaussian around the projected prior.
         """
         cfg = self.config
         h, w = value.shape
         radius = float(scale.array_radius_px or 0.0)
-        spacing = scale.spacing_px or cfg.default_spacing_px
-        k_bg = _odd(np.clip(1.6 * spacing + 4, 7, 81))
+        spacing = float(scale.spacing_px or cfg.default_spacing_px)
+        k_bg = _odd(np.clip(1.6 * spacing + 4, 7, 15))
         background = cv2.morphologyEx(value, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_RECT, (k_bg, k_bg)))
         bright = cv2.compare(value, led_floor, cv2.CMP_GE) & cv2.compare(cv2.subtract(value, background), cfg.min_contrast * 2, cv2.CMP_GE)
-        factor = max(1, int(radius / 4.0))
-        density = cv2.resize(bright, (max(1, w // factor), max(1, h // factor)), interpolation=cv2.INTER_AREA).astype(np.float32)
-        k_sum = _odd(2 * radius / factor + 1)
-        density = cv2.boxFilter(density, -1, (k_sum, k_sum), normalize=False)
-        sh, sw = density.shape
-        yy, xx = np.mgrid[0:sh, 0:sw]
+        n, _, stats, centroids = cv2.connectedComponentsWithStats(bright, connectivity=8)
+        if n <= 1:
+            return []
+        bw, bh, area = stats[1:, 2], stats[1:, 3], stats[1:, 4]
+        max_side = max(3.0, cfg.max_spot_spacings * spacing + 4)
+        compact = (np.maximum(bw, bh) <= max_side) & (area >= 2) & (area >= 0.3 * bw * bh)
+        xy = centroids[1:][compact]
+        if len(xy) == 0:
+            return []
         px, py = scale.prior_xy or (w / 2.0, h / 2.0)
         sx, sy = scale.prior_sigma_px or (w / 6.0, h / 6.0)
-        sig_x, sig_y = max(1.0, sx / factor), max(1.0, sy / factor)
-        prior_cost = 0.5 * (((xx + 0.5) - px / factor) / sig_x) ** 2 + 0.5 * (((yy + 0.5) - py / factor) / sig_y) ** 2
-        score = density * np.exp(-0.5 * prior_cost)
-        suppress = _odd(4 * radius / factor + 1)
-        peaks = (score >= cv2.dilate(score, cv2.getStructuringElement(cv2.MORPH_RECT, (suppress, suppress)))) & (score > 0)
-        ys, xs = np.nonzero(peaks)
-        if len(xs) == 0:
-            return []
-        order = np.argsort(-score[ys, xs])[: cfg.coarse_candidates]
-        half = cfg.gate_slack * radius + 3 * spacing + factor + 4
-        windows = []
-        for i in order:
-            cx, cy = (xs[i] + 0.5) * factor, (ys[i] + 0.5) * factor
+        prior_cost = 0.5 * ((xy[:, 0] - px) / max(sx, 1.0)) ** 2 + 0.5 * ((xy[:, 1] - py) / max(sy, 1.0)) ** 2
+        reach = radius + spacing
+        if len(xy) > 4000:  # a pathological crop (noise): keep the blobs nearest the prior
+            keep = np.argsort(prior_cost)[:4000]
+            xy, prior_cost = xy[keep], prior_cost[keep]
+        d2 = ((xy[:, None, :] - xy[None, :, :]) ** 2).sum(axis=2)
+        counts = (d2 <= reach**2).sum(axis=1).astype(float)
+        score = counts * np.exp(-0.5 * prior_cost)
+        half = cfg.gate_slack * radius + 3 * spacing + 4
+        windows: list[tuple[tuple[int, int, int, int], float]] = []
+        taken = np.zeros(len(xy), bool)
+        for i in np.argsort(-score):
+            if taken[i] or len(windows) >= cfg.coarse_candidates:
+                continue
+            near = d2[i] <= reach**2
+            cx, cy = xy[near].mean(axis=0)
+            taken |= d2[i] <= (2 * reach) ** 2
             box = (max(0, int(cx - half)), max(0, int(cy - half)), min(w, int(cx + half) + 1), min(h, int(cy + half) + 1))
-            windows.append((box, float(prior_cost[ys[i], xs[i]])))
+            windows.append((box, float(prior_cost[i])))
         return windows
 
     def _detect_full(self, crop_bgr: np.ndarray, value: np.ndarray, scale: SpotScale, led_floor: float) -> list[Spot]:
@@ -237,11 +247,12 @@ class ClassicalSpotDetector:
         spacing = scale.spacing_px if scale.spacing_px and math.isfinite(scale.spacing_px) else cfg.default_spacing_px
         spacing = float(np.clip(spacing, 1.5, 200.0))
 
-        k_bg = _odd(np.clip(1.6 * spacing + 4, 7, 81))
+        # LED images stay small (a few px) at every range; only their spacing grows as the range shrinks
+        k_bg = _odd(np.clip(1.6 * spacing + 4, 7, 25))
         background = cv2.morphologyEx(value, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_RECT, (k_bg, k_bg)))
         contrast = cv2.subtract(value, background)
 
-        sigma = float(np.clip(0.18 * spacing, 0.6, 3.0))
+        sigma = float(np.clip(0.18 * spacing, 0.6, 1.5))
         smooth = cv2.GaussianBlur(contrast.astype(np.float32), (0, 0), sigma)
         sample = contrast[:: max(1, contrast.shape[0] // 96), :: max(1, contrast.shape[1] // 96)].ravel()
         med = float(np.median(sample))
@@ -268,8 +279,8 @@ class ClassicalSpotDetector:
         support = (smooth >= low).astype(np.uint8)
         _, comp, comp_stats, _ = cv2.connectedComponentsWithStats(support, connectivity=8)
         seed_comp = np.where(seed_comp_ok, comp[seed_ix[:, 1], seed_ix[:, 0]], 0)
-        spot_sigma = max(1.0, 0.3 * spacing)
-        max_extent = cfg.max_spot_spacings * spacing + 3
+        spot_sigma = float(np.clip(0.3 * spacing, 1.0, 3.0))
+        max_extent = cfg.max_spot_spacings * spacing + 4
         spots: list[Spot] = []
         for c in np.unique(seed_comp[seed_comp > 0]):
             x, y, w, h = (int(v) for v in comp_stats[c, :4])
@@ -291,8 +302,9 @@ class ClassicalSpotDetector:
                 if not sel.any():
                     continue
                 px, py = xs[sel] + x, ys[sel] + y
-                if max(px.max() - px.min(), py.max() - py.min()) + 1 > max_extent:
-                    continue
+                core = patch_smooth[sel] >= 0.5 * seed_peak[seed]
+                if max(np.ptp(px[core]), np.ptp(py[core])) + 1 > max_extent:
+                    continue  # wider at half maximum than an LED image: a body light or a glare patch
                 weight = np.maximum(patch_contrast[sel] - floor, 0.0)
                 if weight.sum() <= 0:
                     weight = np.ones(len(px), np.float32)
