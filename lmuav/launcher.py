@@ -147,7 +147,9 @@ class Launcher:
         router_config: Path | None = None,
         start_router: bool = True,
         out: IO[str] | None = None,
+        backoff_initial_s: float = BACKOFF_INITIAL_S,
     ) -> None:
+        self.backoff_initial_s = backoff_initial_s
         self.config = config
         self.router_config = router_config
         self.out = out or sys.stderr
@@ -161,7 +163,7 @@ class Launcher:
             argv = [sys.executable, "-m", spec.module]
             if cfg is not None:
                 argv += ["--config", str(cfg)]
-            self.children.append(Child(spec, argv + list(spec.args)))
+            self.children.append(Child(spec, argv + list(spec.args), backoff_s=backoff_initial_s))
 
     def say(self, name: str, line: str) -> None:
         with self._out_lock:
@@ -205,10 +207,10 @@ class Launcher:
                 code = child.proc.poll()
                 if code is None:
                     if now - child.started_at >= STABLE_S:
-                        child.backoff_s = BACKOFF_INITIAL_S
+                        child.backoff_s = self.backoff_initial_s
                     continue
                 if now - child.started_at >= STABLE_S:
-                    child.backoff_s = BACKOFF_INITIAL_S
+                    child.backoff_s = self.backoff_initial_s
                 child.restart_at = now + child.backoff_s
                 self.say("launcher", f"{child.spec.name} exited with code {code}; restarting in {child.backoff_s:.1f} s")
                 child.backoff_s = min(child.backoff_s * 2, BACKOFF_MAX_S)

@@ -24,7 +24,7 @@ from mcap.reader import make_reader
 from mcap.records import Channel, Schema
 from mcap.records import Message as McapMessage
 from mcap.stream_reader import StreamReader
-from mcap.writer import CompressionType, Writer
+from mcap.writer import MCAP0_MAGIC, CompressionType, Writer
 from rich.console import Console
 from rich.table import Table
 
@@ -211,8 +211,11 @@ class McapInfo:
         return max((t.last_ns for t in self.topics.values() if t.last_ns is not None), default=None)
 
 
-def _scan(f: IO[bytes]) -> Iterator[Schema | Channel | McapMessage]:
+def _scan(f: IO[bytes], path: str | Path) -> Iterator[Schema | Channel | McapMessage]:
     """Schemas, channels and messages in file order, up to the first incomplete record."""
+    if f.read(len(MCAP0_MAGIC)) != MCAP0_MAGIC:
+        raise McapFileError(f"{path}: not an MCAP file (no MCAP magic at the start)")
+    f.seek(0)
     for record in StreamReader(f, validate_crcs=True).records:
         if isinstance(record, Schema | Channel | McapMessage):
             yield record
@@ -232,7 +235,7 @@ def info(path: str | Path) -> McapInfo:
     channels: dict[int, TopicInfo] = {}
     with _open(path) as f:
         try:
-            for record in _scan(f):
+            for record in _scan(f, path):
                 if isinstance(record, Schema):
                     schemas[record.id] = record
                 elif isinstance(record, Channel):
@@ -270,13 +273,16 @@ def recover(source: str | Path, output: str | Path) -> RecoverReport:
         raise UserError(f"{output}: recover writes a new file; choose an output other than the source")
     problem: str | None = None
     count = 0
+    with _open(source) as f:
+        if f.read(len(MCAP0_MAGIC)) != MCAP0_MAGIC:
+            raise McapFileError(f"{source}: not an MCAP file (no MCAP magic at the start)")
     with _open(source) as f, open(output, "wb") as out:
         writer = Writer(out, compression=CompressionType.ZSTD)
         writer.start(profile=PROFILE, library=LIBRARY)
         schema_ids: dict[int, int] = {}
         channel_ids: dict[int, int] = {}
         try:
-            for record in _scan(f):
+            for record in _scan(f, source):
                 if isinstance(record, Schema):
                     if record.id not in schema_ids:
                         schema_ids[record.id] = writer.register_schema(record.name, record.encoding, record.data)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import os
 import signal
 import subprocess
@@ -13,7 +14,7 @@ from pathlib import Path
 import pytest
 
 from lmuav.errors import UserError
-from lmuav.launcher import ROLE_SERVICES, ROUTER, services_for_role, wait_for_endpoint
+from lmuav.launcher import ROLE_SERVICES, ROUTER, Launcher, ServiceSpec, services_for_role, wait_for_endpoint
 from schemas.messages import Heartbeat
 from services.runtime.bus import Bus, client_config
 from tests.conftest import free_port
@@ -91,3 +92,29 @@ def test_up_restarts_a_killed_service_and_ctrl_c_stops_all(tmp_path: Path) -> No
         if up.poll() is None:
             up.kill()
             up.wait()
+
+
+def test_a_crashing_service_is_restarted_with_doubling_backoff() -> None:
+    out = io.StringIO()
+    launcher = Launcher([ServiceSpec("crashy", "lmuav_no_such_module")], start_router=False, out=out,
+                        backoff_initial_s=0.1)
+    starts: list[float] = []
+    launcher.start()
+    child = launcher.children[0]
+    seen = {child.proc.pid}
+    starts.append(time.monotonic())
+    deadline = time.monotonic() + 20
+    while len(starts) < 4 and time.monotonic() < deadline:
+        launcher.poll()
+        if child.proc.pid not in seen:
+            seen.add(child.proc.pid)
+            starts.append(time.monotonic())
+        time.sleep(0.01)
+    launcher.stop()
+    assert len(starts) == 4, out.getvalue()
+    gaps = [b - a for a, b in zip(starts, starts[1:], strict=False)]
+    # each gap is the crash time (interpreter start) plus a backoff of 0.1, 0.2, 0.4 s
+    assert all(gap >= backoff for gap, backoff in zip(gaps, (0.1, 0.2, 0.4), strict=True)), gaps
+    log = out.getvalue()
+    waits = [log.index(f"restarting in {b} s") for b in ("0.1", "0.2", "0.4")]
+    assert waits == sorted(waits) and child.restarts == 3

@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
+import sys
+from pathlib import Path
 
 from services.recorder.recorder import Recorder
 from services.runtime.bus import Bus, load_config
@@ -23,6 +26,15 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s recorder %(levelname)s %(message)s")
 
+    out_dir = Path(args.out_dir)
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        print(f"error: --out-dir {out_dir}: cannot create it ({exc.strerror})", file=sys.stderr)
+        return 2
+    if not os.access(out_dir, os.W_OK):
+        print(f"error: --out-dir {out_dir}: not writable", file=sys.stderr)
+        return 2
     bus = Bus(load_config(args.config), name=args.name)
     recorder = Recorder(
         args.out_dir, prefix=args.prefix, max_bytes=int(args.max_mb * 1e6), flush_s=args.flush_s, exclude=args.exclude
