@@ -93,6 +93,11 @@ class PtyFirmware:
             if line.startswith("leds "):
                 self.leds.append(parse_led_line(line))
 
+    def reset(self) -> None:
+        """Reset the MCU, as the DTR line does when a host opens an Arduino's port."""
+        self.proc.stdin.write("reset\n")  # type: ignore[union-attr]
+        self.proc.stdin.flush()  # type: ignore[union-attr]
+
     def stop(self) -> None:
         if self.proc.poll() is None:
             self.proc.stdin.close()  # type: ignore[union-attr]

@@ -123,6 +123,12 @@ def test_driver_survives_unplug_and_replug(tmp_path: Path, caplog: pytest.LogCap
         assert driver.shown() == ("code", None)  # not yet confirmed: no sequence is claimed
         assert _wait(lambda: driver.shown() == ("code", CODE_B))
 
+        restarts = driver.counters["led_restarts"]
+        fw.reset()  # the controller restarts (brown-out, DTR): its hello makes the host re-send at once
+        assert _wait(lambda: driver.counters["led_restarts"] == restarts + 1)
+        assert any("(re)started" in r.getMessage() for r in caplog.records)
+        assert _wait(lambda: fw.leds[-1].grb == pattern_grb(Mode.CODE, 80, symbols_of(CODE_B)))
+
         fw.stop()  # cable pulled
         assert _wait(lambda: driver.shown() == ("link_lost", None))
         assert any("LED link lost" in r.getMessage() for r in caplog.records)

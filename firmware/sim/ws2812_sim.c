@@ -5,7 +5,8 @@
  *       run MS        run MS milliseconds of simulated time, then print "ok T_US"
  *       quit
  *   ws2812_sim FIRMWARE.elf --pty      bridge the UART to a new pseudo-terminal, in real time; prints
- *                                      "pty PATH" and runs until stdin closes.
+ *                                      "pty PATH" and runs until stdin closes; a "reset" line on stdin
+ *                                      resets the MCU.
  *
  * Output lines (stdout): "leds T_US NBYTES HEX TIMING_ERRORS" on each WS2812 latch (low >= 50 us),
  * "tx T_US HEX" for UART bytes the firmware sent (script mode), "ok T_US WDTCSR" (watchdog register, hex).
@@ -232,9 +233,20 @@ static int pty_mode(void)
                 queue_byte(buf[i]);
         struct pollfd pin = {.fd = 0, .events = POLLIN};
         if (poll(&pin, 1, 0) > 0) {
-            char junk[64];
-            if (read(0, junk, sizeof junk) <= 0)
+            char cmd[64];
+            ssize_t got = read(0, cmd, sizeof cmd - 1);
+            if (got <= 0)
                 return 0; /* stdin closed: the test is done */
+            cmd[got] = 0;
+            if (strstr(cmd, "reset")) { /* what DTR does to a Nano when a port is opened */
+                flush_leds();
+                avr_reset(avr);
+                last_rise = last_fall = c0 = avr->cycle; /* simavr may restart its cycle count */
+                pin_high = 0;
+                t0 = wall_s();
+                printf("reset %.1f\n", CYC_US(avr->cycle));
+                fflush(stdout);
+            }
         }
         double ahead = (double)(avr->cycle - c0) / F_CPU - (wall_s() - t0);
         if (ahead > 0.001)

@@ -112,8 +112,8 @@ class LedLink:
 
     def _exchange(self, frame: bytes, seq: int, want: type = Ack) -> Ack | DeviceStatus | None:
         try:
-            self._port.reset_input_buffer()
-            self._parser.reset()
+            # what came unasked (a restart's hello, late acks) is read, not flushed: a restart must be seen
+            self._replies(self._port.read(self._port.in_waiting))
             self._port.write(frame)
             self.counters["led_frames_sent"] += 1
             deadline = time.monotonic() + self.ack_timeout_s
