@@ -20,6 +20,10 @@ CAMERAS: dict[str, CameraIntrinsics] = {
 }
 
 
+LATERAL_CA_PX = {"tele": 0.4, "wide": 1.3}
+"""Lateral chromatic aberration at the image corner (red minus green, pixels at full resolution)."""
+
+
 def camera_preset(name: str, scale: float = 1.0) -> CameraIntrinsics:
     """A camera preset, optionally at a fraction of its resolution (same field of view, e.g. for tests)."""
     if name not in CAMERAS:
@@ -53,7 +57,8 @@ class Difficulty:
     psf_sigma_px: tuple[float, float]
     """Optical blur (Gaussian core) at full resolution."""
     led_flux: tuple[float, float]
-    """Brightness of an LED at 100 m as a multiple of the saturation level times the core's area."""
+    """Energy of an LED's spot at 100 m with the tele camera (f 6000 px), in units of the clipping level times
+    a pixel; scales with (f / 6000 px)^2 for other focal lengths and image scales."""
     jpeg_quality: tuple[int, int]
     p_nav_lights: float
     p_glints: float

@@ -49,6 +49,8 @@ EMITTER_BGR = np.array(
 EMITTER_GAIN = np.array([1.0, 1.1, 0.9], dtype=np.float32)
 SYMBOL_EMITTERS = {0: (0, 1, 2), 1: (0,), 2: (1,), 3: (2,)}  # white lights all three
 
+REFERENCE_FX_PX = 6000.0
+"""Focal length (pixels) at which the difficulty presets' LED flux is given (the tele camera)."""
 ARM_ANGLES_DEG = (45.0, -45.0, -135.0, 135.0)  # FR, RR, RL, FL from body +x, counter-clockwise
 MOTOR_RADIUS_M = 0.55
 PROP_RADIUS_M = 0.19
@@ -113,10 +115,12 @@ class FlightRenderer:
         textures: list[tuple[np.ndarray, float]],
         rng: np.random.Generator,
         scale: float,
+        lateral_ca_px: float = 0.0,
     ) -> None:
         self.plan, self.camera, self.template, self.difficulty = plan, camera, template, difficulty
         self.textures = textures
         self.scale = scale
+        self.lateral_ca_px = lateral_ca_px
         self.led_spread = np.exp(rng.normal(0.0, 0.12, (template.n_leds, 3))).astype(np.float32)
         self.sensor = Sensor(jpeg_quality=int(rng.integers(difficulty.jpeg_quality[0], difficulty.jpeg_quality[1] + 1)))
         self.display_noise = DisplayNoise(rng, self.sensor.display_sigma(), (camera.height, camera.width))
@@ -249,6 +253,18 @@ class FlightRenderer:
 
     # ------------------------------------------------------------------ pieces
 
+    def _lateral_chromatic_aberration(self, lin: np.ndarray, roi) -> np.ndarray:
+        """Red imaged slightly larger than green, blue slightly smaller: across the small target region the
+        radial offset is a shift, growing linearly from none at the principal point to the preset's value
+        at the image corner."""
+        cam = self.camera
+        x0, y0, x1, y1 = roi
+        corner = math.hypot(cam.width / 2, cam.height / 2)
+        dx, dy = ((x0 + x1) / 2 - cam.cx) / corner, ((y0 + y1) / 2 - cam.cy) / corner
+        ca = self.lateral_ca_px * self.scale
+        b, g, r = cv2.split(lin)
+        return cv2.merge([_shift(b, -ca * dx, -ca * dy), g, _shift(r, ca * dx, ca * dy)])
+
     def _background(self, rot, ground_z: float, texture: GroundTexture, lut: np.ndarray, kernel) -> np.ndarray:
         """The whole frame's ground at half resolution (exposure, white balance, glare, motion blur), upscaled;
         ``kernel`` is the motion blur at half resolution."""
@@ -323,8 +339,10 @@ class FlightRenderer:
         opaque_b = cv2.GaussianBlur(opaque, (0, 0), psf)
 
         emissive = np.zeros_like(lin)
-        # the ground keeps its level when pixels are binned, so a point source's energy in pixel units scales with area
-        flux_scale = flux100 * exposure * (100.0 / max(range_m, 1.0)) ** 2 * self.scale**2
+        # relative to the ground's pixel level (an extended source), a point source's energy grows with the
+        # focal length in pixels squared (aperture area at a fixed f-number over pixel solid angle): a wide
+        # lens or a smaller image (--scale) sees the LEDs dimmer
+        flux_scale = flux100 * exposure * (100.0 / max(range_m, 1.0)) ** 2 * (self.camera.fx / REFERENCE_FX_PX) ** 2
         psf_px = (psf, psf * halo_ratio, halo_frac)
         # LED normal (body up) in camera ENU, for the emitters' angular falloff
         normal = to_cam(self._body_points(cp, shot, np.zeros((1, 2)), 1.0))[0] - to_cam(np.zeros((1, 3)))[0]
@@ -365,8 +383,15 @@ class FlightRenderer:
         total = lin + emissive
         if kernel is not None:
             total = cv2.filter2D(total, -1, kernel)
+        if self.lateral_ca_px > 0:
+            total = self._lateral_chromatic_aberration(total, roi)
         total = add_sensor_noise(total, rng, self.sensor)
         return linear_to_srgb(total)
+
+
+def _shift(channel: np.ndarray, dx: float, dy: float) -> np.ndarray:
+    m = np.array([[1.0, 0.0, dx], [0.0, 1.0, dy]])
+    return cv2.warpAffine(channel, m, channel.shape[::-1], flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
 
 
 def _coverage(px: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
