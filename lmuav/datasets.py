@@ -11,7 +11,14 @@ from typing import TypeVar
 from pydantic import BaseModel, ValidationError
 
 from lmuav.errors import UserError
-from schemas.dataset import FlightManifest, FlightTruth, FrameRecord, LandingManifest, LandingTruth, TelemetryRecord
+from schemas.dataset import (
+    FlightManifest,
+    FlightTruth,
+    FrameRecord,
+    LandingManifest,
+    LandingTruth,
+    TelemetryRecord,
+)
 
 M = TypeVar("M", bound=BaseModel)
 
