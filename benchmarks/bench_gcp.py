@@ -89,19 +89,21 @@ def ingest_bench(n: int, repeats: int, tmp: Path) -> None:
         k += 1
     decodes = sum(1 for m in messages if not isinstance(m, TargetTelemetry))
     for sync in ("FULL", "NORMAL"):
-        rates, dup_rates = [], []
+        rates, dup_rates, cpu_rates = [], [], []
         for r in range(repeats):
             path = tmp / f"ingest_{sync}_{r}.sqlite"
             with GcpStore(path, synchronous=sync) as store:
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.process_time()
                 store.ingest(messages, "bench", batch=1000)
                 rates.append(decodes / (time.perf_counter() - t0))
+                cpu_rates.append(decodes / (time.process_time() - c0))
                 t0 = time.perf_counter()
                 store.ingest(messages, "bench", batch=1000)
                 dup_rates.append(decodes / (time.perf_counter() - t0))
         print(f"ingest synchronous={sync}: {decodes} decode results (+{len(messages) - decodes} telemetry),"
               f" median {statistics.median(rates):.0f} obs/s (new, consensus included),"
-              f" {statistics.median(dup_rates):.0f} obs/s (replayed duplicates); runs {[round(x) for x in rates]}")
+              f" {statistics.median(dup_rates):.0f} obs/s (replayed duplicates); runs {[round(x) for x in rates]};"
+              f" per CPU second {statistics.median(cpu_rates):.0f} obs")
 
 
 def main() -> None:

@@ -314,7 +314,8 @@ class GcpStore:
         return report
 
     def _add_decode(self, msg: DecodeResult, source: str, now: float, report: IngestReport) -> None:
-        digest = _digest(msg)
+        text = msg.model_dump_json()
+        digest = hashlib.blake2b(text.encode(), digest_size=16).hexdigest()
         row = self.conn.execute(
             "SELECT id, digest FROM decode_results WHERE observer=? AND vehicle=? AND frame=?",
             (msg.observer, msg.vehicle, msg.frame),
@@ -324,7 +325,7 @@ class GcpStore:
             return
         values = (
             digest, msg.t, msg.status, msg.sequence, _opt_bool(msg.check_ok), int(msg.accepted),
-            msg.lon, msg.lat, msg.h, msg.deployment_id, msg.model_dump_json(), source, now,
+            msg.lon, msg.lat, msg.h, msg.deployment_id, text, source, now,
         )
         if row is None:
             cur = self.conn.execute(
