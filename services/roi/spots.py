@@ -227,14 +227,14 @@ class ClassicalSpotDetector:
         d2 = ((xy[:, None, :] - xy[None, :, :]) ** 2).sum(axis=2)
         counts = (d2 <= reach**2).sum(axis=1).astype(float)
         score = counts * np.exp(-0.5 * prior_cost)
-        half = cfg.gate_slack * radius + 3 * spacing + 4
+        # the best blob may sit at the array's rim: the window holds the whole array around any member
+        half = 2.2 * radius + 3 * spacing + 4
         windows: list[tuple[tuple[int, int, int, int], float]] = []
         taken = np.zeros(len(xy), bool)
         for i in np.argsort(-score):
             if taken[i] or len(windows) >= cfg.coarse_candidates:
                 continue
-            near = d2[i] <= reach**2
-            cx, cy = xy[near].mean(axis=0)
+            cx, cy = xy[i]
             taken |= d2[i] <= (2 * reach) ** 2
             box = (max(0, int(cx - half)), max(0, int(cy - half)), min(w, int(cx + half) + 1), min(h, int(cy + half) + 1))
             windows.append((box, float(prior_cost[i])))
@@ -281,6 +281,7 @@ class ClassicalSpotDetector:
         seed_comp = np.where(seed_comp_ok, comp[seed_ix[:, 1], seed_ix[:, 0]], 0)
         spot_sigma = float(np.clip(0.3 * spacing, 1.0, 3.0))
         max_extent = cfg.max_spot_spacings * spacing + 4
+        reach2 = (0.5 * max_extent + 2.0) ** 2
         spots: list[Spot] = []
         for c in np.unique(seed_comp[seed_comp > 0]):
             x, y, w, h = (int(v) for v in comp_stats[c, :4])
@@ -298,7 +299,9 @@ class ClassicalSpotDetector:
             patch_value = value[sl][ys, xs]
             for k, seed in enumerate(mine):
                 floor = cfg.rel_mask * seed_peak[seed]
-                sel = (owner == k) & (patch_smooth >= max(floor, low))
+                # an LED image is small: pixels farther than half the widest LED from the seed are not its own
+                near = (xs + x - seed_xy[seed, 0]) ** 2 + (ys + y - seed_xy[seed, 1]) ** 2 <= reach2
+                sel = (owner == k) & (patch_smooth >= max(floor, low)) & near
                 if not sel.any():
                     continue
                 px, py = xs[sel] + x, ys[sel] + y
