@@ -150,6 +150,10 @@ class Launcher:
         backoff_initial_s: float = BACKOFF_INITIAL_S,
     ) -> None:
         self.backoff_initial_s = backoff_initial_s
+        # The venv's executables (rerun, ...) must be found even when the venv is not activated.
+        bin_dir = str(Path(sys.executable).parent)
+        path = os.environ.get("PATH", "")
+        self.env = {**os.environ, "PATH": path if bin_dir in path.split(os.pathsep) else bin_dir + os.pathsep + path}
         self.config = config
         self.router_config = router_config
         self.out = out or sys.stderr
@@ -178,6 +182,7 @@ class Launcher:
     def _spawn(self, child: Child) -> None:
         proc = subprocess.Popen(
             child.argv,
+            env=self.env,
             stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT,
             stdin=subprocess.DEVNULL,
