@@ -44,8 +44,8 @@ def _spot_colour(img: np.ndarray, x: int, y: int) -> str:
     yy, xx = np.mgrid[-7:8, -7:8]
     ring = (np.hypot(xx, yy) >= 6) & (np.hypot(xx, yy) <= 7.5)
     background = np.median(win[ring], axis=0)
-    near = np.hypot(xx, yy) <= 3.5
-    excess = (win - background)[near & (win.max(axis=2) < 0.75)]
+    near = np.hypot(xx, yy) <= 4.5  # LEDs are >= 8 px apart at 45 m and f 3000 px
+    excess = (win - background)[near & (win.max(axis=2) < 0.85)]
     excess = excess[excess.max(axis=1) > 0.05]
     assert len(excess) >= 2, "spot has no unsaturated rim"
     b, g, r = np.clip(excess.sum(axis=0), 1e-6, None)
