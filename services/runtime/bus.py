@@ -77,6 +77,20 @@ def load_config(path: str | Path | None, endpoint: str | None = None) -> zenoh.C
         raise BusConfigError(f"{path}: not a valid Zenoh config: {exc}") from exc
 
 
+def _shm_pool_bytes(requested_mb: float, first: int) -> int:
+    """The pool size: as asked, but at most half of what /dev/shm has free (containers often give
+    it 64 MB; touching a segment past that kills the process with SIGBUS)."""
+    pool = int(requested_mb * 1e6)
+    try:
+        st = os.statvfs("/dev/shm")
+        pool = min(pool, st.f_bavail * st.f_frsize // 2)
+    except OSError:
+        pass
+    if pool < 2 * first:
+        raise MemoryError(f"/dev/shm leaves room for a pool of {pool} bytes, too small for {first}-byte payloads")
+    return pool
+
+
 _malloc_tuned = False
 
 
@@ -171,9 +185,11 @@ class Bus:
             return None
         try:
             if self._shm is None:
-                self._shm = zenoh.shm.ShmProvider.default_backend(int(self._shm_mb * 1e6))
+                self._shm = zenoh.shm.ShmProvider.default_backend(_shm_pool_bytes(self._shm_mb, size))
             buf = self._shm.alloc(size, zenoh.shm.GarbageCollect(zenoh.shm.Defragment()))
         except Exception as exc:  # no SHM on this host, or every buffer still held by readers
+            if self._shm is None:
+                self._shm_mb = 0  # no pool: stop trying
             self.count("shm_fallback")
             with self._lock:
                 first = ("shm", type(exc).__name__) not in self._logged
