@@ -83,3 +83,19 @@ def test_distortion_fold_back_is_not_in_view():
     assert 0 <= px[0, 0] < cam.width and 0 <= px[0, 1] < cam.height  # the raw model folds it into the image
     _, ok = project_in_view(far_off_axis, rot, cam)
     assert ok.tolist() == [False, True]
+
+
+def test_ground_maps_interpolation_matches_per_pixel_rays():
+    """The coarse-grid maps agree with tracing every pixel's ray, also for a crop of the image (the target
+    region is rendered that way, so it must line up with the frame around it)."""
+    from lmuav.sim.common import GroundTexture, crop_camera, ground_maps
+    from lmuav.sim.presets import camera_preset
+
+    cam = camera_preset("wide", 0.25)
+    rot = rotation_cam_from_enu(30.0, -70.0, 1.0)
+    tex = GroundTexture(np.zeros((500, 800, 3), np.uint8), 0.05, (5.0, -3.0), 20.0)
+    exact_x, exact_y = ground_maps(cam, rot, -150.0, tex, step=1)
+    mx, my = ground_maps(cam, rot, -150.0, tex, step=16)
+    assert np.abs(mx - exact_x).max() < 0.1 and np.abs(my - exact_y).max() < 0.1
+    cx, cy = ground_maps(crop_camera(cam, 300, 200, 420, 290), rot, -150.0, tex, step=8)
+    assert np.abs(cx - exact_x[200:290, 300:420]).max() < 0.05 and np.abs(cy - exact_y[200:290, 300:420]).max() < 0.05

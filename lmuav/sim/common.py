@@ -8,6 +8,7 @@ sensor's clipping level; "display" images are sRGB-encoded uint8.
 from __future__ import annotations
 
 import json
+import math
 import os
 import shutil
 from collections.abc import Callable, Iterator
@@ -153,8 +154,11 @@ def ground_maps(
     horizontal plane z = ground_z (camera at the origin of ENU). Lens distortion is included; rays are traced
     on a coarse grid of ``step`` pixels and interpolated. Rays that miss the ground look far away."""
     w, h = camera.width, camera.height
-    gx = np.arange(0, w + step, step, dtype=np.float64)
-    gy = np.arange(0, h + step, step, dtype=np.float64)
+    # cv2.resize by an integer factor ``step`` puts input node k at output pixel k*step + (step-1)/2; the
+    # nodes start one step before the image so that interpolation (not border replication) covers every pixel
+    offset = (step - 1) / 2 - step
+    gx = offset + step * np.arange(math.ceil(w / step) + 2, dtype=np.float64)
+    gy = offset + step * np.arange(math.ceil(h / step) + 2, dtype=np.float64)
     uu, vv = np.meshgrid(gx, gy)
     pts = np.stack([uu.ravel(), vv.ravel()], axis=-1).reshape(-1, 1, 2)
     norm = cv2.undistortPoints(pts, camera_matrix(camera), np.asarray(camera.dist, float)).reshape(-1, 2)
@@ -170,11 +174,9 @@ def ground_maps(
     ty = (np.sin(a) * de - np.cos(a) * dn) / texture.gsd_m + th / 2
     tx = tx.reshape(len(gy), len(gx)).astype(np.float32)
     ty = ty.reshape(len(gy), len(gx)).astype(np.float32)
-    # coarse grid node k sits at pixel k*step; resize maps node centres to pixel centres exactly when the
-    # grid is cropped to cover [0, (n-1)*step] and scaled by step
-    full_w, full_h = (len(gx) - 1) * step + 1, (len(gy) - 1) * step + 1
-    mx = cv2.resize(tx, (full_w, full_h), interpolation=cv2.INTER_LINEAR)[:h, :w]
-    my = cv2.resize(ty, (full_w, full_h), interpolation=cv2.INTER_LINEAR)[:h, :w]
+    size = (len(gx) * step, len(gy) * step)
+    mx = cv2.resize(tx, size, interpolation=cv2.INTER_LINEAR)[step:step + h, step:step + w]
+    my = cv2.resize(ty, size, interpolation=cv2.INTER_LINEAR)[step:step + h, step:step + w]
     return mx, my
 
 
