@@ -158,6 +158,8 @@ class ClassicalConfig:
     coarse_led_fraction: float = 0.78
     """Pixels this close to the ROI's brightest count towards a cluster in the coarse search."""
     min_blob_ratio: float = 0.12
+    saturation: int = 250
+    """Brightness from which a pixel counts as clipped."""
     """The weaker curvature of a peak must be at least this fraction of the stronger (edges are ~0)."""
 
 
@@ -269,18 +271,21 @@ class ClassicalSpotDetector:
         if n_seeds <= 1:
             return []
         seed_xy = seed_xy[1:]
+        max_extent = cfg.max_spot_spacings * spacing + 4
+        seed_xy, from_plateau = self._plateau_seeds(value, seed_xy, spacing, max_extent)
+        if len(seed_xy) == 0:
+            return []
         seed_ix = np.rint(seed_xy).astype(int)
         seed_peak = smooth[seed_ix[:, 1], seed_ix[:, 0]]
         # an LED is among the brightest things in the ROI: its brightest pixel near the seed must reach the floor
         seed_max = cv2.dilate(value, cv2.getStructuringElement(cv2.MORPH_RECT, (3, 3)))[seed_ix[:, 1], seed_ix[:, 0]]
-        seed_comp_ok = (seed_max >= led_floor) & self._is_blob(smooth, seed_ix)
+        seed_comp_ok = (seed_max >= led_floor) & (from_plateau | self._is_blob(smooth, seed_ix)) & (seed_peak >= threshold)
 
         low = max(0.5 * cfg.min_contrast, 0.4 * threshold)
         support = (smooth >= low).astype(np.uint8)
         _, comp, comp_stats, _ = cv2.connectedComponentsWithStats(support, connectivity=8)
         seed_comp = np.where(seed_comp_ok, comp[seed_ix[:, 1], seed_ix[:, 0]], 0)
         spot_sigma = float(np.clip(0.3 * spacing, 1.0, 3.0))
-        max_extent = cfg.max_spot_spacings * spacing + 4
         reach2 = (0.5 * max_extent + 2.0) ** 2
         spots: list[Spot] = []
         for c in np.unique(seed_comp[seed_comp > 0]):
@@ -330,6 +335,43 @@ class ClassicalSpotDetector:
             spots = gate_to_array(spots, cfg.gate_slack * scale.array_radius_px + 2 * spacing)
         return spots
 
+
+    def _plateau_seeds(self, value: np.ndarray, seed_xy: np.ndarray, spacing: float, max_extent: float) -> tuple[np.ndarray, np.ndarray]:
+        """Seeds of clipped (saturated) plateaus, which have no single maximum.
+
+        A plateau as narrow as an LED image but long is a row of merged LEDs (the arm at long range):
+        it gets one seed per spacing along its axis. A plateau wider than an LED (a body light, a glare
+        patch) gets none, and the maxima inside it are dropped. Returns (seeds, from_plateau flags).
+        """
+        sat = cv2.compare(value, self.config.saturation, cv2.CMP_GE)
+        n, labels, stats, _ = cv2.connectedComponentsWithStats(sat, connectivity=8)
+        keep = np.ones(len(seed_xy), bool)
+        ix = np.rint(seed_xy).astype(int)
+        inside = labels[ix[:, 1], ix[:, 0]] if len(ix) else np.zeros(0, int)
+        added: list[tuple[float, float]] = []
+        for c in range(1, n):
+            if stats[c, cv2.CC_STAT_AREA] < 3:
+                continue
+            x, y, w, h = (int(v) for v in stats[c, :4])
+            ys, xs = np.nonzero(labels[y : y + h, x : x + w] == c)
+            pts = np.column_stack([xs + x, ys + y]).astype(float)
+            centre = pts.mean(axis=0)
+            evals, evecs = np.linalg.eigh(np.cov(pts.T) + np.eye(2) * (1.0 / 12))
+            width, length = math.sqrt(12 * max(evals[0], 0.0)), math.sqrt(12 * max(evals[1], 0.0))
+            keep &= inside != c
+            if width > max_extent:
+                continue
+            count = 1 + int(round(max(0.0, length - width) / spacing))
+            axis = evecs[:, 1]
+            step = (length - width) / (count - 1) if count > 1 else 0.0
+            for i in range(count):
+                added.append(tuple(centre + axis * (i - (count - 1) / 2) * step))
+        seeds = np.vstack([seed_xy[keep], np.array(added, float).reshape(-1, 2)])
+        flags = np.r_[np.zeros(int(keep.sum()), bool), np.ones(len(added), bool)]
+        h, w = value.shape
+        seeds[:, 0] = np.clip(seeds[:, 0], 0, w - 1)
+        seeds[:, 1] = np.clip(seeds[:, 1], 0, h - 1)
+        return seeds, flags
 
     def _is_blob(self, smooth: np.ndarray, seed_ix: np.ndarray) -> np.ndarray:
         """Peaks curved in every direction (Hessian eigenvalues both clearly negative): rejects seeds on
