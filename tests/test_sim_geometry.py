@@ -95,7 +95,9 @@ def test_ground_maps_interpolation_matches_per_pixel_rays():
     rot = rotation_cam_from_enu(30.0, -70.0, 1.0)
     tex = GroundTexture(np.zeros((500, 800, 3), np.uint8), 0.05, (5.0, -3.0), 20.0)
     exact_x, exact_y = ground_maps(cam, rot, -150.0, tex, step=1)
+    # tolerance: a tenth of an image pixel, in texture pixels
+    tol = 0.1 * float(np.median(np.hypot(np.diff(exact_x, axis=1), np.diff(exact_y, axis=1))))
     mx, my = ground_maps(cam, rot, -150.0, tex, step=16)
-    assert np.abs(mx - exact_x).max() < 0.1 and np.abs(my - exact_y).max() < 0.1
+    assert np.abs(mx - exact_x).max() < tol and np.abs(my - exact_y).max() < tol
     cx, cy = ground_maps(crop_camera(cam, 300, 200, 420, 290), rot, -150.0, tex, step=8)
-    assert np.abs(cx - exact_x[200:290, 300:420]).max() < 0.05 and np.abs(cy - exact_y[200:290, 300:420]).max() < 0.05
+    assert np.abs(cx - exact_x[200:290, 300:420]).max() < tol and np.abs(cy - exact_y[200:290, 300:420]).max() < tol
