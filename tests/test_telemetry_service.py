@@ -30,6 +30,7 @@ class Collector:
         self.telemetry: list[tuple[float, TargetTelemetry]] = []
         self.heartbeats: list[Heartbeat] = []
         self.lock = threading.Lock()
+        self._seen = 0
         bus.subscribe(keys.telemetry(vehicle), self._on_telemetry)
         bus.subscribe(keys.heartbeat(f"telemetry-{vehicle}"), lambda _k, m: self.heartbeats.append(m))
         # the service runs as --name telemetry-<vehicle>, as one per vehicle would
@@ -38,13 +39,15 @@ class Collector:
         with self.lock:
             self.telemetry.append((time.monotonic(), msg))
 
-    def wait(self, cond, timeout: float = 15.0):
+    def wait(self, cond, timeout: float = 15.0) -> TargetTelemetry:
+        """The first message after the previous wait's match that satisfies ``cond``."""
         end = time.monotonic() + timeout
         while time.monotonic() < end:
             with self.lock:
-                hit = next((m for _, m in reversed(self.telemetry) if cond(m)), None)
-            if hit is not None:
-                return hit
+                for i in range(self._seen, len(self.telemetry)):
+                    if cond(self.telemetry[i][1]):
+                        self._seen = i + 1
+                        return self.telemetry[i][1]
             time.sleep(0.05)
         raise AssertionError(f"no telemetry matched within {timeout} s; last: {self.telemetry[-1:]}")
 
@@ -77,8 +80,8 @@ def test_service_publishes_and_the_leds_show_the_reported_code(router: str, tmp_
             got = Collector(bus, "lmuav-t")
             first = got.wait(lambda m: m.led_state == "code" and m.shown_sequence is not None)
             assert first.latched and first.deployment_id
-            moving = got.wait(lambda m: m.led_state == "standby")
-            assert moving.shown_sequence is None and moving.deployment_id is None
+            moving = got.wait(lambda m: m.deployment_id is None)
+            assert moving.shown_sequence is None and not moving.latched
             second = got.wait(lambda m: m.led_state == "code" and m.deployment_id not in (None, first.deployment_id))
             time.sleep(1.0)
             with got.lock:

@@ -135,9 +135,9 @@ class LedLink:
                 log.warning("LED link %s: %s", self.port_name, exc)
                 continue
             if isinstance(reply, DeviceStatus) and frame.seq == 0 and reply.state == Mode.BOOT:
-                self.counters["led_restarts"] += 1
                 if self.on_restart is not None:
                     self.on_restart(reply)
+                self.counters["led_restarts"] += 1
                 continue
             out.append((frame.seq, reply))
         return out
