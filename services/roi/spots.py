@@ -160,6 +160,8 @@ class ClassicalConfig:
     min_blob_ratio: float = 0.12
     saturation: int = 250
     """Brightness from which a pixel counts as clipped."""
+    min_chroma: float = 40.0
+    """Colourfulness (max - min channel) a coloured LED between white ones reaches at least."""
     """The weaker curvature of a peak must be at least this fraction of the stronger (edges are ~0)."""
 
 
@@ -215,8 +217,12 @@ class ClassicalSpotDetector:
             return []
         bw, bh, area = stats[1:, 2], stats[1:, 3], stats[1:, 4]
         max_side = max(3.0, cfg.max_spot_spacings * spacing + 4)
-        compact = (np.maximum(bw, bh) <= max_side) & (area >= 2) & (area >= 0.3 * bw * bh)
+        # an LED, or a row of LEDs merged at long range (at any angle): narrow, no longer than an arm
+        length = np.hypot(bw, bh)
+        width = area / np.maximum(length, 1.0)
+        compact = (width <= max_side) & (length <= radius + spacing + max_side) & (area >= 2)
         xy = centroids[1:][compact]
+        leds_in_blob = np.clip(length[compact] / spacing, 1.0, 5.0)
         if len(xy) == 0:
             return []
         px, py = scale.prior_xy or (w / 2.0, h / 2.0)
@@ -225,9 +231,9 @@ class ClassicalSpotDetector:
         reach = radius + spacing
         if len(xy) > 4000:  # a pathological crop (noise): keep the blobs nearest the prior
             keep = np.argsort(prior_cost)[:4000]
-            xy, prior_cost = xy[keep], prior_cost[keep]
+            xy, prior_cost, leds_in_blob = xy[keep], prior_cost[keep], leds_in_blob[keep]
         d2 = ((xy[:, None, :] - xy[None, :, :]) ** 2).sum(axis=2)
-        counts = (d2 <= reach**2).sum(axis=1).astype(float)
+        counts = ((d2 <= reach**2) * leds_in_blob[None, :]).sum(axis=1)
         score = counts * np.exp(-0.5 * prior_cost)
         # the best blob may sit at the array's rim: the window holds the whole array around any member
         half = 2.2 * radius + 3 * spacing + 4
@@ -273,6 +279,9 @@ class ClassicalSpotDetector:
         seed_xy = seed_xy[1:]
         max_extent = cfg.max_spot_spacings * spacing + 4
         seed_xy, from_plateau = self._plateau_seeds(value, seed_xy, spacing, max_extent)
+        chroma_xy = self._chroma_seeds(crop_bgr, value, seed_xy, spacing, sigma, nb, led_floor)
+        seed_xy = np.vstack([seed_xy, chroma_xy])
+        from_plateau = np.r_[from_plateau, np.ones(len(chroma_xy), bool)]
         if len(seed_xy) == 0:
             return []
         seed_ix = np.rint(seed_xy).astype(int)
@@ -372,6 +381,28 @@ class ClassicalSpotDetector:
         seeds[:, 0] = np.clip(seeds[:, 0], 0, w - 1)
         seeds[:, 1] = np.clip(seeds[:, 1], 0, h - 1)
         return seeds, flags
+
+    def _chroma_seeds(
+        self, crop_bgr: np.ndarray, value: np.ndarray, seed_xy: np.ndarray, spacing: float, sigma: float, nb: int, led_floor: float
+    ) -> np.ndarray:
+        """Seeds of coloured LEDs that are no brightness maximum: a red or blue LED between two clipped
+        white neighbours is a saddle of brightness but a peak of colourfulness (max - min channel)."""
+        if crop_bgr.ndim != 3:
+            return np.zeros((0, 2))
+        chroma = cv2.subtract(value, cv2.min(cv2.min(crop_bgr[:, :, 0], crop_bgr[:, :, 1]), crop_bgr[:, :, 2]))
+        smooth = cv2.GaussianBlur(chroma.astype(np.float32), (0, 0), sigma)
+        local_max = cv2.dilate(smooth, cv2.getStructuringElement(cv2.MORPH_RECT, (nb, nb)))
+        near_bright = cv2.dilate(value, cv2.getStructuringElement(cv2.MORPH_RECT, (3, 3))) >= led_floor
+        peaks = (smooth >= local_max) & (smooth >= self.config.min_chroma) & near_bright
+        n, _, _, xy = cv2.connectedComponentsWithStats(peaks.astype(np.uint8), connectivity=8)
+        xy = xy[1:]
+        if len(xy) == 0:
+            return np.zeros((0, 2))
+        if len(seed_xy):
+            d = np.linalg.norm(xy[:, None] - seed_xy[None], axis=2).min(axis=1)
+            xy = xy[d >= 0.6 * spacing]
+        ix = np.rint(xy).astype(int)
+        return xy[self._is_blob(smooth, ix)] if len(xy) else xy
 
     def _is_blob(self, smooth: np.ndarray, seed_ix: np.ndarray) -> np.ndarray:
         """Peaks curved in every direction (Hessian eigenvalues both clearly negative): rejects seeds on
