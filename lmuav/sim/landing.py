@@ -347,12 +347,15 @@ def render_one(index: int, seed: int, diff: LandingDifficulty, photos: list[tupl
         lin = cv2.filter2D(lin, -1, kernel / max(kernel.sum(), 1e-6))
         tags["motion_blur_px"] = length
     out = linear_to_srgb(lin)
+    # in-camera sharpening (unsharp mask), as phone cameras apply before JPEG
+    sharpen = rng.uniform(0.4, 1.0)
+    out = cv2.addWeighted(out, 1 + sharpen, cv2.GaussianBlur(out, (0, 0), 1.2), -sharpen, 0)
     level = 0.2 if lighting != "shade" else 0.08
     noise = DisplayNoise(rng, Sensor().display_sigma(level) * (1.8 if lighting in ("shade", "indoor") else 1.0),
                          out.shape[:2], tile=257, margin=64)
     out = noise.apply(out, rng)
     quality = int(rng.integers(diff.jpeg_quality[0], diff.jpeg_quality[1] + 1))
-    tags.update(jpeg_quality=quality, visible_markers=visible_count, blur_px=round(blur, 2))
+    tags.update(jpeg_quality=quality, visible_markers=visible_count, blur_px=round(blur, 2), sharpen=round(sharpen, 2))
 
     if visible:
         origin_up, _ = project_enu(sheet_to_enu(np.array([[0.0, 0.0], [0.0, platform.unit_a_mm]])), rot, cam)

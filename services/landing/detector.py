@@ -22,7 +22,7 @@ from schemas.landing_platform import MARKER_CODES, LandingPlatform, LandingProfi
 from schemas.messages import LandingMarker
 from schemas.results import LandingMarkerResult, LandingResultLine
 from services.landing.profile import image_axes, load_profile
-from services.landing.recognize import Score, recognise
+from services.landing.recognize import Geometry, Score, recognise
 from services.landing.segment import ab_lookup_table, segment
 
 LEVELS_LONG_SIDE: tuple[int, ...] = (640, 1024, 1707)
@@ -205,6 +205,7 @@ class LandingDetector:
         self.table = ab_lookup_table(self.profile)
         self.camera = camera
         self._design_img = image_axes(self.platform.centroids_mm())
+        self.geometry = Geometry(self._design_img, self.platform.areas_mm2(), self.platform.unit_a_mm)
 
     def detect(self, image: np.ndarray | bytes, camera: CameraIntrinsics | None = None) -> LandingDetection:
         """Never raises for bad image content: unusable input gives ``recognized: False`` with ``error`` set."""
@@ -228,7 +229,7 @@ class LandingDetector:
             img = source.level(size)
             size = (img.shape[1], img.shape[0])
             seg = segment(img, self.profile, self.table, cast_correction=self.cast_correction)
-            group, score, _ = recognise(seg.regions, self.profile)
+            group, score, _ = recognise(seg.regions, self.profile, self.geometry)
             det = self._result(group, score, seg.regions, size, source)
             det.levels_tried = n
             det.regions = len(seg.regions)
@@ -253,7 +254,7 @@ class LandingDetector:
             pts_img.append(c)
             pts_design.append(self._design_img[r])
         det = LandingDetection(
-            recognized=score.score >= self.profile.score_threshold and len(group) >= 2,
+            recognized=score.score >= self.profile.score_threshold - 1e-9 and len(group) >= 2,
             score=score.score, markers=markers, resolution=size, p_a=score.p_a, p_b=score.p_b,
         )
         if len(group) >= 2:

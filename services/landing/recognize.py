@@ -126,19 +126,103 @@ def score_group(group: dict[int, int], regions: list[Region], profile: LandingPr
     )
 
 
-def recognise(regions: list[Region], profile: LandingProfile) -> tuple[dict[int, int], Score, Identification]:
-    """Identification, EDSGA, then the markers finally recognised (tMR): a marker of the chosen group
-    whose relations mostly fail is a stray region of its colour, so it is left out while that raises P_d."""
+ANCHOR_PAIRS: tuple[tuple[int, int], ...] = ((0, 1), (1, 4), (4, 5), (2, 3), (3, 4), (0, 4), (2, 4), (1, 3), (0, 2))
+"""Marker pairs whose candidates seed geometric hypotheses (LEB-LE, LE-N, N-M, REB-RE, RE-N, ...)."""
+ANCHOR_CANDIDATES = 6
+PREDICTION_TOLERANCE = 0.5
+"""A candidate joins a hypothesis within this many platform units of its predicted position..."""
+AREA_RANGE = (0.15, 4.0)
+"""...and with an area within these factors of the area the hypothesis's scale predicts."""
+MIN_HYPOTHESIS_MARKERS = 4
+
+
+def hypothesis_groups(ident: Identification, regions: list[Region], design_img: np.ndarray,
+                      design_area: np.ndarray, unit: float) -> list[dict[int, int]]:
+    """Groups seeded from pairs of candidates of two markers: the similarity taking the two markers'
+    design centroids onto the pair predicts where the others lie and how large they are, and each marker
+    takes its nearest candidate that fits. Only groups of four or more markers are kept.
+
+    This extends EDSGA for frames where colour clutter gives most markers a better-D stray region than
+    the real one, so that G_B shares too few members with the platform for EDSGA to recover it.
+    """
+    cents = np.array([r.centroid for r in regions]) if regions else np.zeros((0, 2))
+    areas = np.array([r.area for r in regions]) if regions else np.zeros(0)
+    cand = [np.array(c, int) for c in ident.candidates]
+    groups = []
+    for r1, r2 in ANCHOR_PAIRS:
+        c1, c2 = ident.candidates[r1][:ANCHOR_CANDIDATES], ident.candidates[r2][:ANCHOR_CANDIDATES]
+        if not c1 or not c2:
+            continue
+        d_vec = design_img[r2] - design_img[r1]
+        d_len = float(np.hypot(*d_vec))
+        for i in c1:
+            for j in c2:
+                i_vec = cents[j] - cents[i]
+                scale = float(np.hypot(*i_vec)) / d_len
+                if scale <= 0:
+                    continue
+                lo, hi = AREA_RANGE
+                if not (lo * scale**2 * design_area[r1] <= areas[i] <= hi * scale**2 * design_area[r1]
+                        and lo * scale**2 * design_area[r2] <= areas[j] <= hi * scale**2 * design_area[r2]):
+                    continue
+                ang = np.arctan2(i_vec[1], i_vec[0]) - np.arctan2(d_vec[1], d_vec[0])
+                rot = scale * np.array([[np.cos(ang), -np.sin(ang)], [np.sin(ang), np.cos(ang)]])
+                predicted = (design_img - design_img[r1]) @ rot.T + cents[i]
+                group = {r1: i, r2: j}
+                for r in range(6):
+                    if r in group or not len(cand[r]):
+                        continue
+                    dist = np.hypot(*(cents[cand[r]] - predicted[r]).T)
+                    fits = (dist <= PREDICTION_TOLERANCE * unit * scale) & (areas[cand[r]] >= lo * scale**2 * design_area[r]) \
+                        & (areas[cand[r]] <= hi * scale**2 * design_area[r])
+                    if fits.any():
+                        k = int(cand[r][np.flatnonzero(fits)[np.argmin(dist[fits])]])
+                        if k not in group.values():
+                            group[r] = k
+                if len(group) >= MIN_HYPOTHESIS_MARKERS:
+                    groups.append(group)
+    return groups
+
+
+@dataclass
+class Geometry:
+    """The platform design in the recogniser's terms: zenithal centroids (image axes), areas, unit a."""
+
+    centroids: np.ndarray
+    areas: np.ndarray
+    unit: float
+
+
+def recognise(regions: list[Region], profile: LandingProfile, geometry: Geometry | None = None,
+              ) -> tuple[dict[int, int], Score, Identification]:
+    """Identification, EDSGA (and, when that fails and ``geometry`` is given, geometric hypotheses), then
+    the markers finally recognised (tMR): a marker of the chosen group whose relations fail is a stray
+    region of its colour, so it is left out while that raises P_d."""
     ident = identify(regions, profile)
     group = edsga(ident, regions)
-    best = score_group(group, regions, profile)
+    best = _prune(group, score_group(group, regions, profile), regions, profile)
+    if geometry is not None and best[1].score < profile.score_threshold:
+        seen = {tuple(sorted(group.items()))}
+        for g in hypothesis_groups(ident, regions, geometry.centroids, geometry.areas, geometry.unit):
+            key = tuple(sorted(g.items()))
+            if key in seen:
+                continue
+            seen.add(key)
+            s = score_group(g, regions, profile)
+            if s.score > best[1].score:
+                best = _prune(g, s, regions, profile)
+    return best[0], best[1], ident
+
+
+def _prune(group: dict[int, int], score: Score, regions: list[Region], profile: LandingProfile,
+           ) -> tuple[dict[int, int], Score]:
     while len(group) > 2:
         trials = []
         for r in group:
             reduced = {k: v for k, v in group.items() if k != r}
             trials.append((score_group(reduced, regions, profile), reduced))
         s, reduced = max(trials, key=lambda t: t[0].score)
-        if s.score <= best.score:
+        if s.score <= score.score:
             break
-        group, best = reduced, s
-    return group, best, ident
+        group, score = reduced, s
+    return group, score

@@ -5,8 +5,9 @@ OpenCV's 8-bit Lab (a* + 128, b* + 128): one table lookup per pixel, no per-pixe
 
 The markers' colour discs overlap (LE and REB; M with the washed-out fringes of LEB and RE), so a
 pixel that passes the tests of several markers is given to the one it is nearest to (distance over
-Tl), and pixels where two such colour classes touch are left out of the foreground. Each region is
-then one colour class, and the blurred rim of a marker no longer merges into its neighbour's region.
+Tl). A connected component of the opened foreground that holds several such colour classes is split
+into the 8-connected pieces of each class, so the blurred rim of a marker (or a grey sheet with a
+magenta cast) does not merge into a marker's region.
 
 M's target lies only 3.6 units outside its own radius from grey, so a white-balance cast of a few
 a* units would turn a whole grey scene into M. With ``cast_correction`` the frame's neutral cast (the
@@ -91,34 +92,48 @@ def segment(bgr: np.ndarray, profile: LandingProfile, table: np.ndarray, *, cast
     raw_pixels = int(np.count_nonzero(raw))
     if raw_pixels == 0:
         return Segmentation(raw, 0, [])
-    # class borders: a pixel whose right or lower neighbour is foreground of another class
-    border = np.zeros(classes.shape, bool)
-    right = (classes[:, :-1] != classes[:, 1:]) & (classes[:, :-1] != 0) & (classes[:, 1:] != 0)
-    below = (classes[:-1] != classes[1:]) & (classes[:-1] != 0) & (classes[1:] != 0)
-    border[:, :-1] |= right
-    border[:-1] |= below
-    # widened by one pixel so no 8-connected diagonal step leads from one class into another
-    border = cv2.dilate(border.view(np.uint8), OPENING_KERNEL).view(bool)
-    fg = raw.copy()
-    fg[border] = 0
-    mask = cv2.morphologyEx(fg, cv2.MORPH_OPEN, OPENING_KERNEL)
-    n, labels, stats, cents = cv2.connectedComponentsWithStats(mask, connectivity=8, ltype=cv2.CV_32S)
+    mask = cv2.morphologyEx(raw, cv2.MORPH_OPEN, OPENING_KERNEL)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8, ltype=cv2.CV_32S)
     areas = stats[1:, cv2.CC_STAT_AREA]
-    keep = np.flatnonzero((areas >= profile.min_region_px) & (areas <= profile.max_region_px)) + 1
+    keep = np.flatnonzero(areas >= profile.min_region_px) + 1
     if len(keep) > max_regions:  # a pathological frame: keep the largest, the platform's markers are among them
         keep = keep[np.argsort(-stats[keep, cv2.CC_STAT_AREA])[:max_regions]]
-    regions = []
+    regions: list[Region] = []
     for i in keep:
-        x, y, w, h, area = stats[i]
+        x, y, w, h, _ = stats[i]
         sub = labels[y:y + h, x:x + w] == i
-        sub8 = sub.view(np.uint8)
-        mom = cv2.moments(sub8, binaryImage=True)
-        orient = 0.5 * np.degrees(np.arctan2(2 * mom["mu11"], mom["mu20"] - mom["mu02"]))
-        mean_a = float(a8[y:y + h, x:x + w][sub].mean()) - 128.0 - cast[0]
-        mean_b = float(b8[y:y + h, x:x + w][sub].mean()) - 128.0 - cast[1]
-        regions.append(Region(
-            area=float(area), centroid=(float(cents[i, 0]), float(cents[i, 1])), orientation_deg=float(-orient),
-            bbox=(int(x), int(y), int(x + w), int(y + h)), mean_a=mean_a, mean_b=mean_b, hu=log_hu(mom),
-        ))
+        crop_classes = classes[y:y + h, x:x + w]
+        present = crop_classes[sub]
+        c_min, c_max = int(present.min()), int(present.max())
+        if c_min == c_max:
+            parts = [(sub, x, y)]
+        else:  # a component of several colour classes: each class's 8-connected pieces are regions of their own
+            parts = []
+            for c in np.unique(present):
+                piece = (sub & (crop_classes == c)).view(np.uint8)
+                m, plabels, pstats, _ = cv2.connectedComponentsWithStats(piece, connectivity=8, ltype=cv2.CV_32S)
+                for j in range(1, m):
+                    px, py, pw, ph, parea = pstats[j]
+                    if parea >= profile.min_region_px:
+                        parts.append((plabels[py:py + ph, px:px + pw] == j, x + px, y + py))
+        for part, px, py in parts:
+            area = int(np.count_nonzero(part))
+            if not profile.min_region_px <= area <= profile.max_region_px:
+                continue
+            ph, pw = part.shape
+            regions.append(_region(part, px, py, a8[py:py + ph, px:px + pw], b8[py:py + ph, px:px + pw], cast))
     return Segmentation(mask, raw_pixels, regions)
 
+
+
+def _region(part: np.ndarray, x: int, y: int, a8: np.ndarray, b8: np.ndarray, cast: tuple[int, int]) -> Region:
+    """Features of one region given as a boolean crop at (x, y) with the matching a*, b* crops."""
+    mom = cv2.moments(part.view(np.uint8), binaryImage=True)
+    orient = 0.5 * np.degrees(np.arctan2(2 * mom["mu11"], mom["mu20"] - mom["mu02"]))
+    h, w = part.shape
+    return Region(
+        area=float(mom["m00"]), centroid=(x + mom["m10"] / mom["m00"], y + mom["m01"] / mom["m00"]),
+        orientation_deg=float(-orient), bbox=(int(x), int(y), int(x + w), int(y + h)),
+        mean_a=float(a8[part].mean()) - 128.0 - cast[0], mean_b=float(b8[part].mean()) - 128.0 - cast[1],
+        hu=log_hu(mom),
+    )
