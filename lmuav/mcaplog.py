@@ -4,14 +4,19 @@ Files hold one channel per Zenoh key (the topic is the key), schema encoding ``j
 (``Message.json_schema()``, bytes as base64 with ``contentEncoding``) and message encoding
 ``json``, in zstd chunks: what Foxglove opens. ``McapLogWriter.flush()`` closes the chunk in
 progress and fsyncs, so a writer flushed every half second loses at most that much to ``kill -9``;
-``recover`` rebuilds a valid file from every complete chunk of a truncated one.
+``recover`` rebuilds a valid file from every complete message of a truncated one (those in a
+chunk cut off by the end of the file too, as far as its zstd blocks arrived).
 """
 
 from __future__ import annotations
 
+import io
 import json
+import logging
 import os
+import struct
 import time
+import zlib
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -19,11 +24,13 @@ from typing import IO, Annotated
 
 import typer
 import zenoh
+import zstandard
+from mcap.data_stream import ReadDataStream
 from mcap.exceptions import EndOfFile, McapError
+from mcap.opcode import Opcode
 from mcap.reader import make_reader
-from mcap.records import Channel, Schema
+from mcap.records import Channel, Chunk, Schema
 from mcap.records import Message as McapMessage
-from mcap.stream_reader import StreamReader
 from mcap.writer import MCAP0_MAGIC, CompressionType, Writer
 from rich.console import Console
 from rich.table import Table
@@ -34,6 +41,8 @@ from schemas.messages import ALL_MESSAGES
 
 PROFILE = ""  # no ROS profile: plain JSON messages
 LIBRARY = "lmuav"
+
+log = logging.getLogger("lmuav.mcap")
 
 MESSAGE_BY_SCHEMA: dict[str, type[Message]] = {m.full_schema_name(): m for m in ALL_MESSAGES}
 
@@ -142,42 +151,80 @@ def key_filter(topics: Iterable[str] | None) -> list[zenoh.KeyExpr] | None:
     return exprs
 
 
+def _decode(path: str | Path, schema: Schema | None, topic: str, log_time: int, data: bytes) -> Message:
+    mtype = message_type_for_schema(schema.name) if schema is not None else None
+    if mtype is None:
+        raise McapFileError(
+            f"{path}: topic {topic} has schema {getattr(schema, 'name', None)!r} that no lmuav message has"
+        )
+    try:
+        return mtype.model_validate_json(data)
+    except ValueError as exc:
+        raise McapFileError(
+            f"{path}: message on {topic} at log time {log_time} ns does not validate "
+            f"as {mtype.full_schema_name()}: {str(exc).splitlines()[0]}"
+        ) from exc
+
+
 def iter_recorded(
     path: str | Path, topics: Iterable[str] | None = None
 ) -> Iterator[tuple[str, int, Message]]:
-    """``(key, log_time_ns, message)`` for every message of a recording, in log-time order.
+    """``(key, log_time_ns, message)`` for every message of a recording.
 
-    ``topics`` are Zenoh key expressions (``observer/**``); a message that does not validate or a
-    truncated file raises McapFileError naming the file, the topic and the time.
+    A finished file is read in log-time order through its index. A file without a summary (the
+    recorder is still writing it, or it was cut off) is read in file order up to its last
+    complete message, with a warning; one with no readable message at all raises. ``topics`` are
+    Zenoh key expressions (``observer/**``). A message that does not validate raises
+    McapFileError naming the file, the topic and the time.
     """
     exprs = key_filter(topics)
     with _open(path) as f:
         try:
-            reader = make_reader(f)
-            for schema, channel, msg in reader.iter_messages(log_time_order=True):
-                if not _matches(channel.topic, exprs):
-                    continue
-                mtype = message_type_for_schema(schema.name) if schema is not None else None
-                if mtype is None:
-                    raise McapFileError(
-                        f"{path}: topic {channel.topic} has schema {getattr(schema, 'name', None)!r} "
-                        "that no lmuav message has"
-                    )
-                try:
-                    message = mtype.model_validate_json(msg.data)
-                except ValueError as exc:
-                    raise McapFileError(
-                        f"{path}: message on {channel.topic} at log time {msg.log_time} ns does not validate "
-                        f"as {schema.name}: {str(exc).splitlines()[0]}"
-                    ) from exc
-                yield channel.topic, msg.log_time, message
-        except (McapError, EOFError, ValueError, OSError) as exc:
-            if isinstance(exc, McapFileError):
-                raise
-            raise McapFileError(
-                f"{path}: not a complete MCAP file ({type(exc).__name__}: {exc}); "
-                f"try `lmuav mcap recover {path}`"
-            ) from exc
+            indexed = make_reader(f).get_summary() is not None
+        except (McapError, EOFError, ValueError, OSError, struct.error):
+            indexed = False
+        f.seek(0)
+        if indexed:
+            try:
+                for schema, channel, msg in make_reader(f).iter_messages(log_time_order=True):
+                    if _matches(channel.topic, exprs):
+                        yield channel.topic, msg.log_time, _decode(path, schema, channel.topic, msg.log_time, msg.data)
+            except (McapError, EOFError, ValueError, OSError, zstandard.ZstdError) as exc:
+                if isinstance(exc, McapFileError):
+                    raise
+                raise McapFileError(f"{path}: damaged MCAP file ({_describe(exc)}); try `lmuav mcap recover {path}`") from exc
+            return
+        yield from _iter_unindexed(f, path, exprs)
+
+
+def _iter_unindexed(
+    f: IO[bytes], path: str | Path, exprs: list[zenoh.KeyExpr] | None
+) -> Iterator[tuple[str, int, Message]]:
+    schemas: dict[int, Schema] = {}
+    channels: dict[int, Channel] = {}
+    read = 0
+    try:
+        for record in _scan(f, path):
+            if isinstance(record, Schema):
+                schemas[record.id] = record
+            elif isinstance(record, Channel):
+                channels[record.id] = record
+            else:
+                channel = channels.get(record.channel_id)
+                if channel is None:
+                    raise McapFileError(f"{path}: a message refers to channel {record.channel_id}, never defined")
+                read += 1
+                if _matches(channel.topic, exprs):
+                    schema = schemas.get(channel.schema_id)
+                    yield channel.topic, record.log_time, _decode(path, schema, channel.topic, record.log_time,
+                                                                  record.data)
+    except (McapError, EOFError, ValueError, OSError, zstandard.ZstdError) as exc:
+        if isinstance(exc, McapFileError):
+            raise
+        if read == 0:
+            raise McapFileError(f"{path}: no complete message ({_describe(exc)})") from exc
+        log.warning("%s: %s after %d messages; `lmuav mcap recover %s` writes a complete copy",
+                    path, _describe(exc), read, path)
 
 
 @dataclass
@@ -211,17 +258,106 @@ class McapInfo:
         return max((t.last_ns for t in self.topics.values() if t.last_ns is not None), default=None)
 
 
+class Truncated(McapError):
+    """The file ends inside a record."""
+
+
+_RECORD_HEAD = struct.Struct("<BQ")
+_CHUNK_HEAD = struct.Struct("<QQQII")  # start, end, uncompressed size, crc, compression length
+_RECORD_LIMIT = 4 << 30
+
+
+def _read_inner(data: bytes, complete: bool) -> Iterator[Schema | Channel | McapMessage]:
+    """Schemas, channels and messages in (a prefix of) a chunk's decompressed records."""
+    pos = 0
+    while pos + _RECORD_HEAD.size <= len(data):
+        opcode, length = _RECORD_HEAD.unpack_from(data, pos)
+        body_end = pos + _RECORD_HEAD.size + length
+        if body_end > len(data):
+            break
+        stream = ReadDataStream(io.BytesIO(data[pos + _RECORD_HEAD.size:body_end]))
+        if opcode == Opcode.SCHEMA:
+            yield Schema.read(stream)
+        elif opcode == Opcode.CHANNEL:
+            yield Channel.read(stream)
+        elif opcode == Opcode.MESSAGE:
+            yield McapMessage.read(stream, length)
+        pos = body_end
+    if complete and pos != len(data):
+        raise McapError(f"chunk records end {len(data) - pos} bytes early")
+
+
+def _partial_chunk(body: bytes) -> Iterator[Schema | Channel | McapMessage]:
+    """The complete records at the start of a chunk cut off by the end of the file."""
+    if len(body) < _CHUNK_HEAD.size:
+        return
+    *_, compression_length = _CHUNK_HEAD.unpack_from(body, 0)
+    data_at = _CHUNK_HEAD.size + compression_length + 8
+    if len(body) <= data_at:
+        return
+    compression = body[_CHUNK_HEAD.size:_CHUNK_HEAD.size + compression_length].decode(errors="replace")
+    compressed = body[data_at:]
+    if compression == "zstd":
+        try:  # a zstd stream yields every block it has received in full
+            data = zstandard.ZstdDecompressor().decompressobj().decompress(compressed)
+        except zstandard.ZstdError:
+            return
+    elif compression == "":
+        data = compressed
+    else:
+        return
+    yield from _read_inner(data, complete=False)
+
+
 def _scan(f: IO[bytes], path: str | Path) -> Iterator[Schema | Channel | McapMessage]:
-    """Schemas, channels and messages in file order, up to the first incomplete record."""
+    """Schemas, channels and messages of the data section in file order, salvaging the complete
+    records of a chunk cut off by the end of the file, then raising Truncated."""
     if f.read(len(MCAP0_MAGIC)) != MCAP0_MAGIC:
         raise McapFileError(f"{path}: not an MCAP file (no MCAP magic at the start)")
-    f.seek(0)
-    for record in StreamReader(f, validate_crcs=True).records:
-        if isinstance(record, Schema | Channel | McapMessage):
-            yield record
+    while True:
+        head = f.read(_RECORD_HEAD.size)
+        if len(head) < _RECORD_HEAD.size:
+            raise Truncated(f"the file ends {'inside a record header' if head else 'without a data-end record'}")
+        opcode, length = _RECORD_HEAD.unpack(head)
+        if length > _RECORD_LIMIT:
+            raise McapError(f"a record of {length} bytes (opcode {opcode:#x}): the file is damaged here")
+        if opcode == Opcode.DATA_END or opcode == Opcode.FOOTER:
+            f.seek(-len(MCAP0_MAGIC), os.SEEK_END)
+            if f.read(len(MCAP0_MAGIC)) != MCAP0_MAGIC:
+                raise Truncated("the summary at the end is cut off (every message is intact)")
+            return
+        if opcode not in (Opcode.SCHEMA, Opcode.CHANNEL, Opcode.MESSAGE, Opcode.CHUNK):
+            if len(f.read(length)) < length:
+                raise Truncated("the file ends inside a record")
+            continue
+        body = f.read(length)
+        if len(body) < length:
+            if opcode == Opcode.CHUNK:
+                yield from _partial_chunk(body)
+            raise Truncated("the file ends inside a record")
+        stream = ReadDataStream(io.BytesIO(body))
+        if opcode == Opcode.CHUNK:
+            chunk = Chunk.read(stream)
+            if chunk.compression == "zstd":
+                data = zstandard.decompress(chunk.data, chunk.uncompressed_size)
+            elif chunk.compression == "":
+                data = chunk.data
+            else:
+                raise McapError(f"chunk compression {chunk.compression!r} is not supported")
+            if zlib.crc32(data) != chunk.uncompressed_crc and chunk.uncompressed_crc != 0:
+                raise McapError("a chunk fails its CRC check: the file is damaged here")
+            yield from _read_inner(data, complete=True)
+        elif opcode == Opcode.SCHEMA:
+            yield Schema.read(stream)
+        elif opcode == Opcode.CHANNEL:
+            yield Channel.read(stream)
+        else:
+            yield McapMessage.read(stream, length)
 
 
 def _describe(exc: BaseException) -> str:
+    if isinstance(exc, Truncated):
+        return f"{exc} (truncated)"
     if isinstance(exc, EndOfFile | EOFError):
         return "the file ends inside a record (truncated)"
     return f"{type(exc).__name__}: {exc}"
@@ -250,7 +386,7 @@ def info(path: str | Path) -> McapInfo:
                     ti.count += 1
                     ti.first_ns = record.log_time if ti.first_ns is None else min(ti.first_ns, record.log_time)
                     ti.last_ns = record.log_time if ti.last_ns is None else max(ti.last_ns, record.log_time)
-        except (McapError, EOFError, ValueError, OSError, KeyError) as exc:
+        except (McapError, EOFError, ValueError, OSError, KeyError, zstandard.ZstdError) as exc:
             result.complete = False
             result.problem = _describe(exc)
     return result
@@ -298,7 +434,7 @@ def recover(source: str | Path, output: str | Path) -> RecoverReport:
                         record.sequence,
                     )
                     count += 1
-        except (McapError, EOFError, ValueError, OSError) as exc:
+        except (McapError, EOFError, ValueError, OSError, zstandard.ZstdError) as exc:
             problem = _describe(exc)
         writer.finish()
     return RecoverReport(source, output, count, len(channel_ids), problem is None, problem)

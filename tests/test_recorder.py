@@ -152,3 +152,35 @@ def test_mcap_info_table_and_clear_errors(tmp_path: Path) -> None:
         bad = subprocess.run([*cmd, *args], capture_output=True, text=True, timeout=60)
         assert bad.returncode == 2 and "Traceback" not in bad.stderr and bad.stderr.startswith("error:"), bad.stderr
     assert not (tmp_path / "notes.recovered.mcap").exists()
+
+
+def test_recover_salvages_the_complete_messages_of_a_cut_off_chunk(tmp_path: Path) -> None:
+    path = tmp_path / "one-chunk.mcap"
+    with mcaplog.McapLogWriter(path) as writer:  # never flushed: all 3000 messages in one chunk
+        for i in range(3000):
+            writer.write(keys.telemetry("lmuav-1"), _telemetry(i), 10**18 + i)
+    data = path.read_bytes()
+    previous = 0
+    for fraction in (0.15, 0.3, 0.6, 0.999):
+        cut = tmp_path / "cut.mcap"
+        cut.write_bytes(data[: int(len(data) * fraction)])
+        report = mcaplog.recover(cut, tmp_path / "out.mcap")
+        heights = [m.h for _, _, m in mcaplog.iter_recorded(tmp_path / "out.mcap")]
+        assert not report.complete and "truncated" in (report.problem or "")
+        assert heights == [50.0 + i for i in range(len(heights))] and len(heights) == report.messages
+        assert len(heights) >= previous
+        previous = len(heights)
+        assert heights, f"nothing salvaged from {fraction:.0%} of the file"
+    assert previous == 3000
+
+
+def test_a_recording_still_being_written_reads_up_to_its_last_flush(tmp_path: Path) -> None:
+    path = tmp_path / "live.mcap"
+    writer = mcaplog.McapLogWriter(path)
+    for i in range(10):
+        writer.write(keys.telemetry("lmuav-1"), _telemetry(i), 10**18 + i)
+    writer.flush()
+    writer.write(keys.telemetry("lmuav-1"), _telemetry(10), 10**18 + 10)  # not flushed yet
+    assert [m.h for _, _, m in mcaplog.iter_recorded(path)] == [50.0 + i for i in range(10)]
+    writer.close()
+    assert len(list(mcaplog.iter_recorded(path))) == 11

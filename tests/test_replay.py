@@ -91,7 +91,7 @@ def test_replay_fast_with_topic_filter(router: str, tmp_path: Path) -> None:
 def test_replay_of_a_missing_or_broken_file_is_one_line_error(tmp_path: Path) -> None:
     broken = tmp_path / "broken.mcap"
     broken.write_bytes(b"\x89MCAP0\r\n" + b"\x00" * 40)
-    for path, words in ((tmp_path / "none.mcap", "no such file"), (broken, "lmuav mcap recover")):
+    for path, words in ((tmp_path / "none.mcap", "no such file"), (broken, "no complete message")):
         result = _replay(str(path), "--fast", "--settle", "0")
         assert result.returncode == 2
         assert words in result.stderr and "Traceback" not in result.stderr, result.stderr
