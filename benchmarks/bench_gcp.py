@@ -100,6 +100,15 @@ def ingest_bench(n: int, repeats: int, tmp: Path) -> None:
                 t0 = time.perf_counter()
                 store.ingest(messages, "bench", batch=1000)
                 dup_rates.append(decodes / (time.perf_counter() - t0))
+        obs_only = []
+        for r in range(repeats):
+            with GcpStore(tmp / f"obs_{sync}_{r}.sqlite", synchronous=sync) as store:
+                store.ingest([m for m in messages if isinstance(m, TargetTelemetry)], "bench", batch=5000)
+                t0 = time.perf_counter()
+                store.ingest([m for m in messages if not isinstance(m, TargetTelemetry)], "bench", batch=1000)
+                obs_only.append(decodes / (time.perf_counter() - t0))
+        print(f"ingest synchronous={sync}: decode results alone (telemetry stored before):"
+              f" median {statistics.median(obs_only):.0f} obs/s; runs {[round(x) for x in obs_only]}")
         print(f"ingest synchronous={sync}: {decodes} decode results (+{len(messages) - decodes} telemetry),"
               f" median {statistics.median(rates):.0f} obs/s (new, consensus included),"
               f" {statistics.median(dup_rates):.0f} obs/s (replayed duplicates); runs {[round(x) for x in rates]};"
