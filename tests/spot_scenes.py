@@ -69,7 +69,7 @@ def make_scene(
     center_px = project_enu(origin, rotation, camera)[0][0]
     image = np.clip(rng.normal(background, noise, (height, width, 3)), 0, 255).astype(np.uint8)
     spacing_px = template.min_spacing_units() * template.unit_m * f / range_m
-    sigma = max(0.7, sigma_scale * spacing_px)
+    sigma = float(np.clip(sigma_scale * spacing_px, 0.7, 1.6))  # LED images stay small at short range
     for i, (x, y) in enumerate(leds_px):
         if i in hidden:
             continue

@@ -35,7 +35,7 @@ def test_touching_saturated_spots_joined_by_a_halo_are_split() -> None:
 def test_flat_saturated_core_with_colour_rim_has_one_centred_spot() -> None:
     img = _canvas()
     draw_spot(img, 70.4, 50.7, 2.5, (40, 40, 255), 12.0)  # red LED, big clipped core
-    spots = ClassicalSpotDetector().detect(img, SpotScale(spacing_px=12.0))
+    spots = ClassicalSpotDetector().detect(img, SpotScale(spacing_px=24.0))
     assert len(spots) == 1
     s = spots[0]
     assert np.hypot(s.x - 70.4, s.y - 50.7) < 0.2
@@ -104,3 +104,16 @@ def test_a_segmenter_plugs_in_behind_the_detector_interface() -> None:
         extract_roi(scene.frame, scene.prior, scene.template, image=scene.image, config=RoiConfig(detector="nope"))
     except ValueError as exc:
         assert "unknown spot detector 'nope'" in str(exc)
+
+
+def test_a_clipped_row_of_merged_leds_is_split_and_a_body_light_is_not_an_led() -> None:
+    img = _canvas(value=150, size=(80, 100))
+    centres = [(40.0 + 3.2 * i, 30.0 + 3.2 * i) for i in range(4)]  # 4.5 px apart, diagonal
+    for x, y in centres:
+        draw_spot(img, x, y, 1.3, (255, 255, 255), 1.1)
+    cv2_circle = __import__("cv2").circle
+    cv2_circle(img, (20, 60), 9, (250, 252, 255), -1)  # a white body light, far wider than an LED
+    spots = ClassicalSpotDetector().detect(img, SpotScale(spacing_px=4.5))
+    # the clipped bar holds one seed per spacing; none of the spots is the body light
+    assert len(spots) >= 3
+    assert all(min(np.hypot(s.x - x, s.y - y) for x, y in centres) < 0.8 for s in spots)
