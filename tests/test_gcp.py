@@ -343,3 +343,15 @@ def test_cli_ingests_an_mcap_recording_idempotently(tmp_path: Path) -> None:
     truncated.write_bytes(rec.read_bytes()[: rec.stat().st_size // 2])
     cut = runner.invoke(app, ["ingest", str(truncated), "--db", str(db)])
     assert cut.exit_code != 0 and "lmuav mcap recover" in str(cut.exception)
+
+
+def test_user_mistakes_are_one_line_errors(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    cmd = [sys.executable, "-c", "from lmuav.cli import main; main()", "gcp", "export", "--format", "odm",
+           "--db", str(tmp_path / "none.sqlite")]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=60, cwd=Path(__file__).resolve().parents[1])
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert len(lines) <= 2 and "none.sqlite: no GCP store here" in proc.stderr.replace("\n", "")
