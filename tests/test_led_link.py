@@ -131,8 +131,8 @@ def test_driver_survives_unplug_and_replug(tmp_path: Path, caplog: pytest.LogCap
 
         fw.stop()  # cable pulled
         assert _wait(lambda: driver.shown() == ("link_lost", None))
-        assert any("LED link lost" in r.getMessage() for r in caplog.records)
-        assert any("LED link down" in r.getMessage() for r in caplog.records)
+        assert _wait(lambda: any("LED link lost" in r.getMessage() for r in caplog.records))
+        assert _wait(lambda: any("LED link down" in r.getMessage() for r in caplog.records))
 
         fw2 = PtyFirmware()  # plugged back: a fresh controller on the same name
         port.unlink()

@@ -11,6 +11,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from lmuav.errors import UserError
 from schemas.optical_code import (
     DEFAULT_CODE,
     CodeConfig,
@@ -165,27 +166,34 @@ def test_bad_prior_and_config_are_refused() -> None:
         sequence_of([0, 1, 4])
 
 
-def _cli(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-c", "from lmuav.cli import main; main()", *args],
-        capture_output=True, text=True, timeout=60,
-    )
+def _cli(*args: str):
+    from typer.testing import CliRunner
+
+    from lmuav.code_cli import app
+
+    return CliRunner().invoke(app, list(args))
 
 
 def test_cli_encode_and_decode() -> None:
-    out = _cli("code", "encode", "--json", "113.9065789", "29.7940173", "158.57")
-    assert out.returncode == 0, out.stderr
-    enc = json.loads(out.stdout)
+    out = _cli("encode", "--json", "113.9065789", "29.7940173", "158.57")
+    assert out.exit_code == 0, out.output
+    enc = json.loads(out.output)
     assert enc["L_low"] == [957, 1229, 15857]
-    dec = _cli("code", "decode", *enc["grouped"].split(), "--prior", "113.9065568", "29.7940299", "158.13")
-    assert dec.returncode == 0, dec.stderr
+    dec = _cli("decode", *enc["grouped"].split(), "--prior", "113.9065568", "29.7940299", "158.13")
+    assert dec.exit_code == 0, dec.output
     for words in ("p_dec = p_obs", "True", "1112368", "72739", "113.9065789° 29.7940173° 158.57m"):
-        assert words in dec.stdout
-    failed = _cli("code", "decode", "0 10223 123021 0331322", "--prior", "113.9", "29.79", "158")
-    assert failed.returncode == 1
-    assert "check digit mismatch" in failed.stdout
-    bad = _cli("code", "decode", "0102231110210331x22", "--prior", "113.9", "29.79", "158")
+        assert words in dec.output
+    failed = _cli("decode", "0 10223 123021 0331322", "--prior", "113.9", "29.79", "158")
+    assert failed.exit_code == 1
+    assert "check digit mismatch" in failed.output
+    nan = _cli("encode", "114", "95", "10")
+    assert isinstance(nan.exception, UserError) and "latitude 95.0 is outside -90..90" in str(nan.exception)
+
+
+def test_cli_user_error_is_one_line() -> None:
+    bad = subprocess.run(
+        [sys.executable, "-m", "lmuav.cli", "code", "decode", "0102231110210331x22", "--prior", "113.9", "29.79", "158"],
+        capture_output=True, text=True, timeout=120,
+    )
     assert bad.returncode == 2
     assert bad.stderr.strip().splitlines() == ["error: sequence symbol 16 is 'x'; symbols are 0 white, 1 red, 2 green, 3 blue"]
-    nan = _cli("code", "encode", "114", "95", "10")
-    assert nan.returncode == 2 and "latitude 95.0 is outside -90..90" in nan.stderr
