@@ -35,21 +35,16 @@ class GcpStoreService:
         self.bus, self.store, self.station = bus, store, station
         self.inbox: queue.SimpleQueue[Message] = queue.SimpleQueue()
         self.confirmed_key = keys.gcp_confirmed(station)
-        self.own_observations = keys.gcp_observation(station)
         self.min_interval_s = min_interval_s
         self._last_write = 0.0
 
     def subscribe(self) -> None:
         self.bus.subscribe("observer/*/decode", self._on_message, DecodeResult)
         self.bus.subscribe("lmuav/*/telemetry", self._on_message, TargetTelemetry)
-        self.bus.subscribe("ground/*/gcp/observation", self._on_observation, GcpObservation)
+        self.bus.subscribe("ground/*/gcp/observation", self._on_message, GcpObservation)
 
     def _on_message(self, _key: str, message: Message) -> None:
         self.inbox.put(message)
-
-    def _on_observation(self, key: str, message: Message) -> None:
-        if key != self.own_observations:
-            self.inbox.put(message)
 
     def tick(self) -> None:
         now = time.monotonic()
