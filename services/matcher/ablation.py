@@ -22,7 +22,7 @@ from rich.progress import Progress
 from rich.table import Table
 
 from lmuav.datasets import FlightDataset
-from lmuav.evaluate import Scored, node_accuracy
+from lmuav.evaluate import NODE_TOLERANCE, Scored, node_accuracy
 from schemas.dataset import FlightTruth
 from schemas.led_template import LedTemplate
 from schemas.messages import LightSpot, NodeMatches, RoiResult
@@ -60,6 +60,8 @@ class AblationRow:
     """Frames with every visible LED matched right."""
     center_median_px: float | None
     ms_median: float | None
+    symmetric: int = 0
+    """Frames whose assignment is mostly a symmetric image of the truth (half turn or mirror): the symmetry failure."""
 
 
 def _result_line(m: NodeMatches) -> DecodeResultLine:
@@ -80,6 +82,33 @@ def _result_line(m: NodeMatches) -> DecodeResultLine:
         reason=m.reason,
         ms=m.ms.get("total", 0.0),
     )
+
+
+def _symmetric_failure(truth: FlightTruth, m: NodeMatches, template: LedTemplate) -> bool:
+    """True when more matched nodes sit on the LED a template symmetry (not the identity) maps them to than on their own."""
+    from services.matcher.match import template_symmetries_of
+
+    pts = [(i, p) for i, p in enumerate(truth.leds_px) if p is not None]
+    if len(pts) < 3:
+        return False
+    tp = np.array([p for _, p in pts], float)
+    d = np.linalg.norm(tp[:, None] - tp[None], axis=2)
+    np.fill_diagonal(d, np.inf)
+    tol = max(1.0, NODE_TOLERANCE * float(d.min()))
+    seen = np.full(template.n_leds, -1)
+    for i, q in enumerate(m.nodes_px):
+        if q is not None:
+            dist = np.linalg.norm(tp - np.asarray(q), axis=1)
+            k = int(np.argmin(dist))
+            if dist[k] <= tol:
+                seen[i] = pts[k][0]
+    own = int(np.sum(seen == np.arange(template.n_leds)))
+    mirrored = [
+        int(np.sum((seen >= 0) & (seen == sym.permutation)))
+        for sym in template_symmetries_of(template)
+        if not np.allclose(sym.matrix, np.eye(2))
+    ]
+    return max(mirrored, default=0) > max(own, 2)
 
 
 def _nearest_spots(truth: FlightTruth, roi: RoiResult, template: LedTemplate) -> NodeMatches:
@@ -195,7 +224,7 @@ def ablation_rows(
     ]
     for name, config in (configs or CONFIGS).items():
         items, centre_err, times = [], [], []
-        perfect = 0
+        perfect = symmetric = 0
         for truth, roi in retained:
             t0 = time.perf_counter()
             m = match_roi(roi, template, config=config)
@@ -204,6 +233,7 @@ def ablation_rows(
             items.append(scored)
             right, total = node_accuracy([scored])
             perfect += int(right == total)
+            symmetric += int(_symmetric_failure(truth, m, template))
             if m.center_px is not None and truth.center_px is not None:
                 centre_err.append(math.dist(m.center_px, truth.center_px))
         right, total = node_accuracy(items)
@@ -218,6 +248,7 @@ def ablation_rows(
                 perfect=perfect,
                 center_median_px=statistics.median(centre_err) if centre_err else None,
                 ms_median=statistics.median(times) if times else None,
+                symmetric=symmetric,
             )
         )
     return rows
@@ -231,6 +262,7 @@ def ablation_table(rows: list[AblationRow], title: str) -> Table:
         "Ours",
         "right/visible",
         "frames all right",
+        "symmetric failures",
         "center_px median",
         "ms median",
     ):
@@ -242,36 +274,46 @@ def ablation_table(rows: list[AblationRow], title: str) -> Table:
             "-" if r.accuracy is None else f"{100 * r.accuracy:.2f} %",
             f"{r.right}/{r.total}",
             f"{r.perfect}/{r.frames}",
+            "-" if r.accuracy is None or r.method.startswith("detection") else str(r.symmetric),
             "-" if r.center_median_px is None else f"{r.center_median_px:.3f} px",
             "-" if r.ms_median is None else f"{r.ms_median:.2f}",
         )
     return table
 
 
+SOURCES = {
+    "detected": "spots found by the ROI detector in the photos",
+    "truth": "truth LED points and the simulator's distractors, 0.3 px noise",
+}
+
+
 def print_ablation(
-    dataset_root: Path, console: Console, *, source: str = "detected", seed: int = 0
-) -> list[AblationRow]:
-    """Table 1 of the paper for a dataset, printed; ``source``: "detected" spots or "truth" points."""
+    dataset_root: Path, console: Console, *, sources: tuple[str, ...] = ("detected", "truth"), seed: int = 0
+) -> dict[str, list[AblationRow]]:
+    """Table 1 of the paper for a dataset, once per spot source (see ``SOURCES``); returns the rows per source."""
+    from lmuav.errors import UserError
     from lmuav.pipeline import dataset_template
 
     dataset = FlightDataset.load(dataset_root)
     template = dataset_template(dataset)
     if dataset.truth is None:
-        from lmuav.errors import UserError
-
         raise UserError(f"{dataset_root}: no truth.jsonl; the ablation needs the true LED points")
-    if source == "truth":
-        rois = truth_rois(dataset, template, seed=seed)
-    else:
-        with Progress(console=console, transient=True) as progress:
-            rois = detected_rois(dataset, template, progress)
-    rows = ablation_rows(rois, template)
     in_view = sum(1 for t in dataset.truth if t.in_view)
-    console.print(
-        ablation_table(
-            rows,
-            f"Table 1. Ablation of graph matching ({source} spots; {rows[0].frames if rows else 0} of {in_view} in-view frames "
-            f"with >= {template.n_leds} spots)",
+    out = {}
+    for source in sources:
+        if source == "truth":
+            rois = truth_rois(dataset, template, seed=seed)
+        elif source == "detected":
+            with Progress(console=console, transient=True) as progress:
+                rois = detected_rois(dataset, template, progress)
+        else:
+            raise UserError(f"unknown spot source {source!r}; choose from {', '.join(SOURCES)}")
+        rows = out[source] = ablation_rows(rois, template)
+        console.print(
+            ablation_table(
+                rows,
+                f"Table 1. Ablation of graph matching: {SOURCES[source]}; {rows[0].frames} of {in_view} in-view "
+                f"frames have >= {template.n_leds} spots",
+            )
         )
-    )
-    return rows
+    return out

@@ -13,7 +13,7 @@ from services.matcher.graphs import triangle_orientation
 
 
 def apply(h: np.ndarray, points: np.ndarray) -> np.ndarray:
-    p = np.column_stack([points, np.ones(len(points))]) @ h.T
+    p = points @ h[:, :2].T + h[:, 2]
     with np.errstate(divide="ignore", invalid="ignore"):
         return p[:, :2] / p[:, 2:3]
 

@@ -163,8 +163,12 @@ def match_points(
     m = len(spots_px)
     txy = template.xy_units()
     up = up_coordinates(spots_px)
-    g_t, g_o = Graph.of(txy, nearest=config.nearest_scale), Graph.of(up, nearest=config.nearest_scale)
-    px_per_unit = median_nearest_distance(up) / median_nearest_distance(txy)
+    template_nn, observed_nn = _template_nearest(template), median_nearest_distance(up)
+    if config.nearest_scale:
+        g_t, g_o = Graph(txy, template_nn), Graph(up, observed_nn)
+    else:
+        g_t, g_o = Graph.of(txy), Graph.of(up)
+    px_per_unit = observed_nn / template_nn
     if not config.heading_prior:
         rotation = None
     params = AffinityParams(
@@ -179,7 +183,7 @@ def match_points(
     affinity = pairwise_affinity(g_t, g_o, params)
     ms["affinity"] = _lap(t0)
 
-    def solve(k, allowed: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    def solve(k, allowed: np.ndarray | None = None, start: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         soft = rrwm(
             k,
             n,
@@ -188,6 +192,7 @@ def match_points(
             beta=config.rrwm_beta,
             max_iter=config.rrwm_max_iter,
             sk_iter=config.rrwm_sk_iter,
+            x0=start,
         )
         return hungarian(soft, allowed), soft
 
@@ -218,7 +223,11 @@ def match_points(
         phi_o = relative_polar_angles(up, centre_o, direction_o)
         allowed = angular_consistency(phi_t, phi_o, math.radians(config.tau_deg))
         restricted = restrict_candidates(affinity, allowed, config.angle_penalty)
-        spot_of, soft = solve(restricted, allowed if config.angle_penalty == 0.0 else None)
+        # the paper restarts from uniform; ours warm-starts from the first stage's allowed mass
+        start = soft * np.where(allowed, 1.0, config.angle_penalty) if config.symmetry_hypotheses else None
+        if start is not None and start.sum() <= 0:
+            start = None
+        spot_of, soft = solve(restricted, allowed if config.angle_penalty == 0.0 else None, start)
         ms["stage2"] = _lap(t3)
 
     h = None
@@ -288,7 +297,7 @@ def _verify_symmetries(
     if h1 is None:
         return None, 0.0
     found: list[hg.Guided] = []
-    for sym in _symmetries(template):
+    for sym in template_symmetries_of(template):
         s3 = np.eye(3)
         s3[:2, :2] = sym.matrix
         h = h1 @ s3
@@ -310,7 +319,20 @@ def _verify_symmetries(
     return hyps[best], float(weights[best] / weights.sum())
 
 
-def _symmetries(template: LedTemplate) -> list[hg.Symmetry]:
+def _template_nearest(template: LedTemplate) -> float:
+    key = id(template)
+    cached = _NEAREST_CACHE.get(key)
+    if cached is None or cached[0] is not template:
+        cached = (template, median_nearest_distance(template.xy_units()))
+        _NEAREST_CACHE[key] = cached
+    return cached[1]
+
+
+_NEAREST_CACHE: dict[int, tuple[LedTemplate, float]] = {}
+
+
+def template_symmetries_of(template: LedTemplate) -> list[hg.Symmetry]:
+    """The template's symmetries of its data LEDs (cached per template object)."""
     key = id(template)
     cached = _SYMMETRY_CACHE.get(key)
     if cached is None or cached[0] is not template:
