@@ -10,6 +10,8 @@ from pathlib import Path
 
 import pytest
 from firmware_sim import PtyFirmware
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from schemas.led_link import (
     FrameParser,
@@ -155,3 +157,22 @@ def test_driver_survives_unplug_and_replug(tmp_path: Path, caplog: pytest.LogCap
 def test_driver_reports_a_missing_port(tmp_path: Path) -> None:
     with pytest.raises(LedLinkError, match="cannot open"):
         LedLink(str(tmp_path / "nothing"))
+
+
+noise = st.binary(max_size=40).map(lambda b: b.replace(b"\xa5", b""))
+acks = st.tuples(st.integers(0, 254), st.sampled_from(list(Result)), st.sampled_from(list(Mode)))
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.tuples(noise, acks), max_size=8), st.binary(max_size=60), st.integers(1, 17))
+def test_parser_finds_every_frame_between_noise_and_never_invents_one(parts, junk, chunk) -> None:
+    stream = b"".join(n + build_frame(FrameType.ACK, s, bytes([r, m])) for n, (s, r, m) in parts)
+    parser = FrameParser()
+    frames = []
+    for i in range(0, len(stream), chunk):  # bytes arrive in arbitrary pieces
+        frames += parser.feed(stream[i:i + chunk])
+    assert [(f.seq, *f.payload) for f in frames] == [(s, r, m) for _, (s, r, m) in parts]
+    # arbitrary bytes: whatever comes out carries a CRC that matches
+    for f in FrameParser().feed(junk):
+        body = bytes([len(f.payload) + 2, f.type, f.seq]) + f.payload
+        assert build_frame(f.type, f.seq, f.payload)[1:-2] == body

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import logging
 import re
+import time
 from pathlib import Path
 
 import numpy as np
@@ -188,3 +189,19 @@ def test_bad_source_specs() -> None:
         open_source("plan:/nonexistent/plan.json")
     with pytest.raises(SourceError, match="transport 'tcp'"):
         open_source("nmea:tcp:127.0.0.1:1")
+
+
+def test_plan_source_plays_in_time_and_loops(tmp_path: Path) -> None:
+    path = _plan(tmp_path, [{"hover_s": 1.0}], loop=True)
+    source = open_source(f"plan:{path}@20")  # 20x real time: one pass per 50 ms
+    got = []
+    end = time.monotonic() + 0.5
+    while time.monotonic() < end:
+        got += source.poll()
+        time.sleep(0.01)
+    assert len(got) > 60  # several passes
+    ts = [s.t for s in got]
+    assert all(b > a for a, b in zip(ts, ts[1:], strict=False))
+    assert ts[-1] - ts[0] == pytest.approx(0.1 * (len(ts) - 1), abs=1e-6)
+    with pytest.raises(SourceError, match="playback rate"):
+        open_source(f"plan:{path}@fast")
