@@ -21,7 +21,7 @@ from lmuav.sim.common import (
     write_image,
     write_json,
 )
-from lmuav.sim.presets import LATERAL_CA_PX, camera_preset, difficulty_preset
+from lmuav.sim.presets import LENSES, camera_preset, difficulty_preset
 from lmuav.sim.render import FlightRenderer
 from lmuav.sim.scenario import TERRAINS, FlightPlan, plan_flight
 from schemas.camera import CameraPose
@@ -100,7 +100,7 @@ def simulate_flight(
     out = prepare_output(out, "frames", force)
     textures = [(load_aerial(p), gsd) for p, gsd in photos]
     renderer = FlightRenderer(
-        plan, cam, tmpl, preset, textures, np.random.default_rng(render_seq), scale, LATERAL_CA_PX[camera]
+        plan, cam, tmpl, preset, textures, np.random.default_rng(render_seq), scale, LENSES[camera]
     )
 
     manifest = {

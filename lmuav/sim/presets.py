@@ -20,8 +20,15 @@ CAMERAS: dict[str, CameraIntrinsics] = {
 }
 
 
-LATERAL_CA_PX = {"tele": 0.4, "wide": 1.3}
-"""Lateral chromatic aberration at the image corner (red minus green, pixels at full resolution)."""
+@dataclass(frozen=True)
+class LensEffects:
+    lateral_ca_px: float
+    """Lateral chromatic aberration at the image corner (red minus green, pixels at full resolution)."""
+    vignetting: float
+    """Fraction of light lost at the image corner (falls off with the squared distance from the centre)."""
+
+
+LENSES = {"tele": LensEffects(lateral_ca_px=0.4, vignetting=0.2), "wide": LensEffects(lateral_ca_px=1.3, vignetting=0.4)}
 
 
 def camera_preset(name: str, scale: float = 1.0) -> CameraIntrinsics:

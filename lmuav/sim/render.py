@@ -31,7 +31,7 @@ from lmuav.sim.common import (
     srgb_gain_lut,
     srgb_to_linear,
 )
-from lmuav.sim.presets import Difficulty
+from lmuav.sim.presets import Difficulty, LensEffects
 from lmuav.sim.scenario import ControlPoint, FlightPlan, Shot
 from schemas.camera import CameraIntrinsics
 from schemas.led_template import LedTemplate
@@ -115,12 +115,16 @@ class FlightRenderer:
         textures: list[tuple[np.ndarray, float]],
         rng: np.random.Generator,
         scale: float,
-        lateral_ca_px: float = 0.0,
+        lens: LensEffects | None = None,
     ) -> None:
         self.plan, self.camera, self.template, self.difficulty = plan, camera, template, difficulty
         self.textures = textures
         self.scale = scale
-        self.lateral_ca_px = lateral_ca_px
+        self.lens = lens or LensEffects(lateral_ca_px=0.0, vignetting=0.0)
+        small = scale_camera(camera, 0.5)
+        # vignetting of the half-resolution background, as an sRGB-domain factor (gamma 2.2) in 0..255
+        falloff = self._vignette(small, 0, 0, small.width, small.height) ** (1 / 2.2)
+        self.vignette_small = cv2.merge([np.round(falloff * 255).astype(np.uint8)] * 3)
         self.led_spread = np.exp(rng.normal(0.0, 0.12, (template.n_leds, 3))).astype(np.float32)
         self.sensor = Sensor(jpeg_quality=int(rng.integers(difficulty.jpeg_quality[0], difficulty.jpeg_quality[1] + 1)))
         self.display_noise = DisplayNoise(rng, self.sensor.display_sigma(), (camera.height, camera.width))
@@ -253,6 +257,13 @@ class FlightRenderer:
 
     # ------------------------------------------------------------------ pieces
 
+    def _vignette(self, cam: CameraIntrinsics, x0: int, y0: int, x1: int, y1: int) -> np.ndarray:
+        """Relative illumination (linear) over the pixel box [x0:x1, y0:y1] of ``cam``."""
+        u = (np.arange(x0, x1, dtype=np.float32) - cam.cx) / (cam.width / 2)
+        v = (np.arange(y0, y1, dtype=np.float32) - cam.cy) / (cam.height / 2)
+        rho2 = (u[None, :] ** 2 * cam.width**2 + v[:, None] ** 2 * cam.height**2) / (cam.width**2 + cam.height**2)
+        return (1.0 - self.lens.vignetting * rho2).astype(np.float32)
+
     def _lateral_chromatic_aberration(self, lin: np.ndarray, roi) -> np.ndarray:
         """Red imaged slightly larger than green, blue slightly smaller: across the small target region the
         radial offset is a shift, growing linearly from none at the principal point to the preset's value
@@ -261,7 +272,7 @@ class FlightRenderer:
         x0, y0, x1, y1 = roi
         corner = math.hypot(cam.width / 2, cam.height / 2)
         dx, dy = ((x0 + x1) / 2 - cam.cx) / corner, ((y0 + y1) / 2 - cam.cy) / corner
-        ca = self.lateral_ca_px * self.scale
+        ca = self.lens.lateral_ca_px * self.scale
         b, g, r = cv2.split(lin)
         return cv2.merge([_shift(b, -ca * dx, -ca * dy), g, _shift(r, ca * dx, ca * dy)])
 
@@ -273,6 +284,8 @@ class FlightRenderer:
         small = cv2.LUT(render_ground(small_cam, rot, ground_z, texture), lut)
         if kernel is not None:
             small = cv2.filter2D(small, -1, kernel)
+        if self.lens.vignetting > 0:
+            small = cv2.multiply(small, self.vignette_small, scale=1 / 255)
         return cv2.resize(small, (cam.width, cam.height), interpolation=cv2.INTER_LINEAR)
 
 
@@ -383,8 +396,10 @@ class FlightRenderer:
         total = lin + emissive
         if kernel is not None:
             total = cv2.filter2D(total, -1, kernel)
-        if self.lateral_ca_px > 0:
+        if self.lens.lateral_ca_px > 0:
             total = self._lateral_chromatic_aberration(total, roi)
+        if self.lens.vignetting > 0:
+            total *= self._vignette(self.camera, *roi)[..., None]
         total = add_sensor_noise(total, rng, self.sensor)
         return linear_to_srgb(total)
 
