@@ -178,7 +178,7 @@ def test_full_method_with_perspective_extra_and_hidden_spots() -> None:
     assert np.median(errs) < 0.3
 
 
-def test_paper_baseline_shows_the_symmetry_failure_that_two_stages_and_our_method_remove() -> None:
+def test_paper_baseline_is_clearly_worse_than_our_method_with_extra_spots() -> None:
     rng = np.random.default_rng(23)
     views = [random_view(TXY, rng, tilt_deg=(0, 30), n_extra=(2, 8)) for _ in range(25)]
     acc = {}
@@ -304,3 +304,27 @@ def test_glints_beside_leds_do_not_confuse_the_graphs_and_lose_the_final_choice(
         r = match_points(spots, TEMPLATE, weights=weights)
         assert r.status == "ok"
         assert np.array_equal(r.spot_of, view.truth_spot_of)
+
+
+def test_without_the_direction_led_baseline_rrwm_flips_the_array_and_the_heading_prior_does_not() -> None:
+    """The symmetry failure: the data LEDs look the same turned by 180 deg; only LED 0 or the heading tell."""
+    from services.matcher.match import template_symmetries_of
+
+    half_turn = next(s for s in template_symmetries_of(TEMPLATE) if np.allclose(s.matrix, -np.eye(2)))
+    rng = np.random.default_rng(29)
+    flips = {"rrwm": 0, "full": 0}
+    for _ in range(16):
+        view = random_view(TXY, rng, tilt_deg=(0, 20), n_extra=(0, 0))
+        keep = np.ones(len(view.spots_px), dtype=bool)
+        keep[view.truth_spot_of[0]] = False
+        remap = np.cumsum(keep) - 1
+        truth = remap[view.truth_spot_of]
+        turned = truth[np.maximum(half_turn.permutation, 0)]
+        for name, cfg, rotation in (
+            ("rrwm", MatchConfig.paper(two_stage=False, ransac=False), None),
+            ("full", MatchConfig(), view.rotation + math.radians(rng.normal(0, 10))),
+        ):
+            r = match_points(view.spots_px[keep], TEMPLATE, config=cfg, rotation=rotation)
+            flips[name] += int(np.sum(r.spot_of[1:] == turned[1:]) >= 17)
+    assert flips["rrwm"] >= 4
+    assert flips["full"] == 0
