@@ -67,6 +67,8 @@ class Difficulty:
     """Energy of an LED's spot at 100 m with the tele camera (f 6000 px), in units of the clipping level times
     a pixel; scales with (f / 6000 px)^2 for other focal lengths and image scales."""
     jpeg_quality: tuple[int, int]
+    full_well_e: float
+    """Sensor electrons at clipping after the ISO gain: fewer means more shot noise."""
     p_nav_lights: float
     p_glints: float
     p_hidden_leds: float
@@ -97,6 +99,7 @@ DIFFICULTIES: dict[str, Difficulty] = {
         psf_sigma_px=(0.9, 1.2),
         led_flux=(80.0, 110.0),
         jpeg_quality=(94, 96),
+        full_well_e=9000.0,
         p_nav_lights=0.0,
         p_glints=0.0,
         p_hidden_leds=0.0,
@@ -123,6 +126,7 @@ DIFFICULTIES: dict[str, Difficulty] = {
         psf_sigma_px=(0.9, 1.6),
         led_flux=(40.0, 120.0),
         jpeg_quality=(88, 94),
+        full_well_e=6000.0,
         p_nav_lights=0.25,
         p_glints=0.3,
         p_hidden_leds=0.15,
@@ -149,6 +153,7 @@ DIFFICULTIES: dict[str, Difficulty] = {
         psf_sigma_px=(1.0, 2.2),
         led_flux=(20.0, 150.0),
         jpeg_quality=(75, 90),
+        full_well_e=2500.0,
         p_nav_lights=0.5,
         p_glints=0.6,
         p_hidden_leds=0.35,

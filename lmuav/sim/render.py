@@ -126,14 +126,14 @@ class FlightRenderer:
         falloff = self._vignette(small, 0, 0, small.width, small.height) ** (1 / 2.2)
         self.vignette_small = cv2.merge([np.round(falloff * 255).astype(np.uint8)] * 3)
         self.led_spread = np.exp(rng.normal(0.0, 0.12, (template.n_leds, 3))).astype(np.float32)
-        self.sensor = Sensor(jpeg_quality=int(rng.integers(difficulty.jpeg_quality[0], difficulty.jpeg_quality[1] + 1)))
+        self.sensor = Sensor(
+            full_well_e=difficulty.full_well_e,
+            jpeg_quality=int(rng.integers(difficulty.jpeg_quality[0], difficulty.jpeg_quality[1] + 1)),
+        )
         self.display_noise = DisplayNoise(rng, self.sensor.display_sigma(), (camera.height, camera.width))
         xy = template.xy_m()
-        dist = np.linalg.norm(xy, axis=1)
-        self.under_prop = np.array(
-            [np.min(np.linalg.norm(motor_positions() - p, axis=1)) < PROP_RADIUS_M for p in xy]
-        )
-        self.led_radius_m = dist
+        self.under_prop = np.array([np.min(np.linalg.norm(motor_positions() - p, axis=1)) < PROP_RADIUS_M for p in xy])
+        self.led_radius_m = np.linalg.norm(xy, axis=1)
 
     # ------------------------------------------------------------------ geometry helpers
 
@@ -163,6 +163,7 @@ class FlightRenderer:
         exposure = float(math.exp(rng.normal(0.0, d.exposure_spread * 0.5)))
         wb = np.exp(rng.normal(0.0, d.wb_drift, 3)).astype(np.float32)
         veil = float(rng.uniform(*d.veiling_glare))
+        # the optics' blur shrinks with the image scale, but not below half a pixel (pixel integration)
         psf = float(rng.uniform(*d.psf_sigma_px)) * max(self.scale, 0.5)
         halo_ratio = float(rng.uniform(2.5, 4.5))
         halo_frac = float(rng.uniform(0.08, 0.16))
@@ -248,6 +249,7 @@ class FlightRenderer:
                 "psf_sigma_px": round(psf, 3),
                 "veiling_glare": round(veil, 4),
                 "jpeg_quality": self.sensor.jpeg_quality,
+                "noise_sigma_srgb": round(self.sensor.display_sigma(), 2),
             },
             "camera_true": pose.model_dump(),
             "target_yaw": round(cp.heading_deg, 3),
