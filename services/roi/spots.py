@@ -152,7 +152,7 @@ class ClassicalConfig:
     coarse_above_px: int = 250_000
     """Crops larger than this are searched coarse to fine: find the array's cluster on a reduced image,
     then detect spots at full resolution in a window around each candidate."""
-    coarse_candidates: int = 4
+    coarse_candidates: int = 3
     led_fraction: float = 0.78
     """A spot's brightest pixel must reach this fraction of the ROI's brightest (LEDs are near clipping)."""
     coarse_led_fraction: float = 0.78
@@ -175,16 +175,29 @@ class ClassicalSpotDetector:
         if crop_bgr.size == 0:
             return []
         h, w = crop_bgr.shape[:2]
-        value = brightness(crop_bgr)
-        top = float(value.max())
-        led_floor = self.config.led_fraction * top
-        if h * w <= self.config.coarse_above_px or not scale.array_radius_px:
-            return self._detect_full(crop_bgr, value, scale, led_floor)
+        cfg = self.config
+        if h * w <= cfg.coarse_above_px or not scale.array_radius_px:
+            value = brightness(crop_bgr)
+            return self._detect_full(crop_bgr, value, scale, cfg.led_fraction * float(value.max()))
+        # coarse: LED images are a few px wide at every range, so close up (wide spacing) a reduced image still shows them
+        factor = max(1, int((scale.spacing_px or cfg.default_spacing_px) / 6.0))
+        small = crop_bgr if factor == 1 else cv2.resize(crop_bgr, (w // factor, h // factor), interpolation=cv2.INTER_AREA)
+        value_small = brightness(small)
+        top = float(value_small.max())
+        reduced = SpotScale(
+            spacing_px=(scale.spacing_px or cfg.default_spacing_px) / factor,
+            array_radius_px=scale.array_radius_px / factor,
+            expected_spots=scale.expected_spots,
+            prior_xy=(scale.prior_xy[0] / factor, scale.prior_xy[1] / factor) if scale.prior_xy else None,
+            prior_sigma_px=(scale.prior_sigma_px[0] / factor, scale.prior_sigma_px[1] / factor) if scale.prior_sigma_px else None,
+        )
         best: list[Spot] = []
         best_key = -math.inf
         want = scale.expected_spots or 0
-        for (x0, y0, x1, y1), prior_cost in self.candidate_windows(value, scale, self.config.coarse_led_fraction * top):
-            spots = self._detect_full(crop_bgr[y0:y1, x0:x1], value[y0:y1, x0:x1], scale, led_floor)
+        for (bx0, by0, bx1, by1), prior_cost in self.candidate_windows(value_small, reduced, cfg.coarse_led_fraction * top):
+            x0, y0, x1, y1 = bx0 * factor, by0 * factor, min(w, bx1 * factor), min(h, by1 * factor)
+            window = crop_bgr[y0:y1, x0:x1]
+            spots = self._detect_full(window, brightness(window), scale, cfg.led_fraction * top)
             for spot in spots:
                 spot.x += x0
                 spot.y += y0
@@ -235,14 +248,19 @@ class ClassicalSpotDetector:
         d2 = ((xy[:, None, :] - xy[None, :, :]) ** 2).sum(axis=2)
         counts = ((d2 <= reach**2) * leds_in_blob[None, :]).sum(axis=1)
         score = counts * np.exp(-0.5 * prior_cost)
-        # the best blob may sit at the array's rim: the window holds the whole array around any member
-        half = 2.2 * radius + 3 * spacing + 4
+        half = 1.3 * radius + 3 * spacing + 4
         windows: list[tuple[tuple[int, int, int, int], float]] = []
         taken = np.zeros(len(xy), bool)
+        weights = leds_in_blob
         for i in np.argsort(-score):
             if taken[i] or len(windows) >= cfg.coarse_candidates:
                 continue
-            cx, cy = xy[i]
+            # the best blob may sit at the array's rim: two mean-shift steps move to the cluster's centre
+            centre = xy[i]
+            for _ in range(2):
+                near = ((xy - centre) ** 2).sum(axis=1) <= reach**2
+                centre = (xy[near] * weights[near, None]).sum(axis=0) / weights[near].sum()
+            cx, cy = centre
             taken |= d2[i] <= (2 * reach) ** 2
             box = (max(0, int(cx - half)), max(0, int(cy - half)), min(w, int(cx + half) + 1), min(h, int(cy + half) + 1))
             windows.append((box, float(prior_cost[i])))
@@ -291,55 +309,52 @@ class ClassicalSpotDetector:
         seed_comp_ok = (seed_max >= led_floor) & (from_plateau | self._is_blob(smooth, seed_ix)) & (seed_peak >= threshold)
 
         low = max(0.5 * cfg.min_contrast, 0.4 * threshold)
-        support = (smooth >= low).astype(np.uint8)
-        _, comp, comp_stats, _ = cv2.connectedComponentsWithStats(support, connectivity=8)
-        seed_comp = np.where(seed_comp_ok, comp[seed_ix[:, 1], seed_ix[:, 0]], 0)
         spot_sigma = float(np.clip(0.3 * spacing, 1.0, 3.0))
-        reach2 = (0.5 * max_extent + 2.0) ** 2
+        r = int(math.ceil(0.5 * max_extent + 2.0))
+        h, w = smooth.shape
+        log_peak = np.log(np.maximum(seed_peak, 1e-3))
         spots: list[Spot] = []
-        for c in np.unique(seed_comp[seed_comp > 0]):
-            x, y, w, h = (int(v) for v in comp_stats[c, :4])
-            sl = (slice(y, y + h), slice(x, x + w))
-            ys, xs = np.nonzero(comp[sl] == c)
-            mine = np.flatnonzero(seed_comp == c)
-            if len(mine) == 1:
-                owner = np.zeros(len(xs), int)
-            else:
-                # peak-based split: each pixel goes to the seed whose gaussian of its brightness is highest there
-                d2 = (xs[:, None] + x - seed_xy[mine, 0]) ** 2 + (ys[:, None] + y - seed_xy[mine, 1]) ** 2
-                owner = np.argmax(np.log(np.maximum(seed_peak[mine], 1e-3)) - d2 / (2 * spot_sigma**2), axis=1)
-            patch_smooth = smooth[sl][ys, xs]
-            patch_contrast = contrast[sl][ys, xs].astype(np.float32)
-            patch_value = value[sl][ys, xs]
-            for k, seed in enumerate(mine):
-                floor = cfg.rel_mask * seed_peak[seed]
-                # an LED image is small: pixels farther than half the widest LED from the seed are not its own
-                near = (xs + x - seed_xy[seed, 0]) ** 2 + (ys + y - seed_xy[seed, 1]) ** 2 <= reach2
-                sel = (owner == k) & (patch_smooth >= max(floor, low)) & near
-                if not sel.any():
-                    continue
-                px, py = xs[sel] + x, ys[sel] + y
-                core = patch_smooth[sel] >= 0.5 * seed_peak[seed]
-                if max(np.ptp(px[core]), np.ptp(py[core])) + 1 > max_extent:
-                    continue  # wider at half maximum than an LED image: a body light or a glare patch
-                weight = np.maximum(patch_contrast[sel] - floor, 0.0)
-                if weight.sum() <= 0:
-                    weight = np.ones(len(px), np.float32)
-                vals = patch_value[sel]
-                total = float(weight.sum())
-                spots.append(
-                    Spot(
-                        x=float((px * weight).sum() / total),
-                        y=float((py * weight).sum() / total),
-                        area=len(px),
-                        peak=float(vals.max()),
-                        mean=float(vals.mean()),
-                        bbox=(int(px.min()), int(py.min()), int(px.max()) + 1, int(py.max()) + 1),
-                        pixels=np.column_stack([px, py]).astype(np.int32),
-                        score=float(seed_peak[seed] / threshold),
-                        saturated=int((vals >= 255).sum()),
-                    )
+        valid = np.flatnonzero(seed_comp_ok)
+        for seed in valid:
+            sx, sy = seed_xy[seed]
+            x0, y0 = max(0, int(sx) - r), max(0, int(sy) - r)
+            x1, y1 = min(w, int(sx) + r + 2), min(h, int(sy) + r + 2)
+            patch_smooth = smooth[y0:y1, x0:x1]
+            yy, xx = np.mgrid[y0:y1, x0:x1]
+            floor = cfg.rel_mask * seed_peak[seed]
+            # an LED image is small: only pixels within half the widest LED of the seed can be its own
+            d2 = (xx - sx) ** 2 + (yy - sy) ** 2
+            sel = (patch_smooth >= max(floor, low)) & (d2 <= r * r)
+            # peak-based split: a pixel goes to the seed (any, also a rejected one) whose gaussian is highest there
+            others = np.flatnonzero((np.abs(seed_xy[:, 0] - sx) <= 2 * r + 1) & (np.abs(seed_xy[:, 1] - sy) <= 2 * r + 1))
+            own = log_peak[seed] - d2 / (2 * spot_sigma**2)
+            for o in others:
+                if o != seed:
+                    sel &= own >= log_peak[o] - ((xx - seed_xy[o, 0]) ** 2 + (yy - seed_xy[o, 1]) ** 2) / (2 * spot_sigma**2)
+            if not sel.any():
+                continue
+            px, py = xx[sel], yy[sel]
+            core = patch_smooth[sel] >= 0.5 * seed_peak[seed]
+            if max(np.ptp(px[core]), np.ptp(py[core])) + 1 > max_extent:
+                continue  # wider at half maximum than an LED image: a body light or a glare patch
+            weight = np.maximum(contrast[y0:y1, x0:x1][sel].astype(np.float32) - floor, 0.0)
+            if weight.sum() <= 0:
+                weight = np.ones(len(px), np.float32)
+            vals = value[y0:y1, x0:x1][sel]
+            total = float(weight.sum())
+            spots.append(
+                Spot(
+                    x=float((px * weight).sum() / total),
+                    y=float((py * weight).sum() / total),
+                    area=len(px),
+                    peak=float(vals.max()),
+                    mean=float(vals.mean()),
+                    bbox=(int(px.min()), int(py.min()), int(px.max()) + 1, int(py.max()) + 1),
+                    pixels=np.column_stack([px, py]).astype(np.int32),
+                    score=float(seed_peak[seed] / threshold),
+                    saturated=int((vals >= 255).sum()),
                 )
+            )
         if scale.array_radius_px:
             spots = gate_to_array(spots, cfg.gate_slack * scale.array_radius_px + 2 * spacing)
         return spots
@@ -358,23 +373,27 @@ class ClassicalSpotDetector:
         ix = np.rint(seed_xy).astype(int)
         inside = labels[ix[:, 1], ix[:, 0]] if len(ix) else np.zeros(0, int)
         added: list[tuple[float, float]] = []
+        ys, xs = np.nonzero(labels)
+        lab = labels[ys, xs]
+        count = np.maximum(np.bincount(lab, minlength=n), 1).astype(float)
+        mx, my = np.bincount(lab, xs, n) / count, np.bincount(lab, ys, n) / count
+        cxx = np.bincount(lab, xs.astype(float) ** 2, n) / count - mx**2 + 1.0 / 12
+        cyy = np.bincount(lab, ys.astype(float) ** 2, n) / count - my**2 + 1.0 / 12
+        cxy = np.bincount(lab, xs.astype(float) * ys, n) / count - mx * my
         for c in range(1, n):
             if stats[c, cv2.CC_STAT_AREA] < 3:
                 continue
-            x, y, w, h = (int(v) for v in stats[c, :4])
-            ys, xs = np.nonzero(labels[y : y + h, x : x + w] == c)
-            pts = np.column_stack([xs + x, ys + y]).astype(float)
-            centre = pts.mean(axis=0)
-            evals, evecs = np.linalg.eigh(np.cov(pts.T) + np.eye(2) * (1.0 / 12))
+            centre = np.array([mx[c], my[c]])
+            evals, evecs = np.linalg.eigh(np.array([[cxx[c], cxy[c]], [cxy[c], cyy[c]]]))
             width, length = math.sqrt(12 * max(evals[0], 0.0)), math.sqrt(12 * max(evals[1], 0.0))
             keep &= inside != c
             if width > max_extent:
                 continue
-            count = 1 + int(round(max(0.0, length - width) / spacing))
+            count_c = 1 + int(round(max(0.0, length - width) / spacing))
             axis = evecs[:, 1]
-            step = (length - width) / (count - 1) if count > 1 else 0.0
-            for i in range(count):
-                added.append(tuple(centre + axis * (i - (count - 1) / 2) * step))
+            step = (length - width) / (count_c - 1) if count_c > 1 else 0.0
+            for i in range(count_c):
+                added.append(tuple(centre + axis * (i - (count_c - 1) / 2) * step))
         seeds = np.vstack([seed_xy[keep], np.array(added, float).reshape(-1, 2)])
         flags = np.r_[np.zeros(int(keep.sum()), bool), np.ones(len(added), bool)]
         h, w = value.shape
