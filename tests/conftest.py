@@ -49,3 +49,26 @@ def router(monkeypatch: pytest.MonkeyPatch):
     bus = Bus(router_config(endpoint), name="test-router")
     yield endpoint
     bus.close()
+
+
+@pytest.fixture
+def lmuav_cli(capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch):
+    """Run ``lmuav ARGS...`` in this process (no interpreter start): returns (exit code, stdout, stderr)."""
+    import sys
+
+    from lmuav.cli import main
+
+    monkeypatch.setenv("COLUMNS", "200")
+
+    def run(*args: str) -> tuple[int, str, str]:
+        monkeypatch.setattr(sys, "argv", ["lmuav", *args])
+        capsys.readouterr()
+        try:
+            main()
+            code = 0
+        except SystemExit as exc:
+            code = exc.code if isinstance(exc.code, int) else int(exc.code is not None)
+        out, err = capsys.readouterr()
+        return code, out, err
+
+    return run

@@ -32,11 +32,11 @@ def test_every_role_starts_the_router_first_and_names_are_unique() -> None:
         services_for_role("tractor")
 
 
-def test_unknown_role_or_service_is_one_line_error() -> None:
-    for args in (["--role", "tractor"], ["--role", "ground", "--only", "coffee"]):
-        result = subprocess.run([*LMUAV, "up", *args], capture_output=True, text=True, timeout=60)
-        assert result.returncode == 2
-        assert "Traceback" not in result.stderr and len(result.stderr.strip().splitlines()) <= 2, result.stderr
+def test_unknown_role_service_or_config_is_one_line_error(tmp_path: Path, lmuav_cli) -> None:
+    for args in (["--role", "tractor"], ["--role", "ground", "--only", "coffee"],
+                 ["--role", "ground", "--config", str(tmp_path / "nope.json5")]):
+        code, _, err = lmuav_cli("up", *args)
+        assert code == 2 and len(err.strip().splitlines()) == 1 and err.startswith("error:"), err
 
 
 def _alive(pid: int) -> bool:

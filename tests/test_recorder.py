@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import base64
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -135,22 +134,20 @@ def test_recorder_rotates_by_size_and_keeps_every_message(tmp_path: Path) -> Non
     assert all(mcaplog.info(path).complete for path in recorder.files)
 
 
-def test_mcap_info_table_and_clear_errors(tmp_path: Path) -> None:
+def test_mcap_info_table_and_clear_errors(tmp_path: Path, lmuav_cli) -> None:
     path = tmp_path / "log.mcap"
     with mcaplog.McapLogWriter(path) as writer:
         for i in range(7):
             writer.write(keys.telemetry("lmuav-1"), _telemetry(i), 1_765_000_000 * 10**9 + i * 10**8)
-    cmd = [sys.executable, "-m", "lmuav.cli", "mcap"]
-    shown = subprocess.run([*cmd, "info", str(path)], capture_output=True, text=True, timeout=60,
-                           env={**os.environ, "COLUMNS": "200"})
-    assert shown.returncode == 0, shown.stderr
-    assert "lmuav/lmuav-1/telemetry" in shown.stdout and "lmuav.TargetTelemetry.v1" in shown.stdout
-    assert "7 messages" in shown.stdout and "2025-12-06 05:46:40.000 UTC" in shown.stdout and "(0.600 s)" in shown.stdout
+    code, out, err = lmuav_cli("mcap", "info", str(path))
+    assert code == 0, err
+    assert "lmuav/lmuav-1/telemetry" in out and "lmuav.TargetTelemetry.v1" in out
+    assert "7 messages" in out and "2025-12-06 05:46:40.000 UTC" in out and "(0.600 s)" in out
     text = tmp_path / "notes.mcap"
     text.write_text("not a recording\n")
     for args in (["info", str(text)], ["recover", str(text)], ["info", str(tmp_path / "missing.mcap")]):
-        bad = subprocess.run([*cmd, *args], capture_output=True, text=True, timeout=60)
-        assert bad.returncode == 2 and "Traceback" not in bad.stderr and bad.stderr.startswith("error:"), bad.stderr
+        code, _, err = lmuav_cli("mcap", *args)
+        assert code == 2 and len(err.strip().splitlines()) == 1 and err.startswith("error:"), err
     assert not (tmp_path / "notes.recovered.mcap").exists()
 
 

@@ -88,10 +88,9 @@ def test_replay_fast_with_topic_filter(router: str, tmp_path: Path) -> None:
     assert time.monotonic() - t0 < 29 * STEP_NS / 1e9 + 5  # includes the interpreter start
 
 
-def test_replay_of_a_missing_or_broken_file_is_one_line_error(tmp_path: Path) -> None:
+def test_replay_of_a_missing_or_broken_file_is_one_line_error(tmp_path: Path, lmuav_cli) -> None:
     broken = tmp_path / "broken.mcap"
     broken.write_bytes(b"\x89MCAP0\r\n" + b"\x00" * 40)
     for path, words in ((tmp_path / "none.mcap", "no such file"), (broken, "no complete message")):
-        result = _replay(str(path), "--fast", "--settle", "0")
-        assert result.returncode == 2
-        assert words in result.stderr and "Traceback" not in result.stderr, result.stderr
+        code, _, err = lmuav_cli("replay", str(path), "--fast", "--settle", "0")
+        assert code == 2 and words in err and len(err.strip().splitlines()) == 1, err
