@@ -14,10 +14,14 @@ from schemas.camera import CameraIntrinsics, CameraPose
 from schemas.messages import (
     ALL_MESSAGES,
     CameraFrame,
+    ControlPoint,
     DecodeResult,
     GcpObservation,
     Heartbeat,
+    LandingMarker,
+    LandingTarget,
     LightSpot,
+    LogLine,
     NodeMatches,
     RoiResult,
     TargetTelemetry,
@@ -39,7 +43,18 @@ SAMPLES: list[Message] = [
     GcpObservation(gcp_id="g1", vehicle="lmuav-1", frame="f.jpg", t=1.0, sequence="0" * 19, lon=1, lat=2, h=3,
                    x_px=1, y_px=2),
     Heartbeat(service="recorder", pid=42, t=1.0, uptime_s=3.0, counters={"recorded": 5}),
+    ControlPoint(gcp_id="g1", vehicle="lmuav-1", sequence="0" * 19, lon=1, lat=2, h=3, n_photos=3, n_agree=3,
+                 confirmed=True),
+    LandingTarget(vehicle="lmuav-1", frame="1.png", t=1.0, recognized=True, score=0.9, center_px=(10.0, 20.0),
+                  markers={"N": LandingMarker(code="N", centroid_px=(1.0, 2.0), area_px=5.0), "M": None}),
+    LogLine(service="roi", t=1.0, level="warning", message="rejected a message", key="observer/obs-1/frame"),
+    SPOT,
+    LandingMarker(code="LE", centroid_px=(1.0, 2.0), area_px=5.0, contour_px=[(0.0, 0.0), (2.0, 0.0), (1.0, 3.0)]),
 ]
+
+
+def test_samples_cover_every_message_type() -> None:
+    assert {type(m) for m in SAMPLES} == set(ALL_MESSAGES)
 
 
 def test_every_message_has_a_unique_versioned_schema_name() -> None:
