@@ -50,6 +50,7 @@ class Recorder:
         self._logged: set[tuple[str, str]] = set()
         self._writer: McapLogWriter | None = None
         self._deadline = float("inf")
+        self._stop_taken = False
         self._thread = threading.Thread(target=self._run, name="mcap-writer", daemon=True)
         self._thread.start()
 
@@ -106,7 +107,10 @@ class Recorder:
                 item = self._queue.get(timeout=timeout)
             except queue.Empty:
                 item = None
-            if item is _STOP or time.monotonic() >= self._deadline:
+            if item is _STOP:
+                self._stop_taken = True
+                break
+            if time.monotonic() >= self._deadline:
                 break
             if item is not None:
                 key, payload, log_ns, publish_ns = item  # type: ignore[misc]
@@ -131,7 +135,7 @@ class Recorder:
             self._writer = None  # the next message opens the next file
 
     def _finish(self) -> None:
-        left = self._queue.qsize()
+        left = self._queue.qsize() - (0 if self._stop_taken else 1)
         if left:
             self.counters["dropped_at_stop"] += left
             log.warning("stopped with %d messages still queued; they are not recorded", left)
