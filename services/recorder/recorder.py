@@ -111,6 +111,8 @@ class Recorder:
                 self._stop_taken = True
                 break
             if time.monotonic() >= self._deadline:
+                if item is not None:
+                    self.counters["dropped_at_stop"] += 1
                 break
             if item is not None:
                 key, payload, log_ns, publish_ns = item  # type: ignore[misc]
