@@ -25,6 +25,9 @@ def _register() -> None:
     from lmuav.code_cli import app as code_app
 
     app.add_typer(code_app, name="code")
+    from lmuav.led_cli import app as led_app
+
+    app.add_typer(led_app, name="led")
     from lmuav.viz_cli import viz
 
     app.command("viz")(viz)

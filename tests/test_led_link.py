@@ -176,3 +176,23 @@ def test_parser_finds_every_frame_between_noise_and_never_invents_one(parts, jun
     for f in FrameParser().feed(junk):
         body = bytes([len(f.payload) + 2, f.type, f.seq]) + f.payload
         assert build_frame(f.type, f.seq, f.payload)[1:-2] == body
+
+
+def test_led_cli_show_and_status_against_the_simulated_controller() -> None:
+    from typer.testing import CliRunner
+
+    from lmuav.errors import UserError
+    from lmuav.led_cli import app
+
+    fw = PtyFirmware()
+    try:
+        runner = CliRunner()
+        out = runner.invoke(app, ["show", fw.path, "0", "10223", "111021", "0331322", "--brightness", "30"])
+        assert out.exit_code == 0 and "controller shows code" in out.output, out.output
+        out = runner.invoke(app, ["status", fw.path])
+        assert out.exit_code == 0 and "code" in out.output and "frames ok" in out.output
+        out = runner.invoke(app, ["show", fw.path, "--mode", "blink"])
+        assert isinstance(out.exception, UserError) and "choose one of" in str(out.exception)
+        assert _wait(lambda: fw.leds[-1].grb == pattern_grb(Mode.CODE, 30, symbols_of("0102231110210331322")))
+    finally:
+        fw.stop()
