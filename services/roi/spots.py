@@ -153,6 +153,8 @@ class ClassicalConfig:
     """Crops larger than this are searched coarse to fine: find the array's cluster on a reduced image,
     then detect spots at full resolution in a window around each candidate."""
     coarse_candidates: int = 3
+    coarse_min_factor: int = 2
+    """The coarse search runs on an image reduced at least this much (LED rows still show at 1/2)."""
     led_fraction: float = 0.78
     """A spot's brightest pixel must reach this fraction of the ROI's brightest (LEDs are near clipping)."""
     coarse_led_fraction: float = 0.78
@@ -180,7 +182,7 @@ class ClassicalSpotDetector:
             value = brightness(crop_bgr)
             return self._detect_full(crop_bgr, value, scale, cfg.led_fraction * float(value.max()))
         # coarse: LED images are a few px wide at every range, so close up (wide spacing) a reduced image still shows them
-        factor = max(1, int((scale.spacing_px or cfg.default_spacing_px) / 6.0))
+        factor = max(cfg.coarse_min_factor, int((scale.spacing_px or cfg.default_spacing_px) / 6.0))
         small = crop_bgr if factor == 1 else cv2.resize(crop_bgr, (w // factor, h // factor), interpolation=cv2.INTER_AREA)
         value_small = brightness(small)
         top = float(value_small.max())
