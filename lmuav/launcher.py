@@ -148,7 +148,14 @@ class Launcher:
         start_router: bool = True,
         out: IO[str] | None = None,
         backoff_initial_s: float = BACKOFF_INITIAL_S,
+        log_dir: Path | None = None,
     ) -> None:
+        self.log_dir = log_dir
+        if log_dir is not None:
+            try:
+                log_dir.mkdir(parents=True, exist_ok=True)
+            except OSError as exc:
+                raise UserError(f"--log-dir {log_dir}: cannot create it ({exc.strerror})") from exc
         self.backoff_initial_s = backoff_initial_s
         # The venv's executables (rerun, ...) must be found even when the venv is not activated.
         bin_dir = str(Path(sys.executable).parent)
@@ -175,9 +182,17 @@ class Launcher:
             self.out.flush()
 
     def _pump(self, name: str, stream: IO[bytes]) -> None:
-        for raw in iter(stream.readline, b""):
-            self.say(name, raw.decode(errors="replace").rstrip())
-        stream.close()
+        log_file = open(self.log_dir / f"{name}.log", "a", buffering=1) if self.log_dir else None  # noqa: SIM115
+        try:
+            for raw in iter(stream.readline, b""):
+                line = raw.decode(errors="replace").rstrip()
+                self.say(name, line)
+                if log_file is not None:
+                    log_file.write(line + "\n")
+        finally:
+            stream.close()
+            if log_file is not None:
+                log_file.close()
 
     def _spawn(self, child: Child) -> None:
         proc = subprocess.Popen(
@@ -261,6 +276,7 @@ def up(
     router_config: Path | None,
     start_router: bool = True,
     only: list[str] | None = None,
+    log_dir: Path | None = None,
 ) -> None:
     for path in (config, router_config):
         if path is not None and not path.is_file():
@@ -273,7 +289,7 @@ def up(
                 f"--only {', '.join(unknown)}: not a service of role {role} ({', '.join(s.name for s in specs)})"
             )
         specs = [s for s in specs if s.name == ROUTER.name or s.name in only]
-    launcher = Launcher(specs, config, router_config, start_router)
+    launcher = Launcher(specs, config, router_config, start_router, log_dir=log_dir)
 
     def on_signal(_signum: int, _frame: object) -> None:
         launcher.stop_event.set()
@@ -318,9 +334,12 @@ def register(app: typer.Typer) -> None:
         only: Annotated[
             list[str] | None, typer.Option("--only", help="start just this service of the role (repeatable)")
         ] = None,
+        log_dir: Annotated[
+            Path | None, typer.Option("--log-dir", help="also append each service's output to DIR/<service>.log")
+        ] = None,
     ) -> None:
         """Start a host role's services as separate processes; restart crashed ones; Ctrl-C stops all."""
-        up(role, config, router_config, start_router=not no_router, only=only)
+        up(role, config, router_config, start_router=not no_router, only=only, log_dir=log_dir)
 
     @app.command("status")
     def status_command(

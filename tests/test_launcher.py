@@ -51,7 +51,7 @@ def test_up_restarts_a_killed_service_and_ctrl_c_stops_all(tmp_path: Path) -> No
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     env = {**os.environ, "LMUAV_ROUTER": endpoint}
     up = subprocess.Popen(
-        [*LMUAV, "up", "--role", "ground", "--only", "recorder"], cwd=tmp_path, env=env,
+        [*LMUAV, "up", "--role", "ground", "--only", "recorder", "--log-dir", "logs"], cwd=tmp_path, env=env,
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
     )
     try:
@@ -88,6 +88,7 @@ def test_up_restarts_a_killed_service_and_ctrl_c_stops_all(tmp_path: Path) -> No
         log = up.stdout.read()
         assert "recorder exited with code -9; restarting" in log
         assert list(tmp_path.glob("recordings/*.mcap"))
+        assert "recording to recordings/" in (tmp_path / "logs" / "recorder.log").read_text()
     finally:
         if up.poll() is None:
             up.kill()
