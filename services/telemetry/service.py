@@ -15,8 +15,10 @@ from pathlib import Path
 
 from lmuav.errors import UserError
 from schemas import keys
+from schemas.led_link import N_LEDS
 from schemas.led_template import TemplateError, load_template
 from schemas.messages import FixQuality
+from schemas.optical_code import CodeConfig, CodeError
 from services.runtime.bus import Bus, load_config
 from services.runtime.service import ServiceRunner
 from services.telemetry.core import LED_STATE, GuardConfig, LatchConfig, TelemetryConfig, TelemetryCore
@@ -49,12 +51,19 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--release", type=float, default=LatchConfig.release_m, help="m from the latched point that ends a deployment")
     p.add_argument("--max-speed", type=float, default=GuardConfig.max_speed_mps, help="m/s: faster position changes are GNSS jumps")
     p.add_argument("--live-code", action="store_true", help="show the live code while moving (default: STANDBY)")
+    p.add_argument("--digits", default="5,6,7", help="base-4 digits of lon,lat,h (observers must use the same)")
     p.add_argument("--rate-hz", type=float, default=10.0, help="telemetry publish rate (>= 5)")
     args = p.parse_args(argv)
     if args.rate_hz < 5:
         p.error("--rate-hz must be at least 5")
     if not 1 <= args.brightness <= 255:
         p.error("--brightness must be in 1..255")
+    try:
+        args.code = CodeConfig(digits=tuple(int(d) for d in args.digits.split(",")))  # type: ignore[arg-type]
+    except (ValueError, CodeError) as exc:
+        p.error(f"--digits {args.digits!r}: {exc}")
+    if args.code.n_symbols != N_LEDS:
+        p.error(f"--digits {args.digits!r} gives {args.code.n_symbols} symbols; the LED array has {N_LEDS}")
     return args
 
 
@@ -66,11 +75,13 @@ class TelemetryService:
             template = load_template(args.template)
         except TemplateError as exc:
             raise UserError(str(exc)) from exc
+        if template.n_leds != args.code.n_symbols:
+            raise UserError(f"template {template.name!r} has {template.n_leds} LEDs, the code needs {args.code.n_symbols}")
         self.config = TelemetryConfig(
             vehicle=args.vehicle,
             guard=GuardConfig(min_fix=FixQuality(args.min_fix), max_speed_mps=args.max_speed),
             latch=LatchConfig(args.hover_speed, args.hover_window, args.hover_radius, args.release),
-            lever_arm_m=template.lever_arm_m, live_code=args.live_code, brightness=args.brightness,
+            lever_arm_m=template.lever_arm_m, live_code=args.live_code, brightness=args.brightness, code=args.code,
         )
         self.bus = bus
         self.key = keys.telemetry(args.vehicle)
