@@ -91,7 +91,7 @@ def eval_spots_command(
     dataset: Annotated[Path, typer.Argument(help="lmuav-flight dataset with truth.jsonl")],
     out: Annotated[Path | None, typer.Option(help="Write per-frame scores and summaries as JSON here")] = None,
     max_gap: Annotated[float, typer.Option(help="Telemetry farther than this from the photo (s) is no prior")] = 1.0,
-    prior_sigma: Annotated[float, typer.Option(help="Horizontal 1-sigma error of the linked position (m); vertical x1.5")] = 2.0,
+    prior_sigma: Annotated[float, typer.Option(help="Horizontal 1-sigma error of the linked position (m); vertical x1.67")] = 1.5,
     sigma_k: Annotated[float, typer.Option(help="The ROI covers +-k sigma")] = 3.0,
     limit: Annotated[int | None, typer.Option(help="Only the first N frames")] = None,
 ) -> None:
@@ -99,7 +99,7 @@ def eval_spots_command(
     from services.roi.evaluate import evaluate_spots, write_report
     from services.roi.extract import RoiConfig
 
-    config = RoiConfig(prior_sigma_h_m=prior_sigma, prior_sigma_v_m=1.5 * prior_sigma, sigma_k=sigma_k, max_gap_s=max_gap)
+    config = RoiConfig(prior_sigma_h_m=prior_sigma, prior_sigma_v_m=prior_sigma * 5 / 3, sigma_k=sigma_k, max_gap_s=max_gap)
     with Progress(TextColumn("scoring spots"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(), console=console) as bar:
         task = bar.add_task("frames", total=None)
         scores, summary = evaluate_spots(dataset, config=config, limit=limit, on_frame=lambda i, n: bar.update(task, completed=i, total=n))

@@ -110,7 +110,7 @@ def main(argv: list[str] | None = None) -> int:
     except TemplateError as exc:
         log.error("%s", exc)
         return 2
-    config = RoiConfig(max_gap_s=args.max_gap, prior_sigma_h_m=args.prior_sigma, prior_sigma_v_m=1.5 * args.prior_sigma)
+    config = RoiConfig(max_gap_s=args.max_gap, prior_sigma_h_m=args.prior_sigma, prior_sigma_v_m=args.prior_sigma * 5 / 3)
     bus = Bus(load_config(args.config), name=args.name)
     runner = ServiceRunner(args.name, "observer", bus)
     runner.install_signal_handlers()

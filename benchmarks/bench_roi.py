@@ -1,0 +1,93 @@
+"""ROI + light-spot time per frame of a simulated flight, and JPEG decoding measured apart.
+
+    .venv/bin/python -m benchmarks roi -- --dataset /work/data/roi_paper_s1100 [--repeats 3]
+
+For each in-view frame: the image is decoded (OpenCV, full size; also at 1/2 and 1/4 with
+IMREAD_REDUCED_COLOR_* for comparison, which the detector cannot use since LEDs are a few
+pixels wide), then ``extract_roi`` runs on the decoded array (``image=``) ``--repeats`` times.
+Reported: medians of wall time and of thread CPU time (fairer on a loaded machine), by range bin,
+with the ROI size in megapixels. One core: the process is pinned to CPU 0 where the OS allows.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import statistics
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from lmuav.datasets import FlightDataset
+from schemas.led_template import load_template
+from services.frames.sources import DatasetFrameSource
+from services.roi import RoiConfig, extract_roi, select_prior
+from services.roi.evaluate import range_bin
+from services.roi.prior import telemetry_from_record
+
+
+def _timed(fn, *args, **kwargs) -> tuple[float, float, object]:
+    w0, c0 = time.perf_counter(), time.thread_time()
+    out = fn(*args, **kwargs)
+    return (time.perf_counter() - w0) * 1e3, (time.thread_time() - c0) * 1e3, out
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--dataset", type=Path, required=True)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--limit", type=int, default=None)
+    args = parser.parse_args(argv)
+    if hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, {0})
+    cv2.setNumThreads(1)
+    dataset = FlightDataset.load(args.dataset)
+    template = load_template(dataset.manifest.led_template)
+    truth = {(t.frame, t.vehicle): t for t in dataset.truth or [] if t.in_view}
+    config = RoiConfig()
+    rows: dict[str, list[tuple[float, float, float]]] = defaultdict(list)
+    decode: dict[str, list[float]] = defaultdict(list)
+    items = list(DatasetFrameSource(dataset.root))[: args.limit]
+    for item in items:
+        if item.frame is None:
+            continue
+        data = np.frombuffer(item.frame.image, np.uint8)
+        for name, flag in (("full", cv2.IMREAD_COLOR), ("1/2", cv2.IMREAD_REDUCED_COLOR_2), ("1/4", cv2.IMREAD_REDUCED_COLOR_4)):
+            wall, _, img = _timed(cv2.imdecode, data, flag)
+            decode[name].append(wall)
+            if name == "full":
+                image = img
+        for (frame, vehicle), t in truth.items():
+            if frame != item.name:
+                continue
+            choice = select_prior(dataset.telemetry, item.frame.t, vehicle, config.max_gap_s)
+            if choice.record is None:
+                continue
+            prior = telemetry_from_record(choice.record)
+            walls, cpus = [], []
+            for _ in range(args.repeats):
+                wall, cpu, roi = _timed(extract_roi, item.frame, prior, template, image=image, config=config)
+                walls.append(wall)
+                cpus.append(cpu)
+            mpx = 0.0 if roi.roi is None else (roi.roi[2] - roi.roi[0]) * (roi.roi[3] - roi.roi[1]) / 1e6
+            for key in ("all", range_bin(t.range_m)):
+                rows[key].append((statistics.median(walls), statistics.median(cpus), mpx))
+    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, load {os.getloadavg()[0]:.1f}; "
+          f"dataset {args.dataset}; {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}")
+    print("| frames | range | ROI Mpx median | ROI + spots wall ms median | p90 | thread CPU ms median |")
+    print("| --- | --- | --- | --- | --- | --- |")
+    for key in ["all"] + sorted(k for k in rows if k != "all"):
+        r = np.array(rows[key])
+        print(f"| {len(r)} | {key} | {np.median(r[:, 2]):.2f} | {np.median(r[:, 0]):.1f} | {np.percentile(r[:, 0], 90):.1f} | {np.median(r[:, 1]):.1f} |")
+    print("| JPEG decode (OpenCV, 4000x3000) | full | 1/2 | 1/4 |")
+    print("| --- | --- | --- | --- |")
+    print(f"| wall ms median | {statistics.median(decode['full']):.1f} | {statistics.median(decode['1/2']):.1f} | {statistics.median(decode['1/4']):.1f} |")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
