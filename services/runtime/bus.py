@@ -161,7 +161,8 @@ class Bus:
             time.sleep(0.02)
         return True
 
-    def publish(self, key: str, message: Message) -> None:
+    def publish(self, key: str, message: Message, *, count: bool = True) -> None:
+        """Send one message; ``count=False`` leaves it out of ``counters['published']`` (heartbeats)."""
         pub = self._publisher(key)
         parts = message.wire_parts()
         if len(parts) == 2 and len(parts[1]) >= SHM_THRESHOLD:
@@ -173,7 +174,8 @@ class Bus:
             size = sum(len(p) for p in parts)
             payload = self._shm_payload(parts, size) if size >= SHM_THRESHOLD else None
             pub.put(payload if payload is not None else b"".join(parts))
-        self.count("published")
+        if count:
+            self.count("published")
 
     def _shm_payload(self, parts: list[bytes], size: int) -> Any:
         """The envelope written into a shared-memory buffer, or None (SHM off, pool full or absent).

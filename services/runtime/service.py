@@ -58,11 +58,11 @@ class ServiceRunner:
             while not self.stop_event.is_set():
                 now = time.monotonic()
                 if now >= next_beat:
-                    self.bus.publish(key, self.heartbeat())
+                    self.bus.publish(key, self.heartbeat(), count=False)
                     next_beat = now + self.heartbeat_s
                 if tick is not None:
                     tick()
                 self.stop_event.wait(tick_s)
         finally:
             with contextlib.suppress(Exception):  # the session may already be closing
-                self.bus.publish(key, self.heartbeat("stopping"))
+                self.bus.publish(key, self.heartbeat("stopping"), count=False)
