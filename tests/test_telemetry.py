@@ -202,6 +202,6 @@ def test_plan_source_plays_in_time_and_loops(tmp_path: Path) -> None:
     assert len(got) > 60  # several passes
     ts = [s.t for s in got]
     assert all(b > a for a, b in zip(ts, ts[1:], strict=False))
-    assert ts[-1] - ts[0] == pytest.approx(0.1 * (len(ts) - 1), abs=1e-6)
+    assert ts[-1] - ts[0] == pytest.approx(0.1 * (len(ts) - 1), abs=1e-4)  # epoch seconds: float64 rounding
     with pytest.raises(SourceError, match="playback rate"):
         open_source(f"plan:{path}@fast")
