@@ -79,7 +79,7 @@ def _bar(p0, p1, width: float) -> np.ndarray:
 
 
 def airframe_parts() -> list[Part]:
-    """A 1.1 m quad-X: carbon body and arms, grey motors, a white GNSS puck, a boom to the direction LED."""
+    """A 1.1 m quad-X: carbon body and arms, grey motors, a light grey GNSS puck, a boom to the direction LED."""
     carbon = (0.045, 0.045, 0.05)
     parts = []
     for a in ARM_ANGLES_DEG:
@@ -88,7 +88,7 @@ def airframe_parts() -> list[Part]:
     parts.append(Part(_bar((0.0, 0.1), (0.0, 0.33), 0.022), 0.0, carbon, "opaque"))
     body = np.array([[-0.09, -0.15], [0.09, -0.15], [0.11, -0.05], [0.11, 0.1], [0.07, 0.16], [-0.07, 0.16], [-0.11, 0.1], [-0.11, -0.05]])
     parts.append(Part(body, 0.05, (0.06, 0.06, 0.065), "opaque"))
-    parts.append(Part(_circle(0.0, -0.06, 0.045), 0.12, (0.42, 0.44, 0.45), "opaque"))
+    parts.append(Part(_circle(0.0, -0.06, 0.045), 0.12, (0.3, 0.31, 0.32), "opaque"))
     for a in ARM_ANGLES_DEG:
         c = MOTOR_RADIUS_M * np.array([math.cos(math.radians(a)), math.sin(math.radians(a))])
         parts.append(Part(_circle(c[0], c[1], 0.035, 16), 0.03, (0.12, 0.12, 0.13), "opaque"))
@@ -210,7 +210,7 @@ class FlightRenderer:
             if kernel is not None:
                 clean = cv2.filter2D(clean, -1, kernel)
             frame[y0:y1, x0:x1] = self._render_target(
-                clean, roi, cp, shot, to_cam, rot, led_px, visible, range_m,
+                clean, roi, cp, shot, to_cam, rot, led_px, visible, hidden, range_m,
                 exposure, wb, psf, halo_ratio, halo_frac, flux100, nuis, kernel, rng, distractors,
             )
 
@@ -326,17 +326,23 @@ class FlightRenderer:
         return x0, y0, x1, y1
 
     def _render_target(
-        self, clean, roi, cp, shot, to_cam, rot, led_px, visible, range_m,
+        self, clean, roi, cp, shot, to_cam, rot, led_px, visible, hidden, range_m,
         exposure, wb, psf, halo_ratio, halo_frac, flux100, nuis, kernel, rng, distractors,
     ) -> np.ndarray:
         x0, y0, x1, y1 = roi
         lin = srgb_to_linear(clean)
         h, w = lin.shape[:2]
-        # sunlit airframe: irradiance from the ground's brightness (ground albedo ~0.18 on average)
-        irradiance = float(np.median(lin)) / 0.18 if lin.size else 1.0
+        # sunlit airframe: irradiance from the ground's brightness (town and dune ground reflects ~25 %), kept
+        # within what exposure variation allows so that bright concrete does not make the airframe glow
+        irradiance = float(np.clip(np.median(lin) / 0.25, 0.6 * exposure, 1.5 * exposure)) if lin.size else exposure
         opaque = np.zeros((h, w), np.float32)
         prop = np.zeros((h, w), np.float32)
-        for part in PARTS:
+        # what hides LEDs at an oblique view: the tall hub (battery, computer, mast) reaching over the far side
+        xy = self.template.xy_m()
+        blockers = [
+            Part(_bar(0.3 * xy[i], 1.2 * xy[i], 0.07), 0.02, (0.05, 0.05, 0.055), "opaque") for i in np.flatnonzero(hidden)
+        ]
+        for part in PARTS + blockers:
             pts = self._body_points(cp, shot, part.outline, part.z)
             px, depth = project_enu(to_cam(pts), rot, self.camera)
             if (depth <= 0).any():
