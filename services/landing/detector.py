@@ -90,6 +90,7 @@ class ImageSource:
         self._full: np.ndarray | None = None
         self._data: np.ndarray | None = None
         self._jpeg = False
+        self._decoded: dict[int, np.ndarray] = {}
         if isinstance(image, np.ndarray):
             self._full = _as_bgr(image)
             h, w = self._full.shape[:2]
@@ -111,9 +112,12 @@ class ImageSource:
         self.width, self.height = w, h
 
     def _decode(self, flag: int) -> np.ndarray:
-        img = cv2.imdecode(self._data, flag)
+        img = self._decoded.get(flag)
         if img is None:
-            raise ImageError("not a decodable image (corrupt or unsupported format)")
+            img = cv2.imdecode(self._data, flag)
+            if img is None:
+                raise ImageError("not a decodable image (corrupt or unsupported format)")
+            self._decoded[flag] = img
         return img
 
     def full(self) -> np.ndarray:

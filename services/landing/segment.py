@@ -128,12 +128,13 @@ def segment(bgr: np.ndarray, profile: LandingProfile, table: np.ndarray, *, cast
 
 def _region(part: np.ndarray, x: int, y: int, a8: np.ndarray, b8: np.ndarray, cast: tuple[int, int]) -> Region:
     """Features of one region given as a boolean crop at (x, y) with the matching a*, b* crops."""
-    mom = cv2.moments(part.view(np.uint8), binaryImage=True)
+    part8 = part.view(np.uint8)
+    mom = cv2.moments(part8, binaryImage=True)
     orient = 0.5 * np.degrees(np.arctan2(2 * mom["mu11"], mom["mu20"] - mom["mu02"]))
     h, w = part.shape
     return Region(
         area=float(mom["m00"]), centroid=(x + mom["m10"] / mom["m00"], y + mom["m01"] / mom["m00"]),
         orientation_deg=float(-orient), bbox=(int(x), int(y), int(x + w), int(y + h)),
-        mean_a=float(a8[part].mean()) - 128.0 - cast[0], mean_b=float(b8[part].mean()) - 128.0 - cast[1],
+        mean_a=cv2.mean(a8, part8)[0] - 128.0 - cast[0], mean_b=cv2.mean(b8, part8)[0] - 128.0 - cast[1],
         hu=log_hu(mom),
     )
