@@ -35,6 +35,8 @@ def test_service_stores_decodes_and_publishes_confirmed_points(router: str, tmp_
                     done.set()
 
             bus.subscribe(keys.gcp_confirmed("st1"), on_cp)
+            observed: list = []
+            bus.subscribe(keys.gcp_observation("st1"), lambda k, m: observed.append(m))
             alive = threading.Event()
             bus.subscribe("system/gcp_store/heartbeat", lambda k, m: alive.set())
             assert alive.wait(20), "service sent no heartbeat"
@@ -58,6 +60,8 @@ def test_service_stores_decodes_and_publishes_confirmed_points(router: str, tmp_
         assert cp.gcp_id == "lmuav-1_dep-3" and cp.sequence == seq and cp.confirmed
         assert [o.frame for o in cp.outliers] == ["frames/0002.jpg"] and cp.n_agree == 4
         assert "2 symbols differ (at 5,6)" in (cp.outliers[0].outlier_reason or "")
+        assert {o.frame for o in observed} == {f"frames/{i:04d}.jpg" for i in range(5)}
+        assert all(o.gcp_id == "lmuav-1_dep-3" for o in observed)
         t0 = time.monotonic()
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(10) == 0

@@ -1,9 +1,11 @@
 """GCP store service (ground role): decode results and telemetry in, confirmed control points out.
 
-Subscribes to ``observer/*/decode``, ``lmuav/*/telemetry`` and ``ground/*/gcp/observation``;
-Zenoh callbacks only queue the messages, the run loop writes them to the store in one
-transaction per tick (so the SQLite connection stays on one thread) and publishes every
-confirmed control point whose content changed on ``ground/<station>/gcp/confirmed``.
+Subscribes to ``observer/*/decode``, ``lmuav/*/telemetry`` and other stations'
+``ground/*/gcp/observation``; Zenoh callbacks only queue the messages, the run loop writes them
+to the store in one transaction per tick (so the SQLite connection stays on one thread). For
+every control point whose content changed it publishes its photos' observations (with their
+gcp id, outliers with the reason) on ``ground/<station>/gcp/observation`` and, once confirmed,
+the control point on ``ground/<station>/gcp/confirmed``.
 """
 
 from __future__ import annotations
@@ -35,16 +37,21 @@ class GcpStoreService:
         self.bus, self.store, self.station = bus, store, station
         self.inbox: queue.SimpleQueue[Message] = queue.SimpleQueue()
         self.confirmed_key = keys.gcp_confirmed(station)
+        self.observation_key = keys.gcp_observation(station)
         self.min_interval_s = min_interval_s
         self._last_write = 0.0
 
     def subscribe(self) -> None:
         self.bus.subscribe("observer/*/decode", self._on_message, DecodeResult)
         self.bus.subscribe("lmuav/*/telemetry", self._on_message, TargetTelemetry)
-        self.bus.subscribe("ground/*/gcp/observation", self._on_message, GcpObservation)
+        self.bus.subscribe("ground/*/gcp/observation", self._on_observation, GcpObservation)
 
     def _on_message(self, _key: str, message: Message) -> None:
         self.inbox.put(message)
+
+    def _on_observation(self, key: str, message: Message) -> None:
+        if key != self.observation_key:  # our own, derived from decode results already stored
+            self.inbox.put(message)
 
     def tick(self) -> None:
         now = time.monotonic()
@@ -66,6 +73,8 @@ class GcpStoreService:
             log.warning("%s", line)
         for gcp_id in report.changed:
             cp = self.store.control_point(gcp_id)
+            for obs in cp.observations + cp.outliers:
+                self.bus.publish(self.observation_key, obs)
             if cp.confirmed:
                 self.bus.publish(self.confirmed_key, cp)
                 self.bus.count("gcp_published")
