@@ -21,7 +21,7 @@ from services.matcher.graphs import (
     pairwise_affinity,
     relative_polar_angles,
 )
-from services.matcher.prior import predicted_rotation
+from services.matcher.prior import predicted_rotation, predicted_unit_px
 from services.matcher.rrwm import hungarian, rrwm
 from services.matcher.synthetic import random_view
 
@@ -225,6 +225,9 @@ def test_predicted_rotation_from_heading_and_observer_pose() -> None:
         d = px[0] - centre_px[0]
         expected = math.atan2(-d[1], d[0]) - math.pi / 2
         assert abs(math.remainder(rotation - expected, 2 * math.pi)) < math.radians(1.0)
+        # one unit along an arm (LED 1 -> LED 2) is at least the predicted foreshortened unit length
+        unit = predicted_unit_px(roi, TEMPLATE)
+        assert 0.9 * unit <= math.dist(px[1], px[2]) <= unit / math.cos(math.radians(25))
     assert (
         predicted_rotation(
             _roi([], prior=prior.model_copy(update={"yaw": None}), pose=pose, camera=camera), TEMPLATE
@@ -328,3 +331,17 @@ def test_without_the_direction_led_baseline_rrwm_flips_the_array_and_the_heading
             flips[name] += int(np.sum(r.spot_of[1:] == turned[1:]) >= 17)
     assert flips["rrwm"] >= 4
     assert flips["full"] == 0
+
+
+def test_motion_streaks_split_in_two_are_matched_as_one_led_each() -> None:
+    rng = np.random.default_rng(28)
+    for _ in range(6):
+        view = random_view(TXY, rng, tilt_deg=(0, 15), n_extra=(0, 0), noise_px=0.2)
+        unit = hg.unit_px(view.homography, np.zeros(2))
+        streak = 0.5 * unit * np.array([math.cos(a := rng.uniform(0, math.pi)), math.sin(a)])
+        halves = np.vstack([view.spots_px + streak / 2, view.spots_px - streak / 2])
+        r = match_points(halves, TEMPLATE, unit_px=unit, rotation=view.rotation)
+        assert r.status == "ok"
+        n = len(view.spots_px)
+        assert np.array_equal(r.spot_of % n, view.truth_spot_of)
+        assert math.dist(r.center_px, view.center_px) < 0.25 * unit

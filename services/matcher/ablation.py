@@ -29,6 +29,9 @@ from schemas.messages import LightSpot, NodeMatches, RoiResult
 from schemas.results import DecodeResultLine
 from services.matcher.match import MatchConfig, match_roi
 
+CEILING = "detection ceiling"
+"""Row name of the best any matcher can do with the spots: each truth LED takes its nearest spot."""
+
 PAPER_ACCURACY: dict[str, float] = {
     "RRWM": 0.5147,
     "RRWM+RANSAC": 0.5288,
@@ -43,7 +46,7 @@ CONFIGS: dict[str, MatchConfig] = {
     "two-stage RRWM": MatchConfig.paper(two_stage=True, ransac=False),
     "two-stage RRWM+RANSAC": MatchConfig.paper(two_stage=True, ransac=True),
     "ours (full)": MatchConfig(),
-    "ours, no heading prior": MatchConfig(heading_prior=False),
+    "ours, no heading": MatchConfig(heading_prior=False),
 }
 
 
@@ -211,7 +214,7 @@ def ablation_rows(
     right, total = node_accuracy(ceiling)
     rows = [
         AblationRow(
-            method="detection ceiling (nearest spot to each truth LED)",
+            method=CEILING,
             paper=None,
             accuracy=right / total if total else None,
             right=right,
@@ -255,17 +258,12 @@ def ablation_rows(
 
 
 def ablation_table(rows: list[AblationRow], title: str) -> Table:
-    table = Table(title=title)
-    for col in (
-        "Method",
-        "Paper",
-        "Ours",
-        "right/visible",
-        "frames all right",
-        "symmetric failures",
-        "center_px median",
-        "ms median",
-    ):
+    table = Table(
+        title=title,
+        caption="all right: frames with every visible LED right; flipped: frames matched as a half-turned or mirrored "
+        "array; center err: median px; ms: median per ROI",
+    )
+    for col in ("Method", "Paper", "Ours", "right/visible", "all right", "flipped", "center err", "ms"):
         table.add_column(col, justify="left" if col == "Method" else "right")
     for r in rows:
         table.add_row(
@@ -274,7 +272,7 @@ def ablation_table(rows: list[AblationRow], title: str) -> Table:
             "-" if r.accuracy is None else f"{100 * r.accuracy:.2f} %",
             f"{r.right}/{r.total}",
             f"{r.perfect}/{r.frames}",
-            "-" if r.accuracy is None or r.method.startswith("detection") else str(r.symmetric),
+            "-" if r.accuracy is None or r.method == CEILING else str(r.symmetric),
             "-" if r.center_median_px is None else f"{r.center_median_px:.3f} px",
             "-" if r.ms_median is None else f"{r.ms_median:.2f}",
         )
@@ -282,8 +280,8 @@ def ablation_table(rows: list[AblationRow], title: str) -> Table:
 
 
 SOURCES = {
-    "detected": "spots found by the ROI detector in the photos",
-    "truth": "truth LED points and the simulator's distractors, 0.3 px noise",
+    "detected": "spots the ROI detector finds in the photos",
+    "truth": "truth LEDs + the simulator's distractors, 0.3 px noise",
 }
 
 
@@ -312,8 +310,8 @@ def print_ablation(
         console.print(
             ablation_table(
                 rows,
-                f"Table 1. Ablation of graph matching: {SOURCES[source]}; {rows[0].frames} of {in_view} in-view "
-                f"frames have >= {template.n_leds} spots",
+                f"Table 1. Graph matching ablation: {SOURCES[source]} "
+                f"({rows[0].frames} of {in_view} in-view frames with >= {template.n_leds} spots)",
             )
         )
     return out

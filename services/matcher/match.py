@@ -43,7 +43,7 @@ from services.matcher.graphs import (
     restrict_candidates,
     up_coordinates,
 )
-from services.matcher.prior import predicted_rotation
+from services.matcher.prior import predicted_rotation, predicted_unit_px
 from services.matcher.rrwm import hungarian, rrwm
 
 
@@ -87,9 +87,10 @@ class MatchConfig:
     duplicate_px: float = 0.25
     """Spots whose centroids are closer than this are one spot."""
     collinear_ratio: float = 0.03
-    declutter_units: float = 0.4
-    """Of spots closer than this (in median nearest-neighbour distances) only the heaviest enters the graphs;
-    all take part in the final guided matching (0: off, the paper)."""
+    declutter_units: float = 0.6
+    """Spots closer than this many template units (predicted from the prior and pose, else the median
+    nearest-neighbour distance) enter the graphs as one point; all take part in the final guided
+    matching (0: off, the paper)."""
 
     @classmethod
     def paper(cls, *, two_stage: bool, ransac: bool) -> MatchConfig:
@@ -143,11 +144,14 @@ def match_points(
     config: MatchConfig = MatchConfig(),
     rotation: float | None = None,
     weights: np.ndarray | None = None,
+    unit_px: float | None = None,
 ) -> PointMatch:
     """Match (m, 2) clean pixel centroids to the template.
 
-    ``rotation``: the prior from ``predicted_rotation``; ``weights``: how LED-like each spot
-    is (e.g. its area), used to pick one spot of a tight cluster for the graphs.
+    ``rotation``: the prior from ``predicted_rotation``; ``unit_px``: the expected image length
+    of one template unit (``predicted_unit_px``); ``weights``: how LED-like each spot is (e.g.
+    its area). Spots of a tight cluster (a streak split in two, a glint beside an LED) enter
+    the graphs as one point, their weighted mean.
     """
     ms: dict[str, float] = {}
     t0 = time.perf_counter()
@@ -158,8 +162,10 @@ def match_points(
         return PointMatch("too_few_leds", f"{m} usable light spots, at least {config.min_spots} are needed")
     if hg.spread_ratio(all_px) < config.collinear_ratio:
         return PointMatch("error", f"the {m} light spots lie on one line; no LED layout can be matched to them")
-    keep = _declutter(all_px, weights, config.declutter_units) if config.declutter_units > 0 else np.arange(m)
-    spots_px = all_px[keep]
+    if config.declutter_units > 0:
+        keep, spots_px = _declutter(all_px, weights, config.declutter_units, unit_px)
+    else:
+        keep, spots_px = np.arange(m), all_px
     m = len(spots_px)
     txy = template.xy_units()
     up = up_coordinates(spots_px)
@@ -419,17 +425,33 @@ def _orientation_factor(txy: np.ndarray, up: np.ndarray, spot_of: np.ndarray) ->
     return hg.orientation_agreement(txy, up, spot_of)
 
 
-def _declutter(points: np.ndarray, weights: np.ndarray | None, units: float) -> np.ndarray:
-    """Indices of the spots kept for the graphs: heaviest first, none within ``units`` median NN distances of a kept one."""
+def _declutter(
+    points: np.ndarray, weights: np.ndarray | None, units: float, unit_px: float | None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Group spots closer than ``units`` template units (the predicted unit, else the median NN distance).
+
+    Heaviest first, each spot absorbs the lighter ones within the radius. Returns the
+    heaviest member of each group (to map results back) and the groups' weighted means.
+    """
     d = np.linalg.norm(points[:, None] - points[None], axis=2)
     np.fill_diagonal(d, np.inf)
-    radius = units * float(np.median(d.min(axis=1)))
-    order = np.argsort(-weights, kind="stable") if weights is not None else np.arange(len(points))
-    kept: list[int] = []
+    typical = float(np.median(d.min(axis=1)))
+    # a wrong range in the prior must not merge real LEDs: trust the prediction up to twice the typical gap
+    radius = units * (min(unit_px, 2.0 * typical) if unit_px is not None else typical)
+    w = np.ones(len(points)) if weights is None else np.maximum(np.asarray(weights, float), 1e-9)
+    order = np.argsort(-w, kind="stable")
+    owner = np.full(len(points), -1)
+    heads: list[int] = []
     for i in order:
-        if not kept or d[i, kept].min() >= radius:
-            kept.append(int(i))
-    return np.sort(np.array(kept, dtype=int))
+        if owner[i] >= 0:
+            continue
+        owner[i] = i
+        heads.append(int(i))
+        near = (d[i] < radius) & (owner < 0)
+        owner[near] = i
+    heads_arr = np.sort(np.array(heads, dtype=int))
+    means = np.array([np.average(points[owner == h], axis=0, weights=w[owner == h]) for h in heads_arr])
+    return heads_arr, means
 
 
 def clean_spots(points: np.ndarray, duplicate_px: float) -> tuple[np.ndarray, list[str]]:
@@ -468,7 +490,8 @@ def match_roi(roi: RoiResult, template: LedTemplate, *, config: MatchConfig = Ma
         kept, notes = clean_spots(points, config.duplicate_px)
         rotation = predicted_rotation(roi, template) if config.heading_prior else None
         areas = np.array([s.area * s.score for s in roi.spots], float)
-        result = match_points(points[kept], template, config=config, rotation=rotation, weights=areas[kept])
+        unit = predicted_unit_px(roi, template)
+        result = match_points(points[kept], template, config=config, rotation=rotation, weights=areas[kept], unit_px=unit)
     except Exception as exc:  # a matcher bug must not take the chain down; the status names it
         return NodeMatches(
             roi=roi,
