@@ -162,6 +162,10 @@ class ClassicalConfig:
     min_blob_ratio: float = 0.12
     saturation: int = 250
     """Brightness from which a pixel counts as clipped."""
+    plateau_fraction: float = 0.92
+    """... or this fraction of the ROI's brightest, when the LEDs do not clip (dim, far, bright ground)."""
+    max_row_leds: int = 5
+    """A plateau longer than this many spacings is no row of LEDs (the longest arm has 5)."""
     min_chroma: float = 40.0
     """Colourfulness (max - min channel) a coloured LED between white ones reaches at least."""
     """The weaker curvature of a peak must be at least this fraction of the stronger (edges are ~0)."""
@@ -298,7 +302,8 @@ class ClassicalSpotDetector:
             return []
         seed_xy = seed_xy[1:]
         max_extent = cfg.max_spot_spacings * spacing + 4
-        seed_xy, from_plateau = self._plateau_seeds(value, seed_xy, spacing, max_extent)
+        plateau_level = min(float(cfg.saturation), cfg.plateau_fraction * led_floor / cfg.led_fraction)
+        seed_xy, from_plateau = self._plateau_seeds(value, seed_xy, spacing, max_extent, plateau_level)
         chroma_xy = self._chroma_seeds(crop_bgr, value, seed_xy, spacing, sigma, nb, led_floor)
         seed_xy = np.vstack([seed_xy, chroma_xy])
         from_plateau = np.r_[from_plateau, np.ones(len(chroma_xy), bool)]
@@ -362,14 +367,17 @@ class ClassicalSpotDetector:
         return spots
 
 
-    def _plateau_seeds(self, value: np.ndarray, seed_xy: np.ndarray, spacing: float, max_extent: float) -> tuple[np.ndarray, np.ndarray]:
-        """Seeds of clipped (saturated) plateaus, which have no single maximum.
+    def _plateau_seeds(
+        self, value: np.ndarray, seed_xy: np.ndarray, spacing: float, max_extent: float, level: float
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Seeds of clipped (or nearly clipped) plateaus, which have no single maximum.
 
-        A plateau as narrow as an LED image but long is a row of merged LEDs (the arm at long range):
-        it gets one seed per spacing along its axis. A plateau wider than an LED (a body light, a glare
-        patch) gets none, and the maxima inside it are dropped. Returns (seeds, from_plateau flags).
+        A plateau as narrow as an LED image and no longer than an arm is a row of merged LEDs (long
+        range): one seed per spacing along its axis. A plateau wider than an LED (a body light, a glare
+        patch) or longer than an arm (a bright edge) gets none, and the maxima inside it are dropped.
+        Returns (seeds, from_plateau flags).
         """
-        sat = cv2.compare(value, self.config.saturation, cv2.CMP_GE)
+        sat = cv2.compare(value, level, cv2.CMP_GE)
         n, labels, stats, _ = cv2.connectedComponentsWithStats(sat, connectivity=8)
         keep = np.ones(len(seed_xy), bool)
         ix = np.rint(seed_xy).astype(int)
@@ -389,7 +397,7 @@ class ClassicalSpotDetector:
             evals, evecs = np.linalg.eigh(np.array([[cxx[c], cxy[c]], [cxy[c], cyy[c]]]))
             width, length = math.sqrt(12 * max(evals[0], 0.0)), math.sqrt(12 * max(evals[1], 0.0))
             keep &= inside != c
-            if width > max_extent:
+            if width > max_extent or length > width + self.config.max_row_leds * spacing:
                 continue
             count_c = 1 + int(round(max(0.0, length - width) / spacing))
             axis = evecs[:, 1]
