@@ -281,6 +281,13 @@ def up(
     for path in (config, router_config):
         if path is not None and not path.is_file():
             raise UserError(f"{path}: Zenoh config file not found")
+    if start_router:
+        for endpoint in _config_endpoints(router_config, "listen"):
+            if _tcp_address(endpoint) is not None and wait_for_endpoint(endpoint, 0.2):
+                raise UserError(
+                    f"something already listens on {endpoint} (another `lmuav up`?); stop it, "
+                    "or add --no-router to use that router"
+                )
     specs = services_for_role(role)
     if only:
         unknown = sorted(set(only) - {s.name for s in specs})

@@ -47,7 +47,9 @@ def _alive(pid: int) -> bool:
     return True
 
 
-def test_up_restarts_a_killed_service_and_ctrl_c_stops_all(tmp_path: Path) -> None:
+def test_up_restarts_a_killed_service_and_ctrl_c_stops_all(
+    tmp_path: Path, lmuav_cli, monkeypatch: pytest.MonkeyPatch
+) -> None:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     env = {**os.environ, "LMUAV_ROUTER": endpoint}
     up = subprocess.Popen(
@@ -72,6 +74,10 @@ def test_up_restarts_a_killed_service_and_ctrl_c_stops_all(tmp_path: Path) -> No
             os.kill(first, signal.SIGKILL)
             with changed:
                 assert changed.wait_for(lambda: len(pids["recorder"]) == 2, 10), "recorder was not restarted"
+
+            monkeypatch.setenv("LMUAV_ROUTER", endpoint)
+            code, _, err = lmuav_cli("up", "--role", "ground")
+            assert code == 2 and "already listens on" in err, err
 
             status = subprocess.run([*LMUAV, "status", "--wait", "1.5"], env=env, capture_output=True, text=True,
                                     timeout=60, cwd=tmp_path)
