@@ -211,7 +211,7 @@ class ClassicalSpotDetector:
                 spot.pixels = spot.pixels + np.array([x0, y0], np.int32)
             # as many spots as the template has LEDs, and no more, near where the prior says
             n = len(spots)
-            key = (min(n, want) if want else n) - 0.5 * max(0, n - want - 3) * bool(want) - prior_cost
+            key = (min(n, want) if want else n) - 0.1 * max(0, n - want - 6) * bool(want) - prior_cost
             if key > best_key:
                 best, best_key = spots, key
         return best
