@@ -57,7 +57,12 @@ def ingest_command(
     ] = None,
     observer: Annotated[str, typer.Option(help="observer id recorded for results.jsonl lines")] = "",
     min_agree: Annotated[
-        int | None, typer.Option("--min-agree", help="k: photos that must agree to confirm (stored in the db; default 3)")
+        int | None,
+        typer.Option(
+            "--min-agree",
+            help="k: photos that must read each symbol to confirm (stored in the db; default 2; 1 = trust a single"
+            " decoder-accepted photo)",
+        ),
     ] = None,
 ) -> None:
     """Load decode results and telemetry idempotently (a replayed file changes nothing) and update the consensus."""
@@ -127,7 +132,7 @@ def _print_report(report: IngestReport, store: GcpStore) -> None:
     table.add_row("telemetry", str(c["telemetry_new"]), str(c["telemetry_duplicate"]), "")
     console.print(table)
     for line in report.problems:
-        err.print(f"[yellow]skipped:[/] {line}")
+        err.print(f"[yellow]skipped:[/] {line}", soft_wrap=True)
     if c["rejected"] > len(report.problems):
         err.print(f"[yellow]skipped:[/] {c['rejected'] - len(report.problems)} more")
     n = store.counts()
@@ -195,6 +200,10 @@ def export_command(
     if fmt == "geojson":
         _write(out, exports.geojson(points))
         return
+    few = [p.gcp_id for p in points if sum(o.x_px is not None for o in p.observations) < 3]
+    if few:
+        err.print(f"[yellow]note:[/] {len(few)} control point(s) marked in fewer than 3 photos"
+                  f" (photogrammetry wants 3 or more): {', '.join(few[:10])}{' ...' if len(few) > 10 else ''}")
     proj = exports.named_crs(crs) if crs else exports.utm_for(points)
     if fmt == "odm":
         _write(out, exports.odm(points, proj, image_paths))

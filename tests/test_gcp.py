@@ -342,7 +342,9 @@ def test_cli_ingests_an_mcap_recording_idempotently(tmp_path: Path) -> None:
     truncated = tmp_path / "cut.mcap"
     truncated.write_bytes(rec.read_bytes()[: rec.stat().st_size // 2])
     cut = runner.invoke(app, ["ingest", str(truncated), "--db", str(db)])
-    assert cut.exit_code != 0 and "lmuav mcap recover" in str(cut.exception)
+    assert cut.exit_code != 0 and "cut.mcap" in str(cut.exception) and "everything before it is stored" in str(
+        cut.exception
+    )
 
 
 def test_user_mistakes_are_one_line_errors(tmp_path: Path) -> None:

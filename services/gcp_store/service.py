@@ -89,7 +89,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--config", help="Zenoh config file (JSON5); default: client of the loopback router")
     parser.add_argument("--db", type=Path, default=None, help=f"GCP store file (default ./{DEFAULT_DB} or $LMUAV_GCP_DB)")
     parser.add_argument("--station", default="ground", help="ground station id in the published key (default ground)")
-    parser.add_argument("--min-agree", type=int, default=None, help="k: photos that must agree to confirm (default 3)")
+    parser.add_argument("--min-agree", type=int, default=None, help="k: photos that must agree to confirm (default 2)")
     parser.add_argument("--name", default="gcp_store", help="service name in heartbeats")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
