@@ -238,11 +238,17 @@ def plan_flight(
         lon, lat, h = enu_to_geodetic(np.array([en[0], en[1], g_h + agl - h0]), *origin)
         lacks = bool(rng.random() < difficulty.p_missing_colours)
         if lacks:
-            n_missing = 1 if rng.random() < 0.7 else 2
-            missing = set(rng.choice(4, n_missing, replace=False).tolist())
-            alt = position_lacking_colours(
-                lon, lat, (g_h + difficulty.lmuav_agl_m[0], g_h + difficulty.lmuav_agl_m[1]), 6.0, set(range(4)) - missing, rng, config
-            )
+            if rng.random() < 0.7:
+                missing = {int(rng.integers(4))}
+            else:  # two colours; red+blue alone cannot carry a check digit (their digit sum is always even)
+                pairs = [p for p in ((0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)) if p != (0, 2)]
+                missing = set(pairs[int(rng.integers(len(pairs)))])
+            h_range = (g_h + difficulty.lmuav_agl_m[0], g_h + difficulty.lmuav_agl_m[1])
+            alt = None
+            for window_m in (6.0, 12.0, 25.0):  # the high latitude digits change every ~11 m: look further if needed
+                alt = position_lacking_colours(lon, lat, h_range, window_m, set(range(4)) - missing, rng, config)
+                if alt is not None:
+                    break
             if alt is None:
                 lacks = False
             else:
