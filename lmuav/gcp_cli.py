@@ -168,6 +168,31 @@ def list_command(
     console.print(f"{sum(r.confirmed for r in rows)} of {len(rows)} confirmed")
 
 
+@app.command("show")
+def show_command(
+    gcp_id: Annotated[str, typer.Argument(help="control point id (from `lmuav gcp list`)")],
+    db: DbOption = None,
+) -> None:
+    """One control point's photos: pixel observation, decoded code, agreeing or outlier and why."""
+    with _open(db, must_exist=True) as store:
+        cp = store.control_point(gcp_id)
+    state = "[green]confirmed[/]" if cp.confirmed else f"[red]not confirmed[/]: {cp.reason}"
+    console.print(f"{cp.gcp_id} ({cp.vehicle}, deployment {cp.deployment_id or '-'}): {state}")
+    console.print(f"code {cp.sequence}  lon {cp.lon:.7f}  lat {cp.lat:.7f}  h {cp.h:.2f} m  spread {cp.spread_m:.3f} m")
+    table = Table()
+    for col in ("photo", "observer", "x px", "y px", "code read", "role"):
+        table.add_column(col)
+    for obs in cp.observations + cp.outliers:
+        diff = "".join(a if a != b else "." for a, b in zip(obs.sequence, cp.sequence, strict=False))
+        table.add_row(
+            obs.frame, obs.observer or "-", f"{obs.x_px:.1f}" if obs.x_px is not None else "-",
+            f"{obs.y_px:.1f}" if obs.y_px is not None else "-", diff,
+            f"[red]outlier[/]: {obs.outlier_reason}" if obs.outlier_reason else "agrees",
+        )
+    console.print(table)
+    console.print("code read: '.' where the photo reads the control point's code")
+
+
 @app.command("export")
 def export_command(
     fmt: Annotated[str, typer.Option("--format", help="odm | metashape | pix4d | geojson")],

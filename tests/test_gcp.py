@@ -298,6 +298,9 @@ def test_cli_ingest_list_export(tmp_path: Path, monkeypatch: pytest.MonkeyPatch)
         assert store.counts()["decode_results"] == len([t for t in truth if t.in_view])
     listing = runner.invoke(app, ["list", "--db", str(db)], env={"COLUMNS": "250"})
     assert listing.exit_code == 0 and "lmuav-1_h001" in listing.output and "confirmed" in listing.output
+    shown = runner.invoke(app, ["show", "lmuav-1_h001", "--db", str(db)], env={"COLUMNS": "250"})
+    assert shown.exit_code == 0 and "confirmed" in shown.output and "agrees" in shown.output
+    assert "no control point 'nope'" in str(runner.invoke(app, ["show", "nope", "--db", str(db)]).exception)
     out = tmp_path / "gcp_list.txt"
     assert runner.invoke(app, ["export", "--format", "odm", "--out", str(out), "--db", str(db)]).exit_code == 0
     crs, rows = parse_odm(out.read_text())
