@@ -14,7 +14,7 @@ from pathlib import Path
 from lmuav.launcher import wait_for_endpoint
 from schemas import keys
 from schemas.base import _HEADER, MAGIC
-from schemas.messages import CameraFrame, Heartbeat, TargetTelemetry
+from schemas.messages import CameraFrame, Heartbeat, LogLine, TargetTelemetry
 from services.runtime.bus import Bus, client_config
 from tests.conftest import free_port
 
@@ -159,3 +159,24 @@ def test_frames_cross_processes_through_shared_memory_or_by_copy(router: str) ->
             assert int(proc.stdout.split()[-1]) == (3 if expect_shm else 0)
             if expect_shm:  # by copy, zenoh may still move big payloads through its own SHM pool
                 assert bus.counters["received_shm"] == 3
+
+
+def test_a_services_log_lines_reach_the_bus(router: str, tmp_path: Path) -> None:
+    lines: list[LogLine] = []
+    with Bus() as bus:
+        bus.subscribe(keys.log("recorder"), lambda _k, m: lines.append(m))
+        beat = threading.Event()
+        bus.subscribe(keys.heartbeat("recorder"), lambda _k, _m: beat.set())
+        proc = _start("services.recorder.service", "--out-dir", str(tmp_path))
+        try:
+            assert beat.wait(15), "no heartbeat"
+            deadline = time.monotonic() + 5
+            while not any(line.level == "warning" for line in lines) and time.monotonic() < deadline:
+                bus.session.put(keys.telemetry("lmuav-9"), b"not an envelope")
+                time.sleep(0.2)
+        finally:
+            proc.send_signal(signal.SIGTERM)
+            proc.wait(5)
+    warnings = [line for line in lines if line.level == "warning"]
+    assert warnings and "lmuav/lmuav-9/telemetry" in warnings[0].message
+    assert all(line.service == "recorder" for line in lines)

@@ -12,10 +12,47 @@ import time
 from collections.abc import Callable
 
 from schemas import keys
-from schemas.messages import Heartbeat
+from schemas.messages import Heartbeat, LogLine
 from services.runtime.bus import Bus
 
 log = logging.getLogger("lmuav.service")
+
+_LEVELS = ((logging.ERROR, "error"), (logging.WARNING, "warning"), (logging.INFO, "info"))
+
+
+class BusLogHandler(logging.Handler):
+    """Forwards this process's log records to ``system/<service>/log`` as LogLine, so recordings
+    and viewers hold them; at most ``max_per_s`` lines a second (the rest are counted)."""
+
+    def __init__(self, bus: Bus, service: str, level: int = logging.INFO, max_per_s: int = 20) -> None:
+        super().__init__(level)
+        self.bus, self.service, self.key = bus, service, keys.log(service)
+        self.max_per_s = max_per_s
+        self._window = (0.0, 0)
+        self._busy = threading.local()
+        self.setFormatter(logging.Formatter("%(name)s: %(message)s"))
+
+    def emit(self, record: logging.LogRecord) -> None:
+        if getattr(self._busy, "on", False):  # a log line from inside publish: never recurse
+            return
+        now = time.monotonic()
+        start, n = self._window
+        if now - start >= 1.0:
+            start, n = now, 0
+        self._window = (start, n + 1)
+        if n >= self.max_per_s:
+            self.bus.count("log_lines_dropped")
+            return
+        level = next((name for number, name in _LEVELS if record.levelno >= number), "debug")
+        self._busy.on = True
+        try:
+            line = LogLine(service=self.service, t=record.created, level=level,  # type: ignore[arg-type]
+                           message=self.format(record)[:4000], key=getattr(record, "key", None))
+            self.bus.publish(self.key, line, count=False)
+        except Exception:  # the session is closing; logging must never fail the caller
+            pass
+        finally:
+            self._busy.on = False
 
 
 class ServiceRunner:
@@ -51,9 +88,12 @@ class ServiceRunner:
         )
 
     def run(self, tick: Callable[[], None] | None = None, tick_s: float = 0.05) -> None:
-        """Block until stopped, sending heartbeats; ``tick`` runs every ``tick_s`` seconds if given."""
+        """Block until stopped, sending heartbeats and forwarding log lines (INFO and up) to the
+        bus; ``tick`` runs every ``tick_s`` seconds if given."""
         key = keys.heartbeat(self.name)
         next_beat = 0.0
+        forward = BusLogHandler(self.bus, self.name)
+        logging.getLogger().addHandler(forward)
         try:
             while not self.stop_event.is_set():
                 now = time.monotonic()
@@ -64,5 +104,6 @@ class ServiceRunner:
                     tick()
                 self.stop_event.wait(tick_s)
         finally:
+            logging.getLogger().removeHandler(forward)
             with contextlib.suppress(Exception):  # the session may already be closing
                 self.bus.publish(key, self.heartbeat("stopping"), count=False)
