@@ -11,6 +11,7 @@ import json
 import math
 import os
 import shutil
+import subprocess
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -294,6 +295,23 @@ def prepare_output(out: Path, subdir: str, overwrite: bool) -> Path:
             shutil.rmtree(child) if child.is_dir() else child.unlink()
     (out / subdir).mkdir(parents=True, exist_ok=True)
     return out
+
+
+def source_version() -> str | None:
+    """The simulator's git commit (with "+dirty" for uncommitted changes), so a dataset says what made it:
+    the same seed gives the same dataset only with the same code."""
+
+    def git(*args: str) -> subprocess.CompletedProcess:
+        return subprocess.run(["git", *args], cwd=REPO_ROOT, capture_output=True, text=True, timeout=5)
+
+    try:
+        head = git("rev-parse", "--short", "HEAD")
+        if head.returncode != 0:
+            return None
+        dirty = git("status", "--porcelain", "--", "lmuav/sim", "schemas", "lmuav/geometry.py").stdout.strip()
+        return head.stdout.strip() + ("+dirty" if dirty else "")
+    except (OSError, subprocess.SubprocessError):
+        return None
 
 
 def write_json(path: Path, data: dict) -> None:

@@ -18,6 +18,7 @@ from lmuav.sim.common import (
     load_aerial,
     prepare_output,
     progress_bar,
+    source_version,
     write_image,
     write_json,
 )
@@ -110,6 +111,7 @@ def simulate_flight(
         "led_template": DEFAULT_TEMPLATE_NAME if template in (None, DEFAULT_TEMPLATE_NAME) else tmpl.model_dump(),
         "encoding": {"digits": list(DEFAULT_CODE.digits), "resolution": list(DEFAULT_CODE.resolution)},
         "simulator": {
+            "source": source_version(),
             "seed": seed,
             "terrain": terrain,
             "camera": camera,
