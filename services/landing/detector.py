@@ -253,8 +253,8 @@ class LandingDetector:
         pts_img, pts_design = [], []
         for r, i in sorted(group.items()):
             reg = regions[i]
-            c = ((reg.centroid[0] + 0.5) * sx - 0.5, (reg.centroid[1] + 0.5) * sy - 0.5)
-            markers[MARKER_CODES[r]] = MarkerHit(c, reg.area * sx * sy)
+            c = (float((reg.centroid[0] + 0.5) * sx - 0.5), float((reg.centroid[1] + 0.5) * sy - 0.5))
+            markers[MARKER_CODES[r]] = MarkerHit(c, float(reg.area * sx * sy))
             pts_img.append(c)
             pts_design.append(self._design_img[r])
         det = LandingDetection(

@@ -17,7 +17,7 @@ is shifted by it, which costs nothing per pixel.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -57,6 +57,8 @@ class Region:
     mean_a: float
     mean_b: float
     hu: np.ndarray
+    mask: np.ndarray = field(repr=False, default_factory=lambda: np.zeros((0, 0), bool))
+    """The region's pixels within its bounding box."""
 
 
 @dataclass
@@ -122,8 +124,31 @@ def segment(bgr: np.ndarray, profile: LandingProfile, table: np.ndarray, *, cast
                 continue
             ph, pw = part.shape
             regions.append(_region(part, px, py, a8[py:py + ph, px:px + pw], b8[py:py + ph, px:px + pw], cast))
-    return Segmentation(mask, raw_pixels, regions)
+    return Segmentation(mask, raw_pixels, _drop_rims(regions))
 
+
+
+def _drop_rims(regions: list[Region]) -> list[Region]:
+    """Drop a region whose centroid lies on the pixels of a larger one: the blurred rim of a marker, classed
+    as another colour (e.g. M around LEB and RE), rings it and would lure EDSGA with a perfect position."""
+    if len(regions) < 2:
+        return regions
+    c = np.array([r.centroid for r in regions])
+    area = np.array([r.area for r in regions])
+    box = np.array([r.bbox for r in regions], float)
+    inside = ((c[:, None, 0] >= box[None, :, 0]) & (c[:, None, 0] < box[None, :, 2])
+              & (c[:, None, 1] >= box[None, :, 1]) & (c[:, None, 1] < box[None, :, 3]) & (area[:, None] < area[None, :]))
+    keep = []
+    for i, r in enumerate(regions):
+        on_other = False
+        for j in np.flatnonzero(inside[i]):
+            x0, y0 = regions[j].bbox[:2]
+            if regions[j].mask[int(c[i, 1]) - y0, int(c[i, 0]) - x0]:
+                on_other = True
+                break
+        if not on_other:
+            keep.append(r)
+    return keep
 
 
 def _region(part: np.ndarray, x: int, y: int, a8: np.ndarray, b8: np.ndarray, cast: tuple[int, int]) -> Region:
@@ -136,5 +161,5 @@ def _region(part: np.ndarray, x: int, y: int, a8: np.ndarray, b8: np.ndarray, ca
         area=float(mom["m00"]), centroid=(x + mom["m10"] / mom["m00"], y + mom["m01"] / mom["m00"]),
         orientation_deg=float(-orient), bbox=(int(x), int(y), int(x + w), int(y + h)),
         mean_a=cv2.mean(a8, part8)[0] - 128.0 - cast[0], mean_b=cv2.mean(b8, part8)[0] - 128.0 - cast[1],
-        hu=log_hu(mom),
+        hu=log_hu(mom), mask=part,
     )
