@@ -28,10 +28,12 @@ from typing import IO, Annotated, NamedTuple
 import typer
 import zenoh
 from rich.console import Console
+from rich.live import Live
 from rich.table import Table
 
 from lmuav.errors import UserError
-from services.runtime.bus import router_endpoint
+from schemas.messages import Heartbeat
+from services.runtime.bus import Bus, load_config, router_endpoint
 
 log = logging.getLogger("lmuav.launcher")
 
@@ -307,23 +309,35 @@ def up(
     launcher.run()
 
 
-def collect_heartbeats(config: Path | None, wait_s: float) -> list:
-    """Heartbeats heard within ``wait_s`` seconds, the latest per (host, service, pid)."""
-    from schemas.messages import Heartbeat
-    from services.runtime.bus import Bus, load_config
+class HeartbeatBoard:
+    """The latest heartbeat of every service instance (host, service, pid) heard on the bus."""
 
-    latest: dict[tuple[str, str, int], Heartbeat] = {}
-    lock = threading.Lock()
+    def __init__(self) -> None:
+        self._latest: dict[tuple[str, str, int], Heartbeat] = {}
+        self._lock = threading.Lock()
 
-    def on_beat(_key: str, beat: Heartbeat) -> None:
-        with lock:
-            latest[(beat.host, beat.service, beat.pid)] = beat
+    def on_beat(self, _key: str, beat: Heartbeat) -> None:
+        with self._lock:
+            self._latest[(beat.host, beat.service, beat.pid)] = beat
 
-    with Bus(load_config(config), name="lmuav-status") as bus:
-        bus.subscribe("system/*/heartbeat", on_beat, Heartbeat)
-        time.sleep(wait_s)
-    with lock:
-        return sorted(latest.values(), key=lambda b: (b.host, b.role, b.service, b.pid))
+    def beats(self) -> list[Heartbeat]:
+        with self._lock:
+            return sorted(self._latest.values(), key=lambda b: (b.host, b.role, b.service, b.pid))
+
+    def table(self) -> Table:
+        now = time.time()
+        table = Table(title=f"lmuav services ({time.strftime('%H:%M:%S')})")
+        for col in ("service", "role", "host", "pid", "state", "uptime", "last seen", "counters"):
+            table.add_column(col, justify="right" if col in ("pid", "uptime", "last seen") else "left")
+        for b in self.beats():
+            counters = ", ".join(f"{k}={v}" for k, v in sorted(b.counters.items()))
+            age = now - b.t
+            table.add_row(
+                b.service, b.role, b.host, str(b.pid),
+                b.state if age < 3 else f"[red]silent[/] ({b.state})",
+                _duration(b.uptime_s), f"{age:.1f} s ago", counters,
+            )
+        return table
 
 
 def register(app: typer.Typer) -> None:
@@ -352,26 +366,29 @@ def register(app: typer.Typer) -> None:
     def status_command(
         config: Annotated[Path | None, typer.Option("--config", help="Zenoh client config (JSON5)")] = None,
         wait: Annotated[float, typer.Option("--wait", help="seconds to listen for heartbeats")] = 2.5,
+        watch: Annotated[bool, typer.Option("--watch", help="keep the table live until Ctrl-C")] = False,
     ) -> None:
         """A table of every service heard on the bus, from their heartbeats."""
-        beats = collect_heartbeats(config, wait)
         console = Console()
-        if not beats:
+        if watch:
+            board = HeartbeatBoard()
+            with Bus(load_config(config), name="lmuav-status") as bus, Live(
+                board.table(), console=console, refresh_per_second=2
+            ) as live:
+                bus.subscribe("system/*/heartbeat", board.on_beat, Heartbeat)
+                with contextlib.suppress(KeyboardInterrupt):
+                    while True:
+                        time.sleep(0.5)
+                        live.update(board.table())
+            return
+        board = HeartbeatBoard()
+        with Bus(load_config(config), name="lmuav-status") as bus:
+            bus.subscribe("system/*/heartbeat", board.on_beat, Heartbeat)
+            time.sleep(wait)
+        if not board.beats():
             console.print(f"no heartbeats within {wait:.1f} s (is `lmuav up` running?)")
             raise typer.Exit(1)
-        now = time.time()
-        table = Table(title="lmuav services")
-        for col in ("service", "role", "host", "pid", "state", "uptime", "last seen", "counters"):
-            table.add_column(col, justify="right" if col in ("pid", "uptime", "last seen") else "left")
-        for b in beats:
-            counters = ", ".join(f"{k}={v}" for k, v in sorted(b.counters.items()))
-            age = now - b.t
-            table.add_row(
-                b.service, b.role, b.host, str(b.pid),
-                b.state if age < 3 else f"[red]silent[/] ({b.state})",
-                _duration(b.uptime_s), f"{age:.1f} s ago", counters,
-            )
-        console.print(table)
+        console.print(board.table())
 
 
 def _duration(seconds: float) -> str:
