@@ -276,10 +276,15 @@ def _check_flight(root: Path, raw: dict, out: _Collector, check_images: bool) ->
             if gap > MAX_PRIOR_GAP_S:
                 out.add("frames.jsonl", None, "t", f"{name}: nearest telemetry record is {gap:.1f} s away", "warning")
 
-    truth_frames = set()
+    truth_frames: set[str] = set()
+    truth_keys: set[tuple[str, str]] = set()
     n_truth = 0
     for lineno, rec in _lines(root, "truth.jsonl", FlightTruth, out, required=False):
         n_truth += 1
+        if (rec.frame, rec.vehicle) in truth_keys:
+            out.add("truth.jsonl", lineno, "frame", f"{rec.frame!r} has a second line for vehicle {rec.vehicle!r}")
+            continue
+        truth_keys.add((rec.frame, rec.vehicle))
         _check_flight_truth(rec, lineno, frames, telemetry, template, code, cam.width, cam.height, out)
         truth_frames.add(rec.frame)
     counts["truth"] = n_truth

@@ -109,6 +109,12 @@ def test_truth_frame_must_exist(flight):
     assert _first_error(flight) == "truth.jsonl:4: key 'frame': 'frames/9999.jpg' is not in frames.jsonl"
 
 
+def test_truth_one_line_per_frame_and_vehicle(flight):
+    lines = (flight / "truth.jsonl").read_text().splitlines()
+    (flight / "truth.jsonl").write_text("\n".join([*lines, lines[1]]) + "\n")
+    assert _first_error(flight) == f"truth.jsonl:{len(lines) + 1}: key 'frame': 'frames/0002.jpg' has a second line for vehicle 'lmuav-1'"
+
+
 def test_manifest_problems(flight):
     manifest = json.loads((flight / "dataset.json").read_text())
     (flight / "dataset.json").write_text(json.dumps({**manifest, "kind": "lmuav-fligth"}))
