@@ -154,6 +154,8 @@ class ClassicalConfig:
     then detect spots at full resolution in a window around each candidate."""
     coarse_candidates: int = 3
     coarse_min_factor: int = 2
+    prior_weight: float = 0.5
+    """Clusters are weighed by exp(-prior_weight * d^2 / (2 sigma^2)) of their distance from the projected prior."""
     """The coarse search runs on an image reduced at least this much (LED rows still show at 1/2)."""
     led_fraction: float = 0.78
     """A spot's brightest pixel must reach this fraction of the ROI's brightest (LEDs are near clipping)."""
@@ -253,7 +255,7 @@ class ClassicalSpotDetector:
             xy, prior_cost, leds_in_blob = xy[keep], prior_cost[keep], leds_in_blob[keep]
         d2 = ((xy[:, None, :] - xy[None, :, :]) ** 2).sum(axis=2)
         counts = ((d2 <= reach**2) * leds_in_blob[None, :]).sum(axis=1)
-        score = counts * np.exp(-0.5 * prior_cost)
+        score = counts * np.exp(-cfg.prior_weight * prior_cost)
         half = 1.3 * radius + 3 * spacing + 4
         windows: list[tuple[tuple[int, int, int, int], float]] = []
         taken = np.zeros(len(xy), bool)
