@@ -30,7 +30,7 @@ class MarkerSamples:
 
 def _loose_profile(base: LandingProfile) -> LandingProfile:
     """The base profile with every radius widened, so that training regions are found even off target."""
-    markers = [m.model_copy(update={"threshold": m.threshold * 1.6}) for m in base.markers]
+    markers = [m.model_copy(update={"threshold": m.threshold * 1.2}) for m in base.markers]
     return base.model_copy(update={"markers": markers})
 
 

@@ -57,7 +57,7 @@ def write_plots(ev: Evaluation, out: Path) -> list[Path]:
     axes[1].scatter(incl, scores, s=6, alpha=0.6)
     axes[1].set_xlabel("inclination (deg)")
     lightings = sorted({s[3] for s in ev.scores if s[3] is not None})
-    axes[2].boxplot([scores[[s[3] == light for s in ev.scores]] for light in lightings] or [[]], labels=lightings or [""])
+    axes[2].boxplot([scores[[s[3] == light for s in ev.scores]] for light in lightings] or [[]], tick_labels=lightings or [""])
     axes[2].set_xlabel("lighting")
     for ax, title in zip(axes, ("(A) score by distance", "(B) score by inclination", "(C) score by lighting"), strict=True):
         ax.axhline(50, color="#c33", lw=0.8, ls="--")
