@@ -97,7 +97,7 @@ def test_hidden_check_led_or_two_hidden_leds_are_too_few():
 
 
 def test_unclear_symbol_blocks_acceptance():
-    matches, _ = make_matches(led_rim={4: (200, 200, 60)}, seed=1)  # cyan: between green and blue
+    matches, _ = make_matches(led_rim={4: (195, 200, 60)}, seed=1)  # cyan: between green and blue
     result = decode_matches(matches, TEMPLATE)
     assert result.status == "decoded" and not result.accepted
     assert "symbol 4 colour unclear" in result.reason

@@ -30,8 +30,8 @@ WHITE, RED, GREEN, BLUE = 0, 1, 2, 3
 GREY = np.full(3, 1.0 / 3.0)
 _PLANE = np.array([[1.0, -1.0, 0.0], [1.0, 1.0, -2.0]]) / np.array([[np.sqrt(2.0)], [np.sqrt(6.0)]])
 """Orthonormal basis of the chromaticity plane r + g + b = 1."""
-_PRIMARY_ANGLES = np.arctan2(*(_PLANE @ (np.eye(3) - 1.0 / 3.0)).T[:, ::-1].T)
-"""Hue angles of pure R, G, B in that plane."""
+PURE_HUES_DEG = (30.0, 150.0, 270.0)
+"""Hue angles of pure R, G, B in that plane (x = (r - g)/sqrt 2, y = (r + g - 2b)/sqrt 6)."""
 
 
 @dataclass(frozen=True)
@@ -41,14 +41,19 @@ class ClassifyConfig:
     """'merge': clusters in the hue plane, close ones merged, named one-to-one (codes lacking colours decode);
     'paper': exactly four clusters of the paper's descriptors, one per colour (white by brightness and
     saturation, the others by dominant channel)."""
-    colour_radius: float = 0.06
+    hues_deg: tuple[float, float, float] = (37.0, 178.0, 238.0)
+    """Hue angles of the red, green and blue LEDs as a camera sees them: a WS2812's blue (about 465 nm)
+    excites the green channel too and lands towards cyan, its green towards blue (pure primaries: PURE_HUES_DEG)."""
+    colour_radius: float = 0.12
     """Chromaticity distance from the white point at which a spot counts as fully coloured."""
     white_radius: float = 0.45
     """A cluster centre nearer the hue plane's centre than this (in units of colour_radius) is white."""
-    white_shift: float = 0.05
+    white_shift: float = 0.09
     """Largest chromaticity offset of a white LED from grey (white-balance drift) used to find the white point."""
     merge_distance: float = 0.35
     """K-Means centres closer than this in the hue plane are one colour."""
+    min_spread: float = 0.25
+    """Floor of the within-colour spread (hue-plane units) behind the symbol confidence."""
     disagreement_factor: float = 0.3
     """Confidence multiplier of an LED whose own hue names another colour than its cluster."""
     n_init: int = 4
@@ -75,37 +80,35 @@ def hue_plane(features: np.ndarray, white_point: np.ndarray, colour_radius: floa
     return rel * scale
 
 
+def _hue_gaps(points: np.ndarray, config: ClassifyConfig) -> np.ndarray:
+    """(n, 3) angular distance of each point's hue to the red, green and blue LED hues."""
+    angles = np.arctan2(points[..., 1], points[..., 0])
+    refs = np.radians(np.asarray(config.hues_deg))
+    return np.abs(np.angle(np.exp(1j * (np.asarray(angles)[..., None] - refs))))
+
+
 def name_point(p: np.ndarray, config: ClassifyConfig) -> tuple[int, float]:
     """Colour of one hue-plane point, with a margin in [0, 1]."""
     radius = float(np.linalg.norm(p))
     if radius < config.white_radius:
         return WHITE, (config.white_radius - radius) / config.white_radius
-    angle = np.arctan2(p[1], p[0])
-    gaps = np.abs(np.angle(np.exp(1j * (angle - _PRIMARY_ANGLES))))
+    gaps = _hue_gaps(p, config)
     order = np.argsort(gaps)
-    hue_margin = (gaps[order[1]] - gaps[order[0]]) / (2 * np.pi / 3)
+    hue_margin = (gaps[order[1]] - gaps[order[0]]) / (gaps[order[1]] + gaps[order[0]] + 1e-9)
     white_margin = (radius - config.white_radius) / (1 - config.white_radius)
     return int(order[0]) + 1, float(np.clip(min(hue_margin, white_margin), 0.0, 1.0))
 
 
 def _name_clusters(centres: np.ndarray, config: ClassifyConfig) -> np.ndarray:
-    """One colour per cluster: white for the centre nearest the middle (if near enough), hues one-to-one."""
-    k = len(centres)
-    names = np.full(k, -1)
+    """White for the centre nearest the middle (if near enough), the others by the nearest LED hue."""
+    names = np.array([name_point(c, config)[0] for c in centres])
     radius = np.linalg.norm(centres, axis=1)
-    white = int(np.argmin(radius))
-    coloured = list(range(k))
-    if radius[white] < config.white_radius:
-        names[white] = WHITE
-        coloured.remove(white)
-    if coloured:
-        angles = np.arctan2(centres[coloured, 1], centres[coloured, 0])
-        gaps = np.abs(np.angle(np.exp(1j * (angles[:, None] - _PRIMARY_ANGLES[None]))))
-        rows, cols = linear_sum_assignment(gaps)
-        for r, c in zip(rows, cols, strict=True):
-            names[coloured[r]] = c + 1
-        for r in set(range(len(coloured))) - set(rows.tolist()):  # more hue clusters than hues
-            names[coloured[r]] = int(np.argmin(gaps[r])) + 1
+    whites = np.flatnonzero(names == WHITE)
+    if len(whites) > 1:  # only the least coloured is white; the others take their hue
+        keep = whites[np.argmin(radius[whites])]
+        for i in whites:
+            if i != keep:
+                names[i] = int(np.argmin(_hue_gaps(centres[i], config))) + 1
     return names
 
 
@@ -154,8 +157,12 @@ def classify_colours(features: np.ndarray, config: ClassifyConfig = ClassifyConf
         raise ValueError(f"features must be (n, {N_FEATURES}) with n >= 1, got {feats.shape}")
     n = len(feats)
     # the frame's white point: its least coloured LEDs (white balance drifts between frames)
-    whites = np.linalg.norm(feats[:, CHROMA] - GREY, axis=1) < config.white_shift
-    white_point = feats[whites][:, CHROMA].mean(axis=0) if whites.any() else GREY
+    white_point = GREY
+    for shift in (config.white_shift, config.white_shift / 2):
+        whites = np.linalg.norm(feats[:, CHROMA] - white_point, axis=1) < shift
+        if not whites.any():
+            break
+        white_point = np.median(feats[whites][:, CHROMA], axis=0)
     plane = hue_plane(feats, white_point, config.colour_radius)
     own = [name_point(p, config) for p in plane]
     hue_symbols = np.array([s for s, _ in own])
@@ -177,10 +184,13 @@ def classify_colours(features: np.ndarray, config: ClassifyConfig = ClassifyConf
     colour_centres = {c: space[symbols == c].mean(axis=0) for c in present}
     confidence = np.ones(n)
     if len(present) > 1:
+        # posterior of the LED's own colour under equal isotropic Gaussians around the colours' centres
+        centre_of = np.array([colour_centres[c] for c in symbols])
+        spread = max(float(np.sqrt(np.mean(np.sum((space - centre_of) ** 2, axis=1)))), config.min_spread)
         for i in range(n):
-            d_own = np.linalg.norm(space[i] - colour_centres[symbols[i]])
-            d_other = min(np.linalg.norm(space[i] - colour_centres[c]) for c in present if c != symbols[i])
-            confidence[i] = max(0.0, (d_other - d_own) / (d_other + d_own + 1e-12))
+            d2 = {c: float(np.sum((space[i] - colour_centres[c]) ** 2)) for c in present}
+            own = d2[symbols[i]]
+            confidence[i] = 1.0 / sum(np.exp(-(d - own) / (2 * spread**2)) for d in d2.values())
     agree = hue_symbols == symbols
     confidence = np.where(agree, confidence, confidence * config.disagreement_factor)
     if len(present) == 1:  # no contrast within the frame: the hue rule's own margin

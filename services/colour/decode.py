@@ -35,7 +35,14 @@ from schemas.led_template import LedTemplate
 from schemas.messages import DecodeResult, LightSpot, NodeMatches, TargetTelemetry
 from schemas.optical_code import DEFAULT_CODE, CodeConfig, CodeError, check_digit, recover_position
 from services.colour.classify import ClassifyConfig, classify_colours
-from services.colour.features import N_FEATURES, FeatureConfig, SpotPixelsError, spot_colour
+from services.colour.features import (
+    N_FEATURES,
+    FeatureConfig,
+    SpotPixelsError,
+    colour_features,
+    node_region,
+    spot_colour,
+)
 
 
 @dataclass(frozen=True)
@@ -63,10 +70,10 @@ class DecodeConfig:
     features: FeatureConfig = field(default_factory=FeatureConfig)
     classify: ClassifyConfig = field(default_factory=ClassifyConfig)
     verify: VerifyConfig = field(default_factory=VerifyConfig)
-    min_symbol_confidence: float = 0.45
+    min_symbol_confidence: float = 0.8
     fill_hidden_digit: bool = True
     """One hidden data LED is filled from the check digit (results.md); check_ok is then null."""
-    min_filled_confidence: float = 0.5
+    min_filled_confidence: float = 0.9
     """A filled decode has no check left, so its symbols must be clearer to be accepted."""
 
 
@@ -199,6 +206,16 @@ def _disc_pixels(spot: LightSpot) -> np.ndarray:
     return np.column_stack([xs[keep] + round(spot.x), ys[keep] + round(spot.y)])
 
 
+def node_spacing_px(nodes: list[tuple[float, float]]) -> float:
+    """The LED spacing in the image: median distance from each matched node to its nearest neighbour."""
+    pts = np.asarray(nodes, dtype=np.float64).reshape(-1, 2)
+    if len(pts) < 2:
+        return 4.0
+    d = np.linalg.norm(pts[:, None] - pts[None], axis=2)
+    np.fill_diagonal(d, np.inf)
+    return float(np.median(d.min(axis=1)))
+
+
 def led_features(matches: NodeMatches, config: FeatureConfig) -> tuple[list[int], np.ndarray]:
     """Template indices with a matched spot, and their colour descriptors (paper 2.4.3)."""
     roi = matches.roi
@@ -208,16 +225,22 @@ def led_features(matches: NodeMatches, config: FeatureConfig) -> tuple[list[int]
     if len(roi.crop) != need:
         raise SpotPixelsError(f"ROI crop holds {len(roi.crop)} bytes, {roi.crop_width}x{roi.crop_height}x3 = {need} expected")
     crop = np.frombuffer(roi.crop, np.uint8).reshape(roi.crop_height, roi.crop_width, 3)
-    indices, feats = [], []
+    matched = []
     for led, spot_index in enumerate(matches.spot_of_led):
         if spot_index is None:
             continue
         if not 0 <= spot_index < len(roi.spots):
             raise SpotPixelsError(f"LED {led} is matched to spot {spot_index}, but the ROI has {len(roi.spots)} spots")
-        spot = roi.spots[spot_index]
-        pixels = spot.pixels if spot.pixels else _disc_pixels(spot)
+        matched.append((led, roi.spots[spot_index]))
+    spacing = node_spacing_px([(s.x, s.y) for _, s in matched])
+    indices, feats = [], []
+    for led, spot in matched:
         try:
-            colour = spot_colour(pixels, crop, roi.crop_origin, config)
+            if config.mask == "node":
+                bgr, source, background = node_region(crop, roi.crop_origin, (spot.x, spot.y), spacing, config)
+                colour = colour_features(bgr, config, source, background)
+            else:
+                colour = spot_colour(spot.pixels if spot.pixels else _disc_pixels(spot), crop, roi.crop_origin, config)
         except SpotPixelsError as exc:
             raise SpotPixelsError(f"LED {led}: {exc}") from exc
         indices.append(led)

@@ -35,13 +35,26 @@ class FeatureConfig:
     min_ring_pixels: int = 4
     """Fewer rim pixels than this -> statistics over the whole mask (the paper's fallback)."""
     saturated_level: int = 250
-    """A pixel with every channel at or above this is clipped white and tells nothing of the hue."""
+    """A pixel with any channel at or above this is clipped; its hue is left out when enough others remain."""
     min_unsaturated_pixels: int = 3
-    background_gap_px: int = 2
+    background_gap_px: int = 9
     """The background band starts this far outside the spot's mask..."""
-    background_width_px: int = 2
+    background_width_px: int = 4
     """...and is this wide."""
+    background_percentile: float = 25.0
+    """Of the band's pixels per channel; the glow of the LED and its neighbours only ever adds light."""
     subtract_background: bool = True
+    mask: str = "spot"
+    """'spot': the detector's own spot mask (the paper's segmented LED region); 'node': the region is
+    re-cut around each matched node at fractions of the LED spacing (independent of the detector's masks)."""
+    search_radius: float = 0.45
+    """node mask: the spot's core is sought within this fraction of the LED spacing..."""
+    core_level: float = 0.5
+    """...as the pixels brighter than this fraction between background and peak;"""
+    ring_out: float = 0.12
+    """the ring reaches this fraction of the spacing outside the core (where the hue survives clipping);"""
+    background_band: tuple[float, float] = (0.55, 0.75)
+    """the background is the median of this annulus (fractions of the spacing)."""
 
 
 @dataclass(frozen=True)
@@ -106,8 +119,41 @@ def spot_bgr_pixels(
         band_x, band_y = band_x + x0, band_y + y0
         inside = (band_x >= 0) & (band_x < w) & (band_y >= 0) & (band_y < h)
         if inside.sum() >= 4:
-            background = np.median(crop[band_y[inside], band_x[inside]].reshape(-1, 3), axis=0)
+            band = crop[band_y[inside], band_x[inside]].reshape(-1, 3)
+            background = np.percentile(band, config.background_percentile, axis=0)
     return values, source, background
+
+
+def node_region(
+    crop: np.ndarray, crop_origin: tuple[int, int], xy: tuple[float, float], spacing_px: float, config: FeatureConfig
+) -> tuple[np.ndarray, str, np.ndarray | None]:
+    """Ring pixels (BGR) straddling the edge of the bright core around one matched node, and the local background."""
+    h, w = crop.shape[:2]
+    cx, cy = xy[0] - crop_origin[0], xy[1] - crop_origin[1]
+    radius = max(2.0, config.search_radius * spacing_px)
+    outer = max(radius + 2.0, config.background_band[1] * spacing_px)
+    inner = min(max(radius + 1.0, config.background_band[0] * spacing_px), outer - 1.0)
+    x0, x1 = max(0, int(np.floor(cx - outer))), min(w, int(np.ceil(cx + outer)) + 1)
+    y0, y1 = max(0, int(np.floor(cy - outer))), min(h, int(np.ceil(cy + outer)) + 1)
+    if x1 - x0 < 2 or y1 - y0 < 2:
+        raise SpotPixelsError(f"node at ({xy[0]:.1f}, {xy[1]:.1f}) lies outside the ROI crop")
+    window = crop[y0:y1, x0:x1]
+    ys, xs = np.mgrid[y0:y1, x0:x1]
+    dist = np.hypot(xs - cx, ys - cy)
+    value = window.max(axis=2).astype(np.float64)
+    band = (dist >= inner) & (dist <= outer)
+    inside = dist <= radius
+    if not inside.any():
+        raise SpotPixelsError(f"node at ({xy[0]:.1f}, {xy[1]:.1f}) has no pixels")
+    background = np.median(window[band], axis=0) if band.sum() >= 4 else None
+    floor = float(np.median(value[band])) if band.sum() >= 4 else float(value[inside].min())
+    peak = float(value[inside].max())
+    core = (inside & (value >= floor + config.core_level * (peak - floor))).astype(np.uint8)
+    grow = max(1, int(round(config.ring_out * spacing_px)))
+    ring = (cv2.dilate(core, _CROSS, iterations=grow) > 0) & (cv2.erode(core, _CROSS) == 0) & inside
+    if ring.sum() < config.min_ring_pixels:
+        return window[inside].reshape(-1, 3), "mask", background if config.subtract_background else None
+    return window[ring].reshape(-1, 3), "ring", background if config.subtract_background else None
 
 
 def colour_features(
@@ -120,7 +166,8 @@ def colour_features(
     bgr = np.asarray(bgr, dtype=np.uint8).reshape(-1, 3)
     if len(bgr) == 0:
         raise SpotPixelsError("no pixels to describe")
-    saturated = (bgr >= config.saturated_level).all(axis=1)
+    # a clipped channel hides how much light the LED adds in it, so such pixels would bias the hue
+    saturated = (bgr >= config.saturated_level).any(axis=1)
     use = bgr[~saturated] if (~saturated).sum() >= config.min_unsaturated_pixels else bgr
     if background is not None:
         use = np.clip(use.astype(np.float64) - np.asarray(background, np.float64), 0, 255).astype(np.uint8)
