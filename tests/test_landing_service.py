@@ -1,0 +1,127 @@
+"""The landing service as an OS process on a real Zenoh router: downward-camera frames in, LandingTarget on
+the bus, MAVLink 2 LANDING_TARGET over UDP loopback to a pymavlink receiver at >= 10 Hz."""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+
+import cv2
+import pytest
+
+from lmuav.errors import UserError
+from schemas import keys
+from schemas.camera import CameraIntrinsics
+from schemas.messages import CameraFrame, Heartbeat, LandingTarget
+from services.landing.mavlink import angles, check_url, mavutil
+from services.runtime.bus import Bus
+from tests.test_landing_scenes import platform_scene
+
+CAMERA = CameraIntrinsics(width=1280, height=960, fx=1000.0, fy=1000.0, cx=639.5, cy=479.5, dist=[0, 0, 0, 0, 0])
+CENTRE = (800.0, 400.0)
+
+
+def _free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_angles_and_url_rules() -> None:
+    assert angles((639.5, 479.5), CAMERA) == pytest.approx((0.0, 0.0), abs=1e-9)
+    ax, ay = angles((1639.5, 479.5 - 1000.0), CAMERA)
+    assert ax == pytest.approx(math.pi / 4, abs=1e-6) and ay == pytest.approx(-math.pi / 4, abs=1e-6)
+    # a half-size image of the same camera: the same ray
+    assert angles((319.5, 239.5), CAMERA, (640, 480)) == pytest.approx((0.0, 0.0), abs=1e-6)
+    assert check_url("udpout:127.0.0.1:14551") and check_url("/dev/ttyACM0")
+    for bad in ("udpout:10.0.0.2:14550", "tcp:192.168.1.1:5760", "udpbcast:127.255.255.255:14550", "bogus"):
+        with pytest.raises(UserError):
+            check_url(bad)
+
+
+def test_service_publishes_targets_and_streams_landing_target(router: str) -> None:
+    port = _free_udp_port()
+    receiver = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255)
+    img, _, _ = platform_scene(px_per_mm=1.2, centre=CENTRE, angle_deg=20.0)
+    jpeg = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 92])[1].tobytes()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "services.landing.service", "--vehicle", "t1", "--fc", f"udpout:127.0.0.1:{port}",
+         "--name", "landing-test"],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=os.environ.copy(),
+    )
+    targets: list[LandingTarget] = []
+    beats: list[Heartbeat] = []
+    mav: list[tuple[float, object]] = []
+    stop = threading.Event()
+
+    def receive() -> None:
+        while not stop.is_set():
+            msg = receiver.recv_match(type=["LANDING_TARGET", "HEARTBEAT"], blocking=True, timeout=0.2)
+            if msg is not None:
+                mav.append((time.monotonic(), msg))
+
+    rx = threading.Thread(target=receive, daemon=True)
+    rx.start()
+    try:
+        with Bus() as bus:
+            bus.subscribe(keys.landing_target("t1"), lambda _k, m: targets.append(m), LandingTarget)
+            bus.subscribe(keys.heartbeat("landing-test"), lambda _k, m: beats.append(m), Heartbeat)
+            deadline = time.monotonic() + 20
+            while not beats and time.monotonic() < deadline:
+                time.sleep(0.1)
+            assert beats, "the service never sent a heartbeat"
+            # 5 Hz camera: the service must still feed the flight controller at >= 10 Hz
+            t_end = time.monotonic() + 3.0
+            i = 0
+            while time.monotonic() < t_end:
+                bus.publish(keys.landing_frame("t1"), CameraFrame(
+                    vehicle="t1", frame=f"f{i:03d}", index=i, t=1.7e9 + i * 0.2, camera=CAMERA, encoding="jpeg", image=jpeg,
+                ))
+                i += 1
+                time.sleep(0.2)
+            bad = CameraFrame(vehicle="t1", frame="bad", t=1.8e9, encoding="bgr8", width=10, height=10, image=b"\x00" * 7)
+            bus.publish(keys.landing_frame("t1"), bad)
+            time.sleep(1.5)
+            stop.set()
+            rx.join(2)
+            assert proc.poll() is None, proc.stdout.read() if proc.stdout else ""
+            good = [t for t in targets if t.frame != "bad"]
+            assert len(good) >= 8 and all(t.recognized for t in good)
+            want = angles(CENTRE, CAMERA)
+            assert good[-1].angle_x_rad == pytest.approx(want[0], abs=0.01)
+            assert good[-1].angle_y_rad == pytest.approx(want[1], abs=0.01)
+            assert good[-1].distance_m == pytest.approx(1000.0 / 1.2 / 1000.0, rel=0.1)
+            bad_result = [t for t in targets if t.frame == "bad"]
+            assert bad_result and bad_result[0].recognized is False
+            assert beats[-1].counters.get("bad_frames", 0) >= 1 and beats[-1].counters.get("recognized", 0) >= 8
+            landing = [(ts, m) for ts, m in mav if m.get_type() == "LANDING_TARGET"]
+            assert any(m.get_type() == "HEARTBEAT" for _, m in mav)
+            assert len(landing) >= 20
+            first = landing[0][0]
+            window = [ts for ts, _ in landing if first + 0.5 <= ts <= first + 2.5]
+            assert len(window) >= 19, f"{len(window)} LANDING_TARGET in 2 s"
+            gaps = [b - a for a, b in zip(window, window[1:], strict=False)]
+            assert max(gaps) < 0.2
+            msg = landing[-1][1]
+            assert msg.frame == mavutil.mavlink.MAV_FRAME_BODY_FRD
+            assert msg.get_msgbuf()[0] == 0xFD  # MAVLink 2
+            assert msg.angle_x == pytest.approx(want[0], abs=0.01) and msg.angle_y == pytest.approx(want[1], abs=0.01)
+            assert msg.distance == pytest.approx(0.833, rel=0.1)
+            assert msg.type == mavutil.mavlink.LANDING_TARGET_TYPE_VISION_FIDUCIAL and msg.position_valid == 0
+            assert msg.time_usec == int(good[-1].t * 1e6)
+        t0 = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=5)
+        assert time.monotonic() - t0 < 2.5 and proc.returncode == 0
+    finally:
+        stop.set()
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        receiver.close()
