@@ -309,7 +309,7 @@ def _verify_symmetries(
         h = h1 @ s3
         if config.orientation and not hg.preserves_orientation(h, np.zeros(2)):
             continue
-        guided = hg.guided_match(h, txy, spots_px, config.gate_units, rounds=2)
+        guided = hg.guided_match(h, txy, spots_px, config.gate_units, rounds=1)
         if guided is None or (
             config.orientation and not hg.preserves_orientation(guided.homography, np.zeros(2))
         ):
@@ -450,7 +450,11 @@ def _declutter(
         near = (d[i] < radius) & (owner < 0)
         owner[near] = i
     heads_arr = np.sort(np.array(heads, dtype=int))
-    means = np.array([np.average(points[owner == h], axis=0, weights=w[owner == h]) for h in heads_arr])
+    if len(heads_arr) == len(points):
+        return heads_arr, points
+    group = np.searchsorted(heads_arr, owner)
+    total = np.bincount(group, w)
+    means = np.column_stack([np.bincount(group, w * points[:, k]) / total for k in range(2)])
     return heads_arr, means
 
 
