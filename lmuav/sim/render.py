@@ -130,7 +130,8 @@ class FlightRenderer:
             full_well_e=difficulty.full_well_e,
             jpeg_quality=int(rng.integers(difficulty.jpeg_quality[0], difficulty.jpeg_quality[1] + 1)),
         )
-        self.display_noise = DisplayNoise(rng, self.sensor.display_sigma(), (camera.height, camera.width))
+        # the background's noise is added after its sharpening: give it the sharpened noise level (x1.3)
+        self.display_noise = DisplayNoise(rng, 1.3 * self.sensor.display_sigma(), (camera.height, camera.width))
         xy = template.xy_m()
         self.under_prop = np.array([np.min(np.linalg.norm(motor_positions() - p, axis=1)) < PROP_RADIUS_M for p in xy])
         self.led_radius_m = np.linalg.norm(xy, axis=1)
@@ -175,6 +176,8 @@ class FlightRenderer:
             "motion_blur_px": float(rng.uniform(3, 14) * self.scale) if rng.random() < d.p_motion_blur else 0.0,
         }
 
+        sharpen = float(rng.uniform(0.2, 0.7))  # the camera's unsharp mask (overshoot around bright spots)
+
         # ground: the control point's aerial photo at the ground height under the target
         tex_img, tex_gsd = self.textures[cp.texture]
         cam_scene = shot.cam_enu
@@ -188,7 +191,9 @@ class FlightRenderer:
         lut = srgb_gain_lut(exposure * wb, veil)
         blur_angle = float(rng.uniform(0, 180))
         kernel = _motion_kernel(nuis["motion_blur_px"], blur_angle)
-        frame = self._background(rot, ground_z, texture, lut, _motion_kernel(nuis["motion_blur_px"] / 2, blur_angle))
+        frame = self._background(
+            rot, ground_z, texture, lut, _motion_kernel(nuis["motion_blur_px"] / 2, blur_angle), sharpen
+        )
 
         # LEDs: where they are and which can be seen
         led_local = self._body_points(cp, shot, self.template.xy_m(), self.template.led_height_m)
@@ -211,7 +216,7 @@ class FlightRenderer:
                 clean = cv2.filter2D(clean, -1, kernel)
             frame[y0:y1, x0:x1] = self._render_target(
                 clean, roi, cp, shot, to_cam, rot, led_px, visible, hidden, range_m,
-                exposure, wb, psf, halo_ratio, halo_frac, flux100, nuis, kernel, rng, distractors,
+                exposure, wb, psf, halo_ratio, halo_frac, flux100, nuis, kernel, sharpen, rng, distractors,
             )
 
         center = origin_px[0] if origin_inside[0] else None
@@ -250,6 +255,7 @@ class FlightRenderer:
                 "veiling_glare": round(veil, 4),
                 "jpeg_quality": self.sensor.jpeg_quality,
                 "noise_sigma_srgb": round(self.sensor.display_sigma(), 2),
+                "sharpening": round(sharpen, 3),
             },
             "camera_true": pose.model_dump(),
             "target_yaw": round(cp.heading_deg, 3),
@@ -278,7 +284,7 @@ class FlightRenderer:
         b, g, r = cv2.split(lin)
         return cv2.merge([_shift(b, -ca * dx, -ca * dy), g, _shift(r, ca * dx, ca * dy)])
 
-    def _background(self, rot, ground_z: float, texture: GroundTexture, lut: np.ndarray, kernel) -> np.ndarray:
+    def _background(self, rot, ground_z: float, texture: GroundTexture, lut: np.ndarray, kernel, sharpen: float) -> np.ndarray:
         """The whole frame's ground at half resolution (exposure, white balance, glare, motion blur), upscaled;
         ``kernel`` is the motion blur at half resolution."""
         cam = self.camera
@@ -288,6 +294,7 @@ class FlightRenderer:
             small = cv2.filter2D(small, -1, kernel)
         if self.lens.vignetting > 0:
             small = cv2.multiply(small, self.vignette_small, scale=1 / 255)
+        small = _unsharp(small, 0.5, sharpen)
         return cv2.resize(small, (cam.width, cam.height), interpolation=cv2.INTER_LINEAR)
 
 
@@ -327,7 +334,7 @@ class FlightRenderer:
 
     def _render_target(
         self, clean, roi, cp, shot, to_cam, rot, led_px, visible, hidden, range_m,
-        exposure, wb, psf, halo_ratio, halo_frac, flux100, nuis, kernel, rng, distractors,
+        exposure, wb, psf, halo_ratio, halo_frac, flux100, nuis, kernel, sharpen, rng, distractors,
     ) -> np.ndarray:
         x0, y0, x1, y1 = roi
         lin = srgb_to_linear(clean)
@@ -409,7 +416,14 @@ class FlightRenderer:
         if self.lens.vignetting > 0:
             total *= self._vignette(self.camera, *roi)[..., None]
         total = add_sensor_noise(total, rng, self.sensor)
-        return linear_to_srgb(total)
+        # like the camera: clipped, gamma-encoded, then sharpened (its noise too)
+        return _unsharp(linear_to_srgb(total), max(0.5, self.scale), sharpen)
+
+
+def _unsharp(img: np.ndarray, sigma: float, amount: float) -> np.ndarray:
+    """In-camera sharpening: img + amount * (img - blur(img)) (uint8 saturates; float may overshoot)."""
+    blurred = cv2.GaussianBlur(img, (0, 0), sigma)
+    return cv2.addWeighted(img, 1.0 + amount, blurred, -amount, 0.0)
 
 
 def _shift(channel: np.ndarray, dx: float, dy: float) -> np.ndarray:
