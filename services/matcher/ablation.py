@@ -188,13 +188,18 @@ def detected_rois(
             data, encoding = read_image_bytes(dataset.image_path(truth.frame))
             image = decode_bgr(data, encoding, truth.frame)
         except FrameImageError:
-            continue
+            continue  # an unreadable photo has no spots; the dataset checker reports it
         frame = camera_frame(dataset, i, data, encoding, config.observer)
         choice = select_prior(dataset.telemetry, frame.t, truth.vehicle, config.max_gap_s)
         prior = telemetry_from_record(choice.record) if choice.record is not None else None
-        out.append(
-            (truth, extract_roi(frame, prior, template, image=image, config=config, vehicle=truth.vehicle))
-        )
+        try:
+            roi = extract_roi(frame, prior, template, image=image, config=config, vehicle=truth.vehicle)
+        except Exception as exc:  # a detector bug on one frame becomes an error ROI, the others go on
+            roi = RoiResult(
+                observer=config.observer, vehicle=truth.vehicle, frame=truth.frame, t=frame.t, status="error",
+                reason=f"ROI extraction failed: {type(exc).__name__}: {exc}",
+            )  # fmt: skip
+        out.append((truth, roi))
         if progress is not None and task is not None:
             progress.advance(task)
     return out
