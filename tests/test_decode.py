@@ -84,7 +84,9 @@ def test_one_hidden_data_led_is_filled_from_the_check_digit():
     assert result.status == "decoded" and result.sequence == sequence
     assert result.check_ok is None
     assert result.nodes_px[9] is None
-    assert result.accepted is True and "filled" in result.reason
+    assert result.accepted is False and "filled from the check digit" in result.reason
+    trusting = decode_matches(matches, TEMPLATE, config=DecodeConfig(accept_filled=True))
+    assert trusting.accepted is True and "filled" in trusting.reason
     strict = decode_matches(matches, TEMPLATE, config=DecodeConfig(fill_hidden_digit=False))
     assert strict.status == "too_few_leds" and strict.accepted is False
 

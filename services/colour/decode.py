@@ -39,8 +39,7 @@ from services.colour.features import (
     N_FEATURES,
     FeatureConfig,
     SpotPixelsError,
-    colour_features,
-    node_region,
+    node_pixels,
     spot_colour,
 )
 
@@ -73,8 +72,11 @@ class DecodeConfig:
     min_symbol_confidence: float = 0.8
     fill_hidden_digit: bool = True
     """One hidden data LED is filled from the check digit (results.md); check_ok is then null."""
+    accept_filled: bool = False
+    """A filled decode has no check digit left, and projection cannot see errors in low-order digits
+    (1e-7 deg is about a centimetre), so by default it is reported but never accepted."""
     min_filled_confidence: float = 0.9
-    """A filled decode has no check left, so its symbols must be clearer to be accepted."""
+    """With accept_filled, every symbol must be at least this clear."""
 
 
 @dataclass(frozen=True)
@@ -237,10 +239,10 @@ def led_features(matches: NodeMatches, config: FeatureConfig) -> tuple[list[int]
     for led, spot in matched:
         try:
             if config.mask == "node":
-                bgr, source, background = node_region(crop, roi.crop_origin, (spot.x, spot.y), spacing, config)
-                colour = colour_features(bgr, config, source, background)
+                pixels = node_pixels(crop, roi.crop_origin, (spot.x, spot.y), spacing, config)
             else:
-                colour = spot_colour(spot.pixels if spot.pixels else _disc_pixels(spot), crop, roi.crop_origin, config)
+                pixels = spot.pixels if spot.pixels else _disc_pixels(spot)
+            colour = spot_colour(pixels, crop, roi.crop_origin, config)
         except SpotPixelsError as exc:
             raise SpotPixelsError(f"LED {led}: {exc}") from exc
         indices.append(led)
@@ -329,6 +331,8 @@ def _decode_into(
     failures: list[str] = []
     if result.check_ok is False:
         failures.append(f"check digit mismatch (shown {symbols[0]}, data give {check_digit(sequence[1:])})")
+    if fill and not config.accept_filled:
+        failures.append(f"LED {hidden[0]} hidden: its digit was filled from the check digit, so nothing checks the code")
     threshold = config.min_filled_confidence if fill else config.min_symbol_confidence
     weakest = min(range(n), key=lambda i: confidence[i])
     if confidence[weakest] < threshold:

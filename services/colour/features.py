@@ -44,17 +44,14 @@ class FeatureConfig:
     background_percentile: float = 25.0
     """Of the band's pixels per channel; the glow of the LED and its neighbours only ever adds light."""
     subtract_background: bool = True
-    mask: str = "spot"
-    """'spot': the detector's own spot mask (the paper's segmented LED region); 'node': the region is
-    re-cut around each matched node at fractions of the LED spacing (independent of the detector's masks)."""
+    mask: str = "node"
+    """'node': the mask is re-cut around each matched node at a fraction of the LED spacing, so colours do not
+    depend on how the detector drew its masks (merged halos, cores only); 'spot': the detector's own spot
+    mask (the paper's segmented LED region)."""
     search_radius: float = 0.45
-    """node mask: the spot's core is sought within this fraction of the LED spacing..."""
-    core_level: float = 0.5
-    """...as the pixels brighter than this fraction between background and peak;"""
-    ring_out: float = 0.12
-    """the ring reaches this fraction of the spacing outside the core (where the hue survives clipping);"""
-    background_band: tuple[float, float] = (0.55, 0.75)
-    """the background is the median of this annulus (fractions of the spacing)."""
+    """'node' mask: the spot is sought within this fraction of the LED spacing from the node..."""
+    core_level: float = 0.4
+    """...as the pixels more than this fraction of the way from the background to the peak."""
 
 
 @dataclass(frozen=True)
@@ -110,7 +107,8 @@ def spot_bgr_pixels(
     m[local[:, 1] - y0, local[:, 0] - x0] = 1
     ring, source = ring_mask(m, config.ring_layers, config.min_ring_pixels)
     ys, xs = np.nonzero(ring)
-    values = crop[ys + y0, xs + x0].reshape(-1, 3)
+    ys, xs = ys + y0, xs + x0  # the ring lies within the spot's own (in-crop) pixels
+    values = crop[ys, xs].reshape(-1, 3)
     background = None
     if config.subtract_background:
         inner = cv2.dilate(m, _CROSS, iterations=config.background_gap_px)
@@ -124,36 +122,33 @@ def spot_bgr_pixels(
     return values, source, background
 
 
-def node_region(
+def node_pixels(
     crop: np.ndarray, crop_origin: tuple[int, int], xy: tuple[float, float], spacing_px: float, config: FeatureConfig
-) -> tuple[np.ndarray, str, np.ndarray | None]:
-    """Ring pixels (BGR) straddling the edge of the bright core around one matched node, and the local background."""
+) -> np.ndarray:
+    """A spot mask re-cut around one matched node: pixels within ``search_radius`` spacings that rise more than
+    ``core_level`` of the way from the local background to the peak. Full-image (x, y), like LightSpot.pixels."""
     h, w = crop.shape[:2]
     cx, cy = xy[0] - crop_origin[0], xy[1] - crop_origin[1]
-    radius = max(2.0, config.search_radius * spacing_px)
-    outer = max(radius + 2.0, config.background_band[1] * spacing_px)
-    inner = min(max(radius + 1.0, config.background_band[0] * spacing_px), outer - 1.0)
+    radius = max(1.5, config.search_radius * spacing_px)
+    inner = radius + config.background_gap_px
+    outer = inner + config.background_width_px
     x0, x1 = max(0, int(np.floor(cx - outer))), min(w, int(np.ceil(cx + outer)) + 1)
     y0, y1 = max(0, int(np.floor(cy - outer))), min(h, int(np.ceil(cy + outer)) + 1)
-    if x1 - x0 < 2 or y1 - y0 < 2:
+    if x1 <= x0 or y1 <= y0:
         raise SpotPixelsError(f"node at ({xy[0]:.1f}, {xy[1]:.1f}) lies outside the ROI crop")
-    window = crop[y0:y1, x0:x1]
+    value = crop[y0:y1, x0:x1].max(axis=2).astype(np.float64)
     ys, xs = np.mgrid[y0:y1, x0:x1]
     dist = np.hypot(xs - cx, ys - cy)
-    value = window.max(axis=2).astype(np.float64)
-    band = (dist >= inner) & (dist <= outer)
     inside = dist <= radius
     if not inside.any():
-        raise SpotPixelsError(f"node at ({xy[0]:.1f}, {xy[1]:.1f}) has no pixels")
-    background = np.median(window[band], axis=0) if band.sum() >= 4 else None
-    floor = float(np.median(value[band])) if band.sum() >= 4 else float(value[inside].min())
+        raise SpotPixelsError(f"node at ({xy[0]:.1f}, {xy[1]:.1f}) has no pixels in the ROI crop")
+    band = (dist >= inner) & (dist <= outer)
+    floor = float(np.percentile(value[band], config.background_percentile)) if band.sum() >= 4 else float(value[inside].min())
     peak = float(value[inside].max())
-    core = (inside & (value >= floor + config.core_level * (peak - floor))).astype(np.uint8)
-    grow = max(1, int(round(config.ring_out * spacing_px)))
-    ring = (cv2.dilate(core, _CROSS, iterations=grow) > 0) & (cv2.erode(core, _CROSS) == 0) & inside
-    if ring.sum() < config.min_ring_pixels:
-        return window[inside].reshape(-1, 3), "mask", background if config.subtract_background else None
-    return window[ring].reshape(-1, 3), "ring", background if config.subtract_background else None
+    keep = inside & (value >= floor + config.core_level * (peak - floor))
+    if not keep.any():
+        keep = inside
+    return np.column_stack([xs[keep] + crop_origin[0], ys[keep] + crop_origin[1]])
 
 
 def colour_features(
