@@ -1,0 +1,85 @@
+"""Landing recogniser speed on one core at 2560 x 1944 (the paper: 0.5 s per image), from JPEG bytes and from
+decoded arrays, with the JPEG decoded at reduced scale (ours) against a full decode first (the plain way).
+
+    python -m benchmarks landing -- [--dataset DIR] [--count N] [--seed 1000] [--difficulty hard]
+
+Without --dataset a set is simulated into a temporary folder (seed 1000 by default: no test or tuning used it).
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import statistics
+import tempfile
+import time
+from collections import Counter
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+
+def _stats(ms: list[float]) -> str:
+    ms = sorted(ms)
+    p90 = ms[min(len(ms) - 1, int(0.9 * len(ms)))]
+    return (f"median {statistics.median(ms):7.1f} ms  mean {statistics.fmean(ms):7.1f} ms  p90 {p90:7.1f} ms  "
+            f"-> {1000 / statistics.fmean(ms):5.1f} images/s")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m benchmarks landing")
+    parser.add_argument("--dataset", type=Path, help="an existing landing set (default: simulate one)")
+    parser.add_argument("--count", type=int, default=60)
+    parser.add_argument("--seed", type=int, default=1000)
+    parser.add_argument("--difficulty", default="hard")
+    args = parser.parse_args(argv)
+    cv2.setNumThreads(1)  # one core, as the target says
+
+    from lmuav.datasets import LandingDataset
+    from lmuav.sim.landing import simulate_landing
+    from services.landing.detector import LandingDetector
+
+    with tempfile.TemporaryDirectory() as tmp:
+        root = args.dataset or simulate_landing(Path(tmp) / "set", count=args.count, seed=args.seed,
+                                                difficulty_name=args.difficulty, show_progress=False)
+        ds = LandingDataset.load(root)
+        names = ds.images[: args.count]
+        blobs = [(ds.root / n).read_bytes() for n in names]
+    visible = {t.image: t.visible for t in ds.truth or []}
+    det = LandingDetector()
+    det.detect(blobs[0])  # warm caches (profile, tables)
+
+    runs: dict[str, list[float]] = {"jpeg, reduced-scale decode": [], "jpeg, full decode first": [], "decoded array": []}
+    levels: Counter[int] = Counter()
+    by_kind: dict[str, list[float]] = {"platform recognised": [], "platform missed": [], "no platform": []}
+    for name, blob in zip(names, blobs, strict=True):
+        t0 = time.perf_counter()
+        d = det.detect(blob)
+        runs["jpeg, reduced-scale decode"].append((time.perf_counter() - t0) * 1000)
+        levels[d.levels_tried] += 1
+        kind = "no platform" if not visible.get(name, True) else ("platform recognised" if d.recognized else "platform missed")
+        by_kind[kind].append(runs["jpeg, reduced-scale decode"][-1])
+        t0 = time.perf_counter()
+        img = cv2.imdecode(np.frombuffer(blob, np.uint8), cv2.IMREAD_COLOR)
+        det.detect(img)
+        runs["jpeg, full decode first"].append((time.perf_counter() - t0) * 1000)
+        t0 = time.perf_counter()
+        det.detect(img)
+        runs["decoded array"].append((time.perf_counter() - t0) * 1000)
+    h, w = cv2.imdecode(np.frombuffer(blobs[0], np.uint8), cv2.IMREAD_REDUCED_COLOR_8).shape[:2]
+    print(f"landing recogniser, {len(blobs)} images ~{w * 8}x{h * 8} from {root} ({args.difficulty}, seed {args.seed}); "
+          f"{platform.processor() or platform.machine()}, python {platform.python_version()}, opencv {cv2.__version__}, 1 thread")
+    for k, v in runs.items():
+        print(f"  {k:28s} {_stats(v)}")
+    base = statistics.fmean(runs["jpeg, full decode first"])
+    print(f"  reduced-scale decode speed-up over full decode: x{base / statistics.fmean(runs['jpeg, reduced-scale decode']):.2f}")
+    for k, v in by_kind.items():
+        if v:
+            print(f"  {k:28s} n={len(v):4d} {_stats(v)}")
+    print("  levels tried: " + ", ".join(f"{n} level(s): {c}" for n, c in sorted(levels.items())))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
