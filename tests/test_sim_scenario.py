@@ -43,6 +43,7 @@ def test_geometry_and_errors_follow_the_preset():
     diff = difficulty_preset("paper")
     plan = plan_flight(np.random.default_rng(9), "hilly", diff, CAM, TEMPLATE, 23, 2, 2)
     assert len(plan.shots) == 46
+    assert [s.strip_side for s in plan.shots[:2]] == ["right", "left"]
     inside = [s for s in plan.shots if s.placement == "inside"]
     for shot in inside:
         cp = plan.control_points[shot.cp]
@@ -51,6 +52,10 @@ def test_geometry_and_errors_follow_the_preset():
         assert shot.off_nadir_deg <= diff.max_off_nadir_deg + 1e-6
         assert shot.cam_enu[2] > cp.enu[2]  # the observer is above the LMUAV
         assert cp.t_arrive < shot.t < cp.t_leave
+        # cross-flight-line: photos alternate between the strips on either side of the point
+        a = np.radians(plan.strip_azimuth_deg)
+        across = float((shot.cam_enu[:2] - cp.enu[:2]) @ np.array([np.cos(a), -np.sin(a)]))
+        assert across >= 0 if shot.strip_side == "right" else across <= 0
     # observer attitude errors: sub-degree, not zero
     yaw_err = np.array([((s.measured_pose.yaw - s.true_pose.yaw + 180) % 360) - 180 for s in inside if s.true_pose.pitch > -85])
     assert 0.05 < np.abs(yaw_err).mean() < 3.0
@@ -71,12 +76,15 @@ def test_distractors_and_hidden_leds_are_rendered_and_recorded(shared_dir):
     cam = camera_preset("tele", 0.5)
     photos = aerial_photos(shared_dir / "data" / "aerial", ("copr",))
     rng = np.random.default_rng(10)
-    plan = plan_flight(rng, "wilderness", diff, cam, TEMPLATE, 2, 1, len(photos))
+    plan = plan_flight(rng, "wilderness", diff, cam, TEMPLATE, 4, 1, len(photos))
     renderer = FlightRenderer(plan, cam, TEMPLATE, diff, [(load_aerial(p, 4), g * 4) for p, g in photos], rng, 0.5)
+    hidden_seen = 0
     for k, shot in enumerate(plan.shots):
         img, truth = renderer.render(shot, np.random.default_rng(100 + k))
         tags = truth["tags"]
-        assert tags["nav_lights"] and tags["glints"] >= 1 and tags["hidden_leds"] >= 1
+        assert tags["nav_lights"] and tags["glints"] >= 1
+        # hiding needs an oblique view: its chance grows with the off-nadir angle
+        hidden_seen += tags["hidden_leds"] > 0
         assert sum(p is None for p in truth["leds_px"]) == tags["hidden_leds"] == 19 - tags["visible_leds"]
         kinds = [d["kind"] for d in truth["distractors_px"]]
         assert kinds.count("nav_light") == 4 and kinds.count("glint") == tags["glints"]
@@ -84,3 +92,4 @@ def test_distractors_and_hidden_leds_are_rendered_and_recorded(shared_dir):
             x, y = (round(v) for v in d["px"])
             if 2 <= x < cam.width - 2 and 2 <= y < cam.height - 2 and d["kind"] == "glint":
                 assert img[y - 1:y + 2, x - 1:x + 2].max() > 200, d
+    assert hidden_seen >= 2

@@ -122,8 +122,6 @@ def simulate_flight(
             "frames_per_point": frames_per_point,
             "strip_azimuth_deg": round(plan.strip_azimuth_deg, 3),
             "area_origin": [round(v, 9) for v in plan.origin],
-            "sun_elevation_deg": round(plan.sun_elevation_deg, 2),
-            "sun_azimuth_deg": round(plan.sun_azimuth_deg, 2),
         },
     }
     write_json(out / "dataset.json", manifest)

@@ -237,6 +237,7 @@ class FlightRenderer:
                 "difficulty": d.name,
                 "control_point": cp.index,
                 "placement": shot.placement,
+                "strip_side": shot.strip_side,
                 "visible_leds": int(visible.sum()),
                 "off_nadir_deg": round(shot.off_nadir_deg, 2),
                 "lmuav_agl_m": round(cp.agl_m, 2),

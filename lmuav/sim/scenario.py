@@ -9,7 +9,7 @@ area's origin (on the ground); geodetic positions come from lmuav.geometry.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -101,7 +101,7 @@ class ControlPoint:
 
 @dataclass
 class Shot:
-    """One photo: when, which control point, the true and the measured observer pose, and conditions."""
+    """One photo: when, which control point, the true and the measured observer pose, and its geometry."""
 
     index: int
     t: float
@@ -114,7 +114,8 @@ class Shot:
     off_nadir_deg: float
     placement: str
     """'inside', 'partial' (near an edge) or 'outside' (target out of view)."""
-    nuisances: dict = field(default_factory=dict)
+    strip_side: str
+    """Which of the two adjacent flight strips the photo was taken from ('right' or 'left' of the strip axis)."""
 
 
 @dataclass
@@ -126,8 +127,6 @@ class FlightPlan:
     control_points: list[ControlPoint]
     shots: list[Shot]
     telemetry: list[dict]
-    sun_elevation_deg: float
-    sun_azimuth_deg: float
 
 
 def ground_height(terrain: Terrain, e: float, n: float, phases: np.ndarray) -> float:
@@ -306,8 +305,6 @@ def plan_flight(
         control_points=cps,
         shots=shots,
         telemetry=telemetry,
-        sun_elevation_deg=float(rng.uniform(25, 65)),
-        sun_azimuth_deg=float(rng.uniform(0, 360)),
     )
 
 
@@ -352,7 +349,9 @@ def _pose_from(enu: np.ndarray, yaw: float, pitch: float, roll: float, origin) -
 
 
 def _shots(rng, cps, origin, camera: CameraIntrinsics, template: LedTemplate, difficulty: Difficulty, per_point: int, strip_az):
-    """Observer poses: the target at a chosen image point, range and off-nadir angle within the preset."""
+    """Observer poses: the target at a chosen image point, range and off-nadir angle within the preset; the photos
+    of a control point come alternately from the two flight strips it lies between (cross-flight-line)."""
+    cross = np.array([math.cos(math.radians(strip_az)), -math.sin(math.radians(strip_az))])
     K, dist = camera_matrix(camera), np.asarray(camera.dist, float)
     att_bias = rng.standard_normal(3) * difficulty.attitude_sigma_deg
     shots: list[Shot] = []
@@ -403,6 +402,9 @@ def _shots(rng, cps, origin, camera: CameraIntrinsics, template: LedTemplate, di
                 if placement != "outside" and off_nadir > difficulty.max_off_nadir_deg:
                     continue
                 cam_enu = cp.enu - rng_m * ray
+                side = 1.0 if k % 2 == 0 else -1.0
+                if side * float((cam_enu[:2] - cp.enu[:2]) @ cross) < 0:
+                    continue  # on the other strip
                 if placement == "outside" and project_in_view(rng_m * ray, rot, camera, margin_px=r_px)[1][0]:
                     continue  # a distorting lens can still show a point placed just past the edge
                 break
@@ -427,6 +429,7 @@ def _shots(rng, cps, origin, camera: CameraIntrinsics, template: LedTemplate, di
                     target_roll_deg=float(tilt[1]),
                     off_nadir_deg=off_nadir,
                     placement=placement,
+                    strip_side="right" if k % 2 == 0 else "left",
                 )
             )
     return shots
