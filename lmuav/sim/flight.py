@@ -134,22 +134,21 @@ def simulate_flight(
     global _JOB
     _JOB = (renderer, plan, out)
     workers = max(1, min(workers, len(jobs), os.cpu_count() or 1))
-    with progress_bar(f"rendering {len(jobs)} frames", len(jobs), show_progress) as advance:
-        if workers == 1:
-            results = (_render_frame(job) for job in jobs)
+    # fork: workers inherit the renderer (textures, noise field) without pickling; seeds are per frame, so the
+    # dataset does not depend on the number of workers. The pool is forked before the progress bar's thread starts.
+    pool = multiprocessing.get_context("fork").Pool(workers) if workers > 1 else None
+    try:
+        results = pool.imap(_render_frame, jobs) if pool else map(_render_frame, jobs)
+        with progress_bar(f"rendering {len(jobs)} frames", len(jobs), show_progress) as advance:
             for shot, name, truth in zip(plan.shots, names, results, strict=True):
                 frames.append(FrameRecord(frame=name, t=round(shot.t, 3), camera=_rounded_pose(shot.measured_pose)))
                 truths.append({"frame": name, **truth})
                 advance()
-        else:
-            # fork: workers inherit the renderer (textures, noise field) without pickling; seeds are per frame,
-            # so the dataset does not depend on the number of workers
-            with multiprocessing.get_context("fork").Pool(workers) as pool:
-                for shot, name, truth in zip(plan.shots, names, pool.imap(_render_frame, jobs), strict=True):
-                    frames.append(FrameRecord(frame=name, t=round(shot.t, 3), camera=_rounded_pose(shot.measured_pose)))
-                    truths.append({"frame": name, **truth})
-                    advance()
-    _JOB = None
+    finally:
+        if pool:
+            pool.terminate()
+            pool.join()
+        _JOB = None
     write_jsonl(out / "frames.jsonl", frames)
     write_jsonl(out / "truth.jsonl", truths)
     return FlightSummary(
