@@ -143,11 +143,13 @@ def test_cli_writes_a_dataset_that_passes_check(tmp_path, shared_dir):
     run = subprocess.run(
         [*env_cmd, "sim", "flight", str(out), "--seed", "13", "--control-points", "2", "--frames-per-point", "2",
          "--terrain", "hilly", "--camera", "wide", "--difficulty", "paper", "--scale", "0.25",
-         "--aerial", str(shared_dir / "data" / "aerial")],
+         "--aerial", str(shared_dir / "data" / "aerial"), "--preview"],
         capture_output=True, text=True, timeout=120,
     )
     assert run.returncode == 0, run.stderr
     assert "frames" in run.stdout
+    preview = cv2.imread(str(out / "preview.png"))
+    assert preview is not None and preview.shape[0] >= 240
     check = subprocess.run([*env_cmd, "dataset", "check", str(out)], capture_output=True, text=True, timeout=60)
     assert check.returncode == 0, check.stdout + check.stderr
     assert "OK" in check.stdout

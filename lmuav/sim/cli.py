@@ -40,6 +40,7 @@ def flight(
     aerial: Path | None = typer.Option(None, help="Folder of aerial photos (default ../shared/data/aerial or $LMUAV_AERIAL)."),
     force: bool = typer.Option(False, "--force", help="Replace the contents of a non-empty OUT."),
     workers: int = typer.Option(2, help="Render frames in this many processes (the result does not depend on it)."),
+    preview: bool = typer.Option(False, "--preview", help="Also write OUT/preview.png: crops of the target in the first 16 frames."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar or summary."),
 ) -> None:
     """The paper's cross-flight-line experiment: frames, 5 Hz telemetry, the observer's measured poses, truth."""
@@ -47,7 +48,7 @@ def flight(
 
     summary = simulate_flight(
         out, seed, control_points, frames_per_point, terrain, camera, difficulty, template, scale,
-        _range(range_m), aerial, force, show_progress=not quiet, workers=workers,
+        _range(range_m), aerial, force, show_progress=not quiet, workers=workers, preview=preview,
     )
     if quiet:
         return

@@ -8,6 +8,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from lmuav.datasets import write_jsonl
@@ -40,6 +41,34 @@ def _render_frame(job: tuple[int, np.random.SeedSequence, str]) -> dict:
     image, truth = renderer.render(plan.shots[index], np.random.default_rng(seq))
     write_image(out / name, image, renderer.sensor.jpeg_quality)
     return truth
+
+
+def write_preview(out: Path, truths: list[dict], path: Path, tiles: int = 16, tile_px: int = 240) -> None:
+    """A contact sheet of the target in the first frames that show it: each crop spans the array's extent,
+    labelled with frame, range and LED spacing, so a person can judge the rendering at a glance."""
+    crops = []
+    for truth in truths:
+        pts = np.array([p for p in truth["leds_px"] if p is not None])
+        if len(pts) == 0:
+            continue
+        img = cv2.imread(str(out / truth["frame"]))
+        centre = pts.mean(axis=0)
+        half = int(max(24, 0.75 * np.ptp(pts, axis=0).max()))
+        x, y = int(round(centre[0])), int(round(centre[1]))
+        padded = cv2.copyMakeBorder(img, half, half, half, half, cv2.BORDER_CONSTANT)
+        crop = cv2.resize(padded[y:y + 2 * half, x:x + 2 * half], (tile_px, tile_px), interpolation=cv2.INTER_NEAREST)
+        label = f"{Path(truth['frame']).stem} {truth['range_m']:.0f} m {truth['tags']['led_spacing_px']:.1f} px"
+        cv2.putText(crop, label, (4, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 3, cv2.LINE_AA)
+        cv2.putText(crop, label, (4, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
+        crops.append(crop)
+        if len(crops) == tiles:
+            break
+    if not crops:
+        return
+    cols = min(4, len(crops))
+    crops += [np.zeros_like(crops[0])] * (-len(crops) % cols)
+    rows = [np.hstack(crops[i:i + cols]) for i in range(0, len(crops), cols)]
+    write_image(path, np.vstack(rows))
 
 
 @dataclass
@@ -79,6 +108,7 @@ def simulate_flight(
     force: bool = False,
     show_progress: bool = True,
     workers: int = 2,
+    preview: bool = False,
 ) -> FlightSummary:
     if terrain not in TERRAINS:
         raise UserError(f"unknown terrain {terrain!r}; choose one of {', '.join(TERRAINS)}")
@@ -151,6 +181,8 @@ def simulate_flight(
         _JOB = None
     write_jsonl(out / "frames.jsonl", frames)
     write_jsonl(out / "truth.jsonl", truths)
+    if preview:
+        write_preview(out, truths, out / "preview.png")
     return FlightSummary(
         out=out,
         frames=len(frames),
