@@ -346,10 +346,12 @@ class FlightRenderer:
         opaque = np.zeros((h, w), np.float32)
         prop = np.zeros((h, w), np.float32)
         # what hides LEDs at an oblique view: the tall hub (battery, computer, mast) reaching over the far side
-        xy = self.template.xy_m()
-        blockers = [
-            Part(_bar(0.3 * xy[i], 1.2 * xy[i], 0.07), 0.02, (0.05, 0.05, 0.055), "opaque") for i in np.flatnonzero(hidden)
-        ]
+        blockers = []
+        if hidden.any():
+            xy = self.template.xy_m()[hidden]
+            bulk = np.vstack([_circle(0.0, 0.0, 0.09, 16), *[_circle(*(1.1 * p), 0.04, 12) for p in xy]])
+            hull = cv2.convexHull(bulk.astype(np.float32)).reshape(-1, 2).astype(float)
+            blockers.append(Part(hull, 0.02, (0.05, 0.05, 0.055), "opaque"))
         for part in PARTS + blockers:
             pts = self._body_points(cp, shot, part.outline, part.z)
             px, depth = project_enu(to_cam(pts), rot, self.camera)
