@@ -79,6 +79,9 @@ class MatchConfig:
     rrwm_beta: float = 30.0
     rrwm_max_iter: int = 50
     rrwm_sk_iter: int = 20
+    rrwm_tol: float = 1e-3
+    """Stop when the L1 change of the assignment vector (it sums to 1) falls under this; 1e-6 in ``paper()``.
+    At 1e-3 the Hungarian result has settled (same accuracy on the tuning seeds) after ~half the iterations."""
     ransac_units: float = 0.35
     """RANSAC reprojection threshold, in image lengths of one template unit."""
     gate_units: float = 0.4
@@ -106,6 +109,7 @@ class MatchConfig:
             neighbours=None,
             nearest_scale=False,
             declutter_units=0.0,
+            rrwm_tol=1e-6,
         )
 
     @property
@@ -198,6 +202,7 @@ def match_points(
             beta=config.rrwm_beta,
             max_iter=config.rrwm_max_iter,
             sk_iter=config.rrwm_sk_iter,
+            tol=config.rrwm_tol,
             x0=start,
         )
         return hungarian(soft, allowed), soft
