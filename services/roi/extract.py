@@ -142,7 +142,7 @@ def extract_roi(
     x1, y1 = min(width, int(geometry.box[2]) + grow), min(height, int(geometry.box[3]) + grow)
     result.roi = (float(x0), float(y0), float(x1), float(y1))
     t_spots = time.perf_counter()
-    crop = np.ascontiguousarray(image[y0:y1, x0:x1])
+    crop = image[y0:y1, x0:x1]
     try:
         spots = _detector(config).detect(
             crop,
@@ -157,9 +157,16 @@ def extract_roi(
     except ValueError as exc:  # a plugged-in segmenter's bad output
         return done("error", f"{frame.frame}: spot detector {config.detector}: {exc}")
     result.spots = [to_light_spot(s, x0, y0) for s in spots]
-    result.crop = crop.tobytes()
-    result.crop_origin = (x0, y0)
-    result.crop_width, result.crop_height = x1 - x0, y1 - y0
+    if spots:
+        # the colour stage reads the spots' pixels and their surroundings, not the whole search box
+        pad = math.ceil(2 * geometry.min_spacing_px) + 4
+        cx0 = max(0, min(s.bbox[0] for s in spots) - pad)
+        cy0 = max(0, min(s.bbox[1] for s in spots) - pad)
+        cx1 = min(x1 - x0, max(s.bbox[2] for s in spots) + pad)
+        cy1 = min(y1 - y0, max(s.bbox[3] for s in spots) + pad)
+        result.crop = np.ascontiguousarray(crop[cy0:cy1, cx0:cx1]).tobytes()
+        result.crop_origin = (x0 + cx0, y0 + cy0)
+        result.crop_width, result.crop_height = cx1 - cx0, cy1 - cy0
     ms["spots"] = (time.perf_counter() - t_spots) * 1e3
     if len(spots) < template.n_leds:
         return done("too_few_leds", f"{len(spots)} light spots in the ROI, the template has {template.n_leds} LEDs")

@@ -77,10 +77,10 @@ class MaskSegmenter(Protocol):
 
 
 def brightness(crop_bgr: np.ndarray) -> np.ndarray:
-    """Per-pixel max over the colour channels (the V of HSV), uint8."""
+    """Per-pixel max over the colour channels (the V of HSV), uint8; OpenCV's HSV is the fastest way to it."""
     if crop_bgr.ndim == 2:
         return crop_bgr
-    return cv2.max(cv2.max(crop_bgr[:, :, 0], crop_bgr[:, :, 1]), crop_bgr[:, :, 2])
+    return cv2.extractChannel(cv2.cvtColor(crop_bgr, cv2.COLOR_BGR2HSV), 2)
 
 
 def spots_from_labels(labels: np.ndarray, value: np.ndarray, weight: np.ndarray | None = None, floor: np.ndarray | None = None) -> list[Spot]:
@@ -189,9 +189,11 @@ class ClassicalSpotDetector:
             return self._detect_full(crop_bgr, value, scale, cfg.led_fraction * float(value.max()))
         # coarse: LED images are a few px wide at every range, so close up (wide spacing) a reduced image still shows them
         factor = max(cfg.coarse_min_factor, int((scale.spacing_px or cfg.default_spacing_px) / 6.0))
-        small = crop_bgr if factor == 1 else cv2.resize(crop_bgr, (w // factor, h // factor), interpolation=cv2.INTER_AREA)
-        value_small = brightness(small)
-        top = float(value_small.max())
+        value = brightness(crop_bgr)
+        top = float(value.max())
+        # max-pooling keeps an LED's peak (area averaging would dim the small ones below the floor)
+        pooled = cv2.dilate(value, cv2.getStructuringElement(cv2.MORPH_RECT, (factor, factor)), anchor=(0, 0)) if factor > 1 else value
+        value_small = np.ascontiguousarray(pooled[: h - h % factor : factor, : w - w % factor : factor])
         reduced = SpotScale(
             spacing_px=(scale.spacing_px or cfg.default_spacing_px) / factor,
             array_radius_px=scale.array_radius_px / factor,
@@ -204,8 +206,7 @@ class ClassicalSpotDetector:
         want = scale.expected_spots or 0
         for (bx0, by0, bx1, by1), prior_cost in self.candidate_windows(value_small, reduced, cfg.coarse_led_fraction * top):
             x0, y0, x1, y1 = bx0 * factor, by0 * factor, min(w, bx1 * factor), min(h, by1 * factor)
-            window = crop_bgr[y0:y1, x0:x1]
-            spots = self._detect_full(window, brightness(window), scale, cfg.led_fraction * top)
+            spots = self._detect_full(crop_bgr[y0:y1, x0:x1], value[y0:y1, x0:x1], scale, cfg.led_fraction * top)
             for spot in spots:
                 spot.x += x0
                 spot.y += y0
@@ -216,6 +217,8 @@ class ClassicalSpotDetector:
             key = (min(n, want) if want else n) - 0.1 * max(0, n - want - 6) * bool(want) - prior_cost
             if key > best_key:
                 best, best_key = spots, key
+            if want and n >= want:
+                break  # candidates come best first: a window with every LED ends the search
         return best
 
     def candidate_windows(self, value: np.ndarray, scale: SpotScale, led_floor: float) -> list[tuple[tuple[int, int, int, int], float]]:
