@@ -297,9 +297,15 @@ def prepare_output(out: Path, subdir: str, overwrite: bool) -> Path:
     return out
 
 
-def source_version() -> str | None:
-    """The simulator's git commit (with "+dirty" for uncommitted changes), so a dataset says what made it:
-    the same seed gives the same dataset only with the same code."""
+FLIGHT_SOURCES = (
+    "lmuav/sim", "lmuav/geometry.py", "schemas/camera.py", "schemas/dataset.py", "schemas/led_template.py",
+    "schemas/led_template_default.json", "schemas/optical_code.py",
+)
+
+
+def source_version(paths: tuple[str, ...] = FLIGHT_SOURCES) -> str | None:
+    """The simulator's git commit (with "+dirty" when ``paths`` have uncommitted changes), so a dataset says
+    what made it: the same seed gives the same dataset only with the same code."""
 
     def git(*args: str) -> subprocess.CompletedProcess:
         return subprocess.run(["git", *args], cwd=REPO_ROOT, capture_output=True, text=True, timeout=5)
@@ -308,7 +314,7 @@ def source_version() -> str | None:
         head = git("rev-parse", "--short", "HEAD")
         if head.returncode != 0:
             return None
-        dirty = git("status", "--porcelain", "--", "lmuav/sim", "schemas", "lmuav/geometry.py").stdout.strip()
+        dirty = git("status", "--porcelain", "--", *paths).stdout.strip()
         return head.stdout.strip() + ("+dirty" if dirty else "")
     except (OSError, subprocess.SubprocessError):
         return None
