@@ -34,7 +34,7 @@ def _register() -> None:
     from lmuav import launcher
 
     launcher.register(app)
-    from lmuav.mcaplog import mcap_app
+    from lmuav.mcap_cli import mcap_app
 
     app.add_typer(mcap_app, name="mcap")
     from lmuav.landing_cli import landing_app

@@ -5,18 +5,17 @@ from __future__ import annotations
 import os
 import sys
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from lmuav.datasets import FlightDataset
 from lmuav.errors import UserError
-from services.gcp_store import exports
-from services.gcp_store.consensus import ConsensusConfig
-from services.gcp_store.store import DEFAULT_DB, ENV_DB, GcpStore, IngestReport, default_db_path
+from services.gcp_store.location import DEFAULT_DB, ENV_DB, default_db_path
+
+if TYPE_CHECKING:  # the store pulls numpy, scipy and pydantic: imported in the commands, so `lmuav --help` is quick
+    from services.gcp_store.store import GcpStore, IngestReport
 
 app = typer.Typer(
     help="GCP store: ingest decode results (MCAP or results.jsonl), list and export control points.",
@@ -36,6 +35,8 @@ DbOption = Annotated[
 
 
 def _open(db: Path | None, must_exist: bool) -> GcpStore:
+    from services.gcp_store.store import GcpStore
+
     path = db or default_db_path()
     if must_exist and not path.exists():
         raise UserError(f"{path}: no GCP store here; fill one with `lmuav gcp ingest` or give --db")
@@ -66,8 +67,13 @@ def ingest_command(
     ] = None,
 ) -> None:
     """Load decode results and telemetry idempotently (a replayed file changes nothing) and update the consensus."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from lmuav.datasets import FlightDataset
     from lmuav.mcaplog import McapFileError
+    from services.gcp_store.consensus import ConsensusConfig
     from services.gcp_store.sources import dataset_messages, find_dataset, mcap_messages, results_messages
+    from services.gcp_store.store import IngestReport
 
     for src in sources:
         if not src.is_file():
@@ -216,6 +222,8 @@ def export_command(
     accuracy_px: Annotated[float, typer.Option(help="mark accuracy written for Pix4D (px)")] = 1.0,
 ) -> None:
     """Write control points with their per-photo pixel observations for photogrammetry software."""
+    from services.gcp_store import exports
+
     if fmt not in exports.FORMATS:
         raise UserError(f"--format {fmt!r}: choose one of {', '.join(exports.FORMATS)}")
     with _open(db, must_exist=True) as store:
@@ -264,6 +272,7 @@ def eval_command(
     db: DbOption = None,
 ) -> None:
     """Control points against the dataset's truth: consensus vs the first accepted single photo."""
+    from lmuav.datasets import FlightDataset
     from services.gcp_store.evaluate import evaluate
 
     ds = FlightDataset.load(dataset, with_truth=True)

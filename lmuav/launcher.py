@@ -23,7 +23,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Annotated, NamedTuple
+from typing import IO, TYPE_CHECKING, Annotated, NamedTuple
 
 import typer
 import zenoh
@@ -32,8 +32,9 @@ from rich.live import Live
 from rich.table import Table
 
 from lmuav.errors import UserError
-from schemas.messages import Heartbeat
-from services.runtime.bus import Bus, load_config, router_endpoint
+
+if TYPE_CHECKING:  # the bus and the messages pull pydantic: imported where used, so `lmuav --help` is quick
+    from schemas.messages import Heartbeat
 
 log = logging.getLogger("lmuav.launcher")
 
@@ -87,6 +88,8 @@ def services_for_role(role: str) -> list[ServiceSpec]:
 
 
 def _config_endpoints(path: Path | None, section: str) -> list[str]:
+    from services.runtime.bus import router_endpoint
+
     if path is None:
         return [router_endpoint()]
     try:
@@ -369,6 +372,9 @@ def register(app: typer.Typer) -> None:
         watch: Annotated[bool, typer.Option("--watch", help="keep the table live until Ctrl-C")] = False,
     ) -> None:
         """A table of every service heard on the bus, from their heartbeats."""
+        from schemas.messages import Heartbeat
+        from services.runtime.bus import Bus, load_config
+
         console = Console()
         if watch:
             board = HeartbeatBoard()

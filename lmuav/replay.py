@@ -13,16 +13,15 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 import zenoh
-from mcap.reader import make_reader
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from lmuav.errors import UserError
-from lmuav.mcaplog import iter_recorded, key_filter
-from services.runtime.bus import Bus, load_config
+
+if TYPE_CHECKING:  # the bus and the MCAP reader pull pydantic: imported where used, so `lmuav --help` is quick
+    from services.runtime.bus import Bus
 
 SYSTEM = zenoh.KeyExpr("system/**")
 
@@ -43,6 +42,10 @@ def _selected(key: str, exprs: list[zenoh.KeyExpr] | None) -> bool:
 
 def count_selected(path: Path, topics: list[str] | None) -> int | None:
     """Messages the replay will send, from the file's summary (None when it has none)."""
+    from mcap.reader import make_reader
+
+    from lmuav.mcaplog import key_filter
+
     exprs = key_filter(topics)
     with open(path, "rb") as f:
         try:
@@ -64,6 +67,8 @@ def replay(
     stop: threading.Event | None = None,
     on_message: Callable[[str], None] | None = None,
 ) -> ReplayReport:
+    from lmuav.mcaplog import iter_recorded, key_filter
+
     if not fast and not speed > 0:
         raise UserError(f"--speed {speed}: must be greater than 0")
     exprs = key_filter(topics)
@@ -107,6 +112,11 @@ def replay_command(
     ] = None,
 ) -> None:
     """Republish a recording onto the bus with its original timing (or scaled, or as fast as possible)."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from lmuav.mcaplog import iter_recorded
+    from services.runtime.bus import Bus, load_config
+
     if not log.is_file():
         raise UserError(f"{log}: no such file")
     selected = [t.strip() for item in topics or [] for t in item.split(",") if t.strip()] or None

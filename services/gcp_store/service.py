@@ -21,7 +21,8 @@ from schemas import keys
 from schemas.base import Message
 from schemas.messages import DecodeResult, GcpObservation, TargetTelemetry
 from services.gcp_store.consensus import ConsensusConfig
-from services.gcp_store.store import DEFAULT_DB, GcpStore, default_db_path
+from services.gcp_store.location import DEFAULT_DB, default_db_path
+from services.gcp_store.store import GcpStore
 from services.runtime.bus import Bus, load_config
 from services.runtime.service import ServiceRunner
 

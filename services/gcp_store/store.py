@@ -14,7 +14,6 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-import os
 import sqlite3
 import time
 from collections import Counter
@@ -33,10 +32,6 @@ from services.gcp_store.consensus import ConsensusConfig, PhotoVote, vote
 from services.gcp_store.grouping import GroupingConfig, PhotoRef, TelemetryTrack, assign_groups
 
 log = logging.getLogger("lmuav.gcp_store")
-
-DEFAULT_DB = "lmuav-gcp.sqlite"
-ENV_DB = "LMUAV_GCP_DB"
-"""Overrides the default database path (``./lmuav-gcp.sqlite``)."""
 
 _V1 = """
 CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
@@ -172,10 +167,6 @@ class ControlPointRow:
     reason: str | None
     link_sequence: str | None
     revision: int
-
-
-def default_db_path() -> Path:
-    return Path(os.environ.get(ENV_DB, DEFAULT_DB))
 
 
 def _digest(message: Message) -> str:
