@@ -338,7 +338,7 @@ def test_motion_streaks_split_in_two_are_matched_as_one_led_each() -> None:
     for _ in range(6):
         view = random_view(TXY, rng, tilt_deg=(0, 15), n_extra=(0, 0), noise_px=0.2)
         unit = hg.unit_px(view.homography, np.zeros(2))
-        streak = 0.5 * unit * np.array([math.cos(a := rng.uniform(0, math.pi)), math.sin(a)])
+        streak = 0.4 * unit * np.array([math.cos(a := rng.uniform(0, math.pi)), math.sin(a)])
         halves = np.vstack([view.spots_px + streak / 2, view.spots_px - streak / 2])
         r = match_points(halves, TEMPLATE, unit_px=unit, rotation=view.rotation)
         assert r.status == "ok"

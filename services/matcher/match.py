@@ -90,7 +90,7 @@ class MatchConfig:
     duplicate_px: float = 0.25
     """Spots whose centroids are closer than this are one spot."""
     collinear_ratio: float = 0.03
-    declutter_units: float = 0.6
+    declutter_units: float = 0.7
     """Spots closer than this many template units (predicted from the prior and pose, else the median
     nearest-neighbour distance) enter the graphs as one point; all take part in the final guided
     matching (0: off, the paper)."""
@@ -433,34 +433,31 @@ def _orientation_factor(txy: np.ndarray, up: np.ndarray, spot_of: np.ndarray) ->
 def _declutter(
     points: np.ndarray, weights: np.ndarray | None, units: float, unit_px: float | None
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Group spots closer than ``units`` template units (the predicted unit, else the median NN distance).
+    """Pair up mutual nearest neighbours closer than ``units`` template units (the predicted unit, else the
+    median nearest-neighbour distance): a motion streak split in two, a glint beside an LED.
 
-    Heaviest first, each spot absorbs the lighter ones within the radius. Returns the
-    heaviest member of each group (to map results back) and the groups' weighted means.
+    Mutual nearest neighbours, not everything within the radius, so the pieces of streaks
+    along an arm pair with their own LED's piece. Returns the heavier member of each pair
+    (to map results back) and the pairs' weighted means; single spots stay as they are.
     """
     d = np.linalg.norm(points[:, None] - points[None], axis=2)
     np.fill_diagonal(d, np.inf)
-    typical = float(np.median(d.min(axis=1)))
+    nearest = d.argmin(axis=1)
+    gap = d[np.arange(len(points)), nearest]
+    typical = float(np.median(gap))
     # a wrong range in the prior must not merge real LEDs: trust the prediction up to twice the typical gap
     radius = units * (min(unit_px, 2.0 * typical) if unit_px is not None else typical)
     w = np.ones(len(points)) if weights is None else np.maximum(np.asarray(weights, float), 1e-9)
-    order = np.argsort(-w, kind="stable")
-    owner = np.full(len(points), -1)
-    heads: list[int] = []
-    for i in order:
-        if owner[i] >= 0:
-            continue
-        owner[i] = i
-        heads.append(int(i))
-        near = (d[i] < radius) & (owner < 0)
-        owner[near] = i
-    heads_arr = np.sort(np.array(heads, dtype=int))
-    if len(heads_arr) == len(points):
-        return heads_arr, points
-    group = np.searchsorted(heads_arr, owner)
-    total = np.bincount(group, w)
-    means = np.column_stack([np.bincount(group, w * points[:, k]) / total for k in range(2)])
-    return heads_arr, means
+    idx = np.arange(len(points))
+    paired = (nearest[nearest] == idx) & (gap < radius)
+    light = paired & ((w < w[nearest]) | ((w == w[nearest]) & (idx > nearest)))
+    heads = idx[~light]
+    means = points[heads].copy()
+    for k, h in enumerate(heads):
+        if paired[h]:
+            j = nearest[h]
+            means[k] = (w[h] * points[h] + w[j] * points[j]) / (w[h] + w[j])
+    return heads, means
 
 
 def clean_spots(points: np.ndarray, duplicate_px: float) -> tuple[np.ndarray, list[str]]:
