@@ -103,6 +103,27 @@ def motor_positions() -> np.ndarray:
     return np.array([MOTOR_RADIUS_M * np.array([math.cos(math.radians(a)), math.sin(math.radians(a))]) for a in ARM_ANGLES_DEG])
 
 
+@dataclass(frozen=True)
+class Conditions:
+    """What is drawn anew for each photo: exposure, white-balance drift, veiling glare, the optics' blur and
+    glare halo, LED brightness, in-camera sharpening and the nuisances."""
+
+    exposure: float
+    wb: np.ndarray
+    """Per-channel gains (B, G, R) of the white-balance drift."""
+    veil: float
+    psf_px: float
+    halo_ratio: float
+    halo_frac: float
+    flux100: float
+    nav_lights: bool
+    glints: int
+    hidden_leds: int
+    motion_blur_px: float
+    sharpen: float
+    blur_angle_deg: float
+
+
 class FlightRenderer:
     """Renders the shots of one flight plan; per-LED brightness spread is a property of the hardware, fixed per flight."""
 
@@ -160,24 +181,7 @@ class FlightRenderer:
         rot = rotation_cam_from_enu(pose.yaw, pose.pitch, pose.roll)
         to_cam = self._local_to_camera(cp, shot)
 
-        # per-frame photographic conditions
-        exposure = float(math.exp(rng.normal(0.0, d.exposure_spread * 0.5)))
-        wb = np.exp(rng.normal(0.0, d.wb_drift, 3)).astype(np.float32)
-        veil = float(rng.uniform(*d.veiling_glare))
-        # the optics' blur shrinks with the image scale, but not below half a pixel (pixel integration)
-        psf = float(rng.uniform(*d.psf_sigma_px)) * max(self.scale, 0.5)
-        halo_ratio = float(rng.uniform(2.5, 4.5))
-        halo_frac = float(rng.uniform(0.08, 0.16))
-        flux100 = float(rng.uniform(*d.led_flux))
-        nuis = {
-            "nav_lights": bool(rng.random() < d.p_nav_lights),
-            "glints": int(rng.integers(1, 5)) if rng.random() < d.p_glints else 0,
-            "hidden_leds": int(rng.integers(1, 4)) if rng.random() < d.p_hidden_leds * min(1.0, 0.4 + shot.off_nadir_deg / 20) else 0,
-            "motion_blur_px": float(rng.uniform(3, 14) * self.scale) if rng.random() < d.p_motion_blur else 0.0,
-        }
-
-        sharpen = float(rng.uniform(0.2, 0.7))  # the camera's unsharp mask (overshoot around bright spots)
-
+        c = self._conditions(shot, rng)
         # ground: the control point's aerial photo at the ground height under the target
         tex_img, tex_gsd = self.textures[cp.texture]
         cam_scene = shot.cam_enu
@@ -188,12 +192,9 @@ class FlightRenderer:
             rotation_deg=cp.texture_rotation_deg,
         )
         ground_z = cp.ground_h - pose.h
-        lut = srgb_gain_lut(exposure * wb, veil)
-        blur_angle = float(rng.uniform(0, 180))
-        kernel = _motion_kernel(nuis["motion_blur_px"], blur_angle)
-        frame = self._background(
-            rot, ground_z, texture, lut, _motion_kernel(nuis["motion_blur_px"] / 2, blur_angle), sharpen
-        )
+        lut = srgb_gain_lut(c.exposure * c.wb, c.veil)
+        kernel = _motion_kernel(c.motion_blur_px, c.blur_angle_deg)
+        frame = self._background(rot, ground_z, texture, lut, _motion_kernel(c.motion_blur_px / 2, c.blur_angle_deg), c.sharpen)
 
         # LEDs: where they are and which can be seen
         led_local = self._body_points(cp, shot, self.template.xy_m(), self.template.led_height_m)
@@ -201,11 +202,11 @@ class FlightRenderer:
         led_px, inside = project_in_view(led_cam, rot, cam)
         origin_px, origin_inside = project_in_view(to_cam(np.zeros((1, 3))), rot, cam)
         range_m = float(np.linalg.norm(to_cam(np.zeros((1, 3)))[0]))
-        hidden = self._hidden_leds(cp, shot, nuis["hidden_leds"])
+        hidden = self._hidden_leds(cp, shot, c.hidden_leds)
         visible = inside & ~hidden
 
         # the target region, rendered in linear light at full resolution
-        roi = self._roi(to_cam, rot, psf * halo_ratio, nuis["motion_blur_px"], led_px, visible)
+        roi = self._roi(to_cam, rot, c.psf_px * c.halo_ratio, c.motion_blur_px, led_px, visible)
         distractors: list[dict] = []
         frame = self.display_noise.apply(frame, rng)
         if roi is not None:
@@ -215,8 +216,7 @@ class FlightRenderer:
             if kernel is not None:
                 clean = cv2.filter2D(clean, -1, kernel)
             frame[y0:y1, x0:x1] = self._render_target(
-                clean, roi, cp, shot, to_cam, rot, led_px, visible, hidden, range_m,
-                exposure, wb, psf, halo_ratio, halo_frac, flux100, nuis, kernel, sharpen, rng, distractors,
+                clean, roi, cp, shot, to_cam, rot, led_px, visible, hidden, range_m, c, kernel, rng, distractors
             )
 
         center = origin_px[0] if origin_inside[0] else None
@@ -244,19 +244,19 @@ class FlightRenderer:
                 "lmuav_tilt_deg": round(math.hypot(shot.target_pitch_deg, shot.target_roll_deg), 2),
                 "gsd_cm": round(100 * range_m / cam.fx, 2),
                 "led_spacing_px": round(self.template.unit_m * cam.fx / max(range_m, 1e-6), 2),
-                "nav_lights": nuis["nav_lights"],
-                "glints": nuis["glints"],
+                "nav_lights": c.nav_lights,
+                "glints": c.glints,
                 "hidden_leds": int(hidden.sum()),
-                "motion_blur_px": round(nuis["motion_blur_px"], 2),
+                "motion_blur_px": round(c.motion_blur_px, 2),
                 "absent_colours": cp.absent_colours,
                 "lacks_colours_by_design": cp.lacks_colours_by_design,
-                "exposure": round(exposure, 3),
-                "wb_drift": [round(float(v), 3) for v in wb[::-1]],
-                "psf_sigma_px": round(psf, 3),
-                "veiling_glare": round(veil, 4),
+                "exposure": round(c.exposure, 3),
+                "wb_drift": [round(float(v), 3) for v in c.wb[::-1]],
+                "psf_sigma_px": round(c.psf_px, 3),
+                "veiling_glare": round(c.veil, 4),
                 "jpeg_quality": self.sensor.jpeg_quality,
                 "noise_sigma_srgb": round(self.sensor.display_sigma(), 2),
-                "sharpening": round(sharpen, 3),
+                "sharpening": round(c.sharpen, 3),
             },
             "camera_true": pose.model_dump(),
             "target_yaw": round(cp.heading_deg, 3),
@@ -265,6 +265,28 @@ class FlightRenderer:
         return frame, truth
 
     # ------------------------------------------------------------------ pieces
+
+    def _conditions(self, shot: Shot, rng: np.random.Generator) -> Conditions:
+        d = self.difficulty
+        exposure = float(math.exp(rng.normal(0.0, d.exposure_spread * 0.5)))
+        wb = np.exp(rng.normal(0.0, d.wb_drift, 3)).astype(np.float32)
+        veil = float(rng.uniform(*d.veiling_glare))
+        # the optics' blur shrinks with the image scale, but not below half a pixel (pixel integration)
+        psf = float(rng.uniform(*d.psf_sigma_px)) * max(self.scale, 0.5)
+        halo_ratio = float(rng.uniform(2.5, 4.5))
+        halo_frac = float(rng.uniform(0.08, 0.16))
+        flux100 = float(rng.uniform(*d.led_flux))
+        nav_lights = bool(rng.random() < d.p_nav_lights)
+        glints = int(rng.integers(1, 5)) if rng.random() < d.p_glints else 0
+        # hiding LEDs behind the hub needs an oblique view
+        p_hidden = d.p_hidden_leds * min(1.0, 0.4 + shot.off_nadir_deg / 20)
+        hidden = int(rng.integers(1, 4)) if rng.random() < p_hidden else 0
+        motion = float(rng.uniform(3, 14) * self.scale) if rng.random() < d.p_motion_blur else 0.0
+        return Conditions(
+            exposure=exposure, wb=wb, veil=veil, psf_px=psf, halo_ratio=halo_ratio, halo_frac=halo_frac, flux100=flux100,
+            nav_lights=nav_lights, glints=glints, hidden_leds=hidden, motion_blur_px=motion,
+            sharpen=float(rng.uniform(0.2, 0.7)), blur_angle_deg=float(rng.uniform(0, 180)),
+        )
 
     def _vignette(self, cam: CameraIntrinsics, x0: int, y0: int, x1: int, y1: int) -> np.ndarray:
         """Relative illumination (linear) over the pixel box [x0:x1, y0:y1] of ``cam``."""
@@ -334,15 +356,14 @@ class FlightRenderer:
         return x0, y0, x1, y1
 
     def _render_target(
-        self, clean, roi, cp, shot, to_cam, rot, led_px, visible, hidden, range_m,
-        exposure, wb, psf, halo_ratio, halo_frac, flux100, nuis, kernel, sharpen, rng, distractors,
+        self, clean, roi, cp, shot, to_cam, rot, led_px, visible, hidden, range_m, c: Conditions, kernel, rng, distractors
     ) -> np.ndarray:
         x0, y0, x1, y1 = roi
         lin = srgb_to_linear(clean)
         h, w = lin.shape[:2]
         # sunlit airframe: irradiance from the ground's brightness (town and dune ground reflects ~25 %), kept
         # within what exposure variation allows so that bright concrete does not make the airframe glow
-        irradiance = float(np.clip(np.median(lin) / 0.25, 0.6 * exposure, 1.5 * exposure)) if lin.size else exposure
+        irradiance = float(np.clip(np.median(lin) / 0.25, 0.6 * c.exposure, 1.5 * c.exposure)) if lin.size else c.exposure
         opaque = np.zeros((h, w), np.float32)
         prop = np.zeros((h, w), np.float32)
         # what hides LEDs at an oblique view: the tall hub (battery, computer, mast) reaching over the far side
@@ -366,15 +387,15 @@ class FlightRenderer:
             opaque = np.maximum(opaque, cov)
         blade_dark = float(rng.uniform(0.15, 0.3))
         lin *= (1 - blade_dark * prop)[..., None]
-        lin = cv2.GaussianBlur(lin, (0, 0), psf)
-        opaque_b = cv2.GaussianBlur(opaque, (0, 0), psf)
+        lin = cv2.GaussianBlur(lin, (0, 0), c.psf_px)
+        opaque_b = cv2.GaussianBlur(opaque, (0, 0), c.psf_px)
 
         emissive = np.zeros_like(lin)
         # relative to the ground's pixel level (an extended source), a point source's energy grows with the
         # focal length in pixels squared (aperture area at a fixed f-number over pixel solid angle): a wide
         # lens or a smaller image (--scale) sees the LEDs dimmer
-        flux_scale = flux100 * exposure * (100.0 / max(range_m, 1.0)) ** 2 * (self.camera.fx / REFERENCE_FX_PX) ** 2
-        psf_px = (psf, psf * halo_ratio, halo_frac)
+        flux_scale = c.flux100 * c.exposure * (100.0 / max(range_m, 1.0)) ** 2 * (self.camera.fx / REFERENCE_FX_PX) ** 2
+        psf_px = (c.psf_px, c.psf_px * c.halo_ratio, c.halo_frac)
         # LED normal (body up) in camera ENU, for the emitters' angular falloff
         normal = to_cam(self._body_points(cp, shot, np.zeros((1, 2)), 1.0))[0] - to_cam(np.zeros((1, 3)))[0]
         led_cam = to_cam(self._body_points(cp, shot, self.template.xy_m(), self.template.led_height_m))
@@ -387,9 +408,9 @@ class FlightRenderer:
             cos_view = max(0.0, float(view @ normal))
             colour = sum(EMITTER_BGR[e] * EMITTER_GAIN[e] * self.led_spread[i, e] for e in SYMBOL_EMITTERS[symbols[i]])
             flux = flux_scale * cos_view**0.8 * (transmission if self.under_prop[i] else 1.0)
-            _splat(emissive, p[0] - x0, p[1] - y0, colour * wb * flux, *psf_px)
+            _splat(emissive, p[0] - x0, p[1] - y0, colour * c.wb * flux, *psf_px)
 
-        if nuis["nav_lights"]:
+        if c.nav_lights:
             # front arms: red left, green right (aviation); rear: white; seen from above only their upper glow
             colours = {0: EMITTER_BGR[1], 1: np.ones(3, np.float32), 2: np.ones(3, np.float32), 3: EMITTER_BGR[0]}
             tips = np.column_stack([motor_positions() * 1.04, np.full(4, -0.02)])
@@ -397,13 +418,13 @@ class FlightRenderer:
             for k in range(4):
                 strength = float(rng.uniform(0.2, 1.0))
                 if depth[k] > 0:
-                    _splat(emissive, px[k, 0] - x0, px[k, 1] - y0, colours[k] * wb * flux_scale * strength, *psf_px)
+                    _splat(emissive, px[k, 0] - x0, px[k, 1] - y0, colours[k] * c.wb * flux_scale * strength, *psf_px)
                     distractors.append({"kind": "nav_light", "px": [round(float(px[k, 0]), 2), round(float(px[k, 1]), 2)]})
-        if nuis["glints"]:
+        if c.glints:
             centre = np.mean([p for p, v in zip(led_px, visible, strict=True) if v] or [[(x0 + x1) / 2, (y0 + y1) / 2]], axis=0)
             r_px = self.template.extent_radius_m() * self.camera.fx / max(range_m, 1.0)
             glints = np.zeros_like(lin)
-            for _ in range(nuis["glints"]):
+            for _ in range(c.glints):
                 a, r = rng.uniform(0, 2 * math.pi), rng.uniform(0.8, 3.0) * r_px
                 gx, gy = centre[0] + r * math.cos(a), centre[1] + r * math.sin(a)
                 tint = np.array([rng.uniform(0.8, 1.0), rng.uniform(0.85, 1.0), 1.0], np.float32)
@@ -420,7 +441,7 @@ class FlightRenderer:
             total *= self._vignette(self.camera, *roi)[..., None]
         total = add_sensor_noise(total, rng, self.sensor)
         # like the camera: clipped, gamma-encoded, then sharpened (its noise too)
-        return _unsharp(linear_to_srgb(total), max(0.5, self.scale), sharpen)
+        return _unsharp(linear_to_srgb(total), max(0.5, self.scale), c.sharpen)
 
 
 def _unsharp(img: np.ndarray, sigma: float, amount: float) -> np.ndarray:
