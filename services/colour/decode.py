@@ -235,11 +235,13 @@ def led_features(matches: NodeMatches, config: FeatureConfig) -> tuple[list[int]
             raise SpotPixelsError(f"LED {led} is matched to spot {spot_index}, but the ROI has {len(roi.spots)} spots")
         matched.append((led, roi.spots[spot_index]))
     spacing = node_spacing_px([(s.x, s.y) for _, s in matched])
+    centroids = np.array([(s.x, s.y) for s in roi.spots], dtype=np.float64).reshape(-1, 2)
     indices, feats = [], []
     for led, spot in matched:
         try:
             if config.mask == "node":
-                pixels = node_pixels(crop, roi.crop_origin, (spot.x, spot.y), spacing, config)
+                others = centroids[np.hypot(centroids[:, 0] - spot.x, centroids[:, 1] - spot.y) > 1e-6]
+                pixels = node_pixels(crop, roi.crop_origin, (spot.x, spot.y), spacing, config, others)
             else:
                 pixels = spot.pixels if spot.pixels else _disc_pixels(spot)
             colour = spot_colour(pixels, crop, roi.crop_origin, config)

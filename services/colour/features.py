@@ -123,10 +123,16 @@ def spot_bgr_pixels(
 
 
 def node_pixels(
-    crop: np.ndarray, crop_origin: tuple[int, int], xy: tuple[float, float], spacing_px: float, config: FeatureConfig
+    crop: np.ndarray,
+    crop_origin: tuple[int, int],
+    xy: tuple[float, float],
+    spacing_px: float,
+    config: FeatureConfig,
+    others: np.ndarray | None = None,
 ) -> np.ndarray:
     """A spot mask re-cut around one matched node: pixels within ``search_radius`` spacings that rise more than
-    ``core_level`` of the way from the local background to the peak. Full-image (x, y), like LightSpot.pixels."""
+    ``core_level`` of the way from the local background to the peak, and that are nearer this node than any of
+    ``others`` (the other light spots, navigation lights and glints included). Full-image (x, y) pixels."""
     h, w = crop.shape[:2]
     cx, cy = xy[0] - crop_origin[0], xy[1] - crop_origin[1]
     radius = max(1.5, config.search_radius * spacing_px)
@@ -140,6 +146,10 @@ def node_pixels(
     ys, xs = np.mgrid[y0:y1, x0:x1]
     dist = np.hypot(xs - cx, ys - cy)
     inside = dist <= radius
+    if others is not None and len(others):
+        near = others[np.hypot(others[:, 0] - xy[0], others[:, 1] - xy[1]) < 2 * radius] - np.asarray(crop_origin)
+        for ox, oy in near:
+            inside &= dist <= np.hypot(xs - ox, ys - oy)
     if not inside.any():
         raise SpotPixelsError(f"node at ({xy[0]:.1f}, {xy[1]:.1f}) has no pixels in the ROI crop")
     band = (dist >= inner) & (dist <= outer)
