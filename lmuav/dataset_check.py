@@ -194,7 +194,7 @@ def _image_size(path: Path, file: str, line: int, key: str, out: _Collector) -> 
         return None
 
 
-def _check_point(pt, w: int | None, h: int | None, file: str, line: int, key: str, out: _Collector) -> None:
+def _check_point(pt: tuple[float, float] | None, w: int | None, h: int | None, file: str, line: int, key: str, out: _Collector) -> None:
     if pt is None or w is None or h is None:
         return
     x, y = pt
@@ -294,7 +294,17 @@ def _check_flight(root: Path, raw: dict, out: _Collector, check_images: bool) ->
             out.add("truth.jsonl", None, "frame", f"{len(missing)} frames have no truth line, e.g. {missing[0]!r}", "warning")
 
 
-def _check_flight_truth(rec: FlightTruth, lineno, frames, telemetry, template, code: CodeConfig, w, h, out) -> None:
+def _check_flight_truth(
+    rec: FlightTruth,
+    lineno: int,
+    frames: dict[str, float],
+    telemetry: dict[str, list[float]],
+    template: LedTemplate | None,
+    code: CodeConfig,
+    w: int,
+    h: int,
+    out: _Collector,
+) -> None:
     f = "truth.jsonl"
     if frames and rec.frame not in frames:
         out.add(f, lineno, "frame", f"{rec.frame!r} is not in frames.jsonl")

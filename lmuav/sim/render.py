@@ -11,6 +11,7 @@ linear light, with shot and read noise, and encoded with the same gamma.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import cv2
@@ -48,6 +49,9 @@ EMITTER_BGR = np.array(
 )
 EMITTER_GAIN = np.array([1.0, 1.1, 0.9], dtype=np.float32)
 SYMBOL_EMITTERS = {0: (0, 1, 2), 1: (0,), 2: (1,), 3: (2,)}  # white lights all three
+
+ToCamera = Callable[[np.ndarray], np.ndarray]
+"""Maps points in the target's local ENU (metres) to the camera's ENU."""
 
 REFERENCE_FX_PX = 6000.0
 """Focal length (pixels) at which the difficulty presets' LED flux is given (the tele camera)."""
@@ -159,7 +163,7 @@ class FlightRenderer:
 
     # ------------------------------------------------------------------ geometry helpers
 
-    def _local_to_camera(self, cp: ControlPoint, shot: Shot):
+    def _local_to_camera(self, cp: ControlPoint, shot: Shot) -> ToCamera:
         """Affine map from the target's local ENU (metres) to the camera's ENU (exact: both are tangent frames)."""
         pose = shot.true_pose
         basis = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
@@ -295,7 +299,7 @@ class FlightRenderer:
         rho2 = (u[None, :] ** 2 * cam.width**2 + v[:, None] ** 2 * cam.height**2) / (cam.width**2 + cam.height**2)
         return (1.0 - self.lens.vignetting * rho2).astype(np.float32)
 
-    def _lateral_chromatic_aberration(self, lin: np.ndarray, roi) -> np.ndarray:
+    def _lateral_chromatic_aberration(self, lin: np.ndarray, roi: tuple[int, int, int, int]) -> np.ndarray:
         """Red imaged slightly larger than green, blue slightly smaller: across the small target region the
         radial offset is a shift, growing linearly from none at the principal point to the preset's value
         at the image corner."""
@@ -307,7 +311,9 @@ class FlightRenderer:
         b, g, r = cv2.split(lin)
         return cv2.merge([_shift(b, -ca * dx, -ca * dy), g, _shift(r, ca * dx, ca * dy)])
 
-    def _background(self, rot, ground_z: float, texture: GroundTexture, lut: np.ndarray, kernel, sharpen: float) -> np.ndarray:
+    def _background(
+        self, rot: np.ndarray, ground_z: float, texture: GroundTexture, lut: np.ndarray, kernel: np.ndarray | None, sharpen: float
+    ) -> np.ndarray:
         """The whole frame's ground at half resolution (exposure, white balance, glare, motion blur), upscaled;
         ``kernel`` is the motion blur at half resolution."""
         cam = self.camera
@@ -339,7 +345,9 @@ class FlightRenderer:
                 hidden[i] = True
         return hidden
 
-    def _roi(self, to_cam, rot, halo_px, blur_px, led_px, visible):
+    def _roi(
+        self, to_cam: ToCamera, rot: np.ndarray, halo_px: float, blur_px: float, led_px: np.ndarray, visible: np.ndarray
+    ) -> tuple[int, int, int, int] | None:
         """Pixel box around the target (airframe, glints near it, the glare halo), or None when outside."""
         ring = to_cam(np.column_stack([_circle(0.0, 0.0, 2.2, 32), np.zeros(32)]))
         px, _ = project_enu(ring, rot, self.camera)
@@ -356,7 +364,21 @@ class FlightRenderer:
         return x0, y0, x1, y1
 
     def _render_target(
-        self, clean, roi, cp, shot, to_cam, rot, led_px, visible, hidden, range_m, c: Conditions, kernel, rng, distractors
+        self,
+        clean: np.ndarray,
+        roi: tuple[int, int, int, int],
+        cp: ControlPoint,
+        shot: Shot,
+        to_cam: ToCamera,
+        rot: np.ndarray,
+        led_px: np.ndarray,
+        visible: np.ndarray,
+        hidden: np.ndarray,
+        range_m: float,
+        c: Conditions,
+        kernel: np.ndarray | None,
+        rng: np.random.Generator,
+        distractors: list[dict],
     ) -> np.ndarray:
         x0, y0, x1, y1 = roi
         lin = srgb_to_linear(clean)

@@ -308,7 +308,14 @@ def plan_flight(
     )
 
 
-def _telemetry(rng, waypoints, t0, t_end, origin, difficulty: Difficulty) -> list[dict]:
+def _telemetry(
+    rng: np.random.Generator,
+    waypoints: list[tuple[float, np.ndarray, float]],
+    t0: float,
+    t_end: float,
+    origin: tuple[float, float, float],
+    difficulty: Difficulty,
+) -> list[dict]:
     """5 Hz link records: true position + a drifting (Ornstein-Uhlenbeck) bias + white noise, some lost."""
     times = np.arange(t0, t_end, 1.0 / TELEMETRY_HZ)
     wt = np.array([w[0] for w in waypoints])
@@ -343,12 +350,21 @@ def _telemetry(rng, waypoints, t0, t_end, origin, difficulty: Difficulty) -> lis
     ]
 
 
-def _pose_from(enu: np.ndarray, yaw: float, pitch: float, roll: float, origin) -> CameraPose:
+def _pose_from(enu: np.ndarray, yaw: float, pitch: float, roll: float, origin: tuple[float, float, float]) -> CameraPose:
     lon, lat, h = enu_to_geodetic(enu, *origin)
     return CameraPose(lon=float(lon), lat=float(lat), h=float(h), yaw=yaw, pitch=pitch, roll=roll)
 
 
-def _shots(rng, cps, origin, camera: CameraIntrinsics, template: LedTemplate, difficulty: Difficulty, per_point: int, strip_az):
+def _shots(
+    rng: np.random.Generator,
+    cps: list[ControlPoint],
+    origin: tuple[float, float, float],
+    camera: CameraIntrinsics,
+    template: LedTemplate,
+    difficulty: Difficulty,
+    per_point: int,
+    strip_az: float,
+) -> list[Shot]:
     """Observer poses: the target at a chosen image point, range and off-nadir angle within the preset; the photos
     of a control point come alternately from the two flight strips it lies between (cross-flight-line)."""
     cross = np.array([math.cos(math.radians(strip_az)), -math.sin(math.radians(strip_az))])
