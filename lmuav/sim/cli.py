@@ -1,4 +1,4 @@
-"""`lmuav sim ...`: the scene simulator's commands (flight here; `landing` registers itself from landing.py)."""
+"""`lmuav sim ...`: the scene simulator's commands (flight: lmuav/sim/flight.py, landing: lmuav/sim/landing.py)."""
 
 from __future__ import annotations
 
