@@ -183,10 +183,10 @@ def iter_recorded(
         f.seek(0)
         if indexed:
             try:
-                for schema, channel, msg in make_reader(f).iter_messages(log_time_order=True):
+                for schema, channel, msg in make_reader(f, validate_crcs=True).iter_messages(log_time_order=True):
                     if _matches(channel.topic, exprs):
                         yield channel.topic, msg.log_time, _decode(path, schema, channel.topic, msg.log_time, msg.data)
-            except (McapError, EOFError, ValueError, OSError, zstandard.ZstdError) as exc:
+            except (McapError, EOFError, ValueError, OSError, KeyError, zstandard.ZstdError) as exc:
                 if isinstance(exc, McapFileError):
                     raise
                 raise McapFileError(f"{path}: damaged MCAP file ({_describe(exc)}); try `lmuav mcap recover {path}`") from exc
@@ -202,7 +202,9 @@ def _iter_unindexed(
     read = 0
     try:
         for record in _scan(f, path):
-            if isinstance(record, Schema):
+            if isinstance(record, DamagedChunk):
+                log.warning("%s: chunk at byte %d skipped: %s", path, record.offset, record.problem)
+            elif isinstance(record, Schema):
                 schemas[record.id] = record
             elif isinstance(record, Channel):
                 channels[record.id] = record
@@ -306,9 +308,35 @@ def _partial_chunk(body: bytes) -> Iterator[Schema | Channel | McapMessage]:
     yield from _read_inner(data, complete=False)
 
 
-def _scan(f: IO[bytes], path: str | Path) -> Iterator[Schema | Channel | McapMessage]:
+@dataclass
+class DamagedChunk:
+    """A complete chunk whose contents are unreadable (bad compressed data, CRC or records)."""
+
+    offset: int
+    problem: str
+
+
+def _read_chunk(chunk: Chunk) -> Iterator[Schema | Channel | McapMessage]:
+    if chunk.compression == "zstd":
+        data = zstandard.decompress(chunk.data, chunk.uncompressed_size)
+    elif chunk.compression == "":
+        data = chunk.data
+    else:
+        raise McapError(f"chunk compression {chunk.compression!r} is not supported")
+    if zlib.crc32(data) != chunk.uncompressed_crc and chunk.uncompressed_crc != 0:
+        raise McapError("a chunk fails its CRC check")
+    return _read_inner(data, complete=True)
+
+
+def _damage(chunks: list[DamagedChunk]) -> str:
+    first = chunks[0]
+    return f"{len(chunks)} damaged chunk(s) skipped, the first at byte {first.offset} ({first.problem})"
+
+
+def _scan(f: IO[bytes], path: str | Path) -> Iterator[Schema | Channel | McapMessage | DamagedChunk]:
     """Schemas, channels and messages of the data section in file order, salvaging the complete
-    records of a chunk cut off by the end of the file, then raising Truncated."""
+    records of a chunk cut off by the end of the file, then raising Truncated. A complete chunk
+    that cannot be read is reported as a DamagedChunk and skipped."""
     if f.read(len(MCAP0_MAGIC)) != MCAP0_MAGIC:
         raise McapFileError(f"{path}: not an MCAP file (no MCAP magic at the start)")
     while True:
@@ -334,16 +362,13 @@ def _scan(f: IO[bytes], path: str | Path) -> Iterator[Schema | Channel | McapMes
             raise Truncated("the file ends inside a record")
         stream = ReadDataStream(io.BytesIO(body))
         if opcode == Opcode.CHUNK:
-            chunk = Chunk.read(stream)
-            if chunk.compression == "zstd":
-                data = zstandard.decompress(chunk.data, chunk.uncompressed_size)
-            elif chunk.compression == "":
-                data = chunk.data
-            else:
-                raise McapError(f"chunk compression {chunk.compression!r} is not supported")
-            if zlib.crc32(data) != chunk.uncompressed_crc and chunk.uncompressed_crc != 0:
-                raise McapError("a chunk fails its CRC check: the file is damaged here")
-            yield from _read_inner(data, complete=True)
+            try:
+                records = list(_read_chunk(Chunk.read(stream)))
+            except (McapError, EOFError, ValueError, struct.error, zstandard.ZstdError) as exc:
+                # the chunk's length was intact, so the records after it can still be read
+                yield DamagedChunk(f.tell() - length - _RECORD_HEAD.size, _describe(exc))
+                continue
+            yield from records
         elif opcode == Opcode.SCHEMA:
             yield Schema.read(stream)
         elif opcode == Opcode.CHANNEL:
@@ -366,10 +391,13 @@ def info(path: str | Path) -> McapInfo:
     result = McapInfo(Path(path), size)
     schemas: dict[int, Schema] = {}
     channels: dict[int, TopicInfo] = {}
+    damaged: list[DamagedChunk] = []
     with _open(path) as f:
         try:
             for record in _scan(f, path):
-                if isinstance(record, Schema):
+                if isinstance(record, DamagedChunk):
+                    damaged.append(record)
+                elif isinstance(record, Schema):
                     schemas[record.id] = record
                 elif isinstance(record, Channel):
                     schema = schemas.get(record.schema_id)
@@ -386,6 +414,9 @@ def info(path: str | Path) -> McapInfo:
         except (McapError, EOFError, ValueError, OSError, KeyError, zstandard.ZstdError) as exc:
             result.complete = False
             result.problem = _describe(exc)
+    if damaged:
+        result.complete = False
+        result.problem = "; ".join(p for p in (_damage(damaged), result.problem) if p)
     return result
 
 
@@ -414,9 +445,12 @@ def recover(source: str | Path, output: str | Path) -> RecoverReport:
         writer.start(profile=PROFILE, library=LIBRARY)
         schema_ids: dict[int, int] = {}
         channel_ids: dict[int, int] = {}
+        damaged: list[DamagedChunk] = []
         try:
             for record in _scan(f, source):
-                if isinstance(record, Schema):
+                if isinstance(record, DamagedChunk):
+                    damaged.append(record)
+                elif isinstance(record, Schema):
                     if record.id not in schema_ids:
                         schema_ids[record.id] = writer.register_schema(record.name, record.encoding, record.data)
                 elif isinstance(record, Channel):
@@ -433,6 +467,8 @@ def recover(source: str | Path, output: str | Path) -> RecoverReport:
                     count += 1
         except (McapError, EOFError, ValueError, OSError, zstandard.ZstdError) as exc:
             problem = _describe(exc)
+        if damaged:
+            problem = "; ".join(p for p in (_damage(damaged), problem) if p)
         writer.finish()
     return RecoverReport(source, output, count, len(channel_ids), problem is None, problem)
 

@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 import jsonschema
+import pytest
 from mcap.reader import make_reader
 
 from lmuav import mcaplog
@@ -181,3 +182,28 @@ def test_a_recording_still_being_written_reads_up_to_its_last_flush(tmp_path: Pa
     assert [m.h for _, _, m in mcaplog.iter_recorded(path)] == [50.0 + i for i in range(10)]
     writer.close()
     assert len(list(mcaplog.iter_recorded(path))) == 11
+
+
+def test_a_damaged_chunk_is_skipped_and_the_chunks_after_it_salvaged(tmp_path: Path) -> None:
+    path = tmp_path / "log.mcap"
+    with mcaplog.McapLogWriter(path, chunk_size=2000) as writer:
+        for i in range(300):
+            writer.write(keys.telemetry("lmuav-1"), _telemetry(i), 10**18 + i)
+    data = bytearray(path.read_bytes())
+    with open(path, "rb") as f:
+        chunks = make_reader(f).get_summary().chunk_indexes
+    assert len(chunks) >= 4
+    bad = chunks[1]
+    middle = bad.chunk_start_offset + bad.chunk_length // 2
+    data[middle:middle + 32] = bytes(b ^ 0xA5 for b in data[middle:middle + 32])
+    damaged = tmp_path / "damaged.mcap"
+    damaged.write_bytes(bytes(data))
+    info = mcaplog.info(damaged)
+    assert not info.complete and "1 damaged chunk(s) skipped" in (info.problem or "")
+    report = mcaplog.recover(damaged, tmp_path / "out.mcap")
+    heights = [m.h for _, _, m in mcaplog.iter_recorded(tmp_path / "out.mcap")]
+    assert len(heights) == report.messages
+    lost = {50.0 + i for i in range(300)} - set(heights)
+    assert 0 < len(lost) < 300 // len(chunks) * 2 and max(heights) == 50.0 + 299  # only that chunk is lost
+    with pytest.raises(mcaplog.McapFileError, match="damaged MCAP file"):  # read through the index
+        list(mcaplog.iter_recorded(damaged))
