@@ -68,23 +68,25 @@ def _num(v: float | None, fmt: str = "{:.3f}") -> str:
 
 def print_spot_summary(summary: dict[str, Any], out: Console = console, title: str = "ROI and light spots") -> None:
     table = Table(title=title)
-    for col in ("group", "frames", "ROI hit", "ROI complete", "recall", "precision", "all found", "centroid med px", "p95 px", "ms med", "ms p95"):
+    for col in ("group", "n", "ROI ok", "recall", "precision", "all LEDs", "err px", "ms"):
         table.add_column(col, justify="left" if col == "group" else "right")
     for name, s in summary.items():
         table.add_row(
             name,
             str(s["frames"]),
-            _pct(s["roi_hit_rate"]),
             _pct(s["roi_complete_rate"]),
             _pct(s["recall"]),
             _pct(s["precision"]),
             _pct(s["all_found_rate"]),
-            _num(s["centroid_median_px"]),
-            _num(s["centroid_p95_px"]),
-            _num(s["ms_roi_spots_median"], "{:.2f}"),
-            _num(s["ms_roi_spots_p95"], "{:.2f}"),
+            _num(s["centroid_median_px"], "{:.2f}"),
+            _num(s["ms_roi_spots_median"], "{:.0f}"),
         )
     out.print(table)
+    out.print(
+        "ROI ok: every visible LED inside the ROI; recall/precision: spots within 0.35 x the smallest LED spacing; "
+        "all LEDs: frames with every LED found; err px: median centroid error; ms: median ROI + spots time. "
+        "--out has the truth-centre hit rate, p95s and decode times."
+    )
 
 
 def eval_spots_command(

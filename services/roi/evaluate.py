@@ -135,12 +135,24 @@ def _ratio(n: int, d: int) -> float | None:
     return n / d if d else None
 
 
-def breakdowns(scores: list[FrameScore], max_range_m: float | None = 150.0) -> dict[str, Any]:
+IDENTITY_TAGS = ("control_point",)
+"""Tags that name a frame's group rather than a condition: not split by."""
+
+
+def breakdowns(scores: list[FrameScore], max_range_m: float | None = 150.0, max_values: int = 8) -> dict[str, Any]:
+    """Summaries overall, up to ``max_range_m``, per range bin and per value of each condition tag
+    (tags with 2 to ``max_values`` distinct values; continuous ones such as exposure are left out)."""
     groups: dict[str, list[FrameScore]] = defaultdict(list)
+    values: dict[str, set] = defaultdict(set)
+    for s in scores:
+        for key, value in s.tags.items():
+            if isinstance(value, (str, int, bool)) or value is None:
+                values[key].add(value)
+    split_by = {k for k, v in values.items() if 2 <= len(v) <= max_values and k not in IDENTITY_TAGS}
     for s in scores:
         groups[f"range {range_bin(s.range_m)}"].append(s)
         for key, value in s.tags.items():
-            if isinstance(value, (str, int, bool)) or value is None:
+            if key in split_by:
                 groups[f"{key}={value}"].append(s)
     out: dict[str, Any] = {"all": summarise(scores)}
     if max_range_m is not None:
