@@ -46,7 +46,9 @@ def chain_specs(vehicles: list[str], record_dir: Path | None) -> list[ServiceSpe
     role = {s.name: s for s in services_for_role("observer")}
     specs = [ROUTER]
     for name in CHAIN:
-        spec = role.get(name) or ServiceSpec(name, f"services.{name}.service")
+        spec = role.get(name)
+        if spec is None:
+            raise UserError(f"the observer role of the launcher has no {name} service (lmuav/launcher.py ROLE_SERVICES)")
         if name == "roi":
             spec = spec._replace(args=(*spec.args, *[a for v in vehicles if v for a in ("--vehicle", v)]))
         specs.append(spec)
