@@ -78,6 +78,17 @@ def test_frames_and_roi_services_over_the_bus(router: str, tmp_path: Path) -> No
         )
         try:
             assert done.wait(30), f"got {len(got)} ROI results"
+            # a frame whose JPEG is cut short: an error result with the reason, and the service goes on
+            bad = make_scene(range_m=40.0, f=1800.0).frame
+            bad = bad.model_copy(update={"frame": "bad.jpg", "image": bad.image[:500]})
+            count = len(got)
+            bus.publish("observer/observer-1/frame", bad)
+            deadline = time.monotonic() + 10
+            while time.monotonic() < deadline and not any(r.frame == "bad.jpg" for r in got[count:]):
+                time.sleep(0.05)
+            errors = [r for r in got[count:] if r.frame == "bad.jpg"]
+            assert errors and errors[0].status == "error" and "truncated JPEG" in errors[0].reason
+            assert roi_proc.poll() is None
         finally:
             for proc in (frames_proc, roi_proc):
                 proc.send_signal(signal.SIGTERM)
