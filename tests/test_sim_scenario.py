@@ -93,3 +93,21 @@ def test_distractors_and_hidden_leds_are_rendered_and_recorded(shared_dir):
             if 2 <= x < cam.width - 2 and 2 <= y < cam.height - 2 and d["kind"] == "glint":
                 assert img[y - 1:y + 2, x - 1:x + 2].max() > 200, d
     assert hidden_seen >= 2
+
+
+def test_telemetry_is_the_antenna_behind_the_lever_arm():
+    """The link sends the GNSS antenna's position; the array origin is the antenna plus the lever arm turned by
+    the heading (what services.roi and services.colour assume)."""
+    from lmuav.geometry import body_to_enu
+
+    data = TEMPLATE.model_dump()
+    data["lever_arm_m"] = (0.05, -0.2, -0.1)
+    template = type(TEMPLATE).model_validate(data)
+    diff = replace(difficulty_preset("easy"), telemetry_bias_m=0.0, telemetry_noise_m=0.0)
+    plan = plan_flight(np.random.default_rng(12), "urban", diff, CAM, template, 3, 1, 2)
+    t = np.array([r["t"] for r in plan.telemetry])
+    for cp in plan.control_points:
+        r = plan.telemetry[int(np.argmin(np.abs(t - (cp.t_arrive + 1.0))))]
+        antenna = geodetic_to_enu(r["lon"], r["lat"], r["h"], cp.lon, cp.lat, cp.h).reshape(3)
+        expect = -body_to_enu([0.05, -0.2], cp.heading_deg, z_body=-0.1).reshape(3)
+        assert np.allclose(antenna, expect, atol=2e-3)

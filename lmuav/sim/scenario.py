@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from lmuav.geometry import camera_matrix, enu_to_geodetic, geodetic_to_enu, rotation_cam_from_enu
+from lmuav.geometry import body_to_enu, camera_matrix, enu_to_geodetic, geodetic_to_enu, rotation_cam_from_enu
 from lmuav.sim.common import project_in_view
 from lmuav.sim.presets import Difficulty
 from schemas.camera import CameraIntrinsics, CameraPose
@@ -295,7 +295,7 @@ def plan_flight(
         prev = cp.enu
     t_end = t + 2.0
 
-    telemetry = _telemetry(rng, waypoints, t0, t_end, origin, difficulty)
+    telemetry = _telemetry(rng, waypoints, t0, t_end, origin, difficulty, template.lever_arm_m)
     shots = _shots(rng, cps, origin, camera, template, difficulty, frames_per_point, az)
     return FlightPlan(
         terrain_name=terrain_name,
@@ -315,8 +315,10 @@ def _telemetry(
     t_end: float,
     origin: tuple[float, float, float],
     difficulty: Difficulty,
+    lever_arm_m: tuple[float, float, float] = (0.0, 0.0, 0.0),
 ) -> list[dict]:
-    """5 Hz link records: true position + a drifting (Ornstein-Uhlenbeck) bias + white noise, some lost."""
+    """5 Hz link records: the GNSS antenna's true position (the array origin less the template's lever arm)
+    + a drifting (Ornstein-Uhlenbeck) bias + white noise, some records lost."""
     times = np.arange(t0, t_end, 1.0 / TELEMETRY_HZ)
     wt = np.array([w[0] for w in waypoints])
     wp = np.array([w[1] for w in waypoints])
@@ -324,6 +326,11 @@ def _telemetry(
     # the heading the LMUAV holds (it turns to the next point's heading while flying there)
     seg = np.clip(np.searchsorted(wt, times, side="right"), 0, len(waypoints) - 1)
     heading = np.array([waypoints[i][2] for i in seg])
+    lever = np.asarray(lever_arm_m, float)
+    if lever.any():
+        for yaw_deg in np.unique(heading):
+            at = heading == yaw_deg
+            pos[at] -= body_to_enu(lever[:2], float(yaw_deg), z_body=lever[2]).reshape(3)
     dt = 1.0 / TELEMETRY_HZ
     a = math.exp(-dt / BIAS_CORRELATION_S)
     sigma = difficulty.telemetry_bias_m * np.array([1.0, 1.0, 1.5])
