@@ -181,6 +181,11 @@ class LandingProfile(BaseModel):
     min_region_px: int = Field(50, ge=1)
     max_region_px: int = Field(80000, ge=1)
     score_threshold: float = Field(0.5, ge=0, le=1)
+    """P(A)·P(B) needed to report the platform (the method: 0.5)."""
+    min_relation_score: float = Field(0.8, ge=0, le=1)
+    """P(B) needed as well. The method has none (0): with six markers, P(A) = 1 lets scattered clutter whose
+    relations half hold reach 0.5; a real platform's relations hold far better (the paper's examples: P(B)
+    of 0.83-1.0), so 0.8 removes such false positives."""
     notes: list[str] = Field(default_factory=list)
 
     @model_validator(mode="after")

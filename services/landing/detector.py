@@ -22,7 +22,7 @@ from schemas.landing_platform import MARKER_CODES, LandingPlatform, LandingProfi
 from schemas.messages import LandingMarker
 from schemas.results import LandingMarkerResult, LandingResultLine
 from services.landing.profile import image_axes, load_profile
-from services.landing.recognize import Geometry, Score, recognise
+from services.landing.recognize import Geometry, Score, accepted, recognise
 from services.landing.segment import ab_lookup_table, segment
 
 LEVELS_LONG_SIDE: tuple[int, ...] = (640, 1024, 1707)
@@ -258,7 +258,7 @@ class LandingDetector:
             pts_img.append(c)
             pts_design.append(self._design_img[r])
         det = LandingDetection(
-            recognized=score.score >= self.profile.score_threshold - 1e-9 and len(group) >= 2,
+            recognized=accepted(score, self.profile) and len(group) >= 2,
             score=score.score, markers=markers, resolution=size, p_a=score.p_a, p_b=score.p_b,
         )
         if len(group) >= 2:

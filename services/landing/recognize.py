@@ -101,6 +101,11 @@ class Score:
     possible: tuple[int, int, int]
 
 
+def accepted(score: Score, profile: LandingProfile) -> bool:
+    """The decision: P(A)·P(B) reaches the threshold (0.5) and P(B) the profile's minimum."""
+    return score.score >= profile.score_threshold - 1e-9 and score.p_b >= profile.min_relation_score - 1e-9
+
+
 def score_group(group: dict[int, int], regions: list[Region], profile: LandingProfile) -> Score:
     """P(A) = tMR / tM (Eq. 5) with tM = 6, P(B) = mean of the area, distance and angle hit rates (Eq. 6)."""
     cents = np.full((6, 2), np.nan)
@@ -201,16 +206,16 @@ def recognise(regions: list[Region], profile: LandingProfile, geometry: Geometry
     ident = identify(regions, profile)
     group = edsga(ident, regions)
     best = _prune(group, score_group(group, regions, profile), regions, profile)
-    if geometry is not None and best[1].score < profile.score_threshold:
+    if geometry is not None and not accepted(best[1], profile):
         seen = {tuple(sorted(group.items()))}
         for g in hypothesis_groups(ident, regions, geometry.centroids, geometry.areas, geometry.unit):
             key = tuple(sorted(g.items()))
             if key in seen:
                 continue
             seen.add(key)
-            s = score_group(g, regions, profile)
-            if s.score > best[1].score:
-                best = _prune(g, s, regions, profile)
+            candidate = _prune(g, score_group(g, regions, profile), regions, profile)
+            if (accepted(candidate[1], profile), candidate[1].score) > (accepted(best[1], profile), best[1].score):
+                best = candidate
     return best[0], best[1], ident
 
 
