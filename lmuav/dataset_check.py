@@ -241,6 +241,9 @@ def _check_flight(root: Path, raw: dict, out: _Collector, check_images: bool) ->
         if rec.frame in frames:
             out.add("frames.jsonl", lineno, "frame", f"{rec.frame!r} is listed twice")
             continue
+        if not math.isfinite(rec.t):
+            out.add("frames.jsonl", lineno, "t", "must be a finite number")
+            continue
         frames[rec.frame] = rec.t
         path = _relative_file(root, rec.frame, "frames.jsonl", lineno, "frame", out)
         if path is not None and check_images:

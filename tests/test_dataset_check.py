@@ -64,6 +64,14 @@ def test_bad_value_type(flight):
     assert msg.startswith("telemetry.jsonl:3: key 'lat':") and "number" in msg
 
 
+def test_nan_time(flight):
+    path = flight / "frames.jsonl"
+    lines = path.read_text().splitlines()
+    lines[0] = lines[0].replace('"t":', '"t":NaN,"was":', 1)
+    path.write_text("\n".join(lines) + "\n")
+    assert _first_error(flight) == "frames.jsonl:1: key 't': must be a finite number"
+
+
 def test_not_json(flight):
     with (flight / "telemetry.jsonl").open("a") as fh:
         fh.write("{not json\n")
