@@ -80,7 +80,7 @@ def test_distractors_and_hidden_leds_are_rendered_and_recorded(shared_dir):
     renderer = FlightRenderer(plan, cam, TEMPLATE, diff, [(load_aerial(p, 4), g * 4) for p, g in photos], rng, 0.5)
     hidden_seen = 0
     for k, shot in enumerate(plan.shots):
-        img, truth = renderer.render(shot, np.random.default_rng(100 + k))
+        img, truth = renderer.render(shot, np.random.default_rng(50 + k))
         tags = truth["tags"]
         assert tags["nav_lights"] and tags["glints"] >= 1
         # hiding needs an oblique view: its chance grows with the off-nadir angle
