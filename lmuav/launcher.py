@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import json
 import logging
 import os
 import signal
@@ -88,14 +89,14 @@ def services_for_role(role: str) -> list[ServiceSpec]:
 
 
 def _config_endpoints(path: Path | None, section: str) -> list[str]:
-    from services.runtime.bus import router_endpoint
+    from services.runtime.bus import load_config, router_endpoint
 
     if path is None:
         return [router_endpoint()]
     try:
-        endpoints = zenoh.Config.from_file(str(path)).get_json(f"{section}/endpoints")
-    except Exception as exc:
-        raise UserError(f"{path}: not a valid Zenoh config: {exc}") from exc
+        endpoints = json.loads(load_config(path).get_json(f"{section}/endpoints"))  # get_json gives JSON text
+    except zenoh.ZError:  # the file is valid but has no such section
+        return []
     if isinstance(endpoints, dict):  # per-mode form {router: [...], peer: [...]}
         endpoints = [e for v in endpoints.values() for e in v]
     return list(endpoints or [])
@@ -283,9 +284,11 @@ def up(
     only: list[str] | None = None,
     log_dir: Path | None = None,
 ) -> None:
+    from services.runtime.bus import load_config
+
     for path in (config, router_config):
-        if path is not None and not path.is_file():
-            raise UserError(f"{path}: Zenoh config file not found")
+        if path is not None:
+            load_config(path)  # a bad file is refused here, not left to crash every service in turn
     if start_router:
         for endpoint in _config_endpoints(router_config, "listen"):
             if _tcp_address(endpoint) is not None and wait_for_endpoint(endpoint, 0.2):

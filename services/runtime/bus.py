@@ -69,12 +69,26 @@ def load_config(path: str | Path | None, endpoint: str | None = None) -> zenoh.C
     if path is None:
         return zenoh.Config.from_json5(json.dumps(client_config(endpoint)))
     path = Path(path)
+    if not path.is_file():
+        raise BusConfigError(f"{path}: Zenoh config file not found" + (" (a directory)" if path.is_dir() else ""))
     try:
         return zenoh.Config.from_file(str(path))
-    except FileNotFoundError as exc:
-        raise BusConfigError(f"{path}: Zenoh config file not found") from exc
     except Exception as exc:  # zenoh raises ZError with the parser's words
-        raise BusConfigError(f"{path}: not a valid Zenoh config: {exc}") from exc
+        raise BusConfigError(f"{path}: not a valid Zenoh config: {zenoh_config_problem(exc)}") from exc
+
+
+def zenoh_config_problem(exc: BaseException) -> str:
+    """Zenoh's config error as one line: where (line, column) and what, without its Rust source location
+    or the JSON5 parser's multi-line excerpt."""
+    text = re.sub(r"\s+at /\S+\.rs:\d+\.?\s*$", "", str(exc).strip())
+    serde = re.search(r'msg: "(.*)", location: Some\(Location \{ line: (\d+), column: (\d+) \}\)', text)
+    if serde:
+        return f"line {serde[2]}, column {serde[3]}: {serde[1]}"
+    pest = re.search(r"-->\s*(\d+):(\d+)", text)
+    what = re.search(r"^\s*=\s*(.+)$", text, re.MULTILINE)
+    if pest and what:
+        return f"line {pest[1]}, column {pest[2]}: {what[1]}"
+    return " ".join(text.split())
 
 
 def _shm_pool_bytes(requested_mb: float, first: int) -> int:

@@ -1,0 +1,63 @@
+"""A user mistake given to a finished command gives one readable error line, exit status 2, no traceback."""
+
+from __future__ import annotations
+
+import socket
+from pathlib import Path
+
+import pytest
+
+from lmuav.launcher import _config_endpoints
+from services.runtime.bus import BusConfigError, load_config
+from tests.conftest import free_port
+
+
+def _one_line_error(code: int, err: str) -> None:
+    assert code == 2 and len(err.strip().splitlines()) == 1 and err.startswith("error:"), err
+    assert "Traceback" not in err and ".rs:" not in err, err
+
+
+@pytest.fixture
+def bad_configs(tmp_path: Path) -> dict[str, Path]:
+    configs = {
+        "malformed": '{mode: "client", connect: {endpoints: [\n',
+        "wrong type": '{"mode": 42}\n',
+        "unknown field": '{mode: "client", bogus: 1}\n',
+    }
+    paths = {}
+    for name, text in configs.items():
+        paths[name] = tmp_path / f"{name.replace(' ', '_')}.json5"
+        paths[name].write_text(text)
+    (tmp_path / "a_dir.json5").mkdir()
+    paths["directory"] = tmp_path / "a_dir.json5"
+    return paths
+
+
+def test_a_bad_zenoh_config_is_one_line_with_line_and_column(bad_configs: dict[str, Path]) -> None:
+    expected = {"malformed": "line 2, column 1", "wrong type": "line 1, column 10", "unknown field": "bogus",
+                "directory": "not found (a directory)"}
+    for name, path in bad_configs.items():
+        with pytest.raises(BusConfigError) as info:
+            load_config(path)
+        text = str(info.value)
+        assert text.startswith(str(path)) and expected[name] in text and "\n" not in text, text
+        assert ".rs:" not in text and "Message {" not in text, text
+
+
+def test_up_refuses_a_bad_config_before_starting_anything(bad_configs: dict[str, Path], lmuav_cli) -> None:
+    for option in ("--config", "--router-config"):
+        for path in bad_configs.values():
+            code, out, err = lmuav_cli("up", "--role", "ground", option, str(path))
+            _one_line_error(code, err)
+            assert "started" not in out + err
+
+
+def test_up_refuses_a_router_config_whose_endpoint_is_busy(tmp_path: Path, lmuav_cli) -> None:
+    port = free_port()
+    config = tmp_path / "router.json5"
+    config.write_text(f'{{mode: "router", listen: {{endpoints: ["tcp/127.0.0.1:{port}"]}}}}\n')
+    assert _config_endpoints(config, "listen") == [f"tcp/127.0.0.1:{port}"]
+    with socket.create_server(("127.0.0.1", port)):
+        code, _, err = lmuav_cli("up", "--role", "ground", "--router-config", str(config))
+    _one_line_error(code, err)
+    assert f"tcp/127.0.0.1:{port}" in err and "already listens" in err
