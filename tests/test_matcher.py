@@ -345,3 +345,20 @@ def test_motion_streaks_split_in_two_are_matched_as_one_led_each() -> None:
         n = len(view.spots_px)
         assert np.array_equal(r.spot_of % n, view.truth_spot_of)
         assert math.dist(r.center_px, view.center_px) < 0.25 * unit
+
+
+def test_a_custom_template_with_four_fold_symmetry() -> None:
+    """Four arms of four LEDs: the data LEDs are symmetric under quarter turns too; nothing assumes 19 LEDs."""
+    from schemas.led_template import LedTemplate
+    from services.matcher.match import template_symmetries_of
+
+    leds = [led.model_dump() for led in TEMPLATE.leds if led.index not in (5, 14)]
+    for k, led in enumerate(leds):
+        led["index"], led["digit"] = k, (k if led["role"] == "data" else None)
+    custom = LedTemplate.model_validate({**TEMPLATE.model_dump(), "name": "x4-17", "leds": leds})
+    assert len(template_symmetries_of(custom)) == 8
+    rng = np.random.default_rng(30)
+    for _ in range(10):
+        view = random_view(custom.xy_units(), rng, n_extra=(0, 4))
+        r = match_points(view.spots_px, custom)
+        assert np.array_equal(r.spot_of, view.truth_spot_of)
