@@ -27,7 +27,7 @@ from schemas import keys
 from schemas.messages import DecodeResult, Heartbeat
 from services.frames.images import FrameImageError, read_image_bytes
 from services.roi.prior import telemetry_from_record
-from services.runtime.bus import ENV_ROUTER, Bus, client_config
+from services.runtime.bus import ENV_ROUTER, Bus, client_config, router_endpoint
 
 CHAIN = ("roi", "matcher", "colour")
 RECORDER_DRAIN_S = 2.0
@@ -86,39 +86,47 @@ def run_over_bus(
     record_dir: Path | None = None,
     frame_timeout_s: float = 60.0,
     start_timeout_s: float = 60.0,
+    connect: bool = False,
 ) -> Iterator[list[DecodeResult]]:
-    """Results of every frame in dataset order, computed by the services over a private bus."""
+    """Results of every frame in dataset order, computed by the services over a private bus.
+
+    With ``connect`` the services already running on the configured router (``lmuav up --role observer``)
+    are used instead of starting private ones.
+    """
     vehicles = dataset_vehicles(dataset)
     n_leds = dataset_template(dataset).n_leds
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = router_endpoint() if connect else f"tcp/127.0.0.1:{_free_port()}"
     previous = os.environ.get(ENV_ROUTER)
     os.environ[ENV_ROUTER] = endpoint  # the services are children: they connect to this router
     log = io.StringIO()
-    launcher = Launcher(chain_specs(vehicles, record_dir), out=log)
+    launcher = None if connect else Launcher(chain_specs(vehicles, record_dir), out=log)
     collector = _Collector()
     bus: Bus | None = None
     stop = threading.Event()
     try:
-        launcher.start()
-        watcher = threading.Thread(target=_watch, args=(launcher, stop), daemon=True)
-        watcher.start()
+        if launcher is not None:
+            launcher.start()
+            threading.Thread(target=_watch, args=(launcher, stop), daemon=True).start()
         bus = Bus(client_config(endpoint), name="decode")
         bus.subscribe(keys.decode(observer), collector.on_decode, DecodeResult)
         bus.subscribe("system/*/heartbeat", collector.on_beat, Heartbeat)
         wanted = set(CHAIN) | ({"recorder"} if record_dir else set())
         if not collector.wait(lambda: wanted <= collector.beats, start_timeout_s):
             missing = ", ".join(sorted(wanted - collector.beats))
+            if connect:
+                raise UserError(f"no heartbeat from {missing} on {endpoint} within {start_timeout_s:.0f} s; start them with `lmuav up --role observer`")
             raise UserError(f"services did not start within {start_timeout_s:.0f} s: {missing}; launcher said: {log.getvalue()[-400:]}")
         if console is not None:
-            console.print(f"bus chain up on {endpoint}: {', '.join(c.spec.name for c in launcher.children)}")
+            console.print(f"bus chain on {endpoint}: {', '.join(sorted(collector.beats & wanted))}")
         yield from _replay(dataset, bus, collector, observer, vehicles, n_leds, frame_timeout_s)
     finally:
         stop.set()
         if bus is not None:
             bus.close()
-        if record_dir is not None:
-            time.sleep(RECORDER_DRAIN_S)  # the recorder writes what is still on its way before it is stopped
-        launcher.stop()
+        if launcher is not None:
+            if record_dir is not None:
+                time.sleep(RECORDER_DRAIN_S)  # the recorder writes what is still on its way before it is stopped
+            launcher.stop()
         if previous is None:
             os.environ.pop(ENV_ROUTER, None)
         else:

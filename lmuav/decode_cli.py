@@ -70,7 +70,8 @@ def decode_command(
     dataset: Annotated[Path, typer.Argument(help="LMUAV flight dataset (shared/spec/dataset.md)")],
     out: Annotated[Path | None, typer.Option("--out", help="results file (default DATASET/results.jsonl)")] = None,
     workers: Annotated[int, typer.Option("--workers", min=0, help="worker processes (0: one per CPU core)")] = 0,
-    bus: Annotated[bool, typer.Option("--bus", help="run over the bus through the roi, matcher and colour services")] = False,
+    bus: Annotated[bool, typer.Option("--bus", help="run over the bus through the roi, matcher and colour services (started privately)")] = False,
+    connect: Annotated[bool, typer.Option("--connect", help="with --bus: use the services already on the router (lmuav up --role observer)")] = False,
     observer: Annotated[str, typer.Option("--observer", help="observer id on the bus")] = "observer-1",
 ) -> None:
     """Decode every frame: ROI -> LED matching -> colours -> verified position; one results line per frame and target.
@@ -81,10 +82,12 @@ def decode_command(
     if not ds.frames:
         raise UserError(f"{dataset / 'frames.jsonl'}: no frames to decode")
     out = out or dataset / "results.jsonl"
+    if connect and not bus:
+        raise UserError("--connect goes with --bus")
     if bus:
         from lmuav.bus_chain import run_over_bus
 
-        batches = run_over_bus(ds, observer=observer, console=console)
+        batches = run_over_bus(ds, observer=observer, console=console, connect=connect)
         label = "decode (bus)"
     else:
         from lmuav.pipeline import ChainConfig, default_workers, run_chain

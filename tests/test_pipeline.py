@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import shutil
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -83,3 +84,19 @@ def test_missing_dataset_is_one_clear_line(tmp_path: Path) -> None:
     proc, _ = _decode(tmp_path / "nope", tmp_path / "r.jsonl")
     assert proc.returncode == 2 and "not a dataset folder" in " ".join(proc.stderr.split())
     assert "Traceback" not in proc.stderr
+
+
+def test_decode_connects_to_services_started_by_lmuav_up(flight: Path, tmp_path: Path, monkeypatch) -> None:
+    from conftest import free_port
+
+    monkeypatch.setenv("LMUAV_ROUTER", f"tcp/127.0.0.1:{free_port()}")
+    up = subprocess.Popen([sys.executable, "-m", "lmuav.cli", "up", "--role", "observer"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        proc, lines = _decode(flight, tmp_path / "up.jsonl", "--bus", "--connect")
+        assert proc.returncode == 0, proc.stderr
+        _check_lines(flight, lines)
+    finally:
+        up.send_signal(signal.SIGINT)
+        up.wait(15)
+    proc, _ = _decode(flight, tmp_path / "none.jsonl", "--connect")
+    assert proc.returncode == 2 and "--connect goes with --bus" in proc.stderr
