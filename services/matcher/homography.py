@@ -63,19 +63,21 @@ def spread_ratio(points: np.ndarray) -> float:
     return math.sqrt(small / big) if big > 0 else 0.0
 
 
-def _normaliser(points: np.ndarray) -> np.ndarray:
+def _centre_scale(points: np.ndarray) -> tuple[np.ndarray, float]:
+    """Hartley normalisation: the centroid and the scale that makes the mean distance from it sqrt(2)."""
     c = points.mean(axis=0)
-    s = math.sqrt(2.0) / max(float(np.mean(np.linalg.norm(points - c, axis=1))), 1e-12)
-    return np.array([[s, 0.0, -s * c[0]], [0.0, s, -s * c[1]], [0.0, 0.0, 1.0]])
+    d = points - c
+    return c, math.sqrt(2.0) / max(float(np.mean(np.sqrt(d[:, 0] ** 2 + d[:, 1] ** 2))), 1e-12)
 
 
 def fit_dlt(template_xy: np.ndarray, image_px: np.ndarray) -> np.ndarray | None:
     """Least-squares homography by the normalised DLT (fast; used inside guided matching)."""
     if len(template_xy) < 4 or spread_ratio(template_xy) < 0.05:
         return None
-    ta, tb = _normaliser(template_xy), _normaliser(image_px)
-    p = apply(ta, template_xy)
-    q = apply(tb, image_px)
+    cp, sp_ = _centre_scale(template_xy)
+    cq, sq = _centre_scale(image_px)
+    p = (template_xy - cp) * sp_
+    q = (image_px - cq) * sq
     n = len(p)
     a = np.zeros((2 * n, 9))
     a[0::2, 0:2], a[0::2, 2] = p, 1.0
@@ -83,7 +85,9 @@ def fit_dlt(template_xy: np.ndarray, image_px: np.ndarray) -> np.ndarray | None:
     a[1::2, 3:5], a[1::2, 5] = p, 1.0
     a[1::2, 6:8], a[1::2, 8] = -q[:, 1:] * p, -q[:, 1]
     h = np.linalg.svd(a)[2][-1].reshape(3, 3)
-    h = np.linalg.inv(tb) @ h @ ta
+    ta = np.array([[sp_, 0.0, -sp_ * cp[0]], [0.0, sp_, -sp_ * cp[1]], [0.0, 0.0, 1.0]])
+    tb_inv = np.array([[1.0 / sq, 0.0, cq[0]], [0.0, 1.0 / sq, cq[1]], [0.0, 0.0, 1.0]])
+    h = tb_inv @ h @ ta
     if not well_conditioned(h) or abs(h[2, 2]) < 1e-12:
         return None
     return h / h[2, 2]
