@@ -78,9 +78,13 @@ def show(
 @app.command()
 def sim() -> None:
     """Run the firmware in simavr behind a pseudo-terminal and print every pattern it shows (Ctrl-C stops)."""
-    build = subprocess.run(["make", "-C", str(FIRMWARE), "all", "sim"], capture_output=True, text=True)
+    try:
+        build = subprocess.run(["make", "-C", str(FIRMWARE), "all", "sim"], capture_output=True, text=True)
+    except FileNotFoundError as exc:
+        raise UserError("firmware build needs `make` (and gcc-avr, avr-libc, libsimavr-dev)") from exc
     if build.returncode != 0:
-        raise UserError(f"firmware build failed (needs gcc-avr, avr-libc, libsimavr-dev): {build.stderr.strip()[-300:]}")
+        last = " | ".join(build.stderr.strip().splitlines()[-3:])
+        raise UserError(f"firmware build failed (needs gcc-avr, avr-libc, libsimavr-dev): {last}")
     proc = subprocess.Popen(
         [str(FIRMWARE / "build" / "ws2812_sim"), str(FIRMWARE / "build" / "lmuav_led.elf"), "--pty"],
         stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,

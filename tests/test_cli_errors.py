@@ -61,3 +61,13 @@ def test_up_refuses_a_router_config_whose_endpoint_is_busy(tmp_path: Path, lmuav
         code, _, err = lmuav_cli("up", "--role", "ground", "--router-config", str(config))
     _one_line_error(code, err)
     assert f"tcp/127.0.0.1:{port}" in err and "already listens" in err
+
+
+def test_led_commands_name_the_port_and_the_problem_in_plain_words(tmp_path: Path, lmuav_cli) -> None:
+    regular = tmp_path / "notes.txt"
+    regular.write_text("not a tty\n")
+    for port, problem in ((tmp_path / "missing", "no such file or directory"), (tmp_path, "is a directory"),
+                          (regular, "not a serial port")):
+        code, _, err = lmuav_cli("led", "status", str(port))
+        _one_line_error(code, err)
+        assert err.strip() == f"error: cannot open {port}: {problem}", err
