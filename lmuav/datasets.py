@@ -52,24 +52,40 @@ def read_json(path: Path, model: type[M]) -> M:
         raise DatasetError(f"{path}: {describe_validation_error(exc)}") from exc
 
 
-def iter_jsonl(path: Path, model: type[M]) -> Iterator[tuple[int, M]]:
-    """(line number, record) for each non-empty line; a bad line raises DatasetError naming it."""
+def iter_jsonl_lenient(path: Path, model: type[M]) -> Iterator[tuple[int, M | None, str | None, dict | None]]:
+    """(line number, record or None, error or None, raw object or None) for each non-empty line.
+
+    One bad line (not JSON, a missing key, NaN in a pose) is reported and the rest still read; only a file
+    that cannot be opened raises DatasetError.
+    """
     try:
         fh = path.open(encoding="utf-8")
     except FileNotFoundError as exc:
         raise DatasetError(f"{path}: file not found") from exc
+    except OSError as exc:
+        raise DatasetError(f"{path}: cannot read: {exc.strerror or exc}") from exc
     with fh:
         for lineno, line in enumerate(fh, start=1):
             if not line.strip():
                 continue
             try:
-                data = json.loads(line)
+                raw = json.loads(line)
             except json.JSONDecodeError as exc:
-                raise DatasetError(f"{path}:{lineno}: not valid JSON: {exc.msg}") from exc
+                yield lineno, None, f"{path}:{lineno}: not valid JSON: {exc.msg}", None
+                continue
             try:
-                yield lineno, model.model_validate(data)
+                yield lineno, model.model_validate(raw), None, raw
             except ValidationError as exc:
-                raise DatasetError(f"{path}:{lineno}: {describe_validation_error(exc)}") from exc
+                yield lineno, None, f"{path}:{lineno}: {describe_validation_error(exc)}", raw if isinstance(raw, dict) else None
+
+
+def iter_jsonl(path: Path, model: type[M]) -> Iterator[tuple[int, M]]:
+    """(line number, record) for each non-empty line; the first bad line raises DatasetError naming it."""
+    for lineno, record, error, _raw in iter_jsonl_lenient(path, model):
+        if error is not None:
+            raise DatasetError(error)
+        assert record is not None
+        yield lineno, record
 
 
 def read_jsonl(path: Path, model: type[M]) -> list[M]:

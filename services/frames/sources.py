@@ -12,7 +12,6 @@ wrong (unreadable or truncated image, missing metadata, a pose with NaN) and goe
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from collections.abc import Iterator
@@ -20,9 +19,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
-from pydantic import ValidationError
 
-from lmuav.datasets import DatasetError, describe_validation_error, read_json
+from lmuav.datasets import DatasetError, iter_jsonl_lenient, read_json
 from schemas.camera import CameraIntrinsics, CameraPose
 from schemas.dataset import FlightManifest, FrameRecord, TelemetryRecord
 from schemas.messages import CameraFrame
@@ -47,30 +45,6 @@ class FrameItem:
     error: str | None = None
 
 
-def read_frame_lines(path: Path) -> Iterator[tuple[int, FrameRecord | None, str | None, dict | None]]:
-    """(line number, record or None, error or None, raw object) for each line of frames.jsonl.
-
-    Unlike lmuav.datasets.read_jsonl one bad line (NaN in a pose, a missing key) does not stop the rest.
-    """
-    try:
-        fh = path.open(encoding="utf-8")
-    except OSError as exc:
-        raise DatasetError(f"{path}: cannot read: {exc.strerror or exc}") from exc
-    with fh:
-        for lineno, line in enumerate(fh, start=1):
-            if not line.strip():
-                continue
-            try:
-                raw = json.loads(line)
-            except json.JSONDecodeError as exc:
-                yield lineno, None, f"{path}:{lineno}: not valid JSON: {exc.msg}", None
-                continue
-            try:
-                yield lineno, FrameRecord.model_validate(raw), None, raw
-            except ValidationError as exc:
-                yield lineno, None, f"{path}:{lineno}: {describe_validation_error(exc)}", raw if isinstance(raw, dict) else None
-
-
 class DatasetFrameSource:
     def __init__(self, root: str | Path, observer: str = "observer-1", pose_sigma_m: float = 0.05, attitude_sigma_deg: float = 1.0) -> None:
         self.root = Path(root)
@@ -84,17 +58,11 @@ class DatasetFrameSource:
         path = self.root / "telemetry.jsonl"
         if not path.exists():
             return
-        with path.open(encoding="utf-8") as fh:
-            for lineno, line in enumerate(fh, start=1):
-                if not line.strip():
-                    continue
-                try:
-                    yield lineno, TelemetryRecord.model_validate_json(line), None
-                except ValidationError as exc:
-                    yield lineno, None, f"{path}:{lineno}: {describe_validation_error(exc)}"
+        for lineno, record, error, _raw in iter_jsonl_lenient(path, TelemetryRecord):
+            yield lineno, record, error
 
     def __iter__(self) -> Iterator[FrameItem]:
-        for index, (_, rec, error, raw) in enumerate(read_frame_lines(self.root / "frames.jsonl")):
+        for index, (_, rec, error, raw) in enumerate(iter_jsonl_lenient(self.root / "frames.jsonl", FrameRecord)):
             if rec is None:
                 name = str(raw.get("frame")) if raw and "frame" in raw else f"frames.jsonl line {index + 1}"
                 t = raw.get("t") if raw and isinstance(raw.get("t"), (int, float)) else None
