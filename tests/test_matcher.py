@@ -263,7 +263,7 @@ def test_match_roi_fills_the_message() -> None:
     [
         ([], "too_few_leds", "0 usable light spots"),
         ([(10.0, 10.0), (20.0, 12.0), (15.0, 30.0)], "too_few_leds", "3 usable light spots"),
-        ([(10.0 + 3 * k, 20.0 + 2 * k) for k in range(19)], "error", "lie on one line"),
+        ([(10.0 + 3 * k, 20.0 + 2 * k) for k in range(19)], "too_few_leds", "lie on one line"),
         ([(10.0, 10.0)] * 19, "too_few_leds", "18 duplicate spots merged"),
         (
             [(math.nan, 1.0)] * 10 + [(5.0, math.inf)] * 10,

@@ -165,7 +165,7 @@ def match_points(
     if m < config.min_spots:
         return PointMatch("too_few_leds", f"{m} usable light spots, at least {config.min_spots} are needed")
     if hg.spread_ratio(all_px) < config.collinear_ratio:
-        return PointMatch("error", f"the {m} light spots lie on one line; no LED layout can be matched to them")
+        return PointMatch("too_few_leds", f"the {m} light spots lie on one line; they cannot be the LED array")
     if config.declutter_units > 0:
         keep, spots_px = _declutter(all_px, weights, config.declutter_units, unit_px)
     else:
