@@ -189,3 +189,23 @@ def test_mavlink_without_fix_or_ellipsoid_height_shows_no_code(caplog: pytest.Lo
     for x in samples:
         core.update(x)
     assert core.wanted.mode == Mode.NO_FIX
+
+
+@pytest.mark.parametrize(
+    ("spec", "problem"),
+    [
+        ("nmea:udp:10.0.0.1:10110", "10.0.0.1 is not a loopback address"),
+        ("mavlink:udpin:0.0.0.0:14550", "0.0.0.0 is not a loopback address"),
+        ("mavlink:tcp:192.168.1.1:5760", "192.168.1.1 is not a loopback address"),
+        ("mavlink:udpbcast:127.255.255.255:14550", "broadcast is not allowed"),
+        ("nmea:serial:/dev/lmuav-missing@115200", "cannot open /dev/lmuav-missing: no such file or directory"),
+    ],
+)
+def test_sources_refuse_addresses_off_loopback_and_name_serial_problems(spec: str, problem: str) -> None:
+    from lmuav.errors import UserError
+
+    with pytest.raises(UserError) as info:
+        open_source(spec)
+    assert str(info.value) == f"{spec}: {problem}" + (
+        " (only 127.0.0.0/8 is allowed)" if "loopback" in problem else
+        " (only 127.0.0.0/8 unicast)" if "broadcast" in problem else "")

@@ -39,7 +39,7 @@ from schemas.optical_code import symbols_of
 log = logging.getLogger("lmuav.telemetry.led")
 
 
-def _port_problem(exc: BaseException) -> str:
+def port_problem(exc: BaseException) -> str:
     """pyserial's open error in plain words (it repeats the port and the errno)."""
     if "Inappropriate ioctl" in str(exc):
         return "not a serial port"
@@ -87,7 +87,7 @@ class LedLink:
         try:
             self._port = serial.serial_for_url(port, baudrate=baud, timeout=0.01, write_timeout=0.5)
         except (serial.SerialException, OSError, ValueError) as exc:
-            raise LedLinkError(f"cannot open {port}: {_port_problem(exc)}") from exc
+            raise LedLinkError(f"cannot open {port}: {port_problem(exc)}") from exc
 
     def close(self) -> None:
         with contextlib.suppress(serial.SerialException, OSError):

@@ -12,6 +12,8 @@ os.environ.setdefault("MAVLINK20", "1")  # alt_ellipsoid and h_acc are MAVLink 2
 from pymavlink import mavutil  # noqa: E402
 
 from schemas.messages import FixQuality  # noqa: E402
+from services.runtime.net import mavlink_url_problem  # noqa: E402
+from services.telemetry.led_driver import port_problem  # noqa: E402
 from services.telemetry.sources import PositionSample, Source, SourceError, register_source, split_baud  # noqa: E402
 
 if mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":  # pymavlink was imported before MAVLINK20 was set
@@ -39,6 +41,9 @@ class MavlinkSource(Source):
     def __init__(self, spec: str, arg: str, geoid_separation_m: float | None = None, **_: object) -> None:
         super().__init__(spec)
         device, baud = split_baud(arg, 57600)
+        problem = mavlink_url_problem(device)
+        if problem:
+            raise SourceError(f"{spec}: {problem}")
         self.geoid_separation_m = geoid_separation_m
         try:
             self.conn = mavutil.mavlink_connection(
@@ -46,7 +51,7 @@ class MavlinkSource(Source):
                 autoreconnect=True,
             )
         except Exception as exc:  # pymavlink raises OSError, SerialException, ValueError... with the cause
-            raise SourceError(f"{spec}: cannot open MAVLink connection: {exc}") from exc
+            raise SourceError(f"{spec}: cannot open MAVLink connection: {port_problem(exc)}") from exc
         self._attitude: tuple[float, float, float, float] | None = None  # yaw, pitch, roll, monotonic time
         self._speed: float | None = None
         self._streams_requested = False

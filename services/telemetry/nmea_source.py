@@ -14,6 +14,8 @@ from dataclasses import dataclass
 import serial
 
 from schemas.messages import FixQuality
+from services.runtime.net import is_loopback
+from services.telemetry.led_driver import port_problem
 from services.telemetry.sources import PositionSample, Source, SourceError, register_source, split_baud
 
 GGA_QUALITY = {
@@ -154,6 +156,8 @@ class NmeaSource(Source):
             self._open_serial(first=True)
         elif transport == "udp":
             host, _, port = where.rpartition(":")
+            if host and not is_loopback(host):
+                raise SourceError(f"{spec}: {host} is not a loopback address (only 127.0.0.0/8 is allowed)")
             try:
                 self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
                 self._sock.bind((host or "127.0.0.1", int(port)))
@@ -171,7 +175,7 @@ class NmeaSource(Source):
                 self.note_once("serial_back", f"serial port {self._port} is back")
         except (serial.SerialException, OSError, ValueError) as exc:
             if first:
-                raise SourceError(f"{self.spec}: cannot open {self._port}: {exc}") from exc
+                raise SourceError(f"{self.spec}: cannot open {self._port}: {port_problem(exc)}") from exc
             self._serial = None
             self._next_open = time.monotonic() + 1.0
 
