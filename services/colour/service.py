@@ -9,61 +9,33 @@ from __future__ import annotations
 
 import argparse
 import logging
-import queue
-import threading
 
 from schemas import keys
-from schemas.led_template import TemplateError, load_template
+from schemas.led_template import LedTemplate, TemplateError, load_template
 from schemas.messages import NodeMatches
 from services.colour.decode import decode_matches
 from services.runtime.bus import Bus, load_config
 from services.runtime.service import ServiceRunner
+from services.runtime.worker import DropOldestWorker
 
 log = logging.getLogger("lmuav.colour")
 
 
-class ColourWorker:
-    """Decodes matches in order on its own thread and publishes each result."""
+class DecodeHandler:
+    """Decodes one set of matches and publishes the result (run by a DropOldestWorker)."""
 
-    def __init__(self, bus: Bus, template, max_queue: int = 8) -> None:
+    def __init__(self, bus: Bus, template: LedTemplate) -> None:
         self.bus, self.template = bus, template
-        self.inbox: queue.Queue[tuple[str, NodeMatches]] = queue.Queue(max_queue)
-        self.stop_event = threading.Event()
-        self.thread = threading.Thread(target=self._run, name="colour-worker", daemon=True)
 
-    def offer(self, key: str, matches: NodeMatches) -> None:
-        while True:
-            try:
-                self.inbox.put_nowait((key, matches))
-                return
-            except queue.Full:
-                try:
-                    self.inbox.get_nowait()
-                    self.bus.count("dropped")
-                except queue.Empty:
-                    pass
-
-    def _run(self) -> None:
-        while not self.stop_event.is_set():
-            try:
-                key, matches = self.inbox.get(timeout=0.1)
-            except queue.Empty:
-                continue
-            observer = key.split("/")[1]
-            result = decode_matches(matches, self.template)
-            self.bus.count(f"decode_{result.status}")
-            if result.accepted:
-                self.bus.count("decode_accepted")
-            if result.status == "error":
-                log.warning("%s (%s): %s", result.frame, result.vehicle, result.reason)
-            self.bus.publish(keys.decode(observer), result)
-
-    def start(self) -> None:
-        self.thread.start()
-
-    def stop(self) -> None:
-        self.stop_event.set()
-        self.thread.join(1.0)
+    def __call__(self, key: str, matches: NodeMatches) -> None:
+        observer = key.split("/")[1]
+        result = decode_matches(matches, self.template)
+        self.bus.count(f"decode_{result.status}")
+        if result.accepted:
+            self.bus.count("decode_accepted")
+        if result.status == "error":
+            log.warning("%s (%s): %s", result.frame, result.vehicle, result.reason)
+        self.bus.publish(keys.decode(observer), result)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -81,7 +53,7 @@ def main(argv: list[str] | None = None) -> int:
     bus = Bus(load_config(args.config), name=args.name)
     runner = ServiceRunner(args.name, "observer", bus)
     runner.install_signal_handlers()
-    worker = ColourWorker(bus, template)
+    worker: DropOldestWorker[NodeMatches] = DropOldestWorker(bus, DecodeHandler(bus, template), "colour-worker")
     worker.start()
     bus.subscribe("observer/*/matches", worker.offer, NodeMatches)
     try:

@@ -11,8 +11,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import queue
-import threading
 
 from schemas import keys
 from schemas.led_template import LedTemplate, TemplateError, load_template
@@ -20,52 +18,26 @@ from schemas.messages import RoiResult
 from services.matcher.match import MatchConfig, match_roi
 from services.runtime.bus import Bus, load_config
 from services.runtime.service import ServiceRunner
+from services.runtime.worker import DropOldestWorker
 
 log = logging.getLogger("lmuav.matcher")
 
 
-class MatchWorker:
-    """Matches ROIs in arrival order on its own thread and publishes each result."""
+class MatchHandler:
+    """Matches one ROI and publishes the result (run by a DropOldestWorker)."""
 
-    def __init__(self, bus: Bus, template: LedTemplate, config: MatchConfig, max_queue: int = 8) -> None:
+    def __init__(self, bus: Bus, template: LedTemplate, config: MatchConfig) -> None:
         self.bus, self.template, self.config = bus, template, config
-        self.inbox: queue.Queue[tuple[str, RoiResult]] = queue.Queue(max_queue)
-        self.stop_event = threading.Event()
-        self.thread = threading.Thread(target=self._run, name="matcher-worker", daemon=True)
 
-    def offer(self, key: str, roi: RoiResult) -> None:
-        while True:
-            try:
-                self.inbox.put_nowait((key, roi))
-                return
-            except queue.Full:
-                try:
-                    self.inbox.get_nowait()
-                    self.bus.count("dropped")
-                except queue.Empty:
-                    pass
-
-    def _run(self) -> None:
-        while not self.stop_event.is_set():
-            try:
-                key, roi = self.inbox.get(timeout=0.1)
-            except queue.Empty:
-                continue
-            observer = key.split("/")[1]
-            matches = match_roi(roi, self.template, config=self.config)
-            self.bus.count(f"match_{matches.status}")
-            if matches.status == "ok" and any(s is None for s in matches.spot_of_led):
-                self.bus.count("match_partial")
-            if matches.status == "error":
-                log.warning("%s (%s): %s", roi.frame, roi.vehicle, matches.reason)
-            self.bus.publish(keys.matches(observer), matches)
-
-    def start(self) -> None:
-        self.thread.start()
-
-    def stop(self) -> None:
-        self.stop_event.set()
-        self.thread.join(1.0)
+    def __call__(self, key: str, roi: RoiResult) -> None:
+        observer = key.split("/")[1]
+        matches = match_roi(roi, self.template, config=self.config)
+        self.bus.count(f"match_{matches.status}")
+        if matches.status == "ok" and any(s is None for s in matches.spot_of_led):
+            self.bus.count("match_partial")
+        if matches.status == "error":
+            log.warning("%s (%s): %s", roi.frame, roi.vehicle, matches.reason)
+        self.bus.publish(keys.matches(observer), matches)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -88,7 +60,7 @@ def main(argv: list[str] | None = None) -> int:
     bus = Bus(load_config(args.config), name=args.name)
     runner = ServiceRunner(args.name, "observer", bus)
     runner.install_signal_handlers()
-    worker = MatchWorker(bus, template, config)
+    worker: DropOldestWorker[RoiResult] = DropOldestWorker(bus, MatchHandler(bus, template, config), "matcher-worker")
     worker.start()
     bus.subscribe("observer/*/roi", worker.offer, RoiResult)
     try:

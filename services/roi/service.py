@@ -12,8 +12,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import queue
-import threading
 
 from schemas import keys
 from schemas.led_template import LedTemplate, TemplateError, load_template
@@ -23,33 +21,27 @@ from services.roi.extract import RoiConfig, extract_roi
 from services.roi.prior import TelemetryHistory
 from services.runtime.bus import Bus, load_config
 from services.runtime.service import ServiceRunner
+from services.runtime.worker import DropOldestWorker
 
 log = logging.getLogger("lmuav.roi")
 
 
 class RoiWorker:
+    """Keeps the telemetry history; frames are queued and processed on a DropOldestWorker thread."""
+
     def __init__(self, bus: Bus, template: LedTemplate, config: RoiConfig, vehicles: list[str], max_queue: int = 4) -> None:
         self.bus, self.template, self.config, self.vehicles = bus, template, config, vehicles
         self.history = TelemetryHistory()
-        self.inbox: queue.Queue[tuple[str, CameraFrame]] = queue.Queue(max_queue)
-        self.stop_event = threading.Event()
-        self.thread = threading.Thread(target=self._run, name="roi-worker", daemon=True)
+        self.worker: DropOldestWorker[CameraFrame] = DropOldestWorker(
+            bus, self.handle_frame, "roi-worker", max_queue, dropped_counter="frames_dropped"
+        )
 
     def on_telemetry(self, _key: str, record: TargetTelemetry) -> None:
         self.history.add(record)
         self.bus.count("telemetry")
 
     def on_frame(self, key: str, frame: CameraFrame) -> None:
-        while True:
-            try:
-                self.inbox.put_nowait((key, frame))
-                return
-            except queue.Full:
-                try:
-                    self.inbox.get_nowait()
-                    self.bus.count("frames_dropped")
-                except queue.Empty:
-                    pass
+        self.worker.offer(key, frame)
 
     def process(self, observer: str, frame: CameraFrame) -> list[RoiResult]:
         config = RoiConfig(**{**self.config.__dict__, "observer": observer})
@@ -74,25 +66,19 @@ class RoiWorker:
             self.bus.count("frames_without_targets")
         return results
 
-    def _run(self) -> None:
-        while not self.stop_event.is_set():
-            try:
-                key, frame = self.inbox.get(timeout=0.1)
-            except queue.Empty:
-                continue
-            observer = key.split("/")[1]
-            for roi in self.process(observer, frame):
-                self.bus.count(f"roi_{roi.status}")
-                if roi.status == "error":
-                    log.warning("%s (%s): %s", roi.frame, roi.vehicle, roi.reason)
-                self.bus.publish(keys.roi(observer), roi)
+    def handle_frame(self, key: str, frame: CameraFrame) -> None:
+        observer = key.split("/")[1]
+        for roi in self.process(observer, frame):
+            self.bus.count(f"roi_{roi.status}")
+            if roi.status == "error":
+                log.warning("%s (%s): %s", roi.frame, roi.vehicle, roi.reason)
+            self.bus.publish(keys.roi(observer), roi)
 
     def start(self) -> None:
-        self.thread.start()
+        self.worker.start()
 
     def stop(self) -> None:
-        self.stop_event.set()
-        self.thread.join(1.0)
+        self.worker.stop()
 
 
 def main(argv: list[str] | None = None) -> int:
