@@ -169,6 +169,24 @@ def test_bad_messages_are_reported_and_nothing_is_lost(tmp_path: Path) -> None:
         assert store.counts()["decode_results"] == 2 and store.counts()["observations"] == 0
 
 
+def test_a_decode_with_a_nan_or_impossible_position_is_rejected_not_a_crash(tmp_path: Path) -> None:
+    seq = encode_position(113.9065789, 29.7940173, 158.57)
+    good = [DecodeResult(frame=f"g{i}", vehicle="v", status="decoded", sequence=seq, check_ok=True, accepted=True,
+                         lon=113.9065789, lat=29.7940173, h=158.57, t=i, center_px=(10, 10)) for i in range(3)]
+    bad = [
+        DecodeResult(frame="nan", vehicle="v", status="decoded", sequence=seq, check_ok=True, lon=math.nan, lat=2, h=3),
+        DecodeResult(frame="inf", vehicle="v", status="decoded", sequence=seq, check_ok=True, lon=1, lat=2, h=math.inf),
+        DecodeResult(frame="far", vehicle="v", status="decoded", sequence=seq, check_ok=True, lon=500, lat=2, h=3),
+    ]
+    with GcpStore(tmp_path / "g.sqlite") as store:
+        report = store.ingest([bad[0], *good, *bad[1:]], "test")
+        assert report.counts["rejected"] == 3
+        assert [p.split(": ")[1] for p in report.problems] == ["v nan", "v inf", "v far"]
+        assert store.counts()["decode_results"] == 6 and store.counts()["observations"] == 3
+        obs = GcpObservation(gcp_id="x", vehicle="v", frame="o1", sequence=seq, t=9, lon=math.nan, lat=2, h=3)
+        assert store.ingest([obs], "test").counts["rejected"] == 1
+
+
 def test_schema_versions_and_migration(tmp_path: Path) -> None:
     from services.gcp_store.store import MIGRATIONS
 

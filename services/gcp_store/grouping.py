@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.cluster.hierarchy import fcluster, linkage
+from scipy.spatial.distance import pdist
 
 from lmuav.geometry import geodetic_to_enu
 
@@ -203,7 +204,8 @@ def _cluster(vehicle: str, photos: list[PhotoRef], track: TelemetryTrack, config
     lat = np.array([q[1] for q in positions])
     enu = geodetic_to_enu(lon, lat, np.zeros_like(lon), float(lon[0]), float(lat[0]), 0.0).reshape(-1, 3)[:, :2]
     labels = (
-        fcluster(linkage(enu, method="single"), t=config.cluster_radius_m, criterion="distance")
+        # condensed distances: an n x 2 array with n = 2 would be read as a distance matrix (and warned about)
+        fcluster(linkage(pdist(enu), method="single"), t=config.cluster_radius_m, criterion="distance")
         if len(located) > 1
         else np.array([1])
     )

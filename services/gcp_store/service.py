@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import logging
 import queue
+import sqlite3
 import time
 from pathlib import Path
 
@@ -22,13 +23,15 @@ from schemas.base import Message
 from schemas.messages import DecodeResult, GcpObservation, TargetTelemetry
 from services.gcp_store.consensus import ConsensusConfig
 from services.gcp_store.location import DEFAULT_DB, default_db_path
-from services.gcp_store.store import GcpStore
+from services.gcp_store.store import GcpStore, IngestReport
 from services.runtime.bus import Bus, load_config
 from services.runtime.service import ServiceRunner
 
 log = logging.getLogger("lmuav.gcp_store.service")
 
 MAX_BATCH = 5000
+STORE_ERRORS = (sqlite3.Error, OSError, UserError)
+"""A full disk, a locked or damaged file: logged and counted, the service keeps running."""
 
 
 class GcpStoreService:
@@ -67,7 +70,17 @@ class GcpStoreService:
         if not batch:
             return
         self._last_write = now
-        report = self.store.ingest(batch, "bus", batch=MAX_BATCH)
+        try:
+            report = self.store.ingest(batch, "bus", batch=MAX_BATCH)
+        except STORE_ERRORS:  # the batch rolled back whole: store what can be stored, one message at a time
+            report = IngestReport()
+            for message in batch:
+                try:
+                    report.merge(self.store.ingest([message], "bus"))
+                except STORE_ERRORS as exc:
+                    log.error("GCP store %s: %s %s not stored: %s", self.store.path, type(message).__name__,
+                              getattr(message, "frame", getattr(message, "t", "")), exc)
+                    self.bus.count("gcp_not_stored")
         for what, n in report.counts.items():
             self.bus.count(f"gcp_{what}", n)
         for line in report.problems:

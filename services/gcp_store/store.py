@@ -14,6 +14,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import math
 import sqlite3
 import time
 from collections import Counter
@@ -175,6 +176,15 @@ def _digest(message: Message) -> str:
 
 def _opt_bool(v: bool | None) -> int | None:
     return None if v is None else int(v)
+
+
+def _position_problem(lon: float, lat: float, h: float) -> str | None:
+    """Why a decoded or observed position cannot be a control point's (NaN, infinite, off the globe)."""
+    if not all(math.isfinite(v) for v in (lon, lat, h)):
+        return f"position ({lon}, {lat}, {h}) is not finite"
+    if not (-180.0 <= lon <= 180.0 and -90.0 <= lat <= 90.0):
+        return f"position lon {lon}, lat {lat} is off the globe"
+    return None
 
 
 class GcpStore:
@@ -347,6 +357,10 @@ class GcpStore:
         except CodeError as exc:
             report.reject(f"{source}: {msg.vehicle} {msg.frame}: {exc}; stored without a vote")
             return
+        problem = _position_problem(msg.lon, msg.lat, msg.h)
+        if problem:
+            report.reject(f"{source}: {msg.vehicle} {msg.frame}: {problem}; stored without a vote")
+            return
         center = msg.center_px
         # a decode of the same photo supersedes an observation message about it: it carries confidences
         self.conn.execute(
@@ -369,6 +383,10 @@ class GcpStore:
             validate_sequence(msg.sequence, DEFAULT_CODE)
         except CodeError as exc:
             report.reject(f"{source}: observation {msg.vehicle} {msg.frame}: {exc}")
+            return
+        problem = _position_problem(msg.lon, msg.lat, msg.h)
+        if problem:
+            report.reject(f"{source}: observation {msg.vehicle} {msg.frame}: {problem}")
             return
         digest = _digest(msg)
         rows = self.conn.execute(
