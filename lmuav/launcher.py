@@ -334,9 +334,11 @@ class HeartbeatBoard:
         now = time.time()
         table = Table(title=f"lmuav services ({time.strftime('%H:%M:%S')})")
         for col in ("service", "role", "host", "pid", "state", "uptime", "last seen", "counters"):
-            table.add_column(col, justify="right" if col in ("pid", "uptime", "last seen") else "left")
+            # counters one per line and never cut: on a narrow terminal they are what gets truncated first
+            table.add_column(col, justify="right" if col in ("pid", "uptime", "last seen") else "left",
+                             overflow="fold" if col == "counters" else "ellipsis", no_wrap=col != "counters")
         for b in self.beats():
-            counters = ", ".join(f"{k}={v}" for k, v in sorted(b.counters.items()))
+            counters = "\n".join(f"{k}={v}" for k, v in sorted(b.counters.items()))
             age = now - b.t
             table.add_row(
                 b.service, b.role, b.host, str(b.pid),

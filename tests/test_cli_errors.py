@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import socket
 from pathlib import Path
 
@@ -71,3 +72,23 @@ def test_led_commands_name_the_port_and_the_problem_in_plain_words(tmp_path: Pat
         code, _, err = lmuav_cli("led", "status", str(port))
         _one_line_error(code, err)
         assert err.strip() == f"error: cannot open {port}: {problem}", err
+
+
+def test_status_table_shows_every_counter_on_a_narrow_terminal() -> None:
+    import time
+
+    from rich.console import Console
+
+    from lmuav.launcher import HeartbeatBoard
+    from schemas.messages import Heartbeat
+
+    board = HeartbeatBoard()
+    counters = {"gcp_control_points": 12, "gcp_rejected": 3, "received": 4567}
+    board.on_beat("system/gcp_store/heartbeat", Heartbeat(service="gcp_store", role="ground", pid=42, t=time.time(),
+                                                          uptime_s=5, counters=counters))
+    console = Console(width=80, record=True, file=io.StringIO())
+    console.print(board.table())
+    text = console.export_text()
+    assert "…" not in text
+    column = "".join(line.rsplit("│", 2)[1].strip() for line in text.splitlines() if line.count("│") >= 3)
+    assert all(f"{k}={v}" in column for k, v in counters.items()), text
