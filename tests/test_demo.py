@@ -27,3 +27,4 @@ def test_demo_runs_the_chain_over_the_bus_and_prints_the_tables(tmp_path: Path) 
         topics = {ch.topic for ch in make_reader(fh).get_summary().channels.values()}
     assert {"observer/observer-1/frame", "observer/observer-1/roi", "observer/observer-1/decode"} <= topics
     assert (out / "eval" / "metrics.json").exists()
+    assert "control points in view" in text and (out / "gcp.sqlite").exists()
