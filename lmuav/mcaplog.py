@@ -440,7 +440,11 @@ def recover(source: str | Path, output: str | Path) -> RecoverReport:
     with _open(source) as f:
         if f.read(len(MCAP0_MAGIC)) != MCAP0_MAGIC:
             raise McapFileError(f"{source}: not an MCAP file (no MCAP magic at the start)")
-    with _open(source) as f, open(output, "wb") as out:
+    try:
+        out_file = open(output, "wb")  # noqa: SIM115 - closed by the with below
+    except OSError as exc:
+        raise UserError(f"{output}: cannot write ({exc.strerror or exc})") from exc
+    with _open(source) as f, out_file as out:
         writer = Writer(out, compression=CompressionType.ZSTD)
         writer.start(profile=PROFILE, library=LIBRARY)
         schema_ids: dict[int, int] = {}

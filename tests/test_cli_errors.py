@@ -92,3 +92,30 @@ def test_status_table_shows_every_counter_on_a_narrow_terminal() -> None:
     assert "…" not in text
     column = "".join(line.rsplit("│", 2)[1].strip() for line in text.splitlines() if line.count("│") >= 3)
     assert all(f"{k}={v}" in column for k, v in counters.items()), text
+
+
+def test_an_output_path_that_cannot_be_written_is_one_line(tmp_path: Path, lmuav_cli) -> None:
+    from lmuav.mcaplog import McapLogWriter
+    from schemas import keys
+    from schemas.messages import TargetTelemetry
+
+    log = tmp_path / "log.mcap"
+    with McapLogWriter(log) as writer:
+        writer.write(keys.telemetry("v"), TargetTelemetry(vehicle="v", t=1, lon=1, lat=2, h=3), 10**18)
+    for out, why in ((tmp_path / "no" / "such" / "dir.out", "No such file or directory"), (tmp_path, "Is a directory")):
+        for args in (["mcap", "recover", str(log), "--out", str(out)], ["replay", str(log), "--to-rerun", str(out)],
+                     ["viz", "--save", str(out)]):
+            code, _, err = lmuav_cli(*args)
+            _one_line_error(code, err)
+            assert f"{out}: cannot write ({why})" in err, (args, err)
+
+
+def test_services_run_alone_give_one_line_for_a_bad_config(bad_configs: dict[str, Path]) -> None:
+    import subprocess
+    import sys
+
+    for module in ("services.recorder.service", "services.viz.service", "services.runtime.router"):
+        done = subprocess.run([sys.executable, "-m", module, "--config", str(bad_configs["malformed"])],
+                              capture_output=True, text=True, timeout=30)
+        assert done.returncode == 2 and done.stderr.startswith("error:"), (module, done.stderr)
+        assert len(done.stderr.strip().splitlines()) == 1 and "line 2, column 1" in done.stderr, (module, done.stderr)

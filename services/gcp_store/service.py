@@ -25,7 +25,7 @@ from services.gcp_store.consensus import ConsensusConfig
 from services.gcp_store.location import DEFAULT_DB, default_db_path
 from services.gcp_store.store import GcpStore, IngestReport
 from services.runtime.bus import Bus, load_config
-from services.runtime.service import ServiceRunner
+from services.runtime.service import ServiceRunner, run_main
 
 log = logging.getLogger("lmuav.gcp_store.service")
 
@@ -133,4 +133,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    run_main(main)

@@ -232,7 +232,10 @@ class GcpStore:
                     if statement:
                         self.conn.execute(statement)
                 self.conn.execute(f"PRAGMA user_version={version}")
-            log.info("%s: schema migrated to version %d", self.path, version)
+            if current > 0:  # a new file is simply created at the latest version
+                log.info("%s: schema migrated to version %d", self.path, version)
+        if current == 0:
+            log.info("%s: new GCP store (schema version %d)", self.path, known)
 
     @contextmanager
     def transaction(self) -> Iterator[sqlite3.Connection]:

@@ -10,7 +10,7 @@ from pathlib import Path
 
 from services.recorder.recorder import Recorder
 from services.runtime.bus import Bus, load_config
-from services.runtime.service import ServiceRunner
+from services.runtime.service import ServiceRunner, run_main
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -53,4 +53,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    run_main(main)

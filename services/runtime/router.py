@@ -11,7 +11,7 @@ import argparse
 import logging
 
 from services.runtime.bus import Bus, load_config, router_config
-from services.runtime.service import ServiceRunner
+from services.runtime.service import ServiceRunner, run_main
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -33,4 +33,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    run_main(main)

@@ -7,10 +7,13 @@ import logging
 import os
 import signal
 import socket
+import sys
 import threading
 import time
 from collections.abc import Callable
+from typing import NoReturn
 
+from lmuav.errors import UserError
 from schemas import keys
 from schemas.messages import Heartbeat, LogLine
 from services.runtime.bus import Bus
@@ -107,3 +110,14 @@ class ServiceRunner:
             logging.getLogger().removeHandler(forward)
             with contextlib.suppress(Exception):  # the session may already be closing
                 self.bus.publish(key, self.heartbeat("stopping"), count=False)
+
+
+def run_main(main: Callable[[], int | None]) -> NoReturn:
+    """``python -m services.<name>.service``: a user mistake (bad option, config file, path) is one line on
+    stderr and exit status 2, never a traceback."""
+    try:
+        code = main()
+    except UserError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        code = 2
+    raise SystemExit(code or 0)

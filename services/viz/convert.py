@@ -9,7 +9,7 @@ import rerun as rr
 
 from lmuav.mcaplog import iter_recorded
 from services.viz.rerun_log import RerunLogger
-from services.viz.service import APPLICATION_ID
+from services.viz.service import APPLICATION_ID, save_to
 
 
 def mcap_to_rrd(
@@ -17,7 +17,7 @@ def mcap_to_rrd(
 ) -> dict[str, int]:
     """Log every (selected) message of the recording to ``rrd_path``; returns counts per message type."""
     rec = rr.RecordingStream(APPLICATION_ID)
-    rec.save(str(rrd_path))
+    save_to(rec, str(rrd_path))
     logger = RerunLogger(rec)
     for key, _log_time_ns, message in iter_recorded(mcap_path, topics):
         logger.log_message(key, message)

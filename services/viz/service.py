@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import logging
 import queue
+import re
 import shutil
 import socket
 import subprocess
@@ -19,7 +20,7 @@ import rerun as rr
 from lmuav.errors import UserError
 from schemas.base import Message
 from services.runtime.bus import Bus, load_config
-from services.runtime.service import ServiceRunner
+from services.runtime.service import ServiceRunner, run_main
 from services.viz.rerun_log import RerunLogger
 
 log = logging.getLogger("lmuav.viz")
@@ -56,12 +57,21 @@ def start_local_server(port: int | None = None) -> tuple[subprocess.Popen, str]:
     raise UserError(f"rerun server did not listen on 127.0.0.1:{port} within 10 s")
 
 
+def save_to(rec: rr.RecordingStream, path: str) -> None:
+    """Send the recording to an .rrd file; a path that cannot be written is a UserError naming it."""
+    try:
+        rec.save(path)
+    except (RuntimeError, OSError) as exc:  # rerun: "Failed to create file: <why> (os error N), path: ..."
+        why = re.search(r"Failed to create file: (.*?)(?: \(os error \d+\))?, path:", str(exc))
+        raise UserError(f"{path}: cannot write ({why[1] if why else exc})") from exc
+
+
 def open_recording(connect: str | None = None, serve: bool = False, save: str | None = None) -> tuple[rr.RecordingStream, subprocess.Popen | None]:
     """A recording stream with exactly one sink; never spawns a viewer."""
     rec = rr.RecordingStream(APPLICATION_ID)
     server = None
     if save:
-        rec.save(save)
+        save_to(rec, save)
     elif serve:
         server, url = start_local_server()
         rec.connect_grpc(url)
@@ -101,7 +111,7 @@ class VizBridge:
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="lmuav-viz", description="stream the bus to rerun")
+    parser = argparse.ArgumentParser(prog="python -m services.viz.service", description="stream the bus to rerun")
     parser.add_argument("--config", help="Zenoh config file")
     sink = parser.add_mutually_exclusive_group()
     sink.add_argument("--connect", help="rerun gRPC URL of a running viewer")
@@ -114,9 +124,10 @@ def main(argv: list[str] | None = None) -> None:
 
 
 def run_viz(config: str | None, connect: str | None, serve: bool, save: str | None, keys: str = "**") -> None:
+    bus_config = load_config(config)  # a bad config fails before a viewer connection waits to flush
     rec, server = open_recording(connect, serve, save)
     bridge = VizBridge(RerunLogger(rec))
-    bus = Bus(load_config(config), name="viz")
+    bus = Bus(bus_config, name="viz")
     runner = ServiceRunner("viz", "ground", bus)
     runner.extra_counters = lambda: {"viz_dropped": bridge.dropped, **{f"viz_{k}": v for k, v in bridge.logger.counts.items()}}
     runner.install_signal_handlers()
@@ -134,4 +145,4 @@ def run_viz(config: str | None, connect: str | None, serve: bool, save: str | No
 
 
 if __name__ == "__main__":
-    main()
+    run_main(main)
