@@ -41,10 +41,11 @@ class ClassifyConfig:
     """'merge': clusters in the hue plane, close ones merged, named one-to-one (codes lacking colours decode);
     'paper': exactly four clusters of the paper's descriptors, one per colour (white by brightness and
     saturation, the others by dominant channel)."""
-    hues_deg: tuple[float, float, float] = (37.0, 178.0, 238.0)
-    """Hue angles of the red, green and blue LEDs as a camera sees them: a WS2812's blue (about 465 nm)
-    excites the green channel too and lands towards cyan, its green towards blue (pure primaries: PURE_HUES_DEG)."""
-    colour_radius: float = 0.12
+    hues_deg: tuple[float, float, float] = (35.0, 169.0, 247.0)
+    """Hue angles of the red, green and blue LEDs as a camera sees them in linear light (medians over the
+    tuning flights): a WS2812's blue (about 465 nm) excites the green channel too and lands towards cyan, its
+    green towards blue (pure primaries: PURE_HUES_DEG)."""
+    colour_radius: float = 0.15
     """Chromaticity distance from the white point at which a spot counts as fully coloured."""
     white_radius: float = 0.45
     """A cluster centre nearer the hue plane's centre than this (in units of colour_radius) is white."""
@@ -181,7 +182,8 @@ def classify_colours(features: np.ndarray, config: ClassifyConfig = ClassifyConf
         symbols = _name_clusters(centres, config)[labels]
 
     present = tuple(sorted(set(symbols.tolist())))
-    colour_centres = {c: space[symbols == c].mean(axis=0) for c in present}
+    # medians: a centre that averaged in its own doubtful members would lean towards them and vouch for them
+    colour_centres = {c: np.median(space[symbols == c], axis=0) for c in present}
     confidence = np.ones(n)
     if len(present) > 1:
         # posterior of the LED's own colour under equal isotropic Gaussians around the colours' centres

@@ -44,6 +44,9 @@ class FeatureConfig:
     background_percentile: float = 25.0
     """Of the band's pixels per channel; the glow of the LED and its neighbours only ever adds light."""
     subtract_background: bool = True
+    linear: bool = True
+    """Describe linear light (sRGB decoded): an LED adds light linearly, and the gamma curve squeezes a
+    bright rim's chromaticity towards white (a green rim at 235/255/245 sRGB is 0.82/1.0/0.91 linear)."""
     mask: str = "node"
     """'node': the mask is re-cut around each matched node at a fraction of the LED spacing, so colours do not
     depend on how the detector drew its masks (merged halos, cores only); 'spot': the detector's own spot
@@ -161,6 +164,12 @@ def node_pixels(
     return np.column_stack([xs[keep] + crop_origin[0], ys[keep] + crop_origin[1]])
 
 
+def srgb_to_linear(srgb: np.ndarray) -> np.ndarray:
+    """sRGB-encoded 0..255 -> linear light 0..1 (IEC 61966-2-1)."""
+    x = np.asarray(srgb, dtype=np.float64) / 255.0
+    return np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4)
+
+
 def colour_features(
     bgr: np.ndarray,
     config: FeatureConfig = FeatureConfig(),
@@ -174,17 +183,22 @@ def colour_features(
     # a clipped channel hides how much light the LED adds in it, so such pixels would bias the hue
     saturated = (bgr >= config.saturated_level).any(axis=1)
     use = bgr[~saturated] if (~saturated).sum() >= config.min_unsaturated_pixels else bgr
-    if background is not None:
-        use = np.clip(use.astype(np.float64) - np.asarray(background, np.float64), 0, 255).astype(np.uint8)
-    rgb = use[:, ::-1].astype(np.float64) / 255.0
+    if config.linear:
+        rgb = srgb_to_linear(use[:, ::-1])
+        if background is not None:
+            rgb = np.clip(rgb - srgb_to_linear(np.asarray(background)[::-1]), 0.0, 1.0)
+    else:
+        if background is not None:
+            use = np.clip(use.astype(np.float64) - np.asarray(background, np.float64), 0, 255).astype(np.uint8)
+        rgb = use[:, ::-1].astype(np.float64) / 255.0
     mean = rgb.mean(axis=0)
     median = np.median(rgb, axis=0)
     chroma = mean / max(mean.sum(), 1e-9)
-    hsv = cv2.cvtColor(use.reshape(-1, 1, 3), cv2.COLOR_BGR2HSV).reshape(-1, 3).astype(np.float64)
-    sat = hsv[:, 1].mean() / 255.0
-    val = hsv[:, 2].mean() / 255.0
+    peak = rgb.max(axis=1)
+    sat = float(np.mean((peak - rgb.min(axis=1)) / np.maximum(peak, 1e-9)))
+    val = float(peak.mean())
     feats = np.concatenate([mean, median, chroma, [sat, val]])
-    return SpotColour(feats, len(use), source, float(saturated.mean()))
+    return SpotColour(feats, len(rgb), source, float(saturated.mean()))
 
 
 def spot_colour(
