@@ -35,6 +35,7 @@ from mcap.writer import MCAP0_MAGIC, CompressionType, Writer
 from lmuav.errors import UserError
 from schemas.base import Message
 from schemas.messages import ALL_MESSAGES
+from services.runtime.bus import parse_key_expr
 
 PROFILE = ""  # no ROS profile: plain JSON messages
 LIBRARY = "lmuav"
@@ -139,13 +140,7 @@ def key_filter(topics: Iterable[str] | None) -> list[zenoh.KeyExpr] | None:
     """Zenoh key expressions from user input; a malformed one is a UserError naming it."""
     if not topics:
         return None
-    exprs = []
-    for t in topics:
-        try:
-            exprs.append(zenoh.KeyExpr(t))
-        except Exception as exc:
-            raise UserError(f"--topics {t!r} is not a valid Zenoh key expression ({exc})") from exc
-    return exprs
+    return [parse_key_expr(t, "--topics") for t in topics]
 
 
 def _decode(path: str | Path, schema: Schema | None, topic: str, log_time: int, data: bytes) -> Message:

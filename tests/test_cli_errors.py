@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pytest
 
+from lmuav.errors import UserError
 from lmuav.launcher import _config_endpoints
 from services.runtime.bus import BusConfigError, load_config
 from tests.conftest import free_port
@@ -119,3 +120,13 @@ def test_services_run_alone_give_one_line_for_a_bad_config(bad_configs: dict[str
                               capture_output=True, text=True, timeout=30)
         assert done.returncode == 2 and done.stderr.startswith("error:"), (module, done.stderr)
         assert len(done.stderr.strip().splitlines()) == 1 and "line 2, column 1" in done.stderr, (module, done.stderr)
+
+
+def test_a_bad_key_expression_is_one_line_naming_the_option(tmp_path: Path, lmuav_cli) -> None:
+    from services.recorder.recorder import Recorder
+
+    code, _, err = lmuav_cli("viz", "--save", str(tmp_path / "v.rrd"), "--keys", "a//b")
+    _one_line_error(code, err)
+    assert "--keys 'a//b' is not a valid Zenoh key expression" in err
+    with pytest.raises(UserError, match="--exclude 'x//y' is not a valid Zenoh key expression"):
+        Recorder(tmp_path, exclude=["x//y"])

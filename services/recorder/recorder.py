@@ -21,6 +21,7 @@ import zenoh
 from lmuav.mcaplog import McapLogWriter
 from schemas.base import WireError
 from schemas.keys import message_for_key
+from services.runtime.bus import parse_key_expr
 
 log = logging.getLogger("lmuav.recorder")
 
@@ -41,7 +42,7 @@ class Recorder:
         self.out_dir = Path(out_dir)
         self.prefix, self.max_bytes, self.flush_s, self.chunk_size = prefix, max_bytes, flush_s, chunk_size
         self.max_backlog_bytes = max_backlog_bytes
-        self.exclude = [zenoh.KeyExpr(e) for e in exclude]
+        self.exclude = [parse_key_expr(e, "--exclude") for e in exclude]
         self.counters: Counter[str] = Counter()
         self.files: list[Path] = []
         self._queue: queue.Queue[object] = queue.Queue()

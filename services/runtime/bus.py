@@ -77,10 +77,23 @@ def load_config(path: str | Path | None, endpoint: str | None = None) -> zenoh.C
         raise BusConfigError(f"{path}: not a valid Zenoh config: {zenoh_config_problem(exc)}") from exc
 
 
+def parse_key_expr(text: str, what: str) -> zenoh.KeyExpr:
+    """A Zenoh key expression from user input; an invalid one is a UserError naming ``what`` gave it."""
+    try:
+        return zenoh.KeyExpr(text)
+    except zenoh.ZError as exc:
+        raise UserError(f"{what} {text!r} is not a valid Zenoh key expression ({zenoh_reason(exc)})") from exc
+
+
+def zenoh_reason(exc: BaseException) -> str:
+    """Zenoh's error text without the Rust source location it ends with."""
+    return " ".join(re.sub(r"\s+at /\S+\.rs:\d+\.?\s*$", "", str(exc).strip()).split())
+
+
 def zenoh_config_problem(exc: BaseException) -> str:
     """Zenoh's config error as one line: where (line, column) and what, without its Rust source location
     or the JSON5 parser's multi-line excerpt."""
-    text = re.sub(r"\s+at /\S+\.rs:\d+\.?\s*$", "", str(exc).strip())
+    text = re.sub(r"\s+at /\S+\.rs:\d+\.?\s*$", "", str(exc).strip())  # not zenoh_reason: keep the lines
     serde = re.search(r'msg: "(.*)", location: Some\(Location \{ line: (\d+), column: (\d+) \}\)', text)
     if serde:
         return f"line {serde[2]}, column {serde[3]}: {serde[1]}"
@@ -258,7 +271,7 @@ class Bus:
                 self.count("handler_errors")
                 log.exception("handler for %s failed", key)
 
-        sub = self.session.declare_subscriber(key_expr, on_sample)
+        sub = self.session.declare_subscriber(parse_key_expr(key_expr, "key expression"), on_sample)
         self._subscribers.append(sub)
         return sub
 
@@ -279,7 +292,7 @@ class Bus:
                 self.count("handler_errors")
                 log.exception("raw handler for %s failed", sample.key_expr)
 
-        sub = self.session.declare_subscriber(key_expr, on_sample)
+        sub = self.session.declare_subscriber(parse_key_expr(key_expr, "key expression"), on_sample)
         self._subscribers.append(sub)
         return sub
 

@@ -19,7 +19,7 @@ import rerun as rr
 
 from lmuav.errors import UserError
 from schemas.base import Message
-from services.runtime.bus import Bus, load_config
+from services.runtime.bus import Bus, load_config, parse_key_expr
 from services.runtime.service import ServiceRunner, run_main
 from services.viz.rerun_log import RerunLogger
 
@@ -124,15 +124,16 @@ def main(argv: list[str] | None = None) -> None:
 
 
 def run_viz(config: str | None, connect: str | None, serve: bool, save: str | None, keys: str = "**") -> None:
-    bus_config = load_config(config)  # a bad config fails before a viewer connection waits to flush
+    bus_config = load_config(config)  # a bad config or key fails before a viewer connection waits to flush
+    parse_key_expr(keys, "--keys")
     rec, server = open_recording(connect, serve, save)
     bridge = VizBridge(RerunLogger(rec))
     bus = Bus(bus_config, name="viz")
     runner = ServiceRunner("viz", "ground", bus)
     runner.extra_counters = lambda: {"viz_dropped": bridge.dropped, **{f"viz_{k}": v for k, v in bridge.logger.counts.items()}}
     runner.install_signal_handlers()
-    bus.subscribe(keys, bridge.offer)
     try:
+        bus.subscribe(keys, bridge.offer)  # inside: a bad --keys still stops the rerun server started above
         runner.run(tick=bridge.drain, tick_s=0.02)
     finally:
         bus.close()
