@@ -218,8 +218,10 @@ def export_command(
     image_paths: Annotated[
         bool, typer.Option("--image-paths", help="image names with their dataset path instead of the file name")
     ] = False,
-    accuracy: Annotated[float, typer.Option(help="position accuracy written for Metashape/Pix4D (m)")] = 0.02,
-    accuracy_px: Annotated[float, typer.Option(help="mark accuracy written for Pix4D (px)")] = 1.0,
+    accuracy: Annotated[
+        float, typer.Option(min=0.0, help="position accuracy written for Metashape/Pix4D (m)")
+    ] = 0.02,
+    accuracy_px: Annotated[float, typer.Option(min=0.0, help="mark accuracy written for Pix4D (px)")] = 1.0,
 ) -> None:
     """Write control points with their per-photo pixel observations for photogrammetry software."""
     from services.gcp_store import exports

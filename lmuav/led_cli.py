@@ -52,7 +52,7 @@ def show(
     port: Port,
     sequence: Annotated[list[str] | None, typer.Argument(help="19 digits, check digit first (spaces allowed)")] = None,
     mode: Annotated[str, typer.Option(help="code, no_fix, standby or off")] = "code",
-    brightness: Annotated[int, typer.Option(min=1, max=255)] = 64,
+    brightness: Annotated[int, typer.Option(min=1, max=255, help="LED brightness, 1-255")] = 64,
 ) -> None:
     """Show a code (or a state) and wait for the ack. The controller falls back to link-lost after 2 s."""
     names = {m.name.lower(): m for m in HOST_MODES}

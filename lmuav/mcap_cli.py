@@ -42,7 +42,7 @@ def recover_command(
     file: Annotated[Path, typer.Argument(help="a truncated or damaged MCAP file")],
     out: Annotated[Path | None, typer.Option("--out", help="new file (default: FILE.recovered.mcap)")] = None,
 ) -> None:
-    """Copy every complete message of a truncated MCAP file into a new valid file."""
+    """Copy every complete message of a truncated or damaged MCAP file into a new valid file."""
     if not file.is_file():
         raise UserError(f"{file}: no such file")
     from lmuav.mcaplog import recover

@@ -130,3 +130,8 @@ def test_a_bad_key_expression_is_one_line_naming_the_option(tmp_path: Path, lmua
     assert "--keys 'a//b' is not a valid Zenoh key expression" in err
     with pytest.raises(UserError, match="--exclude 'x//y' is not a valid Zenoh key expression"):
         Recorder(tmp_path, exclude=["x//y"])
+
+
+def test_gcp_export_refuses_a_negative_accuracy(tmp_path: Path, lmuav_cli) -> None:
+    code, _, err = lmuav_cli("gcp", "export", "--format", "pix4d", "--accuracy", "-1", "--db", str(tmp_path / "g"))
+    assert code == 2 and "--accuracy" in err and not (tmp_path / "pix4d_gcps.csv").exists()
