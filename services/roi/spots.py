@@ -140,28 +140,31 @@ class ClassicalConfig:
     """A spot's peak must stand this far (0..255) above its local background."""
     noise_k: float = 7.0
     """... and this many robust sigmas of the crop's background-free noise."""
-    rel_peak: float = 0.10
-    """... and this fraction of the brightest spot in the crop."""
+    rel_peak: float = 0.65
+    """... and this fraction of the contrast of the template's count of strongest peaks (LEDs are near clipping)."""
     rel_mask: float = 0.25
     """A spot's mask keeps pixels above this fraction of its own contrast."""
     gate_slack: float = 1.4
     """Spots farther than this many array radii (plus two spacings) from the cluster are glints."""
-    max_spot_spacings: float = 0.6
+    max_spot_spacings: float = 0.8
     """A spot wider at half maximum than this many spacings (plus 4 px of blur) is not an LED
     (the body's lights and glare patches are)."""
     coarse_above_px: int = 250_000
     """Crops larger than this are searched coarse to fine: find the array's cluster on a reduced image,
     then detect spots at full resolution in a window around each candidate."""
-    coarse_candidates: int = 3
-    coarse_min_factor: int = 2
+    coarse_candidates: int = 4
+    extra_spot_cost: float = 0.3
+    """How much a spot beyond the template's count (plus two) lowers a candidate window's score."""
+    coarse_spacing_px: float = 6.0
+    """The coarse search reduces the crop so that LEDs are about this far apart (never enlarges it)."""
     prior_weight: float = 0.5
     """Clusters are weighed by exp(-prior_weight * d^2 / (2 sigma^2)) of their distance from the projected prior."""
-    """The coarse search runs on an image reduced at least this much (LED rows still show at 1/2)."""
-    led_fraction: float = 0.78
-    """A spot's brightest pixel must reach this fraction of the ROI's brightest (LEDs are near clipping)."""
-    coarse_led_fraction: float = 0.78
-    """Pixels this close to the ROI's brightest count towards a cluster in the coarse search."""
-    min_blob_ratio: float = 0.12
+    background_spacings: float = 1.6
+    """The local background is a grey opening this many LED spacings (plus 4 px) wide."""
+    nms_spacings: float = 0.45
+    """Peaks closer than this many spacings are one spot (non-maximum suppression window)."""
+    min_blob_ratio: float = 0.4
+    """The weaker curvature of a peak must be at least this fraction of the stronger (edges are ~0)."""
     saturation: int = 250
     """Brightness from which a pixel counts as clipped."""
     plateau_fraction: float = 0.92
@@ -170,7 +173,20 @@ class ClassicalConfig:
     """A plateau longer than this many spacings is no row of LEDs (the longest arm has 5)."""
     min_chroma: float = 40.0
     """Colourfulness (max - min channel) a coloured LED between white ones reaches at least."""
-    """The weaker curvature of a peak must be at least this fraction of the stronger (edges are ~0)."""
+
+
+@dataclass
+class _Peaks:
+    """LED candidates of one crop and the images they came from."""
+
+    xy: np.ndarray
+    strength: np.ndarray
+    keep: np.ndarray
+    smooth: np.ndarray
+    contrast: np.ndarray
+    value: np.ndarray
+    threshold: float
+    spacing: float
 
 
 class ClassicalSpotDetector:
@@ -184,29 +200,31 @@ class ClassicalSpotDetector:
             return []
         h, w = crop_bgr.shape[:2]
         cfg = self.config
+        spacing = self._spacing(scale)
         if h * w <= cfg.coarse_above_px or not scale.array_radius_px:
-            value = brightness(crop_bgr)
-            return self._detect_full(crop_bgr, value, scale, cfg.led_fraction * float(value.max()))
-        # coarse: LED images are a few px wide at every range, so close up (wide spacing) a reduced image still shows them
-        factor = max(cfg.coarse_min_factor, int((scale.spacing_px or cfg.default_spacing_px) / 6.0))
-        value = brightness(crop_bgr)
-        top = float(value.max())
-        # max-pooling keeps an LED's peak (area averaging would dim the small ones below the floor)
-        pooled = cv2.dilate(value, cv2.getStructuringElement(cv2.MORPH_RECT, (factor, factor)), anchor=(0, 0)) if factor > 1 else value
-        value_small = np.ascontiguousarray(pooled[: h - h % factor : factor, : w - w % factor : factor])
+            return self._detect_full(crop_bgr, scale)
+        # coarse: LED images are a few px wide at every range, so close up (wide spacing) a reduced image still
+        # shows them; max-pooling keeps an LED's peak (area averaging would dim the small ones)
+        factor = max(1, int(spacing / cfg.coarse_spacing_px))
+        if factor > 1:
+            pooled = cv2.dilate(crop_bgr, cv2.getStructuringElement(cv2.MORPH_RECT, (factor, factor)), anchor=(0, 0))
+            small = np.ascontiguousarray(pooled[: h - h % factor : factor, : w - w % factor : factor])
+        else:
+            small = crop_bgr
         reduced = SpotScale(
-            spacing_px=(scale.spacing_px or cfg.default_spacing_px) / factor,
+            spacing_px=spacing / factor,
             array_radius_px=scale.array_radius_px / factor,
             expected_spots=scale.expected_spots,
             prior_xy=(scale.prior_xy[0] / factor, scale.prior_xy[1] / factor) if scale.prior_xy else None,
             prior_sigma_px=(scale.prior_sigma_px[0] / factor, scale.prior_sigma_px[1] / factor) if scale.prior_sigma_px else None,
         )
+        peaks = self._peaks(small, reduced)
         best: list[Spot] = []
         best_key = -math.inf
         want = scale.expected_spots or 0
-        for (bx0, by0, bx1, by1), prior_cost in self.candidate_windows(value_small, reduced, cfg.coarse_led_fraction * top):
+        for (bx0, by0, bx1, by1), prior_cost in self.candidate_windows(peaks.xy[peaks.keep], small.shape[:2], reduced):
             x0, y0, x1, y1 = bx0 * factor, by0 * factor, min(w, bx1 * factor), min(h, by1 * factor)
-            spots = self._detect_full(crop_bgr[y0:y1, x0:x1], value[y0:y1, x0:x1], scale, cfg.led_fraction * top)
+            spots = self._detect_full(crop_bgr[y0:y1, x0:x1], scale)
             for spot in spots:
                 spot.x += x0
                 spot.y += y0
@@ -214,120 +232,123 @@ class ClassicalSpotDetector:
                 spot.pixels = spot.pixels + np.array([x0, y0], np.int32)
             # as many spots as the template has LEDs, and no more, near where the prior says
             n = len(spots)
-            key = (min(n, want) if want else n) - 0.1 * max(0, n - want - 6) * bool(want) - prior_cost
+            # extra spots (nav lights, a glint) cost a little, a window full of ground texture more
+            key = (min(n, want) if want else n) - cfg.extra_spot_cost * max(0, n - want - 2) * bool(want) - prior_cost
             if key > best_key:
                 best, best_key = spots, key
-            if want and n >= want:
-                break  # candidates come best first: a window with every LED ends the search
         return best
 
-    def candidate_windows(self, value: np.ndarray, scale: SpotScale, led_floor: float) -> list[tuple[tuple[int, int, int, int], float]]:
-        """Windows around the densest clusters of compact LED-bright blobs, each with its prior cost.
+    def _spacing(self, scale: SpotScale) -> float:
+        spacing = scale.spacing_px if scale.spacing_px and math.isfinite(scale.spacing_px) else self.config.default_spacing_px
+        return float(np.clip(spacing, 1.5, 200.0))
 
-        Blobs are connected pixels at least ``led_floor`` bright and clearly above the local
-        background, small and compact as an LED's image is (edges of bright roofs and cars are long,
-        wide areas are background). A blob's score is how many blobs lie within the array's radius of
-        it, weighed by a gaussian around the projected prior.
+    def candidate_windows(
+        self, xy: np.ndarray, shape: tuple[int, int], scale: SpotScale
+    ) -> list[tuple[tuple[int, int, int, int], float]]:
+        """Windows around the densest clusters of LED-like peaks, each with its prior cost.
+
+        A peak's score is how many peaks lie within the array's radius of it, weighed by a gaussian
+        around the projected prior.
         """
         cfg = self.config
-        h, w = value.shape
-        radius = float(scale.array_radius_px or 0.0)
-        spacing = float(scale.spacing_px or cfg.default_spacing_px)
-        k_bg = _odd(np.clip(1.6 * spacing + 4, 7, 15))
-        background = cv2.morphologyEx(value, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_RECT, (k_bg, k_bg)))
-        bright = cv2.compare(value, led_floor, cv2.CMP_GE) & cv2.compare(cv2.subtract(value, background), cfg.min_contrast * 2, cv2.CMP_GE)
-        n, _, stats, centroids = cv2.connectedComponentsWithStats(bright, connectivity=8)
-        if n <= 1:
-            return []
-        bw, bh, area = stats[1:, 2], stats[1:, 3], stats[1:, 4]
-        max_side = max(3.0, cfg.max_spot_spacings * spacing + 4)
-        # an LED, or a row of LEDs merged at long range (at any angle): narrow, no longer than an arm
-        length = np.hypot(bw, bh)
-        width = area / np.maximum(length, 1.0)
-        compact = (width <= max_side) & (length <= radius + spacing + max_side) & (area >= 2)
-        xy = centroids[1:][compact]
-        leds_in_blob = np.clip(length[compact] / spacing, 1.0, 5.0)
+        h, w = shape
         if len(xy) == 0:
             return []
+        radius = float(scale.array_radius_px or 0.0)
+        spacing = self._spacing(scale)
         px, py = scale.prior_xy or (w / 2.0, h / 2.0)
         sx, sy = scale.prior_sigma_px or (w / 6.0, h / 6.0)
         prior_cost = 0.5 * ((xy[:, 0] - px) / max(sx, 1.0)) ** 2 + 0.5 * ((xy[:, 1] - py) / max(sy, 1.0)) ** 2
         reach = radius + spacing
-        if len(xy) > 4000:  # a pathological crop (noise): keep the blobs nearest the prior
-            keep = np.argsort(prior_cost)[:4000]
-            xy, prior_cost, leds_in_blob = xy[keep], prior_cost[keep], leds_in_blob[keep]
+        if len(xy) > 3000:  # a pathological crop (noise): keep the peaks nearest the prior
+            keep = np.argsort(prior_cost)[:3000]
+            xy, prior_cost = xy[keep], prior_cost[keep]
         d2 = ((xy[:, None, :] - xy[None, :, :]) ** 2).sum(axis=2)
-        counts = ((d2 <= reach**2) * leds_in_blob[None, :]).sum(axis=1)
+        near = d2 <= reach**2
+        counts = near.sum(axis=1).astype(float)
+        if scale.expected_spots:
+            counts = np.minimum(counts, scale.expected_spots + 4)
         score = counts * np.exp(-cfg.prior_weight * prior_cost)
         half = 1.3 * radius + 3 * spacing + 4
         windows: list[tuple[tuple[int, int, int, int], float]] = []
         taken = np.zeros(len(xy), bool)
-        weights = leds_in_blob
         for i in np.argsort(-score):
             if taken[i] or len(windows) >= cfg.coarse_candidates:
                 continue
-            # the best blob may sit at the array's rim: two mean-shift steps move to the cluster's centre
+            # the best peak may sit at the array's rim: two mean-shift steps move to the cluster's centre
             centre = xy[i]
             for _ in range(2):
-                near = ((xy - centre) ** 2).sum(axis=1) <= reach**2
-                centre = (xy[near] * weights[near, None]).sum(axis=0) / weights[near].sum()
+                members = ((xy - centre) ** 2).sum(axis=1) <= reach**2
+                centre = xy[members].mean(axis=0)
             cx, cy = centre
             taken |= d2[i] <= (2 * reach) ** 2
             box = (max(0, int(cx - half)), max(0, int(cy - half)), min(w, int(cx + half) + 1), min(h, int(cy + half) + 1))
             windows.append((box, float(prior_cost[i])))
         return windows
 
-    def _detect_full(self, crop_bgr: np.ndarray, value: np.ndarray, scale: SpotScale, led_floor: float) -> list[Spot]:
+    def _peaks(self, crop_bgr: np.ndarray, scale: SpotScale) -> _Peaks:
+        """LED candidates: maxima of the colour contrast matched-filtered at the spot scale.
+
+        Colour contrast is the largest amount by which any channel exceeds its local background
+        (a grey opening wider than an LED image and narrower than a car): a white, red, green or blue
+        LED stands out on dark and on bright ground alike, broad bright areas and the glare halo do not.
+        """
+        cfg = self.config
+        spacing = self._spacing(scale)
+        k_bg = _odd(np.clip(cfg.background_spacings * spacing + 4, 7, 31))
+        background = cv2.morphologyEx(crop_bgr, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_RECT, (k_bg, k_bg)))
+        value = brightness(crop_bgr)
+        chroma = cv2.subtract(value, cv2.min(cv2.min(crop_bgr[:, :, 0], crop_bgr[:, :, 1]), crop_bgr[:, :, 2]))
+        # a coloured LED on white ground barely exceeds it in any channel, but it is far more colourful
+        chroma_background = cv2.morphologyEx(chroma, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_RECT, (k_bg, k_bg)))
+        contrast = cv2.max(brightness(cv2.subtract(crop_bgr, background)), cv2.subtract(chroma, chroma_background))
+        sigma = float(np.clip(0.18 * spacing, 0.6, 1.5))
+        smooth = cv2.GaussianBlur(contrast.astype(np.float32), (0, 0), sigma)
+        step = max(1, int(math.sqrt(contrast.size / 10_000)))
+        sample = contrast[::step, ::step].ravel()
+        med = float(np.median(sample))
+        noise = 1.4826 * float(np.median(np.abs(sample - med))) + 0.5
+        threshold = max(cfg.min_contrast, med + cfg.noise_k * noise)
+        nb = _odd(max(3.0, cfg.nms_spacings * spacing))
+        local_max = cv2.dilate(smooth, cv2.getStructuringElement(cv2.MORPH_RECT, (nb, nb)))
+        seeds = cv2.compare(smooth, local_max, cv2.CMP_GE) & cv2.compare(smooth, threshold, cv2.CMP_GE)
+        n_seeds, _, _, seed_xy = cv2.connectedComponentsWithStats(seeds, connectivity=8)
+        seed_xy = seed_xy[1:] if n_seeds > 1 else np.zeros((0, 2))
+        max_extent = cfg.max_spot_spacings * spacing + 4
+        plateau_level = min(float(cfg.saturation), cfg.plateau_fraction * float(value.max()))
+        seed_xy, from_plateau = self._plateau_seeds(value, contrast, seed_xy, spacing, max_extent, plateau_level, threshold)
+        chroma_xy = self._chroma_seeds(crop_bgr, value, smooth, seed_xy, spacing, sigma, nb, threshold)
+        seed_xy = np.vstack([seed_xy, chroma_xy])
+        from_plateau = np.r_[from_plateau, np.ones(len(chroma_xy), bool)]
+        seed_ix = np.rint(seed_xy).astype(int).reshape(-1, 2)
+        strength = smooth[seed_ix[:, 1], seed_ix[:, 0]]
+        keep = (from_plateau | self._is_blob(smooth, seed_ix)) & (strength >= threshold)
+        keep &= ~(self._on_bright_body(value, seed_ix, plateau_level, max_extent) & (chroma[seed_ix[:, 1], seed_ix[:, 0]] < cfg.min_chroma))
+        if keep.any():
+            # an LED is among the most contrasted things in the ROI: relative to the template's count of strongest peaks
+            ranked = np.sort(strength[keep])[::-1]
+            ref = float(ranked[min(len(ranked), scale.expected_spots or 19) - 1])
+            keep &= strength >= cfg.rel_peak * ref
+        return _Peaks(seed_xy, strength, keep, smooth, contrast, value, threshold, spacing)
+
+    def _detect_full(self, crop_bgr: np.ndarray, scale: SpotScale) -> list[Spot]:
         cfg = self.config
         if crop_bgr.size == 0:
             return []
-        spacing = scale.spacing_px if scale.spacing_px and math.isfinite(scale.spacing_px) else cfg.default_spacing_px
-        spacing = float(np.clip(spacing, 1.5, 200.0))
-
-        # LED images stay small (a few px) at every range; only their spacing grows as the range shrinks
-        k_bg = _odd(np.clip(1.6 * spacing + 4, 7, 25))
-        background = cv2.morphologyEx(value, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_RECT, (k_bg, k_bg)))
-        contrast = cv2.subtract(value, background)
-
-        sigma = float(np.clip(0.18 * spacing, 0.6, 1.5))
-        smooth = cv2.GaussianBlur(contrast.astype(np.float32), (0, 0), sigma)
-        sample = contrast[:: max(1, contrast.shape[0] // 96), :: max(1, contrast.shape[1] // 96)].ravel()
-        med = float(np.median(sample))
-        noise = 1.4826 * float(np.median(np.abs(sample - med))) + 0.5
-        top = float(smooth.max())
-        threshold = max(cfg.min_contrast, med + cfg.noise_k * noise, cfg.rel_peak * top)
-        if top < threshold:
+        peaks = self._peaks(crop_bgr, scale)
+        spacing = peaks.spacing
+        smooth, contrast, value, seed_xy, seed_peak = peaks.smooth, peaks.contrast, peaks.value, peaks.xy, peaks.strength
+        if not peaks.keep.any():
             return []
-
-        nb = _odd(max(3.0, 0.55 * spacing))
-        local_max = cv2.dilate(smooth, cv2.getStructuringElement(cv2.MORPH_RECT, (nb, nb)))
-        seeds = ((smooth >= local_max) & (smooth >= threshold)).astype(np.uint8)
-        n_seeds, _, _, seed_xy = cv2.connectedComponentsWithStats(seeds, connectivity=8)
-        if n_seeds <= 1:
-            return []
-        seed_xy = seed_xy[1:]
+        threshold = peaks.threshold
         max_extent = cfg.max_spot_spacings * spacing + 4
-        plateau_level = min(float(cfg.saturation), cfg.plateau_fraction * led_floor / cfg.led_fraction)
-        seed_xy, from_plateau = self._plateau_seeds(value, seed_xy, spacing, max_extent, plateau_level)
-        chroma_xy = self._chroma_seeds(crop_bgr, value, seed_xy, spacing, sigma, nb, led_floor)
-        seed_xy = np.vstack([seed_xy, chroma_xy])
-        from_plateau = np.r_[from_plateau, np.ones(len(chroma_xy), bool)]
-        if len(seed_xy) == 0:
-            return []
-        seed_ix = np.rint(seed_xy).astype(int)
-        seed_peak = smooth[seed_ix[:, 1], seed_ix[:, 0]]
-        # an LED is among the brightest things in the ROI: its brightest pixel near the seed must reach the floor
-        seed_max = cv2.dilate(value, cv2.getStructuringElement(cv2.MORPH_RECT, (3, 3)))[seed_ix[:, 1], seed_ix[:, 0]]
-        seed_comp_ok = (seed_max >= led_floor) & (from_plateau | self._is_blob(smooth, seed_ix)) & (seed_peak >= threshold)
-
         low = max(0.5 * cfg.min_contrast, 0.4 * threshold)
         spot_sigma = float(np.clip(0.3 * spacing, 1.0, 3.0))
         r = int(math.ceil(0.5 * max_extent + 2.0))
         h, w = smooth.shape
         log_peak = np.log(np.maximum(seed_peak, 1e-3))
         spots: list[Spot] = []
-        valid = np.flatnonzero(seed_comp_ok)
-        for seed in valid:
+        for seed in np.flatnonzero(peaks.keep):
             sx, sy = seed_xy[seed]
             x0, y0 = max(0, int(sx) - r), max(0, int(sy) - r)
             x1, y1 = min(w, int(sx) + r + 2), min(h, int(sy) + r + 2)
@@ -347,7 +368,7 @@ class ClassicalSpotDetector:
                 continue
             px, py = xx[sel], yy[sel]
             core = patch_smooth[sel] >= 0.5 * seed_peak[seed]
-            if max(np.ptp(px[core]), np.ptp(py[core])) + 1 > max_extent:
+            if 2.0 * math.sqrt(float(core.sum()) / math.pi) > max_extent:
                 continue  # wider at half maximum than an LED image: a body light or a glare patch
             weight = np.maximum(contrast[y0:y1, x0:x1][sel].astype(np.float32) - floor, 0.0)
             if weight.sum() <= 0:
@@ -371,18 +392,18 @@ class ClassicalSpotDetector:
             spots = gate_to_array(spots, cfg.gate_slack * scale.array_radius_px + 2 * spacing)
         return spots
 
-
     def _plateau_seeds(
-        self, value: np.ndarray, seed_xy: np.ndarray, spacing: float, max_extent: float, level: float
+        self, value: np.ndarray, contrast: np.ndarray, seed_xy: np.ndarray, spacing: float, max_extent: float, level: float, threshold: float
     ) -> tuple[np.ndarray, np.ndarray]:
         """Seeds of clipped (or nearly clipped) plateaus, which have no single maximum.
 
         A plateau as narrow as an LED image and no longer than an arm is a row of merged LEDs (long
         range): one seed per spacing along its axis. A plateau wider than an LED (a body light, a glare
         patch) or longer than an arm (a bright edge) gets none, and the maxima inside it are dropped.
+        Only pixels standing above their background count: clipped ground is no plateau.
         Returns (seeds, from_plateau flags).
         """
-        sat = cv2.compare(value, level, cv2.CMP_GE)
+        sat = cv2.compare(value, level, cv2.CMP_GE) & cv2.compare(contrast, threshold, cv2.CMP_GE)
         n, labels, stats, _ = cv2.connectedComponentsWithStats(sat, connectivity=8)
         keep = np.ones(len(seed_xy), bool)
         ix = np.rint(seed_xy).astype(int)
@@ -416,8 +437,19 @@ class ClassicalSpotDetector:
         seeds[:, 1] = np.clip(seeds[:, 1], 0, h - 1)
         return seeds, flags
 
+    def _on_bright_body(self, value: np.ndarray, seed_ix: np.ndarray, level: float, max_extent: float) -> np.ndarray:
+        """Seeds on the rim of a clipped object much wider than an LED image (a body light, a white car):
+        the opening leaves contrast along such a rim, but no LED is there."""
+        if len(seed_ix) == 0:
+            return np.zeros(0, bool)
+        clipped = cv2.compare(value, level, cv2.CMP_GE)
+        bulk = cv2.erode(clipped, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (_odd(2 * max_extent),) * 2))
+        reach = _odd(2 * max_extent + 3)
+        near_bulk = cv2.dilate(bulk, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (reach, reach)))
+        return near_bulk[seed_ix[:, 1], seed_ix[:, 0]] > 0
+
     def _chroma_seeds(
-        self, crop_bgr: np.ndarray, value: np.ndarray, seed_xy: np.ndarray, spacing: float, sigma: float, nb: int, led_floor: float
+        self, crop_bgr: np.ndarray, value: np.ndarray, contrast_smooth: np.ndarray, seed_xy: np.ndarray, spacing: float, sigma: float, nb: int, threshold: float
     ) -> np.ndarray:
         """Seeds of coloured LEDs that are no brightness maximum: a red or blue LED between two clipped
         white neighbours is a saddle of brightness but a peak of colourfulness (max - min channel)."""
@@ -426,8 +458,7 @@ class ClassicalSpotDetector:
         chroma = cv2.subtract(value, cv2.min(cv2.min(crop_bgr[:, :, 0], crop_bgr[:, :, 1]), crop_bgr[:, :, 2]))
         smooth = cv2.GaussianBlur(chroma.astype(np.float32), (0, 0), sigma)
         local_max = cv2.dilate(smooth, cv2.getStructuringElement(cv2.MORPH_RECT, (nb, nb)))
-        near_bright = cv2.dilate(value, cv2.getStructuringElement(cv2.MORPH_RECT, (3, 3))) >= led_floor
-        peaks = (smooth >= local_max) & (smooth >= self.config.min_chroma) & near_bright
+        peaks = (smooth >= local_max) & (smooth >= self.config.min_chroma) & (contrast_smooth >= threshold)
         n, _, _, xy = cv2.connectedComponentsWithStats(peaks.astype(np.uint8), connectivity=8)
         xy = xy[1:]
         if len(xy) == 0:
