@@ -137,9 +137,16 @@ def sequence_of(symbols: list[int] | tuple[int, ...] | bytes, config: CodeConfig
     return sequence
 
 
+_COLOUR_LETTERS = str.maketrans("WRGBwrgb", "01230123")
+
+
 def parse_sequence(text: str, config: CodeConfig = DEFAULT_CODE) -> str:
-    """A sequence as people type it (``0 10223 111021 0331322``, ``0-10223-...``) -> 19 plain digits."""
-    sequence = re.sub(r"[\s_\-]", "", text)
+    """A sequence as people type it (``0 10223 111021 0331322``, ``0-10223-...``, ``0,10223,...``, or the
+    colours ``W R G B`` as ``lmuav code encode`` prints them) -> 19 plain digits."""
+    sequence = re.sub(r"[\s_\-,.;:/|]", "", text).translate(_COLOUR_LETTERS)
+    for i, c in enumerate(sequence):
+        if c not in "0123":  # before the length: a stray character is the clearer message
+            raise CodeError(f"sequence symbol {i} is {c!r}; symbols are 0 white, 1 red, 2 green, 3 blue")
     validate_sequence(sequence, config)
     return sequence
 

@@ -197,3 +197,22 @@ def test_cli_user_error_is_one_line() -> None:
     )
     assert bad.returncode == 2
     assert bad.stderr.strip().splitlines() == ["error: sequence symbol 16 is 'x'; symbols are 0 white, 1 red, 2 green, 3 blue"]
+
+
+@pytest.mark.parametrize(
+    ("typed", "words"),
+    [
+        ("2,32331,103031,3313301", None),
+        ("G B G B B R R W B W B R B B R B B W R", None),
+        ("2.32331.103031.3313301", None),
+        ("9 32331 103031 3313301", "symbol 0 is '9'; symbols are 0 white"),
+        ("2 3233x 103031 3313301", "symbol 5 is 'x'"),
+        ("2 32331 103031", "12 symbols, 19 expected"),
+    ],
+)
+def test_typed_sequences_take_separators_and_colour_letters(typed: str, words: str | None) -> None:
+    if words is None:
+        assert parse_sequence(typed) == "2323311030313313301"
+    else:
+        with pytest.raises(CodeError, match=words):
+            parse_sequence(typed)
