@@ -111,15 +111,16 @@ def test_an_output_path_that_cannot_be_written_is_one_line(tmp_path: Path, lmuav
             assert f"{out}: cannot write ({why})" in err, (args, err)
 
 
-def test_services_run_alone_give_one_line_for_a_bad_config(bad_configs: dict[str, Path]) -> None:
+def test_services_run_alone_give_one_line_for_a_bad_config(bad_configs: dict[str, Path], tmp_path: Path) -> None:
     import subprocess
     import sys
 
     for module in ("services.recorder.service", "services.viz.service", "services.runtime.router"):
         done = subprocess.run([sys.executable, "-m", module, "--config", str(bad_configs["malformed"])],
-                              capture_output=True, text=True, timeout=30)
+                              capture_output=True, text=True, timeout=30, cwd=tmp_path)
         assert done.returncode == 2 and done.stderr.startswith("error:"), (module, done.stderr)
         assert len(done.stderr.strip().splitlines()) == 1 and "line 2, column 1" in done.stderr, (module, done.stderr)
+    assert not (tmp_path / "recordings").exists()
 
 
 def test_a_bad_key_expression_is_one_line_naming_the_option(tmp_path: Path, lmuav_cli) -> None:

@@ -26,6 +26,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s recorder %(levelname)s %(message)s")
 
+    config = load_config(args.config)  # a bad config leaves no empty recordings/ folder behind
     out_dir = Path(args.out_dir)
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
@@ -35,7 +36,7 @@ def main(argv: list[str] | None = None) -> int:
     if not os.access(out_dir, os.W_OK):
         print(f"error: --out-dir {out_dir}: not writable", file=sys.stderr)
         return 2
-    bus = Bus(load_config(args.config), name=args.name)
+    bus = Bus(config, name=args.name)
     recorder = Recorder(
         args.out_dir, prefix=args.prefix, max_bytes=int(args.max_mb * 1e6), flush_s=args.flush_s, exclude=args.exclude
     )
