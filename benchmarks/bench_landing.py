@@ -13,7 +13,6 @@ import platform
 import statistics
 import tempfile
 import time
-from collections import Counter
 from pathlib import Path
 
 import cv2
@@ -51,13 +50,13 @@ def main(argv: list[str] | None = None) -> int:
     det.detect(blobs[0])  # warm caches (profile, tables)
 
     runs: dict[str, list[float]] = {"jpeg, reduced-scale decode": [], "jpeg, full decode first": [], "decoded array": []}
-    levels: Counter[int] = Counter()
+    by_levels: dict[int, list[float]] = {}
     by_kind: dict[str, list[float]] = {"platform recognised": [], "platform missed": [], "no platform": []}
     for name, blob in zip(names, blobs, strict=True):
         t0 = time.perf_counter()
         d = det.detect(blob)
         runs["jpeg, reduced-scale decode"].append((time.perf_counter() - t0) * 1000)
-        levels[d.levels_tried] += 1
+        by_levels.setdefault(d.levels_tried, []).append(runs["jpeg, reduced-scale decode"][-1])
         kind = "no platform" if not visible.get(name, True) else ("platform recognised" if d.recognized else "platform missed")
         by_kind[kind].append(runs["jpeg, reduced-scale decode"][-1])
         t0 = time.perf_counter()
@@ -68,7 +67,8 @@ def main(argv: list[str] | None = None) -> int:
         det.detect(img)
         runs["decoded array"].append((time.perf_counter() - t0) * 1000)
     h, w = cv2.imdecode(np.frombuffer(blobs[0], np.uint8), cv2.IMREAD_REDUCED_COLOR_8).shape[:2]
-    print(f"landing recogniser, {len(blobs)} images ~{w * 8}x{h * 8} from {root} ({args.difficulty}, seed {args.seed}); "
+    origin = f"{root}" if args.dataset else f"{root} (simulated: {args.difficulty}, seed {args.seed})"
+    print(f"landing recogniser, {len(blobs)} images ~{w * 8}x{h * 8} from {origin}; "
           f"{platform.processor() or platform.machine()}, python {platform.python_version()}, opencv {cv2.__version__}, 1 thread")
     for k, v in runs.items():
         print(f"  {k:28s} {_stats(v)}")
@@ -77,7 +77,8 @@ def main(argv: list[str] | None = None) -> int:
     for k, v in by_kind.items():
         if v:
             print(f"  {k:28s} n={len(v):4d} {_stats(v)}")
-    print("  levels tried: " + ", ".join(f"{n} level(s): {c}" for n, c in sorted(levels.items())))
+    for n, v in sorted(by_levels.items()):
+        print(f"  {n} level(s) tried            n={len(v):4d} {_stats(v)}")
     return 0
 
 
