@@ -22,6 +22,7 @@ def viz(
     """
     if sum(bool(x) for x in (connect, serve, save)) > 1:
         raise UserError("give at most one of --connect, --serve, --save")
-    from services.viz.service import run_viz
+    from services.viz.service import exit_now, run_viz
 
-    run_viz(str(config) if config else None, connect, serve, str(save) if save else None, keys)
+    if not run_viz(str(config) if config else None, connect, serve, str(save) if save else None, keys):
+        exit_now()

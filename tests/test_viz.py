@@ -142,3 +142,27 @@ def test_replay_to_rerun_converts_a_recording(tmp_path: Path) -> None:
     assert proc.returncode == 0, proc.stderr
     assert "written to" in proc.stdout
     _assert_contents(_read_rrd(out))
+
+
+@pytest.mark.timeout(60)
+def test_viz_service_exits_promptly_when_its_viewer_is_not_there(router: str) -> None:
+    from tests.conftest import free_port
+
+    url = f"rerun+http://127.0.0.1:{free_port()}/proxy"  # nothing listens: the gRPC sink keeps retrying
+    proc = subprocess.Popen([sys.executable, "-m", "services.viz.service", "--connect", url],
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        with Bus() as bus:
+            bus.subscribe("system/viz/heartbeat", lambda k, m: None)
+            deadline = time.monotonic() + 20
+            while time.monotonic() < deadline and bus.counters["received"] == 0:
+                time.sleep(0.1)
+            assert bus.counters["received"] > 0, "viz service sent no heartbeat"
+        t0 = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=10) == 0
+        assert time.monotonic() - t0 < 2.5, "the rerun SDK's 5 s shutdown wait was not skipped"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert "Traceback" not in proc.stderr.read()

@@ -8,12 +8,15 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import queue
 import re
 import shutil
 import socket
 import subprocess
+import sys
 import time
+from typing import NoReturn
 
 import rerun as rr
 
@@ -120,10 +123,13 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--keys", default="**", help="key expression to visualise")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    run_viz(args.config, args.connect, args.serve, args.save, args.keys)
+    if not run_viz(args.config, args.connect, args.serve, args.save, args.keys):
+        exit_now()
 
 
-def run_viz(config: str | None, connect: str | None, serve: bool, save: str | None, keys: str = "**") -> None:
+def run_viz(config: str | None, connect: str | None, serve: bool, save: str | None, keys: str = "**") -> bool:
+    """Stream until stopped; False when the viewer could not be reached at the end (see exit_now)."""
+    delivered = True
     bus_config = load_config(config)  # a bad config or key fails before a viewer connection waits to flush
     parse_key_expr(keys, "--keys")
     rec, server = open_recording(connect, serve, save)
@@ -138,11 +144,24 @@ def run_viz(config: str | None, connect: str | None, serve: bool, save: str | No
     finally:
         bus.close()
         bridge.drain()
-        rec.flush()
-        rec.disconnect()
+        try:  # bounded: a viewer that is gone must not hold the exit past the services' 2 s
+            rec.flush(timeout_sec=1.0)
+            rec.disconnect()
+        except RuntimeError as exc:
+            log.warning("rerun: not everything reached the viewer: %s", exc)
+            delivered = False
         if server is not None:
             server.terminate()
             server.wait(timeout=5)
+    return delivered
+
+
+def exit_now() -> NoReturn:
+    """Leave without the rerun SDK's shutdown, which waits 5 s more for a gRPC viewer that is not there."""
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)
 
 
 if __name__ == "__main__":
