@@ -131,3 +131,18 @@ def test_service_bad_source_is_one_line_error(router: str) -> None:
     )
     assert proc.returncode == 2
     assert proc.stderr.strip().splitlines()[-1].startswith("error: source 'gps:/dev/ttyUSB0': unknown kind 'gps'")
+
+
+def test_service_bad_vehicle_id_or_hover_setting_is_a_usage_error_not_a_traceback(capsys) -> None:
+    import pytest
+
+    from services.telemetry.service import parse_args
+
+    for argv, words in ((["--vehicle", "a/b"], "--vehicle: vehicle id 'a/b' may hold only"),
+                        (["--hover-window", "-1"], "--hover-window -1.0: must be a positive number"),
+                        (["--release", "nan"], "--release nan: must be a positive number")):
+        with pytest.raises(SystemExit) as exit_info:
+            parse_args(argv)
+        assert exit_info.value.code == 2
+        assert words in capsys.readouterr().err.strip().splitlines()[-1]
+    assert parse_args([]).hover_window == 2.0

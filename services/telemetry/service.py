@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import sys
 import time
 from pathlib import Path
@@ -58,6 +59,14 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         p.error("--rate-hz must be at least 5")
     if not 1 <= args.brightness <= 255:
         p.error("--brightness must be in 1..255")
+    try:
+        keys.telemetry(args.vehicle)
+    except ValueError as exc:
+        p.error(f"--vehicle: {exc}")
+    for option in ("hover_speed", "hover_window", "hover_radius", "release", "max_speed"):
+        value = getattr(args, option)
+        if not (math.isfinite(value) and value > 0):
+            p.error(f"--{option.replace('_', '-')} {value}: must be a positive number")
     try:
         args.code = CodeConfig(digits=tuple(int(d) for d in args.digits.split(",")))  # type: ignore[arg-type]
     except (ValueError, CodeError) as exc:
