@@ -24,7 +24,7 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 from sklearn.cluster import KMeans
 
-from services.colour.features import CHROMA, N_FEATURES, SATURATION, VALUE
+from services.colour.features import CHROMA, N_FEATURES, SATURATION, SPOT_CHROMA, VALUE
 
 WHITE, RED, GREEN, BLUE = 0, 1, 2, 3
 GREY = np.full(3, 1.0 / 3.0)
@@ -47,6 +47,10 @@ class ClassifyConfig:
     green towards blue (pure primaries: PURE_HUES_DEG)."""
     colour_radius: float = 0.15
     """Chromaticity distance from the white point at which a spot counts as fully coloured."""
+    coloured_whiteness: float = 0.5
+    """A spot whose whiteness (least over largest channel of all the light it adds, features.py) is at most this
+    counts as fully coloured, however white its rim looks: a far green LED's rim is nearly white in hue, but only
+    a white LED carries much light in all three channels."""
     white_radius: float = 0.45
     """A cluster centre nearer the hue plane's centre than this (in units of colour_radius) is white."""
     white_shift: float = 0.09
@@ -73,11 +77,23 @@ class ColourLabels:
     colours_present: tuple[int, ...]
 
 
-def hue_plane(features: np.ndarray, white_point: np.ndarray, colour_radius: float) -> np.ndarray:
-    """(n, 2): chromaticity relative to the white point, radius compressed to at most 1."""
+def hue_plane(
+    features: np.ndarray,
+    white_point: np.ndarray,
+    colour_radius: float,
+    coloured_whiteness: float = 0.0,
+    spot_white_point: np.ndarray = GREY,
+) -> np.ndarray:
+    """(n, 2): chromaticity relative to the white point, its radius the larger of the rim's colourfulness and the
+    whole spot's (its whiteness after balancing by ``spot_white_point``), compressed to at most 1."""
     rel = (features[:, CHROMA] - white_point) @ _PLANE.T
     radius = np.linalg.norm(rel, axis=1, keepdims=True)
-    scale = np.minimum(radius / colour_radius, 1.0) / np.maximum(radius, 1e-12)
+    colourful = radius / colour_radius
+    if coloured_whiteness > 0:
+        balanced = features[:, SPOT_CHROMA] / np.asarray(spot_white_point)
+        whiteness = balanced.min(axis=1, keepdims=True) / np.maximum(balanced.max(axis=1, keepdims=True), 1e-12)
+        colourful = np.maximum(colourful, (1.0 - whiteness) / (1.0 - coloured_whiteness))
+    scale = np.minimum(colourful, 1.0) / np.maximum(radius, 1e-12)
     return rel * scale
 
 
@@ -158,13 +174,14 @@ def classify_colours(features: np.ndarray, config: ClassifyConfig = ClassifyConf
         raise ValueError(f"features must be (n, {N_FEATURES}) with n >= 1, got {feats.shape}")
     n = len(feats)
     # the frame's white point: its least coloured LEDs (white balance drifts between frames)
-    white_point = GREY
+    white_point, spot_white_point = GREY, GREY
     for shift in (config.white_shift, config.white_shift / 2):
         whites = np.linalg.norm(feats[:, CHROMA] - white_point, axis=1) < shift
         if not whites.any():
             break
         white_point = np.median(feats[whites][:, CHROMA], axis=0)
-    plane = hue_plane(feats, white_point, config.colour_radius)
+        spot_white_point = np.median(feats[whites][:, SPOT_CHROMA], axis=0)
+    plane = hue_plane(feats, white_point, config.colour_radius, config.coloured_whiteness, spot_white_point)
     own = [name_point(p, config) for p in plane]
     hue_symbols = np.array([s for s, _ in own])
     hue_margin = np.array([m for _, m in own])

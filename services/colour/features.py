@@ -19,11 +19,13 @@ FEATURE_NAMES = (
     "median_r", "median_g", "median_b",
     "chroma_r", "chroma_g", "chroma_b",
     "saturation", "value",
+    "spot_chroma_r", "spot_chroma_g", "spot_chroma_b",
 )  # fmt: skip
 N_FEATURES = len(FEATURE_NAMES)
 CHROMA = slice(6, 9)
 SATURATION = 9
 VALUE = 10
+SPOT_CHROMA = slice(11, 14)
 
 _CROSS = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
 
@@ -92,8 +94,9 @@ def spot_bgr_pixels(
     crop: np.ndarray,
     crop_origin: tuple[int, int],
     config: FeatureConfig,
-) -> tuple[np.ndarray, str, np.ndarray | None]:
-    """BGR values (n, 3) of the spot's ring (or mask) pixels inside ``crop``, and the local background BGR."""
+) -> tuple[np.ndarray, str, np.ndarray | None, np.ndarray]:
+    """BGR values (n, 3) of the spot's ring (or mask) pixels inside ``crop``, the local background BGR, and
+    the BGR values of all the spot's pixels (core included)."""
     pts = np.asarray(pixels, dtype=np.int64).reshape(-1, 2)
     if len(pts) == 0:
         raise SpotPixelsError("spot has no pixels")
@@ -112,6 +115,7 @@ def spot_bgr_pixels(
     ys, xs = np.nonzero(ring)
     ys, xs = ys + y0, xs + x0  # the ring lies within the spot's own (in-crop) pixels
     values = crop[ys, xs].reshape(-1, 3)
+    whole = crop[local[:, 1], local[:, 0]].reshape(-1, 3)
     background = None
     if config.subtract_background:
         inner = cv2.dilate(m, _CROSS, iterations=config.background_gap_px)
@@ -122,7 +126,7 @@ def spot_bgr_pixels(
         if inside.sum() >= 4:
             band = crop[band_y[inside], band_x[inside]].reshape(-1, 3)
             background = np.percentile(band, config.background_percentile, axis=0)
-    return values, source, background
+    return values, source, background, whole
 
 
 def node_pixels(
@@ -170,34 +174,44 @@ def srgb_to_linear(srgb: np.ndarray) -> np.ndarray:
     return np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4)
 
 
+def _added_light(bgr: np.ndarray, background: np.ndarray | None, config: FeatureConfig) -> np.ndarray:
+    """RGB (n, 3) the LED adds over ``background``, linear light where configured."""
+    if config.linear:
+        rgb = srgb_to_linear(bgr[:, ::-1])
+        return rgb if background is None else np.clip(rgb - srgb_to_linear(np.asarray(background)[::-1]), 0.0, 1.0)
+    rgb = bgr[:, ::-1].astype(np.float64) / 255.0
+    return rgb if background is None else np.clip(rgb - np.asarray(background, np.float64)[::-1] / 255.0, 0.0, 1.0)
+
+
 def colour_features(
     bgr: np.ndarray,
     config: FeatureConfig = FeatureConfig(),
     source: str = "mask",
     background: np.ndarray | None = None,
+    whole: np.ndarray | None = None,
 ) -> SpotColour:
-    """Descriptor of a set of BGR pixels (less ``background``); clipped-white pixels are left out when enough others remain."""
+    """Descriptor of a set of BGR pixels (less ``background``); clipped-white pixels are left out when enough others remain.
+
+    ``spot_chroma`` is the chromaticity of all the light the whole spot (``whole``, core and clipped pixels included;
+    default the same pixels) adds: a white LED lights all three emitters, so even where its core clips every
+    channel carries much light over the whole spot, while a single emitter's crosstalk into the other channels
+    stays a fraction of its own (the simulator's WS2812 green: about 0.35)."""
     bgr = np.asarray(bgr, dtype=np.uint8).reshape(-1, 3)
     if len(bgr) == 0:
         raise SpotPixelsError("no pixels to describe")
     # a clipped channel hides how much light the LED adds in it, so such pixels would bias the hue
     saturated = (bgr >= config.saturated_level).any(axis=1)
     use = bgr[~saturated] if (~saturated).sum() >= config.min_unsaturated_pixels else bgr
-    if config.linear:
-        rgb = srgb_to_linear(use[:, ::-1])
-        if background is not None:
-            rgb = np.clip(rgb - srgb_to_linear(np.asarray(background)[::-1]), 0.0, 1.0)
-    else:
-        if background is not None:
-            use = np.clip(use.astype(np.float64) - np.asarray(background, np.float64), 0, 255).astype(np.uint8)
-        rgb = use[:, ::-1].astype(np.float64) / 255.0
+    rgb = _added_light(use, background, config)
     mean = rgb.mean(axis=0)
     median = np.median(rgb, axis=0)
     chroma = mean / max(mean.sum(), 1e-9)
     peak = rgb.max(axis=1)
     sat = float(np.mean((peak - rgb.min(axis=1)) / np.maximum(peak, 1e-9)))
     val = float(peak.mean())
-    feats = np.concatenate([mean, median, chroma, [sat, val]])
+    added = _added_light(np.asarray(whole if whole is not None else bgr, np.uint8).reshape(-1, 3), background, config).sum(axis=0)
+    spot_chroma = added / added.sum() if added.sum() > 0 else np.full(3, 1.0 / 3.0)
+    feats = np.concatenate([mean, median, chroma, [sat, val], spot_chroma])
     return SpotColour(feats, len(rgb), source, float(saturated.mean()))
 
 
@@ -207,5 +221,5 @@ def spot_colour(
     crop_origin: tuple[int, int],
     config: FeatureConfig = FeatureConfig(),
 ) -> SpotColour:
-    bgr, source, background = spot_bgr_pixels(pixels, crop, crop_origin, config)
-    return colour_features(bgr, config, source, background)
+    bgr, source, background, whole = spot_bgr_pixels(pixels, crop, crop_origin, config)
+    return colour_features(bgr, config, source, background, whole)
