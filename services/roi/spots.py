@@ -232,8 +232,13 @@ class ClassicalSpotDetector:
                 spot.pixels = spot.pixels + np.array([x0, y0], np.int32)
             # as many spots as the template has LEDs, and no more, near where the prior says
             n = len(spots)
-            # extra spots (nav lights, a glint) cost a little, a window full of ground texture more
-            key = (min(n, want) if want else n) - cfg.extra_spot_cost * max(0, n - want - 2) * bool(want) - prior_cost
+            # the array is compact: count the spots within its radius of their median, as many as the template
+            # has LEDs; extra spots (nav lights, a glint) cost a little, a window full of ground texture more
+            inside = n
+            if n:
+                xy = np.array([[sp.x, sp.y] for sp in spots])
+                inside = int((np.linalg.norm(xy - np.median(xy, axis=0), axis=1) <= scale.array_radius_px + spacing).sum())
+            key = (min(inside, want) if want else inside) - cfg.extra_spot_cost * max(0, n - want - 2) * bool(want) - prior_cost
             if key > best_key:
                 best, best_key = spots, key
         return best
