@@ -290,7 +290,12 @@ def up(
         if path is not None:
             load_config(path)  # a bad file is refused here, not left to crash every service in turn
     if start_router:
+        from services.runtime.net import endpoint_problem
+
         for endpoint in _config_endpoints(router_config, "listen"):
+            problem = endpoint_problem(endpoint)
+            if problem:  # never probe (or listen on) an address off loopback
+                raise UserError(f"{router_config or 'LMUAV_ROUTER'}: {problem}")
             if _tcp_address(endpoint) is not None and wait_for_endpoint(endpoint, 0.2):
                 raise UserError(
                     f"something already listens on {endpoint} (another `lmuav up`?); stop it, "

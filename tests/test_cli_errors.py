@@ -136,3 +136,24 @@ def test_a_bad_key_expression_is_one_line_naming_the_option(tmp_path: Path, lmua
 def test_gcp_export_refuses_a_negative_accuracy(tmp_path: Path, lmuav_cli) -> None:
     code, _, err = lmuav_cli("gcp", "export", "--format", "pix4d", "--accuracy", "-1", "--db", str(tmp_path / "g"))
     assert code == 2 and "--accuracy" in err and not (tmp_path / "pix4d_gcps.csv").exists()
+
+
+def test_endpoints_off_loopback_or_malformed_are_refused_before_any_connection(
+    tmp_path: Path, lmuav_cli, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from services.runtime.bus import client_config, router_config
+    from services.runtime.service import ServiceRunner
+
+    for endpoint, words in (("tcp/10.1.1.1:7447", "10.1.1.1 is not a loopback address"),
+                            ("tcp/0.0.0.0:7447", "0.0.0.0 is not a loopback address"),
+                            ("garbage", "expected PROTOCOL/HOST:PORT")):
+        for make in (router_config, client_config):
+            with pytest.raises(BusConfigError, match=words):
+                make(endpoint)
+        monkeypatch.setenv("LMUAV_ROUTER", endpoint)
+        code, _, err = lmuav_cli("up", "--role", "ground")
+        _one_line_error(code, err)
+        assert words in err and "already listens" not in err
+    assert router_config("tcp/127.0.0.1:7447")["listen"]["endpoints"] == ["tcp/127.0.0.1:7447"]
+    with pytest.raises(UserError, match="service id 'a/b'"):
+        ServiceRunner("a/b", "ground", bus=None)  # type: ignore[arg-type]

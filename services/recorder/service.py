@@ -26,6 +26,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s recorder %(levelname)s %(message)s")
 
+    if not args.max_mb > 0 or not args.flush_s > 0:
+        parser.error(f"--max-mb {args.max_mb} and --flush-s {args.flush_s} must be positive")
     config = load_config(args.config)  # a bad config leaves no empty recordings/ folder behind
     out_dir = Path(args.out_dir)
     try:

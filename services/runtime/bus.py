@@ -26,6 +26,7 @@ import zenoh
 from lmuav.errors import UserError
 from schemas.base import Message, WireError
 from schemas.keys import message_for_key
+from services.runtime.net import endpoint_problem
 
 log = logging.getLogger("lmuav.bus")
 
@@ -49,17 +50,25 @@ def router_endpoint() -> str:
 
 
 def client_config(endpoint: str | None = None) -> dict[str, Any]:
+    endpoint = endpoint or router_endpoint()
+    problem = endpoint_problem(endpoint)
+    if problem:
+        raise BusConfigError(f"{problem} (from {ENV_ROUTER})" if endpoint == os.environ.get(ENV_ROUTER) else problem)
     return {
         "mode": "client",
-        "connect": {"endpoints": [endpoint or router_endpoint()]},
+        "connect": {"endpoints": [endpoint]},
         "scouting": {"multicast": {"enabled": False}},
     }
 
 
 def router_config(endpoint: str | None = None) -> dict[str, Any]:
+    endpoint = endpoint or router_endpoint()
+    problem = endpoint_problem(endpoint)
+    if problem:
+        raise BusConfigError(problem)
     return {
         "mode": "router",
-        "listen": {"endpoints": [endpoint or router_endpoint()]},
+        "listen": {"endpoints": [endpoint]},
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": True}},
     }
 

@@ -30,3 +30,14 @@ def mavlink_url_problem(url: str) -> str | None:
                 return f"{host or 'every interface'} is not a loopback address (only 127.0.0.0/8 is allowed)"
             return None
     return None
+
+
+def endpoint_problem(endpoint: str) -> str | None:
+    """Why a Zenoh endpoint (``tcp/127.0.0.1:7447``) is malformed or leaves loopback, or None."""
+    proto, sep, rest = endpoint.partition("/")
+    host, colon, port = rest.split("#")[0].split("?")[0].rpartition(":")
+    if not sep or not colon or not port.isdigit():
+        return f"endpoint {endpoint!r}: expected PROTOCOL/HOST:PORT, e.g. tcp/127.0.0.1:7447"
+    if proto in ("tcp", "udp", "tls", "quic", "ws") and not is_loopback(host):
+        return f"endpoint {endpoint!r}: {host} is not a loopback address (only 127.0.0.0/8 is allowed)"
+    return None

@@ -62,6 +62,10 @@ class ServiceRunner:
     """Owns a Bus, publishes a heartbeat every second, and stops on SIGINT/SIGTERM."""
 
     def __init__(self, name: str, role: str, bus: Bus, heartbeat_s: float = 1.0) -> None:
+        try:
+            keys.heartbeat(name)
+        except ValueError as exc:  # a --name that cannot be a key
+            raise UserError(str(exc)) from exc
         self.name, self.role, self.bus = name, role, bus
         self.heartbeat_s = heartbeat_s
         self.stop_event = threading.Event()
