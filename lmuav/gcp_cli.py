@@ -76,8 +76,10 @@ def ingest_command(
     from services.gcp_store.store import IngestReport
 
     for src in sources:
+        if src.is_dir() and (src / "results.jsonl").is_file():
+            raise UserError(f"{src}: a directory; did you mean {src / 'results.jsonl'}?")
         if not src.is_file():
-            raise UserError(f"{src}: no such file")
+            raise UserError(f"{src}: " + ("a directory, not a file" if src.is_dir() else "no such file"))
         if src.suffix.lower() not in (".mcap", ".jsonl"):
             raise UserError(f"{src}: neither an MCAP recording (.mcap) nor a results.jsonl")
     store = _open(db, must_exist=False)

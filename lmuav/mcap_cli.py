@@ -19,7 +19,7 @@ mcap_app = typer.Typer(help="Inspect and salvage MCAP recordings.", no_args_is_h
 def info_command(file: Annotated[Path, typer.Argument(help="an MCAP file")]) -> None:
     """Topics, message counts and time range of a recording (truncated files too)."""
     if not file.is_file():
-        raise UserError(f"{file}: no such file")
+        raise UserError(f"{file}: " + ("a directory, not a file" if file.is_dir() else "no such file"))
     from lmuav.mcaplog import format_ns, info
 
     result = info(file)
@@ -44,7 +44,7 @@ def recover_command(
 ) -> None:
     """Copy every complete message of a truncated or damaged MCAP file into a new valid file."""
     if not file.is_file():
-        raise UserError(f"{file}: no such file")
+        raise UserError(f"{file}: " + ("a directory, not a file" if file.is_dir() else "no such file"))
     from lmuav.mcaplog import recover
 
     out = out or file.with_suffix(".recovered.mcap")

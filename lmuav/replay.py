@@ -118,7 +118,7 @@ def replay_command(
     from services.runtime.bus import Bus, load_config
 
     if not log.is_file():
-        raise UserError(f"{log}: no such file")
+        raise UserError(f"{log}: " + ("a directory, not a file" if log.is_dir() else "no such file"))
     selected = [t.strip() for item in topics or [] for t in item.split(",") if t.strip()] or None
     if to_rerun is not None:
         from services.viz.convert import mcap_to_rrd

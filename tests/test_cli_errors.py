@@ -157,3 +157,16 @@ def test_endpoints_off_loopback_or_malformed_are_refused_before_any_connection(
     assert router_config("tcp/127.0.0.1:7447")["listen"]["endpoints"] == ["tcp/127.0.0.1:7447"]
     with pytest.raises(UserError, match="service id 'a/b'"):
         ServiceRunner("a/b", "ground", bus=None)  # type: ignore[arg-type]
+
+
+def test_a_directory_given_for_a_file_is_named_as_such(tmp_path: Path, lmuav_cli) -> None:
+    (tmp_path / "flight").mkdir()
+    (tmp_path / "flight" / "results.jsonl").write_text("")
+    for args, words in ((["mcap", "info", str(tmp_path)], "a directory, not a file"),
+                        (["mcap", "recover", str(tmp_path)], "a directory, not a file"),
+                        (["replay", str(tmp_path)], "a directory, not a file"),
+                        (["gcp", "ingest", str(tmp_path / "flight"), "--db", str(tmp_path / "g.sqlite")],
+                         f"did you mean {tmp_path / 'flight' / 'results.jsonl'}?")):
+        code, _, err = lmuav_cli(*args)
+        _one_line_error(code, err)
+        assert words in err, err
