@@ -187,6 +187,16 @@ def test_a_decode_with_a_nan_or_impossible_position_is_rejected_not_a_crash(tmp_
         assert store.ingest([obs], "test").counts["rejected"] == 1
 
 
+def test_another_programs_sqlite_database_is_refused_and_left_alone(tmp_path: Path) -> None:
+    path = tmp_path / "other.sqlite"
+    with sqlite3.connect(path) as conn:
+        conn.execute("CREATE TABLE photos (name TEXT)")
+    with pytest.raises(StoreError, match="an SQLite database of something else \\(tables photos\\)"):
+        GcpStore(path)
+    with sqlite3.connect(path) as conn:
+        assert [r[0] for r in conn.execute("SELECT name FROM sqlite_master")] == ["photos"]
+
+
 def test_schema_versions_and_migration(tmp_path: Path) -> None:
     from services.gcp_store.store import MIGRATIONS
 

@@ -224,6 +224,12 @@ class GcpStore:
             raise StoreError(
                 f"{self.path}: schema version {current} was written by a newer lmuav (this one knows up to {known})"
             )
+        if current == 0:
+            tables = [r[0] for r in self.conn.execute("SELECT name FROM sqlite_master WHERE type='table' ORDER BY 1")]
+            if tables:  # another program's database: adding our tables to it would damage it
+                raise StoreError(
+                    f"{self.path}: an SQLite database of something else (tables {', '.join(tables[:5])}), not a GCP store"
+                )
         for version, sql in migrations:
             if version <= current:
                 continue
