@@ -378,7 +378,7 @@ def register(app: typer.Typer) -> None:
     @app.command("status")
     def status_command(
         config: Annotated[Path | None, typer.Option("--config", help="Zenoh client config (JSON5)")] = None,
-        wait: Annotated[float, typer.Option("--wait", help="seconds to listen for heartbeats")] = 2.5,
+        wait: Annotated[float, typer.Option("--wait", min=0.0, help="seconds to listen for heartbeats")] = 2.5,
         watch: Annotated[bool, typer.Option("--watch", help="keep the table live until Ctrl-C")] = False,
     ) -> None:
         """A table of every service heard on the bus, from their heartbeats."""

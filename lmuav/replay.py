@@ -106,7 +106,7 @@ def replay_command(
         typer.Option("--topics", help="key expressions to replay (repeatable or comma-separated); default: all but system/**"),
     ] = None,
     config: Annotated[Path | None, typer.Option("--config", help="Zenoh client config (JSON5)")] = None,
-    settle: Annotated[float, typer.Option("--settle", help="seconds to wait for routes before the first message")] = 0.5,
+    settle: Annotated[float, typer.Option("--settle", min=0.0, help="seconds to wait for routes before the first message")] = 0.5,
     to_rerun: Annotated[
         Path | None, typer.Option("--to-rerun", help="convert to this rerun .rrd file instead (no bus needed)")
     ] = None,

@@ -170,3 +170,11 @@ def test_a_directory_given_for_a_file_is_named_as_such(tmp_path: Path, lmuav_cli
         code, _, err = lmuav_cli(*args)
         _one_line_error(code, err)
         assert words in err, err
+
+
+def test_negative_waits_are_usage_errors(tmp_path: Path, lmuav_cli) -> None:
+    log = tmp_path / "x.mcap"
+    log.write_bytes(b"")
+    for args in (["replay", str(log), "--settle", "-1"], ["status", "--wait", "-1"]):
+        code, _, err = lmuav_cli(*args)
+        assert code == 2 and "Invalid value" in err and "Traceback" not in err, err
