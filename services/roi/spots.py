@@ -144,6 +144,9 @@ class ClassicalConfig:
     """... and this fraction of the contrast of the template's count of strongest peaks (LEDs are near clipping)."""
     rel_mask: float = 0.25
     """A spot's mask keeps pixels above this fraction of its own contrast."""
+    centroid_level: float = 0.5
+    """The centroid weighs contrast above this fraction of the spot's peak (the core: the halo and
+    a neighbour's rim would pull it)."""
     gate_slack: float = 1.4
     """Spots farther than this many array radii (plus two spacings) from the cluster are glints."""
     max_spot_spacings: float = 0.8
@@ -161,6 +164,8 @@ class ClassicalConfig:
     """Clusters are weighed by exp(-prior_weight * d^2 / (2 sigma^2)) of their distance from the projected prior."""
     background_spacings: float = 1.6
     """The local background is a grey opening this many LED spacings (plus 4 px) wide."""
+    min_separation_spacings: float = 0.5
+    """Spots closer than this many spacings are one LED seen twice: the weaker goes."""
     nms_spacings: float = 0.45
     """Peaks closer than this many spacings are one spot (non-maximum suppression window)."""
     min_blob_ratio: float = 0.4
@@ -375,7 +380,7 @@ class ClassicalSpotDetector:
             core = patch_smooth[sel] >= 0.5 * seed_peak[seed]
             if 2.0 * math.sqrt(float(core.sum()) / math.pi) > max_extent:
                 continue  # wider at half maximum than an LED image: a body light or a glare patch
-            weight = np.maximum(contrast[y0:y1, x0:x1][sel].astype(np.float32) - floor, 0.0)
+            weight = np.maximum(contrast[y0:y1, x0:x1][sel].astype(np.float32) - cfg.centroid_level * seed_peak[seed], 0.0)
             if weight.sum() <= 0:
                 weight = np.ones(len(px), np.float32)
             vals = value[y0:y1, x0:x1][sel]
@@ -393,6 +398,7 @@ class ClassicalSpotDetector:
                     saturated=int((vals >= 255).sum()),
                 )
             )
+        spots = suppress_doubles(spots, cfg.min_separation_spacings * spacing)
         if scale.array_radius_px:
             spots = gate_to_array(spots, cfg.gate_slack * scale.array_radius_px + 2 * spacing)
         return spots
@@ -488,6 +494,19 @@ class ClassicalSpotDetector:
         root = np.sqrt(np.maximum(0.25 * (dxx - dyy) ** 2 + dxy**2, 0.0))
         strong, weak = half_trace - root, half_trace + root
         return (strong < 0) & (weak <= self.config.min_blob_ratio * strong)
+
+def suppress_doubles(spots: list[Spot], min_distance_px: float) -> list[Spot]:
+    """Of spots closer than ``min_distance_px`` (a plateau seed and a peak on one LED), keep the strongest."""
+    if len(spots) < 2:
+        return spots
+    xy = np.array([[s.x, s.y] for s in spots])
+    order = np.argsort([-s.score for s in spots], kind="stable")
+    kept: list[int] = []
+    for i in order:
+        if all(np.hypot(*(xy[i] - xy[j])) >= min_distance_px for j in kept):
+            kept.append(int(i))
+    return [spots[i] for i in sorted(kept)]
+
 
 def gate_to_array(spots: list[Spot], radius_px: float) -> list[Spot]:
     """Keep the spots within ``radius_px`` of the densest cluster's centre (the array), drop far glints."""
