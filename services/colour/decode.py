@@ -40,6 +40,7 @@ from services.colour.features import (
     FeatureConfig,
     SpotPixelsError,
     node_pixels,
+    row_end_directions,
     spot_colour,
 )
 
@@ -236,12 +237,13 @@ def led_features(matches: NodeMatches, config: FeatureConfig) -> tuple[list[int]
         matched.append((led, roi.spots[spot_index]))
     spacing = node_spacing_px([(s.x, s.y) for _, s in matched])
     centroids = np.array([(s.x, s.y) for s in roi.spots], dtype=np.float64).reshape(-1, 2)
+    ends = row_end_directions(np.array([(s.x, s.y) for _, s in matched]), spacing) if config.inner_half_at_ends else [None] * len(matched)
     indices, feats = [], []
-    for led, spot in matched:
+    for (led, spot), outward in zip(matched, ends, strict=True):
         try:
             if config.mask == "node":
                 others = centroids[np.hypot(centroids[:, 0] - spot.x, centroids[:, 1] - spot.y) > 1e-6]
-                pixels = node_pixels(crop, roi.crop_origin, (spot.x, spot.y), spacing, config, others)
+                pixels = node_pixels(crop, roi.crop_origin, (spot.x, spot.y), spacing, config, others, outward)
             else:
                 pixels = spot.pixels if spot.pixels else _disc_pixels(spot)
             colour = spot_colour(pixels, crop, roi.crop_origin, config)

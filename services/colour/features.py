@@ -57,6 +57,10 @@ class FeatureConfig:
     """'node' mask: the spot is sought within this fraction of the LED spacing from the node..."""
     core_level: float = 0.4
     """...as the pixels more than this fraction of the way from the background to the peak."""
+    inner_half_at_ends: bool = True
+    """'node' mask: an LED at the outer end of a row of the array is read from the half of its spot that faces
+    the array. What sits just beyond an arm's last LED (the airframe's navigation lights at the arm tips, a
+    fraction of an LED spacing away) lies outward, and at long range it merges with the LED's spot."""
 
 
 @dataclass(frozen=True)
@@ -136,10 +140,12 @@ def node_pixels(
     spacing_px: float,
     config: FeatureConfig,
     others: np.ndarray | None = None,
+    outward: np.ndarray | None = None,
 ) -> np.ndarray:
     """A spot mask re-cut around one matched node: pixels within ``search_radius`` spacings that rise more than
     ``core_level`` of the way from the local background to the peak, and that are nearer this node than any of
-    ``others`` (the other light spots, navigation lights and glints included). Full-image (x, y) pixels."""
+    ``others`` (the other light spots, navigation lights and glints included); with ``outward`` (a unit vector)
+    only the half of the spot that faces away from it. Full-image (x, y) pixels."""
     h, w = crop.shape[:2]
     cx, cy = xy[0] - crop_origin[0], xy[1] - crop_origin[1]
     radius = max(1.5, config.search_radius * spacing_px)
@@ -157,6 +163,8 @@ def node_pixels(
         near = others[np.hypot(others[:, 0] - xy[0], others[:, 1] - xy[1]) < 2 * radius] - np.asarray(crop_origin)
         for ox, oy in near:
             inside &= dist <= np.hypot(xs - ox, ys - oy)
+    if outward is not None:
+        inside &= (xs - cx) * outward[0] + (ys - cy) * outward[1] <= 0.5
     if not inside.any():
         raise SpotPixelsError(f"node at ({xy[0]:.1f}, {xy[1]:.1f}) has no pixels in the ROI crop")
     band = (dist >= inner) & (dist <= outer)
@@ -166,6 +174,27 @@ def node_pixels(
     if not keep.any():
         keep = inside
     return np.column_stack([xs[keep] + crop_origin[0], ys[keep] + crop_origin[1]])
+
+
+def row_end_directions(nodes: np.ndarray, spacing_px: float) -> list[np.ndarray | None]:
+    """For each node (n, 2) at the outer end of a row of nodes, the unit vector pointing out of the array
+    (away from the nodes' centroid); None for the others. A node is an end when no other node lies more than
+    half a spacing further out within one spacing of its outward line."""
+    nodes = np.asarray(nodes, dtype=np.float64).reshape(-1, 2)
+    centre = nodes.mean(axis=0)
+    out: list[np.ndarray | None] = []
+    for p in nodes:
+        radial = p - centre
+        norm = float(np.linalg.norm(radial))
+        if norm < spacing_px:
+            out.append(None)
+            continue
+        u = radial / norm
+        rel = nodes - p
+        along = rel @ u
+        across = np.abs(rel @ np.array([-u[1], u[0]]))
+        out.append(None if ((along > 0.5 * spacing_px) & (across < spacing_px)).any() else u)
+    return out
 
 
 def srgb_to_linear(srgb: np.ndarray) -> np.ndarray:
