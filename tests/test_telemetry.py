@@ -205,3 +205,22 @@ def test_plan_source_plays_in_time_and_loops(tmp_path: Path) -> None:
     assert ts[-1] - ts[0] == pytest.approx(0.1 * (len(ts) - 1), abs=1e-4)  # epoch seconds: float64 rounding
     with pytest.raises(SourceError, match="playback rate"):
         open_source(f"plan:{path}@fast")
+
+
+@pytest.mark.parametrize(
+    ("legs", "extra", "words"),
+    [
+        ([{"hover_s": 1e12}], {}, "legs.0: the plan would last more than 24 h"),
+        ([{"hover_s": 5}, {"to": {"lon": 100.0, "lat": 1.0, "h": 1.0}, "speed_mps": 0.001}], {},
+         "legs.1: the plan would last more than 24 h"),
+        ([{"hover_s": 5}], {"version": 2}, "version: Input should be 1"),
+    ],
+)
+def test_a_plan_too_long_to_make_or_of_a_newer_version_is_refused(
+    tmp_path: Path, legs: list, extra: dict, words: str
+) -> None:
+    path = tmp_path / "plan.json"
+    path.write_text(json.dumps({"version": 1, "origin": {"lon": 1.0, "lat": 1.0, "h": 1.0}, "legs": legs, **extra}))
+    with pytest.raises(SourceError) as info:
+        open_source(f"plan:{path}")
+    assert str(info.value) == f"{path}: {words}"

@@ -29,6 +29,7 @@ import json
 import time
 from dataclasses import replace
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
@@ -94,8 +95,11 @@ class Leg(_Strict):
         return self
 
 
+MAX_PLAN_S = 24 * 3600.0
+
+
 class FlightPlan(_Strict):
-    version: int = 1
+    version: Literal[1] = 1
     origin: Geo
     rate_hz: float = Field(default=10.0, gt=0, le=100)
     fix: FixQuality = FixQuality.rtk_fixed
@@ -173,13 +177,19 @@ def fly(plan: FlightPlan, t0: float) -> list[PositionSample]:
         speeds.append(speed)
         t += dt
 
-    for leg in plan.legs:
+    planned_s = 0.0
+    for number, leg in enumerate(plan.legs):
         fix = leg.fix or plan.fix
         if leg.yaw_deg is not None:
             yaw = leg.yaw_deg % 360.0
+        goal = _target_enu(leg.to, plan.origin, here) if leg.to is not None else here
+        dist = float(np.linalg.norm(goal - here))
+        # every sample is made up front: a mistyped duration or speed must not eat the memory
+        planned_s += (dist / leg.speed_mps + leg.speed_mps / leg.accel_mps2 if leg.to is not None
+                      else leg.hover_s or leg.outage_s or leg.duration_s)
+        if planned_s > MAX_PLAN_S:
+            raise SourceError(f"legs.{number}: the plan would last more than {MAX_PLAN_S / 3600:.0f} h")
         if leg.to is not None:
-            goal = _target_enu(leg.to, plan.origin, here)
-            dist = float(np.linalg.norm(goal - here))
             start = here.copy()
             for along, speed in _trapezoid(dist, leg.speed_mps, leg.accel_mps2, dt):
                 emit(start + (goal - start) * (along / dist if dist else 1.0), np.zeros(3), fix, speed)
@@ -224,7 +234,10 @@ class PlanSource(Source):
             raise SourceError(f"{spec}: playback rate must be positive")
         self.plan = load_plan(path)
         self._start = time.time()
-        self._samples = fly(self.plan, self._start)
+        try:
+            self._samples = fly(self.plan, self._start)
+        except SourceError as exc:
+            raise SourceError(f"{path}: {exc}") from exc
         self._period = self._samples[-1].t - self._start + 1.0 / self.plan.rate_hz
         self._next = 0
         self._pass = 0
