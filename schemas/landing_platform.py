@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
-import json
 from functools import cache
 from pathlib import Path
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from schemas.model_files import load_design, read_model_file
 
 DEFAULT_PLATFORM_PATH = Path(__file__).with_name("landing_platform_default.json")
 DEFAULT_PLATFORM_NAME = "face-a3"
@@ -103,35 +104,15 @@ class LandingPlatform(BaseModel):
 
 def load_platform(source: str | Path | dict | None = None) -> LandingPlatform:
     """Load a platform: None or the default name -> the project's copy; a path; or an inline object."""
-    if source is None or source == DEFAULT_PLATFORM_NAME:
-        return _default_platform()
-    if isinstance(source, dict):
-        try:
-            return LandingPlatform.model_validate(source)
-        except ValidationError as exc:
-            raise PlatformError(f"inline landing platform: {_first_error(exc)}") from exc
-    path = Path(source)
-    if not path.is_file():
-        raise PlatformError(f"{path}: no such landing platform file (and not the known name {DEFAULT_PLATFORM_NAME!r})")
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise PlatformError(f"{path}: not a readable JSON file: {exc}") from exc
-    try:
-        return LandingPlatform.model_validate(data)
-    except ValidationError as exc:
-        raise PlatformError(f"{path}: {_first_error(exc)}") from exc
+    return load_design(
+        source, LandingPlatform, known_name=DEFAULT_PLATFORM_NAME, default=_default_platform, error=PlatformError,
+        what="landing platform",
+    )
 
 
 @cache
 def _default_platform() -> LandingPlatform:
     return LandingPlatform.model_validate_json(DEFAULT_PLATFORM_PATH.read_text(encoding="utf-8"))
-
-
-def _first_error(exc: ValidationError) -> str:
-    err = exc.errors()[0]
-    loc = ".".join(str(p) for p in err["loc"]) or "(top level)"
-    return f"{loc}: {err['msg']}"
 
 
 class MarkerProfile(BaseModel):
@@ -203,14 +184,4 @@ class LandingProfile(BaseModel):
 
 
 def read_profile(path: str | Path) -> LandingProfile:
-    path = Path(path)
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError as exc:
-        raise PlatformError(f"{path}: no such landing profile file") from exc
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise PlatformError(f"{path}: not a readable JSON file: {exc}") from exc
-    try:
-        return LandingProfile.model_validate(data)
-    except ValidationError as exc:
-        raise PlatformError(f"{path}: {_first_error(exc)}") from exc
+    return read_model_file(Path(path), LandingProfile, PlatformError, "landing profile")

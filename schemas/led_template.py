@@ -2,14 +2,15 @@
 
 from __future__ import annotations
 
-import json
 import math
 from functools import cache
 from pathlib import Path
 from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from schemas.model_files import load_design
 
 DEFAULT_TEMPLATE_PATH = Path(__file__).with_name("led_template_default.json")
 DEFAULT_TEMPLATE_NAME = "lmuav-x4-19"
@@ -96,32 +97,12 @@ class LedTemplate(BaseModel):
 
 def load_template(source: str | Path | dict | None = None) -> LedTemplate:
     """Load a template: None or the default name -> the project's copy; a path; or an inline object."""
-    if source is None or source == DEFAULT_TEMPLATE_NAME:
-        return _default_template()
-    if isinstance(source, dict):
-        try:
-            return LedTemplate.model_validate(source)
-        except ValidationError as exc:
-            raise TemplateError(f"inline LED template: {_first_error(exc)}") from exc
-    path = Path(source)
-    if not path.is_file():
-        raise TemplateError(f"{path}: no such LED template file (and not the known name {DEFAULT_TEMPLATE_NAME!r})")
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise TemplateError(f"{path}: not a readable JSON file: {exc}") from exc
-    try:
-        return LedTemplate.model_validate(data)
-    except ValidationError as exc:
-        raise TemplateError(f"{path}: {_first_error(exc)}") from exc
+    return load_design(
+        source, LedTemplate, known_name=DEFAULT_TEMPLATE_NAME, default=_default_template, error=TemplateError,
+        what="LED template",
+    )
 
 
 @cache
 def _default_template() -> LedTemplate:
     return LedTemplate.model_validate_json(DEFAULT_TEMPLATE_PATH.read_text(encoding="utf-8"))
-
-
-def _first_error(exc: ValidationError) -> str:
-    err = exc.errors()[0]
-    loc = ".".join(str(p) for p in err["loc"]) or "(top level)"
-    return f"{loc}: {err['msg']}"
