@@ -164,7 +164,7 @@ class ClassicalConfig:
     """Clusters are weighed by exp(-prior_weight * d^2 / (2 sigma^2)) of their distance from the projected prior."""
     background_spacings: float = 1.6
     """The local background is a grey opening this many LED spacings (plus 4 px) wide."""
-    min_separation_spacings: float = 0.5
+    min_separation_spacings: float = 0.65
     """Spots closer than this many spacings are one LED seen twice: the weaker goes."""
     nms_spacings: float = 0.45
     """Peaks closer than this many spacings are one spot (non-maximum suppression window)."""
