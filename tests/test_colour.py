@@ -7,7 +7,14 @@ import pytest
 from colour_scenes import RIM_BGR, render_spot
 
 from services.colour import ClassifyConfig, classify_colours, colour_features, ring_mask, spot_colour
-from services.colour.features import CHROMA, SATURATION, FeatureConfig
+from services.colour.features import (
+    CHROMA,
+    SATURATION,
+    SPOT_CHROMA,
+    FeatureConfig,
+    node_pixels,
+    row_end_directions,
+)
 
 
 def _disc(radius: int) -> np.ndarray:
@@ -111,3 +118,43 @@ def test_an_ambiguous_spot_gets_a_low_confidence():
 def test_bad_feature_shape_is_refused():
     with pytest.raises(ValueError, match="features must be"):
         classify_colours(np.zeros((3, 4)))
+
+
+def test_row_ends_point_out_of_the_array():
+    spacing = 10.0
+    arms = [np.array([1.0, 0.0]), np.array([0.0, 1.0]), np.array([-1.0, 0.0]), np.array([0.0, -1.0])]
+    nodes = np.array([[0.0, 0.0]] + [a * spacing * k for a in arms for k in (1, 2, 3)]) + 100.0
+    ends = row_end_directions(nodes, spacing)
+    for i, d in enumerate(ends):
+        if i in (3, 6, 9, 12):  # the third node of each arm
+            assert d is not None and np.allclose(d, arms[(i - 3) // 3], atol=1e-9)
+        else:
+            assert d is None
+
+
+def test_a_row_end_is_read_from_its_inner_half():
+    """A red navigation light just beyond a white arm-end LED, merged with its spot, tints only the outer half."""
+    crop = np.full((40, 40, 3), 60, np.uint8)
+    ys, xs = np.mgrid[0:40, 0:40]
+    white = 230 * np.exp(-((xs - 20.0) ** 2 + (ys - 20.0) ** 2) / (2 * 1.5**2))
+    red = 230 * np.exp(-((xs - 23.0) ** 2 + (ys - 20.0) ** 2) / (2 * 1.5**2))
+    crop = np.clip(crop + white[..., None] + red[..., None] * np.array([0.05, 0.1, 1.0]), 0, 255).astype(np.uint8)
+    config = FeatureConfig()
+    tinted = spot_colour(node_pixels(crop, (0, 0), (20.0, 20.0), 10.0, config), crop, (0, 0), config)
+    inner = node_pixels(crop, (0, 0), (20.0, 20.0), 10.0, config, outward=np.array([1.0, 0.0]))
+    assert inner[:, 0].max() <= 20
+    clean = spot_colour(inner, crop, (0, 0), config)
+    assert tinted.features[CHROMA][0] > 0.4 > clean.features[CHROMA][0]
+
+
+def test_a_washed_out_rim_with_single_emitter_light_is_coloured():
+    """A far green LED's rim can look as white as a white LED's; the light its whole spot adds cannot."""
+    symbols = np.random.default_rng(4).integers(0, 4, 19)
+    symbols[:4] = [0, 1, 2, 3]
+    feats = _frame(symbols, seed=4)
+    green = int(np.flatnonzero(symbols == 2)[-1])
+    white = int(np.flatnonzero(symbols == 0)[0])
+    feats[green, CHROMA] = feats[white, CHROMA] + np.array([-0.01, 0.02, -0.01])  # rim nearly white
+    feats[green, SPOT_CHROMA] = (0.2, 0.55, 0.25)  # but one emitter's light (with crosstalk) over the whole spot
+    assert classify_colours(feats).symbols[green] == 2
+    assert classify_colours(feats, ClassifyConfig(coloured_whiteness=0.0)).symbols[green] == 0
