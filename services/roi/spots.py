@@ -127,6 +127,12 @@ def spots_from_labels(labels: np.ndarray, value: np.ndarray, weight: np.ndarray 
     return spots
 
 
+def _points(mask: np.ndarray) -> np.ndarray:
+    """(N, 2) float (x, y) of a mask's nonzero pixels (maxima are single pixels: no labelling needed)."""
+    found = cv2.findNonZero(mask)
+    return np.zeros((0, 2)) if found is None else found.reshape(-1, 2).astype(float)
+
+
 def _odd(n: float) -> int:
     n = max(1, int(round(n)))
     return n if n % 2 else n + 1
@@ -322,8 +328,7 @@ class ClassicalSpotDetector:
         nb = _odd(max(3.0, cfg.nms_spacings * spacing))
         local_max = cv2.dilate(smooth, cv2.getStructuringElement(cv2.MORPH_RECT, (nb, nb)))
         seeds = cv2.compare(smooth, local_max, cv2.CMP_GE) & cv2.compare(smooth, threshold, cv2.CMP_GE)
-        n_seeds, _, _, seed_xy = cv2.connectedComponentsWithStats(seeds, connectivity=8)
-        seed_xy = seed_xy[1:] if n_seeds > 1 else np.zeros((0, 2))
+        seed_xy = _points(seeds)
         max_extent = cfg.max_spot_spacings * spacing + 4
         plateau_level = min(float(cfg.saturation), cfg.plateau_fraction * float(value.max()))
         seed_xy, from_plateau = self._plateau_seeds(value, contrast, seed_xy, spacing, max_extent, plateau_level, threshold)
@@ -454,9 +459,9 @@ class ClassicalSpotDetector:
         if len(seed_ix) == 0:
             return np.zeros(0, bool)
         clipped = cv2.compare(value, level, cv2.CMP_GE)
-        bulk = cv2.erode(clipped, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (_odd(2 * max_extent),) * 2))
+        bulk = cv2.erode(clipped, cv2.getStructuringElement(cv2.MORPH_RECT, (_odd(2 * max_extent),) * 2))
         reach = _odd(2 * max_extent + 3)
-        near_bulk = cv2.dilate(bulk, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (reach, reach)))
+        near_bulk = cv2.dilate(bulk, cv2.getStructuringElement(cv2.MORPH_RECT, (reach, reach)))
         return near_bulk[seed_ix[:, 1], seed_ix[:, 0]] > 0
 
     def _chroma_seeds(
@@ -470,8 +475,7 @@ class ClassicalSpotDetector:
         smooth = cv2.GaussianBlur(chroma.astype(np.float32), (0, 0), sigma)
         local_max = cv2.dilate(smooth, cv2.getStructuringElement(cv2.MORPH_RECT, (nb, nb)))
         peaks = (smooth >= local_max) & (smooth >= self.config.min_chroma) & (contrast_smooth >= threshold)
-        n, _, _, xy = cv2.connectedComponentsWithStats(peaks.astype(np.uint8), connectivity=8)
-        xy = xy[1:]
+        xy = _points(peaks.astype(np.uint8))
         if len(xy) == 0:
             return np.zeros((0, 2))
         if len(seed_xy):
