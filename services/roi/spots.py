@@ -459,9 +459,9 @@ class ClassicalSpotDetector:
         if len(seed_ix) == 0:
             return np.zeros(0, bool)
         clipped = cv2.compare(value, level, cv2.CMP_GE)
-        bulk = cv2.erode(clipped, cv2.getStructuringElement(cv2.MORPH_RECT, (_odd(2 * max_extent),) * 2))
+        bulk = cv2.erode(clipped, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (_odd(2 * max_extent),) * 2))
         reach = _odd(2 * max_extent + 3)
-        near_bulk = cv2.dilate(bulk, cv2.getStructuringElement(cv2.MORPH_RECT, (reach, reach)))
+        near_bulk = cv2.dilate(bulk, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (reach, reach)))
         return near_bulk[seed_ix[:, 1], seed_ix[:, 0]] > 0
 
     def _chroma_seeds(
