@@ -22,7 +22,7 @@ from schemas.camera import CameraIntrinsics, CameraPose
 from services.frames.sources import DatasetFrameSource, DjiFolderSource, FrameItem, OpenCvSource
 from services.roi.prior import telemetry_from_record
 from services.runtime.bus import Bus, load_config
-from services.runtime.service import ServiceRunner
+from services.runtime.service import ServiceRunner, run_main
 
 log = logging.getLogger("lmuav.frames")
 
@@ -136,4 +136,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    run_main(main)

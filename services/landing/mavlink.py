@@ -6,7 +6,6 @@ whose image top faces the nose), distance when known, a HEARTBEAT every second.
 
 from __future__ import annotations
 
-import ipaddress
 import math
 import os
 import time
@@ -19,6 +18,7 @@ from pymavlink import mavutil  # noqa: E402
 from lmuav.errors import UserError  # noqa: E402
 from lmuav.geometry import camera_matrix  # noqa: E402
 from schemas.camera import CameraIntrinsics  # noqa: E402
+from services.runtime.net import NETWORK_PREFIXES, mavlink_url_problem  # noqa: E402
 
 if mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":  # pymavlink was imported before MAVLINK20 was set
     os.environ["MAVLINK20"] = "1"
@@ -31,16 +31,11 @@ HEARTBEAT_S = 1.0
 
 def check_url(url: str) -> str:
     """Network URLs must stay on loopback (a router such as mavlink-router forwards to the FC); serial is fine."""
-    for prefix in ("udpout:", "udpin:", "udp:", "tcp:", "tcpin:", "udpbcast:"):
-        if url.startswith(prefix):
-            host = url[len(prefix):].rsplit(":", 1)[0]
-            try:
-                loopback = ipaddress.ip_address(host).is_loopback
-            except ValueError:
-                loopback = host == "localhost"
-            if not loopback or prefix == "udpbcast:":
-                raise UserError(f"flight controller URL {url!r}: only 127.0.0.0/8 addresses are allowed")
-            return url
+    if url.startswith(NETWORK_PREFIXES):
+        problem = mavlink_url_problem(url)
+        if problem is not None:
+            raise UserError(f"flight controller URL {url!r}: {problem}")
+        return url
     if url.startswith("/dev/") or url.startswith("COM"):
         return url
     raise UserError(f"flight controller URL {url!r}: use udpout:127.0.0.1:PORT, tcp:127.0.0.1:PORT or a serial device")

@@ -24,7 +24,7 @@ from schemas.messages import CameraFrame, LandingTarget
 from services.landing.detector import LandingDetection, LandingDetector
 from services.landing.mavlink import LandingTargetSender, angles
 from services.runtime.bus import Bus, load_config
-from services.runtime.service import ServiceRunner
+from services.runtime.service import ServiceRunner, run_main
 
 log = logging.getLogger("lmuav.landing")
 
@@ -170,4 +170,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    run_main(main)

@@ -17,7 +17,7 @@ from schemas.led_template import LedTemplate, TemplateError, load_template
 from schemas.messages import RoiResult
 from services.matcher.match import MatchConfig, match_roi
 from services.runtime.bus import Bus, load_config
-from services.runtime.service import ServiceRunner
+from services.runtime.service import ServiceRunner, run_main
 from services.runtime.worker import DropOldestWorker
 
 log = logging.getLogger("lmuav.matcher")
@@ -72,4 +72,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    run_main(main)

@@ -20,7 +20,7 @@ from services.frames.images import FrameImageError, decode_frame
 from services.roi.extract import RoiConfig, extract_roi
 from services.roi.prior import TelemetryHistory
 from services.runtime.bus import Bus, load_config
-from services.runtime.service import ServiceRunner
+from services.runtime.service import ServiceRunner, run_main
 from services.runtime.worker import DropOldestWorker
 
 log = logging.getLogger("lmuav.roi")
@@ -113,4 +113,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    run_main(main)

@@ -21,7 +21,7 @@ from schemas.led_template import TemplateError, load_template
 from schemas.messages import FixQuality
 from schemas.optical_code import CodeConfig, CodeError
 from services.runtime.bus import Bus, load_config
-from services.runtime.service import ServiceRunner
+from services.runtime.service import ServiceRunner, run_main
 from services.telemetry.core import LED_STATE, GuardConfig, LatchConfig, TelemetryConfig, TelemetryCore
 from services.telemetry.led_driver import LedDriver, Pattern
 from services.telemetry.sources import Source, open_source
@@ -167,4 +167,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    run_main(main)
