@@ -61,6 +61,8 @@ class FeatureConfig:
     """'node' mask: an LED at the outer end of a row of the array is read from the half of its spot that faces
     the array. What sits just beyond an arm's last LED (the airframe's navigation lights at the arm tips, a
     fraction of an LED spacing away) lies outward, and at long range it merges with the LED's spot."""
+    end_cut_px: float = 0.5
+    """The half kept reaches this far (pixels) past the LED's centre, outwards."""
 
 
 @dataclass(frozen=True)
@@ -164,7 +166,7 @@ def node_pixels(
         for ox, oy in near:
             inside &= dist <= np.hypot(xs - ox, ys - oy)
     if outward is not None:
-        inside &= (xs - cx) * outward[0] + (ys - cy) * outward[1] <= 0.5
+        inside &= (xs - cx) * outward[0] + (ys - cy) * outward[1] <= config.end_cut_px
     if not inside.any():
         raise SpotPixelsError(f"node at ({xy[0]:.1f}, {xy[1]:.1f}) has no pixels in the ROI crop")
     band = (dist >= inner) & (dist <= outer)
