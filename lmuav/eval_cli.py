@@ -10,17 +10,6 @@ from rich.console import Console
 from rich.table import Table
 
 from lmuav.errors import UserError
-from lmuav.evaluate import (
-    COUNT_NAMES,
-    METRIC_NAMES,
-    PAPER_COUNTS,
-    PAPER_METRICS,
-    evaluate,
-    load_results,
-    load_truth,
-    write_metrics,
-    write_plots,
-)
 
 console = Console()
 
@@ -31,6 +20,8 @@ def _pct(v: float | None) -> str:
 
 def print_tables(metrics: dict[str, Any], out: Console = console, title: str = "") -> None:
     """Tables 2 and 3 of the paper with our figures beside them (verification by check_ok and by accepted)."""
+    from lmuav.evaluate import COUNT_NAMES, METRIC_NAMES, PAPER_COUNTS, PAPER_METRICS
+
     ours_c, ours_a = metrics["check_ok"], metrics["accepted"]
     t2 = Table(title=f"Table 2. Summary of statistical counts{title}")
     t2.add_column("Symbol")
@@ -81,6 +72,8 @@ def print_details(metrics: dict[str, Any], out: Console = console, conditions: b
 
 
 def run_eval(dataset: Path, results: Path | None, out_dir: Path | None) -> tuple[dict[str, Any], list[Path]]:
+    from lmuav.evaluate import evaluate, load_results, load_truth, write_metrics, write_plots
+
     results = results or dataset / "results.jsonl"
     if not results.exists():
         raise UserError(f"{results}: no results file; run `lmuav decode {dataset}` first or pass --results")

@@ -5,16 +5,19 @@ from __future__ import annotations
 import json
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import typer
 from rich.console import Console
 from rich.table import Table
 
-from lmuav.datasets import DatasetError, LandingDataset, read_jsonl
 from lmuav.errors import UserError
-from schemas.dataset import LandingTruth
-from schemas.landing_platform import LandingPlatform, PlatformError, load_platform
-from schemas.results import LandingResultLine
+
+if TYPE_CHECKING:  # the CLI loads these inside the commands, so `lmuav --help` stays fast
+    from lmuav.datasets import LandingDataset
+    from schemas.dataset import LandingTruth
+    from schemas.landing_platform import LandingPlatform
+    from schemas.results import LandingResultLine
 
 landing_app = typer.Typer(help="Landing-platform recognition (colour markers, EDSGA, P(A)·P(B), multi-resolution).",
                           no_args_is_help=True)
@@ -23,6 +26,7 @@ IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff")
 
 
 def _detector(profile: str, platform: LandingPlatform | None = None, camera=None):
+    from schemas.landing_platform import PlatformError
     from services.landing.detector import LandingDetector
 
     try:
@@ -32,6 +36,8 @@ def _detector(profile: str, platform: LandingPlatform | None = None, camera=None
 
 
 def _dataset_platform(ds: LandingDataset) -> LandingPlatform:
+    from schemas.landing_platform import PlatformError, load_platform
+
     try:
         return load_platform(ds.manifest.platform)
     except PlatformError as exc:
@@ -40,6 +46,8 @@ def _dataset_platform(ds: LandingDataset) -> LandingPlatform:
 
 def _inputs(paths: list[Path]) -> tuple[list[tuple[str, Path]], LandingDataset | None]:
     """(name in results, file) for each image: a landing dataset's images (named as in the dataset) or files."""
+    from lmuav.datasets import LandingDataset
+
     if len(paths) == 1 and paths[0].is_dir() and (paths[0] / "dataset.json").exists():
         ds = LandingDataset.load(paths[0])
         return [(name, ds.root / name) for name in ds.images], ds
@@ -128,6 +136,8 @@ def evaluate_cmd(
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ) -> None:
     """Recognition rate by the spec's scorer rule, false positives on negatives, plots like the paper's Fig. 5/7/9/11."""
+    from lmuav.datasets import DatasetError, LandingDataset, read_jsonl
+    from schemas.results import LandingResultLine
     from services.landing.evaluate import evaluate
     from services.landing.plots import write_plots
 
@@ -189,6 +199,7 @@ def calibrate(
     """Learn Lab targets, thresholds and Hu references from labelled images (naive Bayes means and covariances)."""
     from rich.progress import Progress
 
+    from lmuav.datasets import LandingDataset
     from services.landing.calibrate import CalibrationError, collect, fit_profile
     from services.landing.detector import ImageError, read_image_bytes
 
@@ -228,6 +239,7 @@ def print_platform(
     no_labels: bool = typer.Option(False, "--no-labels", help="Leave out the colour values and the print note."),
 ) -> None:
     """The platform at true size (A3, 420 x 297 mm) with each marker's colour values; print at 100 %."""
+    from schemas.landing_platform import PlatformError, load_platform
     from services.landing.printout import write_platform
 
     try:
