@@ -252,6 +252,8 @@ class ClassicalSpotDetector:
             key = (min(inside, want) if want else inside) - cfg.extra_spot_cost * max(0, n - want - 2) * bool(want) - prior_cost
             if key > best_key:
                 best, best_key = spots, key
+            if want and inside >= want and n <= want + 2:
+                break  # candidates come best first: a compact window with every LED and little else ends the search
         return best
 
     def _spacing(self, scale: SpotScale) -> float:
