@@ -7,7 +7,7 @@ import time
 from collections import Counter
 from collections.abc import Iterable
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 from rich.console import Console
@@ -21,9 +21,10 @@ from rich.progress import (
 )
 from rich.table import Table
 
-from lmuav.datasets import FlightDataset
 from lmuav.errors import UserError
-from schemas.messages import DecodeResult
+
+if TYPE_CHECKING:  # loaded inside the command, so `lmuav --help` stays fast
+    from schemas.messages import DecodeResult
 
 console = Console(stderr=True)
 
@@ -78,6 +79,8 @@ def decode_command(
 
     Exit status 1 when any frame errored (its line says why), 2 on bad input.
     """
+    from lmuav.datasets import FlightDataset
+
     ds = FlightDataset.load(dataset, with_truth=False)
     if not ds.frames:
         raise UserError(f"{dataset / 'frames.jsonl'}: no frames to decode")

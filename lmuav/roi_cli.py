@@ -5,22 +5,27 @@ from __future__ import annotations
 import platform
 import time
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
-from pydantic import ValidationError
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
-from lmuav.datasets import describe_validation_error
 from lmuav.errors import UserError
-from schemas.camera import CameraIntrinsics
+
+if TYPE_CHECKING:
+    from schemas.camera import CameraIntrinsics
 
 console = Console()
 
 
 def _read_camera(path: Path) -> CameraIntrinsics:
+    from pydantic import ValidationError
+
+    from lmuav.datasets import describe_validation_error
+    from schemas.camera import CameraIntrinsics
+
     try:
         return CameraIntrinsics.model_validate_json(path.read_text(encoding="utf-8"))
     except OSError as exc:
