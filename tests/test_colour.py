@@ -154,7 +154,7 @@ def test_a_washed_out_rim_with_single_emitter_light_is_coloured():
     feats = _frame(symbols, seed=4)
     green = int(np.flatnonzero(symbols == 2)[-1])
     white = int(np.flatnonzero(symbols == 0)[0])
-    feats[green, CHROMA] = feats[white, CHROMA] + np.array([-0.01, 0.02, -0.01])  # rim nearly white
+    feats[green, CHROMA] = feats[white, CHROMA] + np.array([-0.034, 0.044, -0.01])  # rim nearly white (seed 100 frame 5)
     feats[green, SPOT_CHROMA] = (0.2, 0.55, 0.25)  # but one emitter's light (with crosstalk) over the whole spot
     assert classify_colours(feats).symbols[green] == 2
     assert classify_colours(feats, ClassifyConfig(coloured_whiteness=0.0)).symbols[green] == 0

@@ -84,15 +84,17 @@ def hue_plane(
     coloured_whiteness: float = 0.0,
     spot_white_point: np.ndarray = GREY,
 ) -> np.ndarray:
-    """(n, 2): chromaticity relative to the white point, its radius the larger of the rim's colourfulness and the
-    whole spot's (its whiteness after balancing by ``spot_white_point``), compressed to at most 1."""
+    """(n, 2): chromaticity relative to the white point, its radius the geometric mean of the rim's colourfulness and
+    the whole spot's (from its whiteness after balancing by ``spot_white_point``), compressed to at most 1."""
     rel = (features[:, CHROMA] - white_point) @ _PLANE.T
     radius = np.linalg.norm(rel, axis=1, keepdims=True)
     colourful = radius / colour_radius
     if coloured_whiteness > 0:
         balanced = features[:, SPOT_CHROMA] / np.asarray(spot_white_point)
         whiteness = balanced.min(axis=1, keepdims=True) / np.maximum(balanced.max(axis=1, keepdims=True), 1e-12)
-        colourful = np.maximum(colourful, (1.0 - whiteness) / (1.0 - coloured_whiteness))
+        # geometric mean: a rim tinted by a neighbour's glow over a white core, or a washed-out rim over a
+        # single emitter's light, is pulled towards what the other measure says
+        colourful = np.sqrt(colourful * (1.0 - whiteness) / (1.0 - coloured_whiteness))
     scale = np.minimum(colourful, 1.0) / np.maximum(radius, 1e-12)
     return rel * scale
 
