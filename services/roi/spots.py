@@ -3,16 +3,19 @@
 The published pipeline segments LEDs with SAM3; its weights are not available here, so the
 default detector is classical and built for the same hard cases:
 
-- brightness is the per-pixel maximum over B, G, R, so blue and red LEDs are as bright as white ones;
-- local background (grey opening wider than a spot) is subtracted, which removes bright roofs,
-  sky, sun-lit ground and the broad glare halo that joins neighbouring LEDs;
-- seeds are local maxima of the background-free image smoothed at the expected spot scale, with a
-  suppression radius tied to the projected LED spacing (multi-scale through the prior's range);
-  saturated cores are flat, smoothing gives them one maximum at their centre;
-- touching spots are split by a watershed from those seeds, and each spot's mask keeps only
-  pixels above a fraction of its own peak, so a halo does not drag its centroid;
+- colour contrast: per pixel, the larger of how far any channel exceeds its local background (a
+  grey opening wider than an LED image, narrower than a car) and how far the colourfulness
+  (max - min channel) exceeds its own, so white, red, green and blue LEDs stand out on dark and
+  bright ground alike, while roofs, sky, sun-lit ground and the broad glare halo do not;
+- seeds are local maxima of that image smoothed at the spot scale, with a suppression radius tied
+  to the projected LED spacing (scale-aware through the prior's range), above a noise (MAD) threshold
+  and a fraction of the template's count of strongest peaks, curved in both directions (no edges);
+  clipped rows of merged LEDs are split along their axis by the spacing;
+- pixels go to the seed whose gaussian is highest there, and each spot's mask keeps only pixels
+  above a fraction of its own peak, so a halo does not drag its centroid; spots wider than an LED
+  image, or on the rim of a wide clipped body, are dropped, doubles merged;
 - isolated glints far from the cluster the array forms are dropped (the array's radius in pixels
-  is known from the prior's range).
+  is known from the prior's range); large ROIs are searched coarse to fine.
 
 A learned segmenter implements ``MaskSegmenter`` (a label image per crop) and is wrapped by
 ``SegmenterDetector``; ``register_detector`` makes it selectable by name in ``RoiConfig``.
