@@ -1,0 +1,70 @@
+"""The colour stage alone: LEDs read at their truth pixels, so the figure does not depend on the detector.
+
+``python -m benchmarks colour -- DATASET...`` prints the per-symbol confusion matrix (truth rows, read
+columns), per-symbol accuracy, codes read fully right, and how many wrong symbols carried a confidence
+at or above the decoder's threshold (those are the dangerous ones).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from services.colour.classify import ClassifyConfig, classify_colours
+from services.colour.decode import node_spacing_px
+from services.colour.features import FeatureConfig, node_pixels, row_end_directions, spot_colour
+
+NAMES = "WRGB"
+
+
+def frame_features(dataset: Path, config: FeatureConfig) -> list[tuple[str, str, np.ndarray]]:
+    """(frame, truth sequence, per-LED features) for frames that show every LED."""
+    out = []
+    for line in (dataset / "truth.jsonl").read_text(encoding="utf-8").splitlines():
+        truth = json.loads(line)
+        if not truth.get("in_view") or not truth.get("leds_px") or any(p is None for p in truth["leds_px"]):
+            continue
+        img = cv2.imread(str(dataset / truth["frame"]))
+        if img is None:
+            continue
+        leds = np.array(truth["leds_px"], float)
+        x0, y0 = np.maximum(leds.min(0) - 80, 0).astype(int)
+        x1, y1 = (leds.max(0) + 80).astype(int)
+        crop = np.ascontiguousarray(img[y0:y1, x0:x1])
+        spacing = node_spacing_px(leds)
+        ends = row_end_directions(leds, spacing) if config.inner_half_at_ends else [None] * len(leds)
+        feats = []
+        for i, p in enumerate(leds):
+            px = node_pixels(crop, (x0, y0), tuple(p), spacing, config, np.delete(leds, i, axis=0), ends[i])
+            feats.append(spot_colour(px, crop, (x0, y0), config).features)
+        out.append((truth["frame"], truth["sequence"], np.array(feats)))
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m benchmarks colour --", description=__doc__)
+    parser.add_argument("datasets", nargs="+", type=Path)
+    parser.add_argument("--threshold", type=float, default=0.8, help="the decoder's per-symbol confidence threshold")
+    args = parser.parse_args(argv)
+    confusion = np.zeros((4, 4), int)
+    codes = right = confident_wrong = 0
+    for dataset in args.datasets:
+        for _frame, sequence, feats in frame_features(dataset, FeatureConfig()):
+            labels = classify_colours(feats, ClassifyConfig())
+            truth = np.array([int(c) for c in sequence])
+            np.add.at(confusion, (truth, labels.symbols), 1)
+            wrong = truth != labels.symbols
+            confident_wrong += int((wrong & (labels.confidence >= args.threshold)).sum())
+            codes += 1
+            right += int(not wrong.any())
+    print("truth\\read " + " ".join(f"{n:>6}" for n in NAMES) + "    acc")
+    for i in range(4):
+        print(f"{NAMES[i]:>10} " + " ".join(f"{v:6d}" for v in confusion[i]) + f"  {confusion[i, i] / max(confusion[i].sum(), 1):.3f}")
+    total = max(confusion.sum(), 1)
+    print(f"symbols {np.trace(confusion) / total:.4f}  codes fully right {right}/{codes}  "
+          f"wrong symbols with confidence >= {args.threshold}: {confident_wrong}")
+    return 0
