@@ -23,7 +23,7 @@ from schemas.messages import LandingMarker
 from schemas.results import LandingMarkerResult, LandingResultLine
 from services.landing.profile import image_axes, load_profile
 from services.landing.recognize import Geometry, Score, accepted, recognise
-from services.landing.segment import ab_lookup_table, segment
+from services.landing.segment import Segmentation, ab_lookup_table, marker_windows, segment, segment_windows
 
 LEVELS_LONG_SIDE: tuple[int, ...] = (640, 1024, 1707)
 MAX_PIXELS = 120_000_000
@@ -229,10 +229,18 @@ class LandingDetector:
     def _detect(self, source: ImageSource) -> LandingDetection:
         best: LandingDetection | None = None
         sizes = level_sizes(source.width, source.height)
+        lower: Segmentation | None = None
         for n, size in enumerate(sizes, start=1):
             img = source.level(size)
             size = (img.shape[1], img.shape[0])
-            seg = segment(img, self.profile, self.table, cast_correction=self.cast_correction)
+            # a larger level is segmented only around the lower level's marker-colour pixels, with its cast
+            windows = None if lower is None or lower.raw is None else marker_windows(lower.raw, size)
+            if windows is None:
+                seg = segment(img, self.profile, self.table, cast_correction=self.cast_correction,
+                              cast=None if lower is None else lower.cast)
+            else:
+                seg = segment_windows(img, windows, self.profile, self.table, lower.cast)
+            lower = seg
             group, score, _ = recognise(seg.regions, self.profile, self.geometry)
             det = self._result(group, score, seg.regions, size, source)
             det.levels_tried = n

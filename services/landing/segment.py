@@ -45,6 +45,11 @@ def ab_lookup_table(profile: LandingProfile) -> np.ndarray:
     return table.ravel()
 
 
+def cast_table(table: np.ndarray, cast: tuple[int, int]) -> np.ndarray:
+    """The lookup table for a frame whose neutral is at ``cast``."""
+    return table if cast == (0, 0) else np.roll(table.reshape(256, 256), cast, axis=(0, 1)).ravel()
+
+
 @dataclass
 class Region:
     """A connected foreground region with the features the recogniser uses (level pixels)."""
@@ -68,6 +73,10 @@ class Segmentation:
     raw_pixels: int
     """Foreground pixels before opening."""
     regions: list[Region]
+    raw: np.ndarray | None = None
+    """Foreground before opening (uint8 0/1): where a larger level can look for markers."""
+    cast: tuple[int, int] = (0, 0)
+    """The neutral cast taken off (a*, b*)."""
 
 
 def neutral_cast(lab: np.ndarray) -> tuple[int, int]:
@@ -82,18 +91,27 @@ def neutral_cast(lab: np.ndarray) -> tuple[int, int]:
 
 
 def segment(bgr: np.ndarray, profile: LandingProfile, table: np.ndarray, *, cast_correction: bool = True,
-            max_regions: int = 400) -> Segmentation:
-    """Algorithm 1 for all markers, opening, 8-connected labelling and per-region features."""
+            max_regions: int = 400, cast: tuple[int, int] | None = None, origin: tuple[int, int] = (0, 0),
+            table_shifted: bool = False) -> Segmentation:
+    """Algorithm 1 for all markers, opening, 8-connected labelling and per-region features.
+
+    ``cast`` given skips its estimation (a window of a frame takes the whole frame's cast); ``origin``
+    is the crop's offset in the frame, added to the regions' centroids and boxes; ``table_shifted`` says
+    the table already has the cast taken off (``cast_table``).
+    """
     lab = cv2.cvtColor(bgr, cv2.COLOR_BGR2Lab)
     a8, b8 = lab[:, :, 1], lab[:, :, 2]
-    cast = neutral_cast(lab) if cast_correction else (0, 0)
-    if cast != (0, 0):
-        table = np.roll(table.reshape(256, 256), cast, axis=(0, 1)).ravel()
-    classes = table[(a8.astype(np.uint16) << 8) | b8]
+    if cast is None:
+        cast = neutral_cast(lab) if cast_correction else (0, 0)
+    if not table_shifted:
+        table = cast_table(table, cast)
+    # (b8 << 8) | a8 read in place: a* and b* are adjacent bytes of each Lab pixel (a little-endian uint16)
+    ba = np.ndarray(a8.shape, "<u2", lab, offset=1, strides=(lab.strides[0], 3))
+    classes = np.take(table.reshape(256, 256).T.ravel(), ba)
     raw = (classes != 0).view(np.uint8)
     raw_pixels = int(np.count_nonzero(raw))
     if raw_pixels == 0:
-        return Segmentation(raw, 0, [])
+        return Segmentation(raw, 0, [], raw, cast)
     mask = cv2.morphologyEx(raw, cv2.MORPH_OPEN, OPENING_KERNEL)
     n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8, ltype=cv2.CV_32S)
     areas = stats[1:, cv2.CC_STAT_AREA]
@@ -123,8 +141,85 @@ def segment(bgr: np.ndarray, profile: LandingProfile, table: np.ndarray, *, cast
             if not profile.min_region_px <= area <= profile.max_region_px:
                 continue
             ph, pw = part.shape
-            regions.append(_region(part, px, py, a8[py:py + ph, px:px + pw], b8[py:py + ph, px:px + pw], cast))
-    return Segmentation(mask, raw_pixels, _drop_rims(regions))
+            regions.append(_region(part, px, py, a8[py:py + ph, px:px + pw], b8[py:py + ph, px:px + pw], cast, origin))
+    return Segmentation(mask, raw_pixels, _drop_rims(regions), raw, cast)
+
+
+MIN_SEED_PX = 4
+"""Marker-colour specks of fewer lower-level pixels seed no window: a marker that can reach the region floor
+(50 px) at the next level (at most 2.6 x the pixels) shows more, speckle of grass and noise fewer."""
+WINDOW_TILE = 4
+"""Windows are made of tiles of this many lower-level pixels a side, one tile of margin around a marker-colour
+pixel (a marker's blurred rim and the opening's reach); tiles keep the box merging cheap."""
+MAX_WINDOW_SHARE = 0.6
+"""Windows covering more of the frame than this are replaced by the whole frame (one pass is cheaper)."""
+
+
+def marker_windows(raw: np.ndarray, size: tuple[int, int]) -> list[tuple[int, int, int, int]] | None:
+    """Disjoint boxes (x0, y0, x1, y1) of a larger level of ``size`` around a lower level's marker-colour
+    pixels ``raw``, or None for the whole frame. A marker has colour pixels at the lower level when it
+    has them at the larger one (the larger level only adds detail), so nothing outside the boxes can be one."""
+    h0, w0 = raw.shape
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(raw, connectivity=8, ltype=cv2.CV_32S)
+    keep = np.zeros(n, np.uint8)
+    keep[1:] = stats[1:, cv2.CC_STAT_AREA] >= MIN_SEED_PX
+    t = WINDOW_TILE
+    th, tw = -(-h0 // t), -(-w0 // t)
+    padded = np.zeros((th * t, tw * t), np.uint8)
+    padded[:h0, :w0] = keep[labels]
+    tiles = cv2.dilate(padded.reshape(th, t, tw, t).max(axis=(1, 3)), np.ones((3, 3), np.uint8))
+    if tiles.mean() > MAX_WINDOW_SHARE:
+        return None
+    _, _, stats, _ = cv2.connectedComponentsWithStats(tiles, connectivity=8, ltype=cv2.CV_32S)
+    boxes = stats[1:, :4].astype(np.int64)
+    boxes[:, 2:] += boxes[:, :2]
+    merged = _merge_boxes(boxes, (th, tw))
+    w, h = size
+    sx, sy = t * w / w0, t * h / h0
+    out = [(int(x0 * sx), int(y0 * sy), min(w, int(np.ceil(x1 * sx))), min(h, int(np.ceil(y1 * sy))))
+           for x0, y0, x1, y1 in merged]
+    if sum((x1 - x0) * (y1 - y0) for x0, y0, x1, y1 in out) > MAX_WINDOW_SHARE * w * h:
+        return None
+    return out
+
+
+def _merge_boxes(boxes: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """Merge overlapping boxes until none overlap (a region then lies in exactly one): the boxes are
+    painted and the painted components' boxes taken, until that changes nothing."""
+    canvas = np.zeros(shape, np.uint8)
+    while len(boxes) > 1:
+        canvas[:] = 0
+        for x0, y0, x1, y1 in boxes:
+            canvas[y0:y1, x0:x1] = 1
+        n, _, stats, _ = cv2.connectedComponentsWithStats(canvas, connectivity=4, ltype=cv2.CV_32S)
+        merged = stats[1:, :4].astype(np.int64)
+        merged[:, 2:] += merged[:, :2]
+        if len(merged) == len(boxes):
+            return merged
+        boxes = merged
+    return boxes
+
+
+def segment_windows(bgr: np.ndarray, windows: list[tuple[int, int, int, int]], profile: LandingProfile,
+                    table: np.ndarray, cast: tuple[int, int], *, max_regions: int = 400) -> Segmentation:
+    """``segment`` over disjoint windows of a frame with the frame's cast: the same regions as the whole
+    frame where they lie inside the windows, for a fraction of the pixels."""
+    h, w = bgr.shape[:2]
+    raw = np.zeros((h, w), np.uint8)
+    mask = np.zeros((h, w), np.uint8)
+    regions: list[Region] = []
+    raw_pixels = 0
+    table = cast_table(table, cast)
+    for x0, y0, x1, y1 in windows:
+        seg = segment(bgr[y0:y1, x0:x1], profile, table, cast=cast, origin=(x0, y0), max_regions=max_regions,
+                      table_shifted=True)
+        raw[y0:y1, x0:x1] = seg.raw
+        mask[y0:y1, x0:x1] = seg.mask
+        raw_pixels += seg.raw_pixels
+        regions.extend(seg.regions)
+    if len(regions) > max_regions:
+        regions = sorted(regions, key=lambda r: -r.area)[:max_regions]
+    return Segmentation(mask, raw_pixels, _drop_rims(regions), raw, cast)
 
 
 
@@ -151,8 +246,10 @@ def _drop_rims(regions: list[Region]) -> list[Region]:
     return keep
 
 
-def _region(part: np.ndarray, x: int, y: int, a8: np.ndarray, b8: np.ndarray, cast: tuple[int, int]) -> Region:
-    """Features of one region given as a boolean crop at (x, y) with the matching a*, b* crops."""
+def _region(part: np.ndarray, x: int, y: int, a8: np.ndarray, b8: np.ndarray, cast: tuple[int, int],
+            origin: tuple[int, int] = (0, 0)) -> Region:
+    """Features of one region given as a boolean crop at (x, y) of a window at ``origin`` with the matching a*, b* crops."""
+    x, y = x + origin[0], y + origin[1]
     part8 = part.view(np.uint8)
     mom = cv2.moments(part8, binaryImage=True)
     orient = 0.5 * np.degrees(np.arctan2(2 * mom["mu11"], mom["mu20"] - mom["mu02"]))
