@@ -136,3 +136,55 @@ def test_missing_pose_decodes_but_is_not_accepted():
     result = decode_matches(matches, TEMPLATE)
     assert result.status == "decoded" and result.sequence == sequence and result.check_ok
     assert not result.accepted and "pose" in result.reason
+
+
+def _with_homography(matches):
+    import cv2
+
+    src = TEMPLATE.xy_units().astype(np.float64)
+    dst = np.array([(s.x, s.y) for s in (matches.roi.spots[j] for j in matches.spot_of_led)], np.float64)
+    h, _ = cv2.findHomography(src, dst, 0)
+    matches.homography = h.tolist()
+    return matches
+
+
+def _shift_spot(matches, led: int, dx: float, dy: float = 0.0) -> None:
+    j = matches.spot_of_led[led]
+    spot = matches.roi.spots[j]
+    matches.roi.spots[j] = spot.model_copy(update={"x": spot.x + dx, "y": spot.y + dy})
+
+
+def test_residual_of_an_unambiguous_node_lowers_its_symbol_only_by_its_observed_error_rate():
+    matches, sequence = make_matches()
+    matches = _with_homography(matches)
+    _shift_spot(matches, 7, 2.0)
+    matches.confidence[7] = 0.6  # a large residual, but the spot is its LED's beyond doubt
+    result = decode_matches(matches, TEMPLATE)
+    assert result.sequence == sequence and result.accepted is True
+    assert 0.8 <= result.symbol_confidence[7] <= 1 - 0.2 * 0.4 + 1e-9
+    assert min(result.symbol_confidence[:7] + result.symbol_confidence[8:]) > result.symbol_confidence[7]
+
+
+def test_node_confidence_counts_in_full_when_another_spot_competes_or_the_whole_frame_is_unsure():
+    base, _ = make_matches()
+    base = _with_homography(base)
+    glinted = base.model_copy(deep=True)
+    led = glinted.roi.spots[glinted.spot_of_led[7]]
+    glint = led.model_copy(update={"x": led.x - 1.0, "y": led.y + 1.0})
+    _shift_spot(glinted, 7, 2.0)
+    glinted.confidence[7] = 0.6
+    glinted.roi.spots = [*glinted.roi.spots, glint]
+    result = decode_matches(glinted, TEMPLATE)
+    assert not result.accepted and result.symbol_confidence[7] <= 0.6
+    assert "symbol 7 colour unclear" in result.reason
+    unsure = base.model_copy(deep=True)
+    unsure.confidence = [0.6] * TEMPLATE.n_leds  # e.g. the symmetry hypothesis is doubtful
+    result = decode_matches(unsure, TEMPLATE)
+    assert not result.accepted and max(result.symbol_confidence) <= 0.6
+
+
+def test_without_a_homography_the_matcher_confidence_is_the_bound():
+    matches, _ = make_matches()
+    matches.confidence[7] = 0.6
+    result = decode_matches(matches, TEMPLATE)
+    assert not result.accepted and result.symbol_confidence[7] <= 0.6

@@ -8,7 +8,11 @@ Verification beyond the mod-4 check digit (which passes one random symbol error 
   that is off by more than half a cycle (the longitude cycle is about 10 m) still yields
   the right quotient, and a cycle choice the evidence cannot settle is not accepted.
 - **Prior consistency**: the decoded position must lie within the link's plausible error of the prior.
-- **Symbol confidence**: every symbol's colour must be clear.
+- **Symbol confidence**: every symbol's colour must be clear, and its LED must be surely the
+  matched spot. The matcher's per-node confidence falls with the node's residual, which on the
+  tuning seeds predicts wrong symbols far more weakly than its value says while the spot is
+  unambiguous under the refined homography; there it is mapped to the observed error rate
+  (see ``assignment_confidence``), elsewhere the node's own confidence counts.
 
 ``accepted`` is true only when every test passes; ``check_ok`` is reported on its own.
 """
@@ -43,6 +47,7 @@ from services.colour.features import (
     row_end_directions,
     spot_colour,
 )
+from services.matcher import homography as hg
 
 
 @dataclass(frozen=True)
@@ -71,6 +76,12 @@ class DecodeConfig:
     classify: ClassifyConfig = field(default_factory=ClassifyConfig)
     verify: VerifyConfig = field(default_factory=VerifyConfig)
     min_symbol_confidence: float = 0.8
+    consistent_fraction: float = 0.5
+    """A matched spot lies on the refined homography when it is within this fraction of the LED spacing
+    of its LED's projection and every other spot is at least 1/fraction times as far from it."""
+    residual_weight: float = 0.2
+    """On such a node, how much of the matcher's residual term lowers the symbol's confidence: on the
+    tuning seeds (100, 101, 120) clear-coloured symbols there were wrong at about 0.2 x (1 - residual term)."""
     fill_hidden_digit: bool = True
     """One hidden data LED is filled from the check digit (results.md); check_ok is then null."""
     accept_filled: bool = False
@@ -201,6 +212,41 @@ def verify_position(
     )
 
 
+def assignment_confidence(matches: NodeMatches, template: LedTemplate, config: DecodeConfig) -> list[float]:
+    """How sure each LED's reading is as far as its spot assignment goes (0..1, one per LED).
+
+    The matcher's node confidence is the node's residual under the homography through a
+    Gaussian, times frame-wide factors (symmetry hypothesis, orientation agreement). The
+    frame-wide part is bounded below by the best node's confidence and is kept whole. The
+    residual part, for a spot within ``consistent_fraction`` of the LED spacing of its LED's
+    projection with no other spot nearer than 1/``consistent_fraction`` times its own
+    distance (it cannot be another LED's), is mapped to how often such symbols are read
+    wrong: ``1 - residual_weight * (1 - residual part)``. Other nodes keep the matcher's confidence.
+    """
+    n = template.n_leds
+    conf = [float(c) for c in matches.confidence] + [1.0] * (n - len(matches.confidence))
+    spots = matches.roi.spots
+    if matches.homography is None or len(spots) < 2:
+        return conf
+    pred = hg.apply(np.asarray(matches.homography, float), template.xy_units())
+    if not np.isfinite(pred).all():
+        return conf
+    spacing = node_spacing_px([tuple(p) for p in pred])
+    pts = np.array([(s.x, s.y) for s in spots], float)
+    matched = [i for i, j in enumerate(matches.spot_of_led[:n]) if j is not None and 0 <= j < len(spots)]
+    frame_wide = max((conf[i] for i in matched), default=0.0)
+    if frame_wide <= 0.0:
+        return conf
+    for i in matched:
+        d = np.linalg.norm(pts - pred[i], axis=1)
+        own = float(d[matches.spot_of_led[i]])
+        d[matches.spot_of_led[i]] = np.inf
+        if own <= config.consistent_fraction * min(spacing, float(d.min())):
+            residual_part = min(conf[i] / frame_wide, 1.0)
+            conf[i] = frame_wide * (1.0 - config.residual_weight * (1.0 - residual_part))
+    return conf
+
+
 def _disc_pixels(spot: LightSpot) -> np.ndarray:
     r = max(1.0, math.sqrt(max(spot.area, 1.0) / math.pi))
     ri = int(math.ceil(r))
@@ -317,7 +363,7 @@ def _decode_into(
     labels = classify_colours(feats, config.classify)
     symbols = [0] * n
     confidence = [0.0] * n
-    match_conf = list(matches.confidence) + [1.0] * (n - len(matches.confidence))
+    match_conf = assignment_confidence(matches, template, config)
     for led, sym, conf in zip(indices, labels.symbols, labels.confidence, strict=True):
         symbols[led] = int(sym)
         confidence[led] = float(min(conf, match_conf[led]))
