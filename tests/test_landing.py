@@ -18,7 +18,7 @@ from schemas.results import LandingResultLine
 from services.landing.detector import LandingDetector, level_sizes
 from services.landing.profile import design_relations, load_profile, wrap_deg
 from services.landing.recognize import edsga, identify, score_group
-from services.landing.segment import Region, ab_lookup_table
+from services.landing.segment import Region, ab_lookup_table, marker_windows, segment, segment_windows
 from tests.test_landing_scenes import platform_scene
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -139,6 +139,23 @@ def test_far_platform_needs_a_larger_level(detector: LandingDetector) -> None:
     img, _, _ = platform_scene(width=2560, height=1944, px_per_mm=0.22, centre=(1200, 900))
     det = detector.detect(cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 95])[1].tobytes())
     assert det.recognized and det.levels_tried >= 2 and det.resolution != (640, 486)
+
+
+def _region_keys(seg) -> list[tuple[float, float, float]]:
+    return sorted((round(r.centroid[0], 3), round(r.centroid[1], 3), r.area) for r in seg.regions)
+
+
+def test_larger_level_in_windows_finds_the_whole_frames_regions(detector: LandingDetector) -> None:
+    img, _, _ = platform_scene(width=2560, height=1944, px_per_mm=0.5, centre=(700, 1300))
+    profile, table = detector.profile, detector.table
+    lower = segment(cv2.resize(img, (640, 486), interpolation=cv2.INTER_AREA), profile, table)
+    windows = marker_windows(lower.raw, (2560, 1944))
+    assert windows is not None and sum((x1 - x0) * (y1 - y0) for x0, y0, x1, y1 in windows) < 0.2 * 2560 * 1944
+    whole = segment(img, profile, table, cast=lower.cast)
+    windowed = segment_windows(img, windows, profile, table, lower.cast)
+    assert len(whole.regions) >= 6 and _region_keys(windowed) == _region_keys(whole)
+    blank = np.zeros((486, 640), np.uint8)
+    assert marker_windows(blank, (2560, 1944)) == []
 
 
 def test_bad_input_gives_a_result_not_a_crash(detector: LandingDetector, tmp_path: Path) -> None:
