@@ -160,6 +160,8 @@ def marker_windows(raw: np.ndarray, size: tuple[int, int]) -> list[tuple[int, in
     pixels ``raw``, or None for the whole frame. A marker has colour pixels at the lower level when it
     has them at the larger one (the larger level only adds detail), so nothing outside the boxes can be one."""
     h0, w0 = raw.shape
+    if np.count_nonzero(raw) > MAX_WINDOW_SHARE / 2 * raw.size:  # windows would cover the frame anyway
+        return None
     n, labels, stats, _ = cv2.connectedComponentsWithStats(raw, connectivity=8, ltype=cv2.CV_32S)
     keep = np.zeros(n, np.uint8)
     keep[1:] = stats[1:, cv2.CC_STAT_AREA] >= MIN_SEED_PX
