@@ -14,9 +14,9 @@ from schemas import keys
 from schemas.led_template import LedTemplate, TemplateError, load_template
 from schemas.messages import NodeMatches
 from services.colour.decode import decode_matches
-from services.runtime.bus import Bus, load_config
-from services.runtime.service import ServiceRunner, run_main
-from services.runtime.worker import DropOldestWorker
+from services.runtime.bus import Bus
+from services.runtime.service import run_main
+from services.runtime.worker import DropOldestWorker, Subscription, run_worker_service
 
 log = logging.getLogger("lmuav.colour")
 
@@ -50,19 +50,11 @@ def main(argv: list[str] | None = None) -> int:
     except TemplateError as exc:
         log.error("%s", exc)
         return 2
-    bus = Bus(load_config(args.config), name=args.name)
-    runner = ServiceRunner(args.name, "observer", bus)
-    runner.install_signal_handlers()
-    worker: DropOldestWorker[NodeMatches] = DropOldestWorker(bus, DecodeHandler(bus, template), "colour-worker")
-    worker.start()
-    bus.subscribe("observer/*/matches", worker.offer, NodeMatches)
-    try:
-        runner.run()
-    finally:
-        worker.stop()
-        bus.close()
-    return 0
+    def build(bus: Bus) -> tuple[DropOldestWorker[NodeMatches], list[Subscription]]:
+        worker: DropOldestWorker[NodeMatches] = DropOldestWorker(bus, DecodeHandler(bus, template), "colour-worker")
+        return worker, [("observer/*/matches", worker.offer, NodeMatches)]
 
+    return run_worker_service(args.name, "observer", args.config, build)
 
 if __name__ == "__main__":
     run_main(main)

@@ -16,9 +16,9 @@ from schemas import keys
 from schemas.led_template import LedTemplate, TemplateError, load_template
 from schemas.messages import RoiResult
 from services.matcher.match import MatchConfig, match_roi
-from services.runtime.bus import Bus, load_config
-from services.runtime.service import ServiceRunner, run_main
-from services.runtime.worker import DropOldestWorker
+from services.runtime.bus import Bus
+from services.runtime.service import run_main
+from services.runtime.worker import DropOldestWorker, Subscription, run_worker_service
 
 log = logging.getLogger("lmuav.matcher")
 
@@ -57,19 +57,11 @@ def main(argv: list[str] | None = None) -> int:
         log.error("%s", exc)
         return 2
     config = MatchConfig(heading_prior=not args.no_heading_prior, tau_deg=args.tau)
-    bus = Bus(load_config(args.config), name=args.name)
-    runner = ServiceRunner(args.name, "observer", bus)
-    runner.install_signal_handlers()
-    worker: DropOldestWorker[RoiResult] = DropOldestWorker(bus, MatchHandler(bus, template, config), "matcher-worker")
-    worker.start()
-    bus.subscribe("observer/*/roi", worker.offer, RoiResult)
-    try:
-        runner.run()
-    finally:
-        worker.stop()
-        bus.close()
-    return 0
+    def build(bus: Bus) -> tuple[DropOldestWorker[RoiResult], list[Subscription]]:
+        worker: DropOldestWorker[RoiResult] = DropOldestWorker(bus, MatchHandler(bus, template, config), "matcher-worker")
+        return worker, [("observer/*/roi", worker.offer, RoiResult)]
 
+    return run_worker_service(args.name, "observer", args.config, build)
 
 if __name__ == "__main__":
     run_main(main)

@@ -19,9 +19,9 @@ from schemas.messages import CameraFrame, RoiResult, TargetTelemetry
 from services.frames.images import FrameImageError, decode_frame
 from services.roi.extract import RoiConfig, extract_roi
 from services.roi.prior import TelemetryHistory
-from services.runtime.bus import Bus, load_config
-from services.runtime.service import ServiceRunner, run_main
-from services.runtime.worker import DropOldestWorker
+from services.runtime.bus import Bus
+from services.runtime.service import run_main
+from services.runtime.worker import DropOldestWorker, Subscription, run_worker_service
 
 log = logging.getLogger("lmuav.roi")
 
@@ -97,20 +97,14 @@ def main(argv: list[str] | None = None) -> int:
         log.error("%s", exc)
         return 2
     config = RoiConfig(max_gap_s=args.max_gap, prior_sigma_h_m=args.prior_sigma, prior_sigma_v_m=args.prior_sigma * 5 / 3)
-    bus = Bus(load_config(args.config), name=args.name)
-    runner = ServiceRunner(args.name, "observer", bus)
-    runner.install_signal_handlers()
-    worker = RoiWorker(bus, template, config, args.vehicle)
-    worker.start()
-    bus.subscribe("lmuav/*/telemetry", worker.on_telemetry, TargetTelemetry)
-    bus.subscribe("observer/*/frame", worker.on_frame, CameraFrame)
-    try:
-        runner.run()
-    finally:
-        worker.stop()
-        bus.close()
-    return 0
+    def build(bus: Bus) -> tuple[RoiWorker, list[Subscription]]:
+        worker = RoiWorker(bus, template, config, args.vehicle)
+        return worker, [
+            ("lmuav/*/telemetry", worker.on_telemetry, TargetTelemetry),
+            ("observer/*/frame", worker.on_frame, CameraFrame),
+        ]
 
+    return run_worker_service(args.name, "observer", args.config, build)
 
 if __name__ == "__main__":
     run_main(main)

@@ -10,9 +10,11 @@ import logging
 import queue
 import threading
 from collections.abc import Callable
-from typing import Generic, TypeVar
+from typing import Any, Generic, Protocol, TypeVar
 
-from services.runtime.bus import Bus
+from schemas.base import Message
+from services.runtime.bus import Bus, load_config
+from services.runtime.service import ServiceRunner
 
 T = TypeVar("T")
 
@@ -65,3 +67,35 @@ class DropOldestWorker(Generic[T]):
     def stop(self) -> None:
         self.stop_event.set()
         self.thread.join(1.0)
+
+
+class Startable(Protocol):
+    def start(self) -> None: ...
+
+    def stop(self) -> None: ...
+
+
+Subscription = tuple[str, Callable[[str, Any], None], type[Message]]
+
+
+def run_worker_service(
+    name: str,
+    role: str,
+    config_path: str | None,
+    build: Callable[[Bus], tuple[Startable, list[Subscription]]],
+) -> int:
+    """The whole life of a queue-driven service: open the bus, build the worker and its subscriptions,
+    run until SIGINT/SIGTERM with heartbeats, then stop the worker and close the bus."""
+    bus = Bus(load_config(config_path), name=name)
+    runner = ServiceRunner(name, role, bus)
+    runner.install_signal_handlers()
+    worker, subscriptions = build(bus)
+    worker.start()
+    for key_expr, callback, message_type in subscriptions:
+        bus.subscribe(key_expr, callback, message_type)
+    try:
+        runner.run()
+    finally:
+        worker.stop()
+        bus.close()
+    return 0
