@@ -18,7 +18,7 @@ def first_error(exc: ValidationError) -> str:
     return f"{loc}: {err['msg']}"
 
 
-def read_model_file(path: Path, model: type[M], error: type[ValueError], what: str) -> M:
+def read_model_file(path: Path, model: type[M], error: type[Exception], what: str) -> M:
     """``model`` from a JSON file; any problem raises ``error`` with the path and the first bad key."""
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
@@ -38,7 +38,7 @@ def load_design(
     *,
     known_name: str,
     default: Callable[[], M],
-    error: type[ValueError],
+    error: type[Exception],
     what: str,
 ) -> M:
     """None or ``known_name`` -> ``default()``; a dict -> validated inline; anything else -> a file path."""

@@ -25,17 +25,17 @@ position stays put. ``loop: true`` repeats the legs forever.
 
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import replace
 from pathlib import Path
 from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from lmuav.geometry import enu_to_geodetic, geodetic_to_enu
 from schemas.messages import FixQuality
+from schemas.model_files import read_model_file
 from services.telemetry.sources import PositionSample, Source, SourceError, register_source
 
 
@@ -111,19 +111,7 @@ class FlightPlan(_Strict):
 
 
 def load_plan(path: str | Path) -> FlightPlan:
-    path = Path(path)
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError as exc:
-        raise SourceError(f"{path}: no such plan file") from exc
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise SourceError(f"{path}: not a readable JSON plan: {exc}") from exc
-    try:
-        return FlightPlan.model_validate(data)
-    except ValidationError as exc:
-        err = exc.errors()[0]
-        loc = ".".join(str(p) for p in err["loc"]) or "(top level)"
-        raise SourceError(f"{path}: {loc}: {err['msg']}") from exc
+    return read_model_file(Path(path), FlightPlan, SourceError, "plan")
 
 
 def _target_enu(target: Target, origin: Geo, here: np.ndarray) -> np.ndarray:
