@@ -176,7 +176,7 @@ def test_node_confidence_counts_in_full_when_another_spot_competes_or_the_whole_
     glinted.roi.spots = [*glinted.roi.spots, glint]
     result = decode_matches(glinted, TEMPLATE)
     assert not result.accepted and result.symbol_confidence[7] <= 0.6
-    assert "symbol 7 colour unclear" in result.reason
+    assert "symbol 7 LED match uncertain" in result.reason
     unsure = base.model_copy(deep=True)
     unsure.confidence = [0.6] * TEMPLATE.n_leds  # e.g. the symmetry hypothesis is doubtful
     result = decode_matches(unsure, TEMPLATE)

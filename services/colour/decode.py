@@ -363,9 +363,11 @@ def _decode_into(
     labels = classify_colours(feats, config.classify)
     symbols = [0] * n
     confidence = [0.0] * n
+    colour_conf = [0.0] * n
     match_conf = assignment_confidence(matches, template, config)
     for led, sym, conf in zip(indices, labels.symbols, labels.confidence, strict=True):
         symbols[led] = int(sym)
+        colour_conf[led] = float(conf)
         confidence[led] = float(min(conf, match_conf[led]))
     if fill:
         led = hidden[0]
@@ -386,7 +388,8 @@ def _decode_into(
     threshold = config.min_filled_confidence if fill else config.min_symbol_confidence
     weakest = min(range(n), key=lambda i: confidence[i])
     if confidence[weakest] < threshold:
-        failures.append(f"symbol {weakest} colour unclear (confidence {confidence[weakest]:.2f} < {threshold:.2f})")
+        doubt = "LED match uncertain" if match_conf[weakest] < colour_conf[weakest] else "colour unclear"
+        failures.append(f"symbol {weakest} {doubt} (confidence {confidence[weakest]:.2f} < {threshold:.2f})")
     if roi.prior is None:
         failures.append("no telemetry prior to recover the position")
         result.reason = "; ".join(failures)
