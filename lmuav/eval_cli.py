@@ -23,24 +23,18 @@ def print_tables(metrics: dict[str, Any], out: Console = console, title: str = "
     from lmuav.evaluate import COUNT_NAMES, METRIC_NAMES, PAPER_COUNTS, PAPER_METRICS
 
     ours_c, ours_a = metrics["check_ok"], metrics["accepted"]
-    t2 = Table(title=f"Table 2. Summary of statistical counts{title}")
-    t2.add_column("Symbol")
-    t2.add_column("Description")
-    t2.add_column("Paper", justify="right")
-    t2.add_column("Ours, check_ok", justify="right")
-    t2.add_column("Ours, accepted", justify="right")
-    for key, desc in COUNT_NAMES.items():
-        t2.add_row(key, desc, str(PAPER_COUNTS[key]), str(ours_c["counts"][key]), str(ours_a["counts"][key]))
-    t3 = Table(title=f"Table 3. Evaluation metrics of the decoding pipeline{title}")
-    t3.add_column("Metric")
-    t3.add_column("Description")
-    t3.add_column("Paper", justify="right")
-    t3.add_column("Ours, check_ok", justify="right")
-    t3.add_column("Ours, accepted", justify="right")
-    for key, desc in METRIC_NAMES.items():
-        t3.add_row(key, desc, _pct(PAPER_METRICS[key]), _pct(ours_c["metrics"][key]), _pct(ours_a["metrics"][key]))
-    out.print(t2)
-    out.print(t3)
+    for caption, first, names, paper, part, fmt in (
+        ("Table 2. Summary of statistical counts", "Symbol", COUNT_NAMES, PAPER_COUNTS, "counts", str),
+        ("Table 3. Evaluation metrics of the decoding pipeline", "Metric", METRIC_NAMES, PAPER_METRICS, "metrics", _pct),
+    ):
+        table = Table(title=f"{caption}{title}")
+        table.add_column(first)
+        table.add_column("Description")
+        for col in ("Paper", "Ours, check_ok", "Ours, accepted"):
+            table.add_column(col, justify="right")
+        for key, desc in names.items():
+            table.add_row(key, desc, fmt(paper[key]), fmt(ours_c[part][key]), fmt(ours_a[part][key]))
+        out.print(table)
 
 
 def print_details(metrics: dict[str, Any], out: Console = console, conditions: bool = True) -> None:

@@ -178,8 +178,13 @@ def _opt_bool(v: bool | None) -> int | None:
     return None if v is None else int(v)
 
 
-def _position_problem(lon: float, lat: float, h: float) -> str | None:
-    """Why a decoded or observed position cannot be a control point's (NaN, infinite, off the globe)."""
+def _vote_problem(sequence: str, lon: float, lat: float, h: float) -> str | None:
+    """Why a decoded or observed code and position cannot vote for a control point: a malformed
+    sequence, or a position that is NaN, infinite or off the globe."""
+    try:
+        validate_sequence(sequence, DEFAULT_CODE)
+    except CodeError as exc:
+        return str(exc)
     if not all(math.isfinite(v) for v in (lon, lat, h)):
         return f"position ({lon}, {lat}, {h}) is not finite"
     if not (-180.0 <= lon <= 180.0 and -90.0 <= lat <= 90.0):
@@ -361,12 +366,7 @@ class GcpStore:
         if msg.lon is None or msg.lat is None or msg.h is None:
             report.counts["decode_without_position"] += 1
             return
-        try:
-            validate_sequence(msg.sequence, DEFAULT_CODE)
-        except CodeError as exc:
-            report.reject(f"{source}: {msg.vehicle} {msg.frame}: {exc}; stored without a vote")
-            return
-        problem = _position_problem(msg.lon, msg.lat, msg.h)
+        problem = _vote_problem(msg.sequence, msg.lon, msg.lat, msg.h)
         if problem:
             report.reject(f"{source}: {msg.vehicle} {msg.frame}: {problem}; stored without a vote")
             return
@@ -388,12 +388,7 @@ class GcpStore:
         )
 
     def _add_observation(self, msg: GcpObservation, source: str, report: IngestReport) -> None:
-        try:
-            validate_sequence(msg.sequence, DEFAULT_CODE)
-        except CodeError as exc:
-            report.reject(f"{source}: observation {msg.vehicle} {msg.frame}: {exc}")
-            return
-        problem = _position_problem(msg.lon, msg.lat, msg.h)
+        problem = _vote_problem(msg.sequence, msg.lon, msg.lat, msg.h)
         if problem:
             report.reject(f"{source}: observation {msg.vehicle} {msg.frame}: {problem}")
             return
