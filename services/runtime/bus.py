@@ -45,6 +45,10 @@ class BusConfigError(UserError):
     pass
 
 
+class BusClosedError(RuntimeError):
+    """A publish after close() began."""
+
+
 def router_endpoint() -> str:
     return os.environ.get(ENV_ROUTER, DEFAULT_ROUTER)
 
@@ -165,6 +169,9 @@ class Bus:
         self._lock = threading.Lock()
         self._subscribers: list[Any] = []
         self._publishers: dict[str, Any] = {}
+        self._closing = threading.Event()
+        """Set first thing in close(): callbacks still in flight then neither run handlers nor publish
+        (a handler that logs would publish a LogLine while its subscriber is being undeclared)."""
         self._shm: Any = None
         self._shm_mb = float(os.environ.get(ENV_SHM_MB, "256"))
         try:
@@ -199,6 +206,8 @@ class Bus:
 
     def publish(self, key: str, message: Message, *, count: bool = True) -> None:
         """Send one message; ``count=False`` leaves it out of ``counters['published']`` (heartbeats)."""
+        if self._closing.is_set():
+            raise BusClosedError(f"the bus is closing; {key} not sent")
         pub = self._publisher(key)
         parts = message.wire_parts()
         if len(parts) == 2 and len(parts[1]) >= SHM_THRESHOLD:
@@ -257,6 +266,8 @@ class Bus:
         """
 
         def on_sample(sample: zenoh.Sample) -> None:
+            if self._closing.is_set():
+                return
             key = str(sample.key_expr)
             mtype = message_type or message_for_key(key)
             if mtype is None:
@@ -289,6 +300,8 @@ class Bus:
         (ns, 0 when absent); for the recorder."""
 
         def on_sample(sample: zenoh.Sample) -> None:
+            if self._closing.is_set():
+                return
             ts = sample.timestamp
             ns = int(ts.get_time().timestamp() * 1e9) if ts is not None else 0
             attachment = sample.attachment
@@ -314,6 +327,7 @@ class Bus:
             log.warning("rejected a message on %s: %s", key, reason)
 
     def close(self) -> None:
+        self._closing.set()
         for sub in self._subscribers:
             with contextlib.suppress(Exception):  # already gone with the session
                 sub.undeclare()
