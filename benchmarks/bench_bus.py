@@ -28,10 +28,14 @@ import time
 from datetime import UTC, datetime
 from pathlib import Path
 
+import numpy as np
+
 from lmuav.launcher import wait_for_endpoint
 from schemas import keys
 from schemas.messages import CameraFrame, TargetTelemetry
+from services.frames.images import decode_frame
 from services.runtime.bus import ENV_SHM_MB, Bus
+from services.runtime.frame_ring import FrameRing
 
 SIZES = {"1 KB": 1_000, "3 MB": 3_000_000, "36 MB": 4000 * 3000 * 3}
 KEY = keys.frame("bench")
@@ -65,21 +69,44 @@ def frame(size: int, index: int, phase: str, image: bytes) -> CameraFrame:
     )
 
 
+def ring_frame(ring: FrameRing, image: bytes, index: int, phase: str, in_place: bool) -> CameraFrame:
+    """A raw frame through the shared-memory ring. ``in_place``: the pixels are written into the slot
+    before the clock starts (a camera driver decoding into it); else the clock includes the copy in."""
+    if in_place:
+        slot = ring.acquire(len(image))
+        slot.array[:] = np.frombuffer(image, np.uint8)
+        t = time.monotonic()
+        ref = ring.commit(slot)
+    else:
+        t = time.monotonic()
+        ref = ring.put(image)
+    return CameraFrame(vehicle="bench", frame=phase, index=index, t=t, encoding="bgr8", width=4000, height=3000, image=b"", shared=ref)
+
+
 def publisher(spec: dict) -> None:
     """Child process: latency phase (paced), then throughput phase (back to back)."""
     bus = Bus(spec["config"], name="bench-pub")
     image = os.urandom(spec["size"])
+    ring = FrameRing("bench", spec["size"], slots=8) if spec.get("ring") else None
+
+    def make(i: int, phase: str) -> CameraFrame:
+        if ring is not None:
+            return ring_frame(ring, image, i, phase, spec["ring"] == "in place")
+        return frame(spec["size"], i, phase, image)
+
     if not bus.wait_for_subscribers(KEY, 10):
         raise SystemExit("no subscriber matched within 10 s")
     for i in range(spec["lat_n"]):
-        bus.publish(KEY, frame(spec["size"], i, "lat", image))
+        bus.publish(KEY, make(i, "lat"))
         time.sleep(spec["interval"])
     time.sleep(0.5)
     for i in range(spec["thr_n"]):
-        bus.publish(KEY, frame(spec["size"], i, "thr", image))
+        bus.publish(KEY, make(i, "thr"))
     time.sleep(1.0)
     print(json.dumps(dict(bus.counters)), flush=True)
     bus.close()
+    if ring is not None:
+        ring.close()
 
 
 def _start(args: list[str], env: dict | None = None) -> subprocess.Popen[str]:
@@ -98,7 +125,7 @@ def start_router(endpoint: str, shm: bool) -> subprocess.Popen[str]:
     return router
 
 
-def run_pair(mode: str, shm: bool, size: int, lat_n: int, thr_n: int, interval: float) -> dict:
+def run_pair(mode: str, shm: bool, size: int, lat_n: int, thr_n: int, interval: float, ring: str = "") -> dict:
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
     env = {} if shm else {ENV_SHM_MB: "0"}
     router = None
@@ -110,6 +137,8 @@ def run_pair(mode: str, shm: bool, size: int, lat_n: int, thr_n: int, interval: 
     shm_seen = [0]
 
     def on_frame(_key: str, msg: CameraFrame) -> None:
+        if msg.shared is not None:
+            decode_frame(msg)  # the pixels, in place: the frame has arrived once they can be read
         now = time.monotonic()
         with lock:
             (lat if msg.frame == "lat" else thr).append(now - msg.t if msg.frame == "lat" else now)
@@ -119,7 +148,7 @@ def run_pair(mode: str, shm: bool, size: int, lat_n: int, thr_n: int, interval: 
     if mode == "peer":
         wait_for_endpoint(endpoint, 10)
     spec = {"config": zenoh_config(mode, endpoint, shm, "pub"), "size": size, "lat_n": lat_n, "thr_n": thr_n,
-            "interval": interval}
+            "interval": interval, "ring": ring}
     pub = _start(["-m", "benchmarks.bench_bus", "--child", json.dumps(spec)], env)
     out, err = pub.communicate(timeout=600)
     if pub.returncode != 0:
@@ -207,6 +236,13 @@ def run_on(endpoint: str, n: int) -> float:
     return (len(arrivals) - 1) / (arrivals[-1] - arrivals[0]) if len(arrivals) > 1 else float("nan")
 
 
+def _median_p90(values: list[float]) -> tuple[float, float]:
+    if not values:
+        return float("nan"), float("nan")
+    ordered = sorted(values)
+    return statistics.median(ordered), ordered[int(0.9 * (len(ordered) - 1))]
+
+
 def _machine() -> str:
     cpu = platform.processor() or platform.machine()
     try:
@@ -224,6 +260,7 @@ def _machine() -> str:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m benchmarks bus")
     parser.add_argument("--quick", action="store_true", help="fewer messages")
+    parser.add_argument("--ring-only", action="store_true", help="only the raw frame through the shared-memory ring, beside Zenoh SHM")
     parser.add_argument("--child", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.child:
@@ -231,23 +268,33 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     q = 4 if args.quick else 1
     plan = {"1 KB": (200 // q, 5000 // q, 0.005), "3 MB": (40 // q, 60 // q, 0.05), "36 MB": (20 // q, 12 // q, 0.25)}
-    print(f"command: python -m benchmarks bus{' -- --quick' if args.quick else ''}")
+    flags = " ".join(f for f, on in (("--quick", args.quick), ("--ring-only", args.ring_only)) if on)
+    print(f"command: python -m benchmarks bus{' -- ' + flags if flags else ''}")
     print(f"machine: {_machine()}")
     print(f"date: {datetime.now(UTC):%Y-%m-%d %H:%M} UTC\n")
     print("| topology | SHM | payload | latency median ms | p90 ms | received (latency) | throughput msg/s | MB/s "
           "| received (throughput) | via SHM |")
     print("|---|---|---|---|---|---|---|---|---|---|")
-    for mode in ("router", "peer"):
-        for shm in (True, False):
-            for label, size in SIZES.items():
-                lat_n, thr_n, interval = plan[label]
-                r = run_pair(mode, shm, size, lat_n, thr_n, interval)
-                lat = sorted(r["lat_ms"])
-                med = statistics.median(lat) if lat else float("nan")
-                p90 = lat[int(0.9 * (len(lat) - 1))] if lat else float("nan")
-                print(f"| {mode} | {'on' if shm else 'off'} | {label} | {med:.2f} | {p90:.2f} | {len(lat)}/{lat_n} "
-                      f"| {r['msgs_per_s']:.0f} | {r['msgs_per_s'] * size / 1e6:.0f} | {r['thr_received']}/{thr_n} "
-                      f"| {r['received_shm']} |", flush=True)
+    combos = [(m, shm, label) for m in ("router", "peer") for shm in (True, False) for label in SIZES]
+    for mode, shm, label in [("router", True, "36 MB")] if args.ring_only else combos:
+        size = SIZES[label]
+        lat_n, thr_n, interval = plan[label]
+        r = run_pair(mode, shm, size, lat_n, thr_n, interval)
+        med, p90 = _median_p90(r["lat_ms"])
+        print(f"| {mode} | {'on' if shm else 'off'} | {label} | {med:.2f} | {p90:.2f} | {len(r['lat_ms'])}/{lat_n} "
+              f"| {r['msgs_per_s']:.0f} | {r['msgs_per_s'] * size / 1e6:.0f} | {r['thr_received']}/{thr_n} "
+              f"| {r['received_shm']} |", flush=True)
+    print("\n| raw 36 MB frame, shared-memory frame ring (router) | latency median ms | p90 ms "
+          "| received (latency) | throughput msg/s | received (throughput) |")
+    print("|---|---|---|---|---|---|")
+    lat_n, thr_n, interval = plan["36 MB"]
+    for ring in ("in place", "copied in"):
+        r = run_pair("router", True, SIZES["36 MB"], lat_n * 2, thr_n * 4, interval, ring)
+        med, p90 = _median_p90(r["lat_ms"])
+        print(f"| {ring} | {med:.2f} | {p90:.2f} | {len(r['lat_ms'])}/{lat_n * 2} | {r['msgs_per_s']:.0f} "
+              f"| {r['thr_received']}/{thr_n * 4} |", flush=True)
+    if args.ring_only:
+        return 0
     print("\n| payload | encode+decode in one process, median ms |")
     print("|---|---|")
     for label, size in SIZES.items():

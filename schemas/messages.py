@@ -6,7 +6,7 @@ import math
 from enum import StrEnum
 from typing import Literal
 
-from pydantic import Field, field_validator
+from pydantic import BaseModel, Field, field_validator, model_validator
 
 from schemas.base import Message
 from schemas.camera import CameraIntrinsics, CameraPose
@@ -69,8 +69,33 @@ class TargetTelemetry(Message):
         return v
 
 
+RAW_CHANNELS = {"bgr8": 3, "rgb8": 3, "mono8": 1}
+"""Channels of each raw CameraFrame encoding."""
+
+
+class SharedImage(BaseModel):
+    """Where a raw frame's pixels lie in its host's shared memory (services.runtime.frame_ring).
+
+    Consumers on that host read them in place; no copy travels over the bus."""
+
+    host: str
+    """Boot id of the host whose /dev/shm holds the ring."""
+    ring: str
+    """File name of the ring under /dev/shm."""
+    token: str
+    """The ring's random token (hex): a file of that name in another container is not this ring."""
+    slot: int = Field(ge=0)
+    offset: int = Field(ge=0)
+    length: int = Field(gt=0)
+    generation: int = Field(ge=0)
+    """The slot's generation when the frame was committed; a changed one means the slot was reused."""
+
+
 class CameraFrame(Message):
-    """One photo of the observer (or the landing camera) with its pose and intrinsics."""
+    """One photo of the observer (or the landing camera) with its pose and intrinsics.
+
+    Raw frames between processes of one host may leave ``image`` empty and put their pixels in
+    shared memory instead (``shared``)."""
 
     schema_name = "lmuav.CameraFrame"
     schema_version = 1
@@ -90,6 +115,21 @@ class CameraFrame(Message):
     image: bytes
     pose_sigma_m: float = 0.05
     attitude_sigma_deg: float = 1.0
+    shared: SharedImage | None = None
+    """Set when the pixels are in shared memory (``image`` is then empty)."""
+
+    @model_validator(mode="after")
+    def _shared_is_raw(self) -> CameraFrame:
+        if self.shared is None:
+            return self
+        channels = RAW_CHANNELS.get(self.encoding)
+        if channels is None or not self.width or not self.height:
+            raise ValueError("a frame in shared memory must be raw (bgr8, rgb8, mono8) with width and height")
+        if self.shared.length != self.width * self.height * channels:
+            raise ValueError(f"shared frame of {self.shared.length} bytes is not {self.width}x{self.height}x{channels}")
+        if self.image:
+            raise ValueError("a frame in shared memory carries no image bytes")
+        return self
 
 
 class LightSpot(Message):

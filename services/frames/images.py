@@ -11,7 +11,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from schemas.messages import CameraFrame
+from schemas.messages import RAW_CHANNELS, CameraFrame
+from services.runtime.frame_ring import SharedFrameError, shared_reader
 
 ENCODING_OF_SUFFIX = {".jpg": "jpeg", ".jpeg": "jpeg", ".png": "png"}
 _JPEG_EOI = b"\xff\xd9"
@@ -55,7 +56,7 @@ def check_complete(data: bytes, encoding: str, name: str) -> None:
             raise FrameImageError(f"{name}: truncated PNG (no IEND chunk)")
 
 
-def decode_bgr(data: bytes, encoding: str, name: str, width: int | None = None, height: int | None = None) -> np.ndarray:
+def decode_bgr(data: bytes | np.ndarray, encoding: str, name: str, width: int | None = None, height: int | None = None) -> np.ndarray:
     """Decode to an (H, W, 3) uint8 BGR array. Raw encodings need width and height."""
     if encoding in ("jpeg", "png"):
         check_complete(data, encoding, name)
@@ -63,15 +64,7 @@ def decode_bgr(data: bytes, encoding: str, name: str, width: int | None = None, 
         if image is None:
             raise FrameImageError(f"{name}: the {encoding.upper()} data cannot be decoded")
         return image
-    channels = {"bgr8": 3, "rgb8": 3, "mono8": 1}.get(encoding)
-    if channels is None:
-        raise FrameImageError(f"{name}: unknown image encoding {encoding!r}")
-    if not width or not height:
-        raise FrameImageError(f"{name}: raw {encoding} frame without width and height")
-    expected = width * height * channels
-    if len(data) != expected:
-        raise FrameImageError(f"{name}: raw {encoding} frame of {len(data)} bytes, expected {width}x{height}x{channels} = {expected}")
-    pixels = np.frombuffer(data, np.uint8).reshape(height, width, channels)
+    pixels = _raw_array(data, encoding, name, width, height)
     if encoding == "rgb8":
         return np.ascontiguousarray(pixels[:, :, ::-1])
     if encoding == "mono8":
@@ -79,8 +72,41 @@ def decode_bgr(data: bytes, encoding: str, name: str, width: int | None = None, 
     return pixels
 
 
+def _raw_array(data: bytes | np.ndarray, encoding: str, name: str, width: int | None, height: int | None) -> np.ndarray:
+    channels = RAW_CHANNELS.get(encoding)
+    if channels is None:
+        raise FrameImageError(f"{name}: unknown image encoding {encoding!r}")
+    if not width or not height:
+        raise FrameImageError(f"{name}: raw {encoding} frame without width and height")
+    expected = width * height * channels
+    if len(data) != expected:
+        raise FrameImageError(f"{name}: raw {encoding} frame of {len(data)} bytes, expected {width}x{height}x{channels} = {expected}")
+    return np.frombuffer(data, np.uint8).reshape(height, width, channels)
+
+
+def _frame_data(frame: CameraFrame) -> bytes | np.ndarray:
+    if frame.shared is None:
+        return frame.image
+    try:
+        return shared_reader().read(frame.shared)
+    except SharedFrameError as exc:
+        raise FrameImageError(f"{frame.frame}: {exc}") from exc
+
+
 def decode_frame(frame: CameraFrame) -> np.ndarray:
-    return decode_bgr(frame.image, frame.encoding, frame.frame, frame.width, frame.height)
+    """The frame's BGR pixels; a bgr8 frame in shared memory is a read-only view of it, no copy
+    (check ``frame_is_current`` after using it)."""
+    return decode_bgr(_frame_data(frame), frame.encoding, frame.frame, frame.width, frame.height)
+
+
+def raw_pixels(frame: CameraFrame) -> np.ndarray:
+    """A raw frame's (H, W, C) pixels in its own channel order, without a copy (shared memory too)."""
+    return _raw_array(_frame_data(frame), frame.encoding, frame.frame, frame.width, frame.height)
+
+
+def frame_is_current(frame: CameraFrame) -> bool:
+    """False when a shared-memory frame's slot was reused while it was being read (it may be torn)."""
+    return frame.shared is None or shared_reader().is_current(frame.shared)
 
 
 def encode_jpeg(image: np.ndarray, quality: int = 95) -> bytes:

@@ -36,7 +36,7 @@ def _source(args: argparse.Namespace) -> tuple[Iterable[FrameItem], DatasetFrame
         return DjiFolderSource(args.dji, observer=args.observer, camera=camera, geoid_undulation_m=args.geoid_undulation, utc_offset_h=args.utc_offset), None
     pose = CameraPose.model_validate_json(args.pose) if args.pose else None
     target = args.video if args.video else int(args.device)
-    return OpenCvSource(target, camera=camera, pose=pose, observer=args.observer, max_frames=args.max_frames), None
+    return OpenCvSource(target, camera=camera, pose=pose, observer=args.observer, max_frames=args.max_frames, ring_slots=args.shared_ring), None
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -56,6 +56,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--geoid-undulation", type=float, default=None, help="--dji: constant geoid undulation (m) instead of EGM96")
     parser.add_argument("--utc-offset", type=float, default=0.0, help="--dji: time zone of the drone clock (h)")
     parser.add_argument("--max-frames", type=int, default=None, help="stop after this many frames")
+    parser.add_argument(
+        "--shared-ring", type=int, default=0, metavar="SLOTS",
+        help="--video/--device: publish raw frames through a shared-memory ring of SLOTS frames (consumers on this host only)",
+    )
     parser.add_argument("--name", default="frames", help="service name in heartbeats")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s frames %(levelname)s %(message)s")

@@ -4,7 +4,9 @@
   can be replayed too.
 - ``DjiFolderSource``: a folder of DJI JPEGs, pose from their EXIF/XMP (services.frames.dji).
 - ``OpenCvSource``: a live camera (device index) or a video file through OpenCV, with a fixed
-  pose and camera model from the user (a camera on a tripod or a test rig), JPEG-encoded.
+  pose and camera model from the user (a camera on a tripod or a test rig), JPEG-encoded, or
+  raw in a shared-memory ring (``ring_slots``) for consumers on the same host: OpenCV decodes
+  each frame straight into a ring slot, and nothing is encoded or copied.
 
 A source never raises for one bad frame: it yields a ``FrameItem`` whose ``error`` says what is
 wrong (unreadable or truncated image, missing metadata, a pose with NaN) and goes on.
@@ -19,6 +21,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
+import numpy as np
 
 from lmuav.datasets import DatasetError, iter_jsonl_lenient, read_json
 from schemas.camera import CameraIntrinsics, CameraPose
@@ -33,6 +36,7 @@ from services.frames.dji import (
     read_dji_photo,
 )
 from services.frames.images import FrameImageError, check_complete, encode_jpeg, read_image_bytes
+from services.runtime.frame_ring import FrameRing
 
 
 @dataclass
@@ -137,9 +141,10 @@ class OpenCvSource:
         observer: str = "observer-1",
         jpeg_quality: int = 92,
         max_frames: int | None = None,
+        ring_slots: int = 0,
     ) -> None:
         self.source, self.camera, self.pose, self.observer = source, camera, pose, observer
-        self.jpeg_quality, self.max_frames = jpeg_quality, max_frames
+        self.jpeg_quality, self.max_frames, self.ring_slots = jpeg_quality, max_frames, ring_slots
 
     def __iter__(self) -> Iterator[FrameItem]:
         cap = cv2.VideoCapture(self.source)
@@ -149,9 +154,15 @@ class OpenCvSource:
         fps = cap.get(cv2.CAP_PROP_FPS) if is_file else 0.0
         start = time.time()
         index = 0
+        ring: FrameRing | None = None
+        ring_shape: tuple[int, ...] | None = None
         try:
             while self.max_frames is None or index < self.max_frames:
-                ok, image = cap.read()
+                slot = ring.acquire(ring.stride) if ring is not None else None
+                if slot is not None and ring_shape is not None:
+                    ok, image = cap.read(slot.array[: math.prod(ring_shape)].reshape(ring_shape))
+                else:
+                    ok, image = cap.read()
                 if not ok or image is None:
                     break
                 name = f"{Path(str(self.source)).name}#{index:06d}" if is_file else f"camera{self.source}#{index:06d}"
@@ -162,11 +173,29 @@ class OpenCvSource:
                     yield FrameItem(name, t, error=f"{name}: frame is {width}x{height}, the camera model {camera.width}x{camera.height}")
                     index += 1
                     continue
-                frame = CameraFrame(
-                    vehicle=self.observer, frame=name, index=index, t=t, pose=self.pose, camera=camera,
-                    encoding="jpeg", image=encode_jpeg(image, self.jpeg_quality), width=width, height=height,
-                )
+                if self.ring_slots:
+                    if ring is None:
+                        ring, ring_shape = FrameRing(f"{self.observer}-camera", image.nbytes, max(2, self.ring_slots)), image.shape
+                    if image.shape != ring_shape:
+                        yield FrameItem(name, t, error=f"{name}: frame is {width}x{height}, the stream began with {ring_shape[1]}x{ring_shape[0]}")
+                        index += 1
+                        continue
+                    if slot is None or not np.shares_memory(image, slot.array):
+                        slot = ring.acquire(image.nbytes)  # OpenCV chose its own buffer: one copy into the ring
+                        slot.array[:] = image.reshape(-1)
+                    slot.array = slot.array[: image.nbytes]
+                    frame = CameraFrame(
+                        vehicle=self.observer, frame=name, index=index, t=t, pose=self.pose, camera=camera,
+                        encoding="bgr8", image=b"", width=width, height=height, shared=ring.commit(slot),
+                    )
+                else:
+                    frame = CameraFrame(
+                        vehicle=self.observer, frame=name, index=index, t=t, pose=self.pose, camera=camera,
+                        encoding="jpeg", image=encode_jpeg(image, self.jpeg_quality), width=width, height=height,
+                    )
                 yield FrameItem(name, t, frame)
                 index += 1
         finally:
             cap.release()
+            if ring is not None:
+                ring.close()

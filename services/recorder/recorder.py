@@ -21,11 +21,15 @@ import zenoh
 from lmuav.mcaplog import McapLogWriter
 from schemas.base import WireError
 from schemas.keys import message_for_key
+from schemas.messages import CameraFrame
 from services.runtime.bus import parse_key_expr
+from services.runtime.frame_ring import SharedFrameError, shared_reader
 
 log = logging.getLogger("lmuav.recorder")
 
 _STOP = object()
+_SMALL = 64 * 1024
+"""A CameraFrame envelope this short carries no pixels: maybe a reference to shared memory."""
 
 
 class Recorder:
@@ -59,12 +63,37 @@ class Recorder:
         """Queue one sample (called on Zenoh's thread; never blocks)."""
         if self.exclude and any(e.intersects(zenoh.KeyExpr(key)) for e in self.exclude):
             return
+        if len(payload) < _SMALL and message_for_key(key) is CameraFrame:
+            payload = self._with_shared_pixels(key, payload)
+            if not payload:
+                return
         with self._lock:
             if self._backlog + len(payload) > self.max_backlog_bytes:
                 self.counters["dropped_backlog"] += 1
                 return
             self._backlog += len(payload)
         self._queue.put((key, payload, time.time_ns(), publish_ns))
+
+    def _with_shared_pixels(self, key: str, payload: bytes) -> bytes:
+        """A raw frame in shared memory is recorded with its pixels, read now, before its producer
+        reuses the slot (the queue may be seconds long); b"" when they are gone already."""
+        try:
+            frame = CameraFrame.from_wire(payload)
+        except (WireError, ValueError):
+            return payload  # _write counts and reports it
+        if frame.shared is None:
+            return payload
+        try:
+            pixels = shared_reader().read(frame.shared).tobytes()
+        except SharedFrameError as exc:
+            with self._lock:
+                self._skip("shared_frames_lost", key, str(exc))
+            return b""
+        if not shared_reader().is_current(frame.shared):
+            with self._lock:
+                self._skip("shared_frames_lost", key, "its shared-memory slot was reused while it was copied")
+            return b""
+        return frame.model_copy(update={"image": pixels, "shared": None}).to_wire()
 
     def snapshot(self) -> dict[str, int]:
         with self._lock:

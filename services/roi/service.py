@@ -16,7 +16,7 @@ import logging
 from schemas import keys
 from schemas.led_template import LedTemplate, TemplateError, load_template
 from schemas.messages import CameraFrame, RoiResult, TargetTelemetry
-from services.frames.images import FrameImageError, decode_frame
+from services.frames.images import FrameImageError, decode_frame, frame_is_current
 from services.roi.extract import RoiConfig, extract_roi
 from services.roi.prior import TelemetryHistory
 from services.runtime.bus import Bus
@@ -64,6 +64,14 @@ class RoiWorker:
             results.append(roi)
         if not vehicles:
             self.bus.count("frames_without_targets")
+        if image is not None and not frame_is_current(frame):
+            # the producer reused the shared-memory slot while we read it: the crops may be torn
+            self.bus.count("frames_overwritten")
+            reason = f"{frame.frame}: overwritten in shared memory while being read (ROI extraction fell behind the camera)"
+            results = [
+                RoiResult(observer=observer, vehicle=r.vehicle, frame=frame.frame, index=frame.index, t=frame.t, status="error", reason=reason)
+                for r in results
+            ]
         return results
 
     def handle_frame(self, key: str, frame: CameraFrame) -> None:

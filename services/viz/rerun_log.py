@@ -38,6 +38,7 @@ from schemas.messages import (
     TargetTelemetry,
 )
 from schemas.optical_code import COLOUR_NAMES, CodeError, group_sequence
+from services.frames.images import FrameImageError, raw_pixels
 
 SYMBOL_RGB = {0: (235, 235, 235), 1: (230, 40, 40), 2: (40, 200, 60), 3: (50, 90, 240)}
 ACCEPTED_RGB, REJECTED_RGB, UNKNOWN_RGB = (40, 200, 60), (230, 60, 40), (200, 200, 60)
@@ -100,12 +101,12 @@ class RerunLogger:
         if frame.encoding in _MEDIA:
             self.rec.log(path, rr.EncodedImage(contents=frame.image, media_type=_MEDIA[frame.encoding]))
         else:
-            channels = {"mono8": 1}.get(frame.encoding, 3)
-            if frame.width is None or frame.height is None:
+            try:
+                arr = raw_pixels(frame)
+            except FrameImageError:
                 self.counts["bad_frames"] += 1
                 return
-            arr = np.frombuffer(frame.image, np.uint8).reshape(frame.height, frame.width, channels)
-            model = "BGR" if frame.encoding == "bgr8" else ("RGB" if channels == 3 else "L")
+            model = {"bgr8": "BGR", "rgb8": "RGB"}.get(frame.encoding, "L")
             self.rec.log(path, rr.Image(arr, color_model=model))
         if frame.pose is not None and frame.camera is not None and base is None:
             self._log_camera(frame)
