@@ -1,6 +1,6 @@
 """The observer chain in-process: dataset frame + prior -> ROI -> matches -> decode, in N worker processes.
 
-Each frame's JPEG is read and decoded once (in a worker) and shared by every target vehicle;
+Each frame's JPEG is read once (in a worker); each target vehicle's ROI decodes only its part of it;
 per vehicle the prior is its telemetry record nearest in time (services.roi.prior). Every
 failure of one frame becomes ``status: error`` with a reason and the run goes on.
 """
@@ -22,7 +22,7 @@ from schemas.led_template import LedTemplate, TemplateError, load_template
 from schemas.messages import CameraFrame, DecodeResult
 from schemas.optical_code import CodeConfig, CodeError
 from services.colour import DecodeConfig, decode_matches
-from services.frames.images import FrameImageError, decode_bgr, read_image_bytes
+from services.frames.images import FrameImageError, read_image_bytes
 from services.matcher.match import MatchConfig, match_roi
 from services.roi import RoiConfig, extract_roi, select_prior
 from services.roi.prior import telemetry_from_record
@@ -87,10 +87,10 @@ class Chain:
         self.vehicles = dataset_vehicles(dataset)
         self.roi_config = RoiConfig(**{**self.config.roi.__dict__, "observer": config.observer})
 
-    def decode_vehicle(self, frame: CameraFrame, image, vehicle: str) -> DecodeResult:
+    def decode_vehicle(self, frame: CameraFrame, vehicle: str) -> DecodeResult:
         choice = select_prior(self.dataset.telemetry, frame.t, vehicle, self.roi_config.max_gap_s)
         prior = telemetry_from_record(choice.record) if choice.record is not None else None
-        roi = extract_roi(frame, prior, self.template, image=image, config=self.roi_config, vehicle=vehicle)
+        roi = extract_roi(frame, prior, self.template, config=self.roi_config, vehicle=vehicle)
         if prior is None and roi.status == "no_target":
             roi.reason = choice.reason or roi.reason
         matches = match_roi(roi, self.template, config=self.config.match)
@@ -102,8 +102,8 @@ class Chain:
         name = self.dataset.frames[index].frame
         n = self.template.n_leds
         try:
+            # not decoded here: each target's ROI decodes only its part of the photo (services.frames.images.decode_region)
             data, encoding = read_image_bytes(self.dataset.image_path(name))
-            image = decode_bgr(data, encoding, name)
         except FrameImageError as exc:
             return [error_result(name, v, str(exc), n, index, (time.perf_counter() - start) * 1e3) for v in self.vehicles]
         frame = camera_frame(self.dataset, index, data, encoding, self.config.observer)
@@ -112,7 +112,7 @@ class Chain:
         for vehicle in self.vehicles:
             t0 = time.perf_counter()
             try:
-                result = self.decode_vehicle(frame, image, vehicle)
+                result = self.decode_vehicle(frame, vehicle)
             except Exception as exc:  # a bug in one stage must not end the run; the line says what happened
                 result = error_result(name, vehicle, f"{type(exc).__name__}: {exc}", n, index)
             result.stage_ms["read"] = read_ms

@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 from spot_scenes import make_scene, write_dataset
 
-from schemas.messages import RoiResult
+from schemas.messages import CameraFrame, RoiResult
 from services.frames.sources import DatasetFrameSource, OpenCvSource
 from services.runtime.bus import Bus
 
@@ -99,3 +99,22 @@ def test_frames_and_roi_services_over_the_bus(router: str, tmp_path: Path) -> No
     assert [r.status for r in got[:3]] == ["ok", "ok", "ok"]
     assert all(len(r.spots) == 19 and r.crop is not None and r.prior is not None for r in got[:3])
     assert got[0].frame == "frames/0000.jpg" and got[0].observer == "observer-1"
+
+
+def test_jpeg_region_decode_equals_the_full_decode() -> None:
+    from services.frames.images import _turbojpeg, decode_frame, decode_region, encode_jpeg, image_size
+
+    assert _turbojpeg() is not None, "libturbojpeg0 (Makefile DEB_PACKAGES) and PyTurboJPEG are set up by make"
+    rng = np.random.default_rng(5)
+    image = cv2.GaussianBlur(rng.integers(0, 255, (600, 808, 3), np.uint8), (0, 0), 2)
+    frame = CameraFrame(vehicle="o", frame="r.jpg", t=0.0, encoding="jpeg", image=encode_jpeg(image, 90))
+    full = decode_frame(frame)
+    assert image_size(frame) == (808, 600)
+    for box in [(101, 77, 333, 260), (0, 0, 40, 40), (700, 10, 808, 90), (0, 0, 808, 600), (500, 560, 600, 600)]:
+        region = decode_region(frame, box)
+        x0, y0, x1, y1 = box
+        cut = region.pixels[y0 - region.y0:y1 - region.y0, x0 - region.x0:x1 - region.x0]
+        assert np.array_equal(cut, full[y0:y1, x0:x1]), box
+    small = decode_region(frame, (101, 77, 333, 260))
+    assert not small.whole and small.pixels.shape[0] * small.pixels.shape[1] < 0.25 * 808 * 600
+    assert decode_region(frame, (0, 0, 808, 600)).whole

@@ -6,7 +6,10 @@ caller can report ``status: error`` with that reason and go on with the next fra
 
 from __future__ import annotations
 
+import functools
+import logging
 from pathlib import Path
+from typing import Any, NamedTuple
 
 import cv2
 import numpy as np
@@ -17,6 +20,10 @@ from services.runtime.frame_ring import SharedFrameError, shared_reader
 ENCODING_OF_SUFFIX = {".jpg": "jpeg", ".jpeg": "jpeg", ".png": "png"}
 _JPEG_EOI = b"\xff\xd9"
 _PNG_IEND = b"IEND\xaeB`\x82"
+_MCU = {0: (8, 8), 1: (16, 8), 2: (16, 16), 3: (8, 8), 4: (8, 16), 5: (32, 8)}
+"""MCU size (w, h) of each TurboJPEG subsampling: 4:4:4, 4:2:2, 4:2:0, grey, 4:4:0, 4:1:1."""
+
+log = logging.getLogger("lmuav.frames")
 
 
 class FrameImageError(ValueError):
@@ -102,6 +109,74 @@ def decode_frame(frame: CameraFrame) -> np.ndarray:
 def raw_pixels(frame: CameraFrame) -> np.ndarray:
     """A raw frame's (H, W, C) pixels in its own channel order, without a copy (shared memory too)."""
     return _raw_array(_frame_data(frame), frame.encoding, frame.frame, frame.width, frame.height)
+
+
+@functools.cache
+def _turbojpeg() -> Any:
+    """libjpeg-turbo's TurboJPEG API (Debian libturbojpeg0), or None: then regions come from full decodes."""
+    try:
+        from turbojpeg import TurboJPEG
+
+        return TurboJPEG()
+    except (ImportError, OSError, RuntimeError) as exc:
+        log.info("TurboJPEG unavailable (%s): JPEG regions are cut from full decodes", str(exc).splitlines()[0])
+        return None
+
+
+def image_size(frame: CameraFrame) -> tuple[int, int] | None:
+    """(width, height) without decoding the pixels where the format allows (JPEG header; raw), else None.
+    A truncated or unreadable JPEG is a FrameImageError."""
+    if frame.encoding in RAW_CHANNELS:
+        return (frame.width, frame.height) if frame.width and frame.height else None
+    tj = _turbojpeg() if frame.encoding == "jpeg" else None
+    if tj is None:
+        return None
+    check_complete(frame.image, "jpeg", frame.frame)
+    try:
+        width, height, _sub, _cs = tj.decode_header(frame.image)
+    except OSError as exc:
+        raise FrameImageError(f"{frame.frame}: the JPEG data cannot be decoded ({str(exc).splitlines()[0]})") from exc
+    if width <= 0 or height <= 0:
+        raise FrameImageError(f"{frame.frame}: the JPEG data cannot be decoded (its header gives a {width}x{height} image)")
+    return int(width), int(height)
+
+
+class Region(NamedTuple):
+    pixels: np.ndarray
+    """BGR, covering the asked box."""
+    x0: int
+    y0: int
+    """Image coordinates of ``pixels[0, 0]``."""
+    whole: bool
+    """The whole image was decoded (``pixels`` is all of it)."""
+
+
+def decode_region(frame: CameraFrame, box: tuple[int, int, int, int]) -> Region:
+    """BGR pixels covering ``box`` (x0, y0, x1, y1, exclusive, inside the image).
+
+    A JPEG is cut losslessly to the MCUs around the box plus one MCU of margin (libjpeg-turbo's
+    transform: entropy decoding of the whole file, but colour conversion and inverse DCT only of
+    the cut, ~40 % less time for a 4000x3000 photo), so the box's pixels equal a full decode's: the
+    margin keeps chroma upsampling at the cut's edge out of the box. Other encodings, or a JPEG the
+    transform refuses, are decoded whole and sliced.
+    """
+    tj = _turbojpeg() if frame.encoding == "jpeg" else None
+    if tj is not None:
+        check_complete(frame.image, "jpeg", frame.frame)
+        try:
+            width, height, subsample, _cs = tj.decode_header(frame.image)
+            mcu_w, mcu_h = _MCU.get(subsample, (16, 16))
+            x0 = max(0, (box[0] // mcu_w - 1) * mcu_w)
+            y0 = max(0, (box[1] // mcu_h - 1) * mcu_h)
+            x1 = min(width, (-(-box[2] // mcu_w) + 1) * mcu_w)
+            y1 = min(height, (-(-box[3] // mcu_h) + 1) * mcu_h)
+            # a cut of most of the frame costs more than decoding it whole
+            region = tj.decode(tj.crop(frame.image, x0, y0, x1 - x0, y1 - y0)) if (x1 - x0) * (y1 - y0) < 0.4 * width * height else None
+        except OSError:
+            region = None  # e.g. a progressive or arithmetic-coded file: decode it whole below
+        if region is not None and region.shape[:2] == (y1 - y0, x1 - x0):  # PyTurboJPEG 1.x drops a partial last MCU row
+            return Region(region, x0, y0, False)
+    return Region(decode_frame(frame), 0, 0, True)
 
 
 def frame_is_current(frame: CameraFrame) -> bool:

@@ -11,7 +11,7 @@ import numpy as np
 
 from schemas.led_template import LedTemplate
 from schemas.messages import CameraFrame, LightSpot, RoiResult, TargetTelemetry
-from services.frames.images import FrameImageError, decode_frame
+from services.frames.images import FrameImageError, decode_region, image_size
 from services.roi.projection import OutsideImage, Uncertainty, project_roi
 from services.roi.spots import Spot, SpotDetector, SpotScale, make_detector
 
@@ -124,25 +124,30 @@ def extract_roi(
     ms["project"] = (t_proj - started) * 1e3
     result.prior_center_px = geometry.center_px
 
-    if image is None:
-        try:
-            image = decode_frame(frame)
-        except FrameImageError as exc:
-            return done("error", str(exc))
-        ms["decode"] = (time.perf_counter() - t_proj) * 1e3
-    if image.ndim != 3 or image.shape[2] != 3:
-        return done("error", f"{frame.frame}: expected a BGR image, got an array of shape {image.shape}")
-    height, width = image.shape[:2]
-    if (width, height) != (frame.camera.width, frame.camera.height):
-        return done("error", f"{frame.frame}: image is {width}x{height} but the camera model is {frame.camera.width}x{frame.camera.height}")
-
+    width, height = frame.camera.width, frame.camera.height
     # the halo of a spot on the box edge must be inside the crop too
     grow = math.ceil(geometry.spacing_px)
     x0, y0 = max(0, int(geometry.box[0]) - grow), max(0, int(geometry.box[1]) - grow)
     x1, y1 = min(width, int(geometry.box[2]) + grow), min(height, int(geometry.box[3]) + grow)
+    origin, whole = (0, 0), True
+    if image is None:
+        # only the ROI's part of the photo is decoded where the format allows (JPEG)
+        try:
+            size = image_size(frame)
+            if size is not None and size != (width, height):
+                return done("error", f"{frame.frame}: image is {size[0]}x{size[1]} but the camera model is {width}x{height}")
+            region = decode_region(frame, (x0, y0, x1, y1))
+        except FrameImageError as exc:
+            return done("error", str(exc))
+        image, origin, whole = region.pixels, (region.x0, region.y0), region.whole
+        ms["decode"] = (time.perf_counter() - t_proj) * 1e3
+    if image.ndim != 3 or image.shape[2] != 3:
+        return done("error", f"{frame.frame}: expected a BGR image, got an array of shape {image.shape}")
+    if whole and image.shape[:2] != (height, width):
+        return done("error", f"{frame.frame}: image is {image.shape[1]}x{image.shape[0]} but the camera model is {width}x{height}")
     result.roi = (float(x0), float(y0), float(x1), float(y1))
     t_spots = time.perf_counter()
-    crop = image[y0:y1, x0:x1]
+    crop = image[y0 - origin[1]:y1 - origin[1], x0 - origin[0]:x1 - origin[0]]
     try:
         spots = _detector(config).detect(
             crop,

@@ -16,7 +16,7 @@ import logging
 from schemas import keys
 from schemas.led_template import LedTemplate, TemplateError, load_template
 from schemas.messages import CameraFrame, RoiResult, TargetTelemetry
-from services.frames.images import FrameImageError, decode_frame, frame_is_current
+from services.frames.images import frame_is_current
 from services.roi.extract import RoiConfig, extract_roi
 from services.roi.prior import TelemetryHistory
 from services.runtime.bus import Bus
@@ -46,25 +46,17 @@ class RoiWorker:
     def process(self, observer: str, frame: CameraFrame) -> list[RoiResult]:
         config = RoiConfig(**{**self.config.__dict__, "observer": observer})
         vehicles = self.vehicles or self.history.vehicles()
-        try:
-            image = decode_frame(frame)
-        except FrameImageError as exc:
-            image, bad_image = None, str(exc)
         results = []
         for vehicle in vehicles:
-            if image is None:
-                results.append(
-                    RoiResult(observer=observer, vehicle=vehicle, frame=frame.frame, index=frame.index, t=frame.t, status="error", reason=bad_image)
-                )
-                continue
+            # each target's ROI decodes only its part of a JPEG; a raw frame in shared memory is read in place
             choice = self.history.nearest(frame.t, vehicle, config.max_gap_s)
-            roi = extract_roi(frame, choice.record, self.template, image=image, config=config, vehicle=vehicle)
+            roi = extract_roi(frame, choice.record, self.template, config=config, vehicle=vehicle)
             if choice.record is None:
                 roi.reason = choice.reason
             results.append(roi)
         if not vehicles:
             self.bus.count("frames_without_targets")
-        if image is not None and not frame_is_current(frame):
+        if frame.shared is not None and not frame_is_current(frame):
             # the producer reused the shared-memory slot while we read it: the crops may be torn
             self.bus.count("frames_overwritten")
             reason = f"{frame.frame}: overwritten in shared memory while being read (ROI extraction fell behind the camera)"
