@@ -18,7 +18,15 @@ from schemas.results import LandingResultLine
 from services.landing.detector import LandingDetector, level_sizes
 from services.landing.profile import design_relations, load_profile, wrap_deg
 from services.landing.recognize import edsga, identify, score_group
-from services.landing.segment import Region, ab_lookup_table, marker_windows, segment, segment_windows
+from services.landing.segment import (
+    NEUTRAL_CLASS,
+    PAPER_CHROMA,
+    Region,
+    ab_lookup_table,
+    marker_windows,
+    segment,
+    segment_windows,
+)
 from tests.test_landing_scenes import platform_scene
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -83,8 +91,9 @@ def test_lookup_table_is_algorithm_1() -> None:
             (np.hypot(a - m.a, b - m.b) / m.threshold, r + 1) for r, m in enumerate(profile.markers)
             if abs(a - m.a) < m.threshold and abs(b - m.b) < m.threshold and np.hypot(a - m.a, b - m.b) < m.threshold
         ]
-        assert table[a8, b8] == (min(passing)[1] if passing else 0)
-    assert table[128, 128] == 0  # grey is no marker
+        neutral = abs(a) < PAPER_CHROMA and abs(b) < PAPER_CHROMA
+        assert table[a8, b8] == (min(passing)[1] if passing else NEUTRAL_CLASS if neutral else 0)
+    assert table[128, 128] == NEUTRAL_CLASS  # grey is no marker (but may be the sheet)
 
 
 def _region(code_index: int, centroid: tuple[float, float], area: float, profile) -> Region:
@@ -130,7 +139,8 @@ def test_recognises_a_straight_down_view(detector: LandingDetector, px_per_mm: f
 
 
 def test_multi_resolution_levels() -> None:
-    assert level_sizes(2560, 1944) == [(640, 486), (1024, 778), (1707, 1296), (2560, 1944)]
+    assert level_sizes(2560, 1944) == [(640, 486), (1280, 972)]  # 4:2:0 chroma: half size holds all the colour
+    assert level_sizes(1920, 1080) == [(640, 360), (1920, 1080)]
     assert level_sizes(800, 600) == [(640, 480), (800, 600)]
     assert level_sizes(300, 200) == [(300, 200)]
 
@@ -148,8 +158,8 @@ def _region_keys(seg) -> list[tuple[float, float, float]]:
 def test_larger_level_in_windows_finds_the_whole_frames_regions(detector: LandingDetector) -> None:
     img, _, _ = platform_scene(width=2560, height=1944, px_per_mm=0.5, centre=(700, 1300))
     profile, table = detector.profile, detector.table
-    lower = segment(cv2.resize(img, (640, 486), interpolation=cv2.INTER_AREA), profile, table)
-    windows = marker_windows(lower.raw, (2560, 1944))
+    lower = segment(cv2.resize(img, (640, 486), interpolation=cv2.INTER_AREA), profile, table, seeds=True)
+    windows = marker_windows(lower.seeds, (2560, 1944))
     assert windows is not None and sum((x1 - x0) * (y1 - y0) for x0, y0, x1, y1 in windows) < 0.2 * 2560 * 1944
     whole = segment(img, profile, table, cast=lower.cast)
     windowed = segment_windows(img, windows, profile, table, lower.cast)

@@ -10,7 +10,7 @@ import numpy as np
 
 from schemas.dataset import LandingTruth
 from schemas.landing_platform import MARKER_CODES, LandingProfile, MarkerProfile
-from services.landing.detector import ImageSource, level_sizes
+from services.landing.detector import ImageSource, level_reduction, level_sizes
 from services.landing.segment import ab_lookup_table, segment
 
 THRESHOLD_SIGMAS = 3.0
@@ -47,6 +47,7 @@ def collect(
         if not truth.visible:
             continue
         source = ImageSource(data)
+        source.reduce = level_reduction(source.width, source.height)
         wanted = {c: p for c, p in truth.markers_px.items() if p is not None}
         for size in level_sizes(source.width, source.height):
             img = source.level(size)

@@ -1,9 +1,14 @@
 """The landing-platform recogniser: multi-resolution retry around segmentation and recognition.
 
-Levels follow the method: the image scaled to 640 x 480, 1024 x 768 and 1707 x 1280 (long side,
-aspect kept), then the native image, stopping at the first level whose score reaches the profile's
-threshold (0.5). A JPEG is decoded straight at 1/2, 1/4 or 1/8 scale (libjpeg's DCT scaling) for the
-low levels, so a 2560 x 1944 photo is only fully decoded when the small levels fail.
+The method retries at 640 x 480, 1024 x 768, 1707 x 1280 and the native size. Here the image is seen at
+two levels: 640 on the long side (the method's first), then the finest level that carries new colour
+information, stopping at the first level whose score reaches the profile's threshold (0.5). A camera JPEG
+stores chroma at half resolution (4:2:0), and Algorithm 1 only reads a* and b*, so above 2560 px on the long
+side the second level is half the native size, decoded straight at that scale (libjpeg's DCT scaling, which
+yields the chroma planes at their stored resolution) with the region floor kept at the method's 50 native
+pixels; smaller images go from 640 to native. The first level is resized from the second's decode (cheaper than
+a second decode), and the second is segmented only in windows around the first's marker-colour pixels
+where those are few.
 """
 
 from __future__ import annotations
@@ -25,7 +30,10 @@ from services.landing.profile import image_axes, load_profile
 from services.landing.recognize import Geometry, Score, accepted, recognise
 from services.landing.segment import Segmentation, ab_lookup_table, marker_windows, segment, segment_windows
 
-LEVELS_LONG_SIDE: tuple[int, ...] = (640, 1024, 1707)
+FIRST_LEVEL_LONG_SIDE = 640
+HALF_LEVEL_MIN_SIDE = 1280
+MIN_FLOOR_PX = 8
+"""The region floor of a reduced finest level (the method's 50 px scaled to it) is never below this."""
 MAX_PIXELS = 120_000_000
 """Larger images are refused with a clear error instead of exhausting memory."""
 MIN_SIDE = 8
@@ -84,61 +92,68 @@ def _round_pt(p: tuple[float, float] | None) -> tuple[float, float] | None:
 
 
 class ImageSource:
-    """Gives the image at each pyramid level; JPEG bytes are decoded at reduced scale where possible."""
+    """The image at the recogniser's levels. ``reduce`` (1, 2, 4 or 8) is the scale of the finest level that
+    will be read: JPEG bytes are decoded straight at that scale (DCT scaling), other input is resized once."""
 
-    def __init__(self, image: np.ndarray | bytes) -> None:
-        self._full: np.ndarray | None = None
+    def __init__(self, image: np.ndarray | bytes, reduce: int = 1) -> None:
+        self._work: np.ndarray | None = None
         self._data: np.ndarray | None = None
         self._jpeg = False
-        self._decoded: dict[int, np.ndarray] = {}
+        self.reduce = reduce
+        full: np.ndarray | None = None
         if isinstance(image, np.ndarray):
-            self._full = _as_bgr(image)
-            h, w = self._full.shape[:2]
+            full = _as_bgr(image)
+            h, w = full.shape[:2]
         else:
             if len(image) == 0:
                 raise ImageError("empty file")
             self._data = np.frombuffer(image, np.uint8)
             size = _header_size(image)
             self._jpeg = image[:2] == b"\xff\xd8"
-            if size is None:
-                self._full = self._decode(cv2.IMREAD_COLOR)
-                h, w = self._full.shape[:2]
+            if size is not None:
+                _check_size(*size)
+            if size is None or not self._jpeg:
+                full = self._decode(cv2.IMREAD_COLOR)
+                h, w = full.shape[:2]
             else:
                 w, h = size
-        if w * h > MAX_PIXELS:
-            raise ImageError(f"image of {w} x {h} px exceeds the {MAX_PIXELS // 1_000_000} MP limit")
-        if min(w, h) < MIN_SIDE:
-            raise ImageError(f"image of {w} x {h} px is too small (under {MIN_SIDE} px a side)")
+        _check_size(w, h)
         self.width, self.height = w, h
+        self._full = full
 
     def _decode(self, flag: int) -> np.ndarray:
-        img = self._decoded.get(flag)
+        img = cv2.imdecode(self._data, flag)
         if img is None:
-            img = cv2.imdecode(self._data, flag)
-            if img is None:
-                raise ImageError("not a decodable image (corrupt or unsupported format)")
-            self._decoded[flag] = img
+            raise ImageError("not a decodable image (corrupt or unsupported format)")
         return img
 
-    def full(self) -> np.ndarray:
-        if self._full is None:
-            self._full = self._decode(cv2.IMREAD_COLOR)
-            if self._full.shape[1] != self.width or self._full.shape[0] != self.height:
-                self.width, self.height = self._full.shape[1], self._full.shape[0]
-        return self._full
+    def working(self) -> np.ndarray:
+        """The finest level: the image at 1 / ``reduce`` of its size."""
+        if self._work is None:
+            size = (-(-self.width // self.reduce), -(-self.height // self.reduce))
+            if self._full is None:
+                flag = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
+                        8: cv2.IMREAD_REDUCED_COLOR_8}[self.reduce]
+                img = self._decode(flag)
+                if (img.shape[1], img.shape[0]) != size:
+                    img = cv2.resize(img, size, interpolation=cv2.INTER_AREA)
+            else:
+                img = self._full if self.reduce == 1 else cv2.resize(self._full, size, interpolation=cv2.INTER_AREA)
+            self._work = img
+        return self._work
 
     def level(self, size: tuple[int, int]) -> np.ndarray:
-        w, h = size
-        if (w, h) == (self.width, self.height):
-            return self.full()
-        if self._full is None and self._jpeg:
-            for factor, flag in ((8, cv2.IMREAD_REDUCED_COLOR_8), (4, cv2.IMREAD_REDUCED_COLOR_4), (2, cv2.IMREAD_REDUCED_COLOR_2)):
-                if self.width // factor >= w and self.height // factor >= h:
-                    reduced = self._decode(flag)
-                    if reduced.shape[1] == w and reduced.shape[0] == h:
-                        return reduced
-                    return cv2.resize(reduced, (w, h), interpolation=cv2.INTER_AREA)
-        return cv2.resize(self.full(), (w, h), interpolation=cv2.INTER_AREA)
+        work = self.working()
+        if (work.shape[1], work.shape[0]) == size:
+            return work
+        return cv2.resize(work, size, interpolation=cv2.INTER_AREA)
+
+
+def _check_size(w: int, h: int) -> None:
+    if w * h > MAX_PIXELS:
+        raise ImageError(f"image of {w} x {h} px exceeds the {MAX_PIXELS // 1_000_000} MP limit")
+    if min(w, h) < MIN_SIDE:
+        raise ImageError(f"image of {w} x {h} px is too small (under {MIN_SIDE} px a side)")
 
 
 def _as_bgr(image: np.ndarray) -> np.ndarray:
@@ -181,15 +196,22 @@ def _header_size(data: bytes) -> tuple[int, int] | None:
     return None
 
 
+def level_reduction(width: int, height: int) -> int:
+    """How much the finest level is reduced: 2 where half the image still has HALF_LEVEL_MIN_SIDE px on its
+    long side (a 4:2:0 JPEG holds no finer colour), else 1 (native)."""
+    return 2 if max(width, height) // 2 >= HALF_LEVEL_MIN_SIDE else 1
+
+
 def level_sizes(width: int, height: int) -> list[tuple[int, int]]:
-    """The method's pyramid for this image: each level smaller than the image, then the image itself."""
+    """The recogniser's levels for this image: 640 on the long side when the image is larger, then the finest level."""
+    r = level_reduction(width, height)
+    finest = (-(-width // r), -(-height // r))
     long_side = max(width, height)
     sizes = []
-    for side in LEVELS_LONG_SIDE:
-        if side < long_side:
-            s = side / long_side
-            sizes.append((max(1, round(width * s)), max(1, round(height * s))))
-    sizes.append((width, height))
+    if max(finest) > FIRST_LEVEL_LONG_SIDE:
+        s = FIRST_LEVEL_LONG_SIDE / long_side
+        sizes.append((max(1, round(width * s)), max(1, round(height * s))))
+    sizes.append(finest)
     return sizes
 
 
@@ -216,6 +238,7 @@ class LandingDetector:
         t0 = time.perf_counter()
         try:
             source = ImageSource(image)
+            source.reduce = level_reduction(source.width, source.height)
             det = self._detect(source)
             det.image_size = (source.width, source.height)
             cam = camera or self.camera
@@ -233,13 +256,16 @@ class LandingDetector:
         for n, size in enumerate(sizes, start=1):
             img = source.level(size)
             size = (img.shape[1], img.shape[0])
+            floor = None  # the method's 50 px, except on a reduced finest level: 50 native pixels there
+            if n == len(sizes) and source.reduce > 1:
+                floor = max(MIN_FLOOR_PX, round(self.profile.min_region_px / source.reduce**2))
             # a larger level is segmented only around the lower level's marker-colour pixels, with its cast
-            windows = None if lower is None or lower.raw is None else marker_windows(lower.raw, size)
+            windows = None if lower is None or lower.seeds is None else marker_windows(lower.seeds, size)
             if windows is None:
                 seg = segment(img, self.profile, self.table, cast_correction=self.cast_correction,
-                              cast=None if lower is None else lower.cast)
+                              cast=None if lower is None else lower.cast, min_area=floor, seeds=n < len(sizes))
             else:
-                seg = segment_windows(img, windows, self.profile, self.table, lower.cast)
+                seg = segment_windows(img, windows, self.profile, self.table, lower.cast, min_area=floor)
             lower = seg
             group, score, _ = recognise(seg.regions, self.profile, self.geometry)
             det = self._result(group, score, seg.regions, size, source)

@@ -40,7 +40,10 @@ def pair_name(k: int) -> str:
 
 def log_hu(moments: dict[str, float]) -> np.ndarray:
     """The seven Hu moments scaled as the method's Table 3: sign(h) ln|h|."""
-    h = cv2.HuMoments(moments).ravel()
+    return signed_log(cv2.HuMoments(moments).ravel())
+
+
+def signed_log(h: np.ndarray) -> np.ndarray:
     return np.sign(h) * np.log(np.maximum(np.abs(h), HU_FLOOR))
 
 

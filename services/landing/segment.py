@@ -17,25 +17,32 @@ is shifted by it, which costs nothing per pixel.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
 from schemas.landing_platform import LandingProfile
-from services.landing.profile import log_hu
+from services.landing.profile import signed_log
 
 OPENING_KERNEL = cv2.getStructuringElement(cv2.MORPH_RECT, (3, 3))
+PAPER_CHROMA = 12
+"""|a*|, |b*| (after the cast) below which a pixel that no marker takes may be the sheet's white paper."""
 MAX_CAST = 10
 NEUTRAL_CHROMA = 12
 
 
+NEUTRAL_CLASS = 7
+"""Table value of a near-neutral colour that no marker's test takes (the sheet's paper, in ``paper_share``)."""
+
+
 def ab_lookup_table(profile: LandingProfile) -> np.ndarray:
-    """(65536,) uint8 indexed by (a8 << 8) | b8: 0 where no marker's Algorithm 1 test passes, else
-    1 + the marker the colour is nearest to (Dc / Tl) among those whose tests pass."""
+    """(65536,) uint8 indexed by (a8 << 8) | b8: 1 + the marker the colour is nearest to (Dc / Tl) among
+    those whose Algorithm 1 tests pass; where none passes, NEUTRAL_CLASS within PAPER_CHROMA of grey, else 0."""
     a, b = np.meshgrid(np.arange(256) - 128.0, np.arange(256) - 128.0, indexing="ij")
     nearest = np.full((256, 256), np.inf)
     table = np.zeros((256, 256), np.uint8)
+    table[(np.abs(a) < PAPER_CHROMA) & (np.abs(b) < PAPER_CHROMA)] = NEUTRAL_CLASS
     for r, m in enumerate(profile.markers):
         da, db = np.abs(a - m.a), np.abs(b - m.b)
         dc = np.hypot(da, db)
@@ -62,8 +69,8 @@ class Region:
     mean_a: float
     mean_b: float
     hu: np.ndarray
-    mask: np.ndarray = field(repr=False, default_factory=lambda: np.zeros((0, 0), bool))
-    """The region's pixels within its bounding box."""
+    paper: float = 0.5
+    """Share of the pixels around the region that look like the white sheet (``paper_share``); 0.5 unknown."""
 
 
 @dataclass
@@ -77,6 +84,8 @@ class Segmentation:
     """Foreground before opening (uint8 0/1): where a larger level can look for markers."""
     cast: tuple[int, int] = (0, 0)
     """The neutral cast taken off (a*, b*)."""
+    seeds: np.ndarray | None = None
+    """Marker-colour specks that touch paper-like pixels (``paper_seeds``), where a finer level can look."""
 
 
 def neutral_cast(lab: np.ndarray) -> tuple[int, int]:
@@ -91,63 +100,175 @@ def neutral_cast(lab: np.ndarray) -> tuple[int, int]:
 
 
 def segment(bgr: np.ndarray, profile: LandingProfile, table: np.ndarray, *, cast_correction: bool = True,
-            max_regions: int = 400, cast: tuple[int, int] | None = None, origin: tuple[int, int] = (0, 0),
-            table_shifted: bool = False) -> Segmentation:
+            max_regions: int = 3000, cast: tuple[int, int] | None = None, origin: tuple[int, int] = (0, 0),
+            table_shifted: bool = False, min_area: int | None = None, seeds: bool = False) -> Segmentation:
     """Algorithm 1 for all markers, opening, 8-connected labelling and per-region features.
 
     ``cast`` given skips its estimation (a window of a frame takes the whole frame's cast); ``origin``
     is the crop's offset in the frame, added to the regions' centroids and boxes; ``table_shifted`` says
-    the table already has the cast taken off (``cast_table``).
+    the table already has the cast taken off (``cast_table``); ``min_area`` replaces the profile's region
+    floor (a level finer than the method's keeps the floor's size in the method's pixels); ``seeds`` asks
+    for the specks a finer level should look at.
     """
     lab = cv2.cvtColor(bgr, cv2.COLOR_BGR2Lab)
-    a8, b8 = lab[:, :, 1], lab[:, :, 2]
     if cast is None:
         cast = neutral_cast(lab) if cast_correction else (0, 0)
     if not table_shifted:
         table = cast_table(table, cast)
     # (b8 << 8) | a8 read in place: a* and b* are adjacent bytes of each Lab pixel (a little-endian uint16)
-    ba = np.ndarray(a8.shape, "<u2", lab, offset=1, strides=(lab.strides[0], 3))
+    ba = np.ndarray(lab.shape[:2], "<u2", lab, offset=1, strides=(lab.strides[0], 3))
     classes = np.take(table.reshape(256, 256).T.ravel(), ba)
-    raw = (classes != 0).view(np.uint8)
+    raw = np.less(classes - np.uint8(1), NEUTRAL_CLASS - 1).view(np.uint8)
     raw_pixels = int(np.count_nonzero(raw))
     if raw_pixels == 0:
         return Segmentation(raw, 0, [], raw, cast)
+    floor = profile.min_region_px if min_area is None else min_area
     mask = cv2.morphologyEx(raw, cv2.MORPH_OPEN, OPENING_KERNEL)
+    labels, ids, boxes = _class_pure_labels(mask, classes, floor)
+    regions = _regions(labels, ids, boxes, lab, raw, classes, cast, origin, profile.max_region_px)
+    if len(regions) > max_regions:  # a pathological frame: keep the largest, the platform's markers are among them
+        regions = sorted(regions, key=lambda r: -r.area)[:max_regions]
+    return Segmentation(mask, raw_pixels, regions, raw, cast, paper_seeds(raw, lab, classes) if seeds else None)
+
+
+def paper_seeds(raw: np.ndarray, lab: np.ndarray, classes: np.ndarray) -> np.ndarray:
+    """The marker-colour specks of at least MIN_SEED_PX pixels with at least one paper-like pixel around them
+    (or none readable), as a uint8 mask: a marker too small for this level still shows a speck on the sheet,
+    while most colour specks of vegetation and clutter lie on the ground."""
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(raw, connectivity=8, ltype=cv2.CV_32S)
+    wanted = np.zeros(n, bool)
+    wanted[1:] = stats[1:, cv2.CC_STAT_AREA] >= MIN_SEED_PX
+    fg = raw.view(bool)
+    mean_l = np.bincount(labels[fg], lab[:, :, 0][fg], n) / np.maximum(stats[:, cv2.CC_STAT_AREA], 1)
+    keep = wanted & (paper_share(labels, wanted, raw, lab, classes, mean_l) >= SEED_PAPER_SHARE)
+    keep[0] = False
+    return keep[labels].view(np.uint8)
+
+
+def _class_pure_labels(mask: np.ndarray, classes: np.ndarray, floor: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """8-connected labels of the opened foreground where each label holds one colour class: a component
+    of several classes is split into each class's 8-connected pieces. Returns the label image (0 background),
+    the labels of at least ``floor`` pixels and their boxes (x, y, w, h)."""
     n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8, ltype=cv2.CV_32S)
-    areas = stats[1:, cv2.CC_STAT_AREA]
-    keep = np.flatnonzero(areas >= profile.min_region_px) + 1
-    if len(keep) > max_regions:  # a pathological frame: keep the largest, the platform's markers are among them
-        keep = keep[np.argsort(-stats[keep, cv2.CC_STAT_AREA])[:max_regions]]
-    regions: list[Region] = []
-    for i in keep:
+    big = np.flatnonzero(stats[1:, cv2.CC_STAT_AREA] >= floor) + 1
+    if not len(big):
+        return labels, big, np.zeros((0, 4), np.int64)
+    fg = mask.view(bool)
+    counts = np.bincount(labels[fg].astype(np.int64) * 8 + classes[fg], minlength=n * 8).reshape(n, 8)
+    mixed = big[np.count_nonzero(counts[big, 1:], axis=1) > 1]
+    pure = big[np.count_nonzero(counts[big, 1:], axis=1) == 1]
+    ids, boxes = [pure], [stats[pure, :4].astype(np.int64)]
+    next_id = n
+    for i in mixed:
         x, y, w, h, _ = stats[i]
-        sub = labels[y:y + h, x:x + w] == i
+        sub = labels[y:y + h, x:x + w]
         crop_classes = classes[y:y + h, x:x + w]
-        present = crop_classes[sub]
-        c_min, c_max = int(present.min()), int(present.max())
-        if c_min == c_max:
-            parts = [(sub, x, y)]
-        else:  # a component of several colour classes: each class's 8-connected pieces are regions of their own
-            parts = []
-            for c in np.unique(present):
-                piece = (sub & (crop_classes == c)).view(np.uint8)
-                m, plabels, pstats, _ = cv2.connectedComponentsWithStats(piece, connectivity=8, ltype=cv2.CV_32S)
-                for j in range(1, m):
-                    px, py, pw, ph, parea = pstats[j]
-                    if parea >= profile.min_region_px:
-                        parts.append((plabels[py:py + ph, px:px + pw] == j, x + px, y + py))
-        for part, px, py in parts:
-            area = int(np.count_nonzero(part))
-            if not profile.min_region_px <= area <= profile.max_region_px:
-                continue
-            ph, pw = part.shape
-            regions.append(_region(part, px, py, a8[py:py + ph, px:px + pw], b8[py:py + ph, px:px + pw], cast, origin))
-    return Segmentation(mask, raw_pixels, _drop_rims(regions), raw, cast)
+        own = sub == i
+        for c in np.flatnonzero(counts[i, 1:]) + 1:
+            piece = (own & (crop_classes == c)).view(np.uint8)
+            m, plabels, pstats, _ = cv2.connectedComponentsWithStats(piece, connectivity=8, ltype=cv2.CV_32S)
+            sel = plabels > 0
+            sub[sel] = plabels[sel] + (next_id - 1)
+            keep = np.flatnonzero(pstats[1:, cv2.CC_STAT_AREA] >= floor) + 1
+            ids.append(keep + (next_id - 1))
+            box = pstats[keep, :4].astype(np.int64)
+            box[:, :2] += (x, y)
+            boxes.append(box)
+            next_id += m - 1
+    return labels, np.concatenate(ids), np.concatenate(boxes)
 
 
-MIN_SEED_PX = 4
+def _regions(labels: np.ndarray, ids: np.ndarray, boxes: np.ndarray, lab: np.ndarray, raw: np.ndarray,
+             classes: np.ndarray, cast: tuple[int, int], origin: tuple[int, int], ceiling: int) -> list[Region]:
+    """Features of the regions ``ids`` (boxes x, y, w, h) of ``labels`` from pixel sums per label, no
+    per-region image work: area, centroid, orientation, mean a*, b*, log-Hu moments (those of ``cv2.moments``
+    of its mask); a region whose centroid lies on a larger region is left out (a marker's rim)."""
+    if not len(ids):
+        return []
+    n = int(labels.max()) + 1
+    wanted = np.zeros(n, bool)
+    wanted[ids] = True
+    ys, xs = np.nonzero(wanted[labels])
+    rid = labels[ys, xs]
+    area = np.bincount(rid, minlength=n).astype(np.float64)
+    x, y = xs.astype(np.float64), ys.astype(np.float64)
+    safe = np.maximum(area, 1)
+    cx = np.bincount(rid, x, n) / safe
+    cy = np.bincount(rid, y, n) / safe
+    dx, dy = x - cx[rid], y - cy[rid]
+    dx2, dy2 = dx * dx, dy * dy
+    mu = {(2, 0): dx2, (1, 1): dx * dy, (0, 2): dy2, (3, 0): dx2 * dx, (2, 1): dx2 * dy, (1, 2): dx * dy2, (0, 3): dy2 * dy}
+    mu = {pq: np.bincount(rid, v, n) for pq, v in mu.items()}
+    a_sum = np.bincount(rid, lab[ys, xs, 1], n)
+    b_sum = np.bincount(rid, lab[ys, xs, 2], n)
+    hu = _log_hu(area, mu)
+    paper = paper_share(labels, wanted, raw, lab, classes, np.bincount(rid, lab[ys, xs, 0], n) / safe)
+    orient = -0.5 * np.degrees(np.arctan2(2 * mu[1, 1], mu[2, 0] - mu[0, 2]))
+    # a region whose centroid lies on a larger region's pixel is the blurred rim of a marker, classed as
+    # another colour (e.g. M around LEB and RE): it rings the marker and would lure EDSGA with a perfect position
+    h, w = labels.shape
+    on = labels[np.clip(cy[ids].astype(int), 0, h - 1), np.clip(cx[ids].astype(int), 0, w - 1)]
+    rim = (on != ids) & wanted[on] & (area[on] > area[ids]) & (area[on] <= ceiling)
+    ox, oy = origin
+    return [
+        Region(area=float(area[i]), centroid=(float(cx[i] + ox), float(cy[i] + oy)), orientation_deg=float(orient[i]),
+               bbox=(int(bx + ox), int(by + oy), int(bx + bw + ox), int(by + bh + oy)),
+               mean_a=float(a_sum[i] / area[i] - 128.0 - cast[0]), mean_b=float(b_sum[i] / area[i] - 128.0 - cast[1]),
+               hu=hu[i], paper=float(paper[i]))
+        for i, is_rim, (bx, by, bw, bh) in zip(ids, rim, boxes, strict=True) if not is_rim and area[i] <= ceiling
+    ]
+
+
+PAPER_RING = 5
+PAPER_GAP = 3
+"""The ring around a region that ``paper_share`` reads: pixels within (PAPER_RING - 1) / 2 px of the region but
+farther than (PAPER_GAP - 1) / 2 px from any marker-colour pixel (its blurred rim is neither marker nor paper)."""
+_RING_KERNEL = cv2.getStructuringElement(cv2.MORPH_RECT, (PAPER_RING, PAPER_RING))
+_GAP_KERNEL = cv2.getStructuringElement(cv2.MORPH_RECT, (PAPER_GAP, PAPER_GAP))
+PAPER_BRIGHTER = 12
+"""8-bit L units (about 5 L*) by which paper outshines the region it surrounds."""
+
+
+def paper_share(labels: np.ndarray, wanted: np.ndarray, raw: np.ndarray, lab: np.ndarray, classes: np.ndarray,
+                mean_l: np.ndarray) -> np.ndarray:
+    """Per label, the share of its surrounding ring that looks like the platform's white sheet: near-neutral
+    (NEUTRAL_CLASS, after the cast) and brighter than the region itself. Every marker is printed on the sheet
+    with paper around it, lit as the marker is, so this holds in any light; clutter on the ground rarely has
+    it. 0.5 where a label has no ring pixel."""
+    near = cv2.dilate(labels.astype(np.float32), _RING_KERNEL)
+    rim = cv2.dilate(raw, _GAP_KERNEL)
+    ring = np.flatnonzero((near > 0) & (rim == 0))
+    owner = near.ravel()[ring].astype(np.int64)
+    paper = (classes.ravel()[ring] == NEUTRAL_CLASS) & (lab[:, :, 0].ravel()[ring] > mean_l[owner] + PAPER_BRIGHTER)
+    n = len(wanted)
+    total = np.bincount(owner, minlength=n)
+    share = np.bincount(owner, paper, minlength=n) / np.maximum(total, 1)
+    return np.where(total > 0, share, 0.5)
+
+
+def _log_hu(m00: np.ndarray, mu: dict[tuple[int, int], np.ndarray]) -> np.ndarray:
+    """(n, 7) Hu moments from central moments, scaled as ``log_hu``."""
+    safe = np.maximum(m00, 1)
+    eta = {pq: v / safe ** (1 + (pq[0] + pq[1]) / 2) for pq, v in mu.items()}
+    n20, n11, n02 = eta[2, 0], eta[1, 1], eta[0, 2]
+    n30, n21, n12, n03 = eta[3, 0], eta[2, 1], eta[1, 2], eta[0, 3]
+    a, b = n30 + n12, n21 + n03
+    h = np.stack([
+        n20 + n02,
+        (n20 - n02) ** 2 + 4 * n11 ** 2,
+        (n30 - 3 * n12) ** 2 + (3 * n21 - n03) ** 2,
+        a ** 2 + b ** 2,
+        (n30 - 3 * n12) * a * (a ** 2 - 3 * b ** 2) + (3 * n21 - n03) * b * (3 * a ** 2 - b ** 2),
+        (n20 - n02) * (a ** 2 - b ** 2) + 4 * n11 * a * b,
+        (3 * n21 - n03) * a * (a ** 2 - 3 * b ** 2) - (n30 - 3 * n12) * b * (3 * a ** 2 - b ** 2),
+    ], axis=1)
+    return signed_log(h)
+
+
+MIN_SEED_PX = 2
+SEED_PAPER_SHARE = 0.25
 """Marker-colour specks of fewer lower-level pixels seed no window: a marker that can reach the region floor
-(50 px) at the next level (at most 2.6 x the pixels) shows more, speckle of grass and noise fewer."""
+at the finer level (a quarter of it here) shows more."""
 WINDOW_TILE = 4
 """Windows are made of tiles of this many lower-level pixels a side, one tile of margin around a marker-colour
 pixel (a marker's blurred rim and the opening's reach); tiles keep the box merging cheap."""
@@ -155,20 +276,17 @@ MAX_WINDOW_SHARE = 0.6
 """Windows covering more of the frame than this are replaced by the whole frame (one pass is cheaper)."""
 
 
-def marker_windows(raw: np.ndarray, size: tuple[int, int]) -> list[tuple[int, int, int, int]] | None:
-    """Disjoint boxes (x0, y0, x1, y1) of a larger level of ``size`` around a lower level's marker-colour
-    pixels ``raw``, or None for the whole frame. A marker has colour pixels at the lower level when it
+def marker_windows(seeds: np.ndarray, size: tuple[int, int]) -> list[tuple[int, int, int, int]] | None:
+    """Disjoint boxes (x0, y0, x1, y1) of a larger level of ``size`` around a lower level's seed pixels
+    (``paper_seeds``), or None for the whole frame. A marker has colour pixels at the lower level when it
     has them at the larger one (the larger level only adds detail), so nothing outside the boxes can be one."""
-    h0, w0 = raw.shape
-    if np.count_nonzero(raw) > MAX_WINDOW_SHARE / 2 * raw.size:  # windows would cover the frame anyway
+    h0, w0 = seeds.shape
+    if np.count_nonzero(seeds) > MAX_WINDOW_SHARE / 2 * seeds.size:  # windows would cover the frame anyway
         return None
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(raw, connectivity=8, ltype=cv2.CV_32S)
-    keep = np.zeros(n, np.uint8)
-    keep[1:] = stats[1:, cv2.CC_STAT_AREA] >= MIN_SEED_PX
     t = WINDOW_TILE
     th, tw = -(-h0 // t), -(-w0 // t)
     padded = np.zeros((th * t, tw * t), np.uint8)
-    padded[:h0, :w0] = keep[labels]
+    padded[:h0, :w0] = seeds
     tiles = cv2.dilate(padded.reshape(th, t, tw, t).max(axis=(1, 3)), np.ones((3, 3), np.uint8))
     if tiles.mean() > MAX_WINDOW_SHARE:
         return None
@@ -203,7 +321,8 @@ def _merge_boxes(boxes: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
 
 
 def segment_windows(bgr: np.ndarray, windows: list[tuple[int, int, int, int]], profile: LandingProfile,
-                    table: np.ndarray, cast: tuple[int, int], *, max_regions: int = 400) -> Segmentation:
+                    table: np.ndarray, cast: tuple[int, int], *, max_regions: int = 3000,
+                    min_area: int | None = None) -> Segmentation:
     """``segment`` over disjoint windows of a frame with the frame's cast: the same regions as the whole
     frame where they lie inside the windows, for a fraction of the pixels."""
     h, w = bgr.shape[:2]
@@ -214,51 +333,11 @@ def segment_windows(bgr: np.ndarray, windows: list[tuple[int, int, int, int]], p
     table = cast_table(table, cast)
     for x0, y0, x1, y1 in windows:
         seg = segment(bgr[y0:y1, x0:x1], profile, table, cast=cast, origin=(x0, y0), max_regions=max_regions,
-                      table_shifted=True)
+                      table_shifted=True, min_area=min_area)
         raw[y0:y1, x0:x1] = seg.raw
         mask[y0:y1, x0:x1] = seg.mask
         raw_pixels += seg.raw_pixels
         regions.extend(seg.regions)
     if len(regions) > max_regions:
         regions = sorted(regions, key=lambda r: -r.area)[:max_regions]
-    return Segmentation(mask, raw_pixels, _drop_rims(regions), raw, cast)
-
-
-
-def _drop_rims(regions: list[Region]) -> list[Region]:
-    """Drop a region whose centroid lies on the pixels of a larger one: the blurred rim of a marker, classed
-    as another colour (e.g. M around LEB and RE), rings it and would lure EDSGA with a perfect position."""
-    if len(regions) < 2:
-        return regions
-    c = np.array([r.centroid for r in regions])
-    area = np.array([r.area for r in regions])
-    box = np.array([r.bbox for r in regions], float)
-    inside = ((c[:, None, 0] >= box[None, :, 0]) & (c[:, None, 0] < box[None, :, 2])
-              & (c[:, None, 1] >= box[None, :, 1]) & (c[:, None, 1] < box[None, :, 3]) & (area[:, None] < area[None, :]))
-    keep = []
-    for i, r in enumerate(regions):
-        on_other = False
-        for j in np.flatnonzero(inside[i]):
-            x0, y0 = regions[j].bbox[:2]
-            if regions[j].mask[int(c[i, 1]) - y0, int(c[i, 0]) - x0]:
-                on_other = True
-                break
-        if not on_other:
-            keep.append(r)
-    return keep
-
-
-def _region(part: np.ndarray, x: int, y: int, a8: np.ndarray, b8: np.ndarray, cast: tuple[int, int],
-            origin: tuple[int, int] = (0, 0)) -> Region:
-    """Features of one region given as a boolean crop at (x, y) of a window at ``origin`` with the matching a*, b* crops."""
-    x, y = x + origin[0], y + origin[1]
-    part8 = part.view(np.uint8)
-    mom = cv2.moments(part8, binaryImage=True)
-    orient = 0.5 * np.degrees(np.arctan2(2 * mom["mu11"], mom["mu20"] - mom["mu02"]))
-    h, w = part.shape
-    return Region(
-        area=float(mom["m00"]), centroid=(x + mom["m10"] / mom["m00"], y + mom["m01"] / mom["m00"]),
-        orientation_deg=float(-orient), bbox=(int(x), int(y), int(x + w), int(y + h)),
-        mean_a=cv2.mean(a8, part8)[0] - 128.0 - cast[0], mean_b=cv2.mean(b8, part8)[0] - 128.0 - cast[1],
-        hu=log_hu(mom), mask=part,
-    )
+    return Segmentation(mask, raw_pixels, regions, raw, cast)
