@@ -136,6 +136,23 @@ def _points(mask: np.ndarray) -> np.ndarray:
     return np.zeros((0, 2)) if found is None else found.reshape(-1, 2).astype(float)
 
 
+def max_pool(image: np.ndarray, factor: int) -> np.ndarray:
+    """Each ``factor`` x ``factor`` block's maximum (per channel); a partial last row or column of blocks is dropped."""
+    h, w = image.shape[:2]
+    if factor <= 1:
+        return image
+    pooled = cv2.dilate(image, cv2.getStructuringElement(cv2.MORPH_RECT, (factor, factor)), anchor=(0, 0))
+    return cv2.resize(pooled[: h - h % factor, : w - w % factor], (w // factor, h // factor), interpolation=cv2.INTER_NEAREST)
+
+
+def _noise_threshold(contrast: np.ndarray, k: float) -> float:
+    """Median plus ``k`` robust sigmas (MAD) of a contrast image, from a sample of about 10,000 pixels."""
+    step = max(1, int(math.sqrt(contrast.size / 10_000)))
+    sample = contrast[::step, ::step].ravel()
+    med = float(np.median(sample))
+    return med + k * (1.4826 * float(np.median(np.abs(sample - med))) + 0.5)
+
+
 def _odd(n: float) -> int:
     n = max(1, int(round(n)))
     return n if n % 2 else n + 1
@@ -161,14 +178,20 @@ class ClassicalConfig:
     max_spot_spacings: float = 0.8
     """A spot wider at half maximum than this many spacings (plus 4 px of blur) is not an LED
     (the body's lights and glare patches are)."""
-    coarse_above_px: int = 250_000
-    """Crops larger than this are searched coarse to fine: find the array's cluster on a reduced image,
-    then detect spots at full resolution in a window around each candidate."""
+    coarse_area_ratio: float = 2.0
+    """Crops larger than this many candidate windows are searched coarse to fine: find the array's cluster
+    on a max-pooled image, then detect spots at full resolution in a window around each candidate."""
     coarse_candidates: int = 4
     extra_spot_cost: float = 0.3
     """How much a spot beyond the template's count (plus two) lowers a candidate window's score."""
-    coarse_spacing_px: float = 6.0
-    """The coarse search reduces the crop so that LEDs are about this far apart (never enlarges it)."""
+    coarse_spacing_px: float = 2.0
+    """The coarse search max-pools the crop so that LEDs are about this far apart (at least by 2)."""
+    coarse_background_px: int = 5
+    """Width of the coarse search's background opening, in pooled pixels (wider than a pooled LED)."""
+    unclipped_weight: float = 0.5
+    """How much a peak below the saturation level counts towards a candidate cluster (LEDs mostly clip)."""
+    coarse_rel_peak: float = 0.5
+    """Coarse peaks count towards a cluster from this fraction of the template's count of strongest peaks."""
     prior_weight: float = 0.5
     """Clusters are weighed by exp(-prior_weight * d^2 / (2 sigma^2)) of their distance from the projected prior."""
     background_spacings: float = 1.6
@@ -215,44 +238,39 @@ class ClassicalSpotDetector:
         h, w = crop_bgr.shape[:2]
         cfg = self.config
         spacing = self._spacing(scale)
-        if h * w <= cfg.coarse_above_px or not scale.array_radius_px:
+        if not scale.array_radius_px:
             return self._detect_full(crop_bgr, scale)
-        # coarse: LED images are a few px wide at every range, so close up (wide spacing) a reduced image still
-        # shows them; max-pooling keeps an LED's peak (area averaging would dim the small ones)
-        factor = max(1, int(spacing / cfg.coarse_spacing_px))
-        if factor > 1:
-            pooled = cv2.dilate(crop_bgr, cv2.getStructuringElement(cv2.MORPH_RECT, (factor, factor)), anchor=(0, 0))
-            small = np.ascontiguousarray(pooled[: h - h % factor : factor, : w - w % factor : factor])
-        else:
-            small = crop_bgr
-        reduced = SpotScale(
-            spacing_px=spacing / factor,
-            array_radius_px=scale.array_radius_px / factor,
-            expected_spots=scale.expected_spots,
-            prior_xy=(scale.prior_xy[0] / factor, scale.prior_xy[1] / factor) if scale.prior_xy else None,
-            prior_sigma_px=(scale.prior_sigma_px[0] / factor, scale.prior_sigma_px[1] / factor) if scale.prior_sigma_px else None,
-        )
-        peaks = self._peaks(small, reduced)
+        half = int(math.ceil(1.3 * scale.array_radius_px + 3 * spacing + 4))
+        if h * w <= cfg.coarse_area_ratio * (2 * half + 1) ** 2:
+            return self._detect_full(crop_bgr, scale)
+        # coarse: the array's cluster on a max-pooled image (pooling keeps an LED's peak, averaging would dim
+        # the small ones), then the full detector only in a window around each candidate, best first
+        factor = max(2, int(round(spacing / cfg.coarse_spacing_px)))
+        small = max_pool(crop_bgr, factor)
         best: list[Spot] = []
         best_key = -math.inf
         want = scale.expected_spots or 0
-        for (bx0, by0, bx1, by1), prior_cost in self.candidate_windows(peaks.xy[peaks.keep], small.shape[:2], reduced):
-            x0, y0, x1, y1 = bx0 * factor, by0 * factor, min(w, bx1 * factor), min(h, by1 * factor)
+        for (cx, cy), prior_cost in self.candidate_centres(small, scale, factor):
+            x0, y0 = max(0, int(cx) - half), max(0, int(cy) - half)
+            x1, y1 = min(w, int(cx) + half + 1), min(h, int(cy) + half + 1)
             spots = self._detect_full(crop_bgr[y0:y1, x0:x1], scale)
             for spot in spots:
                 spot.x += x0
                 spot.y += y0
                 spot.bbox = (spot.bbox[0] + x0, spot.bbox[1] + y0, spot.bbox[2] + x0, spot.bbox[3] + y0)
                 spot.pixels = spot.pixels + np.array([x0, y0], np.int32)
-            # as many spots as the template has LEDs, and no more, near where the prior says
-            n = len(spots)
             # the array is compact: count the spots within its radius of their median, as many as the template
             # has LEDs; extra spots (nav lights, a glint) cost a little, a window full of ground texture more
-            inside = n
+            # (clipped spots count fully, others by half: LEDs mostly clip, ground texture mostly does not)
+            n = len(spots)
+            inside, led_like = n, float(n)
             if n:
                 xy = np.array([[sp.x, sp.y] for sp in spots])
-                inside = int((np.linalg.norm(xy - np.median(xy, axis=0), axis=1) <= scale.array_radius_px + spacing).sum())
-            key = (min(inside, want) if want else inside) - cfg.extra_spot_cost * max(0, n - want - 2) * bool(want) - prior_cost
+                near = np.linalg.norm(xy - np.median(xy, axis=0), axis=1) <= scale.array_radius_px + spacing
+                inside = int(near.sum())
+                weights = np.sort([1.0 if sp.peak >= cfg.saturation else cfg.unclipped_weight for sp, k in zip(spots, near, strict=True) if k])[::-1]
+                led_like = float(weights[:want].sum()) if want else float(weights.sum())
+            key = led_like - cfg.extra_spot_cost * max(0, n - want - 2) * bool(want) - prior_cost
             if key > best_key:
                 best, best_key = spots, key
             if want and inside >= want and n <= want + 2:
@@ -263,49 +281,74 @@ class ClassicalSpotDetector:
         spacing = scale.spacing_px if scale.spacing_px and math.isfinite(scale.spacing_px) else self.config.default_spacing_px
         return float(np.clip(spacing, 1.5, 200.0))
 
-    def candidate_windows(
-        self, xy: np.ndarray, shape: tuple[int, int], scale: SpotScale
-    ) -> list[tuple[tuple[int, int, int, int], float]]:
-        """Windows around the densest clusters of LED-like peaks, each with its prior cost.
+    def candidate_centres(self, small: np.ndarray, scale: SpotScale, factor: int) -> list[tuple[tuple[float, float], float]]:
+        """Centres (full-resolution crop pixels) of the densest clusters of LED-like peaks in a max-pooled
+        crop, best first, each with its prior cost.
 
-        A peak's score is how many peaks lie within the array's radius of it, weighed by a gaussian
+        LED-like: a maximum of the brightness or colourfulness top-hat (an opening a few pooled pixels wide
+        removes roofs and the glare halo), above the noise and a fraction of the template's count of
+        strongest peaks. A centre's score is how many such peaks lie within the array's radius (capped a
+        little above the template's count: texture is no better for being denser), weighed by a gaussian
         around the projected prior.
         """
         cfg = self.config
-        h, w = shape
+        h, w = small.shape[:2]
+        radius = float(scale.array_radius_px or 0.0) / factor
+        spacing = self._spacing(scale) / factor
+        value = brightness(small)
+        chroma = cv2.subtract(value, cv2.min(cv2.min(small[:, :, 0], small[:, :, 1]), small[:, :, 2]))
+        kernel = cv2.getStructuringElement(cv2.MORPH_RECT, (cfg.coarse_background_px, cfg.coarse_background_px))
+        contrast = cv2.max(
+            cv2.morphologyEx(value, cv2.MORPH_TOPHAT, kernel), cv2.morphologyEx(chroma, cv2.MORPH_TOPHAT, kernel)
+        )
+        threshold = max(cfg.min_contrast, _noise_threshold(contrast, cfg.noise_k))
+        peaks = cv2.compare(contrast, cv2.dilate(contrast, np.ones((3, 3), np.uint8)), cv2.CMP_GE) & cv2.compare(
+            contrast, threshold, cv2.CMP_GE
+        )
+        # one peak per plateau of tied maxima (a clipped LED): drop a peak whose left or upper neighbour is one
+        peaks[1:, :] &= ~peaks[:-1, :]
+        peaks[:, 1:] &= ~peaks[:, :-1]
+        xy = _points(peaks)
         if len(xy) == 0:
             return []
-        radius = float(scale.array_radius_px or 0.0)
-        spacing = self._spacing(scale)
-        px, py = scale.prior_xy or (w / 2.0, h / 2.0)
-        sx, sy = scale.prior_sigma_px or (w / 6.0, h / 6.0)
-        prior_cost = 0.5 * ((xy[:, 0] - px) / max(sx, 1.0)) ** 2 + 0.5 * ((xy[:, 1] - py) / max(sy, 1.0)) ** 2
+        ix = xy.astype(int)
+        strength = contrast[ix[:, 1], ix[:, 0]].astype(float)
+        ranked = np.sort(strength)[::-1]
+        ref = float(ranked[min(len(ranked), scale.expected_spots or 19) - 1])
+        strong = strength >= cfg.coarse_rel_peak * ref
+        xy, ix, strength = xy[strong], ix[strong], strength[strong]
+        # LEDs are the most contrasted things around and mostly clip: those peaks weigh most
+        weight = np.minimum(strength / ref, 1.0) ** 2 * np.where(value[ix[:, 1], ix[:, 0]] >= cfg.saturation, 1.0, cfg.unclipped_weight)
+        density = np.zeros((h, w), np.float32)
+        np.add.at(density, (ix[:, 1], ix[:, 0]), weight.astype(np.float32))
         reach = radius + spacing
-        if len(xy) > 3000:  # a pathological crop (noise): keep the peaks nearest the prior
-            keep = np.argsort(prior_cost)[:3000]
-            xy, prior_cost = xy[keep], prior_cost[keep]
-        d2 = ((xy[:, None, :] - xy[None, :, :]) ** 2).sum(axis=2)
-        near = d2 <= reach**2
-        counts = near.sum(axis=1).astype(float)
+        side = 2 * int(math.ceil(reach)) + 1
+        density = cv2.boxFilter(density, -1, (side, side), normalize=False, borderType=cv2.BORDER_CONSTANT)
         if scale.expected_spots:
-            counts = np.minimum(counts, scale.expected_spots + 4)
-        score = counts * np.exp(-cfg.prior_weight * prior_cost)
-        half = 1.3 * radius + 3 * spacing + 4
-        windows: list[tuple[tuple[int, int, int, int], float]] = []
+            density = np.minimum(density, scale.expected_spots + 4)
+        px, py = scale.prior_xy or (w * factor / 2.0, h * factor / 2.0)
+        sx, sy = scale.prior_sigma_px or (w * factor / 6.0, h * factor / 6.0)
+        gx = ((np.arange(w) + 0.5) * factor - px) / max(sx, 1.0)
+        gy = ((np.arange(h) + 0.5) * factor - py) / max(sy, 1.0)
+        cost_x, cost_y = 0.5 * gx**2, 0.5 * gy**2
+        score = density * np.exp(-cfg.prior_weight * cost_y)[:, None].astype(np.float32) * np.exp(-cfg.prior_weight * cost_x)[None, :].astype(np.float32)
+        # candidates: the best-scoring peaks, each then moved to its cluster's centre by two mean-shift steps
+        # (the best peak may sit at the array's rim)
+        peak_score = score[ix[:, 1], ix[:, 0]]
+        centres: list[tuple[tuple[float, float], float]] = []
         taken = np.zeros(len(xy), bool)
-        for i in np.argsort(-score):
-            if taken[i] or len(windows) >= cfg.coarse_candidates:
+        for i in np.argsort(-peak_score, kind="stable"):
+            if taken[i] or len(centres) >= cfg.coarse_candidates:
                 continue
-            # the best peak may sit at the array's rim: two mean-shift steps move to the cluster's centre
             centre = xy[i]
-            for _ in range(2):
+            for _ in range(3):
                 members = ((xy - centre) ** 2).sum(axis=1) <= reach**2
-                centre = xy[members].mean(axis=0)
-            cx, cy = centre
-            taken |= d2[i] <= (2 * reach) ** 2
-            box = (max(0, int(cx - half)), max(0, int(cy - half)), min(w, int(cx + half) + 1), min(h, int(cy + half) + 1))
-            windows.append((box, float(prior_cost[i])))
-        return windows
+                centre = np.average(xy[members], axis=0, weights=weight[members])
+            taken |= ((xy - xy[i]) ** 2).sum(axis=1) <= (2 * reach) ** 2
+            cx, cy = (centre + 0.5) * factor
+            cost = 0.5 * ((cx - px) / max(sx, 1.0)) ** 2 + 0.5 * ((cy - py) / max(sy, 1.0)) ** 2
+            centres.append(((float(cx), float(cy)), float(cost)))
+        return centres
 
     def _peaks(self, crop_bgr: np.ndarray, scale: SpotScale) -> _Peaks:
         """LED candidates: maxima of the colour contrast matched-filtered at the spot scale.
@@ -325,15 +368,19 @@ class ClassicalSpotDetector:
         contrast = cv2.max(brightness(cv2.subtract(crop_bgr, background)), cv2.subtract(chroma, chroma_background))
         sigma = float(np.clip(0.18 * spacing, 0.6, 1.5))
         smooth = cv2.GaussianBlur(contrast.astype(np.float32), (0, 0), sigma)
-        step = max(1, int(math.sqrt(contrast.size / 10_000)))
-        sample = contrast[::step, ::step].ravel()
-        med = float(np.median(sample))
-        noise = 1.4826 * float(np.median(np.abs(sample - med))) + 0.5
-        threshold = max(cfg.min_contrast, med + cfg.noise_k * noise)
         nb = _odd(max(3.0, cfg.nms_spacings * spacing))
         local_max = cv2.dilate(smooth, cv2.getStructuringElement(cv2.MORPH_RECT, (nb, nb)))
-        seeds = cv2.compare(smooth, local_max, cv2.CMP_GE) & cv2.compare(smooth, threshold, cv2.CMP_GE)
+        seeds = cv2.compare(smooth, local_max, cv2.CMP_GE) & cv2.compare(smooth, cfg.min_contrast, cv2.CMP_GE)
         seed_xy = _points(seeds)
+        # the noise threshold, but never above a fraction of the template's count of strongest maxima: where
+        # textured ground or the array's own glare fill much of a small window, its MAD is no noise level
+        threshold = max(cfg.min_contrast, _noise_threshold(contrast, cfg.noise_k))
+        if len(seed_xy):
+            ix = seed_xy.astype(int)
+            ranked = np.sort(smooth[ix[:, 1], ix[:, 0]])[::-1]
+            cap = cfg.rel_peak * float(ranked[min(len(ranked), scale.expected_spots or 19) - 1])
+            threshold = max(cfg.min_contrast, min(threshold, cap))
+            seed_xy = seed_xy[smooth[ix[:, 1], ix[:, 0]] >= threshold]
         max_extent = cfg.max_spot_spacings * spacing + 4
         plateau_level = min(float(cfg.saturation), cfg.plateau_fraction * float(value.max()))
         seed_xy, from_plateau = self._plateau_seeds(value, contrast, seed_xy, spacing, max_extent, plateau_level, threshold)
@@ -366,48 +413,75 @@ class ClassicalSpotDetector:
         spot_sigma = float(np.clip(0.3 * spacing, 1.0, 3.0))
         r = int(math.ceil(0.5 * max_extent + 2.0))
         h, w = smooth.shape
-        log_peak = np.log(np.maximum(seed_peak, 1e-3))
-        spots: list[Spot] = []
-        for seed in np.flatnonzero(peaks.keep):
+        log_peak = np.log(np.maximum(seed_peak, 1e-3)).astype(np.float32)
+        kept = np.flatnonzero(peaks.keep)
+        # peak-based split: a pixel goes to the seed (any, also a rejected one) whose gaussian is highest there;
+        # only seeds near a kept one can take its pixels
+        reach = 2 * r + 1
+        near_kept = (np.abs(seed_xy[:, None, 0] - seed_xy[None, kept, 0]) <= reach) & (np.abs(seed_xy[:, None, 1] - seed_xy[None, kept, 1]) <= reach)
+        best = np.full((h, w), -np.inf, np.float32)
+        owner = np.full((h, w), -1, np.int32)
+        owner_d2 = np.zeros((h, w), np.float32)
+        inv = np.float32(1.0 / (2 * spot_sigma**2))
+        for seed in np.flatnonzero(near_kept.any(axis=1)):
             sx, sy = seed_xy[seed]
             x0, y0 = max(0, int(sx) - r), max(0, int(sy) - r)
             x1, y1 = min(w, int(sx) + r + 2), min(h, int(sy) + r + 2)
-            patch_smooth = smooth[y0:y1, x0:x1]
-            yy, xx = np.mgrid[y0:y1, x0:x1]
-            floor = cfg.rel_mask * seed_peak[seed]
-            # an LED image is small: only pixels within half the widest LED of the seed can be its own
-            d2 = (xx - sx) ** 2 + (yy - sy) ** 2
-            sel = (patch_smooth >= max(floor, low)) & (d2 <= r * r)
-            # peak-based split: a pixel goes to the seed (any, also a rejected one) whose gaussian is highest there
-            others = np.flatnonzero((np.abs(seed_xy[:, 0] - sx) <= 2 * r + 1) & (np.abs(seed_xy[:, 1] - sy) <= 2 * r + 1))
-            own = log_peak[seed] - d2 / (2 * spot_sigma**2)
-            for o in others:
-                if o != seed:
-                    sel &= own >= log_peak[o] - ((xx - seed_xy[o, 0]) ** 2 + (yy - seed_xy[o, 1]) ** 2) / (2 * spot_sigma**2)
-            if not sel.any():
-                continue
-            px, py = xx[sel], yy[sel]
-            core = patch_smooth[sel] >= 0.5 * seed_peak[seed]
-            if 2.0 * math.sqrt(float(core.sum()) / math.pi) > max_extent:
-                continue  # wider at half maximum than an LED image: a body light or a glare patch
-            weight = np.maximum(contrast[y0:y1, x0:x1][sel].astype(np.float32) - cfg.centroid_level * seed_peak[seed], 0.0)
-            if weight.sum() <= 0:
-                weight = np.ones(len(px), np.float32)
-            vals = value[y0:y1, x0:x1][sel]
-            total = float(weight.sum())
-            spots.append(
-                Spot(
-                    x=float((px * weight).sum() / total),
-                    y=float((py * weight).sum() / total),
-                    area=len(px),
-                    peak=float(vals.max()),
-                    mean=float(vals.mean()),
-                    bbox=(int(px.min()), int(py.min()), int(px.max()) + 1, int(py.max()) + 1),
-                    pixels=np.column_stack([px, py]).astype(np.int32),
-                    score=float(seed_peak[seed] / threshold),
-                    saturated=int((vals >= 255).sum()),
+            d2 = ((np.arange(y0, y1, dtype=np.float32) - np.float32(sy)) ** 2)[:, None] + ((np.arange(x0, x1, dtype=np.float32) - np.float32(sx)) ** 2)[None, :]
+            score = log_peak[seed] - d2 * inv
+            patch = best[y0:y1, x0:x1]
+            better = score > patch
+            patch[better] = score[better]
+            owner[y0:y1, x0:x1][better] = seed
+            owner_d2[y0:y1, x0:x1][better] = d2[better]
+        # an LED image is small: only pixels within half the widest LED of the seed can be its own, and its
+        # mask keeps only pixels above a fraction of its own peak
+        floor = np.maximum(cfg.rel_mask * seed_peak, low).astype(np.float32)
+        is_kept = np.r_[peaks.keep, False]  # owner -1 (no seed) indexes the last entry
+        sel = is_kept[owner] & (owner_d2 <= r * r)
+        sel &= smooth >= floor[owner]
+        ys, xs = np.nonzero(sel)
+        spots: list[Spot] = []
+        if len(xs):
+            lab = owner[ys, xs]
+            order = np.argsort(lab, kind="stable")
+            ys, xs, lab = ys[order], xs[order], lab[order]
+            starts = np.flatnonzero(np.r_[True, lab[1:] != lab[:-1]])
+            seeds = lab[starts]
+            pk = seed_peak[lab]
+            core = np.add.reduceat((smooth[ys, xs] >= 0.5 * pk).astype(np.int64), starts)
+            weight = np.maximum(contrast[ys, xs].astype(np.float32) - cfg.centroid_level * pk, 0.0)
+            total = np.add.reduceat(weight, starts)
+            flat = total[np.searchsorted(starts, np.arange(len(lab)), side="right") - 1] <= 0
+            weight[flat] = 1.0  # no pixel above the centroid level: the plain mean
+            total = np.add.reduceat(weight, starts)
+            cx = np.add.reduceat(xs * weight, starts) / total
+            cy = np.add.reduceat(ys * weight, starts) / total
+            vals = value[ys, xs]
+            vmax = np.maximum.reduceat(vals, starts)
+            vsum = np.add.reduceat(vals.astype(np.int64), starts)
+            nsat = np.add.reduceat((vals >= 255).astype(np.int64), starts)
+            xmin, xmax = np.minimum.reduceat(xs, starts), np.maximum.reduceat(xs, starts)
+            ymin, ymax = np.minimum.reduceat(ys, starts), np.maximum.reduceat(ys, starts)
+            ends = np.r_[starts[1:], len(lab)]
+            pixels = np.column_stack([xs, ys]).astype(np.int32)
+            for k, seed in enumerate(seeds):
+                if 2.0 * math.sqrt(float(core[k]) / math.pi) > max_extent:
+                    continue  # wider at half maximum than an LED image: a body light or a glare patch
+                n = int(ends[k] - starts[k])
+                spots.append(
+                    Spot(
+                        x=float(cx[k]),
+                        y=float(cy[k]),
+                        area=n,
+                        peak=float(vmax[k]),
+                        mean=float(vsum[k]) / n,
+                        bbox=(int(xmin[k]), int(ymin[k]), int(xmax[k]) + 1, int(ymax[k]) + 1),
+                        pixels=pixels[starts[k] : ends[k]],
+                        score=float(seed_peak[seed] / threshold),
+                        saturated=int(nsat[k]),
+                    )
                 )
-            )
         spots = suppress_doubles(spots, cfg.min_separation_spacings * spacing)
         if scale.array_radius_px:
             spots = gate_to_array(spots, cfg.gate_slack * scale.array_radius_px + 2 * spacing)
@@ -426,10 +500,8 @@ class ClassicalSpotDetector:
         """
         sat = cv2.compare(value, level, cv2.CMP_GE) & cv2.compare(contrast, threshold, cv2.CMP_GE)
         n, labels, stats, _ = cv2.connectedComponentsWithStats(sat, connectivity=8)
-        keep = np.ones(len(seed_xy), bool)
         ix = np.rint(seed_xy).astype(int)
         inside = labels[ix[:, 1], ix[:, 0]] if len(ix) else np.zeros(0, int)
-        added: list[tuple[float, float]] = []
         ys, xs = np.nonzero(labels)
         lab = labels[ys, xs]
         count = np.maximum(np.bincount(lab, minlength=n), 1).astype(float)
@@ -437,21 +509,24 @@ class ClassicalSpotDetector:
         cxx = np.bincount(lab, xs.astype(float) ** 2, n) / count - mx**2 + 1.0 / 12
         cyy = np.bincount(lab, ys.astype(float) ** 2, n) / count - my**2 + 1.0 / 12
         cxy = np.bincount(lab, xs.astype(float) * ys, n) / count - mx * my
-        for c in range(1, n):
-            if stats[c, cv2.CC_STAT_AREA] < 3:
-                continue
-            centre = np.array([mx[c], my[c]])
-            evals, evecs = np.linalg.eigh(np.array([[cxx[c], cxy[c]], [cxy[c], cyy[c]]]))
-            width, length = math.sqrt(12 * max(evals[0], 0.0)), math.sqrt(12 * max(evals[1], 0.0))
-            keep &= inside != c
-            if width > max_extent or length > width + self.config.max_row_leds * spacing:
-                continue
-            count_c = 1 + int(round(max(0.0, length - width) / spacing))
-            axis = evecs[:, 1]
-            step = (length - width) / (count_c - 1) if count_c > 1 else 0.0
-            for i in range(count_c):
-                added.append(tuple(centre + axis * (i - (count_c - 1) / 2) * step))
-        seeds = np.vstack([seed_xy[keep], np.array(added, float).reshape(-1, 2)])
+        # principal axes of each component's second moments (closed form for 2x2)
+        half_trace = 0.5 * (cxx + cyy)
+        root = np.sqrt(np.maximum(0.25 * (cxx - cyy) ** 2 + cxy**2, 0.0))
+        width = np.sqrt(12 * np.maximum(half_trace - root, 0.0))
+        length = np.sqrt(12 * np.maximum(half_trace + root, 0.0))
+        angle = 0.5 * np.arctan2(2 * cxy, cxx - cyy)
+        plateau = stats[:, cv2.CC_STAT_AREA] >= 3
+        plateau[0] = False
+        keep = ~plateau[inside]
+        row = plateau & (width <= max_extent) & (length <= width + self.config.max_row_leds * spacing)
+        rows = np.flatnonzero(row)
+        count_c = 1 + np.rint(np.maximum(0.0, length[rows] - width[rows]) / spacing).astype(int)
+        step = np.where(count_c > 1, (length[rows] - width[rows]) / np.maximum(count_c - 1, 1), 0.0)
+        comp = np.repeat(np.arange(len(rows)), count_c)
+        pos = (np.arange(len(comp)) - np.repeat(np.cumsum(count_c) - count_c, count_c) - (count_c[comp] - 1) / 2) * step[comp]
+        c = rows[comp]
+        added = np.column_stack([mx[c] + np.cos(angle[c]) * pos, my[c] + np.sin(angle[c]) * pos])
+        seeds = np.vstack([seed_xy[keep], added.reshape(-1, 2)])
         flags = np.r_[np.zeros(int(keep.sum()), bool), np.ones(len(added), bool)]
         h, w = value.shape
         seeds[:, 0] = np.clip(seeds[:, 0], 0, w - 1)
@@ -464,9 +539,11 @@ class ClassicalSpotDetector:
         if len(seed_ix) == 0:
             return np.zeros(0, bool)
         clipped = cv2.compare(value, level, cv2.CMP_GE)
-        bulk = cv2.erode(clipped, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (_odd(2 * max_extent),) * 2))
-        reach = _odd(2 * max_extent + 3)
-        near_bulk = cv2.dilate(bulk, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (reach, reach)))
+        # the bulk: clipped pixels farther than the widest LED image from any unclipped one
+        bulk = cv2.compare(cv2.distanceTransform(clipped, cv2.DIST_L2, 5), max_extent, cv2.CMP_GT)
+        if not bulk.any():
+            return np.zeros(len(seed_ix), bool)
+        near_bulk = cv2.compare(cv2.distanceTransform(cv2.bitwise_not(bulk), cv2.DIST_L2, 5), max_extent + 1.5, cv2.CMP_LE)
         return near_bulk[seed_ix[:, 1], seed_ix[:, 0]] > 0
 
     def _chroma_seeds(
@@ -509,12 +586,13 @@ def suppress_doubles(spots: list[Spot], min_distance_px: float) -> list[Spot]:
     if len(spots) < 2:
         return spots
     xy = np.array([[s.x, s.y] for s in spots])
+    close = np.linalg.norm(xy[:, None] - xy[None], axis=2) < min_distance_px
     order = np.argsort([-s.score for s in spots], kind="stable")
-    kept: list[int] = []
+    kept = np.zeros(len(spots), bool)
     for i in order:
-        if all(np.hypot(*(xy[i] - xy[j])) >= min_distance_px for j in kept):
-            kept.append(int(i))
-    return [spots[i] for i in sorted(kept)]
+        if not (close[i] & kept).any():
+            kept[i] = True
+    return [s for s, k in zip(spots, kept, strict=True) if k]
 
 
 def gate_to_array(spots: list[Spot], radius_px: float) -> list[Spot]:
