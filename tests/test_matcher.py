@@ -21,7 +21,7 @@ from services.matcher.graphs import (
     pairwise_affinity,
     relative_polar_angles,
 )
-from services.matcher.prior import predicted_rotation, predicted_unit_px
+from services.matcher.prior import ViewPrior, view_prior
 from services.matcher.rrwm import hungarian, rrwm
 from services.matcher.synthetic import random_view
 
@@ -217,7 +217,7 @@ def test_predicted_rotation_from_heading_and_observer_pose() -> None:
     for heading in (0.0, 75.0, 200.0, 310.0):
         prior = TargetTelemetry(vehicle="lmuav-1", t=0.0, lon=lon, lat=lat, h=h, yaw=heading)
         roi = _roi([], prior=prior, pose=pose, camera=camera)
-        rotation = predicted_rotation(roi, TEMPLATE)
+        rotation, unit = view_prior(roi, TEMPLATE).rotation, view_prior(roi, TEMPLATE).unit_px
         leds = enu_to_geodetic(target_enu + body_to_enu(TEMPLATE.xy_m(), heading), pose.lon, pose.lat, pose.h)
         px, _ = project_geodetic(leds[:, 0], leds[:, 1], leds[:, 2], pose, camera)
         # direction of template +y seen in up-coordinates: LED 0 (0, 2.5) relative to the array centre
@@ -226,15 +226,10 @@ def test_predicted_rotation_from_heading_and_observer_pose() -> None:
         expected = math.atan2(-d[1], d[0]) - math.pi / 2
         assert abs(math.remainder(rotation - expected, 2 * math.pi)) < math.radians(1.0)
         # one unit along an arm (LED 1 -> LED 2) is at least the predicted foreshortened unit length
-        unit = predicted_unit_px(roi, TEMPLATE)
         assert 0.9 * unit <= math.dist(px[1], px[2]) <= unit / math.cos(math.radians(25))
-    assert (
-        predicted_rotation(
-            _roi([], prior=prior.model_copy(update={"yaw": None}), pose=pose, camera=camera), TEMPLATE
-        )
-        is None
-    )
-    assert predicted_rotation(_roi([]), TEMPLATE) is None
+    no_heading = view_prior(_roi([], prior=prior.model_copy(update={"yaw": None}), pose=pose, camera=camera), TEMPLATE)
+    assert no_heading.rotation is None and no_heading.unit_px == pytest.approx(unit, rel=1e-9)
+    assert view_prior(_roi([]), TEMPLATE) == ViewPrior(None, None)
 
 
 # --- match_roi: the message, bad input ------------------------------------------------------

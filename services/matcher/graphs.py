@@ -80,12 +80,58 @@ def graph_edges(points: np.ndarray, neighbours: int | None) -> tuple[np.ndarray,
     return np.nonzero(adj | adj.T)
 
 
+@dataclass(frozen=True)
+class Edges:
+    """The directed edges of a graph with their normalised lengths and directions."""
+
+    src: np.ndarray
+    dst: np.ndarray
+    length: np.ndarray
+    angle: np.ndarray
+    """Direction (rad) of each edge, src -> dst."""
+
+    @classmethod
+    def of(cls, graph: Graph, neighbours: int | None) -> Edges:
+        p = graph.normalised
+        src, dst = graph_edges(p, neighbours)
+        d = p[dst] - p[src]
+        return cls(src, dst, np.hypot(d[:, 0], d[:, 1]), np.arctan2(d[:, 1], d[:, 0]))
+
+
 def wrap_angle(a: np.ndarray) -> np.ndarray:
-    """Angles to (-pi, pi]."""
-    return np.pi - np.mod(np.pi - a, 2 * np.pi)
+    """Angles to [-pi, pi] (rounding instead of np.mod, which is several times slower)."""
+    return a - _TWO_PI * np.rint(np.asarray(a) * (1.0 / _TWO_PI))
 
 
-def pairwise_affinity(template: Graph, observed: Graph, params: AffinityParams) -> sp.csr_matrix:
+_TWO_PI = 2.0 * np.pi
+
+
+def _length_pairs(a: np.ndarray, b: np.ndarray, params: AffinityParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Edge pairs (e, f) with |z| <= cutoff, and their z, without forming the len(a) x len(b) table.
+
+    |a - b| <= c (s + r (a + b) / 2) bounds b to an interval around each a; over the
+    observed lengths sorted once, each template edge's partners are one contiguous run.
+    """
+    c, s, r = params.cutoff, params.sigma, params.sigma_rel
+    half = 0.5 * c * r
+    order = np.argsort(b)
+    sorted_b = b[order]
+    lower = (a * (1.0 - half) - c * s) / (1.0 + half)
+    upper = (a * (1.0 + half) + c * s) / (1.0 - half) if half < 1.0 else np.full_like(a, np.inf)
+    slack = 1e-9 * (1.0 + a)
+    start = np.searchsorted(sorted_b, lower - slack, side="left")
+    count = np.searchsorted(sorted_b, upper + slack, side="right") - start
+    e = np.repeat(np.arange(len(a)), count)
+    offset = np.arange(len(e)) - np.repeat(np.cumsum(count) - count - start, count)
+    f = order[offset]
+    z = (a[e] - b[f]) / (s + r * 0.5 * (a[e] + b[f]))
+    near = np.abs(z) <= c
+    return e[near], f[near], z[near]
+
+
+def pairwise_affinity(
+    template: Graph, observed: Graph, params: AffinityParams, *, template_edges: Edges | None = None
+) -> sp.csr_matrix:
     """K over all template x observed candidates (row-major, candidate i*m+j).
 
     K[(i,j),(k,l)] = exp(-((d_T(i,k) - d_O(j,l)) / w)^2) for edges (i,k) and (j,l) of the two
@@ -93,32 +139,24 @@ def pairwise_affinity(template: Graph, observed: Graph, params: AffinityParams) 
     enforces one-to-one matching), with
     w = sigma + sigma_rel * (d_T + d_O) / 2 on normalised lengths. With a predicted
     rotation the entry is further weighted by the agreement of the edge directions.
-    Entries beyond the cut-off are dropped (K is sparse).
+    Entries beyond the cut-off are dropped (K is sparse). ``template_edges``: the
+    template's ``Edges.of(template, params.neighbours)``, when the caller keeps them.
     """
     n, m = len(template), len(observed)
-    t, o = template.normalised, observed.normalised
-    ti, tk = graph_edges(t, params.neighbours)
-    oj, ol = graph_edges(o, params.neighbours)
-    dt, do = t[tk] - t[ti], o[ol] - o[oj]
-    a = np.hypot(dt[:, 0], dt[:, 1])
-    b = np.hypot(do[:, 0], do[:, 1])
-    z = (a[:, None] - b[None, :]) / (params.sigma + params.sigma_rel * 0.5 * (a[:, None] + b[None, :]))
-    near = np.abs(z) <= params.cutoff
+    te = template_edges if template_edges is not None else Edges.of(template, params.neighbours)
+    oe = Edges.of(observed, params.neighbours)
+    e, f, z = _length_pairs(te.length, oe.length, params)
     if params.rotation is not None:
-        dth = wrap_angle(
-            np.arctan2(do[:, 1], do[:, 0])[None, :]
-            - np.arctan2(dt[:, 1], dt[:, 0])[:, None]
-            - params.rotation
-        )
-        near &= np.abs(dth) <= params.rotation_max
-        e, f = np.nonzero(near)
-        vals = np.exp(-(z[e, f] ** 2) - 0.5 * (dth[e, f] / params.rotation_sigma) ** 2)
+        dth = wrap_angle(oe.angle[f] - te.angle[e] - params.rotation)
+        keep = np.abs(dth) <= params.rotation_max
+        e, f, z, dth = e[keep], f[keep], z[keep], dth[keep]
+        vals = np.exp(-(z**2) - 0.5 * (dth / params.rotation_sigma) ** 2)
     else:
-        e, f = np.nonzero(near)
-        vals = np.exp(-(z[e, f] ** 2))
-    rows = ti[e] * m + oj[f]
-    cols = tk[e] * m + ol[f]
-    order = np.argsort(rows, kind="stable")
+        vals = np.exp(-(z**2))
+    rows = te.src[e] * m + oe.src[f]
+    cols = te.dst[e] * m + oe.dst[f]
+    # a stable sort of small integers is a radix sort
+    order = np.argsort(rows.astype(np.int16) if n * m <= np.iinfo(np.int16).max else rows, kind="stable")
     indptr = np.zeros(n * m + 1, dtype=np.int64)
     np.cumsum(np.bincount(rows, minlength=n * m), out=indptr[1:])
     return sp.csr_matrix((vals[order], cols[order], indptr), shape=(n * m, n * m))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -20,31 +21,40 @@ def apply(h: np.ndarray, points: np.ndarray) -> np.ndarray:
 
 def jacobian(h: np.ndarray, point: np.ndarray) -> np.ndarray:
     """d(image px)/d(template units) of ``h`` at ``point``."""
-    x, y = point
-    w = h[2, 0] * x + h[2, 1] * y + h[2, 2]
-    u = (h[0, 0] * x + h[0, 1] * y + h[0, 2]) / w
-    v = (h[1, 0] * x + h[1, 1] * y + h[1, 2]) / w
-    return np.array(
-        [
-            [(h[0, 0] - u * h[2, 0]) / w, (h[0, 1] - u * h[2, 1]) / w],
-            [(h[1, 0] - v * h[2, 0]) / w, (h[1, 1] - v * h[2, 1]) / w],
-        ]
-    )
+    x, y = float(point[0]), float(point[1])
+    (h00, h01, h02), (h10, h11, h12), (h20, h21, h22) = h.tolist()
+    w = h20 * x + h21 * y + h22
+    u = (h00 * x + h01 * y + h02) / w
+    v = (h10 * x + h11 * y + h12) / w
+    return np.array([[(h00 - u * h20) / w, (h01 - u * h21) / w], [(h10 - v * h20) / w, (h11 - v * h21) / w]])
+
+
+def _origin_jacobian(h: np.ndarray) -> tuple[float, float, float, float]:
+    """``jacobian(h, 0)`` as plain floats (a, b, c, d) = [[a, b], [c, d]]: the hot path of guided matching."""
+    (h00, h01, h02), (h10, h11, h12), (h20, h21, h22) = h.tolist()
+    u, v = h02 / h22, h12 / h22
+    return (h00 - u * h20) / h22, (h01 - u * h21) / h22, (h10 - v * h20) / h22, (h11 - v * h21) / h22
 
 
 def preserves_orientation(h: np.ndarray, point: np.ndarray) -> bool:
     """True where template -> image is not mirrored as seen from above (det < 0 in y-down pixels)."""
-    return float(np.linalg.det(jacobian(h, point))) < 0.0
+    j = jacobian(h, point)
+    return float(j[0, 0] * j[1, 1] - j[0, 1] * j[1, 0]) < 0.0
 
 
 def unit_px(h: np.ndarray, point: np.ndarray) -> float:
     """Smallest image length (px) of one template unit at ``point`` (the foreshortened direction)."""
-    return _smaller_singular_value(jacobian(h, point))
+    j = jacobian(h, point)
+    return _smaller_singular_value(float(j[0, 0]), float(j[0, 1]), float(j[1, 0]), float(j[1, 1]))
 
 
-def _smaller_singular_value(j: np.ndarray) -> float:
-    frob = float(np.sum(j * j))
-    det = float(j[0, 0] * j[1, 1] - j[0, 1] * j[1, 0])
+def _origin_unit_px(h: np.ndarray) -> float:
+    return _smaller_singular_value(*_origin_jacobian(h))
+
+
+def _smaller_singular_value(a: float, b: float, c: float, d: float) -> float:
+    frob = a * a + b * b + c * c + d * d
+    det = a * d - b * c
     return math.sqrt(max(0.5 * (frob - math.sqrt(max(frob * frob - 4.0 * det * det, 0.0))), 0.0))
 
 
@@ -52,42 +62,47 @@ def well_conditioned(h: np.ndarray | None) -> bool:
     return h is not None and bool(np.all(np.isfinite(h))) and abs(float(np.linalg.det(h))) > 1e-12
 
 
-def spread_ratio(points: np.ndarray) -> float:
-    """Second over first singular value of the centred points: ~0 for collinear sets."""
-    if len(points) < 2:
-        return 0.0
-    c = points - points.mean(axis=0)
-    sxx, syy, sxy = float(c[:, 0] @ c[:, 0]), float(c[:, 1] @ c[:, 1]), float(c[:, 0] @ c[:, 1])
+def _spread(centred: np.ndarray) -> float:
+    (sxx, sxy), (_, syy) = (centred.T @ centred).tolist()
     half_trace, root = 0.5 * (sxx + syy), math.hypot(0.5 * (sxx - syy), sxy)
     big, small = half_trace + root, max(half_trace - root, 0.0)
     return math.sqrt(small / big) if big > 0 else 0.0
 
 
-def _centre_scale(points: np.ndarray) -> tuple[np.ndarray, float]:
-    """Hartley normalisation: the centroid and the scale that makes the mean distance from it sqrt(2)."""
-    c = points.mean(axis=0)
-    d = points - c
-    return c, math.sqrt(2.0) / max(float(np.mean(np.sqrt(d[:, 0] ** 2 + d[:, 1] ** 2))), 1e-12)
+def spread_ratio(points: np.ndarray) -> float:
+    """Second over first singular value of the centred points: ~0 for collinear sets."""
+    if len(points) < 2:
+        return 0.0
+    return _spread(points - points.mean(axis=0))
 
 
 def fit_dlt(template_xy: np.ndarray, image_px: np.ndarray) -> np.ndarray | None:
-    """Least-squares homography by the normalised DLT (fast; used inside guided matching)."""
-    if len(template_xy) < 4 or spread_ratio(template_xy) < 0.05:
+    """Least-squares homography by the normalised DLT (fast; used inside guided matching).
+
+    Hartley normalisation (centroid at the origin, mean distance sqrt 2), then the null
+    vector of the 2n x 9 system from the 9 x 9 normal matrix (well conditioned after the
+    normalisation, and several times cheaper than the SVD of the system).
+    """
+    n = len(template_xy)
+    if n < 4:
         return None
-    cp, sp_ = _centre_scale(template_xy)
-    cq, sq = _centre_scale(image_px)
-    p = (template_xy - cp) * sp_
-    q = (image_px - cq) * sq
-    n = len(p)
+    cp, cq = template_xy.mean(axis=0), image_px.mean(axis=0)
+    p, q = template_xy - cp, image_px - cq
+    if _spread(p) < 0.05:
+        return None
+    sp_ = math.sqrt(2.0) / max(float(np.sqrt((p * p).sum(axis=1)).mean()), 1e-12)
+    sq = math.sqrt(2.0) / max(float(np.sqrt((q * q).sum(axis=1)).mean()), 1e-12)
+    p, q = p * sp_, q * sq
     a = np.zeros((2 * n, 9))
     a[0::2, 0:2], a[0::2, 2] = p, 1.0
     a[0::2, 6:8], a[0::2, 8] = -q[:, :1] * p, -q[:, 0]
     a[1::2, 3:5], a[1::2, 5] = p, 1.0
     a[1::2, 6:8], a[1::2, 8] = -q[:, 1:] * p, -q[:, 1]
-    h = np.linalg.svd(a)[2][-1].reshape(3, 3)
-    ta = np.array([[sp_, 0.0, -sp_ * cp[0]], [0.0, sp_, -sp_ * cp[1]], [0.0, 0.0, 1.0]])
-    tb_inv = np.array([[1.0 / sq, 0.0, cq[0]], [0.0, 1.0 / sq, cq[1]], [0.0, 0.0, 1.0]])
-    h = tb_inv @ h @ ta
+    h = np.linalg.eigh(a.T @ a)[1][:, 0].reshape(3, 3)
+    # undo the normalisations: h = T_q^-1 h T_p, written out
+    h = h * np.array([[sp_, sp_, 1.0]])
+    h[:, 2] -= h[:, 0] * cp[0] + h[:, 1] * cp[1]
+    h[:2] = h[:2] / sq + np.outer(cq, h[2])
     if not well_conditioned(h) or abs(h[2, 2]) < 1e-12:
         return None
     return h / h[2, 2]
@@ -137,7 +152,8 @@ def _trimmed_fit(src: np.ndarray, dst: np.ndarray, inlier_px: float, rounds: int
         if h_new is None:
             return h
         h = h_new
-        r = np.linalg.norm(apply(h, src) - dst, axis=1)
+        d = apply(h, src) - dst
+        r = np.sqrt((d * d).sum(axis=1))
         new_keep = r <= max(inlier_px, 3.0 * float(np.median(r)))
         if np.array_equal(new_keep, keep) or new_keep.sum() < 4:
             break
@@ -147,18 +163,32 @@ def _trimmed_fit(src: np.ndarray, dst: np.ndarray, inlier_px: float, rounds: int
 
 def _assign(
     h: np.ndarray, template_xy: np.ndarray, spots_px: np.ndarray, gate_px: float
-) -> np.ndarray | None:
-    """One-to-one nearest assignment of projected template nodes to spots within the gate (-1: none)."""
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """One-to-one nearest assignment of projected template nodes to spots within the gate (-1: none),
+    and each node's distance to its spot (inf where none)."""
     proj = apply(h, template_xy)
     if not np.all(np.isfinite(proj)):
         return None
-    d = np.linalg.norm(proj[:, None] - spots_px[None], axis=2)
-    cost = np.where(d <= gate_px, d, 1e6)
-    rows, cols = linear_sum_assignment(cost)
-    ok = cost[rows, cols] < 1e6
-    out = np.full(len(template_xy), -1)
-    out[rows[ok]] = cols[ok]
-    return out
+    diff = proj[:, None] - spots_px[None]
+    d2 = (diff * diff).sum(axis=2)
+    nearest = d2.argmin(axis=1)
+    rows = np.arange(len(template_xy))
+    best = d2[rows, nearest]
+    inside = best <= gate_px * gate_px
+    chosen = nearest[inside]
+    if len(np.unique(chosen)) == len(chosen):
+        # every node's nearest spot is its own: that is the optimal assignment
+        out = np.where(inside, nearest, -1)
+    else:
+        cost = np.where(d2 <= gate_px * gate_px, np.sqrt(d2), 1e6)
+        r, c = linear_sum_assignment(cost)
+        ok = cost[r, c] < 1e6
+        out = np.full(len(template_xy), -1)
+        out[r[ok]] = c[ok]
+    matched = out >= 0
+    dist = np.full(len(template_xy), np.inf)
+    dist[matched] = np.sqrt(d2[rows[matched], out[matched]])
+    return out, dist
 
 
 def guided_match(
@@ -175,36 +205,40 @@ def guided_match(
 
     Each refit is a least-squares fit trimmed of the pairs off it by more than
     ``inlier_units`` (and three median residuals), so a few wrong assignments cannot bend H.
-    ``polish`` ends with OpenCV's Levenberg-Marquardt fit of the reprojection error on
-    all matches. Gates and thresholds are in image lengths of one template unit.
+    ``polish`` ends with an untrimmed fit on all matches. Gates and thresholds are in image
+    lengths of one template unit.
     """
     spot_of = None
+    unit = _origin_unit_px(h)
     for _ in range(rounds):
-        new = _assign(h, template_xy, spots_px, gate_units * unit_px(h, np.zeros(2)))
-        if new is None:
+        assigned = _assign(h, template_xy, spots_px, gate_units * unit)
+        if assigned is None:
             return None
-        matched = new >= 0
+        new = assigned[0]
         if spot_of is not None and np.array_equal(new, spot_of):
             break
         spot_of = new
-        h_new = _trimmed_fit(
-            template_xy[matched], spots_px[new[matched]], inlier_units * unit_px(h, np.zeros(2))
-        )
+        matched = new >= 0
+        h_new = _trimmed_fit(template_xy[matched], spots_px[new[matched]], inlier_units * unit)
         if h_new is None:
             break
         h = h_new
-    spot_of = _assign(h, template_xy, spots_px, gate_units * unit_px(h, np.zeros(2)))
-    if spot_of is None or not np.any(spot_of >= 0):
+        unit = _origin_unit_px(h)
+    assigned = _assign(h, template_xy, spots_px, gate_units * unit)
+    if assigned is None or not np.any(assigned[0] >= 0):
         return None
+    spot_of, residual = assigned
     matched = spot_of >= 0
     if polish and matched.sum() >= 4:
-        h_lm, _ = fit(template_xy[matched], spots_px[spot_of[matched]])
-        if h_lm is not None:
-            h = h_lm
-    proj = apply(h, template_xy)
-    residual = np.full(len(template_xy), np.inf)
-    residual[matched] = np.linalg.norm(proj[matched] - spots_px[spot_of[matched]], axis=1)
-    return Guided(h, spot_of, residual, gate_units * unit_px(h, np.zeros(2)))
+        # the normalised DLT on all matches: at these sizes and noise as close to the reprojection-error
+        # optimum (OpenCV's Levenberg-Marquardt) as makes no difference to center_px, at half the cost
+        h_all = fit_dlt(template_xy[matched], spots_px[spot_of[matched]])
+        if h_all is None:
+            return Guided(h, spot_of, residual, gate_units * unit)
+        h, unit = h_all, _origin_unit_px(h_all)
+        d = apply(h, template_xy[matched]) - spots_px[spot_of[matched]]
+        residual[matched] = np.sqrt((d * d).sum(axis=1))
+    return Guided(h, spot_of, residual, gate_units * unit)
 
 
 @dataclass(frozen=True)
@@ -245,19 +279,24 @@ def orientation_agreement(
     idx = np.flatnonzero(spot_of >= 0)
     if len(idx) < 3:
         return 0.5
-    rng = np.random.default_rng(len(idx))
-    triples = idx[rng.integers(0, len(idx), size=(max_triples, 3))]
-    triples = triples[
-        (triples[:, 0] != triples[:, 1]) & (triples[:, 1] != triples[:, 2]) & (triples[:, 0] != triples[:, 2])
-    ]
-    st = triangle_orientation(template_xy, triples)
+    triples = idx[_triple_positions(len(idx), max_triples)]
     t = template_xy
-    area = np.abs(
-        (t[triples[:, 1], 0] - t[triples[:, 0], 0]) * (t[triples[:, 2], 1] - t[triples[:, 0], 1])
-        - (t[triples[:, 1], 1] - t[triples[:, 0], 1]) * (t[triples[:, 2], 0] - t[triples[:, 0], 0])
-    )
-    keep = area > 0.1
+    area = (t[triples[:, 1], 0] - t[triples[:, 0], 0]) * (t[triples[:, 2], 1] - t[triples[:, 0], 1]) - (
+        t[triples[:, 1], 1] - t[triples[:, 0], 1]
+    ) * (t[triples[:, 2], 0] - t[triples[:, 0], 0])
+    keep = np.abs(area) > 0.1
     if not np.any(keep):
         return 0.5
     so = triangle_orientation(spots_up, spot_of[triples[keep]])
-    return float(np.mean(so == st[keep]))
+    return float(np.mean(so == np.sign(area[keep])))
+
+
+@functools.lru_cache(maxsize=64)
+def _triple_positions(n: int, count: int) -> np.ndarray:
+    """The fixed pseudo-random triples of distinct positions 0..n-1 that ``orientation_agreement`` uses."""
+    rng = np.random.default_rng(n)
+    triples = rng.integers(0, n, size=(count, 3))
+    distinct = (triples[:, 0] != triples[:, 1]) & (triples[:, 1] != triples[:, 2]) & (triples[:, 0] != triples[:, 2])
+    out = triples[distinct]
+    out.flags.writeable = False
+    return out

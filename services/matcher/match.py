@@ -35,6 +35,7 @@ from schemas.messages import NodeMatches, RoiResult
 from services.matcher import homography as hg
 from services.matcher.graphs import (
     AffinityParams,
+    Edges,
     Graph,
     angular_consistency,
     median_nearest_distance,
@@ -43,7 +44,7 @@ from services.matcher.graphs import (
     restrict_candidates,
     up_coordinates,
 )
-from services.matcher.prior import predicted_rotation, predicted_unit_px
+from services.matcher.prior import view_prior
 from services.matcher.rrwm import hungarian, rrwm
 
 
@@ -152,8 +153,8 @@ def match_points(
 ) -> PointMatch:
     """Match (m, 2) clean pixel centroids to the template.
 
-    ``rotation``: the prior from ``predicted_rotation``; ``unit_px``: the expected image length
-    of one template unit (``predicted_unit_px``); ``weights``: how LED-like each spot is (e.g.
+    ``rotation``, ``unit_px``: the priors of ``view_prior`` (the rotation of template directions
+    into image up-coordinates, the image length of one template unit); ``weights``: how LED-like each spot is (e.g.
     its area). Spots of a tight cluster (a streak split in two, a glint beside an LED) enter
     the graphs as one point, their weighted mean.
     """
@@ -178,6 +179,7 @@ def match_points(
         g_t, g_o = Graph(txy, template_nn), Graph(up, observed_nn)
     else:
         g_t, g_o = Graph.of(txy), Graph.of(up)
+    template_edges = _template_edges(template, g_t, config.neighbours)
     px_per_unit = observed_nn / template_nn
     if not config.heading_prior:
         rotation = None
@@ -190,7 +192,7 @@ def match_points(
         rotation_max=math.radians(config.prior_max_deg),
         neighbours=config.neighbours,
     )
-    affinity = pairwise_affinity(g_t, g_o, params)
+    affinity = pairwise_affinity(g_t, g_o, params, template_edges=template_edges)
     ms["affinity"] = _lap(t0)
 
     def solve(k, allowed: np.ndarray | None = None, start: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -245,7 +247,12 @@ def match_points(
     if config.ransac:
         t4 = time.perf_counter()
         spot_of, h = _ransac_filter(
-            spot_of, txy, spots_px, ransac_px, refill=not config.refine, gate_units=config.gate_units
+            spot_of,
+            txy,
+            spots_px,
+            ransac_px,
+            refill=not config.refine,
+            gate_units=config.gate_units,
         )
         ms["ransac"] = _lap(t4)
 
@@ -340,6 +347,18 @@ def _template_nearest(template: LedTemplate) -> float:
 
 
 _NEAREST_CACHE: dict[int, tuple[LedTemplate, float]] = {}
+
+
+def _template_edges(template: LedTemplate, graph: Graph, neighbours: int | None) -> Edges:
+    key = (id(template), graph.scale, neighbours)
+    cached = _EDGES_CACHE.get(key)
+    if cached is None or cached[0] is not template:
+        cached = (template, Edges.of(graph, neighbours))
+        _EDGES_CACHE[key] = cached
+    return cached[1]
+
+
+_EDGES_CACHE: dict[tuple[int, float, int | None], tuple[LedTemplate, Edges]] = {}
 
 
 def template_symmetries_of(template: LedTemplate) -> list[hg.Symmetry]:
@@ -461,22 +480,24 @@ def _declutter(
 
 
 def clean_spots(points: np.ndarray, duplicate_px: float) -> tuple[np.ndarray, list[str]]:
-    """Indices of usable spots (finite, not a duplicate of an earlier one) and notes on what was dropped."""
+    """Indices of usable spots (finite, not a duplicate of an earlier kept one) and notes on what was dropped."""
     points = np.asarray(points, float).reshape(-1, 2)
     finite = np.all(np.isfinite(points), axis=1)
     notes = []
     if not finite.all():
         notes.append(f"{int((~finite).sum())} spots with a non-finite centroid ignored")
-    keep: list[int] = []
-    duplicates = 0
-    for i in np.flatnonzero(finite):
-        if keep and np.min(np.linalg.norm(points[keep] - points[i], axis=1)) < duplicate_px:
-            duplicates += 1
-            continue
-        keep.append(int(i))
+    candidates = np.flatnonzero(finite)
+    p = points[candidates]
+    diff = p[:, None] - p[None]
+    close = np.triu((diff * diff).sum(axis=2) < duplicate_px * duplicate_px, 1)
+    keep = np.ones(len(candidates), dtype=bool)
+    for i, j in zip(*np.nonzero(close), strict=True):  # rare: walk the close pairs in order
+        if keep[i]:
+            keep[j] = False
+    duplicates = int((~keep).sum())
     if duplicates:
         notes.append(f"{duplicates} duplicate spots merged")
-    return np.array(keep, dtype=int), notes
+    return candidates[keep], notes
 
 
 def match_roi(roi: RoiResult, template: LedTemplate, *, config: MatchConfig = MatchConfig()) -> NodeMatches:
@@ -494,10 +515,12 @@ def match_roi(roi: RoiResult, template: LedTemplate, *, config: MatchConfig = Ma
     try:
         points = np.array([(s.x, s.y) for s in roi.spots], float).reshape(-1, 2)
         kept, notes = clean_spots(points, config.duplicate_px)
-        rotation = predicted_rotation(roi, template) if config.heading_prior else None
+        prior = view_prior(roi, template)
+        rotation = prior.rotation if config.heading_prior else None
         areas = np.array([s.area * s.score for s in roi.spots], float)
-        unit = predicted_unit_px(roi, template)
-        result = match_points(points[kept], template, config=config, rotation=rotation, weights=areas[kept], unit_px=unit)
+        result = match_points(
+            points[kept], template, config=config, rotation=rotation, weights=areas[kept], unit_px=prior.unit_px
+        )
     except Exception as exc:  # a matcher bug must not take the chain down; the status names it
         return NodeMatches(
             roi=roi,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -11,43 +12,39 @@ from schemas.led_template import LedTemplate
 from schemas.messages import RoiResult
 
 
-def predicted_rotation(roi: RoiResult, template: LedTemplate) -> float | None:
-    """Rotation (rad) taking template directions to image up-coordinates (x, -y), or None without a heading.
-
-    Projects the array origin and a point one template unit ahead of it (along the
-    telemetry heading, levelled by the telemetry pitch and roll where given) through the
-    observer's pose and camera.
-    """
-    prior, pose, camera = roi.prior, roi.pose, roi.camera
-    if prior is None or prior.yaw is None or pose is None or camera is None or not math.isfinite(prior.yaw):
-        return None
-    centre = geodetic_to_enu(prior.lon, prior.lat, prior.h, pose.lon, pose.lat, pose.h).reshape(3)
-    ahead = body_to_enu(
-        [[0.0, template.unit_m]], prior.yaw, pitch_deg=prior.pitch or 0.0, roll_deg=prior.roll or 0.0
-    )[0]
-    px, depth = project_enu(np.stack([centre, centre + ahead]), pose_rotation(pose), camera)
-    if not np.all(np.isfinite(px)) or np.any(depth <= 0):
-        return None
-    d = px[1] - px[0]
-    if np.hypot(*d) < 1e-9:
-        return None
-    return math.atan2(-d[1], d[0]) - math.pi / 2
+@dataclass(frozen=True)
+class ViewPrior:
+    rotation: float | None
+    """Rotation (rad) taking template directions to image up-coordinates (x, -y); None without a heading."""
+    unit_px: float | None
+    """Image length (px) of one template unit in its most foreshortened direction; None without prior and pose."""
 
 
-def predicted_unit_px(roi: RoiResult, template: LedTemplate) -> float | None:
-    """Image length (px) of one template unit in its most foreshortened direction, or None without prior and pose.
+def view_prior(roi: RoiResult, template: LedTemplate) -> ViewPrior:
+    """The rotation and unit-length priors of the ROI's target, from one projection through the observer's camera.
 
-    The smaller singular value of the projection's Jacobian at the array: it does not depend
-    on the target's heading, so a prior without yaw serves.
+    Rotation: the array origin and a point one template unit ahead of it (along the
+    telemetry heading, levelled by the telemetry pitch and roll where given). Unit length:
+    the smaller singular value of the projection's Jacobian at the array, which does not
+    depend on the target's heading, so a prior without yaw serves.
     """
     prior, pose, camera = roi.prior, roi.pose, roi.camera
     if prior is None or pose is None or camera is None:
-        return None
+        return ViewPrior(None, None)
     centre = geodetic_to_enu(prior.lon, prior.lat, prior.h, pose.lon, pose.lat, pose.h).reshape(3)
-    steps = body_to_enu([[template.unit_m, 0.0], [0.0, template.unit_m]], 0.0)
-    px, depth = project_enu(np.vstack([centre, centre + steps]), pose_rotation(pose), camera)
+    offsets = [body_to_enu([[template.unit_m, 0.0], [0.0, template.unit_m]], 0.0)]
+    has_heading = prior.yaw is not None and math.isfinite(prior.yaw)
+    if has_heading:
+        offsets.append(
+            body_to_enu([[0.0, template.unit_m]], prior.yaw, pitch_deg=prior.pitch or 0.0, roll_deg=prior.roll or 0.0)
+        )
+    px, depth = project_enu(np.vstack([centre, centre + np.vstack(offsets)]), pose_rotation(pose), camera)
     if not np.all(np.isfinite(px)) or np.any(depth <= 0):
-        return None
-    jac = np.column_stack([px[1] - px[0], px[2] - px[0]])
-    unit = float(np.linalg.svd(jac, compute_uv=False)[-1])
-    return unit if unit > 0 else None
+        return ViewPrior(None, None)
+    unit = float(np.linalg.svd(np.column_stack([px[1] - px[0], px[2] - px[0]]), compute_uv=False)[-1])
+    rotation = None
+    if has_heading:
+        d = px[3] - px[0]
+        if np.hypot(*d) >= 1e-9:
+            rotation = math.atan2(-d[1], d[0]) - math.pi / 2
+    return ViewPrior(rotation, unit if unit > 0 else None)
