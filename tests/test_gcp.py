@@ -207,20 +207,19 @@ def test_schema_versions_and_migration(tmp_path: Path) -> None:
         old.conn.execute("PRAGMA foreign_keys=OFF")
         with old.transaction():  # the v1 consensus writer predates the inputs column: store rows by hand
             old._add_telemetry(telemetry, "v1", IngestReport())
-            for d in decodes:
-                old._add_decode(d, "v1", 0.0, IngestReport())
+            old._add_decodes(decodes, "v1", IngestReport())
     with GcpStore(path) as store:
-        assert store.schema_version == MIGRATIONS[-1][0] == 2
+        assert store.schema_version == MIGRATIONS[-1][0] == 3
         assert store.counts()["decode_results"] == len(decodes)
         store.update_consensus()
         assert evaluate(store, truth).confirmed_right == 2 and store.check() == []
     with sqlite3.connect(path) as conn:
         assert conn.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
-    later = (*MIGRATIONS, (3, "ALTER TABLE control_points ADD COLUMN note TEXT"))
+    later = (*MIGRATIONS, (4, "ALTER TABLE control_points ADD COLUMN note TEXT"))
     with GcpStore(path, migrations=later) as store:
-        assert store.schema_version == 3
+        assert store.schema_version == 4
         store.conn.execute("SELECT note FROM control_points").fetchall()
-    with pytest.raises(StoreError, match="schema version 3 was written by a newer lmuav"):
+    with pytest.raises(StoreError, match="schema version 4 was written by a newer lmuav"):
         GcpStore(path)
     junk = tmp_path / "junk.sqlite"
     junk.write_bytes(b"not a database at all" * 100)

@@ -1,21 +1,32 @@
 """Multi-photo consensus for one deployment: a confidence-weighted vote per symbol.
 
 Every photo of one hover shows the same latched code, so independent colour errors in
-different photos are outvoted symbol by symbol. The voted code is confirmed only when every
-symbol's winning value is read by at least ``min_agree`` photos and carries a clear share of
-that symbol's weighted vote, the voted code passes its own check digit, and the photos that
-agree with it (at most ``max_differing_symbols`` symbols off, and the same code cycle) carry
-enough of the group's weight. Photos that disagree are kept but flagged as outliers with the reason.
+different photos are outvoted symbol by symbol. A photo votes on a symbol only where it read
+it (a symbol confidence of 0 is no reading: a partial decode votes on what it saw). The voted
+code is confirmed only when every symbol's winning value is read by at least ``min_agree``
+photos and carries a clear share of that symbol's weighted vote (one symbol may be pinned by
+the check digit instead), the voted code passes its own check digit, the photos that agree
+with it (at most ``max_differing_symbols`` symbols off, and the same code cycle) carry enough
+of the group's weight, and its position lies where the deployment's own telemetry put the
+vehicle. Without a decoder-accepted photo the check digit must verify the vote (no symbol
+filled from it) and telemetry must be there to check. Photos that disagree are kept but
+flagged as outliers with the reason.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
-import numpy as np
-
-from lmuav.geometry import geodetic_to_enu
-from schemas.optical_code import DEFAULT_CODE, CodeConfig, check_digit, recover_position, sequence_check_ok
+from schemas.optical_code import (
+    DEFAULT_CODE,
+    WGS84_A,
+    WGS84_F,
+    CodeConfig,
+    check_digit,
+    recover_position,
+    sequence_check_ok,
+)
 
 
 @dataclass(frozen=True)
@@ -31,9 +42,15 @@ class ConsensusConfig:
     min_symbol_share: float = 0.6
     """Every symbol's winning value must carry this share of that symbol's vote."""
     min_accepted: int = 1
-    """Agreeing photos the decoder itself accepted (check digit + projection verification)."""
+    """Agreeing photos the decoder itself accepted (check digit + projection verification); with
+    fewer, the vote must pass its check digit unaided and agree with the telemetry."""
     position_tolerance_m: float = 0.05
     """Photos with the voted code whose position differs by more took another code cycle."""
+    telemetry_horizontal_m: float = 15.0
+    telemetry_vertical_m: float = 25.0
+    """How far the voted position may lie from the telemetry's (link GNSS with a drifting bias of
+    metres: about 5 sigma of the simulator's hard setting). It catches wrong high-order digits
+    (latitude's first is 11 m, height's 41 m), not the low ones."""
     weight_accepted: float = 1.0
     weight_check_ok: float = 0.5
     """Decoded, check digit right, but not accepted by the decoder's other gates."""
@@ -96,8 +113,20 @@ class Consensus:
         return len(self.inliers)
 
 
-def vote(photos: list[PhotoVote], config: ConsensusConfig, code: CodeConfig = DEFAULT_CODE) -> Consensus:
-    """The deployment's code, position and inlier/outlier photos from all its photos."""
+Position = tuple[float, float, float]
+
+
+def vote(
+    photos: list[PhotoVote],
+    config: ConsensusConfig,
+    code: CodeConfig = DEFAULT_CODE,
+    telemetry: Position | None = None,
+) -> Consensus:
+    """The deployment's code, position and inlier/outlier photos from all its photos.
+
+    ``telemetry``: where the vehicle's own telemetry put it while the photos were taken (lon, lat, h).
+    Plain Python: a deployment has a handful of photos, where numpy's per-call cost dominated.
+    """
     n_sym = code.n_symbols
     usable = [p for p in photos if len(p.sequence) == n_sym and p.weight > 0]
     usable_ids = {p.obs_id for p in usable}
@@ -105,19 +134,22 @@ def vote(photos: list[PhotoVote], config: ConsensusConfig, code: CodeConfig = DE
     if not usable:
         return Consensus(None, False, "no photo with a full sequence", outliers=outliers)
 
-    readings = np.array([[int(c) for c in p.sequence] for p in usable])
-    weights = np.array([[p.weight * c for c in _confidences(p, n_sym)] for p in usable])
-    tally = np.zeros((n_sym, 4))
-    for value in range(4):
-        tally[:, value] = np.where(readings == value, weights, 0.0).sum(axis=0)
-    winners = [int(w) for w in tally.argmax(axis=1)]
-    totals = tally.sum(axis=1)
+    tally = [[0.0] * 4 for _ in range(n_sym)]
+    readers = [[0] * 4 for _ in range(n_sym)]
+    for p in usable:
+        for i, (c, conf) in enumerate(zip(p.sequence, _confidences(p, n_sym), strict=True)):
+            if conf > 0.0:
+                v = ord(c) - 48
+                tally[i][v] += p.weight * conf
+                readers[i][v] += 1
+    winners = [max(range(4), key=row.__getitem__) for row in tally]
 
     def share(i: int) -> float:
-        return float(tally[i, winners[i]] / totals[i]) if totals[i] > 0 else 0.0
+        total = sum(tally[i])
+        return tally[i][winners[i]] / total if total > 0 else 0.0
 
     def support(i: int) -> int:
-        return int(np.count_nonzero(readings[:, i] == winners[i]))
+        return readers[i][winners[i]]
 
     weak = [i for i in range(n_sym) if support(i) < config.min_agree or share(i) < config.min_symbol_share]
     filled = None
@@ -151,6 +183,7 @@ def vote(photos: list[PhotoVote], config: ConsensusConfig, code: CodeConfig = DE
     total_weight = sum(p.weight for p in usable)
     agree_weight = sum(p.weight for p in inliers)
     n_accepted = sum(1 for p in inliers if p.accepted)
+    off = _offset_m(position, telemetry) if position is not None and telemetry is not None else None
 
     reason = None
     if len(weak) > 1 or (weak and not config.check_digit_fills):
@@ -167,10 +200,18 @@ def vote(photos: list[PhotoVote], config: ConsensusConfig, code: CodeConfig = DE
         reason = f"{len(inliers)} of {len(usable)} photo(s) agree, {config.min_agree} needed"
     elif agree_weight < config.min_agree_share * total_weight:
         reason = f"agreeing photos carry {agree_weight / total_weight:.2f} of the weight"
-    elif n_accepted < config.min_accepted:
-        reason = f"{n_accepted} agreeing photo(s) accepted by the decoder, {config.min_accepted} needed"
+    elif n_accepted < config.min_accepted and (filled is not None or off is None):
+        reason = (
+            f"{n_accepted} agreeing photo(s) accepted by the decoder, {config.min_accepted} needed"
+            + (" (or no digit filled from the check digit)" if filled is not None else "")
+        )
     elif position is None:
         reason = "no agreeing photo carries a position"
+    elif off is not None and (off[0] > config.telemetry_horizontal_m or abs(off[1]) > config.telemetry_vertical_m):
+        reason = (
+            f"voted position lies {off[0]:.1f} m across and {off[1]:+.1f} m up from the telemetry's"
+            f" ({config.telemetry_horizontal_m:g} and {config.telemetry_vertical_m:g} m allowed)"
+        )
 
     lon, lat, h = position if position is not None else (None, None, None)
     spread = _spread_m([p for p in inliers if p.obs_id in cycle_ids], position) if position is not None else 0.0
@@ -192,53 +233,79 @@ def _confidences(photo: PhotoVote, n_sym: int) -> tuple[float, ...]:
     conf = photo.symbol_confidence
     if conf is None or len(conf) != n_sym:
         return (1.0,) * n_sym
-    arr = np.asarray(conf, float)
-    return tuple(np.clip(np.where(np.isfinite(arr), arr, 0.0), 0.0, 1.0))
+    return tuple(min(1.0, max(0.0, c)) if math.isfinite(c) else 0.0 for c in conf)
 
 
-def _vote_position(
-    photos: list[PhotoVote], tolerance_m: float
-) -> tuple[tuple[float, float, float] | None, list[PhotoVote]]:
+_E2 = WGS84_F * (2 - WGS84_F)
+
+
+def _enu_m(p: Position, ref: Position) -> tuple[float, float, float]:
+    """East, north, up metres of ``p`` from ``ref`` on the local tangent plane.
+
+    The positions compared here lie metres apart at most (photos of one code, a code against its
+    telemetry), where the plane's error is far below a millimetre; pyproj's exact transform cost
+    more than the rest of the vote."""
+    lat = math.radians(ref[1])
+    w = 1.0 - _E2 * math.sin(lat) ** 2
+    east = math.radians(p[0] - ref[0]) * (WGS84_A / math.sqrt(w) + ref[2]) * math.cos(lat)
+    north = math.radians(p[1] - ref[1]) * (WGS84_A * (1.0 - _E2) / w**1.5 + ref[2])
+    return east, north, p[2] - ref[2]
+
+
+def _offset_m(p: Position, ref: Position) -> tuple[float, float]:
+    """(horizontal distance, height difference) in metres."""
+    e, n, u = _enu_m(p, ref)
+    return math.hypot(e, n), u
+
+
+def _placed(photos: list[PhotoVote]) -> list[tuple[PhotoVote, Position]]:
+    return [(p, (p.lon, p.lat, p.h)) for p in photos if p.lon is not None and p.lat is not None and p.h is not None]
+
+
+def _median(values: list[float]) -> float:
+    s = sorted(values)
+    m = len(s) // 2
+    return s[m] if len(s) % 2 else (s[m - 1] + s[m]) / 2
+
+
+def _vote_position(photos: list[PhotoVote], tolerance_m: float) -> tuple[Position | None, list[PhotoVote]]:
     """The position carried by the heaviest set of photos that lie within ``tolerance_m`` of each other.
 
     Photos of one code differ in position only by whole code cycles (a wrong quotient), so
     the sets are metres apart; photos without a position join whichever set wins.
     """
-    placed = [p for p in photos if p.lon is not None and p.lat is not None and p.h is not None]
+    placed = _placed(photos)
     unplaced = [p for p in photos if p.lon is None or p.lat is None or p.h is None]
     if not placed:
         return None, list(photos)
-    ref = placed[0]
-    enu = geodetic_to_enu(
-        [p.lon for p in placed], [p.lat for p in placed], [p.h for p in placed], ref.lon, ref.lat, ref.h
-    ).reshape(-1, 3)
-    near = np.linalg.norm(enu[:, None, :] - enu[None, :, :], axis=2) <= tolerance_m
-    weight = near @ np.array([p.weight for p in placed])
-    chosen = [placed[j] for j in np.flatnonzero(near[int(np.argmax(weight))])]
+    best: list[PhotoVote] = []
+    best_weight = -1.0
+    for _, centre in placed:
+        near = [q for q, pos in placed if math.dist(_enu_m(pos, centre), (0.0, 0.0, 0.0)) <= tolerance_m]
+        weight = sum(q.weight for q in near)
+        if weight > best_weight:
+            best, best_weight = near, weight
     position = (
-        float(np.median([p.lon for p in chosen])),
-        float(np.median([p.lat for p in chosen])),
-        float(np.median([p.h for p in chosen])),
+        _median([p.lon for p in best]),  # type: ignore[misc]
+        _median([p.lat for p in best]),  # type: ignore[misc]
+        _median([p.h for p in best]),  # type: ignore[misc]
     )
-    return position, chosen + unplaced
+    return position, best + unplaced
 
 
-def _recover(sequence: str, photos: list[PhotoVote], code: CodeConfig) -> tuple[float, float, float] | None:
+def _recover(sequence: str, photos: list[PhotoVote], code: CodeConfig) -> Position | None:
     """The voted code's position when no photo read it exactly, with the photos' median position as prior."""
-    placed = [p for p in photos if p.lon is not None and p.lat is not None and p.h is not None]
+    placed = _placed(photos)
     if not placed:
         return None
-    prior = [float(np.median([getattr(p, a) for p in placed])) for a in ("lon", "lat", "h")]
+    prior = [_median([pos[a] for _, pos in placed]) for a in range(3)]
     rec = recover_position(sequence, *prior, code)
     return rec.lon, rec.lat, rec.h
 
 
-def _spread_m(photos: list[PhotoVote], position: tuple[float, float, float]) -> float:
+def _spread_m(photos: list[PhotoVote], position: Position) -> float:
     """RMS 3-D distance (metres) of the agreeing photos' positions from the consensus position."""
-    placed = [p for p in photos if p.lon is not None and p.lat is not None and p.h is not None]
+    placed = _placed(photos)
     if not placed:
         return 0.0
-    enu = geodetic_to_enu(
-        [p.lon for p in placed], [p.lat for p in placed], [p.h for p in placed], *position
-    ).reshape(-1, 3)
-    return float(np.sqrt(np.mean(np.sum(enu**2, axis=1))))
+    return math.sqrt(sum(sum(c * c for c in _enu_m(pos, position)) for _, pos in placed) / len(placed))

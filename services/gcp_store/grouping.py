@@ -13,7 +13,8 @@ In order of preference:
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass
+import statistics
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.cluster.hierarchy import fcluster, linkage
@@ -57,16 +58,39 @@ class TelemetryTrack:
     h: np.ndarray
     deployment_id: list[str | None]
     shown_sequence: list[str | None]
+    _hovers: dict[GroupingConfig, list[tuple[float, float]]] = field(default_factory=dict, repr=False)
 
     def __len__(self) -> int:
         return len(self.t)
 
-    def nearest(self, t: float, max_gap_s: float) -> int | None:
-        if len(self.t) == 0:
+    def hovers(self, config: GroupingConfig) -> list[tuple[float, float]]:
+        """Hover segments of the records without a deployment id; kept, since the store keeps a track
+        while no telemetry arrives and regroups its photos at every update."""
+        if config not in self._hovers:
+            without_id = [i for i, d in enumerate(self.deployment_id) if not d]
+            self._hovers[config] = hover_segments(_subtrack(self, without_id), config) if without_id else []
+        return self._hovers[config]
+
+    def position_of(self, records: list[int]) -> tuple[float, float, float] | None:
+        """Median position of these records (None for none)."""
+        if not records:
             return None
-        i = int(np.searchsorted(self.t, t))
-        best = min((j for j in (i - 1, i) if 0 <= j < len(self.t)), key=lambda j: abs(self.t[j] - t))
-        return best if abs(self.t[best] - t) <= max_gap_s else None
+        return (
+            statistics.median(self.lon[records].tolist()),
+            statistics.median(self.lat[records].tolist()),
+            statistics.median(self.h[records].tolist()),
+        )
+
+    def nearest(self, times: list[float], max_gap_s: float) -> np.ndarray:
+        """Index of the record nearest in time to each of ``times``, -1 where none lies within ``max_gap_s``."""
+        t = np.asarray(times, float)
+        if len(self.t) == 0:
+            return np.full(len(t), -1)
+        i = np.clip(np.searchsorted(self.t, t), 1, max(1, len(self.t) - 1))
+        before = np.clip(i - 1, 0, len(self.t) - 1)
+        after = np.clip(i, 0, len(self.t) - 1)
+        best = np.where(np.abs(self.t[after] - t) < np.abs(self.t[before] - t), after, before)
+        return np.where(np.abs(self.t[best] - t) <= max_gap_s, best, -1)
 
 
 @dataclass(frozen=True)
@@ -137,8 +161,7 @@ def assign_groups(
     groups: dict[int, Group] = {}
     by_deployment: dict[str, list[tuple[float, int, str | None]]] = {}
     pending: list[PhotoRef] = []
-    for p in photos:
-        j = track.nearest(p.t, config.telemetry_max_gap_s)
+    for p, j in zip(photos, _nearest(track, photos, config), strict=True):
         deployment = p.deployment_id or (track.deployment_id[j] if j is not None else None)
         if deployment:
             shown = track.shown_sequence[j] if j is not None and track.deployment_id[j] == deployment else None
@@ -158,9 +181,8 @@ def assign_groups(
             groups[obs_id] = Group(safe_label(f"{vehicle}_{deployment}{suffix}"), "deployment", deployment, code)
 
     if pending and len(track):
-        without_id = [i for i, d in enumerate(track.deployment_id) if not d]
-        if without_id:
-            segments = hover_segments(_subtrack(track, without_id), config)
+        segments = track.hovers(config)
+        if segments:
             pad = config.hover_window_s  # the speed window blurs a hover's ends by up to one window
             rest = []
             for p in pending:
@@ -176,6 +198,10 @@ def assign_groups(
     return groups
 
 
+def _nearest(track: TelemetryTrack, photos: list[PhotoRef], config: GroupingConfig) -> list[int | None]:
+    return [None if j < 0 else int(j) for j in track.nearest([p.t for p in photos], config.telemetry_max_gap_s)]
+
+
 def _subtrack(track: TelemetryTrack, idx: list[int]) -> TelemetryTrack:
     return TelemetryTrack(
         track.t[idx], track.lon[idx], track.lat[idx], track.h[idx],
@@ -188,8 +214,7 @@ def _cluster(vehicle: str, photos: list[PhotoRef], track: TelemetryTrack, config
     positions: list[tuple[float, float]] = []
     located: list[PhotoRef] = []
     groups: dict[int, Group] = {}
-    for p in photos:
-        j = track.nearest(p.t, config.telemetry_max_gap_s)
+    for p, j in zip(photos, _nearest(track, photos, config), strict=True):
         if j is not None:
             positions.append((float(track.lon[j]), float(track.lat[j])))
         elif p.lon is not None and p.lat is not None:

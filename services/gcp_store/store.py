@@ -24,6 +24,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
+import pydantic_core
 
 from lmuav.errors import UserError
 from schemas.base import Message
@@ -118,7 +119,14 @@ ALTER TABLE control_points ADD COLUMN inputs TEXT
 """v2: a digest of each control point's inputs (its photos and the consensus settings), so an
 update re-votes only the deployments that gained, lost or changed a photo."""
 
-MIGRATIONS: tuple[tuple[int, str], ...] = ((1, _V1), (2, _V2))
+_V3 = """
+DROP INDEX telemetry_vehicle_t;
+DROP INDEX observations_vehicle
+"""
+"""v3: no index twice: UNIQUE (vehicle, t) and UNIQUE (vehicle, frame, observer) already index these
+columns, and every telemetry record paid for the copy."""
+
+MIGRATIONS: tuple[tuple[int, str], ...] = ((1, _V1), (2, _V2), (3, _V3))
 """(schema version, SQL that takes the previous version to it); applied in order, each in one transaction."""
 
 
@@ -204,6 +212,10 @@ class GcpStore:
         migrations: tuple[tuple[int, str], ...] = MIGRATIONS,
     ) -> None:
         self.path = Path(path)
+        self._tracks: dict[str, TelemetryTrack] = {}
+        """Each vehicle's telemetry as last read: dropped when this connection stores telemetry for
+        it, all of them when another connection committed (PRAGMA data_version) or a write rolled back."""
+        self._data_version = -1
         if synchronous not in ("FULL", "NORMAL"):
             raise ValueError(f"synchronous must be FULL or NORMAL, got {synchronous!r}")
         if self.path.parent and not self.path.parent.exists():
@@ -255,9 +267,14 @@ class GcpStore:
             yield self.conn
             return
         self.conn.execute("BEGIN IMMEDIATE")
+        version = int(self.conn.execute("PRAGMA data_version").fetchone()[0])
+        if version != self._data_version:  # another connection wrote in between
+            self._tracks.clear()
+            self._data_version = version
         try:
             yield self.conn
         except BaseException:
+            self._tracks.clear()
             self.conn.execute("ROLLBACK")
             raise
         self.conn.execute("COMMIT")
@@ -310,81 +327,122 @@ class GcpStore:
 
     def _ingest_chunk(self, messages: list[Message], source: str, grouping: GroupingConfig | None) -> IngestReport:
         report = IngestReport()
-        now = time.time()
+        decodes: list[DecodeResult] = []
+        observations: list[GcpObservation] = []
         telemetry: list[TargetTelemetry] = []
+        for message in messages:
+            if isinstance(message, DecodeResult):
+                decodes.append(message)
+            elif isinstance(message, GcpObservation):
+                observations.append(message)
+            elif isinstance(message, TargetTelemetry):
+                telemetry.append(message)
+            else:
+                report.reject(f"{source}: {type(message).__name__} is not stored in the GCP store")
         with self.transaction():
-            for message in messages:
-                if isinstance(message, DecodeResult):
-                    self._add_decode(message, source, now, report)
-                elif isinstance(message, GcpObservation):
-                    self._add_observation(message, source, report)
-                elif isinstance(message, TargetTelemetry):
-                    telemetry.append(message)
-                else:
-                    report.reject(f"{source}: {type(message).__name__} is not stored in the GCP store")
+            if decodes:
+                self._add_decodes(decodes, source, report)
+            # after the decodes: a decode of the same photo supersedes an observation message about it
+            for observation in observations:
+                self._add_observation(observation, source, report)
             if telemetry:
                 self._add_telemetry(telemetry, source, report)
             if report.vehicles:
                 report.changed = self._update(report.vehicles, grouping)
         return report
 
-    def _add_decode(self, msg: DecodeResult, source: str, now: float, report: IngestReport) -> None:
-        text = msg.model_dump_json()
-        digest = hashlib.blake2b(text.encode(), digest_size=16).hexdigest()
-        row = self.conn.execute(
-            "SELECT id, digest FROM decode_results WHERE observer=? AND vehicle=? AND frame=?",
-            (msg.observer, msg.vehicle, msg.frame),
-        ).fetchone()
-        if row is not None and row[1] == digest:
-            report.counts["decode_duplicate"] += 1
-            return
-        values = (
-            digest, msg.t, msg.status, msg.sequence, _opt_bool(msg.check_ok), int(msg.accepted),
-            msg.lon, msg.lat, msg.h, msg.deployment_id, text, source, now,
-        )
-        if row is None:
-            cur = self.conn.execute(
-                "INSERT INTO decode_results (observer, vehicle, frame, digest, t, status, sequence, check_ok,"
-                " accepted, lon, lat, h, deployment_id, message, source, stored_at)"
-                " VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                (msg.observer, msg.vehicle, msg.frame, *values),
+    def _add_decodes(self, messages: list[DecodeResult], source: str, report: IngestReport) -> None:
+        """Store a chunk's decode results with a handful of statements: one look-up of the stored
+        digests, then one executemany per kind of write."""
+        latest: dict[tuple[str, str, str], tuple[DecodeResult, str, str]] = {}
+        for msg in messages:
+            text = msg.model_dump_json()
+            digest = hashlib.blake2b(text.encode(), digest_size=16).hexdigest()
+            key = (msg.observer, msg.vehicle, msg.frame)
+            if key in latest and latest[key][2] == digest:
+                report.counts["decode_duplicate"] += 1
+                continue
+            latest[key] = (msg, text, digest)
+        stored = {
+            (r[0], r[1], r[2]): (r[3], r[4])
+            for r in self.conn.execute(
+                "SELECT d.observer, d.vehicle, d.frame, d.id, d.digest FROM json_each(?) AS j JOIN decode_results AS d"
+                " ON d.observer = j.value ->> 0 AND d.vehicle = j.value ->> 1 AND d.frame = j.value ->> 2",
+                (json.dumps(list(latest)),),
             )
-            decode_id = int(cur.lastrowid)
-            report.counts["decode_new"] += 1
-        else:
-            decode_id = int(row[0])
-            self.conn.execute(
-                "UPDATE decode_results SET digest=?, t=?, status=?, sequence=?, check_ok=?, accepted=?, lon=?,"
-                " lat=?, h=?, deployment_id=?, message=?, source=?, stored_at=? WHERE id=?",
-                (*values, decode_id),
+        }
+        # ids chosen here (the transaction holds the write lock): the observations refer to them
+        next_id = int(self.conn.execute("SELECT COALESCE(MAX(id), 0) FROM decode_results").fetchone()[0]) + 1
+        now = time.time()
+        inserts: list[tuple] = []
+        updates: list[tuple] = []
+        replaced: list[tuple] = []
+        votes: list[tuple] = []
+        for key, (msg, text, digest) in latest.items():
+            old = stored.get(key)
+            if old is not None and old[1] == digest:
+                report.counts["decode_duplicate"] += 1
+                continue
+            values = (
+                digest, msg.t, msg.status, msg.sequence, _opt_bool(msg.check_ok), int(msg.accepted),
+                msg.lon, msg.lat, msg.h, msg.deployment_id, text, source, now,
             )
-            self.conn.execute("DELETE FROM observations WHERE decode_id=?", (decode_id,))
-            report.counts["decode_updated"] += 1
-        report.vehicles.add(msg.vehicle)
-        if msg.status != "decoded" or msg.sequence is None:
-            return
-        if msg.lon is None or msg.lat is None or msg.h is None:
-            report.counts["decode_without_position"] += 1
-            return
-        problem = _vote_problem(msg.sequence, msg.lon, msg.lat, msg.h)
-        if problem:
-            report.reject(f"{source}: {msg.vehicle} {msg.frame}: {problem}; stored without a vote")
-            return
-        center = msg.center_px
-        # a decode of the same photo supersedes an observation message about it: it carries confidences
-        self.conn.execute(
-            "DELETE FROM observations WHERE vehicle=? AND frame=? AND decode_id IS NULL", (msg.vehicle, msg.frame)
+            if old is None:
+                decode_id = next_id
+                next_id += 1
+                inserts.append((decode_id, *key, *values))
+                report.counts["decode_new"] += 1
+            else:
+                decode_id = old[0]
+                updates.append((*values, decode_id))
+                report.counts["decode_updated"] += 1
+            report.vehicles.add(msg.vehicle)
+            replaced.append((msg.vehicle, msg.frame, decode_id))
+            row = self._observation_of(msg, decode_id, digest, source, report)
+            if row is not None:
+                votes.append(row)
+        self.conn.executemany(
+            "INSERT INTO decode_results (id, observer, vehicle, frame, digest, t, status, sequence, check_ok,"
+            " accepted, lon, lat, h, deployment_id, message, source, stored_at)"
+            " VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+            inserts,
         )
-        self.conn.execute(
+        self.conn.executemany(
+            "UPDATE decode_results SET digest=?, t=?, status=?, sequence=?, check_ok=?, accepted=?, lon=?,"
+            " lat=?, h=?, deployment_id=?, message=?, source=?, stored_at=? WHERE id=?",
+            updates,
+        )
+        # the photo's previous observation: this decode's earlier version, or an observation message
+        self.conn.executemany(
+            "DELETE FROM observations WHERE vehicle=? AND frame=? AND (decode_id IS NULL OR decode_id=?)", replaced
+        )
+        self.conn.executemany(
             "INSERT INTO observations (vehicle, frame, observer, decode_id, digest, t, sequence, symbol_confidence,"
             " accepted, check_ok, quality, lon, lat, h, x_px, y_px, deployment_id, source)"
             " VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, 1.0, ?, ?, ?, ?, ?, ?, ?)",
-            (
-                msg.vehicle, msg.frame, msg.observer, decode_id, digest, msg.t, msg.sequence,
-                json.dumps(msg.symbol_confidence) if msg.symbol_confidence is not None else None,
-                int(msg.accepted), _opt_bool(msg.check_ok), msg.lon, msg.lat, msg.h,
-                center[0] if center else None, center[1] if center else None, msg.deployment_id, source,
-            ),
+            votes,
+        )
+
+    @staticmethod
+    def _observation_of(
+        msg: DecodeResult, decode_id: int, digest: str, source: str, report: IngestReport
+    ) -> tuple | None:
+        """The observations row a decode result votes with, or None when it has no code and position."""
+        if msg.status != "decoded" or msg.sequence is None:
+            return None
+        if msg.lon is None or msg.lat is None or msg.h is None:
+            report.counts["decode_without_position"] += 1
+            return None
+        problem = _vote_problem(msg.sequence, msg.lon, msg.lat, msg.h)
+        if problem:
+            report.reject(f"{source}: {msg.vehicle} {msg.frame}: {problem}; stored without a vote")
+            return None
+        center = msg.center_px
+        return (
+            msg.vehicle, msg.frame, msg.observer, decode_id, digest, msg.t, msg.sequence,
+            pydantic_core.to_json(msg.symbol_confidence).decode() if msg.symbol_confidence is not None else None,
+            int(msg.accepted), _opt_bool(msg.check_ok), msg.lon, msg.lat, msg.h,
+            center[0] if center else None, center[1] if center else None, msg.deployment_id, source,
         )
 
     def _add_observation(self, msg: GcpObservation, source: str, report: IngestReport) -> None:
@@ -428,7 +486,10 @@ class GcpStore:
         report.counts["telemetry_new"] += new
         report.counts["telemetry_duplicate"] += len(messages) - new
         if new:
-            report.vehicles.update(m.vehicle for m in messages)
+            touched = {m.vehicle for m in messages}
+            report.vehicles.update(touched)
+            for vehicle in touched:
+                self._tracks.pop(vehicle, None)
 
     # --- consensus --------------------------------------------------------------------------------
     def vehicles(self) -> list[str]:
@@ -455,12 +516,16 @@ class GcpStore:
         return changed
 
     def _track(self, vehicle: str) -> TelemetryTrack:
+        if vehicle in self._tracks:
+            return self._tracks[vehicle]
         rows = self.conn.execute(
             "SELECT t, lon, lat, h, deployment_id, shown_sequence FROM telemetry WHERE vehicle=? ORDER BY t",
             (vehicle,),
         ).fetchall()
         arr = np.array([r[:4] for r in rows], float).reshape(-1, 4)
-        return TelemetryTrack(arr[:, 0], arr[:, 1], arr[:, 2], arr[:, 3], [r[4] for r in rows], [r[5] for r in rows])
+        track = TelemetryTrack(arr[:, 0], arr[:, 1], arr[:, 2], arr[:, 3], [r[4] for r in rows], [r[5] for r in rows])
+        self._tracks[vehicle] = track
+        return track
 
     def _update_vehicle(self, vehicle: str, config: ConsensusConfig, grouping: GroupingConfig) -> list[str]:
         with self.transaction():
@@ -472,10 +537,15 @@ class GcpStore:
             if not rows and not self.conn.execute("SELECT 1 FROM control_points WHERE vehicle=?", (vehicle,)).fetchone():
                 return []  # telemetry only, nothing to group yet
             refs = [PhotoRef(r[0], r[2], r[11], r[8], r[9], r[10]) for r in rows]
-            groups = assign_groups(vehicle, refs, self._track(vehicle), grouping)
+            track = self._track(vehicle)
+            groups = assign_groups(vehicle, refs, track, grouping)
+            nearest = track.nearest([r[2] for r in rows], grouping.telemetry_max_gap_s).tolist()
             members: dict[str, list[tuple]] = {}
-            for r in rows:
+            records: dict[str, list[int]] = {}
+            for r, j in zip(rows, nearest, strict=True):
                 members.setdefault(groups[r[0]].gcp_id, []).append(r)
+                if j >= 0:
+                    records.setdefault(groups[r[0]].gcp_id, []).append(j)
             existing = {
                 g: (d, rev, inputs)
                 for g, d, rev, inputs in self.conn.execute(
@@ -487,9 +557,10 @@ class GcpStore:
             settings = asdict(config)
             for gcp_id, obs in members.items():
                 group = groups[obs[0][0]]
+                prior = track.position_of(records.get(gcp_id, []))
                 inputs = hashlib.blake2b(
-                    json.dumps([group.kind, group.deployment_id, group.link_sequence, settings,
-                                [(r[0], r[12]) for r in obs]]).encode(),
+                    pydantic_core.to_json([group.kind, group.deployment_id, group.link_sequence, settings,
+                                           [(r[0], r[12]) for r in obs], prior]),
                     digest_size=16,
                 ).hexdigest()
                 if gcp_id in existing and existing[gcp_id][2] == inputs:
@@ -498,12 +569,12 @@ class GcpStore:
                     PhotoVote(
                         obs_id=r[0], frame=r[1], sequence=r[3],
                         weight=r[7] * config.photo_weight(_bool(r[5]), _bool(r[6])),
-                        symbol_confidence=tuple(json.loads(r[4])) if r[4] else None,
+                        symbol_confidence=tuple(pydantic_core.from_json(r[4])) if r[4] else None,
                         accepted=_bool(r[5]), lon=r[8], lat=r[9], h=r[10],
                     )
                     for r in obs
                 ]
-                result = vote(votes, config)
+                result = vote(votes, config, telemetry=prior)
                 roles = sorted(
                     [(o, 1, None) for o in result.inliers] + [(o, 0, why) for o, why in result.outliers.items()]
                 )
