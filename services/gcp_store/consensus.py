@@ -233,6 +233,8 @@ def _confidences(photo: PhotoVote, n_sym: int) -> tuple[float, ...]:
     conf = photo.symbol_confidence
     if conf is None or len(conf) != n_sym:
         return (1.0,) * n_sym
+    if math.isfinite(sum(conf)) and min(conf) >= 0.0 and max(conf) <= 1.0:  # the usual case, checked in C
+        return conf
     return tuple(min(1.0, max(0.0, c)) if math.isfinite(c) else 0.0 for c in conf)
 
 
@@ -278,10 +280,13 @@ def _vote_position(photos: list[PhotoVote], tolerance_m: float) -> tuple[Positio
     unplaced = [p for p in photos if p.lon is None or p.lat is None or p.h is None]
     if not placed:
         return None, list(photos)
+    at: dict[Position, list[PhotoVote]] = {}  # photos of one code and cycle mostly carry the very same position
+    for p, pos in placed:
+        at.setdefault(pos, []).append(p)
     best: list[PhotoVote] = []
     best_weight = -1.0
-    for _, centre in placed:
-        near = [q for q, pos in placed if math.dist(_enu_m(pos, centre), (0.0, 0.0, 0.0)) <= tolerance_m]
+    for centre in at:
+        near = [q for pos, group in at.items() if math.hypot(*_enu_m(pos, centre)) <= tolerance_m for q in group]
         weight = sum(q.weight for q in near)
         if weight > best_weight:
             best, best_weight = near, weight
