@@ -158,3 +158,40 @@ def test_a_washed_out_rim_with_single_emitter_light_is_coloured():
     feats[green, SPOT_CHROMA] = (0.2, 0.55, 0.25)  # but one emitter's light (with crosstalk) over the whole spot
     assert classify_colours(feats).symbols[green] == 2
     assert classify_colours(feats, ClassifyConfig(coloured_whiteness=0.0)).symbols[green] == 0
+
+
+def _same_partition(a: np.ndarray, b: np.ndarray) -> bool:
+    pairs = set(zip(a.tolist(), b.tolist(), strict=True))
+    return len(pairs) == len(set(a.tolist())) == len(set(b.tolist()))
+
+
+def _inertia(x: np.ndarray, labels: np.ndarray) -> float:
+    return float(sum(((x[labels == c] - x[labels == c].mean(axis=0)) ** 2).sum() for c in np.unique(labels)))
+
+
+def test_own_kmeans_equals_scikit_learn_on_frame_sized_problems():
+    from sklearn.cluster import KMeans
+    from threadpoolctl import threadpool_limits
+
+    from services.colour.classify import kmeans
+
+    rng = np.random.default_rng(40)
+    centres = np.array([[0.0, 0.0], [0.87, 0.5], [-0.87, 0.5], [0.0, -1.0]])
+    ratios = []
+    for trial in range(40):
+        n = int(rng.integers(19, 31))
+        clustered = trial % 2 == 1
+        if clustered:  # four colours in the hue plane, with spread
+            x = centres[rng.integers(0, 4, n)] + rng.normal(0, rng.uniform(0.03, 0.2), (n, 2))
+        else:  # no structure at all: many local optima
+            x = rng.uniform(-1, 1, (n, 2))
+        ours = kmeans(x, 4, n_init=10, seed=0)
+        with threadpool_limits(1):  # sklearn's OpenMP threads only wait on each other at this size
+            theirs = KMeans(n_clusters=4, n_init=10, random_state=0).fit(x).labels_
+        assert kmeans(x, 4, n_init=10, seed=0).tolist() == ours.tolist(), "deterministic"
+        if clustered:
+            assert _same_partition(ours, theirs)
+        else:
+            ratios.append(_inertia(x, ours) / _inertia(x, theirs))
+    ratios = np.array(ratios)
+    assert np.mean(ratios <= 1 + 1e-9) >= 0.75 and ratios.max() < 1.1

@@ -22,7 +22,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
-from sklearn.cluster import KMeans
 
 from services.colour.features import CHROMA, N_FEATURES, SATURATION, SPOT_CHROMA, VALUE
 
@@ -61,7 +60,7 @@ class ClassifyConfig:
     """Floor of the within-colour spread (hue-plane units) behind the symbol confidence."""
     disagreement_factor: float = 0.3
     """Confidence multiplier of an LED whose own hue names another colour than its cluster."""
-    n_init: int = 4
+    n_init: int = 10
     random_state: int = 0
 
 
@@ -162,11 +161,53 @@ def _merge(space: np.ndarray, labels: np.ndarray, distance: float) -> np.ndarray
     return labels
 
 
+def kmeans(points: np.ndarray, k: int, *, n_init: int = 10, seed: int = 0, max_iter: int = 100) -> np.ndarray:
+    """Labels of the best of ``n_init`` k-means runs (least inertia), all run at once; deterministic.
+
+    The same algorithm as scikit-learn's ``KMeans`` (greedy k-means++ seeding, Lloyd iterations), written
+    for a frame's 19-30 LEDs: sklearn's per-call set-up costs milliseconds there, this a few
+    hundred microseconds (tests/test_colour.py compares both).
+    """
+    x = np.asarray(points, dtype=np.float64)
+    n = len(x)
+    rng = np.random.default_rng(seed)
+    runs = np.arange(n_init)
+    first = rng.integers(0, n, size=n_init)
+    centres = np.empty((n_init, k, x.shape[1]))
+    centres[:, 0] = x[first]
+    nearest = ((x[None] - centres[:, :1]) ** 2).sum(axis=2)  # (runs, n) squared distance to the chosen centres
+    trials = 2 + int(np.log(k))
+    pair_d2 = ((x[:, None] - x[None]) ** 2).sum(axis=2)
+    for c in range(1, k):
+        # greedy k-means++ (as sklearn): draw candidates with probability proportional to the squared
+        # distance from the chosen centres, keep the one that lowers the total the most
+        cumulative = np.cumsum(nearest, axis=1)
+        draw = rng.random((n_init, trials)) * cumulative[:, -1:]
+        picks = np.minimum((cumulative[:, None, :] < draw[..., None]).sum(axis=2), n - 1)  # (runs, trials)
+        potential = np.minimum(nearest[:, None, :], pair_d2[picks])  # (runs, trials, n)
+        best = potential.sum(axis=2).argmin(axis=1)
+        centres[:, c] = x[picks[runs, best]]
+        nearest = potential[runs, best]
+    labels = np.full((n_init, n), -1)
+    for _ in range(max_iter):
+        d2 = ((x[None, None] - centres[:, :, None]) ** 2).sum(axis=3)  # (runs, k, n)
+        new = d2.argmin(axis=1)
+        if np.array_equal(new, labels):
+            break
+        labels = new
+        onehot = labels[:, None, :] == np.arange(k)[None, :, None]  # (runs, k, n)
+        counts = onehot.sum(axis=2)
+        sums = onehot.astype(np.float64) @ x
+        centres = np.where(counts[..., None] > 0, sums / np.maximum(counts, 1)[..., None], centres)
+    inertia = ((x[None] - centres[runs[:, None], labels]) ** 2).sum(axis=(1, 2))
+    return labels[int(np.argmin(inertia))]
+
+
 def _kmeans(points: np.ndarray, k: int, config: ClassifyConfig) -> np.ndarray:
     k = min(k, len(np.unique(points.round(9), axis=0)))
     if k < 2:
         return np.zeros(len(points), dtype=int)
-    return KMeans(n_clusters=k, n_init=config.n_init, random_state=config.random_state).fit(points).labels_
+    return kmeans(points, k, n_init=config.n_init, seed=config.random_state)
 
 
 def classify_colours(features: np.ndarray, config: ClassifyConfig = ClassifyConfig()) -> ColourLabels:
