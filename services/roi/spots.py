@@ -80,10 +80,17 @@ class MaskSegmenter(Protocol):
 
 
 def brightness(crop_bgr: np.ndarray) -> np.ndarray:
-    """Per-pixel max over the colour channels (the V of HSV), uint8; OpenCV's HSV is the fastest way to it."""
+    """Per-pixel max over the colour channels (the V of HSV), uint8."""
+    return brightness_and_chroma(crop_bgr)[0]
+
+
+def brightness_and_chroma(crop_bgr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-pixel max over the colour channels and the colourfulness (max - min channel), uint8."""
     if crop_bgr.ndim == 2:
-        return crop_bgr
-    return cv2.extractChannel(cv2.cvtColor(crop_bgr, cv2.COLOR_BGR2HSV), 2)
+        return crop_bgr, np.zeros_like(crop_bgr)
+    b, g, r = cv2.split(crop_bgr)
+    value = cv2.max(cv2.max(b, g), r)
+    return value, cv2.subtract(value, cv2.min(cv2.min(b, g), r))
 
 
 def spots_from_labels(labels: np.ndarray, value: np.ndarray, weight: np.ndarray | None = None, floor: np.ndarray | None = None) -> list[Spot]:
@@ -146,11 +153,16 @@ def max_pool(image: np.ndarray, factor: int) -> np.ndarray:
 
 
 def _noise_threshold(contrast: np.ndarray, k: float) -> float:
-    """Median plus ``k`` robust sigmas (MAD) of a contrast image, from a sample of about 10,000 pixels."""
+    """Median plus ``k`` robust sigmas (MAD) of a uint8 contrast image, from a sample of about 10,000 pixels."""
     step = max(1, int(math.sqrt(contrast.size / 10_000)))
-    sample = contrast[::step, ::step].ravel()
-    med = float(np.median(sample))
-    return med + k * (1.4826 * float(np.median(np.abs(sample - med))) + 0.5)
+    hist = np.bincount(contrast[::step, ::step].ravel(), minlength=256)
+    half = 0.5 * hist.sum()
+    med = int(np.searchsorted(np.cumsum(hist), half))
+    # the histogram of |x - med|: fold the levels below the median onto those above
+    dev = hist[med:].copy()
+    dev[1 : med + 1] += hist[:med][::-1][: len(dev) - 1]
+    mad = int(np.searchsorted(np.cumsum(dev), half))
+    return med + k * (1.4826 * mad + 0.5)
 
 
 def _odd(n: float) -> int:
@@ -182,6 +194,8 @@ class ClassicalConfig:
     """Crops larger than this many candidate windows are searched coarse to fine: find the array's cluster
     on a max-pooled image, then detect spots at full resolution in a window around each candidate."""
     coarse_candidates: int = 4
+    confident_fraction: float = 0.75
+    """A window whose clipped spots near its centre number this fraction of the template's LEDs ends the search."""
     extra_spot_cost: float = 0.3
     """How much a spot beyond the template's count (plus two) lowers a candidate window's score."""
     coarse_spacing_px: float = 2.0
@@ -250,7 +264,8 @@ class ClassicalSpotDetector:
         best: list[Spot] = []
         best_key = -math.inf
         want = scale.expected_spots or 0
-        for (cx, cy), prior_cost in self.candidate_centres(small, scale, factor):
+        candidates = self.candidate_centres(small, scale, factor)
+        for (cx, cy), prior_cost, _ in candidates:
             x0, y0 = max(0, int(cx) - half), max(0, int(cy) - half)
             x1, y1 = min(w, int(cx) + half + 1), min(h, int(cy) + half + 1)
             spots = self._detect_full(crop_bgr[y0:y1, x0:x1], scale)
@@ -273,17 +288,17 @@ class ClassicalSpotDetector:
             key = led_like - cfg.extra_spot_cost * max(0, n - want - 2) * bool(want) - prior_cost
             if key > best_key:
                 best, best_key = spots, key
-            if want and inside >= want and n <= want + 2:
-                break  # candidates come best first: a compact window with every LED and little else ends the search
+            if want and (inside >= want and n <= want + 2 or led_like >= cfg.confident_fraction * want):
+                break  # candidates come best first: a compact window with (nearly) every LED clipped ends the search
         return best
 
     def _spacing(self, scale: SpotScale) -> float:
         spacing = scale.spacing_px if scale.spacing_px and math.isfinite(scale.spacing_px) else self.config.default_spacing_px
         return float(np.clip(spacing, 1.5, 200.0))
 
-    def candidate_centres(self, small: np.ndarray, scale: SpotScale, factor: int) -> list[tuple[tuple[float, float], float]]:
+    def candidate_centres(self, small: np.ndarray, scale: SpotScale, factor: int) -> list[tuple[tuple[float, float], float, float]]:
         """Centres (full-resolution crop pixels) of the densest clusters of LED-like peaks in a max-pooled
-        crop, best first, each with its prior cost.
+        crop, best first, each with its prior cost and score.
 
         LED-like: a maximum of the brightness or colourfulness top-hat (an opening a few pooled pixels wide
         removes roofs and the glare halo), above the noise and a fraction of the template's count of
@@ -295,8 +310,7 @@ class ClassicalSpotDetector:
         h, w = small.shape[:2]
         radius = float(scale.array_radius_px or 0.0) / factor
         spacing = self._spacing(scale) / factor
-        value = brightness(small)
-        chroma = cv2.subtract(value, cv2.min(cv2.min(small[:, :, 0], small[:, :, 1]), small[:, :, 2]))
+        value, chroma = brightness_and_chroma(small)
         kernel = cv2.getStructuringElement(cv2.MORPH_RECT, (cfg.coarse_background_px, cfg.coarse_background_px))
         contrast = cv2.max(
             cv2.morphologyEx(value, cv2.MORPH_TOPHAT, kernel), cv2.morphologyEx(chroma, cv2.MORPH_TOPHAT, kernel)
@@ -318,7 +332,8 @@ class ClassicalSpotDetector:
         strong = strength >= cfg.coarse_rel_peak * ref
         xy, ix, strength = xy[strong], ix[strong], strength[strong]
         # LEDs are the most contrasted things around and mostly clip: those peaks weigh most
-        weight = np.minimum(strength / ref, 1.0) ** 2 * np.where(value[ix[:, 1], ix[:, 0]] >= cfg.saturation, 1.0, cfg.unclipped_weight)
+        # (the array's halo and its body raise the opening, so a clipped LED's top-hat may be modest)
+        weight = np.where(value[ix[:, 1], ix[:, 0]] >= cfg.saturation, 1.0, cfg.unclipped_weight * np.minimum(strength / ref, 1.0) ** 2)
         density = np.zeros((h, w), np.float32)
         np.add.at(density, (ix[:, 1], ix[:, 0]), weight.astype(np.float32))
         reach = radius + spacing
@@ -335,7 +350,7 @@ class ClassicalSpotDetector:
         # candidates: the best-scoring peaks, each then moved to its cluster's centre by two mean-shift steps
         # (the best peak may sit at the array's rim)
         peak_score = score[ix[:, 1], ix[:, 0]]
-        centres: list[tuple[tuple[float, float], float]] = []
+        centres: list[tuple[tuple[float, float], float, float]] = []
         taken = np.zeros(len(xy), bool)
         for i in np.argsort(-peak_score, kind="stable"):
             if taken[i] or len(centres) >= cfg.coarse_candidates:
@@ -347,7 +362,7 @@ class ClassicalSpotDetector:
             taken |= ((xy - xy[i]) ** 2).sum(axis=1) <= (2 * reach) ** 2
             cx, cy = (centre + 0.5) * factor
             cost = 0.5 * ((cx - px) / max(sx, 1.0)) ** 2 + 0.5 * ((cy - py) / max(sy, 1.0)) ** 2
-            centres.append(((float(cx), float(cy)), float(cost)))
+            centres.append(((float(cx), float(cy)), float(cost), float(peak_score[i])))
         return centres
 
     def _peaks(self, crop_bgr: np.ndarray, scale: SpotScale) -> _Peaks:
@@ -361,8 +376,7 @@ class ClassicalSpotDetector:
         spacing = self._spacing(scale)
         k_bg = _odd(np.clip(cfg.background_spacings * spacing + 4, 7, 31))
         background = cv2.morphologyEx(crop_bgr, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_RECT, (k_bg, k_bg)))
-        value = brightness(crop_bgr)
-        chroma = cv2.subtract(value, cv2.min(cv2.min(crop_bgr[:, :, 0], crop_bgr[:, :, 1]), crop_bgr[:, :, 2]))
+        value, chroma = brightness_and_chroma(crop_bgr)
         # a coloured LED on white ground barely exceeds it in any channel, but it is far more colourful
         chroma_background = cv2.morphologyEx(chroma, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_RECT, (k_bg, k_bg)))
         contrast = cv2.max(brightness(cv2.subtract(crop_bgr, background)), cv2.subtract(chroma, chroma_background))
@@ -384,7 +398,7 @@ class ClassicalSpotDetector:
         max_extent = cfg.max_spot_spacings * spacing + 4
         plateau_level = min(float(cfg.saturation), cfg.plateau_fraction * float(value.max()))
         seed_xy, from_plateau = self._plateau_seeds(value, contrast, seed_xy, spacing, max_extent, plateau_level, threshold)
-        chroma_xy = self._chroma_seeds(crop_bgr, value, smooth, seed_xy, spacing, sigma, nb, threshold)
+        chroma_xy = self._chroma_seeds(chroma, smooth, seed_xy, spacing, sigma, nb, threshold)
         seed_xy = np.vstack([seed_xy, chroma_xy])
         from_plateau = np.r_[from_plateau, np.ones(len(chroma_xy), bool)]
         seed_ix = np.rint(seed_xy).astype(int).reshape(-1, 2)
@@ -419,31 +433,32 @@ class ClassicalSpotDetector:
         # only seeds near a kept one can take its pixels
         reach = 2 * r + 1
         near_kept = (np.abs(seed_xy[:, None, 0] - seed_xy[None, kept, 0]) <= reach) & (np.abs(seed_xy[:, None, 1] - seed_xy[None, kept, 1]) <= reach)
-        best = np.full((h, w), -np.inf, np.float32)
-        owner = np.full((h, w), -1, np.int32)
-        owner_d2 = np.zeros((h, w), np.float32)
-        inv = np.float32(1.0 / (2 * spot_sigma**2))
-        for seed in np.flatnonzero(near_kept.any(axis=1)):
-            sx, sy = seed_xy[seed]
-            x0, y0 = max(0, int(sx) - r), max(0, int(sy) - r)
-            x1, y1 = min(w, int(sx) + r + 2), min(h, int(sy) + r + 2)
-            d2 = ((np.arange(y0, y1, dtype=np.float32) - np.float32(sy)) ** 2)[:, None] + ((np.arange(x0, x1, dtype=np.float32) - np.float32(sx)) ** 2)[None, :]
-            score = log_peak[seed] - d2 * inv
-            patch = best[y0:y1, x0:x1]
-            better = score > patch
-            patch[better] = score[better]
-            owner[y0:y1, x0:x1][better] = seed
-            owner_d2[y0:y1, x0:x1][better] = d2[better]
+        competing = np.flatnonzero(near_kept.any(axis=1))
+        # every competing seed's patch at once: (seed, row, column), then per pixel the highest score
+        offsets = np.arange(-r, r + 2)
+        corner = seed_xy[competing].astype(int)
+        gx = np.broadcast_to((corner[:, 0, None] + offsets)[:, None, :], (len(competing), len(offsets), len(offsets)))
+        gy = np.broadcast_to((corner[:, 1, None] + offsets)[:, :, None], gx.shape)
+        d2 = ((gx - seed_xy[competing, 0, None, None]) ** 2 + (gy - seed_xy[competing, 1, None, None]) ** 2).astype(np.float32)
+        score = log_peak[competing, None, None] - d2 / np.float32(2 * spot_sigma**2)
+        inside = (gx >= 0) & (gx < w) & (gy >= 0) & (gy < h)
+        pixel = (gy * w + gx)[inside]
+        owner = np.broadcast_to(competing[:, None, None], gx.shape)[inside]
+        d2, score = d2[inside], score[inside]
+        # sorted by pixel, then by falling score (the score scaled into [0, 1) is subtracted from the pixel index)
+        span = float(score.max() - score.min()) if len(score) else 0.0
+        order = np.argsort(pixel + 0.999 * (score.max() - score) / max(span, 1e-6)) if len(score) else np.zeros(0, int)
+        pixel, owner, d2 = pixel[order], owner[order], d2[order]
+        best = np.r_[True, pixel[1:] != pixel[:-1]]
+        pixel, owner, d2 = pixel[best], owner[best], d2[best]
         # an LED image is small: only pixels within half the widest LED of the seed can be its own, and its
         # mask keeps only pixels above a fraction of its own peak
         floor = np.maximum(cfg.rel_mask * seed_peak, low).astype(np.float32)
-        is_kept = np.r_[peaks.keep, False]  # owner -1 (no seed) indexes the last entry
-        sel = is_kept[owner] & (owner_d2 <= r * r)
-        sel &= smooth >= floor[owner]
-        ys, xs = np.nonzero(sel)
+        ys, xs = np.divmod(pixel, w)
+        sel = peaks.keep[owner] & (d2 <= r * r) & (smooth[ys, xs] >= floor[owner])
+        ys, xs, lab = ys[sel], xs[sel], owner[sel]
         spots: list[Spot] = []
         if len(xs):
-            lab = owner[ys, xs]
             order = np.argsort(lab, kind="stable")
             ys, xs, lab = ys[order], xs[order], lab[order]
             starts = np.flatnonzero(np.r_[True, lab[1:] != lab[:-1]])
@@ -547,13 +562,12 @@ class ClassicalSpotDetector:
         return near_bulk[seed_ix[:, 1], seed_ix[:, 0]] > 0
 
     def _chroma_seeds(
-        self, crop_bgr: np.ndarray, value: np.ndarray, contrast_smooth: np.ndarray, seed_xy: np.ndarray, spacing: float, sigma: float, nb: int, threshold: float
+        self, chroma: np.ndarray, contrast_smooth: np.ndarray, seed_xy: np.ndarray, spacing: float, sigma: float, nb: int, threshold: float
     ) -> np.ndarray:
         """Seeds of coloured LEDs that are no brightness maximum: a red or blue LED between two clipped
         white neighbours is a saddle of brightness but a peak of colourfulness (max - min channel)."""
-        if crop_bgr.ndim != 3:
+        if not chroma.any():
             return np.zeros((0, 2))
-        chroma = cv2.subtract(value, cv2.min(cv2.min(crop_bgr[:, :, 0], crop_bgr[:, :, 1]), crop_bgr[:, :, 2]))
         smooth = cv2.GaussianBlur(chroma.astype(np.float32), (0, 0), sigma)
         local_max = cv2.dilate(smooth, cv2.getStructuringElement(cv2.MORPH_RECT, (nb, nb)))
         peaks = (smooth >= local_max) & (smooth >= self.config.min_chroma) & (contrast_smooth >= threshold)
