@@ -33,6 +33,17 @@ HARD = ErrorModel(p_no_decode=0.25, p_symbol=0.015, p_confusion=0.12, p_verify_m
 (paper setting measured 24 %), and 30 % of the wrong codes that pass the check digit slip past
 the other gates too."""
 
+MEASURED_HARD = ErrorModel(
+    p_no_decode=0.77, p_symbol=0.033, p_confusion=0.17, p_verify_miss=0.3, p_hidden=0.35, p_refused=0.0
+)
+"""The real image chain at the hard setting (``lmuav decode`` of 2026-12-14 20:20 on tuning flights
+gcp_dev100 and gcp_dev160_hard, 99 photos of the target in view): 77 % give no code; of the 23
+codes 8 had one LED hidden and its digit filled from the check digit, 13 were wrong (4 by three or
+more symbols: colour confusion; 9 by one or two), 6 were accepted and all right (0 of the 2 wrong
+codes passing the check digit were accepted: HARD's 30 % kept). Far harsher than HARD."""
+
+ERROR_MODELS = {"hard": HARD, "measured": MEASURED_HARD}
+
 
 def planned_flight(seed: int, frames_per_point: int, difficulty: str = "hard"):
     """Truth, frame times and telemetry of a simulated flight, without rendering its images."""
@@ -55,11 +66,13 @@ def planned_flight(seed: int, frames_per_point: int, difficulty: str = "hard"):
     return truth, times, telemetry
 
 
-def consensus_eval(seeds: list[int], frames_per_point: int, min_agree: int, tmp: Path) -> None:
+def consensus_eval(
+    seeds: list[int], frames_per_point: int, min_agree: int, tmp: Path, errors: ErrorModel = HARD
+) -> None:
     total: dict[str, int] = {}
     for seed in seeds:
         truth, times, telemetry = planned_flight(seed, frames_per_point)
-        decodes = inject_errors(truth, times, HARD, random.Random(seed))
+        decodes = inject_errors(truth, times, errors, random.Random(seed))
         with GcpStore(tmp / f"eval{seed}.sqlite", synchronous="NORMAL") as store:
             from services.gcp_store.consensus import ConsensusConfig
 
@@ -71,7 +84,7 @@ def consensus_eval(seeds: list[int], frames_per_point: int, min_agree: int, tmp:
                 total[k] = total.get(k, 0) + v
         print(f"seed {seed}: {ev.as_dict()} {ev.wrong}")
     n = total["truth_points"]
-    print(f"\nseeds {seeds[0]}-{seeds[-1]}, {frames_per_point} photos per point, k={min_agree}: {n} control points")
+    print(f"\nseeds {seeds[0]}-{seeds[-1]}, {frames_per_point} photos per point, k={min_agree}, {errors}: {n} control points")
     print(f"  consensus:    {total['consensus_confirmed_right']} right ({100 * total['consensus_confirmed_right'] / n:.1f} %),"
           f" {total['consensus_confirmed_wrong']} wrong, {total['consensus_unconfirmed']} unconfirmed")
     print(f"  single photo: {total['single_photo_right']} right ({100 * total['single_photo_right'] / n:.1f} %),"
@@ -120,6 +133,8 @@ def main() -> None:
     parser.add_argument("--seeds", default="1000-1009")
     parser.add_argument("--frames-per-point", type=int, default=6)
     parser.add_argument("--min-agree", type=int, default=2)
+    parser.add_argument("--errors", choices=tuple(ERROR_MODELS), default="hard",
+                        help="decoder error model: hard (the target's) or measured (the real chain at hard)")
     parser.add_argument("--n", type=int, default=20000, help="decode results for the ingest benchmark")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--only", choices=("consensus", "ingest"), help="run one of the two parts")
@@ -128,7 +143,7 @@ def main() -> None:
     seeds = list(range(int(a), int(b or a) + 1))
     with tempfile.TemporaryDirectory() as tmp:
         if args.only != "ingest":
-            consensus_eval(seeds, args.frames_per_point, args.min_agree, Path(tmp))
+            consensus_eval(seeds, args.frames_per_point, args.min_agree, Path(tmp), ERROR_MODELS[args.errors])
         if args.only != "consensus":
             ingest_bench(args.n, args.repeats, Path(tmp))
 

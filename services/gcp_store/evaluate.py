@@ -128,6 +128,10 @@ class ErrorModel:
     """Photo where one colour is read as another on every LED that shows it (white balance)."""
     p_verify_miss: float = 0.3
     """A wrong code that passes the check digit also passes the decoder's other gates."""
+    p_hidden: float = 0.0
+    """One data LED hidden: its digit filled from the check digit (check_ok null, never accepted)."""
+    p_refused: float = 0.0
+    """A code the decoder would accept is refused all the same (a colour below its confidence threshold)."""
 
 
 def inject_errors(
@@ -158,15 +162,24 @@ def inject_errors(
             if rng.random() < model.p_symbol:
                 symbols[i] = (symbols[i] + rng.randint(1, 3)) % 4
                 conf[i] = rng.uniform(0.2, 0.8)
+        nodes: list = []
+        # drawn only where the model has them, so a model without keeps its random stream
+        hidden = rng.randrange(1, len(symbols)) if model.p_hidden and rng.random() < model.p_hidden else None
+        if hidden is not None:
+            symbols[hidden] = (symbols[0] - (sum(symbols[1:]) - symbols[hidden])) % 4
+            conf[hidden] = min(conf)
+            nodes = [None if i == hidden else center for i in range(len(symbols))]
         sequence = "".join(map(str, symbols))
-        check_ok = symbols[0] == check_digit(sequence[1:])
+        check_ok = None if hidden is not None else symbols[0] == check_digit(sequence[1:])
         wrong = sequence != rec.sequence
-        accepted = check_ok and (not wrong or rng.random() < model.p_verify_miss)
+        accepted = check_ok is True and (not wrong or rng.random() < model.p_verify_miss)
+        if accepted and model.p_refused and rng.random() < model.p_refused:
+            accepted = False
         pos = recover_position(sequence, rec.lon, rec.lat, rec.h, DEFAULT_CODE)
         out.append(
             DecodeResult(
                 frame=rec.frame, vehicle=rec.vehicle, status="decoded", leds_detected=19, sequence=sequence,
-                check_ok=check_ok, accepted=accepted, lon=pos.lon, lat=pos.lat, h=pos.h,
+                check_ok=check_ok, accepted=accepted, lon=pos.lon, lat=pos.lat, h=pos.h, nodes_px=nodes,
                 center_px=center, observer=observer, t=t, symbol_confidence=conf,
             )
         )

@@ -438,9 +438,17 @@ class GcpStore:
             report.reject(f"{source}: {msg.vehicle} {msg.frame}: {problem}; stored without a vote")
             return None
         center = msg.center_px
+        confidence = msg.symbol_confidence
+        hidden = [i for i, node in enumerate(msg.nodes_px) if node is None] if len(msg.nodes_px) == len(msg.sequence) else []
+        if hidden:  # a hidden LED's digit was filled from the check digit: no reading of its own
+            confidence = list(confidence) if confidence is not None and len(confidence) == len(msg.sequence) else (
+                [1.0] * len(msg.sequence)
+            )
+            for i in hidden:
+                confidence[i] = 0.0
         return (
             msg.vehicle, msg.frame, msg.observer, decode_id, digest, msg.t, msg.sequence,
-            pydantic_core.to_json(msg.symbol_confidence).decode() if msg.symbol_confidence is not None else None,
+            pydantic_core.to_json(confidence).decode() if confidence is not None else None,
             int(msg.accepted), _opt_bool(msg.check_ok), msg.lon, msg.lat, msg.h,
             center[0] if center else None, center[1] if center else None, msg.deployment_id, source,
         )
