@@ -145,10 +145,11 @@ def verify_position(
     roi = matches.roi
     s = config.cycles_searched
     offsets = list(itertools.product(range(-s, s + 1), repeat=3))
-    cands = [recover_position(sequence, *prior, config=code, quotient_offset=o) for o in offsets]
-    lon = np.array([c.lon for c in cands])
-    lat = np.array([c.lat for c in cands])
-    h = np.array([c.h for c in cands])
+    # each axis's quotient shift moves only that axis: 2s + 1 recoveries give all (2s + 1)^3 candidates
+    by_shift = {d: recover_position(sequence, *prior, config=code, quotient_offset=(d, d, d)) for d in range(-s, s + 1)}
+    lon = np.array([by_shift[o[0]].lon for o in offsets])
+    lat = np.array([by_shift[o[1]].lat for o in offsets])
+    h = np.array([by_shift[o[2]].h for o in offsets])
     d_prior = geodetic_to_enu(lon, lat, h, *prior).reshape(-1, 3)
     chi2 = ((d_prior / np.asarray(config.prior_sigma_m)) ** 2).sum(axis=1)
     proj_sigma = range_sigma = reproj = None

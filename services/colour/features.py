@@ -9,6 +9,7 @@ The local background (median of a thin band just outside the spot) is subtracted
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -28,6 +29,30 @@ VALUE = 10
 SPOT_CHROMA = slice(11, 14)
 
 _CROSS = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
+
+
+def percentile(values: np.ndarray, q: float) -> np.ndarray | float:
+    """``np.percentile(values, q, axis=0)`` (its default linear method, bit for bit) without its set-up cost,
+    which dominates at a spot's few dozen pixels."""
+    n = values.shape[0]
+    virtual = (n - 1) * (q / 100)
+    lo = math.floor(virtual)
+    hi = min(lo + 1, n - 1)
+    part = np.partition(values, (lo, hi) if hi > lo else lo, axis=0)
+    below, above = part[lo], part[hi]
+    t = virtual - lo
+    diff = above - below
+    return above - diff * (1 - t) if t >= 0.5 else below + diff * t
+
+
+def median(values: np.ndarray) -> np.ndarray:
+    """``np.median(values, axis=0)``, bit for bit, at a fraction of its call cost."""
+    n = values.shape[0]
+    half = n // 2
+    if n % 2:
+        return np.partition(values, half, axis=0)[half]
+    part = np.partition(values, (half - 1, half), axis=0)
+    return (part[half - 1] + part[half]) / 2.0
 
 
 @dataclass(frozen=True)
@@ -131,7 +156,7 @@ def spot_bgr_pixels(
         inside = (band_x >= 0) & (band_x < w) & (band_y >= 0) & (band_y < h)
         if inside.sum() >= 4:
             band = crop[band_y[inside], band_x[inside]].reshape(-1, 3)
-            background = np.percentile(band, config.background_percentile, axis=0)
+            background = percentile(band, config.background_percentile)
     return values, source, background, whole
 
 
@@ -158,7 +183,7 @@ def node_pixels(
     if x1 <= x0 or y1 <= y0:
         raise SpotPixelsError(f"node at ({xy[0]:.1f}, {xy[1]:.1f}) lies outside the ROI crop")
     value = crop[y0:y1, x0:x1].max(axis=2).astype(np.float64)
-    ys, xs = np.mgrid[y0:y1, x0:x1]
+    ys, xs = np.ogrid[y0:y1, x0:x1]
     dist = np.hypot(xs - cx, ys - cy)
     inside = dist <= radius
     if others is not None and len(others):
@@ -170,12 +195,14 @@ def node_pixels(
     if not inside.any():
         raise SpotPixelsError(f"node at ({xy[0]:.1f}, {xy[1]:.1f}) has no pixels in the ROI crop")
     band = (dist >= inner) & (dist <= outer)
-    floor = float(np.percentile(value[band], config.background_percentile)) if band.sum() >= 4 else float(value[inside].min())
+    band_values = value[band]
+    floor = float(percentile(band_values, config.background_percentile)) if len(band_values) >= 4 else float(value[inside].min())
     peak = float(value[inside].max())
     keep = inside & (value >= floor + config.core_level * (peak - floor))
     if not keep.any():
         keep = inside
-    return np.column_stack([xs[keep] + crop_origin[0], ys[keep] + crop_origin[1]])
+    ky, kx = np.nonzero(keep)
+    return np.column_stack([kx + (x0 + crop_origin[0]), ky + (y0 + crop_origin[1])])
 
 
 def row_end_directions(nodes: np.ndarray, spacing_px: float) -> list[np.ndarray | None]:
@@ -200,9 +227,15 @@ def row_end_directions(nodes: np.ndarray, spacing_px: float) -> list[np.ndarray 
 
 
 def srgb_to_linear(srgb: np.ndarray) -> np.ndarray:
-    """sRGB-encoded 0..255 -> linear light 0..1 (IEC 61966-2-1)."""
-    x = np.asarray(srgb, dtype=np.float64) / 255.0
+    """sRGB-encoded 0..255 -> linear light 0..1 (IEC 61966-2-1); 8-bit values through a lookup table."""
+    a = np.asarray(srgb)
+    if a.dtype == np.uint8:
+        return _LINEAR[a]
+    x = a.astype(np.float64) / 255.0
     return np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4)
+
+
+_LINEAR = srgb_to_linear(np.arange(256, dtype=np.float64))
 
 
 def _added_light(bgr: np.ndarray, background: np.ndarray | None, config: FeatureConfig) -> np.ndarray:
@@ -235,14 +268,14 @@ def colour_features(
     use = bgr[~saturated] if (~saturated).sum() >= config.min_unsaturated_pixels else bgr
     rgb = _added_light(use, background, config)
     mean = rgb.mean(axis=0)
-    median = np.median(rgb, axis=0)
+    middle = median(rgb)
     chroma = mean / max(mean.sum(), 1e-9)
     peak = rgb.max(axis=1)
     sat = float(np.mean((peak - rgb.min(axis=1)) / np.maximum(peak, 1e-9)))
     val = float(peak.mean())
     added = _added_light(np.asarray(whole if whole is not None else bgr, np.uint8).reshape(-1, 3), background, config).sum(axis=0)
     spot_chroma = added / added.sum() if added.sum() > 0 else np.full(3, 1.0 / 3.0)
-    feats = np.concatenate([mean, median, chroma, [sat, val], spot_chroma])
+    feats = np.concatenate([mean, middle, chroma, [sat, val], spot_chroma])
     return SpotColour(feats, len(rgb), source, float(saturated.mean()))
 
 
