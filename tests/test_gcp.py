@@ -240,12 +240,72 @@ def test_vote_outvotes_symbol_errors_and_flags_outliers() -> None:
     assert not vote(photos[:2], ConsensusConfig(min_agree=3)).confirmed
     unverified = [PhotoVote(p.obs_id, p.frame, p.sequence, p.weight, lon=p.lon, lat=p.lat, h=p.h) for p in photos]
     assert vote(unverified, ConsensusConfig(min_agree=3)).reason == (
-        "0 agreeing photo(s) accepted by the decoder, 1 needed"
+        "0 agreeing photo(s) accepted by the decoder, 1 needed (and no telemetry to check the position)"
     )
+    assert vote(unverified, ConsensusConfig(min_agree=3), telemetry=(114.35, 30.52, 72.0)).confirmed
     # two photos showing the same code in another code cycle: outvoted by position
     far = [PhotoVote(5 + i, "g", seq, 0.6, accepted=True, lon=114.3501, lat=30.52, h=70.0) for i in range(2)]
     result = vote(photos[:3] + far, ConsensusConfig(min_agree=3))
     assert result.confirmed and result.lon == 114.35 and set(result.outliers) == {5, 6}
+
+
+def test_vote_counts_only_symbols_a_photo_read_and_checks_the_telemetry() -> None:
+    lon, lat, h = 114.35, 30.52, 70.0
+    seq = encode_position(lon, lat, h)
+    conf = tuple(0.0 if i == 7 else 0.9 for i in range(19))  # a partial decode: symbol 7 not read
+    partial = [PhotoVote(i, f"f{i}", seq, 0.5, conf, lon=lon, lat=lat, h=h) for i in range(2)]
+    full = PhotoVote(9, "f9", seq, 0.5, lon=lon, lat=lat, h=h)
+    config = ConsensusConfig()
+    assert vote(partial, config).reason == "symbol 7: no photo reads the value its check digit implies"
+    # read once: the check digit pins symbol 7, but then it cannot also verify the vote for want of an accepted photo
+    once = vote([*partial, full], config, telemetry=(lon, lat, h))
+    assert not once.confirmed and "symbol 7 was set by the check digit, which then checks nothing" in (once.reason or "")
+    # no accepted photo: the check digit verifies every symbol read twice, and telemetry places it
+    near = vote([*partial, full, full.__class__(10, "f10", seq, 0.5, lon=lon, lat=lat, h=h)], config,
+                telemetry=(lon + 3e-5, lat, h - 4.0))
+    assert near.confirmed and near.sequence == seq
+    # the code's position 41 m below where the link says the vehicle hovered: a wrong high digit
+    accepted = [PhotoVote(i, f"a{i}", seq, 1.0, accepted=True, lon=lon, lat=lat, h=h) for i in range(2)]
+    far = vote(accepted, config, telemetry=(lon, lat, h + 41.0))
+    assert not far.confirmed and "the telemetry's" in (far.reason or "") and "41.0 m below" in (far.reason or "")
+    assert vote(accepted, config, telemetry=(lon, lat, h + 5.0)).confirmed
+
+
+def test_a_hidden_leds_filled_digit_is_no_reading(tmp_path: Path) -> None:
+    lon, lat, h = 114.35, 30.52, 70.0
+    seq = encode_position(lon, lat, h)
+    nodes = [None if i == 5 else (100.0 + i, 200.0) for i in range(19)]
+    d = DecodeResult(frame="f", vehicle="v", status="decoded", sequence=seq, check_ok=None, nodes_px=nodes,
+                     lon=lon, lat=lat, h=h, t=1.0, symbol_confidence=[0.9] * 19)
+    with GcpStore(tmp_path / "g.sqlite") as store:
+        store.ingest([d, d.model_copy(update={"frame": "g", "symbol_confidence": None})], "test")
+        stored = [json.loads(r[0]) for r in store.conn.execute("SELECT symbol_confidence FROM observations ORDER BY frame")]
+    assert stored[0][5] == 0.0 and stored[0][4] == 0.9
+    assert stored[1][5] == 0.0 and stored[1][4] == 1.0
+
+
+def test_a_chunk_with_repeats_and_another_writers_telemetry(tmp_path: Path) -> None:
+    """Decodes stored in bulk count duplicates and corrections inside one chunk; a track kept by one
+    connection is re-read once another connection stored telemetry."""
+    truth, _, telemetry, decodes = _flight(5, ErrorModel(p_symbol=0.0, p_confusion=0.0), n_points=3, photos=4)
+    d = next(d for d in decodes if d.status == "decoded")
+    fixed = d.model_copy(update={"accepted": not d.accepted})
+    path = tmp_path / "g.sqlite"
+    with GcpStore(path) as store, GcpStore(path) as other:
+        report = store.ingest([d, d, fixed, *(o for o in decodes if o is not d)], "a")
+        assert report.counts["decode_new"] == len(decodes)
+        assert report.counts["decode_duplicate"] == 1 and report.counts["decode_updated"] == 1
+        stored = store.conn.execute("SELECT accepted FROM decode_results WHERE frame=?", (d.frame,)).fetchall()
+        assert stored == [(int(fixed.accepted),)]
+        assert {r.grouping for r in store.control_point_rows()} == {"cluster"}  # no telemetry yet
+        other.ingest(telemetry, "b")
+        store.update_consensus()
+        assert "hover" in {r.grouping for r in store.control_point_rows()}
+        assert evaluate(store, truth).confirmed_right == 3 and store.check() == []
+        regrouped = [(r.gcp_id, r.n_photos, r.sequence) for r in store.control_point_rows()]
+    with GcpStore(tmp_path / "at_once.sqlite") as at_once:
+        at_once.ingest([*telemetry, *decodes], "a")
+        assert [(r.gcp_id, r.n_photos, r.sequence) for r in at_once.control_point_rows()] == regrouped
 
 
 def test_consensus_beats_single_photos_on_a_simulated_flight(tmp_path: Path) -> None:

@@ -35,8 +35,9 @@ class ConsensusConfig:
     """k: photos that must read each symbol's voted value (and agree with the voted code) to confirm."""
     check_digit_fills: bool = True
     """One symbol the photos leave undecided may be set by the check digit (the others being decided)."""
-    max_differing_symbols: int = 1
-    """A photo this many symbols off the voted code still agrees (its pixel observation is kept)."""
+    max_differing_symbols: int = 3
+    """A photo this many symbols off the voted code still agrees (its pixel observation is kept): a few
+    misread colours, where the codes of two control points differ in about 14 of the 19 symbols."""
     min_agree_share: float = 0.5
     """Share of the group's photo weight the agreeing photos must carry."""
     min_symbol_share: float = 0.6
@@ -201,15 +202,17 @@ def vote(
     elif agree_weight < config.min_agree_share * total_weight:
         reason = f"agreeing photos carry {agree_weight / total_weight:.2f} of the weight"
     elif n_accepted < config.min_accepted and (filled is not None or off is None):
-        reason = (
-            f"{n_accepted} agreeing photo(s) accepted by the decoder, {config.min_accepted} needed"
-            + (" (or no digit filled from the check digit)" if filled is not None else "")
+        why = (
+            f"symbol {filled} was set by the check digit, which then checks nothing" if filled is not None
+            else "and no telemetry to check the position"
         )
+        reason = f"{n_accepted} agreeing photo(s) accepted by the decoder, {config.min_accepted} needed ({why})"
     elif position is None:
         reason = "no agreeing photo carries a position"
     elif off is not None and (off[0] > config.telemetry_horizontal_m or abs(off[1]) > config.telemetry_vertical_m):
         reason = (
-            f"voted position lies {off[0]:.1f} m across and {off[1]:+.1f} m up from the telemetry's"
+            f"voted position lies {off[0]:.1f} m across and {abs(off[1]):.1f} m {'above' if off[1] > 0 else 'below'}"
+            " the telemetry's"
             f" ({config.telemetry_horizontal_m:g} and {config.telemetry_vertical_m:g} m allowed)"
         )
 

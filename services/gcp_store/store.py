@@ -359,9 +359,10 @@ class GcpStore:
             text = msg.model_dump_json()
             digest = hashlib.blake2b(text.encode(), digest_size=16).hexdigest()
             key = (msg.observer, msg.vehicle, msg.frame)
-            if key in latest and latest[key][2] == digest:
-                report.counts["decode_duplicate"] += 1
-                continue
+            if key in latest:  # the same photo again inside this chunk: the last version is stored
+                report.counts["decode_duplicate" if latest[key][2] == digest else "decode_updated"] += 1
+                if latest[key][2] == digest:
+                    continue
             latest[key] = (msg, text, digest)
         stored = {
             (r[0], r[1], r[2]): (r[3], r[4])
