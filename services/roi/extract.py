@@ -57,6 +57,11 @@ def _detector(config: RoiConfig) -> SpotDetector:
     return det
 
 
+def _hub_fraction(template: LedTemplate) -> float:
+    """The template's innermost LED's distance from its centre, as a fraction of its extent radius."""
+    return float(np.linalg.norm(template.xy_m(), axis=1).min() / template.extent_radius_m())
+
+
 def to_light_spot(spot: Spot, x0: int, y0: int) -> LightSpot:
     """Crop coordinates -> a full-image LightSpot (built without re-validating thousands of pixels)."""
     pixels = spot.pixels + np.array([x0, y0], np.int32)
@@ -154,6 +159,7 @@ def extract_roi(
             SpotScale(
                 spacing_px=geometry.min_spacing_px,
                 array_radius_px=geometry.array_radius_px,
+                hub_radius_px=geometry.array_radius_px * _hub_fraction(template),
                 expected_spots=template.n_leds,
                 prior_xy=(geometry.center_px[0] - x0, geometry.center_px[1] - y0),
                 prior_sigma_px=geometry.sigma_px,

@@ -40,6 +40,8 @@ class SpotScale:
     """Smallest distance between two LED images, after foreshortening."""
     array_radius_px: float | None = None
     """Radius of the whole array's image."""
+    hub_radius_px: float | None = None
+    """No LED's image lies closer than this to the array's centre (the hub is there: body, status lights)."""
     expected_spots: int | None = None
     """How many LEDs the template has (to choose between candidate clusters)."""
     prior_xy: tuple[float, float] | None = None
@@ -187,6 +189,12 @@ class ClassicalConfig:
     a neighbour's rim would pull it)."""
     gate_slack: float = 1.4
     """Spots farther than this many array radii (plus two spacings) from the cluster are glints."""
+    array_gate_radii: float = 1.15
+    """Spots farther than this many array radii (plus 1 px) from the array's centre are dropped."""
+    hub_fraction: float = 0.45
+    """... and so are spots closer to the centre than this fraction of the hub radius (SpotScale)."""
+    min_spots_to_trim: int = 8
+    """The array's centre is estimated only from this many spots on."""
     max_spot_spacings: float = 0.8
     """A spot wider at half maximum than this many spacings (plus 4 px of blur) is not an LED
     (the body's lights and glare patches are)."""
@@ -194,6 +202,8 @@ class ClassicalConfig:
     """Crops larger than this many candidate windows are searched coarse to fine: find the array's cluster
     on a max-pooled image, then detect spots at full resolution in a window around each candidate."""
     coarse_candidates: int = 4
+    window_radii: float = 1.1
+    """A candidate window reaches this many array radii (plus three spacings) from the coarse centre."""
     confident_fraction: float = 0.75
     """A window whose clipped spots near its centre number this fraction of the template's LEDs ends the search."""
     extra_spot_cost: float = 0.3
@@ -254,7 +264,7 @@ class ClassicalSpotDetector:
         spacing = self._spacing(scale)
         if not scale.array_radius_px:
             return self._detect_full(crop_bgr, scale)
-        half = int(math.ceil(1.3 * scale.array_radius_px + 3 * spacing + 4))
+        half = int(math.ceil(cfg.window_radii * scale.array_radius_px + 3 * spacing + 4))
         if h * w <= cfg.coarse_area_ratio * (2 * half + 1) ** 2:
             return self._detect_full(crop_bgr, scale)
         # coarse: the array's cluster on a max-pooled image (pooling keeps an LED's peak, averaging would dim
@@ -274,22 +284,17 @@ class ClassicalSpotDetector:
                 spot.y += y0
                 spot.bbox = (spot.bbox[0] + x0, spot.bbox[1] + y0, spot.bbox[2] + x0, spot.bbox[3] + y0)
                 spot.pixels = spot.pixels + np.array([x0, y0], np.int32)
-            # the array is compact: count the spots within its radius of their median, as many as the template
-            # has LEDs; extra spots (nav lights, a glint) cost a little, a window full of ground texture more
-            # (clipped spots count fully, others by half: LEDs mostly clip, ground texture mostly does not)
+            # LED-like spots (the window's spots are already trimmed to the array's disc), as many as the
+            # template has LEDs: clipped ones count fully, others by half (LEDs mostly clip, ground texture
+            # mostly does not); extra spots (nav lights, a glint) cost a little, a window full of texture more
             n = len(spots)
-            inside, led_like = n, float(n)
-            if n:
-                xy = np.array([[sp.x, sp.y] for sp in spots])
-                near = np.linalg.norm(xy - np.median(xy, axis=0), axis=1) <= scale.array_radius_px + spacing
-                inside = int(near.sum())
-                weights = np.sort([1.0 if sp.peak >= cfg.saturation else cfg.unclipped_weight for sp, k in zip(spots, near, strict=True) if k])[::-1]
-                led_like = float(weights[:want].sum()) if want else float(weights.sum())
+            weights = np.sort([1.0 if sp.peak >= cfg.saturation else cfg.unclipped_weight for sp in spots])[::-1]
+            led_like = float(weights[:want].sum()) if want else float(n)
             key = led_like - cfg.extra_spot_cost * max(0, n - want - 2) * bool(want) - prior_cost
             if key > best_key:
                 best, best_key = spots, key
-            if want and (inside >= want and n <= want + 2 or led_like >= cfg.confident_fraction * want):
-                break  # candidates come best first: a compact window with (nearly) every LED clipped ends the search
+            if want and led_like >= cfg.confident_fraction * want:
+                break  # candidates come best first: a window with (nearly) every LED clipped ends the search
         return best
 
     def _spacing(self, scale: SpotScale) -> float:
@@ -334,34 +339,35 @@ class ClassicalSpotDetector:
         # LEDs are the most contrasted things around and mostly clip: those peaks weigh most
         # (the array's halo and its body raise the opening, so a clipped LED's top-hat may be modest)
         weight = np.where(value[ix[:, 1], ix[:, 0]] >= cfg.saturation, 1.0, cfg.unclipped_weight * np.minimum(strength / ref, 1.0) ** 2)
-        density = np.zeros((h, w), np.float32)
-        np.add.at(density, (ix[:, 1], ix[:, 0]), weight.astype(np.float32))
+        density = np.bincount(ix[:, 1] * w + ix[:, 0], weight, h * w).astype(np.float32).reshape(h, w)
         reach = radius + spacing
         side = 2 * int(math.ceil(reach)) + 1
-        density = cv2.boxFilter(density, -1, (side, side), normalize=False, borderType=cv2.BORDER_CONSTANT)
+        density = cv2.boxFilter(density, -1, (side, side), normalize=False, borderType=cv2.BORDER_CONSTANT)[ix[:, 1], ix[:, 0]]
         if scale.expected_spots:
             density = np.minimum(density, scale.expected_spots + 4)
         px, py = scale.prior_xy or (w * factor / 2.0, h * factor / 2.0)
-        sx, sy = scale.prior_sigma_px or (w * factor / 6.0, h * factor / 6.0)
-        gx = ((np.arange(w) + 0.5) * factor - px) / max(sx, 1.0)
-        gy = ((np.arange(h) + 0.5) * factor - py) / max(sy, 1.0)
-        cost_x, cost_y = 0.5 * gx**2, 0.5 * gy**2
-        score = density * np.exp(-cfg.prior_weight * cost_y)[:, None].astype(np.float32) * np.exp(-cfg.prior_weight * cost_x)[None, :].astype(np.float32)
-        # candidates: the best-scoring peaks, each then moved to its cluster's centre by two mean-shift steps
-        # (the best peak may sit at the array's rim)
-        peak_score = score[ix[:, 1], ix[:, 0]]
+        sigma = scale.prior_sigma_px or (w * factor / 6.0, h * factor / 6.0)
+        sx, sy = max(1.0, sigma[0]), max(1.0, sigma[1])
+        full = (xy + 0.5) * factor
+        prior_cost = 0.5 * ((full[:, 0] - px) / sx) ** 2 + 0.5 * ((full[:, 1] - py) / sy) ** 2
+        peak_score = density * np.exp(-cfg.prior_weight * prior_cost)
+        # candidates: the best-scoring peaks, each then moved to its cluster's centre by weighted mean-shift
+        # steps (the best peak may sit at the array's rim)
         centres: list[tuple[tuple[float, float], float, float]] = []
         taken = np.zeros(len(xy), bool)
         for i in np.argsort(-peak_score, kind="stable"):
             if taken[i] or len(centres) >= cfg.coarse_candidates:
                 continue
+            d2 = ((xy - xy[i]) ** 2).sum(axis=1)
+            near = np.flatnonzero(d2 <= (2 * reach) ** 2)
+            taken[near] = True
+            local, local_weight = xy[near], weight[near]
             centre = xy[i]
             for _ in range(3):
-                members = ((xy - centre) ** 2).sum(axis=1) <= reach**2
-                centre = np.average(xy[members], axis=0, weights=weight[members])
-            taken |= ((xy - xy[i]) ** 2).sum(axis=1) <= (2 * reach) ** 2
+                members = ((local - centre) ** 2).sum(axis=1) <= reach**2
+                centre = (local[members] * local_weight[members, None]).sum(axis=0) / local_weight[members].sum()
             cx, cy = (centre + 0.5) * factor
-            cost = 0.5 * ((cx - px) / max(sx, 1.0)) ** 2 + 0.5 * ((cy - py) / max(sy, 1.0)) ** 2
+            cost = 0.5 * ((cx - px) / sx) ** 2 + 0.5 * ((cy - py) / sy) ** 2
             centres.append(((float(cx), float(cy)), float(cost), float(peak_score[i])))
         return centres
 
@@ -500,7 +506,32 @@ class ClassicalSpotDetector:
         spots = suppress_doubles(spots, cfg.min_separation_spacings * spacing)
         if scale.array_radius_px:
             spots = gate_to_array(spots, cfg.gate_slack * scale.array_radius_px + 2 * spacing)
+            spots = self._trim_to_array(spots, scale)
         return spots
+
+    def _trim_to_array(self, spots: list[Spot], scale: SpotScale) -> list[Spot]:
+        """Drop spots beyond the array's radius from its centre, or inside its hub, where no LED is.
+
+        The centre is the mean of the spots within the gate of their median (the template's arms balance
+        about the centre); ground texture next to the array and the hub's lights are what this removes.
+        """
+        cfg = self.config
+        radius = float(scale.array_radius_px or 0.0)
+        if len(spots) < cfg.min_spots_to_trim:
+            return spots
+        xy = np.array([[s.x, s.y] for s in spots])
+        gate = cfg.array_gate_radii * radius + 1.0
+        centre = np.median(xy, axis=0)
+        for _ in range(2):
+            members = np.linalg.norm(xy - centre, axis=1) <= gate
+            if not members.any():
+                return spots
+            centre = xy[members].mean(axis=0)
+        distance = np.linalg.norm(xy - centre, axis=1)
+        keep = distance <= gate
+        if scale.hub_radius_px:
+            keep &= distance >= cfg.hub_fraction * scale.hub_radius_px
+        return [s for s, k in zip(spots, keep, strict=True) if k]
 
     def _plateau_seeds(
         self, value: np.ndarray, contrast: np.ndarray, seed_xy: np.ndarray, spacing: float, max_extent: float, level: float, threshold: float
