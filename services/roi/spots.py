@@ -194,6 +194,9 @@ class ClassicalConfig:
     hub_fraction: float = 0.45
     """... and so are spots closer to the centre than this fraction of the hub radius (SpotScale)."""
     min_spots_to_trim: int = 8
+    clipped_array_fraction: float = 0.8
+    """When this fraction of the template's LEDs clip, spots peaking below ``clipped_array_peak`` are dropped."""
+    clipped_array_peak: float = 245.0
     """The array's centre is estimated only from this many spots on."""
     max_spot_spacings: float = 0.8
     """A spot wider at half maximum than this many spacings (plus 4 px of blur) is not an LED
@@ -510,7 +513,8 @@ class ClassicalSpotDetector:
         return spots
 
     def _trim_to_array(self, spots: list[Spot], scale: SpotScale) -> list[Spot]:
-        """Drop spots beyond the array's radius from its centre, or inside its hub, where no LED is.
+        """Drop spots beyond the array's radius from its centre, or inside its hub, where no LED is, and
+        dim ones where the array clips.
 
         The centre is the mean of the spots within the gate of their median (the template's arms balance
         about the centre); ground texture next to the array and the hub's lights are what this removes.
@@ -531,6 +535,10 @@ class ClassicalSpotDetector:
         keep = distance <= gate
         if scale.hub_radius_px:
             keep &= distance >= cfg.hub_fraction * scale.hub_radius_px
+        # where the array's LEDs clip, a spot well short of clipping is a lamp, the body or the ground
+        clipped = np.array([s.saturated > 0 for s in spots])
+        if scale.expected_spots and (clipped & keep).sum() >= cfg.clipped_array_fraction * scale.expected_spots:
+            keep &= clipped | (np.array([s.peak for s in spots]) >= cfg.clipped_array_peak)
         return [s for s, k in zip(spots, keep, strict=True) if k]
 
     def _plateau_seeds(
