@@ -13,6 +13,9 @@ from services.landing.segment import Region
 
 MAX_ALTERNATIVES = 16
 """Candidates per marker that EDSGA permutes (best D first); bounds the search on cluttered frames."""
+MIN_PAPER_SHARE = 0.25
+"""A region is a candidate only where at least this share of its surroundings looks like the sheet's paper
+(``Region.paper``; 0.5 where unreadable). Beyond the method: clutter in the markers' colours lies on the ground."""
 
 @dataclass
 class Identification:
@@ -22,9 +25,33 @@ class Identification:
     distance: np.ndarray
     """(regions, 6) D(r), inf where the region is no candidate of r."""
 
+    def any_label(self, r: int) -> list[int]:
+        """Every region whose colour constraints admit marker r, lowest D(r) first, whatever its own label:
+        a washed-out LE is often nearer REB's target, and RE or LEB nearer M's."""
+        col = self.distance[:, r]
+        order = np.argsort(col)
+        return [int(i) for i in order[np.isfinite(col[order])]]
+
     def base_group(self) -> dict[int, int]:
         """G_B: marker index -> its lowest-D region, for each marker with a candidate."""
         return {r: c[0] for r, c in enumerate(self.candidates) if c}
+
+
+WASH_MIN = 0.25
+"""The least chroma scale ``identify`` admits: a region down to a quarter of its marker's chroma, on its hue."""
+WASH_RADIUS_MIN = 0.35
+MIN_CHROMA = 5.0
+"""A region this close to neutral (after the cast) is no marker's, however washed out."""
+
+
+def washed_targets(ab: np.ndarray, targets: np.ndarray, radii: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per region and marker, the target and radius of Eq. 2 after the marker's washing-out: a marker seen
+    small (blurred into the white paper), in shade or under glare keeps its hue but loses chroma, so its
+    target slides towards neutral by the region's chroma scale k (its projection on the target, clipped to
+    WASH_MIN..1) and the radius shrinks with it (down to WASH_RADIUS_MIN of Tl), which keeps the method's
+    hue tolerance. k = 1 (a region at or beyond its target's chroma) is the method's test unchanged."""
+    k = np.clip(ab @ targets.T / (targets ** 2).sum(1), WASH_MIN, 1.0)
+    return k[:, :, None] * targets[None], radii[None] * np.maximum(k, WASH_RADIUS_MIN)
 
 
 def identify(regions: list[Region], profile: LandingProfile) -> Identification:
@@ -32,20 +59,23 @@ def identify(regions: list[Region], profile: LandingProfile) -> Identification:
 
     D(r) of Eq. 4 normalises the colour distances by Tl(r), the largest value Eq. 2 admits, and
     D_Hu by its largest value over all admissible (region, marker) pairs of the frame, so the
-    D values of different markers are comparable when a region is admissible for several.
+    D values of different markers are comparable when a region is admissible for several. Eq. 2 is
+    read against each marker's washed-out target (``washed_targets``).
     """
     n = len(regions)
     if n == 0:
         return Identification([[] for _ in MARKER_CODES], np.zeros((0, 6)))
     ab = np.array([(r.mean_a, r.mean_b) for r in regions])
     hu = np.array([r.hu for r in regions])
-    ta = np.array([m.a for m in profile.markers])
-    tb = np.array([m.b for m in profile.markers])
-    tl = np.array([m.threshold for m in profile.markers])
-    dca = np.abs(ab[:, :1] - ta)
-    dcb = np.abs(ab[:, 1:] - tb)
+    targets = np.array([(m.a, m.b) for m in profile.markers])
+    tl0 = np.array([m.threshold for m in profile.markers])
+    target, tl = washed_targets(ab, targets, tl0)
+    dca = np.abs(ab[:, None, 0] - target[:, :, 0])
+    dcb = np.abs(ab[:, None, 1] - target[:, :, 1])
     dc = np.hypot(dca, dcb)
-    admissible = (dca < tl) & (dcb < tl) & (dc < tl)
+    on_paper = np.array([r.paper for r in regions]) >= MIN_PAPER_SHARE
+    chromatic = np.hypot(ab[:, 0], ab[:, 1]) >= MIN_CHROMA
+    admissible = (dca < tl) & (dcb < tl) & (dc < tl) & (on_paper & chromatic)[:, None]
     ref = np.array([m.hu for m in profile.markers])
     sigma = np.array([m.hu_sigma if m.hu_sigma is not None else (1.0,) * 7 for m in profile.markers])
     dhu = np.sqrt((((hu[:, None, :] - ref[None]) / sigma[None]) ** 2).sum(-1))
@@ -106,29 +136,66 @@ def accepted(score: Score, profile: LandingProfile) -> bool:
     return score.score >= profile.score_threshold - 1e-9 and score.p_b >= profile.min_relation_score - 1e-9
 
 
-def score_group(group: dict[int, int], regions: list[Region], profile: LandingProfile) -> Score:
-    """P(A) = tMR / tM (Eq. 5) with tM = 6, P(B) = mean of the area, distance and angle hit rates (Eq. 6)."""
+RECTIFIED_DISTANCE_THRESHOLD = 0.2
+RECTIFIED_ANGLE_THRESHOLD_DEG = 12.0
+"""DT and AgT for the relations of a group of four or more markers seen through its best-fitting affine view:
+the true platform's then hold to within perspective and centroid noise, a clutter group's do not."""
+
+
+def _hit_rate(area_obs: np.ndarray, dist_obs: np.ndarray, ang_obs: np.ndarray, profile: LandingProfile,
+              dt: float, agt: float) -> tuple[float, tuple[int, int, int], tuple[int, int, int]]:
+    area_exp = np.asarray(profile.area_ratio)
+    dist_exp = np.asarray(profile.distance_ratio)
+    ang_exp = np.asarray(profile.angle_deg)
+    area_ok = np.abs(area_obs - area_exp) <= area_exp * profile.area_threshold
+    dist_ok = np.abs(dist_obs - dist_exp) <= dist_exp * dt
+    ang_ok = np.abs(wrap_deg(ang_obs - ang_exp)) <= agt
+    area_pos, dist_pos, ang_pos = ~np.isnan(area_obs), ~np.isnan(dist_obs), ~np.isnan(ang_obs)
+    rates = [ok[pos].mean() for ok, pos in ((area_ok, area_pos), (dist_ok, dist_pos), (ang_ok, ang_pos)) if pos.any()]
+    return (float(np.mean(rates)) if rates else 0.0, (int(area_ok.sum()), int(dist_ok.sum()), int(ang_ok.sum())),
+            (int(area_pos.sum()), int(dist_pos.sum()), int(ang_pos.sum())))
+
+
+def rectified(cents: np.ndarray, areas: np.ndarray, design: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """The markers' centroids and areas taken back to the zenithal design view through the least-squares
+    affine map design -> image of the markers present (NaN rows absent); None for fewer than four markers or a
+    mirrored or degenerate fit (a printed sheet seen from above is never mirrored)."""
+    present = ~np.isnan(cents[:, 0])
+    if present.sum() < 4:
+        return None
+    src = np.column_stack([design[present], np.ones(present.sum())])
+    coef, *_ = np.linalg.lstsq(src, cents[present], rcond=None)
+    lin, shift = coef[:2].T, coef[2]
+    det = float(np.linalg.det(lin))
+    if det <= 1e-9 * float(np.abs(lin).max()) ** 2:
+        return None
+    back = (cents - shift) @ np.linalg.inv(lin).T
+    return back, areas / det
+
+
+def score_group(group: dict[int, int], regions: list[Region], profile: LandingProfile,
+                design: np.ndarray | None = None) -> Score:
+    """P(A) = tMR / tM (Eq. 5) with tM = 6, P(B) = mean of the area, distance and angle hit rates (Eq. 6).
+
+    With the design's zenithal centroids (image axes) given, a group of four or more markers also has its
+    relations read through its best-fitting affine view (``rectified``, with the tighter RECTIFIED_* limits),
+    and P(B) is the better of the two: Tables 4-6 describe the platform seen from straight above, and a
+    steep view (60 deg) halves the distances along its tilt, which the method's limits cannot absorb."""
     cents = np.full((6, 2), np.nan)
     areas = np.full(6, np.nan)
     for r, i in group.items():
         cents[r] = regions[i].centroid
         areas[r] = regions[i].area
-    area_obs, dist_obs, ang_obs = relation_values(cents, areas)
-    area_exp = np.asarray(profile.area_ratio)
-    dist_exp = np.asarray(profile.distance_ratio)
-    ang_exp = np.asarray(profile.angle_deg)
-    area_ok = np.abs(area_obs - area_exp) <= area_exp * profile.area_threshold
-    dist_ok = np.abs(dist_obs - dist_exp) <= dist_exp * profile.distance_threshold
-    ang_ok = np.abs(wrap_deg(ang_obs - ang_exp)) <= profile.angle_threshold_deg
-    area_pos, dist_pos, ang_pos = ~np.isnan(area_obs), ~np.isnan(dist_obs), ~np.isnan(ang_obs)
-    rates = [ok[pos].mean() for ok, pos in ((area_ok, area_pos), (dist_ok, dist_pos), (ang_ok, ang_pos)) if pos.any()]
-    p_b = float(np.mean(rates)) if rates else 0.0
+    p_b, satisfied, possible = _hit_rate(*relation_values(cents, areas), profile, profile.distance_threshold,
+                                         profile.angle_threshold_deg)
+    back = None if design is None else rectified(cents, areas, design)
+    if back is not None:
+        p_rect, sat_rect, pos_rect = _hit_rate(*relation_values(*back), profile, RECTIFIED_DISTANCE_THRESHOLD,
+                                               RECTIFIED_ANGLE_THRESHOLD_DEG)
+        if p_rect > p_b:
+            p_b, satisfied, possible = p_rect, sat_rect, pos_rect
     p_a = len(group) / 6.0
-    return Score(
-        score=p_a * p_b, p_a=p_a, p_b=p_b,
-        satisfied=(int(area_ok.sum()), int(dist_ok.sum()), int(ang_ok.sum())),
-        possible=(int(area_pos.sum()), int(dist_pos.sum()), int(ang_pos.sum())),
-    )
+    return Score(score=p_a * p_b, p_a=p_a, p_b=p_b, satisfied=satisfied, possible=possible)
 
 
 ANCHOR_PAIRS: tuple[tuple[int, int], ...] = ((0, 1), (1, 4), (4, 5), (2, 3), (3, 4), (0, 4), (2, 4), (1, 3), (0, 2))
@@ -148,14 +215,16 @@ def hypothesis_groups(ident: Identification, regions: list[Region], design_img: 
     takes its nearest candidate that fits. Only groups of four or more markers are kept.
 
     This extends EDSGA for frames where colour clutter gives most markers a better-D stray region than
-    the real one, so that G_B shares too few members with the platform for EDSGA to recover it.
+    the real one, so that G_B shares too few members with the platform for EDSGA to recover it. A region
+    may stand for any marker its colour admits (``Identification.any_label``), not only its own label.
     """
     cents = np.array([r.centroid for r in regions]) if regions else np.zeros((0, 2))
     areas = np.array([r.area for r in regions]) if regions else np.zeros(0)
-    cand = [np.array(c, int) for c in ident.candidates]
+    any_label = [ident.any_label(r) for r in range(6)]
+    cand = [np.array(c, int) for c in any_label]
     groups = []
     for r1, r2 in ANCHOR_PAIRS:
-        c1, c2 = ident.candidates[r1][:ANCHOR_CANDIDATES], ident.candidates[r2][:ANCHOR_CANDIDATES]
+        c1, c2 = any_label[r1][:ANCHOR_CANDIDATES], any_label[r2][:ANCHOR_CANDIDATES]
         if not c1 or not c2:
             continue
         d_vec = design_img[r2] - design_img[r1]
@@ -205,7 +274,8 @@ def recognise(regions: list[Region], profile: LandingProfile, geometry: Geometry
     region of its colour, so it is left out while that raises P_d."""
     ident = identify(regions, profile)
     group = edsga(ident, regions)
-    best = _prune(group, score_group(group, regions, profile), regions, profile)
+    design = None if geometry is None else geometry.centroids
+    best = _prune(group, score_group(group, regions, profile, design), regions, profile, design)
     if geometry is not None and not accepted(best[1], profile):
         seen = {tuple(sorted(group.items()))}
         for g in hypothesis_groups(ident, regions, geometry.centroids, geometry.areas, geometry.unit):
@@ -213,19 +283,19 @@ def recognise(regions: list[Region], profile: LandingProfile, geometry: Geometry
             if key in seen:
                 continue
             seen.add(key)
-            candidate = _prune(g, score_group(g, regions, profile), regions, profile)
+            candidate = _prune(g, score_group(g, regions, profile, design), regions, profile, design)
             if (accepted(candidate[1], profile), candidate[1].score) > (accepted(best[1], profile), best[1].score):
                 best = candidate
     return best[0], best[1], ident
 
 
 def _prune(group: dict[int, int], score: Score, regions: list[Region], profile: LandingProfile,
-           ) -> tuple[dict[int, int], Score]:
+           design: np.ndarray | None = None) -> tuple[dict[int, int], Score]:
     while len(group) > 2:
         trials = []
         for r in group:
             reduced = {k: v for k, v in group.items() if k != r}
-            trials.append((score_group(reduced, regions, profile), reduced))
+            trials.append((score_group(reduced, regions, profile, design), reduced))
         s, reduced = max(trials, key=lambda t: t[0].score)
         if s.score <= score.score:
             break

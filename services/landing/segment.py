@@ -33,7 +33,7 @@ NEUTRAL_CHROMA = 12
 
 
 NEUTRAL_CLASS = 7
-"""Table value of a near-neutral colour that no marker's test takes (the sheet's paper, in ``paper_share``)."""
+"""Table value of a near-neutral colour that no marker's test takes (the sheet's paper, in ``paper_counts``)."""
 
 
 def ab_lookup_table(profile: LandingProfile) -> np.ndarray:
@@ -70,7 +70,7 @@ class Region:
     mean_b: float
     hu: np.ndarray
     paper: float = 0.5
-    """Share of the pixels around the region that look like the white sheet (``paper_share``); 0.5 unknown."""
+    """Share of the pixels around the region that look like the white sheet (``paper_counts``); 0.5 unknown."""
 
 
 @dataclass
@@ -140,7 +140,8 @@ def paper_seeds(raw: np.ndarray, lab: np.ndarray, classes: np.ndarray) -> np.nda
     wanted[1:] = stats[1:, cv2.CC_STAT_AREA] >= MIN_SEED_PX
     fg = raw.view(bool)
     mean_l = np.bincount(labels[fg], lab[:, :, 0][fg], n) / np.maximum(stats[:, cv2.CC_STAT_AREA], 1)
-    keep = wanted & (paper_share(labels, wanted, raw, lab, classes, mean_l) >= SEED_PAPER_SHARE)
+    paper, ring = paper_counts(labels, raw, lab, classes, mean_l)
+    keep = wanted & ((paper >= SEED_PAPER_SHARE * ring) | (ring == 0))
     keep[0] = False
     return keep[labels].view(np.uint8)
 
@@ -182,7 +183,12 @@ def _regions(labels: np.ndarray, ids: np.ndarray, boxes: np.ndarray, lab: np.nda
              classes: np.ndarray, cast: tuple[int, int], origin: tuple[int, int], ceiling: int) -> list[Region]:
     """Features of the regions ``ids`` (boxes x, y, w, h) of ``labels`` from pixel sums per label, no
     per-region image work: area, centroid, orientation, mean a*, b*, log-Hu moments (those of ``cv2.moments``
-    of its mask); a region whose centroid lies on a larger region is left out (a marker's rim)."""
+    of its mask), paper share.
+
+    A region whose centroid lies on another region's pixel is one marker with it: a blurred or washed-out
+    marker's rim is classed as another colour (M around LEB and RE, REB around LE) and rings its core (or a
+    small core sits in a large washed ring). The two are merged: pixels together, the colour of the more
+    chromatic part (the marker's own ink)."""
     if not len(ids):
         return []
     n = int(labels.max()) + 1
@@ -190,38 +196,56 @@ def _regions(labels: np.ndarray, ids: np.ndarray, boxes: np.ndarray, lab: np.nda
     wanted[ids] = True
     ys, xs = np.nonzero(wanted[labels])
     rid = labels[ys, xs]
-    area = np.bincount(rid, minlength=n).astype(np.float64)
     x, y = xs.astype(np.float64), ys.astype(np.float64)
+    area0 = np.bincount(rid, minlength=n).astype(np.float64)
+    safe = np.maximum(area0, 1)
+    cx0, cy0 = np.bincount(rid, x, n) / safe, np.bincount(rid, y, n) / safe
+    mean_a = np.bincount(rid, lab[ys, xs, 1], n) / safe - 128.0 - cast[0]
+    mean_b = np.bincount(rid, lab[ys, xs, 2], n) / safe - 128.0 - cast[1]
+    paper_n, ring_n = paper_counts(labels, raw, lab, classes, np.bincount(rid, lab[ys, xs, 0], n) / safe)
+    h, w = labels.shape
+    on = labels[np.clip(cy0[ids].astype(int), 0, h - 1), np.clip(cx0[ids].astype(int), 0, w - 1)]
+    host = np.arange(n)
+    merged = wanted[on] & (on != ids) & (area0[ids] <= MERGE_AREA_RATIO * area0[on])
+    host[ids[merged]] = on[merged]
+    host = host[host]
+    colour_of = np.arange(n)  # the label whose mean colour a host takes
+    box = {int(i): (int(bx), int(by), int(bx + bw), int(by + bh)) for i, (bx, by, bw, bh) in zip(ids, boxes, strict=True)}
+    for i in ids[merged]:
+        j = int(host[i])
+        if j == i:
+            continue
+        if np.hypot(mean_a[i], mean_b[i]) > np.hypot(mean_a[colour_of[j]], mean_b[colour_of[j]]):
+            colour_of[j] = i
+        bi, bj = box[int(i)], box[j]
+        box[j] = (min(bi[0], bj[0]), min(bi[1], bj[1]), max(bi[2], bj[2]), max(bi[3], bj[3]))
+    rid = host[rid]
+    area = np.bincount(rid, minlength=n).astype(np.float64)
     safe = np.maximum(area, 1)
-    cx = np.bincount(rid, x, n) / safe
-    cy = np.bincount(rid, y, n) / safe
+    cx, cy = np.bincount(rid, x, n) / safe, np.bincount(rid, y, n) / safe
     dx, dy = x - cx[rid], y - cy[rid]
     dx2, dy2 = dx * dx, dy * dy
     mu = {(2, 0): dx2, (1, 1): dx * dy, (0, 2): dy2, (3, 0): dx2 * dx, (2, 1): dx2 * dy, (1, 2): dx * dy2, (0, 3): dy2 * dy}
     mu = {pq: np.bincount(rid, v, n) for pq, v in mu.items()}
-    a_sum = np.bincount(rid, lab[ys, xs, 1], n)
-    b_sum = np.bincount(rid, lab[ys, xs, 2], n)
     hu = _log_hu(area, mu)
-    paper = paper_share(labels, wanted, raw, lab, classes, np.bincount(rid, lab[ys, xs, 0], n) / safe)
     orient = -0.5 * np.degrees(np.arctan2(2 * mu[1, 1], mu[2, 0] - mu[0, 2]))
-    # a region whose centroid lies on a larger region's pixel is the blurred rim of a marker, classed as
-    # another colour (e.g. M around LEB and RE): it rings the marker and would lure EDSGA with a perfect position
-    h, w = labels.shape
-    on = labels[np.clip(cy[ids].astype(int), 0, h - 1), np.clip(cx[ids].astype(int), 0, w - 1)]
-    rim = (on != ids) & wanted[on] & (area[on] > area[ids]) & (area[on] <= ceiling)
+    paper_n, ring_n = np.bincount(host, paper_n, n), np.bincount(host, ring_n, n)
+    paper = np.where(ring_n > 0, paper_n / np.maximum(ring_n, 1), 0.5)
     ox, oy = origin
     return [
         Region(area=float(area[i]), centroid=(float(cx[i] + ox), float(cy[i] + oy)), orientation_deg=float(orient[i]),
-               bbox=(int(bx + ox), int(by + oy), int(bx + bw + ox), int(by + bh + oy)),
-               mean_a=float(a_sum[i] / area[i] - 128.0 - cast[0]), mean_b=float(b_sum[i] / area[i] - 128.0 - cast[1]),
-               hu=hu[i], paper=float(paper[i]))
-        for i, is_rim, (bx, by, bw, bh) in zip(ids, rim, boxes, strict=True) if not is_rim and area[i] <= ceiling
+               bbox=(box[i][0] + ox, box[i][1] + oy, box[i][2] + ox, box[i][3] + oy),
+               mean_a=float(mean_a[colour_of[i]]), mean_b=float(mean_b[colour_of[i]]), hu=hu[i], paper=float(paper[i]))
+        for i in (int(k) for k in ids) if host[i] == i and area[i] <= ceiling
     ]
 
 
+MERGE_AREA_RATIO = 4.0
+"""A ring merges into the region under its centroid only up to this many times that region's area (a large
+ground region around the sheet can have its centroid on a marker)."""
 PAPER_RING = 5
 PAPER_GAP = 3
-"""The ring around a region that ``paper_share`` reads: pixels within (PAPER_RING - 1) / 2 px of the region but
+"""The ring around a region that ``paper_counts`` reads: pixels within (PAPER_RING - 1) / 2 px of the region but
 farther than (PAPER_GAP - 1) / 2 px from any marker-colour pixel (its blurred rim is neither marker nor paper)."""
 _RING_KERNEL = cv2.getStructuringElement(cv2.MORPH_RECT, (PAPER_RING, PAPER_RING))
 _GAP_KERNEL = cv2.getStructuringElement(cv2.MORPH_RECT, (PAPER_GAP, PAPER_GAP))
@@ -229,21 +253,19 @@ PAPER_BRIGHTER = 12
 """8-bit L units (about 5 L*) by which paper outshines the region it surrounds."""
 
 
-def paper_share(labels: np.ndarray, wanted: np.ndarray, raw: np.ndarray, lab: np.ndarray, classes: np.ndarray,
-                mean_l: np.ndarray) -> np.ndarray:
-    """Per label, the share of its surrounding ring that looks like the platform's white sheet: near-neutral
-    (NEUTRAL_CLASS, after the cast) and brighter than the region itself. Every marker is printed on the sheet
-    with paper around it, lit as the marker is, so this holds in any light; clutter on the ground rarely has
-    it. 0.5 where a label has no ring pixel."""
+def paper_counts(labels: np.ndarray, raw: np.ndarray, lab: np.ndarray, classes: np.ndarray,
+                 mean_l: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per label, how many pixels of its surrounding ring look like the platform's white sheet (near-neutral,
+    NEUTRAL_CLASS after the cast, and brighter than the region itself), and how many the ring has. Every
+    marker is printed on the sheet with paper around it, lit as the marker is, so this holds in any light;
+    clutter on the ground rarely has it."""
     near = cv2.dilate(labels.astype(np.float32), _RING_KERNEL)
     rim = cv2.dilate(raw, _GAP_KERNEL)
     ring = np.flatnonzero((near > 0) & (rim == 0))
     owner = near.ravel()[ring].astype(np.int64)
     paper = (classes.ravel()[ring] == NEUTRAL_CLASS) & (lab[:, :, 0].ravel()[ring] > mean_l[owner] + PAPER_BRIGHTER)
-    n = len(wanted)
-    total = np.bincount(owner, minlength=n)
-    share = np.bincount(owner, paper, minlength=n) / np.maximum(total, 1)
-    return np.where(total > 0, share, 0.5)
+    n = len(mean_l)
+    return np.bincount(owner, paper, minlength=n), np.bincount(owner, minlength=n).astype(np.float64)
 
 
 def _log_hu(m00: np.ndarray, mu: dict[tuple[int, int], np.ndarray]) -> np.ndarray:
