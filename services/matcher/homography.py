@@ -86,12 +86,12 @@ def fit_dlt(template_xy: np.ndarray, image_px: np.ndarray) -> np.ndarray | None:
     n = len(template_xy)
     if n < 4:
         return None
-    cp, cq = template_xy.mean(axis=0), image_px.mean(axis=0)
+    cp, cq = template_xy.sum(axis=0) / n, image_px.sum(axis=0) / n
     p, q = template_xy - cp, image_px - cq
     if _spread(p) < 0.05:
         return None
-    sp_ = math.sqrt(2.0) / max(float(np.sqrt((p * p).sum(axis=1)).mean()), 1e-12)
-    sq = math.sqrt(2.0) / max(float(np.sqrt((q * q).sum(axis=1)).mean()), 1e-12)
+    sp_ = math.sqrt(2.0) * n / max(float(np.sqrt((p * p).sum(axis=1)).sum()), 1e-12)
+    sq = math.sqrt(2.0) * n / max(float(np.sqrt((q * q).sum(axis=1)).sum()), 1e-12)
     p, q = p * sp_, q * sq
     a = np.zeros((2 * n, 9))
     a[0::2, 0:2], a[0::2, 2] = p, 1.0
@@ -210,6 +210,7 @@ def guided_match(
     """
     spot_of = None
     unit = _origin_unit_px(h)
+    assigned = None  # the assignment under the current h, once made
     for _ in range(rounds):
         assigned = _assign(h, template_xy, spots_px, gate_units * unit)
         if assigned is None:
@@ -222,9 +223,10 @@ def guided_match(
         h_new = _trimmed_fit(template_xy[matched], spots_px[new[matched]], inlier_units * unit)
         if h_new is None:
             break
-        h = h_new
+        h, assigned = h_new, None
         unit = _origin_unit_px(h)
-    assigned = _assign(h, template_xy, spots_px, gate_units * unit)
+    if assigned is None:
+        assigned = _assign(h, template_xy, spots_px, gate_units * unit)
     if assigned is None or not np.any(assigned[0] >= 0):
         return None
     spot_of, residual = assigned

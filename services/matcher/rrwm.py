@@ -19,19 +19,21 @@ from scipy.optimize import linear_sum_assignment
 
 
 def sinkhorn(scores: np.ndarray, n_iter: int) -> np.ndarray:
-    """Alternate row and column normalisation of a non-negative (n1, n2) matrix.
+    """Alternate row and column normalisation of a positive (n1, n2) matrix.
 
-    The shorter side is normalised first, as pygmtools does. Rows and columns that are
-    entirely zero stay zero.
+    The shorter side is normalised first, as pygmtools does. (pygmtools adds a tiny
+    epsilon against empty rows; RRWM's inflated scores are exponentials, never zero,
+    so that step is left out: at 19 x 30 each saved ufunc call is a tenth of the loop.)
     """
     rows_first = scores.shape[0] <= scores.shape[1]
+    transposed = scores.T
     u = np.ones(scores.shape[0])
     w = np.ones(scores.shape[1])
     for k in range(n_iter):
         if (k % 2 == 0) == rows_first:
-            u = 1.0 / (scores @ w + 1e-300)
+            u = 1.0 / (scores @ w)
         else:
-            w = 1.0 / (scores.T @ u + 1e-300)
+            w = 1.0 / (transposed @ u)
     return u[:, None] * scores * w[None, :]
 
 
