@@ -267,7 +267,7 @@ class ClassicalSpotDetector:
         spacing = self._spacing(scale)
         if not scale.array_radius_px:
             return self._detect_full(crop_bgr, scale)
-        half = int(math.ceil(cfg.window_radii * scale.array_radius_px + 3 * spacing + 4))
+        half = int(math.ceil(cfg.window_radii * scale.array_radius_px + 2 * spacing + 4))
         if h * w <= cfg.coarse_area_ratio * (2 * half + 1) ** 2:
             return self._detect_full(crop_bgr, scale)
         # coarse: the array's cluster on a max-pooled image (pooling keeps an LED's peak, averaging would dim
@@ -342,10 +342,13 @@ class ClassicalSpotDetector:
         # LEDs are the most contrasted things around and mostly clip: those peaks weigh most
         # (the array's halo and its body raise the opening, so a clipped LED's top-hat may be modest)
         weight = np.where(value[ix[:, 1], ix[:, 0]] >= cfg.saturation, 1.0, cfg.unclipped_weight * np.minimum(strength / ref, 1.0) ** 2)
-        density = np.bincount(ix[:, 1] * w + ix[:, 0], weight, h * w).astype(np.float32).reshape(h, w)
+        # each peak's weighted count of peaks within a square of the array's reach, from an integral image
         reach = radius + spacing
-        side = 2 * int(math.ceil(reach)) + 1
-        density = cv2.boxFilter(density, -1, (side, side), normalize=False, borderType=cv2.BORDER_CONSTANT)[ix[:, 1], ix[:, 0]]
+        half = int(math.ceil(reach))
+        total = cv2.integral(np.bincount(ix[:, 1] * w + ix[:, 0], weight, h * w).reshape(h, w))
+        lo_x, hi_x = np.maximum(ix[:, 0] - half, 0), np.minimum(ix[:, 0] + half + 1, w)
+        lo_y, hi_y = np.maximum(ix[:, 1] - half, 0), np.minimum(ix[:, 1] + half + 1, h)
+        density = total[hi_y, hi_x] - total[lo_y, hi_x] - total[hi_y, lo_x] + total[lo_y, lo_x]
         if scale.expected_spots:
             density = np.minimum(density, scale.expected_spots + 4)
         px, py = scale.prior_xy or (w * factor / 2.0, h * factor / 2.0)
