@@ -7,6 +7,7 @@ areas are comparable with the template's (x right, y forward).
 
 from __future__ import annotations
 
+import statistics
 from dataclasses import dataclass
 
 import numpy as np
@@ -26,7 +27,7 @@ def median_pairwise_distance(points: np.ndarray) -> float:
 def median_nearest_distance(points: np.ndarray) -> float:
     d = np.linalg.norm(points[:, None] - points[None], axis=2)
     np.fill_diagonal(d, np.inf)
-    return float(np.median(d.min(axis=1)))
+    return statistics.median(d.min(axis=1).tolist())
 
 
 @dataclass(frozen=True)

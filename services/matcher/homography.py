@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import functools
 import math
+import statistics
 from dataclasses import dataclass
 
 import cv2
@@ -154,7 +155,7 @@ def _trimmed_fit(src: np.ndarray, dst: np.ndarray, inlier_px: float, rounds: int
         h = h_new
         d = apply(h, src) - dst
         r = np.sqrt((d * d).sum(axis=1))
-        new_keep = r <= max(inlier_px, 3.0 * float(np.median(r)))
+        new_keep = r <= max(inlier_px, 3.0 * statistics.median(r.tolist()))
         if np.array_equal(new_keep, keep) or new_keep.sum() < 4:
             break
         keep = new_keep

@@ -25,6 +25,7 @@ Our full method adds, each switchable in ``MatchConfig``:
 from __future__ import annotations
 
 import math
+import statistics
 import time
 from dataclasses import dataclass, field
 
@@ -378,7 +379,7 @@ _SYMMETRY_CACHE: dict[int, tuple[LedTemplate, list[hg.Symmetry]]] = {}
 def _inlier_tolerance(guided: list[hg.Guided]) -> float:
     """Four times the median residual over all hypotheses' matches, at least 1 px: one scale for comparing them."""
     r = np.concatenate([g.residual_px[g.spot_of >= 0] for g in guided])
-    return max(4.0 * float(np.median(r)), 1.0) if len(r) else 1.0
+    return max(4.0 * statistics.median(r.tolist()), 1.0) if len(r) else 1.0
 
 
 def _score(guided: hg.Guided, tolerance_px: float, config: MatchConfig, rotation: float | None) -> float:
@@ -463,7 +464,7 @@ def _declutter(
     np.fill_diagonal(d, np.inf)
     nearest = d.argmin(axis=1)
     gap = d[np.arange(len(points)), nearest]
-    typical = float(np.median(gap))
+    typical = statistics.median(gap.tolist())
     # a wrong range in the prior must not merge real LEDs: trust the prediction up to twice the typical gap
     radius = units * (min(unit_px, 2.0 * typical) if unit_px is not None else typical)
     w = np.ones(len(points)) if weights is None else np.maximum(np.asarray(weights, float), 1e-9)

@@ -60,18 +60,19 @@ def rrwm(
     n = n1 * n2
     if affinity.shape != (n, n):
         raise ValueError(f"affinity is {affinity.shape}, expected ({n}, {n}) for {n1} x {n2} nodes")
-    degree = np.asarray(affinity.sum(axis=1)).ravel()
+    degree = affinity @ np.ones(n)
     dmax = float(degree.max()) if n else 0.0
     if dmax <= 0.0:
         return np.zeros((n1, n2))
-    walk = affinity * (1.0 / (dmax + float(degree.min()) * 1e-5))
+    # the walk is K / (max degree); the scale is applied to K v rather than to a copy of K
+    walk_scale = 1.0 / (dmax + float(degree.min()) * 1e-5)
     v = (
         np.full(n, 1.0 / n)
         if x0 is None
         else np.asarray(x0, float).reshape(n) / max(float(np.sum(x0)), 1e-300)
     )
     for _ in range(max_iter):
-        w = walk @ v
+        w = (affinity @ v) * walk_scale
         total = w.sum()
         if total <= 0.0:
             break
