@@ -476,7 +476,17 @@ class ClassicalSpotDetector:
             starts = np.flatnonzero(np.r_[True, lab[1:] != lab[:-1]])
             seeds = lab[starts]
             pk = seed_peak[lab]
-            core = np.add.reduceat((smooth[ys, xs] >= 0.5 * pk).astype(np.int64), starts)
+            # the width at half maximum across the core's narrower axis (second moments; a disc of diameter
+            # D has variance D^2 / 16): a body light or a glare patch is wide every way, while an LED at an
+            # arm's end or beside a bright line is wide, if at all, only along it
+            core = (smooth[ys, xs] >= 0.5 * pk).astype(np.float64)
+            n_core = np.maximum(np.add.reduceat(core, starts), 1.0)
+            mx, my = np.add.reduceat(core * xs, starts) / n_core, np.add.reduceat(core * ys, starts) / n_core
+            vxx = np.add.reduceat(core * xs * xs, starts) / n_core - mx**2 + 1.0 / 12
+            vyy = np.add.reduceat(core * ys * ys, starts) / n_core - my**2 + 1.0 / 12
+            vxy = np.add.reduceat(core * xs * ys, starts) / n_core - mx * my
+            minor = 0.5 * (vxx + vyy) - np.sqrt(np.maximum(0.25 * (vxx - vyy) ** 2 + vxy**2, 0.0))
+            core_width = 4.0 * np.sqrt(np.maximum(minor, 0.0))
             weight = np.maximum(contrast[ys, xs].astype(np.float32) - cfg.centroid_level * pk, 0.0)
             total = np.add.reduceat(weight, starts)
             flat = total[np.searchsorted(starts, np.arange(len(lab)), side="right") - 1] <= 0
@@ -493,7 +503,7 @@ class ClassicalSpotDetector:
             ends = np.r_[starts[1:], len(lab)]
             pixels = np.column_stack([xs, ys]).astype(np.int32)
             for k, seed in enumerate(seeds):
-                if 2.0 * math.sqrt(float(core[k]) / math.pi) > max_extent:
+                if core_width[k] > max_extent:
                     continue  # wider at half maximum than an LED image: a body light or a glare patch
                 n = int(ends[k] - starts[k])
                 spots.append(
