@@ -32,6 +32,8 @@ from services.landing.segment import Segmentation, ab_lookup_table, marker_windo
 
 FIRST_LEVEL_LONG_SIDE = 640
 HALF_LEVEL_MIN_SIDE = 1280
+MIN_MARKERS_TO_STOP = 4
+"""A level's result ends the retry when it has this many markers; a three-marker result waits for the finest level."""
 MIN_FLOOR_PX = 8
 """The region floor of a reduced finest level (the method's 50 px scaled to it) is never below this."""
 MAX_PIXELS = 120_000_000
@@ -271,9 +273,11 @@ class LandingDetector:
             det = self._result(group, score, seg.regions, size, source)
             det.levels_tried = n
             det.regions = len(seg.regions)
-            if best is None or det.score > best.score:
+            if best is None or (det.recognized, det.score) > (best.recognized, best.score):
                 best = det
-            if det.recognized:
+            # three markers (the method's "half") at a coarse level may be three clutter regions: the finer
+            # level decides unless it finds nothing better
+            if det.recognized and len(group) > MIN_MARKERS_TO_STOP - 1:
                 return det
             if seg.raw_pixels == 0:  # no pixel of any marker colour: a larger level cannot find one either
                 break

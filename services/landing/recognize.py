@@ -40,7 +40,7 @@ class Identification:
 WASH_MIN = 0.25
 """The least chroma scale ``identify`` admits: a region down to a quarter of its marker's chroma, on its hue."""
 WASH_RADIUS_MIN = 0.35
-MIN_CHROMA = 5.0
+MIN_CHROMA = 8.0
 """A region this close to neutral (after the cast) is no marker's, however washed out."""
 
 
@@ -156,31 +156,48 @@ def _hit_rate(area_obs: np.ndarray, dist_obs: np.ndarray, ang_obs: np.ndarray, p
             (int(area_pos.sum()), int(dist_pos.sum()), int(ang_pos.sum())))
 
 
-def rectified(cents: np.ndarray, areas: np.ndarray, design: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
-    """The markers' centroids and areas taken back to the zenithal design view through the least-squares
-    affine map design -> image of the markers present (NaN rows absent); None for fewer than four markers or a
-    mirrored or degenerate fit (a printed sheet seen from above is never mirrored)."""
+def affine_view(cents: np.ndarray, design: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """The least-squares affine map (linear part, shift) design -> image of the markers present (NaN rows
+    absent); None for fewer than three markers or a mirrored or degenerate fit (a printed sheet seen from
+    above is never mirrored)."""
     present = ~np.isnan(cents[:, 0])
-    if present.sum() < 4:
+    if present.sum() < 3:
         return None
     src = np.column_stack([design[present], np.ones(present.sum())])
     coef, *_ = np.linalg.lstsq(src, cents[present], rcond=None)
     lin, shift = coef[:2].T, coef[2]
-    det = float(np.linalg.det(lin))
-    if det <= 1e-9 * float(np.abs(lin).max()) ** 2:
+    if np.linalg.det(lin) <= 1e-6 * float(np.abs(lin).max()) ** 2:
         return None
-    back = (cents - shift) @ np.linalg.inv(lin).T
-    return back, areas / det
+    return lin, shift
+
+
+AREA_SCALE_RANGE = (0.12, 2.5)
+"""A group's markers, by median, cover this share of the area its affine view predicts (blur, the opening and
+washing-out shrink small markers): beyond it the group's spread and its regions' sizes disagree."""
+
+
+def plausible_view(cents: np.ndarray, areas: np.ndarray, geometry: Geometry) -> tuple[np.ndarray, np.ndarray] | None:
+    """The group's affine view when the sheet could look like that: not mirrored, and marker areas of the
+    size its spread implies. Beyond the method, whose relations are all ratios (one group of specks over the
+    whole frame passes them)."""
+    view = affine_view(cents, geometry.centroids)
+    if view is None:
+        return None
+    det = float(np.linalg.det(view[0]))
+    present = ~np.isnan(areas)
+    share = float(np.median(areas[present] / (det * geometry.areas[present])))
+    return view if AREA_SCALE_RANGE[0] <= share <= AREA_SCALE_RANGE[1] else None
 
 
 def score_group(group: dict[int, int], regions: list[Region], profile: LandingProfile,
-                design: np.ndarray | None = None) -> Score:
+                geometry: Geometry | None = None) -> Score:
     """P(A) = tMR / tM (Eq. 5) with tM = 6, P(B) = mean of the area, distance and angle hit rates (Eq. 6).
 
-    With the design's zenithal centroids (image axes) given, a group of four or more markers also has its
-    relations read through its best-fitting affine view (``rectified``, with the tighter RECTIFIED_* limits),
-    and P(B) is the better of the two: Tables 4-6 describe the platform seen from straight above, and a
-    steep view (60 deg) halves the distances along its tilt, which the method's limits cannot absorb."""
+    With the platform's ``geometry``, a group of three or more markers must have a plausible view
+    (``plausible_view``, else P(B) = 0), and one of four or more also has its relations read through that
+    view, taken back to the zenithal design (with the tighter RECTIFIED_* limits); P(B) is the better of the
+    two: Tables 4-6 describe the platform seen from straight above, and a steep view (60 deg) halves the
+    distances along its tilt, which the method's limits cannot absorb."""
     cents = np.full((6, 2), np.nan)
     areas = np.full(6, np.nan)
     for r, i in group.items():
@@ -188,12 +205,17 @@ def score_group(group: dict[int, int], regions: list[Region], profile: LandingPr
         areas[r] = regions[i].area
     p_b, satisfied, possible = _hit_rate(*relation_values(cents, areas), profile, profile.distance_threshold,
                                          profile.angle_threshold_deg)
-    back = None if design is None else rectified(cents, areas, design)
-    if back is not None:
-        p_rect, sat_rect, pos_rect = _hit_rate(*relation_values(*back), profile, RECTIFIED_DISTANCE_THRESHOLD,
-                                               RECTIFIED_ANGLE_THRESHOLD_DEG)
-        if p_rect > p_b:
-            p_b, satisfied, possible = p_rect, sat_rect, pos_rect
+    if geometry is not None and len(group) >= 3:
+        view = plausible_view(cents, areas, geometry)
+        if view is None:
+            p_b = 0.0
+        elif len(group) >= 4:
+            lin, shift = view
+            back = (cents - shift) @ np.linalg.inv(lin).T
+            p_rect, sat_rect, pos_rect = _hit_rate(*relation_values(back, areas / np.linalg.det(lin)), profile,
+                                                   RECTIFIED_DISTANCE_THRESHOLD, RECTIFIED_ANGLE_THRESHOLD_DEG)
+            if p_rect > p_b:
+                p_b, satisfied, possible = p_rect, sat_rect, pos_rect
     p_a = len(group) / 6.0
     return Score(score=p_a * p_b, p_a=p_a, p_b=p_b, satisfied=satisfied, possible=possible)
 
@@ -274,8 +296,7 @@ def recognise(regions: list[Region], profile: LandingProfile, geometry: Geometry
     region of its colour, so it is left out while that raises P_d."""
     ident = identify(regions, profile)
     group = edsga(ident, regions)
-    design = None if geometry is None else geometry.centroids
-    best = _prune(group, score_group(group, regions, profile, design), regions, profile, design)
+    best = _prune(group, score_group(group, regions, profile, geometry), regions, profile, geometry)
     if geometry is not None and not accepted(best[1], profile):
         seen = {tuple(sorted(group.items()))}
         for g in hypothesis_groups(ident, regions, geometry.centroids, geometry.areas, geometry.unit):
@@ -283,19 +304,19 @@ def recognise(regions: list[Region], profile: LandingProfile, geometry: Geometry
             if key in seen:
                 continue
             seen.add(key)
-            candidate = _prune(g, score_group(g, regions, profile, design), regions, profile, design)
+            candidate = _prune(g, score_group(g, regions, profile, geometry), regions, profile, geometry)
             if (accepted(candidate[1], profile), candidate[1].score) > (accepted(best[1], profile), best[1].score):
                 best = candidate
     return best[0], best[1], ident
 
 
 def _prune(group: dict[int, int], score: Score, regions: list[Region], profile: LandingProfile,
-           design: np.ndarray | None = None) -> tuple[dict[int, int], Score]:
+           geometry: Geometry | None = None) -> tuple[dict[int, int], Score]:
     while len(group) > 2:
         trials = []
         for r in group:
             reduced = {k: v for k, v in group.items() if k != r}
-            trials.append((score_group(reduced, regions, profile, design), reduced))
+            trials.append((score_group(reduced, regions, profile, geometry), reduced))
         s, reduced = max(trials, key=lambda t: t[0].score)
         if s.score <= score.score:
             break
