@@ -6,7 +6,7 @@ import numpy as np
 from spot_scenes import draw_spot, make_scene
 
 from services.roi import RoiConfig, SegmenterDetector, SpotScale, extract_roi, register_detector
-from services.roi.spots import ClassicalSpotDetector, brightness
+from services.roi.spots import ClassicalSpotDetector, brightness, max_pool
 
 
 def _canvas(value: int = 50, size: tuple[int, int] = (120, 160), noise: float = 2.0, seed: int = 0) -> np.ndarray:
@@ -117,3 +117,71 @@ def test_a_clipped_row_of_merged_leds_is_split_and_a_body_light_is_not_an_led() 
     # the clipped bar holds one seed per spacing; none of the spots is the body light
     assert len(spots) >= 3
     assert all(min(np.hypot(s.x - x, s.y - y) for x, y in centres) < 0.8 for s in spots)
+
+
+def test_max_pool_keeps_each_blocks_maximum() -> None:
+    img = np.random.default_rng(4).integers(0, 256, (31, 44, 3), dtype=np.uint8)
+    pooled = max_pool(img, 3)
+    expected = img[:30, :42].reshape(10, 3, 14, 3, 3).max(axis=(1, 3))
+    assert pooled.shape == (10, 14, 3) and np.array_equal(pooled, expected)
+
+
+def _array_radius_px(scene) -> float:
+    return scene.template.extent_radius_m() * scene.frame.camera.fx / 40.0
+
+
+def test_hub_light_and_clipped_ground_beside_the_array_are_not_leds() -> None:
+    scene = make_scene(range_m=40.0, f=1800.0)
+    radius = _array_radius_px(scene)
+    cx, cy = scene.center_px
+    hub = (cx + 0.05 * radius, cy - 0.04 * radius)
+    beside = (cx + 1.3 * radius, cy + 0.2 * radius)  # inside the old 1.4-radii gate
+    for x, y in (hub, beside):
+        draw_spot(scene.image, x, y, 1.2, (255, 255, 255), 3.0)
+    roi = extract_roi(scene.frame, scene.prior, scene.template, image=scene.image)
+    assert roi.status == "ok" and len(roi.spots) == 19
+    assert min(np.hypot(s.x - hub[0], s.y - hub[1]) for s in roi.spots) > 3
+    assert min(np.hypot(s.x - beside[0], s.y - beside[1]) for s in roi.spots) > 3
+
+
+def test_a_dim_lamp_among_clipped_leds_is_dropped() -> None:
+    scene = make_scene(range_m=40.0, f=1800.0)
+    radius = _array_radius_px(scene)
+    # between two arms, half way out (the point of that circle farthest from every LED): a lamp that does not clip
+    ring = scene.center_px + 0.55 * radius * np.column_stack([np.cos(np.linspace(0, 2 * np.pi, 72)), np.sin(np.linspace(0, 2 * np.pi, 72))])
+    lamp = ring[np.argmax(np.linalg.norm(ring[:, None] - scene.leds_px[None], axis=2).min(axis=1))]
+    yy, xx = np.mgrid[0 : scene.image.shape[0], 0 : scene.image.shape[1]]
+    glow = 172.0 * np.exp(-((xx - lamp[0]) ** 2 + (yy - lamp[1]) ** 2) / (2 * 1.8**2))
+    scene.image[:] = np.clip(scene.image + glow[..., None], 0, 255).astype(np.uint8)
+    assert scene.image[int(lamp[1]), int(lamp[0])].max() < 240
+    prior_xy = (scene.center_px[0], scene.center_px[1])
+    scale = SpotScale(spacing_px=scene.template.min_spacing_units() * scene.template.unit_m * 1800.0 / 40.0,
+                      array_radius_px=radius, hub_radius_px=0.27 * radius, expected_spots=19, prior_xy=prior_xy)
+    lenient = ClassicalSpotDetector(clipped_array_fraction=2.0).detect(scene.image, scale)
+    assert min(np.hypot(s.x - lamp[0], s.y - lamp[1]) for s in lenient) < 1.0  # the lamp is a spot ...
+    spots = ClassicalSpotDetector().detect(scene.image, scale)
+    assert len(spots) == 19 and min(np.hypot(s.x - lamp[0], s.y - lamp[1]) for s in spots) > 3  # ... but no LED
+
+
+def test_an_led_at_an_arms_end_beside_a_bright_line_is_found() -> None:
+    img = _canvas(value=90, size=(60, 90))
+    img[:, 62:66] = 236  # a lane marking just past the arm's last LED
+    centres = [(30.0 + 7.0 * i, 30.0) for i in range(4)]
+    for x, y in centres:
+        draw_spot(img, x, y, 1.4, (255, 255, 255), 3.0)
+    spots = ClassicalSpotDetector().detect(img, SpotScale(spacing_px=7.0))
+    assert all(_nearest(spots, x, y) < 0.5 for x, y in centres)
+
+
+def test_coarse_search_prefers_the_clipped_array_to_denser_unclipped_texture() -> None:
+    scene = make_scene(range_m=25.0, f=2400.0, width=1400, height=1100, offset_px=(-300.0, 200.0), seed=5)
+    rng = np.random.default_rng(6)
+    # a patch of bright but unclipped texture (a car park) where the prior points
+    for _ in range(45):
+        x, y = rng.uniform(650, 800), rng.uniform(480, 620)
+        draw_spot(scene.image, x, y, 1.2, (140, 140, 150), 0.6)
+    roi = extract_roi(scene.frame, scene.prior, scene.template, image=scene.image, config=RoiConfig(prior_sigma_h_m=2.5))
+    assert (roi.roi[2] - roi.roi[0]) * (roi.roi[3] - roi.roi[1]) > 250_000
+    spots = np.array([[s.x, s.y] for s in roi.spots])
+    assert roi.status == "ok" and len(spots) == 19
+    assert np.linalg.norm(scene.leds_px[:, None] - spots[None], axis=2).min(axis=1).max() < 0.5
