@@ -64,7 +64,7 @@ def _hub_fraction(template: LedTemplate) -> float:
 
 def to_light_spot(spot: Spot, x0: int, y0: int) -> LightSpot:
     """Crop coordinates -> a full-image LightSpot (built without re-validating thousands of pixels)."""
-    pixels = spot.pixels + np.array([x0, y0], np.int32)
+    pixels = list(zip((spot.pixels[:, 0] + x0).tolist(), (spot.pixels[:, 1] + y0).tolist(), strict=True))
     return LightSpot.model_construct(
         x=spot.x + x0,
         y=spot.y + y0,
@@ -72,7 +72,7 @@ def to_light_spot(spot: Spot, x0: int, y0: int) -> LightSpot:
         peak=spot.peak,
         mean=spot.mean,
         bbox=(spot.bbox[0] + x0, spot.bbox[1] + y0, spot.bbox[2] + x0, spot.bbox[3] + y0),
-        pixels=list(map(tuple, pixels.tolist())),
+        pixels=pixels,
         score=spot.score,
     )
 
