@@ -110,9 +110,17 @@ def fit_dlt(template_xy: np.ndarray, image_px: np.ndarray) -> np.ndarray | None:
 
 
 def fit(
-    template_xy: np.ndarray, image_px: np.ndarray, *, ransac_px: float | None = None
+    template_xy: np.ndarray, image_px: np.ndarray, *, ransac_px: float | None = None, usac: bool = False
 ) -> tuple[np.ndarray | None, np.ndarray]:
-    """Homography template -> image from >= 4 pairs; with ``ransac_px`` robustly. Returns (H or None, inlier mask)."""
+    """Homography template -> image from >= 4 pairs; with ``ransac_px`` robustly. Returns (H or None, inlier mask).
+
+    ``usac``: OpenCV's USAC_FAST instead of the classic RANSAC, about four times cheaper at
+    19 points (the classic one ends in a Levenberg-Marquardt step). USAC keeps only samples
+    whose orientation the homography preserves, so it runs twice, on the pixels and on
+    up-coordinates (x, -y), and the larger consensus wins: like the classic RANSAC it can
+    return a mirrored homography (a first RRWM stage fooled by the mirror symmetry of edge
+    lengths), whose symmetric alternatives the caller then verifies.
+    """
     n = len(template_xy)
     none = np.zeros(n, dtype=bool)
     if n < 4 or spread_ratio(template_xy) < 0.05:
@@ -122,6 +130,15 @@ def fit(
     if ransac_px is None:
         h, _ = cv2.findHomography(src, dst, 0)
         mask = np.ones(n, dtype=bool)
+    elif usac:
+        h, mask = None, none
+        for flip in (_UP_TO_PX, None):
+            target = dst if flip is None else dst * _FLIP_Y
+            h_try, m = cv2.findHomography(src, target, cv2.USAC_FAST, ransac_px, maxIters=500, confidence=0.999)
+            if h_try is not None and m is not None and int(m.sum()) > int(mask.sum()):
+                h, mask = (h_try if flip is None else flip @ h_try), m.ravel().astype(bool)
+        if h is None or mask.sum() < 4 or spread_ratio(template_xy[mask]) < 0.05:
+            return None, none
     else:
         h, m = cv2.findHomography(src, dst, cv2.RANSAC, ransac_px, maxIters=500, confidence=0.999)
         mask = m.ravel().astype(bool) if m is not None else none
@@ -131,6 +148,10 @@ def fit(
     if not well_conditioned(h):
         return None, none
     return h / h[2, 2], mask
+
+
+_FLIP_Y = np.array([1.0, -1.0])
+_UP_TO_PX = np.diag([1.0, -1.0, 1.0])
 
 
 @dataclass

@@ -86,6 +86,9 @@ class MatchConfig:
     At 1e-3 the Hungarian result has settled (same accuracy on the tuning seeds) after ~half the iterations."""
     ransac_units: float = 0.35
     """RANSAC reprojection threshold, in image lengths of one template unit."""
+    usac: bool = True
+    """OpenCV's USAC_FAST for the RANSAC steps (half the cost, ``homography.fit``); the paper's
+    configurations use the classic RANSAC."""
     gate_units: float = 0.4
     """Guided matching gate, in (foreshortened) image lengths of one template unit."""
     min_spots: int = 4
@@ -112,6 +115,7 @@ class MatchConfig:
             nearest_scale=False,
             declutter_units=0.0,
             rrwm_tol=1e-6,
+            usac=False,
         )
 
     @property
@@ -254,6 +258,7 @@ def match_points(
             ransac_px,
             refill=not config.refine,
             gate_units=config.gate_units,
+            usac=config.usac,
         )
         ms["ransac"] = _lap(t4)
 
@@ -312,7 +317,7 @@ def _verify_symmetries(
 ) -> tuple[_Hypothesis | None, float]:
     """Score each symmetric alternative of the first-stage homography; the best and its posterior probability."""
     matched = spot_of >= 0
-    h1, _ = hg.fit(txy[matched], spots_px[spot_of[matched]], ransac_px=ransac_px)
+    h1, _ = hg.fit(txy[matched], spots_px[spot_of[matched]], ransac_px=ransac_px, usac=config.usac)
     if h1 is None:
         return None, 0.0
     found: list[hg.Guided] = []
@@ -409,10 +414,11 @@ def _ransac_filter(
     *,
     refill: bool,
     gate_units: float,
+    usac: bool,
 ) -> tuple[np.ndarray, np.ndarray | None]:
     """Drop matches off the RANSAC homography; with ``refill`` give their nodes the nearest free spot in the gate."""
     matched = np.flatnonzero(spot_of >= 0)
-    h, inl = hg.fit(txy[matched], spots_px[spot_of[matched]], ransac_px=ransac_px)
+    h, inl = hg.fit(txy[matched], spots_px[spot_of[matched]], ransac_px=ransac_px, usac=usac)
     if h is None:
         return spot_of, None
     out = spot_of.copy()
