@@ -24,10 +24,16 @@ def median_pairwise_distance(points: np.ndarray) -> float:
     return float(np.median(d[np.triu_indices(len(points), 1)]))
 
 
+def _squared_distances(points: np.ndarray) -> np.ndarray:
+    """(n, n) squared distances, inf on the diagonal."""
+    diff = points[:, None] - points[None]
+    d2 = (diff * diff).sum(axis=2)
+    np.fill_diagonal(d2, np.inf)
+    return d2
+
+
 def median_nearest_distance(points: np.ndarray) -> float:
-    d = np.linalg.norm(points[:, None] - points[None], axis=2)
-    np.fill_diagonal(d, np.inf)
-    return statistics.median(d.min(axis=1).tolist())
+    return statistics.median(np.sqrt(_squared_distances(points).min(axis=1)).tolist())
 
 
 @dataclass(frozen=True)
@@ -73,9 +79,7 @@ def graph_edges(points: np.ndarray, neighbours: int | None) -> tuple[np.ndarray,
     n = len(points)
     if neighbours is None or neighbours >= n - 1:
         return np.nonzero(~np.eye(n, dtype=bool))
-    d = np.linalg.norm(points[:, None] - points[None], axis=2)
-    np.fill_diagonal(d, np.inf)
-    nearest = np.argpartition(d, neighbours, axis=1)[:, :neighbours]
+    nearest = np.argpartition(_squared_distances(points), neighbours, axis=1)[:, :neighbours]
     adj = np.zeros((n, n), dtype=bool)
     adj[np.repeat(np.arange(n), neighbours), nearest.ravel()] = True
     return np.nonzero(adj | adj.T)
@@ -148,19 +152,19 @@ def pairwise_affinity(
     oe = Edges.of(observed, params.neighbours)
     e, f, z = _length_pairs(te.length, oe.length, params)
     if params.rotation is not None:
-        dth = wrap_angle(oe.angle[f] - te.angle[e] - params.rotation)
-        keep = np.abs(dth) <= params.rotation_max
+        dth = wrap_angle(oe.angle[f] - (te.angle + params.rotation)[e])
+        keep = np.flatnonzero(np.abs(dth) <= params.rotation_max)
         e, f, z, dth = e[keep], f[keep], z[keep], dth[keep]
-        vals = np.exp(-(z**2) - 0.5 * (dth / params.rotation_sigma) ** 2)
+        vals = np.exp(-(z * z) - (0.5 / params.rotation_sigma**2) * (dth * dth))
     else:
-        vals = np.exp(-(z**2))
+        vals = np.exp(-(z * z))
     rows = te.src[e] * m + oe.src[f]
     cols = te.dst[e] * m + oe.dst[f]
     # a stable sort of small integers is a radix sort
     order = np.argsort(rows.astype(np.int16) if n * m <= np.iinfo(np.int16).max else rows, kind="stable")
-    indptr = np.zeros(n * m + 1, dtype=np.int64)
+    indptr = np.zeros(n * m + 1, dtype=np.int32)
     np.cumsum(np.bincount(rows, minlength=n * m), out=indptr[1:])
-    return sp.csr_matrix((vals[order], cols[order], indptr), shape=(n * m, n * m))
+    return sp.csr_matrix((vals[order], cols[order].astype(np.int32), indptr), shape=(n * m, n * m))
 
 
 def restrict_candidates(affinity: sp.csr_matrix, allowed: np.ndarray, penalty: float) -> sp.csr_matrix:

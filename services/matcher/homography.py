@@ -197,8 +197,7 @@ def _assign(
     rows = np.arange(len(template_xy))
     best = d2[rows, nearest]
     inside = best <= gate_px * gate_px
-    chosen = nearest[inside]
-    if len(np.unique(chosen)) == len(chosen):
+    if np.bincount(nearest[inside], minlength=1).max() <= 1:
         # every node's nearest spot is its own: that is the optimal assignment
         out = np.where(inside, nearest, -1)
     else:
