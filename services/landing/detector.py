@@ -16,7 +16,7 @@ from __future__ import annotations
 import math
 import struct
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import cv2
@@ -28,7 +28,15 @@ from schemas.messages import LandingMarker
 from schemas.results import LandingMarkerResult, LandingResultLine
 from services.landing.profile import image_axes, load_profile
 from services.landing.recognize import Geometry, Score, accepted, recognise
-from services.landing.segment import Segmentation, ab_lookup_table, marker_windows, segment, segment_windows
+from services.landing.segment import (
+    Segmentation,
+    SheetCheck,
+    ab_lookup_table,
+    marker_windows,
+    segment,
+    segment_windows,
+    sheet_points,
+)
 
 FIRST_LEVEL_LONG_SIDE = 640
 HALF_LEVEL_MIN_SIDE = 1280
@@ -234,6 +242,7 @@ class LandingDetector:
         self.camera = camera
         self._design_img = image_axes(self.platform.centroids_mm())
         self.geometry = Geometry(self._design_img, self.platform.areas_mm2(), self.platform.unit_a_mm)
+        self._sheet_points = sheet_points(self.platform)
 
     def detect(self, image: np.ndarray | bytes, camera: CameraIntrinsics | None = None) -> LandingDetection:
         """Never raises for bad image content: unusable input gives ``recognized: False`` with ``error`` set."""
@@ -269,7 +278,8 @@ class LandingDetector:
             else:
                 seg = segment_windows(img, windows, self.profile, self.table, lower.cast, min_area=floor)
             lower = seg
-            group, score, _ = recognise(seg.regions, self.profile, self.geometry)
+            geometry = replace(self.geometry, sheet=SheetCheck(img, seg.cast, self._sheet_points))
+            group, score, _ = recognise(seg.regions, self.profile, geometry)
             det = self._result(group, score, seg.regions, size, source)
             det.levels_tried = n
             det.regions = len(seg.regions)

@@ -9,7 +9,7 @@ import numpy as np
 
 from schemas.landing_platform import MARKER_CODES, LandingProfile
 from services.landing.profile import relation_values, wrap_deg
-from services.landing.segment import Region
+from services.landing.segment import Region, SheetCheck
 
 MAX_ALTERNATIVES = 16
 """Candidates per marker that EDSGA permutes (best D first); bounds the search on cluttered frames."""
@@ -176,17 +176,28 @@ AREA_SCALE_RANGE = (0.12, 2.5)
 washing-out shrink small markers): beyond it the group's spread and its regions' sizes disagree."""
 
 
-def plausible_view(cents: np.ndarray, areas: np.ndarray, geometry: Geometry) -> tuple[np.ndarray, np.ndarray] | None:
-    """The group's affine view when the sheet could look like that: not mirrored, and marker areas of the
-    size its spread implies. Beyond the method, whose relations are all ratios (one group of specks over the
-    whole frame passes them)."""
+MIN_SHEET_SHARE = 0.6
+"""Share of the bare-paper points of a group's view that must look like paper (``SheetCheck``)."""
+
+
+def plausible_view(cents: np.ndarray, areas: np.ndarray, lightness: float, geometry: Geometry,
+                   ) -> tuple[np.ndarray, np.ndarray] | None:
+    """The group's affine view when the sheet could look like that: not mirrored, marker areas of the
+    size its spread implies, and (with ``geometry.sheet``) paper where the view puts the bare sheet. Beyond
+    the method, whose relations are all ratios (one group of specks over the whole frame passes them)."""
     view = affine_view(cents, geometry.centroids)
     if view is None:
         return None
     det = float(np.linalg.det(view[0]))
     present = ~np.isnan(areas)
     share = float(np.median(areas[present] / (det * geometry.areas[present])))
-    return view if AREA_SCALE_RANGE[0] <= share <= AREA_SCALE_RANGE[1] else None
+    if not AREA_SCALE_RANGE[0] <= share <= AREA_SCALE_RANGE[1]:
+        return None
+    if geometry.sheet is not None:
+        paper = geometry.sheet.share(*view, lightness)
+        if paper is not None and paper < MIN_SHEET_SHARE:
+            return None
+    return view
 
 
 def score_group(group: dict[int, int], regions: list[Region], profile: LandingProfile,
@@ -206,7 +217,7 @@ def score_group(group: dict[int, int], regions: list[Region], profile: LandingPr
     p_b, satisfied, possible = _hit_rate(*relation_values(cents, areas), profile, profile.distance_threshold,
                                          profile.angle_threshold_deg)
     if geometry is not None and len(group) >= 3:
-        view = plausible_view(cents, areas, geometry)
+        view = plausible_view(cents, areas, float(np.median([regions[i].lightness for i in group.values()])), geometry)
         if view is None:
             p_b = 0.0
         elif len(group) >= 4:
@@ -287,6 +298,8 @@ class Geometry:
     centroids: np.ndarray
     areas: np.ndarray
     unit: float
+    sheet: SheetCheck | None = None
+    """The level's image, to look for the sheet's paper around a group."""
 
 
 def recognise(regions: list[Region], profile: LandingProfile, geometry: Geometry | None = None,

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from schemas.landing_platform import LandingProfile
+from schemas.landing_platform import LandingPlatform, LandingProfile
 from services.landing.profile import signed_log
 
 OPENING_KERNEL = cv2.getStructuringElement(cv2.MORPH_RECT, (3, 3))
@@ -71,6 +71,8 @@ class Region:
     hu: np.ndarray
     paper: float = 0.5
     """Share of the pixels around the region that look like the white sheet (``paper_counts``); 0.5 unknown."""
+    lightness: float = 0.0
+    """Mean 8-bit L of the region's pixels."""
 
 
 @dataclass
@@ -202,7 +204,8 @@ def _regions(labels: np.ndarray, ids: np.ndarray, boxes: np.ndarray, lab: np.nda
     cx0, cy0 = np.bincount(rid, x, n) / safe, np.bincount(rid, y, n) / safe
     mean_a = np.bincount(rid, lab[ys, xs, 1], n) / safe - 128.0 - cast[0]
     mean_b = np.bincount(rid, lab[ys, xs, 2], n) / safe - 128.0 - cast[1]
-    paper_n, ring_n = paper_counts(labels, raw, lab, classes, np.bincount(rid, lab[ys, xs, 0], n) / safe)
+    l_sum0 = np.bincount(rid, lab[ys, xs, 0], n)
+    paper_n, ring_n = paper_counts(labels, raw, lab, classes, l_sum0 / safe)
     h, w = labels.shape
     on = labels[np.clip(cy0[ids].astype(int), 0, h - 1), np.clip(cx0[ids].astype(int), 0, w - 1)]
     host = np.arange(n)
@@ -230,12 +233,14 @@ def _regions(labels: np.ndarray, ids: np.ndarray, boxes: np.ndarray, lab: np.nda
     hu = _log_hu(area, mu)
     orient = -0.5 * np.degrees(np.arctan2(2 * mu[1, 1], mu[2, 0] - mu[0, 2]))
     paper_n, ring_n = np.bincount(host, paper_n, n), np.bincount(host, ring_n, n)
+    lightness = np.bincount(host, l_sum0, n) / safe
     paper = np.where(ring_n > 0, paper_n / np.maximum(ring_n, 1), 0.5)
     ox, oy = origin
     return [
         Region(area=float(area[i]), centroid=(float(cx[i] + ox), float(cy[i] + oy)), orientation_deg=float(orient[i]),
                bbox=(box[i][0] + ox, box[i][1] + oy, box[i][2] + ox, box[i][3] + oy),
-               mean_a=float(mean_a[colour_of[i]]), mean_b=float(mean_b[colour_of[i]]), hu=hu[i], paper=float(paper[i]))
+               mean_a=float(mean_a[colour_of[i]]), mean_b=float(mean_b[colour_of[i]]), hu=hu[i], paper=float(paper[i]),
+               lightness=float(lightness[i]))
         for i in (int(k) for k in ids) if host[i] == i and area[i] <= ceiling
     ]
 
@@ -363,3 +368,49 @@ def segment_windows(bgr: np.ndarray, windows: list[tuple[int, int, int, int]], p
     if len(regions) > max_regions:
         regions = sorted(regions, key=lambda r: -r.area)[:max_regions]
     return Segmentation(mask, raw_pixels, regions, raw, cast)
+
+
+SHEET_GRID_MM = 30.0
+SHEET_MARGIN_MM = 10.0
+"""``SheetCheck`` samples the sheet on this grid, away from the markers by this margin (blur, misfit)."""
+
+
+def sheet_points(platform: LandingPlatform) -> np.ndarray:
+    """Points of the bare paper of the sheet, in zenithal image axes (mm, y down)."""
+    half_w, half_h = platform.sheet_mm[0] / 2, platform.sheet_mm[1] / 2
+    xs = np.arange(-half_w + SHEET_GRID_MM / 2, half_w, SHEET_GRID_MM)
+    ys = np.arange(-half_h + SHEET_GRID_MM / 2, half_h, SHEET_GRID_MM)
+    pts = np.array([(x, y) for y in ys for x in xs])
+    clear = np.ones(len(pts), bool)
+    for m in platform.markers:
+        contour = m.polygon().astype(np.float32).reshape(-1, 1, 2)
+        clear &= np.array([cv2.pointPolygonTest(contour, (float(x), float(y)), True) < -SHEET_MARGIN_MM for x, y in pts])
+    return pts[clear] * np.array([1.0, -1.0])
+
+
+class SheetCheck:
+    """Whether the paper of a hypothesised sheet is there: the bare-paper points of the design, taken into the
+    level's image by a group's affine view, should mostly be near-neutral (after the cast) and brighter than
+    the group's markers. Shadow and glare keep paper neutral; clutter groups put the points on the ground."""
+
+    def __init__(self, bgr: np.ndarray, cast: tuple[int, int], points: np.ndarray) -> None:
+        self.bgr, self.cast, self.points = bgr, cast, points
+
+    def share(self, lin: np.ndarray, shift: np.ndarray, lightness: float) -> float | None:
+        """Share of the in-view points that look like paper; None when fewer than MIN_SHEET_POINTS are in view."""
+        h, w = self.bgr.shape[:2]
+        px = np.rint(self.points @ lin.T + shift).astype(np.int64)
+        inside = (px[:, 0] >= 0) & (px[:, 0] < w) & (px[:, 1] >= 0) & (px[:, 1] < h)
+        if inside.sum() < MIN_SHEET_POINTS:
+            return None
+        lab = cv2.cvtColor(self.bgr[px[inside, 1], px[inside, 0]].reshape(-1, 1, 3), cv2.COLOR_BGR2Lab).reshape(-1, 3)
+        lab = lab.astype(np.int16)
+        paper = ((np.abs(lab[:, 1] - 128 - self.cast[0]) < PAPER_CHROMA) & (np.abs(lab[:, 2] - 128 - self.cast[1]) < PAPER_CHROMA)
+                 & (lab[:, 0] > lightness + SHEET_BRIGHTER))
+        return float(paper.mean())
+
+
+MIN_SHEET_POINTS = 8
+SHEET_BRIGHTER = 25
+"""8-bit L units (about 10 L*) by which the paper outshines the median of a group's markers (the lightest,
+LE and REB, print at L* 80-82 against the paper's 95-100)."""
