@@ -185,3 +185,10 @@ def test_coarse_search_prefers_the_clipped_array_to_denser_unclipped_texture() -
     spots = np.array([[s.x, s.y] for s in roi.spots])
     assert roi.status == "ok" and len(spots) == 19
     assert np.linalg.norm(scene.leds_px[:, None] - spots[None], axis=2).min(axis=1).max() < 0.5
+
+
+def test_a_sliver_of_an_roi_at_the_image_edge_gives_no_spots_and_no_error() -> None:
+    rng = np.random.default_rng(7)
+    scale = SpotScale(spacing_px=2.0, array_radius_px=11.0, expected_spots=19, prior_xy=(0.0, 0.0), prior_sigma_px=(5.0, 5.0))
+    for shape in ((1, 1, 3), (1, 5000, 3), (2, 3000, 3), (4000, 2, 3)):
+        assert ClassicalSpotDetector().detect(rng.integers(0, 256, shape, dtype=np.uint8), scale) == []

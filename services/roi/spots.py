@@ -260,19 +260,17 @@ class ClassicalSpotDetector:
         self.config = config or ClassicalConfig(**options)
 
     def detect(self, crop_bgr: np.ndarray, scale: SpotScale) -> list[Spot]:
-        if crop_bgr.size == 0:
-            return []
         h, w = crop_bgr.shape[:2]
+        if min(h, w) < 3:
+            return []  # a sliver of an ROI at the image's edge holds no LED image
         cfg = self.config
         spacing = self._spacing(scale)
-        if not scale.array_radius_px:
-            return self._detect_full(crop_bgr, scale)
-        half = int(math.ceil(cfg.window_radii * scale.array_radius_px + 2 * spacing + 4))
-        if h * w <= cfg.coarse_area_ratio * (2 * half + 1) ** 2:
+        factor = max(2, int(round(spacing / cfg.coarse_spacing_px)))
+        half = int(math.ceil(cfg.window_radii * (scale.array_radius_px or 0.0) + 2 * spacing + 4))
+        if not scale.array_radius_px or h * w <= cfg.coarse_area_ratio * (2 * half + 1) ** 2 or min(h, w) < 3 * factor:
             return self._detect_full(crop_bgr, scale)
         # coarse: the array's cluster on a max-pooled image (pooling keeps an LED's peak, averaging would dim
         # the small ones), then the full detector only in a window around each candidate, best first
-        factor = max(2, int(round(spacing / cfg.coarse_spacing_px)))
         small = max_pool(crop_bgr, factor)
         best: list[Spot] = []
         best_key = -math.inf
