@@ -242,7 +242,11 @@ def test_vote_outvotes_symbol_errors_and_flags_outliers() -> None:
     assert vote(unverified, ConsensusConfig(min_agree=3)).reason == (
         "0 agreeing photo(s) accepted by the decoder, 1 needed (and no telemetry to check the position)"
     )
-    assert vote(unverified, ConsensusConfig(min_agree=3), telemetry=(114.35, 30.52, 72.0)).confirmed
+    # telemetry places the code, but photo 4's contrary reading leaves too thin a vote to go without the decoder
+    assert "or every symbol at 0.75 of its vote: symbol 3 has 0.67" in (
+        vote(unverified, ConsensusConfig(min_agree=3), telemetry=(114.35, 30.52, 72.0)).reason or ""
+    )
+    assert vote(unverified[:4], ConsensusConfig(min_agree=3), telemetry=(114.35, 30.52, 72.0)).confirmed
     # two photos showing the same code in another code cycle: outvoted by position
     far = [PhotoVote(5 + i, "g", seq, 0.6, accepted=True, lon=114.3501, lat=30.52, h=70.0) for i in range(2)]
     result = vote(photos[:3] + far, ConsensusConfig(min_agree=3))
@@ -269,6 +273,19 @@ def test_vote_counts_only_symbols_a_photo_read_and_checks_the_telemetry() -> Non
     far = vote(accepted, config, telemetry=(lon, lat, h + 41.0))
     assert not far.confirmed and "the telemetry's" in (far.reason or "") and "41.0 m below" in (far.reason or "")
     assert vote(accepted, config, telemetry=(lon, lat, h + 5.0)).confirmed
+
+
+def test_a_photo_agrees_despite_symbols_it_doubted_itself() -> None:
+    lon, lat, h = 114.35, 30.52, 70.0
+    seq = encode_position(lon, lat, h)
+    off = "".join(str((int(c) + 1) % 4) if i in (4, 9, 13) else c for i, c in enumerate(seq))
+    right = [PhotoVote(i, f"r{i}", seq, 1.0, accepted=True, lon=lon, lat=lat, h=h) for i in range(2)]
+    doubted = tuple(0.5 if i in (4, 9, 13) else 0.95 for i in range(19))
+    unsure = PhotoVote(7, "u", off, 0.2, doubted, lon=lon, lat=lat, h=h)
+    sure = PhotoVote(8, "s", off, 0.2, tuple(0.9 if i == 9 else c for i, c in enumerate(doubted)), lon=lon, lat=lat, h=h)
+    result = vote([*right, unsure, sure], ConsensusConfig())
+    assert result.confirmed and result.sequence == seq and set(result.inliers) == {0, 1, 7}
+    assert result.outliers == {8: "3 symbols differ (at 4,9,13)"}
 
 
 def test_a_hidden_leds_filled_digit_is_no_reading(tmp_path: Path) -> None:

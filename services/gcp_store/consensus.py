@@ -35,9 +35,13 @@ class ConsensusConfig:
     """k: photos that must read each symbol's voted value (and agree with the voted code) to confirm."""
     check_digit_fills: bool = True
     """One symbol the photos leave undecided may be set by the check digit (the others being decided)."""
-    max_differing_symbols: int = 3
-    """A photo this many symbols off the voted code still agrees (its pixel observation is kept): a few
-    misread colours, where the codes of two control points differ in about 14 of the 19 symbols."""
+    max_differing_symbols: int = 1
+    """A photo this many symbols off the voted code still agrees (its pixel observation is kept)."""
+    max_doubtful_symbols: int = 3
+    """... or this many, where the photo itself doubted each of them (confidence below ``doubtful_confidence``):
+    a few colours it flagged as unclear, where the codes of two control points differ in about 14 of 19."""
+    doubtful_confidence: float = 0.8
+    """The colour stage's own threshold: a symbol below it keeps the decoder from accepting the photo."""
     min_agree_share: float = 0.5
     """Share of the group's photo weight the agreeing photos must carry."""
     min_symbol_share: float = 0.6
@@ -45,6 +49,10 @@ class ConsensusConfig:
     min_accepted: int = 1
     """Agreeing photos the decoder itself accepted (check digit + projection verification); with
     fewer, the vote must pass its check digit unaided and agree with the telemetry."""
+    unverified_symbol_share: float = 0.75
+    """Without a decoder-accepted photo, every symbol's winning value must carry this share of its vote:
+    two photos with the same colour confusion can pass the check digit together (a confusion that
+    shifts two symbols by 2 keeps the sum mod 4), where the decoder's confidence gates refused them."""
     position_tolerance_m: float = 0.05
     """Photos with the voted code whose position differs by more took another code cycle."""
     telemetry_horizontal_m: float = 15.0
@@ -63,7 +71,7 @@ class ConsensusConfig:
     def __post_init__(self) -> None:
         if self.min_agree < 1:
             raise ValueError(f"min_agree must be at least 1, got {self.min_agree}")
-        for name in ("min_agree_share", "min_symbol_share"):
+        for name in ("min_agree_share", "min_symbol_share", "unverified_symbol_share"):
             v = getattr(self, name)
             if not 0.0 <= v <= 1.0:
                 raise ValueError(f"{name} must lie in 0..1, got {v}")
@@ -135,10 +143,11 @@ def vote(
     if not usable:
         return Consensus(None, False, "no photo with a full sequence", outliers=outliers)
 
+    confidences = {p.obs_id: _confidences(p, n_sym) for p in usable}
     tally = [[0.0] * 4 for _ in range(n_sym)]
     readers = [[0] * 4 for _ in range(n_sym)]
     for p in usable:
-        for i, (c, conf) in enumerate(zip(p.sequence, _confidences(p, n_sym), strict=True)):
+        for i, (c, conf) in enumerate(zip(p.sequence, confidences[p.obs_id], strict=True)):
             if conf > 0.0:
                 v = ord(c) - 48
                 tally[i][v] += p.weight * conf
@@ -168,7 +177,10 @@ def vote(
     agreeing: list[PhotoVote] = []
     for p in usable:
         diff = [i for i, (a, b) in enumerate(zip(p.sequence, sequence, strict=True)) if a != b]
-        if len(diff) > config.max_differing_symbols:
+        doubted = len(diff) <= config.max_doubtful_symbols and all(
+            confidences[p.obs_id][i] < config.doubtful_confidence for i in diff
+        )
+        if len(diff) > config.max_differing_symbols and not doubted:
             outliers[p.obs_id] = f"{len(diff)} symbols differ (at {','.join(map(str, diff))})"
         else:
             agreeing.append(p)
@@ -201,10 +213,14 @@ def vote(
         reason = f"{len(inliers)} of {len(usable)} photo(s) agree, {config.min_agree} needed"
     elif agree_weight < config.min_agree_share * total_weight:
         reason = f"agreeing photos carry {agree_weight / total_weight:.2f} of the weight"
-    elif n_accepted < config.min_accepted and (filled is not None or off is None):
+    elif n_accepted < config.min_accepted and (
+        filled is not None or off is None or min(shares) < config.unverified_symbol_share
+    ):
+        i = min(range(n_sym), key=shares.__getitem__)
         why = (
             f"symbol {filled} was set by the check digit, which then checks nothing" if filled is not None
-            else "and no telemetry to check the position"
+            else "and no telemetry to check the position" if off is None
+            else f"or every symbol at {config.unverified_symbol_share:.2f} of its vote: symbol {i} has {shares[i]:.2f}"
         )
         reason = f"{n_accepted} agreeing photo(s) accepted by the decoder, {config.min_accepted} needed ({why})"
     elif position is None:
