@@ -12,20 +12,25 @@ below), and the store groups them by hovers found in the telemetry, as for a bat
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import random
 import statistics
 import tempfile
 import time
+from collections.abc import Iterable
 from pathlib import Path
 
 import numpy as np
 
 from lmuav.sim.presets import camera_preset, difficulty_preset
 from lmuav.sim.scenario import plan_flight
+from schemas.base import Message
 from schemas.dataset import FlightTruth
 from schemas.led_template import load_template
 from schemas.messages import TargetTelemetry
 from services.gcp_store.evaluate import ErrorModel, evaluate, inject_errors, synthetic_flight
+from services.gcp_store.sources import results_messages
 from services.gcp_store.store import GcpStore
 
 HARD = ErrorModel(p_no_decode=0.25, p_symbol=0.015, p_confusion=0.12, p_verify_miss=0.3)
@@ -34,15 +39,24 @@ HARD = ErrorModel(p_no_decode=0.25, p_symbol=0.015, p_confusion=0.12, p_verify_m
 the other gates too."""
 
 MEASURED_HARD = ErrorModel(
-    p_no_decode=0.77, p_symbol=0.033, p_confusion=0.17, p_verify_miss=0.3, p_hidden=0.35, p_refused=0.0
+    p_no_decode=0.77, p_symbol=0.033, p_confusion=0.17, p_verify_miss=0.3, p_hidden=0.35, p_refused=0.0,
+    right_confidence=(0.85, 1.0), p_confident_wrong=1 / 3,
 )
 """The real image chain at the hard setting (``lmuav decode`` of 2026-12-14 20:20 on tuning flights
 gcp_dev100 and gcp_dev160_hard, 99 photos of the target in view): 77 % give no code; of the 23
 codes 8 had one LED hidden and its digit filled from the check digit, 13 were wrong (4 by three or
 more symbols: colour confusion; 9 by one or two), 6 were accepted and all right (0 of the 2 wrong
-codes passing the check digit were accepted: HARD's 30 % kept). Far harsher than HARD."""
+codes passing the check digit were accepted: HARD's 30 % kept). Symbol confidences from the colour
+stage's benchmark (docs/benchmarks.md, seed 1310): 2 of 6 wrong symbols at >= 0.8, right symbols'
+1st percentile 0.87 (HARD: every wrong symbol below 0.8, a third of the right ones too). Far harsher than HARD."""
 
-ERROR_MODELS = {"hard": HARD, "measured": MEASURED_HARD}
+HARD_SURE = ErrorModel(
+    p_no_decode=0.25, p_symbol=0.015, p_confusion=0.12, p_verify_miss=0.3,
+    right_confidence=(0.85, 1.0), p_confident_wrong=1 / 3,
+)
+"""HARD's rates with the measured symbol confidences: a third of the wrong symbols look sure."""
+
+ERROR_MODELS = {"hard": HARD, "hard-sure": HARD_SURE, "measured": MEASURED_HARD}
 
 
 def planned_flight(seed: int, frames_per_point: int, difficulty: str = "hard"):
@@ -100,32 +114,41 @@ def ingest_bench(n: int, repeats: int, tmp: Path) -> None:
         truth, times, telemetry = synthetic_flight(rng, n_points=23, photos_per_point=8, vehicle=f"v{k}")
         messages += telemetry + inject_errors(truth, times, ErrorModel(p_no_decode=0.0), rng)
         k += 1
-    decodes = sum(1 for m in messages if not isinstance(m, TargetTelemetry))
+    telemetry = [m for m in messages if isinstance(m, TargetTelemetry)]
+    decodes = [m for m in messages if not isinstance(m, TargetTelemetry)]
+    # the batch path: a results.jsonl as `lmuav decode` writes it (one file for all vehicles, so frames get
+    # the vehicle's name), parsed and validated line by line as `lmuav gcp ingest` does
+    results = tmp / "results.jsonl"
+    with results.open("w") as fh:
+        for d in decodes:
+            line = {**d.result_line(), "frame": f"{d.vehicle}/{d.frame}", "symbol_confidence": d.symbol_confidence}
+            fh.write(json.dumps(line) + "\n")
+    frame_times = {f"{d.vehicle}/{d.frame}": d.t for d in decodes}
+
+    def timed(store: GcpStore, batch: Iterable[Message]) -> tuple[float, float]:
+        t0, c0 = time.perf_counter(), time.process_time()
+        store.ingest(batch, "bench", batch=1000)
+        return len(decodes) / (time.perf_counter() - t0), len(decodes) / (time.process_time() - c0)
+
+    print(f"ingest: {len(decodes)} decode results, {len(telemetry)} telemetry records, 1000 messages per transaction;"
+          " obs/s wall (per CPU second), median of the runs; load average before:"
+          f" {' '.join(f'{x:.1f}' for x in os.getloadavg())}")
     for sync in ("FULL", "NORMAL"):
-        rates, dup_rates, cpu_rates = [], [], []
-        for r in range(repeats):
-            path = tmp / f"ingest_{sync}_{r}.sqlite"
-            with GcpStore(path, synchronous=sync) as store:
-                t0, c0 = time.perf_counter(), time.process_time()
-                store.ingest(messages, "bench", batch=1000)
-                rates.append(decodes / (time.perf_counter() - t0))
-                cpu_rates.append(decodes / (time.process_time() - c0))
-                t0 = time.perf_counter()
-                store.ingest(messages, "bench", batch=1000)
-                dup_rates.append(decodes / (time.perf_counter() - t0))
-        obs_only = []
+        rows: dict[str, list[tuple[float, float]]] = {}
         for r in range(repeats):
             with GcpStore(tmp / f"obs_{sync}_{r}.sqlite", synchronous=sync) as store:
-                store.ingest([m for m in messages if isinstance(m, TargetTelemetry)], "bench", batch=5000)
-                t0 = time.perf_counter()
-                store.ingest([m for m in messages if not isinstance(m, TargetTelemetry)], "bench", batch=1000)
-                obs_only.append(decodes / (time.perf_counter() - t0))
-        print(f"ingest synchronous={sync}: decode results alone (telemetry stored before):"
-              f" median {statistics.median(obs_only):.0f} obs/s; runs {[round(x) for x in obs_only]}")
-        print(f"ingest synchronous={sync}: {decodes} decode results (+{len(messages) - decodes} telemetry),"
-              f" median {statistics.median(rates):.0f} obs/s (new, consensus included),"
-              f" {statistics.median(dup_rates):.0f} obs/s (replayed duplicates); runs {[round(x) for x in rates]};"
-              f" per CPU second {statistics.median(cpu_rates):.0f} obs")
+                store.ingest(telemetry, "bench", batch=5000)
+                rows.setdefault("decode results alone (telemetry stored before)", []).append(timed(store, decodes))
+            with GcpStore(tmp / f"file_{sync}_{r}.sqlite", synchronous=sync) as store:
+                store.ingest(telemetry, "bench", batch=5000)
+                lines = results_messages(results, frame_times, "", lambda _line: None)
+                rows.setdefault("results.jsonl (parse + validate + store)", []).append(timed(store, lines))
+            with GcpStore(tmp / f"ingest_{sync}_{r}.sqlite", synchronous=sync) as store:
+                rows.setdefault("with telemetry, interleaved", []).append(timed(store, messages))
+                rows.setdefault("replayed duplicates", []).append(timed(store, messages))
+        for what, runs in rows.items():
+            print(f"  synchronous={sync}, {what}: {statistics.median(w for w, _ in runs):.0f}"
+                  f" ({statistics.median(c for _, c in runs):.0f}); runs {[round(w) for w, _ in runs]}")
 
 
 def main() -> None:
@@ -134,7 +157,8 @@ def main() -> None:
     parser.add_argument("--frames-per-point", type=int, default=6)
     parser.add_argument("--min-agree", type=int, default=2)
     parser.add_argument("--errors", choices=tuple(ERROR_MODELS), default="hard",
-                        help="decoder error model: hard (the target's) or measured (the real chain at hard)")
+                        help="decoder error model: hard (the target's), hard-sure (its rates, measured confidences) or"
+                        " measured (the real chain at hard)")
     parser.add_argument("--n", type=int, default=20000, help="decode results for the ingest benchmark")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--only", choices=("consensus", "ingest"), help="run one of the two parts")

@@ -132,6 +132,10 @@ class ErrorModel:
     """One data LED hidden: its digit filled from the check digit (check_ok null, never accepted)."""
     p_refused: float = 0.0
     """A code the decoder would accept is refused all the same (a colour below its confidence threshold)."""
+    right_confidence: tuple[float, float] = (0.7, 1.0)
+    """Range of a right symbol's confidence."""
+    p_confident_wrong: float = 0.0
+    """A wrong symbol read with a right symbol's confidence (the colour stage is sure and wrong)."""
 
 
 def inject_errors(
@@ -152,16 +156,21 @@ def inject_errors(
             out.append(DecodeResult(frame=rec.frame, vehicle=rec.vehicle, status="too_few_leds", observer=observer, t=t))
             continue
         symbols = [int(c) for c in rec.sequence]
-        conf = [rng.uniform(0.7, 1.0) for _ in symbols]
+        conf = [rng.uniform(*model.right_confidence) for _ in symbols]
+
+        def wrong_confidence(low: float) -> float:
+            sure = model.p_confident_wrong and rng.random() < model.p_confident_wrong
+            return rng.uniform(*model.right_confidence) if sure else rng.uniform(low, 0.8)
+
         if rng.random() < model.p_confusion:
             a, b = rng.sample(range(4), 2)
             for i, s in enumerate(symbols):
                 if s == a:
-                    symbols[i], conf[i] = b, rng.uniform(0.3, 0.8)
+                    symbols[i], conf[i] = b, wrong_confidence(0.3)
         for i in range(len(symbols)):
             if rng.random() < model.p_symbol:
                 symbols[i] = (symbols[i] + rng.randint(1, 3)) % 4
-                conf[i] = rng.uniform(0.2, 0.8)
+                conf[i] = wrong_confidence(0.2)
         nodes: list = []
         # drawn only where the model has them, so a model without keeps its random stream
         hidden = rng.randrange(1, len(symbols)) if model.p_hidden and rng.random() < model.p_hidden else None
