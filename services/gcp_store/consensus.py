@@ -5,12 +5,12 @@ different photos are outvoted symbol by symbol. A photo votes on a symbol only w
 it (a symbol confidence of 0 is no reading: a partial decode votes on what it saw). The voted
 code is confirmed only when every symbol's winning value is read by at least ``min_agree``
 photos and carries a clear share of that symbol's weighted vote (one symbol may be pinned by
-the check digit instead), the voted code passes its own check digit, the photos that agree
-with it (at most ``max_differing_symbols`` symbols off, and the same code cycle) carry enough
-of the group's weight, and its position lies where the deployment's own telemetry put the
-vehicle. Without a decoder-accepted photo the check digit must verify the vote (no symbol
-filled from it) and telemetry must be there to check. Photos that disagree are kept but
-flagged as outliers with the reason.
+the check digit instead), the voted code passes its own check digit, at least ``min_agree``
+photos agree with it (a symbol off, or a few the photo itself doubted; the same code cycle)
+and carry enough of the group's weight, and its position lies where the deployment's own
+telemetry put the vehicle. One agreeing photo must be accepted by the decoder, unless the
+check digit verifies the vote unaided (no symbol filled from it), every symbol won clearly
+and telemetry places it. Photos that disagree are kept but flagged as outliers with the reason.
 """
 
 from __future__ import annotations
@@ -48,7 +48,8 @@ class ConsensusConfig:
     """Every symbol's winning value must carry this share of that symbol's vote."""
     min_accepted: int = 1
     """Agreeing photos the decoder itself accepted (check digit + projection verification); with
-    fewer, the vote must pass its check digit unaided and agree with the telemetry."""
+    fewer, the vote must pass its check digit unaided, win every symbol by ``unverified_symbol_share``
+    and be placed by telemetry."""
     unverified_symbol_share: float = 0.75
     """Without a decoder-accepted photo, every symbol's winning value must carry this share of its vote:
     two photos with the same colour confusion can pass the check digit together (a confusion that
