@@ -16,7 +16,7 @@ import numpy as np
 
 from services.colour.classify import ClassifyConfig, classify_colours
 from services.colour.decode import node_spacing_px
-from services.colour.features import FeatureConfig, node_pixels, row_end_directions, spot_colour
+from services.colour.features import FeatureConfig, node_features, row_end_directions
 
 NAMES = "WRGB"
 
@@ -37,11 +37,8 @@ def frame_features(dataset: Path, config: FeatureConfig) -> list[tuple[str, str,
         crop = np.ascontiguousarray(img[y0:y1, x0:x1])
         spacing = node_spacing_px(leds)
         ends = row_end_directions(leds, spacing) if config.inner_half_at_ends else [None] * len(leds)
-        feats = []
-        for i, p in enumerate(leds):
-            px = node_pixels(crop, (x0, y0), tuple(p), spacing, config, np.delete(leds, i, axis=0), ends[i])
-            feats.append(spot_colour(px, crop, (x0, y0), config).features)
-        out.append((truth["frame"], truth["sequence"], np.array(feats)))
+        feats = node_features(crop, (x0, y0), leds, spacing, config, leds, ends)
+        out.append((truth["frame"], truth["sequence"], feats))
     return out
 
 

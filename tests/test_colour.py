@@ -195,3 +195,29 @@ def test_own_kmeans_equals_scikit_learn_on_frame_sized_problems():
             ratios.append(_inertia(x, ours) / _inertia(x, theirs))
     ratios = np.array(ratios)
     assert np.mean(ratios <= 1 + 1e-9) >= 0.75 and ratios.max() < 1.1
+
+
+def test_all_nodes_at_once_equal_one_node_at_a_time():
+    """node_features (the chain's) gives the descriptors of node_pixels + spot_colour per node, crop edges,
+    neighbouring spots, saturated cores, row ends and glints included."""
+    from services.colour.features import node_features
+
+    rng = np.random.default_rng(11)
+    for trial in range(6):
+        crop = rng.integers(20, 90, (90, 120, 3)).astype(np.uint8)
+        spacing = float(rng.uniform(5.0, 14.0))
+        nodes = np.array([[x, y] for x in np.arange(6.5, 112.0, spacing) for y in (6.5, 45.0, 83.0)])
+        nodes = nodes[: 6 + trial] + rng.uniform(-0.5, 0.5, (6 + trial, 2))
+        for (x, y), sym in zip(nodes, rng.integers(0, 4, len(nodes)), strict=True):
+            render_spot(crop, x, y, RIM_BGR[int(sym)], radius=0.35 * spacing, core=0.15 * spacing, rng=rng)
+        glints = np.vstack([rng.uniform((0, 0), (120, 90), (3, 2)), nodes[1] + (0.3 * spacing, 0.1)])
+        spots = np.vstack([nodes, glints]) + (500.0, 300.0)
+        ends = [None] * len(nodes)
+        ends[0], ends[-1] = np.array([-1.0, 0.0]), np.array([0.6, 0.8])
+        config = FeatureConfig()
+        together = node_features(crop, (500, 300), nodes + (500.0, 300.0), spacing, config, spots, ends)
+        for i, p in enumerate(spots[: len(nodes)]):
+            others = np.delete(spots, i, axis=0)
+            pixels = node_pixels(crop, (500, 300), tuple(p), spacing, config, others, ends[i])
+            alone = spot_colour(pixels, crop, (500, 300), config).features
+            np.testing.assert_allclose(together[i], alone, rtol=1e-12, atol=1e-12)

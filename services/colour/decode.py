@@ -43,7 +43,7 @@ from services.colour.features import (
     N_FEATURES,
     FeatureConfig,
     SpotPixelsError,
-    node_pixels,
+    node_features,
     row_end_directions,
     spot_colour,
 )
@@ -285,20 +285,21 @@ def led_features(matches: NodeMatches, config: FeatureConfig) -> tuple[list[int]
     spacing = node_spacing_px([(s.x, s.y) for _, s in matched])
     centroids = np.array([(s.x, s.y) for s in roi.spots], dtype=np.float64).reshape(-1, 2)
     ends = row_end_directions(np.array([(s.x, s.y) for _, s in matched]), spacing) if config.inner_half_at_ends else [None] * len(matched)
-    indices, feats = [], []
-    for (led, spot), outward in zip(matched, ends, strict=True):
+    indices = [led for led, _ in matched]
+    if config.mask == "node":
+        nodes = np.array([(s.x, s.y) for _, s in matched], dtype=np.float64).reshape(-1, 2)
         try:
-            if config.mask == "node":
-                others = centroids[np.hypot(centroids[:, 0] - spot.x, centroids[:, 1] - spot.y) > 1e-6]
-                pixels = node_pixels(crop, roi.crop_origin, (spot.x, spot.y), spacing, config, others, outward)
-            else:
-                pixels = spot.pixels if spot.pixels else _disc_pixels(spot)
-            colour = spot_colour(pixels, crop, roi.crop_origin, config)
+            feats = node_features(crop, roi.crop_origin, nodes, spacing, config, centroids, ends)
+        except SpotPixelsError as exc:
+            raise SpotPixelsError(f"LED {indices[exc.node or 0]}: {exc}") from exc
+        return indices, feats.reshape(-1, N_FEATURES)
+    rows = []
+    for led, spot in matched:
+        try:
+            rows.append(spot_colour(spot.pixels if spot.pixels else _disc_pixels(spot), crop, roi.crop_origin, config).features)
         except SpotPixelsError as exc:
             raise SpotPixelsError(f"LED {led}: {exc}") from exc
-        indices.append(led)
-        feats.append(colour.features)
-    return indices, np.asarray(feats, dtype=np.float64).reshape(-1, N_FEATURES)
+    return indices, np.asarray(rows, dtype=np.float64).reshape(-1, N_FEATURES)
 
 
 def decode_matches(

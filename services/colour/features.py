@@ -103,7 +103,11 @@ class SpotColour:
 
 
 class SpotPixelsError(ValueError):
-    """A spot whose pixels cannot be read from the crop."""
+    """A spot whose pixels cannot be read from the crop (``node``: its index, where several were read at once)."""
+
+    def __init__(self, message: str, node: int | None = None) -> None:
+        super().__init__(message)
+        self.node = node
 
 
 def ring_mask(mask: np.ndarray, layers: int, min_pixels: int) -> tuple[np.ndarray, str]:
@@ -287,3 +291,172 @@ def spot_colour(
 ) -> SpotColour:
     bgr, source, background, whole = spot_bgr_pixels(pixels, crop, crop_origin, config)
     return colour_features(bgr, config, source, background, whole)
+
+
+def node_features(
+    crop: np.ndarray,
+    crop_origin: tuple[int, int],
+    nodes: np.ndarray,
+    spacing_px: float,
+    config: FeatureConfig,
+    spots: np.ndarray,
+    outward: list[np.ndarray | None],
+) -> np.ndarray:
+    """(L, N_FEATURES) descriptors of L matched nodes at once, the same as ``node_pixels`` then ``spot_colour``
+    per node (full-image (x, y) nodes and light-spot centroids ``spots``; a node's own spot is the one at its
+    position). One window per node, all the same size since the radii depend only on the spacing, stacked so that
+    every step is one array operation (and erosion and dilation one OpenCV call) for the whole frame: the
+    per-node version spends most of its time in call overhead. Raises SpotPixelsError naming the first bad node.
+    """
+    nodes = np.asarray(nodes, dtype=np.float64).reshape(-1, 2)
+    n_nodes = len(nodes)
+    h, w = crop.shape[:2]
+    radius = max(1.5, config.search_radius * spacing_px)
+    inner = radius + config.background_gap_px
+    outer = inner + config.background_width_px
+    centre = nodes - np.asarray(crop_origin, dtype=np.float64)
+    cx, cy = centre[:, 0], centre[:, 1]
+    x0, x1 = np.maximum(0, np.floor(cx - outer)), np.minimum(w, np.ceil(cx + outer) + 1)
+    y0, y1 = np.maximum(0, np.floor(cy - outer)), np.minimum(h, np.ceil(cy + outer) + 1)
+    for i in np.flatnonzero((x1 <= x0) | (y1 <= y0))[:1]:
+        raise SpotPixelsError(f"node at ({nodes[i, 0]:.1f}, {nodes[i, 1]:.1f}) lies outside the ROI crop", int(i))
+    half = int(math.ceil(outer)) + 1  # the window reaches past everything a node's pixels and their band touch
+    size = 2 * half + 1
+    pad = 2 * half + 1
+    padded = np.zeros((h + 2 * pad, w + 2 * pad, 3), np.uint8)
+    padded[pad : pad + h, pad : pad + w] = crop
+    valid = np.zeros(padded.shape[:2], bool)
+    valid[pad : pad + h, pad : pad + w] = True
+    steps = np.arange(-half, half + 1)
+    xs = np.rint(cx).astype(np.int64)[:, None] + steps  # (L, size) crop coordinates
+    ys = np.rint(cy).astype(np.int64)[:, None] + steps
+    rows, cols = (ys + pad)[:, :, None], (xs + pad)[:, None, :]
+    window = padded[rows, cols]  # (L, size, size, 3)
+    in_crop = valid[rows, cols]
+    dx, dy = (xs - cx[:, None])[:, None, :], (ys - cy[:, None])[:, :, None]
+    dist = np.hypot(dx, dy)
+    inside = (dist <= radius) & in_crop
+    spots = np.asarray(spots, dtype=np.float64).reshape(-1, 2)
+    if len(spots):
+        gap = np.hypot(spots[None, :, 0] - nodes[:, None, 0], spots[None, :, 1] - nodes[:, None, 1])
+        near = (gap > 1e-6) & (gap < 2 * radius)
+        for k in range(int(near.sum(axis=1).max(initial=0))):
+            # the k-th near spot of each node (nodes with fewer get one infinitely far away)
+            has = near.sum(axis=1) > k
+            pick = np.argmax(np.cumsum(near, axis=1) > k, axis=1)
+            other = np.where(has[:, None], spots[pick] - np.asarray(crop_origin, dtype=np.float64), np.inf)
+            ox, oy = other[:, 0], other[:, 1]
+            with np.errstate(invalid="ignore"):
+                inside &= dist <= np.hypot((xs - ox[:, None])[:, None, :], (ys - oy[:, None])[:, :, None])
+    direction = np.array([(0.0, 0.0) if u is None else (float(u[0]), float(u[1])) for u in outward]).reshape(-1, 2)
+    cut = dx * direction[:, 0, None, None] + dy * direction[:, 1, None, None] <= config.end_cut_px
+    inside &= np.where(np.array([u is not None for u in outward])[:, None, None], cut, True)
+    empty = ~inside.any(axis=(1, 2))
+    for i in np.flatnonzero(empty)[:1]:
+        raise SpotPixelsError(f"node at ({nodes[i, 0]:.1f}, {nodes[i, 1]:.1f}) has no pixels in the ROI crop", int(i))
+    value = window.max(axis=3).astype(np.float64)
+    band = (dist >= inner) & (dist <= outer) & in_crop
+    floor = _masked_percentile(value, band, config.background_percentile)
+    few = band.sum(axis=(1, 2)) < 4
+    floor = np.where(few, np.where(inside, value, np.inf).min(axis=(1, 2)), floor)
+    peak = np.where(inside, value, -np.inf).max(axis=(1, 2))
+    keep = inside & (value >= (floor + config.core_level * (peak - floor))[:, None, None])
+    keep = np.where(keep.any(axis=(1, 2))[:, None, None], keep, inside)
+
+    stacked = keep.reshape(n_nodes * size, size).astype(np.uint8)
+    core = cv2.erode(stacked, _CROSS, iterations=max(0, config.ring_layers), borderType=cv2.BORDER_CONSTANT, borderValue=0)
+    core = core.reshape(n_nodes, size, size) > 0
+    ring = keep & ~core
+    use_ring = core.any(axis=(1, 2)) & (ring.sum(axis=(1, 2)) >= config.min_ring_pixels)
+    described = np.where(use_ring[:, None, None], ring, keep)
+    background = None
+    if config.subtract_background:
+        grown = cv2.dilate(stacked, _CROSS, iterations=config.background_gap_px)
+        wider = cv2.dilate(grown, _CROSS, iterations=config.background_width_px)
+        around = (wider > grown).reshape(n_nodes, size, size) & in_crop
+        background = np.stack(
+            [_masked_percentile(window[..., c].astype(np.float64), around, config.background_percentile) for c in range(3)],
+            axis=1,
+        )  # (L, 3) BGR
+        background[around.sum(axis=(1, 2)) < 4] = np.nan
+    return _masked_colour_features(window, described, keep, background, config)
+
+
+def _segment_order(values: np.ndarray, segment: np.ndarray) -> np.ndarray:
+    """Order that sorts ``values`` (finite, >= 0) within each segment, segments ascending: one sort of
+    segment + values / (2 max) (np.lexsort takes several times longer; ties closer than about 1e-14
+    of the largest value may swap, which moves no median or percentile by more than that)."""
+    top = float(values.max(initial=0.0))
+    return np.argsort(segment + values * (0.5 / top) if top > 0 else segment, kind="stable")
+
+
+def _masked_percentile(values: np.ndarray, mask: np.ndarray, q: float) -> np.ndarray:
+    """Per row, ``percentile(values[i][mask[i]], q)`` (rows without pixels: nan)."""
+    n_rows = len(values)
+    idx = np.flatnonzero(mask.reshape(-1))
+    per_row = mask.reshape(n_rows, -1).shape[1]
+    row = idx // per_row
+    picked = values.reshape(-1)[idx]
+    ordered = picked[_segment_order(picked, row)]
+    n = np.bincount(row, minlength=n_rows)
+    start = np.cumsum(n) - n
+    virtual = (n - 1) * (q / 100)
+    lo = np.floor(virtual).astype(np.int64)
+    hi = np.minimum(lo + 1, n - 1)
+    last = max(len(ordered) - 1, 0)
+    ordered = ordered if len(ordered) else np.zeros(1)
+    below = ordered[np.clip(start + lo, 0, last)]
+    above = ordered[np.clip(start + hi, 0, last)]
+    t = virtual - lo
+    diff = above - below
+    out = np.where(t >= 0.5, above - diff * (1 - t), below + diff * t)
+    return np.where(n > 0, out, np.nan)
+
+
+def _masked_colour_features(
+    window: np.ndarray, described: np.ndarray, whole: np.ndarray, background: np.ndarray | None, config: FeatureConfig
+) -> np.ndarray:
+    """``colour_features`` of each node's ``described`` pixels (ring or mask, within ``whole``, its spot), less
+    ``background``; computed over the spots' pixels only, gathered from all windows."""
+    n_nodes = len(window)
+    idx = np.flatnonzero(whole.reshape(-1))
+    node = idx // (whole.size // n_nodes)
+    bgr = window.reshape(-1, 3)[idx]
+    described = described.reshape(-1)[idx]
+    saturated = (bgr >= config.saturated_level).any(axis=1)
+    unsaturated = described & ~saturated
+    enough = np.bincount(node[unsaturated], minlength=n_nodes) >= config.min_unsaturated_pixels
+    use = np.where(enough[node], unsaturated, described)
+    rgb = srgb_to_linear(bgr[:, ::-1]) if config.linear else bgr[:, ::-1].astype(np.float64) / 255.0
+    if background is not None:
+        has = ~np.isnan(background[:, 0])
+        bg_rgb = np.where(has[:, None], background, 0.0)[:, ::-1]
+        bg_rgb = srgb_to_linear(bg_rgb) if config.linear else bg_rgb / 255.0
+        rgb = np.where(has[node][:, None], np.clip(rgb - bg_rgb[node], 0.0, 1.0), rgb)
+    used, used_rgb = node[use], rgb[use]
+    count = np.bincount(used, minlength=n_nodes).astype(np.float64)
+
+    def per_node(weights: np.ndarray, of: np.ndarray = used) -> np.ndarray:
+        return np.bincount(of, weights=weights, minlength=n_nodes)
+
+    mean = np.column_stack([per_node(used_rgb[:, c]) for c in range(3)]) / count[:, None]
+    middle = np.column_stack([_segment_median(used_rgb[:, c], used, n_nodes) for c in range(3)])
+    chroma = mean / np.maximum(mean.sum(axis=1), 1e-9)[:, None]
+    peak = used_rgb.max(axis=1)
+    sat = per_node((peak - used_rgb.min(axis=1)) / np.maximum(peak, 1e-9)) / count
+    val = per_node(peak) / count
+    added = np.column_stack([per_node(rgb[:, c], node) for c in range(3)])
+    total = added.sum(axis=1)
+    spot_chroma = np.where((total > 0)[:, None], added / np.where(total > 0, total, 1.0)[:, None], 1.0 / 3.0)
+    return np.column_stack([mean, middle, chroma, sat, val, spot_chroma])
+
+
+def _segment_median(values: np.ndarray, segment: np.ndarray, n_segments: int) -> np.ndarray:
+    """``median`` of ``values`` within each segment (every segment non-empty)."""
+    ordered = values[_segment_order(values, segment)]
+    n = np.bincount(segment, minlength=n_segments)
+    start = np.cumsum(n) - n
+    half = n // 2
+    upper = ordered[start + half]
+    lower = ordered[start + np.maximum(half - 1, 0)]
+    return np.where(n % 2 == 1, upper, (lower + upper) / 2.0)
