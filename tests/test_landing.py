@@ -159,7 +159,7 @@ def test_larger_level_in_windows_finds_the_whole_frames_regions(detector: Landin
     img, _, _ = platform_scene(width=2560, height=1944, px_per_mm=0.5, centre=(700, 1300))
     profile, table = detector.profile, detector.table
     lower = segment(cv2.resize(img, (640, 486), interpolation=cv2.INTER_AREA), profile, table, seeds=True)
-    windows = marker_windows(lower.seeds, (2560, 1944))
+    windows = marker_windows(lower.seeds(), (2560, 1944))
     assert windows is not None and sum((x1 - x0) * (y1 - y0) for x0, y0, x1, y1 in windows) < 0.2 * 2560 * 1944
     whole = segment(img, profile, table, cast=lower.cast)
     windowed = segment_windows(img, windows, profile, table, lower.cast)

@@ -271,7 +271,8 @@ class LandingDetector:
             if n == len(sizes) and source.reduce > 1:
                 floor = max(MIN_FLOOR_PX, round(self.profile.min_region_px / source.reduce**2))
             # a larger level is segmented only around the lower level's marker-colour pixels, with its cast
-            windows = None if lower is None or lower.seeds is None else marker_windows(lower.seeds, size)
+            seeds = None if lower is None else lower.seeds()
+            windows = None if seeds is None else marker_windows(seeds, size)
             if windows is None:
                 seg = segment(img, self.profile, self.table, cast_correction=self.cast_correction,
                               cast=None if lower is None else lower.cast, min_area=floor, seeds=n < len(sizes))

@@ -17,7 +17,7 @@ is shifted by it, which costs nothing per pixel.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -86,40 +86,57 @@ class Segmentation:
     """Foreground before opening (uint8 0/1): where a larger level can look for markers."""
     cast: tuple[int, int] = (0, 0)
     """The neutral cast taken off (a*, b*)."""
-    seeds: np.ndarray | None = None
-    """Marker-colour specks that touch paper-like pixels (``paper_seeds``), where a finer level can look."""
+    lab: np.ndarray | None = field(default=None, repr=False)
+    classes: np.ndarray | None = field(default=None, repr=False)
+    """The frame's 8-bit Lab and table classes, kept where a finer level may need ``seeds``."""
+
+    def seeds(self) -> np.ndarray | None:
+        """Marker-colour specks that touch paper-like pixels (``paper_seeds``), where a finer level can look."""
+        if self.lab is None or self.classes is None or self.raw is None:
+            return None
+        return paper_seeds(self.raw, self.lab, self.classes)
 
 
 def neutral_cast(lab: np.ndarray) -> tuple[int, int]:
     """Median (a*, b*) of the frame's near-grey, well-exposed pixels, clipped to +-MAX_CAST."""
     step = max(1, int(np.sqrt(lab.shape[0] * lab.shape[1] / 40000)))
-    sub = lab[::step, ::step].reshape(-1, 3).astype(np.int16)
-    a, b = sub[:, 1] - 128, sub[:, 2] - 128
-    grey = (np.abs(a) < NEUTRAL_CHROMA) & (np.abs(b) < NEUTRAL_CHROMA) & (sub[:, 0] > 40) & (sub[:, 0] < 250)
-    if grey.sum() < 0.05 * len(sub):
+    sub = lab[::step, ::step].reshape(-1, 3)
+    a, b = sub[:, 1], sub[:, 2]
+    grey = ((a > 128 - NEUTRAL_CHROMA) & (a < 128 + NEUTRAL_CHROMA) & (b > 128 - NEUTRAL_CHROMA) & (b < 128 + NEUTRAL_CHROMA)
+            & (sub[:, 0] > 40) & (sub[:, 0] < 250))
+    n = int(np.count_nonzero(grey))
+    if n < 0.05 * len(sub):
         return 0, 0
-    return (int(np.clip(np.median(a[grey]), -MAX_CAST, MAX_CAST)), int(np.clip(np.median(b[grey]), -MAX_CAST, MAX_CAST)))
+    # medians of 8-bit values from their histograms
+    cast = [int(np.searchsorted(np.cumsum(np.bincount(v[grey], minlength=256)), (n + 1) // 2)) - 128 for v in (a, b)]
+    return int(np.clip(cast[0], -MAX_CAST, MAX_CAST)), int(np.clip(cast[1], -MAX_CAST, MAX_CAST))
 
 
 def segment(bgr: np.ndarray, profile: LandingProfile, table: np.ndarray, *, cast_correction: bool = True,
-            max_regions: int = 3000, cast: tuple[int, int] | None = None, origin: tuple[int, int] = (0, 0),
-            table_shifted: bool = False, min_area: int | None = None, seeds: bool = False) -> Segmentation:
+            max_regions: int = 3000, cast: tuple[int, int] | None = None, min_area: int | None = None,
+            seeds: bool = False, windows: list[tuple[int, int, int, int]] | None = None) -> Segmentation:
     """Algorithm 1 for all markers, opening, 8-connected labelling and per-region features.
 
-    ``cast`` given skips its estimation (a window of a frame takes the whole frame's cast); ``origin``
-    is the crop's offset in the frame, added to the regions' centroids and boxes; ``table_shifted`` says
-    the table already has the cast taken off (``cast_table``); ``min_area`` replaces the profile's region
-    floor (a level finer than the method's keeps the floor's size in the method's pixels); ``seeds`` asks
-    for the specks a finer level should look at.
+    ``cast`` given skips its estimation; ``min_area`` replaces the profile's region floor (a level finer than
+    the method's keeps the floor's size in the method's pixels); ``seeds`` keeps what ``Segmentation.seeds``
+    needs; ``windows`` (x0, y0, x1, y1, with ``cast``) limits the colour tests to those boxes, the
+    rest of the frame counting as no marker colour.
     """
-    lab = cv2.cvtColor(bgr, cv2.COLOR_BGR2Lab)
-    if cast is None:
-        cast = neutral_cast(lab) if cast_correction else (0, 0)
-    if not table_shifted:
-        table = cast_table(table, cast)
-    # (b8 << 8) | a8 read in place: a* and b* are adjacent bytes of each Lab pixel (a little-endian uint16)
-    ba = np.ndarray(lab.shape[:2], "<u2", lab, offset=1, strides=(lab.strides[0], 3))
-    classes = np.take(table.reshape(256, 256).T.ravel(), ba)
+    if windows is None:
+        lab = cv2.cvtColor(bgr, cv2.COLOR_BGR2Lab)
+        if cast is None:
+            cast = neutral_cast(lab) if cast_correction else (0, 0)
+        classes = _classify(lab, cast_table(table, cast))
+    else:
+        if cast is None:
+            raise ValueError("windows need the frame's cast")
+        lab = np.zeros(bgr.shape, np.uint8)
+        classes = np.zeros(bgr.shape[:2], np.uint8)
+        shifted = cast_table(table, cast)
+        for x0, y0, x1, y1 in windows:
+            window = cv2.cvtColor(bgr[y0:y1, x0:x1], cv2.COLOR_BGR2Lab)
+            lab[y0:y1, x0:x1] = window
+            classes[y0:y1, x0:x1] = _classify(window, shifted)
     raw = np.less(classes - np.uint8(1), NEUTRAL_CLASS - 1).view(np.uint8)
     raw_pixels = int(np.count_nonzero(raw))
     if raw_pixels == 0:
@@ -127,10 +144,17 @@ def segment(bgr: np.ndarray, profile: LandingProfile, table: np.ndarray, *, cast
     floor = profile.min_region_px if min_area is None else min_area
     mask = cv2.morphologyEx(raw, cv2.MORPH_OPEN, OPENING_KERNEL)
     labels, ids, boxes = _class_pure_labels(mask, classes, floor)
-    regions = _regions(labels, ids, boxes, lab, raw, classes, cast, origin, profile.max_region_px)
+    regions = _regions(labels, ids, boxes, lab, raw, classes, cast, profile.max_region_px)
     if len(regions) > max_regions:  # a pathological frame: keep the largest, the platform's markers are among them
         regions = sorted(regions, key=lambda r: -r.area)[:max_regions]
-    return Segmentation(mask, raw_pixels, regions, raw, cast, paper_seeds(raw, lab, classes) if seeds else None)
+    return Segmentation(mask, raw_pixels, regions, raw, cast, lab if seeds else None, classes if seeds else None)
+
+
+def _classify(lab: np.ndarray, table: np.ndarray) -> np.ndarray:
+    """The table's class of every pixel of an 8-bit Lab image (the table already shifted by the cast)."""
+    # (b8 << 8) | a8 read in place: a* and b* are adjacent bytes of each Lab pixel (a little-endian uint16)
+    ba = np.ndarray(lab.shape[:2], "<u2", lab, offset=1, strides=(lab.strides[0], 3))
+    return np.take(table.reshape(256, 256).T.ravel(), ba)
 
 
 def paper_seeds(raw: np.ndarray, lab: np.ndarray, classes: np.ndarray) -> np.ndarray:
@@ -182,7 +206,7 @@ def _class_pure_labels(mask: np.ndarray, classes: np.ndarray, floor: int) -> tup
 
 
 def _regions(labels: np.ndarray, ids: np.ndarray, boxes: np.ndarray, lab: np.ndarray, raw: np.ndarray,
-             classes: np.ndarray, cast: tuple[int, int], origin: tuple[int, int], ceiling: int) -> list[Region]:
+             classes: np.ndarray, cast: tuple[int, int], ceiling: int) -> list[Region]:
     """Features of the regions ``ids`` (boxes x, y, w, h) of ``labels`` from pixel sums per label, no
     per-region image work: area, centroid, orientation, mean a*, b*, log-Hu moments (those of ``cv2.moments``
     of its mask), paper share.
@@ -235,10 +259,8 @@ def _regions(labels: np.ndarray, ids: np.ndarray, boxes: np.ndarray, lab: np.nda
     paper_n, ring_n = np.bincount(host, paper_n, n), np.bincount(host, ring_n, n)
     lightness = np.bincount(host, l_sum0, n) / safe
     paper = np.where(ring_n > 0, paper_n / np.maximum(ring_n, 1), 0.5)
-    ox, oy = origin
     return [
-        Region(area=float(area[i]), centroid=(float(cx[i] + ox), float(cy[i] + oy)), orientation_deg=float(orient[i]),
-               bbox=(box[i][0] + ox, box[i][1] + oy, box[i][2] + ox, box[i][3] + oy),
+        Region(area=float(area[i]), centroid=(float(cx[i]), float(cy[i])), orientation_deg=float(orient[i]), bbox=box[i],
                mean_a=float(mean_a[colour_of[i]]), mean_b=float(mean_b[colour_of[i]]), hu=hu[i], paper=float(paper[i]),
                lightness=float(lightness[i]))
         for i in (int(k) for k in ids) if host[i] == i and area[i] <= ceiling
@@ -348,26 +370,10 @@ def _merge_boxes(boxes: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
 
 
 def segment_windows(bgr: np.ndarray, windows: list[tuple[int, int, int, int]], profile: LandingProfile,
-                    table: np.ndarray, cast: tuple[int, int], *, max_regions: int = 3000,
-                    min_area: int | None = None) -> Segmentation:
+                    table: np.ndarray, cast: tuple[int, int], **options) -> Segmentation:
     """``segment`` over disjoint windows of a frame with the frame's cast: the same regions as the whole
-    frame where they lie inside the windows, for a fraction of the pixels."""
-    h, w = bgr.shape[:2]
-    raw = np.zeros((h, w), np.uint8)
-    mask = np.zeros((h, w), np.uint8)
-    regions: list[Region] = []
-    raw_pixels = 0
-    table = cast_table(table, cast)
-    for x0, y0, x1, y1 in windows:
-        seg = segment(bgr[y0:y1, x0:x1], profile, table, cast=cast, origin=(x0, y0), max_regions=max_regions,
-                      table_shifted=True, min_area=min_area)
-        raw[y0:y1, x0:x1] = seg.raw
-        mask[y0:y1, x0:x1] = seg.mask
-        raw_pixels += seg.raw_pixels
-        regions.extend(seg.regions)
-    if len(regions) > max_regions:
-        regions = sorted(regions, key=lambda r: -r.area)[:max_regions]
-    return Segmentation(mask, raw_pixels, regions, raw, cast)
+    frame where they lie inside the windows, for a fraction of the colour work."""
+    return segment(bgr, profile, table, cast=cast, windows=windows, **options)
 
 
 SHEET_GRID_MM = 30.0
