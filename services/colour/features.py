@@ -351,23 +351,24 @@ def node_features(
     direction = np.array([(0.0, 0.0) if u is None else (float(u[0]), float(u[1])) for u in outward]).reshape(-1, 2)
     cut = dx * direction[:, 0, None, None] + dy * direction[:, 1, None, None] <= config.end_cut_px
     inside &= np.where(np.array([u is not None for u in outward])[:, None, None], cut, True)
-    empty = ~inside.any(axis=(1, 2))
+    empty = ~inside.reshape(n_nodes, -1).any(axis=1)
     for i in np.flatnonzero(empty)[:1]:
         raise SpotPixelsError(f"node at ({nodes[i, 0]:.1f}, {nodes[i, 1]:.1f}) has no pixels in the ROI crop", int(i))
-    value = window.max(axis=3).astype(np.float64)
+    # the brightest channel (np.maximum twice: a reduction over an axis of 3 is slow)
+    value = np.maximum(np.maximum(window[..., 0], window[..., 1]), window[..., 2]).astype(np.float64)
     band = (dist >= inner) & (dist <= outer) & in_crop
     floor = _masked_percentile(value, band, config.background_percentile)
-    few = band.sum(axis=(1, 2)) < 4
-    floor = np.where(few, np.where(inside, value, np.inf).min(axis=(1, 2)), floor)
-    peak = np.where(inside, value, -np.inf).max(axis=(1, 2))
+    few = _per_node(band).sum(axis=1) < 4
+    floor = np.where(few, _per_node(np.where(inside, value, np.inf)).min(axis=1), floor)
+    peak = _per_node(np.where(inside, value, -np.inf)).max(axis=1)
     keep = inside & (value >= (floor + config.core_level * (peak - floor))[:, None, None])
-    keep = np.where(keep.any(axis=(1, 2))[:, None, None], keep, inside)
+    keep = np.where(_per_node(keep).any(axis=1)[:, None, None], keep, inside)
 
     stacked = keep.reshape(n_nodes * size, size).astype(np.uint8)
     core = cv2.erode(stacked, _CROSS, iterations=max(0, config.ring_layers), borderType=cv2.BORDER_CONSTANT, borderValue=0)
     core = core.reshape(n_nodes, size, size) > 0
     ring = keep & ~core
-    use_ring = core.any(axis=(1, 2)) & (ring.sum(axis=(1, 2)) >= config.min_ring_pixels)
+    use_ring = _per_node(core).any(axis=1) & (_per_node(ring).sum(axis=1) >= config.min_ring_pixels)
     described = np.where(use_ring[:, None, None], ring, keep)
     background = None
     if config.subtract_background:
@@ -375,11 +376,15 @@ def node_features(
         wider = cv2.dilate(grown, _CROSS, iterations=config.background_width_px)
         around = (wider > grown).reshape(n_nodes, size, size) & in_crop
         background = np.stack(
-            [_masked_percentile(window[..., c].astype(np.float64), around, config.background_percentile) for c in range(3)],
-            axis=1,
+            [_masked_percentile(window[..., c], around, config.background_percentile) for c in range(3)], axis=1
         )  # (L, 3) BGR
-        background[around.sum(axis=(1, 2)) < 4] = np.nan
+        background[_per_node(around).sum(axis=1) < 4] = np.nan
     return _masked_colour_features(window, described, keep, background, config)
+
+
+def _per_node(a: np.ndarray) -> np.ndarray:
+    """(L, ...) -> (L, everything else): reductions over one axis are much faster than over several."""
+    return a.reshape(len(a), -1)
 
 
 def _segment_order(values: np.ndarray, segment: np.ndarray) -> np.ndarray:
@@ -396,7 +401,7 @@ def _masked_percentile(values: np.ndarray, mask: np.ndarray, q: float) -> np.nda
     idx = np.flatnonzero(mask.reshape(-1))
     per_row = mask.reshape(n_rows, -1).shape[1]
     row = idx // per_row
-    picked = values.reshape(-1)[idx]
+    picked = values.reshape(-1)[idx].astype(np.float64)
     ordered = picked[_segment_order(picked, row)]
     n = np.bincount(row, minlength=n_rows)
     start = np.cumsum(n) - n
