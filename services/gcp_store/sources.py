@@ -3,10 +3,10 @@ their dataset's frame times and telemetry."""
 
 from __future__ import annotations
 
-import json
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
+import pydantic_core
 from pydantic import ValidationError
 
 from lmuav.datasets import FlightDataset, describe_validation_error
@@ -45,22 +45,23 @@ def results_messages(
             if not line.strip():
                 continue
             try:
-                data = json.loads(line)
-                rec = DecodeResultLine.model_validate(data)
-            except json.JSONDecodeError as exc:
-                problem(f"{path}:{lineno}: not valid JSON: {exc.msg}")
+                data = pydantic_core.from_json(line)  # a third of json.loads' time
+            except ValueError as exc:
+                problem(f"{path}:{lineno}: not valid JSON: {exc}")
                 continue
+            try:
+                # the line's own model checks that results.md's keys are all there; the message
+                # validates once more from the fields (half the time of constructing it from keywords)
+                rec = DecodeResultLine.model_validate(data)
+                t = frame_times.get(rec.frame)
+                extra = {k: data[k] for k in ("symbol_confidence", "deployment_id") if data.get(k) is not None}
+                message = DecodeResult.model_validate({**rec.__dict__, **extra, "observer": observer, "t": t or 0.0})
             except ValidationError as exc:
                 problem(f"{path}:{lineno}: {describe_validation_error(exc)}")
                 continue
-            t = frame_times.get(rec.frame)
             if frame_times and t is None:
                 problem(f"{path}:{lineno}: frame {rec.frame} is not in the dataset's frames.jsonl; time unknown")
-            extra = {k: data[k] for k in ("symbol_confidence", "deployment_id") if data.get(k) is not None}
-            try:
-                yield DecodeResult(**rec.model_dump(), **extra, observer=observer, t=t or 0.0)
-            except ValidationError as exc:
-                problem(f"{path}:{lineno}: {describe_validation_error(exc)}")
+            yield message
 
 
 def find_dataset(results: Path) -> Path | None:
