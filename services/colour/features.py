@@ -330,11 +330,11 @@ def node_features(
     steps = np.arange(-half, half + 1)
     xs = np.rint(cx).astype(np.int64)[:, None] + steps  # (L, size) crop coordinates
     ys = np.rint(cy).astype(np.int64)[:, None] + steps
-    rows, cols = (ys + pad)[:, :, None], (xs + pad)[:, None, :]
-    window = padded[rows, cols]  # (L, size, size, 3)
-    in_crop = valid[rows, cols]
+    starts = list(zip((ys[:, 0] + pad).tolist(), (xs[:, 0] + pad).tolist(), strict=True))
+    window = np.stack([padded[y : y + size, x : x + size] for y, x in starts])  # (L, size, size, 3)
+    in_crop = np.stack([valid[y : y + size, x : x + size] for y, x in starts])
     dx, dy = (xs - cx[:, None])[:, None, :], (ys - cy[:, None])[:, :, None]
-    dist = np.hypot(dx, dy)
+    dist = np.sqrt(dx * dx + dy * dy)
     inside = (dist <= radius) & in_crop
     spots = np.asarray(spots, dtype=np.float64).reshape(-1, 2)
     if len(spots):
@@ -355,9 +355,10 @@ def node_features(
     for i in np.flatnonzero(empty)[:1]:
         raise SpotPixelsError(f"node at ({nodes[i, 0]:.1f}, {nodes[i, 1]:.1f}) has no pixels in the ROI crop", int(i))
     # the brightest channel (np.maximum twice: a reduction over an axis of 3 is slow)
-    value = np.maximum(np.maximum(window[..., 0], window[..., 1]), window[..., 2]).astype(np.float64)
+    brightest = np.maximum(np.maximum(window[..., 0], window[..., 1]), window[..., 2])
+    value = brightest.astype(np.float64)
     band = (dist >= inner) & (dist <= outer) & in_crop
-    floor = _masked_percentile(value, band, config.background_percentile)
+    floor = _masked_percentile(brightest, band, config.background_percentile)
     few = _per_node(band).sum(axis=1) < 4
     floor = np.where(few, _per_node(np.where(inside, value, np.inf)).min(axis=1), floor)
     peak = _per_node(np.where(inside, value, -np.inf)).max(axis=1)
@@ -390,28 +391,26 @@ def _per_node(a: np.ndarray) -> np.ndarray:
 def _segment_order(values: np.ndarray, segment: np.ndarray) -> np.ndarray:
     """Order that sorts ``values`` (finite, >= 0) within each segment, segments ascending: one sort of
     segment + values / (2 max) (np.lexsort takes several times longer; ties closer than about 1e-14
-    of the largest value may swap, which moves no median or percentile by more than that)."""
+    of the largest value may swap, which moves no median by more than that)."""
     top = float(values.max(initial=0.0))
     return np.argsort(segment + values * (0.5 / top) if top > 0 else segment, kind="stable")
 
 
 def _masked_percentile(values: np.ndarray, mask: np.ndarray, q: float) -> np.ndarray:
-    """Per row, ``percentile(values[i][mask[i]], q)`` (rows without pixels: nan)."""
+    """Per row, ``percentile(values[i][mask[i]], q)`` of 8-bit ``values`` (rows without pixels: nan), exactly,
+    from per-row histograms."""
     n_rows = len(values)
     idx = np.flatnonzero(mask.reshape(-1))
-    per_row = mask.reshape(n_rows, -1).shape[1]
-    row = idx // per_row
-    picked = values.reshape(-1)[idx].astype(np.float64)
-    ordered = picked[_segment_order(picked, row)]
-    n = np.bincount(row, minlength=n_rows)
-    start = np.cumsum(n) - n
+    row = idx // (mask.size // n_rows)
+    counts = np.bincount(row * 256 + values.reshape(-1)[idx], minlength=n_rows * 256).reshape(n_rows, 256)
+    cumulative = counts.cumsum(axis=1)
+    n = cumulative[:, -1]
     virtual = (n - 1) * (q / 100)
     lo = np.floor(virtual).astype(np.int64)
     hi = np.minimum(lo + 1, n - 1)
-    last = max(len(ordered) - 1, 0)
-    ordered = ordered if len(ordered) else np.zeros(1)
-    below = ordered[np.clip(start + lo, 0, last)]
-    above = ordered[np.clip(start + hi, 0, last)]
+    # the k-th smallest (from 0) is the first level whose cumulative count exceeds k
+    below = (cumulative <= lo[:, None]).sum(axis=1).astype(np.float64)
+    above = (cumulative <= hi[:, None]).sum(axis=1).astype(np.float64)
     t = virtual - lo
     diff = above - below
     out = np.where(t >= 0.5, above - diff * (1 - t), below + diff * t)
