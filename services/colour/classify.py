@@ -105,21 +105,28 @@ def _hue_gaps(points: np.ndarray, config: ClassifyConfig) -> np.ndarray:
     return np.abs(np.angle(np.exp(1j * (np.asarray(angles)[..., None] - refs))))
 
 
-def name_point(p: np.ndarray, config: ClassifyConfig) -> tuple[int, float]:
-    """Colour of one hue-plane point, with a margin in [0, 1]."""
-    radius = float(np.linalg.norm(p))
-    if radius < config.white_radius:
-        return WHITE, (config.white_radius - radius) / config.white_radius
-    gaps = _hue_gaps(p, config)
-    order = np.argsort(gaps)
-    hue_margin = (gaps[order[1]] - gaps[order[0]]) / (gaps[order[1]] + gaps[order[0]] + 1e-9)
+def name_points(points: np.ndarray, config: ClassifyConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Colour of each (n, 2) hue-plane point, with a margin in [0, 1]: white inside ``white_radius``, else the
+    nearest LED hue (margin: the lesser of the hue and the white-radius margins)."""
+    radius = np.sqrt((points * points).sum(axis=1))
+    gaps = _hue_gaps(points, config)
+    nearest = gaps.argmin(axis=1)
+    two = np.sort(gaps, axis=1)[:, :2]
+    hue_margin = (two[:, 1] - two[:, 0]) / (two[:, 1] + two[:, 0] + 1e-9)
     white_margin = (radius - config.white_radius) / (1 - config.white_radius)
-    return int(order[0]) + 1, float(np.clip(min(hue_margin, white_margin), 0.0, 1.0))
+    white = radius < config.white_radius
+    symbols = np.where(white, WHITE, nearest + 1)
+    margins = np.where(
+        white,
+        (config.white_radius - radius) / config.white_radius,
+        np.clip(np.minimum(hue_margin, white_margin), 0.0, 1.0),
+    )
+    return symbols, margins
 
 
 def _name_clusters(centres: np.ndarray, config: ClassifyConfig) -> np.ndarray:
     """White for the centre nearest the middle (if near enough), the others by the nearest LED hue."""
-    names = np.array([name_point(c, config)[0] for c in centres])
+    names = name_points(centres, config)[0]
     radius = np.linalg.norm(centres, axis=1)
     whites = np.flatnonzero(names == WHITE)
     if len(whites) > 1:  # only the least coloured is white; the others take their hue
@@ -225,9 +232,7 @@ def classify_colours(features: np.ndarray, config: ClassifyConfig = ClassifyConf
         white_point = np.median(feats[whites][:, CHROMA], axis=0)
         spot_white_point = np.median(feats[whites][:, SPOT_CHROMA], axis=0)
     plane = hue_plane(feats, white_point, config.colour_radius, config.coloured_whiteness, spot_white_point)
-    own = [name_point(p, config) for p in plane]
-    hue_symbols = np.array([s for s, _ in own])
-    hue_margin = np.array([m for _, m in own])
+    hue_symbols, hue_margin = name_points(plane, config)
 
     if config.mode == "paper":
         space = (feats - feats.mean(axis=0)) / np.maximum(feats.std(axis=0), 1e-3)
@@ -249,10 +254,10 @@ def classify_colours(features: np.ndarray, config: ClassifyConfig = ClassifyConf
         # posterior of the LED's own colour under equal isotropic Gaussians around the colours' centres
         centre_of = np.array([colour_centres[c] for c in symbols])
         spread = max(float(np.sqrt(np.mean(np.sum((space - centre_of) ** 2, axis=1)))), config.min_spread)
-        for i in range(n):
-            d2 = {c: float(np.sum((space[i] - colour_centres[c]) ** 2)) for c in present}
-            own = d2[symbols[i]]
-            confidence[i] = 1.0 / sum(np.exp(-(d - own) / (2 * spread**2)) for d in d2.values())
+        centres = np.array([colour_centres[c] for c in present])
+        d2 = ((space[:, None] - centres[None]) ** 2).sum(axis=2)  # (n, colours present)
+        own = d2[np.arange(n), np.searchsorted(np.array(present), symbols)]
+        confidence = 1.0 / np.exp(-(d2 - own[:, None]) / (2 * spread**2)).sum(axis=1)
     agree = hue_symbols == symbols
     confidence = np.where(agree, confidence, confidence * config.disagreement_factor)
     if len(present) == 1:  # no contrast within the frame: the hue rule's own margin
