@@ -15,7 +15,10 @@ default detector is classical and built for the same hard cases:
   above a fraction of its own peak, so a halo does not drag its centroid; spots wider than an LED
   image, or on the rim of a wide clipped body, are dropped, doubles merged;
 - isolated glints far from the cluster the array forms are dropped (the array's radius in pixels
-  is known from the prior's range); large ROIs are searched coarse to fine.
+  is known from the prior's range), and so are spots beyond the array's disc, inside its hub (where the
+  template has no LED) and, where the array clips, spots well short of clipping;
+- ROIs are searched coarse to fine: LED-like peaks on the crop max-pooled to ~2 px per LED spacing give
+  candidate clusters, and the full detector runs only in a window around each, best first.
 
 A learned segmenter implements ``MaskSegmenter`` (a label image per crop) and is wrapped by
 ``SegmenterDetector``; ``register_detector`` makes it selectable by name in ``RoiConfig``.
