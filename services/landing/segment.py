@@ -277,6 +277,9 @@ farther than (PAPER_GAP - 1) / 2 px from any marker-colour pixel (its blurred ri
 _RING_KERNEL = cv2.getStructuringElement(cv2.MORPH_RECT, (PAPER_RING, PAPER_RING))
 _GAP_KERNEL = cv2.getStructuringElement(cv2.MORPH_RECT, (PAPER_GAP, PAPER_GAP))
 PAPER_BRIGHTER = 12
+PAPER_CLIPPED = 245
+"""8-bit L from which a neutral pixel is paper whatever it surrounds: overexposed, the sheet and its light
+markers (LE, REB) all clip near white."""
 """8-bit L units (about 5 L*) by which paper outshines the region it surrounds."""
 
 
@@ -290,7 +293,8 @@ def paper_counts(labels: np.ndarray, raw: np.ndarray, lab: np.ndarray, classes: 
     rim = cv2.dilate(raw, _GAP_KERNEL)
     ring = np.flatnonzero((near > 0) & (rim == 0))
     owner = near.ravel()[ring].astype(np.int64)
-    paper = (classes.ravel()[ring] == NEUTRAL_CLASS) & (lab[:, :, 0].ravel()[ring] > mean_l[owner] + PAPER_BRIGHTER)
+    light = lab[:, :, 0].ravel()[ring]
+    paper = (classes.ravel()[ring] == NEUTRAL_CLASS) & ((light > mean_l[owner] + PAPER_BRIGHTER) | (light >= PAPER_CLIPPED))
     n = len(mean_l)
     return np.bincount(owner, paper, minlength=n), np.bincount(owner, minlength=n).astype(np.float64)
 
@@ -412,7 +416,7 @@ class SheetCheck:
         lab = cv2.cvtColor(self.bgr[px[inside, 1], px[inside, 0]].reshape(-1, 1, 3), cv2.COLOR_BGR2Lab).reshape(-1, 3)
         lab = lab.astype(np.int16)
         paper = ((np.abs(lab[:, 1] - 128 - self.cast[0]) < PAPER_CHROMA) & (np.abs(lab[:, 2] - 128 - self.cast[1]) < PAPER_CHROMA)
-                 & (lab[:, 0] > lightness + SHEET_BRIGHTER))
+                 & ((lab[:, 0] > lightness + SHEET_BRIGHTER) | (lab[:, 0] >= PAPER_CLIPPED)))
         return float(paper.mean())
 
 
