@@ -59,7 +59,8 @@ def _detector(config: RoiConfig) -> SpotDetector:
 
 def _hub_fraction(template: LedTemplate) -> float:
     """The template's innermost LED's distance from its centre, as a fraction of its extent radius."""
-    return float(np.linalg.norm(template.xy_m(), axis=1).min() / template.extent_radius_m())
+    extent = template.extent_radius_m()
+    return float(np.linalg.norm(template.xy_m(), axis=1).min() / extent) if extent > 0 else 0.0
 
 
 def to_light_spot(spot: Spot, x0: int, y0: int) -> LightSpot:
