@@ -363,7 +363,9 @@ class ClassicalSpotDetector:
         centres: list[tuple[tuple[float, float], float, float]] = []
         taken = np.zeros(len(xy), bool)
         for i in np.argsort(-peak_score, kind="stable"):
-            if taken[i] or len(centres) >= cfg.coarse_candidates:
+            if len(centres) >= cfg.coarse_candidates:
+                break
+            if taken[i]:
                 continue
             d2 = ((xy - xy[i]) ** 2).sum(axis=1)
             near = np.flatnonzero(d2 <= (2 * reach) ** 2)
