@@ -58,6 +58,7 @@ def main(argv: list[str] | None = None) -> int:
         "two-stage RRWM+RANSAC (paper)": MatchConfig.paper(two_stage=True, ransac=True),
     }
     rows = {name: ([], []) for name in configs}
+    stages: dict[str, list[float]] = {}
     rrwm_rows = {
         "ours (sparse K, 6-NN graph)": ([], []),
         "ours (dense K, complete graph)": ([], []),
@@ -67,9 +68,12 @@ def main(argv: list[str] | None = None) -> int:
     for v in views:
         for name, cfg in configs.items():
             rotation = v.rotation if "prior" in name else None
-            w, c, _ = _timed(args.repeats, match_points, v.spots_px, template, config=cfg, rotation=rotation)
+            w, c, result = _timed(args.repeats, match_points, v.spots_px, template, config=cfg, rotation=rotation)
             rows[name][0].append(w)
             rows[name][1].append(c)
+            if name == "full, heading prior":
+                for stage, ms in result.ms.items():
+                    stages.setdefault(stage, []).append(ms)
         n, m = len(txy), len(v.spots_px)
         g_t, g_o = Graph.of(txy, nearest=True), Graph.of(up_coordinates(v.spots_px), nearest=True)
         k_sparse = pairwise_affinity(g_t, g_o, AffinityParams(sigma=0.1, sigma_rel=0.08, neighbours=6))
@@ -96,6 +100,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{'per ROI':38s} {'wall ms':>9s} {'CPU ms':>9s}")
     for name, (w, c) in rows.items():
         print(f"{name:38s} {statistics.median(w):9.2f} {statistics.median(c):9.2f}")
+    print("full method with the heading prior, wall ms per stage (medians): " + ", ".join(
+        f"{stage} {statistics.median(ms):.2f}" for stage, ms in stages.items()
+    ))
     print(f"{'RRWM alone (stage 1)':38s} {'wall ms':>9s} {'CPU ms':>9s}")
     base = statistics.median(rrwm_rows["pygmtools (dense K, complete graph)"][1])
     for name, (w, c) in rrwm_rows.items():
