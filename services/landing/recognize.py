@@ -136,6 +136,7 @@ def accepted(score: Score, profile: LandingProfile) -> bool:
     return score.score >= profile.score_threshold - 1e-9 and score.p_b >= profile.min_relation_score - 1e-9
 
 
+MIN_RECTIFIED_MARKERS = 3
 RECTIFIED_DISTANCE_THRESHOLD = 0.2
 RECTIFIED_ANGLE_THRESHOLD_DEG = 12.0
 """DT and AgT for the relations of a group of four or more markers seen through its best-fitting affine view:
@@ -176,8 +177,9 @@ AREA_SCALE_RANGE = (0.12, 2.5)
 washing-out shrink small markers): beyond it the group's spread and its regions' sizes disagree."""
 
 
-MIN_SHEET_SHARE = 0.6
-"""Share of the bare-paper points of a group's view that must look like paper (``SheetCheck``)."""
+MIN_SHEET_SHARE = (0.75, 0.6)
+"""Share of the bare-paper points of a group's view that must look like paper (``SheetCheck``), for three
+markers (whose affine view fits exactly, so the sheet is their only check beyond the areas) and for more."""
 
 
 def plausible_view(cents: np.ndarray, areas: np.ndarray, lightness: float, geometry: Geometry,
@@ -195,7 +197,7 @@ def plausible_view(cents: np.ndarray, areas: np.ndarray, lightness: float, geome
         return None
     if geometry.sheet is not None:
         paper = geometry.sheet.share(*view, lightness)
-        if paper is not None and paper < MIN_SHEET_SHARE:
+        if paper is not None and paper < MIN_SHEET_SHARE[int(present.sum() > 3)]:
             return None
     return view
 
@@ -220,7 +222,7 @@ def score_group(group: dict[int, int], regions: list[Region], profile: LandingPr
         view = plausible_view(cents, areas, float(np.median([regions[i].lightness for i in group.values()])), geometry)
         if view is None:
             p_b = 0.0
-        elif len(group) >= 4:
+        elif len(group) >= MIN_RECTIFIED_MARKERS:
             lin, shift = view
             back = (cents - shift) @ np.linalg.inv(lin).T
             p_rect, sat_rect, pos_rect = _hit_rate(*relation_values(back, areas / np.linalg.det(lin)), profile,
@@ -238,7 +240,7 @@ PREDICTION_TOLERANCE = 0.5
 """A candidate joins a hypothesis within this many platform units of its predicted position..."""
 AREA_RANGE = (0.15, 4.0)
 """...and with an area within these factors of the area the hypothesis's scale predicts."""
-MIN_HYPOTHESIS_MARKERS = 4
+MIN_HYPOTHESIS_MARKERS = 3
 
 
 def hypothesis_groups(ident: Identification, regions: list[Region], design_img: np.ndarray,
