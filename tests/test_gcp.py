@@ -464,3 +464,24 @@ def test_user_mistakes_are_one_line_errors(tmp_path: Path) -> None:
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
     lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
     assert len(lines) <= 2 and "none.sqlite: no GCP store here" in proc.stderr.replace("\n", "")
+
+
+def test_results_lines_with_bad_extras_are_reported_and_skipped(tmp_path: Path) -> None:
+    from services.gcp_store.sources import results_messages
+
+    seq = encode_position(114.35, 30.52, 70.0)
+    good = DecodeResult(frame="f1", vehicle="v", status="decoded", sequence=seq, check_ok=True, accepted=True,
+                        lon=114.35, lat=30.52, h=70.0, symbol_confidence=[0.9] * 19).result_line()
+    path = tmp_path / "results.jsonl"
+    path.write_text("\n".join([
+        json.dumps({**good, "symbol_confidence": [0.9] * 19}),
+        json.dumps({**good, "frame": "f2", "symbol_confidence": "sure"}),
+        json.dumps({k: v for k, v in good.items() if k != "accepted"}),
+        "[1, 2",
+    ]) + "\n")
+    problems: list[str] = []
+    messages = list(results_messages(path, {"f1": 5.0, "f2": 6.0}, "obs", problems.append))
+    assert [(m.frame, m.t, m.observer, m.symbol_confidence[0]) for m in messages] == [("f1", 5.0, "obs", 0.9)]
+    assert [p.split(": ", 1)[0] for p in problems] == [f"{path}:2", f"{path}:3", f"{path}:4"]
+    assert "symbol_confidence" in problems[0] and "missing required key 'accepted'" in problems[1]
+    assert "not valid JSON" in problems[2]
