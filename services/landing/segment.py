@@ -271,7 +271,7 @@ MERGE_AREA_RATIO = 4.0
 """A ring merges into the region under its centroid only up to this many times that region's area (a large
 ground region around the sheet can have its centroid on a marker)."""
 PAPER_RING = 5
-PAPER_GAP = 3
+PAPER_GAP = 1
 """The ring around a region that ``paper_counts`` reads: pixels within (PAPER_RING - 1) / 2 px of the region but
 farther than (PAPER_GAP - 1) / 2 px from any marker-colour pixel (its blurred rim is neither marker nor paper)."""
 _RING_KERNEL = cv2.getStructuringElement(cv2.MORPH_RECT, (PAPER_RING, PAPER_RING))

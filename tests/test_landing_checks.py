@@ -1,0 +1,125 @@
+"""Landing recogniser checks beyond the published method: washed-out colours, paper around a region, the
+rim merge, the group's affine view and the sheet check, the cast's histogram medians."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from schemas.landing_platform import MARKER_CODES, load_platform
+from services.landing.detector import LandingDetector
+from services.landing.profile import image_axes, load_profile
+from services.landing.recognize import MIN_PAPER_SHARE, Geometry, affine_view, identify, score_group
+from services.landing.segment import Region, SheetCheck, ab_lookup_table, neutral_cast, segment, sheet_points
+from tests.test_landing_scenes import platform_scene
+
+ASPHALT = (85, 88, 86)
+
+
+@pytest.fixture(scope="module")
+def detector() -> LandingDetector:
+    return LandingDetector()
+
+
+def _region(ab: tuple[float, float], hu, centroid=(100.0, 100.0), area: float = 120.0, paper: float = 1.0) -> Region:
+    return Region(area=area, centroid=centroid, orientation_deg=0.0, bbox=(0, 0, 1, 1), mean_a=ab[0], mean_b=ab[1],
+                  hu=np.asarray(hu), paper=paper)
+
+
+def test_washed_out_colours_keep_their_marker() -> None:
+    """A marker blurred into the paper or in deep shade keeps its hue at a fraction of its chroma: LE at 45 %
+    is nearer REB's target than its own, LEB and RE at 30 % fall inside M's disc, yet each is identified."""
+    profile = load_profile("design")
+    regions = []
+    for code, k in (("LE", 0.45), ("LEB", 0.3), ("RE", 0.3)):
+        m = profile.marker(code)
+        regions.append(_region((k * m.a, k * m.b), m.hu))
+    ident = identify(regions, profile)
+    for i, code in enumerate(("LE", "LEB", "RE")):
+        assert ident.candidates[MARKER_CODES.index(code)] == [i], code
+    # near-neutral (chroma under 8) and off-paper regions are nobody's
+    grey = identify([_region((4.0, 3.0), profile.marker("M").hu)], profile)
+    assert not any(grey.candidates)
+    lost = identify([_region((profile.marker("RE").a, profile.marker("RE").b), profile.marker("RE").hu,
+                             paper=MIN_PAPER_SHARE / 2)], profile)
+    assert not any(lost.candidates)
+
+
+def test_markers_have_paper_around_them_clutter_does_not(detector: LandingDetector) -> None:
+    img, markers, _ = platform_scene(px_per_mm=1.0, background=ASPHALT, centre=(520, 480))
+    leb = load_platform().markers[0].print_srgb[::-1]
+    cv2.rectangle(img, (1100, 100), (1160, 122), leb, -1)  # a LEB-coloured object on the ground
+    seg = segment(img, detector.profile, detector.table)
+    near = {c: min(seg.regions, key=lambda r: np.hypot(r.centroid[0] - x, r.centroid[1] - y)) for c, (x, y) in markers.items()}
+    for code, r in near.items():
+        assert r.paper >= 0.8, (code, r.paper)
+    clutter = min(seg.regions, key=lambda r: np.hypot(r.centroid[0] - 1130, r.centroid[1] - 111))
+    assert clutter.paper < MIN_PAPER_SHARE
+
+
+def test_a_washed_rim_merges_into_its_marker(detector: LandingDetector) -> None:
+    """RE's core ringed by a rim of M's colour (the blurred edge) is one region with RE's colour."""
+    platform = load_platform()
+    img = np.full((200, 200, 3), 255, np.uint8)
+    cv2.circle(img, (100, 100), 16, platform.marker("M").print_srgb[::-1], -1)
+    cv2.circle(img, (100, 100), 9, platform.marker("RE").print_srgb[::-1], -1)
+    seg = segment(img, detector.profile, detector.table, cast_correction=False)
+    assert len(seg.regions) == 1
+    r = seg.regions[0]
+    assert r.area == pytest.approx(np.pi * 16.5 ** 2, rel=0.1)
+    assert np.hypot(r.centroid[0] - 100, r.centroid[1] - 100) < 0.5
+    assert np.hypot(r.mean_a - 48, r.mean_b - 6) < 8  # RE's ink, not the rim's mix
+    assert identify(seg.regions, detector.profile).candidates[MARKER_CODES.index("RE")] == [0]
+
+
+def test_a_group_needs_a_plausible_view() -> None:
+    """Three markers at the design's positions score; mirrored (as no sheet seen from above can be) or with
+    areas a hundredth of what their spread implies, they do not."""
+    platform = load_platform()
+    profile = load_profile("design")
+    design = image_axes(platform.centroids_mm())
+    geometry = Geometry(design, platform.areas_mm2(), platform.unit_a_mm)
+    scale = 0.5  # px per mm
+
+    def group(points: np.ndarray, area_factor: float) -> float:
+        codes = (0, 1, 4)  # LEB, LE, N
+        regions = [_region((profile.markers[r].a, profile.markers[r].b), profile.markers[r].hu,
+                           centroid=tuple(points[r] * scale + 400), area=area_factor * scale**2 * platform.areas_mm2()[r])
+                   for r in codes]
+        return score_group(dict(zip(codes, range(3), strict=True)), regions, profile, geometry).score
+
+    assert group(design, 1.0) == pytest.approx(0.5)
+    assert group(design * [-1.0, 1.0], 1.0) == 0.0
+    assert group(design, 0.01) == 0.0
+
+
+def test_markers_without_their_sheet_are_no_platform(detector: LandingDetector) -> None:
+    img, markers, _ = platform_scene(px_per_mm=0.8, background=ASPHALT)
+    assert detector.detect(img).recognized
+    cents = np.array([markers[c] for c in MARKER_CODES])
+    view = affine_view(cents, detector.geometry.centroids)
+    lightness = 140.0  # about the markers' median 8-bit L
+    assert SheetCheck(img, (0, 0), sheet_points(detector.platform)).share(*view, lightness) > 0.95
+    lab = cv2.cvtColor(img, cv2.COLOR_BGR2Lab)
+    paper = (lab[:, :, 0] > 200) & (np.abs(lab[:, :, 1].astype(int) - 128) < 10) & (np.abs(lab[:, :, 2].astype(int) - 128) < 10)
+    img[paper] = ASPHALT  # the six markers cut out and laid on the asphalt
+    assert SheetCheck(img, (0, 0), sheet_points(detector.platform)).share(*view, lightness) < 0.05
+    assert not detector.detect(img).recognized
+
+
+def test_neutral_cast_is_the_median_of_grey_pixels() -> None:
+    rng = np.random.default_rng(5)
+    lab = np.empty((300, 400, 3), np.uint8)
+    lab[:, :, 0] = rng.integers(60, 240, (300, 400))
+    lab[:, :, 1] = np.clip(rng.normal(128 + 4, 3, (300, 400)), 0, 255)
+    lab[:, :, 2] = np.clip(rng.normal(128 - 6, 3, (300, 400)), 0, 255)
+    a = lab[:, :, 1].astype(int).ravel() - 128
+    b = lab[:, :, 2].astype(int).ravel() - 128
+    grey = (np.abs(a) < 12) & (np.abs(b) < 12)
+    assert neutral_cast(lab) == (int(np.median(a[grey])), int(np.median(b[grey])))
+
+
+def test_lookup_table_marks_neutral_colours(detector: LandingDetector) -> None:
+    table = ab_lookup_table(detector.profile).reshape(256, 256)
+    assert table[128, 128] == 7 and table[128 + 45, 128 - 35] == 1
