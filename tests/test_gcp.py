@@ -325,6 +325,24 @@ def test_a_chunk_with_repeats_and_another_writers_telemetry(tmp_path: Path) -> N
         assert [(r.gcp_id, r.n_photos, r.sequence) for r in at_once.control_point_rows()] == regrouped
 
 
+def test_live_ticks_give_the_control_points_of_one_batch(tmp_path: Path) -> None:
+    """Telemetry and decodes arriving a few at a time, as the service stores them (the kept track grows with
+    each tick; a late record re-reads it), end with the control points of one batch ingest."""
+    truth, _, telemetry, decodes = _flight(8, ErrorModel(p_symbol=0.02), n_points=4, photos=4)
+    stream = sorted(telemetry + decodes, key=lambda m: m.t)
+    late = stream.pop(len(stream) // 2)  # one record arrives out of order, at the end
+    with GcpStore(tmp_path / "live.sqlite") as live:
+        for i in range(0, len(stream), 7):
+            live.ingest(stream[i:i + 7], "bus")
+        live.ingest([late], "bus")
+        ticks = [(r.gcp_id, r.grouping, r.n_photos, r.sequence, r.confirmed) for r in live.control_point_rows()]
+        assert live.check() == []
+    with GcpStore(tmp_path / "batch.sqlite") as batch:
+        batch.ingest(telemetry + decodes, "file")
+        assert [(r.gcp_id, r.grouping, r.n_photos, r.sequence, r.confirmed) for r in batch.control_point_rows()] == ticks
+        assert evaluate(batch, truth).confirmed_right >= 3
+
+
 def test_consensus_beats_single_photos_on_a_simulated_flight(tmp_path: Path) -> None:
     """Seeds 1-3 (tests); the reported figures use seeds >= 1000 (benchmarks/bench_gcp.py)."""
     totals = {"right": 0, "wrong": 0, "n": 0, "single_wrong": 0}

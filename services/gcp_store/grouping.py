@@ -21,6 +21,7 @@ from scipy.cluster.hierarchy import fcluster, linkage
 from scipy.spatial.distance import pdist
 
 from lmuav.geometry import geodetic_to_enu
+from schemas.messages import TargetTelemetry
 
 
 @dataclass(frozen=True)
@@ -70,6 +71,17 @@ class TelemetryTrack:
             without_id = [i for i, d in enumerate(self.deployment_id) if not d]
             self._hovers[config] = hover_segments(_subtrack(self, without_id), config) if without_id else []
         return self._hovers[config]
+
+    def extended(self, records: list[TargetTelemetry]) -> TelemetryTrack:
+        """This track with later records appended (their times after its last, no two alike)."""
+        return TelemetryTrack(
+            np.concatenate([self.t, [r.t for r in records]]),
+            np.concatenate([self.lon, [r.lon for r in records]]),
+            np.concatenate([self.lat, [r.lat for r in records]]),
+            np.concatenate([self.h, [r.h for r in records]]),
+            self.deployment_id + [r.deployment_id for r in records],
+            self.shown_sequence + [r.shown_sequence for r in records],
+        )
 
     def position_of(self, records: list[int]) -> tuple[float, float, float] | None:
         """Median position of these records (None for none)."""
@@ -131,24 +143,23 @@ def hover_segments(track: TelemetryTrack, config: GroupingConfig) -> list[tuple[
         speed = np.where(dt > 0, np.linalg.norm(mean[after] - mean[before], axis=1) / dt, np.inf)
     still = speed < config.hover_speed_mps
 
-    runs: list[list[int]] = []
-    start = None
-    for i in range(n + 1):
-        if i < n and still[i]:
-            start = i if start is None else start
-        elif start is not None:
-            runs.append([start, i - 1])
-            start = None
+    edges = np.diff(np.concatenate([[0], still.astype(np.int8), [0]]))
+    runs = zip(np.flatnonzero(edges == 1).tolist(), (np.flatnonzero(edges == -1) - 1).tolist(), strict=True)
+
+    def centre(a: int, b: int) -> np.ndarray:
+        return (csum[b + 1] - csum[a]) / (b + 1 - a)
+
     merged: list[list[int]] = []
-    for run in runs:
+    for a, b in runs:
         if merged:
             prev = merged[-1]
-            gap = t[run[0]] - t[prev[1]]
-            dist = np.linalg.norm(enu[run[0]:run[1] + 1].mean(axis=0) - enu[prev[0]:prev[1] + 1].mean(axis=0))
-            if gap <= config.hover_merge_gap_s and dist <= config.hover_merge_distance_m:
-                prev[1] = run[1]
+            gap = t[a] - t[prev[1]]
+            if gap <= config.hover_merge_gap_s and (
+                np.linalg.norm(centre(a, b) - centre(*prev)) <= config.hover_merge_distance_m
+            ):
+                prev[1] = b
                 continue
-        merged.append(run)
+        merged.append([a, b])
     return [
         (float(t[a]), float(t[b])) for a, b in merged if t[b] - t[a] >= config.hover_min_duration_s
     ]
@@ -184,13 +195,16 @@ def assign_groups(
         segments = track.hovers(config)
         if segments:
             pad = config.hover_window_s  # the speed window blurs a hover's ends by up to one window
+            starts = np.array([a for a, _ in segments]) - pad
+            ends = np.array([b for _, b in segments]) + pad
+            # the first hover whose padded span holds the photo (padding can make neighbours overlap)
+            first = np.searchsorted(ends, [p.t for p in pending], side="left").tolist()
             rest = []
-            for p in pending:
-                k = next((k for k, (a, b) in enumerate(segments) if a - pad <= p.t <= b + pad), None)
-                if k is None:
-                    rest.append(p)
-                else:
+            for p, k in zip(pending, first, strict=True):
+                if k < len(segments) and starts[k] <= p.t:
                     groups[p.obs_id] = Group(safe_label(f"{vehicle}_h{k + 1:03d}"), "hover", None, None)
+                else:
+                    rest.append(p)
             pending = rest
 
     if pending:

@@ -498,7 +498,20 @@ class GcpStore:
             touched = {m.vehicle for m in messages}
             report.vehicles.update(touched)
             for vehicle in touched:
-                self._tracks.pop(vehicle, None)
+                self._extend_track(vehicle, [m for m in messages if m.vehicle == vehicle])
+
+    def _extend_track(self, vehicle: str, stored: list[TargetTelemetry]) -> None:
+        """Keep a vehicle's track current after storing these records: appended when all come after
+        it (a live link's next records; INSERT OR IGNORE kept the first of equal times), else re-read later."""
+        track = self._tracks.pop(vehicle, None)
+        if track is None or not len(track):
+            return
+        first: dict[float, TargetTelemetry] = {}
+        for m in stored:
+            first.setdefault(m.t, m)
+        later = sorted(first.values(), key=lambda m: m.t)
+        if later[0].t > track.t[-1]:
+            self._tracks[vehicle] = track.extended(later)
 
     # --- consensus --------------------------------------------------------------------------------
     def vehicles(self) -> list[str]:
