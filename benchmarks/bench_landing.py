@@ -1,5 +1,7 @@
 """Landing recogniser speed on one core at 2560 x 1944 (the paper: 0.5 s per image), from JPEG bytes and from
 decoded arrays, with the JPEG decoded at reduced scale (ours) against a full decode first (the plain way).
+Times are the calling thread's CPU time (``time.thread_time``, OpenCV on one thread), which a loaded machine
+inflates less than wall time.
 
     python -m benchmarks landing -- [--dataset DIR] [--count N] [--seed 1000] [--difficulty hard]
 
@@ -53,19 +55,19 @@ def main(argv: list[str] | None = None) -> int:
     by_levels: dict[int, list[float]] = {}
     by_kind: dict[str, list[float]] = {"platform recognised": [], "platform missed": [], "no platform": []}
     for name, blob in zip(names, blobs, strict=True):
-        t0 = time.perf_counter()
+        t0 = time.thread_time()
         d = det.detect(blob)
-        runs["jpeg, reduced-scale decode"].append((time.perf_counter() - t0) * 1000)
+        runs["jpeg, reduced-scale decode"].append((time.thread_time() - t0) * 1000)
         by_levels.setdefault(d.levels_tried, []).append(runs["jpeg, reduced-scale decode"][-1])
         kind = "no platform" if not visible.get(name, True) else ("platform recognised" if d.recognized else "platform missed")
         by_kind[kind].append(runs["jpeg, reduced-scale decode"][-1])
-        t0 = time.perf_counter()
+        t0 = time.thread_time()
         img = cv2.imdecode(np.frombuffer(blob, np.uint8), cv2.IMREAD_COLOR)
         det.detect(img)
-        runs["jpeg, full decode first"].append((time.perf_counter() - t0) * 1000)
-        t0 = time.perf_counter()
+        runs["jpeg, full decode first"].append((time.thread_time() - t0) * 1000)
+        t0 = time.thread_time()
         det.detect(img)
-        runs["decoded array"].append((time.perf_counter() - t0) * 1000)
+        runs["decoded array"].append((time.thread_time() - t0) * 1000)
     h, w = cv2.imdecode(np.frombuffer(blobs[0], np.uint8), cv2.IMREAD_REDUCED_COLOR_8).shape[:2]
     origin = f"{root}" if args.dataset else f"{root} (simulated: {args.difficulty}, seed {args.seed})"
     print(f"landing recogniser, {len(blobs)} images ~{w * 8}x{h * 8} from {origin}; "

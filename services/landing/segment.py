@@ -180,8 +180,8 @@ def _class_pure_labels(mask: np.ndarray, classes: np.ndarray, floor: int) -> tup
     big = np.flatnonzero(stats[1:, cv2.CC_STAT_AREA] >= floor) + 1
     if not len(big):
         return labels, big, np.zeros((0, 4), np.int64)
-    fg = mask.view(bool)
-    counts = np.bincount(labels[fg].astype(np.int64) * 8 + classes[fg], minlength=n * 8).reshape(n, 8)
+    fg = np.flatnonzero(mask)
+    counts = np.bincount(labels.ravel()[fg].astype(np.int64) * 8 + classes.ravel()[fg], minlength=n * 8).reshape(n, 8)
     mixed = big[np.count_nonzero(counts[big, 1:], axis=1) > 1]
     pure = big[np.count_nonzero(counts[big, 1:], axis=1) == 1]
     ids, boxes = [pure], [stats[pure, :4].astype(np.int64)]
@@ -220,8 +220,10 @@ def _regions(labels: np.ndarray, ids: np.ndarray, boxes: np.ndarray, lab: np.nda
     n = int(labels.max()) + 1
     wanted = np.zeros(n, bool)
     wanted[ids] = True
-    ys, xs = np.nonzero(wanted[labels])
+    ys, xs = np.nonzero(labels)
     rid = labels[ys, xs]
+    keep = wanted[rid]
+    ys, xs, rid = ys[keep], xs[keep], rid[keep]
     x, y = xs.astype(np.float64), ys.astype(np.float64)
     area0 = np.bincount(rid, minlength=n).astype(np.float64)
     safe = np.maximum(area0, 1)
