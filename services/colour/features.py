@@ -310,6 +310,8 @@ def node_features(
     """
     nodes = np.asarray(nodes, dtype=np.float64).reshape(-1, 2)
     n_nodes = len(nodes)
+    if n_nodes == 0:
+        return np.zeros((0, N_FEATURES))
     h, w = crop.shape[:2]
     radius = max(1.5, config.search_radius * spacing_px)
     inner = radius + config.background_gap_px
