@@ -124,6 +124,25 @@ def test_synthetic_views_are_seen_from_above_and_never_mirrored() -> None:
         assert hg.orientation_agreement(TXY, up_coordinates(view.spots_px), view.truth_spot_of) == 1.0
 
 
+def test_usac_ransac_finds_plain_and_mirrored_homographies_with_their_outliers() -> None:
+    """USAC only proposes orientation-preserving models; fit(usac=True) still finds the template -> pixel
+    homography (which reverses orientation) and a mirrored one (a stage 1 fooled by the mirror symmetry)."""
+    rng = np.random.default_rng(30)
+    mirror = np.diag([-1.0, 1.0, 1.0])
+    for _ in range(10):
+        view = random_view(TXY, rng, tilt_deg=(0, 30), noise_px=0.3)
+        visible = view.truth_spot_of >= 0
+        src, dst = TXY[visible], view.spots_px[view.truth_spot_of[visible]].copy()
+        wrong = rng.choice(len(dst), size=4, replace=False)
+        dst[wrong] += rng.uniform(30, 60, (4, 2))
+        threshold = 0.35 * hg.unit_px(view.homography, np.zeros(2))
+        for truth, points in ((view.homography, src), (view.homography @ mirror, src @ mirror[:2, :2])):
+            h, inliers = hg.fit(points, dst, ransac_px=threshold, usac=True)
+            assert h is not None and not inliers[wrong].any() and inliers.sum() >= len(dst) - 4 - 1
+            err = np.linalg.norm(hg.apply(h, points[inliers]) - hg.apply(truth, points[inliers]), axis=1)
+            assert np.median(err) < 0.5
+
+
 def test_template_symmetries_are_the_half_turn_and_the_diagonal_mirrors() -> None:
     data = np.array([led.role == "data" for led in TEMPLATE.leds])
     syms = hg.template_symmetries(TXY, data)

@@ -5,7 +5,7 @@ Our own numpy RRWM instead of ``pygmtools.classic_solvers.rrwm``: the same itera
 normalisation), but with the Sinkhorn step in the linear domain (the inflated scores are
 bounded by exp(beta), so no log-sum-exp is needed) and no batch bookkeeping. At 19 x 30
 candidates it is several times faster than pygmtools and gives the same assignment
-(tests/test_matcher_rrwm.py compares both on random problems; benchmarks/bench_matcher.py
+(tests/test_matcher.py compares both on random problems; benchmarks/bench_matcher.py
 times both).
 
 Candidate vectors are row-major: candidate ``i * n2 + j`` pairs template node i with
