@@ -164,6 +164,8 @@ def extract_roi(
                 expected_spots=template.n_leds,
                 prior_xy=(geometry.center_px[0] - x0, geometry.center_px[1] - y0),
                 prior_sigma_px=geometry.sigma_px,
+                led_offsets_px=None if geometry.leds_offset_px is None else tuple(map(tuple, geometry.leds_offset_px.tolist())),
+                heading_known=prior.yaw is not None,
             ),
         )
     except ValueError as exc:  # a plugged-in segmenter's bad output

@@ -49,6 +49,9 @@ class RoiGeometry:
     array_radius_px: float
     sigma_px: tuple[float, float]
     """One-sigma uncertainty of the centre in x and y: the unclipped box's half size beyond the array, over k."""
+    leds_offset_px: np.ndarray | None = None
+    """(N, 2) the template's LEDs projected with the prior's heading (heading 0 when it has none), as pixel
+    offsets from ``center_px``: the array's shape in this photo, up to the prior's position error."""
 
 
 class OutsideImage(ValueError):
@@ -116,6 +119,7 @@ def project_roi(
     else:
         origin = antenna + np.array([0.0, 0.0, lever[2]])
     footprint = antenna + array_footprint_enu(template, prior.yaw)
+    leds = footprint if prior.yaw is not None else antenna + array_footprint_enu(template, 0.0)
     rotation = pose_rotation(pose)
     centre_cam = rotation @ origin
     if centre_cam[2] <= 0.1:
@@ -149,7 +153,9 @@ def project_roi(
             f"the ROI [{x0:.0f}, {y0:.0f}, {x1:.0f}, {y1:.0f}] lies outside the {camera.width}x{camera.height} image"
         )
 
-    centre_px = _project_camera_points(centre_cam.reshape(1, 3), camera)[0]
+    leds_cam = (rotation @ leds.T).T
+    projected = _project_camera_points(np.vstack([centre_cam.reshape(1, 3), leds_cam]), camera) if (leds_cam[:, 2] > 0.1).all() else None
+    centre_px = projected[0] if projected is not None else _project_camera_points(centre_cam.reshape(1, 3), camera)[0]
     depth = float(centre_cam[2])
     range_m = float(np.linalg.norm(origin))
     px_per_m = camera.fx / depth
@@ -168,4 +174,5 @@ def project_roi(
             max(1.0, (half_x - template.extent_radius_m() * px_per_m) / uncertainty.k),
             max(1.0, (half_y - template.extent_radius_m() * px_per_m) / uncertainty.k),
         ),
+        leds_offset_px=projected[1:] - projected[0] if projected is not None else None,
     )

@@ -51,6 +51,11 @@ class SpotScale:
     """The projected prior centre in crop pixels."""
     prior_sigma_px: tuple[float, float] | None = None
     """One-sigma uncertainty of that centre in x and y (pixels)."""
+    led_offsets_px: tuple[tuple[float, float], ...] | None = None
+    """The template's LEDs as the prior projects them, pixel offsets from the array's centre (the array's
+    shape in this crop, up to the prior's position and heading error)."""
+    heading_known: bool = True
+    """Whether ``led_offsets_px`` are turned by a measured heading (else by heading 0: any turn is possible)."""
 
 
 @dataclass
@@ -240,6 +245,20 @@ class ClassicalConfig:
     """A plateau longer than this many spacings is no row of LEDs (the longest arm has 5)."""
     min_chroma: float = 40.0
     """Colourfulness (max - min channel) a coloured LED between white ones reaches at least."""
+    fit_heading_deg: float = 15.0
+    """The template fit turns the prior's projected shape by up to this much (all the way round without a heading)."""
+    fit_scale_range: float = 0.15
+    """... and scales it by up to this fraction either way."""
+    fit_hypotheses: int = 6
+    """How many of the best-voted (turn, centre) pairs the fit scores before refining the best."""
+    fit_match_spacings: float = 0.45
+    """A spot within this many spacings of a fitted LED is that LED."""
+    fit_min_fraction: float = 0.6
+    """The fit is trusted when this fraction of the template's LEDs has a spot ..."""
+    fit_max_residual_spacings: float = 0.2
+    """... at a median distance of at most this many spacings from its fitted position."""
+    recover_rel_peak: float = 0.35
+    """A fitted LED without a spot gets one where the contrast near it reaches this fraction of the found LEDs' median."""
 
 
 @dataclass
@@ -525,7 +544,10 @@ class ClassicalSpotDetector:
         spots = suppress_doubles(spots, cfg.min_separation_spacings * spacing)
         if scale.array_radius_px:
             spots = gate_to_array(spots, cfg.gate_slack * scale.array_radius_px + 2 * spacing)
-            spots = self._trim_to_array(spots, scale)
+            fitted = self._fit_to_template(spots, scale, spacing)
+            if fitted is None:
+                return self._trim_to_array(spots, scale)
+            spots = self._recover_missing(spots, fitted, peaks, spacing)
         return spots
 
     def _trim_to_array(self, spots: list[Spot], scale: SpotScale) -> list[Spot]:
@@ -536,17 +558,13 @@ class ClassicalSpotDetector:
         about the centre); ground texture next to the array and the hub's lights are what this removes.
         """
         cfg = self.config
-        radius = float(scale.array_radius_px or 0.0)
         if len(spots) < cfg.min_spots_to_trim:
             return spots
         xy = np.array([[s.x, s.y] for s in spots])
-        gate = cfg.array_gate_radii * radius + 1.0
-        centre = np.median(xy, axis=0)
-        for _ in range(2):
-            members = np.linalg.norm(xy - centre, axis=1) <= gate
-            if not members.any():
-                return spots
-            centre = xy[members].mean(axis=0)
+        gate = cfg.array_gate_radii * float(scale.array_radius_px or 0.0) + 1.0
+        centre = self._array_centre(xy, gate)
+        if centre is None:
+            return spots
         distance = np.linalg.norm(xy - centre, axis=1)
         keep = distance <= gate
         if scale.hub_radius_px:
@@ -556,6 +574,138 @@ class ClassicalSpotDetector:
         if scale.expected_spots and (clipped & keep).sum() >= cfg.clipped_array_fraction * scale.expected_spots:
             keep &= clipped | (np.array([s.peak for s in spots]) >= cfg.clipped_array_peak)
         return [s for s, k in zip(spots, keep, strict=True) if k]
+
+    @staticmethod
+    def _array_centre(xy: np.ndarray, gate: float) -> np.ndarray | None:
+        """The mean of the spots within ``gate`` of their median, twice (the template's arms balance about the centre)."""
+        centre = np.median(xy, axis=0)
+        for _ in range(2):
+            members = np.linalg.norm(xy - centre, axis=1) <= gate
+            if not members.any():
+                return None
+            centre = xy[members].mean(axis=0)
+        return centre
+
+    def _fit_to_template(self, spots: list[Spot], scale: SpotScale, spacing: float) -> np.ndarray | None:
+        """The template's LED positions fitted to the spots, or None when the fit is not to be trusted.
+
+        The prior's projected shape is turned (within the heading's error) and shifted about the spots'
+        centre to the best soft count of spots near its LEDs, then refined by an affine least-squares fit
+        to mutually nearest pairs (perspective and heading error). Trusted when most LEDs have a spot and
+        those sit close to the fit: only then may spots off every LED go and missing LEDs be searched for.
+        """
+        cfg = self.config
+        if scale.led_offsets_px is None or len(spots) < cfg.min_spots_to_trim:
+            return None
+        template = np.asarray(scale.led_offsets_px, float)
+        xy = np.array([[s.x, s.y] for s in spots])
+        centre = self._array_centre(xy, cfg.array_gate_radii * float(scale.array_radius_px or 0.0) + 1.0)
+        if centre is None:
+            return None
+        reach = float(np.linalg.norm(template, axis=1).max())
+        step = 0.3 * spacing / max(reach, 1.0)
+        span = cfg.fit_heading_deg if scale.heading_known else 180.0
+        # the prior's range error scales the shape (its vertical error is metres at tens of metres' range)
+        angles = np.arange(-math.radians(span), math.radians(span) + 1e-9, step)
+        sizes = 1.0 + np.arange(-cfg.fit_scale_range, cfg.fit_scale_range + 1e-9, step)
+        turns, size = (a.ravel() for a in np.meshgrid(angles, sizes))
+        c, s_ = size * np.cos(turns), size * np.sin(turns)
+        turned = np.stack([c[:, None] * template[None, :, 0] - s_[:, None] * template[None, :, 1],
+                           s_[:, None] * template[None, :, 0] + c[:, None] * template[None, :, 1]], axis=-1)
+        # every (turn, LED, spot) pairing votes for the array centre it implies; the correct turn and
+        # centre collect a vote from most LEDs, wrong pairings scatter (nav lights and glints pull a mean)
+        cell = 0.5 * spacing
+        bins = int(math.ceil(2 * reach / cell)) + 1
+        origin = centre - reach
+        gx = np.floor((xy[:, 0] - (turned[:, :, 0, None] + origin[0])) / cell).astype(np.int32)
+        gy = np.floor((xy[:, 1] - (turned[:, :, 1, None] + origin[1])) / cell).astype(np.int32)
+        inside = (gx >= 0) & (gx < bins) & (gy >= 0) & (gy < bins)
+        flat = (np.arange(len(turns), dtype=np.int32)[:, None, None] * bins + gy) * bins + gx
+        votes = np.bincount(flat[inside], minlength=len(turns) * bins * bins)
+        top = np.zeros(cfg.fit_hypotheses, int)
+        for k in range(cfg.fit_hypotheses):  # a few argmax passes beat a partition of the whole vote table
+            top[k] = np.argmax(votes)
+            votes[top[k]] = 0
+        hyp_turn = top // (bins * bins)
+        hyp_centre = origin + (np.column_stack([top % bins, (top // bins) % bins]) + 0.5) * cell
+        predicted = turned[hyp_turn] + hyp_centre[:, None, :]
+        dx = predicted[:, :, 0, None] - xy[:, 0]
+        dy = predicted[:, :, 1, None] - xy[:, 1]
+        d2 = (dx * dx + dy * dy).min(axis=-1)
+        score = np.exp(-d2 / (2 * (0.3 * spacing) ** 2)).sum(axis=1)
+        fitted = predicted[int(np.argmax(score))]
+        design = np.column_stack([template, np.ones(len(template))])
+        tolerance = cfg.fit_match_spacings * spacing
+        for _ in range(3):
+            d = np.linalg.norm(fitted[:, None] - xy[None], axis=2)
+            nearest = d.argmin(axis=1)
+            pair = (d[np.arange(len(template)), nearest] <= tolerance) & (d[:, nearest].argmin(axis=0) == np.arange(len(template)))
+            if pair.sum() < max(6, cfg.fit_min_fraction * len(template)):
+                return None
+            affine, *_ = np.linalg.lstsq(design[pair], xy[nearest[pair]], rcond=None)
+            fitted = design @ affine
+        singular = np.linalg.svd(affine[:2], compute_uv=False)
+        if singular.min() < 0.7 * (singular.max() if scale.heading_known else 1.0) or not 0.7 <= singular.max() <= 1.4:
+            return None
+        d = np.linalg.norm(fitted[:, None] - xy[None], axis=2)
+        close = d.min(axis=1)
+        found = close <= tolerance
+        if found.sum() < cfg.fit_min_fraction * len(template) or np.median(close[found]) > cfg.fit_max_residual_spacings * spacing:
+            return None
+        return fitted
+
+    def _recover_missing(self, spots: list[Spot], fitted: np.ndarray, peaks: _Peaks, spacing: float) -> list[Spot]:
+        """Spots off every fitted LED go (nav lights past an arm's end, glints between the arms); a fitted LED
+        without a spot gets one at the contrast maximum near it, if that stands out enough (an LED merged
+        into its neighbour at long range, a white LED on a white roof, a saddle between two bright ones)."""
+        cfg = self.config
+        tolerance = cfg.fit_match_spacings * spacing
+        xy = np.array([[s.x, s.y] for s in spots])
+        d = np.linalg.norm(fitted[:, None] - xy[None], axis=2)
+        kept = [s for s, k in zip(spots, d.min(axis=0) <= tolerance, strict=True) if k]
+        found = d.min(axis=1) <= tolerance
+        if found.all() or not kept:
+            return kept
+        smooth, contrast, value = peaks.smooth, peaks.contrast, peaks.value
+        h, w = smooth.shape
+        floor = max(cfg.min_contrast, cfg.recover_rel_peak * float(np.median([s.score for s in kept])) * peaks.threshold)
+        radius = max(1.5, 0.35 * spacing)
+        r = int(math.ceil(radius))
+        offsets = np.arange(-r, r + 1)
+        for x, y in fitted[~found]:
+            cx, cy = int(round(x)), int(round(y))
+            if not (0 <= cx < w and 0 <= cy < h):
+                continue
+            xs = np.clip(cx + offsets, 0, w - 1)
+            ys = np.clip(cy + offsets, 0, h - 1)
+            gx, gy = np.meshgrid(xs, ys)
+            disc = (gx - x) ** 2 + (gy - y) ** 2 <= radius**2
+            px, py = gx[disc], gy[disc]
+            level = smooth[py, px]
+            best = int(np.argmax(level))
+            peak = float(level[best])
+            if peak < floor:
+                continue
+            core = level >= 0.5 * peak
+            weight = np.maximum(contrast[py, px].astype(np.float32) - cfg.centroid_level * peak, 0.0) * core
+            total = float(weight.sum())
+            sx, sy = (float((px * weight).sum() / total), float((py * weight).sum() / total)) if total > 0 else (float(px[best]), float(py[best]))
+            mask = level >= cfg.rel_mask * peak
+            vals = value[py[mask], px[mask]]
+            kept.append(
+                Spot(
+                    x=sx,
+                    y=sy,
+                    area=int(mask.sum()),
+                    peak=float(vals.max()),
+                    mean=float(vals.mean()),
+                    bbox=(int(px[mask].min()), int(py[mask].min()), int(px[mask].max()) + 1, int(py[mask].max()) + 1),
+                    pixels=np.column_stack([px[mask], py[mask]]).astype(np.int32),
+                    score=peak / peaks.threshold,
+                    saturated=int((vals >= 255).sum()),
+                )
+            )
+        return kept
 
     def _plateau_seeds(
         self, value: np.ndarray, contrast: np.ndarray, seed_xy: np.ndarray, spacing: float, max_extent: float, level: float, threshold: float
