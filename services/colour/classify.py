@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from services.colour.features import CHROMA, N_FEATURES, SATURATION, SPOT_CHROMA, VALUE
+from services.colour.features import CHROMA, N_FEATURES, SATURATION, SPOT_CHROMA, VALUE, median
 
 WHITE, RED, GREEN, BLUE = 0, 1, 2, 3
 GREY = np.full(3, 1.0 / 3.0)
@@ -229,8 +229,8 @@ def classify_colours(features: np.ndarray, config: ClassifyConfig = ClassifyConf
         whites = np.linalg.norm(feats[:, CHROMA] - white_point, axis=1) < shift
         if not whites.any():
             break
-        white_point = np.median(feats[whites][:, CHROMA], axis=0)
-        spot_white_point = np.median(feats[whites][:, SPOT_CHROMA], axis=0)
+        white_point = median(feats[whites][:, CHROMA])
+        spot_white_point = median(feats[whites][:, SPOT_CHROMA])
     plane = hue_plane(feats, white_point, config.colour_radius, config.coloured_whiteness, spot_white_point)
     hue_symbols, hue_margin = name_points(plane, config)
 
@@ -248,7 +248,7 @@ def classify_colours(features: np.ndarray, config: ClassifyConfig = ClassifyConf
 
     present = tuple(sorted(set(symbols.tolist())))
     # medians: a centre that averaged in its own doubtful members would lean towards them and vouch for them
-    colour_centres = {c: np.median(space[symbols == c], axis=0) for c in present}
+    colour_centres = {c: median(space[symbols == c]) for c in present}
     confidence = np.ones(n)
     if len(present) > 1:
         # posterior of the LED's own colour under equal isotropic Gaussians around the colours' centres
