@@ -192,3 +192,22 @@ def test_a_sliver_of_an_roi_at_the_image_edge_gives_no_spots_and_no_error() -> N
     scale = SpotScale(spacing_px=2.0, array_radius_px=11.0, expected_spots=19, prior_xy=(0.0, 0.0), prior_sigma_px=(5.0, 5.0))
     for shape in ((1, 1, 3), (1, 5000, 3), (2, 3000, 3), (4000, 2, 3)):
         assert ClassicalSpotDetector().detect(rng.integers(0, 256, shape, dtype=np.uint8), scale) == []
+
+
+def test_the_template_fit_drops_a_nav_light_past_an_arm_and_recovers_a_dim_led() -> None:
+    scene = make_scene(range_m=40.0, f=1800.0, hidden=(5,))
+    leds = scene.leds_px
+    dim, nav = leds[5], leds[5] + (leds[5] - leds[4])  # the FR arm's last LED, and a light one spacing past it
+    draw_spot(scene.image, dim[0], dim[1], 1.2, (255, 255, 255), 0.3)  # unclipped, well below the other LEDs
+    draw_spot(scene.image, nav[0], nav[1], 1.2, (40, 40, 255), 3.0)
+    assert scene.image[int(dim[1]), int(dim[0])].max() < 230
+    prior = scene.prior.model_copy(update={"yaw": scene.prior.yaw + 8.0})  # the linked heading is a little off
+
+    def nearest(config: RoiConfig, point: np.ndarray) -> tuple[int, float]:
+        roi = extract_roi(scene.frame, prior, scene.template, image=scene.image, config=config)
+        return len(roi.spots), min(np.hypot(s.x - point[0], s.y - point[1]) for s in roi.spots)
+
+    no_fit = RoiConfig(detector_options={"fit_min_fraction": 2.0})  # a fit is never trusted
+    assert nearest(no_fit, nav)[1] < 0.5 and nearest(no_fit, dim)[1] > 3
+    count, to_dim = nearest(RoiConfig(), dim)
+    assert count == 19 and to_dim < 0.5 and nearest(RoiConfig(), nav)[1] > 3
