@@ -299,6 +299,13 @@ def test_a_hidden_leds_filled_digit_is_no_reading(tmp_path: Path) -> None:
         stored = [json.loads(r[0]) for r in store.conn.execute("SELECT symbol_confidence FROM observations ORDER BY frame")]
     assert stored[0][5] == 0.0 and stored[0][4] == 0.9
     assert stored[1][5] == 0.0 and stored[1][4] == 1.0
+    # confidences that are not numbers count as no reading, in the store as in the vote
+    odd = [math.nan, math.inf, -1.0] + [0.9] * 16
+    with GcpStore(tmp_path / "odd.sqlite") as store:
+        store.ingest([d.model_copy(update={"frame": f"o{i}", "nodes_px": [], "symbol_confidence": odd, "accepted": True,
+                                           "check_ok": True}) for i in range(2)], "test")
+        (row,) = store.control_point_rows()
+    assert row.n_photos == 2 and not row.confirmed and "symbol 0" in (row.reason or "")
 
 
 def test_a_chunk_with_repeats_and_another_writers_telemetry(tmp_path: Path) -> None:
