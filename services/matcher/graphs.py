@@ -24,7 +24,7 @@ def median_pairwise_distance(points: np.ndarray) -> float:
     return float(np.median(d[np.triu_indices(len(points), 1)]))
 
 
-def _squared_distances(points: np.ndarray) -> np.ndarray:
+def squared_distances(points: np.ndarray) -> np.ndarray:
     """(n, n) squared distances, inf on the diagonal."""
     diff = points[:, None] - points[None]
     d2 = (diff * diff).sum(axis=2)
@@ -33,7 +33,7 @@ def _squared_distances(points: np.ndarray) -> np.ndarray:
 
 
 def median_nearest_distance(points: np.ndarray) -> float:
-    return statistics.median(np.sqrt(_squared_distances(points).min(axis=1)).tolist())
+    return statistics.median(np.sqrt(squared_distances(points).min(axis=1)).tolist())
 
 
 @dataclass(frozen=True)
@@ -79,7 +79,7 @@ def graph_edges(points: np.ndarray, neighbours: int | None) -> tuple[np.ndarray,
     n = len(points)
     if neighbours is None or neighbours >= n - 1:
         return np.nonzero(~np.eye(n, dtype=bool))
-    nearest = np.argpartition(_squared_distances(points), neighbours, axis=1)[:, :neighbours]
+    nearest = np.argpartition(squared_distances(points), neighbours, axis=1)[:, :neighbours]
     adj = np.zeros((n, n), dtype=bool)
     adj[np.repeat(np.arange(n), neighbours), nearest.ravel()] = True
     return np.nonzero(adj | adj.T)

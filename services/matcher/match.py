@@ -43,6 +43,7 @@ from services.matcher.graphs import (
     pairwise_affinity,
     relative_polar_angles,
     restrict_candidates,
+    squared_distances,
     up_coordinates,
 )
 from services.matcher.prior import view_prior
@@ -466,10 +467,9 @@ def _declutter(
     along an arm pair with their own LED's piece. Returns the heavier member of each pair
     (to map results back) and the pairs' weighted means; single spots stay as they are.
     """
-    d = np.linalg.norm(points[:, None] - points[None], axis=2)
-    np.fill_diagonal(d, np.inf)
-    nearest = d.argmin(axis=1)
-    gap = d[np.arange(len(points)), nearest]
+    d2 = squared_distances(points)
+    nearest = d2.argmin(axis=1)
+    gap = np.sqrt(d2[np.arange(len(points)), nearest])
     typical = statistics.median(gap.tolist())
     # a wrong range in the prior must not merge real LEDs: trust the prediction up to twice the typical gap
     radius = units * (min(unit_px, 2.0 * typical) if unit_px is not None else typical)

@@ -32,7 +32,7 @@ def view_prior(roi: RoiResult, template: LedTemplate) -> ViewPrior:
     if prior is None or pose is None or camera is None:
         return ViewPrior(None, None)
     centre = geodetic_to_enu(prior.lon, prior.lat, prior.h, pose.lon, pose.lat, pose.h).reshape(3)
-    offsets = [body_to_enu([[template.unit_m, 0.0], [0.0, template.unit_m]], 0.0)]
+    offsets = [np.array([[template.unit_m, 0.0, 0.0], [0.0, template.unit_m, 0.0]])]  # one unit east, one north
     has_heading = prior.yaw is not None and math.isfinite(prior.yaw)
     if has_heading:
         offsets.append(
