@@ -253,7 +253,7 @@ class ClassicalConfig:
     """How many of the best-voted (turn, centre) pairs the fit scores before refining the best."""
     fit_match_spacings: float = 0.45
     """A spot within this many spacings of a fitted LED is that LED."""
-    fit_min_fraction: float = 0.6
+    fit_min_fraction: float = 0.32
     """The fit is trusted when this fraction of the template's LEDs has a spot ..."""
     fit_max_residual_spacings: float = 0.2
     """... at a median distance of at most this many spacings from its fitted position."""
@@ -664,9 +664,11 @@ class ClassicalSpotDetector:
         d = np.linalg.norm(fitted[:, None] - xy[None], axis=2)
         kept = [s for s, k in zip(spots, d.min(axis=0) <= tolerance, strict=True) if k]
         found = d.min(axis=1) <= tolerance
+        smooth, contrast, value = peaks.smooth, peaks.contrast, peaks.value
+        for spot in kept:
+            self._split_off_neighbours(spot, fitted, contrast)
         if found.all() or not kept:
             return kept
-        smooth, contrast, value = peaks.smooth, peaks.contrast, peaks.value
         h, w = smooth.shape
         floor = max(cfg.min_contrast, cfg.recover_rel_peak * float(np.median([s.score for s in kept])) * peaks.threshold)
         radius = max(1.5, 0.35 * spacing)
@@ -706,6 +708,26 @@ class ClassicalSpotDetector:
                 )
             )
         return kept
+
+    def _split_off_neighbours(self, spot: Spot, fitted: np.ndarray, contrast: np.ndarray) -> None:
+        """A spot whose mask reaches into a neighbouring fitted LED's cell (two LEDs merged at long range,
+        a blur streak) keeps only the pixels nearest its own LED, and its centroid is taken from those."""
+        px = spot.pixels
+        d2 = ((px[:, None, :] - fitted[None]) ** 2).sum(axis=2)
+        owner = d2.argmin(axis=1)
+        own = int(np.argmin(((fitted - (spot.x, spot.y)) ** 2).sum(axis=1)))
+        mine = owner == own
+        if mine.all() or not mine.any():
+            return
+        px = px[mine]
+        level = contrast[px[:, 1], px[:, 0]].astype(np.float32)
+        weight = np.maximum(level - self.config.centroid_level * float(level.max()), 0.0)
+        total = float(weight.sum())
+        if total <= 0:
+            return
+        spot.x, spot.y = float((px[:, 0] * weight).sum() / total), float((px[:, 1] * weight).sum() / total)
+        spot.pixels, spot.area = px, len(px)
+        spot.bbox = (int(px[:, 0].min()), int(px[:, 1].min()), int(px[:, 0].max()) + 1, int(px[:, 1].max()) + 1)
 
     def _plateau_seeds(
         self, value: np.ndarray, contrast: np.ndarray, seed_xy: np.ndarray, spacing: float, max_extent: float, level: float, threshold: float
