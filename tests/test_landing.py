@@ -139,7 +139,7 @@ def test_recognises_a_straight_down_view(detector: LandingDetector, px_per_mm: f
 
 
 def test_multi_resolution_levels() -> None:
-    assert level_sizes(2560, 1944) == [(640, 486), (1280, 972)]  # 4:2:0 chroma: half size holds all the colour
+    assert level_sizes(2560, 1944) == [(640, 486), (1280, 972), (2560, 1944)]  # 4:2:0: half size holds the colour
     assert level_sizes(1920, 1080) == [(640, 360), (1920, 1080)]
     assert level_sizes(800, 600) == [(640, 480), (800, 600)]
     assert level_sizes(300, 200) == [(300, 200)]

@@ -1,14 +1,14 @@
 """The landing-platform recogniser: multi-resolution retry around segmentation and recognition.
 
-The method retries at 640 x 480, 1024 x 768, 1707 x 1280 and the native size. Here the image is seen at
-two levels: 640 on the long side (the method's first), then the finest level that carries new colour
-information, stopping at the first level whose score reaches the profile's threshold (0.5). A camera JPEG
-stores chroma at half resolution (4:2:0), and Algorithm 1 only reads a* and b*, so above 2560 px on the long
-side the second level is half the native size, decoded straight at that scale (libjpeg's DCT scaling, which
-yields the chroma planes at their stored resolution) with the region floor kept at the method's 50 native
-pixels; smaller images go from 640 to native. The first level is resized from the second's decode (cheaper than
-a second decode), and the second is segmented only in windows around the first's marker-colour pixels
-where those are few.
+The method retries at 640 x 480, 1024 x 768, 1707 x 1280 and the native size, stopping at the first level
+whose score reaches the profile's threshold (0.5). Here the middle two are one: half the native size where
+that still has 1280 px on its long side. A camera JPEG stores chroma at half resolution (4:2:0) and
+Algorithm 1 only reads a* and b*, so the half-size level, decoded straight at that scale (libjpeg's DCT
+scaling, which yields the chroma planes at their stored resolution) with the region floor kept at the
+method's 50 native pixels, sees every marker colour the image holds; the native level adds the luma detail
+that separates markers a few pixels apart. The 640 level is resized from the half-size decode (cheaper than
+a second decode), each larger level is segmented only in windows around the lower level's marker-colour
+specks that lie on paper-like pixels, and the full decode happens only when the native level runs.
 """
 
 from __future__ import annotations
@@ -27,8 +27,9 @@ from schemas.landing_platform import MARKER_CODES, LandingPlatform, LandingProfi
 from schemas.messages import LandingMarker
 from schemas.results import LandingMarkerResult, LandingResultLine
 from services.landing.profile import image_axes, load_profile
-from services.landing.recognize import Geometry, Score, accepted, recognise
+from services.landing.recognize import Geometry, Identification, Score, accepted, recognise
 from services.landing.segment import (
+    Region,
     Segmentation,
     SheetCheck,
     ab_lookup_table,
@@ -153,6 +154,10 @@ class ImageSource:
         return self._work
 
     def level(self, size: tuple[int, int]) -> np.ndarray:
+        if size == (self.width, self.height):
+            if self._full is None:
+                self._full = self._decode(cv2.IMREAD_COLOR)
+            return self._full
         work = self.working()
         if (work.shape[1], work.shape[0]) == size:
             return work
@@ -207,21 +212,23 @@ def _header_size(data: bytes) -> tuple[int, int] | None:
 
 
 def level_reduction(width: int, height: int) -> int:
-    """How much the finest level is reduced: 2 where half the image still has HALF_LEVEL_MIN_SIDE px on its
-    long side (a 4:2:0 JPEG holds no finer colour), else 1 (native)."""
+    """How much the middle level is reduced: 2 where half the image still has HALF_LEVEL_MIN_SIDE px on its
+    long side (a 4:2:0 JPEG holds all its colour there), else 1 (no middle level)."""
     return 2 if max(width, height) // 2 >= HALF_LEVEL_MIN_SIDE else 1
 
 
 def level_sizes(width: int, height: int) -> list[tuple[int, int]]:
-    """The recogniser's levels for this image: 640 on the long side when the image is larger, then the finest level."""
+    """The recogniser's levels for this image: 640 on the long side when the image is larger, half size where
+    ``level_reduction`` says so, then the image itself."""
     r = level_reduction(width, height)
-    finest = (-(-width // r), -(-height // r))
     long_side = max(width, height)
     sizes = []
-    if max(finest) > FIRST_LEVEL_LONG_SIDE:
+    if long_side > FIRST_LEVEL_LONG_SIDE:
         s = FIRST_LEVEL_LONG_SIDE / long_side
         sizes.append((max(1, round(width * s)), max(1, round(height * s))))
-    sizes.append(finest)
+    if r > 1:
+        sizes.append((-(-width // r), -(-height // r)))
+    sizes.append((width, height))
     return sizes
 
 
@@ -264,15 +271,24 @@ class LandingDetector:
         best: LandingDetection | None = None
         sizes = level_sizes(source.width, source.height)
         lower: Segmentation | None = None
+        ident: Identification | None = None
         for n, size in enumerate(sizes, start=1):
             img = source.level(size)
             size = (img.shape[1], img.shape[0])
-            floor = None  # the method's 50 px, except on a reduced finest level: 50 native pixels there
-            if n == len(sizes) and source.reduce > 1:
+            floor = None  # the method's 50 px, except on the half-size level: 50 native pixels there
+            if source.reduce > 1 and n == len(sizes) - 1:
                 floor = max(MIN_FLOOR_PX, round(self.profile.min_region_px / source.reduce**2))
-            # a larger level is segmented only around the lower level's marker-colour pixels, with its cast
-            seeds = None if lower is None else lower.seeds()
+            # a larger level is segmented only around the lower level's marker-colour specks on paper, or (after
+            # the half-size level) around its marker candidates, with the first level's cast
+            if lower is None or ident is None:
+                seeds = None
+            elif n == len(sizes) and n > 2:
+                seeds = candidate_seeds(lower.regions, ident, lower.raw.shape)
+            else:
+                seeds = lower.seeds()
             windows = None if seeds is None else marker_windows(seeds, size)
+            if windows is None and n == len(sizes) and n > 2:
+                break  # candidates all over the frame: the native level would cost a whole frame for little
             if windows is None:
                 seg = segment(img, self.profile, self.table, cast_correction=self.cast_correction,
                               cast=None if lower is None else lower.cast, min_area=floor, seeds=n < len(sizes))
@@ -280,7 +296,7 @@ class LandingDetector:
                 seg = segment_windows(img, windows, self.profile, self.table, lower.cast, min_area=floor)
             lower = seg
             geometry = replace(self.geometry, sheet=SheetCheck(img, seg.cast, self._sheet_points))
-            group, score, _ = recognise(seg.regions, self.profile, geometry)
+            group, score, ident = recognise(seg.regions, self.profile, geometry)
             det = self._result(group, score, seg.regions, size, source)
             det.levels_tried = n
             det.regions = len(seg.regions)
@@ -345,6 +361,22 @@ class LandingDetector:
         if not ok:
             return None
         return float(np.linalg.norm(tvec)) / 1000.0
+
+
+CANDIDATE_MARGIN = 2.0
+"""``candidate_seeds`` boxes reach this many times the square root of a candidate's area beyond it: far enough
+to take in a neighbouring marker the lower level missed (the sheet spans about 2.5 a, a = 1.6 sqrt(LE's area))."""
+
+
+def candidate_seeds(regions: list[Region], ident: Identification, shape: tuple[int, int]) -> np.ndarray:
+    """A seed mask (uint8, ``shape``) of boxes around the regions that are some marker's candidate."""
+    seeds = np.zeros(shape, np.uint8)
+    h, w = shape
+    for i in np.flatnonzero(np.isfinite(ident.distance).any(axis=1)):
+        x0, y0, x1, y1 = regions[i].bbox
+        m = int(np.ceil(CANDIDATE_MARGIN * np.sqrt(regions[i].area)))
+        seeds[max(0, y0 - m):min(h, y1 + m), max(0, x0 - m):min(w, x1 + m)] = 1
+    return seeds
 
 
 def read_image_bytes(path: Path) -> bytes:

@@ -378,8 +378,28 @@ def _merge_boxes(boxes: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
 def segment_windows(bgr: np.ndarray, windows: list[tuple[int, int, int, int]], profile: LandingProfile,
                     table: np.ndarray, cast: tuple[int, int], **options) -> Segmentation:
     """``segment`` over disjoint windows of a frame with the frame's cast: the same regions as the whole
-    frame where they lie inside the windows, for a fraction of the colour work."""
-    return segment(bgr, profile, table, cast=cast, windows=windows, **options)
+    frame where they lie inside the windows, for a fraction of the work (the box around all windows is
+    what is labelled)."""
+    h, w = bgr.shape[:2]
+    if not windows:
+        empty = np.zeros((h, w), np.uint8)
+        return Segmentation(empty, 0, [], empty, cast)
+    box = np.array(windows)
+    x0, y0 = max(0, int(box[:, 0].min()) - WINDOW_PAD), max(0, int(box[:, 1].min()) - WINDOW_PAD)
+    x1, y1 = min(w, int(box[:, 2].max()) + WINDOW_PAD), min(h, int(box[:, 3].max()) + WINDOW_PAD)
+    shifted = [(a - x0, b - y0, c - x0, d - y0) for a, b, c, d in windows]
+    seg = segment(bgr[y0:y1, x0:x1], profile, table, cast=cast, windows=shifted, **options)
+    for r in seg.regions:
+        r.centroid = (r.centroid[0] + x0, r.centroid[1] + y0)
+        r.bbox = (r.bbox[0] + x0, r.bbox[1] + y0, r.bbox[2] + x0, r.bbox[3] + y0)
+    raw, mask = np.zeros((h, w), np.uint8), np.zeros((h, w), np.uint8)
+    raw[y0:y1, x0:x1] = seg.raw
+    mask[y0:y1, x0:x1] = seg.mask
+    return Segmentation(mask, seg.raw_pixels, seg.regions, raw, cast)
+
+
+WINDOW_PAD = 4
+"""Pixels around the windows' box kept in the labelled crop (the paper ring reads a few pixels beyond a region)."""
 
 
 SHEET_GRID_MM = 30.0
