@@ -56,11 +56,16 @@ def test_service_stores_decodes_and_publishes_confirmed_points(router: str, tmp_
                 bus.publish(keys.decode("obs-1"), msg)  # duplicated on the link
                 time.sleep(0.05)
             assert done.wait(20), f"no confirmed control point with 5 photos; got {got}"
+            # observations travel on their own key: they may arrive after the control point that followed them
+            frames = {f"frames/{i:04d}.jpg" for i in range(5)}
+            deadline = time.monotonic() + 10
+            while {o.frame for o in observed} != frames and time.monotonic() < deadline:
+                time.sleep(0.05)
         cp = got[-1]
         assert cp.gcp_id == "lmuav-1_dep-3" and cp.sequence == seq and cp.confirmed
         assert [o.frame for o in cp.outliers] == ["frames/0002.jpg"] and cp.n_agree == 4
         assert "2 symbols differ (at 5,6)" in (cp.outliers[0].outlier_reason or "")
-        assert {o.frame for o in observed} == {f"frames/{i:04d}.jpg" for i in range(5)}
+        assert {o.frame for o in observed} == frames
         assert all(o.gcp_id == "lmuav-1_dep-3" for o in observed)
         t0 = time.monotonic()
         proc.send_signal(signal.SIGTERM)
