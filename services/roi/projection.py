@@ -129,7 +129,10 @@ def project_roi(
     horizontal = np.column_stack([_DIRECTIONS8 * k * uncertainty.horizontal_m, np.zeros(len(_DIRECTIONS8))])
     vertical = np.array([[0.0, 0.0, -k * uncertainty.vertical_m], [0.0, 0.0, k * uncertainty.vertical_m]])
     offsets = (horizontal[:, None, :] + vertical[None, :, :]).reshape(-1, 3)
-    cloud = (footprint[:, None, :] + offsets[None, :, :]).reshape(-1, 3)
+    # a projection maps convex sets to convex sets: the box's extremes come from the footprint's hull
+    # (a quad-X array's arm tips), not from every LED (3x fewer points to project and distort)
+    hull = footprint[cv2.convexHull(footprint[:, :2].astype(np.float32), returnPoints=False).ravel()]
+    cloud = (hull[:, None, :] + offsets[None, :, :]).reshape(-1, 3)
 
     att = math.radians(k * uncertainty.attitude_deg)
     turns = [np.eye(3)] + [_axis_rotation(axis, sign * att) for axis in range(3) for sign in (-1.0, 1.0)]

@@ -158,8 +158,14 @@ def max_pool(image: np.ndarray, factor: int) -> np.ndarray:
     h, w = image.shape[:2]
     if factor <= 1:
         return image
-    pooled = cv2.dilate(image, cv2.getStructuringElement(cv2.MORPH_RECT, (factor, factor)), anchor=(0, 0))
-    return cv2.resize(pooled[: h - h % factor, : w - w % factor], (w // factor, h // factor), interpolation=cv2.INTER_NEAREST)
+    height, width = h - h % factor, w - w % factor
+    # rows first (every factor-th row, element-wise: contiguous runs), then a horizontal dilation of the
+    # factor-times smaller result sampled every factor-th column: ~2.5x faster than a square dilation
+    rows = image[0:height:factor, :width].copy()
+    for i in range(1, factor):
+        np.maximum(rows, image[i:height:factor, :width], out=rows)
+    pooled = cv2.dilate(rows, cv2.getStructuringElement(cv2.MORPH_RECT, (factor, 1)), anchor=(0, 0))
+    return np.ascontiguousarray(pooled[:, ::factor])
 
 
 def _noise_threshold(contrast: np.ndarray, k: float) -> float:
@@ -634,20 +640,19 @@ class ClassicalSpotDetector:
         d2 = (dx * dx + dy * dy).min(axis=-1)
         score = np.exp(-d2 / (2 * (0.3 * spacing) ** 2)).sum(axis=1)
         fitted = predicted[int(np.argmax(score))]
-        design = np.column_stack([template, np.ones(len(template))])
         tolerance = cfg.fit_match_spacings * spacing
+        leds = np.arange(len(template))
         for _ in range(3):
-            d = np.linalg.norm(fitted[:, None] - xy[None], axis=2)
+            d = _distances(fitted, xy)
             nearest = d.argmin(axis=1)
-            pair = (d[np.arange(len(template)), nearest] <= tolerance) & (d[:, nearest].argmin(axis=0) == np.arange(len(template)))
+            pair = (d[leds, nearest] <= tolerance) & (d[:, nearest].argmin(axis=0) == leds)
             if pair.sum() < max(6, cfg.fit_min_fraction * len(template)):
                 return None
-            affine, *_ = np.linalg.lstsq(design[pair], xy[nearest[pair]], rcond=None)
-            fitted = design @ affine
-        singular = np.linalg.svd(affine[:2], compute_uv=False)
-        if singular.min() < 0.7 * (singular.max() if scale.heading_known else 1.0) or not 0.7 <= singular.max() <= 1.4:
+            linear, fitted = _affine_fit(template[pair], xy[nearest[pair]], template)
+        small, large = _singular_values(linear)
+        if small < 0.7 * (large if scale.heading_known else 1.0) or not 0.7 <= large <= 1.4:
             return None
-        d = np.linalg.norm(fitted[:, None] - xy[None], axis=2)
+        d = _distances(fitted, xy)
         close = d.min(axis=1)
         found = close <= tolerance
         if found.sum() < cfg.fit_min_fraction * len(template) or np.median(close[found]) > cfg.fit_max_residual_spacings * spacing:
@@ -665,8 +670,17 @@ class ClassicalSpotDetector:
         kept = [s for s, k in zip(spots, d.min(axis=0) <= tolerance, strict=True) if k]
         found = d.min(axis=1) <= tolerance
         smooth, contrast, value = peaks.smooth, peaks.contrast, peaks.value
-        for spot in kept:
-            self._split_off_neighbours(spot, fitted, contrast)
+        if kept:
+            # only a spot that reaches half way to its LED's nearest fitted neighbour can overlap that one's cell
+            centres = np.array([[sp.x, sp.y] for sp in kept])
+            reach = np.array([max(sp.bbox[2] - sp.bbox[0], sp.bbox[3] - sp.bbox[1]) for sp in kept], float)
+            gaps = np.linalg.norm(fitted[:, None] - fitted[None], axis=2)
+            np.fill_diagonal(gaps, np.inf)
+            to_led = np.linalg.norm(centres[:, None] - fitted[None], axis=2)
+            own = to_led.argmin(axis=1)
+            overlap = to_led[np.arange(len(kept)), own] + reach >= 0.5 * gaps[own].min(axis=1)
+            for k in np.flatnonzero(overlap):
+                self._split_off_neighbours(kept[k], fitted, int(own[k]), contrast)
         if found.all() or not kept:
             return kept
         h, w = smooth.shape
@@ -709,14 +723,13 @@ class ClassicalSpotDetector:
             )
         return kept
 
-    def _split_off_neighbours(self, spot: Spot, fitted: np.ndarray, contrast: np.ndarray) -> None:
+    def _split_off_neighbours(self, spot: Spot, fitted: np.ndarray, own: int, contrast: np.ndarray) -> None:
         """A spot whose mask reaches into a neighbouring fitted LED's cell (two LEDs merged at long range,
-        a blur streak) keeps only the pixels nearest its own LED, and its centroid is taken from those."""
+        a blur streak) keeps only the pixels nearest its own LED ``own``, and its centroid is taken from those."""
         px = spot.pixels
-        d2 = ((px[:, None, :] - fitted[None]) ** 2).sum(axis=2)
-        owner = d2.argmin(axis=1)
-        own = int(np.argmin(((fitted - (spot.x, spot.y)) ** 2).sum(axis=1)))
-        mine = owner == own
+        dx = px[:, 0, None] - fitted[:, 0]
+        dy = px[:, 1, None] - fitted[:, 1]
+        mine = (dx * dx + dy * dy).argmin(axis=1) == own
         if mine.all() or not mine.any():
             return
         px = px[mine]
@@ -821,6 +834,36 @@ class ClassicalSpotDetector:
         root = np.sqrt(np.maximum(0.25 * (dxx - dyy) ** 2 + dxy**2, 0.0))
         strong, weak = half_trace - root, half_trace + root
         return (strong < 0) & (weak <= self.config.min_blob_ratio * strong)
+
+def _distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(len(a), len(b)) Euclidean distances between two sets of 2-D points."""
+    dx = a[:, 0, None] - b[:, 0]
+    dy = a[:, 1, None] - b[:, 1]
+    return np.sqrt(dx * dx + dy * dy)
+
+
+def _affine_fit(src: np.ndarray, dst: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares affine map src -> dst in closed form (no LAPACK call: its thread wake-ups cost
+    milliseconds on a busy machine). Returns the linear part and ``points`` mapped."""
+    src_mean, dst_mean = src.mean(axis=0), dst.mean(axis=0)
+    s, t = src - src_mean, dst - dst_mean
+    sxx, sxy, syy = float((s[:, 0] * s[:, 0]).sum()), float((s[:, 0] * s[:, 1]).sum()), float((s[:, 1] * s[:, 1]).sum())
+    det = sxx * syy - sxy * sxy
+    if abs(det) < 1e-9:
+        linear = np.eye(2)
+    else:
+        inverse = np.array([[syy, -sxy], [-sxy, sxx]]) / det
+        linear = (t.T @ s) @ inverse
+    return linear, (points - src_mean) @ linear.T + dst_mean
+
+
+def _singular_values(m: np.ndarray) -> tuple[float, float]:
+    """Smaller and larger singular value of a 2x2 matrix, in closed form."""
+    e, f = 0.5 * (m[0, 0] + m[1, 1]), 0.5 * (m[0, 0] - m[1, 1])
+    g, h = 0.5 * (m[1, 0] + m[0, 1]), 0.5 * (m[1, 0] - m[0, 1])
+    q, r = math.hypot(e, h), math.hypot(f, g)
+    return abs(q - r), q + r
+
 
 def suppress_doubles(spots: list[Spot], min_distance_px: float) -> list[Spot]:
     """Of spots closer than ``min_distance_px`` (a plateau seed and a peak on one LED), keep the strongest."""
