@@ -17,6 +17,11 @@ default detector is classical and built for the same hard cases:
 - isolated glints far from the cluster the array forms are dropped (the array's radius in pixels
   is known from the prior's range), and so are spots beyond the array's disc, inside its hub (where the
   template has no LED) and, where the array clips, spots well short of clipping;
+- the template's shape, as the prior projects it, is fitted to the spots (Hough votes over heading,
+  scale and centre, affine refinement); where the fit is trusted, spots off every LED go (nav lights
+  past an arm's end, glints between the arms), LEDs without a spot are searched for near their fitted
+  position with a lower threshold (white on white, dim, merged), and a spot reaching into a neighbour
+  LED's cell keeps only its own pixels;
 - ROIs are searched coarse to fine: LED-like peaks on the crop max-pooled to ~2 px per LED spacing give
   candidate clusters, and the full detector runs only in a window around each, best first.
 
@@ -595,10 +600,12 @@ class ClassicalSpotDetector:
     def _fit_to_template(self, spots: list[Spot], scale: SpotScale, spacing: float) -> np.ndarray | None:
         """The template's LED positions fitted to the spots, or None when the fit is not to be trusted.
 
-        The prior's projected shape is turned (within the heading's error) and shifted about the spots'
-        centre to the best soft count of spots near its LEDs, then refined by an affine least-squares fit
-        to mutually nearest pairs (perspective and heading error). Trusted when most LEDs have a spot and
-        those sit close to the fit: only then may spots off every LED go and missing LEDs be searched for.
+        The prior's projected shape, turned within the heading's error and scaled within the range's, is
+        placed by Hough votes (every LED-spot pairing implies a centre), the best-voted placements are
+        scored by a soft count of spots near their LEDs, and the best is refined by an affine least-squares
+        fit to mutually nearest pairs (perspective, heading and range error). Trusted when a third of the
+        LEDs have a spot and those sit close to the fit: only then may spots off every LED go and missing
+        LEDs be searched for.
         """
         cfg = self.config
         if scale.led_offsets_px is None or len(spots) < cfg.min_spots_to_trim:
