@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 from colour_scenes import RIM_BGR, TARGET, make_matches
@@ -9,8 +10,9 @@ from colour_scenes import RIM_BGR, TARGET, make_matches
 from lmuav.geometry import geodetic_to_enu
 from schemas.led_template import load_template
 from schemas.optical_code import encode_position, half_cycle_tolerance_m, recover_position
-from services.colour import decode_matches
-from services.colour.decode import DecodeConfig
+from services.colour import classify_colours, decode_matches
+from services.colour.decode import DecodeConfig, led_features
+from services.colour.features import CHROMA, FeatureConfig
 
 TEMPLATE = load_template()
 
@@ -188,3 +190,34 @@ def test_without_a_homography_the_matcher_confidence_is_the_bound():
     matches.confidence[7] = 0.6
     result = decode_matches(matches, TEMPLATE)
     assert not result.accepted and result.symbol_confidence[7] <= 0.6
+
+
+def test_a_spot_pulled_by_a_light_beside_it_is_read_around_its_projection():
+    """A white navigation light a quarter spacing outside a green LED in the middle of an arm merges with its spot
+    and pulls its centroid outwards; read around the LED's projection, from the half away from the pull, it stays green."""
+    template = TEMPLATE
+    sequence = "0" * 13 + "2" + "0" * 5
+    matches, _ = make_matches(sequence, radius=3.5, core=1.0)
+    roi = matches.roi
+    crop = np.frombuffer(roi.crop, np.uint8).reshape(roi.crop_height, roi.crop_width, 3).copy()
+    x0, y0 = roi.crop_origin
+    led13 = roi.spots[matches.spot_of_led[13]]
+    led12 = roi.spots[matches.spot_of_led[12]]
+    out = np.array([led13.x - led12.x, led13.y - led12.y])
+    nav = np.array([led13.x, led13.y]) + 0.3 * out
+    ys, xs = np.mgrid[0 : crop.shape[0], 0 : crop.shape[1]]
+    glow = 255 * np.exp(-((xs + x0 - nav[0]) ** 2 + (ys + y0 - nav[1]) ** 2) / (2 * 1.6**2))
+    crop = np.clip(crop + glow[..., None], 0, 255).astype(np.uint8)
+    xy = np.array([led.xy for led in template.leds], dtype=np.float64)
+    px = np.array([(s.x, s.y) for s in (roi.spots[i] for i in matches.spot_of_led)], dtype=np.float64)
+    homography, _ = cv2.findHomography(xy, px)
+    spots = list(roi.spots)
+    spots[matches.spot_of_led[13]] = led13.model_copy(update={"x": led13.x + 0.12 * out[0], "y": led13.y + 0.12 * out[1]})
+    pulled = matches.model_copy(
+        update={"roi": roi.model_copy(update={"crop": crop.tobytes(), "spots": spots}), "homography": homography.tolist()}
+    )
+    _, plain = led_features(pulled, FeatureConfig())
+    indices, around = led_features(pulled, FeatureConfig(), template)
+    k = indices.index(13)
+    assert around[k, CHROMA][1] > plain[k, CHROMA][1] + 0.05
+    assert classify_colours(around).symbols[k] == 2

@@ -266,7 +266,31 @@ def node_spacing_px(nodes: list[tuple[float, float]]) -> float:
     return float(np.median(d.min(axis=1)))
 
 
-def led_features(matches: NodeMatches, config: FeatureConfig) -> tuple[list[int], np.ndarray]:
+def _undisplaced_nodes(
+    matches: NodeMatches,
+    template: LedTemplate,
+    indices: list[int],
+    nodes: np.ndarray,
+    ends: list[np.ndarray | None],
+    centroids: np.ndarray,
+    spacing: float,
+    config: FeatureConfig,
+) -> tuple[np.ndarray, list[np.ndarray | None]]:
+    """Nodes whose spot centroid is pulled away from the LED's projection under the homography by more than
+    ``displaced_fraction`` of the spacing are re-centred on the projection and read from the half facing away
+    from the pull (``centroids`` is updated in place so the node's own spot stays its own)."""
+    proj = hg.apply(np.asarray(matches.homography, dtype=np.float64), np.array([template.leds[i].xy for i in indices], dtype=np.float64))
+    pull = nodes - proj
+    size = np.linalg.norm(pull, axis=1)
+    moved = size > config.displaced_fraction * spacing
+    ends = list(ends)
+    for k in np.flatnonzero(moved):
+        centroids[matches.spot_of_led[indices[k]]] = proj[k]
+        ends[k] = pull[k] / size[k]
+    return np.where(moved[:, None], proj, nodes), ends
+
+
+def led_features(matches: NodeMatches, config: FeatureConfig, template: LedTemplate | None = None) -> tuple[list[int], np.ndarray]:
     """Template indices with a matched spot, and their colour descriptors (paper 2.4.3)."""
     roi = matches.roi
     if roi.crop is None or roi.crop_origin is None or not roi.crop_width or not roi.crop_height:
@@ -288,6 +312,8 @@ def led_features(matches: NodeMatches, config: FeatureConfig) -> tuple[list[int]
     indices = [led for led, _ in matched]
     if config.mask == "node":
         nodes = np.array([(s.x, s.y) for _, s in matched], dtype=np.float64).reshape(-1, 2)
+        if template is not None and matches.homography is not None and config.displaced_fraction > 0:
+            nodes, ends = _undisplaced_nodes(matches, template, indices, nodes, ends, centroids, spacing, config)
         try:
             feats = node_features(crop, roi.crop_origin, nodes, spacing, config, centroids, ends)
         except SpotPixelsError as exc:
@@ -361,7 +387,7 @@ def _decode_into(
         result.status = "too_few_leds"
         result.reason = matches.reason or f"{len(hidden)} of {n} LEDs not matched (indices {hidden[:6]})"
         return
-    indices, feats = led_features(matches.model_copy(update={"spot_of_led": spot_of_led[:n]}), config.features)
+    indices, feats = led_features(matches.model_copy(update={"spot_of_led": spot_of_led[:n]}), config.features, template)
     labels = classify_colours(feats, config.classify)
     symbols = [0] * n
     confidence = [0.0] * n

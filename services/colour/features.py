@@ -88,6 +88,10 @@ class FeatureConfig:
     fraction of an LED spacing away) lies outward, and at long range it merges with the LED's spot."""
     end_cut_px: float = 0.5
     """The half kept reaches this far (pixels) past the LED's centre, outwards."""
+    displaced_fraction: float = 0.04
+    """'node' mask: a spot whose centroid lies more than this fraction of the LED spacing from its LED's projection
+    under the matcher's homography is pulled by another light next to the LED (a navigation light, a glint); it
+    is read around the projection, from the half that faces away from the pull (cut as at row ends)."""
 
 
 @dataclass(frozen=True)
