@@ -221,3 +221,25 @@ def test_all_nodes_at_once_equal_one_node_at_a_time():
             pixels = node_pixels(crop, (500, 300), tuple(p), spacing, config, others, ends[i])
             alone = spot_colour(pixels, crop, (500, 300), config).features
             np.testing.assert_allclose(together[i], alone, rtol=1e-12, atol=1e-12)
+
+
+def test_a_white_reading_that_leans_to_a_colour_and_is_saturated_is_doubtful():
+    """A far green LED washed out to nearly white keeps a green lean and saturated rim pixels; the frame's white
+    LEDs show neither, so its white reading gets a confidence below the decoder's threshold."""
+    symbols = np.random.default_rng(3).integers(0, 4, 19)
+    symbols[:4] = [0, 1, 2, 3]
+    symbols[4:8] = 0
+    feats = _frame(symbols, seed=3)
+    white = classify_colours(feats)
+    whites = np.flatnonzero(symbols == 0)
+    green = int(np.flatnonzero(symbols == 2)[0])
+    washed = feats.copy()
+    washed[green, CHROMA] = 0.9 * feats[whites, CHROMA].mean(axis=0) + 0.1 * feats[green, CHROMA]
+    washed[green, SPOT_CHROMA] = 0.9 * feats[whites, SPOT_CHROMA].mean(axis=0) + 0.1 * feats[green, SPOT_CHROMA]
+    washed[green, SATURATION] = feats[whites, SATURATION].max() + 0.15
+    labels = classify_colours(washed)
+    assert labels.symbols[green] == 0 and labels.confidence[green] <= 0.5
+    plain = washed.copy()
+    plain[green, SATURATION] = np.median(feats[whites, SATURATION])  # saturated like the whites: no doubt
+    assert classify_colours(plain).confidence[green] > 0.8
+    assert white.symbols.tolist() == symbols.tolist()

@@ -58,6 +58,18 @@ class ClassifyConfig:
     """K-Means centres closer than this in the hue plane are one colour."""
     min_spread: float = 0.25
     """Floor of the within-colour spread (hue-plane units) behind the symbol confidence."""
+    doubtful_white_radius: float = 0.2
+    """An LED named white is doubtful (its confidence at most ``doubtful_white_confidence``) when it lies farther than
+    this from the hue plane's centre..."""
+    doubtful_white_ratio: float = 2.0
+    """...and than this times the frame's white LEDs' median radius (at least ``min_white_radius``)..."""
+    min_white_radius: float = 0.05
+    doubtful_white_gap_deg: float = 30.0
+    """...within this angle of the hue of a colour the frame shows..."""
+    doubtful_white_saturation: float = 0.1
+    """...and its pixels' mean saturation exceeds the white LEDs' median by more than this."""
+    doubtful_white_confidence: float = 0.5
+    min_whites_compared: int = 3
     disagreement_factor: float = 0.3
     """Confidence multiplier of an LED whose own hue names another colour than its cluster."""
     n_init: int = 10
@@ -217,6 +229,31 @@ def _kmeans(points: np.ndarray, k: int, config: ClassifyConfig) -> np.ndarray:
     return kmeans(points, k, n_init=config.n_init, seed=config.random_state)
 
 
+def _doubtful_whites(
+    space: np.ndarray, feats: np.ndarray, symbols: np.ndarray, present: tuple[int, ...], config: ClassifyConfig
+) -> np.ndarray:
+    """(n,) LEDs named white that stand out of the frame's white LEDs both in colourfulness and in per-pixel
+    saturation: a far green or blue LED washed out by blur and its clipped core (its rim keeps some saturation
+    while its mean colour is nearly white). On the tuning flights (seeds 100-141) a third of the coloured LEDs
+    read white look so, and about 1 % of the white LEDs (tinted by a neighbour or a navigation light)."""
+    whites = symbols == WHITE
+    if whites.sum() < config.min_whites_compared:
+        return np.zeros(len(space), dtype=bool)
+    radius = np.sqrt((space * space).sum(axis=1))
+    typical_radius = max(float(median(radius[whites][:, None])[0]), config.min_white_radius)
+    typical_saturation = float(median(feats[whites][:, SATURATION : SATURATION + 1])[0])
+    gaps = _hue_gaps(space, config)
+    colours = [c - 1 for c in present if c != WHITE]
+    towards = gaps[:, colours].min(axis=1) < np.radians(config.doubtful_white_gap_deg) if colours else np.zeros(len(space), bool)
+    return (
+        whites
+        & towards
+        & (radius > config.doubtful_white_radius)
+        & (radius > config.doubtful_white_ratio * typical_radius)
+        & (feats[:, SATURATION] > typical_saturation + config.doubtful_white_saturation)
+    )
+
+
 def classify_colours(features: np.ndarray, config: ClassifyConfig = ClassifyConfig()) -> ColourLabels:
     """Colour symbols and confidences for the (n, N_FEATURES) descriptors of one frame's LEDs."""
     feats = np.asarray(features, dtype=np.float64)
@@ -260,6 +297,8 @@ def classify_colours(features: np.ndarray, config: ClassifyConfig = ClassifyConf
         confidence = 1.0 / np.exp(-(d2 - own[:, None]) / (2 * spread**2)).sum(axis=1)
     agree = hue_symbols == symbols
     confidence = np.where(agree, confidence, confidence * config.disagreement_factor)
+    doubtful = _doubtful_whites(space, feats, symbols, present, config)
+    confidence = np.where(doubtful, np.minimum(confidence, config.doubtful_white_confidence), confidence)
     if len(present) == 1:  # no contrast within the frame: the hue rule's own margin
         confidence = np.where(agree, hue_margin, 0.0)
     return ColourLabels(symbols.astype(int), np.clip(confidence, 0.0, 1.0), hue_symbols, int(labels.max() + 1), present)
