@@ -600,10 +600,10 @@ class ClassicalSpotDetector:
     def _fit_to_template(self, spots: list[Spot], scale: SpotScale, spacing: float) -> np.ndarray | None:
         """The template's LED positions fitted to the spots, or None when the fit is not to be trusted.
 
-        The prior's projected shape, turned within the heading's error and scaled within the range's, is
-        placed by Hough votes (every LED-spot pairing implies a centre), the best-voted placements are
-        scored by a soft count of spots near their LEDs, and the best is refined by an affine least-squares
-        fit to mutually nearest pairs (perspective, heading and range error). Trusted when a third of the
+        The prior's projected shape about the spots' centre is refined by an affine least-squares fit to
+        mutually nearest pairs (perspective, heading and range error); where that pairs fewer than 3/4 of
+        the LEDs, the shape, turned within the heading's error and scaled within the range's, is placed
+        by Hough votes first (``_vote_placement``). Trusted when a third of the
         LEDs have a spot and those sit close to the fit: only then may spots off every LED go and missing
         LEDs be searched for.
         """
@@ -615,6 +615,31 @@ class ClassicalSpotDetector:
         centre = self._array_centre(xy, cfg.array_gate_radii * float(scale.array_radius_px or 0.0) + 1.0)
         if centre is None:
             return None
+        tolerance = cfg.fit_match_spacings * spacing
+        need = max(6, cfg.fit_min_fraction * len(template))
+        # most frames: the prior's shape about the spots' centre converges at once with most LEDs paired
+        refined = self._refine_fit(template, xy, template + centre, tolerance, need)
+        if refined is None or refined[2] < cfg.confident_fraction * len(template):
+            refined = self._refine_fit(template, xy, self._vote_placement(template, xy, centre, spacing, scale), tolerance, need)
+            if refined is None:
+                return None
+        linear, fitted, _ = refined
+        small, large = _singular_values(linear)
+        if small < 0.7 * (large if scale.heading_known else 1.0) or not 0.7 <= large <= 1.4:
+            return None
+        d = _distances(fitted, xy)
+        close = d.min(axis=1)
+        found = close <= tolerance
+        if found.sum() < cfg.fit_min_fraction * len(template) or np.median(close[found]) > cfg.fit_max_residual_spacings * spacing:
+            return None
+        return fitted
+
+    def _vote_placement(self, template: np.ndarray, xy: np.ndarray, centre: np.ndarray, spacing: float, scale: SpotScale) -> np.ndarray:
+        """The template's LEDs placed where Hough votes put them: every (turn and scale, LED, spot) pairing
+        votes for the array centre it implies; the right turn and centre collect a vote from most LEDs,
+        wrong pairings scatter (nav lights and glints pull a mean). The best-voted placements are
+        scored by a soft count of spots near their LEDs."""
+        cfg = self.config
         reach = float(np.linalg.norm(template, axis=1).max())
         step = 0.3 * spacing / max(reach, 1.0)
         span = cfg.fit_heading_deg if scale.heading_known else 180.0
@@ -625,8 +650,6 @@ class ClassicalSpotDetector:
         c, s_ = size * np.cos(turns), size * np.sin(turns)
         turned = np.stack([c[:, None] * template[None, :, 0] - s_[:, None] * template[None, :, 1],
                            s_[:, None] * template[None, :, 0] + c[:, None] * template[None, :, 1]], axis=-1)
-        # every (turn, LED, spot) pairing votes for the array centre it implies; the correct turn and
-        # centre collect a vote from most LEDs, wrong pairings scatter (nav lights and glints pull a mean)
         cell = 0.5 * spacing
         bins = int(math.ceil(2 * reach / cell)) + 1
         origin = centre - reach
@@ -646,25 +669,26 @@ class ClassicalSpotDetector:
         dy = predicted[:, :, 1, None] - xy[:, 1]
         d2 = (dx * dx + dy * dy).min(axis=-1)
         score = np.exp(-d2 / (2 * (0.3 * spacing) ** 2)).sum(axis=1)
-        fitted = predicted[int(np.argmax(score))]
-        tolerance = cfg.fit_match_spacings * spacing
+        return predicted[int(np.argmax(score))]
+
+    @staticmethod
+    def _refine_fit(
+        template: np.ndarray, xy: np.ndarray, fitted: np.ndarray, tolerance: float, need: float
+    ) -> tuple[np.ndarray, np.ndarray, int] | None:
+        """Affine least-squares refinement on mutually nearest LED-spot pairs, three rounds: the linear part,
+        the fitted LEDs and the number of pairs, or None when fewer than ``need`` pair up."""
         leds = np.arange(len(template))
+        linear = np.eye(2)
+        count = 0
         for _ in range(3):
             d = _distances(fitted, xy)
             nearest = d.argmin(axis=1)
             pair = (d[leds, nearest] <= tolerance) & (d[:, nearest].argmin(axis=0) == leds)
-            if pair.sum() < max(6, cfg.fit_min_fraction * len(template)):
+            count = int(pair.sum())
+            if count < need:
                 return None
             linear, fitted = _affine_fit(template[pair], xy[nearest[pair]], template)
-        small, large = _singular_values(linear)
-        if small < 0.7 * (large if scale.heading_known else 1.0) or not 0.7 <= large <= 1.4:
-            return None
-        d = _distances(fitted, xy)
-        close = d.min(axis=1)
-        found = close <= tolerance
-        if found.sum() < cfg.fit_min_fraction * len(template) or np.median(close[found]) > cfg.fit_max_residual_spacings * spacing:
-            return None
-        return fitted
+        return linear, fitted, count
 
     def _recover_missing(self, spots: list[Spot], fitted: np.ndarray, peaks: _Peaks, spacing: float) -> list[Spot]:
         """Spots off every fitted LED go (nav lights past an arm's end, glints between the arms); a fitted LED
@@ -685,9 +709,19 @@ class ClassicalSpotDetector:
             np.fill_diagonal(gaps, np.inf)
             to_led = np.linalg.norm(centres[:, None] - fitted[None], axis=2)
             own = to_led.argmin(axis=1)
-            overlap = to_led[np.arange(len(kept)), own] + reach >= 0.5 * gaps[own].min(axis=1)
-            for k in np.flatnonzero(overlap):
-                self._split_off_neighbours(kept[k], fitted, int(own[k]), contrast)
+            overlap = np.flatnonzero(to_led[np.arange(len(kept)), own] + reach >= 0.5 * gaps[own].min(axis=1))
+            if len(overlap):
+                # every overlapping spot's pixels at once: which fitted LED each is nearest
+                sizes = np.array([len(kept[k].pixels) for k in overlap])
+                pixels = np.concatenate([kept[k].pixels for k in overlap])
+                dx = pixels[:, 0, None] - fitted[:, 0]
+                dy = pixels[:, 1, None] - fitted[:, 1]
+                mine = (dx * dx + dy * dy).argmin(axis=1) == np.repeat(own[overlap], sizes)
+                starts = np.r_[0, np.cumsum(sizes)[:-1]]
+                foreign = np.add.reduceat((~mine).astype(np.int32), starts)
+                for k, start, size, n_foreign in zip(overlap, starts, sizes, foreign, strict=True):
+                    if 0 < n_foreign < size:
+                        self._keep_own_pixels(kept[k], mine[start : start + size], contrast)
         if found.all() or not kept:
             return kept
         h, w = smooth.shape
@@ -730,16 +764,10 @@ class ClassicalSpotDetector:
             )
         return kept
 
-    def _split_off_neighbours(self, spot: Spot, fitted: np.ndarray, own: int, contrast: np.ndarray) -> None:
+    def _keep_own_pixels(self, spot: Spot, mine: np.ndarray, contrast: np.ndarray) -> None:
         """A spot whose mask reaches into a neighbouring fitted LED's cell (two LEDs merged at long range,
-        a blur streak) keeps only the pixels nearest its own LED ``own``, and its centroid is taken from those."""
-        px = spot.pixels
-        dx = px[:, 0, None] - fitted[:, 0]
-        dy = px[:, 1, None] - fitted[:, 1]
-        mine = (dx * dx + dy * dy).argmin(axis=1) == own
-        if mine.all() or not mine.any():
-            return
-        px = px[mine]
+        a blur streak) keeps only the pixels nearest its own LED (``mine``), and its centroid is taken from those."""
+        px = spot.pixels[mine]
         level = contrast[px[:, 1], px[:, 0]].astype(np.float32)
         weight = np.maximum(level - self.config.centroid_level * float(level.max()), 0.0)
         total = float(weight.sum())
