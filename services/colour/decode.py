@@ -276,13 +276,15 @@ def _undisplaced_nodes(
     spacing: float,
     config: FeatureConfig,
 ) -> tuple[np.ndarray, list[np.ndarray | None]]:
-    """Nodes whose spot centroid is pulled away from the LED's projection under the homography by more than
-    ``displaced_fraction`` of the spacing are re-centred on the projection and read from the half facing away
-    from the pull (``centroids`` is updated in place so the node's own spot stays its own)."""
+    """Nodes whose spot centroid is pulled outwards away from the LED's projection under the homography
+    (FeatureConfig.displaced_*) are re-centred on the projection and read from the half facing away from the pull
+    (``centroids`` is updated in place so the node's own spot stays its own)."""
     proj = hg.apply(np.asarray(matches.homography, dtype=np.float64), np.array([template.leds[i].xy for i in indices], dtype=np.float64))
     pull = nodes - proj
     size = np.linalg.norm(pull, axis=1)
-    moved = size > config.displaced_fraction * spacing
+    outward = proj - proj.mean(axis=0)
+    cos_out = (pull * outward).sum(axis=1) / np.maximum(size * np.linalg.norm(outward, axis=1), 1e-12)
+    moved = (size > config.displaced_fraction * spacing) & (cos_out >= config.displaced_min_cos)
     ends = list(ends)
     for k in np.flatnonzero(moved):
         centroids[matches.spot_of_led[indices[k]]] = proj[k]

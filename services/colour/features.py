@@ -90,8 +90,11 @@ class FeatureConfig:
     """The half kept reaches this far (pixels) past the LED's centre, outwards."""
     displaced_fraction: float = 0.04
     """'node' mask: a spot whose centroid lies more than this fraction of the LED spacing from its LED's projection
-    under the matcher's homography is pulled by another light next to the LED (a navigation light, a glint); it
-    is read around the projection, from the half that faces away from the pull (cut as at row ends)."""
+    under the matcher's homography..."""
+    displaced_min_cos: float = 0.5
+    """...within acos(this) of the outward direction from the array's centre is pulled by a light beside it on its
+    arm (the airframe's navigation lights sit just beyond the arms' fourth LEDs, a quarter spacing out); it is
+    read around the projection, from the half that faces away from the pull (cut as at row ends)."""
 
 
 @dataclass(frozen=True)
