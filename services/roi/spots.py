@@ -165,12 +165,13 @@ def max_pool(image: np.ndarray, factor: int) -> np.ndarray:
         return image
     height, width = h - h % factor, w - w % factor
     # rows first (every factor-th row, element-wise: contiguous runs), then a horizontal dilation of the
-    # factor-times smaller result sampled every factor-th column: ~2.5x faster than a square dilation
+    # factor-times smaller result sampled every factor-th column (a nearest-neighbour resize by an integer
+    # factor takes column i * factor; numpy's strided copy of 3-byte pixels costs ~3x more)
     rows = image[0:height:factor, :width].copy()
     for i in range(1, factor):
         np.maximum(rows, image[i:height:factor, :width], out=rows)
     pooled = cv2.dilate(rows, cv2.getStructuringElement(cv2.MORPH_RECT, (factor, 1)), anchor=(0, 0))
-    return np.ascontiguousarray(pooled[:, ::factor])
+    return cv2.resize(pooled, (width // factor, height // factor), interpolation=cv2.INTER_NEAREST)
 
 
 def _noise_threshold(contrast: np.ndarray, k: float) -> float:
