@@ -376,3 +376,28 @@ def test_a_custom_template_with_four_fold_symmetry() -> None:
         view = random_view(custom.xy_units(), rng, n_extra=(0, 4))
         r = match_points(view.spots_px, custom)
         assert np.array_equal(r.spot_of, view.truth_spot_of)
+
+
+def test_an_arm_matched_one_spacing_off_is_refitted() -> None:
+    """A homography fitted with one arm shifted by a spacing bends along that arm and keeps itself
+    consistent; refitting without each arm in turn recovers the true assignment."""
+    from services.matcher.match import MatchConfig as Config
+    from services.matcher.match import _arm_groups, _refit_without_each_arm
+
+    template = load_template()
+    txy = template.xy_units()
+    angle = math.radians(35.0)
+    rot = np.array([[math.cos(angle), -math.sin(angle)], [math.sin(angle), math.cos(angle)]])
+    # 4.3 px per template unit, seen from above (image y down: the template's y flips)
+    spots = (txy @ rot.T) * np.array([4.3, -4.3]) + np.array([2000.0, 2500.0])
+    spots += np.random.default_rng(7).normal(0.0, 0.05, spots.shape)
+    arm = [led.index for led in template.leds if led.arm == "RL"]
+    wrong = np.arange(len(txy))
+    wrong[arm[1:]] = arm[:-1]  # each LED of the arm takes the spot of its inner neighbour
+    keep = np.ones(len(txy), bool)
+    keep[arm[0]] = False
+    bent = hg.fit_dlt(txy[keep], spots[wrong[keep]])
+    start = hg.guided_match(bent, txy, spots, Config().gate_units, rounds=2, polish=True)
+    assert start is not None and not np.array_equal(start.spot_of, np.arange(len(txy)))
+    fixed = _refit_without_each_arm(start, txy, spots, _arm_groups(template), Config(), 1.0, None)
+    assert np.array_equal(fixed.spot_of, np.arange(len(txy)))

@@ -281,7 +281,7 @@ def match_points(
             _, guided = max(scored, key=lambda s: s[0])
             polished = hg.guided_match(guided.homography, txy, all_px, config.gate_units, rounds=2, polish=True)
             if polished is not None:
-                guided = polished
+                guided = _refit_without_each_arm(polished, txy, all_px, _arm_groups(template), config, tolerance, rotation)
                 keep = np.arange(len(all_px))
             h, spot_of = guided.homography, guided.spot_of
             confidence = _geometric_confidence(guided, hyp_probability)
@@ -380,6 +380,52 @@ def template_symmetries_of(template: LedTemplate) -> list[hg.Symmetry]:
 
 
 _SYMMETRY_CACHE: dict[int, tuple[LedTemplate, list[hg.Symmetry]]] = {}
+
+
+def _arm_groups(template: LedTemplate) -> list[np.ndarray]:
+    """Template indices per arm (the direction LED and other arm-less LEDs each alone)."""
+    arms: dict[str, list[int]] = {}
+    for led in template.leds:
+        arms.setdefault(led.arm or f"#{led.index}", []).append(led.index)
+    return [np.array(v) for v in arms.values()]
+
+
+def _refit_without_each_arm(
+    guided: hg.Guided,
+    txy: np.ndarray,
+    spots_px: np.ndarray,
+    arms: list[np.ndarray],
+    config: MatchConfig,
+    tolerance_px: float,
+    rotation: float | None,
+) -> hg.Guided:
+    """Where LEDs stay unmatched beside unused spots, one arm's matches may be shifted by a spacing (the
+    homography then bends along that arm and keeps itself consistent): refit without each arm in
+    turn and keep a refit that matches more LEDs and scores higher."""
+    best = guided
+    best_key = (int((guided.spot_of >= 0).sum()), _score(guided, tolerance_px, config, rotation))
+    for _ in range(3):  # a shift can take more than one refit to undo
+        matched = best.spot_of >= 0
+        if matched.all() or matched.sum() >= len(spots_px):
+            return best
+        start = best
+        for arm in arms:
+            use = matched.copy()
+            use[arm] = False
+            if use.sum() < 6:
+                continue
+            h = hg.fit_dlt(txy[use], spots_px[start.spot_of[use]])
+            if h is None or (config.orientation and not hg.preserves_orientation(h, np.zeros(2))):
+                continue
+            refit = hg.guided_match(h, txy, spots_px, config.gate_units, rounds=2, polish=True)
+            if refit is None or (config.orientation and not hg.preserves_orientation(refit.homography, np.zeros(2))):
+                continue
+            key = (int((refit.spot_of >= 0).sum()), _score(refit, tolerance_px, config, rotation))
+            if key[0] > best_key[0] and key[1] > best_key[1]:
+                best, best_key = refit, key
+        if best is start:
+            return best
+    return best
 
 
 def _inlier_tolerance(guided: list[hg.Guided]) -> float:
