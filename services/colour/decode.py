@@ -275,7 +275,7 @@ def _undisplaced_nodes(
     centroids: np.ndarray,
     spacing: float,
     config: FeatureConfig,
-) -> tuple[np.ndarray, list[np.ndarray | None]]:
+) -> tuple[np.ndarray, list[np.ndarray | None], np.ndarray]:
     """Nodes whose spot centroid is pulled outwards away from the LED's projection under the homography
     (FeatureConfig.displaced_*) are re-centred on the projection and read from the half facing away from the pull
     (``centroids`` is updated in place so the node's own spot stays its own)."""
@@ -289,7 +289,7 @@ def _undisplaced_nodes(
     for k in np.flatnonzero(moved):
         centroids[matches.spot_of_led[indices[k]]] = proj[k]
         ends[k] = pull[k] / size[k]
-    return np.where(moved[:, None], proj, nodes), ends
+    return np.where(moved[:, None], proj, nodes), ends, np.where(moved, config.displaced_cut_px, config.end_cut_px)
 
 
 def led_features(matches: NodeMatches, config: FeatureConfig, template: LedTemplate | None = None) -> tuple[list[int], np.ndarray]:
@@ -314,10 +314,11 @@ def led_features(matches: NodeMatches, config: FeatureConfig, template: LedTempl
     indices = [led for led, _ in matched]
     if config.mask == "node":
         nodes = np.array([(s.x, s.y) for _, s in matched], dtype=np.float64).reshape(-1, 2)
+        cut_px = None
         if template is not None and matches.homography is not None and config.displaced_fraction > 0:
-            nodes, ends = _undisplaced_nodes(matches, template, indices, nodes, ends, centroids, spacing, config)
+            nodes, ends, cut_px = _undisplaced_nodes(matches, template, indices, nodes, ends, centroids, spacing, config)
         try:
-            feats = node_features(crop, roi.crop_origin, nodes, spacing, config, centroids, ends)
+            feats = node_features(crop, roi.crop_origin, nodes, spacing, config, centroids, ends, cut_px)
         except SpotPixelsError as exc:
             raise SpotPixelsError(f"LED {indices[exc.node or 0]}: {exc}") from exc
         return indices, feats.reshape(-1, N_FEATURES)

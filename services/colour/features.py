@@ -94,7 +94,8 @@ class FeatureConfig:
     displaced_min_cos: float = 0.5
     """...within acos(this) of the outward direction from the array's centre is pulled by a light beside it on its
     arm (the airframe's navigation lights sit just beyond the arms' fourth LEDs, a quarter spacing out); it is
-    read around the projection, from the half that faces away from the pull (cut as at row ends)."""
+    read around the projection, from the half that faces away from the pull, up to ``displaced_cut_px`` past it."""
+    displaced_cut_px: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -308,6 +309,7 @@ def node_features(
     config: FeatureConfig,
     spots: np.ndarray,
     outward: list[np.ndarray | None],
+    cut_px: np.ndarray | None = None,
 ) -> np.ndarray:
     """(L, N_FEATURES) descriptors of L matched nodes at once, the same as ``node_pixels`` then ``spot_colour``
     per node (full-image (x, y) nodes and light-spot centroids ``spots``; a node's own spot is the one at its
@@ -358,7 +360,8 @@ def node_features(
             with np.errstate(invalid="ignore"):
                 inside &= dist <= np.hypot((xs - ox[:, None])[:, None, :], (ys - oy[:, None])[:, :, None])
     direction = np.array([(0.0, 0.0) if u is None else (float(u[0]), float(u[1])) for u in outward]).reshape(-1, 2)
-    cut = dx * direction[:, 0, None, None] + dy * direction[:, 1, None, None] <= config.end_cut_px
+    reach = np.full(n_nodes, config.end_cut_px) if cut_px is None else np.asarray(cut_px, dtype=np.float64)
+    cut = dx * direction[:, 0, None, None] + dy * direction[:, 1, None, None] <= reach[:, None, None]
     inside &= np.where(np.array([u is not None for u in outward])[:, None, None], cut, True)
     empty = ~inside.reshape(n_nodes, -1).any(axis=1)
     for i in np.flatnonzero(empty)[:1]:
