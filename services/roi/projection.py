@@ -163,6 +163,7 @@ def project_roi(
     range_m = float(np.linalg.norm(origin))
     px_per_m = camera.fx / depth
     spacing_px = template.min_spacing_units() * template.unit_m * px_per_m
+    radius_px = template.extent_radius_m() * px_per_m
     view_dir = origin / max(range_m, 1e-9)
     foreshortening = max(abs(float(view_dir[2])), 0.2)
     return RoiGeometry(
@@ -172,10 +173,10 @@ def project_roi(
         px_per_m=px_per_m,
         spacing_px=spacing_px,
         min_spacing_px=spacing_px * foreshortening,
-        array_radius_px=template.extent_radius_m() * px_per_m,
+        array_radius_px=radius_px,
         sigma_px=(
-            max(1.0, (half_x - template.extent_radius_m() * px_per_m) / uncertainty.k),
-            max(1.0, (half_y - template.extent_radius_m() * px_per_m) / uncertainty.k),
+            max(1.0, (half_x - radius_px) / uncertainty.k),
+            max(1.0, (half_y - radius_px) / uncertainty.k),
         ),
         leds_offset_px=projected[1:] - projected[0] if projected is not None else None,
     )

@@ -96,7 +96,10 @@ class MaskSegmenter(Protocol):
 
 def brightness(crop_bgr: np.ndarray) -> np.ndarray:
     """Per-pixel max over the colour channels (the V of HSV), uint8."""
-    return brightness_and_chroma(crop_bgr)[0]
+    if crop_bgr.ndim == 2:
+        return crop_bgr
+    b, g, r = cv2.split(crop_bgr)
+    return cv2.max(cv2.max(b, g), r)
 
 
 def brightness_and_chroma(crop_bgr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -793,7 +796,7 @@ class ClassicalSpotDetector:
         n, labels, stats, _ = cv2.connectedComponentsWithStats(sat, connectivity=8)
         ix = np.rint(seed_xy).astype(int)
         inside = labels[ix[:, 1], ix[:, 0]] if len(ix) else np.zeros(0, int)
-        ys, xs = np.nonzero(labels)
+        ys, xs = np.nonzero(sat)
         lab = labels[ys, xs]
         count = np.maximum(np.bincount(lab, minlength=n), 1).astype(float)
         mx, my = np.bincount(lab, xs, n) / count, np.bincount(lab, ys, n) / count
