@@ -140,7 +140,13 @@ def project_roi(
     ahead = cam[:, 2] > 0.1
     if not ahead.any():
         raise OutsideImage("the ROI lies behind the camera")
-    px = _project_camera_points(cam[ahead], camera)
+    # the box's points, the centre and (when all are ahead) the LEDs in one projection
+    leds_cam = (rotation @ leds.T).T
+    leds_ahead = bool((leds_cam[:, 2] > 0.1).all())
+    box_cam = cam[ahead]
+    px = _project_camera_points(np.vstack([box_cam, centre_cam.reshape(1, 3), leds_cam]) if leds_ahead else np.vstack([box_cam, centre_cam.reshape(1, 3)]), camera)
+    projected = px[len(box_cam):]
+    px = px[: len(box_cam)]
     if not ahead.all():
         # part of the uncertainty volume is behind the camera: the ROI is unbounded towards the image edges
         px = np.vstack([px, [[0.0, 0.0], [camera.width - 1.0, camera.height - 1.0]]])
@@ -156,9 +162,7 @@ def project_roi(
             f"the ROI [{x0:.0f}, {y0:.0f}, {x1:.0f}, {y1:.0f}] lies outside the {camera.width}x{camera.height} image"
         )
 
-    leds_cam = (rotation @ leds.T).T
-    projected = _project_camera_points(np.vstack([centre_cam.reshape(1, 3), leds_cam]), camera) if (leds_cam[:, 2] > 0.1).all() else None
-    centre_px = projected[0] if projected is not None else _project_camera_points(centre_cam.reshape(1, 3), camera)[0]
+    centre_px = projected[0]
     depth = float(centre_cam[2])
     range_m = float(np.linalg.norm(origin))
     px_per_m = camera.fx / depth
@@ -178,5 +182,5 @@ def project_roi(
             max(1.0, (half_x - radius_px) / uncertainty.k),
             max(1.0, (half_y - radius_px) / uncertainty.k),
         ),
-        leds_offset_px=projected[1:] - projected[0] if projected is not None else None,
+        leds_offset_px=projected[1:] - projected[0] if leds_ahead else None,
     )
