@@ -796,7 +796,8 @@ class ClassicalSpotDetector:
         n, labels, stats, _ = cv2.connectedComponentsWithStats(sat, connectivity=8)
         ix = np.rint(seed_xy).astype(int)
         inside = labels[ix[:, 1], ix[:, 0]] if len(ix) else np.zeros(0, int)
-        ys, xs = np.nonzero(sat)
+        found = cv2.findNonZero(sat)  # row-major like np.nonzero, several times faster
+        xs, ys = found.reshape(-1, 2).T if found is not None else (np.zeros(0, np.int32), np.zeros(0, np.int32))
         lab = labels[ys, xs]
         count = np.maximum(np.bincount(lab, minlength=n), 1).astype(float)
         mx, my = np.bincount(lab, xs, n) / count, np.bincount(lab, ys, n) / count
