@@ -701,7 +701,7 @@ class ClassicalSpotDetector:
         cfg = self.config
         tolerance = cfg.fit_match_spacings * spacing
         xy = np.array([[s.x, s.y] for s in spots])
-        d = np.linalg.norm(fitted[:, None] - xy[None], axis=2)
+        d = _distances(fitted, xy)
         kept = [s for s, k in zip(spots, d.min(axis=0) <= tolerance, strict=True) if k]
         found = d.min(axis=1) <= tolerance
         smooth, contrast, value = peaks.smooth, peaks.contrast, peaks.value
@@ -709,9 +709,9 @@ class ClassicalSpotDetector:
             # only a spot that reaches half way to its LED's nearest fitted neighbour can overlap that one's cell
             centres = np.array([[sp.x, sp.y] for sp in kept])
             reach = np.array([max(sp.bbox[2] - sp.bbox[0], sp.bbox[3] - sp.bbox[1]) for sp in kept], float)
-            gaps = np.linalg.norm(fitted[:, None] - fitted[None], axis=2)
+            gaps = _distances(fitted, fitted)
             np.fill_diagonal(gaps, np.inf)
-            to_led = np.linalg.norm(centres[:, None] - fitted[None], axis=2)
+            to_led = _distances(centres, fitted)
             own = to_led.argmin(axis=1)
             overlap = np.flatnonzero(to_led[np.arange(len(kept)), own] + reach >= 0.5 * gaps[own].min(axis=1))
             if len(overlap):
@@ -779,7 +779,8 @@ class ClassicalSpotDetector:
             return
         spot.x, spot.y = float((px[:, 0] * weight).sum() / total), float((px[:, 1] * weight).sum() / total)
         spot.pixels, spot.area = px, len(px)
-        spot.bbox = (int(px[:, 0].min()), int(px[:, 1].min()), int(px[:, 0].max()) + 1, int(px[:, 1].max()) + 1)
+        (x0, y0), (x1, y1) = px.min(axis=0).tolist(), px.max(axis=0).tolist()
+        spot.bbox = (x0, y0, x1 + 1, y1 + 1)
 
     def _plateau_seeds(
         self, value: np.ndarray, contrast: np.ndarray, seed_xy: np.ndarray, spacing: float, max_extent: float, level: float, threshold: float
@@ -855,7 +856,7 @@ class ClassicalSpotDetector:
         if len(xy) == 0:
             return np.zeros((0, 2))
         if len(seed_xy):
-            d = np.linalg.norm(xy[:, None] - seed_xy[None], axis=2).min(axis=1)
+            d = _distances(xy, seed_xy).min(axis=1)
             xy = xy[d >= 0.6 * spacing]
         ix = np.rint(xy).astype(int)
         return xy[self._is_blob(smooth, ix)] if len(xy) else xy
@@ -910,13 +911,15 @@ def suppress_doubles(spots: list[Spot], min_distance_px: float) -> list[Spot]:
     if len(spots) < 2:
         return spots
     xy = np.array([[s.x, s.y] for s in spots])
-    close = np.linalg.norm(xy[:, None] - xy[None], axis=2) < min_distance_px
-    order = np.argsort([-s.score for s in spots], kind="stable")
-    kept = np.zeros(len(spots), bool)
+    close = _distances(xy, xy) < min_distance_px
+    order = np.argsort([-s.score for s in spots], kind="stable").tolist()
+    # a few dozen spots: plain Python sets beat a numpy call per spot
+    neighbours = [set(np.flatnonzero(row).tolist()) for row in close]
+    kept: set[int] = set()
     for i in order:
-        if not (close[i] & kept).any():
-            kept[i] = True
-    return [s for s, k in zip(spots, kept, strict=True) if k]
+        if kept.isdisjoint(neighbours[i]):
+            kept.add(i)
+    return [s for i, s in enumerate(spots) if i in kept]
 
 
 def gate_to_array(spots: list[Spot], radius_px: float) -> list[Spot]:
@@ -924,7 +927,7 @@ def gate_to_array(spots: list[Spot], radius_px: float) -> list[Spot]:
     if len(spots) < 3:
         return spots
     xy = np.array([[s.x, s.y] for s in spots])
-    d = np.linalg.norm(xy[:, None] - xy[None], axis=2)
+    d = _distances(xy, xy)
     counts = (d <= radius_px).sum(axis=1)
     best = int(np.argmax(counts))
     members = d[best] <= radius_px
