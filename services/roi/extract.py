@@ -63,19 +63,27 @@ def _hub_fraction(template: LedTemplate) -> float:
     return float(np.linalg.norm(template.xy_m(), axis=1).min() / extent) if extent > 0 else 0.0
 
 
-def to_light_spot(spot: Spot, x0: int, y0: int) -> LightSpot:
-    """Crop coordinates -> a full-image LightSpot (built without re-validating thousands of pixels)."""
-    pixels = list(zip((spot.pixels[:, 0] + x0).tolist(), (spot.pixels[:, 1] + y0).tolist(), strict=True))
-    return LightSpot.model_construct(
-        x=spot.x + x0,
-        y=spot.y + y0,
-        area=float(spot.area),
-        peak=spot.peak,
-        mean=spot.mean,
-        bbox=(spot.bbox[0] + x0, spot.bbox[1] + y0, spot.bbox[2] + x0, spot.bbox[3] + y0),
-        pixels=pixels,
-        score=spot.score,
-    )
+def to_light_spots(spots: list[Spot], x0: int, y0: int) -> list[LightSpot]:
+    """Crop coordinates -> full-image LightSpots (built without re-validating thousands of pixels; every
+    spot's pixels converted in one pass)."""
+    if not spots:
+        return []
+    shifted = np.concatenate([spot.pixels for spot in spots]) + np.array([x0, y0], np.int32)
+    pixels = list(zip(shifted[:, 0].tolist(), shifted[:, 1].tolist(), strict=True))
+    ends = np.cumsum([len(spot.pixels) for spot in spots]).tolist()
+    return [
+        LightSpot.model_construct(
+            x=spot.x + x0,
+            y=spot.y + y0,
+            area=float(spot.area),
+            peak=spot.peak,
+            mean=spot.mean,
+            bbox=(spot.bbox[0] + x0, spot.bbox[1] + y0, spot.bbox[2] + x0, spot.bbox[3] + y0),
+            pixels=pixels[end - len(spot.pixels) : end],
+            score=spot.score,
+        )
+        for spot, end in zip(spots, ends, strict=True)
+    ]
 
 
 def extract_roi(
@@ -170,7 +178,7 @@ def extract_roi(
         )
     except ValueError as exc:  # a plugged-in segmenter's bad output
         return done("error", f"{frame.frame}: spot detector {config.detector}: {exc}")
-    result.spots = [to_light_spot(s, x0, y0) for s in spots]
+    result.spots = to_light_spots(spots, x0, y0)
     if spots:
         # the colour stage reads the spots' pixels and their surroundings, not the whole search box
         pad = math.ceil(2 * geometry.min_spacing_px) + 4
