@@ -684,6 +684,7 @@ class ClassicalSpotDetector:
         leds = np.arange(len(template))
         linear = np.eye(2)
         count = 0
+        previous = None
         for _ in range(3):
             d = _distances(fitted, xy)
             nearest = d.argmin(axis=1)
@@ -691,6 +692,10 @@ class ClassicalSpotDetector:
             count = int(pair.sum())
             if count < need:
                 return None
+            matched = np.where(pair, nearest, -1)
+            if previous is not None and np.array_equal(matched, previous):
+                break  # the same pairs give the same fit: converged
+            previous = matched
             linear, fitted = _affine_fit(template[pair], xy[nearest[pair]], template)
         return linear, fitted, count
 
