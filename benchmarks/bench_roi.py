@@ -4,7 +4,7 @@
 
 For each in-view frame: the image is decoded (OpenCV, full size; also at 1/2 and 1/4 with
 IMREAD_REDUCED_COLOR_* for comparison, which the detector cannot use since LEDs are a few
-pixels wide), then ``extract_roi`` runs on the decoded array (``image=``) ``--repeats`` times.
+pixels wide; and only the ROI's region, as the chain decodes it), then ``extract_roi`` runs on the decoded array (``image=``) ``--repeats`` times.
 Reported: medians of wall time and of thread CPU time (fairer on a loaded machine), by range bin,
 with the ROI size in megapixels. One core: the process is pinned to CPU 0 where the OS allows.
 """
@@ -24,6 +24,7 @@ import numpy as np
 
 from lmuav.datasets import FlightDataset
 from schemas.led_template import load_template
+from services.frames.images import decode_region
 from services.frames.sources import DatasetFrameSource
 from services.roi import RoiConfig, extract_roi, select_prior
 from services.roi.evaluate import range_bin
@@ -74,6 +75,8 @@ def main(argv: list[str] | None = None) -> int:
                 walls.append(wall)
                 cpus.append(cpu)
             mpx = 0.0 if roi.roi is None else (roi.roi[2] - roi.roi[0]) * (roi.roi[3] - roi.roi[1]) / 1e6
+            if roi.roi is not None:  # what the chain decodes: only the ROI's MCUs (services.frames.images.decode_region)
+                decode["ROI region"].append(_timed(decode_region, item.frame, tuple(int(v) for v in roi.roi))[0])
             for key in ("all", range_bin(t.range_m)):
                 rows[key].append((statistics.median(walls), statistics.median(cpus), mpx))
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, load {os.getloadavg()[0]:.1f}; "
@@ -83,9 +86,10 @@ def main(argv: list[str] | None = None) -> int:
     for key in ["all"] + sorted(k for k in rows if k != "all"):
         r = np.array(rows[key])
         print(f"| {len(r)} | {key} | {np.median(r[:, 2]):.2f} | {np.median(r[:, 0]):.1f} | {np.percentile(r[:, 0], 90):.1f} | {np.median(r[:, 1]):.1f} |")
-    print("| JPEG decode (OpenCV, 4000x3000) | full | 1/2 | 1/4 |")
-    print("| --- | --- | --- | --- |")
-    print(f"| wall ms median | {statistics.median(decode['full']):.1f} | {statistics.median(decode['1/2']):.1f} | {statistics.median(decode['1/4']):.1f} |")
+    print("| JPEG decode, 4000x3000 | OpenCV full | 1/2 | 1/4 | ROI region only (libjpeg-turbo cut, what the chain does) |")
+    print("| --- | --- | --- | --- | --- |")
+    medians = [statistics.median(decode[k]) if decode[k] else float("nan") for k in ("full", "1/2", "1/4", "ROI region")]
+    print("| wall ms median | " + " | ".join(f"{m:.1f}" for m in medians) + " |")
     return 0
 
 
