@@ -15,7 +15,9 @@ observed node j.
 from __future__ import annotations
 
 import numpy as np
+import scipy.sparse as sp
 from scipy.optimize import linear_sum_assignment
+from scipy.sparse import _sparsetools
 
 
 def sinkhorn(scores: np.ndarray, n_iter: int) -> np.ndarray:
@@ -29,11 +31,16 @@ def sinkhorn(scores: np.ndarray, n_iter: int) -> np.ndarray:
     transposed = scores.T
     u = np.ones(scores.shape[0])
     w = np.ones(scores.shape[1])
-    for k in range(n_iter):
-        if (k % 2 == 0) == rows_first:
-            u = 1.0 / (scores @ w)
-        else:
-            w = 1.0 / (transposed @ u)
+    # in place into two buffers: at 19 x 30 the allocations cost as much as the products
+    if rows_first:
+        first, first_out, second, second_out = scores, u, transposed, w
+    else:
+        first, first_out, second, second_out = transposed, w, scores, u
+    for _ in range(n_iter // 2):
+        np.divide(1.0, np.dot(first, second_out), out=first_out)
+        np.divide(1.0, np.dot(second, first_out), out=second_out)
+    if n_iter % 2:
+        np.divide(1.0, np.dot(first, second_out), out=first_out)
     return u[:, None] * scores * w[None, :]
 
 
@@ -60,7 +67,8 @@ def rrwm(
     n = n1 * n2
     if affinity.shape != (n, n):
         raise ValueError(f"affinity is {affinity.shape}, expected ({n}, {n}) for {n1} x {n2} nodes")
-    degree = affinity @ np.ones(n)
+    product = _matvec(affinity)
+    degree = product(np.ones(n))
     dmax = float(degree.max()) if n else 0.0
     if dmax <= 0.0:
         return np.zeros((n1, n2))
@@ -72,7 +80,7 @@ def rrwm(
         else np.asarray(x0, float).reshape(n) / max(float(np.sum(x0)), 1e-300)
     )
     for _ in range(max_iter):
-        w = (affinity @ v) * walk_scale
+        w = product(v) * walk_scale
         total = w.sum()
         if total <= 0.0:
             break
@@ -85,6 +93,22 @@ def rrwm(
         if np.abs(v - last).sum() < tol:
             break
     return v.reshape(n1, n2)
+
+
+def _matvec(affinity: np.ndarray | sp.spmatrix):
+    """``lambda v: affinity @ v``; for CSR straight into scipy's kernel (the operator's checks cost
+    more than the product at these sizes)."""
+    if sp.issparse(affinity) and affinity.format == "csr" and affinity.dtype == np.float64:
+        rows, cols = affinity.shape
+        indptr, indices, data = affinity.indptr, affinity.indices, affinity.data
+
+        def product(v: np.ndarray) -> np.ndarray:
+            out = np.zeros(rows)
+            _sparsetools.csr_matvec(rows, cols, indptr, indices, data, v, out)
+            return out
+
+        return product
+    return affinity.__matmul__
 
 
 def hungarian(soft: np.ndarray, allowed: np.ndarray | None = None) -> np.ndarray:
