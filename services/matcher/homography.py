@@ -60,7 +60,15 @@ def _smaller_singular_value(a: float, b: float, c: float, d: float) -> float:
 
 
 def well_conditioned(h: np.ndarray | None) -> bool:
-    return h is not None and bool(np.all(np.isfinite(h))) and abs(float(np.linalg.det(h))) > 1e-12
+    return h is not None and _well_conditioned(h.tolist())
+
+
+def _well_conditioned(rows: list[list[float]]) -> bool:
+    """Finite with |det| > 1e-12, on a 3 x 3 matrix as nested lists (no numpy calls: this runs per fit)."""
+    (a, b, c), (d, e, f), (g, h, i) = rows
+    if not all(math.isfinite(x) for x in (a, b, c, d, e, f, g, h, i)):
+        return False
+    return abs(a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)) > 1e-12
 
 
 def _spread(centred: np.ndarray) -> float:
@@ -94,19 +102,30 @@ def fit_dlt(template_xy: np.ndarray, image_px: np.ndarray) -> np.ndarray | None:
     sp_ = math.sqrt(2.0) * n / max(float(np.sqrt((p * p).sum(axis=1)).sum()), 1e-12)
     sq = math.sqrt(2.0) * n / max(float(np.sqrt((q * q).sum(axis=1)).sum()), 1e-12)
     p, q = p * sp_, q * sq
-    a = np.zeros((2 * n, 9))
-    a[0::2, 0:2], a[0::2, 2] = p, 1.0
-    a[0::2, 6:8], a[0::2, 8] = -q[:, :1] * p, -q[:, 0]
-    a[1::2, 3:5], a[1::2, 5] = p, 1.0
-    a[1::2, 6:8], a[1::2, 8] = -q[:, 1:] * p, -q[:, 1]
-    h = np.linalg.eigh(a.T @ a)[1][:, 0].reshape(3, 3)
-    # undo the normalisations: h = T_q^-1 h T_p, written out
-    h = h * np.array([[sp_, sp_, 1.0]])
-    h[:, 2] -= h[:, 0] * cp[0] + h[:, 1] * cp[1]
-    h[:2] = h[:2] / sq + np.outer(cq, h[2])
-    if not well_conditioned(h) or abs(h[2, 2]) < 1e-12:
+    # the rows (p, 1, 0, -q_x (p, 1)) and (0, p, 1, -q_y (p, 1)) of each pair as one (n, 2, 3, 3) array
+    ph = np.empty((n, 3))
+    ph[:, :2], ph[:, 2] = p, 1.0
+    a = np.zeros((n, 2, 3, 3))
+    a[:, 0, 0] = ph
+    a[:, 1, 1] = ph
+    np.multiply(-q[:, :, None], ph[:, None, :], out=a[:, :, 2])
+    a = a.reshape(2 * n, 9)
+    (h00, h01, h02), (h10, h11, h12), (h20, h21, h22) = np.linalg.eigh(a.T @ a)[1][:, 0].reshape(3, 3).tolist()
+    # undo the normalisations: h = T_q^-1 h T_p, written out on plain floats
+    h00, h01, h10, h11, h20, h21 = h00 * sp_, h01 * sp_, h10 * sp_, h11 * sp_, h20 * sp_, h21 * sp_
+    cpx, cpy = cp.tolist()
+    h02 -= h00 * cpx + h01 * cpy
+    h12 -= h10 * cpx + h11 * cpy
+    h22 -= h20 * cpx + h21 * cpy
+    cqx, cqy = cq.tolist()
+    rows = [
+        [h00 / sq + cqx * h20, h01 / sq + cqx * h21, h02 / sq + cqx * h22],
+        [h10 / sq + cqy * h20, h11 / sq + cqy * h21, h12 / sq + cqy * h22],
+        [h20, h21, h22],
+    ]
+    if not _well_conditioned(rows) or abs(h22) < 1e-12:
         return None
-    return h / h[2, 2]
+    return np.array(rows) / h22
 
 
 def fit(

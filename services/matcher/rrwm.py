@@ -37,10 +37,10 @@ def sinkhorn(scores: np.ndarray, n_iter: int) -> np.ndarray:
     else:
         first, first_out, second, second_out = transposed, w, scores, u
     for _ in range(n_iter // 2):
-        np.divide(1.0, np.dot(first, second_out), out=first_out)
-        np.divide(1.0, np.dot(second, first_out), out=second_out)
+        np.reciprocal(np.dot(first, second_out, out=first_out), out=first_out)
+        np.reciprocal(np.dot(second, first_out, out=second_out), out=second_out)
     if n_iter % 2:
-        np.divide(1.0, np.dot(first, second_out), out=first_out)
+        np.reciprocal(np.dot(first, second_out, out=first_out), out=first_out)
     return u[:, None] * scores * w[None, :]
 
 
