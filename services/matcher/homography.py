@@ -16,8 +16,11 @@ from services.matcher.graphs import triangle_orientation
 
 def apply(h: np.ndarray, points: np.ndarray) -> np.ndarray:
     p = points @ h[:, :2].T + h[:, 2]
+    w = p[:, 2:3]
+    if w.all():  # the usual case, without the cost of an errstate context
+        return p[:, :2] / w
     with np.errstate(divide="ignore", invalid="ignore"):
-        return p[:, :2] / p[:, 2:3]
+        return p[:, :2] / w
 
 
 def jacobian(h: np.ndarray, point: np.ndarray) -> np.ndarray:
@@ -30,15 +33,19 @@ def jacobian(h: np.ndarray, point: np.ndarray) -> np.ndarray:
     return np.array([[(h00 - u * h20) / w, (h01 - u * h21) / w], [(h10 - v * h20) / w, (h11 - v * h21) / w]])
 
 
-def _origin_jacobian(h: np.ndarray) -> tuple[float, float, float, float]:
+def origin_jacobian(h: np.ndarray) -> tuple[float, float, float, float]:
     """``jacobian(h, 0)`` as plain floats (a, b, c, d) = [[a, b], [c, d]]: the hot path of guided matching."""
     (h00, h01, h02), (h10, h11, h12), (h20, h21, h22) = h.tolist()
     u, v = h02 / h22, h12 / h22
     return (h00 - u * h20) / h22, (h01 - u * h21) / h22, (h10 - v * h20) / h22, (h11 - v * h21) / h22
 
 
-def preserves_orientation(h: np.ndarray, point: np.ndarray) -> bool:
-    """True where template -> image is not mirrored as seen from above (det < 0 in y-down pixels)."""
+def preserves_orientation(h: np.ndarray, point: np.ndarray | None = None) -> bool:
+    """True where template -> image is not mirrored as seen from above (det < 0 in y-down pixels);
+    at the template origin unless ``point`` is given."""
+    if point is None:
+        a, b, c, d = origin_jacobian(h)
+        return a * d - b * c < 0.0
     j = jacobian(h, point)
     return float(j[0, 0] * j[1, 1] - j[0, 1] * j[1, 0]) < 0.0
 
@@ -50,7 +57,7 @@ def unit_px(h: np.ndarray, point: np.ndarray) -> float:
 
 
 def _origin_unit_px(h: np.ndarray) -> float:
-    return _smaller_singular_value(*_origin_jacobian(h))
+    return _smaller_singular_value(*origin_jacobian(h))
 
 
 def _smaller_singular_value(a: float, b: float, c: float, d: float) -> float:
@@ -208,7 +215,7 @@ def _assign(
     """One-to-one nearest assignment of projected template nodes to spots within the gate (-1: none),
     and each node's distance to its spot (inf where none)."""
     proj = apply(h, template_xy)
-    if not np.all(np.isfinite(proj)):
+    if not np.isfinite(proj).all():
         return None
     diff = proj[:, None] - spots_px[None]
     d2 = (diff * diff).sum(axis=2)

@@ -273,7 +273,7 @@ def match_points(
             g
             for g in candidates
             if g is not None
-            and (not config.orientation or hg.preserves_orientation(g.homography, np.zeros(2)))
+            and (not config.orientation or hg.preserves_orientation(g.homography))
         ]
         tolerance = best.tolerance_px if best is not None else (_inlier_tolerance(kept) if kept else 1.0)
         scored = [(_score(g, tolerance, config, rotation), g) for g in kept]
@@ -326,11 +326,11 @@ def _verify_symmetries(
         s3 = np.eye(3)
         s3[:2, :2] = sym.matrix
         h = h1 @ s3
-        if config.orientation and not hg.preserves_orientation(h, np.zeros(2)):
+        if config.orientation and not hg.preserves_orientation(h):
             continue
         guided = hg.guided_match(h, txy, spots_px, config.gate_units, rounds=1)
         if guided is None or (
-            config.orientation and not hg.preserves_orientation(guided.homography, np.zeros(2))
+            config.orientation and not hg.preserves_orientation(guided.homography)
         ):
             continue
         found.append(guided)
@@ -415,10 +415,10 @@ def _refit_without_each_arm(
             if use.sum() < 6:
                 continue
             h = hg.fit_dlt(txy[use], spots_px[start.spot_of[use]])
-            if h is None or (config.orientation and not hg.preserves_orientation(h, np.zeros(2))):
+            if h is None or (config.orientation and not hg.preserves_orientation(h)):
                 continue
             refit = hg.guided_match(h, txy, spots_px, config.gate_units, rounds=2, polish=True)
-            if refit is None or (config.orientation and not hg.preserves_orientation(refit.homography, np.zeros(2))):
+            if refit is None or (config.orientation and not hg.preserves_orientation(refit.homography)):
                 continue
             key = (int((refit.spot_of >= 0).sum()), _score(refit, tolerance_px, config, rotation))
             if key[0] > best_key[0] and key[1] > best_key[1]:
@@ -445,9 +445,8 @@ def _score(guided: hg.Guided, tolerance_px: float, config: MatchConfig, rotation
     r = guided.residual_px[ok]
     score = float(np.sum(np.clip(1.0 - (r / tolerance_px) ** 2, 0.0, None)))
     if rotation is not None:
-        j = hg.jacobian(guided.homography, np.zeros(2))
-        fwd = j @ np.array([0.0, 1.0])
-        seen = math.atan2(-fwd[1], fwd[0]) - math.pi / 2
+        _, fwd_x, _, fwd_y = hg.origin_jacobian(guided.homography)  # the image of the template's forward axis
+        seen = math.atan2(-fwd_y, fwd_x) - math.pi / 2
         err = math.remainder(seen - rotation, 2 * math.pi)
         score -= 0.5 * (err / math.radians(config.prior_sigma_deg)) ** 2
     return score

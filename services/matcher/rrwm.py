@@ -29,8 +29,8 @@ def sinkhorn(scores: np.ndarray, n_iter: int) -> np.ndarray:
     """
     rows_first = scores.shape[0] <= scores.shape[1]
     transposed = scores.T
-    u = np.ones(scores.shape[0])
-    w = np.ones(scores.shape[1])
+    u = np.ones(scores.shape[0]) if n_iter == 0 or not rows_first else np.empty(scores.shape[0])
+    w = np.ones(scores.shape[1]) if n_iter == 0 or rows_first else np.empty(scores.shape[1])
     # in place into two buffers: at 19 x 30 the allocations cost as much as the products
     if rows_first:
         first, first_out, second, second_out = scores, u, transposed, w
