@@ -79,18 +79,26 @@ def rrwm(
         if x0 is None
         else np.asarray(x0, float).reshape(n) / max(float(np.sum(x0)), 1e-300)
     )
+    # in place on fresh arrays and plain reductions: the same arithmetic with a third of the allocations
+    add, maximum = np.add.reduce, np.maximum.reduce
     for _ in range(max_iter):
-        w = product(v) * walk_scale
-        total = w.sum()
+        w = product(v)
+        w *= walk_scale
+        total = add(w)
         if total <= 0.0:
             break
-        w = w / total
-        peak = w.max()
-        jump = sinkhorn(np.exp(beta * (w / peak - 1.0)).reshape(n1, n2), sk_iter)
-        last = v
-        v = alpha * jump.reshape(n) + (1.0 - alpha) * w
-        v /= v.sum()
-        if np.abs(v - last).sum() < tol:
+        w /= total
+        scores = w / maximum(w)
+        scores -= 1.0
+        scores *= beta
+        jump = sinkhorn(np.exp(scores, out=scores).reshape(n1, n2), sk_iter).reshape(n)
+        jump *= alpha
+        w *= 1.0 - alpha
+        jump += w
+        last, v = v, jump
+        v /= add(v)
+        change = v - last
+        if add(np.abs(change, out=change)) < tol:
             break
     return v.reshape(n1, n2)
 
