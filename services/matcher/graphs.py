@@ -129,8 +129,11 @@ def _length_pairs(a: np.ndarray, b: np.ndarray, params: AffinityParams) -> tuple
     e = np.repeat(np.arange(len(a)), count)
     offset = np.arange(len(e)) - np.repeat(np.cumsum(count) - count - start, count)
     f = order[offset]
-    z = (a[e] - b[f]) / (s + r * 0.5 * (a[e] + b[f]))
+    ae, bf = a[e], b[f]
+    z = (ae - bf) / (s + r * 0.5 * (ae + bf))
     near = np.abs(z) <= c
+    if near.all():  # the usual case: the intervals are exact but for the slack
+        return e, f, z
     return e[near], f[near], z[near]
 
 
@@ -158,13 +161,14 @@ def pairwise_affinity(
         vals = np.exp(-(z * z) - (0.5 / params.rotation_sigma**2) * (dth * dth))
     else:
         vals = np.exp(-(z * z))
-    rows = te.src[e] * m + oe.src[f]
-    cols = te.dst[e] * m + oe.dst[f]
+    # candidate indices in int32 from the start (CSR's index type; half the memory traffic of int64)
+    rows = (te.src * m).astype(np.int32)[e] + oe.src.astype(np.int32)[f]
+    cols = (te.dst * m).astype(np.int32)[e] + oe.dst.astype(np.int32)[f]
     # a stable sort of small integers is a radix sort
     order = np.argsort(rows.astype(np.int16) if n * m <= np.iinfo(np.int16).max else rows, kind="stable")
     indptr = np.zeros(n * m + 1, dtype=np.int32)
     np.cumsum(np.bincount(rows, minlength=n * m), out=indptr[1:])
-    return sp.csr_matrix((vals[order], cols[order].astype(np.int32), indptr), shape=(n * m, n * m))
+    return sp.csr_matrix((vals[order], cols[order], indptr), shape=(n * m, n * m))
 
 
 def restrict_candidates(affinity: sp.csr_matrix, allowed: np.ndarray, penalty: float) -> sp.csr_matrix:
