@@ -24,10 +24,20 @@ def median_pairwise_distance(points: np.ndarray) -> float:
     return float(np.median(d[np.triu_indices(len(points), 1)]))
 
 
+def cross_squared_distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(len(a), len(b)) squared distances between 2-D points; per coordinate, several times cheaper than a
+    sum over a last axis of 2 (and the same numbers)."""
+    d2 = a[:, 0:1] - b[:, 0]
+    dy = a[:, 1:2] - b[:, 1]
+    d2 *= d2
+    dy *= dy
+    d2 += dy
+    return d2
+
+
 def squared_distances(points: np.ndarray) -> np.ndarray:
     """(n, n) squared distances, inf on the diagonal."""
-    diff = points[:, None] - points[None]
-    d2 = (diff * diff).sum(axis=2)
+    d2 = cross_squared_distances(points, points)
     np.fill_diagonal(d2, np.inf)
     return d2
 

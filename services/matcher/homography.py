@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from services.matcher.graphs import triangle_orientation
+from services.matcher.graphs import cross_squared_distances, triangle_orientation
 
 
 def apply(h: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -217,8 +217,7 @@ def _assign(
     proj = apply(h, template_xy)
     if not np.isfinite(proj).all():
         return None
-    diff = proj[:, None] - spots_px[None]
-    d2 = (diff * diff).sum(axis=2)
+    d2 = cross_squared_distances(proj, spots_px)
     nearest = d2.argmin(axis=1)
     rows = np.arange(len(template_xy))
     best = d2[rows, nearest]
