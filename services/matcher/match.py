@@ -39,6 +39,7 @@ from services.matcher.graphs import (
     Edges,
     Graph,
     angular_consistency,
+    cross_squared_distances,
     median_nearest_distance,
     pairwise_affinity,
     relative_polar_angles,
@@ -540,8 +541,7 @@ def clean_spots(points: np.ndarray, duplicate_px: float) -> tuple[np.ndarray, li
         notes.append(f"{int((~finite).sum())} spots with a non-finite centroid ignored")
     candidates = np.flatnonzero(finite)
     p = points[candidates]
-    diff = p[:, None] - p[None]
-    close = np.triu((diff * diff).sum(axis=2) < duplicate_px * duplicate_px, 1)
+    close = np.triu(cross_squared_distances(p, p) < duplicate_px * duplicate_px, 1)
     keep = np.ones(len(candidates), dtype=bool)
     for i, j in zip(*np.nonzero(close), strict=True):  # rare: walk the close pairs in order
         if keep[i]:
