@@ -203,7 +203,7 @@ def _trimmed_fit(src: np.ndarray, dst: np.ndarray, inlier_px: float, rounds: int
         d = apply(h, src) - dst
         r = np.sqrt((d * d).sum(axis=1))
         new_keep = r <= max(inlier_px, 3.0 * statistics.median(r.tolist()))
-        if np.array_equal(new_keep, keep) or new_keep.sum() < 4:
+        if (new_keep == keep).all() or new_keep.sum() < 4:
             break
         keep = new_keep
     return h
@@ -224,13 +224,12 @@ def _assign(
     inside = best <= gate_px * gate_px
     if np.bincount(nearest[inside], minlength=1).max() <= 1:
         # every node's nearest spot is its own: that is the optimal assignment
-        out = np.where(inside, nearest, -1)
-    else:
-        cost = np.where(d2 <= gate_px * gate_px, np.sqrt(d2), 1e6)
-        r, c = linear_sum_assignment(cost)
-        ok = cost[r, c] < 1e6
-        out = np.full(len(template_xy), -1)
-        out[r[ok]] = c[ok]
+        return np.where(inside, nearest, -1), np.where(inside, np.sqrt(best), np.inf)
+    cost = np.where(d2 <= gate_px * gate_px, np.sqrt(d2), 1e6)
+    r, c = linear_sum_assignment(cost)
+    ok = cost[r, c] < 1e6
+    out = np.full(len(template_xy), -1)
+    out[r[ok]] = c[ok]
     matched = out >= 0
     dist = np.full(len(template_xy), np.inf)
     dist[matched] = np.sqrt(d2[rows[matched], out[matched]])
@@ -262,7 +261,7 @@ def guided_match(
         if assigned is None:
             return None
         new = assigned[0]
-        if spot_of is not None and np.array_equal(new, spot_of):
+        if spot_of is not None and (new == spot_of).all():
             break
         spot_of = new
         matched = new >= 0

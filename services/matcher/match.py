@@ -444,7 +444,7 @@ def _score(guided: hg.Guided, tolerance_px: float, config: MatchConfig, rotation
     """
     ok = guided.spot_of >= 0
     r = guided.residual_px[ok]
-    score = float(np.sum(np.clip(1.0 - (r / tolerance_px) ** 2, 0.0, None)))
+    score = float(np.add.reduce(np.maximum(1.0 - (r / tolerance_px) ** 2, 0.0)))
     if rotation is not None:
         _, fwd_x, _, fwd_y = hg.origin_jacobian(guided.homography)  # the image of the template's forward axis
         seen = math.atan2(-fwd_y, fwd_x) - math.pi / 2
