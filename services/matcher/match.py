@@ -27,7 +27,9 @@ from __future__ import annotations
 import math
 import statistics
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -49,6 +51,8 @@ from services.matcher.graphs import (
 )
 from services.matcher.prior import view_prior
 from services.matcher.rrwm import hungarian, rrwm
+
+T = TypeVar("T")
 
 
 @dataclass(frozen=True)
@@ -179,7 +183,7 @@ def match_points(
     else:
         keep, spots_px = np.arange(m), all_px
     m = len(spots_px)
-    txy = template.xy_units()
+    txy = _template_xy(template)
     up = up_coordinates(spots_px)
     template_nn, observed_nn = _template_nearest(template), median_nearest_distance(up)
     if config.nearest_scale:
@@ -345,50 +349,57 @@ def _verify_symmetries(
     return hyps[best], float(weights[best] / weights.sum())
 
 
-def _template_nearest(template: LedTemplate) -> float:
-    key = id(template)
-    cached = _NEAREST_CACHE.get(key)
+def _per_template(template: LedTemplate, what: tuple, build: Callable[[], T]) -> T:
+    """``build()`` once per template object and ``what`` (the template is not modified while in use)."""
+    key = (id(template), *what)
+    cached = _TEMPLATE_CACHE.get(key)
     if cached is None or cached[0] is not template:
-        cached = (template, median_nearest_distance(template.xy_units()))
-        _NEAREST_CACHE[key] = cached
+        cached = (template, build())
+        _TEMPLATE_CACHE[key] = cached
     return cached[1]
 
 
-_NEAREST_CACHE: dict[int, tuple[LedTemplate, float]] = {}
+_TEMPLATE_CACHE: dict[tuple, tuple[LedTemplate, Any]] = {}
+
+
+def _template_xy(template: LedTemplate) -> np.ndarray:
+    """``template.xy_units()``, read-only."""
+
+    def build() -> np.ndarray:
+        xy = template.xy_units()
+        xy.flags.writeable = False
+        return xy
+
+    return _per_template(template, ("xy",), build)
+
+
+def _template_nearest(template: LedTemplate) -> float:
+    return _per_template(template, ("nearest",), lambda: median_nearest_distance(_template_xy(template)))
 
 
 def _template_edges(template: LedTemplate, graph: Graph, neighbours: int | None) -> Edges:
-    key = (id(template), graph.scale, neighbours)
-    cached = _EDGES_CACHE.get(key)
-    if cached is None or cached[0] is not template:
-        cached = (template, Edges.of(graph, neighbours))
-        _EDGES_CACHE[key] = cached
-    return cached[1]
-
-
-_EDGES_CACHE: dict[tuple[int, float, int | None], tuple[LedTemplate, Edges]] = {}
+    return _per_template(template, ("edges", graph.scale, neighbours), lambda: Edges.of(graph, neighbours))
 
 
 def template_symmetries_of(template: LedTemplate) -> list[hg.Symmetry]:
     """The template's symmetries of its data LEDs (cached per template object)."""
-    key = id(template)
-    cached = _SYMMETRY_CACHE.get(key)
-    if cached is None or cached[0] is not template:
+    def build() -> list[hg.Symmetry]:
         data = np.array([led.role == "data" for led in template.leds])
-        cached = (template, hg.template_symmetries(template.xy_units(), data))
-        _SYMMETRY_CACHE[key] = cached
-    return cached[1]
+        return hg.template_symmetries(_template_xy(template), data)
 
-
-_SYMMETRY_CACHE: dict[int, tuple[LedTemplate, list[hg.Symmetry]]] = {}
+    return _per_template(template, ("symmetries",), build)
 
 
 def _arm_groups(template: LedTemplate) -> list[np.ndarray]:
     """Template indices per arm (the direction LED and other arm-less LEDs each alone)."""
-    arms: dict[str, list[int]] = {}
-    for led in template.leds:
-        arms.setdefault(led.arm or f"#{led.index}", []).append(led.index)
-    return [np.array(v) for v in arms.values()]
+
+    def build() -> list[np.ndarray]:
+        arms: dict[str, list[int]] = {}
+        for led in template.leds:
+            arms.setdefault(led.arm or f"#{led.index}", []).append(led.index)
+        return [np.array(v) for v in arms.values()]
+
+    return _per_template(template, ("arms",), build)
 
 
 def _refit_without_each_arm(
