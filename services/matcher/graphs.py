@@ -16,7 +16,10 @@ import scipy.sparse as sp
 
 def up_coordinates(px: np.ndarray) -> np.ndarray:
     """Image pixels (x right, y down) -> (x, -y)."""
-    return np.column_stack([px[:, 0], -px[:, 1]])
+    return px * _FLIP_Y
+
+
+_FLIP_Y = np.array([1.0, -1.0])
 
 
 def median_pairwise_distance(points: np.ndarray) -> float:
@@ -184,8 +187,7 @@ def pairwise_affinity(
 def restrict_candidates(affinity: sp.csr_matrix, allowed: np.ndarray, penalty: float) -> sp.csr_matrix:
     """Scale every affinity entry touching a disallowed candidate by ``penalty`` (0 removes it)."""
     weight = np.where(allowed.ravel(), 1.0, penalty)
-    row_of = np.repeat(np.arange(affinity.shape[0]), np.diff(affinity.indptr))
-    data = affinity.data * weight[row_of] * weight[affinity.indices]
+    data = affinity.data * np.repeat(weight, np.diff(affinity.indptr)) * weight[affinity.indices]
     return sp.csr_matrix((data, affinity.indices, affinity.indptr), shape=affinity.shape)
 
 

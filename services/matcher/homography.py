@@ -89,7 +89,7 @@ def spread_ratio(points: np.ndarray) -> float:
     """Second over first singular value of the centred points: ~0 for collinear sets."""
     if len(points) < 2:
         return 0.0
-    return _spread(points - points.mean(axis=0))
+    return _spread(points - np.add.reduce(points, axis=0) / len(points))  # the mean, without its wrapper
 
 
 def fit_dlt(template_xy: np.ndarray, image_px: np.ndarray) -> np.ndarray | None:
