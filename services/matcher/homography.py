@@ -92,6 +92,12 @@ def spread_ratio(points: np.ndarray) -> float:
     return _spread(points - np.add.reduce(points, axis=0) / len(points))  # the mean, without its wrapper
 
 
+def _lengths(d: np.ndarray) -> np.ndarray:
+    """Row lengths of (n, 2) vectors; per coordinate, cheaper than a sum over an axis of 2 (same numbers)."""
+    x, y = d[:, 0], d[:, 1]
+    return np.sqrt(x * x + y * y)
+
+
 def fit_dlt(template_xy: np.ndarray, image_px: np.ndarray) -> np.ndarray | None:
     """Least-squares homography by the normalised DLT (fast; used inside guided matching).
 
@@ -102,12 +108,13 @@ def fit_dlt(template_xy: np.ndarray, image_px: np.ndarray) -> np.ndarray | None:
     n = len(template_xy)
     if n < 4:
         return None
-    cp, cq = template_xy.sum(axis=0) / n, image_px.sum(axis=0) / n
+    add = np.add.reduce
+    cp, cq = add(template_xy, axis=0) / n, add(image_px, axis=0) / n
     p, q = template_xy - cp, image_px - cq
     if _spread(p) < 0.05:
         return None
-    sp_ = math.sqrt(2.0) * n / max(float(np.sqrt((p * p).sum(axis=1)).sum()), 1e-12)
-    sq = math.sqrt(2.0) * n / max(float(np.sqrt((q * q).sum(axis=1)).sum()), 1e-12)
+    sp_ = math.sqrt(2.0) * n / max(float(add(_lengths(p))), 1e-12)
+    sq = math.sqrt(2.0) * n / max(float(add(_lengths(q))), 1e-12)
     p, q = p * sp_, q * sq
     # the rows (p, 1, 0, -q_x (p, 1)) and (0, p, 1, -q_y (p, 1)) of each pair as one (n, 2, 3, 3) array
     ph = np.empty((n, 3))
@@ -200,8 +207,7 @@ def _trimmed_fit(src: np.ndarray, dst: np.ndarray, inlier_px: float, rounds: int
         if h_new is None:
             return h
         h = h_new
-        d = apply(h, src) - dst
-        r = np.sqrt((d * d).sum(axis=1))
+        r = _lengths(apply(h, src) - dst)
         new_keep = r <= max(inlier_px, 3.0 * statistics.median(r.tolist()))
         if (new_keep == keep).all() or new_keep.sum() < 4:
             break
@@ -284,7 +290,7 @@ def guided_match(
             return Guided(h, spot_of, residual, gate_units * unit)
         h, unit = h_all, _origin_unit_px(h_all)
         d = apply(h, template_xy[matched]) - spots_px[spot_of[matched]]
-        residual[matched] = np.sqrt((d * d).sum(axis=1))
+        residual[matched] = _lengths(d)
     return Guided(h, spot_of, residual, gate_units * unit)
 
 
