@@ -200,16 +200,16 @@ class Guided:
 
 
 def _trimmed_fit(src: np.ndarray, dst: np.ndarray, inlier_px: float, rounds: int = 2) -> np.ndarray | None:
-    keep = np.ones(len(src), dtype=bool)
+    keep = None  # all pairs, without copying them
     h = None
     for _ in range(rounds):
-        h_new = fit_dlt(src[keep], dst[keep])
+        h_new = fit_dlt(src, dst) if keep is None else fit_dlt(src[keep], dst[keep])
         if h_new is None:
             return h
         h = h_new
         r = _lengths(apply(h, src) - dst)
         new_keep = r <= max(inlier_px, 3.0 * statistics.median(r.tolist()))
-        if (new_keep == keep).all() or new_keep.sum() < 4:
+        if (new_keep.all() if keep is None else (new_keep == keep).all()) or new_keep.sum() < 4:
             break
         keep = new_keep
     return h
