@@ -20,8 +20,6 @@ from services.runtime.frame_ring import SharedFrameError, shared_reader
 ENCODING_OF_SUFFIX = {".jpg": "jpeg", ".jpeg": "jpeg", ".png": "png"}
 _JPEG_EOI = b"\xff\xd9"
 _PNG_IEND = b"IEND\xaeB`\x82"
-_MCU = {0: (8, 8), 1: (16, 8), 2: (16, 16), 3: (8, 8), 4: (8, 16), 5: (32, 8)}
-"""MCU size (w, h) of each TurboJPEG subsampling: 4:4:4, 4:2:2, 4:2:0, grey, 4:4:0, 4:1:1."""
 
 log = logging.getLogger("lmuav.frames")
 
@@ -164,8 +162,11 @@ def decode_region(frame: CameraFrame, box: tuple[int, int, int, int]) -> Region:
     if tj is not None:
         check_complete(frame.image, "jpeg", frame.frame)
         try:
+            from turbojpeg import tjMCUHeight, tjMCUWidth
+
             width, height, subsample, _cs = tj.decode_header(frame.image)
-            mcu_w, mcu_h = _MCU.get(subsample, (16, 16))
+            known = 0 <= subsample < len(tjMCUWidth)
+            mcu_w, mcu_h = (tjMCUWidth[subsample], tjMCUHeight[subsample]) if known else (16, 16)
             x0 = max(0, (box[0] // mcu_w - 1) * mcu_w)
             y0 = max(0, (box[1] // mcu_h - 1) * mcu_h)
             x1 = min(width, (-(-box[2] // mcu_w) + 1) * mcu_w)
