@@ -155,14 +155,14 @@ class OpenCvSource:
         start = time.time()
         index = 0
         ring: FrameRing | None = None
-        ring_shape: tuple[int, ...] | None = None
+        ring_shape: tuple[int, ...] = ()
         try:
             while self.max_frames is None or index < self.max_frames:
-                slot = ring.acquire(ring.stride) if ring is not None else None
-                if slot is not None and ring_shape is not None:
-                    ok, image = cap.read(slot.array[: math.prod(ring_shape)].reshape(ring_shape))
+                if ring is not None:
+                    slot = ring.acquire(math.prod(ring_shape))
+                    ok, image = cap.read(slot.array.reshape(ring_shape))
                 else:
-                    ok, image = cap.read()
+                    slot, (ok, image) = None, cap.read()
                 if not ok or image is None:
                     break
                 name = f"{Path(str(self.source)).name}#{index:06d}" if is_file else f"camera{self.source}#{index:06d}"
@@ -180,10 +180,10 @@ class OpenCvSource:
                         yield FrameItem(name, t, error=f"{name}: frame is {width}x{height}, the stream began with {ring_shape[1]}x{ring_shape[0]}")
                         index += 1
                         continue
-                    if slot is None or not np.shares_memory(image, slot.array):
-                        slot = ring.acquire(image.nbytes)  # OpenCV chose its own buffer: one copy into the ring
+                    if slot is None:
+                        slot = ring.acquire(image.nbytes)
+                    if not np.shares_memory(image, slot.array):  # OpenCV chose its own buffer: one copy into the ring
                         slot.array[:] = image.reshape(-1)
-                    slot.array = slot.array[: image.nbytes]
                     frame = CameraFrame(
                         vehicle=self.observer, frame=name, index=index, t=t, pose=self.pose, camera=camera,
                         encoding="bgr8", image=b"", width=width, height=height, shared=ring.commit(slot),
