@@ -1,4 +1,4 @@
-"""Shared fixtures: paths to ../shared, a fresh Zenoh router per test on a free loopback port."""
+"""Shared fixtures: paths to ../shared, a fresh Zenoh router per test on a free loopback port, a small video clip."""
 
 from __future__ import annotations
 
@@ -37,6 +37,20 @@ def free_port() -> int:
 @pytest.fixture
 def shared_dir() -> Path:
     return SHARED
+
+
+@pytest.fixture
+def video_clip(tmp_path: Path) -> Path:
+    """A 64x48 MJPG clip at 10 fps: five flat frames of grey 0, 40, 80, 120, 160."""
+    import cv2
+    import numpy as np
+
+    path = tmp_path / "clip.avi"
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (64, 48))
+    for i in range(5):
+        writer.write(np.full((48, 64, 3), 40 * i, np.uint8))
+    writer.release()
+    return path
 
 
 @pytest.fixture

@@ -7,7 +7,6 @@ import sys
 import threading
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pytest
 
@@ -87,14 +86,9 @@ def test_stale_rings_of_dead_producers_are_removed(tmp_path: Path) -> None:
         assert remove_stale_rings(tmp_path) == []
 
 
-def test_video_source_decodes_into_the_ring(tmp_path: Path) -> None:
-    path = tmp_path / "clip.avi"
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (64, 48))
-    for i in range(5):
-        writer.write(np.full((48, 64, 3), 40 * i, np.uint8))
-    writer.release()
+def test_video_source_decodes_into_the_ring(video_clip: Path) -> None:
     seen = []
-    for item in OpenCvSource(str(path), ring_slots=8):
+    for item in OpenCvSource(str(video_clip), ring_slots=8):
         frame = item.frame
         assert frame is not None and frame.shared is not None and frame.image == b"" and frame.encoding == "bgr8"
         seen.append(int(decode_frame(frame).mean()))

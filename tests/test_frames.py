@@ -44,13 +44,8 @@ def test_dataset_source_reports_bad_frames_and_goes_on(tmp_path: Path) -> None:
     assert items[0].frame.camera.fx == 1800.0 and items[0].frame.encoding == "jpeg"
 
 
-def test_video_file_source_yields_jpeg_frames(tmp_path: Path) -> None:
-    path = tmp_path / "clip.avi"
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (64, 48))
-    for i in range(5):
-        writer.write(np.full((48, 64, 3), 40 * i, np.uint8))
-    writer.release()
-    items = list(OpenCvSource(str(path)))
+def test_video_file_source_yields_jpeg_frames(video_clip: Path) -> None:
+    items = list(OpenCvSource(str(video_clip)))
     assert len(items) == 5 and all(i.frame is not None for i in items)
     assert abs(items[1].frame.t - items[0].frame.t - 0.1) < 1e-6 and items[0].frame.frame == "clip.avi#000000"
     decoded = cv2.imdecode(np.frombuffer(items[3].frame.image, np.uint8), cv2.IMREAD_COLOR)
