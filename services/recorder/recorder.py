@@ -1,7 +1,8 @@
 """Write bus traffic to rotating MCAP files from a background thread.
 
 The Zenoh callback only enqueues ``(key, payload, times)``; one writer thread decodes, validates
-and writes, so a slow disk or a 36 MB frame never stalls the session. The writer closes its
+and writes (a raw frame in shared memory is copied out on receipt and queued as the message it was
+already parsed into, not encoded and parsed again), so a slow disk or a 36 MB frame never stalls the session. The writer closes its
 chunk and fsyncs every ``flush_s`` seconds (default 0.5), so ``kill -9`` loses at most the last
 ``flush_s`` seconds plus the backlog; a file past ``max_bytes`` is finished and a new one begun.
 """
@@ -19,7 +20,7 @@ from pathlib import Path
 import zenoh
 
 from lmuav.mcaplog import McapLogWriter
-from schemas.base import WireError
+from schemas.base import Message, WireError
 from schemas.keys import message_for_key
 from schemas.messages import CameraFrame
 from services.runtime.bus import parse_key_expr
@@ -63,20 +64,23 @@ class Recorder:
         """Queue one sample (called on Zenoh's thread; never blocks)."""
         if self.exclude and any(e.intersects(zenoh.KeyExpr(key)) for e in self.exclude):
             return
+        item: bytes | CameraFrame | None = payload
         if len(payload) < _SMALL and message_for_key(key) is CameraFrame:
-            payload = self._with_shared_pixels(key, payload)
-            if not payload:
+            item = self._with_shared_pixels(key, payload)
+            if item is None:
                 return
+        size = len(item.image) if isinstance(item, CameraFrame) else len(item)
         with self._lock:
-            if self._backlog + len(payload) > self.max_backlog_bytes:
+            if self._backlog + size > self.max_backlog_bytes:
                 self.counters["dropped_backlog"] += 1
                 return
-            self._backlog += len(payload)
-        self._queue.put((key, payload, time.time_ns(), publish_ns))
+            self._backlog += size
+        self._queue.put((key, item, size, time.time_ns(), publish_ns))
 
-    def _with_shared_pixels(self, key: str, payload: bytes) -> bytes:
+    def _with_shared_pixels(self, key: str, payload: bytes) -> bytes | CameraFrame | None:
         """A raw frame in shared memory is recorded with its pixels, read now, before its producer
-        reuses the slot (the queue may be seconds long); b"" when they are gone already."""
+        reuses the slot (the queue may be seconds long): the frame with them inlined, the payload
+        unchanged when it refers to no shared memory, None when the pixels are gone already."""
         try:
             frame = CameraFrame.from_wire(payload)
         except (WireError, ValueError):
@@ -88,12 +92,12 @@ class Recorder:
         except SharedFrameError as exc:
             with self._lock:
                 self._skip("shared_frames_lost", key, str(exc))
-            return b""
+            return None
         if not shared_reader().is_current(frame.shared):
             with self._lock:
                 self._skip("shared_frames_lost", key, "its shared-memory slot was reused while it was copied")
-            return b""
-        return frame.model_copy(update={"image": pixels, "shared": None}).to_wire()
+            return None
+        return frame.model_copy(update={"image": pixels, "shared": None})
 
     def snapshot(self) -> dict[str, int]:
         with self._lock:
@@ -114,16 +118,19 @@ class Recorder:
         log.info("recording to %s", path)
         return writer
 
-    def _write(self, key: str, payload: bytes, log_ns: int, publish_ns: int) -> None:
+    def _write(self, key: str, payload: bytes | Message, log_ns: int, publish_ns: int) -> None:
         mtype = message_for_key(key)
         if mtype is None:
             self._skip("unknown_key", key, "no schema is known for this key")
             return
-        try:
-            message = mtype.from_wire(payload)
-        except (WireError, ValueError) as exc:
-            self._skip("rejected", key, str(exc).splitlines()[0])
-            return
+        if isinstance(payload, Message):
+            message = payload
+        else:
+            try:
+                message = mtype.from_wire(payload)
+            except (WireError, ValueError) as exc:
+                self._skip("rejected", key, str(exc).splitlines()[0])
+                return
         if self._writer is None:
             self._writer = self._new_file()
         self._writer.write(key, message, log_ns, publish_ns or log_ns)
@@ -145,9 +152,9 @@ class Recorder:
                     self.counters["dropped_at_stop"] += 1
                 break
             if item is not None:
-                key, payload, log_ns, publish_ns = item  # type: ignore[misc]
+                key, payload, size, log_ns, publish_ns = item  # type: ignore[misc]
                 with self._lock:
-                    self._backlog -= len(payload)
+                    self._backlog -= size
                 try:
                     self._write(key, payload, log_ns, publish_ns)
                 except OSError as exc:
