@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import functools
 import logging
+import warnings
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -142,7 +143,7 @@ def image_size(frame: CameraFrame) -> tuple[int, int] | None:
 def jpeg_ycc420_planes(data: bytes) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
     """The Y, Cb and Cr planes of a 4:2:0 JPEG as stored (Y full size, Cb and Cr half size each way, full-range
     JFIF YCbCr), decoded once with no colour conversion or chroma upsampling; None for any other JPEG, data
-    libjpeg-turbo refuses, or without TurboJPEG (then decode the image as usual)."""
+    libjpeg-turbo refuses or warns about (truncated), or without TurboJPEG (then decode the image as usual)."""
     tj = _turbojpeg()
     if tj is None:
         return None
@@ -150,8 +151,10 @@ def jpeg_ycc420_planes(data: bytes) -> tuple[np.ndarray, np.ndarray, np.ndarray]
         width, height, subsample, _cs = tj.decode_header(data)
         if subsample != 2 or width < 2 or height < 2:  # TJSAMP_420
             return None
-        y, cb, cr = tj.decode_to_yuv_planes(data)
-    except OSError:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # libjpeg-turbo's warnings (a truncated file) refuse the data too
+            y, cb, cr = tj.decode_to_yuv_planes(data)
+    except (OSError, UserWarning):
         return None
     if y.shape != (height, width) or cb.shape != (-(-height // 2), -(-width // 2)) or cr.shape != cb.shape:
         return None
