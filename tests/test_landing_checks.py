@@ -10,8 +10,16 @@ import pytest
 from schemas.landing_platform import MARKER_CODES, load_platform
 from services.landing.detector import LandingDetector
 from services.landing.profile import image_axes, load_profile
-from services.landing.recognize import MIN_PAPER_SHARE, Geometry, affine_view, identify, score_group
-from services.landing.segment import Region, SheetCheck, ab_lookup_table, neutral_cast, segment, sheet_points
+from services.landing.recognize import Geometry, affine_view, identify, score_group
+from services.landing.segment import (
+    MIN_PAPER_SHARE,
+    Region,
+    SheetCheck,
+    ab_lookup_table,
+    neutral_cast,
+    segment,
+    sheet_points,
+)
 from tests.test_landing_scenes import platform_scene
 
 ASPHALT = (85, 88, 86)

@@ -37,7 +37,8 @@ def _loose_profile(base: LandingProfile) -> LandingProfile:
 def collect(
     images: Iterable[tuple[bytes, LandingTruth]], base: LandingProfile, advance: Callable[[], None] | None = None,
 ) -> dict[str, MarkerSamples]:
-    """For each visible truth marker, the region at the first pyramid level whose region contains its centroid."""
+    """For each visible truth marker, the region at the first pyramid level that contains its centroid and
+    whose mean colour lies on the marker's colour disc (widened by ``_loose_profile``)."""
     loose = _loose_profile(base)
     table = ab_lookup_table(loose)
     samples = {c: MarkerSamples([], []) for c in MARKER_CODES}
@@ -55,8 +56,13 @@ def collect(
             seg = segment(img, loose, table)
             for code, (u, v) in list(wanted.items()):
                 x, y = (u + 0.5) / sx - 0.5, (v + 0.5) / sy - 0.5
+                m = loose.markers[MARKER_CODES.index(code)]
                 for reg in seg.regions:
                     x0, y0, x1, y1 = reg.bbox
+                    # a region off the marker's (widened) colour disc is its washed-out rim or another marker's
+                    # colour, not a training sample of it: a finer level may show its ink
+                    if np.hypot(reg.mean_a - m.a, reg.mean_b - m.b) >= m.threshold:
+                        continue
                     if x0 <= x < x1 and y0 <= y < y1 and np.hypot(reg.centroid[0] - x, reg.centroid[1] - y) < 0.25 * max(x1 - x0, y1 - y0) + 1:
                         samples[code].ab.append((reg.mean_a, reg.mean_b))
                         samples[code].hu.append(reg.hu)

@@ -26,12 +26,15 @@ from schemas.camera import CameraIntrinsics
 from schemas.landing_platform import MARKER_CODES, LandingPlatform, LandingProfile, load_platform
 from schemas.messages import LandingMarker
 from schemas.results import LandingMarkerResult, LandingResultLine
+from services.frames.images import jpeg_ycc420_planes
 from services.landing.profile import image_axes, load_profile
 from services.landing.recognize import Geometry, Identification, Score, accepted, recognise
 from services.landing.segment import (
+    Pixels,
     Region,
     Segmentation,
     SheetCheck,
+    Ycc420Pixels,
     ab_lookup_table,
     marker_windows,
     segment,
@@ -104,12 +107,15 @@ def _round_pt(p: tuple[float, float] | None) -> tuple[float, float] | None:
 
 class ImageSource:
     """The image at the recogniser's levels. ``reduce`` (1, 2, 4 or 8) is the scale of the finest level that
-    will be read: JPEG bytes are decoded straight at that scale (DCT scaling), other input is resized once."""
+    will be read whole. A 4:2:0 JPEG is decoded once to its stored planes (``jpeg_ycc420_planes``): the
+    half-size level is its chroma with the luma averaged 2 x 2, the native level is converted to BGR only in
+    the windows read (``native``). Other JPEG bytes are decoded straight at ``reduce`` (DCT scaling), other
+    input is resized once."""
 
     def __init__(self, image: np.ndarray | bytes, reduce: int = 1) -> None:
         self._work: np.ndarray | None = None
         self._data: np.ndarray | None = None
-        self._jpeg = False
+        self._planes: Ycc420Pixels | None = None
         self.reduce = reduce
         full: np.ndarray | None = None
         if isinstance(image, np.ndarray):
@@ -120,10 +126,14 @@ class ImageSource:
                 raise ImageError("empty file")
             self._data = np.frombuffer(image, np.uint8)
             size = _header_size(image)
-            self._jpeg = image[:2] == b"\xff\xd8"
+            jpeg = image[:2] == b"\xff\xd8"
             if size is not None:
                 _check_size(*size)
-            if size is None or not self._jpeg:
+            planes = jpeg_ycc420_planes(image) if jpeg and size is not None else None
+            if planes is not None:
+                self._planes = Ycc420Pixels(*planes)
+                h, w = planes[0].shape
+            elif size is None or not jpeg:
                 full = self._decode(cv2.IMREAD_COLOR)
                 h, w = full.shape[:2]
             else:
@@ -139,24 +149,32 @@ class ImageSource:
         return img
 
     def working(self) -> np.ndarray:
-        """The finest level: the image at 1 / ``reduce`` of its size."""
+        """The finest level read whole: the image at 1 / ``reduce`` of its size."""
         if self._work is None:
             size = (-(-self.width // self.reduce), -(-self.height // self.reduce))
-            if self._full is None:
-                flag = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
-                        8: cv2.IMREAD_REDUCED_COLOR_8}[self.reduce]
-                img = self._decode(flag)
+            p = self._planes
+            if p is not None and self.reduce == 2:
+                # the stored chroma with the luma at its resolution: what libjpeg's 1/2 decode gives
+                y = cv2.resize(p.y, size, interpolation=cv2.INTER_AREA)
+                img = cv2.cvtColor(cv2.merge([y, p.cr, p.cb]), cv2.COLOR_YCrCb2BGR)
+            elif self.reduce == 1 or (self._full is None and p is None):
+                img = self.level((self.width, self.height)) if self.reduce == 1 else self._decode(
+                    {2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4, 8: cv2.IMREAD_REDUCED_COLOR_8}[self.reduce])
                 if (img.shape[1], img.shape[0]) != size:
                     img = cv2.resize(img, size, interpolation=cv2.INTER_AREA)
             else:
-                img = self._full if self.reduce == 1 else cv2.resize(self._full, size, interpolation=cv2.INTER_AREA)
+                img = cv2.resize(self.level((self.width, self.height)), size, interpolation=cv2.INTER_AREA)
             self._work = img
         return self._work
+
+    def native(self) -> Pixels:
+        """The native level, to be read in windows (converted only there for a 4:2:0 JPEG)."""
+        return self._planes if self._planes is not None else Pixels(self.level((self.width, self.height)))
 
     def level(self, size: tuple[int, int]) -> np.ndarray:
         if size == (self.width, self.height):
             if self._full is None:
-                self._full = self._decode(cv2.IMREAD_COLOR)
+                self._full = self._planes.bgr_whole() if self._planes is not None else self._decode(cv2.IMREAD_COLOR)
             return self._full
         work = self.working()
         if (work.shape[1], work.shape[0]) == size:
@@ -273,8 +291,7 @@ class LandingDetector:
         lower: Segmentation | None = None
         ident: Identification | None = None
         for n, size in enumerate(sizes, start=1):
-            img = source.level(size)
-            size = (img.shape[1], img.shape[0])
+            pixels = source.native() if size == (source.width, source.height) else Pixels(source.level(size))
             floor = None  # the method's 50 px, except on the half-size level: 50 native pixels there
             if source.reduce > 1 and n == len(sizes) - 1:
                 floor = max(MIN_FLOOR_PX, round(self.profile.min_region_px / source.reduce**2))
@@ -283,19 +300,21 @@ class LandingDetector:
             if lower is None or ident is None:
                 seeds = None
             elif n == len(sizes) and n > 2:
-                seeds = candidate_seeds(lower.regions, ident, lower.raw.shape)
+                seeds = candidate_seeds(lower.regions, ident, lower.shape)
             else:
                 seeds = lower.seeds()
             windows = None if seeds is None else marker_windows(seeds, size)
             if windows is None and n == len(sizes) and n > 2:
                 break  # candidates all over the frame: the native level would cost a whole frame for little
             if windows is None:
-                seg = segment(img, self.profile, self.table, cast_correction=self.cast_correction,
-                              cast=None if lower is None else lower.cast, min_area=floor, seeds=n < len(sizes))
+                seg = segment(source.level(size), self.profile, self.table, cast_correction=self.cast_correction,
+                              cast=None if lower is None else lower.cast, min_area=floor, seeds=n < len(sizes),
+                              candidates_only=True)
             else:
-                seg = segment_windows(img, windows, self.profile, self.table, lower.cast, min_area=floor)
+                seg = segment_windows(pixels, windows, self.profile, self.table, lower.cast, min_area=floor,
+                                      candidates_only=True)
             lower = seg
-            geometry = replace(self.geometry, sheet=SheetCheck(img, seg.cast, self._sheet_points))
+            geometry = replace(self.geometry, sheet=SheetCheck(pixels, seg.cast, self._sheet_points))
             group, score, ident = recognise(seg.regions, self.profile, geometry)
             det = self._result(group, score, seg.regions, size, source)
             det.levels_tried = n

@@ -9,14 +9,10 @@ import numpy as np
 
 from schemas.landing_platform import MARKER_CODES, LandingProfile
 from services.landing.profile import relation_values, wrap_deg
-from services.landing.segment import Region, SheetCheck
+from services.landing.segment import Region, SheetCheck, admissible_colours
 
 MAX_ALTERNATIVES = 16
 """Candidates per marker that EDSGA permutes (best D first); bounds the search on cluttered frames."""
-MIN_PAPER_SHARE = 0.25
-"""A region is a candidate only where at least this share of its surroundings looks like the sheet's paper
-(``Region.paper``; 0.5 where unreadable). Beyond the method: clutter in the markers' colours lies on the ground."""
-
 @dataclass
 class Identification:
     """Candidate regions of each marker, best (lowest D) first, and the D value of each."""
@@ -37,23 +33,6 @@ class Identification:
         return {r: c[0] for r, c in enumerate(self.candidates) if c}
 
 
-WASH_MIN = 0.25
-"""The least chroma scale ``identify`` admits: a region down to a quarter of its marker's chroma, on its hue."""
-WASH_RADIUS_MIN = 0.35
-MIN_CHROMA = 8.0
-"""A region this close to neutral (after the cast) is no marker's, however washed out."""
-
-
-def washed_targets(ab: np.ndarray, targets: np.ndarray, radii: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per region and marker, the target and radius of Eq. 2 after the marker's washing-out: a marker seen
-    small (blurred into the white paper), in shade or under glare keeps its hue but loses chroma, so its
-    target slides towards neutral by the region's chroma scale k (its projection on the target, clipped to
-    WASH_MIN..1) and the radius shrinks with it (down to WASH_RADIUS_MIN of Tl), which keeps the method's
-    hue tolerance. k = 1 (a region at or beyond its target's chroma) is the method's test unchanged."""
-    k = np.clip(ab @ targets.T / (targets ** 2).sum(1), WASH_MIN, 1.0)
-    return k[:, :, None] * targets[None], radii[None] * np.maximum(k, WASH_RADIUS_MIN)
-
-
 def identify(regions: list[Region], profile: LandingProfile) -> Identification:
     """Each region gets the label r of minimal D(r) among the markers whose colour constraints (Eq. 2) it meets.
 
@@ -67,15 +46,7 @@ def identify(regions: list[Region], profile: LandingProfile) -> Identification:
         return Identification([[] for _ in MARKER_CODES], np.zeros((0, 6)))
     ab = np.array([(r.mean_a, r.mean_b) for r in regions])
     hu = np.array([r.hu for r in regions])
-    targets = np.array([(m.a, m.b) for m in profile.markers])
-    tl0 = np.array([m.threshold for m in profile.markers])
-    target, tl = washed_targets(ab, targets, tl0)
-    dca = np.abs(ab[:, None, 0] - target[:, :, 0])
-    dcb = np.abs(ab[:, None, 1] - target[:, :, 1])
-    dc = np.hypot(dca, dcb)
-    on_paper = np.array([r.paper for r in regions]) >= MIN_PAPER_SHARE
-    chromatic = np.hypot(ab[:, 0], ab[:, 1]) >= MIN_CHROMA
-    admissible = (dca < tl) & (dcb < tl) & (dc < tl) & (on_paper & chromatic)[:, None]
+    dca, dcb, tl, admissible = admissible_colours(ab, np.array([r.paper for r in regions]), profile)
     ref = np.array([m.hu for m in profile.markers])
     sigma = np.array([m.hu_sigma if m.hu_sigma is not None else (1.0,) * 7 for m in profile.markers])
     dhu = np.sqrt((((hu[:, None, :] - ref[None]) / sigma[None]) ** 2).sum(-1))

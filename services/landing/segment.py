@@ -57,6 +57,39 @@ def cast_table(table: np.ndarray, cast: tuple[int, int]) -> np.ndarray:
     return table if cast == (0, 0) else np.roll(table.reshape(256, 256), cast, axis=(0, 1)).ravel()
 
 
+MIN_PAPER_SHARE = 0.25
+"""A region is a candidate only where at least this share of its surroundings looks like the sheet's paper
+(``Region.paper``; 0.5 where unreadable). Beyond the method: clutter in the markers' colours lies on the ground."""
+WASH_MIN = 0.25
+"""The least chroma scale ``washed_targets`` admits: a region down to a quarter of its marker's chroma, on its hue."""
+WASH_RADIUS_MIN = 0.35
+MIN_CHROMA = 8.0
+"""A region this close to neutral (after the cast) is no marker's, however washed out."""
+
+
+def washed_targets(ab: np.ndarray, targets: np.ndarray, radii: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per region and marker, the target and radius of Eq. 2 after the marker's washing-out: a marker seen
+    small (blurred into the white paper), in shade or under glare keeps its hue but loses chroma, so its
+    target slides towards neutral by the region's chroma scale k (its projection on the target, clipped to
+    WASH_MIN..1) and the radius shrinks with it (down to WASH_RADIUS_MIN of Tl), which keeps the method's
+    hue tolerance. k = 1 (a region at or beyond its target's chroma) is the method's test unchanged."""
+    k = np.clip(ab @ targets.T / (targets ** 2).sum(1), WASH_MIN, 1.0)
+    return k[:, :, None] * targets[None], radii[None] * np.maximum(k, WASH_RADIUS_MIN)
+
+
+def admissible_colours(ab: np.ndarray, paper: np.ndarray, profile: LandingProfile,
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Eq. 2 per region (rows of mean a*, b*) and marker against the washed-out targets: |da|, |db|, the
+    radius Tl, and whether the region may be that marker (the three tests, paper around it, some chroma)."""
+    targets = np.array([(m.a, m.b) for m in profile.markers])
+    target, tl = washed_targets(ab, targets, np.array([m.threshold for m in profile.markers]))
+    dca = np.abs(ab[:, None, 0] - target[:, :, 0])
+    dcb = np.abs(ab[:, None, 1] - target[:, :, 1])
+    chromatic = np.hypot(ab[:, 0], ab[:, 1]) >= MIN_CHROMA
+    admissible = (dca < tl) & (dcb < tl) & (np.hypot(dca, dcb) < tl) & ((paper >= MIN_PAPER_SHARE) & chromatic)[:, None]
+    return dca, dcb, tl, admissible
+
+
 @dataclass
 class Region:
     """A connected foreground region with the features the recogniser uses (level pixels)."""
@@ -77,13 +110,13 @@ class Region:
 
 @dataclass
 class Segmentation:
-    mask: np.ndarray
-    """Foreground after opening (uint8 0/1)."""
+    shape: tuple[int, int]
+    """The level's (height, width)."""
     raw_pixels: int
     """Foreground pixels before opening."""
     regions: list[Region]
     raw: np.ndarray | None = None
-    """Foreground before opening (uint8 0/1): where a larger level can look for markers."""
+    """Foreground before opening (uint8 0/1): where a larger level can look for markers (None from windows)."""
     cast: tuple[int, int] = (0, 0)
     """The neutral cast taken off (a*, b*)."""
     lab: np.ndarray | None = field(default=None, repr=False)
@@ -113,41 +146,35 @@ def neutral_cast(lab: np.ndarray) -> tuple[int, int]:
 
 
 def segment(bgr: np.ndarray, profile: LandingProfile, table: np.ndarray, *, cast_correction: bool = True,
-            max_regions: int = 3000, cast: tuple[int, int] | None = None, min_area: int | None = None,
-            seeds: bool = False, windows: list[tuple[int, int, int, int]] | None = None) -> Segmentation:
-    """Algorithm 1 for all markers, opening, 8-connected labelling and per-region features.
+            cast: tuple[int, int] | None = None, **options) -> Segmentation:
+    """Algorithm 1 for all markers, opening, 8-connected labelling and per-region features of a BGR image
+    (``segment_lab``); ``cast`` given skips its estimation."""
+    lab = cv2.cvtColor(bgr, cv2.COLOR_BGR2Lab)
+    if cast is None:
+        cast = neutral_cast(lab) if cast_correction else (0, 0)
+    return segment_lab(lab, profile, table, cast, **options)
 
-    ``cast`` given skips its estimation; ``min_area`` replaces the profile's region floor (a level finer than
-    the method's keeps the floor's size in the method's pixels); ``seeds`` keeps what ``Segmentation.seeds``
-    needs; ``windows`` (x0, y0, x1, y1, with ``cast``) limits the colour tests to those boxes, the
-    rest of the frame counting as no marker colour.
-    """
-    if windows is None:
-        lab = cv2.cvtColor(bgr, cv2.COLOR_BGR2Lab)
-        if cast is None:
-            cast = neutral_cast(lab) if cast_correction else (0, 0)
-        classes = _classify(lab, cast_table(table, cast))
-    else:
-        if cast is None:
-            raise ValueError("windows need the frame's cast")
-        lab = np.zeros(bgr.shape, np.uint8)
-        classes = np.zeros(bgr.shape[:2], np.uint8)
-        shifted = cast_table(table, cast)
-        for x0, y0, x1, y1 in windows:
-            window = cv2.cvtColor(bgr[y0:y1, x0:x1], cv2.COLOR_BGR2Lab)
-            lab[y0:y1, x0:x1] = window
-            classes[y0:y1, x0:x1] = _classify(window, shifted)
+
+def segment_lab(lab: np.ndarray, profile: LandingProfile, table: np.ndarray, cast: tuple[int, int], *,
+                max_regions: int = 3000, min_area: int | None = None, seeds: bool = False,
+                candidates_only: bool = False) -> Segmentation:
+    """``segment`` of an 8-bit Lab image with its cast. ``min_area`` replaces the profile's region floor (a
+    level finer than the method's keeps the floor's size in the method's pixels); ``seeds`` keeps what
+    ``Segmentation.seeds`` needs; ``candidates_only`` drops regions that no marker's colour test admits or
+    that lack paper around them (``admissible_colours``) before their moments are computed."""
+    classes = _classify(lab, cast_table(table, cast))
     raw = np.less(classes - np.uint8(1), NEUTRAL_CLASS - 1).view(np.uint8)
     raw_pixels = int(np.count_nonzero(raw))
     if raw_pixels == 0:
-        return Segmentation(raw, 0, [], raw, cast)
+        return Segmentation(lab.shape[:2], 0, [], raw, cast)
     floor = profile.min_region_px if min_area is None else min_area
     mask = cv2.morphologyEx(raw, cv2.MORPH_OPEN, OPENING_KERNEL)
     labels, ids, boxes = _class_pure_labels(mask, classes, floor)
-    regions = _regions(labels, ids, boxes, lab, raw, classes, cast, profile.max_region_px)
+    regions = _regions(labels, ids, boxes, lab, raw, classes, cast, profile.max_region_px,
+                       profile if candidates_only else None)
     if len(regions) > max_regions:  # a pathological frame: keep the largest, the platform's markers are among them
         regions = sorted(regions, key=lambda r: -r.area)[:max_regions]
-    return Segmentation(mask, raw_pixels, regions, raw, cast, lab if seeds else None, classes if seeds else None)
+    return Segmentation(lab.shape[:2], raw_pixels, regions, raw, cast, lab if seeds else None, classes if seeds else None)
 
 
 def _classify(lab: np.ndarray, table: np.ndarray) -> np.ndarray:
@@ -206,10 +233,11 @@ def _class_pure_labels(mask: np.ndarray, classes: np.ndarray, floor: int) -> tup
 
 
 def _regions(labels: np.ndarray, ids: np.ndarray, boxes: np.ndarray, lab: np.ndarray, raw: np.ndarray,
-             classes: np.ndarray, cast: tuple[int, int], ceiling: int) -> list[Region]:
+             classes: np.ndarray, cast: tuple[int, int], ceiling: int, candidates: LandingProfile | None = None,
+             ) -> list[Region]:
     """Features of the regions ``ids`` (boxes x, y, w, h) of ``labels`` from pixel sums per label, no
     per-region image work: area, centroid, orientation, mean a*, b*, log-Hu moments (those of ``cv2.moments``
-    of its mask), paper share.
+    of its mask), paper share. With a profile as ``candidates``, only the regions that its colour tests admit.
 
     A region whose centroid lies on another region's pixel is one marker with it: a blurred or washed-out
     marker's rim is classed as another colour (M around LEB and RE, REB around LE) and rings its core (or a
@@ -250,6 +278,17 @@ def _regions(labels: np.ndarray, ids: np.ndarray, boxes: np.ndarray, lab: np.nda
         box[j] = (min(bi[0], bj[0]), min(bi[1], bj[1]), max(bi[2], bj[2]), max(bi[3], bj[3]))
     rid = host[rid]
     area = np.bincount(rid, minlength=n).astype(np.float64)
+    paper_n, ring_n = np.bincount(host, paper_n, n), np.bincount(host, ring_n, n)
+    paper = np.where(ring_n > 0, paper_n / np.maximum(ring_n, 1), 0.5)
+    final = ids[(host[ids] == ids) & (area[ids] <= ceiling)]
+    if candidates is not None and len(final):
+        ab = np.column_stack([mean_a[colour_of[final]], mean_b[colour_of[final]]])
+        final = final[admissible_colours(ab, paper[final], candidates)[3].any(axis=1)]
+        # the moments of the candidates only: most regions of a cluttered frame are no marker's colour
+        kept = np.zeros(n, bool)
+        kept[final] = True
+        sel = kept[rid]
+        x, y, rid = x[sel], y[sel], rid[sel]
     safe = np.maximum(area, 1)
     cx, cy = np.bincount(rid, x, n) / safe, np.bincount(rid, y, n) / safe
     dx, dy = x - cx[rid], y - cy[rid]
@@ -258,14 +297,12 @@ def _regions(labels: np.ndarray, ids: np.ndarray, boxes: np.ndarray, lab: np.nda
     mu = {pq: np.bincount(rid, v, n) for pq, v in mu.items()}
     hu = _log_hu(area, mu)
     orient = -0.5 * np.degrees(np.arctan2(2 * mu[1, 1], mu[2, 0] - mu[0, 2]))
-    paper_n, ring_n = np.bincount(host, paper_n, n), np.bincount(host, ring_n, n)
     lightness = np.bincount(host, l_sum0, n) / safe
-    paper = np.where(ring_n > 0, paper_n / np.maximum(ring_n, 1), 0.5)
     return [
         Region(area=float(area[i]), centroid=(float(cx[i]), float(cy[i])), orientation_deg=float(orient[i]), bbox=box[i],
                mean_a=float(mean_a[colour_of[i]]), mean_b=float(mean_b[colour_of[i]]), hu=hu[i], paper=float(paper[i]),
                lightness=float(lightness[i]))
-        for i in (int(k) for k in ids) if host[i] == i and area[i] <= ceiling
+        for i in (int(k) for k in final)
     ]
 
 
@@ -375,31 +412,92 @@ def _merge_boxes(boxes: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     return boxes
 
 
-def segment_windows(bgr: np.ndarray, windows: list[tuple[int, int, int, int]], profile: LandingProfile,
+class Pixels:
+    """A level's BGR pixels read by box or by point: a decoded image."""
+
+    def __init__(self, bgr: np.ndarray) -> None:
+        self.bgr = bgr
+        self.shape: tuple[int, int] = bgr.shape[:2]
+
+    def crop(self, x0: int, y0: int, x1: int, y1: int) -> np.ndarray:
+        return self.bgr[y0:y1, x0:x1]
+
+    def at(self, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
+        """(n, 1, 3) BGR of the pixels (xs, ys)."""
+        return self.bgr[ys, xs].reshape(-1, 1, 3)
+
+
+class Ycc420Pixels(Pixels):
+    """The native pixels of a 4:2:0 JPEG from its stored planes (``jpeg_ycc420_planes``), converted to BGR
+    only where read: chroma upsampled bilinearly with centred siting (libjpeg's fancy upsampling, within a
+    unit of a full decode), so a window costs its own pixels, not a full-frame colour conversion."""
+
+    def __init__(self, y: np.ndarray, cb: np.ndarray, cr: np.ndarray) -> None:
+        self.y, self.cb, self.cr = y, cb, cr
+        self.shape = y.shape
+
+    def crop(self, x0: int, y0: int, x1: int, y1: int) -> np.ndarray:
+        ch, cw = self.cb.shape
+        # one chroma sample of margin keeps the box's interpolation equal to a whole-plane upsampling's
+        cx0, cy0 = max(0, x0 // 2 - 1), max(0, y0 // 2 - 1)
+        cx1, cy1 = min(cw, -(-x1 // 2) + 1), min(ch, -(-y1 // 2) + 1)
+        ox, oy = x0 - 2 * cx0, y0 - 2 * cy0
+        size = (2 * (cx1 - cx0), 2 * (cy1 - cy0))
+        up = [cv2.resize(p[cy0:cy1, cx0:cx1], size, interpolation=cv2.INTER_LINEAR)[oy:oy + y1 - y0, ox:ox + x1 - x0]
+              for p in (self.cr, self.cb)]
+        return cv2.cvtColor(cv2.merge([self.y[y0:y1, x0:x1], *up]), cv2.COLOR_YCrCb2BGR)
+
+    def at(self, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
+        ycc = np.stack([self.y[ys, xs], self.cr[ys // 2, xs // 2], self.cb[ys // 2, xs // 2]], axis=-1)
+        return cv2.cvtColor(ycc.reshape(-1, 1, 3), cv2.COLOR_YCrCb2BGR)
+
+    def bgr_whole(self) -> np.ndarray:
+        return self.crop(0, 0, self.shape[1], self.shape[0])
+
+
+WINDOW_GAP = 8
+"""Zero pixels between windows in ``segment_windows``'s mosaic: more than the opening's and the paper ring's
+reach, so no region or ring crosses from one window to another."""
+
+
+def segment_windows(pixels: Pixels | np.ndarray, windows: list[tuple[int, int, int, int]], profile: LandingProfile,
                     table: np.ndarray, cast: tuple[int, int], **options) -> Segmentation:
-    """``segment`` over disjoint windows of a frame with the frame's cast: the same regions as the whole
-    frame where they lie inside the windows, for a fraction of the work (the box around all windows is
-    what is labelled)."""
-    h, w = bgr.shape[:2]
+    """``segment`` over disjoint windows (x0, y0, x1, y1) of a level with the frame's cast: the same regions
+    as the whole frame where they lie inside the windows, the rest of the frame counting as no marker
+    colour. The windows are packed side by side, WINDOW_GAP apart, into one mosaic that is labelled once, so
+    the work is the windows' own pixels (two far-apart windows cost no more than their area)."""
+    if isinstance(pixels, np.ndarray):
+        pixels = Pixels(pixels)
     if not windows:
-        empty = np.zeros((h, w), np.uint8)
-        return Segmentation(empty, 0, [], empty, cast)
-    box = np.array(windows)
-    x0, y0 = max(0, int(box[:, 0].min()) - WINDOW_PAD), max(0, int(box[:, 1].min()) - WINDOW_PAD)
-    x1, y1 = min(w, int(box[:, 2].max()) + WINDOW_PAD), min(h, int(box[:, 3].max()) + WINDOW_PAD)
-    shifted = [(a - x0, b - y0, c - x0, d - y0) for a, b, c, d in windows]
-    seg = segment(bgr[y0:y1, x0:x1], profile, table, cast=cast, windows=shifted, **options)
+        return Segmentation(pixels.shape, 0, [], None, cast)
+    g = WINDOW_GAP
+    sizes = np.array([(x1 - x0, y1 - y0) for x0, y0, x1, y1 in windows])
+    row_width = max(int(sizes[:, 0].max()), int(np.sqrt((sizes + g).prod(axis=1).sum()) * 1.3))
+    places: list[tuple[int, int]] = []  # shelf packing, tallest first
+    x = y = shelf = 0
+    order = np.argsort(-sizes[:, 1], kind="stable")
+    for i in order:
+        w, h = sizes[i]
+        if x + w > row_width:
+            x, y, shelf = 0, y + shelf + g, 0
+        places.append((x + g, y + g))
+        x, shelf = x + w + g, max(shelf, int(h))
+    mosaic = np.zeros((y + shelf + 2 * g, row_width + 2 * g, 3), np.uint8)
+    offset = np.zeros((len(windows), 2), np.int64)
+    for i, (mx, my) in zip(order, places, strict=True):
+        x0, y0, x1, y1 = windows[i]
+        mosaic[my:my + y1 - y0, mx:mx + x1 - x0] = cv2.cvtColor(pixels.crop(x0, y0, x1, y1), cv2.COLOR_BGR2Lab)
+        offset[i] = (x0 - mx, y0 - my)
+    seg = segment_lab(mosaic, profile, table, cast, **options)
+    starts = np.array(places)
     for r in seg.regions:
-        r.centroid = (r.centroid[0] + x0, r.centroid[1] + y0)
-        r.bbox = (r.bbox[0] + x0, r.bbox[1] + y0, r.bbox[2] + x0, r.bbox[3] + y0)
-    raw, mask = np.zeros((h, w), np.uint8), np.zeros((h, w), np.uint8)
-    raw[y0:y1, x0:x1] = seg.raw
-    mask[y0:y1, x0:x1] = seg.mask
-    return Segmentation(mask, seg.raw_pixels, seg.regions, raw, cast)
-
-
-WINDOW_PAD = 4
-"""Pixels around the windows' box kept in the labelled crop (the paper ring reads a few pixels beyond a region)."""
+        # the window whose mosaic place holds the region's box corner
+        k = int(np.flatnonzero((starts[:, 0] <= r.bbox[0]) & (starts[:, 1] <= r.bbox[1])
+                               & (starts[:, 0] + sizes[order, 0] > r.bbox[0]) & (starts[:, 1] + sizes[order, 1] > r.bbox[1]))[0])
+        dx, dy = offset[order[k]]
+        r.centroid = (r.centroid[0] + dx, r.centroid[1] + dy)
+        r.bbox = (r.bbox[0] + dx, r.bbox[1] + dy, r.bbox[2] + dx, r.bbox[3] + dy)
+    return Segmentation(pixels.shape, seg.raw_pixels, seg.regions, None, cast)
 
 
 SHEET_GRID_MM = 30.0
@@ -425,17 +523,18 @@ class SheetCheck:
     level's image by a group's affine view, should mostly be near-neutral (after the cast) and brighter than
     the group's markers. Shadow and glare keep paper neutral; clutter groups put the points on the ground."""
 
-    def __init__(self, bgr: np.ndarray, cast: tuple[int, int], points: np.ndarray) -> None:
-        self.bgr, self.cast, self.points = bgr, cast, points
+    def __init__(self, image: Pixels | np.ndarray, cast: tuple[int, int], points: np.ndarray) -> None:
+        self.pixels = Pixels(image) if isinstance(image, np.ndarray) else image
+        self.cast, self.points = cast, points
 
     def share(self, lin: np.ndarray, shift: np.ndarray, lightness: float) -> float | None:
         """Share of the in-view points that look like paper; None when fewer than MIN_SHEET_POINTS are in view."""
-        h, w = self.bgr.shape[:2]
+        h, w = self.pixels.shape
         px = np.rint(self.points @ lin.T + shift).astype(np.int64)
         inside = (px[:, 0] >= 0) & (px[:, 0] < w) & (px[:, 1] >= 0) & (px[:, 1] < h)
         if inside.sum() < MIN_SHEET_POINTS:
             return None
-        lab = cv2.cvtColor(self.bgr[px[inside, 1], px[inside, 0]].reshape(-1, 1, 3), cv2.COLOR_BGR2Lab).reshape(-1, 3)
+        lab = cv2.cvtColor(self.pixels.at(px[inside, 0], px[inside, 1]), cv2.COLOR_BGR2Lab).reshape(-1, 3)
         lab = lab.astype(np.int16)
         paper = ((np.abs(lab[:, 1] - 128 - self.cast[0]) < PAPER_CHROMA) & (np.abs(lab[:, 2] - 128 - self.cast[1]) < PAPER_CHROMA)
                  & ((lab[:, 0] > lightness + SHEET_BRIGHTER) | (lab[:, 0] >= PAPER_CLIPPED)))
