@@ -57,10 +57,31 @@ def test_check_digit_failure_is_reported_and_never_accepted():
         if tuple(crop[y - oy, x - ox]) != (255, 255, 255):
             crop[y - oy, x - ox] = RIM_BGR[wrong]
     matches.roi.crop = crop.tobytes()
+    as_read = decode_matches(matches, TEMPLATE, config=DecodeConfig(repair_failed_check=False))
+    assert as_read.status == "decoded" and as_read.sequence[5] == str(wrong)
+    assert as_read.check_ok is False and as_read.accepted is False
+    assert "check digit" in as_read.reason
+    # a confidently wrong symbol: the repair changes another one, and the result stays refused
     result = decode_matches(matches, TEMPLATE)
-    assert result.status == "decoded" and result.sequence[5] == str(wrong)
+    assert result.check_ok is False and result.accepted is False and "repaired" in result.reason
+    assert sum(a != b for a, b in zip(result.sequence, as_read.sequence, strict=True)) == 1
+    assert sum(map(int, result.sequence[1:])) % 4 == int(result.sequence[0])
+
+
+def test_failed_check_repairs_the_least_sure_symbol_but_never_accepts_it():
+    _, sequence = make_matches()
+    true, wrong = int(sequence[5]), (int(sequence[5]) + 2) % 4
+    # LED 5's rim between its own colour and another: read as the other, with a low confidence
+    rim = tuple(int(0.6 * w + 0.4 * t) for w, t in zip(RIM_BGR[wrong], RIM_BGR[true], strict=True))
+    matches, _ = make_matches(led_rim={5: rim})
+    as_read = decode_matches(matches, TEMPLATE, config=DecodeConfig(repair_failed_check=False))
+    assert as_read.sequence[5] == str(wrong) and as_read.check_ok is False
+    assert min(as_read.symbol_confidence) == as_read.symbol_confidence[5] < 0.8
+    result = decode_matches(matches, TEMPLATE)
+    assert result.sequence == sequence, "the check digit restores the doubtful symbol"
     assert result.check_ok is False and result.accepted is False
-    assert "check digit" in result.reason
+    assert f"symbol 5 (confidence {as_read.symbol_confidence[5]:.2f}) repaired from {wrong} to {true}" in result.reason
+    assert _error_m(result) < 0.01, "the position is recovered from the repaired code"
 
 
 def test_error_that_passes_mod4_is_caught_by_projection_and_range():

@@ -89,6 +89,11 @@ class DecodeConfig:
     (1e-7 deg is about a centimetre), so by default it is reported but never accepted."""
     min_filled_confidence: float = 0.9
     """With accept_filled, every symbol must be at least this clear."""
+    repair_failed_check: bool = True
+    """When the check digit fails, the sequence reported is the one that changes only the least sure symbol so
+    that the check passes: one wrong symbol always fails the mod-4 check, and on the tuning flights (seeds 100-141)
+    the weakest symbol was the wrong one in 15 of 23 such frames. check_ok stays false (what was read failed) and
+    the decode is never accepted: the check digit that would vouch for it has been used up."""
 
 
 @dataclass(frozen=True)
@@ -369,6 +374,16 @@ def decode_matches(
     return result
 
 
+def _repair_weakest(symbols: list[int], confidence: list[float], indices: list[int], failures: list[str]) -> str:
+    """The sequence with its least sure read symbol changed so that the check digit passes (``symbols`` in place)."""
+    led = min(indices, key=lambda i: confidence[i])
+    read = symbols[led]
+    data_sum = sum(symbols[1:])
+    symbols[led] = data_sum % 4 if led == 0 else (symbols[0] - (data_sum - read)) % 4
+    failures.append(f"symbol {led} (confidence {confidence[led]:.2f}) repaired from {read} to {symbols[led]} by the check digit")
+    return "".join(str(s) for s in symbols)
+
+
 def _total_ms(ms: dict[str, float]) -> float:
     return float(ms["total"]) if "total" in ms else float(sum(ms.values()))
 
@@ -414,6 +429,9 @@ def _decode_into(
     failures: list[str] = []
     if result.check_ok is False:
         failures.append(f"check digit mismatch (shown {symbols[0]}, data give {check_digit(sequence[1:])})")
+        if config.repair_failed_check:
+            sequence = _repair_weakest(symbols, confidence, indices, failures)
+            result.sequence = sequence
     if fill and not config.accept_filled:
         failures.append(f"LED {hidden[0]} hidden: its digit was filled from the check digit, so nothing checks the code")
     threshold = config.min_filled_confidence if fill else config.min_symbol_confidence
