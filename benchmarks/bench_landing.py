@@ -3,16 +3,22 @@ decoded arrays, with the JPEG decoded at reduced scale (ours) against a full dec
 Times are the calling thread's CPU time (``time.thread_time``, OpenCV on one thread), which a loaded machine
 inflates less than wall time.
 
-    python -m benchmarks landing -- [--dataset DIR] [--count N] [--seed 1000] [--difficulty hard]
+    python -m benchmarks landing -- [--dataset DIR] [--count N] [--seed 1000] [--difficulty hard] [--against TREE]
 
 Without --dataset a set is simulated into a temporary folder (seed 1000 by default: no test or tuning used it).
+With --against (a checkout of other code, e.g. a ``git worktree`` of an older commit) the recogniser of this
+tree and of TREE run side by side in two worker processes, image by image, alternating which goes first, and
+the load average is printed before and after: before/after figures from one run on the same machine state.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 import statistics
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -28,12 +34,66 @@ def _stats(ms: list[float]) -> str:
             f"-> {1000 / statistics.fmean(ms):5.1f} images/s")
 
 
+_WORKER = """
+import sys, time, cv2
+cv2.setNumThreads(1)
+from services.landing.detector import LandingDetector
+det = LandingDetector()
+for line in sys.stdin:
+    data = open(line.rstrip("\\n"), "rb").read()
+    t0 = time.thread_time()
+    d = det.detect(data)
+    print((time.thread_time() - t0) * 1000, int(d.recognized), d.levels_tried, flush=True)
+"""
+
+
+def _worker(tree: Path) -> subprocess.Popen:
+    env = {**os.environ, "PYTHONPATH": str(tree)}
+    return subprocess.Popen([sys.executable, "-c", _WORKER], cwd=tree, env=env, text=True,
+                            stdin=subprocess.PIPE, stdout=subprocess.PIPE)
+
+
+def _ask(worker: subprocess.Popen, path: Path) -> tuple[float, bool]:
+    assert worker.stdin is not None and worker.stdout is not None
+    worker.stdin.write(f"{path}\n")
+    worker.stdin.flush()
+    ms, recognised, _levels = worker.stdout.readline().split()
+    return float(ms), recognised == "1"
+
+
+def side_by_side(paths: list[Path], tree: Path) -> None:
+    """This tree's recogniser against ``tree``'s on the same images, alternating, in two worker processes."""
+    here = Path(__file__).resolve().parents[1]
+    workers = {"this tree": _worker(here), f"against {tree}": _worker(tree)}
+    names = list(workers)
+    for name in names:  # warm both (imports, tables) on the first image
+        _ask(workers[name], paths[0])
+    print(f"landing side by side, {len(paths)} images, thread CPU per image, 1 thread; load {os.getloadavg()}")
+    ms: dict[str, list[float]] = {n: [] for n in names}
+    hits: dict[str, int] = dict.fromkeys(names, 0)
+    for k, path in enumerate(paths):
+        for name in names if k % 2 == 0 else names[::-1]:
+            t, ok = _ask(workers[name], path)
+            ms[name].append(t)
+            hits[name] += ok
+    for w in workers.values():
+        assert w.stdin is not None
+        w.stdin.close()
+        w.wait()
+    for name in names:
+        print(f"  {name:40s} {_stats(ms[name])}  recognised {hits[name]}")
+    ratio = statistics.fmean(ms[names[1]]) / statistics.fmean(ms[names[0]])
+    per_image = statistics.median(b / a for a, b in zip(ms[names[0]], ms[names[1]], strict=True))
+    print(f"  speed-up of this tree: x{ratio:.2f} (means), x{per_image:.2f} (median per image); load {os.getloadavg()}")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m benchmarks landing")
     parser.add_argument("--dataset", type=Path, help="an existing landing set (default: simulate one)")
     parser.add_argument("--count", type=int, default=60)
     parser.add_argument("--seed", type=int, default=1000)
     parser.add_argument("--difficulty", default="hard")
+    parser.add_argument("--against", type=Path, help="another checkout to time side by side with this one")
     args = parser.parse_args(argv)
     cv2.setNumThreads(1)  # one core, as the target says
 
@@ -47,6 +107,9 @@ def main(argv: list[str] | None = None) -> int:
         ds = LandingDataset.load(root)
         names = ds.images[: args.count]
         blobs = [(ds.root / n).read_bytes() for n in names]
+    if args.against is not None:
+        side_by_side([ds.root / n for n in names], args.against.resolve())
+        return 0
     visible = {t.image: t.visible for t in ds.truth or []}
     det = LandingDetector()
     det.detect(blobs[0])  # warm caches (profile, tables)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -282,7 +283,15 @@ def recognise(regions: list[Region], profile: LandingProfile, geometry: Geometry
     region of its colour, so it is left out while that raises P_d."""
     ident = identify(regions, profile)
     group = edsga(ident, regions)
-    best = _prune(group, score_group(group, regions, profile, geometry), regions, profile, geometry)
+    scores: dict[tuple[tuple[int, int], ...], Score] = {}  # pruning and hypotheses meet the same subgroups
+
+    def scored(g: dict[int, int]) -> Score:
+        key = tuple(sorted(g.items()))
+        if key not in scores:
+            scores[key] = score_group(g, regions, profile, geometry)
+        return scores[key]
+
+    best = _prune(group, scored)
     if geometry is not None and not accepted(best[1], profile):
         seen = {tuple(sorted(group.items()))}
         for g in hypothesis_groups(ident, regions, geometry.centroids, geometry.areas, geometry.unit):
@@ -290,19 +299,19 @@ def recognise(regions: list[Region], profile: LandingProfile, geometry: Geometry
             if key in seen:
                 continue
             seen.add(key)
-            candidate = _prune(g, score_group(g, regions, profile, geometry), regions, profile, geometry)
+            candidate = _prune(g, scored)
             if (accepted(candidate[1], profile), candidate[1].score) > (accepted(best[1], profile), best[1].score):
                 best = candidate
     return best[0], best[1], ident
 
 
-def _prune(group: dict[int, int], score: Score, regions: list[Region], profile: LandingProfile,
-           geometry: Geometry | None = None) -> tuple[dict[int, int], Score]:
+def _prune(group: dict[int, int], scored: Callable[[dict[int, int]], Score]) -> tuple[dict[int, int], Score]:
+    score = scored(group)
     while len(group) > 2:
         trials = []
         for r in group:
             reduced = {k: v for k, v in group.items() if k != r}
-            trials.append((score_group(reduced, regions, profile, geometry), reduced))
+            trials.append((scored(reduced), reduced))
         s, reduced = max(trials, key=lambda t: t[0].score)
         if s.score <= score.score:
             break

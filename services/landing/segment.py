@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
+from scipy import ndimage
 
 from schemas.landing_platform import LandingPlatform, LandingProfile
 from services.landing.profile import signed_log
@@ -203,18 +204,25 @@ def _class_pure_labels(mask: np.ndarray, classes: np.ndarray, floor: int) -> tup
     """8-connected labels of the opened foreground where each label holds one colour class: a component
     of several classes is split into each class's 8-connected pieces. Returns the label image (0 background),
     the labels of at least ``floor`` pixels and their boxes (x, y, w, h)."""
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8, ltype=cv2.CV_32S)
-    big = np.flatnonzero(stats[1:, cv2.CC_STAT_AREA] >= floor) + 1
-    if not len(big):
-        return labels, big, np.zeros((0, 4), np.int64)
+    # labels without OpenCV's statistics (several times the labelling's cost): areas from the class counts,
+    # boxes from scipy's one-pass find_objects
+    n, labels = cv2.connectedComponents(mask, connectivity=8, ltype=cv2.CV_32S)
     fg = np.flatnonzero(mask)
     counts = np.bincount(labels.ravel()[fg].astype(np.int64) * 8 + classes.ravel()[fg], minlength=n * 8).reshape(n, 8)
+    big = np.flatnonzero(counts[1:].sum(axis=1) >= floor) + 1
+    if not len(big):
+        return labels, big, np.zeros((0, 4), np.int64)
+    slices = ndimage.find_objects(labels, max_label=int(big[-1]))
+    stats = np.zeros((n, 4), np.int64)
+    for i in big:
+        sy, sx = slices[i - 1]
+        stats[i] = (sx.start, sy.start, sx.stop - sx.start, sy.stop - sy.start)
     mixed = big[np.count_nonzero(counts[big, 1:], axis=1) > 1]
     pure = big[np.count_nonzero(counts[big, 1:], axis=1) == 1]
     ids, boxes = [pure], [stats[pure, :4].astype(np.int64)]
     next_id = n
     for i in mixed:
-        x, y, w, h, _ = stats[i]
+        x, y, w, h = (int(v) for v in stats[i])
         sub = labels[y:y + h, x:x + w]
         crop_classes = classes[y:y + h, x:x + w]
         own = sub == i
@@ -379,7 +387,9 @@ def marker_windows(seeds: np.ndarray, size: tuple[int, int]) -> list[tuple[int, 
     th, tw = -(-h0 // t), -(-w0 // t)
     padded = np.zeros((th * t, tw * t), np.uint8)
     padded[:h0, :w0] = seeds
-    tiles = cv2.dilate(padded.reshape(th, t, tw, t).max(axis=(1, 3)), np.ones((3, 3), np.uint8))
+    # each tile's maximum: a t x t dilation anchored at its corner, read at the tile corners
+    corners = cv2.dilate(padded, np.ones((t, t), np.uint8), anchor=(0, 0))[::t, ::t]
+    tiles = cv2.dilate(np.ascontiguousarray(corners), np.ones((3, 3), np.uint8))
     if tiles.mean() > MAX_WINDOW_SHARE:
         return None
     _, _, stats, _ = cv2.connectedComponentsWithStats(tiles, connectivity=8, ltype=cv2.CV_32S)
