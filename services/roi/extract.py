@@ -12,7 +12,7 @@ import numpy as np
 from schemas.led_template import LedTemplate
 from schemas.messages import CameraFrame, LightSpot, RoiResult, TargetTelemetry
 from services.frames.images import FrameImageError, decode_region, image_size
-from services.roi.projection import OutsideImage, Uncertainty, project_roi
+from services.roi.projection import OutsideImage, Uncertainty, project_roi, template_shape
 from services.roi.spots import Spot, SpotDetector, SpotScale, make_detector
 
 
@@ -55,12 +55,6 @@ def _detector(config: RoiConfig) -> SpotDetector:
     if det is None:
         det = _DETECTORS[key] = make_detector(config.detector, **config.detector_options)
     return det
-
-
-def _hub_fraction(template: LedTemplate) -> float:
-    """The template's innermost LED's distance from its centre, as a fraction of its extent radius."""
-    extent = template.extent_radius_m()
-    return float(np.linalg.norm(template.xy_m(), axis=1).min() / extent) if extent > 0 else 0.0
 
 
 def to_light_spots(spots: list[Spot], x0: int, y0: int) -> list[LightSpot]:
@@ -168,7 +162,7 @@ def extract_roi(
             SpotScale(
                 spacing_px=geometry.min_spacing_px,
                 array_radius_px=geometry.array_radius_px,
-                hub_radius_px=geometry.array_radius_px * _hub_fraction(template),
+                hub_radius_px=geometry.array_radius_px * template_shape(template).hub_fraction,
                 expected_spots=template.n_leds,
                 prior_xy=(geometry.center_px[0] - x0, geometry.center_px[1] - y0),
                 prior_sigma_px=geometry.sigma_px,

@@ -94,13 +94,65 @@ def _project_camera_points(cam: np.ndarray, camera: CameraIntrinsics) -> np.ndar
     return px.reshape(-1, 2)
 
 
-def array_footprint_enu(template: LedTemplate, yaw_deg: float | None) -> np.ndarray:
-    """ENU offsets (metres) from the GNSS antenna that the array can occupy."""
+@dataclass(frozen=True)
+class TemplateShape:
+    """What the projection and the spot detector read of a template, worked out once per template object."""
+
+    leds_body_m: np.ndarray
+    """(N, 2) LED positions plus the lever arm's horizontal part: body-frame offsets from the antenna."""
+    leds_z_m: float
+    """The LEDs' height above the antenna (LED height plus the lever arm's vertical part)."""
+    lever_m: np.ndarray
+    hull: np.ndarray
+    """Indices of the LEDs on the convex hull of ``leds_body_m`` (a turn about the up axis keeps it)."""
+    circle_radius_m: float
+    """The array's reach from the antenna when the heading is unknown."""
+    extent_radius_m: float
+    spacing_m: float
+    """Smallest LED spacing in metres."""
+    hub_fraction: float
+    """The innermost LED's distance from the array's centre over the extent radius."""
+
+
+_SHAPES: dict[int, tuple[LedTemplate, TemplateShape]] = {}
+
+
+def template_shape(template: LedTemplate) -> TemplateShape:
+    """The template's ``TemplateShape``, cached by object (templates are not modified while in use)."""
+    known = _SHAPES.get(id(template))
+    if known is not None and known[0] is template:
+        return known[1]
     lever = np.asarray(template.lever_arm_m, float)
+    xy = template.xy_m()
+    leds = xy + lever[:2]
+    extent = template.extent_radius_m()
+    shape = TemplateShape(
+        leds_body_m=leds,
+        leds_z_m=template.led_height_m + lever[2],
+        lever_m=lever,
+        hull=cv2.convexHull(leds.astype(np.float32), returnPoints=False).ravel(),
+        circle_radius_m=extent + float(np.hypot(lever[0], lever[1])),
+        extent_radius_m=extent,
+        spacing_m=template.min_spacing_units() * template.unit_m,
+        hub_fraction=float(np.linalg.norm(xy, axis=1).min() / extent) if extent > 0 else 0.0,
+    )
+    if len(_SHAPES) >= 16:
+        _SHAPES.clear()
+    _SHAPES[id(template)] = (template, shape)
+    return shape
+
+
+def array_footprint_enu(shape: TemplateShape, yaw_deg: float | None) -> np.ndarray:
+    """ENU offsets (metres) from the GNSS antenna that the array can occupy."""
     if yaw_deg is not None:
-        return body_to_enu(template.xy_m() + lever[:2], yaw_deg, z_body=template.led_height_m + lever[2])
-    radius = template.extent_radius_m() + float(np.hypot(lever[0], lever[1]))
-    return np.column_stack([_CIRCLE * radius, np.full(len(_CIRCLE), template.led_height_m + lever[2])])
+        return body_to_enu(shape.leds_body_m, yaw_deg, z_body=shape.leds_z_m)
+    return np.column_stack([_CIRCLE * shape.circle_radius_m, np.full(len(_CIRCLE), shape.leds_z_m)])
+
+
+@lru_cache(maxsize=8)
+def _attitude_turns(angle_rad: float) -> tuple[np.ndarray, ...]:
+    """No turn, then the camera turned by -angle and +angle about each of its axes."""
+    return (np.eye(3), *(_axis_rotation(axis, sign * angle_rad) for axis in range(3) for sign in (-1.0, 1.0)))
 
 
 def project_roi(
@@ -112,14 +164,15 @@ def project_roi(
     margin_px: float,
 ) -> RoiGeometry:
     """The ROI of the target in this photo; raises OutsideImage when it does not reach into the image."""
+    shape = template_shape(template)
     antenna = geodetic_to_enu(prior.lon, prior.lat, prior.h, pose.lon, pose.lat, pose.h).reshape(3)
-    lever = np.asarray(template.lever_arm_m, float)
+    lever = shape.lever_m
     if prior.yaw is not None:
         origin = antenna + body_to_enu(lever[:2], prior.yaw, z_body=lever[2]).reshape(3)
     else:
         origin = antenna + np.array([0.0, 0.0, lever[2]])
-    footprint = antenna + array_footprint_enu(template, prior.yaw)
-    leds = footprint if prior.yaw is not None else antenna + array_footprint_enu(template, 0.0)
+    footprint = antenna + array_footprint_enu(shape, prior.yaw)
+    leds = footprint if prior.yaw is not None else antenna + array_footprint_enu(shape, 0.0)
     rotation = pose_rotation(pose)
     centre_cam = rotation @ origin
     if centre_cam[2] <= 0.1:
@@ -131,11 +184,10 @@ def project_roi(
     offsets = (horizontal[:, None, :] + vertical[None, :, :]).reshape(-1, 3)
     # a projection maps convex sets to convex sets: the box's extremes come from the footprint's hull
     # (a quad-X array's arm tips), not from every LED (3x fewer points to project and distort)
-    hull = footprint[cv2.convexHull(footprint[:, :2].astype(np.float32), returnPoints=False).ravel()]
+    hull = footprint[shape.hull] if prior.yaw is not None else footprint
     cloud = (hull[:, None, :] + offsets[None, :, :]).reshape(-1, 3)
 
-    att = math.radians(k * uncertainty.attitude_deg)
-    turns = [np.eye(3)] + [_axis_rotation(axis, sign * att) for axis in range(3) for sign in (-1.0, 1.0)]
+    turns = _attitude_turns(math.radians(k * uncertainty.attitude_deg))
     cam = np.concatenate([(turn @ rotation @ cloud.T).T for turn in turns])
     ahead = cam[:, 2] > 0.1
     if not ahead.any():
@@ -166,8 +218,8 @@ def project_roi(
     depth = float(centre_cam[2])
     range_m = float(np.linalg.norm(origin))
     px_per_m = camera.fx / depth
-    spacing_px = template.min_spacing_units() * template.unit_m * px_per_m
-    radius_px = template.extent_radius_m() * px_per_m
+    spacing_px = shape.spacing_m * px_per_m
+    radius_px = shape.extent_radius_m * px_per_m
     view_dir = origin / max(range_m, 1e-9)
     foreshortening = max(abs(float(view_dir[2])), 0.2)
     return RoiGeometry(

@@ -32,6 +32,7 @@ A learned segmenter implements ``MaskSegmenter`` (a label image per crop) and is
 from __future__ import annotations
 
 import math
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -161,19 +162,41 @@ def _points(mask: np.ndarray) -> np.ndarray:
     return np.zeros((0, 2)) if found is None else found.reshape(-1, 2).astype(float)
 
 
+class _Buffers(threading.local):
+    """Work arrays reused from call to call (one set per thread). A fresh temporary of a megabyte or so
+    gets new pages from the OS (glibc maps large blocks), and their first touch costs more than the
+    arithmetic on them: on the benchmark VM a few hundred page faults, ~2 ms, per frame."""
+
+    def __init__(self) -> None:
+        self.arrays: dict[str, np.ndarray] = {}
+
+    def get(self, name: str, shape: tuple[int, ...], dtype: type) -> np.ndarray:
+        """An uninitialised array of that shape, sharing memory with the last one of that name."""
+        size = math.prod(shape)
+        array = self.arrays.get(name)
+        if array is None or array.size < size or array.dtype != dtype:
+            array = self.arrays[name] = np.empty(size, dtype)
+        return array[:size].reshape(shape)
+
+
+_BUFFERS = _Buffers()
+
+
 def max_pool(image: np.ndarray, factor: int) -> np.ndarray:
     """Each ``factor`` x ``factor`` block's maximum (per channel); a partial last row or column of blocks is dropped."""
     h, w = image.shape[:2]
     if factor <= 1:
         return image
     height, width = h - h % factor, w - w % factor
-    # rows first (every factor-th row, element-wise: contiguous runs), then a horizontal dilation of the
-    # factor-times smaller result sampled every factor-th column (a nearest-neighbour resize by an integer
-    # factor takes column i * factor; numpy's strided copy of 3-byte pixels costs ~3x more)
-    rows = image[0:height:factor, :width].copy()
-    for i in range(1, factor):
+    # rows first (every factor-th row, element-wise: contiguous runs; numpy's reduction over a block's rows
+    # streams its factor-times smaller result through memory once per row, ~1.7x the time), then a horizontal
+    # dilation of the factor-times smaller result sampled every factor-th column (a nearest-neighbour resize
+    # by an integer factor takes column i * factor; numpy's strided copy of 3-byte pixels costs ~3x more)
+    shape = (height // factor, width, *image.shape[2:])
+    rows = np.maximum(image[0:height:factor, :width], image[1:height:factor, :width], out=_BUFFERS.get("pool rows", shape, image.dtype))
+    for i in range(2, factor):
         np.maximum(rows, image[i:height:factor, :width], out=rows)
-    pooled = cv2.dilate(rows, cv2.getStructuringElement(cv2.MORPH_RECT, (factor, 1)), anchor=(0, 0))
+    pooled = cv2.dilate(rows, cv2.getStructuringElement(cv2.MORPH_RECT, (factor, 1)), dst=_BUFFERS.get("pool dilated", shape, image.dtype), anchor=(0, 0))
     return cv2.resize(pooled, (width // factor, height // factor), interpolation=cv2.INTER_NEAREST)
 
 
@@ -380,7 +403,10 @@ class ClassicalSpotDetector:
         # each peak's weighted count of peaks within a square of the array's reach, from an integral image
         reach = radius + spacing
         half = int(math.ceil(reach))
-        total = cv2.integral(np.bincount(ix[:, 1] * w + ix[:, 0], weight, h * w).reshape(h, w))
+        grid = _BUFFERS.get("peak weights", (h, w), np.float64)
+        grid.fill(0.0)
+        grid[ix[:, 1], ix[:, 0]] = weight  # one peak per pixel
+        total = cv2.integral(grid, sum=_BUFFERS.get("peak weights integral", (h + 1, w + 1), np.float64), sdepth=cv2.CV_64F)
         lo_x, hi_x = np.maximum(ix[:, 0] - half, 0), np.minimum(ix[:, 0] + half + 1, w)
         lo_y, hi_y = np.maximum(ix[:, 1] - half, 0), np.minimum(ix[:, 1] + half + 1, h)
         density = total[hi_y, hi_x] - total[lo_y, hi_x] - total[hi_y, lo_x] + total[lo_y, lo_x]
@@ -491,6 +517,10 @@ class ClassicalSpotDetector:
         d2 = ((gx - seed_xy[competing, 0, None, None]) ** 2 + (gy - seed_xy[competing, 1, None, None]) ** 2).astype(np.float32)
         score = log_peak[competing, None, None] - d2 / np.float32(2 * spot_sigma**2)
         inside = (gx >= 0) & (gx < w) & (gy >= 0) & (gy < h)
+        # a pixel dimmer than every kept seed's mask floor is in no mask, whichever seed owns it: most of
+        # each patch is background, left out before the sort
+        floor = np.maximum(cfg.rel_mask * seed_peak, low).astype(np.float32)
+        inside &= smooth[np.clip(gy, 0, h - 1), np.clip(gx, 0, w - 1)] >= floor[peaks.keep].min()
         pixel = (gy * w + gx)[inside]
         owner = np.broadcast_to(competing[:, None, None], gx.shape)[inside]
         d2, score = d2[inside], score[inside]
@@ -502,7 +532,6 @@ class ClassicalSpotDetector:
         pixel, owner, d2 = pixel[best], owner[best], d2[best]
         # an LED image is small: only pixels within half the widest LED of the seed can be its own, and its
         # mask keeps only pixels above a fraction of its own peak
-        floor = np.maximum(cfg.rel_mask * seed_peak, low).astype(np.float32)
         ys, xs = np.divmod(pixel, w)
         sel = peaks.keep[owner] & (d2 <= r * r) & (smooth[ys, xs] >= floor[owner])
         ys, xs, lab = ys[sel], xs[sel], owner[sel]
