@@ -401,3 +401,31 @@ def test_an_arm_matched_one_spacing_off_is_refitted() -> None:
     assert start is not None and not np.array_equal(start.spot_of, np.arange(len(txy)))
     fixed = _refit_without_each_arm(start, txy, spots, _arm_groups(template), Config(), 1.0, None)
     assert np.array_equal(fixed.spot_of, np.arange(len(txy)))
+
+
+def _top_view(angle_deg: float = 35.0, unit_px: float = 9.0) -> np.ndarray:
+    """The template's LEDs seen from straight above: rotated, ``unit_px`` per unit, image y down."""
+    a = math.radians(angle_deg)
+    rot = np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
+    return (TXY @ rot.T) * np.array([unit_px, -unit_px]) + np.array([2000.0, 2500.0])
+
+
+def test_an_outer_led_pulled_past_the_gate_is_rescued_and_a_spot_between_two_leds_is_not() -> None:
+    """A blur streak merged with a light at the arm's tip pulls the outer LED's spot beyond the guided gate
+    (0.4 units); the rescue takes it (0.5 units off, far from every other LED) with a low confidence. A
+    spot as near to a matched LED as to the unmatched one is left alone."""
+    unit = 9.0
+    spots = _top_view(unit_px=unit)
+    outer = 9  # arm RR's outer LED
+    outward = (spots[outer] - spots[outer - 1]) / np.linalg.norm(spots[outer] - spots[outer - 1])
+    pulled = spots.copy()
+    pulled[outer] += 0.5 * unit * outward
+    assert match_points(pulled, TEMPLATE, config=MatchConfig(rescue_units=0.0), unit_px=unit).spot_of[outer] == -1
+    r = match_points(pulled, TEMPLATE, unit_px=unit)
+    assert np.array_equal(r.spot_of, np.arange(len(TXY)))
+    assert r.confidence[outer] < 0.5 < r.confidence[outer - 1]
+
+    between = spots.copy()
+    between[outer] = (spots[outer] + spots[outer - 1]) / 2
+    r = match_points(between, TEMPLATE, unit_px=unit)
+    assert r.spot_of[outer] == -1 and r.spot_of[outer - 1] in (outer - 1, outer)

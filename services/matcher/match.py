@@ -101,6 +101,11 @@ class MatchConfig:
     duplicate_px: float = 0.25
     """Spots whose centroids are closer than this are one spot."""
     collinear_ratio: float = 0.03
+    rescue_units: float = 0.65
+    """After refining, an LED left unmatched takes the nearest unused spot up to this many template units from its
+    projection when that spot is clearly nearer to it than to any other LED's projection (0: off). On motion-blurred
+    frames the streak centroids pull the homography, and the outer LED of an arm, extrapolated, falls just outside
+    ``gate_units``."""
     declutter_units: float = 0.7
     """Spots closer than this many template units (predicted from the prior and pose, else the median
     nearest-neighbour distance) enter the graphs as one point; all take part in the final guided
@@ -287,6 +292,8 @@ def match_points(
             polished = hg.guided_match(guided.homography, txy, all_px, config.gate_units, rounds=2, polish=True)
             if polished is not None:
                 guided = _refit_without_each_arm(polished, txy, all_px, _arm_groups(template), config, tolerance, rotation)
+                if config.rescue_units > 0:
+                    guided = _rescue_unmatched(guided, txy, all_px, config.rescue_units, config.gate_units)
                 keep = np.arange(len(all_px))
             h, spot_of = guided.homography, guided.spot_of
             confidence = _geometric_confidence(guided, hyp_probability)
@@ -438,6 +445,36 @@ def _refit_without_each_arm(
         if best is start:
             return best
     return best
+
+
+def _rescue_unmatched(
+    guided: hg.Guided, txy: np.ndarray, spots_px: np.ndarray, rescue_units: float, gate_units: float
+) -> hg.Guided:
+    """Give each unmatched LED the nearest unused spot within ``rescue_units`` of its projection, where that spot is
+    at most 0.6 times as far from it as from every other LED's projection (the homography is kept)."""
+    spot_of = guided.spot_of
+    missing = np.flatnonzero(spot_of < 0)
+    if len(missing) == 0:
+        return guided
+    free = np.setdiff1d(np.arange(len(spots_px)), spot_of[spot_of >= 0])
+    if len(free) == 0:
+        return guided
+    proj = hg.apply(guided.homography, txy)
+    if not np.isfinite(proj).all():
+        return guided
+    unit = guided.gate_px / gate_units
+    d = np.sqrt(cross_squared_distances(proj, spots_px[free]))  # (n LEDs, free spots)
+    out, residual = spot_of.copy(), guided.residual_px.copy()
+    for i in missing:
+        k = int(d[i].argmin())
+        r = float(d[i, k])
+        others = np.delete(d[:, k], i)
+        nearest_missing = missing[int(d[missing, k].argmin())]  # not a spot another unmatched LED lies nearer to
+        if r <= rescue_units * unit and r <= 0.6 * float(others.min()) and nearest_missing == i:
+            out[i], residual[i] = int(free[k]), r
+    if np.array_equal(out, spot_of):
+        return guided
+    return hg.Guided(guided.homography, out, residual, guided.gate_px)
 
 
 def _inlier_tolerance(guided: list[hg.Guided]) -> float:
