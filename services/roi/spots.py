@@ -32,6 +32,7 @@ A learned segmenter implements ``MaskSegmenter`` (a label image per crop) and is
 from __future__ import annotations
 
 import math
+import statistics
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -360,7 +361,7 @@ class ClassicalSpotDetector:
 
     def _spacing(self, scale: SpotScale) -> float:
         spacing = scale.spacing_px if scale.spacing_px and math.isfinite(scale.spacing_px) else self.config.default_spacing_px
-        return float(np.clip(spacing, 1.5, 200.0))
+        return float(min(max(spacing, 1.5), 200.0))
 
     def candidate_centres(self, small: np.ndarray, scale: SpotScale, factor: int) -> list[tuple[tuple[float, float], float, float]]:
         """Centres (full-resolution crop pixels) of the densest clusters of LED-like peaks in a max-pooled
@@ -449,13 +450,13 @@ class ClassicalSpotDetector:
         """
         cfg = self.config
         spacing = self._spacing(scale)
-        k_bg = _odd(np.clip(cfg.background_spacings * spacing + 4, 7, 31))
+        k_bg = _odd(min(max(cfg.background_spacings * spacing + 4, 7), 31))
         background = cv2.morphologyEx(crop_bgr, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_RECT, (k_bg, k_bg)))
         value, chroma = brightness_and_chroma(crop_bgr)
         # a coloured LED on white ground barely exceeds it in any channel, but it is far more colourful
         chroma_background = cv2.morphologyEx(chroma, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_RECT, (k_bg, k_bg)))
         contrast = cv2.max(brightness(cv2.subtract(crop_bgr, background)), cv2.subtract(chroma, chroma_background))
-        sigma = float(np.clip(0.18 * spacing, 0.6, 1.5))
+        sigma = min(max(0.18 * spacing, 0.6), 1.5)
         smooth = cv2.GaussianBlur(contrast.astype(np.float32), (0, 0), sigma)
         nb = _odd(max(3.0, cfg.nms_spacings * spacing))
         local_max = cv2.dilate(smooth, cv2.getStructuringElement(cv2.MORPH_RECT, (nb, nb)))
@@ -475,7 +476,7 @@ class ClassicalSpotDetector:
         seed_xy, from_plateau = self._plateau_seeds(value, contrast, seed_xy, spacing, max_extent, plateau_level, threshold)
         chroma_xy = self._chroma_seeds(chroma, smooth, seed_xy, spacing, sigma, nb, threshold)
         seed_xy = np.vstack([seed_xy, chroma_xy])
-        from_plateau = np.r_[from_plateau, np.ones(len(chroma_xy), bool)]
+        from_plateau = np.concatenate([from_plateau, np.ones(len(chroma_xy), bool)])
         seed_ix = np.rint(seed_xy).astype(int).reshape(-1, 2)
         strength = smooth[seed_ix[:, 1], seed_ix[:, 0]]
         keep = (from_plateau | self._is_blob(smooth, seed_ix)) & (strength >= threshold)
@@ -499,7 +500,7 @@ class ClassicalSpotDetector:
         threshold = peaks.threshold
         max_extent = cfg.max_spot_spacings * spacing + 4
         low = max(0.5 * cfg.min_contrast, 0.4 * threshold)
-        spot_sigma = float(np.clip(0.3 * spacing, 1.0, 3.0))
+        spot_sigma = min(max(0.3 * spacing, 1.0), 3.0)
         r = int(math.ceil(0.5 * max_extent + 2.0))
         h, w = smooth.shape
         log_peak = np.log(np.maximum(seed_peak, 1e-3)).astype(np.float32)
@@ -520,15 +521,16 @@ class ClassicalSpotDetector:
         # a pixel dimmer than every kept seed's mask floor is in no mask, whichever seed owns it: most of
         # each patch is background, left out before the sort
         floor = np.maximum(cfg.rel_mask * seed_peak, low).astype(np.float32)
-        inside &= smooth[np.clip(gy, 0, h - 1), np.clip(gx, 0, w - 1)] >= floor[peaks.keep].min()
-        pixel = (gy * w + gx)[inside]
+        flat = gy * w + gx
+        inside &= smooth.take(flat, mode="clip") >= floor[peaks.keep].min()  # (clipped: outside entries are dropped anyway)
+        pixel = flat[inside]
         owner = np.broadcast_to(competing[:, None, None], gx.shape)[inside]
         d2, score = d2[inside], score[inside]
         # sorted by pixel, then by falling score (the score scaled into [0, 1) is subtracted from the pixel index)
         span = float(score.max() - score.min()) if len(score) else 0.0
         order = np.argsort(pixel + 0.999 * (score.max() - score) / max(span, 1e-6)) if len(score) else np.zeros(0, int)
         pixel, owner, d2 = pixel[order], owner[order], d2[order]
-        best = np.r_[True, pixel[1:] != pixel[:-1]]
+        best = np.concatenate([[True], pixel[1:] != pixel[:-1]])
         pixel, owner, d2 = pixel[best], owner[best], d2[best]
         # an LED image is small: only pixels within half the widest LED of the seed can be its own, and its
         # mask keeps only pixels above a fraction of its own peak
@@ -539,7 +541,7 @@ class ClassicalSpotDetector:
         if len(xs):
             order = np.argsort(lab, kind="stable")
             ys, xs, lab = ys[order], xs[order], lab[order]
-            starts = np.flatnonzero(np.r_[True, lab[1:] != lab[:-1]])
+            starts = np.flatnonzero(np.concatenate([[True], lab[1:] != lab[:-1]]))
             seeds = lab[starts]
             pk = seed_peak[lab]
             # the width at half maximum across the core's narrower axis (second moments; a disc of diameter
@@ -566,23 +568,20 @@ class ClassicalSpotDetector:
             nsat = np.add.reduceat((vals >= 255).astype(np.int64), starts)
             xmin, xmax = np.minimum.reduceat(xs, starts), np.maximum.reduceat(xs, starts)
             ymin, ymax = np.minimum.reduceat(ys, starts), np.maximum.reduceat(ys, starts)
-            ends = np.r_[starts[1:], len(lab)]
+            ends = np.append(starts[1:], len(lab))
             pixels = np.column_stack([xs, ys]).astype(np.int32)
-            for k, seed in enumerate(seeds):
-                if core_width[k] > max_extent:
-                    continue  # wider at half maximum than an LED image: a body light or a glare patch
-                n = int(ends[k] - starts[k])
+            # wider at half maximum than an LED image: a body light or a glare patch
+            led = np.flatnonzero(core_width <= max_extent)
+            columns = (cx[led], cy[led], starts[led], ends[led], vmax[led], vsum[led], xmin[led], ymin[led], xmax[led], ymax[led], nsat[led])
+            scores = (seed_peak[seeds[led]] / threshold).tolist()
+            for (x, y, start, end, peak, total_value, x0, y0, x1, y1, n_saturated), score in zip(
+                zip(*(c.tolist() for c in columns), strict=True), scores, strict=True
+            ):
+                n = end - start
                 spots.append(
                     Spot(
-                        x=float(cx[k]),
-                        y=float(cy[k]),
-                        area=n,
-                        peak=float(vmax[k]),
-                        mean=float(vsum[k]) / n,
-                        bbox=(int(xmin[k]), int(ymin[k]), int(xmax[k]) + 1, int(ymax[k]) + 1),
-                        pixels=pixels[starts[k] : ends[k]],
-                        score=float(seed_peak[seed] / threshold),
-                        saturated=int(nsat[k]),
+                        x=x, y=y, area=n, peak=float(peak), mean=float(total_value) / n, bbox=(x0, y0, x1 + 1, y1 + 1),
+                        pixels=pixels[start:end], score=score, saturated=n_saturated,
                     )
                 )
         spots = suppress_doubles(spots, cfg.min_separation_spacings * spacing)
@@ -622,7 +621,7 @@ class ClassicalSpotDetector:
     @staticmethod
     def _array_centre(xy: np.ndarray, gate: float) -> np.ndarray | None:
         """The mean of the spots within ``gate`` of their median, twice (the template's arms balance about the centre)."""
-        centre = np.median(xy, axis=0)
+        centre = _median_rows(xy)
         for _ in range(2):
             members = np.linalg.norm(xy - centre, axis=1) <= gate
             if not members.any():
@@ -663,7 +662,7 @@ class ClassicalSpotDetector:
         d = _distances(fitted, xy)
         close = d.min(axis=1)
         found = close <= tolerance
-        if found.sum() < cfg.fit_min_fraction * len(template) or np.median(close[found]) > cfg.fit_max_residual_spacings * spacing:
+        if found.sum() < cfg.fit_min_fraction * len(template) or statistics.median(close[found].tolist()) > cfg.fit_max_residual_spacings * spacing:
             return None
         return fitted
 
@@ -757,13 +756,14 @@ class ClassicalSpotDetector:
                 mine = (dx * dx + dy * dy).argmin(axis=1) == np.repeat(own[overlap], sizes)
                 starts = np.r_[0, np.cumsum(sizes)[:-1]]
                 foreign = np.add.reduceat((~mine).astype(np.int32), starts)
-                for k, start, size, n_foreign in zip(overlap, starts, sizes, foreign, strict=True):
-                    if 0 < n_foreign < size:
-                        self._keep_own_pixels(kept[k], mine[start : start + size], contrast)
+                split = (foreign > 0) & (foreign < sizes)
+                if split.any():
+                    own_pixels = pixels[mine & np.repeat(split, sizes)]
+                    self._keep_own_pixels([kept[k] for k in overlap[split].tolist()], own_pixels, (sizes - foreign)[split], contrast)
         if found.all() or not kept:
             return kept
         h, w = smooth.shape
-        floor = max(cfg.min_contrast, cfg.recover_rel_peak * float(np.median([s.score for s in kept])) * peaks.threshold)
+        floor = max(cfg.min_contrast, cfg.recover_rel_peak * statistics.median([s.score for s in kept]) * peaks.threshold)
         radius = max(1.5, 0.35 * spacing)
         r = int(math.ceil(radius))
         offsets = np.arange(-r, r + 1)
@@ -802,19 +802,26 @@ class ClassicalSpotDetector:
             )
         return kept
 
-    def _keep_own_pixels(self, spot: Spot, mine: np.ndarray, contrast: np.ndarray) -> None:
-        """A spot whose mask reaches into a neighbouring fitted LED's cell (two LEDs merged at long range,
-        a blur streak) keeps only the pixels nearest its own LED (``mine``), and its centroid is taken from those."""
-        px = spot.pixels[mine]
-        level = contrast[px[:, 1], px[:, 0]].astype(np.float32)
-        weight = np.maximum(level - self.config.centroid_level * float(level.max()), 0.0)
-        total = float(weight.sum())
-        if total <= 0:
-            return
-        spot.x, spot.y = float((px[:, 0] * weight).sum() / total), float((px[:, 1] * weight).sum() / total)
-        spot.pixels, spot.area = px, len(px)
-        (x0, y0), (x1, y1) = px.min(axis=0).tolist(), px.max(axis=0).tolist()
-        spot.bbox = (x0, y0, x1 + 1, y1 + 1)
+    def _keep_own_pixels(self, spots: list[Spot], own_pixels: np.ndarray, counts: np.ndarray, contrast: np.ndarray) -> None:
+        """Spots whose masks reach into a neighbouring fitted LED's cell (two LEDs merged at long range, a blur
+        streak) keep only the pixels nearest their own LED (``own_pixels``: ``counts[i]`` of them for spot i, in
+        order), and their centroids are taken from those."""
+        starts = np.r_[0, np.cumsum(counts)[:-1]]
+        xs, ys = own_pixels[:, 0], own_pixels[:, 1]
+        level = contrast[ys, xs].astype(np.float32)
+        # the cut in double precision and then in single, as a Python float meets a float32 array
+        cut = (self.config.centroid_level * np.maximum.reduceat(level, starts).astype(np.float64)).astype(np.float32)
+        weight = np.maximum(level - np.repeat(cut, counts), 0.0)
+        total = np.add.reduceat(weight, starts)
+        usable = total > 0
+        sx = np.divide(np.add.reduceat(xs * weight, starts), total, out=np.zeros(len(starts)), where=usable)
+        sy = np.divide(np.add.reduceat(ys * weight, starts), total, out=np.zeros(len(starts)), where=usable)
+        columns = (starts, starts + counts, usable, sx, sy, *(f.reduceat(c, starts) for f in (np.minimum, np.maximum) for c in (xs, ys)))
+        for spot, (start, end, ok, x, y, x0, y0, x1, y1) in zip(spots, zip(*(c.tolist() for c in columns), strict=True), strict=True):
+            if ok:
+                spot.x, spot.y = x, y
+                spot.pixels, spot.area = own_pixels[start:end], end - start
+                spot.bbox = (x0, y0, x1 + 1, y1 + 1)
 
     def _plateau_seeds(
         self, value: np.ndarray, contrast: np.ndarray, seed_xy: np.ndarray, spacing: float, max_extent: float, level: float, threshold: float
@@ -828,13 +835,15 @@ class ClassicalSpotDetector:
         Returns (seeds, from_plateau flags).
         """
         sat = cv2.compare(value, level, cv2.CMP_GE) & cv2.compare(contrast, threshold, cv2.CMP_GE)
-        n, labels, stats, _ = cv2.connectedComponentsWithStats(sat, connectivity=8)
+        # the labels alone: OpenCV's statistics cost ~5x the labelling, and the areas are the pixel counts below
+        n, labels = cv2.connectedComponents(sat, connectivity=8)
         ix = np.rint(seed_xy).astype(int)
         inside = labels[ix[:, 1], ix[:, 0]] if len(ix) else np.zeros(0, int)
         found = cv2.findNonZero(sat)  # row-major like np.nonzero, several times faster
         xs, ys = found.reshape(-1, 2).T if found is not None else (np.zeros(0, np.int32), np.zeros(0, np.int32))
         lab = labels[ys, xs]
-        count = np.maximum(np.bincount(lab, minlength=n), 1).astype(float)
+        area = np.bincount(lab, minlength=n)
+        count = np.maximum(area, 1).astype(float)
         mx, my = np.bincount(lab, xs, n) / count, np.bincount(lab, ys, n) / count
         cxx = np.bincount(lab, xs.astype(float) ** 2, n) / count - mx**2 + 1.0 / 12
         cyy = np.bincount(lab, ys.astype(float) ** 2, n) / count - my**2 + 1.0 / 12
@@ -845,7 +854,7 @@ class ClassicalSpotDetector:
         width = np.sqrt(12 * np.maximum(half_trace - root, 0.0))
         length = np.sqrt(12 * np.maximum(half_trace + root, 0.0))
         angle = 0.5 * np.arctan2(2 * cxy, cxx - cyy)
-        plateau = stats[:, cv2.CC_STAT_AREA] >= 3
+        plateau = area >= 3
         plateau[0] = False
         keep = ~plateau[inside]
         row = plateau & (width <= max_extent) & (length <= width + self.config.max_row_leds * spacing)
@@ -857,7 +866,7 @@ class ClassicalSpotDetector:
         c = rows[comp]
         added = np.column_stack([mx[c] + np.cos(angle[c]) * pos, my[c] + np.sin(angle[c]) * pos])
         seeds = np.vstack([seed_xy[keep], added.reshape(-1, 2)])
-        flags = np.r_[np.zeros(int(keep.sum()), bool), np.ones(len(added), bool)]
+        flags = np.concatenate([np.zeros(int(keep.sum()), bool), np.ones(len(added), bool)])
         h, w = value.shape
         seeds[:, 0] = np.clip(seeds[:, 0], 0, w - 1)
         seeds[:, 1] = np.clip(seeds[:, 1], 0, h - 1)
@@ -910,6 +919,13 @@ class ClassicalSpotDetector:
         strong, weak = half_trace - root, half_trace + root
         return (strong < 0) & (weak <= self.config.min_blob_ratio * strong)
 
+def _median_rows(xy: np.ndarray) -> np.ndarray:
+    """``np.median(xy, axis=0)`` of a non-empty array, the same values without its overhead (a few dozen points)."""
+    ordered = np.sort(xy, axis=0)
+    mid = len(ordered) // 2
+    return ordered[mid] if len(ordered) % 2 else (ordered[mid - 1] + ordered[mid]) / 2
+
+
 def _distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """(len(a), len(b)) Euclidean distances between two sets of 2-D points."""
     dx = a[:, 0, None] - b[:, 0]
@@ -948,7 +964,9 @@ def suppress_doubles(spots: list[Spot], min_distance_px: float) -> list[Spot]:
     close = _distances(xy, xy) < min_distance_px
     order = np.argsort([-s.score for s in spots], kind="stable").tolist()
     # a few dozen spots: plain Python sets beat a numpy call per spot
-    neighbours = [set(np.flatnonzero(row).tolist()) for row in close]
+    neighbours: list[set[int]] = [set() for _ in spots]
+    for i, j in zip(*(axis.tolist() for axis in np.nonzero(close)), strict=True):
+        neighbours[i].add(j)
     kept: set[int] = set()
     for i in order:
         if kept.isdisjoint(neighbours[i]):
@@ -965,7 +983,7 @@ def gate_to_array(spots: list[Spot], radius_px: float) -> list[Spot]:
     counts = (d <= radius_px).sum(axis=1)
     best = int(np.argmax(counts))
     members = d[best] <= radius_px
-    centre = np.median(xy[members], axis=0)
+    centre = _median_rows(xy[members])
     keep = np.linalg.norm(xy - centre, axis=1) <= radius_px
     return [s for s, k in zip(spots, keep, strict=True) if k]
 
