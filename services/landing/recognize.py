@@ -9,7 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from schemas.landing_platform import MARKER_CODES, LandingProfile
-from services.landing.profile import relation_values, wrap_deg
+from services.landing.profile import PAIRS, relation_values, wrap_deg
 from services.landing.segment import Region, SheetCheck, admissible_colours
 
 MAX_ALTERNATIVES = 16
@@ -115,12 +115,30 @@ RECTIFIED_ANGLE_THRESHOLD_DEG = 12.0
 the true platform's then hold to within perspective and centroid noise, a clutter group's do not."""
 
 
+SMALL_MARKER_PX = 12.0
+"""Below this square root of its expected area (level pixels) a marker's segmented area is mostly its blurred
+outline: the saturated markers (LEB, RE, M) spread into the white paper by up to about a pixel all round and
+the dark, thin nose shrinks, so a far or steep view at 5-9 px doubles or halves areas while the centroids
+stay put. ``small_marker_area_threshold`` widens ArT for such pairs in proportion."""
+
+
+def small_marker_area_threshold(expected_px: np.ndarray, profile: LandingProfile) -> np.ndarray:
+    """ArT per area pair (PAIRS order) for markers of ``expected_px`` level pixels each (a group's affine
+    view): the method's ArT, times SMALL_MARKER_PX over the square root of the pair's smaller marker's
+    expected area where that is smaller. Used only for rectified groups of four or more markers, whose
+    distances and angles still carry the geometry (a three-marker view fits exactly: areas are its check)."""
+    i, j = np.array(PAIRS).T
+    side = np.sqrt(np.maximum(np.minimum(expected_px[i], expected_px[j]), 1e-9))
+    return profile.area_threshold * np.maximum(1.0, SMALL_MARKER_PX / side)
+
+
 def _hit_rate(area_obs: np.ndarray, dist_obs: np.ndarray, ang_obs: np.ndarray, profile: LandingProfile,
-              dt: float, agt: float) -> tuple[float, tuple[int, int, int], tuple[int, int, int]]:
+              dt: float, agt: float, art: np.ndarray | None = None,
+              ) -> tuple[float, tuple[int, int, int], tuple[int, int, int]]:
     area_exp = np.asarray(profile.area_ratio)
     dist_exp = np.asarray(profile.distance_ratio)
     ang_exp = np.asarray(profile.angle_deg)
-    area_ok = np.abs(area_obs - area_exp) <= area_exp * profile.area_threshold
+    area_ok = np.abs(area_obs - area_exp) <= area_exp * (profile.area_threshold if art is None else art)
     dist_ok = np.abs(dist_obs - dist_exp) <= dist_exp * dt
     ang_ok = np.abs(wrap_deg(ang_obs - ang_exp)) <= agt
     area_pos, dist_pos, ang_pos = ~np.isnan(area_obs), ~np.isnan(dist_obs), ~np.isnan(ang_obs)
@@ -197,8 +215,9 @@ def score_group(group: dict[int, int], regions: list[Region], profile: LandingPr
         elif len(group) >= MIN_RECTIFIED_MARKERS:
             lin, shift = view
             back = (cents - shift) @ np.linalg.inv(lin).T
+            art = small_marker_area_threshold(np.linalg.det(lin) * geometry.areas, profile) if len(group) > 3 else None
             p_rect, sat_rect, pos_rect = _hit_rate(*relation_values(back, areas / np.linalg.det(lin)), profile,
-                                                   RECTIFIED_DISTANCE_THRESHOLD, RECTIFIED_ANGLE_THRESHOLD_DEG)
+                                                   RECTIFIED_DISTANCE_THRESHOLD, RECTIFIED_ANGLE_THRESHOLD_DEG, art)
             if p_rect > p_b:
                 p_b, satisfied, possible = p_rect, sat_rect, pos_rect
     p_a = len(group) / 6.0

@@ -164,6 +164,13 @@ def segment_lab(lab: np.ndarray, profile: LandingProfile, table: np.ndarray, cas
     ``Segmentation.seeds`` needs; ``candidates_only`` drops regions that no marker's colour test admits or
     that lack paper around them (``admissible_colours``) before their moments are computed."""
     classes = _classify(lab, cast_table(table, cast))
+    if cast != (0, 0):
+        # clipped pixels lost the cast with their clipped channels: overexposed white paper reads (0, 0), and
+        # taking the cast off it would move it onto a marker's disc (M's comes within 4 units of grey)
+        clipped = lab[:, :, 0] >= PAPER_CLIPPED
+        if clipped.any():
+            ab = lab[clipped]
+            classes[clipped] = table.reshape(256, 256)[ab[:, 1], ab[:, 2]]
     raw = np.less(classes - np.uint8(1), NEUTRAL_CLASS - 1).view(np.uint8)
     raw_pixels = int(np.count_nonzero(raw))
     if raw_pixels == 0:
