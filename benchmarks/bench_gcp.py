@@ -81,12 +81,16 @@ def planned_flight(seed: int, frames_per_point: int, difficulty: str = "hard"):
 
 
 def consensus_eval(
-    seeds: list[int], frames_per_point: int, min_agree: int, tmp: Path, errors: ErrorModel = HARD
+    seeds: list[int], frames_per_point: int, min_agree: int, tmp: Path, errors: ErrorModel = HARD,
+    confidences: bool = True,
 ) -> None:
+    """``confidences=False``: the decode results as a results.jsonl carries them (results.md has no symbol confidences)."""
     total: dict[str, int] = {}
     for seed in seeds:
         truth, times, telemetry = planned_flight(seed, frames_per_point)
         decodes = inject_errors(truth, times, errors, random.Random(seed))
+        if not confidences:
+            decodes = [d.model_copy(update={"symbol_confidence": None}) for d in decodes]
         with GcpStore(tmp / f"eval{seed}.sqlite", synchronous="NORMAL") as store:
             from services.gcp_store.consensus import ConsensusConfig
 
@@ -98,7 +102,8 @@ def consensus_eval(
                 total[k] = total.get(k, 0) + v
         print(f"seed {seed}: {ev.as_dict()} {ev.wrong}")
     n = total["truth_points"]
-    print(f"\nseeds {seeds[0]}-{seeds[-1]}, {frames_per_point} photos per point, k={min_agree}, {errors}: {n} control points")
+    print(f"\nseeds {seeds[0]}-{seeds[-1]}, {frames_per_point} photos per point, k={min_agree}, {errors},"
+          f" {'with' if confidences else 'without'} symbol confidences: {n} control points")
     print(f"  consensus:    {total['consensus_confirmed_right']} right ({100 * total['consensus_confirmed_right'] / n:.1f} %),"
           f" {total['consensus_confirmed_wrong']} wrong, {total['consensus_unconfirmed']} unconfirmed")
     print(f"  single photo: {total['single_photo_right']} right ({100 * total['single_photo_right'] / n:.1f} %),"
@@ -159,6 +164,8 @@ def main() -> None:
     parser.add_argument("--errors", choices=tuple(ERROR_MODELS), default="hard",
                         help="decoder error model: hard (the target's), hard-sure (its rates, measured confidences) or"
                         " measured (the real chain at hard)")
+    parser.add_argument("--without-confidences", action="store_true",
+                        help="decode results as results.jsonl carries them: no per-symbol confidences")
     parser.add_argument("--n", type=int, default=20000, help="decode results for the ingest benchmark")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--only", choices=("consensus", "ingest"), help="run one of the two parts")
@@ -167,7 +174,8 @@ def main() -> None:
     seeds = list(range(int(a), int(b or a) + 1))
     with tempfile.TemporaryDirectory() as tmp:
         if args.only != "ingest":
-            consensus_eval(seeds, args.frames_per_point, args.min_agree, Path(tmp), ERROR_MODELS[args.errors])
+            consensus_eval(seeds, args.frames_per_point, args.min_agree, Path(tmp), ERROR_MODELS[args.errors],
+                           confidences=not args.without_confidences)
         if args.only != "consensus":
             ingest_bench(args.n, args.repeats, Path(tmp))
 

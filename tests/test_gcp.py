@@ -288,6 +288,25 @@ def test_a_photo_agrees_despite_symbols_it_doubted_itself() -> None:
     assert result.outliers == {8: "3 symbols differ (at 4,9,13)"}
 
 
+def test_an_accepted_photo_settles_the_symbols_a_photo_that_failed_its_check_doubted() -> None:
+    """One accepted photo and one that failed its check digit, as a results.jsonl line gives them (no symbol
+    confidences): the failed photo doubts all its symbols, agrees at three differences, and the accepted photo's
+    verified reading settles the contested symbols. Two dissenters, or a dissenter whose check digit passed, do not
+    give way."""
+    lon, lat, h = 114.35, 30.52, 70.0
+    seq = encode_position(lon, lat, h)
+    off = "".join(str((int(c) + 1) % 4) if i in (4, 9, 13) else c for i, c in enumerate(seq))
+    accepted = PhotoVote(0, "a", seq, 1.0, accepted=True, check_ok=True, lon=lon, lat=lat, h=h)
+    failed = PhotoVote(1, "f", off, 0.2, check_ok=False, lon=lon, lat=lat, h=h)
+    result = vote([accepted, failed], ConsensusConfig(), telemetry=(lon, lat, h))
+    assert result.confirmed and result.sequence == seq and set(result.inliers) == {0, 1}
+    assert not vote([accepted, failed], ConsensusConfig(accepted_settles_doubt=False), telemetry=(lon, lat, h)).confirmed
+    twice = vote([accepted, failed, PhotoVote(2, "g", off, 0.2, check_ok=False, lon=lon, lat=lat, h=h)], ConsensusConfig())
+    assert not twice.confirmed and "undecided" in (twice.reason or "")
+    passed = PhotoVote(1, "p", off, 0.5, check_ok=True, lon=lon, lat=lat, h=h)
+    assert not vote([accepted, passed], ConsensusConfig(), telemetry=(lon, lat, h)).confirmed
+
+
 def test_a_hidden_leds_filled_digit_is_no_reading(tmp_path: Path) -> None:
     lon, lat, h = 114.35, 30.52, 70.0
     seq = encode_position(lon, lat, h)

@@ -41,7 +41,14 @@ class ConsensusConfig:
     """... or this many, where the photo itself doubted each of them (confidence below ``doubtful_confidence``):
     a few colours it flagged as unclear, where the codes of two control points differ in about 14 of 19."""
     doubtful_confidence: float = 0.8
-    """The colour stage's own threshold: a symbol below it keeps the decoder from accepting the photo."""
+    """The colour stage's own threshold: a symbol below it keeps the decoder from accepting the photo.
+    A photo that failed its check digit and carries no symbol confidences (a results.jsonl line) doubts every
+    symbol: it knows one is wrong, not which."""
+    accepted_settles_doubt: bool = True
+    """A symbol read by one decoder-accepted photo, and otherwise only by one photo that doubted it, is decided
+    by the accepted photo: its check digit and projection verified the whole code, where the other photo's own
+    confidence (or failed check digit) says its reading is unreliable. The other photo still has to agree with
+    the voted code (``max_doubtful_symbols``) to count among the k."""
     min_agree_share: float = 0.5
     """Share of the group's photo weight the agreeing photos must carry."""
     min_symbol_share: float = 0.6
@@ -99,6 +106,7 @@ class PhotoVote:
     weight: float
     symbol_confidence: tuple[float, ...] | None = None
     accepted: bool | None = None
+    check_ok: bool | None = None
     lon: float | None = None
     lat: float | None = None
     h: float | None = None
@@ -145,15 +153,21 @@ def vote(
         return Consensus(None, False, "no photo with a full sequence", outliers=outliers)
 
     confidences = {p.obs_id: _confidences(p, n_sym) for p in usable}
+    doubts_all = {p.obs_id for p in usable if p.symbol_confidence is None and p.check_ok is False}
     tally = [[0.0] * 4 for _ in range(n_sym)]
     readers = [[0] * 4 for _ in range(n_sym)]
+    read_by: list[list[list[PhotoVote]]] = [[[] for _ in range(4)] for _ in range(n_sym)]
     for p in usable:
         for i, (c, conf) in enumerate(zip(p.sequence, confidences[p.obs_id], strict=True)):
             if conf > 0.0:
                 v = ord(c) - 48
                 tally[i][v] += p.weight * conf
                 readers[i][v] += 1
+                read_by[i][v].append(p)
     winners = [max(range(4), key=row.__getitem__) for row in tally]
+
+    def doubted(p: PhotoVote, i: int) -> bool:
+        return p.obs_id in doubts_all or confidences[p.obs_id][i] < config.doubtful_confidence
 
     def share(i: int) -> float:
         total = sum(tally[i])
@@ -162,7 +176,18 @@ def vote(
     def support(i: int) -> int:
         return readers[i][winners[i]]
 
-    weak = [i for i in range(n_sym) if support(i) < config.min_agree or share(i) < config.min_symbol_share]
+    def settled_by_accepted(i: int) -> bool:
+        """Read by one accepted photo and, against it, by one photo that doubted its reading."""
+        w = winners[i]
+        if not config.accepted_settles_doubt or readers[i][w] != 1 or not read_by[i][w][0].accepted:
+            return False
+        dissent = [p for v in range(4) if v != w for p in read_by[i][v]]
+        return len(dissent) == 1 and doubted(dissent[0], i)
+
+    weak = [
+        i for i in range(n_sym)
+        if (support(i) < config.min_agree and not settled_by_accepted(i)) or share(i) < config.min_symbol_share
+    ]
     filled = None
     if len(weak) == 1 and config.check_digit_fills:
         # the other symbols are decided, so the check digit pins the undecided one
@@ -178,10 +203,8 @@ def vote(
     agreeing: list[PhotoVote] = []
     for p in usable:
         diff = [i for i, (a, b) in enumerate(zip(p.sequence, sequence, strict=True)) if a != b]
-        doubted = len(diff) <= config.max_doubtful_symbols and all(
-            confidences[p.obs_id][i] < config.doubtful_confidence for i in diff
-        )
-        if len(diff) > config.max_differing_symbols and not doubted:
+        doubts_diff = len(diff) <= config.max_doubtful_symbols and all(doubted(p, i) for i in diff)
+        if len(diff) > config.max_differing_symbols and not doubts_diff:
             outliers[p.obs_id] = f"{len(diff)} symbols differ (at {','.join(map(str, diff))})"
         else:
             agreeing.append(p)

@@ -592,7 +592,7 @@ class GcpStore:
                         obs_id=r[0], frame=r[1], sequence=r[3],
                         weight=r[7] * config.photo_weight(_bool(r[5]), _bool(r[6])),
                         symbol_confidence=tuple(pydantic_core.from_json(r[4])) if r[4] else None,
-                        accepted=_bool(r[5]), lon=r[8], lat=r[9], h=r[10],
+                        accepted=_bool(r[5]), check_ok=_bool(r[6]), lon=r[8], lat=r[9], h=r[10],
                     )
                     for r in obs
                 ]
