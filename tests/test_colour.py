@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 from colour_scenes import RIM_BGR, render_spot
@@ -12,6 +13,7 @@ from services.colour.features import (
     SATURATION,
     SPOT_CHROMA,
     FeatureConfig,
+    light_streak,
     node_pixels,
     row_end_directions,
 )
@@ -243,3 +245,21 @@ def test_a_white_reading_that_leans_to_a_colour_and_is_saturated_is_doubtful():
     plain[green, SATURATION] = np.median(feats[whites, SATURATION])  # saturated like the whites: no doubt
     assert classify_colours(plain).confidence[green] > 0.8
     assert white.symbols.tolist() == symbols.tolist()
+
+
+def test_light_streak_measures_motion_blur_against_the_led_spacing():
+    rng = np.random.default_rng(3)
+    spacing = 8.0
+    crop = np.clip(rng.normal(60, 6, (80, 120, 3)), 0, 255).astype(np.uint8)
+    nodes = np.array([(30.0 + spacing * i, 40.0 + 0.5 * spacing * (i % 2)) for i in range(8)])
+    for x, y in nodes:
+        render_spot(crop, x, y, RIM_BGR[2], radius=3.0, core=1.5, rng=rng)
+    crop = cv2.GaussianBlur(crop, (0, 0), 1.0)
+    sharp = light_streak(crop, (0, 0), nodes, spacing)
+    for angle in (0.0, 60.0, 135.0):
+        kernel = np.zeros((15, 15), np.float32)
+        c, s = np.cos(np.radians(angle)), np.sin(np.radians(angle))
+        for t in np.linspace(-6, 6, 49):
+            kernel[int(round(7 + t * s)), int(round(7 + t * c))] = 1.0
+        blurred = cv2.filter2D(crop, -1, kernel / kernel.sum())
+        assert light_streak(blurred, (0, 0), nodes, spacing) > 0.25 > 0.1 > sharp, angle

@@ -121,6 +121,20 @@ def test_hidden_check_led_or_two_hidden_leds_are_too_few():
         assert result.status == "too_few_leds" and result.sequence is None and not result.accepted
 
 
+def test_motion_blur_longer_than_the_led_spacing_blocks_acceptance():
+    matches, sequence = make_matches(yaw=10.0)
+    roi = matches.roi
+    crop = np.frombuffer(roi.crop, np.uint8).reshape(roi.crop_height, roi.crop_width, 3)
+    streak = np.zeros((15, 15), np.float32)
+    streak[7, :] = 1.0 / 15  # a horizontal streak of 15 px: the LED spacing is 9 px here
+    blurred = cv2.filter2D(crop, -1, streak)
+    result = decode_matches(matches.model_copy(update={"roi": roi.model_copy(update={"crop": blurred.tobytes()})}), TEMPLATE)
+    assert result.status == "decoded" and result.accepted is False
+    assert "motion blur" in result.reason
+    sharp = decode_matches(matches, TEMPLATE)
+    assert sharp.accepted, sharp.reason
+
+
 def test_unclear_symbol_blocks_acceptance():
     matches, _ = make_matches(led_rim={4: (195, 200, 60)}, seed=1)  # cyan: between green and blue
     result = decode_matches(matches, TEMPLATE)

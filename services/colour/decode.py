@@ -43,6 +43,7 @@ from services.colour.features import (
     N_FEATURES,
     FeatureConfig,
     SpotPixelsError,
+    light_streak,
     node_features,
     row_end_directions,
     spot_colour,
@@ -82,6 +83,10 @@ class DecodeConfig:
     residual_weight: float = 0.2
     """On such a node, how much of the matcher's residual term lowers the symbol's confidence: on the
     tuning seeds (100, 101, 120) clear-coloured symbols there were wrong at about 0.2 x (1 - residual term)."""
+    max_light_streak: float = 0.25
+    """Largest ``features.light_streak`` (motion blur reaching half an LED spacing) of an accepted decode: a streak
+    that long mixes adjacent LEDs' light along it, and on the tuning flights (seeds 100-187) it gave the only wrong
+    code that passed every other test (two mixed symbols compensating in mod 4)."""
     fill_hidden_digit: bool = True
     """One hidden data LED is filled from the check digit (results.md); check_ok is then null."""
     accept_filled: bool = False
@@ -434,6 +439,11 @@ def _decode_into(
             result.sequence = sequence
     if fill and not config.accept_filled:
         failures.append(f"LED {hidden[0]} hidden: its digit was filled from the check digit, so nothing checks the code")
+    nodes = np.array([p for p in matches.nodes_px[:n] if p is not None], dtype=np.float64)
+    crop = np.frombuffer(roi.crop, np.uint8).reshape(roi.crop_height, roi.crop_width, 3)
+    streak = light_streak(crop, roi.crop_origin, nodes, node_spacing_px([tuple(p) for p in nodes]))
+    if streak > config.max_light_streak:
+        failures.append(f"LED light streaks along one direction (motion blur: {streak:.2f} > {config.max_light_streak:.2f})")
     threshold = config.min_filled_confidence if fill else config.min_symbol_confidence
     weakest = min(range(n), key=lambda i: confidence[i])
     if confidence[weakest] < threshold:

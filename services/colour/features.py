@@ -238,6 +238,32 @@ def row_end_directions(nodes: np.ndarray, spacing_px: float) -> list[np.ndarray 
     return out
 
 
+def light_streak(crop: np.ndarray, crop_origin: tuple[int, int], nodes: np.ndarray, spacing_px: float, reach: float = 0.5) -> float:
+    """How far the LEDs' light is smeared along one image direction (motion blur), relative to half the LED spacing.
+
+    For each of 8 directions, the level found ``reach`` spacings away from a node on *both* sides (the lesser of the
+    two, above the crop's 25th percentile, as a fraction of the node's own level), median over the nodes; the score
+    is the most lit direction less the median direction. A sharp LED's light has fallen to a few per cent there;
+    where a streak reaches that far, adjacent LEDs along it add their light to each other's spots. Tuning flights
+    (seeds 100-187): 0.22 at most without motion blur, 0.14-0.52 where the blur is longer than the spacing."""
+    value = np.maximum(np.maximum(crop[..., 0], crop[..., 1]), crop[..., 2])
+    floor = float(percentile(value[::3, ::3].reshape(-1), 25.0))
+    pts = np.asarray(nodes, dtype=np.float64).reshape(-1, 2) - np.asarray(crop_origin, dtype=np.float64)
+    angles = np.linspace(0.0, math.pi, 8, endpoint=False)
+    step = reach * spacing_px * np.column_stack([np.cos(angles), np.sin(angles)])
+    samples = np.concatenate([pts[:, None], pts[:, None] + step[None], pts[:, None] - step[None]], axis=1)  # (L, 17, 2)
+    level = cv2.remap(
+        value, samples[..., 0].astype(np.float32), samples[..., 1].astype(np.float32), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
+    ).astype(np.float64) - floor
+    own = level[:, 0]
+    lit = own > 0
+    if not lit.any():
+        return 0.0
+    both = np.minimum(level[lit, 1:9], level[lit, 9:]) / own[lit, None]
+    profile = np.median(both, axis=0)
+    return float(profile.max() - np.median(profile))
+
+
 def srgb_to_linear(srgb: np.ndarray) -> np.ndarray:
     """sRGB-encoded 0..255 -> linear light 0..1 (IEC 61966-2-1); 8-bit values through a lookup table."""
     a = np.asarray(srgb)
