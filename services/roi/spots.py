@@ -751,9 +751,7 @@ class ClassicalSpotDetector:
                 # every overlapping spot's pixels at once: which fitted LED each is nearest
                 sizes = np.array([len(kept[k].pixels) for k in overlap])
                 pixels = np.concatenate([kept[k].pixels for k in overlap])
-                dx = pixels[:, 0, None] - fitted[:, 0]
-                dy = pixels[:, 1, None] - fitted[:, 1]
-                mine = (dx * dx + dy * dy).argmin(axis=1) == np.repeat(own[overlap], sizes)
+                mine = self._nearest_is_own(pixels, sizes, np.array([kept[k].bbox for k in overlap], float), own[overlap], fitted)
                 starts = np.r_[0, np.cumsum(sizes)[:-1]]
                 foreign = np.add.reduceat((~mine).astype(np.int32), starts)
                 split = (foreign > 0) & (foreign < sizes)
@@ -801,6 +799,41 @@ class ClassicalSpotDetector:
                 )
             )
         return kept
+
+    @staticmethod
+    def _nearest_is_own(pixels: np.ndarray, sizes: np.ndarray, boxes: np.ndarray, own: np.ndarray, fitted: np.ndarray) -> np.ndarray:
+        """Per pixel (``sizes[i]`` of spot i, in order; spot i's box ``boxes[i]``), whether its nearest fitted LED
+        (the first of equals, as argmin) is its spot's own LED ``own[i]``.
+
+        Only rivals are measured: d2(p, j) - d2(p, own) is linear in p, so an LED farther than the own one from
+        every corner of a spot's box is farther from each of its pixels, and most spots have one rival or none.
+        """
+        m = len(own)
+        corner_x = boxes[:, [0, 2, 0, 2]] - [0, 1, 0, 1]
+        corner_y = boxes[:, [1, 1, 3, 3]] - [0, 0, 1, 1]
+        dx, dy = corner_x[:, :, None] - fitted[:, 0], corner_y[:, :, None] - fitted[:, 1]
+        corner_d2 = dx * dx + dy * dy
+        # margin: float rounding of the squared distances is ~1e-10 here
+        candidate = (corner_d2 - corner_d2[np.arange(m), :, own][:, :, None]).min(axis=1) <= 1e-6
+        candidate[np.arange(m), own] = True
+        contested = candidate.sum(axis=1) > 1
+        mine = np.ones(len(pixels), bool)
+        if not contested.any():
+            return mine
+        candidate = candidate[contested]
+        count = sizes[contested]
+        # candidates in index order (argmin keeps the first of equals), padded by +inf distances
+        order = np.argsort(~candidate, axis=1, kind="stable")[:, : int(candidate.sum(axis=1).max())]
+        padding = ~np.take_along_axis(candidate, order, axis=1)
+        row = np.repeat(np.arange(len(order)), count)
+        in_contest = np.repeat(contested, sizes)
+        leds = order[row]
+        dx = pixels[in_contest, 0, None] - fitted[leds, 0]
+        dy = pixels[in_contest, 1, None] - fitted[leds, 1]
+        d2 = dx * dx + dy * dy
+        d2[padding[row]] = np.inf
+        mine[in_contest] = leds[np.arange(len(leds)), d2.argmin(axis=1)] == np.repeat(own[contested], count)
+        return mine
 
     def _keep_own_pixels(self, spots: list[Spot], own_pixels: np.ndarray, counts: np.ndarray, contrast: np.ndarray) -> None:
         """Spots whose masks reach into a neighbouring fitted LED's cell (two LEDs merged at long range, a blur
