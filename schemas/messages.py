@@ -225,6 +225,9 @@ class DecodeResult(Message):
     index: int = 0
     t: float = 0.0
     symbol_confidence: list[float] | None = None
+    symbols: list[int | None] | None = None
+    """A partial reading (status ``too_few_leds``): each symbol read (0-3), None where its LED was not matched;
+    confidences in ``symbol_confidence``. The GCP store votes on the symbols read; results.md has no field for it."""
     deployment_id: str | None = None
     reprojection_px: float | None = None
     pose: CameraPose | None = None
@@ -252,9 +255,10 @@ class GcpObservation(Message):
     frame: str
     t: float
     sequence: str
-    lon: float
-    lat: float
-    h: float
+    lon: float | None
+    lat: float | None
+    h: float | None
+    """The photo's own decoded position; None for a partial reading, which has no full code to recover it from."""
     x_px: float | None = None
     y_px: float | None = None
     """Image point of the array origin (OpenCV convention: the top-left pixel's centre is 0, 0)."""

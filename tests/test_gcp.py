@@ -208,18 +208,22 @@ def test_schema_versions_and_migration(tmp_path: Path) -> None:
         with old.transaction():  # the v1 consensus writer predates the inputs column: store rows by hand
             old._add_telemetry(telemetry, "v1", IngestReport())
             old._add_decodes(decodes, "v1", IngestReport())
+    with sqlite3.connect(path) as conn:
+        v1_observations = conn.execute("SELECT * FROM observations ORDER BY id").fetchall()
     with GcpStore(path) as store:
-        assert store.schema_version == MIGRATIONS[-1][0] == 3
+        assert store.schema_version == MIGRATIONS[-1][0] == 4
         assert store.counts()["decode_results"] == len(decodes)
+        # v4 rebuilt the observations table (positions may be null) with every row as it was
+        assert store.conn.execute("SELECT * FROM observations ORDER BY id").fetchall() == v1_observations
         store.update_consensus()
         assert evaluate(store, truth).confirmed_right == 2 and store.check() == []
     with sqlite3.connect(path) as conn:
         assert conn.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
-    later = (*MIGRATIONS, (4, "ALTER TABLE control_points ADD COLUMN note TEXT"))
+    later = (*MIGRATIONS, (5, "ALTER TABLE control_points ADD COLUMN note TEXT"))
     with GcpStore(path, migrations=later) as store:
-        assert store.schema_version == 4
+        assert store.schema_version == 5
         store.conn.execute("SELECT note FROM control_points").fetchall()
-    with pytest.raises(StoreError, match="schema version 4 was written by a newer lmuav"):
+    with pytest.raises(StoreError, match="schema version 5 was written by a newer lmuav"):
         GcpStore(path)
     junk = tmp_path / "junk.sqlite"
     junk.write_bytes(b"not a database at all" * 100)
@@ -529,3 +533,35 @@ def test_results_lines_with_bad_extras_are_reported_and_skipped(tmp_path: Path) 
     assert [p.split(": ", 1)[0] for p in problems] == [f"{path}:2", f"{path}:3", f"{path}:4"]
     assert "symbol_confidence" in problems[0] and "missing required key 'accepted'" in problems[1]
     assert "not valid JSON" in problems[2]
+
+
+def test_partial_readings_from_the_bus_vote_on_the_symbols_they_read(tmp_path: Path) -> None:
+    """Photos with two LEDs hidden (status too_few_leds) carry the symbols they read; with one accepted photo they
+    confirm the control point, positionless, while results.jsonl keeps exactly its fields."""
+    lon, lat, h = 114.35, 30.52, 70.0
+    seq = encode_position(lon, lat, h)
+    telemetry = [TargetTelemetry(vehicle="v", t=100 + 0.2 * i, lon=lon, lat=lat, h=h, deployment_id="dep-1",
+                                 latched=True, shown_sequence=seq) for i in range(30)]
+    accepted = DecodeResult(frame="a", vehicle="v", status="decoded", sequence=seq, check_ok=True, accepted=True,
+                            lon=lon, lat=lat, h=h, t=101.0, center_px=(10.0, 20.0), symbol_confidence=[0.95] * 19)
+
+    def partial(frame: str, hidden: tuple[int, ...], t: float) -> DecodeResult:
+        symbols = [None if i in hidden else int(c) for i, c in enumerate(seq)]
+        return DecodeResult(frame=frame, vehicle="v", status="too_few_leds", t=t, center_px=(11.0, 21.0),
+                            symbols=symbols, symbol_confidence=[0.0 if s is None else 0.9 for s in symbols])
+
+    assert "symbols" not in partial("p", (3, 8), 102.0).result_line()
+    with GcpStore(tmp_path / "alone.sqlite") as store:
+        store.ingest([*telemetry, accepted], "test")
+        assert not store.control_point_rows()[0].confirmed
+    with GcpStore(tmp_path / "g.sqlite") as store:
+        bad = partial("x", (), 104.0).model_copy(update={"symbols": [5] * 19})
+        report = store.ingest([*telemetry, accepted, partial("p", (3, 8), 102.0), partial("q", (8, 12), 103.0), bad],
+                              "test")
+        assert report.counts["partial_readings"] == 2
+        assert any("x: partial reading: symbols must be 19 values 0-3" in r for r in report.problems)
+        (cp,) = store.control_points()
+        assert store.check() == []
+    assert cp.sequence == seq and (cp.lon, cp.lat, cp.h) == (lon, lat, h) and cp.n_agree == 3
+    positions = {o.frame: (o.lon, o.x_px) for o in cp.observations}
+    assert positions == {"a": (lon, 10.0), "p": (None, 11.0), "q": (None, 11.0)}

@@ -202,7 +202,8 @@ def vote(
 
     agreeing: list[PhotoVote] = []
     for p in usable:
-        diff = [i for i, (a, b) in enumerate(zip(p.sequence, sequence, strict=True)) if a != b]
+        read = confidences[p.obs_id]
+        diff = [i for i, (a, b) in enumerate(zip(p.sequence, sequence, strict=True)) if a != b and read[i] > 0.0]
         doubts_diff = len(diff) <= config.max_doubtful_symbols and all(doubted(p, i) for i in diff)
         if len(diff) > config.max_differing_symbols and not doubts_diff:
             outliers[p.obs_id] = f"{len(diff)} symbols differ (at {','.join(map(str, diff))})"

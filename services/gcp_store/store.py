@@ -126,7 +126,38 @@ DROP INDEX observations_vehicle
 """v3: no index twice: UNIQUE (vehicle, t) and UNIQUE (vehicle, frame, observer) already index these
 columns, and every telemetry record paid for the copy."""
 
-MIGRATIONS: tuple[tuple[int, str], ...] = ((1, _V1), (2, _V2), (3, _V3))
+_V4 = """
+CREATE TABLE observations_v4 (
+    id INTEGER PRIMARY KEY,
+    vehicle TEXT NOT NULL,
+    frame TEXT NOT NULL,
+    observer TEXT NOT NULL,
+    decode_id INTEGER REFERENCES decode_results (id) ON DELETE CASCADE,
+    digest TEXT NOT NULL,
+    t REAL NOT NULL,
+    sequence TEXT NOT NULL,
+    symbol_confidence TEXT,
+    accepted INTEGER,
+    check_ok INTEGER,
+    quality REAL NOT NULL,
+    lon REAL, lat REAL, h REAL,
+    x_px REAL, y_px REAL,
+    deployment_id TEXT,
+    gcp_id TEXT REFERENCES control_points (gcp_id) ON DELETE SET NULL,
+    inlier INTEGER,
+    outlier_reason TEXT,
+    source TEXT NOT NULL,
+    UNIQUE (vehicle, frame, observer)
+);
+INSERT INTO observations_v4 SELECT * FROM observations;
+DROP TABLE observations;
+ALTER TABLE observations_v4 RENAME TO observations;
+CREATE INDEX observations_gcp ON observations (gcp_id)
+"""
+"""v4: an observation's position may be unknown: a partial reading (hidden LEDs) votes on the symbols it read,
+without a full code to recover a position from."""
+
+MIGRATIONS: tuple[tuple[int, str], ...] = ((1, _V1), (2, _V2), (3, _V3), (4, _V4))
 """(schema version, SQL that takes the previous version to it); applied in order, each in one transaction."""
 
 
@@ -428,7 +459,10 @@ class GcpStore:
     def _observation_of(
         msg: DecodeResult, decode_id: int, digest: str, source: str, report: IngestReport
     ) -> tuple | None:
-        """The observations row a decode result votes with, or None when it has no code and position."""
+        """The observations row a decode result votes with, or None when it has no code and position
+        (a partial reading votes with the symbols it read and no position)."""
+        if msg.status == "too_few_leds" and msg.symbols is not None:
+            return GcpStore._partial_observation(msg, decode_id, digest, source, report)
         if msg.status != "decoded" or msg.sequence is None:
             return None
         if msg.lon is None or msg.lat is None or msg.h is None:
@@ -454,7 +488,34 @@ class GcpStore:
             center[0] if center else None, center[1] if center else None, msg.deployment_id, source,
         )
 
+    @staticmethod
+    def _partial_observation(
+        msg: DecodeResult, decode_id: int, digest: str, source: str, report: IngestReport
+    ) -> tuple | None:
+        """A partial reading's row: unread symbols stored as 0 with confidence 0 (no reading), no position."""
+        symbols, confidence = msg.symbols or [], msg.symbol_confidence
+        where = f"{source}: {msg.vehicle} {msg.frame}: partial reading"
+        if len(symbols) != DEFAULT_CODE.n_symbols or any(s is not None and s not in (0, 1, 2, 3) for s in symbols):
+            report.reject(f"{where}: symbols must be {DEFAULT_CODE.n_symbols} values 0-3 or null; stored without a vote")
+            return None
+        if confidence is None or len(confidence) != len(symbols):
+            report.reject(f"{where}: needs one symbol confidence per symbol; stored without a vote")
+            return None
+        if all(s is None for s in symbols):
+            return None
+        report.counts["partial_readings"] += 1
+        center = msg.center_px
+        return (
+            msg.vehicle, msg.frame, msg.observer, decode_id, digest, msg.t, "".join("0" if s is None else str(s) for s in symbols),
+            pydantic_core.to_json([c if s is not None else 0.0 for s, c in zip(symbols, confidence, strict=True)]).decode(),
+            int(msg.accepted), _opt_bool(msg.check_ok), None, None, None,
+            center[0] if center else None, center[1] if center else None, msg.deployment_id, source,
+        )
+
     def _add_observation(self, msg: GcpObservation, source: str, report: IngestReport) -> None:
+        if msg.lon is None or msg.lat is None or msg.h is None:
+            report.reject(f"{source}: observation {msg.vehicle} {msg.frame}: no position")
+            return
         problem = _vote_problem(msg.sequence, msg.lon, msg.lat, msg.h)
         if problem:
             report.reject(f"{source}: observation {msg.vehicle} {msg.frame}: {problem}")
