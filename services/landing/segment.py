@@ -165,8 +165,9 @@ def segment_lab(lab: np.ndarray, profile: LandingProfile, table: np.ndarray, cas
     that lack paper around them (``admissible_colours``) before their moments are computed."""
     classes = _classify(lab, cast_table(table, cast))
     if cast != (0, 0):
-        # clipped pixels lost the cast with their clipped channels: overexposed white paper reads (0, 0), and
-        # taking the cast off it would move it onto a marker's disc (M's comes within 4 units of grey)
+        # clipped pixels lost the cast with their clipped channels (overexposed white paper reads (0, 0)) and
+        # are classed as they are: taking the cast off would move the paper onto a marker's disc (M's comes
+        # within 4 units of grey)
         clipped = lab[:, :, 0] >= PAPER_CLIPPED
         if clipped.any():
             ab = lab[clipped]
