@@ -386,13 +386,19 @@ class ClassicalSpotDetector:
         peaks = cv2.compare(contrast, cv2.dilate(contrast, np.ones((3, 3), np.uint8)), cv2.CMP_GE) & cv2.compare(
             contrast, threshold, cv2.CMP_GE
         )
-        # one peak per plateau of tied maxima (a clipped LED): drop a peak whose left or upper neighbour is one
-        peaks[1:, :] &= ~peaks[:-1, :]
-        peaks[:, 1:] &= ~peaks[:, :-1]
         xy = _points(peaks)
         if len(xy) == 0:
             return []
+        # one peak per plateau of tied maxima (a clipped LED): a peak whose upper neighbour is one goes, then one
+        # whose left neighbour is still one (looked up at the few peaks, not over the image)
         ix = xy.astype(int)
+        px, py = ix[:, 0], ix[:, 1]
+        below_peak = (py > 0) & (peaks[np.maximum(py - 1, 0), px] > 0)
+        left = (px > 0) & (peaks[py, np.maximum(px - 1, 0)] > 0) & ~((px > 0) & (py > 0) & (peaks[np.maximum(py - 1, 0), np.maximum(px - 1, 0)] > 0))
+        single = ~below_peak & ~left
+        xy, ix = xy[single], ix[single]
+        if len(xy) == 0:
+            return []
         strength = contrast[ix[:, 1], ix[:, 0]].astype(float)
         ranked = np.sort(strength)[::-1]
         ref = float(ranked[min(len(ranked), scale.expected_spots or 19) - 1])
@@ -451,11 +457,13 @@ class ClassicalSpotDetector:
         cfg = self.config
         spacing = self._spacing(scale)
         k_bg = _odd(min(max(cfg.background_spacings * spacing + 4, 7), 31))
-        background = cv2.morphologyEx(crop_bgr, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_RECT, (k_bg, k_bg)))
+        kernel = cv2.getStructuringElement(cv2.MORPH_RECT, (k_bg, k_bg))
         value, chroma = brightness_and_chroma(crop_bgr)
-        # a coloured LED on white ground barely exceeds it in any channel, but it is far more colourful
-        chroma_background = cv2.morphologyEx(chroma, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_RECT, (k_bg, k_bg)))
-        contrast = cv2.max(brightness(cv2.subtract(crop_bgr, background)), cv2.subtract(chroma, chroma_background))
+        # each channel above its opening (the top-hat), and a coloured LED on white ground, which barely exceeds
+        # it in any channel, by its colourfulness above the colourfulness's opening
+        contrast = cv2.max(
+            brightness(cv2.morphologyEx(crop_bgr, cv2.MORPH_TOPHAT, kernel)), cv2.morphologyEx(chroma, cv2.MORPH_TOPHAT, kernel)
+        )
         sigma = min(max(0.18 * spacing, 0.6), 1.5)
         smooth = cv2.GaussianBlur(contrast.astype(np.float32), (0, 0), sigma)
         nb = _odd(max(3.0, cfg.nms_spacings * spacing))
