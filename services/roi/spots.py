@@ -523,17 +523,16 @@ class ClassicalSpotDetector:
         corner = seed_xy[competing].astype(int)
         gx = np.broadcast_to((corner[:, 0, None] + offsets)[:, None, :], (len(competing), len(offsets), len(offsets)))
         gy = np.broadcast_to((corner[:, 1, None] + offsets)[:, :, None], gx.shape)
-        d2 = ((gx - seed_xy[competing, 0, None, None]) ** 2 + (gy - seed_xy[competing, 1, None, None]) ** 2).astype(np.float32)
-        score = log_peak[competing, None, None] - d2 / np.float32(2 * spot_sigma**2)
         inside = (gx >= 0) & (gx < w) & (gy >= 0) & (gy < h)
         # a pixel dimmer than every kept seed's mask floor is in no mask, whichever seed owns it: most of
-        # each patch is background, left out before the sort
+        # each patch is background, left out before the distances and the sort
         floor = np.maximum(cfg.rel_mask * seed_peak, low).astype(np.float32)
         flat = gy * w + gx
         inside &= smooth.take(flat, mode="clip") >= floor[peaks.keep].min()  # (clipped: outside entries are dropped anyway)
         pixel = flat[inside]
         owner = np.broadcast_to(competing[:, None, None], gx.shape)[inside]
-        d2, score = d2[inside], score[inside]
+        d2 = ((gx[inside] - seed_xy[owner, 0]) ** 2 + (gy[inside] - seed_xy[owner, 1]) ** 2).astype(np.float32)
+        score = log_peak[owner] - d2 / np.float32(2 * spot_sigma**2)
         # sorted by pixel, then by falling score (the score scaled into [0, 1) is subtracted from the pixel index)
         span = float(score.max() - score.min()) if len(score) else 0.0
         order = np.argsort(pixel + 0.999 * (score.max() - score) / max(span, 1e-6)) if len(score) else np.zeros(0, int)
@@ -919,7 +918,12 @@ class ClassicalSpotDetector:
         if len(seed_ix) == 0:
             return np.zeros(0, bool)
         clipped = cv2.compare(value, level, cv2.CMP_GE)
-        # the bulk: clipped pixels farther than the widest LED image from any unclipped one
+        # the bulk: clipped pixels farther than the widest LED image from any unclipped one. The distance is at
+        # most the one along the row, so a bulk pixel sits in a clipped run of 2 floor(max_extent) + 1 pixels:
+        # without such a run (an erosion along rows, far cheaper than the transform) there is none
+        run = cv2.getStructuringElement(cv2.MORPH_RECT, (2 * int(max_extent) + 1, 1))
+        if not cv2.erode(clipped, run).any():
+            return np.zeros(len(seed_ix), bool)
         bulk = cv2.compare(cv2.distanceTransform(clipped, cv2.DIST_L2, 5), max_extent, cv2.CMP_GT)
         if not bulk.any():
             return np.zeros(len(seed_ix), bool)
