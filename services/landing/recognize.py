@@ -238,7 +238,12 @@ def hypothesis_groups(ident: Identification, regions: list[Region], design_img: 
                       design_area: np.ndarray, unit: float) -> list[dict[int, int]]:
     """Groups seeded from pairs of candidates of two markers: the similarity taking the two markers'
     design centroids onto the pair predicts where the others lie and how large they are, and each marker
-    takes its nearest candidate that fits. Only groups of four or more markers are kept.
+    takes its nearest candidate that fits. Only groups of three or more markers are kept.
+
+    A steep view foreshortens the sheet along its tilt (by half at 60 deg), which a similarity cannot
+    predict: each pair also seeds a loose group (STEEP_* tolerances) whose least-squares affine view then
+    predicts every marker again, tightly (AFFINE_TOLERANCE); that refined group is kept too when it has four
+    markers or more.
 
     This extends EDSGA for frames where colour clutter gives most markers a better-D stray region than
     the real one, so that G_B shares too few members with the platform for EDSGA to recover it. A region
@@ -248,6 +253,21 @@ def hypothesis_groups(ident: Identification, regions: list[Region], design_img: 
     areas = np.array([r.area for r in regions]) if regions else np.zeros(0)
     any_label = [ident.any_label(r) for r in range(6)]
     cand = [np.array(c, int) for c in any_label]
+
+    def fill(group: dict[int, int], predicted: np.ndarray, tolerance_px: float, area_lo: np.ndarray,
+             area_hi: np.ndarray) -> dict[int, int]:
+        for r in range(6):
+            if r in group or not len(cand[r]):
+                continue
+            c = cand[r]
+            dist = np.hypot(*(cents[c] - predicted[r]).T)
+            fits = (dist <= tolerance_px) & (areas[c] >= area_lo[r]) & (areas[c] <= area_hi[r])
+            if fits.any():
+                k = int(c[np.flatnonzero(fits)[np.argmin(dist[fits])]])
+                if k not in group.values():
+                    group[r] = k
+        return group
+
     groups = []
     for r1, r2 in ANCHOR_PAIRS:
         c1, c2 = any_label[r1][:ANCHOR_CANDIDATES], any_label[r2][:ANCHOR_CANDIDATES]
@@ -262,26 +282,43 @@ def hypothesis_groups(ident: Identification, regions: list[Region], design_img: 
                 if scale <= 0:
                     continue
                 lo, hi = AREA_RANGE
-                if not (lo * scale**2 * design_area[r1] <= areas[i] <= hi * scale**2 * design_area[r1]
-                        and lo * scale**2 * design_area[r2] <= areas[j] <= hi * scale**2 * design_area[r2]):
+                steep_hi = STEEP_AREA_RANGE[1]
+                if not (lo * scale**2 * design_area[r1] <= areas[i] <= steep_hi * scale**2 * design_area[r1]
+                        and lo * scale**2 * design_area[r2] <= areas[j] <= steep_hi * scale**2 * design_area[r2]):
                     continue
                 ang = np.arctan2(i_vec[1], i_vec[0]) - np.arctan2(d_vec[1], d_vec[0])
                 rot = scale * np.array([[np.cos(ang), -np.sin(ang)], [np.sin(ang), np.cos(ang)]])
                 predicted = (design_img - design_img[r1]) @ rot.T + cents[i]
-                group = {r1: i, r2: j}
-                for r in range(6):
-                    if r in group or not len(cand[r]):
-                        continue
-                    dist = np.hypot(*(cents[cand[r]] - predicted[r]).T)
-                    fits = (dist <= PREDICTION_TOLERANCE * unit * scale) & (areas[cand[r]] >= lo * scale**2 * design_area[r]) \
-                        & (areas[cand[r]] <= hi * scale**2 * design_area[r])
-                    if fits.any():
-                        k = int(cand[r][np.flatnonzero(fits)[np.argmin(dist[fits])]])
-                        if k not in group.values():
-                            group[r] = k
-                if len(group) >= MIN_HYPOTHESIS_MARKERS:
-                    groups.append(group)
+                expected = scale**2 * design_area
+                if areas[i] <= hi * expected[r1] and areas[j] <= hi * expected[r2]:
+                    group = fill({r1: i, r2: j}, predicted, PREDICTION_TOLERANCE * unit * scale, lo * expected, hi * expected)
+                    if len(group) >= MIN_HYPOTHESIS_MARKERS:
+                        groups.append(group)
+                loose = fill({r1: i, r2: j}, predicted, STEEP_TOLERANCE * unit * scale,
+                             STEEP_AREA_RANGE[0] * expected, STEEP_AREA_RANGE[1] * expected)
+                if len(loose) < MIN_HYPOTHESIS_MARKERS:
+                    continue
+                pos = np.full((6, 2), np.nan)
+                for r, k in loose.items():
+                    pos[r] = cents[k]
+                view = affine_view(pos, design_img)
+                if view is None:
+                    continue
+                lin, shift = view
+                det = float(np.linalg.det(lin))
+                refined = fill({}, design_img @ lin.T + shift, AFFINE_TOLERANCE * unit * np.sqrt(det),
+                               AREA_SCALE_RANGE[0] * det * design_area, STEEP_AREA_RANGE[1] * det * design_area)
+                if len(refined) > MIN_HYPOTHESIS_MARKERS:  # three markers fit any affine view exactly
+                    groups.append(refined)
     return groups
+
+
+STEEP_TOLERANCE = 1.0
+STEEP_AREA_RANGE = (0.1, 8.0)
+"""The loose group of a steep view: candidates within a platform unit of the similarity's prediction, areas
+within these factors of its scale's (a similarity from a foreshortened pair underestimates the scale)."""
+AFFINE_TOLERANCE = 0.3
+"""Platform units (at the affine view's mean scale) within which a refined group's markers lie."""
 
 
 @dataclass
