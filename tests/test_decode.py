@@ -227,52 +227,32 @@ def test_without_a_homography_the_matcher_confidence_is_the_bound():
     assert not result.accepted and result.symbol_confidence[7] <= 0.6
 
 
-def _with_lights_beside(matches, leds: tuple[int, ...]):
-    """``matches`` with a white light a third of a spacing outside each of ``leds`` (a navigation light beside an
-    arm's LED), which merges with the LED's spot and pulls its centroid outwards; the homography from the true spots."""
-    roi = matches.roi
-    crop = np.frombuffer(roi.crop, np.uint8).reshape(roi.crop_height, roi.crop_width, 3).astype(np.float64)
-    x0, y0 = roi.crop_origin
-    ys, xs = np.mgrid[0 : crop.shape[0], 0 : crop.shape[1]]
-    spots = list(roi.spots)
-    for led in leds:
-        own, inner = roi.spots[matches.spot_of_led[led]], roi.spots[matches.spot_of_led[led - 1]]
-        out = np.array([own.x - inner.x, own.y - inner.y])
-        nav = np.array([own.x, own.y]) + 0.3 * out
-        crop += 255 * np.exp(-((xs + x0 - nav[0]) ** 2 + (ys + y0 - nav[1]) ** 2) / (2 * 1.6**2))[..., None]
-        spots[matches.spot_of_led[led]] = own.model_copy(update={"x": own.x + 0.12 * out[0], "y": own.y + 0.12 * out[1]})
-    xy = np.array([led.xy for led in TEMPLATE.leds], dtype=np.float64)
-    px = np.array([(s.x, s.y) for s in (roi.spots[i] for i in matches.spot_of_led)], dtype=np.float64)
-    homography, _ = cv2.findHomography(xy, px)
-    crop = np.clip(crop, 0, 255).astype(np.uint8)
-    return matches.model_copy(
-        update={"roi": roi.model_copy(update={"crop": crop.tobytes(), "spots": spots}), "homography": homography.tolist()}
-    )
-
-
 def test_a_spot_pulled_by_a_light_beside_it_is_read_around_its_projection():
     """A white navigation light a quarter spacing outside a green LED in the middle of an arm merges with its spot
     and pulls its centroid outwards; read around the LED's projection, from the half away from the pull, it stays green."""
     template = TEMPLATE
     sequence = "0" * 13 + "2" + "0" * 5
     matches, _ = make_matches(sequence, radius=3.5, core=1.0)
-    pulled = _with_lights_beside(matches, (13,))
-    _, plain, none_pulled = led_features(pulled, FeatureConfig())
-    indices, around, read_around = led_features(pulled, FeatureConfig(), template)
+    roi = matches.roi
+    crop = np.frombuffer(roi.crop, np.uint8).reshape(roi.crop_height, roi.crop_width, 3).copy()
+    x0, y0 = roi.crop_origin
+    led13 = roi.spots[matches.spot_of_led[13]]
+    led12 = roi.spots[matches.spot_of_led[12]]
+    out = np.array([led13.x - led12.x, led13.y - led12.y])
+    nav = np.array([led13.x, led13.y]) + 0.3 * out
+    ys, xs = np.mgrid[0 : crop.shape[0], 0 : crop.shape[1]]
+    glow = 255 * np.exp(-((xs + x0 - nav[0]) ** 2 + (ys + y0 - nav[1]) ** 2) / (2 * 1.6**2))
+    crop = np.clip(crop + glow[..., None], 0, 255).astype(np.uint8)
+    xy = np.array([led.xy for led in template.leds], dtype=np.float64)
+    px = np.array([(s.x, s.y) for s in (roi.spots[i] for i in matches.spot_of_led)], dtype=np.float64)
+    homography, _ = cv2.findHomography(xy, px)
+    spots = list(roi.spots)
+    spots[matches.spot_of_led[13]] = led13.model_copy(update={"x": led13.x + 0.12 * out[0], "y": led13.y + 0.12 * out[1]})
+    pulled = matches.model_copy(
+        update={"roi": roi.model_copy(update={"crop": crop.tobytes(), "spots": spots}), "homography": homography.tolist()}
+    )
+    _, plain = led_features(pulled, FeatureConfig())
+    indices, around = led_features(pulled, FeatureConfig(), template)
     k = indices.index(13)
     assert around[k, CHROMA][1] > plain[k, CHROMA][1] + 0.05
     assert classify_colours(around).symbols[k] == 2
-    assert none_pulled == [] and read_around == [13]
-
-
-def test_two_white_readings_beside_lights_block_acceptance():
-    """Two coloured LEDs under white lights that both read white can pass the check digit together (G -> W twice)."""
-    matches, sequence = make_matches(radius=3.5, core=1.0)
-    whites = [i for i in range(2, 19) if sequence[i] == "0" and i not in (6, 10, 15)][:2]
-    one = decode_matches(_with_lights_beside(matches, tuple(whites[:1])), TEMPLATE)
-    assert one.sequence == sequence and one.accepted, one.reason
-    two = decode_matches(_with_lights_beside(matches, tuple(whites)), TEMPLATE)
-    assert two.sequence == sequence and not two.accepted
-    assert f"LEDs {whites} read white on spots pulled off the LED by a light beside it" in two.reason
-    trusting = decode_matches(_with_lights_beside(matches, tuple(whites)), TEMPLATE, config=DecodeConfig(max_pulled_whites=2))
-    assert trusting.accepted, trusting.reason

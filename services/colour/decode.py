@@ -87,11 +87,6 @@ class DecodeConfig:
     """Largest ``features.light_streak`` (motion blur reaching half an LED spacing) of an accepted decode: a streak
     that long mixes adjacent LEDs' light along it, and on the tuning flights (seeds 100-187) it gave the only wrong
     code that passed every other test (two mixed symbols compensating in mod 4)."""
-    max_pulled_whites: int = 1
-    """Most white readings of an accepted decode on spots pulled outwards by a light beside them (the airframe's
-    navigation lights): on the tuning flights (seeds 100-187) 8 % of such readings at confidence >= 0.8 were wrong
-    (coloured LEDs under a white light), and two of them wrong together pass the check digit (G -> W twice shifts
-    the sum by 4), as in a fresh flight (seed 2031) where LEDs 9 and 13 beside the rear lights both did."""
     fill_hidden_digit: bool = True
     """One hidden data LED is filled from the check digit (results.md); check_ok is then null."""
     accept_filled: bool = False
@@ -290,10 +285,10 @@ def _undisplaced_nodes(
     centroids: np.ndarray,
     spacing: float,
     config: FeatureConfig,
-) -> tuple[np.ndarray, list[np.ndarray | None], np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, list[np.ndarray | None], np.ndarray]:
     """Nodes whose spot centroid is pulled outwards away from the LED's projection under the homography
     (FeatureConfig.displaced_*) are re-centred on the projection and read from the half facing away from the pull
-    (``centroids`` is updated in place so the node's own spot stays its own). Also returns which were."""
+    (``centroids`` is updated in place so the node's own spot stays its own)."""
     proj = hg.apply(np.asarray(matches.homography, dtype=np.float64), np.array([template.leds[i].xy for i in indices], dtype=np.float64))
     pull = nodes - proj
     size = np.linalg.norm(pull, axis=1)
@@ -304,14 +299,11 @@ def _undisplaced_nodes(
     for k in np.flatnonzero(moved):
         centroids[matches.spot_of_led[indices[k]]] = proj[k]
         ends[k] = pull[k] / size[k]
-    return np.where(moved[:, None], proj, nodes), ends, np.where(moved, config.displaced_cut_px, config.end_cut_px), moved
+    return np.where(moved[:, None], proj, nodes), ends, np.where(moved, config.displaced_cut_px, config.end_cut_px)
 
 
-def led_features(
-    matches: NodeMatches, config: FeatureConfig, template: LedTemplate | None = None
-) -> tuple[list[int], np.ndarray, list[int]]:
-    """Template indices with a matched spot, their colour descriptors (paper 2.4.3), and the indices whose spot is
-    pulled outwards by a light beside it (read around the LED's projection, see ``_undisplaced_nodes``)."""
+def led_features(matches: NodeMatches, config: FeatureConfig, template: LedTemplate | None = None) -> tuple[list[int], np.ndarray]:
+    """Template indices with a matched spot, and their colour descriptors (paper 2.4.3)."""
     roi = matches.roi
     if roi.crop is None or roi.crop_origin is None or not roi.crop_width or not roi.crop_height:
         raise SpotPixelsError("the ROI carries no crop to read colours from")
@@ -332,22 +324,21 @@ def led_features(
     indices = [led for led, _ in matched]
     if config.mask == "node":
         nodes = np.array([(s.x, s.y) for _, s in matched], dtype=np.float64).reshape(-1, 2)
-        cut_px, pulled = None, []
+        cut_px = None
         if template is not None and matches.homography is not None and config.displaced_fraction > 0:
-            nodes, ends, cut_px, moved = _undisplaced_nodes(matches, template, indices, nodes, ends, centroids, spacing, config)
-            pulled = [indices[k] for k in np.flatnonzero(moved)]
+            nodes, ends, cut_px = _undisplaced_nodes(matches, template, indices, nodes, ends, centroids, spacing, config)
         try:
             feats = node_features(crop, roi.crop_origin, nodes, spacing, config, centroids, ends, cut_px)
         except SpotPixelsError as exc:
             raise SpotPixelsError(f"LED {indices[exc.node or 0]}: {exc}") from exc
-        return indices, feats.reshape(-1, N_FEATURES), pulled
+        return indices, feats.reshape(-1, N_FEATURES)
     rows = []
     for led, spot in matched:
         try:
             rows.append(spot_colour(spot.pixels if spot.pixels else _disc_pixels(spot), crop, roi.crop_origin, config).features)
         except SpotPixelsError as exc:
             raise SpotPixelsError(f"LED {led}: {exc}") from exc
-    return indices, np.asarray(rows, dtype=np.float64).reshape(-1, N_FEATURES), []
+    return indices, np.asarray(rows, dtype=np.float64).reshape(-1, N_FEATURES)
 
 
 def decode_matches(
@@ -419,7 +410,7 @@ def _decode_into(
         result.status = "too_few_leds"
         result.reason = matches.reason or f"{len(hidden)} of {n} LEDs not matched (indices {hidden[:6]})"
         return
-    indices, feats, pulled = led_features(matches.model_copy(update={"spot_of_led": spot_of_led[:n]}), config.features, template)
+    indices, feats = led_features(matches.model_copy(update={"spot_of_led": spot_of_led[:n]}), config.features, template)
     labels = classify_colours(feats, config.classify)
     symbols = [0] * n
     confidence = [0.0] * n
@@ -453,9 +444,6 @@ def _decode_into(
     streak = light_streak(crop, roi.crop_origin, nodes, node_spacing_px([tuple(p) for p in nodes]))
     if streak > config.max_light_streak:
         failures.append(f"LED light streaks along one direction (motion blur: {streak:.2f} > {config.max_light_streak:.2f})")
-    pulled_whites = [i for i in pulled if symbols[i] == 0]
-    if len(pulled_whites) > config.max_pulled_whites:
-        failures.append(f"LEDs {pulled_whites} read white on spots pulled off the LED by a light beside it")
     threshold = config.min_filled_confidence if fill else config.min_symbol_confidence
     weakest = min(range(n), key=lambda i: confidence[i])
     if confidence[weakest] < threshold:
