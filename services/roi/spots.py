@@ -179,6 +179,14 @@ class _Buffers(threading.local):
             array = self.arrays[name] = np.empty(size, dtype)
         return array[:size].reshape(shape)
 
+    def zeroed(self, name: str, shape: tuple[int, ...], dtype: type) -> np.ndarray:
+        """An all-zero array of that shape; the caller sets back to zero whatever it writes into it."""
+        size = math.prod(shape)
+        array = self.arrays.get(name)
+        if array is None or array.size < size or array.dtype != dtype:
+            array = self.arrays[name] = np.zeros(size, dtype)
+        return array[:size].reshape(shape)
+
 
 _BUFFERS = _Buffers()
 
@@ -341,11 +349,12 @@ class ClassicalSpotDetector:
             x0, y0 = max(0, int(cx) - half), max(0, int(cy) - half)
             x1, y1 = min(w, int(cx) + half + 1), min(h, int(cy) + half + 1)
             spots = self._detect_full(crop_bgr[y0:y1, x0:x1], scale)
+            shift = np.array([x0, y0], np.int32)
             for spot in spots:
                 spot.x += x0
                 spot.y += y0
                 spot.bbox = (spot.bbox[0] + x0, spot.bbox[1] + y0, spot.bbox[2] + x0, spot.bbox[3] + y0)
-                spot.pixels = spot.pixels + np.array([x0, y0], np.int32)
+                spot.pixels = spot.pixels + shift
             # LED-like spots (the window's spots are already trimmed to the array's disc), as many as the
             # template has LEDs: clipped ones count fully, others by half (LEDs mostly clip, ground texture
             # mostly does not); extra spots (nav lights, a glint) cost a little, a window full of texture more
@@ -410,10 +419,12 @@ class ClassicalSpotDetector:
         # each peak's weighted count of peaks within a square of the array's reach, from an integral image
         reach = radius + spacing
         half = int(math.ceil(reach))
-        grid = _BUFFERS.get("peak weights", (h, w), np.float64)
-        grid.fill(0.0)
-        grid[ix[:, 1], ix[:, 0]] = weight  # one peak per pixel
-        total = cv2.integral(grid, sum=_BUFFERS.get("peak weights integral", (h + 1, w + 1), np.float64), sdepth=cv2.CV_64F)
+        grid = _BUFFERS.zeroed("peak weights", (h, w), np.float64)
+        try:
+            grid[ix[:, 1], ix[:, 0]] = weight  # one peak per pixel
+            total = cv2.integral(grid, sum=_BUFFERS.get("peak weights integral", (h + 1, w + 1), np.float64), sdepth=cv2.CV_64F)
+        finally:
+            grid[ix[:, 1], ix[:, 0]] = 0.0
         lo_x, hi_x = np.maximum(ix[:, 0] - half, 0), np.minimum(ix[:, 0] + half + 1, w)
         lo_y, hi_y = np.maximum(ix[:, 1] - half, 0), np.minimum(ix[:, 1] + half + 1, h)
         density = total[hi_y, hi_x] - total[lo_y, hi_x] - total[hi_y, lo_x] + total[lo_y, lo_x]
@@ -939,8 +950,8 @@ class ClassicalSpotDetector:
             return np.zeros((0, 2))
         smooth = cv2.GaussianBlur(chroma.astype(np.float32), (0, 0), sigma)
         local_max = cv2.dilate(smooth, cv2.getStructuringElement(cv2.MORPH_RECT, (nb, nb)))
-        peaks = (smooth >= local_max) & (smooth >= self.config.min_chroma) & (contrast_smooth >= threshold)
-        xy = _points(peaks.astype(np.uint8))
+        peaks = cv2.compare(smooth, local_max, cv2.CMP_GE) & cv2.compare(smooth, self.config.min_chroma, cv2.CMP_GE)
+        xy = _points(peaks & _at_least(contrast_smooth, threshold))
         if len(xy) == 0:
             return np.zeros((0, 2))
         if len(seed_xy):
@@ -963,6 +974,15 @@ class ClassicalSpotDetector:
         root = np.sqrt(np.maximum(0.25 * (dxx - dyy) ** 2 + dxy**2, 0.0))
         strong, weak = half_trace - root, half_trace + root
         return (strong < 0) & (weak <= self.config.min_blob_ratio * strong)
+
+def _at_least(image: np.ndarray, threshold: float) -> np.ndarray:
+    """``image >= threshold`` of a float32 image as an OpenCV mask, the comparison exact as numpy's: OpenCV rounds
+    the threshold to single precision, so it is given the smallest float32 not below it."""
+    level = np.float32(threshold)
+    if level < threshold:
+        level = np.nextafter(level, np.float32(np.inf))
+    return cv2.compare(image, float(level), cv2.CMP_GE)
+
 
 def _median_rows(xy: np.ndarray) -> np.ndarray:
     """``np.median(xy, axis=0)`` of a non-empty array, the same values without its overhead (a few dozen points)."""
