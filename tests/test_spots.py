@@ -211,3 +211,42 @@ def test_the_template_fit_drops_a_nav_light_past_an_arm_and_recovers_a_dim_led()
     assert nearest(no_fit, nav)[1] < 0.5 and nearest(no_fit, dim)[1] > 3
     count, to_dim = nearest(RoiConfig(), dim)
     assert count == 19 and to_dim < 0.5 and nearest(RoiConfig(), nav)[1] > 3
+
+
+def test_speed_shortcuts_agree_with_the_plain_computations() -> None:
+    """The detector's shortcuts (rival LEDs only, a row-run test before the distance transform, a float32
+    threshold for OpenCV's comparison, reused pooling buffers) give what the plain computations give."""
+    import cv2
+
+    from services.roi.spots import _at_least
+
+    rng = np.random.default_rng(7)
+    for trial in range(300):
+        # nearest fitted LED per pixel, ties included (integer LED positions)
+        fitted = rng.integers(0, 40, (rng.integers(2, 20), 2)).astype(float) + (rng.random((1, 2)) * 0.5 if trial % 2 else 0.0)
+        boxes, pixels, own = [], [], []
+        for _ in range(rng.integers(1, 6)):
+            x0, y0 = rng.integers(0, 35, 2)
+            pts = np.array([(x, y) for x in range(x0, x0 + rng.integers(1, 8)) for y in range(y0, y0 + rng.integers(1, 8))], np.int32)
+            pixels.append(pts)
+            boxes.append((pts[:, 0].min(), pts[:, 1].min(), pts[:, 0].max() + 1, pts[:, 1].max() + 1))
+            own.append(rng.integers(0, len(fitted)))
+        sizes, own_leds, flat = np.array([len(p) for p in pixels]), np.array(own), np.concatenate(pixels)
+        dx, dy = flat[:, 0, None] - fitted[:, 0], flat[:, 1, None] - fitted[:, 1]
+        plain = (dx * dx + dy * dy).argmin(axis=1) == np.repeat(own_leds, sizes)
+        assert np.array_equal(ClassicalSpotDetector._nearest_is_own(flat, sizes, np.array(boxes, float), own_leds, fitted), plain)
+        # a clipped bulk needs a long enough clipped run along a row
+        mask = (rng.random((40, 50)) < rng.choice([0.6, 0.95, 0.99])).astype(np.uint8) * 255
+        reach = float(rng.uniform(1, 10))
+        if (cv2.distanceTransform(mask, cv2.DIST_L2, 5) > reach).any():
+            assert cv2.erode(mask, cv2.getStructuringElement(cv2.MORPH_RECT, (2 * int(reach) + 1, 1))).any()
+        # OpenCV's comparison as exact as numpy's
+        image = (rng.random((20, 20)) * 50).astype(np.float32)
+        threshold = float(image.ravel()[rng.integers(0, 400)]) + float(rng.choice([0.0, 1e-7, -1e-7, 3e-6]))
+        assert np.array_equal(_at_least(image, threshold) > 0, image >= threshold)
+    # max pooling into reused buffers: a smaller image after a larger one
+    for size in ((61, 77), (30, 41)):
+        img = rng.integers(0, 255, (*size, 3), dtype=np.uint8)
+        h, w = size[0] // 3 * 3, size[1] // 3 * 3
+        expected = img[:h, :w].reshape(h // 3, 3, w // 3, 3, 3).max(axis=(1, 3))
+        assert np.array_equal(max_pool(img, 3), expected)
