@@ -449,10 +449,13 @@ class ClassicalSpotDetector:
             near = np.flatnonzero(d2 <= (2 * reach) ** 2)
             taken[near] = True
             local, local_weight = xy[near], weight[near]
-            centre = xy[i]
+            weighted = local * local_weight[:, None]
+            centre, previous = xy[i], None
             for _ in range(3):
                 members = ((local - centre) ** 2).sum(axis=1) <= reach**2
-                centre = (local[members] * local_weight[members, None]).sum(axis=0) / local_weight[members].sum()
+                if previous is not None and np.array_equal(members, previous):
+                    break  # the same members give the same centre: converged
+                centre, previous = weighted[members].sum(axis=0) / local_weight[members].sum(), members
             cx, cy = (centre + 0.5) * factor
             cost = 0.5 * ((cx - px) / sx) ** 2 + 0.5 * ((cy - py) / sy) ** 2
             centres.append(((float(cx), float(cy)), float(cost), float(peak_score[i])))
@@ -626,7 +629,7 @@ class ClassicalSpotDetector:
         centre = self._array_centre(xy, gate)
         if centre is None:
             return spots
-        distance = np.linalg.norm(xy - centre, axis=1)
+        distance = _distances(xy, centre[None])[:, 0]
         keep = distance <= gate
         if scale.hub_radius_px:
             keep &= distance >= cfg.hub_fraction * scale.hub_radius_px
@@ -641,7 +644,7 @@ class ClassicalSpotDetector:
         """The mean of the spots within ``gate`` of their median, twice (the template's arms balance about the centre)."""
         centre = _median_rows(xy)
         for _ in range(2):
-            members = np.linalg.norm(xy - centre, axis=1) <= gate
+            members = _distances(xy, centre[None])[:, 0] <= gate
             if not members.any():
                 return None
             centre = xy[members].mean(axis=0)
@@ -1049,7 +1052,7 @@ def gate_to_array(spots: list[Spot], radius_px: float) -> list[Spot]:
     best = int(np.argmax(counts))
     members = d[best] <= radius_px
     centre = _median_rows(xy[members])
-    keep = np.linalg.norm(xy - centre, axis=1) <= radius_px
+    keep = _distances(xy, centre[None])[:, 0] <= radius_px
     return [s for s, k in zip(spots, keep, strict=True) if k]
 
 
