@@ -96,21 +96,27 @@ class MaskSegmenter(Protocol):
     def segment(self, crop_bgr: np.ndarray, scale: SpotScale) -> np.ndarray: ...
 
 
+def _planes(image: np.ndarray) -> tuple[np.ndarray, ...]:
+    """The colour planes, written into reused buffers (fresh ones cost ~10x the split in page faults)."""
+    return tuple(cv2.split(image, [_BUFFERS.get(f"plane {i}", image.shape[:2], image.dtype) for i in range(image.shape[2])]))
+
+
 def brightness(crop_bgr: np.ndarray) -> np.ndarray:
     """Per-pixel max over the colour channels (the V of HSV), uint8."""
     if crop_bgr.ndim == 2:
         return crop_bgr
-    b, g, r = cv2.split(crop_bgr)
-    return cv2.max(cv2.max(b, g), r)
+    b, g, r = _planes(crop_bgr)
+    return cv2.max(cv2.max(b, g, dst=_BUFFERS.get("plane max", b.shape, b.dtype)), r)
 
 
 def brightness_and_chroma(crop_bgr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per-pixel max over the colour channels and the colourfulness (max - min channel), uint8."""
     if crop_bgr.ndim == 2:
         return crop_bgr, np.zeros_like(crop_bgr)
-    b, g, r = cv2.split(crop_bgr)
-    value = cv2.max(cv2.max(b, g), r)
-    return value, cv2.subtract(value, cv2.min(cv2.min(b, g), r))
+    b, g, r = _planes(crop_bgr)
+    value = cv2.max(cv2.max(b, g, dst=_BUFFERS.get("plane max", b.shape, b.dtype)), r)
+    low = cv2.min(cv2.min(b, g, dst=_BUFFERS.get("plane min", b.shape, b.dtype)), r, dst=_BUFFERS.get("plane min", b.shape, b.dtype))
+    return value, cv2.subtract(value, low)
 
 
 def spots_from_labels(labels: np.ndarray, value: np.ndarray, weight: np.ndarray | None = None, floor: np.ndarray | None = None) -> list[Spot]:
@@ -212,7 +218,8 @@ def max_pool(image: np.ndarray, factor: int) -> np.ndarray:
 def _noise_threshold(contrast: np.ndarray, k: float) -> float:
     """Median plus ``k`` robust sigmas (MAD) of a uint8 contrast image, from a sample of about 10,000 pixels."""
     step = max(1, int(math.sqrt(contrast.size / 10_000)))
-    hist = np.bincount(contrast[::step, ::step].ravel(), minlength=256)
+    # OpenCV's histogram (float32 counts, exact below 2**24) is ~2x numpy's bincount of a uint8 image
+    hist = cv2.calcHist([contrast[::step, ::step]], [0], None, [256], [0, 256]).ravel().astype(np.int64)
     half = 0.5 * hist.sum()
     med = int(np.searchsorted(np.cumsum(hist), half))
     # the histogram of |x - med|: fold the levels below the median onto those above
