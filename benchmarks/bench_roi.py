@@ -7,6 +7,13 @@ IMREAD_REDUCED_COLOR_* for comparison, which the detector cannot use since LEDs 
 pixels wide; and only the ROI's region, as the chain decodes it), then ``extract_roi`` runs on the decoded array (``image=``) ``--repeats`` times.
 Reported: medians of wall time and of thread CPU time (fairer on a loaded machine), by range bin,
 with the ROI size in megapixels. One core: the process is pinned to CPU 0 where the OS allows.
+
+    .venv/bin/python -m benchmarks roi -- --dataset DIR --against TREE [--repeats 3]
+
+times this tree's ``extract_roi`` and TREE's (another checkout, e.g. a ``git worktree`` of an older commit)
+side by side: two worker processes on CPU 0, frame by frame, alternating which goes first, each decoding the
+frame itself (untimed); per frame the median thread CPU time of the repeats. Before/after from one run on
+one machine state, with the load average at the start and the end.
 """
 
 from __future__ import annotations
@@ -15,6 +22,8 @@ import argparse
 import os
 import platform
 import statistics
+import subprocess
+import sys
 import time
 from collections import defaultdict
 from pathlib import Path
@@ -37,16 +46,90 @@ def _timed(fn, *args, **kwargs) -> tuple[float, float, object]:
     return (time.perf_counter() - w0) * 1e3, (time.thread_time() - c0) * 1e3, out
 
 
+_SIDE_WORKER = """
+import os, statistics, sys, time
+import cv2, numpy as np
+if hasattr(os, "sched_setaffinity"):
+    os.sched_setaffinity(0, {0})
+cv2.setNumThreads(1)
+from lmuav.datasets import FlightDataset
+from schemas.led_template import load_template
+from services.frames.sources import DatasetFrameSource
+from services.roi import RoiConfig, extract_roi, select_prior
+from services.roi.prior import telemetry_from_record
+dataset = FlightDataset.load(sys.argv[1])
+template = load_template(dataset.manifest.led_template)
+config = RoiConfig()
+frames = {item.name: item.frame for item in DatasetFrameSource(dataset.root) if item.frame is not None}
+for line in sys.stdin:
+    name, vehicle, repeats = line.split()
+    frame = frames[name]
+    image = cv2.imdecode(np.frombuffer(frame.image, np.uint8), cv2.IMREAD_COLOR)
+    prior = telemetry_from_record(select_prior(dataset.telemetry, frame.t, vehicle, config.max_gap_s).record)
+    cpu = []
+    for _ in range(int(repeats)):
+        start = time.thread_time()
+        extract_roi(frame, prior, template, image=image, config=config)
+        cpu.append((time.thread_time() - start) * 1e3)
+    print(statistics.median(cpu), flush=True)
+"""
+
+
+def side_by_side(dataset: FlightDataset, tree: Path, repeats: int, limit: int | None) -> None:
+    """This tree's extract_roi against ``tree``'s on the same frames, alternating, in two worker processes."""
+    trees = {"this tree": Path(__file__).resolve().parents[1], f"against {tree}": tree}
+    workers = {
+        label: subprocess.Popen([sys.executable, "-c", _SIDE_WORKER, str(dataset.root)], cwd=root, text=True,
+                                env={**os.environ, "PYTHONPATH": str(root)}, stdin=subprocess.PIPE, stdout=subprocess.PIPE)
+        for label, root in trees.items()
+    }
+    config = RoiConfig()
+    jobs = [
+        (t.frame, t.vehicle, range_bin(t.range_m)) for t in dataset.truth or []
+        if t.in_view and select_prior(dataset.telemetry, _frame_time(dataset, t.frame), t.vehicle, config.max_gap_s).record is not None
+    ][:limit]
+    start_load = os.getloadavg()[0]
+    ms: dict[str, list[float]] = {label: [] for label in workers}
+    for k, (frame, vehicle, _bin) in enumerate(jobs):
+        for label in list(workers)[:: 1 if k % 2 == 0 else -1]:
+            worker = workers[label]
+            assert worker.stdin is not None and worker.stdout is not None
+            worker.stdin.write(f"{frame} {vehicle} {repeats}\n")
+            worker.stdin.flush()
+            ms[label].append(float(worker.stdout.readline()))
+    for worker in workers.values():
+        assert worker.stdin is not None
+        worker.stdin.close()
+        worker.wait()
+    this, other = ms.values()
+    print(f"ROI + spots side by side, {dataset.root}, {len(jobs)} frames x {repeats} repeats, thread CPU ms median per frame, "
+          f"one core; load {start_load:.1f} -> {os.getloadavg()[0]:.1f}; {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}")
+    print("| range | frames | " + " | ".join(workers) + " | ratio (median per frame) |")
+    print("| --- | --- | --- | --- | --- |")
+    for key in ["all"] + sorted({b for _f, _v, b in jobs}):
+        sel = [i for i, job in enumerate(jobs) if key == "all" or job[2] == key]
+        a, b = [this[i] for i in sel], [other[i] for i in sel]
+        print(f"| {key} | {len(sel)} | {statistics.median(a):.2f} | {statistics.median(b):.2f} | x{statistics.median(x / y for x, y in zip(a, b, strict=True)):.2f} |")
+
+
+def _frame_time(dataset: FlightDataset, name: str) -> float:
+    return next(f.t for f in dataset.frames if f.frame == name)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--dataset", type=Path, required=True)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--limit", type=int, default=None)
+    parser.add_argument("--against", type=Path, help="another checkout to time side by side with this one")
     args = parser.parse_args(argv)
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {0})
     cv2.setNumThreads(1)
     dataset = FlightDataset.load(args.dataset)
+    if args.against is not None:
+        side_by_side(dataset, args.against.resolve(), args.repeats, args.limit)
+        return 0
     template = load_template(dataset.manifest.led_template)
     truth = {(t.frame, t.vehicle): t for t in dataset.truth or [] if t.in_view}
     config = RoiConfig()
