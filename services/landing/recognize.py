@@ -192,6 +192,17 @@ def plausible_view(cents: np.ndarray, areas: np.ndarray, lightness: float, geome
     return view
 
 
+def _interchangeable(group: dict[int, int], regions: list[Region], profile: LandingProfile) -> bool:
+    """Whether two members of the group could as well be each other's marker (each region's colour admits
+    the other's marker: LE and REB, or M and a washed-out LEB or RE). Three markers are the method's half and
+    their affine view fits them exactly; with two of them interchangeable they hold only two colours' worth
+    of evidence, which clutter matches too often (beyond the method)."""
+    markers, members = list(group), list(group.values())
+    ab = np.array([(regions[i].mean_a, regions[i].mean_b) for i in members])
+    admits = admissible_colours(ab, np.array([regions[i].paper for i in members]), profile)[3]
+    return any(admits[p, markers[q]] and admits[q, markers[p]] for p, q in itertools.combinations(range(len(members)), 2))
+
+
 def score_group(group: dict[int, int], regions: list[Region], profile: LandingProfile,
                 geometry: Geometry | None = None) -> Score:
     """P(A) = tMR / tM (Eq. 5) with tM = 6, P(B) = mean of the area, distance and angle hit rates (Eq. 6).
@@ -208,7 +219,9 @@ def score_group(group: dict[int, int], regions: list[Region], profile: LandingPr
         areas[r] = regions[i].area
     p_b, satisfied, possible = _hit_rate(*relation_values(cents, areas), profile, profile.distance_threshold,
                                          profile.angle_threshold_deg)
-    if geometry is not None and len(group) >= 3:
+    if geometry is not None and len(group) == 3 and _interchangeable(group, regions, profile):
+        p_b = 0.0
+    elif geometry is not None and len(group) >= 3:
         view = plausible_view(cents, areas, float(np.median([regions[i].lightness for i in group.values()])), geometry)
         if view is None:
             p_b = 0.0
