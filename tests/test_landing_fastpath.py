@@ -17,6 +17,7 @@ from services.landing.recognize import (
     Identification,
     hypothesis_groups,
     identify,
+    score_group,
     small_marker_area_threshold,
 )
 from services.landing.segment import (
@@ -151,3 +152,22 @@ def test_a_steep_view_is_found_among_strays_by_its_affine_hypothesis() -> None:
     groups = hypothesis_groups(ident, regions, geometry.centroids, geometry.areas, geometry.unit)
     assert {r: r for r in range(6)} in groups
     assert isinstance(ident, Identification)
+
+
+def test_three_markers_with_interchangeable_colours_are_no_platform() -> None:
+    """LE and REB admit each other's colour: with N they are two colours' worth of evidence, not three."""
+    profile = load_profile("design")
+    platform = load_platform()
+    geometry = Geometry(platform.centroids_mm() * [1.0, -1.0], platform.areas_mm2(), platform.unit_a_mm)
+    cents = geometry.centroids * 0.5 + [400.0, 300.0]
+    areas = geometry.areas * 0.25
+
+    def region(r: int) -> Region:
+        m = profile.markers[r]
+        return Region(area=float(areas[r]), centroid=(float(cents[r, 0]), float(cents[r, 1])), orientation_deg=0.0,
+                      bbox=(0, 0, 1, 1), mean_a=m.a, mean_b=m.b, hu=np.asarray(m.hu), paper=0.9)
+
+    regions = [region(r) for r in range(6)]
+    le, reb, n, leb = 1, 2, 4, 0
+    assert score_group({le: le, reb: reb, n: n}, regions, profile, geometry).p_b == 0.0
+    assert score_group({leb: leb, le: le, n: n}, regions, profile, geometry).score == pytest.approx(0.5)
