@@ -177,7 +177,7 @@ class _Buffers(threading.local):
     def __init__(self) -> None:
         self.arrays: dict[str, np.ndarray] = {}
 
-    def get(self, name: str, shape: tuple[int, ...], dtype: type) -> np.ndarray:
+    def get(self, name: str, shape: tuple[int, ...], dtype: Any) -> np.ndarray:
         """An uninitialised array of that shape, sharing memory with the last one of that name."""
         size = math.prod(shape)
         array = self.arrays.get(name)
@@ -185,7 +185,7 @@ class _Buffers(threading.local):
             array = self.arrays[name] = np.empty(size, dtype)
         return array[:size].reshape(shape)
 
-    def zeroed(self, name: str, shape: tuple[int, ...], dtype: type) -> np.ndarray:
+    def zeroed(self, name: str, shape: tuple[int, ...], dtype: Any) -> np.ndarray:
         """An all-zero array of that shape; the caller sets back to zero whatever it writes into it."""
         size = math.prod(shape)
         array = self.arrays.get(name)
