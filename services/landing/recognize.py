@@ -167,7 +167,7 @@ AREA_SCALE_RANGE = (0.12, 2.5)
 washing-out shrink small markers): beyond it the group's spread and its regions' sizes disagree."""
 
 
-MIN_SHEET_SHARE = (0.75, 0.6)
+MIN_SHEET_SHARE = (0.75, 0.4)
 """Share of the bare-paper points of a group's view that must look like paper (``SheetCheck``), for three
 markers (whose affine view fits exactly, so the sheet is their only check beyond the areas) and for more."""
 
@@ -192,15 +192,26 @@ def plausible_view(cents: np.ndarray, areas: np.ndarray, lightness: float, geome
     return view
 
 
-def _interchangeable(group: dict[int, int], regions: list[Region], profile: LandingProfile) -> bool:
-    """Whether two members of the group could as well be each other's marker (each region's colour admits
-    the other's marker: LE and REB, or M and a washed-out LEB or RE). Three markers are the method's half and
-    their affine view fits them exactly; with two of them interchangeable they hold only two colours' worth
-    of evidence, which clutter matches too often (beyond the method)."""
+def colour_identities(group: dict[int, int], regions: list[Region], profile: LandingProfile) -> int:
+    """How many of the group's members are told apart by colour: members two of which could as well be each
+    other's marker (each region's colour admits the other's marker: LE and REB, or M and a washed-out LEB
+    or RE) count as one, transitively."""
     markers, members = list(group), list(group.values())
     ab = np.array([(regions[i].mean_a, regions[i].mean_b) for i in members])
     admits = admissible_colours(ab, np.array([regions[i].paper for i in members]), profile)[3]
-    return any(admits[p, markers[q]] and admits[q, markers[p]] for p, q in itertools.combinations(range(len(members)), 2))
+    root = list(range(len(members)))
+    for p, q in itertools.combinations(range(len(members)), 2):
+        if admits[p, markers[q]] and admits[q, markers[p]]:
+            rp, rq = root[p], root[q]
+            root = [rp if r == rq else r for r in root]
+    return len(set(root))
+
+
+MIN_COLOUR_IDENTITIES = 3
+"""A group of three or more markers needs this many colour identities (``colour_identities``): three
+markers are the method's half and their affine view fits them exactly, and groups of the magenta family
+(LEB, RE, M) with N or of LE with REB are two colours' worth of evidence, which clutter matches too often
+(beyond the method)."""
 
 
 def score_group(group: dict[int, int], regions: list[Region], profile: LandingProfile,
@@ -219,7 +230,7 @@ def score_group(group: dict[int, int], regions: list[Region], profile: LandingPr
         areas[r] = regions[i].area
     p_b, satisfied, possible = _hit_rate(*relation_values(cents, areas), profile, profile.distance_threshold,
                                          profile.angle_threshold_deg)
-    if geometry is not None and len(group) == 3 and _interchangeable(group, regions, profile):
+    if geometry is not None and len(group) >= 3 and colour_identities(group, regions, profile) < MIN_COLOUR_IDENTITIES:
         p_b = 0.0
     elif geometry is not None and len(group) >= 3:
         view = plausible_view(cents, areas, float(np.median([regions[i].lightness for i in group.values()])), geometry)
@@ -237,8 +248,11 @@ def score_group(group: dict[int, int], regions: list[Region], profile: LandingPr
     return Score(score=p_a * p_b, p_a=p_a, p_b=p_b, satisfied=satisfied, possible=possible)
 
 
-ANCHOR_PAIRS: tuple[tuple[int, int], ...] = ((0, 1), (1, 4), (4, 5), (2, 3), (3, 4), (0, 4), (2, 4), (1, 3), (0, 2))
-"""Marker pairs whose candidates seed geometric hypotheses (LEB-LE, LE-N, N-M, REB-RE, RE-N, ...)."""
+ANCHOR_PAIRS: tuple[tuple[int, int], ...] = ((0, 1), (1, 4), (4, 5), (2, 3), (3, 4), (0, 4), (2, 4), (1, 3), (0, 2),
+                                             (1, 2), (1, 5), (2, 5))
+"""Marker pairs whose candidates seed geometric hypotheses (LEB-LE, LE-N, N-M, REB-RE, RE-N, ...: in clutter the
+two markers ranked best by D may be any two, but not two of the magenta family LEB, RE, M, whose washed-out
+colours admit each other and seed hypotheses in any pinkish clutter)."""
 ANCHOR_CANDIDATES = 6
 PREDICTION_TOLERANCE = 0.5
 """A candidate joins a hypothesis within this many platform units of its predicted position..."""
