@@ -186,7 +186,8 @@ def show_command(
         cp = store.control_point(gcp_id)
     state = "[green]confirmed[/]" if cp.confirmed else f"[red]not confirmed[/]: {cp.reason}"
     console.print(f"{cp.gcp_id} ({cp.vehicle}, deployment {cp.deployment_id or '-'}): {state}")
-    console.print(f"code {cp.sequence}  lon {cp.lon:.7f}  lat {cp.lat:.7f}  h {cp.h:.2f} m  spread {cp.spread_m:.3f} m")
+    where = f"lon {cp.lon:.7f}  lat {cp.lat:.7f}  h {cp.h:.2f} m" if cp.lon is not None and cp.lat is not None and cp.h is not None else "no position"
+    console.print(f"code {cp.sequence}  {where}  spread {cp.spread_m:.3f} m")
     table = Table()
     for col in ("photo", "observer", "x px", "y px", "code read", "role"):
         table.add_column(col)
@@ -231,7 +232,7 @@ def export_command(
     if fmt not in exports.FORMATS:
         raise UserError(f"--format {fmt!r}: choose one of {', '.join(exports.FORMATS)}")
     with _open(db, must_exist=True) as store:
-        points = store.control_points(confirmed_only=not all_points)
+        points = [p for p in store.control_points(confirmed_only=not all_points) if p.lon is not None]
     if not points:
         raise UserError(f"{db or default_db_path()}: no {'' if all_points else 'confirmed '}control points to export")
     if fmt == "geojson":

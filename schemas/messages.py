@@ -278,9 +278,10 @@ class ControlPoint(Message):
     vehicle: str
     deployment_id: str | None = None
     sequence: str
-    lon: float
-    lat: float
-    h: float
+    lon: float | None
+    lat: float | None
+    h: float | None
+    """None only for an unconfirmed point whose photos carry no position (partial readings alone)."""
     spread_m: float = 0.0
     n_photos: int = 0
     n_agree: int = 0

@@ -47,11 +47,12 @@ def test_service_stores_decodes_and_publishes_confirmed_points(router: str, tmp_
                     vehicle="lmuav-1", t=1000 + 0.2 * i, lon=lon, lat=lat, h=h, deployment_id="dep-3", latched=True,
                     shown_sequence=seq))
             bus.session.put(keys.decode("obs-1"), b"not an envelope")
-            # 2 symbols off, read surely (a photo without confidences that failed its check digit would doubt them)
-            wrong = seq[:5] + str((int(seq[5]) + 2) % 4) + str((int(seq[6]) + 1) % 4) + seq[7:]
+            # 2 symbols off, read surely, passing the check digit together (two shifts of 2 keep the sum mod 4;
+            # a photo that failed its check digit would doubt every symbol)
+            wrong = seq[:5] + str((int(seq[5]) + 2) % 4) + str((int(seq[6]) + 2) % 4) + seq[7:]
             for i in range(5):
                 msg = DecodeResult(frame=f"frames/{i:04d}.jpg", vehicle="lmuav-1", status="decoded",
-                                   sequence=wrong if i == 2 else seq, check_ok=i != 2, accepted=i != 2,
+                                   sequence=wrong if i == 2 else seq, check_ok=True, accepted=i != 2,
                                    symbol_confidence=[0.95] * 19 if i == 2 else None,
                                    lon=lon, lat=lat, h=h, center_px=(100.0 + i, 50.0), observer="obs-1", t=1000.5 + i * 0.5)
                 bus.publish(keys.decode("obs-1"), msg)

@@ -99,6 +99,23 @@ class DecodeConfig:
     that the check passes: one wrong symbol always fails the mod-4 check, and on the tuning flights (seeds 100-141)
     the weakest symbol was the wrong one in 15 of 23 such frames. check_ok stays false (what was read failed) and
     the decode is never accepted: the check digit that would vouch for it has been used up."""
+    partial_min_leds: int = 14
+    """A ``too_few_leds`` frame with at least this many LEDs matched sends a partial reading (``DecodeResult.symbols``,
+    None for unmatched LEDs) for the GCP store to vote with; 0 sends none. A partial reading has no check digit, so
+    the match itself must be sure: with fewer LEDs the matches on the hard tuning flights (seeds 100, 160-164) were
+    mostly stray spots (of 92 frames with 4-13 matched, 9 had every node right), and the per-frame colour model
+    (white point, K-Means of the hue plane, confidences from the colours' spread) needs spots of every colour."""
+    partial_max_rotation_deg: float = 8.0
+    """A partial reading's matched layout may be turned at most this much against the layout the link's yaw and the
+    observer's pose predict (decoder-accepted frames on the tuning flights: 7.4 deg at most; matches shifted along
+    the arms by one LED: 10-20 deg)."""
+    partial_confidence_power: float = 4.0
+    """A partial reading's symbol confidence is the full decode's raised to this power: without the check digit's
+    filter its symbols are wrong more often at the same confidence (tuning flights, 475 symbols read: 1.6 % wrong at
+    0.95-1, 26 % at 0.9-0.95, 53 % at 0.8-0.9, against 3 %, 15 %, 21 % in full decodes); c**4 gives 0.95, 0.73, 0.51."""
+    partial_max_residual: float = 0.2
+    """... and may depart from that predicted layout (after the best rotation, scale and shift) by at most this
+    RMS fraction of the LED spacing (accepted frames: 0.16 at most)."""
 
 
 @dataclass(frozen=True)
@@ -393,6 +410,69 @@ def _total_ms(ms: dict[str, float]) -> float:
     return float(ms["total"]) if "total" in ms else float(sum(ms.values()))
 
 
+def layout_offset(matches: NodeMatches, template: LedTemplate) -> tuple[float, float] | None:
+    """How the matched nodes depart from the LED layout the link's prior (position, yaw, attitude) and the observer's
+    pose predict: (rotation in degrees, RMS residual in LED spacings) after the best similarity transform (the
+    prior's position error moves and scales the layout, its yaw error turns it). None without a pose, a yaw or
+    four nodes."""
+    roi, prior = matches.roi, matches.roi.prior
+    if roi.pose is None or roi.camera is None or prior is None or prior.yaw is None:
+        return None
+    index = [i for i, p in enumerate(matches.nodes_px[: template.n_leds]) if p is not None]
+    if len(index) < 4:
+        return None
+    body = body_to_enu(template.xy_m()[index], prior.yaw, pitch_deg=prior.pitch or 0.0, roll_deg=prior.roll or 0.0)
+    lon, lat, h = enu_to_geodetic(body, *prior_origin(prior, template)).T
+    predicted, _ = project_geodetic(lon, lat, h, roi.pose, roi.camera)
+    if not np.isfinite(predicted).all():
+        return None
+    seen = np.asarray([matches.nodes_px[i] for i in index], dtype=np.float64)
+    a, b = predicted - predicted.mean(axis=0), seen - seen.mean(axis=0)
+    za, zb = a[:, 0] + 1j * a[:, 1], b[:, 0] + 1j * b[:, 1]
+    similarity = (np.conj(za) @ zb) / max(float(np.real(np.conj(za) @ za)), 1e-12)
+    residual = float(np.sqrt(np.mean(np.abs(zb - similarity * za) ** 2)))
+    return math.degrees(float(np.angle(similarity))), residual / node_spacing_px([tuple(p) for p in seen])
+
+
+def _partial_reading_sure(matches: NodeMatches, template: LedTemplate, n_matched: int, config: DecodeConfig) -> bool:
+    """Whether a too_few_leds frame's matches are sure enough to send their symbols without a check digit."""
+    if not config.partial_min_leds or n_matched < config.partial_min_leds or matches.status != "ok":
+        return False
+    offset = layout_offset(matches, template)
+    if offset is None or abs(offset[0]) > config.partial_max_rotation_deg or offset[1] > config.partial_max_residual:
+        return False
+    roi = matches.roi
+    if roi.crop is None or roi.crop_origin is None or len(roi.crop) != (roi.crop_width or 0) * (roi.crop_height or 0) * 3:
+        return False
+    nodes = np.array([p for p in matches.nodes_px[: template.n_leds] if p is not None], dtype=np.float64)
+    crop = np.frombuffer(roi.crop, np.uint8).reshape(roi.crop_height, roi.crop_width, 3)
+    return light_streak(crop, roi.crop_origin, nodes, node_spacing_px([tuple(p) for p in nodes])) <= config.max_light_streak
+
+
+@dataclass
+class _Reading:
+    """The symbols read off one frame's matched LEDs (0 with confidence 0 where an LED has no spot)."""
+
+    indices: list[int]
+    symbols: list[int]
+    confidence: list[float]
+    """The lesser of the colour's and the LED assignment's confidence."""
+    colour_confidence: list[float]
+    match_confidence: list[float]
+
+
+def _read_symbols(matches: NodeMatches, template: LedTemplate, spot_of_led: list[int | None], config: DecodeConfig) -> _Reading:
+    n = template.n_leds
+    indices, feats = led_features(matches.model_copy(update={"spot_of_led": spot_of_led}), config.features, template)
+    labels = classify_colours(feats, config.classify)
+    reading = _Reading(indices, [0] * n, [0.0] * n, [0.0] * n, assignment_confidence(matches, template, config))
+    for led, sym, conf in zip(indices, labels.symbols, labels.confidence, strict=True):
+        reading.symbols[led] = int(sym)
+        reading.colour_confidence[led] = float(conf)
+        reading.confidence[led] = float(min(conf, reading.match_confidence[led]))
+    return reading
+
+
 def _decode_into(
     result: DecodeResult, matches: NodeMatches, template: LedTemplate, code: CodeConfig, config: DecodeConfig
 ) -> None:
@@ -409,17 +489,17 @@ def _decode_into(
     if hidden and not fill:
         result.status = "too_few_leds"
         result.reason = matches.reason or f"{len(hidden)} of {n} LEDs not matched (indices {hidden[:6]})"
+        if _partial_reading_sure(matches, template, n - len(hidden), config):
+            try:
+                reading = _read_symbols(matches, template, spot_of_led[:n], config)
+            except (SpotPixelsError, ValueError, cv2.error):  # no partial reading; the frame's line stays as it is
+                return
+            result.symbols = [s if led not in hidden else None for led, s in enumerate(reading.symbols)]
+            result.symbol_confidence = [round(c**config.partial_confidence_power, 4) for c in reading.confidence]
         return
-    indices, feats = led_features(matches.model_copy(update={"spot_of_led": spot_of_led[:n]}), config.features, template)
-    labels = classify_colours(feats, config.classify)
-    symbols = [0] * n
-    confidence = [0.0] * n
-    colour_conf = [0.0] * n
-    match_conf = assignment_confidence(matches, template, config)
-    for led, sym, conf in zip(indices, labels.symbols, labels.confidence, strict=True):
-        symbols[led] = int(sym)
-        colour_conf[led] = float(conf)
-        confidence[led] = float(min(conf, match_conf[led]))
+    reading = _read_symbols(matches, template, spot_of_led[:n], config)
+    indices, symbols, confidence = reading.indices, reading.symbols, reading.confidence
+    colour_conf, match_conf = reading.colour_confidence, reading.match_confidence
     if fill:
         led = hidden[0]
         others = sum(symbols[1:]) - symbols[led]

@@ -42,8 +42,8 @@ class ConsensusConfig:
     a few colours it flagged as unclear, where the codes of two control points differ in about 14 of 19."""
     doubtful_confidence: float = 0.8
     """The colour stage's own threshold: a symbol below it keeps the decoder from accepting the photo.
-    A photo that failed its check digit and carries no symbol confidences (a results.jsonl line) doubts every
-    symbol: it knows one is wrong, not which."""
+    A photo that failed its check digit doubts every symbol, whatever its confidences: it knows one is wrong, not
+    which (on the real chain's hard tuning flights such photos' wrong symbols were often read at 0.9 and more)."""
     accepted_settles_doubt: bool = True
     """A symbol read by one decoder-accepted photo, and otherwise only by one photo that doubted it, is decided
     by the accepted photo: its check digit and projection verified the whole code, where the other photo's own
@@ -153,7 +153,7 @@ def vote(
         return Consensus(None, False, "no photo with a full sequence", outliers=outliers)
 
     confidences = {p.obs_id: _confidences(p, n_sym) for p in usable}
-    doubts_all = {p.obs_id for p in usable if p.symbol_confidence is None and p.check_ok is False}
+    doubts_all = {p.obs_id for p in usable if p.check_ok is False}
     tally = [[0.0] * 4 for _ in range(n_sym)]
     readers = [[0] * 4 for _ in range(n_sym)]
     read_by: list[list[list[PhotoVote]]] = [[[] for _ in range(4)] for _ in range(n_sym)]
@@ -250,6 +250,13 @@ def vote(
         reason = f"{n_accepted} agreeing photo(s) accepted by the decoder, {config.min_accepted} needed ({why})"
     elif position is None:
         reason = "no agreeing photo carries a position"
+    elif n_accepted < config.min_accepted and len(_placed(same_cycle)) < config.min_agree:
+        # the code cycle (about 10 m in longitude, inside the telemetry's tolerance) is the decoder's choice; one
+        # unaccepted photo's choice, among partial readings that carry no position, is not enough
+        reason = (
+            f"{len(_placed(same_cycle))} photo(s) with the voted code and position, {config.min_agree} needed"
+            " without a decoder-accepted photo"
+        )
     elif off is not None and (off[0] > config.telemetry_horizontal_m or abs(off[1]) > config.telemetry_vertical_m):
         reason = (
             f"voted position lies {off[0]:.1f} m across and {abs(off[1]):.1f} m {'above' if off[1] > 0 else 'below'}"

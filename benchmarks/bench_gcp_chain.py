@@ -1,0 +1,89 @@
+"""GCP consensus from the real image chain: the decode results as the bus carries them vs as results.jsonl does.
+
+``python -m benchmarks.bench_gcp_chain DATASET... [--workers N]`` runs the observer chain in-process
+(``lmuav.pipeline.run_chain``) over each simulated flight and stores its DecodeResult messages three ways,
+each in a fresh store with the dataset's telemetry, scored against truth.jsonl (``services.gcp_store.evaluate``):
+
+- ``results.jsonl``: the spec's fields only (no symbol confidences, no partial readings), as ``lmuav gcp ingest
+  results.jsonl`` sees them;
+- ``bus, no partial``: the messages with their symbol confidences, partial readings removed;
+- ``bus``: the messages as the colour service publishes them (partial readings of too_few_leds frames included).
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+from pathlib import Path
+
+from rich.console import Console
+from rich.table import Table
+
+from lmuav.datasets import FlightDataset
+from lmuav.pipeline import ChainConfig, run_chain
+from schemas.messages import DecodeResult
+from services.gcp_store.evaluate import Evaluation, evaluate
+from services.gcp_store.sources import dataset_messages
+from services.gcp_store.store import GcpStore
+
+VARIANTS = ("results.jsonl", "bus, no partial", "bus")
+
+
+def as_variant(result: DecodeResult, variant: str) -> DecodeResult:
+    if variant == "bus":
+        return result
+    if variant == "bus, no partial":
+        return result.model_copy(update={"symbols": None}) if result.symbols is not None else result
+    line = result.result_line()
+    return DecodeResult.model_validate({**line, "observer": result.observer, "t": result.t, "index": result.index})
+
+
+def consensus_variants(dataset: FlightDataset, results: list[DecodeResult], tmp: Path) -> dict[str, Evaluation]:
+    """Each variant of the results stored with the dataset's telemetry and scored against its truth."""
+    out = {}
+    for n, variant in enumerate(VARIANTS):
+        with GcpStore(tmp / f"{dataset.root.name}-{n}.sqlite", synchronous="NORMAL") as store:
+            store.ingest(list(dataset_messages(dataset)), f"dataset:{dataset.root}")
+            store.ingest([as_variant(r, variant) for r in results], "chain")
+            out[variant] = evaluate(store, dataset.truth)
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("datasets", nargs="+", type=Path, help="simulated flights with truth.jsonl")
+    parser.add_argument("--workers", type=int, default=2)
+    args = parser.parse_args()
+    console = Console()
+    table = Table(title="control points: consensus right / wrong / none (single photo right / wrong / none)")
+    table.add_column("flight")
+    table.add_column("partial readings", justify="right")
+    for variant in VARIANTS:
+        table.add_column(variant, justify="right")
+    totals = {v: [0, 0, 0] for v in VARIANTS}
+    single = [0, 0, 0]
+    with tempfile.TemporaryDirectory() as tmp:
+        for root in args.datasets:
+            ds = FlightDataset.load(root, with_truth=True)
+            results = [r for batch in run_chain(ds, workers=args.workers, config=ChainConfig()) for r in batch]
+            evals = consensus_variants(ds, results, Path(tmp))
+            partial = sum(r.symbols is not None for r in results)
+            cells = []
+            for v in VARIANTS:
+                e = evals[v]
+                for i, k in enumerate((e.confirmed_right, e.confirmed_wrong, e.unconfirmed)):
+                    totals[v][i] += k
+                cells.append(f"{e.confirmed_right} / {e.confirmed_wrong} / {e.unconfirmed}")
+                for line in e.wrong:
+                    console.print(f"[red]{root.name} {v}: wrong {line}[/]")
+            e = evals["bus"]
+            for i, k in enumerate((e.single_right, e.single_wrong, e.single_none)):
+                single[i] += k
+            table.add_row(f"{root.name} ({e.truth_points} points)", str(partial), *cells)
+    table.add_row("all", "", *(" / ".join(map(str, totals[v])) for v in VARIANTS))
+    console.print(table)
+    console.print(f"single photo (first accepted): right / wrong / none = {' / '.join(map(str, single))}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,62 @@
+"""The store's consensus with partial readings: positions rest on photos that carry them, doubtful photos agree."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from typer.testing import CliRunner
+
+from lmuav.gcp_cli import app
+from schemas.messages import DecodeResult, TargetTelemetry
+from schemas.optical_code import encode_position
+from services.gcp_store.consensus import ConsensusConfig, PhotoVote, vote
+from services.gcp_store.store import GcpStore
+
+LON, LAT, H = 114.35, 30.52, 70.0
+SEQ = encode_position(LON, LAT, H)
+
+
+def _partial(obs_id: int, hidden: tuple[int, ...]) -> PhotoVote:
+    conf = tuple(0.0 if i in hidden else 0.95 for i in range(19))
+    return PhotoVote(obs_id, f"p{obs_id}", SEQ, 0.35, conf)
+
+
+def test_without_an_accepted_photo_the_code_cycle_needs_two_photos_that_carry_the_position():
+    """The code cycle (about 10 m in longitude, inside the telemetry's tolerance) is the decoder's choice: one
+    unaccepted photo's choice, joined by partial readings that carry no position, confirms nothing."""
+    one = PhotoVote(0, "d", SEQ, 0.5, check_ok=True, lon=LON, lat=LAT, h=H)
+    lonely = vote([one, _partial(1, (3, 8)), _partial(2, (5, 12))], ConsensusConfig(), telemetry=(LON, LAT, H))
+    assert not lonely.confirmed and "1 photo(s) with the voted code and position, 2 needed" in (lonely.reason or "")
+    two = PhotoVote(3, "e", SEQ, 0.5, check_ok=True, lon=LON, lat=LAT, h=H)
+    assert vote([one, two, _partial(1, (3, 8))], ConsensusConfig(), telemetry=(LON, LAT, H)).confirmed
+    accepted = PhotoVote(0, "a", SEQ, 1.0, accepted=True, check_ok=True, lon=LON, lat=LAT, h=H)
+    assert vote([accepted, _partial(1, (3, 8)), _partial(2, (5, 12))], ConsensusConfig(), telemetry=(LON, LAT, H)).confirmed
+
+
+def test_a_photo_that_failed_its_check_digit_doubts_its_symbols_whatever_its_confidences():
+    off = "".join(str((int(c) + 1) % 4) if i in (4, 9) else c for i, c in enumerate(SEQ))
+    accepted = [PhotoVote(i, f"a{i}", SEQ, 1.0, accepted=True, check_ok=True, lon=LON, lat=LAT, h=H) for i in range(2)]
+    sure_but_failed = PhotoVote(5, "f", off, 0.2, (0.97,) * 19, check_ok=False, lon=LON, lat=LAT, h=H)
+    result = vote([*accepted, sure_but_failed], ConsensusConfig(), telemetry=(LON, LAT, H))
+    assert result.confirmed and 5 in result.inliers
+    sure_and_passed = PhotoVote(5, "f", off, 0.5, (0.97,) * 19, check_ok=True, lon=LON, lat=LAT, h=H)
+    result = vote([*accepted, sure_and_passed], ConsensusConfig(), telemetry=(LON, LAT, H))
+    assert result.confirmed and "2 symbols differ" in result.outliers[5]
+
+
+def test_a_deployment_seen_only_in_partial_readings_is_listed_without_a_position(tmp_path: Path) -> None:
+    telemetry = [TargetTelemetry(vehicle="v", t=100 + 0.2 * i, lon=LON, lat=LAT, h=H, deployment_id="dep-1",
+                                 latched=True, shown_sequence=SEQ) for i in range(30)]
+    symbols = [None if i in (3, 8) else int(c) for i, c in enumerate(SEQ)]
+    partial = DecodeResult(frame="p", vehicle="v", status="too_few_leds", t=101.0, center_px=(11.0, 21.0),
+                           symbols=symbols, symbol_confidence=[0.0 if s is None else 0.9 for s in symbols])
+    db = tmp_path / "g.sqlite"
+    with GcpStore(db) as store:
+        store.ingest([*telemetry, partial], "test")
+        (cp,) = store.control_points(confirmed_only=False)
+        assert not cp.confirmed and cp.lon is None and cp.lat is None and cp.h is None
+    runner = CliRunner()
+    shown = runner.invoke(app, ["show", cp.gcp_id, "--db", str(db)])
+    assert shown.exit_code == 0 and "no position" in shown.output
+    exported = runner.invoke(app, ["export", "--format", "geojson", "--all", "--db", str(db)])
+    assert "no control points to export" in str(exported.exception)
