@@ -197,11 +197,12 @@ def paper_seeds(raw: np.ndarray, lab: np.ndarray, classes: np.ndarray) -> np.nda
     """The marker-colour specks of at least MIN_SEED_PX pixels with at least one paper-like pixel around them
     (or none readable), as a uint8 mask: a marker too small for this level still shows a speck on the sheet,
     while most colour specks of vegetation and clutter lie on the ground."""
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(raw, connectivity=8, ltype=cv2.CV_32S)
-    wanted = np.zeros(n, bool)
-    wanted[1:] = stats[1:, cv2.CC_STAT_AREA] >= MIN_SEED_PX
-    fg = raw.view(bool)
-    mean_l = np.bincount(labels[fg], lab[:, :, 0][fg], n) / np.maximum(stats[:, cv2.CC_STAT_AREA], 1)
+    n, labels = cv2.connectedComponents(raw, connectivity=8, ltype=cv2.CV_32S)
+    fg = np.flatnonzero(raw)
+    owner = labels.ravel()[fg]
+    area = np.bincount(owner, minlength=n)
+    wanted = area >= MIN_SEED_PX
+    mean_l = np.bincount(owner, lab[:, :, 0].ravel()[fg], n) / np.maximum(area, 1)
     paper, ring = paper_counts(labels, raw, lab, classes, mean_l)
     keep = wanted & ((paper >= SEED_PAPER_SHARE * ring) | (ring == 0))
     keep[0] = False
