@@ -377,9 +377,11 @@ def recognise(regions: list[Region], profile: LandingProfile, geometry: Geometry
     best = _prune(group, scored)
     # EDSGA's shortest total distance can swap a marker for a fragment of its blurred rim lying nearer the
     # others; G_B itself stays in the running, the better score decides (beyond the method)
-    base = _prune(ident.base_group(), scored)
-    if base[1].score > best[1].score:
-        best = base
+    base_group = ident.base_group()
+    if base_group != group:
+        base = _prune(base_group, scored)
+        if base[1].score > best[1].score:
+            best = base
     if geometry is not None and not accepted(best[1], profile):
         seen = {tuple(sorted(group.items()))}
         for g in hypothesis_groups(ident, regions, geometry.centroids, geometry.areas, geometry.unit):
