@@ -230,6 +230,9 @@ class DecodeResult(Message):
     confidences in ``symbol_confidence``. The GCP store votes on the symbols read; results.md has no field for it."""
     deployment_id: str | None = None
     reprojection_px: float | None = None
+    cycle_posterior: float | None = None
+    """The decoder's posterior of the code cycle it chose for the position (the prior, projection and range weighed
+    over the neighbouring cycles); the GCP store trusts an unaccepted photo's position only where it is sure."""
     pose: CameraPose | None = None
     camera: CameraIntrinsics | None = None
     stage_ms: dict[str, float] = Field(default_factory=dict)

@@ -86,3 +86,10 @@ def test_a_bad_crop_leaves_the_too_few_leds_result_as_it_was():
     broken = matches.model_copy(update={"roi": matches.roi.model_copy(update={"crop": b"\x00" * 10})})
     result = decode_matches(broken, TEMPLATE)
     assert result.status == "too_few_leds" and result.symbols is None and result.reason
+
+
+def test_a_decode_reports_its_code_cycle_posterior_for_the_store():
+    matches, _ = make_matches()
+    sure = decode_matches(matches, TEMPLATE)
+    assert sure.accepted and sure.cycle_posterior is not None and sure.cycle_posterior >= 0.99
+    assert "cycle_posterior" not in sure.result_line()

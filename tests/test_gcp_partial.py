@@ -60,3 +60,24 @@ def test_a_deployment_seen_only_in_partial_readings_is_listed_without_a_position
     assert shown.exit_code == 0 and "no position" in shown.output
     exported = runner.invoke(app, ["export", "--format", "geojson", "--all", "--db", str(db)])
     assert "no control points to export" in str(exported.exception)
+
+
+def test_an_unaccepted_photo_sure_of_its_code_cycle_places_the_vote_of_partial_readings(tmp_path: Path) -> None:
+    """Through the store: the decoder's cycle posterior rides in the stored DecodeResult."""
+    telemetry = [TargetTelemetry(vehicle="v", t=100 + 0.2 * i, lon=LON, lat=LAT, h=H, deployment_id="dep-1",
+                                 latched=True, shown_sequence=SEQ) for i in range(30)]
+
+    def partial(frame: str, hidden: tuple[int, ...], t: float) -> DecodeResult:
+        symbols = [None if i in hidden else int(c) for i, c in enumerate(SEQ)]
+        return DecodeResult(frame=frame, vehicle="v", status="too_few_leds", t=t, symbols=symbols,
+                            symbol_confidence=[0.0 if s is None else 0.95 for s in symbols])
+
+    for posterior, confirmed in ((0.6, False), (0.999, True), (None, False)):
+        decoded = DecodeResult(frame="d", vehicle="v", status="decoded", sequence=SEQ, check_ok=True, accepted=False,
+                               lon=LON, lat=LAT, h=H, t=101.0, symbol_confidence=[0.95] * 19, cycle_posterior=posterior)
+        with GcpStore(tmp_path / f"{posterior}.sqlite") as store:
+            store.ingest([*telemetry, decoded, partial("p", (3, 8), 102.0), partial("q", (5, 12), 103.0)], "test")
+            (row,) = store.control_point_rows()
+        assert row.confirmed is confirmed, row.reason
+        if not confirmed:
+            assert "sure of its code cycle" in (row.reason or "")

@@ -536,6 +536,7 @@ def _decode_into(
     verification = verify_position(sequence, matches, template, prior_origin(roi.prior, template), code, config.verify)
     result.lon, result.lat, result.h = verification.lon, verification.lat, verification.h
     result.reprojection_px = verification.reprojection_px
+    result.cycle_posterior = round(verification.cycle_posterior, 4)
     failures.extend(verification.failures)
     result.accepted = not failures and result.check_ok is not False
     if failures:

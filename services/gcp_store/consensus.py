@@ -61,6 +61,9 @@ class ConsensusConfig:
     """Without a decoder-accepted photo, every symbol's winning value must carry this share of its vote:
     two photos with the same colour confusion can pass the check digit together (a confusion that
     shifts two symbols by 2 keeps the sum mod 4), where the decoder's confidence gates refused them."""
+    min_cycle_posterior: float = 0.99
+    """Without a decoder-accepted photo, the voted position needs ``min_agree`` photos that carry it, or one whose
+    decoder was this sure of its code cycle (the colour stage's own threshold)."""
     position_tolerance_m: float = 0.05
     """Photos with the voted code whose position differs by more took another code cycle."""
     telemetry_horizontal_m: float = 15.0
@@ -110,6 +113,8 @@ class PhotoVote:
     lon: float | None = None
     lat: float | None = None
     h: float | None = None
+    cycle_posterior: float | None = None
+    """The decoder's posterior of the code cycle behind the position (None: unknown, as in results.jsonl)."""
 
 
 @dataclass
@@ -250,12 +255,14 @@ def vote(
         reason = f"{n_accepted} agreeing photo(s) accepted by the decoder, {config.min_accepted} needed ({why})"
     elif position is None:
         reason = "no agreeing photo carries a position"
-    elif n_accepted < config.min_accepted and len(_placed(same_cycle)) < config.min_agree:
+    elif n_accepted < config.min_accepted and len(placed := _placed(same_cycle)) < config.min_agree and not any(
+        (p.cycle_posterior or 0.0) >= config.min_cycle_posterior for p, _ in placed
+    ):
         # the code cycle (about 10 m in longitude, inside the telemetry's tolerance) is the decoder's choice; one
-        # unaccepted photo's choice, among partial readings that carry no position, is not enough
+        # unaccepted photo's choice, among partial readings that carry no position, is not enough unless it was sure
         reason = (
-            f"{len(_placed(same_cycle))} photo(s) with the voted code and position, {config.min_agree} needed"
-            " without a decoder-accepted photo"
+            f"{len(placed)} photo(s) with the voted code and position, {config.min_agree} needed without a"
+            f" decoder-accepted photo (or one sure of its code cycle: posterior {config.min_cycle_posterior})"
         )
     elif off is not None and (off[0] > config.telemetry_horizontal_m or abs(off[1]) > config.telemetry_vertical_m):
         reason = (

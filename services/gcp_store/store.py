@@ -613,8 +613,10 @@ class GcpStore:
     def _update_vehicle(self, vehicle: str, config: ConsensusConfig, grouping: GroupingConfig) -> list[str]:
         with self.transaction():
             rows = self.conn.execute(
-                "SELECT id, frame, t, sequence, symbol_confidence, accepted, check_ok, quality, lon, lat, h,"
-                " deployment_id, digest FROM observations WHERE vehicle=? ORDER BY id",
+                # the decoder's cycle posterior rides in the stored message (bus only; results.md has no field)
+                "SELECT o.id, o.frame, o.t, o.sequence, o.symbol_confidence, o.accepted, o.check_ok, o.quality, o.lon,"
+                " o.lat, o.h, o.deployment_id, o.digest, d.message ->> '$.cycle_posterior' FROM observations AS o"
+                " LEFT JOIN decode_results AS d ON d.id = o.decode_id WHERE o.vehicle=? ORDER BY o.id",
                 (vehicle,),
             ).fetchall()
             if not rows and not self.conn.execute("SELECT 1 FROM control_points WHERE vehicle=?", (vehicle,)).fetchone():
@@ -653,7 +655,7 @@ class GcpStore:
                         obs_id=r[0], frame=r[1], sequence=r[3],
                         weight=r[7] * config.photo_weight(_bool(r[5]), _bool(r[6])),
                         symbol_confidence=tuple(pydantic_core.from_json(r[4])) if r[4] else None,
-                        accepted=_bool(r[5]), check_ok=_bool(r[6]), lon=r[8], lat=r[9], h=r[10],
+                        accepted=_bool(r[5]), check_ok=_bool(r[6]), lon=r[8], lat=r[9], h=r[10], cycle_posterior=r[13],
                     )
                     for r in obs
                 ]
