@@ -267,6 +267,11 @@ class ClassicalConfig:
     """Crops larger than this many candidate windows are searched coarse to fine: find the array's cluster
     on a max-pooled image, then detect spots at full resolution in a window around each candidate."""
     coarse_candidates: int = 4
+    shape_candidates: int = 12
+    """Candidates after the first ``coarse_candidates`` are searched too, but win only by their fitted shape:
+    with ``shape_fraction`` of the template's LEDs on it (car highlights and glints are denser than the
+    array when the prior is off by a few sigma, but not shaped like it)."""
+    shape_fraction: float = 0.6
     window_radii: float = 1.1
     """A candidate window reaches this many array radii (plus three spacings) from the coarse centre."""
     confident_fraction: float = 0.75
@@ -344,18 +349,22 @@ class ClassicalSpotDetector:
         factor = max(2, int(round(spacing / cfg.coarse_spacing_px)))
         half = int(math.ceil(cfg.window_radii * (scale.array_radius_px or 0.0) + 2 * spacing + 4))
         if not scale.array_radius_px or h * w <= cfg.coarse_area_ratio * (2 * half + 1) ** 2 or min(h, w) < 3 * factor:
-            return self._detect_full(crop_bgr, scale)
+            return self._detect_window(crop_bgr, scale)[0]
         # coarse: the array's cluster on a max-pooled image (pooling keeps an LED's peak, averaging would dim
         # the small ones), then the full detector only in a window around each candidate, best first
         small = max_pool(crop_bgr, factor)
         best: list[Spot] = []
         best_key = -math.inf
+        best_paired = 0
         want = scale.expected_spots or 0
-        candidates = self.candidate_centres(small, scale, factor)
-        for (cx, cy), prior_cost, _ in candidates:
+        shaped = scale.led_offsets_px is not None and want > 0
+        candidates = self.candidate_centres(small, scale, factor, cfg.shape_candidates if shaped else cfg.coarse_candidates)
+        for rank, ((cx, cy), prior_cost, _) in enumerate(candidates):
             x0, y0 = max(0, int(cx) - half), max(0, int(cy) - half)
             x1, y1 = min(w, int(cx) + half + 1), min(h, int(cy) + half + 1)
-            spots = self._detect_full(crop_bgr[y0:y1, x0:x1], scale)
+            # a later candidate wins only by its shape: a window with fewer LED candidates than that needs is skipped
+            need = 0 if rank < cfg.coarse_candidates else math.ceil(cfg.shape_fraction * want)
+            spots, paired = self._detect_window(crop_bgr[y0:y1, x0:x1], scale, need)
             shift = np.array([x0, y0], np.int32)
             for spot in spots:
                 spot.x += x0
@@ -364,24 +373,30 @@ class ClassicalSpotDetector:
                 spot.pixels = spot.pixels + shift
             # LED-like spots (the window's spots are already trimmed to the array's disc), as many as the
             # template has LEDs: clipped ones count fully, others by half (LEDs mostly clip, ground texture
-            # mostly does not); extra spots (nav lights, a glint) cost a little, a window full of texture more
+            # mostly does not); extra spots (nav lights, a glint) cost a little, a window full of texture more;
+            # spots on the template's shape, as fitted, count again (car highlights and glints cluster too,
+            # but not in the array's arms)
             n = len(spots)
             weights = np.sort([1.0 if sp.peak >= cfg.saturation else cfg.unclipped_weight for sp in spots])[::-1]
             led_like = float(weights[:want].sum()) if want else float(n)
-            key = led_like - cfg.extra_spot_cost * max(0, n - want - 2) * bool(want) - prior_cost
-            if key > best_key:
-                best, best_key = spots, key
-            if want and led_like >= cfg.confident_fraction * want:
-                break  # candidates come best first: a window with (nearly) every LED clipped ends the search
+            key = led_like + paired - cfg.extra_spot_cost * max(0, n - want - 2) * bool(want) - prior_cost
+            if key > best_key and (rank < cfg.coarse_candidates or paired >= cfg.shape_fraction * want):
+                best, best_key, best_paired = spots, key, paired
+            # candidates come best first: a window with (nearly) every LED on the fitted shape ends the search
+            # (without the shape: clipped), and so does a shaped one among the first candidates
+            if want and (paired if shaped else led_like) >= cfg.confident_fraction * want:
+                break
+            if rank + 1 >= cfg.coarse_candidates and best_paired >= cfg.shape_fraction * want:
+                break
         return best
 
     def _spacing(self, scale: SpotScale) -> float:
         spacing = scale.spacing_px if scale.spacing_px and math.isfinite(scale.spacing_px) else self.config.default_spacing_px
         return float(min(max(spacing, 1.5), 200.0))
 
-    def candidate_centres(self, small: np.ndarray, scale: SpotScale, factor: int) -> list[tuple[tuple[float, float], float, float]]:
+    def candidate_centres(self, small: np.ndarray, scale: SpotScale, factor: int, count: int) -> list[tuple[tuple[float, float], float, float]]:
         """Centres (full-resolution crop pixels) of the densest clusters of LED-like peaks in a max-pooled
-        crop, best first, each with its prior cost and score.
+        crop, best first, each with its prior cost and its peak's density (weighted count of peaks around it).
 
         LED-like: a maximum of the brightness or colourfulness top-hat (an opening a few pooled pixels wide
         removes roofs and the glare halo), above the noise and a fraction of the template's count of
@@ -448,7 +463,7 @@ class ClassicalSpotDetector:
         centres: list[tuple[tuple[float, float], float, float]] = []
         taken = np.zeros(len(xy), bool)
         for i in np.argsort(-peak_score, kind="stable"):
-            if len(centres) >= cfg.coarse_candidates:
+            if len(centres) >= count:
                 break
             if taken[i]:
                 continue
@@ -465,7 +480,7 @@ class ClassicalSpotDetector:
                 centre, previous = weighted[members].sum(axis=0) / local_weight[members].sum(), members
             cx, cy = (centre + 0.5) * factor
             cost = 0.5 * ((cx - px) / sx) ** 2 + 0.5 * ((cy - py) / sy) ** 2
-            centres.append(((float(cx), float(cy)), float(cost), float(peak_score[i])))
+            centres.append(((float(cx), float(cy)), float(cost), float(density[i])))
         return centres
 
     def _peaks(self, crop_bgr: np.ndarray, scale: SpotScale) -> _Peaks:
@@ -517,15 +532,18 @@ class ClassicalSpotDetector:
             keep &= strength >= cfg.rel_peak * ref
         return _Peaks(seed_xy, strength, keep, smooth, contrast, value, threshold, spacing)
 
-    def _detect_full(self, crop_bgr: np.ndarray, scale: SpotScale) -> list[Spot]:
+    def _detect_window(self, crop_bgr: np.ndarray, scale: SpotScale, need: int = 0) -> tuple[list[Spot], int]:
+        """The spots of one window and how many of the template's LEDs a trusted fit of its shape paired
+        with a spot (0: no trusted fit); none where it has fewer than ``need`` LED candidates (a fit pairs
+        each LED with a spot, each spot grows from a candidate)."""
         cfg = self.config
         if crop_bgr.size == 0:
-            return []
+            return [], 0
         peaks = self._peaks(crop_bgr, scale)
+        if int(peaks.keep.sum()) < max(need, 1):
+            return [], 0
         spacing = peaks.spacing
         smooth, contrast, value, seed_xy, seed_peak = peaks.smooth, peaks.contrast, peaks.value, peaks.xy, peaks.strength
-        if not peaks.keep.any():
-            return []
         threshold = peaks.threshold
         max_extent = cfg.max_spot_spacings * spacing + 4
         low = max(0.5 * cfg.min_contrast, 0.4 * threshold)
@@ -615,11 +633,12 @@ class ClassicalSpotDetector:
         spots = suppress_doubles(spots, cfg.min_separation_spacings * spacing)
         if scale.array_radius_px:
             spots = gate_to_array(spots, cfg.gate_slack * scale.array_radius_px + 2 * spacing)
-            fitted = self._fit_to_template(spots, scale, spacing)
-            if fitted is None:
-                return self._trim_to_array(spots, scale)
-            spots = self._recover_missing(spots, fitted, peaks, spacing)
-        return spots
+            fit = self._fit_to_template(spots, scale, spacing)
+            if fit is None:
+                return self._trim_to_array(spots, scale), 0
+            fitted, paired = fit
+            return self._recover_missing(spots, fitted, peaks, spacing), paired
+        return spots, 0
 
     def _trim_to_array(self, spots: list[Spot], scale: SpotScale) -> list[Spot]:
         """Drop spots beyond the array's radius from its centre, or inside its hub, where no LED is, and
@@ -657,8 +676,9 @@ class ClassicalSpotDetector:
             centre = xy[members].mean(axis=0)
         return centre
 
-    def _fit_to_template(self, spots: list[Spot], scale: SpotScale, spacing: float) -> np.ndarray | None:
-        """The template's LED positions fitted to the spots, or None when the fit is not to be trusted.
+    def _fit_to_template(self, spots: list[Spot], scale: SpotScale, spacing: float) -> tuple[np.ndarray, int] | None:
+        """The template's LED positions fitted to the spots and how many have a spot, or None when the fit is
+        not to be trusted.
 
         The prior's projected shape about the spots' centre is refined by an affine least-squares fit to
         mutually nearest pairs (perspective, heading and range error); where that pairs fewer than 3/4 of
@@ -690,9 +710,10 @@ class ClassicalSpotDetector:
         d = _distances(fitted, xy)
         close = d.min(axis=1)
         found = close <= tolerance
-        if found.sum() < cfg.fit_min_fraction * len(template) or statistics.median(close[found].tolist()) > cfg.fit_max_residual_spacings * spacing:
+        paired = int(found.sum())
+        if paired < cfg.fit_min_fraction * len(template) or statistics.median(close[found].tolist()) > cfg.fit_max_residual_spacings * spacing:
             return None
-        return fitted
+        return fitted, paired
 
     def _vote_placement(self, template: np.ndarray, xy: np.ndarray, centre: np.ndarray, spacing: float, scale: SpotScale) -> np.ndarray:
         """The template's LEDs placed where Hough votes put them: every (turn and scale, LED, spot) pairing
