@@ -272,6 +272,10 @@ class ClassicalConfig:
     with ``shape_fraction`` of the template's LEDs on it (car highlights and glints are denser than the
     array when the prior is off by a few sigma, but not shaped like it)."""
     shape_fraction: float = 0.6
+    shape_prior_weight: float = 0.1
+    """``prior_weight`` for those later candidates."""
+    colour_weight: float = 1.0
+    """How much more a clipped coarse peak with colour beside it counts towards those later candidates' clusters."""
     window_radii: float = 1.1
     """A candidate window reaches this many array radii (plus three spacings) from the coarse centre."""
     confident_fraction: float = 0.75
@@ -438,49 +442,61 @@ class ClassicalSpotDetector:
         # LEDs are the most contrasted things around and mostly clip: those peaks weigh most
         # (the array's halo and its body raise the opening, so a clipped LED's top-hat may be modest)
         weight = np.where(value[ix[:, 1], ix[:, 0]] >= cfg.saturation, 1.0, cfg.unclipped_weight * np.minimum(strength / ref, 1.0) ** 2)
-        # each peak's weighted count of peaks within a square of the array's reach, from an integral image
+        # clipped peaks with colour beside them: the LEDs' cores clip white but their rims keep the colour (red,
+        # green, blue), while car highlights, white roofs and glints are white all through
+        clipped = value[ix[:, 1], ix[:, 0]] >= cfg.saturation
+        coloured = clipped & (cv2.dilate(chroma, np.ones((3, 3), np.uint8))[ix[:, 1], ix[:, 0]] >= cfg.min_chroma)
+        # each peak's weighted count of peaks (and of coloured ones) within a square of the array's reach, from an
+        # integral image
         reach = radius + spacing
         half = int(math.ceil(reach))
-        grid = _BUFFERS.zeroed("peak weights", (h, w), np.float64)
+        grid = _BUFFERS.zeroed("peak weights", (h, w, 2), np.float64)
         try:
-            grid[ix[:, 1], ix[:, 0]] = weight  # one peak per pixel
-            total = cv2.integral(grid, sum=_BUFFERS.get("peak weights integral", (h + 1, w + 1), np.float64), sdepth=cv2.CV_64F)
+            grid[ix[:, 1], ix[:, 0], 0] = weight  # one peak per pixel
+            grid[ix[:, 1], ix[:, 0], 1] = coloured
+            total = cv2.integral(grid, sum=_BUFFERS.get("peak weights integral", (h + 1, w + 1, 2), np.float64), sdepth=cv2.CV_64F)
         finally:
             grid[ix[:, 1], ix[:, 0]] = 0.0
         lo_x, hi_x = np.maximum(ix[:, 0] - half, 0), np.minimum(ix[:, 0] + half + 1, w)
         lo_y, hi_y = np.maximum(ix[:, 1] - half, 0), np.minimum(ix[:, 1] + half + 1, h)
-        density = total[hi_y, hi_x] - total[lo_y, hi_x] - total[hi_y, lo_x] + total[lo_y, lo_x]
+        counts = total[hi_y, hi_x] - total[lo_y, hi_x] - total[hi_y, lo_x] + total[lo_y, lo_x]
+        density, colour = counts[:, 0], counts[:, 1]
         if scale.expected_spots:
             density = np.minimum(density, scale.expected_spots + 4)
+            colour = np.minimum(colour, scale.expected_spots)
         px, py = scale.prior_xy or (w * factor / 2.0, h * factor / 2.0)
         sigma = scale.prior_sigma_px or (w * factor / 6.0, h * factor / 6.0)
         sx, sy = max(1.0, sigma[0]), max(1.0, sigma[1])
         full = (xy + 0.5) * factor
         prior_cost = 0.5 * ((full[:, 0] - px) / sx) ** 2 + 0.5 * ((full[:, 1] - py) / sy) ** 2
-        peak_score = density * np.exp(-cfg.prior_weight * prior_cost)
+        peak_score = (density + cfg.colour_weight * colour) * np.exp(-cfg.prior_weight * prior_cost)
         # candidates: the best-scoring peaks, each then moved to its cluster's centre by weighted mean-shift
-        # steps (the best peak may sit at the array's rim)
+        # steps (the best peak may sit at the array's rim); after the first ``coarse_candidates`` the prior
+        # weighs less (those must show the array's shape to win, and the prior may be off by a few sigma)
         centres: list[tuple[tuple[float, float], float, float]] = []
         taken = np.zeros(len(xy), bool)
-        for i in np.argsort(-peak_score, kind="stable"):
-            if len(centres) >= count:
-                break
-            if taken[i]:
-                continue
-            d2 = ((xy - xy[i]) ** 2).sum(axis=1)
-            near = np.flatnonzero(d2 <= (2 * reach) ** 2)
-            taken[near] = True
-            local, local_weight = xy[near], weight[near]
-            weighted = local * local_weight[:, None]
-            centre, previous = xy[i], None
-            for _ in range(3):
-                members = ((local - centre) ** 2).sum(axis=1) <= reach**2
-                if previous is not None and np.array_equal(members, previous):
-                    break  # the same members give the same centre: converged
-                centre, previous = weighted[members].sum(axis=0) / local_weight[members].sum(), members
-            cx, cy = (centre + 0.5) * factor
-            cost = 0.5 * ((cx - px) / sx) ** 2 + 0.5 * ((cy - py) / sy) ** 2
-            centres.append(((float(cx), float(cy)), float(cost), float(density[i])))
+        later_score = (density + cfg.colour_weight * colour) * np.exp(-cfg.shape_prior_weight * prior_cost)
+        phases = ((min(count, cfg.coarse_candidates), peak_score), (count, later_score))
+        for limit, ranking in phases:
+            for i in np.argsort(-ranking, kind="stable").tolist() if len(centres) < limit else ():
+                if len(centres) >= limit:
+                    break
+                if taken[i]:
+                    continue
+                d2 = ((xy - xy[i]) ** 2).sum(axis=1)
+                near = np.flatnonzero(d2 <= (2 * reach) ** 2)
+                taken[near] = True
+                local, local_weight = xy[near], weight[near]
+                weighted = local * local_weight[:, None]
+                centre, previous = xy[i], None
+                for _ in range(3):
+                    members = ((local - centre) ** 2).sum(axis=1) <= reach**2
+                    if previous is not None and np.array_equal(members, previous):
+                        break  # the same members give the same centre: converged
+                    centre, previous = weighted[members].sum(axis=0) / local_weight[members].sum(), members
+                cx, cy = (centre + 0.5) * factor
+                cost = 0.5 * ((cx - px) / sx) ** 2 + 0.5 * ((cy - py) / sy) ** 2
+                centres.append(((float(cx), float(cy)), float(cost), float(density[i])))
         return centres
 
     def _peaks(self, crop_bgr: np.ndarray, scale: SpotScale) -> _Peaks:
