@@ -34,7 +34,7 @@ from __future__ import annotations
 import math
 import statistics
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -386,9 +386,11 @@ class ClassicalSpotDetector:
             key = led_like + paired - cfg.extra_spot_cost * max(0, n - want - 2) * bool(want) - prior_cost
             if key > best_key and (rank < cfg.coarse_candidates or paired >= cfg.shape_fraction * want):
                 best, best_key, best_paired = spots, key, paired
-            # candidates come best first: a window with (nearly) every LED on the fitted shape ends the search
-            # (without the shape: clipped), and so does a shaped one among the first candidates
-            if want and (paired if shaped else led_like) >= cfg.confident_fraction * want:
+            # candidates come best first: a window with (nearly) every LED on the fitted shape ends the search, and
+            # so does one with (nearly) every LED clipped and most on the shape (without the shape: clipped), and
+            # after the first candidates, a shaped one
+            confident = cfg.confident_fraction * want
+            if want and (paired >= confident or (led_like >= confident and (paired >= cfg.shape_fraction * want or not shaped))):
                 break
             if rank + 1 >= cfg.coarse_candidates and best_paired >= cfg.shape_fraction * want:
                 break
@@ -398,9 +400,10 @@ class ClassicalSpotDetector:
         spacing = scale.spacing_px if scale.spacing_px and math.isfinite(scale.spacing_px) else self.config.default_spacing_px
         return float(min(max(spacing, 1.5), 200.0))
 
-    def candidate_centres(self, small: np.ndarray, scale: SpotScale, factor: int, count: int) -> list[tuple[tuple[float, float], float, float]]:
+    def candidate_centres(self, small: np.ndarray, scale: SpotScale, factor: int, count: int) -> Iterator[tuple[tuple[float, float], float, float]]:
         """Centres (full-resolution crop pixels) of the densest clusters of LED-like peaks in a max-pooled
-        crop, best first, each with its prior cost and its peak's density (weighted count of peaks around it).
+        crop, best first, each with its prior cost and its peak's density (weighted count of peaks around it);
+        computed as they are asked for (the first window usually ends the search).
 
         LED-like: a maximum of the brightness or colourfulness top-hat (an opening a few pooled pixels wide
         removes roofs and the glare halo), above the noise and a fraction of the template's count of
@@ -423,7 +426,7 @@ class ClassicalSpotDetector:
         )
         xy = _points(peaks)
         if len(xy) == 0:
-            return []
+            return
         # one peak per plateau of tied maxima (a clipped LED): a peak whose upper neighbour is one goes, then one
         # whose left neighbour is still one (looked up at the few peaks, not over the image)
         ix = xy.astype(int)
@@ -433,7 +436,7 @@ class ClassicalSpotDetector:
         single = ~below_peak & ~left
         xy, ix = xy[single], ix[single]
         if len(xy) == 0:
-            return []
+            return
         strength = contrast[ix[:, 1], ix[:, 0]].astype(float)
         ranked = np.sort(strength)[::-1]
         ref = float(ranked[min(len(ranked), scale.expected_spots or 19) - 1])
@@ -446,21 +449,21 @@ class ClassicalSpotDetector:
         # green, blue), while car highlights, white roofs and glints are white all through
         clipped = value[ix[:, 1], ix[:, 0]] >= cfg.saturation
         coloured = clipped & (cv2.dilate(chroma, np.ones((3, 3), np.uint8))[ix[:, 1], ix[:, 0]] >= cfg.min_chroma)
-        # each peak's weighted count of peaks (and of coloured ones) within a square of the array's reach, from an
-        # integral image
+        # each peak's weighted count of peaks within a square of the array's reach, from an integral image
         reach = radius + spacing
         half = int(math.ceil(reach))
-        grid = _BUFFERS.zeroed("peak weights", (h, w, 2), np.float64)
+        grid = _BUFFERS.zeroed("peak weights", (h, w), np.float64)
         try:
-            grid[ix[:, 1], ix[:, 0], 0] = weight  # one peak per pixel
-            grid[ix[:, 1], ix[:, 0], 1] = coloured
-            total = cv2.integral(grid, sum=_BUFFERS.get("peak weights integral", (h + 1, w + 1, 2), np.float64), sdepth=cv2.CV_64F)
+            grid[ix[:, 1], ix[:, 0]] = weight  # one peak per pixel
+            total = cv2.integral(grid, sum=_BUFFERS.get("peak weights integral", (h + 1, w + 1), np.float64), sdepth=cv2.CV_64F)
         finally:
             grid[ix[:, 1], ix[:, 0]] = 0.0
         lo_x, hi_x = np.maximum(ix[:, 0] - half, 0), np.minimum(ix[:, 0] + half + 1, w)
         lo_y, hi_y = np.maximum(ix[:, 1] - half, 0), np.minimum(ix[:, 1] + half + 1, h)
-        counts = total[hi_y, hi_x] - total[lo_y, hi_x] - total[hi_y, lo_x] + total[lo_y, lo_x]
-        density, colour = counts[:, 0], counts[:, 1]
+        density = total[hi_y, hi_x] - total[lo_y, hi_x] - total[hi_y, lo_x] + total[lo_y, lo_x]
+        # ... and of coloured ones (few: counted directly)
+        spread = np.abs(ix[:, None, :] - ix[coloured][None, :, :]).max(axis=2)
+        colour = (spread <= half).sum(axis=1).astype(float)
         if scale.expected_spots:
             density = np.minimum(density, scale.expected_spots + 4)
             colour = np.minimum(colour, scale.expected_spots)
@@ -473,13 +476,13 @@ class ClassicalSpotDetector:
         # candidates: the best-scoring peaks, each then moved to its cluster's centre by weighted mean-shift
         # steps (the best peak may sit at the array's rim); after the first ``coarse_candidates`` the prior
         # weighs less (those must show the array's shape to win, and the prior may be off by a few sigma)
-        centres: list[tuple[tuple[float, float], float, float]] = []
+        found = 0
         taken = np.zeros(len(xy), bool)
         later_score = (density + cfg.colour_weight * colour) * np.exp(-cfg.shape_prior_weight * prior_cost)
         phases = ((min(count, cfg.coarse_candidates), peak_score), (count, later_score))
         for limit, ranking in phases:
-            for i in np.argsort(-ranking, kind="stable").tolist() if len(centres) < limit else ():
-                if len(centres) >= limit:
+            for i in np.argsort(-ranking, kind="stable").tolist() if found < limit else ():
+                if found >= limit:
                     break
                 if taken[i]:
                     continue
@@ -496,8 +499,8 @@ class ClassicalSpotDetector:
                     centre, previous = weighted[members].sum(axis=0) / local_weight[members].sum(), members
                 cx, cy = (centre + 0.5) * factor
                 cost = 0.5 * ((cx - px) / sx) ** 2 + 0.5 * ((cy - py) / sy) ** 2
-                centres.append(((float(cx), float(cy)), float(cost), float(density[i])))
-        return centres
+                found += 1
+                yield (float(cx), float(cy)), float(cost), float(density[i])
 
     def _peaks(self, crop_bgr: np.ndarray, scale: SpotScale) -> _Peaks:
         """LED candidates: maxima of the colour contrast matched-filtered at the spot scale.
