@@ -250,3 +250,38 @@ def test_speed_shortcuts_agree_with_the_plain_computations() -> None:
         h, w = size[0] // 3 * 3, size[1] // 3 * 3
         expected = img[:h, :w].reshape(h // 3, 3, w // 3, 3, 3).max(axis=(1, 3))
         assert np.array_equal(max_pool(img, 3), expected)
+
+
+def test_a_cluster_of_clipped_highlights_at_the_prior_loses_to_the_array_by_its_shape() -> None:
+    scene = make_scene(range_m=25.0, f=2400.0, width=1400, height=1100, offset_px=(-250.0, 150.0), seed=8)
+    # the link's position 4.5 m north of the target (2 sigma here): clipped white highlights where it points
+    prior = scene.prior.model_copy(update={"lat": scene.prior.lat + 4.5 / 111_320.0})
+    config = RoiConfig(prior_sigma_h_m=1.5)
+    px, py = extract_roi(scene.frame, prior, scene.template, image=scene.image, config=config).prior_center_px
+    for i in range(-2, 3):  # a 5 x 5 grid of lights wider apart than the LEDs
+        for j in range(-2, 3):
+            draw_spot(scene.image, px + 17.0 * i, py + 17.0 * j, 1.6, (255, 255, 255), 3.0)
+
+    def found(roi) -> int:
+        spots = np.array([[s.x, s.y] for s in roi.spots]).reshape(-1, 2)
+        return int((np.linalg.norm(scene.leds_px[:, None] - spots[None], axis=2).min(axis=1) < 0.5).sum()) if len(spots) else 0
+
+    roi = extract_roi(scene.frame, prior, scene.template, image=scene.image, config=config)
+    assert roi.status == "ok" and len(roi.spots) == 19 and found(roi) == 19
+    # without the template's shape the densest clipped cluster nearest the prior wins
+    no_shape = RoiConfig(prior_sigma_h_m=1.5, detector_options={"fit_min_fraction": 2.0})
+    assert found(extract_roi(scene.frame, prior, scene.template, image=scene.image, config=no_shape)) == 0
+
+
+def test_coarse_clusters_with_colour_rims_rank_above_white_ones() -> None:
+    image = _canvas(value=60, size=(300, 600), seed=4)
+    rng = np.random.default_rng(5)
+    for cx, colours in ((150.0, [(255, 255, 255)]), (450.0, [(40, 40, 255), (40, 255, 40), (255, 60, 40), (255, 255, 255)])):
+        for k in range(12):  # two clusters of as many clipped lights, 300 px apart, the prior nearer the white one
+            draw_spot(image, cx + rng.uniform(-30, 30), 150 + rng.uniform(-30, 30), 1.4, colours[k % len(colours)], 3.0)
+    scale = SpotScale(spacing_px=8.0, array_radius_px=35.0, expected_spots=19, prior_xy=(270.0, 150.0), prior_sigma_px=(400.0, 400.0))
+    for options in ({}, {"coarse_candidates": 0}):  # ranked with the prior, and with the later candidates' weaker prior
+        ranked = [centre for centre, _cost, _density in ClassicalSpotDetector(**options).candidate_centres(max_pool(image, 4), scale, 4, 2)]
+        assert len(ranked) == 2 and abs(ranked[0][0] - 450.0) < 40 and abs(ranked[1][0] - 150.0) < 40
+    white_first = ClassicalSpotDetector(colour_weight=0.0).candidate_centres(max_pool(image, 4), scale, 4, 1)
+    assert abs(next(white_first)[0][0] - 150.0) < 40
