@@ -1,5 +1,6 @@
 """Landing recogniser speed on one core at 2560 x 1944 (the paper: 0.5 s per image), from JPEG bytes and from
-decoded arrays, with the JPEG decoded at reduced scale (ours) against a full decode first (the plain way).
+decoded arrays: JPEG bytes as the recogniser takes them (one decode to the stored 4:2:0 planes) against a full
+OpenCV decode first (the plain way).
 Times are the calling thread's CPU time (``time.thread_time``, OpenCV on one thread), which a loaded machine
 inflates less than wall time.
 
@@ -114,16 +115,16 @@ def main(argv: list[str] | None = None) -> int:
     det = LandingDetector()
     det.detect(blobs[0])  # warm caches (profile, tables)
 
-    runs: dict[str, list[float]] = {"jpeg, reduced-scale decode": [], "jpeg, full decode first": [], "decoded array": []}
+    runs: dict[str, list[float]] = {"jpeg bytes (planes decode)": [], "jpeg, full decode first": [], "decoded array": []}
     by_levels: dict[int, list[float]] = {}
     by_kind: dict[str, list[float]] = {"platform recognised": [], "platform missed": [], "no platform": []}
     for name, blob in zip(names, blobs, strict=True):
         t0 = time.thread_time()
         d = det.detect(blob)
-        runs["jpeg, reduced-scale decode"].append((time.thread_time() - t0) * 1000)
-        by_levels.setdefault(d.levels_tried, []).append(runs["jpeg, reduced-scale decode"][-1])
+        runs["jpeg bytes (planes decode)"].append((time.thread_time() - t0) * 1000)
+        by_levels.setdefault(d.levels_tried, []).append(runs["jpeg bytes (planes decode)"][-1])
         kind = "no platform" if not visible.get(name, True) else ("platform recognised" if d.recognized else "platform missed")
-        by_kind[kind].append(runs["jpeg, reduced-scale decode"][-1])
+        by_kind[kind].append(runs["jpeg bytes (planes decode)"][-1])
         t0 = time.thread_time()
         img = cv2.imdecode(np.frombuffer(blob, np.uint8), cv2.IMREAD_COLOR)
         det.detect(img)
@@ -138,7 +139,7 @@ def main(argv: list[str] | None = None) -> int:
     for k, v in runs.items():
         print(f"  {k:28s} {_stats(v)}")
     base = statistics.fmean(runs["jpeg, full decode first"])
-    print(f"  reduced-scale decode speed-up over full decode: x{base / statistics.fmean(runs['jpeg, reduced-scale decode']):.2f}")
+    print(f"  planes decode speed-up over a full decode first: x{base / statistics.fmean(runs['jpeg, reduced-scale decode']):.2f}")
     for k, v in by_kind.items():
         if v:
             print(f"  {k:28s} n={len(v):4d} {_stats(v)}")
