@@ -139,7 +139,7 @@ def main(argv: list[str] | None = None) -> int:
     for k, v in runs.items():
         print(f"  {k:28s} {_stats(v)}")
     base = statistics.fmean(runs["jpeg, full decode first"])
-    print(f"  planes decode speed-up over a full decode first: x{base / statistics.fmean(runs['jpeg, reduced-scale decode']):.2f}")
+    print(f"  planes decode speed-up over a full decode first: x{base / statistics.fmean(runs['jpeg bytes (planes decode)']):.2f}")
     for k, v in by_kind.items():
         if v:
             print(f"  {k:28s} n={len(v):4d} {_stats(v)}")
