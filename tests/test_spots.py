@@ -280,8 +280,10 @@ def test_coarse_clusters_with_colour_rims_rank_above_white_ones() -> None:
         for k in range(12):  # two clusters of as many clipped lights, 300 px apart, the prior nearer the white one
             draw_spot(image, cx + rng.uniform(-30, 30), 150 + rng.uniform(-30, 30), 1.4, colours[k % len(colours)], 3.0)
     scale = SpotScale(spacing_px=8.0, array_radius_px=35.0, expected_spots=19, prior_xy=(270.0, 150.0), prior_sigma_px=(400.0, 400.0))
-    for options in ({}, {"coarse_candidates": 0}):  # ranked with the prior, and with the later candidates' weaker prior
-        ranked = [centre for centre, _cost, _density in ClassicalSpotDetector(**options).candidate_centres(max_pool(image, 4), scale, 4, 2)]
-        assert len(ranked) == 2 and abs(ranked[0][0] - 450.0) < 40 and abs(ranked[1][0] - 150.0) < 40
+    ranked = [centre for centre, _cost, _density in ClassicalSpotDetector().candidate_centres(max_pool(image, 4), scale, 4, 2)]
+    assert len(ranked) == 2 and abs(ranked[0][0] - 450.0) < 40 and abs(ranked[1][0] - 150.0) < 40
+    # the candidates after the first (none here) need colour: the white cluster is not one
+    later = [centre for centre, _cost, _density in ClassicalSpotDetector(coarse_candidates=0).candidate_centres(max_pool(image, 4), scale, 4, 2)]
+    assert len(later) == 1 and abs(later[0][0] - 450.0) < 40
     white_first = ClassicalSpotDetector(colour_weight=0.0).candidate_centres(max_pool(image, 4), scale, 4, 1)
     assert abs(next(white_first)[0][0] - 150.0) < 40

@@ -274,8 +274,11 @@ class ClassicalConfig:
     shape_fraction: float = 0.6
     shape_prior_weight: float = 0.1
     """``prior_weight`` for those later candidates."""
-    colour_weight: float = 1.0
-    """How much more a clipped coarse peak with colour beside it counts towards those later candidates' clusters."""
+    colour_weight: float = 2.0
+    """How much more a clipped coarse peak with colour beside it counts towards a candidate cluster."""
+    shape_min_colour: int = 1
+    """Those later candidates need this many clipped coarse peaks with colour beside them (white highlights,
+    glints and partly visible arrays at the image's edge would each cost a window in vain)."""
     window_radii: float = 1.1
     """A candidate window reaches this many array radii (plus three spacings) from the coarse centre."""
     confident_fraction: float = 0.75
@@ -484,7 +487,7 @@ class ClassicalSpotDetector:
             for i in np.argsort(-ranking, kind="stable").tolist() if found < limit else ():
                 if found >= limit:
                     break
-                if taken[i]:
+                if taken[i] or (ranking is later_score and colour[i] < cfg.shape_min_colour):
                     continue
                 d2 = ((xy - xy[i]) ** 2).sum(axis=1)
                 near = np.flatnonzero(d2 <= (2 * reach) ** 2)
