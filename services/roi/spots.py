@@ -465,8 +465,8 @@ class ClassicalSpotDetector:
         lo_y, hi_y = np.maximum(ix[:, 1] - half, 0), np.minimum(ix[:, 1] + half + 1, h)
         density = total[hi_y, hi_x] - total[lo_y, hi_x] - total[hi_y, lo_x] + total[lo_y, lo_x]
         # ... and of coloured ones (few: counted directly)
-        spread = np.abs(ix[:, None, :] - ix[coloured][None, :, :]).max(axis=2)
-        colour = (spread <= half).sum(axis=1).astype(float)
+        cx, cy = ix[coloured, 0], ix[coloured, 1]
+        colour = ((np.abs(ix[:, 0, None] - cx) <= half) & (np.abs(ix[:, 1, None] - cy) <= half)).sum(axis=1).astype(float)
         if scale.expected_spots:
             density = np.minimum(density, scale.expected_spots + 4)
             colour = np.minimum(colour, scale.expected_spots)
