@@ -56,7 +56,11 @@ HARD_SURE = ErrorModel(
 )
 """HARD's rates with the measured symbol confidences: a third of the wrong symbols look sure."""
 
-ERROR_MODELS = {"hard": HARD, "hard-sure": HARD_SURE, "measured": MEASURED_HARD}
+STRESS = ErrorModel(p_no_decode=0.25, p_symbol=0.015, p_confusion=0.3, p_verify_miss=0.6)
+"""Far past the target: 30 % colour confusions, 60 % of the wrong codes that pass the check digit accepted
+(pairs of photos with the same confusion find the consensus's limits)."""
+
+ERROR_MODELS = {"hard": HARD, "hard-sure": HARD_SURE, "measured": MEASURED_HARD, "stress": STRESS}
 
 
 def planned_flight(seed: int, frames_per_point: int, difficulty: str = "hard"):
@@ -162,8 +166,8 @@ def main() -> None:
     parser.add_argument("--frames-per-point", type=int, default=6)
     parser.add_argument("--min-agree", type=int, default=2)
     parser.add_argument("--errors", choices=tuple(ERROR_MODELS), default="hard",
-                        help="decoder error model: hard (the target's), hard-sure (its rates, measured confidences) or"
-                        " measured (the real chain at hard)")
+                        help="decoder error model: hard (the target's), hard-sure (its rates, measured confidences),"
+                        " measured (the real chain at hard) or stress (far harsher colour confusions)")
     parser.add_argument("--without-confidences", action="store_true",
                         help="decode results as results.jsonl carries them: no per-symbol confidences")
     parser.add_argument("--n", type=int, default=20000, help="decode results for the ingest benchmark")

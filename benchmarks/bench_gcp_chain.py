@@ -1,6 +1,6 @@
 """GCP consensus from the real image chain: the decode results as the bus carries them vs as results.jsonl does.
 
-``python -m benchmarks.bench_gcp_chain DATASET... [--workers N]`` runs the observer chain in-process
+``python -m benchmarks.bench_gcp_chain DATASET... [--workers N] [--cache DIR]`` runs the observer chain in-process
 (``lmuav.pipeline.run_chain``) over each simulated flight and stores its DecodeResult messages three ways,
 each in a fresh store with the dataset's telemetry, scored against truth.jsonl (``services.gcp_store.evaluate``):
 
@@ -8,6 +8,9 @@ each in a fresh store with the dataset's telemetry, scored against truth.jsonl (
   results.jsonl`` sees them;
 - ``bus, no partial``: the messages with their symbol confidences, partial readings removed;
 - ``bus``: the messages as the colour service publishes them (partial readings of too_few_leds frames included).
+
+``--cache DIR`` keeps each flight's DecodeResults in ``DIR/<flight>.jsonl`` and reads them back on the next run,
+so store changes are compared on the very same chain output (and in minutes less).
 """
 
 from __future__ import annotations
@@ -49,10 +52,23 @@ def consensus_variants(dataset: FlightDataset, results: list[DecodeResult], tmp:
     return out
 
 
+def chain_results(dataset: FlightDataset, workers: int, cache: Path | None) -> list[DecodeResult]:
+    """The chain's DecodeResults for one flight, from ``cache`` when it holds them."""
+    path = cache / f"{dataset.root.name}.jsonl" if cache is not None else None
+    if path is not None and path.exists():
+        return [DecodeResult.model_validate_json(line) for line in path.read_text().splitlines() if line]
+    results = [r for batch in run_chain(dataset, workers=workers, config=ChainConfig()) for r in batch]
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text("".join(r.model_dump_json() + "\n" for r in results))
+    return results
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("datasets", nargs="+", type=Path, help="simulated flights with truth.jsonl")
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--cache", type=Path, help="keep the chain's DecodeResults here, one jsonl per flight")
     args = parser.parse_args()
     console = Console()
     table = Table(title="control points: consensus right / wrong / none (single photo right / wrong / none)")
@@ -65,7 +81,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         for root in args.datasets:
             ds = FlightDataset.load(root, with_truth=True)
-            results = [r for batch in run_chain(ds, workers=args.workers, config=ChainConfig()) for r in batch]
+            results = chain_results(ds, args.workers, args.cache)
             evals = consensus_variants(ds, results, Path(tmp))
             partial = sum(r.symbols is not None for r in results)
             cells = []

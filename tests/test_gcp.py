@@ -246,10 +246,17 @@ def test_vote_outvotes_symbol_errors_and_flags_outliers() -> None:
     assert vote(unverified, ConsensusConfig(min_agree=3)).reason == (
         "0 agreeing photo(s) accepted by the decoder, 1 needed (and no telemetry to check the position)"
     )
-    # telemetry places the code, but photo 4's contrary reading leaves too thin a vote to go without the decoder
+    # telemetry places the code, but photo 4's contrary reading leaves too thin a vote to go without the decoder ...
+    at = (114.35, 30.52, 72.0)
     assert "or every symbol at 0.75 of its vote: symbol 3 has 0.67" in (
-        vote(unverified, ConsensusConfig(min_agree=3), telemetry=(114.35, 30.52, 72.0)).reason or ""
+        vote(unverified, ConsensusConfig(min_agree=3, revote_without_outliers=False), telemetry=at).reason or ""
     )
+    # ... unless the vote is taken again without it: the agreeing photos carry 3.5 of the 4.5 weight
+    revoted = vote(unverified, ConsensusConfig(min_agree=3), telemetry=at)
+    assert revoted.confirmed and "left out of the re-vote" in revoted.outliers[4]
+    # two such photos are too heavy to leave out (3.5 of 5.5)
+    twice = [*unverified, PhotoVote(6, "f6", worse, 1.0)]
+    assert vote(twice, ConsensusConfig(min_agree=3), telemetry=at).reason == "agreeing photos carry 0.64 of the weight"
     assert vote(unverified[:4], ConsensusConfig(min_agree=3), telemetry=(114.35, 30.52, 72.0)).confirmed
     # two photos showing the same code in another code cycle: outvoted by position
     far = [PhotoVote(5 + i, "g", seq, 0.6, accepted=True, lon=114.3501, lat=30.52, h=70.0) for i in range(2)]

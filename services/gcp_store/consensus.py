@@ -10,7 +10,8 @@ photos agree with it (a symbol off, or a few the photo itself doubted; the same 
 and carry enough of the group's weight, and its position lies where the deployment's own
 telemetry put the vehicle. One agreeing photo must be accepted by the decoder, unless the
 check digit verifies the vote unaided (no symbol filled from it), every symbol won clearly
-and telemetry places it. Photos that disagree are kept but flagged as outliers with the reason.
+and telemetry places it. Photos that disagree are kept but flagged as outliers with the reason; an unconfirmed
+vote is taken again without them (``revote_without_outliers``).
 """
 
 from __future__ import annotations
@@ -51,6 +52,13 @@ class ConsensusConfig:
     the voted code (``max_doubtful_symbols``) to count among the k."""
     min_agree_share: float = 0.5
     """Share of the group's photo weight the agreeing photos must carry."""
+    revote_without_outliers: bool = True
+    """An unconfirmed vote is taken again without the photos that differ from its code beyond the agreement rule
+    (until the photos left out no longer change), unless one of them was accepted by the decoder: a wrong reading
+    the colour stage's gates let through must not keep the others' code from confirming."""
+    revote_agree_share: float = 0.75
+    """A re-vote confirms only when its agreeing photos carry this share of the whole group's weight, the left-out
+    photos included: where two photos share a colour confusion, the right photo must not be the one left out."""
     min_symbol_share: float = 0.6
     """Every symbol's winning value must carry this share of that symbol's vote."""
     min_accepted: int = 1
@@ -82,7 +90,7 @@ class ConsensusConfig:
     def __post_init__(self) -> None:
         if self.min_agree < 1:
             raise ValueError(f"min_agree must be at least 1, got {self.min_agree}")
-        for name in ("min_agree_share", "min_symbol_share", "unverified_symbol_share"):
+        for name in ("min_agree_share", "min_symbol_share", "unverified_symbol_share", "revote_agree_share"):
             v = getattr(self, name)
             if not 0.0 <= v <= 1.0:
                 raise ValueError(f"{name} must lie in 0..1, got {v}")
@@ -153,16 +161,47 @@ def vote(
     n_sym = code.n_symbols
     usable = [p for p in photos if len(p.sequence) == n_sym and p.weight > 0]
     usable_ids = {p.obs_id for p in usable}
-    outliers = {p.obs_id: f"sequence of {len(p.sequence)} symbols" for p in photos if p.obs_id not in usable_ids}
+    unusable = {p.obs_id: f"sequence of {len(p.sequence)} symbols" for p in photos if p.obs_id not in usable_ids}
     if not usable:
-        return Consensus(None, False, "no photo with a full sequence", outliers=outliers)
+        return Consensus(None, False, "no photo with a full sequence", outliers=unusable)
 
+    result, differing = _vote_round(usable, usable, unusable, config, code, telemetry, config.min_agree_share)
+    tried: list[frozenset[int]] = [frozenset()]
+    while config.revote_without_outliers and not result.confirmed and differing:
+        # a photo far off the voted code (a wrong partial reading, a colour confusion) may have pulled a symbol
+        # under its share or flipped it; the re-vote's tally leaves such photos out, every photo is still judged
+        # against the code it gives, and its agreeing photos must carry ``revote_agree_share`` of all the weight
+        if any(p.accepted for p in usable if p.obs_id in differing) or differing in tried:
+            break
+        tried.append(frozenset(differing))
+        voters = [p for p in usable if p.obs_id not in differing]
+        result, differing = _vote_round(
+            voters, usable, unusable, config, code, telemetry, max(config.min_agree_share, config.revote_agree_share)
+        )
+    return result
+
+
+def _vote_round(
+    voters: list[PhotoVote],
+    usable: list[PhotoVote],
+    unusable: dict[int, str],
+    config: ConsensusConfig,
+    code: CodeConfig,
+    telemetry: Position | None,
+    min_agree_share: float,
+) -> tuple[Consensus, frozenset[int]]:
+    """One vote: the tally of ``voters``, every usable photo judged against the code it gives.
+
+    Returns the consensus and the photos that differ from its code beyond the agreement rule."""
+    n_sym = code.n_symbols
+    outliers = dict(unusable)
+    voter_ids = {p.obs_id for p in voters}
     confidences = {p.obs_id: _confidences(p, n_sym) for p in usable}
     doubts_all = {p.obs_id for p in usable if p.check_ok is False}
     tally = [[0.0] * 4 for _ in range(n_sym)]
     readers = [[0] * 4 for _ in range(n_sym)]
     read_by: list[list[list[PhotoVote]]] = [[[] for _ in range(4)] for _ in range(n_sym)]
-    for p in usable:
+    for p in voters:
         for i, (c, conf) in enumerate(zip(p.sequence, confidences[p.obs_id], strict=True)):
             if conf > 0.0:
                 v = ord(c) - 48
@@ -211,9 +250,11 @@ def vote(
         diff = [i for i, (a, b) in enumerate(zip(p.sequence, sequence, strict=True)) if a != b and read[i] > 0.0]
         doubts_diff = len(diff) <= config.max_doubtful_symbols and all(doubted(p, i) for i in diff)
         if len(diff) > config.max_differing_symbols and not doubts_diff:
-            outliers[p.obs_id] = f"{len(diff)} symbols differ (at {','.join(map(str, diff))})"
+            left_out = "" if p.obs_id in voter_ids else ", left out of the re-vote"
+            outliers[p.obs_id] = f"{len(diff)} symbols differ (at {','.join(map(str, diff))}){left_out}"
         else:
             agreeing.append(p)
+    differing = frozenset(p.obs_id for p in usable if p.obs_id in outliers)
     exact = [p for p in agreeing if p.sequence == sequence]
     position, same_cycle = _vote_position(exact, config.position_tolerance_m)
     cycle_ids = {p.obs_id for p in same_cycle}
@@ -241,7 +282,7 @@ def vote(
         reason = "voted code fails its check digit"
     elif len(inliers) < config.min_agree:
         reason = f"{len(inliers)} of {len(usable)} photo(s) agree, {config.min_agree} needed"
-    elif agree_weight < config.min_agree_share * total_weight:
+    elif agree_weight < min_agree_share * total_weight:
         reason = f"agreeing photos carry {agree_weight / total_weight:.2f} of the weight"
     elif n_accepted < config.min_accepted and (
         filled is not None or off is None or min(shares) < config.unverified_symbol_share
@@ -284,7 +325,7 @@ def vote(
         symbol_share=shares,
         inliers=[p.obs_id for p in inliers],
         outliers=outliers,
-    )
+    ), differing
 
 
 def _confidences(photo: PhotoVote, n_sym: int) -> tuple[float, ...]:
