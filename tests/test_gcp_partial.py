@@ -81,3 +81,25 @@ def test_an_unaccepted_photo_sure_of_its_code_cycle_places_the_vote_of_partial_r
         assert row.confirmed is confirmed, row.reason
         if not confirmed:
             assert "sure of its code cycle" in (row.reason or "")
+
+
+def test_a_wrong_partial_reading_that_flipped_symbols_is_left_out_of_a_re_vote():
+    """Seen on the real chain: a wrong partial reading passed the colour stage's gates and, read surer than the
+    others' doubtful colours, flipped two symbols of the vote. It differs from the voted code in eight, so the vote
+    is taken again without it; a decoder-accepted photo is never left out."""
+    doubtful = (7, 12)
+    conf = tuple(0.2 if i in doubtful else 0.95 for i in range(19))
+    right = [PhotoVote(i, f"r{i}", SEQ, 0.5, conf, check_ok=True, lon=LON, lat=LAT, h=H) for i in range(3)]
+    off = (1, 3, 5, 7, 9, 12, 14, 16)
+    wrong_seq = "".join(str((int(c) + 1) % 4) if i in off else c for i, c in enumerate(SEQ))
+    wrong_conf = tuple(0.0 if i in (0, 2) else 0.97 for i in range(19))
+    wrong = PhotoVote(9, "w", wrong_seq, 0.35, wrong_conf)
+    once = vote([*right, wrong], ConsensusConfig(revote_without_outliers=False), telemetry=(LON, LAT, H))
+    assert not once.confirmed and "2 symbols undecided" in (once.reason or "") and 9 in once.outliers
+    assert once.sequence is not None and [i for i in range(19) if once.sequence[i] != SEQ[i]] == list(doubtful)
+    revoted = vote([*right, wrong], ConsensusConfig(), telemetry=(LON, LAT, H))
+    assert revoted.confirmed and revoted.sequence == SEQ, revoted.reason
+    assert revoted.inliers == [0, 1, 2] and "8 symbols differ" in revoted.outliers[9]
+    assert "left out of the re-vote" in revoted.outliers[9]
+    accepted_wrong = PhotoVote(9, "w", wrong_seq, 0.35, wrong_conf, accepted=True)
+    assert not vote([*right, accepted_wrong], ConsensusConfig(), telemetry=(LON, LAT, H)).confirmed
