@@ -309,6 +309,15 @@ class ClassicalConfig:
     """... or this fraction of the ROI's brightest, when the LEDs do not clip (dim, far, bright ground)."""
     max_row_leds: int = 5
     """A plateau longer than this many spacings is no row of LEDs (the longest arm has 5)."""
+    streak_min_plateaus: int = 4
+    """Motion blur draws every LED as the same streak: it is measured from the LED-wide plateaus' elongation
+    when at least this many of them ..."""
+    streak_spread: float = 1.35
+    """... are alike in elongation (the longest at most this many times the shortest) ..."""
+    streak_coherence: float = 0.9
+    """... point the same way (mean resultant length of their doubled axis angles) ..."""
+    streak_min_spacings: float = 0.5
+    """... and are elongated by this many spacings at least (sharp LEDs are round)."""
     min_chroma: float = 40.0
     """Colourfulness (max - min channel) a coloured LED between white ones reaches at least."""
     fit_heading_deg: float = 15.0
@@ -939,32 +948,33 @@ class ClassicalSpotDetector:
         Returns (seeds, from_plateau flags).
         """
         sat = cv2.compare(value, level, cv2.CMP_GE) & cv2.compare(contrast, threshold, cv2.CMP_GE)
-        # the labels alone: OpenCV's statistics cost ~5x the labelling, and the areas are the pixel counts below
-        n, labels = cv2.connectedComponents(sat, connectivity=8)
+        labels, area, mx, my, width, length, angle = _shapes(sat)
         ix = np.rint(seed_xy).astype(int)
         inside = labels[ix[:, 1], ix[:, 0]] if len(ix) else np.zeros(0, int)
-        found = cv2.findNonZero(sat)  # row-major like np.nonzero, several times faster
-        xs, ys = found.reshape(-1, 2).T if found is not None else (np.zeros(0, np.int32), np.zeros(0, np.int32))
-        lab = labels[ys, xs]
-        area = np.bincount(lab, minlength=n)
-        count = np.maximum(area, 1).astype(float)
-        mx, my = np.bincount(lab, xs, n) / count, np.bincount(lab, ys, n) / count
-        cxx = np.bincount(lab, xs.astype(float) ** 2, n) / count - mx**2 + 1.0 / 12
-        cyy = np.bincount(lab, ys.astype(float) ** 2, n) / count - my**2 + 1.0 / 12
-        cxy = np.bincount(lab, xs.astype(float) * ys, n) / count - mx * my
-        # principal axes of each component's second moments (closed form for 2x2)
-        half_trace = 0.5 * (cxx + cyy)
-        root = np.sqrt(np.maximum(0.25 * (cxx - cyy) ** 2 + cxy**2, 0.0))
-        width = np.sqrt(12 * np.maximum(half_trace - root, 0.0))
-        length = np.sqrt(12 * np.maximum(half_trace + root, 0.0))
-        angle = 0.5 * np.arctan2(2 * cxy, cxx - cyy)
         plateau = area >= 3
         plateau[0] = False
         keep = ~plateau[inside]
-        row = plateau & (width <= max_extent) & (length <= width + self.config.max_row_leds * spacing)
+        streak = self._streak(length - width, angle, plateau & (width <= max_extent), spacing)
+        elongation = length - width
+        if streak is not None:
+            # motion blur: every LED is the same streak, and streaks of neighbours merge. Eroded along the
+            # streak by a line no longer than it, each shrinks towards its LED's core about the same centre and
+            # merged ones come apart (a plateau the erosion would erase stays as it is); what is left of the
+            # streak is taken off each plateau's elongation along its axis
+            kernel = _line_kernel(*streak)
+            if len(kernel) > 1:
+                cores = cv2.erode(sat, kernel)
+                lost = np.ones(len(area), bool)
+                lost[labels[cores > 0]] = False
+                sat = cores | (sat & (lost & plateau)[labels].astype(np.uint8) * 255)
+                labels, area, mx, my, width, length, angle = _shapes(sat)
+                plateau = area >= 3
+                plateau[0] = False
+            elongation = length - width - (streak[0] - (len(kernel) - 1)) * np.abs(np.cos(angle - streak[1]))
+        row = plateau & (width <= max_extent) & (elongation <= self.config.max_row_leds * spacing)
         rows = np.flatnonzero(row)
-        count_c = 1 + np.rint(np.maximum(0.0, length[rows] - width[rows]) / spacing).astype(int)
-        step = np.where(count_c > 1, (length[rows] - width[rows]) / np.maximum(count_c - 1, 1), 0.0)
+        count_c = 1 + np.rint(np.maximum(0.0, elongation[rows]) / spacing).astype(int)
+        step = np.where(count_c > 1, elongation[rows] / np.maximum(count_c - 1, 1), 0.0)
         comp = np.repeat(np.arange(len(rows)), count_c)
         pos = (np.arange(len(comp)) - np.repeat(np.cumsum(count_c) - count_c, count_c) - (count_c[comp] - 1) / 2) * step[comp]
         c = rows[comp]
@@ -975,6 +985,27 @@ class ClassicalSpotDetector:
         seeds[:, 0] = np.clip(seeds[:, 0], 0, w - 1)
         seeds[:, 1] = np.clip(seeds[:, 1], 0, h - 1)
         return seeds, flags
+
+    def _streak(self, elongation: np.ndarray, angle: np.ndarray, candidate: np.ndarray, spacing: float) -> tuple[float, float] | None:
+        """The motion streak every LED shares (elongation in pixels, axis angle), measured from the LED-wide
+        plateaus (``candidate``): the largest group of alike elongations (an isolated LED's streak; merged
+        neighbours are longer), where it has enough members pointing the same way; None where the plateaus
+        are round or unlike (no blur: rows of merged LEDs along the arms, highlights)."""
+        cfg = self.config
+        ix = np.flatnonzero(candidate & (elongation >= cfg.streak_min_spacings * spacing))
+        if len(ix) < cfg.streak_min_plateaus:
+            return None
+        ix = ix[np.argsort(elongation[ix], kind="stable")]
+        e = elongation[ix]
+        members = np.searchsorted(e, cfg.streak_spread * e, side="right") - np.arange(len(e))
+        first = int(np.argmax(members))
+        group = ix[first:first + int(members[first])]
+        turn = np.exp(2j * angle[group]).mean()
+        # where LEDs are sharp, most plateaus are round: a few alike ones are rows of two merged LEDs along an arm
+        round_ = int((candidate & (elongation < 0.5 * cfg.streak_min_spacings * spacing)).sum())
+        if len(group) < max(cfg.streak_min_plateaus, round_ + 1) or abs(turn) < cfg.streak_coherence:
+            return None
+        return float(np.median(elongation[group])), 0.5 * float(np.angle(turn))
 
     def _on_bright_body(self, value: np.ndarray, seed_ix: np.ndarray, level: float, max_extent: float) -> np.ndarray:
         """Seeds on the rim of a clipped object much wider than an LED image (a body light, a white car):
@@ -1027,6 +1058,40 @@ class ClassicalSpotDetector:
         root = np.sqrt(np.maximum(0.25 * (dxx - dyy) ** 2 + dxy**2, 0.0))
         strong, weak = half_trace - root, half_trace + root
         return (strong < 0) & (weak <= self.config.min_blob_ratio * strong)
+
+def _shapes(mask: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Connected components (8-connected) of a mask and, per label, area, centroid and the principal axes of
+    the second moments: (labels, area, mean x, mean y, width, length, axis angle); label 0 is the background."""
+    # the labels alone: OpenCV's statistics cost ~5x the labelling, and the areas are the pixel counts below
+    n, labels = cv2.connectedComponents(mask, connectivity=8)
+    found = cv2.findNonZero(mask)  # row-major like np.nonzero, several times faster
+    xs, ys = found.reshape(-1, 2).T if found is not None else (np.zeros(0, np.int32), np.zeros(0, np.int32))
+    lab = labels[ys, xs]
+    area = np.bincount(lab, minlength=n)
+    count = np.maximum(area, 1).astype(float)
+    mx, my = np.bincount(lab, xs, n) / count, np.bincount(lab, ys, n) / count
+    cxx = np.bincount(lab, xs.astype(float) ** 2, n) / count - mx**2 + 1.0 / 12
+    cyy = np.bincount(lab, ys.astype(float) ** 2, n) / count - my**2 + 1.0 / 12
+    cxy = np.bincount(lab, xs.astype(float) * ys, n) / count - mx * my
+    # closed form for 2x2
+    half_trace = 0.5 * (cxx + cyy)
+    root = np.sqrt(np.maximum(0.25 * (cxx - cyy) ** 2 + cxy**2, 0.0))
+    width = np.sqrt(12 * np.maximum(half_trace - root, 0.0))
+    length = np.sqrt(12 * np.maximum(half_trace + root, 0.0))
+    angle = 0.5 * np.arctan2(2 * cxy, cxx - cyy)
+    return labels, area, mx, my, width, length, angle
+
+
+def _line_kernel(length: float, angle: float) -> np.ndarray:
+    """A structuring element: a centred digital line of at most ``length`` pixels (odd) along ``angle`` (radians)."""
+    n = max(1, int(length))
+    n -= 1 - n % 2  # odd, so that it has a centre, and not longer than the streak
+    kernel = np.zeros((n, n), np.uint8)
+    c, half = (n - 1) / 2, (n - 1) / 2
+    dx, dy = half * math.cos(angle), half * math.sin(angle)
+    cv2.line(kernel, (int(round(c - dx)), int(round(c - dy))), (int(round(c + dx)), int(round(c + dy))), 1)
+    return kernel
+
 
 def _at_least(image: np.ndarray, threshold: float) -> np.ndarray:
     """``image >= threshold`` of a float32 image as an OpenCV mask, the comparison exact as numpy's: OpenCV rounds
