@@ -287,3 +287,30 @@ def test_coarse_clusters_with_colour_rims_rank_above_white_ones() -> None:
     assert len(later) == 1 and abs(later[0][0] - 450.0) < 40
     white_first = ClassicalSpotDetector(colour_weight=0.0).candidate_centres(max_pool(image, 4), scale, 4, 1)
     assert abs(next(white_first)[0][0] - 150.0) < 40
+
+
+def _streaked_scene(length_px: float, angle_deg: float, range_m: float = 36.0):
+    """A scene whose LEDs are all drawn as the same motion streak (clipped capsules centred on the LEDs)."""
+    from spot_scenes import COLOURS_BGR
+
+    scene = make_scene(range_m=range_m, f=2400.0, hidden=tuple(range(19)))
+    step = np.array([np.cos(np.radians(angle_deg)), np.sin(np.radians(angle_deg))])
+    for i, (x, y) in enumerate(scene.leds_px):
+        for t in np.linspace(-length_px / 2, length_px / 2, 13):
+            draw_spot(scene.image, x + t * step[0], y + t * step[1], 1.1, COLOURS_BGR[i % 4], 2.5)
+    return scene
+
+
+def test_motion_blurred_leds_are_found_at_their_streaks_centres() -> None:
+    for length, angle in ((12.0, 0.0), (10.0, 70.0), (6.0, 135.0)):
+        scene = _streaked_scene(length, angle)
+        spacing = float(np.linalg.norm(scene.leds_px[:, None] - scene.leds_px[None], axis=-1)[np.triu_indices(19, 1)].min())
+        results = {}
+        for name, options in (("streaks", {}), ("no streaks", {"streak_min_plateaus": 10**6})):
+            roi = extract_roi(scene.frame, scene.prior, scene.template, image=scene.image, config=RoiConfig(detector_options=options))
+            found = np.array([[s.x, s.y] for s in roi.spots])
+            d = np.linalg.norm(scene.leds_px[:, None] - found[None], axis=-1)
+            results[name] = (int((d.min(axis=1) <= 0.35 * spacing).sum()), len(found))
+        assert results["streaks"] == (19, 19), (length, angle, spacing, results)
+        if length > spacing:
+            assert results["no streaks"][0] < 19  # without the streak, merged and long streaks split in two
