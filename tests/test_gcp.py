@@ -4,6 +4,7 @@ parsers written to each format's documentation (ODM's also reads ODM's own sampl
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import json
 import math
@@ -251,12 +252,19 @@ def test_vote_outvotes_symbol_errors_and_flags_outliers() -> None:
     assert "or every symbol at 0.75 of its vote: symbol 3 has 0.67" in (
         vote(unverified, ConsensusConfig(min_agree=3, revote_without_outliers=False), telemetry=at).reason or ""
     )
-    # ... unless the vote is taken again without it: the agreeing photos carry 3.5 of the 4.5 weight
-    revoted = vote(unverified, ConsensusConfig(min_agree=3), telemetry=at)
+    # ... unless the vote is taken again without it, where its readings are its own (photo 4 shares photo 3's
+    # symbol 3): the agreeing photos carry 3.5 of the 4.5 weight
+    far = PhotoVote(4, "f4", "".join(str((int(c) + 2) % 4) for c in seq), 1.0)
+    revoted = vote([*unverified[:4], far], ConsensusConfig(min_agree=3), telemetry=at)
     assert revoted.confirmed and "left out of the re-vote" in revoted.outliers[4]
-    # two such photos are too heavy to leave out (3.5 of 5.5)
-    twice = [*unverified, PhotoVote(6, "f6", worse, 1.0)]
-    assert vote(twice, ConsensusConfig(min_agree=3), telemetry=at).reason == "agreeing photos carry 0.64 of the weight"
+    assert not vote(unverified, ConsensusConfig(min_agree=3), telemetry=at).confirmed
+    # two photos that share their readings stay in the vote
+    twice = vote([*unverified[:4], far, dataclasses.replace(far, obs_id=6)], ConsensusConfig(min_agree=3),
+                 telemetry=at)
+    assert not twice.confirmed and "re-vote" not in twice.outliers[4] + twice.outliers[6]
+    # a lone outlier too heavy to leave out: the agreeing photos carry 3.5 of 5.5
+    heavy = vote([*unverified[:4], dataclasses.replace(far, weight=2.0)], ConsensusConfig(min_agree=3), telemetry=at)
+    assert heavy.reason == "agreeing photos carry 0.64 of the weight"
     assert vote(unverified[:4], ConsensusConfig(min_agree=3), telemetry=(114.35, 30.52, 72.0)).confirmed
     # two photos showing the same code in another code cycle: outvoted by position
     far = [PhotoVote(5 + i, "g", seq, 0.6, accepted=True, lon=114.3501, lat=30.52, h=70.0) for i in range(2)]

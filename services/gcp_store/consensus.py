@@ -54,8 +54,10 @@ class ConsensusConfig:
     """Share of the group's photo weight the agreeing photos must carry."""
     revote_without_outliers: bool = True
     """An unconfirmed vote is taken again without the photos that differ from its code beyond the agreement rule
-    (until the photos left out no longer change), unless one of them was accepted by the decoder: a wrong reading
-    the colour stage's gates let through must not keep the others' code from confirming."""
+    with readings no other photo shares (until the photos left out no longer change), unless one of them was
+    accepted by the decoder: a lone wrong reading the colour stage's gates let through must not keep the others'
+    code from confirming. A differing value another photo reads too is dissent, not noise: on the tuning seeds
+    (hard-sure 147, stress 120, 136, 174) leaving such photos out let a wrong accepted photo confirm."""
     revote_agree_share: float = 0.75
     """A re-vote confirms only when its agreeing photos carry this share of the whole group's weight, the left-out
     photos included: where two photos share a colour confusion, the right photo must not be the one left out."""
@@ -192,7 +194,8 @@ def _vote_round(
 ) -> tuple[Consensus, frozenset[int]]:
     """One vote: the tally of ``voters``, every usable photo judged against the code it gives.
 
-    Returns the consensus and the photos that differ from its code beyond the agreement rule."""
+    Returns the consensus and the photos that differ from its code beyond the agreement rule with readings of
+    their own (no other photo reads any of their differing values)."""
     n_sym = code.n_symbols
     outliers = dict(unusable)
     voter_ids = {p.obs_id for p in voters}
@@ -244,17 +247,30 @@ def _vote_round(
     sequence = "".join(map(str, winners))
     shares = [share(i) for i in range(n_sym)]
 
-    agreeing: list[PhotoVote] = []
-    for p in usable:
+    def differs(p: PhotoVote) -> list[int]:
+        """The symbols where ``p`` reads the voted code otherwise, beyond the agreement rule (else none)."""
         read = confidences[p.obs_id]
         diff = [i for i, (a, b) in enumerate(zip(p.sequence, sequence, strict=True)) if a != b and read[i] > 0.0]
         doubts_diff = len(diff) <= config.max_doubtful_symbols and all(doubted(p, i) for i in diff)
-        if len(diff) > config.max_differing_symbols and not doubts_diff:
+        return diff if len(diff) > config.max_differing_symbols and not doubts_diff else []
+
+    def lone(p: PhotoVote, diff: list[int]) -> bool:
+        """No other photo reads any of ``p``'s differing values: two wrong readings that share one stay."""
+        return not any(
+            q.sequence[i] == p.sequence[i] and confidences[q.obs_id][i] > 0.0
+            for q in usable if q.obs_id != p.obs_id for i in diff
+        )
+
+    agreeing: list[PhotoVote] = []
+    differing: set[int] = set()
+    for p in usable:
+        if diff := differs(p):
             left_out = "" if p.obs_id in voter_ids else ", left out of the re-vote"
             outliers[p.obs_id] = f"{len(diff)} symbols differ (at {','.join(map(str, diff))}){left_out}"
+            if lone(p, diff):
+                differing.add(p.obs_id)
         else:
             agreeing.append(p)
-    differing = frozenset(p.obs_id for p in usable if p.obs_id in outliers)
     exact = [p for p in agreeing if p.sequence == sequence]
     position, same_cycle = _vote_position(exact, config.position_tolerance_m)
     cycle_ids = {p.obs_id for p in same_cycle}
@@ -325,7 +341,7 @@ def _vote_round(
         symbol_share=shares,
         inliers=[p.obs_id for p in inliers],
         outliers=outliers,
-    ), differing
+    ), frozenset(differing)
 
 
 def _confidences(photo: PhotoVote, n_sym: int) -> tuple[float, ...]:
