@@ -78,7 +78,8 @@ def score_frame(roi: RoiResult, truth: FlightTruth) -> FrameScore:
     box = roi.roi
 
     def inside(p: tuple[float, float]) -> bool:
-        return box is not None and box[0] <= p[0] < box[2] and box[1] <= p[1] < box[3]
+        # the box holds pixels x0..x1-1; pixel centres are integers (OpenCV), so its extent is [x0-0.5, x1-0.5)
+        return box is not None and box[0] - 0.5 <= p[0] < box[2] - 0.5 and box[1] - 0.5 <= p[1] < box[3] - 0.5
 
     return FrameScore(
         frame=truth.frame,
