@@ -168,6 +168,7 @@ def extract_roi(
                 prior_sigma_px=geometry.sigma_px,
                 led_offsets_px=None if geometry.leds_offset_px is None else tuple(map(tuple, geometry.leds_offset_px.tolist())),
                 heading_known=prior.yaw is not None,
+                image_bounds_px=(float(-x0), float(-y0), float(width - x0), float(height - y0)),
             ),
         )
     except ValueError as exc:  # a plugged-in segmenter's bad output

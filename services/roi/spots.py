@@ -63,6 +63,9 @@ class SpotScale:
     shape in this crop, up to the prior's position and heading error)."""
     heading_known: bool = True
     """Whether ``led_offsets_px`` are turned by a measured heading (else by heading 0: any turn is possible)."""
+    image_bounds_px: tuple[float, float, float, float] | None = None
+    """The whole image's extent (x0, y0, x1, y1) in crop pixels (None: unknown). An array cut by the image's
+    edge is fitted by the LEDs that fall inside it."""
 
 
 @dataclass
@@ -330,6 +333,8 @@ class ClassicalConfig:
     """A spot within this many spacings of a fitted LED is that LED."""
     fit_min_fraction: float = 0.32
     """The fit is trusted when this fraction of the template's LEDs has a spot ..."""
+    edge_min_pairs: int = 4
+    """Where the image's edge cuts the array, the fit needs at least this many spots and LEDs paired."""
     fit_max_residual_spacings: float = 0.2
     """... at a median distance of at most this many spacings from its fitted position."""
     recover_rel_peak: float = 0.35
@@ -365,7 +370,7 @@ class ClassicalSpotDetector:
         factor = max(2, int(round(spacing / cfg.coarse_spacing_px)))
         half = int(math.ceil(cfg.window_radii * (scale.array_radius_px or 0.0) + 2 * spacing + 4))
         if not scale.array_radius_px or h * w <= cfg.coarse_area_ratio * (2 * half + 1) ** 2 or min(h, w) < 3 * factor:
-            return self._detect_window(crop_bgr, scale)[0]
+            return self._detect_window(crop_bgr, scale, edges=_image_edges(scale, 0, 0, w, h))[0]
         # coarse: the array's cluster on a max-pooled image (pooling keeps an LED's peak, averaging would dim
         # the small ones), then the full detector only in a window around each candidate, best first
         small = max_pool(crop_bgr, factor)
@@ -380,7 +385,7 @@ class ClassicalSpotDetector:
             x1, y1 = min(w, int(cx) + half + 1), min(h, int(cy) + half + 1)
             # a later candidate wins only by its shape: a window with fewer LED candidates than that needs is skipped
             need = 0 if rank < cfg.coarse_candidates else math.ceil(cfg.shape_fraction * want)
-            spots, paired = self._detect_window(crop_bgr[y0:y1, x0:x1], scale, need)
+            spots, paired = self._detect_window(crop_bgr[y0:y1, x0:x1], scale, need, _image_edges(scale, x0, y0, x1, y1))
             shift = np.array([x0, y0], np.int32)
             for spot in spots:
                 spot.x += x0
@@ -563,10 +568,13 @@ class ClassicalSpotDetector:
             keep &= strength >= cfg.rel_peak * ref
         return _Peaks(seed_xy, strength, keep, smooth, contrast, value, threshold, spacing)
 
-    def _detect_window(self, crop_bgr: np.ndarray, scale: SpotScale, need: int = 0) -> tuple[list[Spot], int]:
+    def _detect_window(
+        self, crop_bgr: np.ndarray, scale: SpotScale, need: int = 0, edges: tuple[bool, bool, bool, bool] = (False,) * 4
+    ) -> tuple[list[Spot], int]:
         """The spots of one window and how many of the template's LEDs a trusted fit of its shape paired
         with a spot (0: no trusted fit); none where it has fewer than ``need`` LED candidates (a fit pairs
-        each LED with a spot, each spot grows from a candidate)."""
+        each LED with a spot, each spot grows from a candidate). ``edges``: which of the window's sides
+        (left, top, right, bottom) are the image's edge."""
         cfg = self.config
         if crop_bgr.size == 0:
             return [], 0
@@ -664,7 +672,7 @@ class ClassicalSpotDetector:
         spots = suppress_doubles(spots, cfg.min_separation_spacings * spacing)
         if scale.array_radius_px:
             spots = gate_to_array(spots, cfg.gate_slack * scale.array_radius_px + 2 * spacing)
-            fit = self._fit_to_template(spots, scale, spacing)
+            fit = self._fit_to_template(spots, scale, spacing, edges, (w, h))
             if fit is None:
                 return self._trim_to_array(spots, scale), 0
             fitted, paired = fit
@@ -707,7 +715,9 @@ class ClassicalSpotDetector:
             centre = xy[members].mean(axis=0)
         return centre
 
-    def _fit_to_template(self, spots: list[Spot], scale: SpotScale, spacing: float) -> tuple[np.ndarray, int] | None:
+    def _fit_to_template(
+        self, spots: list[Spot], scale: SpotScale, spacing: float, edges: tuple[bool, bool, bool, bool] = (False,) * 4, size: tuple[int, int] = (0, 0)
+    ) -> tuple[np.ndarray, int] | None:
         """The template's LED positions fitted to the spots and how many have a spot, or None when the fit is
         not to be trusted.
 
@@ -716,10 +726,13 @@ class ClassicalSpotDetector:
         the LEDs, the shape, turned within the heading's error and scaled within the range's, is placed
         by Hough votes first (``_vote_placement``). Trusted when a third of the
         LEDs have a spot and those sit close to the fit: only then may spots off every LED go and missing
-        LEDs be searched for.
+        LEDs be searched for. Where the window's sides in ``edges`` are the image's edge (``size``: the
+        window's width and height), the fractions are of the fitted LEDs inside the image: an array cut by
+        the edge shows only those.
         """
         cfg = self.config
-        if scale.led_offsets_px is None or len(spots) < cfg.min_spots_to_trim:
+        cut = any(edges)
+        if scale.led_offsets_px is None or len(spots) < (cfg.edge_min_pairs if cut else cfg.min_spots_to_trim):
             return None
         template = np.asarray(scale.led_offsets_px, float)
         xy = np.array([[s.x, s.y] for s in spots])
@@ -727,10 +740,22 @@ class ClassicalSpotDetector:
         if centre is None:
             return None
         tolerance = cfg.fit_match_spacings * spacing
-        need = max(6, cfg.fit_min_fraction * len(template))
+
+        def visible(fitted: np.ndarray) -> int:
+            if not cut:
+                return len(template)
+            (left, top, right, bottom), (w, h) = edges, size
+            x, y = fitted[:, 0], fitted[:, 1]
+            inside = ~(left & (x < -0.5)) & ~(top & (y < -0.5)) & ~(right & (x > w - 0.5)) & ~(bottom & (y > h - 0.5))
+            return int(inside.sum())
+
+        def need(fitted: np.ndarray) -> float:
+            n = visible(fitted)
+            return max(min(6, n), cfg.edge_min_pairs if cut else 0, cfg.fit_min_fraction * n)
+
         # most frames: the prior's shape about the spots' centre converges at once with most LEDs paired
         refined = self._refine_fit(template, xy, template + centre, tolerance, need)
-        if refined is None or refined[2] < cfg.confident_fraction * len(template):
+        if refined is None or refined[2] < cfg.confident_fraction * visible(refined[1]):
             refined = self._refine_fit(template, xy, self._vote_placement(template, xy, centre, spacing, scale), tolerance, need)
             if refined is None:
                 return None
@@ -742,7 +767,9 @@ class ClassicalSpotDetector:
         close = d.min(axis=1)
         found = close <= tolerance
         paired = int(found.sum())
-        if paired < cfg.fit_min_fraction * len(template) or statistics.median(close[found].tolist()) > cfg.fit_max_residual_spacings * spacing:
+        if paired < max(cfg.edge_min_pairs if cut else 0, cfg.fit_min_fraction * visible(fitted)) or (
+            statistics.median(close[found].tolist()) > cfg.fit_max_residual_spacings * spacing
+        ):
             return None
         return fitted, paired
 
@@ -785,10 +812,10 @@ class ClassicalSpotDetector:
 
     @staticmethod
     def _refine_fit(
-        template: np.ndarray, xy: np.ndarray, fitted: np.ndarray, tolerance: float, need: float
+        template: np.ndarray, xy: np.ndarray, fitted: np.ndarray, tolerance: float, need: Callable[[np.ndarray], float]
     ) -> tuple[np.ndarray, np.ndarray, int] | None:
         """Affine least-squares refinement on mutually nearest LED-spot pairs, three rounds: the linear part,
-        the fitted LEDs and the number of pairs, or None when fewer than ``need`` pair up."""
+        the fitted LEDs and the number of pairs, or None when fewer than ``need(fitted LEDs)`` pair up."""
         leds = np.arange(len(template))
         linear = np.eye(2)
         count = 0
@@ -798,7 +825,7 @@ class ClassicalSpotDetector:
             nearest = d.argmin(axis=1)
             pair = (d[leds, nearest] <= tolerance) & (d[:, nearest].argmin(axis=0) == leds)
             count = int(pair.sum())
-            if count < need:
+            if count < need(fitted):
                 return None
             matched = np.where(pair, nearest, -1)
             if previous is not None and np.array_equal(matched, previous):
@@ -1058,6 +1085,14 @@ class ClassicalSpotDetector:
         root = np.sqrt(np.maximum(0.25 * (dxx - dyy) ** 2 + dxy**2, 0.0))
         strong, weak = half_trace - root, half_trace + root
         return (strong < 0) & (weak <= self.config.min_blob_ratio * strong)
+
+def _image_edges(scale: SpotScale, x0: int, y0: int, x1: int, y1: int) -> tuple[bool, bool, bool, bool]:
+    """Which sides (left, top, right, bottom) of the crop's window [x0, x1) x [y0, y1) are the image's edge."""
+    if scale.image_bounds_px is None:
+        return (False,) * 4
+    bx0, by0, bx1, by1 = scale.image_bounds_px
+    return (x0 <= bx0, y0 <= by0, x1 >= bx1, y1 >= by1)
+
 
 def _shapes(mask: np.ndarray) -> tuple[np.ndarray, ...]:
     """Connected components (8-connected) of a mask and, per label, area, centroid and the principal axes of
