@@ -10,7 +10,7 @@ import pytest
 from schemas.landing_platform import MARKER_CODES, load_platform
 from services.landing.detector import LandingDetector
 from services.landing.profile import image_axes, load_profile
-from services.landing.recognize import Geometry, affine_view, identify, score_group
+from services.landing.recognize import Geometry, Score, accepted, affine_view, identify, score_group
 from services.landing.segment import (
     MIN_PAPER_SHARE,
     Region,
@@ -100,6 +100,26 @@ def test_a_group_needs_a_plausible_view() -> None:
     assert group(design, 1.0) == pytest.approx(0.5)
     assert group(design * [-1.0, 1.0], 1.0) == 0.0
     assert group(design, 0.01) == 0.0
+
+
+def test_a_rectified_group_needs_less_relation_evidence() -> None:
+    """Four true markers of a far, steep view may keep 78 % of their relations (score 0.52): accepted once their
+    affine view has checked them, while the profile's P(B) minimum still stops groups read without a view."""
+    profile = load_profile("design")
+    assert profile.min_relation_score > 0.78
+    four = {"score": 4 / 6 * 0.78, "p_a": 4 / 6, "p_b": 0.78, "satisfied": (0, 0, 0), "possible": (0, 0, 0)}
+    assert accepted(Score(**four, rectified=True), profile)
+    assert not accepted(Score(**four), profile)
+    assert not accepted(Score(**{**four, "p_b": 0.74, "score": 4 / 6 * 0.74}, rectified=True), profile)
+
+    platform = load_platform()
+    design = image_axes(platform.centroids_mm())
+    geometry = Geometry(design, platform.areas_mm2(), platform.unit_a_mm)
+    codes = (0, 1, 2, 4)  # LEB, LE, REB, N
+    regions = [_region((profile.markers[r].a, profile.markers[r].b), profile.markers[r].hu,
+                       centroid=tuple(design[r] * 0.5 + 400), area=0.25 * platform.areas_mm2()[r]) for r in codes]
+    assert score_group(dict(zip(codes, range(4), strict=True)), regions, profile, geometry).rectified
+    assert not score_group(dict(zip(codes[:3], range(3), strict=True)), regions, profile, geometry).rectified
 
 
 def test_markers_without_their_sheet_are_no_platform(detector: LandingDetector) -> None:

@@ -101,11 +101,22 @@ class Score:
     p_b: float
     satisfied: tuple[int, int, int]
     possible: tuple[int, int, int]
+    rectified: bool = False
+    """P(B) was read through the group's plausible affine view (four markers or more, ``score_group``)."""
+
+
+RECTIFIED_MIN_RELATION_SCORE = 0.75
+"""The P(B) minimum for a rectified group, when lower than the profile's: the profile's minimum (0.8) stops
+six scattered clutter regions whose relations half hold, but a rectified group has already passed its view,
+sheet and colour checks and the tighter RECTIFIED_* limits, and a steep, far view of four true markers loses
+one relation in five to centroid noise (P(B) 0.78, score 0.52; beyond the method)."""
 
 
 def accepted(score: Score, profile: LandingProfile) -> bool:
-    """The decision: P(A)·P(B) reaches the threshold (0.5) and P(B) the profile's minimum."""
-    return score.score >= profile.score_threshold - 1e-9 and score.p_b >= profile.min_relation_score - 1e-9
+    """The decision: P(A)·P(B) reaches the threshold (0.5) and P(B) the profile's minimum (for a rectified
+    group, at most RECTIFIED_MIN_RELATION_SCORE)."""
+    floor = min(profile.min_relation_score, RECTIFIED_MIN_RELATION_SCORE) if score.rectified else profile.min_relation_score
+    return score.score >= profile.score_threshold - 1e-9 and score.p_b >= floor - 1e-9
 
 
 MIN_RECTIFIED_MARKERS = 3
@@ -230,6 +241,7 @@ def score_group(group: dict[int, int], regions: list[Region], profile: LandingPr
         areas[r] = regions[i].area
     p_b, satisfied, possible = _hit_rate(*relation_values(cents, areas), profile, profile.distance_threshold,
                                          profile.angle_threshold_deg)
+    rectified = False
     if geometry is not None and len(group) >= 3 and colour_identities(group, regions, profile) < MIN_COLOUR_IDENTITIES:
         p_b = 0.0
     elif geometry is not None and len(group) >= 3:
@@ -242,10 +254,11 @@ def score_group(group: dict[int, int], regions: list[Region], profile: LandingPr
             art = small_marker_area_threshold(np.linalg.det(lin) * geometry.areas, profile) if len(group) > 3 else None
             p_rect, sat_rect, pos_rect = _hit_rate(*relation_values(back, areas / np.linalg.det(lin)), profile,
                                                    RECTIFIED_DISTANCE_THRESHOLD, RECTIFIED_ANGLE_THRESHOLD_DEG, art)
+            rectified = len(group) > MIN_RECTIFIED_MARKERS
             if p_rect > p_b:
                 p_b, satisfied, possible = p_rect, sat_rect, pos_rect
     p_a = len(group) / 6.0
-    return Score(score=p_a * p_b, p_a=p_a, p_b=p_b, satisfied=satisfied, possible=possible)
+    return Score(score=p_a * p_b, p_a=p_a, p_b=p_b, satisfied=satisfied, possible=possible, rectified=rectified)
 
 
 ANCHOR_PAIRS: tuple[tuple[int, int], ...] = ((0, 1), (1, 4), (4, 5), (2, 3), (3, 4), (0, 4), (2, 4), (1, 3), (0, 2),
