@@ -370,7 +370,8 @@ class ClassicalSpotDetector:
         factor = max(2, int(round(spacing / cfg.coarse_spacing_px)))
         half = int(math.ceil(cfg.window_radii * (scale.array_radius_px or 0.0) + 2 * spacing + 4))
         if not scale.array_radius_px or h * w <= cfg.coarse_area_ratio * (2 * half + 1) ** 2 or min(h, w) < 3 * factor:
-            return self._detect_window(crop_bgr, scale, edges=_image_edges(scale, 0, 0, w, h))[0]
+            edges = _image_edges(scale, 0, 0, w, h)
+            return self._cut_array_check(*self._detect_window(crop_bgr, scale, edges=edges), any(edges), scale)
         # coarse: the array's cluster on a max-pooled image (pooling keeps an LED's peak, averaging would dim
         # the small ones), then the full detector only in a window around each candidate, best first
         small = max_pool(crop_bgr, factor)
@@ -411,7 +412,17 @@ class ClassicalSpotDetector:
                 break
             if rank + 1 >= cfg.coarse_candidates and best_paired >= cfg.shape_fraction * want:
                 break
-        return best
+        return self._cut_array_check(best, best_paired, any(_image_edges(scale, 0, 0, w, h)), scale)
+
+    @staticmethod
+    def _cut_array_check(spots: list[Spot], paired: int, cut: bool, scale: SpotScale) -> list[Spot]:
+        """No spots where the crop is cut by the image's edge, the template's shape could not be fitted to
+        the spots, they number half the template's LEDs or more and none clips: the array is mostly off the
+        image and what is left is ground texture (road markings, car highlights; on the tuning flights every
+        such frame's spots were all false, while a few unclipped spots can be a dim, blurred array)."""
+        if cut and not paired and 2 * len(spots) >= (scale.expected_spots or 0) and not any(s.saturated for s in spots):
+            return []
+        return spots
 
     def _spacing(self, scale: SpotScale) -> float:
         spacing = scale.spacing_px if scale.spacing_px and math.isfinite(scale.spacing_px) else self.config.default_spacing_px
