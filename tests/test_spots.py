@@ -314,3 +314,46 @@ def test_motion_blurred_leds_are_found_at_their_streaks_centres() -> None:
         assert results["streaks"] == (19, 19), (length, angle, spacing, results)
         if length > spacing:
             assert results["no streaks"][0] < 19  # without the streak, merged and long streaks split in two
+
+
+def _cut_scene(offset_x: float, **options):
+    """A scene whose array the image's left edge cuts: LEDs off the image are not drawn."""
+    probe = make_scene(range_m=40.0, f=1800.0, offset_px=(offset_x, 0.0), hidden=tuple(range(19)))
+    off_image = tuple(np.flatnonzero(probe.leds_px[:, 0] < 2).tolist())
+    return make_scene(range_m=40.0, f=1800.0, offset_px=(offset_x, 0.0), hidden=off_image, **options), off_image
+
+
+def test_an_array_cut_by_the_image_edge_is_fitted_by_its_leds_inside() -> None:
+    scene, off_image = _cut_scene(-327.0)
+    leds = scene.leds_px
+    inside = np.setdiff1d(np.arange(19), off_image)
+    assert len(inside) == 6  # fewer than a third of the template: the whole template's fit would not be trusted
+    nav = leds[5] + (leds[5] - leds[4])  # a light one spacing past the FR arm's end, inside the array's disc
+    draw_spot(scene.image, nav[0], nav[1], 1.2, (40, 40, 255), 3.0)
+
+    def spots(config: RoiConfig):
+        return extract_roi(scene.frame, scene.prior, scene.template, image=scene.image, config=config).spots
+
+    found = spots(RoiConfig())
+    assert len(found) == 6 and all(_nearest(found, x, y) < 0.6 for x, y in leds[inside])
+    assert _nearest(found, nav[0], nav[1]) > 3
+    # without a fit at the edge (it would need more LEDs than the image holds) the nav light stays
+    unfitted = spots(RoiConfig(detector_options={"edge_min_pairs": 100}))
+    assert _nearest(unfitted, nav[0], nav[1]) < 0.5
+
+
+def test_unclipped_texture_where_the_array_is_off_the_image_gives_no_spots(monkeypatch) -> None:
+    scene, _ = _cut_scene(-345.0)
+    assert (scene.leds_px[:, 0] < 2).all()
+    rng = np.random.default_rng(3)
+    cy = float(scene.leds_px[:, 1].mean())
+    for x, y in zip(rng.uniform(8, 90, 18), rng.uniform(cy - 50, cy + 50, 18), strict=True):
+        draw_spot(scene.image, x, y, 1.2, (120, 120, 120), 0.3)  # LED-sized, well short of clipping
+    assert scene.image.max() < 250
+
+    def spots():
+        return extract_roi(scene.frame, scene.prior, scene.template, image=scene.image, config=RoiConfig()).spots
+
+    assert spots() == []
+    monkeypatch.setattr(ClassicalSpotDetector, "_cut_array_check", staticmethod(lambda spots, paired, cut, scale: spots))
+    assert len(spots()) >= 10  # what the check removed
