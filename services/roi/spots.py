@@ -312,9 +312,10 @@ class ClassicalConfig:
     """... or this fraction of the ROI's brightest, when the LEDs do not clip (dim, far, bright ground)."""
     max_row_leds: int = 5
     """A plateau longer than this many spacings is no row of LEDs (the longest arm has 5)."""
-    streak_min_plateaus: int = 4
+    streak_min_plateaus: int = 3
     """Motion blur draws every LED as the same streak: it is measured from the LED-wide plateaus' elongation
-    when at least this many of them ..."""
+    when at least this many of them (at long range neighbours' streaks merge, and few LEDs leave one of
+    their own; more than the round plateaus are needed too) ..."""
     streak_spread: float = 1.35
     """... are alike in elongation (the longest at most this many times the shortest) ..."""
     streak_coherence: float = 0.9
