@@ -10,7 +10,15 @@ import pytest
 from schemas.landing_platform import MARKER_CODES, load_platform
 from services.landing.detector import LandingDetector
 from services.landing.profile import image_axes, load_profile
-from services.landing.recognize import Geometry, Score, accepted, affine_view, identify, score_group
+from services.landing.recognize import (
+    Geometry,
+    Score,
+    accepted,
+    affine_view,
+    colour_identities,
+    identify,
+    score_group,
+)
 from services.landing.segment import (
     MIN_PAPER_SHARE,
     Region,
@@ -120,6 +128,18 @@ def test_a_rectified_group_needs_less_relation_evidence() -> None:
                        centroid=tuple(design[r] * 0.5 + 400), area=0.25 * platform.areas_mm2()[r]) for r in codes]
     assert score_group(dict(zip(codes, range(4), strict=True)), regions, profile, geometry).rectified
     assert not score_group(dict(zip(codes[:3], range(3), strict=True)), regions, profile, geometry).rectified
+
+
+def test_specks_of_one_washed_colour_are_one_colour_identity() -> None:
+    """Three pinkish specks at nearly one (a*, b*) read as LEB, RE and M (a dev negative of seed 159 that
+    scored 0.6 with a blue speck as N) are one identity with N's two, too few; the printed colours are three."""
+    profile = load_profile("design")
+    hu = profile.markers[0].hu
+    specks = [_region(ab, hu, paper=p) for ab, p in (((6, -7), 0.41), ((8, -7), 0.44), ((7, -27), 0.62), ((5, -7), 0.47))]
+    group = {0: 0, 3: 1, 4: 2, 5: 3}  # LEB, RE, N, M
+    assert colour_identities(group, specks, profile) < 3
+    printed = [_region((profile.markers[r].a, profile.markers[r].b), profile.markers[r].hu) for r in group]
+    assert colour_identities(dict(zip(group, range(4), strict=True)), printed, profile) >= 3
 
 
 def test_markers_without_their_sheet_are_no_platform(detector: LandingDetector) -> None:

@@ -212,12 +212,17 @@ def colour_identities(group: dict[int, int], regions: list[Region], profile: Lan
     admits = admissible_colours(ab, np.array([regions[i].paper for i in members]), profile)[3]
     root = list(range(len(members)))
     for p, q in itertools.combinations(range(len(members)), 2):
-        if admits[p, markers[q]] and admits[q, markers[p]]:
+        if (admits[p, markers[q]] and admits[q, markers[p]]) or (
+                (admits[p, markers[q]] or admits[q, markers[p]]) and np.hypot(*(ab[p] - ab[q])) <= SAME_COLOUR_AB):
             rp, rq = root[p], root[q]
             root = [rp if r == rq else r for r in root]
     return len(set(root))
 
 
+SAME_COLOUR_AB = 4.0
+"""(a*, b*) units within which two members, one of whose colours admits the other's marker, are one colour
+identity even where the other's does not: three washed, pinkish specks of clutter at nearly the same colour
+read as LEB, RE and M although they are one colour's worth of evidence."""
 MIN_COLOUR_IDENTITIES = 3
 """A group of three or more markers needs this many colour identities (``colour_identities``): three
 markers are the method's half and their affine view fits them exactly, and groups of the magenta family
