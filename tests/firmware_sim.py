@@ -36,6 +36,17 @@ class SimOutput:
     """The watchdog control register at the end of the run."""
 
 
+def chain_states(frames: list[LedFrame], n_leds: int = 19) -> list[list[tuple[int, int, int]]]:
+    """What the WS2812 chain shows after each latch: a transmission cut short (the MCU reset mid-frame) updates
+    only the LEDs it reached; the others keep their colours."""
+    shown = [(0, 0, 0)] * n_leds
+    states = []
+    for frame in frames:
+        shown = list(frame.grb[:n_leds]) + shown[len(frame.grb):]
+        states.append(shown)
+    return states
+
+
 def parse_led_line(line: str) -> LedFrame:
     _, t, n, data, errors = line.split()
     raw = bytes.fromhex(data)

@@ -9,7 +9,7 @@ import time
 from pathlib import Path
 
 import pytest
-from firmware_sim import PtyFirmware
+from firmware_sim import PtyFirmware, chain_states
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -146,7 +146,9 @@ def test_driver_survives_unplug_and_replug(tmp_path: Path, caplog: pytest.LogCap
         wanted = [pattern_grb(Mode.OFF, 1), pattern_grb(Mode.LINK_LOST, 1), pattern_grb(Mode.NO_FIX, 80)] + [
             pattern_grb(Mode.CODE, 80, symbols_of(c)) for c in (CODE_A, CODE_B)
         ]
-        assert all(f.grb in wanted for f in fw.leds + fw2.leds)
+        # a reset can cut a refresh short; the chain then still shows the pattern it had (see chain_states)
+        unwanted = [g for g in chain_states(fw.leds) + chain_states(fw2.leds) if g not in wanted]
+        assert not unwanted, f"patterns nobody asked for: {unwanted[:3]}"
     finally:
         driver.stop()
         fw.stop()
