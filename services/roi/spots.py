@@ -182,18 +182,17 @@ class _Buffers(threading.local):
 
     def get(self, name: str, shape: tuple[int, ...], dtype: Any) -> np.ndarray:
         """An uninitialised array of that shape, sharing memory with the last one of that name."""
-        size = math.prod(shape)
-        array = self.arrays.get(name)
-        if array is None or array.size < size or array.dtype != dtype:
-            array = self.arrays[name] = np.empty(size, dtype)
-        return array[:size].reshape(shape)
+        return self._reuse(name, shape, dtype, np.empty)
 
     def zeroed(self, name: str, shape: tuple[int, ...], dtype: Any) -> np.ndarray:
         """An all-zero array of that shape; the caller sets back to zero whatever it writes into it."""
+        return self._reuse(name, shape, dtype, np.zeros)
+
+    def _reuse(self, name: str, shape: tuple[int, ...], dtype: Any, allocate: Any) -> np.ndarray:
         size = math.prod(shape)
         array = self.arrays.get(name)
         if array is None or array.size < size or array.dtype != dtype:
-            array = self.arrays[name] = np.zeros(size, dtype)
+            array = self.arrays[name] = allocate(size, dtype)
         return array[:size].reshape(shape)
 
 
