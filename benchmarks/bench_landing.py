@@ -18,14 +18,14 @@ import argparse
 import os
 import platform
 import statistics
-import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import cv2
 import numpy as np
+
+from benchmarks.side_by_side import SideBySide
 
 
 def _stats(ms: list[float]) -> str:
@@ -48,39 +48,20 @@ for line in sys.stdin:
 """
 
 
-def _worker(tree: Path) -> subprocess.Popen:
-    env = {**os.environ, "PYTHONPATH": str(tree)}
-    return subprocess.Popen([sys.executable, "-c", _WORKER], cwd=tree, env=env, text=True,
-                            stdin=subprocess.PIPE, stdout=subprocess.PIPE)
-
-
-def _ask(worker: subprocess.Popen, path: Path) -> tuple[float, bool]:
-    assert worker.stdin is not None and worker.stdout is not None
-    worker.stdin.write(f"{path}\n")
-    worker.stdin.flush()
-    ms, recognised, _levels = worker.stdout.readline().split()
-    return float(ms), recognised == "1"
-
-
 def side_by_side(paths: list[Path], tree: Path) -> None:
     """This tree's recogniser against ``tree``'s on the same images, alternating, in two worker processes."""
-    here = Path(__file__).resolve().parents[1]
-    workers = {"this tree": _worker(here), f"against {tree}": _worker(tree)}
-    names = list(workers)
-    for name in names:  # warm both (imports, tables) on the first image
-        _ask(workers[name], paths[0])
+    pair = SideBySide(_WORKER, tree)
+    names = pair.labels
+    pair.ask_both(0, str(paths[0]))  # warm both (imports, tables) on the first image
     print(f"landing side by side, {len(paths)} images, thread CPU per image, 1 thread; load {os.getloadavg()}")
     ms: dict[str, list[float]] = {n: [] for n in names}
     hits: dict[str, int] = dict.fromkeys(names, 0)
     for k, path in enumerate(paths):
-        for name in names if k % 2 == 0 else names[::-1]:
-            t, ok = _ask(workers[name], path)
-            ms[name].append(t)
-            hits[name] += ok
-    for w in workers.values():
-        assert w.stdin is not None
-        w.stdin.close()
-        w.wait()
+        for name, answer in zip(names, pair.ask_both(k, str(path)), strict=True):
+            t, recognised, _levels = answer.split()
+            ms[name].append(float(t))
+            hits[name] += recognised == "1"
+    pair.close()
     for name in names:
         print(f"  {name:40s} {_stats(ms[name])}  recognised {hits[name]}")
     ratio = statistics.fmean(ms[names[1]]) / statistics.fmean(ms[names[0]])

@@ -22,8 +22,6 @@ import argparse
 import os
 import platform
 import statistics
-import subprocess
-import sys
 import time
 from collections import defaultdict
 from pathlib import Path
@@ -31,6 +29,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from benchmarks.side_by_side import SideBySide
 from lmuav.datasets import FlightDataset
 from schemas.led_template import load_template
 from services.frames.images import decode_region
@@ -77,34 +76,22 @@ for line in sys.stdin:
 
 def side_by_side(dataset: FlightDataset, tree: Path, repeats: int, limit: int | None) -> None:
     """This tree's extract_roi against ``tree``'s on the same frames, alternating, in two worker processes."""
-    trees = {"this tree": Path(__file__).resolve().parents[1], f"against {tree}": tree}
-    workers = {
-        label: subprocess.Popen([sys.executable, "-c", _SIDE_WORKER, str(dataset.root)], cwd=root, text=True,
-                                env={**os.environ, "PYTHONPATH": str(root)}, stdin=subprocess.PIPE, stdout=subprocess.PIPE)
-        for label, root in trees.items()
-    }
+    pair = SideBySide(_SIDE_WORKER, tree, (str(dataset.root),))
     config = RoiConfig()
     jobs = [
         (t.frame, t.vehicle, range_bin(t.range_m)) for t in dataset.truth or []
         if t.in_view and select_prior(dataset.telemetry, _frame_time(dataset, t.frame), t.vehicle, config.max_gap_s).record is not None
     ][:limit]
     start_load = os.getloadavg()[0]
-    ms: dict[str, list[float]] = {label: [] for label in workers}
+    ms: dict[str, list[float]] = {label: [] for label in pair.labels}
     for k, (frame, vehicle, _bin) in enumerate(jobs):
-        for label in list(workers)[:: 1 if k % 2 == 0 else -1]:
-            worker = workers[label]
-            assert worker.stdin is not None and worker.stdout is not None
-            worker.stdin.write(f"{frame} {vehicle} {repeats}\n")
-            worker.stdin.flush()
-            ms[label].append(float(worker.stdout.readline()))
-    for worker in workers.values():
-        assert worker.stdin is not None
-        worker.stdin.close()
-        worker.wait()
+        for label, answer in zip(pair.labels, pair.ask_both(k, f"{frame} {vehicle} {repeats}"), strict=True):
+            ms[label].append(float(answer))
+    pair.close()
     this, other = ms.values()
     print(f"ROI + spots side by side, {dataset.root}, {len(jobs)} frames x {repeats} repeats, thread CPU ms median per frame, "
           f"one core; load {start_load:.1f} -> {os.getloadavg()[0]:.1f}; {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}")
-    print("| range | frames | " + " | ".join(workers) + " | ratio (median per frame) |")
+    print("| range | frames | " + " | ".join(pair.labels) + " | ratio (median per frame) |")
     print("| --- | --- | --- | --- | --- |")
     for key in ["all"] + sorted({b for _f, _v, b in jobs}):
         sel = [i for i, job in enumerate(jobs) if key == "all" or job[2] == key]
