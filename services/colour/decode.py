@@ -444,9 +444,15 @@ def _partial_reading_sure(matches: NodeMatches, template: LedTemplate, n_matched
     roi = matches.roi
     if roi.crop is None or roi.crop_origin is None or len(roi.crop) != (roi.crop_width or 0) * (roi.crop_height or 0) * 3:
         return False
-    nodes = np.array([p for p in matches.nodes_px[: template.n_leds] if p is not None], dtype=np.float64)
+    return _light_streak_of(matches, template.n_leds) <= config.max_light_streak
+
+
+def _light_streak_of(matches: NodeMatches, n_leds: int) -> float:
+    """``features.light_streak`` over the matched LEDs in the ROI's colour crop."""
+    roi = matches.roi
+    nodes = np.array([p for p in matches.nodes_px[:n_leds] if p is not None], dtype=np.float64)
     crop = np.frombuffer(roi.crop, np.uint8).reshape(roi.crop_height, roi.crop_width, 3)
-    return light_streak(crop, roi.crop_origin, nodes, node_spacing_px([tuple(p) for p in nodes])) <= config.max_light_streak
+    return light_streak(crop, roi.crop_origin, nodes, node_spacing_px([tuple(p) for p in nodes]))
 
 
 @dataclass
@@ -519,9 +525,7 @@ def _decode_into(
             result.sequence = sequence
     if fill and not config.accept_filled:
         failures.append(f"LED {hidden[0]} hidden: its digit was filled from the check digit, so nothing checks the code")
-    nodes = np.array([p for p in matches.nodes_px[:n] if p is not None], dtype=np.float64)
-    crop = np.frombuffer(roi.crop, np.uint8).reshape(roi.crop_height, roi.crop_width, 3)
-    streak = light_streak(crop, roi.crop_origin, nodes, node_spacing_px([tuple(p) for p in nodes]))
+    streak = _light_streak_of(matches, n)
     if streak > config.max_light_streak:
         failures.append(f"LED light streaks along one direction (motion blur: {streak:.2f} > {config.max_light_streak:.2f})")
     threshold = config.min_filled_confidence if fill else config.min_symbol_confidence
