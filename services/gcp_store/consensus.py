@@ -202,14 +202,12 @@ def _vote_round(
     confidences = {p.obs_id: _confidences(p, n_sym) for p in usable}
     doubts_all = {p.obs_id for p in usable if p.check_ok is False}
     tally = [[0.0] * 4 for _ in range(n_sym)]
-    readers = [[0] * 4 for _ in range(n_sym)]
     read_by: list[list[list[PhotoVote]]] = [[[] for _ in range(4)] for _ in range(n_sym)]
     for p in voters:
         for i, (c, conf) in enumerate(zip(p.sequence, confidences[p.obs_id], strict=True)):
             if conf > 0.0:
                 v = ord(c) - 48
                 tally[i][v] += p.weight * conf
-                readers[i][v] += 1
                 read_by[i][v].append(p)
     winners = [max(range(4), key=row.__getitem__) for row in tally]
 
@@ -221,12 +219,12 @@ def _vote_round(
         return tally[i][winners[i]] / total if total > 0 else 0.0
 
     def support(i: int) -> int:
-        return readers[i][winners[i]]
+        return len(read_by[i][winners[i]])
 
     def settled_by_accepted(i: int) -> bool:
         """Read by one accepted photo and, against it, by one photo that doubted its reading."""
         w = winners[i]
-        if not config.accepted_settles_doubt or readers[i][w] != 1 or not read_by[i][w][0].accepted:
+        if not config.accepted_settles_doubt or len(read_by[i][w]) != 1 or not read_by[i][w][0].accepted:
             return False
         dissent = [p for v in range(4) if v != w for p in read_by[i][v]]
         return len(dissent) == 1 and doubted(dissent[0], i)
