@@ -3,12 +3,12 @@
 The method retries at 640 x 480, 1024 x 768, 1707 x 1280 and the native size, stopping at the first level
 whose score reaches the profile's threshold (0.5). Here the middle two are one: half the native size where
 that still has 1280 px on its long side. A camera JPEG stores chroma at half resolution (4:2:0) and
-Algorithm 1 only reads a* and b*, so the half-size level, decoded straight at that scale (libjpeg's DCT
-scaling, which yields the chroma planes at their stored resolution) with the region floor kept at the
-method's 50 native pixels, sees every marker colour the image holds; the native level adds the luma detail
-that separates markers a few pixels apart. The 640 level is resized from the half-size decode (cheaper than
-a second decode), each larger level is segmented only in windows around the lower level's marker-colour
-specks that lie on paper-like pixels, and the full decode happens only when the native level runs.
+Algorithm 1 only reads a* and b*, so the half-size level (the stored chroma planes with the luma averaged
+2 x 2, from one decode of the JPEG to its planes; other images: libjpeg's DCT scaling), with the region floor
+kept at the method's 50 native pixels, sees every marker colour the image holds; the native level adds the
+luma detail that separates markers a few pixels apart. The 640 level is resized from the half-size level,
+each larger level is segmented only in windows around the lower level's marker-colour specks that lie on
+paper-like pixels (or its marker candidates), and native pixels are converted to BGR only in those windows.
 """
 
 from __future__ import annotations
