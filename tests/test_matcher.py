@@ -403,6 +403,29 @@ def test_an_arm_matched_one_spacing_off_is_refitted() -> None:
     assert np.array_equal(fixed.spot_of, np.arange(len(txy)))
 
 
+def test_both_halves_of_a_line_matched_one_spacing_outwards_are_refitted() -> None:
+    """Arms RR and FL lie on one line: both matched one LED outwards only stretch the homography along it (a
+    consistent fit, so leaving out either arm keeps the other's shift); moving both arms' matches back recovers
+    the true assignment (hard tuning flight 163, frame 0052)."""
+    from services.matcher.match import MatchConfig as Config
+    from services.matcher.match import _arm_groups, _refit_without_each_arm
+
+    template = load_template()
+    txy = template.xy_units()
+    spots = _top_view(angle_deg=35.0, unit_px=9.0) + np.random.default_rng(8).normal(0.0, 0.05, txy.shape)
+    wrong = np.arange(len(txy))
+    keep = np.ones(len(txy), bool)
+    for name in ("RR", "FL"):
+        arm = [led.index for led in template.leds if led.arm == name]
+        wrong[arm[1:]] = arm[:-1]  # each LED of the arm takes the spot of its inner neighbour
+        keep[arm[0]] = False
+    stretched = hg.fit_dlt(txy[keep], spots[wrong[keep]])
+    start = hg.guided_match(stretched, txy, spots, Config().gate_units, rounds=2, polish=True)
+    assert start is not None and int((start.spot_of >= 0).sum()) < len(txy)
+    fixed = _refit_without_each_arm(start, txy, spots, _arm_groups(template), Config(), 1.0, None)
+    assert np.array_equal(fixed.spot_of, np.arange(len(txy)))
+
+
 def _top_view(angle_deg: float = 35.0, unit_px: float = 9.0) -> np.ndarray:
     """The template's LEDs seen from straight above: rotated, ``unit_px`` per unit, image y down."""
     a = math.radians(angle_deg)

@@ -24,6 +24,7 @@ Our full method adds, each switchable in ``MatchConfig``:
 
 from __future__ import annotations
 
+import itertools
 import math
 import statistics
 import time
@@ -418,9 +419,10 @@ def _refit_without_each_arm(
     tolerance_px: float,
     rotation: float | None,
 ) -> hg.Guided:
-    """Where LEDs stay unmatched beside unused spots, one arm's matches may be shifted by a spacing (the
-    homography then bends along that arm and keeps itself consistent): refit without each arm in
-    turn and keep a refit that matches more LEDs and scores higher."""
+    """Where LEDs stay unmatched beside unused spots, one arm's matches (or two arms') may be shifted by a spacing
+    (the homography then bends along them and keeps itself consistent; when both halves of one line are shifted
+    outwards it only stretches): refit without each arm, and with the matches of each arm and each pair of arms
+    moved one LED along the arm either way, and keep a refit that matches more LEDs and scores higher."""
     best = guided
     best_key = (int((guided.spot_of >= 0).sum()), _score(guided, tolerance_px, config, rotation))
     for _ in range(3):  # a shift can take more than one refit to undo
@@ -428,23 +430,47 @@ def _refit_without_each_arm(
         if matched.all() or matched.sum() >= len(spots_px):
             return best
         start = best
-        for arm in arms:
-            use = matched.copy()
-            use[arm] = False
-            if use.sum() < 6:
-                continue
-            h = hg.fit_dlt(txy[use], spots_px[start.spot_of[use]])
-            if h is None or (config.orientation and not hg.preserves_orientation(h)):
-                continue
-            refit = hg.guided_match(h, txy, spots_px, config.gate_units, rounds=2, polish=True)
-            if refit is None or (config.orientation and not hg.preserves_orientation(refit.homography)):
-                continue
-            key = (int((refit.spot_of >= 0).sum()), _score(refit, tolerance_px, config, rotation))
-            if key[0] > best_key[0] and key[1] > best_key[1]:
-                best, best_key = refit, key
+        for subset in _arm_subsets(arms, txy):
+            shifts = [_shifted(start.spot_of, subset, k) for k in (1, -1)]
+            for assignment in shifts if len(subset) > 1 else [_without(start.spot_of, subset), *shifts]:
+                use = assignment >= 0
+                if use.sum() < 6:
+                    continue
+                h = hg.fit_dlt(txy[use], spots_px[assignment[use]])
+                if h is None or (config.orientation and not hg.preserves_orientation(h)):
+                    continue
+                refit = hg.guided_match(h, txy, spots_px, config.gate_units, rounds=2, polish=True)
+                if refit is None or (config.orientation and not hg.preserves_orientation(refit.homography)):
+                    continue
+                key = (int((refit.spot_of >= 0).sum()), _score(refit, tolerance_px, config, rotation))
+                if key[0] > best_key[0] and key[1] > best_key[1]:
+                    best, best_key = refit, key
         if best is start:
             return best
     return best
+
+
+def _arm_subsets(arms: list[np.ndarray], txy: np.ndarray) -> list[list[np.ndarray]]:
+    """Each arm of more than one LED, then each pair of such arms, every arm ordered from the centre outwards."""
+    long = [a[np.argsort(np.hypot(*txy[a].T))] for a in arms if len(a) > 1]
+    return [[a] for a in long] + [list(pair) for pair in itertools.combinations(long, 2)]
+
+
+def _without(spot_of: np.ndarray, subset: list[np.ndarray]) -> np.ndarray:
+    out = spot_of.copy()
+    out[np.concatenate(subset)] = -1
+    return out
+
+
+def _shifted(spot_of: np.ndarray, subset: list[np.ndarray], step: int) -> np.ndarray:
+    """Each arm's spots given to the LED ``step`` further out (-1: further in); the LED left over unmatched."""
+    out = spot_of.copy()
+    for arm in subset:
+        if step > 0:
+            out[arm[1:]], out[arm[0]] = spot_of[arm[:-1]], -1
+        else:
+            out[arm[:-1]], out[arm[-1]] = spot_of[arm[1:]], -1
+    return out
 
 
 def _rescue_unmatched(
