@@ -27,6 +27,7 @@ from schemas.landing_platform import MARKER_CODES, LandingPlatform, LandingProfi
 from schemas.messages import LandingMarker
 from schemas.results import LandingMarkerResult, LandingResultLine
 from services.frames.images import jpeg_ycc420_planes
+from services.landing.kernels import warm_up
 from services.landing.profile import image_axes, load_profile
 from services.landing.recognize import Geometry, Identification, Score, accepted, recognise
 from services.landing.segment import (
@@ -268,6 +269,7 @@ class LandingDetector:
         self._design_img = image_axes(self.platform.centroids_mm())
         self.geometry = Geometry(self._design_img, self.platform.areas_mm2(), self.platform.unit_a_mm)
         self._sheet_points = sheet_points(self.platform)
+        warm_up()  # the compiled segmentation loops, loaded here rather than on the first frame
 
     def detect(self, image: np.ndarray | bytes, camera: CameraIntrinsics | None = None) -> LandingDetection:
         """Never raises for bad image content: unusable input gives ``recognized: False`` with ``error`` set."""

@@ -18,12 +18,13 @@ is shifted by it, which costs nothing per pixel.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import cv2
 import numpy as np
-from scipy import ndimage
 
 from schemas.landing_platform import LandingPlatform, LandingProfile
+from services.landing import kernels
 from services.landing.profile import signed_log
 
 OPENING_KERNEL = cv2.getStructuringElement(cv2.MORPH_RECT, (3, 3))
@@ -163,34 +164,20 @@ def segment_lab(lab: np.ndarray, profile: LandingProfile, table: np.ndarray, cas
     level finer than the method's keeps the floor's size in the method's pixels); ``seeds`` keeps what
     ``Segmentation.seeds`` needs; ``candidates_only`` drops regions that no marker's colour test admits or
     that lack paper around them (``admissible_colours``) before their moments are computed."""
-    classes = _classify(lab, cast_table(table, cast))
-    if cast != (0, 0):
-        # clipped pixels lost the cast with their clipped channels (overexposed white paper reads (0, 0)) and
-        # are classed as they are: taking the cast off would move the paper onto a marker's disc (M's comes
-        # within 4 units of grey)
-        clipped = lab[:, :, 0] >= PAPER_CLIPPED
-        if clipped.any():
-            ab = lab[clipped]
-            classes[clipped] = table.reshape(256, 256)[ab[:, 1], ab[:, 2]]
-    raw = np.less(classes - np.uint8(1), NEUTRAL_CLASS - 1).view(np.uint8)
-    raw_pixels = int(np.count_nonzero(raw))
+    # clipped pixels lost the cast with their clipped channels (overexposed white paper reads (0, 0)) and are
+    # classed as they are: taking the cast off would move the paper onto a marker's disc (M's comes within 4
+    # units of grey)
+    clip_l = PAPER_CLIPPED if cast != (0, 0) else 256
+    classes, raw, raw_pixels = kernels.classify(lab, cast_table(table, cast), table, clip_l, NEUTRAL_CLASS - 1)
     if raw_pixels == 0:
         return Segmentation(lab.shape[:2], 0, [], raw, cast)
     floor = profile.min_region_px if min_area is None else min_area
     mask = cv2.morphologyEx(raw, cv2.MORPH_OPEN, OPENING_KERNEL)
-    labels, ids, boxes = _class_pure_labels(mask, classes, floor)
-    regions = _regions(labels, ids, boxes, lab, raw, classes, cast, profile.max_region_px,
+    regions = _regions(_class_pure_labels(mask, classes, lab, floor), lab, raw, classes, cast, profile.max_region_px,
                        profile if candidates_only else None)
     if len(regions) > max_regions:  # a pathological frame: keep the largest, the platform's markers are among them
         regions = sorted(regions, key=lambda r: -r.area)[:max_regions]
     return Segmentation(lab.shape[:2], raw_pixels, regions, raw, cast, lab if seeds else None, classes if seeds else None)
-
-
-def _classify(lab: np.ndarray, table: np.ndarray) -> np.ndarray:
-    """The table's class of every pixel of an 8-bit Lab image (the table already shifted by the cast)."""
-    # (b8 << 8) | a8 read in place: a* and b* are adjacent bytes of each Lab pixel (a little-endian uint16)
-    ba = np.ndarray(lab.shape[:2], "<u2", lab, offset=1, strides=(lab.strides[0], 3))
-    return np.take(table.reshape(256, 256).T.ravel(), ba)
 
 
 def paper_seeds(raw: np.ndarray, lab: np.ndarray, classes: np.ndarray) -> np.ndarray:
@@ -198,61 +185,53 @@ def paper_seeds(raw: np.ndarray, lab: np.ndarray, classes: np.ndarray) -> np.nda
     (or none readable), as a uint8 mask: a marker too small for this level still shows a speck on the sheet,
     while most colour specks of vegetation and clutter lie on the ground."""
     n, labels = cv2.connectedComponents(raw, connectivity=8, ltype=cv2.CV_32S)
-    fg = np.flatnonzero(raw)
-    owner = labels.ravel()[fg]
-    area = np.bincount(owner, minlength=n)
+    counts, _, sums = kernels.label_stats(labels, classes, lab, n)
+    area = counts.sum(axis=1)
     wanted = area >= MIN_SEED_PX
-    mean_l = np.bincount(owner, lab[:, :, 0].ravel()[fg], n) / np.maximum(area, 1)
+    mean_l = sums[:, 2] / np.maximum(area, 1)
     paper, ring = paper_counts(labels, raw, lab, classes, mean_l)
     keep = wanted & ((paper >= SEED_PAPER_SHARE * ring) | (ring == 0))
     keep[0] = False
     return keep[labels].view(np.uint8)
 
 
-def _class_pure_labels(mask: np.ndarray, classes: np.ndarray, floor: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+class Labels(NamedTuple):
+    """Class-pure labels (``_class_pure_labels``) and the features' sums of those of at least the floor."""
+
+    image: np.ndarray
+    """int32, 0 background."""
+    n: int
+    ids: np.ndarray
+    boxes: np.ndarray
+    """(len(ids), 4) x, y, w, h."""
+    area: np.ndarray
+    sums: np.ndarray
+    """(len(ids), kernels.SUMS) sums of x, y, L, a, b."""
+
+
+def _class_pure_labels(mask: np.ndarray, classes: np.ndarray, lab: np.ndarray, floor: int) -> Labels:
     """8-connected labels of the opened foreground where each label holds one colour class: a component
-    of several classes is split into each class's 8-connected pieces. Returns the label image (0 background),
-    the labels of at least ``floor`` pixels and their boxes (x, y, w, h)."""
-    # labels without OpenCV's statistics (several times the labelling's cost): areas from the class counts,
-    # boxes from scipy's one-pass find_objects
+    of several classes is split into each class's 8-connected pieces, numbered after the components."""
     n, labels = cv2.connectedComponents(mask, connectivity=8, ltype=cv2.CV_32S)
-    fg = np.flatnonzero(mask)
-    counts = np.bincount(labels.ravel()[fg].astype(np.int64) * 8 + classes.ravel()[fg], minlength=n * 8).reshape(n, 8)
-    big = np.flatnonzero(counts[1:].sum(axis=1) >= floor) + 1
-    if not len(big):
-        return labels, big, np.zeros((0, 4), np.int64)
-    slices = ndimage.find_objects(labels, max_label=int(big[-1]))
-    stats = np.zeros((n, 4), np.int64)
-    for i in big:
-        sy, sx = slices[i - 1]
-        stats[i] = (sx.start, sy.start, sx.stop - sx.start, sy.stop - sy.start)
-    mixed = big[np.count_nonzero(counts[big, 1:], axis=1) > 1]
-    pure = big[np.count_nonzero(counts[big, 1:], axis=1) == 1]
-    ids, boxes = [pure], [stats[pure, :4].astype(np.int64)]
-    next_id = n
-    for i in mixed:
-        x, y, w, h = (int(v) for v in stats[i])
-        sub = labels[y:y + h, x:x + w]
-        crop_classes = classes[y:y + h, x:x + w]
-        own = sub == i
-        for c in np.flatnonzero(counts[i, 1:]) + 1:
-            piece = (own & (crop_classes == c)).view(np.uint8)
-            m, plabels, pstats, _ = cv2.connectedComponentsWithStats(piece, connectivity=8, ltype=cv2.CV_32S)
-            sel = plabels > 0
-            sub[sel] = plabels[sel] + (next_id - 1)
-            keep = np.flatnonzero(pstats[1:, cv2.CC_STAT_AREA] >= floor) + 1
-            ids.append(keep + (next_id - 1))
-            box = pstats[keep, :4].astype(np.int64)
-            box[:, :2] += (x, y)
-            boxes.append(box)
-            next_id += m - 1
-    return labels, np.concatenate(ids), np.concatenate(boxes)
+    counts, box, sums = kernels.label_stats(labels, classes, lab, n)
+    area = counts.sum(axis=1)
+    big = np.flatnonzero(area[1:] >= floor) + 1
+    n_classes = np.count_nonzero(counts[big, 1:], axis=1)
+    pure, mixed = big[n_classes == 1], big[n_classes > 1]
+    boxes = box[pure]
+    boxes[:, 2:] -= boxes[:, :2]
+    if not len(mixed):
+        return Labels(labels, n, pure, boxes, area[pure], sums[pure])
+    piece_area, piece_box, piece_sums = kernels.split_mixed(labels, classes, lab, mixed, counts, box, n)
+    pieces = np.flatnonzero(piece_area >= floor)
+    return Labels(labels, n + len(piece_area), np.concatenate([pure, pieces + n]),
+                  np.concatenate([boxes, piece_box[pieces]]), np.concatenate([area[pure], piece_area[pieces]]),
+                  np.concatenate([sums[pure], piece_sums[pieces]]))
 
 
-def _regions(labels: np.ndarray, ids: np.ndarray, boxes: np.ndarray, lab: np.ndarray, raw: np.ndarray,
-             classes: np.ndarray, cast: tuple[int, int], ceiling: int, candidates: LandingProfile | None = None,
-             ) -> list[Region]:
-    """Features of the regions ``ids`` (boxes x, y, w, h) of ``labels`` from pixel sums per label, no
+def _regions(pure: Labels, lab: np.ndarray, raw: np.ndarray, classes: np.ndarray, cast: tuple[int, int], ceiling: int,
+             candidates: LandingProfile | None = None) -> list[Region]:
+    """Features of the regions ``pure.ids`` from pixel sums per label, no
     per-region image work: area, centroid, orientation, mean a*, b*, log-Hu moments (those of ``cv2.moments``
     of its mask), paper share. With a profile as ``candidates``, only the regions that its colour tests admit.
 
@@ -260,22 +239,20 @@ def _regions(labels: np.ndarray, ids: np.ndarray, boxes: np.ndarray, lab: np.nda
     marker's rim is classed as another colour (M around LEB and RE, REB around LE) and rings its core (or a
     small core sits in a large washed ring). The two are merged: pixels together, the colour of the more
     chromatic part (the marker's own ink)."""
+    labels, n, ids, boxes = pure.image, pure.n, pure.ids, pure.boxes
     if not len(ids):
         return []
-    n = int(labels.max()) + 1
     wanted = np.zeros(n, bool)
     wanted[ids] = True
-    ys, xs = np.nonzero(labels)
-    rid = labels[ys, xs]
-    keep = wanted[rid]
-    ys, xs, rid = ys[keep], xs[keep], rid[keep]
-    x, y = xs.astype(np.float64), ys.astype(np.float64)
-    area0 = np.bincount(rid, minlength=n).astype(np.float64)
+    area0 = np.zeros(n)
+    area0[ids] = pure.area
+    sums = np.zeros((n, kernels.SUMS))
+    sums[ids] = pure.sums
     safe = np.maximum(area0, 1)
-    cx0, cy0 = np.bincount(rid, x, n) / safe, np.bincount(rid, y, n) / safe
-    mean_a = np.bincount(rid, lab[ys, xs, 1], n) / safe - 128.0 - cast[0]
-    mean_b = np.bincount(rid, lab[ys, xs, 2], n) / safe - 128.0 - cast[1]
-    l_sum0 = np.bincount(rid, lab[ys, xs, 0], n)
+    cx0, cy0 = sums[:, 0] / safe, sums[:, 1] / safe
+    mean_a = sums[:, 3] / safe - 128.0 - cast[0]
+    mean_b = sums[:, 4] / safe - 128.0 - cast[1]
+    l_sum0 = sums[:, 2]
     paper_n, ring_n = paper_counts(labels, raw, lab, classes, l_sum0 / safe)
     h, w = labels.shape
     on = labels[np.clip(cy0[ids].astype(int), 0, h - 1), np.clip(cx0[ids].astype(int), 0, w - 1)]
@@ -293,25 +270,19 @@ def _regions(labels: np.ndarray, ids: np.ndarray, boxes: np.ndarray, lab: np.nda
             colour_of[j] = i
         bi, bj = box[int(i)], box[j]
         box[j] = (min(bi[0], bj[0]), min(bi[1], bj[1]), max(bi[2], bj[2]), max(bi[3], bj[3]))
-    rid = host[rid]
-    area = np.bincount(rid, minlength=n).astype(np.float64)
+    area = np.bincount(host, area0, n)
     paper_n, ring_n = np.bincount(host, paper_n, n), np.bincount(host, ring_n, n)
     paper = np.where(ring_n > 0, paper_n / np.maximum(ring_n, 1), 0.5)
     final = ids[(host[ids] == ids) & (area[ids] <= ceiling)]
     if candidates is not None and len(final):
         ab = np.column_stack([mean_a[colour_of[final]], mean_b[colour_of[final]]])
         final = final[admissible_colours(ab, paper[final], candidates)[3].any(axis=1)]
-        # the moments of the candidates only: most regions of a cluttered frame are no marker's colour
-        kept = np.zeros(n, bool)
-        kept[final] = True
-        sel = kept[rid]
-        x, y, rid = x[sel], y[sel], rid[sel]
+    # the moments of the final regions only: most regions of a cluttered frame are no marker's colour
     safe = np.maximum(area, 1)
-    cx, cy = np.bincount(rid, x, n) / safe, np.bincount(rid, y, n) / safe
-    dx, dy = x - cx[rid], y - cy[rid]
-    dx2, dy2 = dx * dx, dy * dy
-    mu = {(2, 0): dx2, (1, 1): dx * dy, (0, 2): dy2, (3, 0): dx2 * dx, (2, 1): dx2 * dy, (1, 2): dx * dy2, (0, 3): dy2 * dy}
-    mu = {pq: np.bincount(rid, v, n) for pq, v in mu.items()}
+    final_boxes = np.array([box[int(i)] for i in final], np.int64).reshape(-1, 4)
+    moments = kernels.central_moments(labels, wanted, host, final, final_boxes, safe)
+    cx, cy = moments[:, 0], moments[:, 1]
+    mu = dict(zip(((2, 0), (1, 1), (0, 2), (3, 0), (2, 1), (1, 2), (0, 3)), moments[:, 2:].T, strict=True))
     hu = _log_hu(area, mu)
     orient = -0.5 * np.degrees(np.arctan2(2 * mu[1, 1], mu[2, 0] - mu[0, 2]))
     lightness = np.bincount(host, l_sum0, n) / safe
@@ -346,13 +317,8 @@ def paper_counts(labels: np.ndarray, raw: np.ndarray, lab: np.ndarray, classes: 
     marker is printed on the sheet with paper around it, lit as the marker is, so this holds in any light;
     clutter on the ground rarely has it."""
     near = cv2.dilate(labels.astype(np.float32), _RING_KERNEL)
-    rim = cv2.dilate(raw, _GAP_KERNEL)
-    ring = np.flatnonzero((near > 0) & (rim == 0))
-    owner = near.ravel()[ring].astype(np.int64)
-    light = lab[:, :, 0].ravel()[ring]
-    paper = (classes.ravel()[ring] == NEUTRAL_CLASS) & ((light > mean_l[owner] + PAPER_BRIGHTER) | (light >= PAPER_CLIPPED))
-    n = len(mean_l)
-    return np.bincount(owner, paper, minlength=n), np.bincount(owner, minlength=n).astype(np.float64)
+    rim = raw if PAPER_GAP == 1 else cv2.dilate(raw, _GAP_KERNEL)
+    return kernels.ring_counts(near, rim, lab, classes, mean_l, NEUTRAL_CLASS, float(PAPER_BRIGHTER), PAPER_CLIPPED)
 
 
 def _log_hu(m00: np.ndarray, mu: dict[tuple[int, int], np.ndarray]) -> np.ndarray:

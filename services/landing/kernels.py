@@ -1,0 +1,275 @@
+"""Compiled pixel loops of the segmentation (numba): colour classes, class-pure labels with their sums, the
+paper ring and the central moments. Each replaces numpy passes over the whole level (a ``nonzero``, gathers
+and a ``bincount`` per sum) by loops over the pixels concerned. The regions and their features are the same
+to the last bit: sums of pixel coordinates and colour values are integers (exact in any order), and the
+central moments are summed in the numpy code's order (raster order).
+
+The loops are compiled on first use and cached next to this file (``cache=True``); ``warm_up`` loads them
+so a service's first frame does not pay for it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+SUMS = 5
+"""Columns of the per-label sums: x, y, L, a, b (8-bit Lab)."""
+
+
+@njit(cache=True, nogil=True)
+def classify(lab: np.ndarray, shifted: np.ndarray, table: np.ndarray, clip_l: int, n_classes: int,
+             ) -> tuple[np.ndarray, np.ndarray, int]:
+    """Per pixel of an 8-bit Lab image, its class from ``shifted`` (a 65536 table indexed by a8 << 8 | b8, the
+    cast taken off) or, where L >= ``clip_l``, from ``table`` (no cast); the foreground (classes 1 ..
+    ``n_classes``) as 0/1 and its pixel count."""
+    h, w = lab.shape[0], lab.shape[1]
+    classes = np.empty((h, w), np.uint8)
+    raw = np.empty((h, w), np.uint8)
+    count = 0
+    for y in range(h):
+        for x in range(w):
+            k = (np.int64(lab[y, x, 1]) << 8) | lab[y, x, 2]
+            c = table[k] if lab[y, x, 0] >= clip_l else shifted[k]
+            classes[y, x] = c
+            fg = 1 <= c <= n_classes
+            raw[y, x] = fg
+            count += fg
+    return classes, raw, count
+
+
+@njit(cache=True, nogil=True)
+def label_stats(labels: np.ndarray, classes: np.ndarray, lab: np.ndarray, n: int,
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per label of ``n``: its pixels of each class (n, 8), its box (x0, y0, x1, y1, exclusive) and the sums of
+    its pixels' x, y, L, a, b (n, SUMS)."""
+    h, w = labels.shape
+    counts = np.zeros((n, 8), np.int64)
+    box = np.empty((n, 4), np.int64)
+    box[:, 0] = w
+    box[:, 1] = h
+    box[:, 2] = 0
+    box[:, 3] = 0
+    sums = np.zeros((n, SUMS))
+    for y in range(h):
+        for x in range(w):
+            i = labels[y, x]
+            if i:
+                counts[i, classes[y, x]] += 1
+                box[i, 0] = min(box[i, 0], x)
+                box[i, 2] = max(box[i, 2], x + 1)
+                box[i, 1] = min(box[i, 1], y)
+                box[i, 3] = max(box[i, 3], y + 1)
+                sums[i, 0] += x
+                sums[i, 1] += y
+                sums[i, 2] += lab[y, x, 0]
+                sums[i, 3] += lab[y, x, 1]
+                sums[i, 4] += lab[y, x, 2]
+    return counts, box, sums
+
+
+@njit(cache=True, nogil=True)
+def split_mixed(labels: np.ndarray, classes: np.ndarray, lab: np.ndarray, mixed: np.ndarray, counts: np.ndarray,
+                box: np.ndarray, next_id: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Relabel each label of ``mixed`` (in order) into the 8-connected pieces of each of its classes (in
+    ascending order), numbered from ``next_id`` on as OpenCV numbers the components of a class's piece mask
+    cut to the label's box: its 8-way labelling scans 2 x 2 blocks, so a piece's number follows its first
+    block. Returns each new label's area, box (x, y, w, h) and sums (as ``label_stats``), from ``next_id`` on.
+
+    The pieces are found as runs of one class along the rows, joined (union-find) with the runs of the row
+    above that touch them and have their class."""
+    total, largest = 0, 0
+    for i in mixed:
+        area = counts[i].sum()
+        total += area
+        largest = max(largest, area)
+    areas = np.empty(total, np.int64)
+    boxes = np.empty((total, 4), np.int64)
+    sums = np.zeros((total, SUMS))
+    run_y = np.empty(largest, np.int64)
+    run_x0 = np.empty(largest, np.int64)
+    run_x1 = np.empty(largest, np.int64)  # exclusive
+    run_cls = np.empty(largest, np.int64)
+    run_lab = np.zeros((largest, 3))
+    parent = np.empty(largest, np.int64)
+    piece_of = np.empty(largest, np.int64)
+    key = np.empty(largest, np.int64)
+    made = 0
+    for i in mixed:
+        x0, y0, x1, y1 = box[i, 0], box[i, 1], box[i, 2], box[i, 3]
+        n_runs, prev_start, prev_end = 0, 0, 0
+        for y in range(y0, y1):
+            row_start = n_runs
+            x = x0
+            while x < x1:
+                if labels[y, x] != i:
+                    x += 1
+                    continue
+                cls, start = classes[y, x], x
+                sl = sa = sb = 0
+                while x < x1 and labels[y, x] == i and classes[y, x] == cls:
+                    sl += lab[y, x, 0]
+                    sa += lab[y, x, 1]
+                    sb += lab[y, x, 2]
+                    x += 1
+                k = n_runs
+                run_y[k], run_x0[k], run_x1[k], run_cls[k], parent[k] = y, start, x, cls, k
+                run_lab[k, 0], run_lab[k, 1], run_lab[k, 2] = sl, sa, sb
+                n_runs += 1
+            j = prev_start  # the row above's runs touching this row's (8-way), in step along the row
+            for k in range(row_start, n_runs):
+                while j < prev_end and run_x1[j] < run_x0[k]:
+                    j += 1
+                jj = j
+                while jj < prev_end and run_x0[jj] <= run_x1[k]:
+                    if run_cls[jj] == run_cls[k]:
+                        a, b = _root(parent, jj), _root(parent, k)
+                        if a != b:
+                            parent[max(a, b)] = min(a, b)
+                    jj += 1
+            prev_start, prev_end = row_start, n_runs
+        # the pieces, each keyed by class and first 2 x 2 block (block rows and columns from the box corner)
+        n_pieces = 0
+        width = x1 - x0 + 2
+        for k in range(n_runs):
+            root = _root(parent, k)
+            if root == k:
+                piece_of[k] = n_pieces
+                key[n_pieces] = np.iinfo(np.int64).max
+                n_pieces += 1
+        for k in range(n_runs):
+            p = piece_of[_root(parent, k)]
+            key[p] = min(key[p], (run_cls[k] * (y1 - y0 + 2) + (run_y[k] - y0) // 2) * width + (run_x0[k] - x0) // 2)
+        rank = np.argsort(key[:n_pieces])
+        final = np.empty(n_pieces, np.int64)
+        for m in range(n_pieces):
+            final[rank[m]] = made + m
+            q = made + m
+            areas[q] = 0
+            boxes[q, 0], boxes[q, 1], boxes[q, 2], boxes[q, 3] = x1, y1, x0, y0
+            sums[q] = 0.0
+        for k in range(n_runs):
+            q = final[piece_of[_root(parent, k)]]
+            y, start, end = run_y[k], run_x0[k], run_x1[k]
+            length = end - start
+            labels[y, start:end] = next_id + q
+            areas[q] += length
+            boxes[q, 0], boxes[q, 1] = min(boxes[q, 0], start), min(boxes[q, 1], y)
+            boxes[q, 2], boxes[q, 3] = max(boxes[q, 2], end), max(boxes[q, 3], y + 1)
+            sums[q, 0] += (start + end - 1) * length // 2
+            sums[q, 1] += y * length
+            sums[q, 2] += run_lab[k, 0]
+            sums[q, 3] += run_lab[k, 1]
+            sums[q, 4] += run_lab[k, 2]
+        made += n_pieces
+    boxes[:made, 2:] -= boxes[:made, :2]
+    return areas[:made], boxes[:made], sums[:made]
+
+
+@njit(inline="always")
+def _root(parent: np.ndarray, k: int) -> int:
+    while parent[k] != k:
+        parent[k] = parent[parent[k]]
+        k = parent[k]
+    return k
+
+
+@njit(cache=True, nogil=True)
+def central_moments(labels: np.ndarray, wanted: np.ndarray, host: np.ndarray, final: np.ndarray, boxes: np.ndarray,
+                    safe_area: np.ndarray) -> np.ndarray:
+    """Per label of ``final`` (``host`` maps each label to the region it joins; ``boxes`` x0, y0, x1, y1 hold
+    each final region's pixels): (n, 9) centroid x, y and the central moments mu20, mu11, mu02, mu30, mu21,
+    mu12, mu03 of the pixels of its ``wanted`` labels. Each region's box is read in raster order (the numpy
+    order), or the whole image once where the boxes would cover more than it."""
+    h, w = labels.shape
+    n = len(host)
+    out = np.zeros((n, 9))
+    covered = 0
+    for b in range(len(final)):
+        covered += (boxes[b, 2] - boxes[b, 0]) * (boxes[b, 3] - boxes[b, 1])
+    if covered <= h * w:
+        for b in range(len(final)):
+            r = final[b]
+            x0, y0, x1, y1 = boxes[b, 0], boxes[b, 1], boxes[b, 2], boxes[b, 3]
+            for y in range(y0, y1):
+                for x in range(x0, x1):
+                    i = labels[y, x]
+                    if wanted[i] and host[i] == r:
+                        out[r, 0] += x
+                        out[r, 1] += y
+            out[r, 0] /= safe_area[r]
+            out[r, 1] /= safe_area[r]
+            for y in range(y0, y1):
+                for x in range(x0, x1):
+                    i = labels[y, x]
+                    if wanted[i] and host[i] == r:
+                        _add_moments(out, r, x, y)
+        return out
+    keep = np.zeros(n, np.bool_)
+    for r in final:
+        keep[r] = True
+    for y in range(h):
+        for x in range(w):
+            i = labels[y, x]
+            if wanted[i] and keep[host[i]]:
+                out[host[i], 0] += x
+                out[host[i], 1] += y
+    for r in final:
+        out[r, 0] /= safe_area[r]
+        out[r, 1] /= safe_area[r]
+    for y in range(h):
+        for x in range(w):
+            i = labels[y, x]
+            if wanted[i] and keep[host[i]]:
+                _add_moments(out, host[i], x, y)
+    return out
+
+
+@njit(inline="always")
+def _add_moments(out: np.ndarray, r: int, x: int, y: int) -> None:
+    dx, dy = x - out[r, 0], y - out[r, 1]
+    dx2, dy2 = dx * dx, dy * dy
+    out[r, 2] += dx2
+    out[r, 3] += dx * dy
+    out[r, 4] += dy2
+    out[r, 5] += dx2 * dx
+    out[r, 6] += dx2 * dy
+    out[r, 7] += dx * dy2
+    out[r, 8] += dy2 * dy
+
+
+@njit(cache=True, nogil=True)
+def ring_counts(near: np.ndarray, rim: np.ndarray, lab: np.ndarray, classes: np.ndarray, mean_l: np.ndarray,
+                neutral: int, brighter: float, clipped: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per label, the paper pixels and all pixels of its ring: the pixels off ``rim`` where ``near`` (the
+    dilated labels, float32) names it; paper: class ``neutral`` and brighter than the label's mean L by more
+    than ``brighter``, or at least ``clipped``."""
+    h, w = near.shape
+    n = len(mean_l)
+    paper = np.zeros(n)
+    total = np.zeros(n)
+    for y in range(h):
+        for x in range(w):
+            owner = np.int64(near[y, x])
+            if owner == 0 or rim[y, x]:
+                continue
+            total[owner] += 1.0
+            light = lab[y, x, 0]
+            if classes[y, x] == neutral and (light > mean_l[owner] + brighter or light >= clipped):
+                paper[owner] += 1.0
+    return paper, total
+
+
+def warm_up() -> None:
+    """Compile (or load from the cache) every loop for the array types the segmentation passes."""
+    lab = np.zeros((4, 4, 3), np.uint8)
+    table = np.zeros(65536, np.uint8)
+    classes, raw, _ = classify(lab, table, table, 245, 6)
+    labels = np.zeros((4, 4), np.int32)
+    labels[1:3, 1:3] = 1
+    classes[1, 1] = 1
+    counts, box, _ = label_stats(labels, classes, lab, 2)
+    split_mixed(labels, classes, lab, np.array([1]), counts, box, 2)
+    wanted = np.ones(2 + 4, bool)
+    central_moments(labels, wanted, np.arange(6), np.array([2]), np.array([[0, 0, 4, 4]]), np.ones(6))
+    ring_counts(labels.astype(np.float32), raw, lab, classes, np.zeros(6), 7, 12.0, 245)

@@ -1,0 +1,121 @@
+"""Landing segmentation's compiled loops against plain OpenCV / numpy references: class-pure labels numbered as
+OpenCV numbers each class's pieces, the paper ring, region sums and central moments."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from services.landing import kernels
+from services.landing.segment import (
+    NEUTRAL_CLASS,
+    PAPER_BRIGHTER,
+    PAPER_CLIPPED,
+    _class_pure_labels,
+    paper_counts,
+)
+
+
+def _scene(seed: int, shape: tuple[int, int] = (120, 160)) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Blobs of several colour classes that touch and overlap (mixed components), with Lab noise."""
+    rng = np.random.default_rng(seed)
+    classes = np.zeros(shape, np.uint8)
+    for _ in range(40):
+        c = int(rng.integers(1, 7))
+        x, y = int(rng.integers(0, shape[1])), int(rng.integers(0, shape[0]))
+        if rng.random() < 0.5:
+            cv2.circle(classes, (x, y), int(rng.integers(2, 14)), c, -1)
+        else:
+            cv2.rectangle(classes, (x, y), (x + int(rng.integers(1, 25)), y + int(rng.integers(1, 9))), c, -1)
+    speckle = rng.random(shape) < 0.03
+    classes[speckle] = rng.integers(1, 7, int(speckle.sum()))
+    neutral = (classes == 0) & (rng.random(shape) < 0.6)
+    classes[neutral] = NEUTRAL_CLASS
+    lab = rng.integers(0, 256, (*shape, 3), dtype=np.uint8)
+    mask = ((classes >= 1) & (classes < NEUTRAL_CLASS)).astype(np.uint8)
+    return classes, lab, mask
+
+
+def _reference_split(mask: np.ndarray, classes: np.ndarray, floor: int) -> tuple[np.ndarray, list[int], list[tuple]]:
+    """Components of the mask, those holding several classes split into each class's pieces by OpenCV."""
+    n, labels = cv2.connectedComponents(mask, connectivity=8, ltype=cv2.CV_32S)
+    ids, boxes = [], []
+    _, _, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8, ltype=cv2.CV_32S)
+    mixed = []
+    for i in range(1, n):
+        present = np.unique(classes[labels == i])
+        if stats[i, cv2.CC_STAT_AREA] < floor:
+            continue
+        if len(present) == 1:
+            ids.append(i)
+            boxes.append(tuple(stats[i, :4]))
+        else:
+            mixed.append((i, present))
+    next_id = n
+    for i, present in mixed:
+        x, y, w, h = stats[i, :4]
+        sub = labels[y:y + h, x:x + w]
+        own = sub == i
+        for c in present:
+            m, plabels, pstats, _ = cv2.connectedComponentsWithStats((own & (classes[y:y + h, x:x + w] == c)).view(np.uint8),
+                                                                     connectivity=8, ltype=cv2.CV_32S)
+            sel = plabels > 0
+            sub[sel] = plabels[sel] + next_id - 1
+            for k in range(1, m):
+                if pstats[k, cv2.CC_STAT_AREA] >= floor:
+                    ids.append(next_id + k - 1)
+                    boxes.append((pstats[k, 0] + x, pstats[k, 1] + y, pstats[k, 2], pstats[k, 3]))
+            next_id += m - 1
+    return labels, ids, boxes
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_class_pure_labels_number_pieces_as_opencv(seed: int) -> None:
+    classes, lab, mask = _scene(seed)
+    floor = 1 + seed % 3 * 4
+    ref_labels, ref_ids, ref_boxes = _reference_split(mask, classes, floor)
+    got = _class_pure_labels(mask, classes, lab, floor)
+    assert np.array_equal(got.image, ref_labels)
+    assert got.ids.tolist() == ref_ids
+    assert [tuple(b) for b in got.boxes.tolist()] == [tuple(int(v) for v in b) for b in ref_boxes]
+    ys, xs = np.nonzero(got.image)
+    rid = got.image[ys, xs]
+    n = got.n
+    assert np.array_equal(got.area, np.bincount(rid, minlength=n)[got.ids])
+    for col, values in enumerate((xs, ys, lab[ys, xs, 0], lab[ys, xs, 1], lab[ys, xs, 2])):
+        assert np.array_equal(got.sums[:, col], np.bincount(rid, values.astype(float), n)[got.ids])
+
+
+def test_paper_ring_counts_match_a_dilation() -> None:
+    classes, lab, mask = _scene(11)
+    _, labels = cv2.connectedComponents(mask, connectivity=8, ltype=cv2.CV_32S)
+    mean_l = np.random.default_rng(3).uniform(0, 255, int(labels.max()) + 1)
+    paper, ring = paper_counts(labels, mask, lab, classes, mean_l)
+    near = cv2.dilate(labels.astype(np.float32), np.ones((5, 5), np.uint8))
+    where = (near > 0) & (mask == 0)
+    owner = near[where].astype(np.int64)
+    light = lab[:, :, 0][where]
+    is_paper = (classes[where] == NEUTRAL_CLASS) & ((light > mean_l[owner] + PAPER_BRIGHTER) | (light >= PAPER_CLIPPED))
+    assert np.array_equal(ring, np.bincount(owner, minlength=len(mean_l)))
+    assert np.array_equal(paper, np.bincount(owner, is_paper, minlength=len(mean_l)))
+
+
+def test_central_moments_are_opencvs() -> None:
+    classes, lab, mask = _scene(5)
+    got = _class_pure_labels(mask, classes, lab, 30)
+    n = got.n
+    wanted = np.zeros(n, bool)
+    wanted[got.ids] = True
+    area = np.bincount(got.image.ravel(), minlength=n).astype(float)
+    boxes = got.boxes.copy()
+    boxes[:, 2:] += boxes[:, :2]
+    out = kernels.central_moments(got.image, wanted, np.arange(n), got.ids, boxes, np.maximum(area, 1))
+    for i in got.ids[:10]:
+        m = cv2.moments((got.image == i).view(np.uint8), binaryImage=True)
+        assert out[i, 0] == pytest.approx(m["m10"] / m["m00"])
+        assert out[i, 2:].tolist() == pytest.approx([m[k] for k in ("mu20", "mu11", "mu02", "mu30", "mu21", "mu12", "mu03")],
+                                                    rel=1e-9, abs=1e-6)
+    # a few regions are read box by box, many over the whole image: the same sums in the same order
+    few = kernels.central_moments(got.image, wanted, np.arange(n), got.ids[:3], boxes[:3], np.maximum(area, 1))
+    assert np.array_equal(few[got.ids[:3]], out[got.ids[:3]])
