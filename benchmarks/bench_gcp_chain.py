@@ -10,20 +10,25 @@ each in a fresh store with the dataset's telemetry, scored against truth.jsonl (
 - ``bus``: the messages as the colour service publishes them (partial readings of too_few_leds frames included).
 
 ``--cache DIR`` keeps each flight's DecodeResults in ``DIR/<flight>.jsonl`` and reads them back on the next run,
-so store changes are compared on the very same chain output (and in minutes less).
+so store changes are compared on the very same chain output (and in minutes less). ``--losses`` adds where the
+in-view photos are lost (``photo_loss``: each DecodeResult's nodes and code against truth.jsonl).
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import tempfile
+from collections import Counter
 from pathlib import Path
 
 from rich.console import Console
 from rich.table import Table
 
 from lmuav.datasets import FlightDataset
+from lmuav.evaluate import NODE_TOLERANCE
 from lmuav.pipeline import ChainConfig, run_chain
+from schemas.dataset import FlightTruth
 from schemas.messages import DecodeResult
 from services.gcp_store.evaluate import Evaluation, evaluate
 from services.gcp_store.sources import dataset_messages
@@ -39,6 +44,48 @@ def as_variant(result: DecodeResult, variant: str) -> DecodeResult:
         return result.model_copy(update={"symbols": None}) if result.symbols is not None else result
     line = result.result_line()
     return DecodeResult.model_validate({**line, "observer": result.observer, "t": result.t, "index": result.index})
+
+
+LOSSES = (
+    "no spots on the target (< 4 LEDs matched right)",
+    ">= 2 visible LEDs off their LED or a hidden LED given a spot",
+    ">= 2 visible LEDs unmatched, the others right",
+    ">= 2 LEDs hidden, every visible one matched right",
+    "decoded, nodes right, colours wrong",
+    "right code, refused by the decoder",
+    "accepted, right",
+    "accepted, wrong",
+)
+
+
+def photo_loss(result: DecodeResult, truth: FlightTruth) -> str:
+    """Where one in-view photo is lost (one of ``LOSSES``), judged by its nodes against the truth LEDs (a node is
+    right within ``NODE_TOLERANCE`` of the frame's LED spacing) and its code against the shown one."""
+    tol = max(1.0, NODE_TOLERANCE * float(truth.tags.get("led_spacing_px", 0.0)))
+    right = off = unmatched = 0
+    for i, led in enumerate(truth.leds_px):
+        node = result.nodes_px[i] if i < len(result.nodes_px) else None
+        if led is None:
+            off += node is not None
+        elif node is None:
+            unmatched += 1
+        elif math.dist(node, led) <= tol:
+            right += 1
+        else:
+            off += 1
+    if result.accepted:
+        return LOSSES[6] if result.sequence == truth.sequence else LOSSES[7]
+    if right < 4:
+        return LOSSES[0]
+    if result.status == "decoded" and result.sequence == truth.sequence:
+        return LOSSES[5]
+    if off >= 2:
+        return LOSSES[1]
+    if unmatched >= 2:
+        return LOSSES[2]
+    if result.status != "decoded":
+        return LOSSES[3]
+    return LOSSES[4]
 
 
 def consensus_variants(dataset: FlightDataset, results: list[DecodeResult], tmp: Path) -> dict[str, Evaluation]:
@@ -69,6 +116,7 @@ def main() -> None:
     parser.add_argument("datasets", nargs="+", type=Path, help="simulated flights with truth.jsonl")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--cache", type=Path, help="keep the chain's DecodeResults here, one jsonl per flight")
+    parser.add_argument("--losses", action="store_true", help="also count where the in-view photos are lost")
     args = parser.parse_args()
     console = Console()
     table = Table(title="control points: consensus right / wrong / none (single photo right / wrong / none)")
@@ -78,11 +126,18 @@ def main() -> None:
         table.add_column(variant, justify="right")
     totals = {v: [0, 0, 0] for v in VARIANTS}
     single = [0, 0, 0]
+    losses: Counter[str] = Counter()
+    partial_by_loss: Counter[str] = Counter()
     with tempfile.TemporaryDirectory() as tmp:
         for root in args.datasets:
             ds = FlightDataset.load(root, with_truth=True)
             results = chain_results(ds, args.workers, args.cache)
             evals = consensus_variants(ds, results, Path(tmp))
+            by_frame = {(r.vehicle, r.frame): r for r in results}
+            for rec in ds.truth or []:
+                if rec.in_view and (r := by_frame.get((rec.vehicle, rec.frame))) is not None:
+                    losses[loss := photo_loss(r, rec)] += 1
+                    partial_by_loss[loss] += r.symbols is not None
             partial = sum(r.symbols is not None for r in results)
             cells = []
             for v in VARIANTS:
@@ -99,6 +154,14 @@ def main() -> None:
     table.add_row("all", "", *(" / ".join(map(str, totals[v])) for v in VARIANTS))
     console.print(table)
     console.print(f"single photo (first accepted): right / wrong / none = {' / '.join(map(str, single))}")
+    if args.losses:
+        photos = sum(losses.values())
+        loss_table = Table(title=f"where the {photos} in-view photos are lost")
+        for column in ("stage", "photos", "share", "partial readings sent"):
+            loss_table.add_column(column, justify="left" if column == "stage" else "right")
+        for loss in LOSSES:
+            loss_table.add_row(loss, str(losses[loss]), f"{losses[loss] / max(photos, 1):.1%}", str(partial_by_loss[loss]))
+        console.print(loss_table)
 
 
 if __name__ == "__main__":

@@ -8,7 +8,7 @@ from typer.testing import CliRunner
 
 from lmuav.gcp_cli import app
 from schemas.messages import DecodeResult, TargetTelemetry
-from schemas.optical_code import encode_position
+from schemas.optical_code import encode_position, recover_position
 from services.gcp_store.consensus import ConsensusConfig, PhotoVote, vote
 from services.gcp_store.store import GcpStore
 
@@ -103,3 +103,31 @@ def test_a_wrong_partial_reading_that_flipped_symbols_is_left_out_of_a_re_vote()
     assert "left out of the re-vote" in revoted.outliers[9]
     accepted_wrong = PhotoVote(9, "w", wrong_seq, 0.35, wrong_conf, accepted=True)
     assert not vote([*right, accepted_wrong], ConsensusConfig(), telemetry=(LON, LAT, H)).confirmed
+
+
+def test_of_two_photos_with_the_same_code_the_one_sure_of_its_code_cycle_places_the_point():
+    """Hard tuning flight 161: two unaccepted photos read the right code, the first unsure of its code cycle (0.6)
+    and a cycle off, the second sure (1.0), and two partial readings agree; the vote's position is the sure
+    photo's (the first, of equal weight, had placed it, and one unsure photo confirms no position)."""
+    other = recover_position(SEQ, LON + 1e-4, LAT, H, quotient_offset=(1, 0, 0))
+    assert abs(other.lon - LON) > 1e-5
+    unsure = PhotoVote(0, "u", SEQ, 0.5, check_ok=True, lon=other.lon, lat=other.lat, h=other.h, cycle_posterior=0.6)
+    sure = PhotoVote(1, "s", SEQ, 0.5, check_ok=True, lon=LON, lat=LAT, h=H, cycle_posterior=1.0)
+    result = vote([unsure, sure, _partial(2, (3, 8)), _partial(3, (5, 12))], ConsensusConfig(), telemetry=(LON, LAT, H))
+    assert result.confirmed, result.reason
+    assert result.lon == LON and result.inliers == [1, 2, 3] and "other code cycle" in result.outliers[0]
+
+
+def test_a_symbol_two_photos_surely_read_otherwise_than_an_accepted_photo_is_contested():
+    """Hard tuning flight 167: an accepted photo read two symbols wrong by 2 (the check digit still passes); two
+    partial readings surely read one of them right, outweighed by the accepted photo's share, and a photo that
+    agreed with the other wrong symbol let the check digit pin the first: a wrong confirmed point without the rule."""
+    a, b = 5, 9
+    wrong = "".join(str((int(c) + 2) % 4) if i in (a, b) else c for i, c in enumerate(SEQ))
+    accepted = PhotoVote(0, "acc", wrong, 1.0, (0.97,) * 19, accepted=True, check_ok=True, lon=LON, lat=LAT, h=H)
+    filled = PhotoVote(1, "fill", wrong, 0.35, tuple(0.0 if i == 3 else 0.85 for i in range(19)), lon=LON, lat=LAT, h=H)
+    partials = [_partial(2, (b,)), _partial(3, (b, 12))]
+    votes = [accepted, filled, *partials]
+    assert vote(votes, ConsensusConfig(contested_by=0), telemetry=(LON, LAT, H)).confirmed  # the wrong point
+    result = vote(votes, ConsensusConfig(), telemetry=(LON, LAT, H))
+    assert not result.confirmed and f"symbol {a} contested: 2 photos surely read {SEQ[a]}" in (result.reason or "")

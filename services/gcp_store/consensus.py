@@ -50,6 +50,12 @@ class ConsensusConfig:
     by the accepted photo: its check digit and projection verified the whole code, where the other photo's own
     confidence (or failed check digit) says its reading is unreliable. The other photo still has to agree with
     the voted code (``max_doubtful_symbols``) to count among the k."""
+    contested_by: int = 2
+    """A voted symbol that at least this many photos read as one other value, each sure of it (its symbol confidence
+    not doubted; results.jsonl carries none), and no fewer than surely read the voted value, is contested and the code not confirmed (0: off). An accepted photo's
+    code can be wrong by two symbols that keep the check digit (a colour read as another on two LEDs); on hard
+    tuning flight 167 two partial readings read one of them right at 0.91 and 0.96, outweighed by the accepted
+    photo, and the check digit then pinned the other wrong one."""
     min_agree_share: float = 0.5
     """Share of the group's photo weight the agreeing photos must carry."""
     revote_without_outliers: bool = True
@@ -245,6 +251,21 @@ def _vote_round(
     sequence = "".join(map(str, winners))
     shares = [share(i) for i in range(n_sym)]
 
+    def sure_readers(i: int) -> list[int]:
+        """How many photos read symbol ``i`` as each value, each sure of it (a confidence of its own, not doubted)."""
+        return [sum(1 for p in read_by[i][v] if p.symbol_confidence is not None and not doubted(p, i)) for v in range(4)]
+
+    def sure_dissent(i: int) -> tuple[int, int]:
+        """The most photos that surely read symbol ``i`` as one value other than the voted one, and that value."""
+        counts = sure_readers(i)
+        v = max((v for v in range(4) if v != winners[i]), key=counts.__getitem__)
+        return counts[v], v
+
+    contested = [
+        i for i in range(n_sym)
+        if config.contested_by and sure_dissent(i)[0] >= max(config.contested_by, sure_readers(i)[winners[i]])
+    ]
+
     def differs(p: PhotoVote) -> list[int]:
         """The symbols where ``p`` reads the voted code otherwise, beyond the agreement rule (else none)."""
         read = confidences[p.obs_id]
@@ -294,6 +315,9 @@ def _vote_round(
         reason = f"symbol {filled}: no photo reads the value its check digit implies"
     elif not sequence_check_ok(sequence, code):
         reason = "voted code fails its check digit"
+    elif contested:
+        n_dissent, value = sure_dissent(i := contested[0])
+        reason = f"symbol {i} contested: {n_dissent} photos surely read {value}, the vote {winners[i]}"
     elif len(inliers) < config.min_agree:
         reason = f"{len(inliers)} of {len(usable)} photo(s) agree, {config.min_agree} needed"
     elif agree_weight < min_agree_share * total_weight:
@@ -387,7 +411,9 @@ def _vote_position(photos: list[PhotoVote], tolerance_m: float) -> tuple[Positio
     """The position carried by the heaviest set of photos that lie within ``tolerance_m`` of each other.
 
     Photos of one code differ in position only by whole code cycles (a wrong quotient), so
-    the sets are metres apart; photos without a position join whichever set wins.
+    the sets are metres apart; photos without a position join whichever set wins. A photo weighs its
+    weight times its decoder's posterior of the code cycle, where known: of two photos with the same code, one
+    sure of its cycle and one not, the sure one places the point (hard tuning flight 161, control point 4).
     """
     placed = _placed(photos)
     unplaced = [p for p in photos if p.lon is None or p.lat is None or p.h is None]
@@ -400,7 +426,7 @@ def _vote_position(photos: list[PhotoVote], tolerance_m: float) -> tuple[Positio
     best_weight = -1.0
     for centre in at:
         near = [q for pos, group in at.items() if math.hypot(*_enu_m(pos, centre)) <= tolerance_m for q in group]
-        weight = sum(q.weight for q in near)
+        weight = sum(q.weight * (1.0 if q.cycle_posterior is None else q.cycle_posterior) for q in near)
         if weight > best_weight:
             best, best_weight = near, weight
     position = (
