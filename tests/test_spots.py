@@ -357,3 +357,24 @@ def test_unclipped_texture_where_the_array_is_off_the_image_gives_no_spots(monke
     assert spots() == []
     monkeypatch.setattr(ClassicalSpotDetector, "_cut_array_check", staticmethod(lambda spots, paired, cut, scale: spots))
     assert len(spots()) >= 10  # what the check removed
+
+
+def test_rows_of_merged_motion_streaks_are_placed_by_the_fitted_template() -> None:
+    """Blur along an arm merges its LEDs' streaks into one clipped row; its extent depends on how bright the end
+    LEDs are, which shifts and stretches the seeds cut from it. Spots cut from a row go where the template,
+    fitted across the streak and by the single streaks, puts them (the plain split was off by ~1/3 spacing)."""
+    from spot_scenes import COLOURS_BGR
+
+    for arm, outer_gain in (((1, 2), 2.5), ((6, 7), 1.0)):
+        scene = make_scene(range_m=36.0, f=2400.0, hidden=tuple(range(19)))
+        leds = scene.leds_px
+        spacing = float(np.linalg.norm(leds[:, None] - leds[None], axis=-1)[np.triu_indices(19, 1)].min())
+        axis = (leds[arm[1]] - leds[arm[0]]) / np.linalg.norm(leds[arm[1]] - leds[arm[0]])
+        outer = np.argsort(-np.linalg.norm(leds - leds.mean(axis=0), axis=1))[:4]
+        for i, (x, y) in enumerate(leds):
+            for t in np.linspace(-0.8 * spacing, 0.8 * spacing, 13):
+                draw_spot(scene.image, x + t * axis[0], y + t * axis[1], 1.1, COLOURS_BGR[i % 4], outer_gain if i in outer else 2.5)
+        roi = extract_roi(scene.frame, scene.prior, scene.template, image=scene.image)
+        found = np.array([[s.x, s.y] for s in roi.spots])
+        error = np.linalg.norm(leds[:, None] - found[None], axis=-1).min(axis=1)
+        assert len(found) == 19 and error.max() <= 0.25 * spacing, (arm, np.round(np.sort(error)[-4:], 2))

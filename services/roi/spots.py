@@ -83,6 +83,9 @@ class Spot:
     score: float
     saturated: int = 0
     """Pixels at 255 in the brightest channel."""
+    split: bool = False
+    """Grown from one of the seeds a motion-blurred row of merged LED streaks was cut into by the spacing
+    (its position along the row is only as good as the row's clipped ends)."""
 
 
 class SpotDetector(Protocol):
@@ -339,6 +342,12 @@ class ClassicalConfig:
     """... at a median distance of at most this many spacings from its fitted position."""
     recover_rel_peak: float = 0.35
     """A fitted LED without a spot gets one where the contrast near it reaches this fraction of the found LEDs' median."""
+    split_along_weight: float = 0.0
+    """Under motion blur, a spot cut from a row of merged streaks does not count along the streak in the
+    template fit (across it, fully): a row's clipped extent depends on how bright its end LEDs are, which
+    shifts and stretches its seeds along the streak; such spots are then placed at their fitted LEDs ..."""
+    split_along_distance: float = 0.5
+    """... and their distance to a fitted LED counts along the streak by this factor."""
 
 
 @dataclass
@@ -353,6 +362,50 @@ class _Peaks:
     value: np.ndarray
     threshold: float
     spacing: float
+    split: np.ndarray
+    """Per seed: cut from a motion-blurred row of merged streaks (``Spot.split``)."""
+    streak_axis: np.ndarray | None
+    """Unit vector along the motion streak, where one was measured."""
+
+
+@dataclass(frozen=True)
+class _StreakRows:
+    """Spots cut from rows of merged motion streaks (``split``, per spot) are uncertain along the streak
+    (``axis``): the template fit weighs them there by ``along_weight`` and their distances to fitted LEDs count
+    there by ``along_distance``."""
+
+    axis: np.ndarray
+    split: np.ndarray
+    along_weight: float
+    along_distance: float
+
+    def distances(self, fitted: np.ndarray, xy: np.ndarray) -> np.ndarray:
+        """(len(fitted), len(xy)) distances, the split spots' component along the streak scaled down."""
+        dx = fitted[:, 0, None] - xy[:, 0]
+        dy = fitted[:, 1, None] - xy[:, 1]
+        along = dx * self.axis[0] + dy * self.axis[1]
+        shrink = np.where(self.split, 1.0 - self.along_distance**2, 0.0)
+        return np.sqrt(np.maximum(dx * dx + dy * dy - shrink * along * along, 0.0))
+
+    def fit(self, src: np.ndarray, dst: np.ndarray, points: np.ndarray, spots: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Least-squares turn, scale and shift src -> dst (the pairs' spots ``spots``), a split spot's residual
+        weighed along the streak by ``along_weight``. Returns the linear part and ``points`` mapped. Four
+        parameters, not the affine six: spots whose errors are alike along one direction would become shear,
+        and the single streaks often lie on one arm, across the streak."""
+        u = self.axis
+        weight = np.where(self.split[spots], self.along_weight, 1.0)
+        # per pair the weight matrix I - (1 - w) u u^T, and the Jacobian of (a x - b y + tx, b x + a y + ty)
+        project = np.eye(2) - (1.0 - weight)[:, None, None] * np.outer(u, u)
+        jacobian = np.zeros((len(src), 2, 4))
+        jacobian[:, 0, 0], jacobian[:, 0, 1], jacobian[:, 0, 2] = src[:, 0], -src[:, 1], 1.0
+        jacobian[:, 1, 0], jacobian[:, 1, 1], jacobian[:, 1, 3] = src[:, 1], src[:, 0], 1.0
+        weighted = np.einsum("nki,nkl->nil", jacobian, project)
+        try:
+            a, b, tx, ty = np.linalg.solve(np.einsum("nil,nlj->ij", weighted, jacobian), np.einsum("nil,nl->i", weighted, dst))
+        except np.linalg.LinAlgError:
+            return np.eye(2), points - src.mean(axis=0) + dst.mean(axis=0)
+        linear = np.array([[a, -b], [b, a]])
+        return linear, points @ linear.T + [tx, ty]
 
 
 class ClassicalSpotDetector:
@@ -564,10 +617,11 @@ class ClassicalSpotDetector:
             seed_xy = seed_xy[smooth[ix[:, 1], ix[:, 0]] >= threshold]
         max_extent = cfg.max_spot_spacings * spacing + 4
         plateau_level = min(float(cfg.saturation), cfg.plateau_fraction * float(value.max()))
-        seed_xy, from_plateau = self._plateau_seeds(value, contrast, seed_xy, spacing, max_extent, plateau_level, threshold)
+        seed_xy, from_plateau, split, streak_axis = self._plateau_seeds(value, contrast, seed_xy, spacing, max_extent, plateau_level, threshold)
         chroma_xy = self._chroma_seeds(chroma, smooth, seed_xy, spacing, sigma, nb, threshold)
         seed_xy = np.vstack([seed_xy, chroma_xy])
         from_plateau = np.concatenate([from_plateau, np.ones(len(chroma_xy), bool)])
+        split = np.concatenate([split, np.zeros(len(chroma_xy), bool)])
         seed_ix = np.rint(seed_xy).astype(int).reshape(-1, 2)
         strength = smooth[seed_ix[:, 1], seed_ix[:, 0]]
         keep = (from_plateau | self._is_blob(smooth, seed_ix)) & (strength >= threshold)
@@ -577,7 +631,7 @@ class ClassicalSpotDetector:
             ranked = np.sort(strength[keep])[::-1]
             ref = float(ranked[min(len(ranked), scale.expected_spots or 19) - 1])
             keep &= strength >= cfg.rel_peak * ref
-        return _Peaks(seed_xy, strength, keep, smooth, contrast, value, threshold, spacing)
+        return _Peaks(seed_xy, strength, keep, smooth, contrast, value, threshold, spacing, split, streak_axis)
 
     def _detect_window(
         self, crop_bgr: np.ndarray, scale: SpotScale, need: int = 0, edges: tuple[bool, bool, bool, bool] = (False,) * 4
@@ -668,22 +722,24 @@ class ClassicalSpotDetector:
             pixels = np.column_stack([xs, ys]).astype(np.int32)
             # wider at half maximum than an LED image: a body light or a glare patch
             led = np.flatnonzero(core_width <= max_extent)
-            columns = (cx[led], cy[led], starts[led], ends[led], vmax[led], vsum[led], xmin[led], ymin[led], xmax[led], ymax[led], nsat[led])
+            columns = (
+                cx[led], cy[led], starts[led], ends[led], vmax[led], vsum[led], xmin[led], ymin[led], xmax[led], ymax[led], nsat[led], peaks.split[seeds[led]]
+            )
             scores = (seed_peak[seeds[led]] / threshold).tolist()
-            for (x, y, start, end, peak, total_value, x0, y0, x1, y1, n_saturated), score in zip(
+            for (x, y, start, end, peak, total_value, x0, y0, x1, y1, n_saturated, split), score in zip(
                 zip(*(c.tolist() for c in columns), strict=True), scores, strict=True
             ):
                 n = end - start
                 spots.append(
                     Spot(
                         x=x, y=y, area=n, peak=float(peak), mean=float(total_value) / n, bbox=(x0, y0, x1 + 1, y1 + 1),
-                        pixels=pixels[start:end], score=score, saturated=n_saturated,
+                        pixels=pixels[start:end], score=score, saturated=n_saturated, split=split,
                     )
                 )
         spots = suppress_doubles(spots, cfg.min_separation_spacings * spacing)
         if scale.array_radius_px:
             spots = gate_to_array(spots, cfg.gate_slack * scale.array_radius_px + 2 * spacing)
-            fit = self._fit_to_template(spots, scale, spacing, edges, (w, h))
+            fit = self._fit_to_template(spots, scale, spacing, edges, (w, h), peaks.streak_axis)
             if fit is None:
                 return self._trim_to_array(spots, scale), 0
             fitted, paired = fit
@@ -726,8 +782,21 @@ class ClassicalSpotDetector:
             centre = xy[members].mean(axis=0)
         return centre
 
+    def _streak_rows(self, spots: list[Spot], axis: np.ndarray | None) -> _StreakRows | None:
+        """The spots cut from rows of merged motion streaks, None where there are none."""
+        split = np.array([s.split for s in spots], bool)
+        if axis is None or not split.any():
+            return None
+        return _StreakRows(axis, split, self.config.split_along_weight, self.config.split_along_distance)
+
     def _fit_to_template(
-        self, spots: list[Spot], scale: SpotScale, spacing: float, edges: tuple[bool, bool, bool, bool] = (False,) * 4, size: tuple[int, int] = (0, 0)
+        self,
+        spots: list[Spot],
+        scale: SpotScale,
+        spacing: float,
+        edges: tuple[bool, bool, bool, bool] = (False,) * 4,
+        size: tuple[int, int] = (0, 0),
+        streak_axis: np.ndarray | None = None,
     ) -> tuple[np.ndarray, int] | None:
         """The template's LED positions fitted to the spots and how many have a spot, or None when the fit is
         not to be trusted.
@@ -739,7 +808,8 @@ class ClassicalSpotDetector:
         LEDs have a spot and those sit close to the fit: only then may spots off every LED go and missing
         LEDs be searched for. Where the window's sides in ``edges`` are the image's edge (``size``: the
         window's width and height), the fractions are of the fitted LEDs inside the image: an array cut by
-        the edge shows only those.
+        the edge shows only those. ``streak_axis``: the motion streak's direction, where one was measured
+        (``_StreakRows``).
         """
         cfg = self.config
         cut = any(edges)
@@ -751,6 +821,7 @@ class ClassicalSpotDetector:
         if centre is None:
             return None
         tolerance = cfg.fit_match_spacings * spacing
+        rows = self._streak_rows(spots, streak_axis)
 
         def visible(fitted: np.ndarray) -> int:
             if not cut:
@@ -765,16 +836,16 @@ class ClassicalSpotDetector:
             return max(min(6, n), cfg.edge_min_pairs if cut else 0, cfg.fit_min_fraction * n)
 
         # most frames: the prior's shape about the spots' centre converges at once with most LEDs paired
-        refined = self._refine_fit(template, xy, template + centre, tolerance, need)
+        refined = self._refine_fit(template, xy, template + centre, tolerance, need, rows)
         if refined is None or refined[2] < cfg.confident_fraction * visible(refined[1]):
-            refined = self._refine_fit(template, xy, self._vote_placement(template, xy, centre, spacing, scale), tolerance, need)
+            refined = self._refine_fit(template, xy, self._vote_placement(template, xy, centre, spacing, scale), tolerance, need, rows)
             if refined is None:
                 return None
         linear, fitted, _ = refined
         small, large = _singular_values(linear)
         if small < 0.7 * (large if scale.heading_known else 1.0) or not 0.7 <= large <= 1.4:
             return None
-        d = _distances(fitted, xy)
+        d = _distances(fitted, xy) if rows is None else rows.distances(fitted, xy)
         close = d.min(axis=1)
         found = close <= tolerance
         paired = int(found.sum())
@@ -823,16 +894,22 @@ class ClassicalSpotDetector:
 
     @staticmethod
     def _refine_fit(
-        template: np.ndarray, xy: np.ndarray, fitted: np.ndarray, tolerance: float, need: Callable[[np.ndarray], float]
+        template: np.ndarray,
+        xy: np.ndarray,
+        fitted: np.ndarray,
+        tolerance: float,
+        need: Callable[[np.ndarray], float],
+        rows: _StreakRows | None = None,
     ) -> tuple[np.ndarray, np.ndarray, int] | None:
         """Affine least-squares refinement on mutually nearest LED-spot pairs, three rounds: the linear part,
-        the fitted LEDs and the number of pairs, or None when fewer than ``need(fitted LEDs)`` pair up."""
+        the fitted LEDs and the number of pairs, or None when fewer than ``need(fitted LEDs)`` pair up.
+        ``rows``: spots cut from rows of motion streaks, fitted by turn, scale and shift (None: an affine fit)."""
         leds = np.arange(len(template))
         linear = np.eye(2)
         count = 0
         previous = None
         for _ in range(3):
-            d = _distances(fitted, xy)
+            d = _distances(fitted, xy) if rows is None else rows.distances(fitted, xy)
             nearest = d.argmin(axis=1)
             pair = (d[leds, nearest] <= tolerance) & (d[:, nearest].argmin(axis=0) == leds)
             count = int(pair.sum())
@@ -842,7 +919,10 @@ class ClassicalSpotDetector:
             if previous is not None and np.array_equal(matched, previous):
                 break  # the same pairs give the same fit: converged
             previous = matched
-            linear, fitted = _affine_fit(template[pair], xy[nearest[pair]], template)
+            if rows is None:
+                linear, fitted = _affine_fit(template[pair], xy[nearest[pair]], template)
+            else:
+                linear, fitted = rows.fit(template[pair], xy[nearest[pair]], template, nearest[pair])
         return linear, fitted, count
 
     def _recover_missing(self, spots: list[Spot], fitted: np.ndarray, peaks: _Peaks, spacing: float) -> list[Spot]:
@@ -852,7 +932,8 @@ class ClassicalSpotDetector:
         cfg = self.config
         tolerance = cfg.fit_match_spacings * spacing
         xy = np.array([[s.x, s.y] for s in spots])
-        d = _distances(fitted, xy)
+        rows = self._streak_rows(spots, peaks.streak_axis)
+        d = _distances(fitted, xy) if rows is None else rows.distances(fitted, xy)
         kept = [s for s, k in zip(spots, d.min(axis=0) <= tolerance, strict=True) if k]
         found = d.min(axis=1) <= tolerance
         smooth, contrast, value = peaks.smooth, peaks.contrast, peaks.value
@@ -876,6 +957,22 @@ class ClassicalSpotDetector:
                 if split.any():
                     own_pixels = pixels[mine & np.repeat(split, sizes)]
                     self._keep_own_pixels([kept[k] for k in overlap[split].tolist()], own_pixels, (sizes - foreign)[split], contrast)
+        if any(sp.split for sp in kept):
+            # under motion blur, a spot cut from a row of merged streaks goes where the fit (weighed to the spots
+            # of single streaks) puts its LED: the row's clipped ends shift and stretch all its seeds alike; one
+            # whose LED already has another spot goes
+            nearest = _distances(np.array([[sp.x, sp.y] for sp in kept]), fitted).argmin(axis=1).tolist()
+            claimed = {j for sp, j in zip(kept, nearest, strict=True) if not sp.split}
+            moved = []
+            for sp, j in zip(kept, nearest, strict=True):
+                if sp.split:
+                    if j in claimed:
+                        continue
+                    claimed.add(j)
+                    sp.x, sp.y = float(fitted[j, 0]), float(fitted[j, 1])
+                moved.append(sp)
+            kept = moved
+            found = _distances(fitted, np.array([[sp.x, sp.y] for sp in kept])).min(axis=1) <= tolerance
         if found.all() or not kept:
             return kept
         h, w = smooth.shape
@@ -976,14 +1073,15 @@ class ClassicalSpotDetector:
 
     def _plateau_seeds(
         self, value: np.ndarray, contrast: np.ndarray, seed_xy: np.ndarray, spacing: float, max_extent: float, level: float, threshold: float
-    ) -> tuple[np.ndarray, np.ndarray]:
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
         """Seeds of clipped (or nearly clipped) plateaus, which have no single maximum.
 
         A plateau as narrow as an LED image and no longer than an arm is a row of merged LEDs (long
         range): one seed per spacing along its axis. A plateau wider than an LED (a body light, a glare
         patch) or longer than an arm (a bright edge) gets none, and the maxima inside it are dropped.
         Only pixels standing above their background count: clipped ground is no plateau.
-        Returns (seeds, from_plateau flags).
+        Returns (seeds, from_plateau flags, split flags: cut from a row of merged streaks under motion blur, the
+        motion streak's unit axis or None).
         """
         sat = cv2.compare(value, level, cv2.CMP_GE) & cv2.compare(contrast, threshold, cv2.CMP_GE)
         labels, area, mx, my, width, length, angle = _shapes(sat)
@@ -1019,10 +1117,15 @@ class ClassicalSpotDetector:
         added = np.column_stack([mx[c] + np.cos(angle[c]) * pos, my[c] + np.sin(angle[c]) * pos])
         seeds = np.vstack([seed_xy[keep], added.reshape(-1, 2)])
         flags = np.concatenate([np.zeros(int(keep.sum()), bool), np.ones(len(added), bool)])
+        split = np.zeros(len(seeds), bool)
+        axis = None
+        if streak is not None:
+            split[int(keep.sum()):] = (count_c > 1)[comp]
+            axis = np.array([math.cos(streak[1]), math.sin(streak[1])])
         h, w = value.shape
         seeds[:, 0] = np.clip(seeds[:, 0], 0, w - 1)
         seeds[:, 1] = np.clip(seeds[:, 1], 0, h - 1)
-        return seeds, flags
+        return seeds, flags, split, axis
 
     def _streak(self, elongation: np.ndarray, angle: np.ndarray, candidate: np.ndarray, spacing: float) -> tuple[float, float] | None:
         """The motion streak every LED shares (elongation in pixels, axis angle), measured from the LED-wide
