@@ -230,6 +230,9 @@ class DecodeResult(Message):
     confidences in ``symbol_confidence``. The GCP store votes on the symbols read; results.md has no field for it."""
     deployment_id: str | None = None
     reprojection_px: float | None = None
+    code_error: float | None = None
+    """The decoder's estimate of the probability that the code read is wrong (per-symbol error rates through the check
+    digit; for a filled hidden digit, any symbol error); None where the check digit failed."""
     cycle_posterior: float | None = None
     """The decoder's posterior of the code cycle it chose for the position (the prior, projection and range weighed
     over the neighbouring cycles); the GCP store trusts an unaccepted photo's position only where it is sure."""

@@ -107,11 +107,15 @@ def test_one_hidden_data_led_is_filled_from_the_check_digit():
     assert result.status == "decoded" and result.sequence == sequence
     assert result.check_ok is None
     assert result.nodes_px[9] is None
-    assert result.accepted is False and "filled from the check digit" in result.reason
-    trusting = decode_matches(matches, TEMPLATE, config=DecodeConfig(accept_filled=True))
-    assert trusting.accepted is True and "filled" in trusting.reason
-    strict = decode_matches(matches, TEMPLATE, config=DecodeConfig(fill_hidden_digit=False))
-    assert strict.status == "too_few_leds" and strict.accepted is False
+    # no check digit left: any symbol error makes the code wrong, so every symbol read must be sure
+    assert 0 < result.code_error <= DecodeConfig().max_code_error
+    assert result.accepted is True and "filled" in result.reason
+    distrusting = decode_matches(matches, TEMPLATE, config=DecodeConfig(accept_filled=False))
+    assert distrusting.accepted is False and "filled from the check digit" in distrusting.reason
+    strict = decode_matches(matches, TEMPLATE, config=DecodeConfig(max_code_error=result.code_error / 2))
+    assert strict.accepted is False and "code wrong with probability" in strict.reason
+    unfilled = decode_matches(matches, TEMPLATE, config=DecodeConfig(fill_hidden_digit=False))
+    assert unfilled.status == "too_few_leds" and unfilled.accepted is False
 
 
 def test_hidden_check_led_or_two_hidden_leds_are_too_few():
@@ -121,25 +125,44 @@ def test_hidden_check_led_or_two_hidden_leds_are_too_few():
         assert result.status == "too_few_leds" and result.sequence is None and not result.accepted
 
 
-def test_motion_blur_longer_than_the_led_spacing_blocks_acceptance():
+def test_motion_blur_longer_than_the_led_spacing_needs_a_surer_code():
     matches, sequence = make_matches(yaw=10.0)
     roi = matches.roi
     crop = np.frombuffer(roi.crop, np.uint8).reshape(roi.crop_height, roi.crop_width, 3)
     streak = np.zeros((15, 15), np.float32)
     streak[7, :] = 1.0 / 15  # a horizontal streak of 15 px: the LED spacing is 9 px here
     blurred = cv2.filter2D(crop, -1, streak)
-    result = decode_matches(matches.model_copy(update={"roi": roi.model_copy(update={"crop": blurred.tobytes()})}), TEMPLATE)
+    blurred_matches = matches.model_copy(update={"roi": roi.model_copy(update={"crop": blurred.tobytes()})})
+    strict = DecodeConfig(max_code_error_streaked=0.0)
+    result = decode_matches(blurred_matches, TEMPLATE, config=strict)
     assert result.status == "decoded" and result.accepted is False
-    assert "motion blur" in result.reason
-    sharp = decode_matches(matches, TEMPLATE)
+    assert "motion blur" in result.reason and "code wrong with probability" in result.reason
+    sharp = decode_matches(matches, TEMPLATE, config=strict)
     assert sharp.accepted, sharp.reason
 
 
-def test_unclear_symbol_blocks_acceptance():
+def test_one_doubtful_symbol_the_check_digit_vouches_for_is_accepted():
+    """A white LED tinted green (confidence 0.5) in an otherwise clear code that passes its check: for the code to be
+    wrong another symbol would have to be wrong too, in a way that cancels in mod 4."""
+    _, plain = make_matches(seed=1)
+    digits = [int(c) for c in plain]
+    digits[4] = 0
+    digits[0] = sum(digits[1:]) % 4
+    sequence = "".join(map(str, digits))
+    matches, _ = make_matches(sequence, led_rim={4: (220, 230, 200)}, seed=1)
+    result = decode_matches(matches, TEMPLATE)
+    assert result.sequence == sequence and result.check_ok is True
+    assert result.symbol_confidence[4] <= 0.6 and min(result.symbol_confidence[:4] + result.symbol_confidence[5:]) > 0.9
+    assert result.accepted is True and result.code_error < 0.01
+    strict = decode_matches(matches, TEMPLATE, config=DecodeConfig(max_code_error=result.code_error / 2))
+    assert not strict.accepted and "least sure: symbol 4, colour unclear" in strict.reason
+
+
+def test_a_symbol_read_against_the_check_digit_is_never_accepted():
     matches, _ = make_matches(led_rim={4: (195, 200, 60)}, seed=1)  # cyan: between green and blue
     result = decode_matches(matches, TEMPLATE)
-    assert result.status == "decoded" and not result.accepted
-    assert "symbol 4 colour unclear" in result.reason
+    assert result.status == "decoded" and not result.accepted and result.check_ok is False
+    assert result.code_error is None and "symbol 4" in result.reason
 
 
 @pytest.mark.parametrize(

@@ -72,6 +72,11 @@ class ClassifyConfig:
     min_whites_compared: int = 3
     disagreement_factor: float = 0.3
     """Confidence multiplier of an LED whose own hue names another colour than its cluster."""
+    green_from_hue: bool = True
+    """An LED clustered white whose own hue names green is read green (confidence still lowered by
+    ``disagreement_factor``): a far green LED washed out by blur and its clipped core can join the white cluster
+    while its rim stays clearly green. On the tuning flights (seeds 100-199, 26 flights) such LEDs were green 23
+    times and white 8 times; for the other colours the cluster was right as often as the hue."""
     n_init: int = 10
     random_state: int = 0
 
@@ -83,7 +88,9 @@ class ColourLabels:
     confidence: np.ndarray
     """(n,) in [0, 1]."""
     hue_symbols: np.ndarray
-    """(n,) the LED's own hue rule, for diagnosis."""
+    """(n,) the LED's own hue rule."""
+    hue_agrees: np.ndarray
+    """(n,) whether the LED's own hue names the colour of its cluster (before ``green_from_hue``)."""
     n_clusters: int
     colours_present: tuple[int, ...]
 
@@ -296,9 +303,15 @@ def classify_colours(features: np.ndarray, config: ClassifyConfig = ClassifyConf
         own = d2[np.arange(n), np.searchsorted(np.array(present), symbols)]
         confidence = 1.0 / np.exp(-(d2 - own[:, None]) / (2 * spread**2)).sum(axis=1)
     agree = hue_symbols == symbols
+    if config.green_from_hue and GREEN in present:
+        washed = (symbols == WHITE) & (hue_symbols == GREEN)
+        confidence[washed] = 1.0 - confidence[washed]  # the posterior of the other colours, green the nearest of them
+        symbols = np.where(washed, GREEN, symbols)
     confidence = np.where(agree, confidence, confidence * config.disagreement_factor)
     doubtful = _doubtful_whites(space, feats, symbols, present, config)
     confidence = np.where(doubtful, np.minimum(confidence, config.doubtful_white_confidence), confidence)
     if len(present) == 1:  # no contrast within the frame: the hue rule's own margin
         confidence = np.where(agree, hue_margin, 0.0)
-    return ColourLabels(symbols.astype(int), np.clip(confidence, 0.0, 1.0), hue_symbols, int(labels.max() + 1), present)
+    return ColourLabels(
+        symbols.astype(int), np.clip(confidence, 0.0, 1.0), hue_symbols, agree, int(labels.max() + 1), present
+    )

@@ -8,11 +8,12 @@ Verification beyond the mod-4 check digit (which passes one random symbol error 
   that is off by more than half a cycle (the longitude cycle is about 10 m) still yields
   the right quotient, and a cycle choice the evidence cannot settle is not accepted.
 - **Prior consistency**: the decoded position must lie within the link's plausible error of the prior.
-- **Symbol confidence**: every symbol's colour must be clear, and its LED must be surely the
-  matched spot. The matcher's per-node confidence falls with the node's residual, which on the
-  tuning seeds predicts wrong symbols far more weakly than its value says while the spot is
-  unambiguous under the refined homography; there it is mapped to the observed error rate
-  (see ``assignment_confidence``), elsewhere the node's own confidence counts.
+- **Code error**: each symbol's confidence (the lesser of its colour's and its LED assignment's) becomes a
+  measured error rate, and the check digit's filter over all symbols gives the probability that the code read is
+  wrong (``reliability.py``); it must be at most ``max_code_error``. The matcher's per-node confidence falls with
+  the node's residual, which on the tuning seeds predicts wrong symbols far more weakly than its value says while
+  the spot is unambiguous under the refined homography; there it is mapped to the observed error rate (see
+  ``assignment_confidence``), elsewhere the node's own confidence counts.
 
 ``accepted`` is true only when every test passes; ``check_ok`` is reported on its own.
 """
@@ -48,6 +49,13 @@ from services.colour.features import (
     row_end_directions,
     spot_colour,
 )
+from services.colour.reliability import (
+    SymbolErrorModel,
+    arm_tips,
+    code_error,
+    lights_seen,
+    symbol_error_rates,
+)
 from services.matcher import homography as hg
 
 
@@ -76,24 +84,34 @@ class DecodeConfig:
     features: FeatureConfig = field(default_factory=FeatureConfig)
     classify: ClassifyConfig = field(default_factory=ClassifyConfig)
     verify: VerifyConfig = field(default_factory=VerifyConfig)
-    min_symbol_confidence: float = 0.8
+    error_model: SymbolErrorModel = field(default_factory=SymbolErrorModel)
+    max_code_error: float = 0.01
+    """Largest probability that the code read is wrong (``reliability.code_error``) of an accepted decode. Tuning flights
+    (seeds 100-199, 26 paper flights, 923 decoded): 0.01 accepts 592 with 1 wrong, 0.02 653 with 1, 0.005 518 with 1,
+    where the former rule (check digit, every symbol's confidence >= 0.8) accepted 576 with 3 wrong; fitted on 16 of
+    the flights, on the other 10: 0.01 accepts 241 with 1 wrong, the former rule 233 with 3."""
     consistent_fraction: float = 0.5
     """A matched spot lies on the refined homography when it is within this fraction of the LED spacing
     of its LED's projection and every other spot is at least 1/fraction times as far from it."""
     residual_weight: float = 0.2
     """On such a node, how much of the matcher's residual term lowers the symbol's confidence: on the
     tuning seeds (100, 101, 120) clear-coloured symbols there were wrong at about 0.2 x (1 - residual term)."""
+    min_match_confidence: float = 0.8
+    """Every LED's assignment confidence (``assignment_confidence``) must reach this: an LED given another LED's spot
+    makes errors in pairs (two swapped LEDs shift the check sum by +d and -d and always pass), which the error model's
+    independent symbols do not cover (on the tuning flights 8 of 17,487 symbols were below it)."""
     max_light_streak: float = 0.25
-    """Largest ``features.light_streak`` (motion blur reaching half an LED spacing) of an accepted decode: a streak
-    that long mixes adjacent LEDs' light along it, and on the tuning flights (seeds 100-187) it gave the only wrong
-    code that passed every other test (two mixed symbols compensating in mod 4)."""
+    """``features.light_streak`` (motion blur reaching half an LED spacing) beyond which a decode needs
+    ``max_code_error_streaked``: a streak that long mixes adjacent LEDs' light along it, and on the tuning flights (seeds
+    100-187) it gave the only wrong code that passed every other former test (two mixed symbols compensating in mod 4);
+    the error model does not see it."""
+    max_code_error_streaked: float = 0.005
     fill_hidden_digit: bool = True
     """One hidden data LED is filled from the check digit (results.md); check_ok is then null."""
-    accept_filled: bool = False
-    """A filled decode has no check digit left, and projection cannot see errors in low-order digits
-    (1e-7 deg is about a centimetre), so by default it is reported but never accepted."""
-    min_filled_confidence: float = 0.9
-    """With accept_filled, every symbol must be at least this clear."""
+    accept_filled: bool = True
+    """A filled decode has no check digit left, and projection cannot see errors in low-order digits (1e-7 deg is about
+    a centimetre): it is accepted only where every symbol read is so sure that the code is right with
+    ``max_code_error`` (``reliability.code_error``: any error makes it wrong)."""
     repair_failed_check: bool = True
     """When the check digit fails, the sequence reported is the one that changes only the least sure symbol so
     that the check passes: one wrong symbol always fails the mod-4 check, and on the tuning flights (seeds 100-141)
@@ -465,15 +483,42 @@ class _Reading:
     """The lesser of the colour's and the LED assignment's confidence."""
     colour_confidence: list[float]
     match_confidence: list[float]
+    hue_agrees: list[bool]
+    """Whether the LED's own hue names its cluster's colour (classify.ColourLabels.hue_agrees)."""
+
+
+def _symbol_errors(matches: NodeMatches, template: LedTemplate, reading: _Reading, model: SymbolErrorModel) -> dict[int, float]:
+    """Each read LED's probability of being wrong (reliability.SymbolErrorModel), by LED index."""
+    indices = reading.indices
+    nodes = [tuple(matches.nodes_px[i]) for i in indices if i < len(matches.nodes_px) and matches.nodes_px[i] is not None]
+    spacing = node_spacing_px(nodes)
+    tips = arm_tips(template.xy_units(), model)
+    beside = False
+    if matches.homography is not None:
+        predicted = hg.apply(np.asarray(matches.homography, dtype=np.float64), template.xy_units())
+        if np.isfinite(predicted).all():
+            spots = np.array([(s.x, s.y) for s in matches.roi.spots], dtype=np.float64)
+            beside = lights_seen(spots, list(matches.spot_of_led), predicted, tips, spacing, model)
+    rates = symbol_error_rates(
+        np.array([reading.symbols[i] for i in indices]),
+        np.array([reading.confidence[i] for i in indices]),
+        np.array([reading.hue_agrees[i] for i in indices]),
+        tips[indices],
+        spacing,
+        beside,
+        model,
+    )
+    return dict(zip(indices, rates.tolist(), strict=True))
 
 
 def _read_symbols(matches: NodeMatches, template: LedTemplate, spot_of_led: list[int | None], config: DecodeConfig) -> _Reading:
     n = template.n_leds
     indices, feats = led_features(matches.model_copy(update={"spot_of_led": spot_of_led}), config.features, template)
     labels = classify_colours(feats, config.classify)
-    reading = _Reading(indices, [0] * n, [0.0] * n, [0.0] * n, assignment_confidence(matches, template, config))
-    for led, sym, conf in zip(indices, labels.symbols, labels.confidence, strict=True):
+    reading = _Reading(indices, [0] * n, [0.0] * n, [0.0] * n, assignment_confidence(matches, template, config), [False] * n)
+    for led, sym, conf, agrees in zip(indices, labels.symbols, labels.confidence, labels.hue_agrees, strict=True):
         reading.symbols[led] = int(sym)
+        reading.hue_agrees[led] = bool(agrees)
         reading.colour_confidence[led] = float(conf)
         reading.confidence[led] = float(min(conf, reading.match_confidence[led]))
     return reading
@@ -525,14 +570,24 @@ def _decode_into(
             result.sequence = sequence
     if fill and not config.accept_filled:
         failures.append(f"LED {hidden[0]} hidden: its digit was filled from the check digit, so nothing checks the code")
-    streak = _light_streak_of(matches, n)
-    if streak > config.max_light_streak:
-        failures.append(f"LED light streaks along one direction (motion blur: {streak:.2f} > {config.max_light_streak:.2f})")
-    threshold = config.min_filled_confidence if fill else config.min_symbol_confidence
-    weakest = min(range(n), key=lambda i: confidence[i])
-    if confidence[weakest] < threshold:
-        doubt = "LED match uncertain" if match_conf[weakest] < colour_conf[weakest] else "colour unclear"
-        failures.append(f"symbol {weakest} {doubt} (confidence {confidence[weakest]:.2f} < {threshold:.2f})")
+    unsure_match = min(indices, key=lambda i: match_conf[i])
+    if match_conf[unsure_match] < config.min_match_confidence:
+        failures.append(
+            f"symbol {unsure_match} LED match uncertain (confidence {match_conf[unsure_match]:.2f} < {config.min_match_confidence:.2f})"
+        )
+    if result.check_ok is not False:
+        errors = _symbol_errors(matches, template, reading, config.error_model)
+        result.code_error = round(code_error(symbols, errors, filled=fill, model=config.error_model), 6)
+        streak = _light_streak_of(matches, n)
+        limit = config.max_code_error if streak <= config.max_light_streak else config.max_code_error_streaked
+        if result.code_error > limit:
+            weakest = max(errors, key=lambda i: errors[i])
+            doubt = "LED match uncertain" if match_conf[weakest] < colour_conf[weakest] else "colour unclear"
+            blur = f", motion blur {streak:.2f} > {config.max_light_streak:.2f}" if limit < config.max_code_error else ""
+            failures.append(
+                f"code wrong with probability {result.code_error:.4f} > {limit}{blur} (least sure: symbol {weakest}, "
+                f"{doubt}, confidence {confidence[weakest]:.2f})"
+            )
     if roi.prior is None:
         failures.append("no telemetry prior to recover the position")
         result.reason = "; ".join(failures)

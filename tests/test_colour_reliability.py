@@ -1,0 +1,94 @@
+"""Per-symbol error rates and the probability that a code passing its check digit is wrong."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+
+from schemas.led_template import load_template
+from services.colour.reliability import (
+    SymbolErrorModel,
+    arm_tips,
+    code_error,
+    lights_seen,
+    symbol_error_rates,
+)
+
+MODEL = SymbolErrorModel()
+
+
+def _brute_force(symbols: list[int], errors: dict[int, float]) -> float:
+    """P(wrong | the true code passes the check), by enumerating every true code (check digit first)."""
+    confusion = np.asarray(MODEL.confusion)
+    leds = sorted(errors)
+    right = passing = 0.0
+    for truth in itertools.product(range(4), repeat=len(leds)):
+        code = dict(zip(leds, truth, strict=True))
+        if code[0] != sum(v for k, v in code.items() if k != 0) % 4:
+            continue
+        p = 1.0
+        for led in leds:
+            read, e = symbols[led], errors[led]
+            p *= 1 - e if code[led] == read else e * confusion[read, code[led]]
+        passing += p
+        right += p if all(code[k] == symbols[k] for k in leds) else 0.0
+    return 1 - right / passing
+
+
+def test_code_error_is_the_posterior_over_every_true_code_that_passes_the_check():
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        data = rng.integers(0, 4, 5).tolist()
+        symbols = [sum(data) % 4, *data]
+        errors = {i: float(e) for i, e in enumerate(rng.uniform(0.001, 0.4, 6))}
+        assert code_error(symbols, errors) == pytest.approx(_brute_force(symbols, errors), rel=1e-9, abs=1e-12)
+
+
+def test_one_doubtful_symbol_is_vouched_for_by_the_check_but_two_that_cancel_are_not():
+    symbols = [0] * 19  # all white; a white read wrong was mostly a green (shift 2)
+    sure = {i: 0.001 for i in range(19)}
+    one = code_error(symbols, {**sure, 4: 0.3})
+    two = code_error(symbols, {**sure, 4: 0.3, 11: 0.3})
+    assert one < 0.005 < 0.05 < two
+    # the same two doubtful symbols whose likely errors do not cancel (red read as white, shift 1, twice = 2)
+    reds = [1] * 19
+    reds[0] = sum(reds[1:]) % 4
+    assert code_error(reds, {**sure, 4: 0.3, 11: 0.3}) < two
+
+
+def test_a_filled_code_is_right_only_if_every_symbol_read_is():
+    errors = {i: 0.01 for i in range(1, 19) if i != 7}
+    assert code_error([0] * 19, errors, filled=True) == pytest.approx(1 - 0.99**17)
+
+
+def test_error_rates_fall_with_confidence_and_are_highest_for_white_readings():
+    conf = np.array([0.5, 0.9, 0.99, 0.999])
+    for colour in range(4):
+        rates = symbol_error_rates(np.full(4, colour), conf, np.ones(4, bool), np.zeros(4, bool), 6.0)
+        assert (np.diff(rates) < 0).all()
+    by_colour = symbol_error_rates(np.arange(4), np.full(4, 0.99), np.ones(4, bool), np.zeros(4, bool), 6.0)
+    assert by_colour[0] == by_colour.max() and by_colour[2] == by_colour.min()
+    tip = symbol_error_rates(np.zeros(2, int), np.full(2, 0.99), np.ones(2, bool), np.array([False, True]), 6.0)
+    beside = symbol_error_rates(np.zeros(2, int), np.full(2, 0.99), np.ones(2, bool), np.array([False, True]), 6.0, True)
+    assert tip[1] > tip[0] and beside[1] > tip[1] and beside[0] == tip[0]
+    far = symbol_error_rates(np.zeros(1, int), np.full(1, 0.99), np.ones(1, bool), np.zeros(1, bool), 20.0)
+    assert far[0] < by_colour[0]
+
+
+def test_lights_beside_the_arm_tips_are_seen_from_a_pulled_or_an_extra_spot():
+    template = load_template()
+    xy = template.xy_units() * 6.0 + 100.0  # LED spacing 6 px
+    tips = arm_tips(template.xy_units())
+    assert sorted(np.flatnonzero(tips).tolist()) == [4, 5, 9, 13, 14, 18]
+    spot_of_led: list[int | None] = list(range(19))
+    assert not lights_seen(xy, spot_of_led, xy, tips, 6.0)
+    outward = (xy[9] - xy.mean(axis=0)) / np.linalg.norm(xy[9] - xy.mean(axis=0))
+    pulled = xy.copy()
+    pulled[9] += 0.15 * 6.0 * outward
+    assert lights_seen(pulled, spot_of_led, xy, tips, 6.0)
+    extra = np.vstack([xy, xy[13] + 0.3 * 6.0 * (xy[13] - xy.mean(axis=0)) / np.linalg.norm(xy[13] - xy.mean(axis=0))])
+    assert lights_seen(extra, spot_of_led, xy, tips, 6.0)
+    inside = np.vstack([xy, xy[13] - 0.3 * 6.0 * (xy[13] - xy.mean(axis=0)) / np.linalg.norm(xy[13] - xy.mean(axis=0))])
+    assert not lights_seen(inside, spot_of_led, xy, tips, 6.0)
