@@ -263,3 +263,21 @@ def test_light_streak_measures_motion_blur_against_the_led_spacing():
             kernel[int(round(7 + t * s)), int(round(7 + t * c))] = 1.0
         blurred = cv2.filter2D(crop, -1, kernel / kernel.sum())
         assert light_streak(blurred, (0, 0), nodes, spacing) > 0.25 > 0.1 > sharp, angle
+
+
+def test_a_green_in_the_white_cluster_whose_own_hue_is_green_reads_green():
+    """A far green LED washed out just enough for K-Means to put it with the white LEDs, while its own colour still
+    lies outside the white radius along the green hue, is read green (with a low confidence, its cluster disagreeing)."""
+    symbols = np.random.default_rng(3).integers(0, 4, 19)
+    symbols[:4] = [0, 1, 2, 3]
+    symbols[4:8] = 0
+    feats = _frame(symbols, seed=3)
+    whites = np.flatnonzero(symbols == 0)
+    green = int(np.flatnonzero(symbols == 2)[0])
+    for cols in (CHROMA, SPOT_CHROMA):
+        feats[green, cols] = 0.85 * feats[whites, cols].mean(axis=0) + 0.15 * feats[green, cols]
+    labels = classify_colours(feats)
+    assert labels.symbols.tolist() == symbols.tolist()
+    assert not labels.hue_agrees[green] and labels.confidence[green] < 0.3
+    by_cluster = classify_colours(feats, ClassifyConfig(green_from_hue=False))
+    assert by_cluster.symbols[green] == 0
