@@ -103,6 +103,8 @@ class Score:
     possible: tuple[int, int, int]
     rectified: bool = False
     """P(B) was read through the group's plausible affine view (four markers or more, ``score_group``)."""
+    best_paper: float | None = None
+    """The largest share of paper around one of the group's members (``best_paper``); None when none was read."""
 
 
 RECTIFIED_MIN_RELATION_SCORE = 0.75
@@ -112,10 +114,20 @@ sheet and colour checks and the tighter RECTIFIED_* limits, and a steep, far vie
 one relation in five to centroid noise (P(B) 0.78, score 0.52; beyond the method)."""
 
 
+RECTIFIED_FLOOR_PAPER = 0.95
+"""A rectified group admitted only by RECTIFIED_MIN_RELATION_SCORE (P(B) under the profile's minimum) needs a
+member with this share of paper around it (``best_paper``): far views of the sheet keep at least one marker
+wholly in paper (dev seeds 150-159: all 21 such groups at 1.0), while four clutter specks whose areas break
+four of the six area relations but whose positions fit an affine view lie on the ground (0.82-0.90)."""
+
+
 def accepted(score: Score, profile: LandingProfile) -> bool:
     """The decision: P(A)·P(B) reaches the threshold (0.5) and P(B) the profile's minimum (for a rectified
-    group, at most RECTIFIED_MIN_RELATION_SCORE)."""
-    floor = min(profile.min_relation_score, RECTIFIED_MIN_RELATION_SCORE) if score.rectified else profile.min_relation_score
+    group whose best-surrounded member lies in paper, RECTIFIED_FLOOR_PAPER, at most
+    RECTIFIED_MIN_RELATION_SCORE)."""
+    floor = profile.min_relation_score
+    if score.rectified and score.best_paper is not None and score.best_paper >= RECTIFIED_FLOOR_PAPER:
+        floor = min(floor, RECTIFIED_MIN_RELATION_SCORE)
     return score.score >= profile.score_threshold - 1e-9 and score.p_b >= floor - 1e-9
 
 
@@ -230,6 +242,20 @@ markers are the method's half and their affine view fits them exactly, and group
 (beyond the method)."""
 
 
+UNREAD_PAPER = 0.5
+"""``Region.paper`` where the segmentation could read no ring around the region."""
+MIN_BEST_PAPER = 0.7
+"""A group of three or more markers needs one member with at least this share of paper around it, unless no
+member's ring could be read: a printed sheet has paper all round some of its markers (dev seeds 150-159: 0.84 or
+more in all 726 recognised platforms), colour fringes along the edges of a dark ground target do not (0.49)."""
+
+
+def best_paper(group: dict[int, int], regions: list[Region]) -> float | None:
+    """The largest share of paper read around one of the group's members; None when no member's ring was read."""
+    read = [regions[i].paper for i in group.values() if regions[i].paper != UNREAD_PAPER]
+    return max(read) if read else None
+
+
 def score_group(group: dict[int, int], regions: list[Region], profile: LandingProfile,
                 geometry: Geometry | None = None) -> Score:
     """P(A) = tMR / tM (Eq. 5) with tM = 6, P(B) = mean of the area, distance and angle hit rates (Eq. 6).
@@ -247,9 +273,12 @@ def score_group(group: dict[int, int], regions: list[Region], profile: LandingPr
     p_b, satisfied, possible = _hit_rate(*relation_values(cents, areas), profile, profile.distance_threshold,
                                          profile.angle_threshold_deg)
     rectified = False
-    if geometry is not None and len(group) >= 3 and colour_identities(group, regions, profile) < MIN_COLOUR_IDENTITIES:
+    paper = best_paper(group, regions)
+    checked = geometry is not None and len(group) >= 3
+    if checked and (colour_identities(group, regions, profile) < MIN_COLOUR_IDENTITIES
+                    or (paper is not None and paper < MIN_BEST_PAPER)):
         p_b = 0.0
-    elif geometry is not None and len(group) >= 3:
+    elif checked:
         view = plausible_view(cents, areas, float(np.median([regions[i].lightness for i in group.values()])), geometry)
         if view is None:
             p_b = 0.0
@@ -263,7 +292,8 @@ def score_group(group: dict[int, int], regions: list[Region], profile: LandingPr
             if p_rect > p_b:
                 p_b, satisfied, possible = p_rect, sat_rect, pos_rect
     p_a = len(group) / 6.0
-    return Score(score=p_a * p_b, p_a=p_a, p_b=p_b, satisfied=satisfied, possible=possible, rectified=rectified)
+    return Score(score=p_a * p_b, p_a=p_a, p_b=p_b, satisfied=satisfied, possible=possible, rectified=rectified,
+                 best_paper=paper)
 
 
 ANCHOR_PAIRS: tuple[tuple[int, int], ...] = ((0, 1), (1, 4), (4, 5), (2, 3), (3, 4), (0, 4), (2, 4), (1, 3), (0, 2),
