@@ -85,11 +85,12 @@ class DecodeConfig:
     classify: ClassifyConfig = field(default_factory=ClassifyConfig)
     verify: VerifyConfig = field(default_factory=VerifyConfig)
     error_model: SymbolErrorModel = field(default_factory=SymbolErrorModel)
-    max_code_error: float = 0.01
+    max_code_error: float = 0.02
     """Largest probability that the code read is wrong (``reliability.code_error``) of an accepted decode. Tuning flights
-    (seeds 100-199, 26 paper flights, 923 decoded): 0.01 accepts 592 with 1 wrong, 0.02 653 with 1, 0.005 518 with 1,
-    where the former rule (check digit, every symbol's confidence >= 0.8) accepted 576 with 3 wrong; fitted on 16 of
-    the flights, on the other 10: 0.01 accepts 241 with 1 wrong, the former rule 233 with 3."""
+    (seeds 100-199, 26 paper flights, 923 decoded; model fitted on 16 and tested on the other 10, then the other way
+    round): 0.02 accepts 647 with 1 wrong, 0.01 586 with 1, 0.005 508 with 1, where the former rule (check digit,
+    every symbol's confidence >= 0.8) accepted 576 with 3 wrong. The one wrong code (two whites read red under motion
+    blur, 0.002) passes every threshold; the next wrong ones lie at 0.024-0.05."""
     consistent_fraction: float = 0.5
     """A matched spot lies on the refined homography when it is within this fraction of the LED spacing
     of its LED's projection and every other spot is at least 1/fraction times as far from it."""
@@ -105,7 +106,7 @@ class DecodeConfig:
     ``max_code_error_streaked``: a streak that long mixes adjacent LEDs' light along it, and on the tuning flights (seeds
     100-187) it gave the only wrong code that passed every other former test (two mixed symbols compensating in mod 4);
     the error model does not see it."""
-    max_code_error_streaked: float = 0.005
+    max_code_error_streaked: float = 0.01
     fill_hidden_digit: bool = True
     """One hidden data LED is filled from the check digit (results.md); check_ok is then null."""
     accept_filled: bool = True
