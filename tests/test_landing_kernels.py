@@ -12,6 +12,7 @@ from services.landing.segment import (
     NEUTRAL_CLASS,
     PAPER_BRIGHTER,
     PAPER_CLIPPED,
+    Ycc420Pixels,
     _class_pure_labels,
     paper_counts,
 )
@@ -119,3 +120,14 @@ def test_central_moments_are_opencvs() -> None:
     # a few regions are read box by box, many over the whole image: the same sums in the same order
     few = kernels.central_moments(got.image, wanted, np.arange(n), got.ids[:3], boxes[:3], np.maximum(area, 1))
     assert np.array_equal(few[got.ids[:3]], out[got.ids[:3]])
+
+
+@pytest.mark.parametrize("shape", [(64, 96), (63, 95)])
+def test_half_size_bgr_from_planes_is_opencvs(shape: tuple[int, int]) -> None:
+    rng = np.random.default_rng(7)
+    h, w = shape
+    y = rng.integers(0, 256, shape, dtype=np.uint8)
+    cb, cr = (rng.integers(0, 256, (-(-h // 2), -(-w // 2)), dtype=np.uint8) for _ in range(2))
+    half = cv2.resize(y, cb.shape[::-1], interpolation=cv2.INTER_AREA)
+    expected = cv2.cvtColor(cv2.merge([half, cr, cb]), cv2.COLOR_YCrCb2BGR)
+    assert np.array_equal(Ycc420Pixels(y, cb, cr).bgr_half(), expected)

@@ -155,9 +155,7 @@ class ImageSource:
             size = (-(-self.width // self.reduce), -(-self.height // self.reduce))
             p = self._planes
             if p is not None and self.reduce == 2:
-                # the stored chroma with the luma at its resolution: what libjpeg's 1/2 decode gives
-                y = cv2.resize(p.y, size, interpolation=cv2.INTER_AREA)
-                img = cv2.cvtColor(cv2.merge([y, p.cr, p.cb]), cv2.COLOR_YCrCb2BGR)
+                img = p.bgr_half()
             elif self.reduce == 1 or (self._full is None and p is None):
                 img = self.level((self.width, self.height)) if self.reduce == 1 else self._decode(
                     {2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4, 8: cv2.IMREAD_REDUCED_COLOR_8}[self.reduce])

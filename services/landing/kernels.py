@@ -242,7 +242,7 @@ def _add_moments(out: np.ndarray, r: int, x: int, y: int) -> None:
 def ring_counts(near: np.ndarray, rim: np.ndarray, lab: np.ndarray, classes: np.ndarray, mean_l: np.ndarray,
                 neutral: int, brighter: float, clipped: int) -> tuple[np.ndarray, np.ndarray]:
     """Per label, the paper pixels and all pixels of its ring: the pixels off ``rim`` where ``near`` (the
-    dilated labels, float32) names it; paper: class ``neutral`` and brighter than the label's mean L by more
+    dilated labels, uint16 or float32) names it; paper: class ``neutral`` and brighter than the label's mean L by more
     than ``brighter``, or at least ``clipped``."""
     h, w = near.shape
     n = len(mean_l)
@@ -260,6 +260,54 @@ def ring_counts(near: np.ndarray, rim: np.ndarray, lab: np.ndarray, classes: np.
     return paper, total
 
 
+@njit(cache=True, nogil=True)
+def grey_histograms(lab: np.ndarray, step: int, chroma: int, l_low: int, l_high: int) -> tuple[np.ndarray, np.ndarray, int]:
+    """Histograms of 8-bit a and b over every ``step``-th pixel of every ``step``-th row of an 8-bit Lab image
+    that is near grey (a and b within ``chroma`` of 128) and exposed (``l_low`` < L < ``l_high``), and how many
+    pixels were sampled."""
+    h, w = lab.shape[0], lab.shape[1]
+    hist_a = np.zeros(256, np.int64)
+    hist_b = np.zeros(256, np.int64)
+    sampled = 0
+    for y in range(0, h, step):
+        for x in range(0, w, step):
+            sampled += 1
+            a, b, light = lab[y, x, 1], lab[y, x, 2], lab[y, x, 0]
+            if 128 - chroma < a < 128 + chroma and 128 - chroma < b < 128 + chroma and l_low < light < l_high:
+                hist_a[a] += 1
+                hist_b[b] += 1
+    return hist_a, hist_b, sampled
+
+
+@njit(cache=True, nogil=True)
+def lookup(values: np.ndarray, labels: np.ndarray) -> np.ndarray:
+    """``values[labels]`` (uint8) without the intermediate index arrays."""
+    h, w = labels.shape
+    out = np.empty((h, w), np.uint8)
+    for y in range(h):
+        for x in range(w):
+            out[y, x] = values[labels[y, x]]
+    return out
+
+
+@njit(cache=True, nogil=True)
+def ycc420_half_bgr(y: np.ndarray, cb: np.ndarray, cr: np.ndarray) -> np.ndarray:
+    """BGR at the chroma planes' size from a 4:2:0 image's planes (Y twice their size each way): the luma
+    averaged 2 x 2 and the result converted, with the arithmetic of OpenCV's ``resize`` (INTER_AREA, exact
+    halving: (sum + 2) >> 2) and ``cvtColor`` (YCrCb2BGR, 8-bit: 14-bit fixed-point coefficients), so the
+    pixels are those of the two calls."""
+    h, w = cb.shape
+    out = np.empty((h, w, 3), np.uint8)
+    for i in range(h):
+        for j in range(w):
+            luma = (np.int64(y[2 * i, 2 * j]) + y[2 * i, 2 * j + 1] + y[2 * i + 1, 2 * j] + y[2 * i + 1, 2 * j + 1] + 2) >> 2
+            red, blue = np.int64(cr[i, j]) - 128, np.int64(cb[i, j]) - 128
+            out[i, j, 0] = min(255, max(0, luma + ((blue * 29049 + 8192) >> 14)))
+            out[i, j, 1] = min(255, max(0, luma + ((blue * -5636 + red * -11698 + 8192) >> 14)))
+            out[i, j, 2] = min(255, max(0, luma + ((red * 22987 + 8192) >> 14)))
+    return out
+
+
 def warm_up() -> None:
     """Compile (or load from the cache) every loop for the array types the segmentation passes."""
     lab = np.zeros((4, 4, 3), np.uint8)
@@ -272,4 +320,8 @@ def warm_up() -> None:
     split_mixed(labels, classes, lab, np.array([1]), counts, box, 2)
     wanted = np.ones(2 + 4, bool)
     central_moments(labels, wanted, np.arange(6), np.array([2]), np.array([[0, 0, 4, 4]]), np.ones(6))
-    ring_counts(labels.astype(np.float32), raw, lab, classes, np.zeros(6), 7, 12.0, 245)
+    for near in (labels.astype(np.uint16), labels.astype(np.float32)):
+        ring_counts(near, raw, lab, classes, np.zeros(6), 7, 12.0, 245)
+    grey_histograms(lab, 1, 12, 40, 250)
+    lookup(np.zeros(6, np.uint8), labels)
+    ycc420_half_bgr(np.zeros((4, 4), np.uint8), np.zeros((2, 2), np.uint8), np.zeros((2, 2), np.uint8))

@@ -135,15 +135,12 @@ class Segmentation:
 def neutral_cast(lab: np.ndarray) -> tuple[int, int]:
     """Median (a*, b*) of the frame's near-grey, well-exposed pixels, clipped to +-MAX_CAST."""
     step = max(1, int(np.sqrt(lab.shape[0] * lab.shape[1] / 40000)))
-    sub = lab[::step, ::step].reshape(-1, 3)
-    a, b = sub[:, 1], sub[:, 2]
-    grey = ((a > 128 - NEUTRAL_CHROMA) & (a < 128 + NEUTRAL_CHROMA) & (b > 128 - NEUTRAL_CHROMA) & (b < 128 + NEUTRAL_CHROMA)
-            & (sub[:, 0] > 40) & (sub[:, 0] < 250))
-    n = int(np.count_nonzero(grey))
-    if n < 0.05 * len(sub):
+    hist_a, hist_b, sampled = kernels.grey_histograms(lab, step, NEUTRAL_CHROMA, 40, 250)
+    n = int(hist_a.sum())
+    if n < 0.05 * sampled:
         return 0, 0
     # medians of 8-bit values from their histograms
-    cast = [int(np.searchsorted(np.cumsum(np.bincount(v[grey], minlength=256)), (n + 1) // 2)) - 128 for v in (a, b)]
+    cast = [int(np.searchsorted(np.cumsum(hist), (n + 1) // 2)) - 128 for hist in (hist_a, hist_b)]
     return int(np.clip(cast[0], -MAX_CAST, MAX_CAST)), int(np.clip(cast[1], -MAX_CAST, MAX_CAST))
 
 
@@ -192,7 +189,7 @@ def paper_seeds(raw: np.ndarray, lab: np.ndarray, classes: np.ndarray) -> np.nda
     paper, ring = paper_counts(labels, raw, lab, classes, mean_l)
     keep = wanted & ((paper >= SEED_PAPER_SHARE * ring) | (ring == 0))
     keep[0] = False
-    return keep[labels].view(np.uint8)
+    return kernels.lookup(keep.view(np.uint8), labels)
 
 
 class Labels(NamedTuple):
@@ -261,15 +258,16 @@ def _regions(pure: Labels, lab: np.ndarray, raw: np.ndarray, classes: np.ndarray
     host[ids[merged]] = on[merged]
     host = host[host]
     colour_of = np.arange(n)  # the label whose mean colour a host takes
-    box = {int(i): (int(bx), int(by), int(bx + bw), int(by + bh)) for i, (bx, by, bw, bh) in zip(ids, boxes, strict=True)}
+    box = np.zeros((n, 4), np.int64)  # x0, y0, x1, y1
+    box[ids, :2], box[ids, 2:] = boxes[:, :2], boxes[:, :2] + boxes[:, 2:]
     for i in ids[merged]:
         j = int(host[i])
         if j == i:
             continue
         if np.hypot(mean_a[i], mean_b[i]) > np.hypot(mean_a[colour_of[j]], mean_b[colour_of[j]]):
             colour_of[j] = i
-        bi, bj = box[int(i)], box[j]
-        box[j] = (min(bi[0], bj[0]), min(bi[1], bj[1]), max(bi[2], bj[2]), max(bi[3], bj[3]))
+        box[j, :2] = np.minimum(box[i, :2], box[j, :2])
+        box[j, 2:] = np.maximum(box[i, 2:], box[j, 2:])
     area = np.bincount(host, area0, n)
     paper_n, ring_n = np.bincount(host, paper_n, n), np.bincount(host, ring_n, n)
     paper = np.where(ring_n > 0, paper_n / np.maximum(ring_n, 1), 0.5)
@@ -279,18 +277,17 @@ def _regions(pure: Labels, lab: np.ndarray, raw: np.ndarray, classes: np.ndarray
         final = final[admissible_colours(ab, paper[final], candidates)[3].any(axis=1)]
     # the moments of the final regions only: most regions of a cluttered frame are no marker's colour
     safe = np.maximum(area, 1)
-    final_boxes = np.array([box[int(i)] for i in final], np.int64).reshape(-1, 4)
-    moments = kernels.central_moments(labels, wanted, host, final, final_boxes, safe)
+    moments = kernels.central_moments(labels, wanted, host, final, box[final], safe)
     cx, cy = moments[:, 0], moments[:, 1]
     mu = dict(zip(((2, 0), (1, 1), (0, 2), (3, 0), (2, 1), (1, 2), (0, 3)), moments[:, 2:].T, strict=True))
     hu = _log_hu(area, mu)
     orient = -0.5 * np.degrees(np.arctan2(2 * mu[1, 1], mu[2, 0] - mu[0, 2]))
     lightness = np.bincount(host, l_sum0, n) / safe
     return [
-        Region(area=float(area[i]), centroid=(float(cx[i]), float(cy[i])), orientation_deg=float(orient[i]), bbox=box[i],
+        Region(area=float(area[i]), centroid=(float(cx[i]), float(cy[i])), orientation_deg=float(orient[i]), bbox=tuple(b),
                mean_a=float(mean_a[colour_of[i]]), mean_b=float(mean_b[colour_of[i]]), hu=hu[i], paper=float(paper[i]),
                lightness=float(lightness[i]))
-        for i in (int(k) for k in final)
+        for i, b in zip(final.tolist(), box[final].tolist(), strict=True)
     ]
 
 
@@ -316,7 +313,7 @@ def paper_counts(labels: np.ndarray, raw: np.ndarray, lab: np.ndarray, classes: 
     NEUTRAL_CLASS after the cast, and brighter than the region itself), and how many the ring has. Every
     marker is printed on the sheet with paper around it, lit as the marker is, so this holds in any light;
     clutter on the ground rarely has it."""
-    near = cv2.dilate(labels.astype(np.float32), _RING_KERNEL)
+    near = cv2.dilate(labels.astype(np.uint16 if len(mean_l) <= 1 << 16 else np.float32), _RING_KERNEL)
     rim = raw if PAPER_GAP == 1 else cv2.dilate(raw, _GAP_KERNEL)
     return kernels.ring_counts(near, rim, lab, classes, mean_l, NEUTRAL_CLASS, float(PAPER_BRIGHTER), PAPER_CLIPPED)
 
@@ -438,6 +435,15 @@ class Ycc420Pixels(Pixels):
 
     def bgr_whole(self) -> np.ndarray:
         return self.crop(0, 0, self.shape[1], self.shape[0])
+
+    def bgr_half(self) -> np.ndarray:
+        """The image at the chroma's resolution (what libjpeg's 1/2 decode gives): the stored chroma with the
+        luma averaged 2 x 2 (one compiled pass where the luma is exactly twice the chroma's size)."""
+        h, w = self.y.shape
+        if (h, w) == (2 * self.cb.shape[0], 2 * self.cb.shape[1]):
+            return kernels.ycc420_half_bgr(self.y, self.cb, self.cr)
+        y = cv2.resize(self.y, self.cb.shape[::-1], interpolation=cv2.INTER_AREA)
+        return cv2.cvtColor(cv2.merge([y, self.cr, self.cb]), cv2.COLOR_YCrCb2BGR)
 
 
 WINDOW_GAP = 8
