@@ -424,7 +424,8 @@ class ClassicalSpotDetector:
         half = int(math.ceil(cfg.window_radii * (scale.array_radius_px or 0.0) + 2 * spacing + 4))
         if not scale.array_radius_px or h * w <= cfg.coarse_area_ratio * (2 * half + 1) ** 2 or min(h, w) < 3 * factor:
             edges = _image_edges(scale, 0, 0, w, h)
-            return self._cut_array_check(*self._detect_window(crop_bgr, scale, edges=edges), any(edges), scale)
+            spots, paired, _ = self._detect_window(crop_bgr, scale, edges=edges)
+            return self._cut_array_check(spots, paired, any(edges), scale)
         # coarse: the array's cluster on a max-pooled image (pooling keeps an LED's peak, averaging would dim
         # the small ones), then the full detector only in a window around each candidate, best first
         small = max_pool(crop_bgr, factor)
@@ -439,7 +440,7 @@ class ClassicalSpotDetector:
             x1, y1 = min(w, int(cx) + half + 1), min(h, int(cy) + half + 1)
             # a later candidate wins only by its shape: a window with fewer LED candidates than that needs is skipped
             need = 0 if rank < cfg.coarse_candidates else math.ceil(cfg.shape_fraction * want)
-            spots, paired = self._detect_window(crop_bgr[y0:y1, x0:x1], scale, need, _image_edges(scale, x0, y0, x1, y1))
+            spots, paired, inside = self._detect_window(crop_bgr[y0:y1, x0:x1], scale, need, _image_edges(scale, x0, y0, x1, y1))
             shift = np.array([x0, y0], np.int32)
             for spot in spots:
                 spot.x += x0
@@ -454,6 +455,10 @@ class ClassicalSpotDetector:
             n = len(spots)
             weights = np.sort([1.0 if sp.peak >= cfg.saturation else cfg.unclipped_weight for sp in spots])[::-1]
             led_like = float(weights[:want].sum()) if want else float(n)
+            if want and 0 < inside < want and paired >= cfg.confident_fraction * inside:
+                # an array cut by the image's edge, nearly all of its LEDs inside the image on the fitted shape,
+                # counts as the whole array seen in that proportion (else clutter in the image beats it)
+                led_like, paired = led_like * want / inside, paired * want / inside
             key = led_like + paired - cfg.extra_spot_cost * max(0, n - want - 2) * bool(want) - prior_cost
             if key > best_key and (rank < cfg.coarse_candidates or paired >= cfg.shape_fraction * want):
                 best, best_key, best_paired = spots, key, paired
@@ -635,17 +640,18 @@ class ClassicalSpotDetector:
 
     def _detect_window(
         self, crop_bgr: np.ndarray, scale: SpotScale, need: int = 0, edges: tuple[bool, bool, bool, bool] = (False,) * 4
-    ) -> tuple[list[Spot], int]:
-        """The spots of one window and how many of the template's LEDs a trusted fit of its shape paired
-        with a spot (0: no trusted fit); none where it has fewer than ``need`` LED candidates (a fit pairs
-        each LED with a spot, each spot grows from a candidate). ``edges``: which of the window's sides
-        (left, top, right, bottom) are the image's edge."""
+    ) -> tuple[list[Spot], int, int]:
+        """The spots of one window, how many of the template's LEDs a trusted fit of its shape paired
+        with a spot (0: no trusted fit) and how many of them it puts inside the image (the template's count
+        without a fit); none where it has fewer than ``need`` LED candidates (a fit pairs each LED with a
+        spot, each spot grows from a candidate). ``edges``: which of the window's sides (left, top, right,
+        bottom) are the image's edge."""
         cfg = self.config
         if crop_bgr.size == 0:
-            return [], 0
+            return [], 0, scale.expected_spots or 0
         peaks = self._peaks(crop_bgr, scale)
         if int(peaks.keep.sum()) < max(need, 1):
-            return [], 0
+            return [], 0, scale.expected_spots or 0
         spacing = peaks.spacing
         smooth, contrast, value, seed_xy, seed_peak = peaks.smooth, peaks.contrast, peaks.value, peaks.xy, peaks.strength
         threshold = peaks.threshold
@@ -741,10 +747,10 @@ class ClassicalSpotDetector:
             spots = gate_to_array(spots, cfg.gate_slack * scale.array_radius_px + 2 * spacing)
             fit = self._fit_to_template(spots, scale, spacing, edges, (w, h), peaks.streak_axis)
             if fit is None:
-                return self._trim_to_array(spots, scale), 0
-            fitted, paired = fit
-            return self._recover_missing(spots, fitted, peaks, spacing), paired
-        return spots, 0
+                return self._trim_to_array(spots, scale), 0, scale.expected_spots or 0
+            fitted, paired, inside = fit
+            return self._recover_missing(spots, fitted, peaks, spacing), paired, inside
+        return spots, 0, scale.expected_spots or 0
 
     def _trim_to_array(self, spots: list[Spot], scale: SpotScale) -> list[Spot]:
         """Drop spots beyond the array's radius from its centre, or inside its hub, where no LED is, and
@@ -797,9 +803,9 @@ class ClassicalSpotDetector:
         edges: tuple[bool, bool, bool, bool] = (False,) * 4,
         size: tuple[int, int] = (0, 0),
         streak_axis: np.ndarray | None = None,
-    ) -> tuple[np.ndarray, int] | None:
-        """The template's LED positions fitted to the spots and how many have a spot, or None when the fit is
-        not to be trusted.
+    ) -> tuple[np.ndarray, int, int] | None:
+        """The template's LED positions fitted to the spots, how many have a spot and how many lie inside the
+        image, or None when the fit is not to be trusted.
 
         The prior's projected shape about the spots' centre is refined by an affine least-squares fit to
         mutually nearest pairs (perspective, heading and range error); where that pairs fewer than 3/4 of
@@ -853,7 +859,7 @@ class ClassicalSpotDetector:
             statistics.median(close[found].tolist()) > cfg.fit_max_residual_spacings * spacing
         ):
             return None
-        return fitted, paired
+        return fitted, paired, visible(fitted)
 
     def _vote_placement(self, template: np.ndarray, xy: np.ndarray, centre: np.ndarray, spacing: float, scale: SpotScale) -> np.ndarray:
         """The template's LEDs placed where Hough votes put them: every (turn and scale, LED, spot) pairing
