@@ -56,6 +56,11 @@ class ConsensusConfig:
     code can be wrong by two symbols that keep the check digit (a colour read as another on two LEDs); on hard
     tuning flight 167 two partial readings read one of them right at 0.91 and 0.96, outweighed by the accepted
     photo, and the check digit then pinned the other wrong one."""
+    sure_code_error: float = 0.001
+    """A decoder-accepted photo whose estimated code error (``DecodeResult.code_error``) is at most this confirms its
+    code without a second photo (k = 1) when the vote gives its very code and nothing contests it (0: off). The
+    estimate is the colour stage's, through the check digit; on the hard tuning flights (100, 160-172) the 94 decodes
+    under 0.001 were all right, those at 0.005-0.02 were 3 of 45 wrong (bus only: results.jsonl carries none)."""
     min_agree_share: float = 0.5
     """Share of the group's photo weight the agreeing photos must carry."""
     revote_without_outliers: bool = True
@@ -131,6 +136,8 @@ class PhotoVote:
     h: float | None = None
     cycle_posterior: float | None = None
     """The decoder's posterior of the code cycle behind the position (None: unknown, as in results.jsonl)."""
+    code_error: float | None = None
+    """The decoder's estimate of the probability that its code is wrong (None: unknown, as in results.jsonl)."""
 
 
 @dataclass
@@ -216,6 +223,12 @@ def _vote_round(
                 tally[i][v] += p.weight * conf
                 read_by[i][v].append(p)
     winners = [max(range(4), key=row.__getitem__) for row in tally]
+    voted = "".join(map(str, winners))
+    sure = [
+        p for p in voters
+        if p.accepted and p.code_error is not None and p.code_error <= config.sure_code_error and p.sequence == voted
+    ]
+    k = 1 if sure else config.min_agree
 
     def doubted(p: PhotoVote, i: int) -> bool:
         return p.obs_id in doubts_all or confidences[p.obs_id][i] < config.doubtful_confidence
@@ -237,7 +250,7 @@ def _vote_round(
 
     weak = [
         i for i in range(n_sym)
-        if (support(i) < config.min_agree and not settled_by_accepted(i)) or share(i) < config.min_symbol_share
+        if (support(i) < k and not settled_by_accepted(i)) or share(i) < config.min_symbol_share
     ]
     filled = None
     if len(weak) == 1 and config.check_digit_fills:
@@ -309,7 +322,7 @@ def _vote_round(
         i = min(weak, key=lambda j: (support(j), shares[j]))
         reason = (
             f"{len(weak)} symbols undecided (symbol {i}: read by {support(i)} photo(s), {shares[i]:.2f} of the vote;"
-            f" {config.min_agree} photos and {config.min_symbol_share:.2f} needed)"
+            f" {k} photos and {config.min_symbol_share:.2f} needed)"
         )
     elif filled is not None and support(filled) < 1:
         reason = f"symbol {filled}: no photo reads the value its check digit implies"
@@ -318,8 +331,10 @@ def _vote_round(
     elif contested:
         n_dissent, value = sure_dissent(i := contested[0])
         reason = f"symbol {i} contested: {n_dissent} photos surely read {value}, the vote {winners[i]}"
-    elif len(inliers) < config.min_agree:
-        reason = f"{len(inliers)} of {len(usable)} photo(s) agree, {config.min_agree} needed"
+    elif sure and sequence != voted:
+        reason = f"symbol {filled} was set by the check digit beside a decoder-sure photo, which reads otherwise"
+    elif len(inliers) < k:
+        reason = f"{len(inliers)} of {len(usable)} photo(s) agree, {k} needed"
     elif agree_weight < min_agree_share * total_weight:
         reason = f"agreeing photos carry {agree_weight / total_weight:.2f} of the weight"
     elif n_accepted < config.min_accepted and (

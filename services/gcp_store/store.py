@@ -613,9 +613,10 @@ class GcpStore:
     def _update_vehicle(self, vehicle: str, config: ConsensusConfig, grouping: GroupingConfig) -> list[str]:
         with self.transaction():
             rows = self.conn.execute(
-                # the decoder's cycle posterior rides in the stored message (bus only; results.md has no field)
+                # the decoder's cycle posterior and code error ride in the stored message (bus only; results.md has no field)
                 "SELECT o.id, o.frame, o.t, o.sequence, o.symbol_confidence, o.accepted, o.check_ok, o.quality, o.lon,"
-                " o.lat, o.h, o.deployment_id, o.digest, d.message ->> '$.cycle_posterior' FROM observations AS o"
+                " o.lat, o.h, o.deployment_id, o.digest, d.message ->> '$.cycle_posterior',"
+                " d.message ->> '$.code_error' FROM observations AS o"
                 " LEFT JOIN decode_results AS d ON d.id = o.decode_id WHERE o.vehicle=? ORDER BY o.id",
                 (vehicle,),
             ).fetchall()
@@ -656,6 +657,7 @@ class GcpStore:
                         weight=r[7] * config.photo_weight(_bool(r[5]), _bool(r[6])),
                         symbol_confidence=tuple(pydantic_core.from_json(r[4])) if r[4] else None,
                         accepted=_bool(r[5]), check_ok=_bool(r[6]), lon=r[8], lat=r[9], h=r[10], cycle_posterior=r[13],
+                        code_error=r[14],
                     )
                     for r in obs
                 ]
