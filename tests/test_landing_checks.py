@@ -112,13 +112,18 @@ def test_a_group_needs_a_plausible_view() -> None:
 
 def test_a_rectified_group_needs_less_relation_evidence() -> None:
     """Four true markers of a far, steep view may keep 78 % of their relations (score 0.52): accepted once their
-    affine view has checked them, while the profile's P(B) minimum still stops groups read without a view."""
+    affine view has checked them and one of them lies wholly in paper, while the profile's P(B) minimum still
+    stops groups read without a view, or whose best-surrounded member has ground around it (four clutter
+    specks of a dev negative, 0.82-0.90 paper)."""
     profile = load_profile("design")
     assert profile.min_relation_score > 0.78
     four = {"score": 4 / 6 * 0.78, "p_a": 4 / 6, "p_b": 0.78, "satisfied": (0, 0, 0), "possible": (0, 0, 0)}
-    assert accepted(Score(**four, rectified=True), profile)
-    assert not accepted(Score(**four), profile)
-    assert not accepted(Score(**{**four, "p_b": 0.74, "score": 4 / 6 * 0.74}, rectified=True), profile)
+    assert accepted(Score(**four, rectified=True, best_paper=1.0), profile)
+    assert not accepted(Score(**four, rectified=True, best_paper=0.9), profile)
+    assert not accepted(Score(**four, rectified=True), profile)
+    assert not accepted(Score(**four, best_paper=1.0), profile)
+    assert not accepted(Score(**{**four, "p_b": 0.74, "score": 4 / 6 * 0.74}, rectified=True, best_paper=1.0), profile)
+    assert accepted(Score(**{**four, "p_b": 0.9, "score": 0.6}, rectified=True, best_paper=0.9), profile)
 
     platform = load_platform()
     design = image_axes(platform.centroids_mm())
@@ -128,6 +133,27 @@ def test_a_rectified_group_needs_less_relation_evidence() -> None:
                        centroid=tuple(design[r] * 0.5 + 400), area=0.25 * platform.areas_mm2()[r]) for r in codes]
     assert score_group(dict(zip(codes, range(4), strict=True)), regions, profile, geometry).rectified
     assert not score_group(dict(zip(codes[:3], range(3), strict=True)), regions, profile, geometry).rectified
+
+
+def test_a_group_needs_one_member_in_paper() -> None:
+    """Four markers at the design's places score while one of them has paper all round; with ground around every
+    one (colour fringes along a dark ground target's edges, a dev negative: 0.27-0.49 paper) they do not. A
+    member whose ring could not be read (0.5) leaves the question open."""
+    platform = load_platform()
+    profile = load_profile("design")
+    design = image_axes(platform.centroids_mm())
+    geometry = Geometry(design, platform.areas_mm2(), platform.unit_a_mm)
+    codes = (0, 1, 2, 4)  # LEB, LE, REB, N
+
+    def score(papers: tuple[float, ...]) -> float:
+        regions = [_region((profile.markers[r].a, profile.markers[r].b), profile.markers[r].hu, paper=p,
+                           centroid=tuple(design[r] * 0.5 + 400), area=0.25 * platform.areas_mm2()[r])
+                   for r, p in zip(codes, papers, strict=True)]
+        return score_group(dict(zip(codes, range(4), strict=True)), regions, profile, geometry).score
+
+    assert score((0.3, 0.4, 0.45, 0.9)) > 0.5
+    assert score((0.27, 0.43, 0.43, 0.49)) == 0.0
+    assert score((0.5, 0.5, 0.5, 0.5)) > 0.5
 
 
 def test_specks_of_one_washed_colour_are_one_colour_identity() -> None:
