@@ -14,6 +14,7 @@ from services.landing.segment import (
     PAPER_CLIPPED,
     Ycc420Pixels,
     _class_pure_labels,
+    _merge_boxes,
     paper_counts,
 )
 
@@ -122,7 +123,7 @@ def test_central_moments_are_opencvs() -> None:
     assert np.array_equal(few[got.ids[:3]], out[got.ids[:3]])
 
 
-@pytest.mark.parametrize("shape", [(64, 96), (63, 95)])
+@pytest.mark.parametrize("shape", [(64, 96), (68, 92), (66, 90), (63, 95)])
 def test_half_size_bgr_from_planes_is_opencvs(shape: tuple[int, int]) -> None:
     rng = np.random.default_rng(7)
     h, w = shape
@@ -130,4 +131,34 @@ def test_half_size_bgr_from_planes_is_opencvs(shape: tuple[int, int]) -> None:
     cb, cr = (rng.integers(0, 256, (-(-h // 2), -(-w // 2)), dtype=np.uint8) for _ in range(2))
     half = cv2.resize(y, cb.shape[::-1], interpolation=cv2.INTER_AREA)
     expected = cv2.cvtColor(cv2.merge([half, cr, cb]), cv2.COLOR_YCrCb2BGR)
-    assert np.array_equal(Ycc420Pixels(y, cb, cr).bgr_half(), expected)
+    got, quarter = Ycc420Pixels(y, cb, cr).bgr_half()
+    assert np.array_equal(got, expected)
+    if quarter is not None:
+        assert np.array_equal(quarter, cv2.resize(expected, (w // 4, h // 4), interpolation=cv2.INTER_AREA))
+
+
+def _painted_merge(boxes: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """The boxes of OpenCV's 4-connected components of the painted boxes, until that changes nothing."""
+    canvas = np.zeros(shape, np.uint8)
+    while len(boxes) > 1:
+        canvas[:] = 0
+        for x0, y0, x1, y1 in boxes:
+            canvas[y0:y1, x0:x1] = 1
+        _, _, stats, _ = cv2.connectedComponentsWithStats(canvas, connectivity=4, ltype=cv2.CV_32S)
+        merged = stats[1:, :4].astype(np.int64)
+        merged[:, 2:] += merged[:, :2]
+        if len(merged) == len(boxes):
+            return merged
+        boxes = merged
+    return boxes
+
+
+@pytest.mark.parametrize("seed", range(40))
+def test_window_boxes_merge_as_their_painting(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    shape = (40, 50)
+    k = int(rng.integers(1, 30))
+    corner = np.column_stack([rng.integers(0, shape[1] - 1, k), rng.integers(0, shape[0] - 1, k)])
+    size = rng.integers(1, 9, (k, 2))
+    boxes = np.column_stack([corner, np.minimum(corner + size, (shape[1], shape[0]))]).astype(np.int64)
+    assert np.array_equal(_merge_boxes(boxes, shape), _painted_merge(boxes, shape))

@@ -115,6 +115,7 @@ class ImageSource:
 
     def __init__(self, image: np.ndarray | bytes, reduce: int = 1) -> None:
         self._work: np.ndarray | None = None
+        self._quarter: np.ndarray | None = None  # the working level halved, made with it from stored planes
         self._data: np.ndarray | None = None
         self._planes: Ycc420Pixels | None = None
         self.reduce = reduce
@@ -155,7 +156,7 @@ class ImageSource:
             size = (-(-self.width // self.reduce), -(-self.height // self.reduce))
             p = self._planes
             if p is not None and self.reduce == 2:
-                img = p.bgr_half()
+                img, self._quarter = p.bgr_half()
             elif self.reduce == 1 or (self._full is None and p is None):
                 img = self.level((self.width, self.height)) if self.reduce == 1 else self._decode(
                     {2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4, 8: cv2.IMREAD_REDUCED_COLOR_8}[self.reduce])
@@ -178,6 +179,8 @@ class ImageSource:
         work = self.working()
         if (work.shape[1], work.shape[0]) == size:
             return work
+        if self._quarter is not None and (self._quarter.shape[1], self._quarter.shape[0]) == size:
+            return self._quarter
         return cv2.resize(work, size, interpolation=cv2.INTER_AREA)
 
 

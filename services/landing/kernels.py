@@ -291,13 +291,15 @@ def lookup(values: np.ndarray, labels: np.ndarray) -> np.ndarray:
 
 
 @njit(cache=True, nogil=True)
-def ycc420_half_bgr(y: np.ndarray, cb: np.ndarray, cr: np.ndarray) -> np.ndarray:
+def ycc420_half_bgr(y: np.ndarray, cb: np.ndarray, cr: np.ndarray, quarter: bool) -> tuple[np.ndarray, np.ndarray]:
     """BGR at the chroma planes' size from a 4:2:0 image's planes (Y twice their size each way): the luma
     averaged 2 x 2 and the result converted, with the arithmetic of OpenCV's ``resize`` (INTER_AREA, exact
     halving: (sum + 2) >> 2) and ``cvtColor`` (YCrCb2BGR, 8-bit: 14-bit fixed-point coefficients), so the
-    pixels are those of the two calls."""
+    pixels are those of the two calls; with ``quarter`` (chroma sides even) also that image halved again
+    (INTER_AREA), else an empty array."""
     h, w = cb.shape
     out = np.empty((h, w, 3), np.uint8)
+    small = np.empty((h // 2 if quarter else 0, w // 2, 3), np.uint8)
     for i in range(h):
         for j in range(w):
             luma = (np.int64(y[2 * i, 2 * j]) + y[2 * i, 2 * j + 1] + y[2 * i + 1, 2 * j] + y[2 * i + 1, 2 * j + 1] + 2) >> 2
@@ -305,7 +307,41 @@ def ycc420_half_bgr(y: np.ndarray, cb: np.ndarray, cr: np.ndarray) -> np.ndarray
             out[i, j, 0] = min(255, max(0, luma + ((blue * 29049 + 8192) >> 14)))
             out[i, j, 1] = min(255, max(0, luma + ((blue * -5636 + red * -11698 + 8192) >> 14)))
             out[i, j, 2] = min(255, max(0, luma + ((red * 22987 + 8192) >> 14)))
-    return out
+        if quarter and i % 2 == 1:
+            k = i // 2
+            for j in range(w // 2):
+                for c in range(3):
+                    small[k, j, c] = (np.int64(out[i - 1, 2 * j, c]) + out[i - 1, 2 * j + 1, c] + out[i, 2 * j, c]
+                                      + out[i, 2 * j + 1, c] + 2) >> 2
+    return out, small
+
+
+@njit(cache=True, nogil=True)
+def touching_groups(boxes: np.ndarray) -> np.ndarray:
+    """Per box (x0, y0, x1, y1, exclusive), a group number: boxes that overlap or share an edge (their pixels
+    are 4-connected), directly or through others, share a group; groups are numbered 0, 1, ... by their first box."""
+    k = len(boxes)
+    parent = np.arange(k)
+    for a in range(k):
+        for b in range(a + 1, k):
+            x_overlap = boxes[a, 0] < boxes[b, 2] and boxes[b, 0] < boxes[a, 2]
+            y_overlap = boxes[a, 1] < boxes[b, 3] and boxes[b, 1] < boxes[a, 3]
+            x_touch = boxes[a, 0] <= boxes[b, 2] and boxes[b, 0] <= boxes[a, 2]
+            y_touch = boxes[a, 1] <= boxes[b, 3] and boxes[b, 1] <= boxes[a, 3]
+            if (x_overlap and y_touch) or (x_touch and y_overlap):
+                ra, rb = _root(parent, a), _root(parent, b)
+                if ra != rb:
+                    parent[max(ra, rb)] = min(ra, rb)
+    group = np.empty(k, np.int64)
+    n = 0
+    for a in range(k):
+        r = _root(parent, a)
+        if r == a:
+            group[a] = n
+            n += 1
+        else:
+            group[a] = group[r]
+    return group
 
 
 def warm_up() -> None:
@@ -324,4 +360,5 @@ def warm_up() -> None:
         ring_counts(near, raw, lab, classes, np.zeros(6), 7, 12.0, 245)
     grey_histograms(lab, 1, 12, 40, 250)
     lookup(np.zeros(6, np.uint8), labels)
-    ycc420_half_bgr(np.zeros((4, 4), np.uint8), np.zeros((2, 2), np.uint8), np.zeros((2, 2), np.uint8))
+    touching_groups(np.array([[0, 0, 2, 2], [2, 0, 3, 1]], np.int64))
+    ycc420_half_bgr(np.zeros((4, 4), np.uint8), np.zeros((2, 2), np.uint8), np.zeros((2, 2), np.uint8), True)

@@ -378,17 +378,20 @@ def marker_windows(seeds: np.ndarray, size: tuple[int, int]) -> list[tuple[int, 
 
 
 def _merge_boxes(boxes: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
-    """Merge overlapping boxes until none overlap (a region then lies in exactly one): the boxes are
-    painted and the painted components' boxes taken, until that changes nothing."""
-    canvas = np.zeros(shape, np.uint8)
+    """Merge overlapping boxes until none overlap (a region then lies in exactly one): the boxes of the
+    4-connected components of the painted boxes (boxes that overlap or share an edge), in the order OpenCV
+    labels those (by first pixel in raster order), until that changes nothing."""
     while len(boxes) > 1:
-        canvas[:] = 0
-        for x0, y0, x1, y1 in boxes:
-            canvas[y0:y1, x0:x1] = 1
-        n, _, stats, _ = cv2.connectedComponentsWithStats(canvas, connectivity=4, ltype=cv2.CV_32S)
-        merged = stats[1:, :4].astype(np.int64)
-        merged[:, 2:] += merged[:, :2]
-        if len(merged) == len(boxes):
+        x0, y0, x1, y1 = (boxes[:, k] for k in range(4))
+        component = kernels.touching_groups(np.ascontiguousarray(boxes, np.int64))
+        n = int(component.max()) + 1
+        order = np.argsort(component, kind="stable")
+        starts = np.flatnonzero(np.r_[True, np.diff(component[order]) != 0])
+        merged = np.stack([np.minimum.reduceat(x0[order], starts), np.minimum.reduceat(y0[order], starts),
+                           np.maximum.reduceat(x1[order], starts), np.maximum.reduceat(y1[order], starts)], axis=1)
+        first_pixel = np.minimum.reduceat((y0 * shape[1] + x0)[order], starts)
+        merged = merged[np.argsort(first_pixel)]
+        if n == len(boxes):
             return merged
         boxes = merged
     return boxes
@@ -436,14 +439,16 @@ class Ycc420Pixels(Pixels):
     def bgr_whole(self) -> np.ndarray:
         return self.crop(0, 0, self.shape[1], self.shape[0])
 
-    def bgr_half(self) -> np.ndarray:
+    def bgr_half(self) -> tuple[np.ndarray, np.ndarray | None]:
         """The image at the chroma's resolution (what libjpeg's 1/2 decode gives): the stored chroma with the
-        luma averaged 2 x 2 (one compiled pass where the luma is exactly twice the chroma's size)."""
-        h, w = self.y.shape
-        if (h, w) == (2 * self.cb.shape[0], 2 * self.cb.shape[1]):
-            return kernels.ycc420_half_bgr(self.y, self.cb, self.cr)
-        y = cv2.resize(self.y, self.cb.shape[::-1], interpolation=cv2.INTER_AREA)
-        return cv2.cvtColor(cv2.merge([y, self.cr, self.cb]), cv2.COLOR_YCrCb2BGR)
+        luma averaged 2 x 2; and, where that halves exactly, at a quarter (``cv2.resize`` INTER_AREA of it), else
+        None. One compiled pass where the luma is exactly twice the chroma's size."""
+        (h, w), (ch, cw) = self.y.shape, self.cb.shape
+        if (h, w) == (2 * ch, 2 * cw):
+            half, quarter = kernels.ycc420_half_bgr(self.y, self.cb, self.cr, ch % 2 == 0 and cw % 2 == 0)
+            return half, quarter if quarter.size else None
+        y = cv2.resize(self.y, (cw, ch), interpolation=cv2.INTER_AREA)
+        return cv2.cvtColor(cv2.merge([y, self.cr, self.cb]), cv2.COLOR_YCrCb2BGR), None
 
 
 WINDOW_GAP = 8
