@@ -29,7 +29,7 @@ from schemas.results import LandingMarkerResult, LandingResultLine
 from services.frames.images import jpeg_ycc420_planes
 from services.landing.kernels import warm_up
 from services.landing.profile import image_axes, load_profile
-from services.landing.recognize import Geometry, Identification, Score, accepted, recognise
+from services.landing.recognize import Geometry, Identification, Score, accepted, marker_cores, recognise
 from services.landing.segment import (
     Pixels,
     Region,
@@ -268,7 +268,8 @@ class LandingDetector:
         self.table = ab_lookup_table(self.profile)
         self.camera = camera
         self._design_img = image_axes(self.platform.centroids_mm())
-        self.geometry = Geometry(self._design_img, self.platform.areas_mm2(), self.platform.unit_a_mm)
+        self.geometry = Geometry(self._design_img, self.platform.areas_mm2(), self.platform.unit_a_mm,
+                                 cores=marker_cores(self.platform))
         self._sheet_points = sheet_points(self.platform)
         warm_up()  # the compiled segmentation loops, loaded here rather than on the first frame
 

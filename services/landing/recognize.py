@@ -6,10 +6,11 @@ import itertools
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
-from schemas.landing_platform import MARKER_CODES, LandingProfile
-from services.landing.profile import PAIRS, relation_values, wrap_deg
+from schemas.landing_platform import MARKER_CODES, LandingPlatform, LandingProfile
+from services.landing.profile import PAIRS, image_axes, relation_values, wrap_deg
 from services.landing.segment import Region, SheetCheck, admissible_colours
 
 MAX_ALTERNATIVES = 16
@@ -256,6 +257,68 @@ def best_paper(group: dict[int, int], regions: list[Region]) -> float | None:
     return max(read) if read else None
 
 
+CORE_SHRINK = 0.5
+"""``marker_cores`` samples each marker's polygon shrunk by this factor towards its centroid: the core that
+keeps the marker's colour when its blurred outline spreads into the paper."""
+CORE_GRID_MM = 4.0
+MIN_CORE_SHARE = 0.5
+"""Share of a missing marker's in-view core points whose colour must admit it (``missing_identity``)."""
+
+
+def marker_cores(platform: LandingPlatform) -> list[np.ndarray]:
+    """Per marker (MARKER_CODES order), grid points of its polygon's core (``CORE_SHRINK``), zenithal image axes."""
+    cores = []
+    for m in platform.markers:
+        poly = m.polygon()
+        centre = np.asarray(m.polygon_centroid_mm())
+        core = (centre + CORE_SHRINK * (poly - centre)).astype(np.float32).reshape(-1, 1, 2)
+        lo, hi = core.reshape(-1, 2).min(0), core.reshape(-1, 2).max(0)
+        xs = np.arange(lo[0], hi[0] + 1e-9, CORE_GRID_MM)
+        ys = np.arange(lo[1], hi[1] + 1e-9, CORE_GRID_MM)
+        pts = np.array([(x, y) for y in ys for x in xs] + [tuple(centre)])
+        inside = np.array([cv2.pointPolygonTest(core, (float(x), float(y)), False) >= 0 for x, y in pts])
+        cores.append(image_axes(pts[inside]))
+    return cores
+
+
+DISTINCT_CHROMA_SCALES = (1.0, 0.6, 0.4)
+
+
+def distinct_markers(profile: LandingProfile) -> list[int]:
+    """Markers whose printed colour, also washed out to DISTINCT_CHROMA_SCALES, admits no other marker and is
+    admitted by no other's (in the design profile: N only; LE/REB and LEB/RE/M admit each other)."""
+    targets = np.array([(m.a, m.b) for m in profile.markers])
+    admits = np.zeros((6, 6), bool)
+    for k in DISTINCT_CHROMA_SCALES:
+        admits |= admissible_colours(k * targets, np.ones(6), profile)[3]
+    mutual = admits | admits.T
+    return [r for r in range(6) if mutual[r].sum() == 1 and mutual[r, r]]
+
+
+def missing_identity(group: dict[int, int], view: tuple[np.ndarray, np.ndarray], geometry: Geometry,
+                     profile: LandingProfile) -> bool:
+    """Whether a marker of a colour of its own (``distinct_markers``) that the group lacks shows that colour
+    where the group's view puts its core: most of the in-view core pixels (after the frame's cast) admit it and
+    none of the group's markers. A far, steep view often loses the thin, dark N to the opening, and LE/REB and
+    LEB/RE/M are two colour identities only; N's pixels at its place are the third (beyond the method)."""
+    if geometry.sheet is None or geometry.cores is None:
+        return False
+    lin, shift = view
+    h, w = geometry.sheet.pixels.shape
+    for r in set(distinct_markers(profile)) - set(group):
+        px = np.rint(geometry.cores[r] @ lin.T + shift).astype(np.int64)
+        px = px[(px[:, 0] >= 0) & (px[:, 0] < w) & (px[:, 1] >= 0) & (px[:, 1] < h)]
+        if not len(px):
+            continue
+        lab = cv2.cvtColor(geometry.sheet.pixels.at(px[:, 0], px[:, 1]), cv2.COLOR_BGR2Lab).reshape(-1, 3).astype(float)
+        ab = lab[:, 1:] - 128.0 - np.asarray(geometry.sheet.cast, float)
+        admits = admissible_colours(ab, np.ones(len(ab)), profile)[3]
+        own = admits[:, r] & ~admits[:, list(group)].any(axis=1)
+        if own.mean() >= MIN_CORE_SHARE:
+            return True
+    return False
+
+
 def score_group(group: dict[int, int], regions: list[Region], profile: LandingProfile,
                 geometry: Geometry | None = None) -> Score:
     """P(A) = tMR / tM (Eq. 5) with tM = 6, P(B) = mean of the area, distance and angle hit rates (Eq. 6).
@@ -275,11 +338,14 @@ def score_group(group: dict[int, int], regions: list[Region], profile: LandingPr
     rectified = False
     paper = best_paper(group, regions)
     checked = geometry is not None and len(group) >= 3
-    if checked and (colour_identities(group, regions, profile) < MIN_COLOUR_IDENTITIES
+    identities = colour_identities(group, regions, profile) if checked else 0
+    if checked and (identities < MIN_COLOUR_IDENTITIES - (len(group) > MIN_RECTIFIED_MARKERS)
                     or (paper is not None and paper < MIN_BEST_PAPER)):
         p_b = 0.0
     elif checked:
         view = plausible_view(cents, areas, float(np.median([regions[i].lightness for i in group.values()])), geometry)
+        if view is not None and identities < MIN_COLOUR_IDENTITIES and not missing_identity(group, view, geometry, profile):
+            view = None
         if view is None:
             p_b = 0.0
         elif len(group) >= MIN_RECTIFIED_MARKERS:
@@ -405,6 +471,8 @@ class Geometry:
     unit: float
     sheet: SheetCheck | None = None
     """The level's image, to look for the sheet's paper around a group."""
+    cores: list[np.ndarray] | None = None
+    """Each marker's core points (``marker_cores``), to look for a missing marker's colour."""
 
 
 def recognise(regions: list[Region], profile: LandingProfile, geometry: Geometry | None = None,
