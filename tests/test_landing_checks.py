@@ -17,6 +17,7 @@ from services.landing.recognize import (
     affine_view,
     colour_identities,
     identify,
+    marker_cores,
     score_group,
 )
 from services.landing.segment import (
@@ -154,6 +155,32 @@ def test_a_group_needs_one_member_in_paper() -> None:
     assert score((0.3, 0.4, 0.45, 0.9)) > 0.5
     assert score((0.27, 0.43, 0.43, 0.49)) == 0.0
     assert score((0.5, 0.5, 0.5, 0.5)) > 0.5
+
+
+def test_a_lost_n_is_looked_for_where_the_view_puts_it() -> None:
+    """Five markers without N are two colour identities (LE/REB, LEB/RE/M): they score where N's pixels lie at
+    the place their view puts N (a far, steep view loses the thin N to the opening), not where the sheet is
+    bare there."""
+    platform = load_platform()
+    profile = load_profile("design")
+    img, markers, _ = platform_scene(px_per_mm=0.8)
+    codes = (0, 1, 2, 3, 5)  # all but N
+    washed = 0.6  # the small markers' chroma blurred into the paper
+    regions = [_region((washed * profile.markers[r].a, washed * profile.markers[r].b), profile.markers[r].hu,
+                       centroid=markers[MARKER_CODES[r]], area=0.64 * platform.areas_mm2()[r]) for r in codes]
+    group = dict(zip(codes, range(5), strict=True))
+    assert colour_identities(group, regions, profile) == 2
+
+    def score(image: np.ndarray) -> float:
+        geometry = Geometry(image_axes(platform.centroids_mm()), platform.areas_mm2(), platform.unit_a_mm,
+                            sheet=SheetCheck(image, (0, 0), sheet_points(platform)), cores=marker_cores(platform))
+        return score_group(group, regions, profile, geometry).score
+
+    assert score(img) > 0.5
+    x, y = markers["N"]
+    bare = img.copy()
+    cv2.circle(bare, (round(x), round(y)), 40, (235, 235, 235), -1)  # the sheet's paper where N was
+    assert score(bare) == 0.0
 
 
 def test_specks_of_one_washed_colour_are_one_colour_identity() -> None:
