@@ -27,6 +27,15 @@ CAMERA = CameraIntrinsics(width=1280, height=960, fx=1000.0, fy=1000.0, cx=639.5
 CENTRE = (800.0, 400.0)
 
 
+@pytest.fixture(scope="module", autouse=True)
+def compiled_segmentation() -> None:
+    """The segmentation's compiled loops in their on-disk cache before a service starts (a first compile takes
+    seconds, longer than the test waits for the service's heartbeats)."""
+    from services.landing.kernels import warm_up
+
+    warm_up()
+
+
 def _free_udp_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))

@@ -45,11 +45,9 @@ def label_stats(labels: np.ndarray, classes: np.ndarray, lab: np.ndarray, n: int
     its pixels' x, y, L, a, b (n, SUMS)."""
     h, w = labels.shape
     counts = np.zeros((n, 8), np.int64)
-    box = np.empty((n, 4), np.int64)
-    box[:, 0] = w
-    box[:, 1] = h
-    box[:, 2] = 0
-    box[:, 3] = 0
+    box = np.zeros((n, 4), np.int64)
+    for i in range(n):
+        box[i, 0], box[i, 1] = w, h
     sums = np.zeros((n, SUMS))
     for y in range(h):
         for x in range(w):
@@ -80,7 +78,9 @@ def split_mixed(labels: np.ndarray, classes: np.ndarray, lab: np.ndarray, mixed:
     above that touch them and have their class."""
     total, largest = 0, 0
     for i in mixed:
-        area = counts[i].sum()
+        area = 0
+        for c in range(counts.shape[1]):
+            area += counts[i, c]
         total += area
         largest = max(largest, area)
     areas = np.empty(total, np.int64)
@@ -135,24 +135,24 @@ def split_mixed(labels: np.ndarray, classes: np.ndarray, lab: np.ndarray, mixed:
             root = _root(parent, k)
             if root == k:
                 piece_of[k] = n_pieces
-                key[n_pieces] = np.iinfo(np.int64).max
+                key[n_pieces] = _NO_KEY
                 n_pieces += 1
         for k in range(n_runs):
             p = piece_of[_root(parent, k)]
             key[p] = min(key[p], (run_cls[k] * (y1 - y0 + 2) + (run_y[k] - y0) // 2) * width + (run_x0[k] - x0) // 2)
-        rank = np.argsort(key[:n_pieces])
+        rank = _argsort(key[:n_pieces])
         final = np.empty(n_pieces, np.int64)
         for m in range(n_pieces):
             final[rank[m]] = made + m
             q = made + m
             areas[q] = 0
             boxes[q, 0], boxes[q, 1], boxes[q, 2], boxes[q, 3] = x1, y1, x0, y0
-            sums[q] = 0.0
         for k in range(n_runs):
             q = final[piece_of[_root(parent, k)]]
             y, start, end = run_y[k], run_x0[k], run_x1[k]
             length = end - start
-            labels[y, start:end] = next_id + q
+            for x in range(start, end):
+                labels[y, x] = next_id + q
             areas[q] += length
             boxes[q, 0], boxes[q, 1] = min(boxes[q, 0], start), min(boxes[q, 1], y)
             boxes[q, 2], boxes[q, 3] = max(boxes[q, 2], end), max(boxes[q, 3], y + 1)
@@ -162,11 +162,41 @@ def split_mixed(labels: np.ndarray, classes: np.ndarray, lab: np.ndarray, mixed:
             sums[q, 3] += run_lab[k, 1]
             sums[q, 4] += run_lab[k, 2]
         made += n_pieces
-    boxes[:made, 2:] -= boxes[:made, :2]
+    for q in range(made):
+        boxes[q, 2] -= boxes[q, 0]
+        boxes[q, 3] -= boxes[q, 1]
     return areas[:made], boxes[:made], sums[:made]
 
 
-@njit(inline="always")
+_NO_KEY = np.int64(2**62)
+
+
+@njit(cache=True, nogil=True)
+def _argsort(keys: np.ndarray) -> np.ndarray:
+    """The order of distinct ``keys`` (a heap sort: numba's own sorts take seconds to compile)."""
+    n = len(keys)
+    order = np.arange(n)
+
+    def sift(start: int, end: int) -> None:
+        root = start
+        while 2 * root + 1 < end:
+            child = 2 * root + 1
+            if child + 1 < end and keys[order[child + 1]] > keys[order[child]]:
+                child += 1
+            if keys[order[root]] >= keys[order[child]]:
+                return
+            order[root], order[child] = order[child], order[root]
+            root = child
+
+    for start in range(n // 2 - 1, -1, -1):
+        sift(start, n)
+    for end in range(n - 1, 0, -1):
+        order[0], order[end] = order[end], order[0]
+        sift(0, end)
+    return order
+
+
+@njit(cache=True, nogil=True)
 def _root(parent: np.ndarray, k: int) -> int:
     while parent[k] != k:
         parent[k] = parent[parent[k]]
@@ -225,7 +255,7 @@ def central_moments(labels: np.ndarray, wanted: np.ndarray, host: np.ndarray, fi
     return out
 
 
-@njit(inline="always")
+@njit(cache=True, nogil=True)
 def _add_moments(out: np.ndarray, r: int, x: int, y: int) -> None:
     dx, dy = x - out[r, 0], y - out[r, 1]
     dx2, dy2 = dx * dx, dy * dy
@@ -356,8 +386,7 @@ def warm_up() -> None:
     split_mixed(labels, classes, lab, np.array([1]), counts, box, 2)
     wanted = np.ones(2 + 4, bool)
     central_moments(labels, wanted, np.arange(6), np.array([2]), np.array([[0, 0, 4, 4]]), np.ones(6))
-    for near in (labels.astype(np.uint16), labels.astype(np.float32)):
-        ring_counts(near, raw, lab, classes, np.zeros(6), 7, 12.0, 245)
+    ring_counts(labels.astype(np.uint16), raw, lab, classes, np.zeros(6), 7, 12.0, 245)  # float32: over 65536 labels
     grey_histograms(lab, 1, 12, 40, 250)
     lookup(np.zeros(6, np.uint8), labels)
     touching_groups(np.array([[0, 0, 2, 2], [2, 0, 3, 1]], np.int64))
