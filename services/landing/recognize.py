@@ -477,7 +477,8 @@ class Geometry:
 
 def recognise(regions: list[Region], profile: LandingProfile, geometry: Geometry | None = None,
               ) -> tuple[dict[int, int], Score, Identification]:
-    """Identification, EDSGA (and, when that fails and ``geometry`` is given, geometric hypotheses), then
+    """Identification, EDSGA (and, when that fails or scores under CONFIDENT_SCORE and ``geometry`` is given,
+    geometric hypotheses), then
     the markers finally recognised (tMR): a marker of the chosen group whose relations fail is a stray
     region of its colour, so it is left out while that raises P_d."""
     ident = identify(regions, profile)
@@ -498,7 +499,7 @@ def recognise(regions: list[Region], profile: LandingProfile, geometry: Geometry
         base = _prune(base_group, scored)
         if base[1].score > best[1].score:
             best = base
-    if geometry is not None and not accepted(best[1], profile):
+    if geometry is not None and (not accepted(best[1], profile) or best[1].score < CONFIDENT_SCORE):
         seen = {tuple(sorted(group.items()))}
         for g in hypothesis_groups(ident, regions, geometry.centroids, geometry.areas, geometry.unit):
             key = tuple(sorted(g.items()))
@@ -509,6 +510,12 @@ def recognise(regions: list[Region], profile: LandingProfile, geometry: Geometry
             if (accepted(candidate[1], profile), candidate[1].score) > (accepted(best[1], profile), best[1].score):
                 best = candidate
     return best[0], best[1], ident
+
+
+CONFIDENT_SCORE = 0.8
+"""An accepted EDSGA group scoring under this is compared with the geometric hypotheses too: a wrong group of
+four strays can pass at 0.56 where the platform's five markers score 0.83 (the result stays accepted either way,
+so this changes which group is reported, never whether one is)."""
 
 
 def _prune(group: dict[int, int], scored: Callable[[dict[int, int]], Score]) -> tuple[dict[int, int], Score]:
