@@ -114,10 +114,10 @@ class DecodeConfig:
     a centimetre): it is accepted only where every symbol read is so sure that the code is right with
     ``max_code_error`` (``reliability.code_error``: any error makes it wrong)."""
     repair_failed_check: bool = True
-    """When the check digit fails, the sequence reported is the one that changes only the least sure symbol so
-    that the check passes: one wrong symbol always fails the mod-4 check, and on the tuning flights (seeds 100-141)
-    the weakest symbol was the wrong one in 15 of 23 such frames. check_ok stays false (what was read failed) and
-    the decode is never accepted: the check digit that would vouch for it has been used up."""
+    """When the check digit fails, the sequence reported is the one that changes only the symbol most probably wrong
+    given the value the check then needs (``_repair_likeliest``): one wrong symbol always fails the mod-4 check.
+    check_ok stays false (what was read failed) and the decode is never accepted: the check digit that would vouch
+    for it has been used up."""
     partial_min_leds: int = 14
     """A ``too_few_leds`` frame with at least this many LEDs matched sends a partial reading (``DecodeResult.symbols``,
     None for unmatched LEDs) for the GCP store to vote with; 0 sends none. A partial reading has no check digit, so
@@ -415,12 +415,22 @@ def decode_matches(
     return result
 
 
-def _repair_weakest(symbols: list[int], confidence: list[float], indices: list[int], failures: list[str]) -> str:
-    """The sequence with its least sure read symbol changed so that the check digit passes (``symbols`` in place)."""
-    led = min(indices, key=lambda i: confidence[i])
-    read = symbols[led]
+def _repair_likeliest(
+    symbols: list[int], confidence: list[float], errors: dict[int, float], model: SymbolErrorModel, failures: list[str]
+) -> str:
+    """The sequence with the one read symbol changed that most probably explains the failed check (``symbols`` in
+    place): for each symbol, the check digit fixes the only value it could have had, and the single error "read this,
+    was that" is as likely as the symbol's error odds (``errors``, the error model's rates) times how often a wrong
+    reading of its colour came from that value (``model.confusion``). A greenish white needing to be green outweighs a
+    slightly less sure white needing to be red."""
+    confusion = np.asarray(model.confusion)
     data_sum = sum(symbols[1:])
-    symbols[led] = data_sum % 4 if led == 0 else (symbols[0] - (data_sum - read)) % 4
+
+    def needed(led: int) -> int:
+        return data_sum % 4 if led == 0 else (symbols[0] - (data_sum - symbols[led])) % 4
+
+    led = max(errors, key=lambda i: errors[i] / max(1.0 - errors[i], 1e-12) * confusion[symbols[i], needed(i)])
+    read, symbols[led] = symbols[led], needed(led)
     failures.append(f"symbol {led} (confidence {confidence[led]:.2f}) repaired from {read} to {symbols[led]} by the check digit")
     return "".join(str(s) for s in symbols)
 
@@ -567,7 +577,8 @@ def _decode_into(
     if result.check_ok is False:
         failures.append(f"check digit mismatch (shown {symbols[0]}, data give {check_digit(sequence[1:])})")
         if config.repair_failed_check:
-            sequence = _repair_weakest(symbols, confidence, indices, failures)
+            errors = _symbol_errors(matches, template, reading, config.error_model)
+            sequence = _repair_likeliest(symbols, confidence, errors, config.error_model, failures)
             result.sequence = sequence
     if fill and not config.accept_filled:
         failures.append(f"LED {hidden[0]} hidden: its digit was filled from the check digit, so nothing checks the code")
