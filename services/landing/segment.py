@@ -482,7 +482,7 @@ def segment_windows(pixels: Pixels | np.ndarray, windows: list[tuple[int, int, i
     offset = np.zeros((len(windows), 2), np.int64)
     for i, (mx, my) in zip(order, places, strict=True):
         x0, y0, x1, y1 = windows[i]
-        mosaic[my:my + y1 - y0, mx:mx + x1 - x0] = cv2.cvtColor(pixels.crop(x0, y0, x1, y1), cv2.COLOR_BGR2Lab)
+        cv2.cvtColor(pixels.crop(x0, y0, x1, y1), cv2.COLOR_BGR2Lab, dst=mosaic[my:my + y1 - y0, mx:mx + x1 - x0])
         offset[i] = (x0 - mx, y0 - my)
     seg = segment_lab(mosaic, profile, table, cast, **options)
     starts = np.array(places)
