@@ -309,11 +309,12 @@ def test_motion_blurred_leds_are_found_at_their_streaks_centres() -> None:
         for name, options in (("streaks", {}), ("no streaks", {"streak_min_plateaus": 10**6})):
             roi = extract_roi(scene.frame, scene.prior, scene.template, image=scene.image, config=RoiConfig(detector_options=options))
             found = np.array([[s.x, s.y] for s in roi.spots])
-            d = np.linalg.norm(scene.leds_px[:, None] - found[None], axis=-1)
-            results[name] = (int((d.min(axis=1) <= 0.35 * spacing).sum()), len(found))
-        assert results["streaks"] == (19, 19), (length, angle, spacing, results)
+            d = np.linalg.norm(scene.leds_px[:, None] - found[None], axis=-1).min(axis=1)
+            results[name] = (int((d <= 0.35 * spacing).sum()), len(found), float(np.median(d)))
+        assert results["streaks"][:2] == (19, 19), (length, angle, spacing, results)
         if length > spacing:
-            assert results["no streaks"][0] < 19  # without the streak, merged and long streaks split in two
+            # without the streak, long streaks split in two and merged ones are cut at the wrong places
+            assert results["streaks"][2] < 0.5 * results["no streaks"][2], results
 
 
 def _cut_scene(offset_x: float, **options):

@@ -83,9 +83,9 @@ class Spot:
     score: float
     saturated: int = 0
     """Pixels at 255 in the brightest channel."""
-    split: bool = False
-    """Grown from one of the seeds a motion-blurred row of merged LED streaks was cut into by the spacing
-    (its position along the row is only as good as the row's clipped ends)."""
+    row_axis: tuple[float, float] | None = None
+    """Where it grew from one of the seeds a clipped row of merged LEDs (or LED streaks) was cut into by the
+    spacing, the row's unit axis: its position along the row is only as good as the row's clipped ends."""
 
 
 class SpotDetector(Protocol):
@@ -342,12 +342,12 @@ class ClassicalConfig:
     """... at a median distance of at most this many spacings from its fitted position."""
     recover_rel_peak: float = 0.35
     """A fitted LED without a spot gets one where the contrast near it reaches this fraction of the found LEDs' median."""
-    split_along_weight: float = 0.0
-    """Under motion blur, a spot cut from a row of merged streaks does not count along the streak in the
-    template fit (across it, fully): a row's clipped extent depends on how bright its end LEDs are, which
-    shifts and stretches its seeds along the streak; such spots are then placed at their fitted LEDs ..."""
-    split_along_distance: float = 0.5
-    """... and their distance to a fitted LED counts along the streak by this factor."""
+    row_along_weight: float = 0.2
+    """A spot cut from a clipped row of merged LEDs (or, under motion blur, of merged streaks) weighs this much
+    along its row in the template fit (across it, fully): a row's clipped extent depends on how bright its end
+    LEDs are, which shifts and stretches its seeds along it; such spots are then placed at their fitted LEDs ..."""
+    row_along_distance: float = 0.5
+    """... and their distance to a fitted LED counts along the row by this factor."""
 
 
 @dataclass
@@ -362,41 +362,36 @@ class _Peaks:
     value: np.ndarray
     threshold: float
     spacing: float
-    split: np.ndarray
-    """Per seed: cut from a motion-blurred row of merged streaks (``Spot.split``)."""
-    streak_axis: np.ndarray | None
-    """Unit vector along the motion streak, where one was measured."""
+    row_axis: np.ndarray
+    """(N, 2) per seed: the unit axis of the clipped row it was cut from, zero for none (``Spot.row_axis``)."""
 
 
 @dataclass(frozen=True)
-class _StreakRows:
-    """Spots cut from rows of merged motion streaks (``split``, per spot) are uncertain along the streak
-    (``axis``): the template fit weighs them there by ``along_weight`` and their distances to fitted LEDs count
-    there by ``along_distance``."""
+class _Rows:
+    """Spots cut from clipped rows of merged LEDs are uncertain along their row (``axis``, per spot; zero for a
+    spot of its own): the template fit weighs them there by ``along_weight`` and their distances to fitted
+    LEDs count there by ``along_distance``."""
 
     axis: np.ndarray
-    split: np.ndarray
     along_weight: float
     along_distance: float
 
     def distances(self, fitted: np.ndarray, xy: np.ndarray) -> np.ndarray:
-        """(len(fitted), len(xy)) distances, the split spots' component along the streak scaled down."""
+        """(len(fitted), len(xy)) distances, the row spots' component along their row scaled down."""
         dx = fitted[:, 0, None] - xy[:, 0]
         dy = fitted[:, 1, None] - xy[:, 1]
-        along = dx * self.axis[0] + dy * self.axis[1]
-        shrink = np.where(self.split, 1.0 - self.along_distance**2, 0.0)
-        return np.sqrt(np.maximum(dx * dx + dy * dy - shrink * along * along, 0.0))
+        along = dx * self.axis[:, 0] + dy * self.axis[:, 1]
+        return np.sqrt(np.maximum(dx * dx + dy * dy - (1.0 - self.along_distance**2) * along * along, 0.0))
 
     def fit(self, src: np.ndarray, dst: np.ndarray, points: np.ndarray, spots: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Least-squares turn, scale and shift src -> dst (the pairs' spots ``spots``), a split spot's residual
-        weighed along the streak by ``along_weight``. Returns the linear part and ``points`` mapped. Four
-        parameters, not the affine six: spots whose errors are alike along one direction would become shear,
-        and the single streaks often lie on one arm, across the streak."""
-        u = self.axis
-        weight = np.where(self.split[spots], self.along_weight, 1.0)
-        # per pair the weight matrix I - (1 - w) u u^T, and the Jacobian of (a x - b y + tx, b x + a y + ty)
-        project = np.eye(2) - (1.0 - weight)[:, None, None] * np.outer(u, u)
-        jacobian = np.zeros((len(src), 2, 4))
+        """Least-squares turn, scale and shift src -> dst (the pairs' spots ``spots``), a row spot's residual
+        weighed along its row by ``along_weight``. Returns the linear part and ``points`` mapped. Four
+        parameters, not the affine six: a row's seeds are off alike along it, which an affine fit turns
+        into stretch and shear."""
+        u = self.axis[spots]
+        # per pair the weight matrix I - (1 - w) u u^T (the identity for a spot of its own, u = 0)
+        project = np.eye(2) - (1.0 - self.along_weight) * u[:, :, None] * u[:, None, :]
+        jacobian = np.zeros((len(src), 2, 4))  # of (a x - b y + tx, b x + a y + ty)
         jacobian[:, 0, 0], jacobian[:, 0, 1], jacobian[:, 0, 2] = src[:, 0], -src[:, 1], 1.0
         jacobian[:, 1, 0], jacobian[:, 1, 1], jacobian[:, 1, 3] = src[:, 1], src[:, 0], 1.0
         weighted = np.einsum("nki,nkl->nil", jacobian, project)
@@ -622,11 +617,11 @@ class ClassicalSpotDetector:
             seed_xy = seed_xy[smooth[ix[:, 1], ix[:, 0]] >= threshold]
         max_extent = cfg.max_spot_spacings * spacing + 4
         plateau_level = min(float(cfg.saturation), cfg.plateau_fraction * float(value.max()))
-        seed_xy, from_plateau, split, streak_axis = self._plateau_seeds(value, contrast, seed_xy, spacing, max_extent, plateau_level, threshold)
+        seed_xy, from_plateau, row_axis = self._plateau_seeds(value, contrast, seed_xy, spacing, max_extent, plateau_level, threshold)
         chroma_xy = self._chroma_seeds(chroma, smooth, seed_xy, spacing, sigma, nb, threshold)
         seed_xy = np.vstack([seed_xy, chroma_xy])
         from_plateau = np.concatenate([from_plateau, np.ones(len(chroma_xy), bool)])
-        split = np.concatenate([split, np.zeros(len(chroma_xy), bool)])
+        row_axis = np.vstack([row_axis, np.zeros((len(chroma_xy), 2))])
         seed_ix = np.rint(seed_xy).astype(int).reshape(-1, 2)
         strength = smooth[seed_ix[:, 1], seed_ix[:, 0]]
         keep = (from_plateau | self._is_blob(smooth, seed_ix)) & (strength >= threshold)
@@ -636,7 +631,7 @@ class ClassicalSpotDetector:
             ranked = np.sort(strength[keep])[::-1]
             ref = float(ranked[min(len(ranked), scale.expected_spots or 19) - 1])
             keep &= strength >= cfg.rel_peak * ref
-        return _Peaks(seed_xy, strength, keep, smooth, contrast, value, threshold, spacing, split, streak_axis)
+        return _Peaks(seed_xy, strength, keep, smooth, contrast, value, threshold, spacing, row_axis)
 
     def _detect_window(
         self, crop_bgr: np.ndarray, scale: SpotScale, need: int = 0, edges: tuple[bool, bool, bool, bool] = (False,) * 4
@@ -729,23 +724,24 @@ class ClassicalSpotDetector:
             # wider at half maximum than an LED image: a body light or a glare patch
             led = np.flatnonzero(core_width <= max_extent)
             columns = (
-                cx[led], cy[led], starts[led], ends[led], vmax[led], vsum[led], xmin[led], ymin[led], xmax[led], ymax[led], nsat[led], peaks.split[seeds[led]]
+                cx[led], cy[led], starts[led], ends[led], vmax[led], vsum[led], xmin[led], ymin[led], xmax[led], ymax[led], nsat[led], peaks.row_axis[seeds[led]]
             )
             scores = (seed_peak[seeds[led]] / threshold).tolist()
-            for (x, y, start, end, peak, total_value, x0, y0, x1, y1, n_saturated, split), score in zip(
+            for (x, y, start, end, peak, total_value, x0, y0, x1, y1, n_saturated, (ux, uy)), score in zip(
                 zip(*(c.tolist() for c in columns), strict=True), scores, strict=True
             ):
                 n = end - start
                 spots.append(
                     Spot(
                         x=x, y=y, area=n, peak=float(peak), mean=float(total_value) / n, bbox=(x0, y0, x1 + 1, y1 + 1),
-                        pixels=pixels[start:end], score=score, saturated=n_saturated, split=split,
+                        pixels=pixels[start:end], score=score, saturated=n_saturated,
+                        row_axis=(ux, uy) if ux or uy else None,
                     )
                 )
         spots = suppress_doubles(spots, cfg.min_separation_spacings * spacing)
         if scale.array_radius_px:
             spots = gate_to_array(spots, cfg.gate_slack * scale.array_radius_px + 2 * spacing)
-            fit = self._fit_to_template(spots, scale, spacing, edges, (w, h), peaks.streak_axis)
+            fit = self._fit_to_template(spots, scale, spacing, edges, (w, h))
             if fit is None:
                 return self._trim_to_array(spots, scale), 0, scale.expected_spots or 0
             fitted, paired, inside = fit
@@ -788,12 +784,12 @@ class ClassicalSpotDetector:
             centre = xy[members].mean(axis=0)
         return centre
 
-    def _streak_rows(self, spots: list[Spot], axis: np.ndarray | None) -> _StreakRows | None:
-        """The spots cut from rows of merged motion streaks, None where there are none."""
-        split = np.array([s.split for s in spots], bool)
-        if axis is None or not split.any():
+    def _rows(self, spots: list[Spot]) -> _Rows | None:
+        """The spots cut from clipped rows of merged LEDs, None where there are none."""
+        if all(s.row_axis is None for s in spots):
             return None
-        return _StreakRows(axis, split, self.config.split_along_weight, self.config.split_along_distance)
+        axis = np.array([s.row_axis or (0.0, 0.0) for s in spots], float)
+        return _Rows(axis, self.config.row_along_weight, self.config.row_along_distance)
 
     def _fit_to_template(
         self,
@@ -802,7 +798,6 @@ class ClassicalSpotDetector:
         spacing: float,
         edges: tuple[bool, bool, bool, bool] = (False,) * 4,
         size: tuple[int, int] = (0, 0),
-        streak_axis: np.ndarray | None = None,
     ) -> tuple[np.ndarray, int, int] | None:
         """The template's LED positions fitted to the spots, how many have a spot and how many lie inside the
         image, or None when the fit is not to be trusted.
@@ -814,8 +809,7 @@ class ClassicalSpotDetector:
         LEDs have a spot and those sit close to the fit: only then may spots off every LED go and missing
         LEDs be searched for. Where the window's sides in ``edges`` are the image's edge (``size``: the
         window's width and height), the fractions are of the fitted LEDs inside the image: an array cut by
-        the edge shows only those. ``streak_axis``: the motion streak's direction, where one was measured
-        (``_StreakRows``).
+        the edge shows only those. Spots cut from clipped rows count only across their row (``_Rows``).
         """
         cfg = self.config
         cut = any(edges)
@@ -827,7 +821,7 @@ class ClassicalSpotDetector:
         if centre is None:
             return None
         tolerance = cfg.fit_match_spacings * spacing
-        rows = self._streak_rows(spots, streak_axis)
+        rows = self._rows(spots)
 
         def visible(fitted: np.ndarray) -> int:
             if not cut:
@@ -905,7 +899,7 @@ class ClassicalSpotDetector:
         fitted: np.ndarray,
         tolerance: float,
         need: Callable[[np.ndarray], float],
-        rows: _StreakRows | None = None,
+        rows: _Rows | None = None,
     ) -> tuple[np.ndarray, np.ndarray, int] | None:
         """Affine least-squares refinement on mutually nearest LED-spot pairs, three rounds: the linear part,
         the fitted LEDs and the number of pairs, or None when fewer than ``need(fitted LEDs)`` pair up.
@@ -938,7 +932,7 @@ class ClassicalSpotDetector:
         cfg = self.config
         tolerance = cfg.fit_match_spacings * spacing
         xy = np.array([[s.x, s.y] for s in spots])
-        rows = self._streak_rows(spots, peaks.streak_axis)
+        rows = self._rows(spots)
         d = _distances(fitted, xy) if rows is None else rows.distances(fitted, xy)
         kept = [s for s, k in zip(spots, d.min(axis=0) <= tolerance, strict=True) if k]
         found = d.min(axis=1) <= tolerance
@@ -963,15 +957,15 @@ class ClassicalSpotDetector:
                 if split.any():
                     own_pixels = pixels[mine & np.repeat(split, sizes)]
                     self._keep_own_pixels([kept[k] for k in overlap[split].tolist()], own_pixels, (sizes - foreign)[split], contrast)
-        if any(sp.split for sp in kept):
+        if any(sp.row_axis is not None for sp in kept):
             # under motion blur, a spot cut from a row of merged streaks goes where the fit (weighed to the spots
             # of single streaks) puts its LED: the row's clipped ends shift and stretch all its seeds alike; one
             # whose LED already has another spot goes
             nearest = _distances(np.array([[sp.x, sp.y] for sp in kept]), fitted).argmin(axis=1).tolist()
-            claimed = {j for sp, j in zip(kept, nearest, strict=True) if not sp.split}
+            claimed = {j for sp, j in zip(kept, nearest, strict=True) if sp.row_axis is None}
             moved = []
             for sp, j in zip(kept, nearest, strict=True):
-                if sp.split:
+                if sp.row_axis is not None:
                     if j in claimed:
                         continue
                     claimed.add(j)
@@ -1079,15 +1073,14 @@ class ClassicalSpotDetector:
 
     def _plateau_seeds(
         self, value: np.ndarray, contrast: np.ndarray, seed_xy: np.ndarray, spacing: float, max_extent: float, level: float, threshold: float
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Seeds of clipped (or nearly clipped) plateaus, which have no single maximum.
 
         A plateau as narrow as an LED image and no longer than an arm is a row of merged LEDs (long
         range): one seed per spacing along its axis. A plateau wider than an LED (a body light, a glare
         patch) or longer than an arm (a bright edge) gets none, and the maxima inside it are dropped.
         Only pixels standing above their background count: clipped ground is no plateau.
-        Returns (seeds, from_plateau flags, split flags: cut from a row of merged streaks under motion blur, the
-        motion streak's unit axis or None).
+        Returns (seeds, from_plateau flags, per seed the unit axis of the row it was cut from or zero).
         """
         sat = cv2.compare(value, level, cv2.CMP_GE) & cv2.compare(contrast, threshold, cv2.CMP_GE)
         labels, area, mx, my, width, length, angle = _shapes(sat)
@@ -1123,15 +1116,13 @@ class ClassicalSpotDetector:
         added = np.column_stack([mx[c] + np.cos(angle[c]) * pos, my[c] + np.sin(angle[c]) * pos])
         seeds = np.vstack([seed_xy[keep], added.reshape(-1, 2)])
         flags = np.concatenate([np.zeros(int(keep.sum()), bool), np.ones(len(added), bool)])
-        split = np.zeros(len(seeds), bool)
-        axis = None
-        if streak is not None:
-            split[int(keep.sum()):] = (count_c > 1)[comp]
-            axis = np.array([math.cos(streak[1]), math.sin(streak[1])])
+        row_axis = np.zeros((len(seeds), 2))
+        cut = (count_c > 1)[comp]
+        row_axis[int(keep.sum()):][cut] = np.column_stack([np.cos(angle[c]), np.sin(angle[c])])[cut]
         h, w = value.shape
         seeds[:, 0] = np.clip(seeds[:, 0], 0, w - 1)
         seeds[:, 1] = np.clip(seeds[:, 1], 0, h - 1)
-        return seeds, flags, split, axis
+        return seeds, flags, row_axis
 
     def _streak(self, elongation: np.ndarray, angle: np.ndarray, candidate: np.ndarray, spacing: float) -> tuple[float, float] | None:
         """The motion streak every LED shares (elongation in pixels, axis angle), measured from the LED-wide
