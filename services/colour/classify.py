@@ -52,8 +52,12 @@ class ClassifyConfig:
     a white LED carries much light in all three channels."""
     white_radius: float = 0.45
     """A cluster centre nearer the hue plane's centre than this (in units of colour_radius) is white."""
-    white_shift: float = 0.09
-    """Largest chromaticity offset of a white LED from grey (white-balance drift) used to find the white point."""
+    white_shift: float = 0.05
+    """Largest chromaticity offset of a white LED from grey (white-balance drift) used to find the white point. A
+    camera's white balance scales each channel by a few per cent, which moves a white LED's rim chromaticity by 0.015
+    (median) to 0.05 (99 %, tuning flights); a far green LED washed out by its clipped core and its neighbours' glow
+    lies 0.02-0.12 from grey (median 0.06). With a wider search (0.09) such greens joined the white point, dragging
+    it towards green and themselves into white (tuning flights: 301 -> 262 of 17,487 symbols wrong at 0.05)."""
     merge_distance: float = 0.35
     """K-Means centres closer than this in the hue plane are one colour."""
     min_spread: float = 0.25
