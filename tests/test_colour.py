@@ -281,3 +281,21 @@ def test_a_green_in_the_white_cluster_whose_own_hue_is_green_reads_green():
     assert not labels.hue_agrees[green] and labels.confidence[green] < 0.3
     by_cluster = classify_colours(feats, ClassifyConfig(green_from_hue=False))
     assert by_cluster.symbols[green] == 0
+
+
+def test_washed_out_greens_outnumbering_the_whites_do_not_become_the_white_point():
+    """Six far greens whose rims lie 0.08 from the white LEDs' chromaticity (white balance moves a white by 0.05 at
+    most): searched for within 0.09 of grey they would be the frame's white point, and read white."""
+    symbols = np.random.default_rng(5).integers(0, 4, 19)
+    symbols[:4] = [0, 1, 2, 3]
+    symbols[4:12] = 2
+    symbols[14:17] = 1
+    feats = _frame(symbols, seed=5)
+    whites = np.flatnonzero(symbols == 0)
+    for cols in (CHROMA, SPOT_CHROMA):
+        white = feats[whites][:, cols].mean(axis=0)
+        for i in range(4, 10):
+            towards = feats[i, cols] - white
+            feats[i, cols] = white + 0.08 * towards / np.linalg.norm(towards)
+    assert classify_colours(feats).symbols.tolist() == symbols.tolist()
+    assert (classify_colours(feats, ClassifyConfig(white_shift=0.09)).symbols[4:10] == 0).all()

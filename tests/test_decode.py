@@ -279,3 +279,26 @@ def test_a_spot_pulled_by_a_light_beside_it_is_read_around_its_projection():
     k = indices.index(13)
     assert around[k, CHROMA][1] > plain[k, CHROMA][1] + 0.05
     assert classify_colours(around).symbols[k] == 2
+
+
+def test_failed_check_is_repaired_where_a_misreading_most_probably_happened():
+    from services.colour.decode import _repair_likeliest
+    from services.colour.reliability import SymbolErrorModel
+
+    model = SymbolErrorModel()
+    # check digit 0, data sum 2: the check fails by 2; LED 3 read white would have to be green, LED 9 read red blue
+    symbols = [0] + [0] * 18
+    symbols[9] = 1
+    symbols[12] = 1  # data sum 2
+    confidence = [1.0] * 19
+    errors = {i: 1e-4 for i in range(19)}
+    errors[3] = 0.05  # a wrong white was green 70 % of the time on the tuning flights
+    errors[9] = 0.06  # a wrong red was blue 24 % of the time: less sure, yet the less likely explanation
+    failures: list[str] = []
+    repaired = _repair_likeliest(list(symbols), confidence, errors, model, failures)
+    assert repaired[3] == "2" and repaired[9] == "1", failures
+    assert sum(map(int, repaired[1:])) % 4 == int(repaired[0])
+    # a much surer white gives way to the red
+    errors[3], errors[9] = 0.01, 0.06
+    repaired = _repair_likeliest(list(symbols), confidence, errors, model, [])
+    assert repaired[9] == "3" and repaired[3] == "0"
