@@ -12,6 +12,7 @@ from services.colour.reliability import (
     SymbolErrorModel,
     arm_tips,
     code_error,
+    light_groups,
     lights_seen,
     symbol_error_rates,
 )
@@ -19,9 +20,10 @@ from services.colour.reliability import (
 MODEL = SymbolErrorModel()
 
 
-def _brute_force(symbols: list[int], errors: dict[int, float]) -> float:
-    """P(wrong | the true code passes the check), by enumerating every true code (check digit first)."""
-    confusion = np.asarray(MODEL.confusion)
+def _brute_force(symbols: list[int], errors: dict[int, float], pair: tuple[int, int] | None = None) -> float:
+    """P(wrong | the true code passes the check), by enumerating every true code (check digit first). The two LEDs of
+    ``pair`` (both read white) err jointly: given the more doubtful one wrong, the other is wrong with ``shared_light``."""
+    confusion, shared = np.asarray(MODEL.confusion), MODEL.shared_light
     leds = sorted(errors)
     right = passing = 0.0
     for truth in itertools.product(range(4), repeat=len(leds)):
@@ -30,8 +32,16 @@ def _brute_force(symbols: list[int], errors: dict[int, float]) -> float:
             continue
         p = 1.0
         for led in leds:
-            read, e = symbols[led], errors[led]
-            p *= 1 - e if code[led] == read else e * confusion[read, code[led]]
+            if pair is None or led not in pair:
+                read, e = symbols[led], errors[led]
+                p *= 1 - e if code[led] == read else e * confusion[read, code[led]]
+        if pair is not None:
+            first, other = sorted(pair, key=lambda led: -errors[led])
+            first_wrong, other_wrong = code[first] != 0, code[other] != 0
+            other_rate = shared + (1 - shared) * errors[other] if first_wrong else errors[other]
+            p *= (errors[first] * confusion[0, code[first]] if first_wrong else 1 - errors[first]) * (
+                other_rate * confusion[0, code[other]] if other_wrong else 1 - other_rate
+            )
         passing += p
         right += p if all(code[k] == symbols[k] for k in leds) else 0.0
     return 1 - right / passing
@@ -56,6 +66,27 @@ def test_one_doubtful_symbol_is_vouched_for_by_the_check_but_two_that_cancel_are
     reds = [1] * 19
     reds[0] = sum(reds[1:]) % 4
     assert code_error(reds, {**sure, 4: 0.3, 11: 0.3}) < two
+
+
+def test_white_tips_beside_one_light_err_jointly():
+    assert light_groups(load_template("lmuav-x4-19").xy_units()) == [(4, 5), (13, 14)]
+    rng = np.random.default_rng(5)
+    for _ in range(10):
+        data = rng.integers(0, 4, 5).tolist()
+        data[2] = data[3] = 0
+        symbols = [sum(data) % 4, *data]
+        errors = {i: float(e) for i, e in enumerate(rng.uniform(0.001, 0.4, 6))}
+        joint = code_error(symbols, errors, groups=[(3, 4)])
+        assert joint == pytest.approx(_brute_force(symbols, errors, (3, 4)), rel=1e-9, abs=1e-12)
+    # fresh flight 2039 frame 1: two greens beside the rear-left light read white, one doubtful; passes alone, not jointly
+    symbols = [0] * 19
+    errors = {**{i: 0.0003 for i in range(19)}, 13: 0.0138, 14: 0.2087}
+    alone = code_error(symbols, errors)
+    jointly = code_error(symbols, errors, groups=[(13, 14)])
+    assert alone < 0.02 < jointly
+    # no joint error unless every LED of the group reads white
+    symbols[13] = 2
+    assert code_error(symbols, errors, groups=[(13, 14)]) == pytest.approx(code_error(symbols, errors))
 
 
 def test_a_filled_code_is_right_only_if_every_symbol_read_is():

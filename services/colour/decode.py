@@ -53,6 +53,7 @@ from services.colour.reliability import (
     SymbolErrorModel,
     arm_tips,
     code_error,
+    light_groups,
     lights_seen,
     symbol_error_rates,
 )
@@ -589,7 +590,8 @@ def _decode_into(
         )
     if result.check_ok is not False:
         errors = _symbol_errors(matches, template, reading, config.error_model)
-        result.code_error = round(code_error(symbols, errors, filled=fill, model=config.error_model), 6)
+        groups = light_groups(template.xy_units(), config.error_model)
+        result.code_error = round(code_error(symbols, errors, filled=fill, model=config.error_model, groups=groups), 6)
         streak = _light_streak_of(matches, n)
         limit = config.max_code_error if streak <= config.max_light_streak else config.max_code_error_streaked
         if result.code_error > limit:

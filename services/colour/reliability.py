@@ -13,6 +13,13 @@ digit passed*: the true code always satisfies the mod-4 check, so a wrong readin
 digit shifts cancel mod 4 (two greens read white: -2 - 2). A dynamic programme over the check sum weighs every such
 combination, each error going to the colour it came from on the tuning flights (``confusion``). A decode whose
 hidden digit was filled from the check digit has no check left: it is right only if every symbol read is.
+
+Errors that share a cause are not independent: the arm-tip LEDs of one arm sit beside the same navigation light, and
+a light bright enough to bury one green LED into white often buries its neighbour too: G->W twice shifts the check
+sum by 4 and passes (fresh flight 2039 frame 1: LEDs 13 and 14, code_error 0.013 as independent errors, accepted and
+wrong). ``code_error`` therefore reads a group of same-arm tips that all read white (``light_groups``) jointly: the most
+doubtful one is wrong with its own rate, and given that each other one is wrong too with ``shared_light`` (else its
+own rate), which keeps the first's rate and raises the others' only when the first is in doubt.
 """
 
 from __future__ import annotations
@@ -57,6 +64,13 @@ class SymbolErrorModel:
         (0.40, 0.17, 0.43, 0.0),
     )
     """Row: colour read; column: the true colour when the reading is wrong (tuning flights, 293 wrong symbols)."""
+    shared_light: float = 0.2
+    """P(another white-read tip of the same arm is wrong | the most doubtful one is). The tuning flights (44 frames with
+    LEDs 13 and 14 both read white, 2 both wrong, both at rates near 0.5) barely tell it: the likelihood is flat from 0 to
+    0.3 (maximum 0.075 on one half, 0 on the other, 0.5 is 1.2 log-units down), so the value is the upper end that costs
+    next to nothing there (accepted 647 -> 645 of 923 frames, cross-validated, wrong 1 -> 1)."""
+    same_arm_cosine: float = 0.999
+    """Arm tips whose directions from the array's centre agree this closely lie on one arm, beside one light."""
 
 
 def symbol_error_rates(
@@ -92,6 +106,24 @@ def arm_tips(xy_units: np.ndarray, model: SymbolErrorModel = SymbolErrorModel())
     return radius >= model.arm_tip_radius * radius.max()
 
 
+def light_groups(xy_units: np.ndarray, model: SymbolErrorModel = SymbolErrorModel()) -> list[tuple[int, ...]]:
+    """The arm-tip LEDs of each arm with more than one (default template: (4, 5) and (13, 14)): each group sits beside
+    one of the airframe's navigation lights, which can bury all of them at once."""
+    xy = np.asarray(xy_units, dtype=np.float64)
+    tips = np.flatnonzero(arm_tips(xy, model))
+    unit = xy[tips] / np.linalg.norm(xy[tips], axis=1, keepdims=True)
+    groups: list[tuple[int, ...]] = []
+    placed: set[int] = set()
+    for k, led in enumerate(tips.tolist()):
+        if led in placed:
+            continue
+        arm = tuple(int(tips[j]) for j in np.flatnonzero(unit @ unit[k] >= model.same_arm_cosine))
+        placed.update(arm)
+        if len(arm) > 1:
+            groups.append(arm)
+    return groups
+
+
 def lights_seen(
     spots_xy: np.ndarray,
     spot_of_led: list[int | None],
@@ -124,28 +156,51 @@ def code_error(
     check_index: int = 0,
     filled: bool = False,
     model: SymbolErrorModel = SymbolErrorModel(),
+    groups: list[tuple[int, ...]] | None = None,
 ) -> float:
     """Probability that the code read is wrong, from each read symbol's error rate (``errors``: LED index -> rate).
 
     With ``filled`` False the reading is taken to pass the check (check digit = sum of the data digits mod 4, the
     check digit at ``check_index``): P(wrong) = 1 - P(all right) / P(the true code passes), the latter summed over
-    every combination of errors by their shifts of the check sum. With ``filled`` one LED's digit was derived from the
-    check digit, so any error makes the code wrong."""
+    every combination of errors by their shifts of the check sum. LEDs of one of ``groups`` (``light_groups``) that all
+    read white err jointly (``shared_light``); the others independently. With ``filled`` one LED's digit was derived
+    from the check digit, so any error makes the code wrong."""
     keep = 1.0
     for e in errors.values():
         keep *= 1.0 - e
     if filled:
         return float(1.0 - keep)
-    confusion = np.asarray(model.confusion)
+    joint = [g for g in (groups or []) if all(led in errors and symbols[led] == 0 for led in g)]
+    grouped = {led for g in joint for led in g}
     total = np.zeros(N_COLOURS)  # probability of each check-sum shift (true minus read) over the symbols so far
     total[0] = 1.0
     for led, e in errors.items():
-        read = symbols[led]
-        shift_prob = np.zeros(N_COLOURS)
-        for true in range(N_COLOURS):
-            p = 1.0 - e if true == read else e * confusion[read, true]
-            # the check digit enters the check sum with the opposite sign of the data digits
-            shift = (read - true) % N_COLOURS if led == check_index else (true - read) % N_COLOURS
-            shift_prob[shift] += p
-        total = sum(shift_prob[k] * np.roll(total, k) for k in range(N_COLOURS))
+        if led not in grouped:
+            total = _add_shift(total, _shift_probability(led, symbols[led], e, check_index, model))
+    for group in joint:
+        first, *others = sorted(group, key=lambda led: -errors[led])
+        buried = _shift_probability(first, 0, 1.0, check_index, model)
+        alone = _shift_probability(first, 0, 0.0, check_index, model)
+        for led in others:
+            own = _shift_probability(led, 0, errors[led], check_index, model)
+            buried = _add_shift(buried, model.shared_light * _shift_probability(led, 0, 1.0, check_index, model) + (1.0 - model.shared_light) * own)
+            alone = _add_shift(alone, own)
+        total = _add_shift(total, errors[first] * buried + (1.0 - errors[first]) * alone)
     return float(min(max(1.0 - keep / total[0], 0.0), 1.0)) if total[0] > 0 else 1.0
+
+
+def _shift_probability(led: int, read: int, error: float, check_index: int, model: SymbolErrorModel) -> np.ndarray:
+    """(4,) probability of each check-sum shift (true minus read) that one symbol read ``read`` contributes."""
+    confusion = np.asarray(model.confusion)
+    shift_prob = np.zeros(N_COLOURS)
+    for true in range(N_COLOURS):
+        p = 1.0 - error if true == read else error * confusion[read, true]
+        # the check digit enters the check sum with the opposite sign of the data digits
+        shift = (read - true) % N_COLOURS if led == check_index else (true - read) % N_COLOURS
+        shift_prob[shift] += p
+    return shift_prob
+
+
+def _add_shift(total: np.ndarray, shift_prob: np.ndarray) -> np.ndarray:
+    """The distribution of the sum (mod 4) of two independent check-sum shifts."""
+    return sum(shift_prob[k] * np.roll(total, k) for k in range(N_COLOURS))
