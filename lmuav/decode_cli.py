@@ -74,6 +74,9 @@ def decode_command(
     bus: Annotated[bool, typer.Option("--bus", help="run over the bus through the roi, matcher and colour services (started privately)")] = False,
     connect: Annotated[bool, typer.Option("--connect", help="with --bus: use the services already on the router (lmuav up --role observer)")] = False,
     observer: Annotated[str, typer.Option("--observer", help="observer id on the bus")] = "observer-1",
+    error_model: Annotated[
+        Path | None, typer.Option("--error-model", help="symbol error model JSON (python -m benchmarks fit_symbol_errors)")
+    ] = None,
 ) -> None:
     """Decode every frame: ROI -> LED matching -> colours -> verified position; one results line per frame and target.
 
@@ -87,6 +90,8 @@ def decode_command(
     out = out or dataset / "results.jsonl"
     if connect and not bus:
         raise UserError("--connect goes with --bus")
+    if error_model is not None and bus:
+        raise UserError("--error-model works in-process only: the colour service on the bus uses its built-in model")
     if bus:
         from lmuav.bus_chain import run_over_bus
 
@@ -94,9 +99,12 @@ def decode_command(
         label = "decode (bus)"
     else:
         from lmuav.pipeline import ChainConfig, default_workers, run_chain
+        from services.colour import DecodeConfig
+        from services.colour.reliability import SymbolErrorModel
 
+        decode = DecodeConfig(error_model=SymbolErrorModel.from_json(error_model)) if error_model else DecodeConfig()
         n = workers or default_workers()
-        batches = run_chain(ds, workers=n, config=ChainConfig(observer=observer))
+        batches = run_chain(ds, workers=n, config=ChainConfig(observer=observer, decode=decode))
         label = f"decode ({n} workers)"
     counts = write_results(out, batches, len(ds.frames), label)
     errors = counts.get("error", 0)

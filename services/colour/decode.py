@@ -55,7 +55,7 @@ from services.colour.reliability import (
     code_error,
     light_groups,
     lights_seen,
-    symbol_error_rates,
+    symbol_error_features,
 )
 from services.matcher import homography as hg
 
@@ -501,6 +501,23 @@ class _Reading:
 
 def _symbol_errors(matches: NodeMatches, template: LedTemplate, reading: _Reading, model: SymbolErrorModel) -> dict[int, float]:
     """Each read LED's probability of being wrong (reliability.SymbolErrorModel), by LED index."""
+    rates = model.rates(_symbol_error_inputs(matches, template, reading, model))
+    return dict(zip(reading.indices, rates.tolist(), strict=True))
+
+
+def symbol_error_rows(
+    matches: NodeMatches, template: LedTemplate, config: DecodeConfig = DecodeConfig()
+) -> tuple[list[int], list[int], np.ndarray]:
+    """The LEDs read off one fully matched frame, the symbols read and the error model's inputs of each
+    (``reliability.symbol_error_features``), exactly as ``decode_matches`` computes them: what a refit of the model
+    (``benchmarks/bench_fit_symbol_errors.py``) learns from."""
+    spot_of_led = (list(matches.spot_of_led) + [None] * template.n_leds)[: template.n_leds]
+    reading = _read_symbols(matches, template, spot_of_led, config)
+    features = _symbol_error_inputs(matches, template, reading, config.error_model)
+    return reading.indices, [reading.symbols[i] for i in reading.indices], features
+
+
+def _symbol_error_inputs(matches: NodeMatches, template: LedTemplate, reading: _Reading, model: SymbolErrorModel) -> np.ndarray:
     indices = reading.indices
     nodes = [tuple(matches.nodes_px[i]) for i in indices if i < len(matches.nodes_px) and matches.nodes_px[i] is not None]
     spacing = node_spacing_px(nodes)
@@ -511,7 +528,7 @@ def _symbol_errors(matches: NodeMatches, template: LedTemplate, reading: _Readin
         if np.isfinite(predicted).all():
             spots = np.array([(s.x, s.y) for s in matches.roi.spots], dtype=np.float64)
             beside = lights_seen(spots, list(matches.spot_of_led), predicted, tips, spacing, model)
-    rates = symbol_error_rates(
+    return symbol_error_features(
         np.array([reading.symbols[i] for i in indices]),
         np.array([reading.confidence[i] for i in indices]),
         np.array([reading.hue_agrees[i] for i in indices]),
@@ -520,7 +537,6 @@ def _symbol_errors(matches: NodeMatches, template: LedTemplate, reading: _Readin
         beside,
         model,
     )
-    return dict(zip(indices, rates.tolist(), strict=True))
 
 
 def _read_symbols(matches: NodeMatches, template: LedTemplate, spot_of_led: list[int | None], config: DecodeConfig) -> _Reading:

@@ -24,9 +24,14 @@ own rate), which keeps the first's rate and raises the others' only when the fir
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import json
+import math
+from dataclasses import asdict, dataclass, fields, replace
+from pathlib import Path
 
 import numpy as np
+
+from lmuav.errors import UserError
 
 N_COLOURS = 4
 
@@ -72,6 +77,106 @@ class SymbolErrorModel:
     same_arm_cosine: float = 0.999
     """Arm tips whose directions from the array's centre agree this closely lie on one arm, beside one light."""
 
+    def coefficients(self) -> np.ndarray:
+        """The regression's coefficients in the order of ``FEATURES``."""
+        return np.array([*self.intercept, *self.confidence_slope, self.log_spacing, self.arm_tip, self.arm_tip_log_spacing,
+                         self.hue_agrees, self.weak_others, self.white_tip_beside_light], dtype=np.float64)  # fmt: skip
+
+    def rates(self, features: np.ndarray) -> np.ndarray:
+        """(n,) P(wrong) of each row of ``symbol_error_features``."""
+        return 1.0 / (1.0 + np.exp(-(np.asarray(features, dtype=np.float64) @ self.coefficients())))
+
+    def with_coefficients(self, coef: np.ndarray) -> SymbolErrorModel:
+        """This model with its regression coefficients replaced (``coef`` in the order of ``FEATURES``)."""
+        c = [round(float(v), 4) for v in coef]
+        if len(c) != len(FEATURES):
+            raise ValueError(f"{len(c)} coefficients, the model has {len(FEATURES)}")
+        names = ("log_spacing", "arm_tip", "arm_tip_log_spacing", "hue_agrees", "weak_others", "white_tip_beside_light")
+        return replace(self, intercept=tuple(c[0:4]), confidence_slope=tuple(c[4:8]), **dict(zip(names, c[8:], strict=True)))
+
+    def to_json(self) -> str:
+        """The model as a JSON document (``from_json`` reads it back): every field, tuples as lists."""
+        return json.dumps({"kind": MODEL_KIND, **asdict(self)}, indent=1)
+
+    @classmethod
+    def from_json(cls, path: str | Path) -> SymbolErrorModel:
+        """A model written by ``to_json`` (``benchmarks/bench_fit_symbol_errors.py``); fields it leaves out keep their
+        defaults. Raises ``UserError`` naming the file and the key on anything else."""
+        path = Path(path)
+        try:
+            data = json.loads(path.read_text(encoding="utf-8"))
+        except FileNotFoundError as exc:
+            raise UserError(f"{path}: error model file not found") from exc
+        except (OSError, UnicodeDecodeError) as exc:
+            raise UserError(f"{path}: cannot read the error model: {exc}") from exc
+        except json.JSONDecodeError as exc:
+            raise UserError(f"{path}:{exc.lineno}: error model is not valid JSON: {exc.msg}") from exc
+        if not isinstance(data, dict) or data.get("kind") != MODEL_KIND:
+            raise UserError(f"{path}: not a symbol error model (expected an object with \"kind\": \"{MODEL_KIND}\")")
+        defaults = cls()
+        values: dict[str, object] = {}
+        for name, value in data.items():
+            if name == "kind":
+                continue
+            if name not in {f.name for f in fields(cls)}:
+                raise UserError(f"{path}: error model: unknown key '{name}'")
+            try:
+                values[name] = _like(getattr(defaults, name), value)
+            except (TypeError, ValueError) as exc:
+                raise UserError(f"{path}: error model: key '{name}': {exc}") from exc
+        return cls(**values)  # type: ignore[arg-type]
+
+
+MODEL_KIND = "lmuav-symbol-error-model"
+
+
+def _like(default: object, value: object) -> object:
+    """``value`` (from JSON) in the shape of the field's ``default``: a finite number, or nested tuples of as many."""
+    if isinstance(default, tuple):
+        if not isinstance(value, list) or len(value) != len(default):
+            raise ValueError(f"expected a list of {len(default)}")
+        return tuple(_like(d, v) for d, v in zip(default, value, strict=True))
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        raise ValueError(f"expected a finite number, got {json.dumps(value)}")
+    return float(value)
+
+
+FEATURES = (
+    "intercept.W", "intercept.R", "intercept.G", "intercept.B",
+    "confidence_slope.W", "confidence_slope.R", "confidence_slope.G", "confidence_slope.B",
+    "log_spacing", "arm_tip", "arm_tip_log_spacing", "hue_agrees", "weak_others", "white_tip_beside_light",
+)  # fmt: skip
+"""Columns of ``symbol_error_features``, named by the ``SymbolErrorModel`` field (and colour) each coefficient sits in."""
+
+
+def symbol_error_features(
+    symbols: np.ndarray,
+    confidence: np.ndarray,
+    hue_agrees: np.ndarray,
+    arm_tip: np.ndarray,
+    spacing_px: float,
+    lights_beside_tips: bool = False,
+    model: SymbolErrorModel = SymbolErrorModel(),
+) -> np.ndarray:
+    """(n, len(FEATURES)) the regression's inputs of each read symbol (all arrays (n,), over the LEDs read): the error
+    model's logit is these rows times ``model.coefficients()``; ``benchmarks/bench_fit_symbol_errors.py`` fits them."""
+    symbols = np.asarray(symbols, dtype=int)
+    one_hot = np.eye(N_COLOURS)[symbols]
+    conf = np.clip(np.asarray(confidence, dtype=np.float64), *model.confidence_range)
+    tip = np.asarray(arm_tip, dtype=np.float64)
+    weak = np.asarray(confidence) < model.weak_confidence
+    log_sp = np.full(len(symbols), np.log(max(spacing_px, 1.0)))
+    return np.column_stack([
+        one_hot,
+        one_hot * -np.log1p(-conf)[:, None],
+        log_sp,
+        tip,
+        tip * log_sp,
+        np.asarray(hue_agrees, dtype=np.float64),
+        weak.sum() - weak,
+        float(lights_beside_tips) * tip * (symbols == 0),
+    ]).reshape(len(symbols), len(FEATURES))  # fmt: skip
+
 
 def symbol_error_rates(
     symbols: np.ndarray,
@@ -83,21 +188,7 @@ def symbol_error_rates(
     model: SymbolErrorModel = SymbolErrorModel(),
 ) -> np.ndarray:
     """(n,) probability that each read symbol is wrong (all arrays (n,), over the LEDs read)."""
-    symbols = np.asarray(symbols, dtype=int)
-    conf = np.clip(np.asarray(confidence, dtype=np.float64), *model.confidence_range)
-    tip = np.asarray(arm_tip, dtype=np.float64)
-    weak = np.asarray(confidence) < model.weak_confidence
-    log_sp = np.log(max(spacing_px, 1.0))
-    z = (
-        np.asarray(model.intercept)[symbols]
-        + np.asarray(model.confidence_slope)[symbols] * -np.log1p(-conf)
-        + model.log_spacing * log_sp
-        + tip * (model.arm_tip + model.arm_tip_log_spacing * log_sp)
-        + model.hue_agrees * np.asarray(hue_agrees, dtype=np.float64)
-        + model.weak_others * (weak.sum() - weak)
-        + model.white_tip_beside_light * float(lights_beside_tips) * tip * (symbols == 0)
-    )
-    return 1.0 / (1.0 + np.exp(-z))
+    return model.rates(symbol_error_features(symbols, confidence, hue_agrees, arm_tip, spacing_px, lights_beside_tips, model))
 
 
 def arm_tips(xy_units: np.ndarray, model: SymbolErrorModel = SymbolErrorModel()) -> np.ndarray:
