@@ -83,7 +83,10 @@ def decode_command(
     Exit status 1 when any frame errored (its line says why), 2 on bad input.
     """
     from lmuav.datasets import FlightDataset
+    from services.colour import DecodeConfig
+    from services.colour.reliability import SymbolErrorModel
 
+    decode = DecodeConfig(error_model=SymbolErrorModel.from_json(error_model)) if error_model else DecodeConfig()
     ds = FlightDataset.load(dataset, with_truth=False)
     if not ds.frames:
         raise UserError(f"{dataset / 'frames.jsonl'}: no frames to decode")
@@ -99,10 +102,7 @@ def decode_command(
         label = "decode (bus)"
     else:
         from lmuav.pipeline import ChainConfig, default_workers, run_chain
-        from services.colour import DecodeConfig
-        from services.colour.reliability import SymbolErrorModel
 
-        decode = DecodeConfig(error_model=SymbolErrorModel.from_json(error_model)) if error_model else DecodeConfig()
         n = workers or default_workers()
         batches = run_chain(ds, workers=n, config=ChainConfig(observer=observer, decode=decode))
         label = f"decode ({n} workers)"
