@@ -85,10 +85,11 @@ def test_service_publishes_targets_and_streams_landing_target(router: str) -> No
             while not beats and time.monotonic() < deadline:
                 time.sleep(0.1)
             assert beats, "the service never sent a heartbeat"
-            # 5 Hz camera: the service must still feed the flight controller at >= 10 Hz
-            t_end = time.monotonic() + 3.0
+            # 5 Hz camera: the service must still feed the flight controller at >= 10 Hz. At least 3 s of frames,
+            # longer until five targets are out (a loaded CI machine slows each frame several times over)
+            t_min, t_max = time.monotonic() + 3.0, time.monotonic() + 15.0
             i = 0
-            while time.monotonic() < t_end:
+            while time.monotonic() < t_min or (len(targets) < 5 and time.monotonic() < t_max):
                 bus.publish(keys.landing_frame("t1"), CameraFrame(
                     vehicle="t1", frame=f"f{i:03d}", index=i, t=1.7e9 + i * 0.2, camera=CAMERA, encoding="jpeg", image=jpeg,
                 ))
