@@ -24,14 +24,6 @@ from pathlib import Path
 import cv2
 import numpy as np
 from rich.console import Console
-from rich.progress import (
-    BarColumn,
-    MofNCompleteColumn,
-    Progress,
-    TextColumn,
-    TimeElapsedColumn,
-    TimeRemainingColumn,
-)
 from rich.table import Table
 from sklearn.linear_model import LogisticRegression
 from threadpoolctl import threadpool_limits
@@ -39,6 +31,7 @@ from threadpoolctl import threadpool_limits
 from lmuav.datasets import FlightDataset
 from lmuav.errors import UserError
 from lmuav.pipeline import Chain, camera_frame
+from lmuav.sim.common import progress_bar
 from services.colour import decode_matches
 from services.colour.decode import node_spacing_px, symbol_error_rows
 from services.colour.reliability import FEATURES, N_COLOURS, SymbolErrorModel
@@ -205,20 +198,18 @@ def collect_rows(flights: list[Path], workers: int, max_frames: int | None, matc
         items += [(k, int(i)) for i in picked]
     roots = [str(f) for f in flights]
     parts: list[SymbolRows] = []
-    columns = (TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), TimeRemainingColumn())
-    with Progress(*columns, console=console) as progress:
-        task = progress.add_task(f"decoding {len(flights)} flight(s), {workers} worker(s)", total=len(items))
+    with progress_bar(f"decoding {len(flights)} flight(s), {workers} worker(s)", len(items)) as advance:
         if workers <= 1:
             _init_worker(roots, match_tolerance)
             for part in map(_work, items):
                 parts.append(part)
-                progress.advance(task)
+                advance()
         else:
             ctx = mp.get_context("forkserver" if os.name == "posix" else "spawn")
             with ctx.Pool(workers, initializer=_init_worker, initargs=(roots, match_tolerance)) as pool:
                 for part in pool.imap(_work, items, chunksize=2):
                     parts.append(part)
-                    progress.advance(task)
+                    advance()
     return SymbolRows.concat(parts)
 
 
