@@ -14,10 +14,15 @@ from services.colour.reliability import (
     code_error,
     light_groups,
     lights_seen,
-    symbol_error_rates,
+    symbol_error_features,
 )
 
 MODEL = SymbolErrorModel()
+
+
+def symbol_error_rates(*inputs: object) -> np.ndarray:
+    """(n,) P(wrong) of each read symbol, as the decoder computes it: the model over its feature rows."""
+    return MODEL.rates(symbol_error_features(*inputs, model=MODEL))
 
 
 def _brute_force(symbols: list[int], errors: dict[int, float], pair: tuple[int, int] | None = None) -> float:

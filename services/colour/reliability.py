@@ -178,19 +178,6 @@ def symbol_error_features(
     ]).reshape(len(symbols), len(FEATURES))  # fmt: skip
 
 
-def symbol_error_rates(
-    symbols: np.ndarray,
-    confidence: np.ndarray,
-    hue_agrees: np.ndarray,
-    arm_tip: np.ndarray,
-    spacing_px: float,
-    lights_beside_tips: bool = False,
-    model: SymbolErrorModel = SymbolErrorModel(),
-) -> np.ndarray:
-    """(n,) probability that each read symbol is wrong (all arrays (n,), over the LEDs read)."""
-    return model.rates(symbol_error_features(symbols, confidence, hue_agrees, arm_tip, spacing_px, lights_beside_tips, model))
-
-
 def arm_tips(xy_units: np.ndarray, model: SymbolErrorModel = SymbolErrorModel()) -> np.ndarray:
     """(n,) whether each template LED is an arm tip (far from the array's centre)."""
     radius = np.linalg.norm(np.asarray(xy_units, dtype=np.float64), axis=1)
