@@ -12,6 +12,10 @@ each in a fresh store with the dataset's telemetry, scored against truth.jsonl (
 ``--cache DIR`` keeps each flight's DecodeResults in ``DIR/<flight>.jsonl`` and reads them back on the next run,
 so store changes are compared on the very same chain output (and in minutes less). ``--losses`` adds where the
 in-view photos are lost (``photo_loss``: each DecodeResult's nodes and code against truth.jsonl).
+
+``--fit-posterior`` fits the consensus's reading model (``services.gcp_store.posterior``) on the flights' in-view
+photos and prints it, then cross-validates it: the flights split in two (alternately), each half's points voted
+with the model fitted on the other half, "bus" variant.
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ import tempfile
 from collections import Counter
 from pathlib import Path
 
+import pydantic_core
 from rich.console import Console
 from rich.table import Table
 
@@ -31,8 +36,9 @@ from lmuav.pipeline import ChainConfig, run_chain
 from schemas.dataset import FlightTruth
 from schemas.messages import DecodeResult
 from services.gcp_store.evaluate import Evaluation, evaluate
+from services.gcp_store.posterior import DEFAULT_READING_MODEL, ReadingModel, fit_reading_model, photo_kind
 from services.gcp_store.sources import dataset_messages
-from services.gcp_store.store import GcpStore
+from services.gcp_store.store import GcpStore, IngestReport
 
 VARIANTS = ("results.jsonl", "bus, no partial", "bus")
 
@@ -88,15 +94,59 @@ def photo_loss(result: DecodeResult, truth: FlightTruth) -> str:
     return LOSSES[4]
 
 
-def consensus_variants(dataset: FlightDataset, results: list[DecodeResult], tmp: Path) -> dict[str, Evaluation]:
+def consensus_variants(
+    dataset: FlightDataset,
+    results: list[DecodeResult],
+    tmp: Path,
+    variants: tuple[str, ...] = VARIANTS,
+    model: ReadingModel = DEFAULT_READING_MODEL,
+) -> dict[str, Evaluation]:
     """Each variant of the results stored with the dataset's telemetry and scored against its truth."""
     out = {}
-    for n, variant in enumerate(VARIANTS):
-        with GcpStore(tmp / f"{dataset.root.name}-{n}.sqlite", synchronous="NORMAL") as store:
+    for variant in variants:
+        path = tmp / f"{dataset.root.name}-{VARIANTS.index(variant)}.sqlite"
+        path.unlink(missing_ok=True)
+        with GcpStore(path, synchronous="NORMAL", reading_model=model) as store:
             store.ingest(list(dataset_messages(dataset)), f"dataset:{dataset.root}")
             store.ingest([as_variant(r, variant) for r in results], "chain")
             out[variant] = evaluate(store, dataset.truth)
     return out
+
+
+def photo_readings(results: list[DecodeResult], truth: list[FlightTruth]) -> list[tuple[str, str, list | None, str]]:
+    """Each in-view photo's reading as the store keeps it (``GcpStore.observation_row``) with its true code:
+    ``fit_reading_model``'s input."""
+    by_frame = {(r.vehicle, r.frame): r for r in results}
+    rows = []
+    for rec in truth:
+        r = by_frame.get((rec.vehicle, rec.frame))
+        if not rec.in_view or not rec.sequence or r is None:
+            continue
+        row = GcpStore.observation_row(r, 0, "", "fit", IngestReport())
+        if row is not None:
+            confidence = pydantic_core.from_json(row[7]) if row[7] else None
+            rows.append((photo_kind(bool(row[8]), None if row[9] is None else bool(row[9]), row[10] is not None),
+                         row[6], confidence, rec.sequence))
+    return rows
+
+
+def fit_posterior(flights: list[tuple[FlightDataset, list[DecodeResult]]], console: Console) -> None:
+    """The reading model on all flights, then two-fold cross-validated counts of control points."""
+    model = fit_reading_model(row for ds, results in flights for row in photo_readings(results, ds.truth or []))
+    console.print(f"symbol_error={model.symbol_error},\ngarbage={model.garbage}")
+    totals = [0, 0, 0]
+    with tempfile.TemporaryDirectory() as tmp:
+        for fold in (0, 1):
+            train = [f for i, f in enumerate(flights) if i % 2 != fold]
+            fitted = fit_reading_model(row for ds, results in train for row in photo_readings(results, ds.truth or []))
+            for i, (ds, results) in enumerate(flights):
+                if i % 2 == fold:
+                    e = consensus_variants(ds, results, Path(tmp), ("bus",), fitted)["bus"]
+                    for j, k in enumerate((e.confirmed_right, e.confirmed_wrong, e.unconfirmed)):
+                        totals[j] += k
+                    for line in e.wrong:
+                        console.print(f"[red]{ds.root.name} cross-validated: wrong {line}[/]")
+    console.print(f"cross-validated (bus): right / wrong / none = {' / '.join(map(str, totals))}")
 
 
 def chain_results(dataset: FlightDataset, workers: int, cache: Path | None) -> list[DecodeResult]:
@@ -117,8 +167,13 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--cache", type=Path, help="keep the chain's DecodeResults here, one jsonl per flight")
     parser.add_argument("--losses", action="store_true", help="also count where the in-view photos are lost")
+    parser.add_argument("--fit-posterior", action="store_true", help="fit and cross-validate the reading model")
     args = parser.parse_args()
     console = Console()
+    if args.fit_posterior:
+        loaded = [FlightDataset.load(root, with_truth=True) for root in args.datasets]
+        fit_posterior([(ds, chain_results(ds, args.workers, args.cache)) for ds in loaded], console)
+        return
     table = Table(title="control points: consensus right / wrong / none (single photo right / wrong / none)")
     table.add_column("flight")
     table.add_column("partial readings", justify="right")

@@ -245,25 +245,26 @@ def test_vote_outvotes_symbol_errors_and_flags_outliers() -> None:
     assert not vote(photos[:2], ConsensusConfig(min_agree=3)).confirmed
     unverified = [PhotoVote(p.obs_id, p.frame, p.sequence, p.weight, lon=p.lon, lat=p.lat, h=p.h) for p in photos]
     assert vote(unverified, ConsensusConfig(min_agree=3)).reason == (
-        "0 agreeing photo(s) accepted by the decoder, 1 needed (and no telemetry to check the position)"
+        "0 agreeing photo(s) accepted by the decoder, 1 needed (and no telemetry to check the position);"
+        " joint posterior: no decoder-accepted photo and no telemetry to check the position"
     )
     # telemetry places the code, but photo 4's contrary reading leaves too thin a vote to go without the decoder ...
     at = (114.35, 30.52, 72.0)
-    assert "or every symbol at 0.75 of its vote: symbol 3 has 0.67" in (
-        vote(unverified, ConsensusConfig(min_agree=3, revote_without_outliers=False), telemetry=at).reason or ""
-    )
+    once = ConsensusConfig(min_agree=3, revote_without_outliers=False, max_posterior_error=0)  # the rules alone
+    assert "or every symbol at 0.75 of its vote: symbol 3 has 0.67" in (vote(unverified, once, telemetry=at).reason or "")
     # ... unless the vote is taken again without it, where its readings are its own (photo 4 shares photo 3's
     # symbol 3): the agreeing photos carry 3.5 of the 4.5 weight
     far = PhotoVote(4, "f4", "".join(str((int(c) + 2) % 4) for c in seq), 1.0)
     revoted = vote([*unverified[:4], far], ConsensusConfig(min_agree=3), telemetry=at)
     assert revoted.confirmed and "left out of the re-vote" in revoted.outliers[4]
-    assert not vote(unverified, ConsensusConfig(min_agree=3), telemetry=at).confirmed
+    rules = ConsensusConfig(min_agree=3, max_posterior_error=0)  # the joint posterior finds photo 4 garbage
+    assert not vote(unverified, rules, telemetry=at).confirmed
+    assert vote(unverified, ConsensusConfig(min_agree=3), telemetry=at).confirmed
     # two photos that share their readings stay in the vote
-    twice = vote([*unverified[:4], far, dataclasses.replace(far, obs_id=6)], ConsensusConfig(min_agree=3),
-                 telemetry=at)
+    twice = vote([*unverified[:4], far, dataclasses.replace(far, obs_id=6)], rules, telemetry=at)
     assert not twice.confirmed and "re-vote" not in twice.outliers[4] + twice.outliers[6]
     # a lone outlier too heavy to leave out: the agreeing photos carry 3.5 of 5.5
-    heavy = vote([*unverified[:4], dataclasses.replace(far, weight=2.0)], ConsensusConfig(min_agree=3), telemetry=at)
+    heavy = vote([*unverified[:4], dataclasses.replace(far, weight=2.0)], rules, telemetry=at)
     assert heavy.reason == "agreeing photos carry 0.64 of the weight"
     assert vote(unverified[:4], ConsensusConfig(min_agree=3), telemetry=(114.35, 30.52, 72.0)).confirmed
     # two photos showing the same code in another code cycle: outvoted by position
@@ -278,7 +279,7 @@ def test_vote_counts_only_symbols_a_photo_read_and_checks_the_telemetry() -> Non
     conf = tuple(0.0 if i == 7 else 0.9 for i in range(19))  # a partial decode: symbol 7 not read
     partial = [PhotoVote(i, f"f{i}", seq, 0.5, conf, lon=lon, lat=lat, h=h) for i in range(2)]
     full = PhotoVote(9, "f9", seq, 0.5, lon=lon, lat=lat, h=h)
-    config = ConsensusConfig()
+    config = ConsensusConfig(max_posterior_error=0)  # the rules alone: the joint posterior confirms the code below
     assert vote(partial, config).reason == "symbol 7: no photo reads the value its check digit implies"
     # read once: the check digit pins symbol 7, but then it cannot also verify the vote for want of an accepted photo
     once = vote([*partial, full], config, telemetry=(lon, lat, h))
@@ -319,11 +320,12 @@ def test_an_accepted_photo_settles_the_symbols_a_photo_that_failed_its_check_dou
     failed = PhotoVote(1, "f", off, 0.2, check_ok=False, lon=lon, lat=lat, h=h)
     result = vote([accepted, failed], ConsensusConfig(), telemetry=(lon, lat, h))
     assert result.confirmed and result.sequence == seq and set(result.inliers) == {0, 1}
-    assert not vote([accepted, failed], ConsensusConfig(accepted_settles_doubt=False), telemetry=(lon, lat, h)).confirmed
+    rules_only = ConsensusConfig(accepted_settles_doubt=False, max_posterior_error=0)  # the joint posterior confirms it
+    assert not vote([accepted, failed], rules_only, telemetry=(lon, lat, h)).confirmed
     twice = vote([accepted, failed, PhotoVote(2, "g", off, 0.2, check_ok=False, lon=lon, lat=lat, h=h)], ConsensusConfig())
     assert not twice.confirmed and "undecided" in (twice.reason or "")
     passed = PhotoVote(1, "p", off, 0.5, check_ok=True, lon=lon, lat=lat, h=h)
-    assert not vote([accepted, passed], ConsensusConfig(), telemetry=(lon, lat, h)).confirmed
+    assert not vote([accepted, passed], rules_only, telemetry=(lon, lat, h)).confirmed
 
 
 def test_a_hidden_leds_filled_digit_is_no_reading(tmp_path: Path) -> None:

@@ -94,7 +94,8 @@ def test_a_wrong_partial_reading_that_flipped_symbols_is_left_out_of_a_re_vote()
     wrong_seq = "".join(str((int(c) + 1) % 4) if i in off else c for i, c in enumerate(SEQ))
     wrong_conf = tuple(0.0 if i in (0, 2) else 0.97 for i in range(19))
     wrong = PhotoVote(9, "w", wrong_seq, 0.35, wrong_conf)
-    once = vote([*right, wrong], ConsensusConfig(revote_without_outliers=False), telemetry=(LON, LAT, H))
+    # the rules alone (the joint posterior outweighs the wrong reading without a re-vote)
+    once = vote([*right, wrong], ConsensusConfig(revote_without_outliers=False, max_posterior_error=0), telemetry=(LON, LAT, H))
     assert not once.confirmed and "2 symbols undecided" in (once.reason or "") and 9 in once.outliers
     assert once.sequence is not None and [i for i in range(19) if once.sequence[i] != SEQ[i]] == list(doubtful)
     revoted = vote([*right, wrong], ConsensusConfig(), telemetry=(LON, LAT, H))
@@ -102,7 +103,8 @@ def test_a_wrong_partial_reading_that_flipped_symbols_is_left_out_of_a_re_vote()
     assert revoted.inliers == [0, 1, 2] and "8 symbols differ" in revoted.outliers[9]
     assert "left out of the re-vote" in revoted.outliers[9]
     accepted_wrong = PhotoVote(9, "w", wrong_seq, 0.35, wrong_conf, accepted=True)
-    assert not vote([*right, accepted_wrong], ConsensusConfig(), telemetry=(LON, LAT, H)).confirmed
+    refuted = vote([*right, accepted_wrong], ConsensusConfig(), telemetry=(LON, LAT, H))
+    assert not refuted.confirmed and "a decoder-accepted photo (w) reads another code" in (refuted.reason or "")
 
 
 def test_of_two_photos_with_the_same_code_the_one_sure_of_its_code_cycle_places_the_point():

@@ -12,12 +12,16 @@ telemetry put the vehicle. One agreeing photo must be accepted by the decoder, u
 check digit verifies the vote unaided (no symbol filled from it), every symbol won clearly
 and telemetry places it. Photos that disagree are kept but flagged as outliers with the reason; an unconfirmed
 vote is taken again without them (``revote_without_outliers``).
+
+Where these rules leave the code unconfirmed, the joint posterior over it from every photo's reading
+(``posterior.py``: accepted or refused, full or partial, its check digit failed or not) may confirm it, when the
+code it gives is wrong with probability at most ``max_posterior_error`` and its position is placed as above.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 from schemas.optical_code import (
     DEFAULT_CODE,
@@ -27,6 +31,13 @@ from schemas.optical_code import (
     check_digit,
     recover_position,
     sequence_check_ok,
+)
+from services.gcp_store.posterior import (
+    DEFAULT_READING_MODEL,
+    MAX_PHOTOS,
+    ReadingModel,
+    code_posterior,
+    photo_kind,
 )
 
 
@@ -61,6 +72,12 @@ class ConsensusConfig:
     code without a second photo (k = 1) when the vote gives its very code and nothing contests it (0: off). The
     estimate is the colour stage's, through the check digit; on the hard tuning flights (100, 160-172) the 94 decodes
     under 0.001 were all right, those at 0.005-0.02 were 3 of 45 wrong (bus only: results.jsonl carries none)."""
+    max_posterior_error: float = 0.001
+    """Where the rules leave a code unconfirmed, the joint posterior over the code from all photos
+    (``posterior.py``) confirms the code it gives when that code is wrong with at most this probability (0: off),
+    ``min_agree`` photos read it soundly (each more likely sound than garbage given the code), its position is carried by an accepted photo, by ``min_agree`` photos or by one sure of its code cycle, and, without
+    an accepted photo, lies where telemetry put the vehicle. Cross-validated on the hard tuning flights 100, 160-172
+    (the reading model fitted on half the flights, tested on the other half; see docs/benchmarks.md)."""
     min_agree_share: float = 0.5
     """Share of the group's photo weight the agreeing photos must carry."""
     revote_without_outliers: bool = True
@@ -153,6 +170,8 @@ class Consensus:
     inliers: list[int] = field(default_factory=list)
     outliers: dict[int, str] = field(default_factory=dict)
     """obs_id -> why the photo is an outlier."""
+    contested: bool = False
+    """A voted symbol was contested (``ConsensusConfig.contested_by``): the joint posterior is not asked either."""
 
     @property
     def n_agree(self) -> int:
@@ -167,10 +186,12 @@ def vote(
     config: ConsensusConfig,
     code: CodeConfig = DEFAULT_CODE,
     telemetry: Position | None = None,
+    model: ReadingModel = DEFAULT_READING_MODEL,
 ) -> Consensus:
     """The deployment's code, position and inlier/outlier photos from all its photos.
 
     ``telemetry``: where the vehicle's own telemetry put it while the photos were taken (lon, lat, h).
+    ``model``: how each kind of photo reads its symbols, for the joint posterior.
     Plain Python: a deployment has a handful of photos, where numpy's per-call cost dominated.
     """
     n_sym = code.n_symbols
@@ -193,7 +214,93 @@ def vote(
         result, differing = _vote_round(
             voters, usable, unusable, config, code, telemetry, max(config.min_agree_share, config.revote_agree_share)
         )
+    if result.confirmed or result.contested or not config.max_posterior_error or code.n_symbols < 2:
+        return result
+    joint = _posterior_vote(usable, unusable, config, code, telemetry, model)
+    if joint.confirmed:
+        return joint
+    result.reason = f"{result.reason}; {joint.reason}"
     return result
+
+
+def _posterior_vote(
+    usable: list[PhotoVote],
+    unusable: dict[int, str],
+    config: ConsensusConfig,
+    code: CodeConfig,
+    telemetry: Position | None,
+    model: ReadingModel,
+) -> Consensus:
+    """The code the joint posterior over all photos gives, confirmed when it is sure and placed."""
+    n_sym = code.n_symbols
+
+    def reading(p: PhotoVote) -> tuple:
+        kind = photo_kind(p.accepted, p.check_ok, p.lon is not None)
+        conf = _confidences(p, n_sym) if p.symbol_confidence is not None else None
+        return (*model.photo_loglik(kind, p.sequence, conf), model.garbage[kind])
+
+    readings = {p.obs_id: reading(p) for p in usable}
+    weighed = sorted(usable, key=lambda p: (-p.weight, p.obs_id))[:MAX_PHOTOS]
+    post = code_posterior(readings[p.obs_id] for p in weighed)
+    assert post is not None  # usable photos exist
+    sequence = post.sequence
+    outliers = dict(unusable)
+    sound: list[PhotoVote] = []
+    for p in usable:
+        table, garbage_ll, g = readings[p.obs_id]
+        sound_ll = math.log1p(-g) + sum(table[i][ord(c) - 48] for i, c in enumerate(sequence))
+        p_sound = 1.0 / (1.0 + math.exp(min(700.0, math.log(g) + garbage_ll - sound_ll)))
+        if p_sound >= 0.5:
+            sound.append(p)
+        else:
+            outliers[p.obs_id] = f"reading unlikely under the joint posterior's code (sound with probability {p_sound:.2g})"
+    # each placed photo's position for this code in its own code cycle (its decoder's choice, from its projection)
+    moved = [
+        p if p.sequence == sequence or p.lon is None or p.lat is None or p.h is None
+        else replace(p, **dict(zip(("lon", "lat", "h"), _recover(sequence, [p], code) or (p.lon, p.lat, p.h), strict=True)))
+        for p in sound
+    ]
+    position, same_cycle = _vote_position(moved, config.position_tolerance_m)
+    cycle_ids = {p.obs_id for p in same_cycle}
+    for p in sound:
+        if p.obs_id not in cycle_ids:
+            outliers[p.obs_id] = "joint posterior's code, other code cycle (position differs)"
+    inliers = [p for p in moved if p.obs_id in cycle_ids]
+    placed = _placed(inliers)
+    accepted = any(p.accepted for p, _ in placed)
+    off = _offset_m(position, telemetry) if position is not None and telemetry is not None else None
+    reason = None
+    if post.p_wrong > config.max_posterior_error:
+        reason = f"joint posterior: {sequence} wrong with probability {post.p_wrong:.2g} > {config.max_posterior_error:g}"
+    elif rebutted := [p for p in usable if p.accepted and p.obs_id in outliers]:
+        reason = f"joint posterior: a decoder-accepted photo ({rebutted[0].frame}) reads another code"
+    elif len(inliers) < config.min_agree:
+        reason = f"joint posterior: {len(inliers)} photo(s) read its code soundly, {config.min_agree} needed"
+    elif position is None:
+        reason = "joint posterior: no photo carries a position"
+    elif not accepted and len(placed) < config.min_agree and not any(
+        (p.cycle_posterior or 0.0) >= config.min_cycle_posterior for p, _ in placed
+    ):
+        reason = (
+            f"joint posterior: {len(placed)} photo(s) place its code, {config.min_agree} needed without a decoder-accepted"
+            f" photo (or one sure of its code cycle: posterior {config.min_cycle_posterior})"
+        )
+    elif not accepted and off is None:
+        reason = "joint posterior: no decoder-accepted photo and no telemetry to check the position"
+    elif off is not None and (off[0] > config.telemetry_horizontal_m or abs(off[1]) > config.telemetry_vertical_m):
+        reason = f"joint posterior: position lies {off[0]:.1f} m across and {abs(off[1]):.1f} m up/down from the telemetry's"
+    lon, lat, h = position if position is not None else (None, None, None)
+    return Consensus(
+        sequence=sequence,
+        confirmed=reason is None,
+        reason=reason,
+        lon=lon,
+        lat=lat,
+        h=h,
+        spread_m=_spread_m(inliers, position) if position is not None else 0.0,
+        inliers=[p.obs_id for p in inliers],
+        outliers=outliers,
+    )
 
 
 def _vote_round(
@@ -378,6 +485,7 @@ def _vote_round(
         symbol_share=shares,
         inliers=[p.obs_id for p in inliers],
         outliers=outliers,
+        contested=bool(contested),
     ), frozenset(differing)
 
 

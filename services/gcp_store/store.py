@@ -32,6 +32,7 @@ from schemas.messages import ControlPoint, DecodeResult, GcpObservation, TargetT
 from schemas.optical_code import DEFAULT_CODE, CodeError, validate_sequence
 from services.gcp_store.consensus import ConsensusConfig, PhotoVote, vote
 from services.gcp_store.grouping import GroupingConfig, PhotoRef, TelemetryTrack, assign_groups
+from services.gcp_store.posterior import DEFAULT_READING_MODEL, ReadingModel
 
 log = logging.getLogger("lmuav.gcp_store")
 
@@ -241,8 +242,11 @@ class GcpStore:
         synchronous: str = "FULL",
         busy_timeout_s: float = 30.0,
         migrations: tuple[tuple[int, str], ...] = MIGRATIONS,
+        reading_model: ReadingModel = DEFAULT_READING_MODEL,
     ) -> None:
         self.path = Path(path)
+        self.reading_model = reading_model
+        """How each kind of photo reads its symbols (the consensus's joint posterior)."""
         self._tracks: dict[str, TelemetryTrack] = {}
         """Each vehicle's telemetry as last read: dropped when this connection stores telemetry for
         it, all of them when another connection committed (PRAGMA data_version) or a write rolled back."""
@@ -430,7 +434,7 @@ class GcpStore:
                 report.counts["decode_updated"] += 1
             report.vehicles.add(msg.vehicle)
             replaced.append((msg.vehicle, msg.frame, decode_id))
-            row = self._observation_of(msg, decode_id, digest, source, report)
+            row = self.observation_row(msg, decode_id, digest, source, report)
             if row is not None:
                 votes.append(row)
         self.conn.executemany(
@@ -456,13 +460,13 @@ class GcpStore:
         )
 
     @staticmethod
-    def _observation_of(
+    def observation_row(
         msg: DecodeResult, decode_id: int, digest: str, source: str, report: IngestReport
     ) -> tuple | None:
         """The observations row a decode result votes with, or None when it has no code and position
         (a partial reading votes with the symbols it read and no position)."""
         if msg.status == "too_few_leds" and msg.symbols is not None:
-            return GcpStore._partial_observation(msg, decode_id, digest, source, report)
+            return GcpStore._partial_row(msg, decode_id, digest, source, report)
         if msg.status != "decoded" or msg.sequence is None:
             return None
         if msg.lon is None or msg.lat is None or msg.h is None:
@@ -489,7 +493,7 @@ class GcpStore:
         )
 
     @staticmethod
-    def _partial_observation(
+    def _partial_row(
         msg: DecodeResult, decode_id: int, digest: str, source: str, report: IngestReport
     ) -> tuple | None:
         """A partial reading's row: unread symbols stored as 0 with confidence 0 (no reading), no position."""
@@ -641,11 +645,12 @@ class GcpStore:
             changed: list[str] = []
             now = time.time()
             settings = asdict(config)
+            model = asdict(self.reading_model)
             for gcp_id, obs in members.items():
                 group = groups[obs[0][0]]
                 prior = track.position_of(records.get(gcp_id, []))
                 inputs = hashlib.blake2b(
-                    pydantic_core.to_json([group.kind, group.deployment_id, group.link_sequence, settings,
+                    pydantic_core.to_json([group.kind, group.deployment_id, group.link_sequence, settings, model,
                                            [(r[0], r[12]) for r in obs], prior]),
                     digest_size=16,
                 ).hexdigest()
@@ -661,7 +666,7 @@ class GcpStore:
                     )
                     for r in obs
                 ]
-                result = vote(votes, config, telemetry=prior)
+                result = vote(votes, config, telemetry=prior, model=self.reading_model)
                 roles = sorted(
                     [(o, 1, None) for o in result.inliers] + [(o, 0, why) for o, why in result.outliers.items()]
                 )

@@ -1,0 +1,214 @@
+"""The joint posterior over a deployment's code from every photo's reading, full, partial or refused.
+
+Each photo is independent evidence about the one code its hover showed. A photo's reading is either *sound*
+(each symbol read wrong at a rate its kind and its confidence predict, a wrong symbol any of the three other
+values) or *garbage* (the LEDs matched to the wrong spots: symbols unrelated to the code, uniform), with a prior
+by kind. The code's prior is uniform over the codes that pass the mod-4 check digit. Then
+
+    P(readings | code) = prod over photos of ((1 - g) prod over its read symbols P(read | true) + g 4^-n_read)
+
+and the posterior of a code is that over its sum across every valid code. That sum expands over which photos are
+garbage (2^n terms, ``MAX_PHOTOS`` photos at most), each a product over symbols tied by the check digit, which a
+walk over the data symbols' sum mod 4 takes exactly. Partial readings of different photos complete each other; a
+photo whose own check digit failed still counts, at its kind's (higher) error rates.
+
+``ReadingModel``: the error rates, fitted on tuning flights by ``fit_reading_model`` (``python -m
+benchmarks.bench_gcp_chain --fit-posterior``).
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+KINDS = ("accepted", "check_ok", "filled", "check_failed", "partial")
+"""accepted by the decoder; decoded, check digit right, refused; a hidden digit filled from the check digit,
+refused; check digit failed (the sequence as the decoder repaired it); a partial reading (too_few_leds)."""
+
+CONFIDENCE_EDGES = (0.5, 0.8, 0.9, 0.95, 0.98, 0.99)
+"""Bins of a symbol's confidence: [0, 0.5), [0.5, 0.8), ..., [0.99, 1]."""
+
+MAX_PHOTOS = 12
+"""The heaviest photos the posterior weighs (2^12 garbage assignments); a hover photographed more often is
+judged on these."""
+
+
+def photo_kind(accepted: bool | None, check_ok: bool | None, placed: bool) -> str:
+    """The photo's kind (``KINDS``) from what the store keeps of it; ``placed``: it carries a position (a partial
+    reading does not)."""
+    if accepted:
+        return "accepted"
+    if check_ok is None:
+        return "filled" if placed else "partial"
+    return "check_ok" if check_ok else "check_failed"
+
+
+ACCEPTED_FLOOR = 0.01
+"""The least error rate of a decoder-accepted photo's symbol. Its symbols are rarely wrong (5 of 3914 on the tuning
+flights), but when they are, they are wrong together: an accepted code that is wrong is wrong in two symbols whose
+errors keep the check digit (2 of 206 accepted photos), where independent errors at the fitted rate would make
+that a hundred times rarer. At 0.01 a given pair of errors is about as likely as observed (cross-validated: 138 ->
+137 points, none wrong at either)."""
+
+
+@dataclass(frozen=True)
+class ReadingModel:
+    """How a photo of each kind reads a symbol: the error rate per confidence bin (``CONFIDENCE_EDGES``) and then
+    one for a reading without confidences (results.jsonl), and the probability that the photo is garbage."""
+
+    symbol_error: dict[str, tuple[float, ...]]
+    garbage: dict[str, float]
+
+    def photo_loglik(self, kind: str, sequence: str, confidence: Sequence[float] | None) -> tuple[np.ndarray, float]:
+        """(log P(read | true) per symbol and true value [n_sym, 4], log P(readings | garbage)).
+
+        A symbol with confidence 0 is no reading (an unmatched LED, a digit filled from the check digit)."""
+        n = len(sequence)
+        errors = self.symbol_error[kind]
+        table = np.zeros((n, 4))
+        n_read = 0
+        for i, ch in enumerate(sequence):
+            if confidence is None:
+                e = errors[-1]
+            elif confidence[i] > 0.0:
+                e = errors[sum(confidence[i] >= edge for edge in CONFIDENCE_EDGES)]
+            else:
+                continue
+            row = np.full(4, math.log(e / 3.0))
+            row[ord(ch) - 48] = math.log1p(-e)
+            table[i] = row
+            n_read += 1
+        return table, n_read * math.log(0.25)
+
+
+DEFAULT_READING_MODEL = ReadingModel(
+    # fitted on the hard tuning flights 100, 160-172 (the chain of session 4's end: 652 in-view photos with a reading):
+    # python -m benchmarks.bench_gcp_chain --fit-posterior --cache C D...
+    symbol_error={
+        "accepted": (0.0682, 0.0682, 0.0179, 0.0179, 0.01, 0.01, 0.01, 0.01),
+        "check_ok": (0.246, 0.246, 0.1149, 0.072, 0.0567, 0.0217, 0.0066, 0.0456),
+        "filled": (0.4265, 0.2714, 0.2714, 0.2183, 0.046, 0.0179, 0.0081, 0.0492),
+        "check_failed": (0.4823, 0.3095, 0.2007, 0.1156, 0.0579, 0.0331, 0.0138, 0.0743),
+        "partial": (0.4196, 0.1479, 0.0451, 0.03, 0.0044, 0.0044, 0.0044, 0.0382),
+    },
+    garbage={"accepted": 0.005, "check_ok": 0.1588, "filled": 0.179, "check_failed": 0.2839, "partial": 0.1307},
+)
+
+
+@dataclass(frozen=True)
+class CodePosterior:
+    sequence: str
+    p_wrong: float
+    """1 - the posterior probability of ``sequence``."""
+    p_sound: list[float]
+    """Per photo (in the order given), the posterior probability that its reading is sound given ``sequence``."""
+
+
+def _logsumexp(a: np.ndarray, axis: int) -> np.ndarray:
+    m = np.max(a, axis=axis, keepdims=True)
+    return np.squeeze(m, axis) + np.log(np.sum(np.exp(a - m), axis=axis))
+
+
+_SHIFT = np.array([[(s - t) % 4 for t in range(4)] for s in range(4)])
+
+
+def _log_code_sum(factors: np.ndarray) -> np.ndarray:
+    """log of the sum over valid codes (symbol 0 = the data symbols' sum mod 4) of prod_i exp(factors[..., i, code_i])."""
+    scale = factors.max(axis=-1)
+    f = np.exp(factors - scale[..., None])
+    acc = f[..., 1, :]  # acc[..., s]: the data symbols so far summing to s mod 4
+    for i in range(2, factors.shape[-2]):
+        acc = (acc[..., _SHIFT] * f[..., i, None, :]).sum(axis=-1)
+    return np.log((acc * f[..., 0, :]).sum(axis=-1)) + scale.sum(axis=-1)
+
+
+def _best_valid(factors: np.ndarray) -> tuple[int, ...]:
+    """The likeliest code under per-symbol log factors [n_sym, 4] that passes the check digit (or one symbol off the
+    per-symbol best, changed where it costs least)."""
+    best = factors.argmax(axis=1)
+    if best[0] == best[1:].sum() % 4:
+        return tuple(int(v) for v in best)
+    options = []
+    for i in range(len(best)):
+        code = best.copy()
+        code[i] = code[1:].sum() % 4 if i == 0 else (code[0] - (code[1:].sum() - code[i])) % 4
+        options.append((float(factors[np.arange(len(code)), code].sum()), tuple(int(v) for v in code)))
+    return max(options)[1]
+
+
+def code_posterior(readings: Iterable[tuple[np.ndarray, float, float]]) -> CodePosterior | None:
+    """The likeliest code and its posterior from the photos' ``(log table, log garbage likelihood, garbage prior)``
+    (``ReadingModel.photo_loglik`` and ``ReadingModel.garbage``); None without a photo."""
+    photos = list(readings)
+    if not photos:
+        return None
+    tables = np.stack([t for t, _, _ in photos])
+    n, n_sym = tables.shape[0], tables.shape[1]
+    garbage_ll = np.array([u for _, u, _ in photos])
+    log_sound = np.log1p(-np.array([g for _, _, g in photos]))
+    log_garbage = np.log(np.array([g for _, _, g in photos])) + garbage_ll
+    sound = np.array(list(itertools.product((1, 0), repeat=n)), dtype=float)  # row 0: every photo sound
+    factors = np.einsum("an,nij->aij", sound, tables)
+    log_evidence = float(_logsumexp(sound @ log_sound + (1 - sound) @ log_garbage + _log_code_sum(factors), axis=0))
+    # candidates: the best code with every photo sound, with each photo alone sound, and with each left out
+    everyone = (1 << n) - 1  # the row of an assignment: bit n-1-j set where photo j is garbage
+    rows = [0, *(everyone ^ (1 << (n - 1 - j)) for j in range(n)), *(1 << (n - 1 - j) for j in range(n))]
+    best_code: tuple[int, ...] = ()
+    best_ll = -math.inf
+    best_sound: np.ndarray = np.zeros(n)
+    for row in dict.fromkeys(rows):
+        code = _best_valid(factors[row])
+        sound_ll = log_sound + tables[:, np.arange(n_sym), code].sum(axis=1)
+        ll = float(np.logaddexp(sound_ll, log_garbage).sum())
+        if ll > best_ll:
+            best_code, best_ll, best_sound = code, ll, sound_ll
+    p_sound = np.exp(best_sound - np.logaddexp(best_sound, log_garbage))
+    return CodePosterior(
+        sequence="".join(map(str, best_code)),
+        p_wrong=max(0.0, -math.expm1(best_ll - log_evidence)),
+        p_sound=[float(p) for p in p_sound],
+    )
+
+
+def fit_reading_model(
+    photos: Iterable[tuple[str, str, Sequence[float] | None, str]],
+    garbage_errors: int = 4,
+    floor: float = 0.002,
+    accepted_floor: float = ACCEPTED_FLOOR,
+) -> ReadingModel:
+    """Error rates from photos of known codes: ``(kind, sequence read, confidences or None, true sequence)``.
+
+    A photo with ``garbage_errors`` or more symbols wrong counts as garbage; the others' symbols give each
+    confidence bin's error rate (half a count of prior each way, at least ``floor``, never rising with confidence),
+    and the last rate, for readings without confidences, is their overall one."""
+    n_bins = len(CONFIDENCE_EDGES) + 1
+    wrong = {k: np.zeros(n_bins + 1) for k in KINDS}
+    read = {k: np.zeros(n_bins + 1) for k in KINDS}
+    garbage = dict.fromkeys(KINDS, 0)
+    total = dict.fromkeys(KINDS, 0)
+    for kind, sequence, confidence, truth in photos:
+        conf = confidence if confidence is not None else (1.0,) * len(sequence)
+        symbols = [(i, ch != truth[i]) for i, ch in enumerate(sequence) if conf[i] > 0.0]
+        if not symbols:
+            continue
+        total[kind] += 1
+        if sum(w for _, w in symbols) >= garbage_errors:
+            garbage[kind] += 1
+            continue
+        for i, w in symbols:
+            for b in (sum(conf[i] >= edge for edge in CONFIDENCE_EDGES), n_bins):
+                read[kind][b] += 1
+                wrong[kind][b] += w
+    rates = {}
+    for kind in KINDS:
+        r = np.maximum((wrong[kind] + 0.5) / (read[kind] + 1.0), accepted_floor if kind == "accepted" else floor)
+        binned = np.maximum.accumulate(r[:n_bins][::-1])[::-1]
+        rates[kind] = tuple(round(float(v), 4) for v in (*binned, r[n_bins]))
+    return ReadingModel(
+        symbol_error=rates,
+        garbage={k: round(max((garbage[k] + 0.5) / (total[k] + 1.0), 0.005), 4) for k in KINDS},
+    )

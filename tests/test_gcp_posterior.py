@@ -1,0 +1,97 @@
+"""The consensus's joint posterior over a deployment's code: exact over the check digit, partial readings completing
+each other, refused photos counting as evidence, and the reading model's fit."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+
+from schemas.optical_code import encode_position
+from services.gcp_store.consensus import ConsensusConfig, PhotoVote, vote
+from services.gcp_store.posterior import (
+    DEFAULT_READING_MODEL,
+    KINDS,
+    _log_code_sum,
+    code_posterior,
+    fit_reading_model,
+)
+
+LON, LAT, H = 114.35, 30.52, 70.0
+SEQ = encode_position(LON, LAT, H)
+
+
+def _changed(seq: str, at: tuple[int, ...], by: int = 1) -> str:
+    return "".join(str((int(c) + by) % 4) if i in at else c for i, c in enumerate(seq))
+
+
+def test_the_sum_over_codes_keeps_to_the_check_digit_exactly() -> None:
+    factors = np.log(np.random.default_rng(3).random((5, 4)))
+    brute = -np.inf
+    for data in itertools.product(range(4), repeat=4):
+        code = (sum(data) % 4, *data)
+        brute = np.logaddexp(brute, sum(factors[i, v] for i, v in enumerate(code)))
+    assert abs(float(_log_code_sum(factors)) - brute) < 1e-9
+
+
+def test_partial_readings_and_a_refused_photo_complete_each_other() -> None:
+    """No photo read the whole code right: two partial readings miss different symbols, and the only photo with a
+    position failed its check digit (one symbol misread, repaired at another). The rules leave the code undecided;
+    the joint posterior gives the right one, sure, placed by the refused photo (its decoder sure of the cycle)."""
+    partials = [
+        PhotoVote(1, "p1", SEQ, 0.35, tuple(0.0 if i in (3, 8) else 0.97 for i in range(19))),
+        PhotoVote(2, "p2", SEQ, 0.35, tuple(0.0 if i in (5, 12) else 0.97 for i in range(19))),
+    ]
+    refused = PhotoVote(0, "r", _changed(SEQ, (3,)), 0.2, (0.9,) * 19, check_ok=False, lon=LON, lat=LAT, h=H,
+                        cycle_posterior=0.999)
+    photos = [refused, *partials]
+    assert not vote(photos, ConsensusConfig(max_posterior_error=0), telemetry=(LON, LAT, H)).confirmed
+    result = vote(photos, ConsensusConfig(), telemetry=(LON, LAT, H))
+    assert result.confirmed and result.sequence == SEQ, result.reason
+    assert (result.lon, result.lat, result.h) == (LON, LAT, H) and sorted(result.inliers) == [0, 1, 2]
+    post = code_posterior(
+        (*DEFAULT_READING_MODEL.photo_loglik(kind, p.sequence, p.symbol_confidence), DEFAULT_READING_MODEL.garbage[kind])
+        for p, kind in zip(photos, ("check_failed", "partial", "partial"), strict=True)
+    )
+    assert post is not None and post.sequence == SEQ and post.p_wrong < 1e-3
+    # without the photo carrying the position there is nothing to place the code
+    alone = vote(partials, ConsensusConfig(), telemetry=(LON, LAT, H))
+    assert not alone.confirmed and "joint posterior: no photo carries a position" in (alone.reason or "")
+
+
+def test_the_posterior_confirms_nothing_unsure_unplaced_or_alone() -> None:
+    conf = (0.99,) * 19
+    one = PhotoVote(0, "a", SEQ, 0.5, conf, check_ok=True, lon=LON, lat=LAT, h=H, cycle_posterior=1.0)
+    # one refused photo: it may be a wrong match (the garbage prior), and k = 2 photos must read the code
+    single = vote([one], ConsensusConfig(), telemetry=(LON, LAT, H))
+    assert not single.confirmed and "joint posterior" in (single.reason or "")
+    # two refused photos that agree, sure of the cycle: confirmed, but not without telemetry to check the position
+    two = [one, PhotoVote(1, "b", SEQ, 0.5, conf, check_ok=True, lon=LON, lat=LAT, h=H, cycle_posterior=1.0)]
+    assert vote(two, ConsensusConfig(), telemetry=(LON, LAT, H)).confirmed
+    blind = vote(two, ConsensusConfig(), telemetry=None)
+    assert not blind.confirmed and "no telemetry" in (blind.reason or "")
+    # two refused photos that read one symbol pair otherwise (each code passes its check): too close to call
+    other = _changed(_changed(SEQ, (4,), 1), (9,), 3)
+    split = [one, PhotoVote(1, "b", other, 0.5, conf, check_ok=True, lon=LON, lat=LAT, h=H, cycle_posterior=1.0)]
+    undecided = vote(split, ConsensusConfig(), telemetry=(LON, LAT, H))
+    assert not undecided.confirmed and "wrong with probability" in (undecided.reason or "")
+
+
+def test_the_reading_model_is_fitted_by_kind_and_confidence() -> None:
+    """Error rates per confidence bin never rise with confidence; photos far off their code count as garbage;
+    the last rate (readings without confidences) is the kind's overall one."""
+    rng = np.random.default_rng(5)
+    photos = []
+    for _ in range(300):
+        conf = rng.uniform(0.3, 1.0, 19)
+        wrong = rng.random(19) < 0.2 * (1.0 - conf)
+        photos.append(("check_ok", "".join(str((int(c) + w) % 4) for c, w in zip(SEQ, wrong, strict=True)),
+                       list(conf), SEQ))
+    photos += [("check_ok", _changed(SEQ, tuple(range(10))), None, SEQ)] * 30
+    far_off = sum(sum(a != b for a, b in zip(seq, SEQ, strict=True)) >= 4 for _, seq, _, _ in photos)
+    model = fit_reading_model(photos)
+    rates = model.symbol_error["check_ok"]
+    assert set(model.symbol_error) == set(KINDS) and len(rates) == 8
+    assert all(a >= b for a, b in zip(rates[:7], rates[1:7], strict=False))
+    assert rates[0] > 0.1 > rates[6]
+    assert far_off >= 30 and abs(model.garbage["check_ok"] - (far_off + 0.5) / 331) < 1e-3
