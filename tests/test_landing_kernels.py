@@ -1,5 +1,5 @@
-"""Landing segmentation's compiled loops against plain OpenCV / numpy references: class-pure labels numbered as
-OpenCV numbers each class's pieces, the paper ring, region sums and central moments."""
+"""Landing's compiled loops against plain OpenCV / numpy references: class-pure labels numbered as OpenCV numbers
+each class's pieces, the paper ring, region sums and central moments; recognition's relation hit rates and colour tests."""
 
 from __future__ import annotations
 
@@ -7,14 +7,21 @@ import cv2
 import numpy as np
 import pytest
 
+from schemas.landing_platform import load_platform
 from services.landing import kernels
+from services.landing.profile import image_axes, load_profile, relation_values, wrap_deg
 from services.landing.segment import (
+    MIN_CHROMA,
+    MIN_PAPER_SHARE,
     NEUTRAL_CLASS,
     PAPER_BRIGHTER,
     PAPER_CLIPPED,
+    WASH_MIN,
+    WASH_RADIUS_MIN,
     Ycc420Pixels,
     _class_pure_labels,
     _merge_boxes,
+    admissible_colours,
     paper_counts,
 )
 
@@ -162,3 +169,58 @@ def test_window_boxes_merge_as_their_painting(seed: int) -> None:
     size = rng.integers(1, 9, (k, 2))
     boxes = np.column_stack([corner, np.minimum(corner + size, (shape[1], shape[0]))]).astype(np.int64)
     assert np.array_equal(_merge_boxes(boxes, shape), _painted_merge(boxes, shape))
+
+
+def _reference_hit_rate(cents: np.ndarray, areas: np.ndarray, profile, dt: float, agt: float, art: np.ndarray):
+    """P(B)'s hit rate the numpy way: ``relation_values`` against the profile's tables."""
+    area_obs, dist_obs, ang_obs = relation_values(cents, areas)
+    area_ok = np.abs(area_obs - np.array(profile.area_ratio)) <= np.array(profile.area_ratio) * art
+    dist_ok = np.abs(dist_obs - np.array(profile.distance_ratio)) <= np.array(profile.distance_ratio) * dt
+    ang_ok = np.abs(wrap_deg(ang_obs - np.array(profile.angle_deg))) <= agt
+    pos = [~np.isnan(v) for v in (area_obs, dist_obs, ang_obs)]
+    rates = [ok[p].mean() for ok, p in zip((area_ok, dist_ok, ang_ok), pos, strict=True) if p.any()]
+    return (float(np.mean(rates)) if rates else 0.0, [int(ok.sum()) for ok in (area_ok, dist_ok, ang_ok)],
+            [int(p.sum()) for p in pos])
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_relation_hits_are_numpys(seed: int) -> None:
+    profile = load_profile()
+    rng = np.random.default_rng(seed)
+    design = image_axes(load_platform().centroids_mm())
+    for trial in range(300):
+        # the design seen through a random affine view with centroid noise, or scattered points
+        lin = rng.normal(0, 1, (2, 2)) + np.eye(2) * 2
+        cents = design @ lin.T + rng.normal(0, 5 if trial % 2 else 60, (6, 2))
+        if trial % 5 == 0:
+            cents = np.round(cents / 40) * 40  # coincident centroids: zero distances, 0 / 0 ratios
+        areas = rng.uniform(20, 3000, 6)
+        missing = rng.random(6) < 0.4
+        cents[missing], areas[missing] = np.nan, np.nan
+        art = rng.uniform(0.3, 2.0, 15)
+        dt, agt = (0.2, 12.0) if trial % 3 else (0.55, 40.0)
+        rate, ok, read = kernels.relation_hits(cents, areas, *kernels.relation_tables(profile), art, dt, agt)
+        assert (rate, ok.tolist(), read.tolist()) == _reference_hit_rate(cents, areas, profile, dt, agt, art)
+
+
+def _reference_colours(ab: np.ndarray, paper: np.ndarray, profile):
+    """Eq. 2 against the washed-out targets the numpy way."""
+    targets = np.array([(m.a, m.b) for m in profile.markers])
+    radii = np.array([m.threshold for m in profile.markers])
+    k = np.clip(ab @ targets.T / (targets ** 2).sum(1), WASH_MIN, 1.0)
+    target, tl = k[:, :, None] * targets[None], radii[None] * np.maximum(k, WASH_RADIUS_MIN)
+    dca, dcb = np.abs(ab[:, None, 0] - target[:, :, 0]), np.abs(ab[:, None, 1] - target[:, :, 1])
+    chromatic = np.hypot(ab[:, 0], ab[:, 1]) >= MIN_CHROMA
+    admissible = (dca < tl) & (dcb < tl) & (np.hypot(dca, dcb) < tl) & ((paper >= MIN_PAPER_SHARE) & chromatic)[:, None]
+    return dca, dcb, tl, admissible
+
+
+def test_admissible_colours_are_numpys() -> None:
+    profile = load_profile()
+    rng = np.random.default_rng(9)
+    for n in (0, 1, 2, 5, 40, 400):
+        ab = rng.normal(0, 40, (n, 2))
+        ab[: n // 2] = np.round(ab[: n // 2])
+        paper = rng.random(n)
+        for got, expected in zip(admissible_colours(ab, paper, profile), _reference_colours(ab, paper, profile), strict=True):
+            assert got.dtype == expected.dtype and np.array_equal(got, expected)

@@ -13,6 +13,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from schemas.landing_platform import LandingProfile
+
 SUMS = 5
 """Columns of the per-label sums: x, y, L, a, b (8-bit Lab)."""
 
@@ -374,6 +376,89 @@ def touching_groups(boxes: np.ndarray) -> np.ndarray:
     return group
 
 
+@njit(cache=True, nogil=True, error_model="numpy")
+def relation_hits(cents: np.ndarray, areas: np.ndarray, area_exp: np.ndarray, dist_exp: np.ndarray, ang_exp: np.ndarray,
+                  art: np.ndarray, dt: float, agt: float) -> tuple[float, np.ndarray, np.ndarray]:
+    """P(B)'s hit rate of six markers (rows of ``cents`` and ``areas``, NaN where absent) against a profile's
+    relation tables: the area ratios of the 15 pairs (i < j) within ``art`` (per pair) of theirs, the distance
+    ratios and angle differences of the 105 pairs of pairs within ``dt`` and ``agt`` degrees; the mean of the
+    three kinds' rates over the relations that can be read (NaN-free), and per kind the relations that hold and
+    those read. The arithmetic of ``profile.relation_values`` and the numpy test, relation by relation."""
+    dist = np.empty(15)
+    ang = np.empty(15)
+    ok = np.zeros(3, np.int64)
+    read = np.zeros(3, np.int64)
+    k = 0
+    for i in range(6):
+        for j in range(i + 1, 6):
+            ratio = areas[i] / areas[j]
+            if not np.isnan(ratio):
+                read[0] += 1
+                ok[0] += abs(ratio - area_exp[k]) <= area_exp[k] * art[k]
+            vx, vy = cents[j, 0] - cents[i, 0], cents[j, 1] - cents[i, 1]
+            dist[k] = np.hypot(vx, vy)
+            ang[k] = np.degrees(np.arctan2(vy, vx))
+            k += 1
+    k = 0
+    for p in range(15):
+        for q in range(p + 1, 15):
+            ratio = dist[p] / dist[q]
+            if not np.isnan(ratio):
+                read[1] += 1
+                ok[1] += abs(ratio - dist_exp[k]) <= dist_exp[k] * dt
+            diff = (ang[p] - ang[q] + 180.0) % 360.0 - 180.0
+            if not np.isnan(diff):
+                read[2] += 1
+                ok[2] += abs((diff - ang_exp[k] + 180.0) % 360.0 - 180.0) <= agt
+            k += 1
+    total, kinds = 0.0, 0
+    for c in range(3):
+        if read[c]:
+            total += ok[c] / read[c]
+            kinds += 1
+    return (total / kinds if kinds else 0.0), ok, read
+
+
+@njit(cache=True, nogil=True)
+def colour_tests(ab: np.ndarray, dots: np.ndarray, norms: np.ndarray, targets: np.ndarray, radii: np.ndarray,
+                 paper: np.ndarray, wash_min: float, wash_radius_min: float, min_chroma: float, min_paper: float,
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Eq. 2 per row of (a*, b*) and marker against its washed-out target (``segment.admissible_colours``):
+    |da|, |db|, the radius and the verdict. ``dots`` is ``ab @ targets.T`` (numpy's BLAS product, kept for its
+    rounding) and ``norms`` the targets' squared lengths; the rest is that function's arithmetic, element by element."""
+    n, m = dots.shape
+    dca = np.empty((n, m))
+    dcb = np.empty((n, m))
+    tl = np.empty((n, m))
+    admissible = np.empty((n, m), np.bool_)
+    for i in range(n):
+        a, b = ab[i, 0], ab[i, 1]
+        region_ok = paper[i] >= min_paper and np.hypot(a, b) >= min_chroma
+        for r in range(m):
+            k = min(max(dots[i, r] / norms[r], wash_min), 1.0)
+            radius = radii[r] * max(k, wash_radius_min)
+            da, db = abs(a - k * targets[r, 0]), abs(b - k * targets[r, 1])
+            dca[i, r], dcb[i, r], tl[i, r] = da, db, radius
+            admissible[i, r] = da < radius and db < radius and np.hypot(da, db) < radius and region_ok
+    return dca, dcb, tl, admissible
+
+
+_RELATION_TABLES: dict[int, tuple[LandingProfile, tuple[list[float], ...], tuple[np.ndarray, ...]]] = {}
+
+
+def relation_tables(profile: LandingProfile) -> tuple[np.ndarray, ...]:
+    """A profile's area, distance and angle relation tables as arrays, made once per profile (and again should
+    its lists change): converting the 225 values costs more than ``relation_hits`` itself."""
+    lists = (profile.area_ratio, profile.distance_ratio, profile.angle_deg)
+    entry = _RELATION_TABLES.get(id(profile))
+    if entry is None or entry[0] is not profile or entry[1] != lists:
+        if len(_RELATION_TABLES) > 16:
+            _RELATION_TABLES.clear()
+        entry = (profile, tuple(list(v) for v in lists), tuple(np.array(v, float) for v in lists))
+        _RELATION_TABLES[id(profile)] = entry
+    return entry[2]
+
+
 def warm_up() -> None:
     """Compile (or load from the cache) every loop for the array types the segmentation passes."""
     lab = np.zeros((4, 4, 3), np.uint8)
@@ -391,3 +476,5 @@ def warm_up() -> None:
     lookup(np.zeros(6, np.uint8), labels)
     touching_groups(np.array([[0, 0, 2, 2], [2, 0, 3, 1]], np.int64))
     ycc420_half_bgr(np.zeros((4, 4), np.uint8), np.zeros((2, 2), np.uint8), np.zeros((2, 2), np.uint8), True)
+    colour_tests(np.ones((1, 2)), np.ones((1, 6)), np.ones(6), np.ones((6, 2)), np.ones(6), np.ones(1), 0.25, 0.35, 8.0, 0.25)
+    relation_hits(np.zeros((6, 2)), np.ones(6), np.ones(15), np.ones(105), np.zeros(105), np.ones(15), 0.5, 40.0)

@@ -17,6 +17,7 @@ is shifted by it, which costs nothing per pixel.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
@@ -63,33 +64,36 @@ MIN_PAPER_SHARE = 0.25
 """A region is a candidate only where at least this share of its surroundings looks like the sheet's paper
 (``Region.paper``; 0.5 where unreadable). Beyond the method: clutter in the markers' colours lies on the ground."""
 WASH_MIN = 0.25
-"""The least chroma scale ``washed_targets`` admits: a region down to a quarter of its marker's chroma, on its hue."""
+"""The least chroma scale ``admissible_colours`` admits: a region down to a quarter of its marker's chroma, on its hue."""
 WASH_RADIUS_MIN = 0.35
 MIN_CHROMA = 8.0
 """A region this close to neutral (after the cast) is no marker's, however washed out."""
 
 
-def washed_targets(ab: np.ndarray, targets: np.ndarray, radii: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per region and marker, the target and radius of Eq. 2 after the marker's washing-out: a marker seen
-    small (blurred into the white paper), in shade or under glare keeps its hue but loses chroma, so its
-    target slides towards neutral by the region's chroma scale k (its projection on the target, clipped to
-    WASH_MIN..1) and the radius shrinks with it (down to WASH_RADIUS_MIN of Tl), which keeps the method's
-    hue tolerance. k = 1 (a region at or beyond its target's chroma) is the method's test unchanged."""
-    k = np.clip(ab @ targets.T / (targets ** 2).sum(1), WASH_MIN, 1.0)
-    return k[:, :, None] * targets[None], radii[None] * np.maximum(k, WASH_RADIUS_MIN)
-
-
 def admissible_colours(ab: np.ndarray, paper: np.ndarray, profile: LandingProfile,
                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Eq. 2 per region (rows of mean a*, b*) and marker against the washed-out targets: |da|, |db|, the
-    radius Tl, and whether the region may be that marker (the three tests, paper around it, some chroma)."""
-    targets = np.array([(m.a, m.b) for m in profile.markers])
-    target, tl = washed_targets(ab, targets, np.array([m.threshold for m in profile.markers]))
-    dca = np.abs(ab[:, None, 0] - target[:, :, 0])
-    dcb = np.abs(ab[:, None, 1] - target[:, :, 1])
-    chromatic = np.hypot(ab[:, 0], ab[:, 1]) >= MIN_CHROMA
-    admissible = (dca < tl) & (dcb < tl) & (np.hypot(dca, dcb) < tl) & ((paper >= MIN_PAPER_SHARE) & chromatic)[:, None]
-    return dca, dcb, tl, admissible
+    radius Tl, and whether the region may be that marker (the three tests, paper around it, some chroma).
+
+    A marker seen small (blurred into the white paper), in shade or under glare keeps its hue but loses
+    chroma, so its target slides towards neutral by the region's chroma scale k (its projection on the target,
+    clipped to WASH_MIN..1) and the radius shrinks with it (down to WASH_RADIUS_MIN of Tl), which keeps the
+    method's hue tolerance. k = 1 (a region at or beyond its target's chroma) is the method's test unchanged.
+    Compiled (``kernels.colour_tests``): recognition asks this of a few regions at a time, many times a frame."""
+    targets, radii, norms = _colour_targets(tuple((m.a, m.b, m.threshold) for m in profile.markers))
+    ab = np.ascontiguousarray(ab, dtype=np.float64)
+    return kernels.colour_tests(ab, ab @ targets.T, norms, targets, radii, np.asarray(paper, np.float64),
+                                WASH_MIN, WASH_RADIUS_MIN, MIN_CHROMA, MIN_PAPER_SHARE)
+
+
+@functools.cache
+def _colour_targets(markers: tuple[tuple[float, float, float], ...]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The markers' (a*, b*) targets, radii Tl and the targets' squared lengths (read-only arrays)."""
+    targets = np.array([(a, b) for a, b, _ in markers])
+    arrays = targets, np.array([t for _, _, t in markers]), (targets ** 2).sum(1)
+    for v in arrays:
+        v.flags.writeable = False
+    return arrays
 
 
 @dataclass
