@@ -10,7 +10,8 @@ import cv2
 import numpy as np
 
 from schemas.landing_platform import MARKER_CODES, LandingPlatform, LandingProfile
-from services.landing.profile import PAIRS, image_axes, relation_values, wrap_deg
+from services.landing import kernels
+from services.landing.profile import PAIRS, image_axes
 from services.landing.segment import Region, SheetCheck, admissible_colours
 
 MAX_ALTERNATIVES = 16
@@ -156,19 +157,13 @@ def small_marker_area_threshold(expected_px: np.ndarray, profile: LandingProfile
     return profile.area_threshold * np.maximum(1.0, SMALL_MARKER_PX / side)
 
 
-def _hit_rate(area_obs: np.ndarray, dist_obs: np.ndarray, ang_obs: np.ndarray, profile: LandingProfile,
-              dt: float, agt: float, art: np.ndarray | None = None,
-              ) -> tuple[float, tuple[int, int, int], tuple[int, int, int]]:
-    area_exp = np.asarray(profile.area_ratio)
-    dist_exp = np.asarray(profile.distance_ratio)
-    ang_exp = np.asarray(profile.angle_deg)
-    area_ok = np.abs(area_obs - area_exp) <= area_exp * (profile.area_threshold if art is None else art)
-    dist_ok = np.abs(dist_obs - dist_exp) <= dist_exp * dt
-    ang_ok = np.abs(wrap_deg(ang_obs - ang_exp)) <= agt
-    area_pos, dist_pos, ang_pos = ~np.isnan(area_obs), ~np.isnan(dist_obs), ~np.isnan(ang_obs)
-    rates = [ok[pos].mean() for ok, pos in ((area_ok, area_pos), (dist_ok, dist_pos), (ang_ok, ang_pos)) if pos.any()]
-    return (float(np.mean(rates)) if rates else 0.0, (int(area_ok.sum()), int(dist_ok.sum()), int(ang_ok.sum())),
-            (int(area_pos.sum()), int(dist_pos.sum()), int(ang_pos.sum())))
+def _hit_rate(cents: np.ndarray, areas: np.ndarray, profile: LandingProfile, dt: float, agt: float,
+              art: np.ndarray | None = None) -> tuple[float, tuple[int, int, int], tuple[int, int, int]]:
+    """P(B) of six markers (NaN rows absent) over the profile's relations (``profile.relation_values`` read
+    against its tables; compiled: ``kernels.relation_hits``), and per kind the relations that hold and those read."""
+    rate, ok, read = kernels.relation_hits(cents, areas, *kernels.relation_tables(profile),
+                                           np.full(15, profile.area_threshold) if art is None else art, dt, agt)
+    return rate, tuple(ok.tolist()), tuple(read.tolist())
 
 
 def affine_view(cents: np.ndarray, design: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
@@ -333,7 +328,7 @@ def score_group(group: dict[int, int], regions: list[Region], profile: LandingPr
     for r, i in group.items():
         cents[r] = regions[i].centroid
         areas[r] = regions[i].area
-    p_b, satisfied, possible = _hit_rate(*relation_values(cents, areas), profile, profile.distance_threshold,
+    p_b, satisfied, possible = _hit_rate(cents, areas, profile, profile.distance_threshold,
                                          profile.angle_threshold_deg)
     rectified = False
     paper = best_paper(group, regions)
@@ -352,7 +347,7 @@ def score_group(group: dict[int, int], regions: list[Region], profile: LandingPr
             lin, shift = view
             back = (cents - shift) @ np.linalg.inv(lin).T
             art = small_marker_area_threshold(np.linalg.det(lin) * geometry.areas, profile) if len(group) > 3 else None
-            p_rect, sat_rect, pos_rect = _hit_rate(*relation_values(back, areas / np.linalg.det(lin)), profile,
+            p_rect, sat_rect, pos_rect = _hit_rate(back, areas / np.linalg.det(lin), profile,
                                                    RECTIFIED_DISTANCE_THRESHOLD, RECTIFIED_ANGLE_THRESHOLD_DEG, art)
             rectified = len(group) > MIN_RECTIFIED_MARKERS
             if p_rect > p_b:
