@@ -128,3 +128,28 @@ def test_lights_beside_the_arm_tips_are_seen_from_a_pulled_or_an_extra_spot():
     assert lights_seen(extra, spot_of_led, xy, tips, 6.0)
     inside = np.vstack([xy, xy[13] - 0.3 * 6.0 * (xy[13] - xy.mean(axis=0)) / np.linalg.norm(xy[13] - xy.mean(axis=0))])
     assert not lights_seen(inside, spot_of_led, xy, tips, 6.0)
+
+
+def test_other_evidence_on_some_symbols_weighs_the_code_jointly():
+    rng = np.random.default_rng(11)
+    confusion = np.asarray(MODEL.confusion)
+    for _ in range(10):
+        data = rng.integers(0, 4, 5).tolist()
+        read = [sum(data) % 4, *data]
+        errors = {i: float(e) for i, e in enumerate(rng.uniform(0.001, 0.4, 6))}
+        weight = rng.uniform(0.001, 1.0, (4, 4))
+        # the code taken: LED 2 (and 3) as the evidence's best joint value where that keeps the check passing
+        chosen = list(read)
+        chosen[2], chosen[3] = np.unravel_index(int(np.argmax(weight)), weight.shape)
+        chosen[1] = (chosen[1] + (read[2] + read[3] - chosen[2] - chosen[3])) % 4
+        right = passing = 0.0
+        for truth in itertools.product(range(4), repeat=6):
+            if truth[0] != sum(truth[1:]) % 4:
+                continue
+            p = weight[truth[2], truth[3]]
+            for led in range(6):
+                p *= 1 - errors[led] if truth[led] == read[led] else errors[led] * confusion[read[led], truth[led]]
+            passing += p
+            right += p * (list(truth) == [int(c) for c in chosen])
+        got = code_error([int(c) for c in chosen], errors, likelihood={(2, 3): weight}, read=read)
+        assert got == pytest.approx(1 - right / passing, rel=1e-9, abs=1e-12)

@@ -9,9 +9,15 @@ from colour_scenes import RIM_BGR, TARGET, make_matches
 
 from lmuav.geometry import geodetic_to_enu
 from schemas.led_template import load_template
-from schemas.optical_code import encode_position, half_cycle_tolerance_m, recover_position
+from schemas.optical_code import DEFAULT_CODE, encode_position, half_cycle_tolerance_m, recover_position
 from services.colour import classify_colours, decode_matches
-from services.colour.decode import DecodeConfig, led_features
+from services.colour.decode import (
+    DecodeConfig,
+    VerifyConfig,
+    led_features,
+    position_likelihoods,
+    prior_origin,
+)
 from services.colour.features import CHROMA, FeatureConfig
 
 TEMPLATE = load_template()
@@ -283,7 +289,7 @@ def test_a_spot_pulled_by_a_light_beside_it_is_read_around_its_projection():
 
 def test_failed_check_is_repaired_where_a_misreading_most_probably_happened():
     from services.colour.decode import _repair_likeliest
-    from services.colour.reliability import SymbolErrorModel
+    from services.colour.reliability import SymbolErrorModel, true_colour_blocks, true_colour_marginals
 
     model = SymbolErrorModel()
     # check digit 0, data sum 2: the check fails by 2; LED 3 read white would have to be green, LED 9 read red blue
@@ -295,10 +301,29 @@ def test_failed_check_is_repaired_where_a_misreading_most_probably_happened():
     errors[3] = 0.05  # a wrong white was green 70 % of the time on the tuning flights
     errors[9] = 0.06  # a wrong red was blue 24 % of the time: less sure, yet the less likely explanation
     failures: list[str] = []
-    repaired = _repair_likeliest(list(symbols), confidence, errors, model, failures)
+    repaired = _repair_likeliest(list(symbols), confidence, true_colour_marginals(true_colour_blocks(symbols, errors, model)), failures)
     assert repaired[3] == "2" and repaired[9] == "1", failures
     assert sum(map(int, repaired[1:])) % 4 == int(repaired[0])
     # a much surer white gives way to the red
     errors[3], errors[9] = 0.01, 0.06
-    repaired = _repair_likeliest(list(symbols), confidence, errors, model, [])
+    repaired = _repair_likeliest(list(symbols), confidence, true_colour_marginals(true_colour_blocks(symbols, errors, model)), [])
     assert repaired[9] == "3" and repaired[3] == "0"
+
+
+def test_a_misread_high_order_digit_is_read_by_the_position_it_gives():
+    _, sequence = make_matches(prior_offset_m=(1.0, -1.5, 2.0))
+    # LED 13 carries the second height digit (10.24 m a step): its rim half-way to another colour reads as that one
+    true, wrong = int(sequence[13]), (int(sequence[13]) + 2) % 4
+    rim = tuple(int(0.6 * w + 0.4 * t) for w, t in zip(RIM_BGR[wrong], RIM_BGR[true], strict=True))
+    matches, _ = make_matches(prior_offset_m=(1.0, -1.5, 2.0), led_rim={13: rim})
+    colour_only = decode_matches(matches, TEMPLATE, config=DecodeConfig(verify=VerifyConfig(likelihood_min_step_m=0.0)))
+    assert colour_only.check_ok is False and colour_only.accepted is False
+    result = decode_matches(matches, TEMPLATE)
+    assert result.sequence == sequence and result.check_ok is True, result.reason
+    assert result.accepted is True and f"symbol 13 read {wrong}, {true} by the position it gives" in result.reason
+    assert _error_m(result) < 0.01
+    # the position weighs only digits that move it by metres, and never outweighs a sure colour
+    likelihood = position_likelihoods([int(c) for c in sequence], matches, TEMPLATE, prior_origin(matches.roi.prior, TEMPLATE),
+                                      DEFAULT_CODE, VerifyConfig())  # fmt: skip
+    assert set(likelihood) == {(1,), (6, 7), (12, 13, 14)}
+    assert all(v.max() == 1.0 and v.min() >= VerifyConfig().likelihood_floor for v in likelihood.values())

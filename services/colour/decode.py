@@ -38,7 +38,14 @@ from lmuav.geometry import (
 )
 from schemas.led_template import LedTemplate
 from schemas.messages import DecodeResult, LightSpot, NodeMatches, TargetTelemetry
-from schemas.optical_code import DEFAULT_CODE, CodeConfig, CodeError, check_digit, recover_position
+from schemas.optical_code import (
+    DEFAULT_CODE,
+    CodeConfig,
+    CodeError,
+    check_digit,
+    cycle_metres,
+    recover_position,
+)
 from services.colour.classify import ClassifyConfig, classify_colours
 from services.colour.features import (
     N_FEATURES,
@@ -56,6 +63,8 @@ from services.colour.reliability import (
     light_groups,
     lights_seen,
     symbol_error_features,
+    true_colour_blocks,
+    true_colour_marginals,
 )
 from services.matcher import homography as hg
 
@@ -78,6 +87,12 @@ class VerifyConfig:
     cycles_searched: int = 1
     """Neighbouring code cycles tried on each axis."""
     min_cycle_posterior: float = 0.99
+    likelihood_min_step_m: float = 1.0
+    """Data digits that move the position by at least this much are weighed by where the position would then lie
+    (``position_likelihoods``); 0 turns it off."""
+    likelihood_floor: float = 1e-3
+    """Least relative likelihood of a digit's value from the position: the prior or the pose may be off beyond their
+    sigmas, and the colour must still be able to outweigh them."""
 
 
 @dataclass(frozen=True)
@@ -180,27 +195,17 @@ def _observed_range(matches: NodeMatches, template: LedTemplate, camera_k: np.nd
     return float(np.linalg.norm(tvec))
 
 
-def verify_position(
-    sequence: str,
-    matches: NodeMatches,
-    template: LedTemplate,
-    prior: tuple[float, float, float],
-    code: CodeConfig,
-    config: VerifyConfig,
-) -> Verification:
-    """Recover the position over the neighbouring code cycles and weigh each against projection, range and prior."""
-    roi = matches.roi
-    s = config.cycles_searched
-    offsets = list(itertools.product(range(-s, s + 1), repeat=3))
-    # each axis's quotient shift moves only that axis: 2s + 1 recoveries give all (2s + 1)^3 candidates
-    by_shift = {d: recover_position(sequence, *prior, config=code, quotient_offset=(d, d, d)) for d in range(-s, s + 1)}
-    lon = np.array([by_shift[o[0]].lon for o in offsets])
-    lat = np.array([by_shift[o[1]].lat for o in offsets])
-    h = np.array([by_shift[o[2]].h for o in offsets])
+def _position_chi2(
+    lon: np.ndarray, lat: np.ndarray, h: np.ndarray, matches: NodeMatches, template: LedTemplate,
+    prior: tuple[float, float, float], config: VerifyConfig,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None, list[str]]:
+    """Chi-square of candidate array positions against the prior, the projection into the photo and the array's size
+    in it; with the offsets from the prior (ENU, m), the projection and range residuals in sigmas (None without a pose,
+    a camera or a matched centre) and why those could not be tested."""
     d_prior = geodetic_to_enu(lon, lat, h, *prior).reshape(-1, 3)
     chi2 = ((d_prior / np.asarray(config.prior_sigma_m)) ** 2).sum(axis=1)
-    proj_sigma = range_sigma = reproj = None
     proj_chi = range_chi = None
+    roi = matches.roi
     pose, camera = roi.pose, roi.camera
     failures: list[str] = []
     if pose is None or camera is None:
@@ -227,6 +232,82 @@ def verify_position(
         if observed is not None:
             range_chi = np.abs(observed - rng) / (config.range_rel_sigma * rng + config.position_sigma_m)
             chi2 = chi2 + range_chi**2
+    return chi2, d_prior, proj_chi, range_chi, failures
+
+
+def position_likelihoods(
+    symbols: list[int],
+    matches: NodeMatches,
+    template: LedTemplate,
+    prior: tuple[float, float, float],
+    code: CodeConfig,
+    config: VerifyConfig,
+) -> dict[tuple[int, ...], np.ndarray]:
+    """For the data LEDs of each axis whose digits move the position by at least ``likelihood_min_step_m``, the
+    likelihood ((4,) per LED, jointly) of their values given where the position would then lie (prior, projection,
+    array size: ``_position_chi2``, best over the neighbouring code cycles), relative to the best and floored at
+    ``likelihood_floor``.
+
+    The high-order digits of each axis step by metres (latitude's first 11 m, height's first two 41 and 10 m) while the
+    link's prior is good to a few metres: the colour of their LEDs (among them LED 13, beside the rear-left
+    navigation light, the most often misread) is then known to the decoder beforehand. One axis's digits are weighed
+    together: with one of them misread, another alone would move the position back towards the prior."""
+    if not config.likelihood_min_step_m or matches.roi.pose is None or matches.roi.camera is None or matches.center_px is None:
+        return {}
+    cycle = cycle_metres(prior[1], code)
+    axes: list[tuple[int, tuple[int, ...], np.ndarray]] = []  # (axis, LEDs, integer step of each one's digit)
+    first = 1
+    for axis, n in enumerate(code.digits):
+        leds = [j for j in range(n) if cycle[axis] / 4 ** (j + 1) >= config.likelihood_min_step_m]
+        if leds:
+            axes.append((axis, tuple(first + j for j in leds), np.array([4 ** (n - 1 - j) for j in leds], dtype=np.float64)))
+        first += n
+    if not axes:
+        return {}
+    s = config.cycles_searched
+    offsets = list(itertools.product(range(-s, s + 1), repeat=3))
+    sequence = "".join(str(v) for v in symbols)
+    by_shift = {d: recover_position(sequence, *prior, config=code, quotient_offset=(d, d, d)) for d in range(-s, s + 1)}
+    base = np.array([[by_shift[o[0]].lon, by_shift[o[1]].lat, by_shift[o[2]].h] for o in offsets])  # (27, 3)
+    moves = []
+    for axis, leds, steps in axes:
+        values = np.array(list(itertools.product(range(4), repeat=len(leds))), dtype=np.float64)  # (4**k, k)
+        move = np.zeros((len(values), 3))
+        move[:, axis] = ((values - [symbols[led] for led in leds]) @ steps) * code.resolution[axis]
+        moves.append(move)
+    points = (base[None] + np.concatenate(moves)[:, None]).reshape(-1, 3)
+    chi2 = _position_chi2(points[:, 0], points[:, 1], points[:, 2], matches, template, prior, config)[0]
+    best = np.nanmin(chi2.reshape(-1, len(offsets)), axis=1)
+    out: dict[tuple[int, ...], np.ndarray] = {}
+    start = 0
+    for (_axis, leds, _steps), move in zip(axes, moves, strict=True):
+        part = best[start : start + len(move)]
+        start += len(move)
+        rel = np.exp(-(part - np.nanmin(part)) / 2) if np.isfinite(part).any() else np.ones(len(part))
+        out[leds] = np.maximum(np.where(np.isfinite(rel), rel, 0.0), config.likelihood_floor).reshape((4,) * len(leds))
+    return out
+
+
+def verify_position(
+    sequence: str,
+    matches: NodeMatches,
+    template: LedTemplate,
+    prior: tuple[float, float, float],
+    code: CodeConfig,
+    config: VerifyConfig,
+) -> Verification:
+    """Recover the position over the neighbouring code cycles and weigh each against projection, range and prior."""
+    roi = matches.roi
+    s = config.cycles_searched
+    offsets = list(itertools.product(range(-s, s + 1), repeat=3))
+    # each axis's quotient shift moves only that axis: 2s + 1 recoveries give all (2s + 1)^3 candidates
+    by_shift = {d: recover_position(sequence, *prior, config=code, quotient_offset=(d, d, d)) for d in range(-s, s + 1)}
+    lon = np.array([by_shift[o[0]].lon for o in offsets])
+    lat = np.array([by_shift[o[1]].lat for o in offsets])
+    h = np.array([by_shift[o[2]].h for o in offsets])
+    chi2, d_prior, proj_chi, range_chi, failures = _position_chi2(lon, lat, h, matches, template, prior, config)
+    proj_sigma = range_sigma = reproj = None
+    pose, camera = roi.pose, roi.camera
     best = int(np.nanargmin(chi2))
     weights = np.exp(-(chi2 - chi2[best]) / 2)
     posterior = float(1.0 / np.nansum(weights))
@@ -416,21 +497,18 @@ def decode_matches(
     return result
 
 
-def _repair_likeliest(
-    symbols: list[int], confidence: list[float], errors: dict[int, float], model: SymbolErrorModel, failures: list[str]
-) -> str:
+def _repair_likeliest(symbols: list[int], confidence: list[float], truth: dict[int, np.ndarray], failures: list[str]) -> str:
     """The sequence with the one read symbol changed that most probably explains the failed check (``symbols`` in
     place): for each symbol, the check digit fixes the only value it could have had, and the single error "read this,
-    was that" is as likely as the symbol's error odds (``errors``, the error model's rates) times how often a wrong
-    reading of its colour came from that value (``model.confusion``). A greenish white needing to be green outweighs a
-    slightly less sure white needing to be red."""
-    confusion = np.asarray(model.confusion)
+    was that" is as likely as ``truth`` (LED -> probability of each true colour: the error model's rate spread by how
+    often a wrong reading of its colour came from each value, ``reliability.true_colour_blocks``) says against the
+    value read. A greenish white needing to be green outweighs a slightly less sure white needing to be red."""
     data_sum = sum(symbols[1:])
 
     def needed(led: int) -> int:
         return data_sum % 4 if led == 0 else (symbols[0] - (data_sum - symbols[led])) % 4
 
-    led = max(errors, key=lambda i: errors[i] / max(1.0 - errors[i], 1e-12) * confusion[symbols[i], needed(i)])
+    led = max(truth, key=lambda i: truth[i][needed(i)] / max(float(truth[i][symbols[i]]), 1e-12))
     read, symbols[led] = symbols[led], needed(led)
     failures.append(f"symbol {led} (confidence {confidence[led]:.2f}) repaired from {read} to {symbols[led]} by the check digit")
     return "".join(str(s) for s in symbols)
@@ -579,6 +657,26 @@ def _decode_into(
     reading = _read_symbols(matches, template, spot_of_led[:n], config)
     indices, symbols, confidence = reading.indices, reading.symbols, reading.confidence
     colour_conf, match_conf = reading.colour_confidence, reading.match_confidence
+    read = list(symbols)
+    errors = _symbol_errors(matches, template, reading, config.error_model)
+    groups = light_groups(template.xy_units(), config.error_model)
+    likelihood: dict[tuple[int, ...], np.ndarray] = {}
+    notes: list[str] = []
+    if roi.prior is not None and not fill:
+        likelihood = position_likelihoods(symbols, matches, template, prior_origin(roi.prior, template), code, config.verify)
+    blocks = true_colour_blocks(read, errors, config.error_model, groups, likelihood)
+    moved: list[int] = []
+    for leds, joint in blocks:
+        if any(led in lk for lk in likelihood for led in leds):
+            best = np.unravel_index(int(np.argmax(joint)), joint.shape)
+            for led, value in zip(leds, best, strict=True):
+                if int(value) != symbols[led]:
+                    notes.append(f"symbol {led} read {symbols[led]}, {int(value)} by the position it gives")
+                    symbols[led] = int(value)
+                    moved.append(led)
+    truth = true_colour_marginals(blocks)
+    for led in moved:
+        confidence[led] = float(truth[led][symbols[led]])
     if fill:
         led = hidden[0]
         others = sum(symbols[1:]) - symbols[led]
@@ -594,8 +692,7 @@ def _decode_into(
     if result.check_ok is False:
         failures.append(f"check digit mismatch (shown {symbols[0]}, data give {check_digit(sequence[1:])})")
         if config.repair_failed_check:
-            errors = _symbol_errors(matches, template, reading, config.error_model)
-            sequence = _repair_likeliest(symbols, confidence, errors, config.error_model, failures)
+            sequence = _repair_likeliest(symbols, confidence, truth, failures)
             result.sequence = sequence
     if fill and not config.accept_filled:
         failures.append(f"LED {hidden[0]} hidden: its digit was filled from the check digit, so nothing checks the code")
@@ -605,13 +702,13 @@ def _decode_into(
             f"symbol {unsure_match} LED match uncertain (confidence {match_conf[unsure_match]:.2f} < {config.min_match_confidence:.2f})"
         )
     if result.check_ok is not False:
-        errors = _symbol_errors(matches, template, reading, config.error_model)
-        groups = light_groups(template.xy_units(), config.error_model)
-        result.code_error = round(code_error(symbols, errors, filled=fill, model=config.error_model, groups=groups), 6)
+        result.code_error = round(
+            code_error(symbols, errors, filled=fill, model=config.error_model, groups=groups, likelihood=likelihood, read=read), 6
+        )
         streak = _light_streak_of(matches, n)
         limit = config.max_code_error if streak <= config.max_light_streak else config.max_code_error_streaked
         if result.code_error > limit:
-            weakest = max(errors, key=lambda i: errors[i])
+            weakest = min(truth, key=lambda i: truth[i][symbols[i]])
             doubt = "LED match uncertain" if match_conf[weakest] < colour_conf[weakest] else "colour unclear"
             blur = f", motion blur {streak:.2f} > {config.max_light_streak:.2f}" if limit < config.max_code_error else ""
             failures.append(
@@ -628,7 +725,7 @@ def _decode_into(
     result.cycle_posterior = round(verification.cycle_posterior, 4)
     failures.extend(verification.failures)
     result.accepted = not failures and result.check_ok is not False
-    if failures:
-        result.reason = "; ".join(failures)
-    elif fill:
-        result.reason = f"LED {hidden[0]} hidden, its digit filled from the check digit"
+    if fill:
+        notes.append(f"LED {hidden[0]} hidden, its digit filled from the check digit")
+    if failures or notes:
+        result.reason = "; ".join(failures + notes)

@@ -235,48 +235,96 @@ def code_error(
     filled: bool = False,
     model: SymbolErrorModel = SymbolErrorModel(),
     groups: list[tuple[int, ...]] | None = None,
+    likelihood: dict[tuple[int, ...], np.ndarray] | None = None,
+    read: list[int] | None = None,
 ) -> float:
-    """Probability that the code read is wrong, from each read symbol's error rate (``errors``: LED index -> rate).
+    """Probability that the code ``symbols`` is wrong, from each read symbol's error rate (``errors``: LED index -> rate).
 
-    With ``filled`` False the reading is taken to pass the check (check digit = sum of the data digits mod 4, the
-    check digit at ``check_index``): P(wrong) = 1 - P(all right) / P(the true code passes), the latter summed over
-    every combination of errors by their shifts of the check sum. LEDs of one of ``groups`` (``light_groups``) that all
-    read white err jointly (``shared_light``); the others independently. With ``filled`` one LED's digit was derived
+    With ``filled`` False the code is taken to pass the check (check digit = sum of the data digits mod 4, the check
+    digit at ``check_index``): P(wrong) = 1 - P(all right) / P(the true code passes), the latter summed over every
+    combination of errors by their shifts of the check sum. LEDs of one of ``groups`` (``light_groups``) that all read
+    white err jointly (``shared_light``); the others independently. ``likelihood`` (LEDs -> (4,) per LED) weighs their
+    true values jointly by other evidence (``decode.position_likelihoods``: where the decoded position would land), and ``read`` names the
+    colours the error rates belong to where ``symbols`` departs from them. With ``filled`` one LED's digit was derived
     from the check digit, so any error makes the code wrong."""
+    blocks = true_colour_blocks(read if read is not None else symbols, errors, model, groups, likelihood)
     keep = 1.0
-    for e in errors.values():
-        keep *= 1.0 - e
+    total = np.zeros(N_COLOURS)  # probability of each check-sum shift (true minus chosen) over the blocks so far
+    total[0] = 1.0
+    for leds, joint in blocks:
+        keep *= float(joint[tuple(symbols[led] for led in leds)])
+        if filled:
+            continue
+        shift_prob = np.zeros(N_COLOURS)
+        for true in np.ndindex(joint.shape):
+            # the check digit enters the check sum with the opposite sign of the data digits
+            shift = sum((symbols[led] - t) if led == check_index else (t - symbols[led]) for led, t in zip(leds, true, strict=True))
+            shift_prob[shift % N_COLOURS] += joint[true]
+        total = _add_shift(total, shift_prob)
     if filled:
         return float(1.0 - keep)
-    joint = [g for g in (groups or []) if all(led in errors and symbols[led] == 0 for led in g)]
-    grouped = {led for g in joint for led in g}
-    total = np.zeros(N_COLOURS)  # probability of each check-sum shift (true minus read) over the symbols so far
-    total[0] = 1.0
-    for led, e in errors.items():
-        if led not in grouped:
-            total = _add_shift(total, _shift_probability(led, symbols[led], e, check_index, model))
-    for group in joint:
-        first, *others = sorted(group, key=lambda led: -errors[led])
-        buried = _shift_probability(first, 0, 1.0, check_index, model)
-        alone = _shift_probability(first, 0, 0.0, check_index, model)
-        for led in others:
-            own = _shift_probability(led, 0, errors[led], check_index, model)
-            buried = _add_shift(buried, model.shared_light * _shift_probability(led, 0, 1.0, check_index, model) + (1.0 - model.shared_light) * own)
-            alone = _add_shift(alone, own)
-        total = _add_shift(total, errors[first] * buried + (1.0 - errors[first]) * alone)
     return float(min(max(1.0 - keep / total[0], 0.0), 1.0)) if total[0] > 0 else 1.0
 
 
-def _shift_probability(led: int, read: int, error: float, check_index: int, model: SymbolErrorModel) -> np.ndarray:
-    """(4,) probability of each check-sum shift (true minus read) that one symbol read ``read`` contributes."""
+def true_colour_blocks(
+    read: list[int],
+    errors: dict[int, float],
+    model: SymbolErrorModel = SymbolErrorModel(),
+    groups: list[tuple[int, ...]] | None = None,
+    likelihood: dict[int, np.ndarray] | None = None,
+) -> list[tuple[tuple[int, ...], np.ndarray]]:
+    """The read LEDs in independent blocks with the distribution of their true colours: one LED alone ((4,): 1 - e on
+    the colour read, e spread by ``confusion``), or a group of white-read arm tips of one arm together ((4,)*k: the most
+    doubtful wrong with its own rate, and given that each other one wrong too with ``shared_light``); the blocks that hold
+    the LEDs of one ``likelihood`` key are merged into one, times that likelihood, and renormalised."""
     confusion = np.asarray(model.confusion)
-    shift_prob = np.zeros(N_COLOURS)
-    for true in range(N_COLOURS):
-        p = 1.0 - error if true == read else error * confusion[read, true]
-        # the check digit enters the check sum with the opposite sign of the data digits
-        shift = (read - true) % N_COLOURS if led == check_index else (true - read) % N_COLOURS
-        shift_prob[shift] += p
-    return shift_prob
+    joint_groups = [g for g in (groups or []) if all(led in errors and read[led] == 0 for led in g)]
+    grouped = {led for g in joint_groups for led in g}
+
+    def own(led: int, error: float) -> np.ndarray:
+        p = error * confusion[read[led]]
+        p[read[led]] = 1.0 - error
+        return p
+
+    blocks: list[tuple[tuple[int, ...], np.ndarray]] = [((led,), own(led, e)) for led, e in errors.items() if led not in grouped]
+    for group in joint_groups:
+        first, *others = sorted(group, key=lambda led: -errors[led])
+        alone, buried = own(first, 0.0), own(first, 1.0)
+        for led in others:
+            mine = own(led, errors[led])
+            alone = np.multiply.outer(alone, mine)
+            buried = np.multiply.outer(buried, model.shared_light * own(led, 1.0) + (1.0 - model.shared_light) * mine)
+        blocks.append(((first, *others), (1.0 - errors[first]) * alone + errors[first] * buried))
+    for leds, weight in (likelihood or {}).items():
+        # the blocks holding these LEDs become one, their joint distribution times the likelihood
+        members = [k for k, (block, _) in enumerate(blocks) if set(block) & set(leds)]
+        if not members:
+            continue
+        merged_leds: tuple[int, ...] = ()
+        merged = np.ones(())
+        for k in members:
+            merged_leds += blocks[k][0]
+            merged = np.multiply.outer(merged, blocks[k][1])
+        weight = np.asarray(weight, dtype=np.float64)
+        missing = [led for led in leds if led not in merged_leds]
+        if missing:  # an LED not read: its likelihood is summed out
+            weight = weight.sum(axis=tuple(leds.index(led) for led in missing))
+            leds = tuple(led for led in leds if led not in missing)
+        order = [merged_leds.index(led) for led in leds]
+        rest = [a for a in range(len(merged_leds)) if a not in order]
+        merged = np.transpose(merged, order + rest) * weight.reshape(weight.shape + (1,) * len(rest))
+        merged_leds = tuple(leds) + tuple(merged_leds[a] for a in rest)
+        blocks = [b for k, b in enumerate(blocks) if k not in members] + [(merged_leds, merged / merged.sum())]
+    return blocks
+
+
+def true_colour_marginals(blocks: list[tuple[tuple[int, ...], np.ndarray]]) -> dict[int, np.ndarray]:
+    """LED -> (4,) probability of each true colour, from ``true_colour_blocks``."""
+    out: dict[int, np.ndarray] = {}
+    for leds, joint in blocks:
+        for axis, led in enumerate(leds):
+            out[led] = joint.sum(axis=tuple(a for a in range(len(leds)) if a != axis)) if len(leds) > 1 else joint
+    return out
 
 
 def _add_shift(total: np.ndarray, shift_prob: np.ndarray) -> np.ndarray:
