@@ -110,6 +110,20 @@ def test_paper_ring_counts_match_a_dilation() -> None:
     assert np.array_equal(paper, np.bincount(owner, is_paper, minlength=len(mean_l)))
 
 
+def test_paper_ring_counts_in_boxes_are_the_dilations() -> None:
+    classes, lab, mask = _scene(12)
+    n, labels = cv2.connectedComponents(mask, connectivity=8, ltype=cv2.CV_32S)
+    _, box, _ = kernels.label_stats(labels, classes, lab, n)
+    mean_l = np.random.default_rng(4).uniform(0, 255, n)
+    paper, ring = paper_counts(labels, mask, lab, classes, mean_l)
+    ids = np.flatnonzero(np.random.default_rng(5).random(n) < 0.5)
+    ids = ids[ids > 0]
+    got_paper, got_ring = kernels.ring_counts_in_boxes(labels, ids, box[ids], 2, mask, lab, classes, mean_l,
+                                                       NEUTRAL_CLASS, float(PAPER_BRIGHTER), PAPER_CLIPPED)
+    assert np.array_equal(got_ring[ids], ring[ids]) and np.array_equal(got_paper[ids], paper[ids])
+    assert ring[ids].sum() > 100
+
+
 def test_central_moments_are_opencvs() -> None:
     classes, lab, mask = _scene(5)
     got = _class_pure_labels(mask, classes, lab, 30)

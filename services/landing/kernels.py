@@ -293,6 +293,46 @@ def ring_counts(near: np.ndarray, rim: np.ndarray, lab: np.ndarray, classes: np.
 
 
 @njit(cache=True, nogil=True)
+def ring_counts_in_boxes(labels: np.ndarray, ids: np.ndarray, boxes: np.ndarray, reach: int, rim: np.ndarray,
+                         lab: np.ndarray, classes: np.ndarray, mean_l: np.ndarray, neutral: int, brighter: float,
+                         clipped: int) -> tuple[np.ndarray, np.ndarray]:
+    """``ring_counts`` of the labels ``ids`` only (their boxes x0, y0, x1, y1), with ``near`` the labels dilated
+    by a (2 ``reach`` + 1) square read where needed: a pixel is in label i's ring where the largest label
+    within ``reach`` of it is i, so it lies in i's box grown by ``reach``, and only those boxes are read (the
+    square's maximum as a maximum over its rows' maxima)."""
+    h, w = labels.shape
+    n = len(mean_l)
+    paper = np.zeros(n)
+    total = np.zeros(n)
+    for b in range(len(ids)):
+        i = ids[b]
+        x0, x1 = max(0, boxes[b, 0] - reach), min(w, boxes[b, 2] + reach)
+        y0, y1 = max(0, boxes[b, 1] - reach), min(h, boxes[b, 3] + reach)
+        ya, yb = max(0, y0 - reach), min(h, y1 + reach)
+        row_max = np.zeros((yb - ya, x1 - x0), labels.dtype)
+        for y in range(ya, yb):
+            for x in range(x0, x1):
+                m = labels[y, x]
+                for xx in range(max(0, x - reach), min(w, x + reach + 1)):
+                    m = max(m, labels[y, xx])
+                row_max[y - ya, x - x0] = m
+        for y in range(y0, y1):
+            for x in range(x0, x1):
+                if rim[y, x]:
+                    continue
+                owner = row_max[y - ya, x - x0]
+                for yy in range(max(ya, y - reach), min(yb, y + reach + 1)):
+                    owner = max(owner, row_max[yy - ya, x - x0])
+                if owner != i:
+                    continue
+                total[i] += 1.0
+                light = lab[y, x, 0]
+                if classes[y, x] == neutral and (light > mean_l[i] + brighter or light >= clipped):
+                    paper[i] += 1.0
+    return paper, total
+
+
+@njit(cache=True, nogil=True)
 def grey_histograms(lab: np.ndarray, step: int, chroma: int, l_low: int, l_high: int) -> tuple[np.ndarray, np.ndarray, int]:
     """Histograms of 8-bit a and b over every ``step``-th pixel of every ``step``-th row of an 8-bit Lab image
     that is near grey (a and b within ``chroma`` of 128) and exposed (``l_low`` < L < ``l_high``), and how many
@@ -473,6 +513,7 @@ def warm_up() -> None:
     central_moments(labels, wanted, np.arange(6), np.array([2]), np.array([[0, 0, 4, 4]]), np.ones(6))
     ring_counts(labels.astype(np.uint16), raw, lab, classes, np.zeros(6), 7, 12.0, 245)  # float32: over 65536 labels
     grey_histograms(lab, 1, 12, 40, 250)
+    ring_counts_in_boxes(labels, np.array([1]), np.array([[1, 1, 3, 3]]), 2, raw, lab, classes, np.zeros(2), 7, 12.0, 245)
     lookup(np.zeros(6, np.uint8), labels)
     touching_groups(np.array([[0, 0, 2, 2], [2, 0, 3, 1]], np.int64))
     ycc420_half_bgr(np.zeros((4, 4), np.uint8), np.zeros((2, 2), np.uint8), np.zeros((2, 2), np.uint8), True)

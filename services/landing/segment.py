@@ -186,11 +186,12 @@ def paper_seeds(raw: np.ndarray, lab: np.ndarray, classes: np.ndarray) -> np.nda
     (or none readable), as a uint8 mask: a marker too small for this level still shows a speck on the sheet,
     while most colour specks of vegetation and clutter lie on the ground."""
     n, labels = cv2.connectedComponents(raw, connectivity=8, ltype=cv2.CV_32S)
-    counts, _, sums = kernels.label_stats(labels, classes, lab, n)
+    counts, box, sums = kernels.label_stats(labels, classes, lab, n)
     area = counts.sum(axis=1)
     wanted = area >= MIN_SEED_PX
     mean_l = sums[:, 2] / np.maximum(area, 1)
-    paper, ring = paper_counts(labels, raw, lab, classes, mean_l)
+    ids = np.flatnonzero(wanted[1:]) + 1
+    paper, ring = paper_counts(labels, raw, lab, classes, mean_l, ids, box[ids])
     keep = wanted & ((paper >= SEED_PAPER_SHARE * ring) | (ring == 0))
     keep[0] = False
     return kernels.lookup(keep.view(np.uint8), labels)
@@ -254,7 +255,9 @@ def _regions(pure: Labels, lab: np.ndarray, raw: np.ndarray, classes: np.ndarray
     mean_a = sums[:, 3] / safe - 128.0 - cast[0]
     mean_b = sums[:, 4] / safe - 128.0 - cast[1]
     l_sum0 = sums[:, 2]
-    paper_n, ring_n = paper_counts(labels, raw, lab, classes, l_sum0 / safe)
+    box = np.zeros((n, 4), np.int64)  # x0, y0, x1, y1
+    box[ids, :2], box[ids, 2:] = boxes[:, :2], boxes[:, :2] + boxes[:, 2:]
+    paper_n, ring_n = paper_counts(labels, raw, lab, classes, l_sum0 / safe, ids, box[ids])
     h, w = labels.shape
     on = labels[np.clip(cy0[ids].astype(int), 0, h - 1), np.clip(cx0[ids].astype(int), 0, w - 1)]
     host = np.arange(n)
@@ -262,8 +265,6 @@ def _regions(pure: Labels, lab: np.ndarray, raw: np.ndarray, classes: np.ndarray
     host[ids[merged]] = on[merged]
     host = host[host]
     colour_of = np.arange(n)  # the label whose mean colour a host takes
-    box = np.zeros((n, 4), np.int64)  # x0, y0, x1, y1
-    box[ids, :2], box[ids, 2:] = boxes[:, :2], boxes[:, :2] + boxes[:, 2:]
     for i in ids[merged]:
         j = int(host[i])
         if j == i:
@@ -311,15 +312,27 @@ markers (LE, REB) all clip near white."""
 """8-bit L units (about 5 L*) by which paper outshines the region it surrounds."""
 
 
-def paper_counts(labels: np.ndarray, raw: np.ndarray, lab: np.ndarray, classes: np.ndarray,
-                 mean_l: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def paper_counts(labels: np.ndarray, raw: np.ndarray, lab: np.ndarray, classes: np.ndarray, mean_l: np.ndarray,
+                 ids: np.ndarray | None = None, boxes: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Per label, how many pixels of its surrounding ring look like the platform's white sheet (near-neutral,
     NEUTRAL_CLASS after the cast, and brighter than the region itself), and how many the ring has. Every
     marker is printed on the sheet with paper around it, lit as the marker is, so this holds in any light;
-    clutter on the ground rarely has it."""
-    near = cv2.dilate(labels.astype(np.uint16 if len(mean_l) <= 1 << 16 else np.float32), _RING_KERNEL)
+    clutter on the ground rarely has it. With ``ids`` and their ``boxes`` (x0, y0, x1, y1), the counts of those
+    labels (the others' may be 0), read in their boxes only where these cover little of the image."""
     rim = raw if PAPER_GAP == 1 else cv2.dilate(raw, _GAP_KERNEL)
-    return kernels.ring_counts(near, rim, lab, classes, mean_l, NEUTRAL_CLASS, float(PAPER_BRIGHTER), PAPER_CLIPPED)
+    args = (lab, classes, mean_l, NEUTRAL_CLASS, float(PAPER_BRIGHTER), PAPER_CLIPPED)
+    if ids is not None and boxes is not None:
+        reach = (PAPER_RING - 1) // 2
+        grown = (boxes[:, 2] - boxes[:, 0] + 2 * reach) * (boxes[:, 3] - boxes[:, 1] + 2 * reach)
+        if grown.sum() <= BOX_RING_SHARE * labels.size:
+            return kernels.ring_counts_in_boxes(labels, ids, boxes, reach, rim, *args)
+    near = cv2.dilate(labels.astype(np.uint16 if len(mean_l) <= 1 << 16 else np.float32), _RING_KERNEL)
+    return kernels.ring_counts(near, rim, *args)
+
+
+BOX_RING_SHARE = 0.15
+"""``paper_counts`` reads the labels' grown boxes (a 5 x 5 maximum per pixel off the rim) where these cover up to
+this share of the image, else dilates the whole label image once."""
 
 
 def _log_hu(m00: np.ndarray, mu: dict[tuple[int, int], np.ndarray]) -> np.ndarray:
@@ -489,14 +502,15 @@ def segment_windows(pixels: Pixels | np.ndarray, windows: list[tuple[int, int, i
         cv2.cvtColor(pixels.crop(x0, y0, x1, y1), cv2.COLOR_BGR2Lab, dst=mosaic[my:my + y1 - y0, mx:mx + x1 - x0])
         offset[i] = (x0 - mx, y0 - my)
     seg = segment_lab(mosaic, profile, table, cast, **options)
-    starts = np.array(places)
-    for r in seg.regions:
+    if seg.regions:
         # the window whose mosaic place holds the region's box corner
-        k = int(np.flatnonzero((starts[:, 0] <= r.bbox[0]) & (starts[:, 1] <= r.bbox[1])
-                               & (starts[:, 0] + sizes[order, 0] > r.bbox[0]) & (starts[:, 1] + sizes[order, 1] > r.bbox[1]))[0])
-        dx, dy = offset[order[k]]
-        r.centroid = (r.centroid[0] + dx, r.centroid[1] + dy)
-        r.bbox = (r.bbox[0] + dx, r.bbox[1] + dy, r.bbox[2] + dx, r.bbox[3] + dy)
+        starts = np.array(places)
+        ends = starts + sizes[order]
+        corner = np.array([r.bbox[:2] for r in seg.regions])[:, None, :]
+        inside = ((starts[None] <= corner) & (ends[None] > corner)).all(axis=2)
+        for r, (dx, dy) in zip(seg.regions, offset[order[inside.argmax(axis=1)]].tolist(), strict=True):
+            r.centroid = (r.centroid[0] + dx, r.centroid[1] + dy)
+            r.bbox = (r.bbox[0] + dx, r.bbox[1] + dy, r.bbox[2] + dx, r.bbox[3] + dy)
     return Segmentation(pixels.shape, seg.raw_pixels, seg.regions, None, cast)
 
 
