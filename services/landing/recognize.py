@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+import statistics
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -201,7 +202,7 @@ def plausible_view(cents: np.ndarray, areas: np.ndarray, lightness: float, geome
         return None
     det = float(np.linalg.det(view[0]))
     present = ~np.isnan(areas)
-    share = float(np.median(areas[present] / (det * geometry.areas[present])))
+    share = statistics.median((areas[present] / (det * geometry.areas[present])).tolist())  # numpy's median, without its overhead
     if not AREA_SCALE_RANGE[0] <= share <= AREA_SCALE_RANGE[1]:
         return None
     if geometry.sheet is not None:
@@ -338,7 +339,7 @@ def score_group(group: dict[int, int], regions: list[Region], profile: LandingPr
                     or (paper is not None and paper < MIN_BEST_PAPER)):
         p_b = 0.0
     elif checked:
-        view = plausible_view(cents, areas, float(np.median([regions[i].lightness for i in group.values()])), geometry)
+        view = plausible_view(cents, areas, statistics.median([regions[i].lightness for i in group.values()]), geometry)
         if view is not None and identities < MIN_COLOUR_IDENTITIES and not missing_identity(group, view, geometry, profile):
             view = None
         if view is None:
