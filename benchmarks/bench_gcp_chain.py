@@ -133,7 +133,7 @@ def photo_readings(results: list[DecodeResult], truth: list[FlightTruth]) -> lis
 def fit_posterior(flights: list[tuple[FlightDataset, list[DecodeResult]]], console: Console) -> None:
     """The reading model on all flights, then two-fold cross-validated counts of control points."""
     model = fit_reading_model(row for ds, results in flights for row in photo_readings(results, ds.truth or []))
-    console.print(f"symbol_error={model.symbol_error},\ngarbage={model.garbage}")
+    print(model)  # plain: pasted as services.gcp_store.posterior.DEFAULT_READING_MODEL
     totals = [0, 0, 0]
     with tempfile.TemporaryDirectory() as tmp:
         for fold in (0, 1):

@@ -72,7 +72,7 @@ class ConsensusConfig:
     code without a second photo (k = 1) when the vote gives its very code and nothing contests it (0: off). The
     estimate is the colour stage's, through the check digit; on the hard tuning flights (100, 160-172) the 94 decodes
     under 0.001 were all right, those at 0.005-0.02 were 3 of 45 wrong (bus only: results.jsonl carries none)."""
-    max_posterior_error: float = 0.001
+    max_posterior_error: float = 0.005
     """Where the rules leave a code unconfirmed, the joint posterior over the code from all photos
     (``posterior.py``) confirms the code it gives when that code is wrong with at most this probability (0: off),
     ``min_agree`` photos read it soundly (each more likely sound than garbage given the code), its position is carried by an accepted photo, by ``min_agree`` photos or by one sure of its code cycle, and, without
@@ -241,15 +241,18 @@ def _posterior_vote(
 
     readings = {p.obs_id: reading(p) for p in usable}
     weighed = sorted(usable, key=lambda p: (-p.weight, p.obs_id))[:MAX_PHOTOS]
-    post = code_posterior(readings[p.obs_id] for p in weighed)
+    post = code_posterior((readings[p.obs_id] for p in weighed), model.shared_by_led)
     assert post is not None  # usable photos exist
     sequence = post.sequence
     outliers = dict(unusable)
     sound: list[PhotoVote] = []
+    weighed_sound = {p.obs_id: ps for p, ps in zip(weighed, post.p_sound, strict=True)}
     for p in usable:
-        table, garbage_ll, g = readings[p.obs_id]
-        sound_ll = math.log1p(-g) + sum(table[i][ord(c) - 48] for i, c in enumerate(sequence))
-        p_sound = 1.0 / (1.0 + math.exp(min(700.0, math.log(g) + garbage_ll - sound_ll)))
+        p_sound = weighed_sound.get(p.obs_id)
+        if p_sound is None:  # beyond the photos weighed: its own reading against the code
+            table, garbage_ll, g = readings[p.obs_id]
+            sound_ll = math.log1p(-g) + sum(table[i][ord(c) - 48] for i, c in enumerate(sequence))
+            p_sound = 1.0 / (1.0 + math.exp(min(700.0, math.log(g) + garbage_ll - sound_ll)))
         if p_sound >= 0.5:
             sound.append(p)
         else:

@@ -18,8 +18,10 @@ benchmarks.bench_gcp_chain --fit-posterior``).
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
+from collections import Counter
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
@@ -32,8 +34,8 @@ refused; check digit failed (the sequence as the decoder repaired it); a partial
 CONFIDENCE_EDGES = (0.5, 0.8, 0.9, 0.95, 0.98, 0.99)
 """Bins of a symbol's confidence: [0, 0.5), [0.5, 0.8), ..., [0.99, 1]."""
 
-MAX_PHOTOS = 12
-"""The heaviest photos the posterior weighs (2^12 garbage assignments); a hover photographed more often is
+MAX_PHOTOS = 8
+"""The heaviest photos the posterior weighs (2^8 garbage assignments: 6 ms a vote); a hover photographed more often is
 judged on these."""
 
 
@@ -55,6 +57,13 @@ that a hundred times rarer. At 0.01 a given pair of errors is about as likely as
 137 points, none wrong at either)."""
 
 
+SHARED_MISREADING = 0.004
+"""``ReadingModel.shared_misreading`` as measured on the hard tuning flights: of 2923 (control point, LED) pairs read
+by two or more sound photos, 19 had two photos reading the same wrong value where the fitted independent error rates
+expect about 6 (mostly the arm tips 4, 9, 18 beside the navigation lights): 13 / 2923. Without it the posterior of
+two or three photos was ten times too sure below 0.01 (cross-validated, every combination of a point's photos)."""
+
+
 @dataclass(frozen=True)
 class ReadingModel:
     """How a photo of each kind reads a symbol: the error rate per confidence bin (``CONFIDENCE_EDGES``) and then
@@ -62,27 +71,49 @@ class ReadingModel:
 
     symbol_error: dict[str, tuple[float, ...]]
     garbage: dict[str, float]
+    confusion: tuple[tuple[float, ...], ...] = ((0.0, 1 / 3, 1 / 3, 1 / 3),) * 4
+    """confusion[read][true]: where a symbol read wrong truly came from (rows sum to 1, zero diagonal); pooled over
+    kinds."""
+    led_factor: tuple[float, ...] = ()
+    """Per LED, how much more often than on average its symbol is read wrong (the arm tips beside the navigation
+    lights: about 3 times); empty: 1 each."""
+    shared_misreading: float = 0.0
+    """Probability that one LED of a deployment looks like another colour to every photo alike (a light beside it,
+    the view of the hover), so that the photos' readings of it err together rather than independently."""
 
     def photo_loglik(self, kind: str, sequence: str, confidence: Sequence[float] | None) -> tuple[np.ndarray, float]:
         """(log P(read | true) per symbol and true value [n_sym, 4], log P(readings | garbage)).
 
         A symbol with confidence 0 is no reading (an unmatched LED, a digit filled from the check digit)."""
         n = len(sequence)
-        errors = self.symbol_error[kind]
-        table = np.zeros((n, 4))
-        n_read = 0
-        for i, ch in enumerate(sequence):
-            if confidence is None:
-                e = errors[-1]
-            elif confidence[i] > 0.0:
-                e = errors[sum(confidence[i] >= edge for edge in CONFIDENCE_EDGES)]
-            else:
-                continue
-            row = np.full(4, math.log(e / 3.0))
-            row[ord(ch) - 48] = math.log1p(-e)
-            table[i] = row
-            n_read += 1
+        errors = np.asarray(self.symbol_error[kind], dtype=float)
+        if confidence is None:
+            read = np.ones(n, dtype=bool)
+            e = np.full(n, errors[-1])
+        else:
+            conf = np.asarray(confidence, dtype=float)
+            read = conf > 0.0
+            e = errors[np.searchsorted(CONFIDENCE_EDGES, conf, side="right")]
+        if self.led_factor:
+            e = np.minimum(0.75, e * np.asarray(self.led_factor[:n]))
+        values = np.frombuffer(sequence.encode(), dtype=np.uint8) - 48
+        table = self._log_wrong[values] + np.log(e)[:, None]
+        table[np.arange(n), values] = np.log1p(-e)
+        table[~read] = 0.0
+        n_read = int(read.sum())
         return table, n_read * math.log(0.25)
+
+    @property
+    def shared_by_led(self) -> tuple[float, ...] | float:
+        """``shared_misreading`` per LED, in proportion to its ``led_factor``."""
+        if not self.led_factor:
+            return self.shared_misreading
+        return tuple(min(0.5, self.shared_misreading * f) for f in self.led_factor)
+
+    @functools.cached_property
+    def _log_wrong(self) -> np.ndarray:
+        with np.errstate(divide="ignore"):
+            return np.log(np.asarray(self.confusion, dtype=float))
 
 
 DEFAULT_READING_MODEL = ReadingModel(
@@ -96,6 +127,17 @@ DEFAULT_READING_MODEL = ReadingModel(
         "partial": (0.4196, 0.1479, 0.0451, 0.03, 0.0044, 0.0044, 0.0044, 0.0382),
     },
     garbage={"accepted": 0.005, "check_ok": 0.1588, "filled": 0.179, "check_failed": 0.2839, "partial": 0.1307},
+    confusion=(
+        (0.0, 0.2038, 0.4268, 0.3694),
+        (0.3889, 0.0, 0.3611, 0.25),
+        (0.5488, 0.1341, 0.0, 0.3171),
+        (0.4308, 0.0923, 0.4769, 0.0),
+    ),
+    led_factor=(
+        0.392, 0.794, 1.087, 0.631, 1.998, 0.735, 0.792, 0.544, 0.437, 2.376,
+        0.573, 0.646, 0.584, 2.099, 1.125, 0.627, 0.637, 0.631, 2.186,
+    ),
+    shared_misreading=SHARED_MISREADING,
 )
 
 
@@ -130,43 +172,60 @@ def _best_valid(factors: np.ndarray) -> tuple[int, ...]:
     """The likeliest code under per-symbol log factors [n_sym, 4] that passes the check digit (or one symbol off the
     per-symbol best, changed where it costs least)."""
     best = factors.argmax(axis=1)
-    if best[0] == best[1:].sum() % 4:
+    data_sum = int(best[1:].sum())
+    if best[0] == data_sum % 4:
         return tuple(int(v) for v in best)
-    options = []
-    for i in range(len(best)):
-        code = best.copy()
-        code[i] = code[1:].sum() % 4 if i == 0 else (code[0] - (code[1:].sum() - code[i])) % 4
-        options.append((float(factors[np.arange(len(code)), code].sum()), tuple(int(v) for v in code)))
-    return max(options)[1]
+    index = np.arange(len(best))
+    needed = (best[0] - (data_sum - best)) % 4  # the value each data symbol needs for the check to pass
+    needed[0] = data_sum % 4
+    i = int(np.argmax(factors[index, needed] - factors[index, best]))
+    best[i] = needed[i]
+    return tuple(int(v) for v in best)
 
 
-def code_posterior(readings: Iterable[tuple[np.ndarray, float, float]]) -> CodePosterior | None:
+def _with_shared_misreading(factors: np.ndarray, rho: np.ndarray) -> np.ndarray:
+    """Per symbol and true value, the photos' joint reading likelihood when with probability ``rho`` (per symbol)
+    the LED looks like one of the other three values to all of them: (1 - rho) L(t) + rho mean over v != t of L(v)."""
+    if not rho.any():
+        return factors
+    rho = rho[:, None]
+    scale = factors.max(axis=-1, keepdims=True)
+    like = np.exp(factors - scale)
+    mixed = (1.0 - rho) * like + rho * (like.sum(axis=-1, keepdims=True) - like) / 3.0
+    return np.log(mixed) + scale
+
+
+def code_posterior(
+    readings: Iterable[tuple[np.ndarray, float, float]], shared_misreading: Sequence[float] | float = 0.0
+) -> CodePosterior | None:
     """The likeliest code and its posterior from the photos' ``(log table, log garbage likelihood, garbage prior)``
-    (``ReadingModel.photo_loglik`` and ``ReadingModel.garbage``); None without a photo."""
+    (``ReadingModel.photo_loglik`` and ``ReadingModel.garbage``); None without a photo. ``shared_misreading``:
+    ``ReadingModel.shared_misreading``."""
     photos = list(readings)
     if not photos:
         return None
     tables = np.stack([t for t, _, _ in photos])
     n, n_sym = tables.shape[0], tables.shape[1]
-    garbage_ll = np.array([u for _, u, _ in photos])
     log_sound = np.log1p(-np.array([g for _, _, g in photos]))
-    log_garbage = np.log(np.array([g for _, _, g in photos])) + garbage_ll
+    log_garbage = np.log(np.array([g for _, _, g in photos])) + np.array([u for _, u, _ in photos])
     sound = np.array(list(itertools.product((1, 0), repeat=n)), dtype=float)  # row 0: every photo sound
-    factors = np.einsum("an,nij->aij", sound, tables)
-    log_evidence = float(_logsumexp(sound @ log_sound + (1 - sound) @ log_garbage + _log_code_sum(factors), axis=0))
+    rho = np.broadcast_to(np.asarray(shared_misreading, dtype=float), (n_sym,))
+    factors = _with_shared_misreading(np.einsum("an,nij->aij", sound, tables), rho)
+    prior = sound @ log_sound + (1 - sound) @ log_garbage
+    log_evidence = float(_logsumexp(prior + _log_code_sum(factors), axis=0))
     # candidates: the best code with every photo sound, with each photo alone sound, and with each left out
     everyone = (1 << n) - 1  # the row of an assignment: bit n-1-j set where photo j is garbage
     rows = [0, *(everyone ^ (1 << (n - 1 - j)) for j in range(n)), *(1 << (n - 1 - j) for j in range(n))]
     best_code: tuple[int, ...] = ()
+    best_terms = prior
     best_ll = -math.inf
-    best_sound: np.ndarray = np.zeros(n)
     for row in dict.fromkeys(rows):
         code = _best_valid(factors[row])
-        sound_ll = log_sound + tables[:, np.arange(n_sym), code].sum(axis=1)
-        ll = float(np.logaddexp(sound_ll, log_garbage).sum())
+        terms = prior + factors[:, np.arange(n_sym), code].sum(axis=1)
+        ll = float(_logsumexp(terms, axis=0))
         if ll > best_ll:
-            best_code, best_ll, best_sound = code, ll, sound_ll
-    p_sound = np.exp(best_sound - np.logaddexp(best_sound, log_garbage))
+            best_code, best_terms, best_ll = code, terms, ll
+    p_sound = (np.exp(best_terms - best_ll)[:, None] * sound).sum(axis=0)
     return CodePosterior(
         sequence="".join(map(str, best_code)),
         p_wrong=max(0.0, -math.expm1(best_ll - log_evidence)),
@@ -179,17 +238,22 @@ def fit_reading_model(
     garbage_errors: int = 4,
     floor: float = 0.002,
     accepted_floor: float = ACCEPTED_FLOOR,
+    shared_misreading: float = SHARED_MISREADING,
 ) -> ReadingModel:
     """Error rates from photos of known codes: ``(kind, sequence read, confidences or None, true sequence)``.
 
     A photo with ``garbage_errors`` or more symbols wrong counts as garbage; the others' symbols give each
     confidence bin's error rate (half a count of prior each way, at least ``floor``, never rising with confidence),
-    and the last rate, for readings without confidences, is their overall one."""
+    and the last rate, for readings without confidences, is their overall one. Each LED's factor is its error rate
+    over the overall one (one error and the mean rate's reads of prior); ``shared_misreading`` is kept as given."""
     n_bins = len(CONFIDENCE_EDGES) + 1
     wrong = {k: np.zeros(n_bins + 1) for k in KINDS}
     read = {k: np.zeros(n_bins + 1) for k in KINDS}
     garbage = dict.fromkeys(KINDS, 0)
     total = dict.fromkeys(KINDS, 0)
+    confusion = np.ones((4, 4)) - np.eye(4)  # one count of prior on each error
+    led_wrong: Counter[int] = Counter()
+    led_read: Counter[int] = Counter()
     for kind, sequence, confidence, truth in photos:
         conf = confidence if confidence is not None else (1.0,) * len(sequence)
         symbols = [(i, ch != truth[i]) for i, ch in enumerate(sequence) if conf[i] > 0.0]
@@ -200,6 +264,10 @@ def fit_reading_model(
             garbage[kind] += 1
             continue
         for i, w in symbols:
+            led_read[i] += 1
+            led_wrong[i] += w
+            if w:
+                confusion[ord(sequence[i]) - 48, ord(truth[i]) - 48] += 1
             for b in (sum(conf[i] >= edge for edge in CONFIDENCE_EDGES), n_bins):
                 read[kind][b] += 1
                 wrong[kind][b] += w
@@ -208,7 +276,16 @@ def fit_reading_model(
         r = np.maximum((wrong[kind] + 0.5) / (read[kind] + 1.0), accepted_floor if kind == "accepted" else floor)
         binned = np.maximum.accumulate(r[:n_bins][::-1])[::-1]
         rates[kind] = tuple(round(float(v), 4) for v in (*binned, r[n_bins]))
+    confusion /= confusion.sum(axis=1, keepdims=True)
+    mean = sum(led_wrong.values()) / max(1, sum(led_read.values()))
+    n_led = max(led_read, default=-1) + 1
+    led_factor = tuple(
+        round((led_wrong[i] + 1.0) / (led_read[i] + 1.0 / max(mean, 1e-6)) / max(mean, 1e-6), 3) for i in range(n_led)
+    )
     return ReadingModel(
         symbol_error=rates,
         garbage={k: round(max((garbage[k] + 0.5) / (total[k] + 1.0), 0.005), 4) for k in KINDS},
+        confusion=tuple(tuple(round(float(v), 4) for v in row) for row in confusion),
+        led_factor=led_factor,
+        shared_misreading=shared_misreading,
     )
