@@ -135,6 +135,32 @@ class MarkerProfile(BaseModel):
     """Covariance of the marker's mean (a*, b*) over the training regions (calibration report only)."""
 
 
+class SheetVerification(BaseModel):
+    """The check of a recognised group against the printed sheet (services/landing/verify.py, beyond the
+    method): the group's view predicts the sheet's border and the markers' cores, and the native pixels there
+    give a factor in 0..1, the product of one linear ramp per cue (1 at or above the cue's ``*_full`` share,
+    its ``*_floor`` at or below ``*_none``). A group is reported where the factor reaches ``min_factor``."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    enabled: bool = True
+    min_factor: float = Field(0.5, ge=0, le=1)
+    border_search_mm: float = Field(24.0, gt=0)
+    """How far from the predicted outline the border's step is looked for (the view's misfit)."""
+    border_contrast: float = Field(15.0, gt=0)
+    """The least drop of paperness (8-bit L less twice the chroma) across the border, going outward."""
+    min_points: int = Field(8, ge=1)
+    """Border profiles in view needed for the border to count."""
+    min_core_points: int = Field(3, ge=1)
+    """Core points in view needed for a marker's core to count."""
+    border_none: float = 0.2
+    border_full: float = 0.55
+    border_floor: float = Field(0.3, ge=0, le=1)
+    cores_none: float = 0.45
+    cores_full: float = 0.75
+    cores_floor: float = Field(0.1, ge=0, le=1)
+
+
 class LandingProfile(BaseModel):
     """A platform profile: colour targets, thresholds, Hu references and the 15/105/105 relation tables.
 
@@ -167,6 +193,7 @@ class LandingProfile(BaseModel):
     """P(B) needed as well. The method has none (0): with six markers, P(A) = 1 lets scattered clutter whose
     relations half hold reach 0.5; a real platform's relations hold far better (the paper's examples: P(B)
     of 0.83-1.0), so 0.8 removes such false positives."""
+    sheet_verification: SheetVerification = Field(default_factory=SheetVerification)
     notes: list[str] = Field(default_factory=list)
 
     @model_validator(mode="after")

@@ -1,0 +1,159 @@
+"""The sheet verification of a recognised group (services/landing/verify.py): the printed sheet's border and
+the markers' cores where the group's view puts them."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from schemas.landing_platform import MARKER_CODES, PlatformError, SheetVerification, load_platform
+from services.landing.detector import LandingDetector
+from services.landing.profile import image_axes, load_profile
+from services.landing.segment import Pixels
+from services.landing.verify import PlatformVerifier, Verification, evidence_factor, group_views, project
+from tests.test_landing_scenes import platform_scene
+
+ASPHALT = (85, 88, 86)
+WHITE_TARP = (238, 240, 238)
+
+
+@pytest.fixture(scope="module")
+def verifier() -> PlatformVerifier:
+    return PlatformVerifier(load_platform(), load_profile("design"))
+
+
+def _centroids(markers: dict[str, tuple[float, float]], codes=MARKER_CODES) -> dict[int, tuple[float, float]]:
+    return {MARKER_CODES.index(c): markers[c] for c in codes}
+
+
+def _on_tarp(img: np.ndarray, markers: dict[str, tuple[float, float]], px_per_mm: float) -> np.ndarray:
+    """The scene's markers lying on a white tarp far larger than the sheet: the paper goes on past the
+    sheet's border, as for print-coloured specks on pale ground."""
+    lab = cv2.cvtColor(img, cv2.COLOR_BGR2Lab).astype(int)
+    paper = (lab[:, :, 0] > 200) & (np.abs(lab[:, :, 1] - 128) < 10) & (np.abs(lab[:, :, 2] - 128) < 10)
+    out = img.copy()
+    centre = np.mean([markers[c] for c in MARKER_CODES], axis=0)
+    tarp = np.zeros(img.shape[:2], np.uint8)
+    cv2.ellipse(tarp, (round(centre[0]), round(centre[1])), (round(420 * px_per_mm), round(330 * px_per_mm)), 20, 0, 360, 1, -1)
+    out[(tarp > 0) & ~_marker_mask(img)] = WHITE_TARP
+    out[paper] = WHITE_TARP
+    return out
+
+
+def _marker_mask(img: np.ndarray) -> np.ndarray:
+    lab = cv2.cvtColor(img, cv2.COLOR_BGR2Lab).astype(int)
+    return np.hypot(lab[:, :, 1] - 128, lab[:, :, 2] - 128) > 15
+
+
+def test_the_printed_sheet_verifies(verifier: PlatformVerifier) -> None:
+    img, markers, _ = platform_scene(px_per_mm=0.8, background=ASPHALT)
+    v = verifier.verify(_centroids(markers), Pixels(img), (0, 0))
+    assert v is not None and v.view == "affine"
+    assert v.border > 0.9 and v.cores > 0.9
+    assert v.factor == pytest.approx(1.0)
+    assert verifier.accepts(v)
+    v4 = verifier.verify(_centroids(markers, ("LEB", "LE", "N", "M")), Pixels(img), (0, 0))
+    assert v4.factor == pytest.approx(1.0)
+
+
+def test_a_marker_off_its_place_is_left_out(verifier: PlatformVerifier) -> None:
+    """Glare or an occluder cuts a marker's region and moves its centroid: of five or six markers, the view of
+    all but that one verifies the sheet."""
+    img, markers, _ = platform_scene(px_per_mm=0.8, background=ASPHALT)
+    moved = _centroids(markers)
+    x, y = moved[MARKER_CODES.index("REB")]
+    moved[MARKER_CODES.index("REB")] = (x + 60.0, y + 25.0)
+    v = verifier.verify(moved, Pixels(img), (0, 0))
+    assert v.view.endswith("without REB") and verifier.accepts(v)
+
+
+def test_specks_on_a_white_tarp_have_no_sheet_border(verifier: PlatformVerifier) -> None:
+    """The markers' colours where the design puts them, but on white ground that runs on past the sheet's
+    outline (print-coloured clutter on a tarp or pale concrete): paper inside and no border outside."""
+    img, markers, _ = platform_scene(px_per_mm=0.8, background=ASPHALT)
+    tarp = _on_tarp(img, markers, 0.8)
+    v = verifier.verify(_centroids(markers), Pixels(tarp), (0, 0))
+    assert v.cores > 0.9
+    assert v.border < 0.1
+    assert not verifier.accepts(v)
+
+
+def test_a_speck_of_the_wrong_shape_misses_its_core(verifier: PlatformVerifier) -> None:
+    """Round specks of the markers' colours at the markers' centroids on the sheet: the cores of the long bars
+    (LEB, REB, M) and of N's triangle, turned with the sheet, lie mostly off them."""
+    img, markers, _ = platform_scene(px_per_mm=0.8, background=ASPHALT, angle_deg=30.0)
+    specks = img.copy()
+    specks[_marker_mask(img)] = (255, 255, 255)
+    platform = load_platform()
+    for m in platform.markers:
+        x, y = markers[m.code]
+        cv2.circle(specks, (round(x), round(y)), 5, m.print_srgb[::-1], -1)
+    v = verifier.verify(_centroids(markers), Pixels(specks), (0, 0))
+    good = verifier.verify(_centroids(markers), Pixels(img), (0, 0))
+    assert v.cores < 0.6 < good.cores
+    assert v.factor < good.factor
+
+
+def test_points_out_of_view_are_no_evidence(verifier: PlatformVerifier) -> None:
+    """A sheet half out of the frame is judged by the points in view; with every point out there is nothing to
+    judge and the factor stays 1."""
+    img, markers, _ = platform_scene(px_per_mm=0.8, background=ASPHALT, centre=(1180.0, 480.0))
+    v = verifier.verify(_centroids(markers, ("LEB", "LE", "N", "M")), Pixels(img), (0, 0))
+    assert v.factor == pytest.approx(1.0)
+    far = {r: (x + 5000.0, y) for r, (x, y) in _centroids(markers).items()}
+    v = verifier.verify(far, Pixels(img), (0, 0))
+    assert (v.border, v.cores) == (None, None) and v.factor == 1.0
+
+
+def test_the_factor_is_a_product_of_ramps() -> None:
+    p = SheetVerification()
+    assert evidence_factor(Verification(border=1.0, cores=1.0), p) == 1.0
+    assert evidence_factor(Verification(None, None), p) == 1.0
+    assert evidence_factor(Verification(border=0.0, cores=1.0), p) == pytest.approx(p.border_floor)
+    half = (p.border_none + p.border_full) / 2
+    assert evidence_factor(Verification(border=half, cores=None), p) == pytest.approx((1 + p.border_floor) / 2)
+    assert evidence_factor(Verification(border=0.0, cores=0.0), p) == pytest.approx(p.border_floor * p.cores_floor)
+
+
+def test_group_views_fit_the_markers_and_refuse_a_mirror() -> None:
+    platform = load_platform()
+    design = image_axes(platform.centroids_mm())
+    a = np.array([[0.6, -0.3], [0.25, 0.55]])
+    cents = {r: tuple(design[r] @ a.T + [500.0, 400.0]) for r in (0, 1, 4, 5)}
+    views = list(group_views(cents, design))
+    assert [name for name, _, _ in views] == ["affine", "homography"]  # LEB, LE, N, M: not LE, N, RE on a line
+    for _, view, members in views:
+        assert members == [0, 1, 4, 5]
+        assert np.allclose(project(view, design[[2, 3]]), design[[2, 3]] @ a.T + [500.0, 400.0], atol=1.0)
+    collinear = {r: tuple(design[r] @ a.T + [500.0, 400.0]) for r in (0, 1, 3, 4)}
+    assert [name for name, _, _ in group_views(collinear, design)] == ["affine"]
+    six = {r: tuple(design[r] @ a.T + [500.0, 400.0]) for r in range(6)}
+    assert len([name for name, _, _ in group_views(six, design) if "without" in name]) == 12
+    mirrored = {r: (-x + 1000.0, y) for r, (x, y) in cents.items()}
+    assert list(group_views(mirrored, design)) == []
+    assert list(group_views({0: (1.0, 2.0), 1: (3.0, 4.0)}, design)) == []
+
+
+def test_the_detector_drops_a_group_without_its_sheet() -> None:
+    detector = LandingDetector()
+    img, markers, _ = platform_scene(px_per_mm=0.8, background=ASPHALT)
+    det = detector.detect(img)
+    assert det.recognized and det.verification == pytest.approx(1.0)
+    det = detector.detect(_on_tarp(img, markers, 0.8))
+    assert not det.recognized and det.verification is not None and det.verification < 0.5
+
+
+def test_the_check_is_profile_data(tmp_path) -> None:
+    profile = load_profile("design")
+    off = profile.model_copy(update={"sheet_verification": SheetVerification(enabled=False)})
+    img, markers, _ = platform_scene(px_per_mm=0.8, background=ASPHALT)
+    assert LandingDetector(off).detect(_on_tarp(img, markers, 0.8)).recognized
+    data = json.loads(profile.model_dump_json())
+    data["sheet_verification"] = {"min_facter": 0.3}
+    bad = tmp_path / "typo.json"
+    bad.write_text(json.dumps(data))
+    with pytest.raises(PlatformError, match="min_facter"):
+        load_profile(str(bad))
