@@ -42,6 +42,7 @@ from services.landing.segment import (
     segment_windows,
     sheet_points,
 )
+from services.landing.verify import PlatformVerifier
 
 FIRST_LEVEL_LONG_SIDE = 640
 HALF_LEVEL_MIN_SIDE = 1280
@@ -82,6 +83,8 @@ class LandingDetection:
     regions: int = 0
     distance_m: float | None = None
     """Lens to N, from a planar PnP of the markers, when intrinsics are known and four markers are found."""
+    verification: float | None = None
+    """The sheet verification's factor of the recognised group (``services.landing.verify``), when it ran."""
     error: str | None = None
 
     def result_line(self, image: str) -> LandingResultLine:
@@ -271,6 +274,7 @@ class LandingDetector:
         self.geometry = Geometry(self._design_img, self.platform.areas_mm2(), self.platform.unit_a_mm,
                                  cores=marker_cores(self.platform))
         self._sheet_points = sheet_points(self.platform)
+        self.verifier = PlatformVerifier(self.platform, self.profile)
         warm_up()  # the compiled segmentation loops, loaded here rather than on the first frame
 
     def detect(self, image: np.ndarray | bytes, camera: CameraIntrinsics | None = None) -> LandingDetection:
@@ -321,6 +325,10 @@ class LandingDetector:
             geometry = replace(self.geometry, sheet=SheetCheck(pixels, seg.cast, self._sheet_points))
             group, score, ident = recognise(seg.regions, self.profile, geometry)
             det = self._result(group, score, seg.regions, size, source)
+            if det.recognized:  # the printed sheet must be where the group's view puts it
+                check = self.verifier.check(det.markers, source.native(), seg.cast)
+                det.verification = None if check is None else check.factor
+                det.recognized = self.verifier.accepts(check)
             det.levels_tried = n
             det.regions = len(seg.regions)
             if best is None or (det.recognized, det.score) > (best.recognized, best.score):
