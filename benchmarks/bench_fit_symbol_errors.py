@@ -41,6 +41,7 @@ from services.roi import extract_roi, select_prior
 from services.roi.prior import telemetry_from_record
 
 COLOURS = "WRGB"
+CONFUSION_PRIOR_COUNT = 0.5
 CALIBRATION_BINS = (0.0, 0.001, 0.003, 0.01, 0.03, 0.1, 0.3, 1.0)
 console = Console(width=max(Console().width, 110))  # the tables stay readable in a log
 
@@ -71,13 +72,17 @@ class SymbolRows:
 
 def fit_error_model(rows: SymbolRows, base: SymbolErrorModel, c: float = 10.0) -> SymbolErrorModel:
     """``base`` with its regression coefficients fitted on ``rows`` (L2 penalty 1/c; the one-hot colours are the
-    intercept) and its confusion table measured there; a colour never read wrong keeps its row of ``base``."""
+    intercept) and its confusion table measured there (with ``CONFUSION_PRIOR_COUNT`` added to each cell); a colour
+    never read wrong keeps its row of ``base``."""
     wrong = rows.wrong
     if wrong.all() or not wrong.any():
         raise UserError(f"{len(wrong)} judged symbols, {int(wrong.sum())} wrong: need both right and wrong ones to fit")
     fit = LogisticRegression(C=c, fit_intercept=False, max_iter=5000).fit(rows.features, wrong)
     counts = np.zeros((N_COLOURS, N_COLOURS))
     np.add.at(counts, (rows.read[wrong], rows.true[wrong]), 1.0)
+    # half a count on every other colour: a confusion never seen is rare, not impossible (code_error's check-sum sums
+    # would otherwise rule out the combinations it enters)
+    counts = np.where(counts.sum(axis=1, keepdims=True) > 0, counts + CONFUSION_PRIOR_COUNT * (1 - np.eye(N_COLOURS)), 0.0)
     confusion = tuple(
         tuple(round(float(v), 3) for v in counts[r] / counts[r].sum()) if counts[r].sum() else base.confusion[r]
         for r in range(N_COLOURS)

@@ -109,8 +109,11 @@ def test_error_rates_fall_with_confidence_and_are_highest_for_white_readings():
     tip = symbol_error_rates(np.zeros(2, int), np.full(2, 0.99), np.ones(2, bool), np.array([False, True]), 6.0)
     beside = symbol_error_rates(np.zeros(2, int), np.full(2, 0.99), np.ones(2, bool), np.array([False, True]), 6.0, True)
     assert tip[1] > tip[0] and beside[1] > tip[1] and beside[0] == tip[0]
-    far = symbol_error_rates(np.zeros(1, int), np.full(1, 0.99), np.ones(1, bool), np.zeros(1, bool), 20.0)
-    assert far[0] < by_colour[0]
+    far = symbol_error_rates(np.zeros(1, int), np.full(1, 0.99), np.ones(1, bool), np.ones(1, bool), 20.0)
+    assert far[0] < tip[1], "an arm tip at long range (small spacing) is misread more often"
+    glow = MODEL.rates(symbol_error_features(np.arange(4), np.full(4, 0.99), np.ones(4, bool), np.zeros(4, bool), 6.0,
+                                             model=MODEL, glow=0.3))  # fmt: skip
+    assert glow[0] > by_colour[0] and (glow[1:] == by_colour[1:]).all(), "the halos' glow makes whites doubtful, not colours"
 
 
 def test_lights_beside_the_arm_tips_are_seen_from_a_pulled_or_an_extra_spot():

@@ -51,6 +51,7 @@ from services.colour.features import (
     N_FEATURES,
     FeatureConfig,
     SpotPixelsError,
+    halo_glow,
     light_streak,
     node_features,
     row_end_directions,
@@ -101,12 +102,12 @@ class DecodeConfig:
     classify: ClassifyConfig = field(default_factory=ClassifyConfig)
     verify: VerifyConfig = field(default_factory=VerifyConfig)
     error_model: SymbolErrorModel = field(default_factory=SymbolErrorModel)
-    max_code_error: float = 0.02
+    max_code_error: float = 0.015
     """Largest probability that the code read is wrong (``reliability.code_error``) of an accepted decode. Tuning flights
-    (seeds 100-199, 26 paper flights, 923 decoded; model fitted on 16 and tested on the other 10, then the other way
-    round): 0.02 accepts 647 with 1 wrong, 0.01 586 with 1, 0.005 508 with 1, where the former rule (check digit,
-    every symbol's confidence >= 0.8) accepted 576 with 3 wrong. The one wrong code (two whites read red under motion
-    blur, 0.002) passes every threshold; the next wrong ones lie at 0.024-0.05."""
+    (seeds 100-199, 26 paper flights, 928 decoded by the chain of session 5, colour stage on cached ROI + matches;
+    model fitted on 16 and tested on the other 10, then the other way round): 0.015 accepts 731 with 1 wrong, 0.02 741
+    with 2, 0.01 713 with 1. The wrong one left (two whites read red at 33 m under 10 px motion blur, 0.001) passes
+    every threshold; the other lies at 0.016 (two washed-out greens read white at 147 m)."""
     consistent_fraction: float = 0.5
     """A matched spot lies on the refined homography when it is within this fraction of the LED spacing
     of its LED's projection and every other spot is at least 1/fraction times as far from it."""
@@ -606,6 +607,9 @@ def _symbol_error_inputs(matches: NodeMatches, template: LedTemplate, reading: _
         if np.isfinite(predicted).all():
             spots = np.array([(s.x, s.y) for s in matches.roi.spots], dtype=np.float64)
             beside = lights_seen(spots, list(matches.spot_of_led), predicted, tips, spacing, model)
+    roi = matches.roi
+    crop = np.frombuffer(roi.crop, np.uint8).reshape(roi.crop_height, roi.crop_width, 3)
+    glow = halo_glow(crop, roi.crop_origin, np.array(nodes, dtype=np.float64), spacing) if nodes else 0.0
     return symbol_error_features(
         np.array([reading.symbols[i] for i in indices]),
         np.array([reading.confidence[i] for i in indices]),
@@ -614,6 +618,7 @@ def _symbol_error_inputs(matches: NodeMatches, template: LedTemplate, reading: _
         spacing,
         beside,
         model,
+        glow,
     )
 
 

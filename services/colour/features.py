@@ -238,6 +238,18 @@ def row_end_directions(nodes: np.ndarray, spacing_px: float) -> list[np.ndarray 
     return out
 
 
+def _levels_around(value: np.ndarray, crop_origin: tuple[int, int], nodes: np.ndarray, spacing_px: float, reach: float) -> np.ndarray:
+    """(L, 17) ``value`` (one channel of the crop) at each node, then ``reach`` spacings away from it along 8 directions
+    (0-180 deg) on one side and on the other."""
+    pts = np.asarray(nodes, dtype=np.float64).reshape(-1, 2) - np.asarray(crop_origin, dtype=np.float64)
+    angles = np.linspace(0.0, math.pi, 8, endpoint=False)
+    step = reach * spacing_px * np.column_stack([np.cos(angles), np.sin(angles)])
+    samples = np.concatenate([pts[:, None], pts[:, None] + step[None], pts[:, None] - step[None]], axis=1)  # (L, 17, 2)
+    return cv2.remap(
+        value, samples[..., 0].astype(np.float32), samples[..., 1].astype(np.float32), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
+    ).astype(np.float64)
+
+
 def light_streak(crop: np.ndarray, crop_origin: tuple[int, int], nodes: np.ndarray, spacing_px: float, reach: float = 0.5) -> float:
     """How far the LEDs' light is smeared along one image direction (motion blur), relative to half the LED spacing.
 
@@ -248,13 +260,7 @@ def light_streak(crop: np.ndarray, crop_origin: tuple[int, int], nodes: np.ndarr
     (seeds 100-187): 0.22 at most without motion blur, 0.14-0.52 where the blur is longer than the spacing."""
     value = np.maximum(np.maximum(crop[..., 0], crop[..., 1]), crop[..., 2])
     floor = float(percentile(value[::3, ::3].reshape(-1), 25.0))
-    pts = np.asarray(nodes, dtype=np.float64).reshape(-1, 2) - np.asarray(crop_origin, dtype=np.float64)
-    angles = np.linspace(0.0, math.pi, 8, endpoint=False)
-    step = reach * spacing_px * np.column_stack([np.cos(angles), np.sin(angles)])
-    samples = np.concatenate([pts[:, None], pts[:, None] + step[None], pts[:, None] - step[None]], axis=1)  # (L, 17, 2)
-    level = cv2.remap(
-        value, samples[..., 0].astype(np.float32), samples[..., 1].astype(np.float32), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
-    ).astype(np.float64) - floor
+    level = _levels_around(value, crop_origin, nodes, spacing_px, reach) - floor
     own = level[:, 0]
     lit = own > 0
     if not lit.any():
@@ -262,6 +268,20 @@ def light_streak(crop: np.ndarray, crop_origin: tuple[int, int], nodes: np.ndarr
     both = np.minimum(level[lit, 1:9], level[lit, 9:]) / own[lit, None]
     profile = np.median(both, axis=0)
     return float(profile.max() - np.median(profile))
+
+
+def halo_glow(crop: np.ndarray, crop_origin: tuple[int, int], nodes: np.ndarray, spacing_px: float, reach: float = 0.5) -> float:
+    """White light (the least channel, linear, above the crop's 25th percentile; 1 = clipping) half an LED spacing from
+    the LEDs on both sides, median over the LEDs and 8 directions: how much the LEDs' glare halos fill the gaps between
+    them. The simulator's LEDs at 100-150 m are tens of times brighter than clipping, and a tenth of their light goes
+    into a halo 2.5-4.5 times the core's width; where that fills the gaps, a green LED's rim carries as much of its
+    white and red neighbours' light as of its own and reads white. Tuning flights (seeds 100-199, 4,163 white readings):
+    wrong 2.5 % of the time below a glow of 0.2, 7.4 % at 0.2-0.35 (215 readings); held out, the error model with it
+    predicts the other half's wrong symbols better (log loss 627.6 -> 613.7 over 17,467 symbols)."""
+    value = srgb_to_linear(np.minimum(np.minimum(crop[..., 0], crop[..., 1]), crop[..., 2]))
+    floor = float(percentile(value[::3, ::3].reshape(-1), 25.0))
+    level = _levels_around(value.astype(np.float32), crop_origin, nodes, spacing_px, reach)
+    return float(max(np.median(np.minimum(level[:, 1:9], level[:, 9:])) - floor, 0.0))
 
 
 def srgb_to_linear(srgb: np.ndarray) -> np.ndarray:

@@ -40,19 +40,23 @@ N_COLOURS = 4
 class SymbolErrorModel:
     """P(symbol wrong) = logistic(w . x) with x: one-hot read colour (W, R, G, B); the same times -log(1 - confidence);
     log LED spacing (px); arm-tip LED; arm-tip x log spacing; the LED's own hue names its cluster's colour; the number
-    of the frame's other symbols below ``weak_confidence``; a white arm tip beside a light. Fitted on tuning seeds
-    100-199 (26 flights)."""
+    of the frame's other symbols below ``weak_confidence``; a white arm tip beside a light; a white reading times the
+    frame's halo glow. Fitted on tuning seeds 100-199 (26 flights, the chain of session 5: 928 decoded frames,
+    17,467 symbols judged on their true LED, 186 wrong; ``python -m benchmarks fit_symbol_errors``)."""
 
-    intercept: tuple[float, float, float, float] = (-0.350, 2.107, -0.866, 0.976)
-    confidence_slope: tuple[float, float, float, float] = (-0.596, -1.412, -1.172, -1.300)
-    log_spacing: float = -0.318
-    arm_tip: float = 1.275
-    arm_tip_log_spacing: float = -0.647
-    hue_agrees: float = -0.479
-    weak_others: float = 0.142
-    white_tip_beside_light: float = 1.088
+    intercept: tuple[float, float, float, float] = (-0.8114, 0.9286, -2.1071, 0.3718)
+    confidence_slope: tuple[float, float, float, float] = (-0.8081, -1.4239, -0.9171, -1.3235)
+    log_spacing: float = 0.1124
+    arm_tip: float = 2.8364
+    arm_tip_log_spacing: float = -1.0813
+    hue_agrees: float = -0.7695
+    weak_others: float = 0.0039
+    white_tip_beside_light: float = 0.6087
     """Added for a white reading at an arm tip in a frame where a light beside the arm tips is seen (``lights_seen``):
     the airframe's white rear navigation lights sit there, and a green or blue LED buried under one reads white."""
+    white_glow: float = 6.1005
+    """Times the frame's ``features.halo_glow`` (the LEDs' glare filling the gaps between them), for a white reading: a
+    green rim flooded by its neighbours' white light reads white."""
     weak_confidence: float = 0.9
     confidence_range: tuple[float, float] = (1e-3, 0.9995)
     arm_tip_radius: float = 0.8
@@ -63,12 +67,13 @@ class SymbolErrorModel:
     """...or a spot matched to no LED within this many spacings beyond an arm tip. On the tuning flights this flagged
     226 of the 231 frames with navigation lights and 114 of the 692 without."""
     confusion: tuple[tuple[float, float, float, float], ...] = (
-        (0.0, 0.15, 0.70, 0.15),
-        (0.40, 0.0, 0.36, 0.24),
-        (0.43, 0.07, 0.0, 0.50),
-        (0.40, 0.17, 0.43, 0.0),
+        (0.0, 0.098, 0.626, 0.277),
+        (0.412, 0.0, 0.333, 0.255),
+        (0.617, 0.021, 0.0, 0.362),
+        (0.608, 0.02, 0.373, 0.0),
     )
-    """Row: colour read; column: the true colour when the reading is wrong (tuning flights, 293 wrong symbols)."""
+    """Row: colour read; column: the true colour when the reading is wrong (tuning flights, 186 wrong symbols of
+    17,467, half a count added to each cell)."""
     shared_light: float = 0.2
     """P(another white-read tip of the same arm is wrong | the most doubtful one is). The tuning flights (44 frames with
     LEDs 13 and 14 both read white, 2 both wrong, both at rates near 0.5) barely tell it: the likelihood is flat from 0 to
@@ -80,7 +85,7 @@ class SymbolErrorModel:
     def coefficients(self) -> np.ndarray:
         """The regression's coefficients in the order of ``FEATURES``."""
         return np.array([*self.intercept, *self.confidence_slope, self.log_spacing, self.arm_tip, self.arm_tip_log_spacing,
-                         self.hue_agrees, self.weak_others, self.white_tip_beside_light], dtype=np.float64)  # fmt: skip
+                         self.hue_agrees, self.weak_others, self.white_tip_beside_light, self.white_glow], dtype=np.float64)  # fmt: skip
 
     def rates(self, features: np.ndarray) -> np.ndarray:
         """(n,) P(wrong) of each row of ``symbol_error_features``."""
@@ -91,7 +96,7 @@ class SymbolErrorModel:
         c = [round(float(v), 4) for v in coef]
         if len(c) != len(FEATURES):
             raise ValueError(f"{len(c)} coefficients, the model has {len(FEATURES)}")
-        names = ("log_spacing", "arm_tip", "arm_tip_log_spacing", "hue_agrees", "weak_others", "white_tip_beside_light")
+        names = ("log_spacing", "arm_tip", "arm_tip_log_spacing", "hue_agrees", "weak_others", "white_tip_beside_light", "white_glow")
         return replace(self, intercept=tuple(c[0:4]), confidence_slope=tuple(c[4:8]), **dict(zip(names, c[8:], strict=True)))
 
     def to_json(self) -> str:
@@ -144,7 +149,7 @@ def _like(default: object, value: object) -> object:
 FEATURES = (
     "intercept.W", "intercept.R", "intercept.G", "intercept.B",
     "confidence_slope.W", "confidence_slope.R", "confidence_slope.G", "confidence_slope.B",
-    "log_spacing", "arm_tip", "arm_tip_log_spacing", "hue_agrees", "weak_others", "white_tip_beside_light",
+    "log_spacing", "arm_tip", "arm_tip_log_spacing", "hue_agrees", "weak_others", "white_tip_beside_light", "white_glow",
 )  # fmt: skip
 """Columns of ``symbol_error_features``, named by the ``SymbolErrorModel`` field (and colour) each coefficient sits in."""
 
@@ -157,6 +162,7 @@ def symbol_error_features(
     spacing_px: float,
     lights_beside_tips: bool = False,
     model: SymbolErrorModel = SymbolErrorModel(),
+    glow: float = 0.0,
 ) -> np.ndarray:
     """(n, len(FEATURES)) the regression's inputs of each read symbol (all arrays (n,), over the LEDs read): the error
     model's logit is these rows times ``model.coefficients()``; ``benchmarks/bench_fit_symbol_errors.py`` fits them."""
@@ -175,6 +181,7 @@ def symbol_error_features(
         np.asarray(hue_agrees, dtype=np.float64),
         weak.sum() - weak,
         float(lights_beside_tips) * tip * (symbols == 0),
+        glow * (symbols == 0),
     ]).reshape(len(symbols), len(FEATURES))  # fmt: skip
 
 
