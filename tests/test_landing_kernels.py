@@ -238,3 +238,32 @@ def test_admissible_colours_are_numpys() -> None:
         paper = rng.random(n)
         for got, expected in zip(admissible_colours(ab, paper, profile), _reference_colours(ab, paper, profile), strict=True):
             assert got.dtype == expected.dtype and np.array_equal(got, expected)
+
+
+def _reference_affine(cents: np.ndarray, design: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    present = ~np.isnan(cents[:, 0])
+    if present.sum() < 3:
+        return None
+    coef, *_ = np.linalg.lstsq(np.column_stack([design[present], np.ones(present.sum())]), cents[present], rcond=None)
+    lin, shift = coef[:2].T, coef[2]
+    return None if np.linalg.det(lin) <= 1e-6 * float(np.abs(lin).max()) ** 2 else (lin, shift)
+
+
+def test_affine_fit_is_numpys_lstsq() -> None:
+    rng = np.random.default_rng(13)
+    design = image_axes(load_platform().centroids_mm())
+    fitted = 0
+    for trial in range(2000):
+        cents = design @ rng.normal(0, 1, (2, 2)).T + rng.normal(0, 300, 2) + rng.normal(0, 3, (6, 2))
+        if trial % 5 == 0:
+            cents[:, 1] = cents[:, 0] * 0.3  # collinear: degenerate
+        if trial % 7 == 0:
+            cents[1] = cents[0]
+        cents[rng.random(6) < 0.3] = np.nan
+        expected = _reference_affine(cents, design)
+        fits, coef = kernels.affine_fit(cents, design)
+        assert fits == (expected is not None)
+        if fits:
+            fitted += 1
+            assert np.array_equal(coef[:2].T, expected[0]) and np.array_equal(coef[2], expected[1])
+    assert fitted > 300

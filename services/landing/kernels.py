@@ -483,6 +483,39 @@ def colour_tests(ab: np.ndarray, dots: np.ndarray, norms: np.ndarray, targets: n
     return dca, dcb, tl, admissible
 
 
+_EPS = np.finfo(np.float64).eps
+
+
+@njit(cache=True, nogil=True)
+def affine_fit(cents: np.ndarray, design: np.ndarray) -> tuple[bool, np.ndarray]:
+    """The least-squares affine map design -> image of the rows of ``cents`` that are not NaN (numpy's
+    ``lstsq``: LAPACK's gelsd with numpy's default cut-off): whether there are three or more and the linear part
+    is neither mirrored nor degenerate (its determinant above 1e-6 of its largest entry squared), and the
+    coefficients (3, 2; rows x, y, 1), as ``np.linalg.lstsq`` gives them."""
+    k = 0
+    for r in range(len(cents)):
+        k += not np.isnan(cents[r, 0])
+    coef = np.full((3, 2), np.nan)
+    if k < 3:
+        return False, coef
+    src = np.empty((k, 3))
+    dst = np.empty((k, 2))
+    j = 0
+    for r in range(len(cents)):
+        if not np.isnan(cents[r, 0]):
+            src[j, 0], src[j, 1], src[j, 2] = design[r, 0], design[r, 1], 1.0
+            dst[j, 0], dst[j, 1] = cents[r, 0], cents[r, 1]
+            j += 1
+    coef[:] = np.linalg.lstsq(src, dst, rcond=_EPS * max(k, 3))[0]
+    lin = np.empty((2, 2))
+    largest = 0.0
+    for a in range(2):
+        for b in range(2):
+            lin[a, b] = coef[b, a]
+            largest = max(largest, abs(coef[b, a]))
+    return np.linalg.det(lin) > 1e-6 * largest ** 2, coef
+
+
 _RELATION_TABLES: dict[int, tuple[LandingProfile, tuple[list[float], ...], tuple[np.ndarray, ...]]] = {}
 
 
@@ -518,4 +551,5 @@ def warm_up() -> None:
     touching_groups(np.array([[0, 0, 2, 2], [2, 0, 3, 1]], np.int64))
     ycc420_half_bgr(np.zeros((4, 4), np.uint8), np.zeros((2, 2), np.uint8), np.zeros((2, 2), np.uint8), True)
     colour_tests(np.ones((1, 2)), np.ones((1, 6)), np.ones(6), np.ones((6, 2)), np.ones(6), np.ones(1), 0.25, 0.35, 8.0, 0.25)
+    affine_fit(np.ones((6, 2)), np.ones((6, 2)))
     relation_hits(np.zeros((6, 2)), np.ones(6), np.ones(15), np.ones(105), np.zeros(105), np.ones(15), 0.5, 40.0)
