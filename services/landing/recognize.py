@@ -170,16 +170,9 @@ def _hit_rate(cents: np.ndarray, areas: np.ndarray, profile: LandingProfile, dt:
 def affine_view(cents: np.ndarray, design: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
     """The least-squares affine map (linear part, shift) design -> image of the markers present (NaN rows
     absent); None for fewer than three markers or a mirrored or degenerate fit (a printed sheet seen from
-    above is never mirrored)."""
-    present = ~np.isnan(cents[:, 0])
-    if present.sum() < 3:
-        return None
-    src = np.column_stack([design[present], np.ones(present.sum())])
-    coef, *_ = np.linalg.lstsq(src, cents[present], rcond=None)
-    lin, shift = coef[:2].T, coef[2]
-    if np.linalg.det(lin) <= 1e-6 * float(np.abs(lin).max()) ** 2:
-        return None
-    return lin, shift
+    above is never mirrored). Compiled: ``kernels.affine_fit``."""
+    fits, coef = kernels.affine_fit(cents, design)
+    return (coef[:2].T, coef[2]) if fits else None
 
 
 AREA_SCALE_RANGE = (0.12, 2.5)
