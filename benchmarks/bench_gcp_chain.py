@@ -7,6 +7,7 @@ each in a fresh store with the dataset's telemetry, scored against truth.jsonl (
 - ``results.jsonl``: the spec's fields only (no symbol confidences, no partial readings), as ``lmuav gcp ingest
   results.jsonl`` sees them;
 - ``bus, no partial``: the messages with their symbol confidences, partial readings removed;
+- ``bus, rules only``: the ``bus`` messages below, voted without the joint posterior (``ConsensusConfig.max_posterior_error`` 0);
 - ``bus``: the messages as the colour service publishes them (partial readings of too_few_leds frames included).
 
 ``--cache DIR`` keeps each flight's DecodeResults in ``DIR/<flight>.jsonl`` and reads them back on the next run,
@@ -35,16 +36,17 @@ from lmuav.evaluate import NODE_TOLERANCE
 from lmuav.pipeline import ChainConfig, run_chain
 from schemas.dataset import FlightTruth
 from schemas.messages import DecodeResult
+from services.gcp_store.consensus import ConsensusConfig
 from services.gcp_store.evaluate import Evaluation, evaluate
 from services.gcp_store.posterior import DEFAULT_READING_MODEL, ReadingModel, fit_reading_model, photo_kind
 from services.gcp_store.sources import dataset_messages
 from services.gcp_store.store import GcpStore, IngestReport
 
-VARIANTS = ("results.jsonl", "bus, no partial", "bus")
+VARIANTS = ("results.jsonl", "bus, no partial", "bus, rules only", "bus")
 
 
 def as_variant(result: DecodeResult, variant: str) -> DecodeResult:
-    if variant == "bus":
+    if variant.startswith("bus") and variant != "bus, no partial":
         return result
     if variant == "bus, no partial":
         return result.model_copy(update={"symbols": None}) if result.symbols is not None else result
@@ -107,6 +109,8 @@ def consensus_variants(
         path = tmp / f"{dataset.root.name}-{VARIANTS.index(variant)}.sqlite"
         path.unlink(missing_ok=True)
         with GcpStore(path, synchronous="NORMAL", reading_model=model) as store:
+            if variant == "bus, rules only":
+                store.set_consensus_config(ConsensusConfig(max_posterior_error=0.0))
             store.ingest(list(dataset_messages(dataset)), f"dataset:{dataset.root}")
             store.ingest([as_variant(r, variant) for r in results], "chain")
             out[variant] = evaluate(store, dataset.truth)
