@@ -267,3 +267,36 @@ def test_affine_fit_is_numpys_lstsq() -> None:
             fitted += 1
             assert np.array_equal(coef[:2].T, expected[0]) and np.array_equal(coef[2], expected[1])
     assert fitted > 300
+
+
+def _reference_fill(group: dict[int, int], cand: list[np.ndarray], cents: np.ndarray, areas: np.ndarray,
+                    predicted: np.ndarray, tolerance: float, lo: np.ndarray, hi: np.ndarray) -> dict[int, int]:
+    for r in range(6):
+        if r in group or not len(cand[r]):
+            continue
+        c = cand[r]
+        dist = np.hypot(*(cents[c] - predicted[r]).T)
+        fits = (dist <= tolerance) & (areas[c] >= lo[r]) & (areas[c] <= hi[r])
+        if fits.any():
+            k = int(c[np.flatnonzero(fits)[np.argmin(dist[fits])]])
+            if k not in group.values():
+                group[r] = k
+    return group
+
+
+def test_fill_group_is_the_nearest_fitting_candidate() -> None:
+    rng = np.random.default_rng(17)
+    for _ in range(500):
+        n = int(rng.integers(1, 30))
+        cents = np.round(rng.uniform(0, 100, (n, 2)))  # ties in distance too
+        areas = rng.uniform(10, 200, n)
+        cand = [rng.permutation(n)[: int(rng.integers(0, n + 1))] for _ in range(6)]
+        predicted = rng.uniform(0, 100, (6, 2))
+        lo, hi = rng.uniform(0, 60, 6), rng.uniform(60, 250, 6)
+        m = int(rng.integers(0, min(2, n) + 1))  # a seeding pair, or none (an affine view's refill)
+        start = dict(zip(rng.permutation(6)[:m].tolist(), rng.permutation(n)[:m].tolist(), strict=True))
+        group = np.array([start.get(r, -1) for r in range(6)])
+        filled = kernels.fill_group(cents, areas, np.concatenate(cand).astype(np.int64),
+                                    np.cumsum([0] + [len(c) for c in cand]), group, predicted, 30.0, lo, hi)
+        expected = _reference_fill(dict(start), cand, cents, areas, predicted, 30.0, lo, hi)
+        assert {r: int(k) for r, k in enumerate(filled) if k >= 0} == expected

@@ -483,6 +483,28 @@ def colour_tests(ab: np.ndarray, dots: np.ndarray, norms: np.ndarray, targets: n
     return dca, dcb, tl, admissible
 
 
+@njit(cache=True, nogil=True)
+def fill_group(cents: np.ndarray, areas: np.ndarray, candidates: np.ndarray, starts: np.ndarray, group: np.ndarray,
+               predicted: np.ndarray, tolerance: float, area_lo: np.ndarray, area_hi: np.ndarray) -> np.ndarray:
+    """A hypothesis's group filled (``recognize.hypothesis_groups``): each marker r not in ``group`` (region per
+    marker, -1 absent), in marker order, takes its candidate (``candidates[starts[r]:starts[r + 1]]``, in
+    order) nearest its ``predicted`` position among those within ``tolerance`` and of an area within
+    ``area_lo[r]`` .. ``area_hi[r]`` (the first of equal distances), unless that region is already a member."""
+    out = group.copy()
+    for r in range(len(out)):
+        if out[r] >= 0:
+            continue
+        best, best_dist = -1, np.inf
+        for c in range(starts[r], starts[r + 1]):
+            k = candidates[c]
+            dist = np.hypot(cents[k, 0] - predicted[r, 0], cents[k, 1] - predicted[r, 1])
+            if dist <= tolerance and area_lo[r] <= areas[k] <= area_hi[r] and (best < 0 or dist < best_dist):
+                best, best_dist = k, dist
+        if best >= 0 and not (out == best).any():
+            out[r] = best
+    return out
+
+
 _EPS = np.finfo(np.float64).eps
 
 
@@ -552,4 +574,6 @@ def warm_up() -> None:
     ycc420_half_bgr(np.zeros((4, 4), np.uint8), np.zeros((2, 2), np.uint8), np.zeros((2, 2), np.uint8), True)
     colour_tests(np.ones((1, 2)), np.ones((1, 6)), np.ones(6), np.ones((6, 2)), np.ones(6), np.ones(1), 0.25, 0.35, 8.0, 0.25)
     affine_fit(np.ones((6, 2)), np.ones((6, 2)))
+    fill_group(np.ones((2, 2)), np.ones(2), np.array([0, 1]), np.array([0, 1, 2, 2, 2, 2, 2]), np.full(6, -1),
+               np.ones((6, 2)), 1.0, np.zeros(6), np.ones(6))
     relation_hits(np.zeros((6, 2)), np.ones(6), np.ones(15), np.ones(105), np.zeros(105), np.ones(15), 0.5, 40.0)
