@@ -382,20 +382,15 @@ def hypothesis_groups(ident: Identification, regions: list[Region], design_img: 
     cents = np.array([r.centroid for r in regions]) if regions else np.zeros((0, 2))
     areas = np.array([r.area for r in regions]) if regions else np.zeros(0)
     any_label = [ident.any_label(r) for r in range(6)]
-    cand = [np.array(c, int) for c in any_label]
+    cand = np.array([i for c in any_label for i in c], np.int64)  # each marker's, from starts[r] on
+    starts = np.cumsum([0] + [len(c) for c in any_label])
 
     def fill(group: dict[int, int], predicted: np.ndarray, tolerance_px: float, area_lo: np.ndarray,
              area_hi: np.ndarray) -> dict[int, int]:
-        for r in range(6):
-            if r in group or not len(cand[r]):
-                continue
-            c = cand[r]
-            dist = np.hypot(*(cents[c] - predicted[r]).T)
-            fits = (dist <= tolerance_px) & (areas[c] >= area_lo[r]) & (areas[c] <= area_hi[r])
-            if fits.any():
-                k = int(c[np.flatnonzero(fits)[np.argmin(dist[fits])]])
-                if k not in group.values():
-                    group[r] = k
+        """Each marker missing from ``group`` takes its nearest fitting candidate (``kernels.fill_group``)."""
+        filled = kernels.fill_group(cents, areas, cand, starts, np.array([group.get(r, -1) for r in range(6)]),
+                                    predicted, tolerance_px, area_lo, area_hi)
+        group.update((r, int(k)) for r, k in enumerate(filled.tolist()) if k >= 0 and r not in group)
         return group
 
     groups = []
