@@ -29,17 +29,23 @@ def _centroids(markers: dict[str, tuple[float, float]], codes=MARKER_CODES) -> d
     return {MARKER_CODES.index(c): markers[c] for c in codes}
 
 
-def _on_tarp(img: np.ndarray, markers: dict[str, tuple[float, float]], px_per_mm: float) -> np.ndarray:
-    """The scene's markers lying on a white tarp far larger than the sheet: the paper goes on past the
-    sheet's border, as for print-coloured specks on pale ground."""
+def _on_tarp(img: np.ndarray, markers: dict[str, tuple[float, float]], px_per_mm: float, roof: bool = False,
+             colour: tuple[int, int, int] = WHITE_TARP) -> np.ndarray:
+    """The scene's markers lying on a white tarp (an ellipse) or a white car roof (a 1.7 x 1.3 m rectangle,
+    turned) far larger than the sheet: the paper goes on past the sheet's border, as for print-coloured
+    specks or stickers on pale ground."""
     lab = cv2.cvtColor(img, cv2.COLOR_BGR2Lab).astype(int)
     paper = (lab[:, :, 0] > 200) & (np.abs(lab[:, :, 1] - 128) < 10) & (np.abs(lab[:, :, 2] - 128) < 10)
     out = img.copy()
     centre = np.mean([markers[c] for c in MARKER_CODES], axis=0)
     tarp = np.zeros(img.shape[:2], np.uint8)
-    cv2.ellipse(tarp, (round(centre[0]), round(centre[1])), (round(420 * px_per_mm), round(330 * px_per_mm)), 20, 0, 360, 1, -1)
-    out[(tarp > 0) & ~_marker_mask(img)] = WHITE_TARP
-    out[paper] = WHITE_TARP
+    if roof:
+        corners = cv2.boxPoints(((float(centre[0]), float(centre[1])), (1700 * px_per_mm / 2, 1300 * px_per_mm / 2), 65.0))
+        cv2.fillPoly(tarp, [np.round(corners).astype(np.int32)], 1)
+    else:
+        cv2.ellipse(tarp, (round(centre[0]), round(centre[1])), (round(420 * px_per_mm), round(330 * px_per_mm)), 20, 0, 360, 1, -1)
+    out[(tarp > 0) & ~_marker_mask(img)] = colour
+    out[paper] = colour
     return out
 
 
@@ -70,11 +76,12 @@ def test_a_marker_off_its_place_is_left_out(verifier: PlatformVerifier) -> None:
     assert v.view.endswith("without REB") and verifier.accepts(v)
 
 
-def test_specks_on_a_white_tarp_have_no_sheet_border(verifier: PlatformVerifier) -> None:
+@pytest.mark.parametrize(("roof", "colour"), [(False, WHITE_TARP), (True, (214, 216, 218))])
+def test_specks_on_a_white_tarp_have_no_sheet_border(verifier: PlatformVerifier, roof: bool, colour) -> None:
     """The markers' colours where the design puts them, but on white ground that runs on past the sheet's
-    outline (print-coloured clutter on a tarp or pale concrete): paper inside and no border outside."""
+    outline (print-coloured clutter on a tarp, stickers on a silver car roof): no border outside."""
     img, markers, _ = platform_scene(px_per_mm=0.8, background=ASPHALT)
-    tarp = _on_tarp(img, markers, 0.8)
+    tarp = _on_tarp(img, markers, 0.8, roof, colour)
     v = verifier.verify(_centroids(markers), Pixels(tarp), (0, 0))
     assert v.cores > 0.9
     assert v.border < 0.1
@@ -138,7 +145,7 @@ def test_group_views_fit_the_markers_and_refuse_a_mirror() -> None:
 
 
 def test_the_detector_drops_a_group_without_its_sheet() -> None:
-    detector = LandingDetector()
+    detector = LandingDetector()  # the design profile (its sheet verification on by default)
     img, markers, _ = platform_scene(px_per_mm=0.8, background=ASPHALT)
     det = detector.detect(img)
     assert det.recognized and det.verification == pytest.approx(1.0)
