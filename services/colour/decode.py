@@ -266,24 +266,28 @@ def position_likelihoods(
     if not axes:
         return {}
     s = config.cycles_searched
-    offsets = list(itertools.product(range(-s, s + 1), repeat=3))
     sequence = "".join(str(v) for v in symbols)
-    by_shift = {d: recover_position(sequence, *prior, config=code, quotient_offset=(d, d, d)) for d in range(-s, s + 1)}
-    base = np.array([[by_shift[o[0]].lon, by_shift[o[1]].lat, by_shift[o[2]].h] for o in offsets])  # (27, 3)
-    moves = []
+    cycles = np.array([[r.lon, r.lat, r.h] for r in (recover_position(sequence, *prior, config=code, quotient_offset=(d, d, d))
+                                                      for d in range(-s, s + 1))])  # fmt: skip
+    # the other axes stay in their best cycle; each axis's own digits are tried in each of its cycles
+    offsets = np.array(list(itertools.product(range(2 * s + 1), repeat=3)))
+    chi2 = _position_chi2(*cycles[offsets, [0, 1, 2]].T, matches, template, prior, config)[0]
+    best_cycle = cycles[offsets[int(np.nanargmin(chi2))], [0, 1, 2]] if np.isfinite(chi2).any() else cycles[s]
+    points, sizes = [], []
     for axis, leds, steps in axes:
         values = np.array(list(itertools.product(range(4), repeat=len(leds))), dtype=np.float64)  # (4**k, k)
-        move = np.zeros((len(values), 3))
-        move[:, axis] = ((values - [symbols[led] for led in leds]) @ steps) * code.resolution[axis]
-        moves.append(move)
-    points = (base[None] + np.concatenate(moves)[:, None]).reshape(-1, 3)
-    chi2 = _position_chi2(points[:, 0], points[:, 1], points[:, 2], matches, template, prior, config)[0]
-    best = np.nanmin(chi2.reshape(-1, len(offsets)), axis=1)
+        move = ((values - [symbols[led] for led in leds]) @ steps) * code.resolution[axis]
+        trial = np.repeat(best_cycle[None], len(values) * len(cycles), axis=0).reshape(len(values), len(cycles), 3)
+        trial[:, :, axis] = move[:, None] + cycles[None, :, axis]
+        points.append(trial.reshape(-1, 3))
+        sizes.append(len(values))
+    chi2 = _position_chi2(*np.concatenate(points).T, matches, template, prior, config)[0]
+    best = np.nanmin(chi2.reshape(-1, len(cycles)), axis=1)
     out: dict[tuple[int, ...], np.ndarray] = {}
     start = 0
-    for (_axis, leds, _steps), move in zip(axes, moves, strict=True):
-        part = best[start : start + len(move)]
-        start += len(move)
+    for (_axis, leds, _steps), size in zip(axes, sizes, strict=True):
+        part = best[start : start + size]
+        start += size
         rel = np.exp(-(part - np.nanmin(part)) / 2) if np.isfinite(part).any() else np.ones(len(part))
         out[leds] = np.maximum(np.where(np.isfinite(rel), rel, 0.0), config.likelihood_floor).reshape((4,) * len(leds))
     return out

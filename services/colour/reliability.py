@@ -262,12 +262,11 @@ def code_error(
         keep *= float(joint[tuple(symbols[led] for led in leds)])
         if filled:
             continue
-        shift_prob = np.zeros(N_COLOURS)
-        for true in np.ndindex(joint.shape):
-            # the check digit enters the check sum with the opposite sign of the data digits
-            shift = sum((symbols[led] - t) if led == check_index else (t - symbols[led]) for led, t in zip(leds, true, strict=True))
-            shift_prob[shift % N_COLOURS] += joint[true]
-        total = _add_shift(total, shift_prob)
+        # each combination's shift of the check sum; the check digit enters it with the opposite sign of the data digits
+        values = np.indices(joint.shape).reshape(len(leds), -1)
+        sign = np.array([-1 if led == check_index else 1 for led in leds])[:, None]
+        shift = (sign * (values - np.array([symbols[led] for led in leds])[:, None])).sum(axis=0) % N_COLOURS
+        total = _add_shift(total, np.bincount(shift, weights=joint.reshape(-1), minlength=N_COLOURS))
     if filled:
         return float(1.0 - keep)
     return float(min(max(1.0 - keep / total[0], 0.0), 1.0)) if total[0] > 0 else 1.0
@@ -336,4 +335,7 @@ def true_colour_marginals(blocks: list[tuple[tuple[int, ...], np.ndarray]]) -> d
 
 def _add_shift(total: np.ndarray, shift_prob: np.ndarray) -> np.ndarray:
     """The distribution of the sum (mod 4) of two independent check-sum shifts."""
-    return sum(shift_prob[k] * np.roll(total, k) for k in range(N_COLOURS))
+    return total[_CIRCULANT] @ shift_prob
+
+
+_CIRCULANT = (np.arange(N_COLOURS)[:, None] - np.arange(N_COLOURS)[None, :]) % N_COLOURS
