@@ -6,7 +6,7 @@ import numpy as np
 from spot_scenes import draw_spot, make_scene
 
 from services.roi import RoiConfig, SegmenterDetector, SpotScale, extract_roi, register_detector
-from services.roi.spots import ClassicalSpotDetector, brightness, max_pool
+from services.roi.spots import ClassicalSpotDetector, Spot, brightness, max_pool
 
 
 def _canvas(value: int = 50, size: tuple[int, int] = (120, 160), noise: float = 2.0, seed: int = 0) -> np.ndarray:
@@ -282,9 +282,12 @@ def test_coarse_clusters_with_colour_rims_rank_above_white_ones() -> None:
     scale = SpotScale(spacing_px=8.0, array_radius_px=35.0, expected_spots=19, prior_xy=(270.0, 150.0), prior_sigma_px=(400.0, 400.0))
     ranked = [centre for centre, _cost, _density in ClassicalSpotDetector().candidate_centres(max_pool(image, 4), scale, 4, 2)]
     assert len(ranked) == 2 and abs(ranked[0][0] - 450.0) < 40 and abs(ranked[1][0] - 150.0) < 40
-    # the candidates after the first (none here) need colour: the white cluster is not one
+    # the candidates after the first (none here) with colour come first; the white cluster only after them, among
+    # the few without clipped colour (a far array that does not clip)
     later = [centre for centre, _cost, _density in ClassicalSpotDetector(coarse_candidates=0).candidate_centres(max_pool(image, 4), scale, 4, 2)]
-    assert len(later) == 1 and abs(later[0][0] - 450.0) < 40
+    assert len(later) == 2 and abs(later[0][0] - 450.0) < 40 and abs(later[1][0] - 150.0) < 40
+    coloured_only = ClassicalSpotDetector(coarse_candidates=0, dim_candidates=0).candidate_centres(max_pool(image, 4), scale, 4, 2)
+    assert [abs(centre[0] - 450.0) < 40 for centre, _cost, _density in coloured_only] == [True]
     white_first = ClassicalSpotDetector(colour_weight=0.0).candidate_centres(max_pool(image, 4), scale, 4, 1)
     assert abs(next(white_first)[0][0] - 150.0) < 40
 
@@ -379,3 +382,23 @@ def test_rows_of_merged_motion_streaks_are_placed_by_the_fitted_template() -> No
         found = np.array([[s.x, s.y] for s in roi.spots])
         error = np.linalg.norm(leds[:, None] - found[None], axis=-1).min(axis=1)
         assert len(found) == 19 and error.max() <= 0.25 * spacing, (arm, np.round(np.sort(error)[-4:], 2))
+
+
+def _spot(score: float) -> Spot:
+    return Spot(x=0.0, y=0.0, area=1, peak=200.0, mean=200.0, bbox=(0, 0, 1, 1), pixels=np.zeros((1, 2), np.int32), score=score)
+
+
+def test_recovered_leds_count_for_a_window_only_where_its_spots_are_on_the_shape_and_they_stand_out() -> None:
+    """A dim, far array on bright ground: half its LEDs below the seed threshold, found by the template fit; they
+    count towards the window's pairs (against clutter elsewhere in the ROI). Texture fitted by chance: not."""
+    detector = ClassicalSpotDetector()
+    seeded = [_spot(6.0) for _ in range(10)]
+    recovered = [_spot(4.0) for _ in range(8)] + [_spot(2.0)]  # the last one barely above the noise
+    ids = {id(s) for s in seeded}
+    # the array: most of its 13 seeds on the fitted shape; all but the faint recovered one count
+    assert detector._recovered_support(seeded + recovered, ids, 13, 9) == 8
+    # ... never more than the LEDs left unpaired
+    assert detector._recovered_support(seeded + recovered, ids, 13, 5) == 5
+    # texture: 10 of its 40 seeds on a shape fitted by chance
+    assert detector._recovered_support(seeded + recovered, ids, 40, 9) == 0
+

@@ -276,6 +276,9 @@ class ClassicalConfig:
     """Candidates after the first ``coarse_candidates`` are searched too, but win only by their fitted shape:
     with ``shape_fraction`` of the template's LEDs on it (car highlights and glints are denser than the
     array when the prior is off by a few sigma, but not shaped like it)."""
+    dim_candidates: int = 4
+    """After those, this many more without clipped colour beside them (a far array that does not clip), again
+    winning only by their shape."""
     shape_fraction: float = 0.6
     shape_prior_weight: float = 0.1
     """``prior_weight`` for those later candidates."""
@@ -348,6 +351,11 @@ class ClassicalConfig:
     LEDs are, which shifts and stretches its seeds along it; such spots are then placed at their fitted LEDs ..."""
     row_along_distance: float = 0.5
     """... and their distance to a fitted LED counts along the row by this factor."""
+    recovered_min_on_shape: float = 0.6
+    """LEDs found near their fitted place (``recover_rel_peak``) count towards a window's pairs only where this
+    fraction of the window's spots lies on the fitted shape ..."""
+    recovered_rel_strength: float = 0.6
+    """... and each only when it stands out by this fraction of the seeded LEDs' median."""
 
 
 @dataclass
@@ -560,12 +568,17 @@ class ClassicalSpotDetector:
         found = 0
         taken = np.zeros(len(xy), bool)
         later_score = (density + cfg.colour_weight * colour) * np.exp(-cfg.shape_prior_weight * prior_cost)
-        phases = ((min(count, cfg.coarse_candidates), peak_score), (count, later_score))
-        for limit, ranking in phases:
+        # ... and, last, clusters without clipped colour: a far array on bright ground does not clip at all
+        first = min(count, cfg.coarse_candidates)
+        phases = ((first, peak_score, 0), (count, later_score, cfg.shape_min_colour))
+        if count > first:
+            phases += ((-cfg.dim_candidates, later_score, 0),)  # negative: that many beyond those found so far
+        for limit, ranking, min_colour in phases:
+            limit = found - limit if limit < 0 else limit
             for i in np.argsort(-ranking, kind="stable").tolist() if found < limit else ():
                 if found >= limit:
                     break
-                if taken[i] or (ranking is later_score and colour[i] < cfg.shape_min_colour):
+                if taken[i] or colour[i] < min_colour:
                     continue
                 d2 = ((xy - xy[i]) ** 2).sum(axis=1)
                 near = np.flatnonzero(d2 <= (2 * reach) ** 2)
@@ -745,8 +758,22 @@ class ClassicalSpotDetector:
             if fit is None:
                 return self._trim_to_array(spots, scale), 0, scale.expected_spots or 0
             fitted, paired, inside = fit
-            return self._recover_missing(spots, fitted, peaks, spacing), paired, inside
+            seeded = {id(s) for s in spots}
+            recovered = self._recover_missing(spots, fitted, peaks, spacing)
+            return recovered, paired + self._recovered_support(recovered, seeded, len(spots), inside - paired), inside
         return spots, 0, scale.expected_spots or 0
+
+    def _recovered_support(self, spots: list[Spot], seeded: set[int], seeds: int, room: int) -> int:
+        """How many LEDs found by ``_recover_missing`` (the spots not in ``seeded``) count towards a window's
+        pairs: a dim, far array on bright ground leaves many LEDs below the seed threshold, but their recovered
+        spots stand out nearly as much as the seeded ones. Ground texture fitted by chance has most of its
+        ``seeds`` off the shape, and its recovered spots are faint: there none counts."""
+        cfg = self.config
+        own = [s.score for s in spots if id(s) in seeded]
+        if not own or len(own) < cfg.recovered_min_on_shape * seeds:
+            return 0
+        floor = cfg.recovered_rel_strength * statistics.median(own)
+        return min(max(room, 0), sum(1 for s in spots if id(s) not in seeded and s.score >= floor))
 
     def _trim_to_array(self, spots: list[Spot], scale: SpotScale) -> list[Spot]:
         """Drop spots beyond the array's radius from its centre, or inside its hub, where no LED is, and
