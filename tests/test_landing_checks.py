@@ -18,6 +18,7 @@ from services.landing.recognize import (
     colour_identities,
     identify,
     marker_cores,
+    recover_markers,
     score_group,
 )
 from services.landing.segment import (
@@ -181,6 +182,36 @@ def test_a_lost_n_is_looked_for_where_the_view_puts_it() -> None:
     bare = img.copy()
     cv2.circle(bare, (round(x), round(y)), 40, (235, 235, 235), -1)  # the sheet's paper where N was
     assert score(bare) == 0.0
+
+
+def test_markers_the_opening_lost_are_read_from_the_pixels_where_the_view_puts_them() -> None:
+    """Three markers found (LE, REB, M: two colour identities); the others are read from the level's pixels
+    where the three's view puts them, so N makes the third identity; where the sheet is bare there, nothing."""
+    platform = load_platform()
+    profile = load_profile("design")
+    scale = 0.3
+    img, markers, _ = platform_scene(px_per_mm=scale)
+    codes = (1, 2, 5)
+    found = [_region((profile.markers[r].a, profile.markers[r].b), profile.markers[r].hu,
+                     centroid=markers[MARKER_CODES[r]], area=scale**2 * platform.areas_mm2()[r]) for r in codes]
+
+    def recovered(image: np.ndarray) -> tuple[dict[int, int] | None, list[Region]]:
+        regions = list(found)
+        geometry = Geometry(image_axes(platform.centroids_mm()), platform.areas_mm2(), platform.unit_a_mm,
+                            sheet=SheetCheck(image, (0, 0), sheet_points(platform)), cores=marker_cores(platform))
+        return recover_markers(dict(zip(codes, range(3), strict=True)), regions, geometry, profile), regions
+
+    group, regions = recovered(img)
+    assert group is not None and 4 in group and len(regions) == len(group)
+    n = regions[group[4]]
+    assert np.hypot(*(np.array(n.centroid) - markers["N"])) < 0.1 * scale * platform.unit_a_mm
+    assert n.paper > 0.7 and n.area > 0.3 * scale**2 * platform.areas_mm2()[4]
+    assert colour_identities(group, regions, profile) >= 3
+    bare = img.copy()
+    x, y = markers["N"]
+    cv2.circle(bare, (round(x), round(y)), 12, (235, 235, 235), -1)
+    group, regions = recovered(bare)
+    assert group is None or 4 not in group
 
 
 def test_specks_of_one_washed_colour_are_one_colour_identity() -> None:

@@ -12,8 +12,15 @@ import numpy as np
 
 from schemas.landing_platform import MARKER_CODES, LandingPlatform, LandingProfile
 from services.landing import kernels
-from services.landing.profile import PAIRS, image_axes
-from services.landing.segment import Region, SheetCheck, admissible_colours
+from services.landing.profile import PAIRS, image_axes, log_hu
+from services.landing.segment import (
+    PAPER_BRIGHTER,
+    PAPER_CHROMA,
+    PAPER_CLIPPED,
+    Region,
+    SheetCheck,
+    admissible_colours,
+)
 
 MAX_ALTERNATIVES = 16
 """Candidates per marker that EDSGA permutes (best D first); bounds the search on cluttered frames."""
@@ -108,6 +115,8 @@ class Score:
     """P(B) was read through the group's plausible affine view (four markers or more, ``score_group``)."""
     best_paper: float | None = None
     """The largest share of paper around one of the group's members (``best_paper``); None when none was read."""
+    relations: float = 0.0
+    """P(B) of the relations as the method reads them, before the checks of ``score_group``."""
 
 
 RECTIFIED_MIN_RELATION_SCORE = 0.75
@@ -324,6 +333,7 @@ def score_group(group: dict[int, int], regions: list[Region], profile: LandingPr
         areas[r] = regions[i].area
     p_b, satisfied, possible = _hit_rate(cents, areas, profile, profile.distance_threshold,
                                          profile.angle_threshold_deg)
+    relations = p_b
     rectified = False
     paper = best_paper(group, regions)
     checked = geometry is not None and len(group) >= 3
@@ -348,7 +358,7 @@ def score_group(group: dict[int, int], regions: list[Region], profile: LandingPr
                 p_b, satisfied, possible = p_rect, sat_rect, pos_rect
     p_a = len(group) / 6.0
     return Score(score=p_a * p_b, p_a=p_a, p_b=p_b, satisfied=satisfied, possible=possible, rectified=rectified,
-                 best_paper=paper)
+                 best_paper=paper, relations=relations)
 
 
 ANCHOR_PAIRS: tuple[tuple[int, int], ...] = ((0, 1), (1, 4), (4, 5), (2, 3), (3, 4), (0, 4), (2, 4), (1, 3), (0, 2),
@@ -365,7 +375,8 @@ MIN_HYPOTHESIS_MARKERS = 3
 
 
 def hypothesis_groups(ident: Identification, regions: list[Region], design_img: np.ndarray,
-                      design_area: np.ndarray, unit: float) -> list[dict[int, int]]:
+                      design_area: np.ndarray, unit: float, partial: list[dict[int, int]] | None = None,
+                      ) -> list[dict[int, int]]:
     """Groups seeded from pairs of candidates of two markers: the similarity taking the two markers'
     design centroids onto the pair predicts where the others lie and how large they are, and each marker
     takes its nearest candidate that fits. Only groups of three or more markers are kept.
@@ -373,7 +384,7 @@ def hypothesis_groups(ident: Identification, regions: list[Region], design_img: 
     A steep view foreshortens the sheet along its tilt (by half at 60 deg), which a similarity cannot
     predict: each pair also seeds a loose group (STEEP_* tolerances) whose least-squares affine view then
     predicts every marker again, tightly (AFFINE_TOLERANCE); that refined group is kept too when it has four
-    markers or more.
+    markers or more, and a refined group of three is added to ``partial`` (when given) for ``recover_markers``.
 
     This extends EDSGA for frames where colour clutter gives most markers a better-D stray region than
     the real one, so that G_B shares too few members with the platform for EDSGA to recover it. A region
@@ -435,6 +446,8 @@ def hypothesis_groups(ident: Identification, regions: list[Region], design_img: 
                                AREA_SCALE_RANGE[0] * det * design_area, STEEP_AREA_RANGE[1] * det * design_area)
                 if len(refined) > MIN_HYPOTHESIS_MARKERS:  # three markers fit any affine view exactly
                     groups.append(refined)
+                elif partial is not None and len(refined) == MIN_HYPOTHESIS_MARKERS and refined not in partial:
+                    partial.append(refined)
     return groups
 
 
@@ -476,6 +489,7 @@ def recognise(regions: list[Region], profile: LandingProfile, geometry: Geometry
         return scores[key]
 
     best = _prune(group, scored)
+    partial: list[dict[int, int]] = []  # refined three-marker hypotheses, for recover_markers
     # EDSGA's shortest total distance can swap a marker for a fragment of its blurred rim lying nearer the
     # others; G_B itself stays in the running, the better score decides (beyond the method)
     base_group = ident.base_group()
@@ -485,12 +499,20 @@ def recognise(regions: list[Region], profile: LandingProfile, geometry: Geometry
             best = base
     if geometry is not None and (not accepted(best[1], profile) or best[1].score < CONFIDENT_SCORE):
         seen = {tuple(sorted(group.items()))}
-        for g in hypothesis_groups(ident, regions, geometry.centroids, geometry.areas, geometry.unit):
+        for g in hypothesis_groups(ident, regions, geometry.centroids, geometry.areas, geometry.unit, partial):
             key = tuple(sorted(g.items()))
             if key in seen:
                 continue
             seen.add(key)
             candidate = _prune(g, scored)
+            if (accepted(candidate[1], profile), candidate[1].score) > (accepted(best[1], profile), best[1].score):
+                best = candidate
+    if geometry is not None and geometry.sheet is not None and geometry.cores is not None and not accepted(best[1], profile):
+        for g in recovery_candidates(scores) + partial[:RECOVERY_PARTIAL]:
+            completed = recover_markers(g, regions, geometry, profile)
+            if completed is None:
+                continue
+            candidate = _prune(completed, scored)
             if (accepted(candidate[1], profile), candidate[1].score) > (accepted(best[1], profile), best[1].score):
                 best = candidate
     return best[0], best[1], ident
@@ -514,3 +536,96 @@ def _prune(group: dict[int, int], scored: Callable[[dict[int, int]], Score]) -> 
             break
         group, score = reduced, s
     return group, score
+
+
+RECOVERY_GROUPS = 3
+RECOVERY_PARTIAL = 8
+"""How many of a level's scored groups, and of its refined three-marker hypotheses (in the order found),
+``recognise`` tries to complete from pixels (``recover_markers``) when none is accepted."""
+RECOVERY_MAX_AREA_PX = 400.0
+"""A missing marker expected larger than this (level pixels) is not looked for: the opening keeps markers that
+size, so a missing one is hidden or off the sheet."""
+RECOVERY_MIN_PX = 3
+RECOVERY_RING = cv2.getStructuringElement(cv2.MORPH_RECT, (5, 5))
+
+
+def recovery_candidates(scores: dict[tuple[tuple[int, int], ...], Score]) -> list[dict[int, int]]:
+    """The groups of three markers or more, short of six, whose relations (as the method reads them) hold best,
+    the larger group first among equals."""
+    ranked = sorted((k for k, s in scores.items() if 3 <= len(k) < 6 and s.relations > 0),
+                    key=lambda k: (scores[k].relations, len(k)), reverse=True)
+    return [dict(k) for k in ranked[:RECOVERY_GROUPS]]
+
+
+def recover_markers(group: dict[int, int], regions: list[Region], geometry: Geometry, profile: LandingProfile,
+                    ) -> dict[int, int] | None:
+    """The group completed with the markers it lacks, each read from the level's pixels where the group's
+    plausible view puts it: the pixels (after the cast) whose colour admits the marker, without the opening,
+    and their 8-connected piece nearest the predicted centroid, within AFFINE_TOLERANCE and of an area the
+    view allows. Such a region is appended to ``regions``. None when the group has no plausible view or no
+    marker was found. The 3 x 3 opening removes a far, steep view's thin markers (N most of all: a triangle
+    whose tip and sides are a pixel or two wide), although their colour is there (beyond the method)."""
+    cents = np.full((6, 2), np.nan)
+    areas = np.full(6, np.nan)
+    for r, i in group.items():
+        cents[r] = regions[i].centroid
+        areas[r] = regions[i].area
+    view = plausible_view(cents, areas, statistics.median([regions[i].lightness for i in group.values()]), geometry)
+    if view is None:
+        return None
+    lin, shift = view
+    det = float(np.linalg.det(lin))
+    tolerance = max(2.0, AFFINE_TOLERANCE * geometry.unit * np.sqrt(det))
+    scale = np.sqrt(det)
+    sheet = geometry.sheet
+    h, w = sheet.pixels.shape
+    completed = dict(group)
+    for r in range(6):
+        expected = det * geometry.areas[r]
+        if r in group or expected > RECOVERY_MAX_AREA_PX:
+            continue
+        centre = geometry.centroids[r] @ lin.T + shift
+        reach = tolerance + scale * float(np.abs(geometry.cores[r] - geometry.centroids[r]).max()) / CORE_SHRINK
+        x0, y0 = max(0, int(centre[0] - reach)), max(0, int(centre[1] - reach))
+        x1, y1 = min(w, int(np.ceil(centre[0] + reach)) + 1), min(h, int(np.ceil(centre[1] + reach)) + 1)
+        if x1 - x0 < 2 or y1 - y0 < 2:
+            continue
+        region = _recovered_region(sheet, (x0, y0, x1, y1), r, centre, tolerance, expected, profile)
+        if region is not None:
+            regions.append(region)
+            completed[r] = len(regions) - 1
+    return completed if len(completed) > len(group) else None
+
+
+def _recovered_region(sheet: SheetCheck, box: tuple[int, int, int, int], r: int, centre: np.ndarray, tolerance: float,
+                      expected: float, profile: LandingProfile) -> Region | None:
+    x0, y0, x1, y1 = box
+    lab = cv2.cvtColor(np.ascontiguousarray(sheet.pixels.crop(x0, y0, x1, y1)), cv2.COLOR_BGR2Lab)
+    ab = lab[:, :, 1:].reshape(-1, 2).astype(float) - 128.0 - np.asarray(sheet.cast, float)
+    admits = admissible_colours(ab, np.ones(len(ab)), profile)[3]
+    mask = admits[:, r].reshape(lab.shape[:2]).astype(np.uint8)
+    n, labels, stats, cents = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    if n < 2:
+        return None
+    d = np.hypot(cents[1:, 0] + x0 - centre[0], cents[1:, 1] + y0 - centre[1])
+    area = stats[1:, cv2.CC_STAT_AREA].astype(float)
+    fits = (d <= tolerance) & (area >= max(RECOVERY_MIN_PX, AREA_SCALE_RANGE[0] * expected)) & (area <= STEEP_AREA_RANGE[1] * expected)
+    if not fits.any():
+        return None
+    k = int(np.flatnonzero(fits)[np.argmin(d[fits])]) + 1
+    piece = (labels == k).astype(np.uint8)
+    m = cv2.moments(piece, binaryImage=True)
+    sel = piece.astype(bool)
+    mean_ab = ab.reshape(*lab.shape[:2], 2)[sel].mean(axis=0)
+    light = lab[:, :, 0].astype(float)
+    lightness = float(light[sel].mean())
+    ring = cv2.dilate(piece, RECOVERY_RING).astype(bool) & ~admits.any(axis=1).reshape(lab.shape[:2])
+    ring_ab = ab.reshape(*lab.shape[:2], 2)[ring]
+    paper = ((np.abs(ring_ab) < PAPER_CHROMA).all(axis=1)
+             & ((light[ring] > lightness + PAPER_BRIGHTER) | (light[ring] >= PAPER_CLIPPED)))
+    bx, by, bw, bh = stats[k, :4]
+    return Region(area=float(m["m00"]), centroid=(m["m10"] / m["m00"] + x0, m["m01"] / m["m00"] + y0),
+                  orientation_deg=float(-0.5 * np.degrees(np.arctan2(2 * m["mu11"], m["mu20"] - m["mu02"]))),
+                  bbox=(int(bx + x0), int(by + y0), int(bx + bw + x0), int(by + bh + y0)),
+                  mean_a=float(mean_ab[0]), mean_b=float(mean_ab[1]), hu=log_hu(m),
+                  paper=float(paper.mean()) if ring.any() else UNREAD_PAPER, lightness=lightness)
