@@ -117,7 +117,7 @@ class ReadingModel:
 
 
 DEFAULT_READING_MODEL = ReadingModel(
-    # fitted on the hard tuning flights 100, 160-172 (the chain of session 4's end: 652 in-view photos with a reading):
+    # fitted on the hard tuning flights 100, 160-172 (the chain of session 4's end: 648 in-view photos with a reading):
     # python -m benchmarks.bench_gcp_chain --fit-posterior --cache C D...
     symbol_error={
         "accepted": (0.0682, 0.0682, 0.0179, 0.0179, 0.01, 0.01, 0.01, 0.01),
