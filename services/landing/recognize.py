@@ -509,10 +509,8 @@ def recognise(regions: list[Region], profile: LandingProfile, geometry: Geometry
                 best = candidate
     if geometry is not None and geometry.sheet is not None and geometry.cores is not None and not accepted(best[1], profile):
         for g in recovery_candidates(scores) + partial[:RECOVERY_PARTIAL]:
-            completed = recover_markers(g, regions, geometry, profile)
-            if completed is None:
-                continue
-            candidate = _prune(completed, scored)
+            # a refined three-marker hypothesis that cannot be completed still competes as it is
+            candidate = _prune(recover_markers(g, regions, geometry, profile) or g, scored)
             if (accepted(candidate[1], profile), candidate[1].score) > (accepted(best[1], profile), best[1].score):
                 best = candidate
     return best[0], best[1], ident
