@@ -55,7 +55,7 @@ class LandingService:
         self._stop = False
         self._latest: tuple[float, float, float, float | None, int] | None = None
         """(monotonic time of recognition, angle_x, angle_y, distance, time_usec) of the newest target."""
-        self._last_sent = 0.0
+        self._next_due = 0.0
         self._send_lock = threading.Lock()
         self._worker = threading.Thread(target=self._work, name="landing-worker", daemon=True)
         self._worker.start()
@@ -119,15 +119,19 @@ class LandingService:
                 return
             _, ax, ay, dist, t_us = self._latest
             self.sender.send(t_us, ax, ay, dist)
-            self._last_sent = time.monotonic()
         self.bus.count("landing_target_sent")
 
     def tick(self) -> None:
         if self.sender is None:
             return
         self.sender.heartbeat_if_due()
-        if time.monotonic() - self._last_sent >= 1.0 / self.rate_hz:
-            self._send_latest()
+        now, period = time.monotonic(), 1.0 / self.rate_hz
+        if now < self._next_due:
+            return
+        # The due time moves by whole periods, so a late tick on a busy machine does not stretch the period below
+        # --rate-hz; after a stall of more than a period the schedule restarts from now rather than bursting.
+        self._next_due = self._next_due + period if now - self._next_due < period else now + period
+        self._send_latest()
 
     def close(self) -> None:
         with self._cond:
