@@ -41,8 +41,9 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def chain_specs(vehicles: list[str], record_dir: Path | None) -> list[ServiceSpec]:
-    """Router, then the observer role's roi/matcher/colour (and the recorder), targeted at ``vehicles``."""
+def chain_specs(vehicles: list[str], record_dir: Path | None, error_model: Path | None = None) -> list[ServiceSpec]:
+    """Router, then the observer role's roi/matcher/colour (and the recorder), targeted at ``vehicles``; the colour
+    service reads ``error_model`` when given."""
     role = {s.name: s for s in services_for_role("observer")}
     specs = [ROUTER]
     for name in CHAIN:
@@ -51,6 +52,8 @@ def chain_specs(vehicles: list[str], record_dir: Path | None) -> list[ServiceSpe
             raise UserError(f"the observer role of the launcher has no {name} service (lmuav/launcher.py ROLE_SERVICES)")
         if name == "roi":
             spec = spec._replace(args=(*spec.args, *[a for v in vehicles if v for a in ("--vehicle", v)]))
+        if name == "colour" and error_model is not None:
+            spec = spec._replace(args=(*spec.args, "--error-model", str(error_model.resolve())))
         specs.append(spec)
     if record_dir is not None:
         specs.append(ServiceSpec("recorder", "services.recorder.service", ("--out-dir", str(record_dir), "--exclude", "system/**")))
@@ -87,11 +90,12 @@ def run_over_bus(
     frame_timeout_s: float = 60.0,
     start_timeout_s: float = 60.0,
     connect: bool = False,
+    error_model: Path | None = None,
 ) -> Iterator[list[DecodeResult]]:
     """Results of every frame in dataset order, computed by the services over a private bus.
 
     With ``connect`` the services already running on the configured router (``lmuav up --role observer``)
-    are used instead of starting private ones.
+    are used instead of starting private ones (``error_model`` then does nothing: those services load their own).
     """
     vehicles = dataset_vehicles(dataset)
     n_leds = dataset_template(dataset).n_leds
@@ -99,7 +103,7 @@ def run_over_bus(
     previous = os.environ.get(ENV_ROUTER)
     os.environ[ENV_ROUTER] = endpoint  # the services are children: they connect to this router
     log = io.StringIO()
-    launcher = None if connect else Launcher(chain_specs(vehicles, record_dir), out=log)
+    launcher = None if connect else Launcher(chain_specs(vehicles, record_dir, error_model), out=log)
     collector = _Collector()
     bus: Bus | None = None
     stop = threading.Event()

@@ -93,12 +93,12 @@ def decode_command(
     out = out or dataset / "results.jsonl"
     if connect and not bus:
         raise UserError("--connect goes with --bus")
-    if error_model is not None and bus:
-        raise UserError("--error-model works in-process only: the colour service on the bus uses its built-in model")
+    if error_model is not None and connect:
+        raise UserError("--error-model with --connect: give it to the running colour service (python -m services.colour.service --error-model FILE)")
     if bus:
         from lmuav.bus_chain import run_over_bus
 
-        batches = run_over_bus(ds, observer=observer, console=console, connect=connect)
+        batches = run_over_bus(ds, observer=observer, console=console, connect=connect, error_model=error_model)
         label = "decode (bus)"
     else:
         from lmuav.pipeline import ChainConfig, default_workers, run_chain

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 from dataclasses import replace
 from pathlib import Path
 
@@ -107,3 +109,20 @@ def test_decode_with_a_bad_error_model_exits_with_one_line(tmp_path: Path, lmuav
 def test_fit_script_needs_flights_with_truth(tmp_path: Path) -> None:
     assert fit_main([]) == 0
     assert fit_main(["--flights", str(tmp_path)]) == 2
+
+
+def test_colour_service_with_a_bad_error_model_exits_with_one_line(tmp_path: Path) -> None:
+    bad = tmp_path / "model.json"
+    bad.write_text('{"kind": "lmuav-symbol-error-model", "log_spacing": "high"}')
+    proc = subprocess.run([sys.executable, "-m", "services.colour.service", "--error-model", str(bad)],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2
+    assert proc.stderr.strip().count("\n") == 0 and "log_spacing" in proc.stderr and str(bad) in proc.stderr
+
+
+def test_decode_over_the_bus_hands_the_error_model_to_the_colour_service(tmp_path: Path) -> None:
+    from lmuav.bus_chain import chain_specs
+
+    specs = {s.name: s for s in chain_specs(["lmuav-1"], None, tmp_path / "model.json")}
+    assert specs["colour"].args[-2:] == ("--error-model", str((tmp_path / "model.json").resolve()))
+    assert "--error-model" not in {s.name: s for s in chain_specs(["lmuav-1"], None)}["colour"].args
