@@ -87,12 +87,12 @@ def split_mixed(labels: np.ndarray, classes: np.ndarray, lab: np.ndarray, mixed:
         largest = max(largest, area)
     areas = np.empty(total, np.int64)
     boxes = np.empty((total, 4), np.int64)
-    sums = np.zeros((total, SUMS))
+    sums = np.empty((total, SUMS))  # sized for the worst case; only the pieces made are zeroed (touched)
     run_y = np.empty(largest, np.int64)
     run_x0 = np.empty(largest, np.int64)
     run_x1 = np.empty(largest, np.int64)  # exclusive
     run_cls = np.empty(largest, np.int64)
-    run_lab = np.zeros((largest, 3))
+    run_lab = np.empty((largest, 3))
     parent = np.empty(largest, np.int64)
     piece_of = np.empty(largest, np.int64)
     key = np.empty(largest, np.int64)
@@ -148,6 +148,7 @@ def split_mixed(labels: np.ndarray, classes: np.ndarray, lab: np.ndarray, mixed:
             final[rank[m]] = made + m
             q = made + m
             areas[q] = 0
+            sums[q, :] = 0.0
             boxes[q, 0], boxes[q, 1], boxes[q, 2], boxes[q, 3] = x1, y1, x0, y0
         for k in range(n_runs):
             q = final[piece_of[_root(parent, k)]]
