@@ -84,24 +84,24 @@ def edsga(ident: Identification, regions: list[Region]) -> dict[int, int]:
         return base
     max_changed = tm - (tm // 2 + 1)
     alternatives = {r: ident.candidates[r][1:MAX_ALTERNATIVES] for r in present}
-    groups = [[base[r] for r in present]]
+    base_row = np.array([base[r] for r in present], np.int64)
+    blocks = [base_row[None]]  # the groups in itertools' order, G_B first (argmin keeps the first of equals)
     for n_changed in range(1, max_changed + 1):
         for changed in itertools.combinations(range(tm), n_changed):
             options = [alternatives[present[c]] for c in changed]
             if not all(options):
                 continue
-            for choice in itertools.product(*options):
-                g = [base[r] for r in present]
-                for c, region in zip(changed, choice, strict=True):
-                    g[c] = region
-                if len(set(g)) == tm:
-                    groups.append(g)
+            g = np.repeat(base_row[None], int(np.prod([len(o) for o in options])), axis=0)
+            g[:, list(changed)] = np.array(list(itertools.product(*options)), np.int64).reshape(len(g), n_changed)
+            ranked = np.sort(g, axis=1)
+            blocks.append(g[(ranked[:, 1:] != ranked[:, :-1]).all(axis=1)])  # no region twice
+    groups = np.concatenate(blocks)
     cents = np.array([r.centroid for r in regions])
-    pos = cents[np.array(groups)]
+    pos = cents[groups]
     i, j = np.triu_indices(tm, 1)
     total = np.hypot(*(pos[:, i] - pos[:, j]).transpose(2, 0, 1)).sum(1)
     chosen = groups[int(np.argmin(total))]
-    return dict(zip(present, chosen, strict=True))
+    return dict(zip(present, chosen.tolist(), strict=True))
 
 
 @dataclass
