@@ -317,6 +317,16 @@ def missing_identity(group: dict[int, int], view: tuple[np.ndarray, np.ndarray],
     return False
 
 
+def group_arrays(group: dict[int, int], regions: list[Region]) -> tuple[np.ndarray, np.ndarray]:
+    """The group's centroids (6 x 2) and areas (6), by marker; NaN for the markers it lacks."""
+    cents = np.full((6, 2), np.nan)
+    areas = np.full(6, np.nan)
+    for r, i in group.items():
+        cents[r] = regions[i].centroid
+        areas[r] = regions[i].area
+    return cents, areas
+
+
 def score_group(group: dict[int, int], regions: list[Region], profile: LandingProfile,
                 geometry: Geometry | None = None) -> Score:
     """P(A) = tMR / tM (Eq. 5) with tM = 6, P(B) = mean of the area, distance and angle hit rates (Eq. 6).
@@ -326,11 +336,7 @@ def score_group(group: dict[int, int], regions: list[Region], profile: LandingPr
     view, taken back to the zenithal design (with the tighter RECTIFIED_* limits); P(B) is the better of the
     two: Tables 4-6 describe the platform seen from straight above, and a steep view (60 deg) halves the
     distances along its tilt, which the method's limits cannot absorb."""
-    cents = np.full((6, 2), np.nan)
-    areas = np.full(6, np.nan)
-    for r, i in group.items():
-        cents[r] = regions[i].centroid
-        areas[r] = regions[i].area
+    cents, areas = group_arrays(group, regions)
     p_b, satisfied, possible = _hit_rate(cents, areas, profile, profile.distance_threshold,
                                          profile.angle_threshold_deg)
     relations = p_b
@@ -563,11 +569,7 @@ def recover_markers(group: dict[int, int], regions: list[Region], geometry: Geom
     view allows. Such a region is appended to ``regions``. None when the group has no plausible view or no
     marker was found. The 3 x 3 opening removes a far, steep view's thin markers (N most of all: a triangle
     whose tip and sides are a pixel or two wide), although their colour is there (beyond the method)."""
-    cents = np.full((6, 2), np.nan)
-    areas = np.full(6, np.nan)
-    for r, i in group.items():
-        cents[r] = regions[i].centroid
-        areas[r] = regions[i].area
+    cents, areas = group_arrays(group, regions)
     view = plausible_view(cents, areas, statistics.median([regions[i].lightness for i in group.values()]), geometry)
     if view is None:
         return None

@@ -36,6 +36,7 @@ import cv2
 import numpy as np
 
 from schemas.landing_platform import MARKER_CODES, LandingPlatform, LandingProfile, SheetVerification
+from services.landing import kernels
 from services.landing.profile import image_axes
 from services.landing.recognize import marker_cores
 from services.landing.segment import Pixels, admissible_colours
@@ -239,10 +240,11 @@ def _fits(idx: list[int], centroids_px: dict[int, tuple[float, float]], design: 
     mirrors the sheet; a sentinel ("none", ...) first where neither exists."""
     src = design[idx].astype(np.float64)
     dst = np.array([centroids_px[r] for r in idx], np.float64)
-    coef, *_ = np.linalg.lstsq(np.column_stack([src, np.ones(len(idx))]), dst, rcond=None)
+    cents = np.full((len(design), 2), np.nan)
+    cents[idx] = dst
+    fits, coef = kernels.affine_fit(cents, design.astype(np.float64))  # the recogniser's fit and mirror test
     affine = np.vstack([coef.T, [0.0, 0.0, 1.0]])
-    lin = affine[:2, :2]
-    if np.linalg.det(lin) > 1e-6 * float(np.abs(lin).max()) ** 2:
+    if fits:
         yield "affine", affine, idx
     else:
         yield "none", affine, idx
