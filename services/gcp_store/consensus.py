@@ -38,6 +38,7 @@ from services.gcp_store.posterior import (
     ReadingModel,
     code_posterior,
     photo_kind,
+    sound_probability,
 )
 
 
@@ -250,9 +251,7 @@ def _posterior_vote(
     for p in usable:
         p_sound = weighed_sound.get(p.obs_id)
         if p_sound is None:  # beyond the photos weighed: its own reading against the code
-            table, garbage_ll, g = readings[p.obs_id]
-            sound_ll = math.log1p(-g) + sum(table[i][ord(c) - 48] for i, c in enumerate(sequence))
-            p_sound = 1.0 / (1.0 + math.exp(min(700.0, math.log(g) + garbage_ll - sound_ll)))
+            p_sound = sound_probability(readings[p.obs_id], sequence)
         if p_sound >= 0.5:
             sound.append(p)
         else:

@@ -234,6 +234,14 @@ def code_posterior(
     )
 
 
+def sound_probability(reading: tuple[np.ndarray, float, float], sequence: str) -> float:
+    """One photo's posterior probability that its reading is sound given the code ``sequence``, on its own
+    (``reading``: ``(log table, log garbage likelihood, garbage prior)`` as for ``code_posterior``)."""
+    table, garbage_ll, g = reading
+    sound_ll = math.log1p(-g) + sum(table[i][ord(c) - 48] for i, c in enumerate(sequence))
+    return 1.0 / (1.0 + math.exp(min(700.0, math.log(g) + garbage_ll - sound_ll)))
+
+
 def fit_reading_model(
     photos: Iterable[tuple[str, str, Sequence[float] | None, str]],
     garbage_errors: int = 4,
