@@ -236,6 +236,13 @@ def _position_chi2(
     return chi2, d_prior, proj_chi, range_chi, failures
 
 
+def _cycle_positions(sequence: str, prior: tuple[float, float, float], code: CodeConfig, s: int) -> np.ndarray:
+    """(2s + 1, 3): lon, lat, h recovered with every axis's quotient shifted by -s .. s. Each axis's shift moves
+    only that axis, so these 2s + 1 recoveries give all (2s + 1)^3 candidate positions."""
+    return np.array([[r.lon, r.lat, r.h] for r in (recover_position(sequence, *prior, config=code, quotient_offset=(d, d, d))
+                                                    for d in range(-s, s + 1))])  # fmt: skip
+
+
 def position_likelihoods(
     symbols: list[int],
     matches: NodeMatches,
@@ -266,9 +273,7 @@ def position_likelihoods(
     if not axes:
         return {}
     s = config.cycles_searched
-    sequence = "".join(str(v) for v in symbols)
-    cycles = np.array([[r.lon, r.lat, r.h] for r in (recover_position(sequence, *prior, config=code, quotient_offset=(d, d, d))
-                                                      for d in range(-s, s + 1))])  # fmt: skip
+    cycles = _cycle_positions("".join(str(v) for v in symbols), prior, code, s)
     # the other axes stay in their best cycle; each axis's own digits are tried in each of its cycles
     offsets = np.array(list(itertools.product(range(2 * s + 1), repeat=3)))
     chi2 = _position_chi2(*cycles[offsets, [0, 1, 2]].T, matches, template, prior, config)[0]
@@ -305,11 +310,8 @@ def verify_position(
     roi = matches.roi
     s = config.cycles_searched
     offsets = list(itertools.product(range(-s, s + 1), repeat=3))
-    # each axis's quotient shift moves only that axis: 2s + 1 recoveries give all (2s + 1)^3 candidates
-    by_shift = {d: recover_position(sequence, *prior, config=code, quotient_offset=(d, d, d)) for d in range(-s, s + 1)}
-    lon = np.array([by_shift[o[0]].lon for o in offsets])
-    lat = np.array([by_shift[o[1]].lat for o in offsets])
-    h = np.array([by_shift[o[2]].h for o in offsets])
+    cycles = _cycle_positions(sequence, prior, code, s)
+    lon, lat, h = (cycles[[o[axis] + s for o in offsets], axis] for axis in range(3))
     chi2, d_prior, proj_chi, range_chi, failures = _position_chi2(lon, lat, h, matches, template, prior, config)
     proj_sigma = range_sigma = reproj = None
     pose, camera = roi.pose, roi.camera
