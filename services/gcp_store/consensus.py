@@ -32,6 +32,7 @@ from schemas.optical_code import (
     recover_position,
     sequence_check_ok,
 )
+from services.gcp_store.placement import AttitudeBias, Placement, PlacementConfig, View, place
 from services.gcp_store.posterior import (
     DEFAULT_READING_MODEL,
     MAX_PHOTOS,
@@ -105,6 +106,14 @@ class ConsensusConfig:
     decoder was this sure of its code cycle (the colour stage's own threshold)."""
     position_tolerance_m: float = 0.05
     """Photos with the voted code whose position differs by more took another code cycle."""
+    placement: PlacementConfig = field(default_factory=PlacementConfig)
+    """How the photos' views of the array and the telemetry place the code among its cycles (``placement.py``)."""
+    min_placement_posterior: float = 0.99
+    """Where photos carry their view of the array (the bus: observer pose, camera, array centre), the code cycle
+    the telemetry and all the agreeing photos' views support jointly must have this posterior; the decoders' own
+    cycle choices then only say which cycle to start from. On the hard tuning flights (100, 160-176) the joint
+    placement of the points' right-code photos was decisive and right for every point, where one photo's decoder
+    had chosen the wrong cycle in 7 of 466 photos (3 of them at posteriors 0.97-0.99)."""
     telemetry_horizontal_m: float = 15.0
     telemetry_vertical_m: float = 25.0
     """How far the voted position may lie from the telemetry's (link GNSS with a drifting bias of
@@ -127,6 +136,8 @@ class ConsensusConfig:
                 raise ValueError(f"{name} must lie in 0..1, got {v}")
         if self.min_accepted < 0:
             raise ValueError(f"min_accepted must be >= 0, got {self.min_accepted}")
+        if isinstance(self.placement, dict):  # read back from the store's settings (JSON)
+            object.__setattr__(self, "placement", PlacementConfig(**self.placement))
 
     def photo_weight(self, accepted: bool | None, check_ok: bool | None) -> float:
         if accepted:
@@ -156,6 +167,10 @@ class PhotoVote:
     """The decoder's posterior of the code cycle behind the position (None: unknown, as in results.jsonl)."""
     code_error: float | None = None
     """The decoder's estimate of the probability that its code is wrong (None: unknown, as in results.jsonl)."""
+    view: View | None = None
+    """Where the photo saw the array (None: unknown, as in results.jsonl): it places the code among its cycles."""
+    attitude_bias: AttitudeBias | None = None
+    """Its observer's estimated attitude bias (``placement.fit_attitude_bias``; None: the prior alone)."""
 
 
 @dataclass
@@ -262,12 +277,13 @@ def _posterior_vote(
         else replace(p, **dict(zip(("lon", "lat", "h"), _recover(sequence, [p], code) or (p.lon, p.lat, p.h), strict=True)))
         for p in sound
     ]
-    position, same_cycle = _vote_position(moved, config.position_tolerance_m)
+    position, same_cycle, placement = _position_of(sequence, moved, moved, telemetry, config, code)
     cycle_ids = {p.obs_id for p in same_cycle}
-    for p in sound:
-        if p.obs_id not in cycle_ids:
-            outliers[p.obs_id] = "joint posterior's code, other code cycle (position differs)"
-    inliers = [p for p in moved if p.obs_id in cycle_ids]
+    if placement is None:
+        for p in sound:
+            if p.obs_id not in cycle_ids:
+                outliers[p.obs_id] = "joint posterior's code, other code cycle (position differs)"
+    inliers = [p for p in moved if p.obs_id not in outliers]
     placed = _placed(inliers)
     accepted = any(p.accepted for p, _ in placed)
     off = _offset_m(position, telemetry) if position is not None and telemetry is not None else None
@@ -280,7 +296,9 @@ def _posterior_vote(
         reason = f"joint posterior: {len(inliers)} photo(s) read its code soundly, {config.min_agree} needed"
     elif position is None:
         reason = "joint posterior: no photo carries a position"
-    elif not accepted and len(placed) < config.min_agree and not any(
+    elif placement is not None and placement.posterior < config.min_placement_posterior:
+        reason = f"joint posterior: {_undecided(placement, config)}"
+    elif placement is None and not accepted and len(placed) < config.min_agree and not any(
         (p.cycle_posterior or 0.0) >= config.min_cycle_posterior for p, _ in placed
     ):
         reason = (
@@ -299,7 +317,7 @@ def _posterior_vote(
         lon=lon,
         lat=lat,
         h=h,
-        spread_m=_spread_m(inliers, position) if position is not None else 0.0,
+        spread_m=_spread_m([p for p in inliers if p.obs_id in cycle_ids], position) if position is not None else 0.0,
         inliers=[p.obs_id for p in inliers],
         outliers=outliers,
     )
@@ -413,13 +431,12 @@ def _vote_round(
         else:
             agreeing.append(p)
     exact = [p for p in agreeing if p.sequence == sequence]
-    position, same_cycle = _vote_position(exact, config.position_tolerance_m)
+    position, same_cycle, placement = _position_of(sequence, exact, agreeing, telemetry, config, code)
     cycle_ids = {p.obs_id for p in same_cycle}
-    for p in exact:
-        if p.obs_id not in cycle_ids:
-            outliers[p.obs_id] = "same code, other code cycle (position differs)"
-    if position is None and agreeing:
-        position = _recover(sequence, agreeing, code)
+    if placement is None:
+        for p in exact:
+            if p.obs_id not in cycle_ids:
+                outliers[p.obs_id] = "same code, other code cycle (position differs)"
     inliers = [p for p in agreeing if p.obs_id not in outliers]
     total_weight = sum(p.weight for p in usable)
     agree_weight = sum(p.weight for p in inliers)
@@ -458,7 +475,9 @@ def _vote_round(
         reason = f"{n_accepted} agreeing photo(s) accepted by the decoder, {config.min_accepted} needed ({why})"
     elif position is None:
         reason = "no agreeing photo carries a position"
-    elif n_accepted < config.min_accepted and len(placed := _placed(same_cycle)) < config.min_agree and not any(
+    elif placement is not None and placement.posterior < config.min_placement_posterior:
+        reason = _undecided(placement, config)
+    elif placement is None and n_accepted < config.min_accepted and len(placed := _placed(same_cycle)) < config.min_agree and not any(
         (p.cycle_posterior or 0.0) >= config.min_cycle_posterior for p, _ in placed
     ):
         # the code cycle (about 10 m in longitude, inside the telemetry's tolerance) is the decoder's choice; one
@@ -489,6 +508,42 @@ def _vote_round(
         outliers=outliers,
         contested=bool(contested),
     ), frozenset(differing)
+
+
+def _position_of(
+    sequence: str,
+    exact: list[PhotoVote],
+    viewers: list[PhotoVote],
+    telemetry: Position | None,
+    config: ConsensusConfig,
+    code: CodeConfig,
+) -> tuple[Position | None, list[PhotoVote], Placement | None]:
+    """The code's position, the ``exact`` photos (those whose position is this code's) that carry it, and the joint
+    placement it comes from: the cycle the telemetry and the ``viewers``' views of the array support together where
+    any photo carries a view; else the heaviest set of ``exact`` photos in one cycle (``_vote_position``)."""
+    views = [p for p in viewers if p.view is not None]
+    near = telemetry or next((pos for _, pos in _placed(exact) + _placed(viewers)), None)
+    if views and near is not None:
+        prior = AttitudeBias.prior(config.placement)
+        placement = place(
+            sequence, [p.view for p in views], [p.attitude_bias or prior for p in views],  # type: ignore[misc]
+            telemetry, near, config.placement, code,
+        )
+        if placement is not None:
+            at = placement.position
+            same = [p for p in exact if p.lon is None or math.hypot(*_enu_m((p.lon, p.lat, p.h), at)) <= config.position_tolerance_m]  # type: ignore[arg-type]
+            return at, same, placement
+    position, same_cycle = _vote_position(exact, config.position_tolerance_m)
+    if position is None and viewers:
+        position = _recover(sequence, viewers, code)
+    return position, same_cycle, None
+
+
+def _undecided(placement: Placement, config: ConsensusConfig) -> str:
+    return (
+        f"code cycle undecided: the telemetry and {placement.n_views} photo view(s) give the likeliest a posterior of"
+        f" {placement.posterior:.3f}, {config.min_placement_posterior} needed"
+    )
 
 
 def _confidences(photo: PhotoVote, n_sym: int) -> tuple[float, ...]:

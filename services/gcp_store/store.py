@@ -28,10 +28,12 @@ import pydantic_core
 
 from lmuav.errors import UserError
 from schemas.base import Message
+from schemas.camera import CameraIntrinsics, CameraPose
 from schemas.messages import ControlPoint, DecodeResult, GcpObservation, TargetTelemetry
 from schemas.optical_code import DEFAULT_CODE, CodeError, validate_sequence
 from services.gcp_store.consensus import ConsensusConfig, PhotoVote, vote
 from services.gcp_store.grouping import GroupingConfig, PhotoRef, TelemetryTrack, assign_groups
+from services.gcp_store.placement import AttitudeBias, PlacementConfig, View, fit_attitude_bias
 from services.gcp_store.posterior import DEFAULT_READING_MODEL, ReadingModel
 
 log = logging.getLogger("lmuav.gcp_store")
@@ -251,6 +253,10 @@ class GcpStore:
         """Each vehicle's telemetry as last read: dropped when this connection stores telemetry for
         it, all of them when another connection committed (PRAGMA data_version) or a write rolled back."""
         self._data_version = -1
+        self._views: dict[tuple[int, str], View | None] = {}
+        """Each stored decode's view of the array, parsed once (decode id, digest)."""
+        self._biases: dict[tuple[str, PlacementConfig], tuple[frozenset[tuple[int, str]], AttitudeBias]] = {}
+        """Each observer's attitude bias, with the accepted decodes it was fitted on."""
         if synchronous not in ("FULL", "NORMAL"):
             raise ValueError(f"synchronous must be FULL or NORMAL, got {synchronous!r}")
         if self.path.parent and not self.path.parent.exists():
@@ -620,13 +626,15 @@ class GcpStore:
                 # the decoder's cycle posterior and code error ride in the stored message (bus only; results.md has no field)
                 "SELECT o.id, o.frame, o.t, o.sequence, o.symbol_confidence, o.accepted, o.check_ok, o.quality, o.lon,"
                 " o.lat, o.h, o.deployment_id, o.digest, d.message ->> '$.cycle_posterior',"
-                " d.message ->> '$.code_error' FROM observations AS o"
+                " d.message ->> '$.code_error', o.observer, o.x_px, o.y_px, d.message ->> '$.pose',"
+                " d.message ->> '$.camera' FROM observations AS o"
                 " LEFT JOIN decode_results AS d ON d.id = o.decode_id WHERE o.vehicle=? ORDER BY o.id",
                 (vehicle,),
             ).fetchall()
             if not rows and not self.conn.execute("SELECT 1 FROM control_points WHERE vehicle=?", (vehicle,)).fetchone():
                 return []  # telemetry only, nothing to group yet
             refs = [PhotoRef(r[0], r[2], r[11], r[8], r[9], r[10]) for r in rows]
+            biases = {o: self._attitude_bias(o, config.placement) for o in {r[15] for r in rows if r[18]}}
             track = self._track(vehicle)
             groups = assign_groups(vehicle, refs, track, grouping)
             nearest = track.nearest([r[2] for r in rows], grouping.telemetry_max_gap_s).tolist()
@@ -651,7 +659,8 @@ class GcpStore:
                 prior = track.position_of(records.get(gcp_id, []))
                 inputs = hashlib.blake2b(
                     pydantic_core.to_json([group.kind, group.deployment_id, group.link_sequence, settings, model,
-                                           [(r[0], r[12]) for r in obs], prior]),
+                                           [(r[0], r[12]) for r in obs], prior,
+                                           [(o, biases[o].deg) for o in sorted({r[15] for r in obs} & biases.keys())]]),
                     digest_size=16,
                 ).hexdigest()
                 if gcp_id in existing and existing[gcp_id][2] == inputs:
@@ -662,7 +671,8 @@ class GcpStore:
                         weight=r[7] * config.photo_weight(_bool(r[5]), _bool(r[6])),
                         symbol_confidence=tuple(pydantic_core.from_json(r[4])) if r[4] else None,
                         accepted=_bool(r[5]), check_ok=_bool(r[6]), lon=r[8], lat=r[9], h=r[10], cycle_posterior=r[13],
-                        code_error=r[14],
+                        code_error=r[14], view=self._view(r[0], r[12], r[18], r[19], r[16], r[17]),
+                        attitude_bias=biases.get(r[15]),
                     )
                     for r in obs
                 ]
@@ -702,6 +712,40 @@ class GcpStore:
             gone = [g for g in existing if g not in members]
             self.conn.executemany("DELETE FROM control_points WHERE gcp_id=?", [(g,) for g in gone])
         return changed
+
+    def _view(
+        self, key: int, digest: str, pose: str | None, camera: str | None, x_px: float | None, y_px: float | None
+    ) -> View | None:
+        """A stored photo's view of the array (its decode message's observer pose and camera, the array centre)."""
+        if (key, digest) not in self._views:
+            view = None
+            if pose and camera and x_px is not None and y_px is not None:
+                view = View.of(CameraPose.model_validate_json(pose), CameraIntrinsics.model_validate_json(camera), (x_px, y_px))
+            self._views[(key, digest)] = view
+        return self._views[(key, digest)]
+
+    def _attitude_bias(self, observer: str, config: PlacementConfig) -> AttitudeBias:
+        """The observer's attitude bias from its decoder-accepted photos (``placement.fit_attitude_bias``), refitted
+        when they change."""
+        rows = self.conn.execute(
+            "SELECT id, digest, sequence, lon, lat, h, message ->> '$.pose', message ->> '$.camera',"
+            " message ->> '$.center_px[0]', message ->> '$.center_px[1]' FROM decode_results"
+            " WHERE observer=? AND accepted=1 AND sequence IS NOT NULL AND lon IS NOT NULL AND lat IS NOT NULL"
+            " AND h IS NOT NULL ORDER BY id",
+            (observer,),
+        ).fetchall()
+        key = frozenset((r[0], "decode:" + r[1]) for r in rows)
+        cached = self._biases.get((observer, config))
+        if cached is not None and cached[0] == key:
+            return cached[1]
+        samples = [
+            (view, r[2], (r[3], r[4], r[5]))
+            for r in rows
+            if (view := self._view(r[0], "decode:" + r[1], r[6], r[7], r[8], r[9])) is not None
+        ]
+        bias = fit_attitude_bias(samples, config)
+        self._biases[(observer, config)] = (key, bias)
+        return bias
 
     # --- queries ----------------------------------------------------------------------------------
     def control_point_rows(self, confirmed_only: bool = False) -> list[ControlPointRow]:

@@ -1,0 +1,236 @@
+"""Where a control point lies among its code's cycles, from every photo's view of the array together.
+
+A code gives its position only modulo a cycle on each axis (longitude's is about 10 m); the decoder picks the
+cycle from the link's prior and where the array appears in its one photo. At 170-220 m, an attitude error of
+1.5 deg moves that view by 4.5-6 m, and the observer's gimbal carries a bias that is the same in every photo of a
+flight (the hard simulator: 1 deg per axis of bias plus 1 deg of noise per frame), so one photo's cycle choice can
+be wrong while it claims 0.999. Here:
+
+- the observer's attitude bias is estimated (``fit_attitude_bias``) from the decoder-accepted photos whose own view
+  places their cycle beyond doubt even with the bias unknown (short range), a Gaussian prior on the bias keeping a
+  flight with few such photos near zero; its remaining uncertainty widens every view's error;
+- every view's error is the attitude error carried through the projection (``view_chi2``: yaw, pitch and roll each
+  move the array's image differently, by the photo's geometry), not one isotropic angle;
+- a control point's cycle is the one the link's telemetry and all its photos' views support jointly
+  (``place``), with its posterior; the consensus confirms only a decisive one.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from lmuav.geometry import geodetic_to_enu, rotation_cam_from_enu, undistort_pixels
+from schemas.camera import CameraIntrinsics, CameraPose
+from schemas.optical_code import DEFAULT_CODE, CodeConfig, CodeError, recover_position
+
+Position = tuple[float, float, float]
+
+_ANGLES = ("yaw", "pitch", "roll")
+_STEP_DEG = 0.01
+"""Finite-difference step of the projection's derivative by each attitude angle."""
+
+
+@dataclass(frozen=True)
+class PlacementConfig:
+    attitude_noise_deg: float = 1.0
+    """Per-photo attitude error of the observer, each of yaw, pitch and roll (the decoder's ``attitude_sigma_deg``)."""
+    attitude_bias_deg: float = 1.0
+    """Prior spread of the observer's attitude bias, the same in every photo of a flight, each angle."""
+    centre_sigma_px: float = 1.0
+    position_sigma_m: float = 0.05
+    """Observer position (RTK)."""
+    prior_sigma_m: tuple[float, float, float] = (3.0, 3.0, 5.0)
+    """The link telemetry's error (east, north, up): its bias drifts by metres, so it counts once per point."""
+    cycles_searched: int = 1
+    """Neighbouring code cycles tried on each axis."""
+    sure_log_odds: float = math.log(1e4)
+    """A decoder-accepted photo helps estimate the bias when its view alone, with the bias unknown, prefers its
+    cycle to every neighbouring one by this log-likelihood ratio."""
+    outlier_chi2: float = 13.8
+    """A photo whose view departs from the fitted bias by more (chi-square, 2 degrees of freedom: 0.1 %) is left
+    out of the fit (a wrong code, a stray match)."""
+    view_outlier_chi2: float = 25.0
+    """A view's chi-square is capped here when weighing cycles: a photo whose array centre lies off every cycle
+    (a stray match that still read the code) must not outweigh the others."""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "prior_sigma_m", tuple(self.prior_sigma_m))  # a list when read back from JSON
+        for name in ("attitude_noise_deg", "attitude_bias_deg", "centre_sigma_px", "position_sigma_m"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+
+
+@dataclass(frozen=True)
+class View:
+    """Where one photo saw the array: the observer's measured pose, and the array centre's ray (normalised image
+    coordinates, distortion removed)."""
+
+    pose: CameraPose
+    seen: tuple[float, float]
+    fx: float
+
+    @staticmethod
+    def of(pose: CameraPose | None, camera: CameraIntrinsics | None, center_px: tuple[float, float] | None) -> View | None:
+        if pose is None or camera is None or center_px is None or not all(map(math.isfinite, center_px)):
+            return None
+        seen = undistort_pixels(center_px, camera).reshape(2)
+        if not np.isfinite(seen).all():
+            return None
+        return View(pose, (float(seen[0]), float(seen[1])), camera.fx)
+
+
+@dataclass(frozen=True)
+class AttitudeBias:
+    """The observer's estimated attitude bias (yaw, pitch, roll, degrees) and its covariance (deg^2)."""
+
+    deg: tuple[float, float, float]
+    cov: tuple[tuple[float, float, float], ...]
+    n_photos: int
+    """Photos the estimate rests on (0: the prior alone)."""
+
+    @staticmethod
+    def prior(config: PlacementConfig) -> AttitudeBias:
+        s2 = config.attitude_bias_deg**2
+        return AttitudeBias((0.0, 0.0, 0.0), ((s2, 0.0, 0.0), (0.0, s2, 0.0), (0.0, 0.0, s2)), 0)
+
+
+def _projection(view: View, positions: np.ndarray, bias_deg: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For positions (k, 3 lon/lat/h): the predicted normalised image points (k, 2) with the bias taken off the
+    measured attitude, their derivatives by yaw, pitch and roll (k, 2, 3, per degree) and the ranges (k,)."""
+    p = view.pose
+    enu = geodetic_to_enu(positions[:, 0], positions[:, 1], positions[:, 2], p.lon, p.lat, p.h).reshape(-1, 3)
+    angles = np.array([p.yaw, p.pitch, p.roll], float) - bias_deg
+    base = rotation_cam_from_enu(*angles)
+    cam = enu @ base.T
+    depth = np.where(cam[:, 2] > 1e-6, cam[:, 2], np.nan)
+    pred = cam[:, :2] / depth[:, None]
+    jac = np.empty((len(enu), 2, 3))
+    for k in range(3):
+        step = angles.copy()
+        step[k] += _STEP_DEG
+        moved = enu @ rotation_cam_from_enu(*step).T
+        jac[:, :, k] = (moved[:, :2] / moved[:, 2:3] - pred) / _STEP_DEG
+    return pred, jac, np.linalg.norm(enu, axis=1)
+
+
+def view_chi2(view: View, positions: np.ndarray, bias: AttitudeBias, config: PlacementConfig) -> np.ndarray:
+    """Chi-square (k,) of each candidate array position against where the photo saw the array: the residual's
+    covariance is the attitude noise and the bias's uncertainty carried through the projection, plus the centre's
+    and the observer position's share."""
+    pred, jac, rng = _projection(view, positions, np.asarray(bias.deg))
+    attitude = np.eye(3) * config.attitude_noise_deg**2 + np.asarray(bias.cov)
+    cov = jac @ attitude @ jac.transpose(0, 2, 1)
+    iso = (config.centre_sigma_px / view.fx) ** 2 + (config.position_sigma_m / rng) ** 2
+    cov[:, 0, 0] += iso
+    cov[:, 1, 1] += iso
+    r = np.asarray(view.seen) - pred
+    det = cov[:, 0, 0] * cov[:, 1, 1] - cov[:, 0, 1] ** 2
+    chi2 = (r[:, 0] ** 2 * cov[:, 1, 1] - 2 * r[:, 0] * r[:, 1] * cov[:, 0, 1] + r[:, 1] ** 2 * cov[:, 0, 0]) / det
+    # the normalising term of each candidate's Gaussian: the covariance barely differs between cycles metres apart
+    return np.where(np.isfinite(chi2), chi2 + np.log(det / det.min()) if np.isfinite(det).all() else chi2, np.inf)
+
+
+def cycle_candidates(sequence: str, near: Position, code: CodeConfig = DEFAULT_CODE, cycles: int = 1) -> np.ndarray:
+    """(n, 3): the code's positions in every combination of cycles around ``near``, the nearest first."""
+    per_axis = [
+        recover_position(sequence, *near, config=code, quotient_offset=(d, d, d)) for d in range(-cycles, cycles + 1)
+    ]
+    axes = [[(r.lon, r.lat, r.h)[a] for r in per_axis] for a in range(3)]
+    order = sorted(range(2 * cycles + 1), key=lambda d: abs(d - cycles))
+    return np.array([[axes[0][i], axes[1][j], axes[2][k]] for i in order for j in order for k in order])
+
+
+def _prior_chi2(positions: np.ndarray, prior: Position, config: PlacementConfig) -> np.ndarray:
+    d = geodetic_to_enu(positions[:, 0], positions[:, 1], positions[:, 2], *prior).reshape(-1, 3)
+    return ((d / np.asarray(config.prior_sigma_m)) ** 2).sum(axis=1)
+
+
+@dataclass(frozen=True)
+class Placement:
+    position: Position
+    posterior: float
+    """Posterior of this cycle against the neighbouring ones, from the telemetry and every view together."""
+    n_views: int
+
+
+def place(
+    sequence: str,
+    views: list[View],
+    bias: list[AttitudeBias],
+    prior: Position | None,
+    near: Position,
+    config: PlacementConfig,
+    code: CodeConfig = DEFAULT_CODE,
+) -> Placement | None:
+    """The code's cycle the telemetry (``prior``, counted once) and the photos' ``views`` (each with its observer's
+    ``bias``) support jointly; ``near``: where to look for the cycles (None when the code has no position)."""
+    try:
+        candidates = cycle_candidates(sequence, near, code, config.cycles_searched)
+    except CodeError:
+        return None
+    chi2 = _prior_chi2(candidates, prior, config) if prior is not None else np.zeros(len(candidates))
+    for view, b in zip(views, bias, strict=True):
+        chi2 = chi2 + np.minimum(view_chi2(view, candidates, b, config), config.view_outlier_chi2)
+    if not np.isfinite(chi2).any():
+        return None
+    best = int(np.nanargmin(chi2))
+    weights = np.exp(-(chi2 - chi2[best]) / 2)
+    return Placement(tuple(float(v) for v in candidates[best]), float(1.0 / np.nansum(weights)), len(views))  # type: ignore[arg-type]
+
+
+def fit_attitude_bias(samples: list[tuple[View, str, Position]], config: PlacementConfig, code: CodeConfig = DEFAULT_CODE) -> AttitudeBias:
+    """The observer's attitude bias from decoder-accepted photos (view, code, decoded position).
+
+    A photo is used when its view alone, with the bias unknown (its prior), prefers its decoded cycle to every
+    neighbouring one by ``sure_log_odds``; then again with the bias fitted, so that photos the correction makes
+    sure join. Maximum a posteriori (Gauss-Newton, the bias prior as a Gaussian), photos beyond ``outlier_chi2`` of
+    the fit left out."""
+    estimate = AttitudeBias.prior(config)
+    prior_info = np.eye(3) / config.attitude_bias_deg**2
+    candidates = {}
+    for i, (_view, sequence, position) in enumerate(samples):
+        try:
+            candidates[i] = cycle_candidates(sequence, position, code, 1)
+        except CodeError:
+            continue
+    for _round in range(2):
+        sure = []
+        for i, cand in candidates.items():
+            chi2 = view_chi2(samples[i][0], cand, estimate, config)
+            if np.isfinite(chi2[0]) and (np.delete(chi2, 0) - chi2[0] >= 2 * config.sure_log_odds).all():
+                sure.append(i)
+        if not sure:
+            return estimate
+        bias = np.zeros(3)
+        noise = np.eye(3) * config.attitude_noise_deg**2
+        used = sure
+        for iteration in range(8):
+            # residual r(b) = seen - pred(attitude - b) ~ r0 + J (b - b0): Gauss-Newton on r' W r + b' P b
+            info = prior_info.copy()
+            grad = prior_info @ bias
+            keep = []
+            for i in used:
+                view, position = samples[i][0], np.asarray([samples[i][2]], float)
+                pred, jac, rng = _projection(view, position, bias)
+                j = jac[0]
+                iso = (config.centre_sigma_px / view.fx) ** 2 + (config.position_sigma_m / rng[0]) ** 2
+                w = np.linalg.inv(j @ noise @ j.T + np.eye(2) * iso)
+                r = np.asarray(view.seen) - pred[0]
+                if iteration > 1 and r @ w @ r > config.outlier_chi2:
+                    continue
+                keep.append(i)
+                info += j.T @ w @ j
+                grad += j.T @ w @ r
+            step = np.linalg.solve(info, grad)
+            bias = bias - step
+            used = keep
+            if np.abs(step).max() < 1e-4 and iteration > 1:
+                break
+        cov = np.linalg.inv(info)
+        estimate = AttitudeBias(
+            tuple(float(v) for v in bias), tuple(tuple(float(v) for v in row) for row in cov), len(used)  # type: ignore[arg-type]
+        )
+    return estimate

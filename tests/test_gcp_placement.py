@@ -1,0 +1,113 @@
+"""Placing a control point among its code's cycles: the observer's attitude bias fitted from the photos it places
+beyond doubt, and the joint cycle of every photo's view; a point whose far photos claim another cycle is placed right
+or left unconfirmed, never confirmed in the wrong cycle."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+
+from lmuav.geometry import enu_to_geodetic, project_geodetic, rotation_cam_from_enu
+from schemas.camera import CameraIntrinsics, CameraPose
+from schemas.optical_code import encode_position, recover_position
+from services.gcp_store.consensus import ConsensusConfig, PhotoVote, vote
+from services.gcp_store.placement import AttitudeBias, PlacementConfig, View, fit_attitude_bias, place
+
+LON, LAT, H = 114.35, 30.52, 70.0
+SEQ = encode_position(LON, LAT, H)
+TRUE = recover_position(SEQ, LON, LAT, H)
+CAMERA = CameraIntrinsics(width=4000, height=3000, fx=6000.0, fy=6000.0, cx=1999.5, cy=1499.5, dist=[0.0] * 5)
+
+
+def _photo(
+    rng: np.random.Generator, range_m: float, bias: np.ndarray, noise_deg: float, yaw: float | None = None
+) -> View:
+    """A photo of the array at (TRUE) from ``range_m`` at a steep gimbal pitch, its measured attitude off by the
+    observer's bias plus noise; the array seen where the true pose puts it."""
+    yaw, pitch = rng.uniform(-180, 180) if yaw is None else yaw, rng.uniform(-88, -60) if yaw is None else -60.0
+    rot = rotation_cam_from_enu(yaw, pitch, 0.0)
+    ray = rot.T @ np.array([rng.uniform(-0.1, 0.1), rng.uniform(-0.08, 0.08), 1.0])
+    enu = -range_m * ray / np.linalg.norm(ray)
+    lon, lat, h = enu_to_geodetic(enu, TRUE.lon, TRUE.lat, TRUE.h)
+    true_pose = CameraPose(lon=float(lon), lat=float(lat), h=float(h), yaw=yaw, pitch=pitch, roll=0.0)
+    px, _ = project_geodetic(TRUE.lon, TRUE.lat, TRUE.h, true_pose, CAMERA)
+    att = np.array([true_pose.yaw, true_pose.pitch, true_pose.roll]) + bias + rng.standard_normal(3) * noise_deg
+    measured = true_pose.model_copy(update=dict(zip(("yaw", "pitch", "roll"), att.tolist(), strict=True)))
+    view = View.of(measured, CAMERA, (float(px[0, 0]), float(px[0, 1])))
+    assert view is not None
+    return view
+
+
+def test_the_observers_attitude_bias_is_fitted_from_its_near_photos() -> None:
+    rng = np.random.default_rng(5)
+    bias = np.array([0.3, -1.4, 0.6])
+    views = [_photo(rng, rng.uniform(40, 90), bias, 1.0) for _ in range(30)]
+    fitted = fit_attitude_bias([(v, SEQ, (TRUE.lon, TRUE.lat, TRUE.h)) for v in views], PlacementConfig())
+    assert fitted.n_photos >= 25
+    assert abs(fitted.deg[1] - bias[1]) < 3 * math.sqrt(fitted.cov[1][1]) + 0.05  # pitch: well seen from steep views
+    assert math.sqrt(fitted.cov[1][1]) < 0.4
+    # nothing to fit on: the prior
+    assert fit_attitude_bias([], PlacementConfig()) == AttitudeBias.prior(PlacementConfig())
+
+
+def test_far_photos_are_placed_by_their_views_together() -> None:
+    """Looking east from 210 m at a pitch of -60 deg, a 2 deg pitch bias moves the view 8 m east; the telemetry is
+    3 m east too. Without the bias the views pull the point a longitude cycle (10 m) east; with the bias fitted from
+    near photos of the same observer they place it right."""
+    rng = np.random.default_rng(11)
+    bias = np.array([0.0, 2.0, 0.0])
+    config = PlacementConfig()
+    near = [_photo(rng, 60.0, bias, 1.0) for _ in range(20)]
+    fitted = fit_attitude_bias([(v, SEQ, (TRUE.lon, TRUE.lat, TRUE.h)) for v in near], config)
+    far = [_photo(rng, 210.0, bias, 0.3, yaw=90.0) for _ in range(3)]
+    prior = tuple(float(v) for v in enu_to_geodetic(np.array([3.0, 0.0, 0.0]), TRUE.lon, TRUE.lat, TRUE.h))
+    placed = place(SEQ, far, [fitted] * len(far), prior, prior, config)  # type: ignore[arg-type]
+    assert placed is not None and placed.posterior > 0.99
+    assert math.dist(placed.position[:2], (TRUE.lon, TRUE.lat)) < 1e-7
+    unknown = place(SEQ, far, [AttitudeBias.prior(config)] * len(far), prior, prior, config)  # type: ignore[arg-type]
+    assert unknown is not None
+    assert math.dist(unknown.position[:2], (TRUE.lon, TRUE.lat)) > 1e-5 or unknown.posterior < 0.99
+
+
+def test_the_consensus_is_not_fooled_by_photos_sure_of_the_wrong_cycle() -> None:
+    """Two accepted far photos read the right code, but their decoders put it a longitude cycle east, each sure of
+    it (0.999): the consensus places the point by their views, in the right cycle, or not at all."""
+    rng = np.random.default_rng(2)
+    east = recover_position(SEQ, TRUE.lon, TRUE.lat, TRUE.h, quotient_offset=(1, 0, 0))
+    photos = [
+        PhotoVote(
+            obs_id=i, frame=f"f{i}", sequence=SEQ, weight=1.0, accepted=True, check_ok=True, lon=east.lon, lat=east.lat,
+            h=east.h, cycle_posterior=0.999, code_error=0.002, view=_photo(rng, 120.0, np.zeros(3), 1.0),
+        )
+        for i in range(3)
+    ]
+    result = vote(photos, ConsensusConfig(), telemetry=(TRUE.lon, TRUE.lat, TRUE.h))
+    assert result.confirmed
+    assert abs(result.lon - TRUE.lon) < 1e-9 and result.n_agree == 3
+    # without their views (results.jsonl), the decoders' cycle is all there is
+    blind = vote([PhotoVote(**{**p.__dict__, "view": None}) for p in photos], ConsensusConfig(), telemetry=(TRUE.lon, TRUE.lat, TRUE.h))
+    assert abs(blind.lon - east.lon) < 1e-9
+
+
+def test_a_point_whose_views_leave_the_cycle_open_is_not_confirmed() -> None:
+    """One far photo, a large attitude error unknown to the store, the telemetry half-way between two cycles."""
+    rng = np.random.default_rng(4)
+    view = _photo(rng, 220.0, np.zeros(3), 0.0)
+    half = recover_position(SEQ, TRUE.lon, TRUE.lat, TRUE.h, quotient_offset=(1, 0, 0))
+    midway = ((TRUE.lon + half.lon) / 2, TRUE.lat, TRUE.h)
+    loose = ConsensusConfig(placement=PlacementConfig(attitude_noise_deg=3.0, attitude_bias_deg=3.0))
+    photo = PhotoVote(obs_id=1, frame="f", sequence=SEQ, weight=1.0, accepted=True, check_ok=True, lon=TRUE.lon,
+                      lat=TRUE.lat, h=TRUE.h, cycle_posterior=1.0, code_error=0.0001, view=view)
+    result = vote([photo], loose, telemetry=midway)
+    assert not result.confirmed and "code cycle undecided" in (result.reason or "")
+    assert vote([photo], ConsensusConfig(), telemetry=midway).confirmed  # 1 deg: the view decides
+
+
+def test_the_placement_settings_survive_the_stores_json() -> None:
+    config = ConsensusConfig(placement=PlacementConfig(attitude_bias_deg=2.0, prior_sigma_m=(4.0, 4.0, 6.0)))
+    from dataclasses import asdict
+
+    back = ConsensusConfig(**json.loads(json.dumps(asdict(config))))
+    assert back == config and hash(back.placement) == hash(config.placement)
