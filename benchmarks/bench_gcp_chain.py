@@ -17,16 +17,22 @@ in-view photos are lost (``photo_loss``: each DecodeResult's nodes and code agai
 ``--fit-posterior`` fits the consensus's reading model (``services.gcp_store.posterior``) on the flights' in-view
 photos and prints it, then cross-validates it: the flights split in two (alternately), each half's points voted
 with the model fitted on the other half, "bus" variant.
+
+``--calibration`` checks that the joint posterior's estimated probability of a wrong code is honest: with the model
+fitted on the other half of the flights, every pair and every triple of each point's in-view photos, and all of
+them (the heaviest ``MAX_PHOTOS``), binned by the estimate, predicted against observed wrong codes.
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import math
 import tempfile
 from collections import Counter
 from pathlib import Path
 
+import numpy as np
 import pydantic_core
 from rich.console import Console
 from rich.table import Table
@@ -38,7 +44,14 @@ from schemas.dataset import FlightTruth
 from schemas.messages import DecodeResult
 from services.gcp_store.consensus import ConsensusConfig
 from services.gcp_store.evaluate import Evaluation, evaluate
-from services.gcp_store.posterior import DEFAULT_READING_MODEL, ReadingModel, fit_reading_model, photo_kind
+from services.gcp_store.posterior import (
+    DEFAULT_READING_MODEL,
+    MAX_PHOTOS,
+    ReadingModel,
+    code_posterior,
+    fit_reading_model,
+    photo_kind,
+)
 from services.gcp_store.sources import dataset_messages
 from services.gcp_store.store import GcpStore, IngestReport
 
@@ -134,6 +147,47 @@ def photo_readings(results: list[DecodeResult], truth: list[FlightTruth]) -> lis
     return rows
 
 
+CALIBRATION_EDGES = (0.0, 1e-4, 1e-3, 5e-3, 1e-2, 2e-2, 5e-2, 0.1, 0.3, 1.0)
+
+
+def posterior_calibration(flights: list[tuple[FlightDataset, list[DecodeResult]]], console: Console) -> None:
+    """Predicted against observed wrong codes of the joint posterior, two-fold cross-validated (``--calibration``)."""
+    sizes = ("2 photos", "3 photos", "all photos")
+    tally = {size: [[0, 0.0, 0] for _ in CALIBRATION_EDGES[1:]] for size in sizes}  # n, predicted, observed
+    for fold in (0, 1):
+        model = fit_reading_model(
+            row for i, (ds, results) in enumerate(flights) if i % 2 != fold for row in photo_readings(results, ds.truth or [])
+        )
+        for i, (ds, results) in enumerate(flights):
+            if i % 2 != fold:
+                continue
+            points: dict[str, list[tuple]] = {}
+            for kind, sequence, confidence, truth in photo_readings(results, ds.truth or []):
+                points.setdefault(truth, []).append((*model.photo_loglik(kind, sequence, confidence), model.garbage[kind]))
+            for truth, readings in points.items():
+                subsets = {
+                    "2 photos": itertools.combinations(readings, 2),
+                    "3 photos": itertools.combinations(readings, 3),
+                    "all photos": [readings[:MAX_PHOTOS]],
+                }
+                for size, chosen in subsets.items():
+                    for subset in chosen:
+                        post = code_posterior(subset, model.shared_by_led)
+                        if post is None:
+                            continue
+                        b = min(len(CALIBRATION_EDGES) - 2, max(0, np.searchsorted(CALIBRATION_EDGES, post.p_wrong, "right") - 1))
+                        cell = tally[size][b]
+                        cell[0] += 1
+                        cell[1] += post.p_wrong
+                        cell[2] += post.sequence != truth
+    table = Table(title="joint posterior, cross-validated: estimated wrong probability against wrong codes")
+    for column in ("estimate", *(f"{s}: n / predicted / wrong" for s in sizes)):
+        table.add_column(column, justify="right")
+    for b, (lo, hi) in enumerate(itertools.pairwise(CALIBRATION_EDGES)):
+        table.add_row(f"{lo:g} - {hi:g}", *(f"{t[b][0]} / {t[b][1]:.2f} / {t[b][2]}" for t in tally.values()))
+    console.print(table)
+
+
 def fit_posterior(flights: list[tuple[FlightDataset, list[DecodeResult]]], console: Console) -> None:
     """The reading model on all flights, then two-fold cross-validated counts of control points."""
     model = fit_reading_model(row for ds, results in flights for row in photo_readings(results, ds.truth or []))
@@ -172,8 +226,13 @@ def main() -> None:
     parser.add_argument("--cache", type=Path, help="keep the chain's DecodeResults here, one jsonl per flight")
     parser.add_argument("--losses", action="store_true", help="also count where the in-view photos are lost")
     parser.add_argument("--fit-posterior", action="store_true", help="fit and cross-validate the reading model")
+    parser.add_argument("--calibration", action="store_true", help="check the posterior's error estimates")
     args = parser.parse_args()
     console = Console()
+    if args.calibration:
+        loaded = [FlightDataset.load(root, with_truth=True) for root in args.datasets]
+        posterior_calibration([(ds, chain_results(ds, args.workers, args.cache)) for ds in loaded], console)
+        return
     if args.fit_posterior:
         loaded = [FlightDataset.load(root, with_truth=True) for root in args.datasets]
         fit_posterior([(ds, chain_results(ds, args.workers, args.cache)) for ds in loaded], console)

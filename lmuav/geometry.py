@@ -7,7 +7,7 @@ OpenCV pinhole projection with distortion.
 
 from __future__ import annotations
 
-from functools import cache
+from functools import cache, lru_cache
 
 import cv2
 import numpy as np
@@ -121,3 +121,30 @@ def undistort_pixels(px, camera: CameraIntrinsics) -> np.ndarray:
     pts = np.asarray(px, float).reshape(-1, 1, 2)
     out = cv2.undistortPoints(pts, camera_matrix(camera), np.asarray(camera.dist, float))
     return out.reshape(-1, 2)
+
+
+def attitude_jacobian(points_enu, yaw: float, pitch: float, roll: float, step_deg: float = 0.01) -> tuple[np.ndarray, np.ndarray]:
+    """Normalised image points (N, 2) of ENU points (relative to the camera centre) seen at these gimbal angles, and
+    their derivatives by yaw, pitch and roll (N, 2, 3, per degree): how each angle's error moves each point's image,
+    which depends on the view (at nadir, yaw and roll both turn the image about its centre)."""
+    pts = np.atleast_2d(np.asarray(points_enu, float))
+    rotations = _stepped_rotations(float(yaw), float(pitch), float(roll), float(step_deg))
+    cam = pts @ rotations.reshape(12, 3).T  # (N, 4 rotations x 3 axes)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        image = cam.reshape(-1, 4, 3)[:, :, :2] / cam.reshape(-1, 4, 3)[:, :, 2:3]
+        pred = np.where(cam[:, 2:3] > 1e-6, image[:, 0], np.nan)
+        jac = ((image[:, 1:] - image[:, :1]) / step_deg).transpose(0, 2, 1)
+    return pred, jac
+
+
+@lru_cache(maxsize=4096)
+def _stepped_rotations(yaw: float, pitch: float, roll: float, step_deg: float) -> np.ndarray:
+    """(4, 3, 3): the rotation at these angles, then with yaw, pitch and roll each stepped (the poses of a store's
+    photos come back at every vote)."""
+    base = (yaw, pitch, roll)
+    out = [rotation_cam_from_enu(*base)]
+    for k in range(3):
+        out.append(rotation_cam_from_enu(*(a + step_deg if i == k else a for i, a in enumerate(base))))
+    out_arr = np.stack(out)
+    out_arr.flags.writeable = False
+    return out_arr

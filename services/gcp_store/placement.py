@@ -22,16 +22,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from lmuav.geometry import geodetic_to_enu, rotation_cam_from_enu, undistort_pixels
+from lmuav.geometry import attitude_jacobian, geodetic_to_enu, undistort_pixels
 from schemas.camera import CameraIntrinsics, CameraPose
 from schemas.optical_code import DEFAULT_CODE, CodeConfig, CodeError, recover_position
 
 Position = tuple[float, float, float]
-
-_ANGLES = ("yaw", "pitch", "roll")
-_STEP_DEG = 0.01
-"""Finite-difference step of the projection's derivative by each attitude angle."""
-
 
 @dataclass(frozen=True)
 class PlacementConfig:
@@ -102,17 +97,7 @@ def _projection(view: View, positions: np.ndarray, bias_deg: np.ndarray) -> tupl
     measured attitude, their derivatives by yaw, pitch and roll (k, 2, 3, per degree) and the ranges (k,)."""
     p = view.pose
     enu = geodetic_to_enu(positions[:, 0], positions[:, 1], positions[:, 2], p.lon, p.lat, p.h).reshape(-1, 3)
-    angles = np.array([p.yaw, p.pitch, p.roll], float) - bias_deg
-    base = rotation_cam_from_enu(*angles)
-    cam = enu @ base.T
-    depth = np.where(cam[:, 2] > 1e-6, cam[:, 2], np.nan)
-    pred = cam[:, :2] / depth[:, None]
-    jac = np.empty((len(enu), 2, 3))
-    for k in range(3):
-        step = angles.copy()
-        step[k] += _STEP_DEG
-        moved = enu @ rotation_cam_from_enu(*step).T
-        jac[:, :, k] = (moved[:, :2] / moved[:, 2:3] - pred) / _STEP_DEG
+    pred, jac = attitude_jacobian(enu, *(np.array([p.yaw, p.pitch, p.roll], float) - bias_deg))
     return pred, jac, np.linalg.norm(enu, axis=1)
 
 
@@ -186,10 +171,11 @@ def fit_attitude_bias(samples: list[tuple[View, str, Position]], config: Placeme
 
     A photo is used when its view alone, with the bias unknown (its prior), prefers its decoded cycle to every
     neighbouring one by ``sure_log_odds``; then again with the bias fitted, so that photos the correction makes
-    sure join. Maximum a posteriori (Gauss-Newton, the bias prior as a Gaussian), photos beyond ``outlier_chi2`` of
-    the fit left out."""
+    sure join. Maximum a posteriori (the bias prior as a Gaussian), each round linearised at the last estimate
+    (the bias is a few degrees), photos beyond ``outlier_chi2`` of the fit left out."""
     estimate = AttitudeBias.prior(config)
     prior_info = np.eye(3) / config.attitude_bias_deg**2
+    noise = np.eye(3) * config.attitude_noise_deg**2
     candidates = {}
     for i, (_view, sequence, position) in enumerate(samples):
         try:
@@ -197,40 +183,31 @@ def fit_attitude_bias(samples: list[tuple[View, str, Position]], config: Placeme
         except CodeError:
             continue
     for _round in range(2):
-        sure = []
+        b0 = np.asarray(estimate.deg)
+        terms = []  # (J, W, r at b0) of each photo sure of its cycle
         for i, cand in candidates.items():
             chi2 = view_chi2(samples[i][0], cand, estimate, config)
-            if np.isfinite(chi2[0]) and (np.delete(chi2, 0) - chi2[0] >= 2 * config.sure_log_odds).all():
-                sure.append(i)
-        if not sure:
+            if not (np.isfinite(chi2[0]) and (np.delete(chi2, 0) - chi2[0] >= 2 * config.sure_log_odds).all()):
+                continue
+            view = samples[i][0]
+            pred, jac, rng = _projection(view, cand[:1], b0)
+            iso = (config.centre_sigma_px / view.fx) ** 2 + (config.position_sigma_m / rng[0]) ** 2
+            terms.append((jac[0], np.linalg.inv(jac[0] @ noise @ jac[0].T + np.eye(2) * iso), np.asarray(view.seen) - pred[0]))
+        if not terms:
             return estimate
-        bias = np.zeros(3)
-        noise = np.eye(3) * config.attitude_noise_deg**2
-        used = sure
-        for iteration in range(8):
-            # residual r(b) = seen - pred(attitude - b) ~ r0 + J (b - b0): Gauss-Newton on r' W r + b' P b
-            info = prior_info.copy()
-            grad = prior_info @ bias
-            keep = []
-            for i in used:
-                view, position = samples[i][0], np.asarray([samples[i][2]], float)
-                pred, jac, rng = _projection(view, position, bias)
-                j = jac[0]
-                iso = (config.centre_sigma_px / view.fx) ** 2 + (config.position_sigma_m / rng[0]) ** 2
-                w = np.linalg.inv(j @ noise @ j.T + np.eye(2) * iso)
-                r = np.asarray(view.seen) - pred[0]
-                if iteration > 1 and r @ w @ r > config.outlier_chi2:
-                    continue
-                keep.append(i)
-                info += j.T @ w @ j
-                grad += j.T @ w @ r
-            step = np.linalg.solve(info, grad)
-            bias = bias - step
-            used = keep
-            if np.abs(step).max() < 1e-4 and iteration > 1:
+        # r(b) = seen - pred(attitude - b) ~ r0 + J (b - b0); minimise sum r' W r + b' P b, refitting without outliers
+        used = terms
+        for _refit in range(4):
+            info = prior_info + sum(j.T @ w @ j for j, w, _ in used)
+            grad = prior_info @ b0 + sum(j.T @ w @ r for j, w, r in used)
+            bias = b0 - np.linalg.solve(info, grad)
+            kept = [(j, w, r) for j, w, r in terms if (res := r + j @ (bias - b0)) @ w @ res <= config.outlier_chi2]
+            if len(kept) == len(used):
                 break
-        cov = np.linalg.inv(info)
+            used = kept or used
         estimate = AttitudeBias(
-            tuple(float(v) for v in bias), tuple(tuple(float(v) for v in row) for row in cov), len(used)  # type: ignore[arg-type]
+            tuple(float(v) for v in bias),  # type: ignore[arg-type]
+            tuple(tuple(float(v) for v in row) for row in np.linalg.inv(info)),
+            len(used),
         )
     return estimate
