@@ -99,13 +99,17 @@ def test_a_filled_code_is_right_only_if_every_symbol_read_is():
     assert code_error([0] * 19, errors, filled=True) == pytest.approx(1 - 0.99**17)
 
 
-def test_error_rates_fall_with_confidence_and_are_highest_for_white_readings():
+def test_error_rates_fall_with_confidence_and_are_highest_for_white_readings_that_lean_towards_a_colour():
     conf = np.array([0.5, 0.9, 0.99, 0.999])
     for colour in range(4):
         rates = symbol_error_rates(np.full(4, colour), conf, np.ones(4, bool), np.zeros(4, bool), 6.0)
         assert (np.diff(rates) < 0).all()
     by_colour = symbol_error_rates(np.arange(4), np.full(4, 0.99), np.ones(4, bool), np.zeros(4, bool), 6.0)
-    assert by_colour[0] == by_colour.max() and by_colour[2] == by_colour.min()
+    assert by_colour[2] == by_colour.min()
+    leaning = MODEL.rates(symbol_error_features(np.zeros(3, int), np.full(3, 0.99), np.ones(3, bool), np.zeros(3, bool), 6.0,
+                                                model=MODEL, radius=np.array([0.0, 0.35, 0.35]), nearest_hue=np.array([2, 3, 2])))  # fmt: skip
+    assert leaning[0] == by_colour[0] and leaning[1] > by_colour.max(), "a white that leans towards a colour is doubtful"
+    assert leaning[2] > 3 * leaning[1], "far greens wash out to white most"
     tip = symbol_error_rates(np.zeros(2, int), np.full(2, 0.99), np.ones(2, bool), np.array([False, True]), 6.0)
     beside = symbol_error_rates(np.zeros(2, int), np.full(2, 0.99), np.ones(2, bool), np.array([False, True]), 6.0, True)
     assert tip[1] > tip[0] and beside[1] > tip[1] and beside[0] == tip[0]

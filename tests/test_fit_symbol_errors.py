@@ -26,6 +26,8 @@ KNOWN = SymbolErrorModel(
     weak_others=0.15,
     white_tip_beside_light=1.0,
     white_glow=3.0,
+    white_radius=2.0,
+    white_radius_green=3.0,
     confusion=((0.0, 0.2, 0.6, 0.2), (0.4, 0.0, 0.4, 0.2), (0.5, 0.1, 0.0, 0.4), (0.3, 0.2, 0.5, 0.0)),
 )
 
@@ -40,7 +42,7 @@ def simulated_rows(model: SymbolErrorModel, frames: int, seed: int) -> SymbolRow
         tip = np.isin(np.arange(19), (4, 5, 9, 13, 14, 18))
         features = symbol_error_features(
             read, confidence, rng.random(19) < 0.7, tip, float(rng.uniform(3.0, 40.0)), bool(rng.random() < 0.3), model,
-            float(rng.uniform(0.0, 0.4)),
+            float(rng.uniform(0.0, 0.4)), rng.uniform(0.0, 1.0, 19), rng.integers(1, 4, 19),
         )
         wrong = rng.random(19) < model.rates(features)
         true = read.copy()

@@ -97,6 +97,10 @@ class ColourLabels:
     """(n,) whether the LED's own hue names the colour of its cluster (before ``green_from_hue``)."""
     n_clusters: int
     colours_present: tuple[int, ...]
+    radius: np.ndarray
+    """(n,) how coloured the LED's light is: its distance from the hue plane's centre (1: fully coloured)."""
+    nearest_hue: np.ndarray
+    """(n,) the colour (1 red, 2 green, 3 blue) whose LED hue lies nearest the LED's own, white or not."""
 
 
 def hue_plane(
@@ -317,5 +321,6 @@ def classify_colours(features: np.ndarray, config: ClassifyConfig = ClassifyConf
     if len(present) == 1:  # no contrast within the frame: the hue rule's own margin
         confidence = np.where(agree, hue_margin, 0.0)
     return ColourLabels(
-        symbols.astype(int), np.clip(confidence, 0.0, 1.0), hue_symbols, agree, int(labels.max() + 1), present
+        symbols.astype(int), np.clip(confidence, 0.0, 1.0), hue_symbols, agree, int(labels.max() + 1), present,
+        np.sqrt((plane * plane).sum(axis=1)), _hue_gaps(plane, config).argmin(axis=1) + 1,
     )

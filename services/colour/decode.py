@@ -427,6 +427,36 @@ def _undisplaced_nodes(
     return np.where(moved[:, None], proj, nodes), ends, np.where(moved, config.displaced_cut_px, config.end_cut_px)
 
 
+def _away_from_lights(
+    matches: NodeMatches,
+    template: LedTemplate,
+    nodes: np.ndarray,
+    ends: list[np.ndarray | None],
+    cut_px: np.ndarray,
+    spacing: float,
+    config: FeatureConfig,
+) -> tuple[list[np.ndarray | None], np.ndarray]:
+    """Nodes within ``light_side_reach`` spacings of a navigation light's projection (one per arm, at
+    ``light_radius_m``, under the matcher's homography) are read from the half facing away from it."""
+    tips: dict[str, np.ndarray] = {}
+    for led in template.leds:
+        if led.arm is not None and np.linalg.norm(led.xy) > np.linalg.norm(tips.get(led.arm, np.zeros(2))):
+            tips[led.arm] = np.asarray(led.xy, dtype=np.float64)
+    if not tips:
+        return ends, cut_px
+    units = np.array([t / np.linalg.norm(t) * (config.light_radius_m / template.unit_m) for t in tips.values()])
+    lights = hg.apply(np.asarray(matches.homography, dtype=np.float64), units)
+    toward = lights[None] - nodes[:, None]  # (L, lights, 2)
+    dist = np.linalg.norm(toward, axis=2)
+    nearest = dist.argmin(axis=1)
+    ends, cut_px = list(ends), np.asarray(cut_px, dtype=np.float64).copy()
+    for k in np.flatnonzero(dist[np.arange(len(nodes)), nearest] < config.light_side_reach * spacing):
+        d = toward[k, nearest[k]]
+        ends[k] = d / max(float(np.linalg.norm(d)), 1e-9)
+        cut_px[k] = min(cut_px[k], config.end_cut_px)
+    return ends, cut_px
+
+
 def led_features(matches: NodeMatches, config: FeatureConfig, template: LedTemplate | None = None) -> tuple[list[int], np.ndarray]:
     """Template indices with a matched spot, and their colour descriptors (paper 2.4.3)."""
     roi = matches.roi
@@ -452,6 +482,8 @@ def led_features(matches: NodeMatches, config: FeatureConfig, template: LedTempl
         cut_px = None
         if template is not None and matches.homography is not None and config.displaced_fraction > 0:
             nodes, ends, cut_px = _undisplaced_nodes(matches, template, indices, nodes, ends, centroids, spacing, config)
+            if config.light_radius_m > 0:
+                ends, cut_px = _away_from_lights(matches, template, nodes, ends, cut_px, spacing, config)
         try:
             feats = node_features(crop, roi.crop_origin, nodes, spacing, config, centroids, ends, cut_px)
         except SpotPixelsError as exc:
@@ -582,6 +614,10 @@ class _Reading:
     match_confidence: list[float]
     hue_agrees: list[bool]
     """Whether the LED's own hue names its cluster's colour (classify.ColourLabels.hue_agrees)."""
+    radius: list[float]
+    """How coloured the LED's light is (classify.ColourLabels.radius)."""
+    nearest_hue: list[int]
+    """The colour whose hue lies nearest the LED's (classify.ColourLabels.nearest_hue)."""
 
 
 def _symbol_errors(matches: NodeMatches, template: LedTemplate, reading: _Reading, model: SymbolErrorModel) -> dict[int, float]:
@@ -625,6 +661,8 @@ def _symbol_error_inputs(matches: NodeMatches, template: LedTemplate, reading: _
         beside,
         model,
         glow,
+        np.array([reading.radius[i] for i in indices]),
+        np.array([reading.nearest_hue[i] for i in indices]),
     )
 
 
@@ -632,10 +670,14 @@ def _read_symbols(matches: NodeMatches, template: LedTemplate, spot_of_led: list
     n = template.n_leds
     indices, feats = led_features(matches.model_copy(update={"spot_of_led": spot_of_led}), config.features, template)
     labels = classify_colours(feats, config.classify)
-    reading = _Reading(indices, [0] * n, [0.0] * n, [0.0] * n, assignment_confidence(matches, template, config), [False] * n)
-    for led, sym, conf, agrees in zip(indices, labels.symbols, labels.confidence, labels.hue_agrees, strict=True):
+    reading = _Reading(
+        indices, [0] * n, [0.0] * n, [0.0] * n, assignment_confidence(matches, template, config), [False] * n, [0.0] * n, [1] * n
+    )
+    for k, (led, sym, conf, agrees) in enumerate(zip(indices, labels.symbols, labels.confidence, labels.hue_agrees, strict=True)):
         reading.symbols[led] = int(sym)
         reading.hue_agrees[led] = bool(agrees)
+        reading.radius[led] = float(labels.radius[k])
+        reading.nearest_hue[led] = int(labels.nearest_hue[k])
         reading.colour_confidence[led] = float(conf)
         reading.confidence[led] = float(min(conf, reading.match_confidence[led]))
     return reading

@@ -96,6 +96,13 @@ class FeatureConfig:
     arm (the airframe's navigation lights sit just beyond the arms' fourth LEDs, a quarter spacing out); it is
     read around the projection, from the half that faces away from the pull, up to ``displaced_cut_px`` past it."""
     displaced_cut_px: float = 0.0
+    light_radius_m: float = 0.572
+    """The airframe's navigation lights sit on its arms this far from the centre (at the motors: 0.55 m, plus 4 %),
+    between an arm's fourth and fifth LED or just beyond its fourth; 0 turns ``light_side_reach`` off..."""
+    light_side_reach: float = 1.0
+    """...and an LED within this many LED spacings of one (under the matcher's homography) is read from the half of its
+    spot that faces away from the light, up to ``end_cut_px`` past its centre: a light a quarter spacing from an LED
+    merges with its spot at any range, and its colour (white at the rear, red and green at the front) buries the LED's."""
 
 
 @dataclass(frozen=True)

@@ -41,22 +41,30 @@ class SymbolErrorModel:
     """P(symbol wrong) = logistic(w . x) with x: one-hot read colour (W, R, G, B); the same times -log(1 - confidence);
     log LED spacing (px); arm-tip LED; arm-tip x log spacing; the LED's own hue names its cluster's colour; the number
     of the frame's other symbols below ``weak_confidence``; a white arm tip beside a light; a white reading times the
-    frame's halo glow. Fitted on tuning seeds 100-199 (26 flights, the chain of session 5: 928 decoded frames,
-    17,467 symbols judged on their true LED, 186 wrong; ``python -m benchmarks fit_symbol_errors``)."""
+    frame's halo glow; a white reading's radius in the hue plane, and again where it leans towards green. Fitted on
+    tuning seeds 100-199 (26 flights, the chain of session 6 on cached ROI + matches: 928 decoded frames, 17,467 symbols
+    judged on their true LED, 181 wrong; the fit of ``python -m benchmarks fit_symbol_errors``)."""
 
-    intercept: tuple[float, float, float, float] = (-0.8114, 0.9286, -2.1071, 0.3718)
-    confidence_slope: tuple[float, float, float, float] = (-0.8081, -1.4239, -0.9171, -1.3235)
-    log_spacing: float = 0.1124
-    arm_tip: float = 2.8364
-    arm_tip_log_spacing: float = -1.0813
-    hue_agrees: float = -0.7695
-    weak_others: float = 0.0039
-    white_tip_beside_light: float = 0.6087
+    intercept: tuple[float, float, float, float] = (-3.657, 1.1796, -2.0832, 1.5926)
+    confidence_slope: tuple[float, float, float, float] = (-0.4315, -1.3706, -1.0396, -1.6452)
+    log_spacing: float = 0.1093
+    arm_tip: float = 2.2936
+    arm_tip_log_spacing: float = -0.7766
+    hue_agrees: float = -1.0753
+    weak_others: float = 0.0409
+    white_tip_beside_light: float = 0.3614
     """Added for a white reading at an arm tip in a frame where a light beside the arm tips is seen (``lights_seen``):
     the airframe's white rear navigation lights sit there, and a green or blue LED buried under one reads white."""
-    white_glow: float = 6.1005
+    white_glow: float = 6.1131
     """Times the frame's ``features.halo_glow`` (the LEDs' glare filling the gaps between them), for a white reading: a
     green rim flooded by its neighbours' white light reads white."""
+    white_radius: float = 5.247
+    """Times a white reading's distance from the hue plane's centre (``classify.ColourLabels.radius``): a white that
+    leans towards a colour is more often that colour washed out (tuning flights: 0.4 % of whites within 0.1 were wrong,
+    15 % at 0.3-0.45; beside the white rear lights 80 %)..."""
+    white_radius_green: float = 7.2548
+    """...and once more where the colour it leans towards is green (far greens wash out to white most: 73 of the 181
+    wrong symbols); held out, the two take the model's log loss from 546 to 494 over 17,467 symbols."""
     weak_confidence: float = 0.9
     confidence_range: tuple[float, float] = (1e-3, 0.9995)
     arm_tip_radius: float = 0.8
@@ -67,12 +75,12 @@ class SymbolErrorModel:
     """...or a spot matched to no LED within this many spacings beyond an arm tip. On the tuning flights this flagged
     226 of the 231 frames with navigation lights and 114 of the 692 without."""
     confusion: tuple[tuple[float, float, float, float], ...] = (
-        (0.0, 0.098, 0.626, 0.277),
-        (0.412, 0.0, 0.333, 0.255),
-        (0.617, 0.021, 0.0, 0.362),
-        (0.608, 0.02, 0.373, 0.0),
+        (0.0, 0.126, 0.591, 0.284),
+        (0.491, 0.0, 0.309, 0.2),
+        (0.538, 0.026, 0.0, 0.436),
+        (0.631, 0.015, 0.354, 0.0),
     )
-    """Row: colour read; column: the true colour when the reading is wrong (tuning flights, 186 wrong symbols of
+    """Row: colour read; column: the true colour when the reading is wrong (tuning flights, 181 wrong symbols of
     17,467, half a count added to each cell)."""
     shared_light: float = 0.2
     """P(another white-read tip of the same arm is wrong | the most doubtful one is). The tuning flights (44 frames with
@@ -85,7 +93,8 @@ class SymbolErrorModel:
     def coefficients(self) -> np.ndarray:
         """The regression's coefficients in the order of ``FEATURES``."""
         return np.array([*self.intercept, *self.confidence_slope, self.log_spacing, self.arm_tip, self.arm_tip_log_spacing,
-                         self.hue_agrees, self.weak_others, self.white_tip_beside_light, self.white_glow], dtype=np.float64)  # fmt: skip
+                         self.hue_agrees, self.weak_others, self.white_tip_beside_light, self.white_glow, self.white_radius,
+                         self.white_radius_green], dtype=np.float64)  # fmt: skip
 
     def rates(self, features: np.ndarray) -> np.ndarray:
         """(n,) P(wrong) of each row of ``symbol_error_features``."""
@@ -96,7 +105,8 @@ class SymbolErrorModel:
         c = [round(float(v), 4) for v in coef]
         if len(c) != len(FEATURES):
             raise ValueError(f"{len(c)} coefficients, the model has {len(FEATURES)}")
-        names = ("log_spacing", "arm_tip", "arm_tip_log_spacing", "hue_agrees", "weak_others", "white_tip_beside_light", "white_glow")
+        names = ("log_spacing", "arm_tip", "arm_tip_log_spacing", "hue_agrees", "weak_others", "white_tip_beside_light", "white_glow",
+                 "white_radius", "white_radius_green")
         return replace(self, intercept=tuple(c[0:4]), confidence_slope=tuple(c[4:8]), **dict(zip(names, c[8:], strict=True)))
 
     def to_json(self) -> str:
@@ -150,6 +160,7 @@ FEATURES = (
     "intercept.W", "intercept.R", "intercept.G", "intercept.B",
     "confidence_slope.W", "confidence_slope.R", "confidence_slope.G", "confidence_slope.B",
     "log_spacing", "arm_tip", "arm_tip_log_spacing", "hue_agrees", "weak_others", "white_tip_beside_light", "white_glow",
+    "white_radius", "white_radius_green",
 )  # fmt: skip
 """Columns of ``symbol_error_features``, named by the ``SymbolErrorModel`` field (and colour) each coefficient sits in."""
 
@@ -163,6 +174,8 @@ def symbol_error_features(
     lights_beside_tips: bool = False,
     model: SymbolErrorModel = SymbolErrorModel(),
     glow: float = 0.0,
+    radius: np.ndarray | None = None,
+    nearest_hue: np.ndarray | None = None,
 ) -> np.ndarray:
     """(n, len(FEATURES)) the regression's inputs of each read symbol (all arrays (n,), over the LEDs read): the error
     model's logit is these rows times ``model.coefficients()``; ``benchmarks/bench_fit_symbol_errors.py`` fits them."""
@@ -172,6 +185,8 @@ def symbol_error_features(
     tip = np.asarray(arm_tip, dtype=np.float64)
     weak = np.asarray(confidence) < model.weak_confidence
     log_sp = np.full(len(symbols), np.log(max(spacing_px, 1.0)))
+    white_radius = (symbols == 0) * (np.zeros(len(symbols)) if radius is None else np.asarray(radius, dtype=np.float64))
+    towards_green = np.zeros(len(symbols)) if nearest_hue is None else np.asarray(nearest_hue) == 2
     return np.column_stack([
         one_hot,
         one_hot * -np.log1p(-conf)[:, None],
@@ -182,6 +197,8 @@ def symbol_error_features(
         weak.sum() - weak,
         float(lights_beside_tips) * tip * (symbols == 0),
         glow * (symbols == 0),
+        white_radius,
+        white_radius * towards_green,
     ]).reshape(len(symbols), len(FEATURES))  # fmt: skip
 
 
