@@ -148,3 +148,16 @@ def _stepped_rotations(yaw: float, pitch: float, roll: float, step_deg: float) -
     out_arr = np.stack(out)
     out_arr.flags.writeable = False
     return out_arr
+
+
+def attitude_chi2(residual: np.ndarray, jac: np.ndarray, attitude_cov: np.ndarray, iso: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Chi-square (N,) of image residuals (N, 2, normalised coordinates) whose covariance is an attitude error's
+    (3 x 3, deg^2, yaw / pitch / roll) carried through ``attitude_jacobian``'s derivatives ``jac``, plus ``iso`` (N,)
+    on each image axis; and the covariances' determinants (N,)."""
+    cov = jac @ np.asarray(attitude_cov, float) @ jac.transpose(0, 2, 1)
+    a, b, d = cov[:, 0, 0] + iso, cov[:, 0, 1], cov[:, 1, 1] + iso
+    det = a * d - b * b
+    x, y = residual[:, 0], residual[:, 1]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        chi2 = (x * x * d - 2 * x * y * b + y * y * a) / det
+    return np.where(np.isfinite(chi2), np.maximum(chi2, 0.0), np.inf), det

@@ -29,11 +29,12 @@ import cv2
 import numpy as np
 
 from lmuav.geometry import (
+    attitude_chi2,
+    attitude_jacobian,
     body_to_enu,
     camera_matrix,
     enu_to_geodetic,
     geodetic_to_enu,
-    pose_rotation,
     project_geodetic,
 )
 from schemas.led_template import LedTemplate
@@ -73,7 +74,13 @@ from services.matcher import homography as hg
 @dataclass(frozen=True)
 class VerifyConfig:
     attitude_sigma_deg: float = 1.0
-    """Observer attitude uncertainty (the simulator's and a typical gimbal IMU's: 0.2-1 deg)."""
+    """Observer attitude error of one photo, each of yaw, pitch and roll (the simulator's and a typical gimbal IMU's:
+    0.2-1 deg)."""
+    attitude_bias_sigma_deg: float = 1.0
+    """The observer's attitude bias, the same in every photo of a flight, each angle: one photo cannot tell it from its
+    own error, so both widen the projection's (the hard simulator draws 1 deg of each; the GCP store estimates the
+    bias per flight, ``services.gcp_store.placement``). Each angle's error is carried through the photo's projection
+    (``attitude_jacobian``): at a steep gimbal pitch, yaw and roll barely move the array's image, pitch fully."""
     position_sigma_m: float = 0.05
     """Observer position uncertainty (RTK)."""
     centre_sigma_px: float = 1.0
@@ -214,20 +221,14 @@ def _position_chi2(
     elif matches.center_px is None:
         failures.append("no matched array centre to verify the position against")
     else:
-        rot = pose_rotation(pose)
-        cam = geodetic_to_enu(lon, lat, h, pose.lon, pose.lat, pose.h).reshape(-1, 3) @ rot.T
+        enu = geodetic_to_enu(lon, lat, h, pose.lon, pose.lat, pose.h).reshape(-1, 3)
+        pred, jac = attitude_jacobian(enu, pose.yaw, pose.pitch, pose.roll)
         k, dist = camera_matrix(camera), np.asarray(camera.dist, float)
         seen = cv2.undistortPoints(np.asarray(matches.center_px, np.float64).reshape(1, 1, 2), k, dist).reshape(2)
-        depth = np.where(cam[:, 2] > 1e-6, cam[:, 2], np.nan)
-        pred = cam[:, :2] / depth[:, None]
-        ang = np.linalg.norm(pred - seen, axis=1)
-        rng = np.linalg.norm(cam, axis=1)
-        sigma_ang = np.sqrt(
-            math.radians(config.attitude_sigma_deg) ** 2
-            + (config.position_sigma_m / rng) ** 2
-            + (config.centre_sigma_px / camera.fx) ** 2
-        )
-        proj_chi = np.where(np.isfinite(ang), ang / sigma_ang, np.inf)
+        rng = np.linalg.norm(enu, axis=1)
+        attitude = np.eye(3) * (config.attitude_sigma_deg**2 + config.attitude_bias_sigma_deg**2)
+        iso = (config.position_sigma_m / rng) ** 2 + (config.centre_sigma_px / camera.fx) ** 2
+        proj_chi = np.sqrt(attitude_chi2(pred - seen, jac, attitude, iso)[0])
         chi2 = chi2 + proj_chi**2
         observed = _observed_range(matches, template, k, dist)
         if observed is not None:

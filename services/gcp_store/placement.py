@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from lmuav.geometry import attitude_jacobian, geodetic_to_enu, undistort_pixels
+from lmuav.geometry import attitude_chi2, attitude_jacobian, geodetic_to_enu, undistort_pixels
 from schemas.camera import CameraIntrinsics, CameraPose
 from schemas.optical_code import DEFAULT_CODE, CodeConfig, CodeError, recover_position
 
@@ -107,15 +107,10 @@ def view_chi2(view: View, positions: np.ndarray, bias: AttitudeBias, config: Pla
     and the observer position's share."""
     pred, jac, rng = _projection(view, positions, np.asarray(bias.deg))
     attitude = np.eye(3) * config.attitude_noise_deg**2 + np.asarray(bias.cov)
-    cov = jac @ attitude @ jac.transpose(0, 2, 1)
     iso = (config.centre_sigma_px / view.fx) ** 2 + (config.position_sigma_m / rng) ** 2
-    cov[:, 0, 0] += iso
-    cov[:, 1, 1] += iso
-    r = np.asarray(view.seen) - pred
-    det = cov[:, 0, 0] * cov[:, 1, 1] - cov[:, 0, 1] ** 2
-    chi2 = (r[:, 0] ** 2 * cov[:, 1, 1] - 2 * r[:, 0] * r[:, 1] * cov[:, 0, 1] + r[:, 1] ** 2 * cov[:, 0, 0]) / det
+    chi2, det = attitude_chi2(np.asarray(view.seen) - pred, jac, attitude, iso)
     # the normalising term of each candidate's Gaussian: the covariance barely differs between cycles metres apart
-    return np.where(np.isfinite(chi2), chi2 + np.log(det / det.min()) if np.isfinite(det).all() else chi2, np.inf)
+    return chi2 + np.log(det / det.min()) if np.isfinite(det).all() and det.min() > 0 else chi2
 
 
 def cycle_candidates(sequence: str, near: Position, code: CodeConfig = DEFAULT_CODE, cycles: int = 1) -> np.ndarray:
