@@ -11,9 +11,11 @@ import numpy as np
 
 from lmuav.geometry import enu_to_geodetic, project_geodetic, rotation_cam_from_enu
 from schemas.camera import CameraIntrinsics, CameraPose
+from schemas.messages import DecodeResult, TargetTelemetry
 from schemas.optical_code import encode_position, recover_position
 from services.gcp_store.consensus import ConsensusConfig, PhotoVote, vote
 from services.gcp_store.placement import AttitudeBias, PlacementConfig, View, fit_attitude_bias, place
+from services.gcp_store.store import GcpStore
 
 LON, LAT, H = 114.35, 30.52, 70.0
 SEQ = encode_position(LON, LAT, H)
@@ -111,3 +113,44 @@ def test_the_placement_settings_survive_the_stores_json() -> None:
 
     back = ConsensusConfig(**json.loads(json.dumps(asdict(config))))
     assert back == config and hash(back.placement) == hash(config.placement)
+
+
+def _decode(frame: str, t: float, view: View, at: tuple[float, float, float], cycle_posterior: float) -> DecodeResult:
+    """An accepted decode of SEQ placed at ``at`` (the decoder's cycle choice), seen where ``view`` saw the array."""
+    px = (view.seen[0] * CAMERA.fx + CAMERA.cx, view.seen[1] * CAMERA.fy + CAMERA.cy)  # no distortion
+    return DecodeResult(
+        frame=frame, vehicle="v", observer="obs", status="decoded", sequence=SEQ, check_ok=True, accepted=True,
+        lon=at[0], lat=at[1], h=at[2], t=t, center_px=px, pose=view.pose, camera=CAMERA,
+        symbol_confidence=[0.99] * 19, code_error=0.002, cycle_posterior=cycle_posterior,
+    )
+
+
+def test_the_store_fits_each_flights_bias_and_places_its_far_photos(tmp_path) -> None:
+    """One observer, two flights an hour apart whose gimbal pitch biases differ (+2 and -2 deg). Each flight's near
+    photos are placed right by their decoders; each flight's far point has two photos whose decoders chose the
+    wrong longitude cycle at 0.999. Stored in the real SQLite store with the vehicle's telemetry, each far point is
+    confirmed in its true cycle: the bias of its own flight (not a mix of both) corrects its views."""
+    rng = np.random.default_rng(8)
+    east = recover_position(SEQ, TRUE.lon, TRUE.lat, TRUE.h, quotient_offset=(1, 0, 0))
+    messages: list = []
+    for flight, pitch_bias in ((0, 2.0), (1, -2.0)):
+        t0 = 1000.0 + 3600.0 * flight
+        bias = np.array([0.0, pitch_bias, 0.0])
+        for i in range(15):  # the near photos, one every 2 s, of a first hover
+            messages.append(_decode(f"f{flight}n{i}", t0 + 2 * i, _photo(rng, 60.0, bias, 0.5), (TRUE.lon, TRUE.lat, TRUE.h), 1.0))
+        for i in range(2):  # the far point, a minute later
+            view = _photo(rng, 210.0, bias, 0.3, yaw=90.0 if pitch_bias > 0 else -90.0)
+            messages.append(_decode(f"f{flight}far{i}", t0 + 90 + 2 * i, view, (east.lon, east.lat, east.h), 0.999))
+        for k, (start, end) in enumerate(((t0 - 5, t0 + 35), (t0 + 85, t0 + 100))):
+            messages += [
+                TargetTelemetry(vehicle="v", t=start + 0.5 * j, lon=TRUE.lon, lat=TRUE.lat, h=TRUE.h,
+                                deployment_id=f"d{flight}{k}", latched=True, shown_sequence=SEQ)
+                for j in range(int((end - start) / 0.5))
+            ]
+    with GcpStore(tmp_path / "g.sqlite") as store:
+        store.ingest(messages, "test")
+        far = [cp for cp in store.control_points() if any("far" in o.frame for o in cp.observations)]
+        assert store.check() == []
+    assert len(far) == 2
+    for cp in far:
+        assert cp.confirmed and abs(cp.lon - TRUE.lon) < 1e-9, (cp.gcp_id, cp.lon, TRUE.lon, east.lon)

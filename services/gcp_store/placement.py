@@ -41,6 +41,9 @@ class PlacementConfig:
     """The link telemetry's error (east, north, up): its bias drifts by metres, so it counts once per point."""
     cycles_searched: int = 1
     """Neighbouring code cycles tried on each axis."""
+    flight_gap_s: float = 900.0
+    """An observer's photos this far apart in time belong to different flights, each with its own attitude bias (a
+    landing, a new battery, the gimbal re-initialised)."""
     sure_log_odds: float = math.log(1e4)
     """A decoder-accepted photo helps estimate the bias when its view alone, with the bias unknown, prefers its
     cycle to every neighbouring one by this log-likelihood ratio."""

@@ -11,6 +11,7 @@ the same content is counted as a duplicate and changes nothing.
 
 from __future__ import annotations
 
+import bisect
 import hashlib
 import json
 import logging
@@ -255,8 +256,9 @@ class GcpStore:
         self._data_version = -1
         self._views: dict[tuple[int, str], View | None] = {}
         """Each stored decode's view of the array, parsed once (decode id, digest)."""
-        self._biases: dict[tuple[str, PlacementConfig], tuple[frozenset[tuple[int, str]], AttitudeBias]] = {}
-        """Each observer's attitude bias, with the accepted decodes it was fitted on."""
+        self._biases: dict[tuple[str, PlacementConfig], tuple[frozenset[tuple[int, str]], list[tuple[float, AttitudeBias]]]] = {}
+        """Each observer's attitude bias per flight (its first photo's time, the bias), with the accepted decodes it
+        was fitted on."""
         if synchronous not in ("FULL", "NORMAL"):
             raise ValueError(f"synchronous must be FULL or NORMAL, got {synchronous!r}")
         if self.path.parent and not self.path.parent.exists():
@@ -634,7 +636,8 @@ class GcpStore:
             if not rows and not self.conn.execute("SELECT 1 FROM control_points WHERE vehicle=?", (vehicle,)).fetchone():
                 return []  # telemetry only, nothing to group yet
             refs = [PhotoRef(r[0], r[2], r[11], r[8], r[9], r[10]) for r in rows]
-            biases = {o: self._attitude_bias(o, config.placement) for o in {r[15] for r in rows if r[18]}}
+            flights = {o: self._attitude_biases(o, config.placement) for o in {r[15] for r in rows if r[18]}}
+            biases = {r[0]: _flight_bias(flights[r[15]], r[2]) for r in rows if r[15] in flights}
             track = self._track(vehicle)
             groups = assign_groups(vehicle, refs, track, grouping)
             nearest = track.nearest([r[2] for r in rows], grouping.telemetry_max_gap_s).tolist()
@@ -660,7 +663,7 @@ class GcpStore:
                 inputs = hashlib.blake2b(
                     pydantic_core.to_json([group.kind, group.deployment_id, group.link_sequence, settings, model,
                                            [(r[0], r[12]) for r in obs], prior,
-                                           [(o, biases[o].deg) for o in sorted({r[15] for r in obs} & biases.keys())]]),
+                                           sorted({biases[r[0]].deg for r in obs if r[0] in biases})]),
                     digest_size=16,
                 ).hexdigest()
                 if gcp_id in existing and existing[gcp_id][2] == inputs:
@@ -672,7 +675,7 @@ class GcpStore:
                         symbol_confidence=tuple(pydantic_core.from_json(r[4])) if r[4] else None,
                         accepted=_bool(r[5]), check_ok=_bool(r[6]), lon=r[8], lat=r[9], h=r[10], cycle_posterior=r[13],
                         code_error=r[14], view=self._view(r[0], r[12], r[18], r[19], r[16], r[17]),
-                        attitude_bias=biases.get(r[15]),
+                        attitude_bias=biases.get(r[0]),
                     )
                     for r in obs
                 ]
@@ -724,28 +727,41 @@ class GcpStore:
             self._views[(key, digest)] = view
         return self._views[(key, digest)]
 
-    def _attitude_bias(self, observer: str, config: PlacementConfig) -> AttitudeBias:
-        """The observer's attitude bias from its decoder-accepted photos (``placement.fit_attitude_bias``), refitted
-        when they change."""
+    def _attitude_biases(self, observer: str, config: PlacementConfig) -> list[tuple[float, AttitudeBias]]:
+        """The observer's attitude bias in each of its flights (``placement.fit_attitude_bias`` on its decoder-accepted
+        photos; a flight ends where no photo came for ``PlacementConfig.flight_gap_s``), refitted when they change."""
         rows = self.conn.execute(
-            "SELECT id, digest, sequence, lon, lat, h, message ->> '$.pose', message ->> '$.camera',"
+            "SELECT id, digest, t, sequence, lon, lat, h, message ->> '$.pose', message ->> '$.camera',"
             " message ->> '$.center_px[0]', message ->> '$.center_px[1]' FROM decode_results"
             " WHERE observer=? AND accepted=1 AND sequence IS NOT NULL AND lon IS NOT NULL AND lat IS NOT NULL"
-            " AND h IS NOT NULL ORDER BY id",
+            " AND h IS NOT NULL ORDER BY t, id",
             (observer,),
         ).fetchall()
         key = frozenset((r[0], "decode:" + r[1]) for r in rows)
         cached = self._biases.get((observer, config))
         if cached is not None and cached[0] == key:
             return cached[1]
-        samples = [
-            (view, r[2], (r[3], r[4], r[5]))
-            for r in rows
-            if (view := self._view(r[0], "decode:" + r[1], r[6], r[7], r[8], r[9])) is not None
+        flights: list[list[tuple]] = []
+        for r in rows:
+            if not flights or r[2] - flights[-1][-1][2] > config.flight_gap_s:
+                flights.append([])
+            flights[-1].append(r)
+        biases = [
+            (
+                flight[0][2],
+                fit_attitude_bias(
+                    [
+                        (view, r[3], (r[4], r[5], r[6]))
+                        for r in flight
+                        if (view := self._view(r[0], "decode:" + r[1], r[7], r[8], r[9], r[10])) is not None
+                    ],
+                    config,
+                ),
+            )
+            for flight in flights
         ]
-        bias = fit_attitude_bias(samples, config)
-        self._biases[(observer, config)] = (key, bias)
-        return bias
+        self._biases[(observer, config)] = (key, biases)
+        return biases
 
     # --- queries ----------------------------------------------------------------------------------
     def control_point_rows(self, confirmed_only: bool = False) -> list[ControlPointRow]:
@@ -810,6 +826,12 @@ class GcpStore:
             if confirmed and n_agree < 1:
                 problems.append(f"control point {gcp_id}: confirmed without an agreeing photo")
         return problems
+
+
+def _flight_bias(flights: list[tuple[float, AttitudeBias]], t: float) -> AttitudeBias | None:
+    """The attitude bias of the observer's flight a photo taken at ``t`` belongs to (the last that began by then)."""
+    start = bisect.bisect_right([t0 for t0, _ in flights], t) - 1
+    return flights[max(start, 0)][1] if flights else None
 
 
 def _bool(v: int | None) -> bool | None:
