@@ -15,6 +15,8 @@ from services.colour.reliability import (
     light_groups,
     lights_seen,
     symbol_error_features,
+    true_colour_blocks,
+    true_colour_marginals,
 )
 
 MODEL = SymbolErrorModel()
@@ -160,3 +162,13 @@ def test_other_evidence_on_some_symbols_weighs_the_code_jointly():
             right += p * (list(truth) == [int(c) for c in chosen])
         got = code_error([int(c) for c in chosen], errors, likelihood={(2, 3): weight}, read=read)
         assert got == pytest.approx(1 - right / passing, rel=1e-9, abs=1e-12)
+
+
+def test_a_wrong_white_is_mostly_the_colour_it_leans_towards():
+    errors = {1: 0.3, 2: 0.3}
+    plain = true_colour_marginals(true_colour_blocks([0, 0, 0], errors, MODEL))
+    leaning = true_colour_marginals(true_colour_blocks([0, 0, 0], errors, MODEL, towards={1: 3, 2: 2}))
+    assert plain[1][2] > plain[1][3], "unleaning, a wrong white is most often a washed-out green"
+    assert leaning[1][3] == pytest.approx(0.3 * (MODEL.white_towards + (1 - MODEL.white_towards) * MODEL.confusion[0][3]))
+    assert leaning[1][3] > leaning[1][2] and leaning[2][2] > plain[2][2]
+    assert leaning[1][0] == plain[1][0] == pytest.approx(0.7), "the lean moves where the error goes, not how likely it is"

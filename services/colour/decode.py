@@ -746,7 +746,9 @@ def _decode_into(
     if result.check_ok is False:
         failures.append(f"check digit mismatch (shown {symbols[0]}, data give {check_digit(sequence[1:])})")
         if config.repair_failed_check:
-            sequence = _repair_likeliest(symbols, confidence, truth, failures)
+            towards = {led: reading.nearest_hue[led] for led in indices}
+            leaning = true_colour_marginals(true_colour_blocks(read, errors, config.error_model, groups, likelihood, towards))
+            sequence = _repair_likeliest(symbols, confidence, leaning, failures)
             result.sequence = sequence
     if fill and not config.accept_filled:
         failures.append(f"LED {hidden[0]} hidden: its digit was filled from the check digit, so nothing checks the code")

@@ -82,6 +82,9 @@ class SymbolErrorModel:
     )
     """Row: colour read; column: the true colour when the reading is wrong (tuning flights, 181 wrong symbols of
     17,467, half a count added to each cell)."""
+    white_towards: float = 0.9
+    """P(the true colour is the one a white reading leans towards (``classify.ColourLabels.nearest_hue``) | it is wrong);
+    the rest spread by ``confusion``. Tuning flights: 95 of 106 wrong whites."""
     shared_light: float = 0.2
     """P(another white-read tip of the same arm is wrong | the most doubtful one is). The tuning flights (44 frames with
     LEDs 13 and 14 both read white, 2 both wrong, both at rates near 0.5) barely tell it: the likelihood is flat from 0 to
@@ -261,6 +264,7 @@ def code_error(
     groups: list[tuple[int, ...]] | None = None,
     likelihood: dict[tuple[int, ...], np.ndarray] | None = None,
     read: list[int] | None = None,
+    towards: dict[int, int] | None = None,
 ) -> float:
     """Probability that the code ``symbols`` is wrong, from each read symbol's error rate (``errors``: LED index -> rate).
 
@@ -271,7 +275,7 @@ def code_error(
     true values jointly by other evidence (``decode.position_likelihoods``: where the decoded position would land), and ``read`` names the
     colours the error rates belong to where ``symbols`` departs from them. With ``filled`` one LED's digit was derived
     from the check digit, so any error makes the code wrong."""
-    blocks = true_colour_blocks(read if read is not None else symbols, errors, model, groups, likelihood)
+    blocks = true_colour_blocks(read if read is not None else symbols, errors, model, groups, likelihood, towards)
     keep = 1.0
     total = np.zeros(N_COLOURS)  # probability of each check-sum shift (true minus chosen) over the blocks so far
     total[0] = 1.0
@@ -295,9 +299,11 @@ def true_colour_blocks(
     model: SymbolErrorModel = SymbolErrorModel(),
     groups: list[tuple[int, ...]] | None = None,
     likelihood: dict[int, np.ndarray] | None = None,
+    towards: dict[int, int] | None = None,
 ) -> list[tuple[tuple[int, ...], np.ndarray]]:
     """The read LEDs in independent blocks with the distribution of their true colours: one LED alone ((4,): 1 - e on
-    the colour read, e spread by ``confusion``), or a group of white-read arm tips of one arm together ((4,)*k: the most
+    the colour read, e spread by ``confusion``, for a white reading mostly onto the colour it leans towards (``towards``:
+    LED -> colour)), or a group of white-read arm tips of one arm together ((4,)*k: the most
     doubtful wrong with its own rate, and given that each other one wrong too with ``shared_light``); the blocks that hold
     the LEDs of one ``likelihood`` key are merged into one, times that likelihood, and renormalised."""
     confusion = np.asarray(model.confusion)
@@ -305,7 +311,10 @@ def true_colour_blocks(
     grouped = {led for g in joint_groups for led in g}
 
     def own(led: int, error: float) -> np.ndarray:
-        p = error * confusion[read[led]]
+        spread = confusion[read[led]]
+        if read[led] == 0 and towards and towards.get(led, 0) > 0:
+            spread = (1.0 - model.white_towards) * spread + model.white_towards * np.eye(N_COLOURS)[towards[led]]
+        p = error * spread
         p[read[led]] = 1.0 - error
         return p
 
