@@ -68,7 +68,9 @@ class ConsensusConfig:
     not doubted; results.jsonl carries none), and no fewer than surely read the voted value, is contested and the code not confirmed (0: off). An accepted photo's
     code can be wrong by two symbols that keep the check digit (a colour read as another on two LEDs); on hard
     tuning flight 167 two partial readings read one of them right at 0.91 and 0.96, outweighed by the accepted
-    photo, and the check digit then pinned the other wrong one."""
+    photo, and the check digit then pinned the other wrong one. The rules leave such a code unconfirmed; the joint
+    posterior, which weighs the dissent by its reading model (a misreading shared by photos included), may still
+    confirm it (hard tuning flights: +1 point, gcp_dev100, none wrong; on 167 it gives p_wrong 0.81)."""
     sure_code_error: float = 0.001
     """A decoder-accepted photo whose estimated code error (``DecodeResult.code_error``) is at most this confirms its
     code without a second photo (k = 1) when the vote gives its very code and nothing contests it (0: off). The
@@ -186,8 +188,6 @@ class Consensus:
     inliers: list[int] = field(default_factory=list)
     outliers: dict[int, str] = field(default_factory=dict)
     """obs_id -> why the photo is an outlier."""
-    contested: bool = False
-    """A voted symbol was contested (``ConsensusConfig.contested_by``): the joint posterior is not asked either."""
 
     @property
     def n_agree(self) -> int:
@@ -230,7 +230,7 @@ def vote(
         result, differing = _vote_round(
             voters, usable, unusable, config, code, telemetry, max(config.min_agree_share, config.revote_agree_share)
         )
-    if result.confirmed or result.contested or not config.max_posterior_error or code.n_symbols < 2:
+    if result.confirmed or not config.max_posterior_error or code.n_symbols < 2:
         return result
     joint = _posterior_vote(usable, unusable, config, code, telemetry, model)
     if joint.confirmed:
@@ -506,7 +506,6 @@ def _vote_round(
         symbol_share=shares,
         inliers=[p.obs_id for p in inliers],
         outliers=outliers,
-        contested=bool(contested),
     ), frozenset(differing)
 
 
