@@ -13,6 +13,8 @@ check digit verifies the vote unaided (no symbol filled from it), every symbol w
 and telemetry places it. Photos that disagree are kept but flagged as outliers with the reason; an unconfirmed
 vote is taken again without them (``revote_without_outliers``).
 
+Where photos carry their view of the array, the code's cycle (its position modulo ~10 m in longitude) is the one the
+telemetry and all the agreeing photos' views support together (``placement.py``), not the decoders' own choices.
 Where these rules leave the code unconfirmed, the joint posterior over it from every photo's reading
 (``posterior.py``: accepted or refused, full or partial, its check digit failed or not) may confirm it, when the
 code it gives is wrong with probability at most ``max_posterior_error`` and its position is placed as above.
