@@ -159,6 +159,10 @@ class SheetVerification(BaseModel):
     cores_none: float = 0.45
     cores_full: float = 0.75
     cores_floor: float = Field(0.1, ge=0, le=1)
+    covered_share: float = Field(0.5, ge=0, le=1)
+    min_covered_markers: int = Field(3, ge=0, le=6)
+    """A group is kept only where at least this many markers have ``covered_share`` of their predicted polygon in
+    their colour (the simulator's visibility rule: half a marker's printed area, three markers); 0: off."""
 
 
 class LandingProfile(BaseModel):

@@ -18,6 +18,7 @@ from services.landing.recognize import (
     colour_identities,
     identify,
     marker_cores,
+    recover_from_pair,
     recover_markers,
     score_group,
 )
@@ -212,6 +213,39 @@ def test_markers_the_opening_lost_are_read_from_the_pixels_where_the_view_puts_t
     cv2.circle(bare, (round(x), round(y)), 12, (235, 235, 235), -1)
     group, regions = recovered(bare)
     assert group is None or 4 not in group
+
+
+def test_a_pair_is_completed_from_the_pixels_under_its_foreshortened_view() -> None:
+    """Only REB and RE found in a steep view (the sheet squashed to half along a direction that is none of its
+    axes): no similarity of the pair puts the others where they are, one of the foreshortened views does, and
+    the markers read there are the platform's; where the sheet is bare around the pair, nothing."""
+    platform = load_platform()
+    profile = load_profile("design")
+    scale, squash = 0.35, 0.5
+    img, markers, _ = platform_scene(px_per_mm=scale, angle_deg=30.0)
+    img = cv2.resize(img, (img.shape[1], round(img.shape[0] * squash)), interpolation=cv2.INTER_AREA)
+    truth = {c: np.array([x, (y + 0.5) * squash - 0.5]) for c, (x, y) in markers.items()}
+    codes = (2, 3)  # REB, RE
+    found = [_region((profile.markers[r].a, profile.markers[r].b), profile.markers[r].hu,
+                     centroid=tuple(truth[MARKER_CODES[r]]), area=squash * scale**2 * platform.areas_mm2()[r]) for r in codes]
+
+    def completed(image: np.ndarray) -> tuple[dict[int, int] | None, list[Region]]:
+        regions = list(found)
+        geometry = Geometry(image_axes(platform.centroids_mm()), platform.areas_mm2(), platform.unit_a_mm,
+                            sheet=SheetCheck(image, (0, 0), sheet_points(platform)), cores=marker_cores(platform))
+        return recover_from_pair(dict(zip(codes, range(2), strict=True)), regions, geometry, profile), regions
+
+    group, regions = completed(img)
+    assert group is not None and len(group) >= 4
+    for r, i in group.items():
+        assert np.hypot(*(np.array(regions[i].centroid) - truth[MARKER_CODES[r]])) < 0.15 * scale * platform.unit_a_mm
+    bare = img.copy()
+    ys, xs = np.mgrid[:img.shape[0], :img.shape[1]]
+    near_pair = np.min([np.hypot(xs - truth[c][0], ys - truth[c][1]) for c in ("REB", "RE")], axis=0) < 12
+    ink = (img.max(axis=2).astype(int) - img.min(axis=2)) > 25
+    bare[ink & ~near_pair] = (235, 235, 235)  # the other markers printed over with the sheet's paper
+    group, _ = completed(bare)
+    assert group is None
 
 
 def test_specks_of_one_washed_colour_are_one_colour_identity() -> None:

@@ -164,3 +164,25 @@ def test_the_check_is_profile_data(tmp_path) -> None:
     bad.write_text(json.dumps(data))
     with pytest.raises(PlatformError, match="min_facter"):
         load_profile(str(bad))
+
+
+def test_a_platform_hidden_by_an_occluder_is_not_reported(verifier: PlatformVerifier) -> None:
+    """An occluder over the sheet leaves slivers of four markers and two whole ones: the found centroids still fit
+    the sheet's view, but only two markers show half their printed area in their colour (the simulator's rule for a
+    visible marker; a platform needs three), so the group is refused; with one more marker left whole, kept."""
+    img, markers, _ = platform_scene(px_per_mm=0.8, angle_deg=0.0, background=ASPHALT)
+    unit = 0.8 * load_platform().unit_a_mm
+
+    def occluded(whole: tuple[str, ...]) -> Verification | None:
+        out = img.copy()
+        for code in MARKER_CODES:
+            if code not in whole:  # an occluder's edge leaves a sliver of this marker on one side of its centroid
+                x, y = markers[code]
+                cv2.rectangle(out, (round(x - 0.1 * unit), round(y - 0.4 * unit)), (round(x + unit), round(y + 0.4 * unit)),
+                              ASPHALT, -1)
+        return verifier.verify(_centroids(markers), Pixels(out), (0, 0))
+
+    hidden = occluded(("LEB", "REB"))
+    assert hidden is not None and hidden.covered == 2 and not verifier.accepts(hidden)
+    seen = occluded(("LEB", "REB", "M"))
+    assert seen is not None and seen.covered >= 3 and verifier.accepts(seen)

@@ -14,6 +14,7 @@ from schemas.landing_platform import MARKER_CODES, LandingPlatform, LandingProfi
 from services.landing import kernels
 from services.landing.profile import PAIRS, image_axes, log_hu
 from services.landing.segment import (
+    MAX_CAST,
     PAPER_BRIGHTER,
     PAPER_CHROMA,
     PAPER_CLIPPED,
@@ -263,13 +264,14 @@ MIN_CORE_SHARE = 0.5
 """Share of a missing marker's in-view core points whose colour must admit it (``missing_identity``)."""
 
 
-def marker_cores(platform: LandingPlatform) -> list[np.ndarray]:
-    """Per marker (MARKER_CODES order), grid points of its polygon's core (``CORE_SHRINK``), zenithal image axes."""
+def marker_cores(platform: LandingPlatform, shrink: float = CORE_SHRINK) -> list[np.ndarray]:
+    """Per marker (MARKER_CODES order), grid points of its polygon's core (the polygon shrunk by ``shrink``
+    towards its centroid; 1: the whole polygon), zenithal image axes."""
     cores = []
     for m in platform.markers:
         poly = m.polygon()
         centre = np.asarray(m.polygon_centroid_mm())
-        core = (centre + CORE_SHRINK * (poly - centre)).astype(np.float32).reshape(-1, 1, 2)
+        core = (centre + shrink * (poly - centre)).astype(np.float32).reshape(-1, 1, 2)
         lo, hi = core.reshape(-1, 2).min(0), core.reshape(-1, 2).max(0)
         xs = np.arange(lo[0], hi[0] + 1e-9, CORE_GRID_MM)
         ys = np.arange(lo[1], hi[1] + 1e-9, CORE_GRID_MM)
@@ -373,6 +375,11 @@ ANCHOR_PAIRS: tuple[tuple[int, int], ...] = ((0, 1), (1, 4), (4, 5), (2, 3), (3,
 two markers ranked best by D may be any two, but not two of the magenta family LEB, RE, M, whose washed-out
 colours admit each other and seed hypotheses in any pinkish clutter)."""
 ANCHOR_CANDIDATES = 6
+PAPER_ANCHORS = 3
+ANCHOR_PAPER = 0.9
+"""Beyond each marker's ANCHOR_CANDIDATES best by D, its PAPER_ANCHORS next best with this share of paper around
+them also seed hypotheses: in clutter of the markers' colours (hundreds of regions) a far marker's D ranks it
+tenth or twentieth, while the paper all round it sets it apart from the clutter on the ground."""
 PREDICTION_TOLERANCE = 0.5
 """A candidate joins a hypothesis within this many platform units of its predicted position..."""
 AREA_RANGE = (0.15, 4.0)
@@ -401,6 +408,8 @@ def hypothesis_groups(ident: Identification, regions: list[Region], design_img: 
     any_label = [ident.any_label(r) for r in range(6)]
     cand = np.array([i for c in any_label for i in c], np.int64)  # each marker's, from starts[r] on
     starts = np.cumsum([0] + [len(c) for c in any_label])
+    anchors = [c[:ANCHOR_CANDIDATES] + [i for i in c[ANCHOR_CANDIDATES:] if regions[i].paper >= ANCHOR_PAPER][:PAPER_ANCHORS]
+               for c in any_label]
 
     def fill(group: dict[int, int], predicted: np.ndarray, tolerance_px: float, area_lo: np.ndarray,
              area_hi: np.ndarray) -> dict[int, int]:
@@ -412,7 +421,7 @@ def hypothesis_groups(ident: Identification, regions: list[Region], design_img: 
 
     groups = []
     for r1, r2 in ANCHOR_PAIRS:
-        c1, c2 = any_label[r1][:ANCHOR_CANDIDATES], any_label[r2][:ANCHOR_CANDIDATES]
+        c1, c2 = anchors[r1], anchors[r2]
         if not c1 or not c2:
             continue
         d_vec = design_img[r2] - design_img[r1]
@@ -519,6 +528,16 @@ def recognise(regions: list[Region], profile: LandingProfile, geometry: Geometry
             candidate = _prune(recover_markers(g, regions, geometry, profile) or g, scored)
             if (accepted(candidate[1], profile), candidate[1].score) > (accepted(best[1], profile), best[1].score):
                 best = candidate
+        if not accepted(best[1], profile):
+            for pair in recovery_pairs(ident, regions, geometry):
+                g = recover_from_pair(pair, regions, geometry, profile)
+                if g is None:
+                    continue
+                candidate = _prune(recover_markers(g, regions, geometry, profile) or g, scored)
+                if (accepted(candidate[1], profile), candidate[1].score) > (accepted(best[1], profile), best[1].score):
+                    best = candidate
+                if accepted(best[1], profile):
+                    break
     return best[0], best[1], ident
 
 
@@ -600,11 +619,8 @@ def recover_markers(group: dict[int, int], regions: list[Region], geometry: Geom
 def _recovered_region(sheet: SheetCheck, box: tuple[int, int, int, int], r: int, centre: np.ndarray, tolerance: float,
                       expected: float, profile: LandingProfile) -> Region | None:
     x0, y0, x1, y1 = box
-    lab = cv2.cvtColor(np.ascontiguousarray(sheet.pixels.crop(x0, y0, x1, y1)), cv2.COLOR_BGR2Lab)
-    ab = lab[:, :, 1:].reshape(-1, 2).astype(float) - 128.0 - np.asarray(sheet.cast, float)
-    admits = admissible_colours(ab, np.ones(len(ab)), profile)[3]
-    mask = admits[:, r].reshape(lab.shape[:2]).astype(np.uint8)
-    n, labels, stats, cents = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    crop = _ColourCrop(sheet, box, profile)
+    n, labels, stats, cents = crop.pieces(r)
     if n < 2:
         return None
     d = np.hypot(cents[1:, 0] + x0 - centre[0], cents[1:, 1] + y0 - centre[1])
@@ -612,20 +628,194 @@ def _recovered_region(sheet: SheetCheck, box: tuple[int, int, int, int], r: int,
     fits = (d <= tolerance) & (area >= max(RECOVERY_MIN_PX, AREA_SCALE_RANGE[0] * expected)) & (area <= STEEP_AREA_RANGE[1] * expected)
     if not fits.any():
         return None
-    k = int(np.flatnonzero(fits)[np.argmin(d[fits])]) + 1
-    piece = (labels == k).astype(np.uint8)
-    m = cv2.moments(piece, binaryImage=True)
-    sel = piece.astype(bool)
-    mean_ab = ab.reshape(*lab.shape[:2], 2)[sel].mean(axis=0)
-    light = lab[:, :, 0].astype(float)
-    lightness = float(light[sel].mean())
-    ring = cv2.dilate(piece, RECOVERY_RING).astype(bool) & ~admits.any(axis=1).reshape(lab.shape[:2])
-    ring_ab = ab.reshape(*lab.shape[:2], 2)[ring]
-    paper = ((np.abs(ring_ab) < PAPER_CHROMA).all(axis=1)
-             & ((light[ring] > lightness + PAPER_BRIGHTER) | (light[ring] >= PAPER_CLIPPED)))
-    bx, by, bw, bh = stats[k, :4]
-    return Region(area=float(m["m00"]), centroid=(m["m10"] / m["m00"] + x0, m["m01"] / m["m00"] + y0),
-                  orientation_deg=float(-0.5 * np.degrees(np.arctan2(2 * m["mu11"], m["mu20"] - m["mu02"]))),
-                  bbox=(int(bx + x0), int(by + y0), int(bx + bw + x0), int(by + bh + y0)),
-                  mean_a=float(mean_ab[0]), mean_b=float(mean_ab[1]), hu=log_hu(m),
-                  paper=float(paper.mean()) if ring.any() else UNREAD_PAPER, lightness=lightness)
+    return crop.region(labels, stats, int(np.flatnonzero(fits)[np.argmin(d[fits])]) + 1)
+
+
+_ADMISSION_GRIDS: dict[tuple[tuple[float, float, float], ...], np.ndarray] = {}
+
+
+def _admission_grid(profile: LandingProfile) -> np.ndarray:
+    """(256 + 2 MAX_CAST) squared uint8 over a*, b* from -128 - MAX_CAST: bit r set where the colour admits marker r
+    with paper around it (``admissible_colours``, which reads only the markers' targets and radii); built once
+    per set of targets."""
+    key = tuple((m.a, m.b, m.threshold) for m in profile.markers)
+    if key not in _ADMISSION_GRIDS:
+        v = np.arange(-128.0 - MAX_CAST, 128.0 + MAX_CAST)
+        a, b = np.meshgrid(v, v, indexing="ij")
+        admits = admissible_colours(np.column_stack([a.ravel(), b.ravel()]), np.ones(a.size), profile)[3]
+        bits = (admits.astype(np.uint8) << np.arange(6, dtype=np.uint8)).sum(axis=1).astype(np.uint8)
+        _ADMISSION_GRIDS[key] = bits.reshape(a.shape)
+    return _ADMISSION_GRIDS[key]
+
+
+def _admission_table(cast: tuple[int, int], profile: LandingProfile) -> np.ndarray:
+    """(256, 256) uint8 indexed by OpenCV's 8-bit (a*, b*): the markers each colour admits after the frame's cast
+    (``_admission_grid`` shifted by it)."""
+    grid = _admission_grid(profile)
+    ca, cb = MAX_CAST - cast[0], MAX_CAST - cast[1]
+    return grid[ca:ca + 256, cb:cb + 256]
+
+
+class _ColourCrop:
+    """A box of the level's pixels in Lab after the frame's cast, and which markers each pixel's colour admits
+    (``admissible_colours`` with paper around it, the test the regions pass), for reading markers that the
+    opening removed."""
+
+    def __init__(self, sheet: SheetCheck, box: tuple[int, int, int, int], profile: LandingProfile) -> None:
+        x0, y0, x1, y1 = box
+        self.origin = np.array([x0, y0], float)
+        self.lab = cv2.cvtColor(np.ascontiguousarray(sheet.pixels.crop(x0, y0, x1, y1)), cv2.COLOR_BGR2Lab)
+        self.bits = _admission_table(sheet.cast, profile)[self.lab[:, :, 1], self.lab[:, :, 2]]
+        self.cast = np.asarray(sheet.cast, float)
+
+    def pieces(self, r: int) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
+        """The 8-connected pieces of the pixels whose colour admits marker r (``cv2.connectedComponentsWithStats``)."""
+        return cv2.connectedComponentsWithStats((self.bits >> r) & 1, connectivity=8)
+
+    def region(self, labels: np.ndarray, stats: np.ndarray, k: int) -> Region:
+        """Piece k of ``labels`` as a region (level pixels), with its paper ring."""
+        x0, y0 = (int(v) for v in self.origin)
+        piece = (labels == k).astype(np.uint8)
+        m = cv2.moments(piece, binaryImage=True)
+        sel = piece.astype(bool)
+        mean_ab = self.lab[sel][:, 1:].mean(axis=0) - 128.0 - self.cast
+        lightness = float(self.lab[sel][:, 0].mean())
+        ring = cv2.dilate(piece, RECOVERY_RING).astype(bool) & (self.bits == 0)
+        ring_lab = self.lab[ring].astype(float)
+        paper = ((np.abs(ring_lab[:, 1:] - 128.0 - self.cast) < PAPER_CHROMA).all(axis=1)
+                 & ((ring_lab[:, 0] > lightness + PAPER_BRIGHTER) | (ring_lab[:, 0] >= PAPER_CLIPPED)))
+        bx, by, bw, bh = stats[k, :4]
+        return Region(area=float(m["m00"]), centroid=(m["m10"] / m["m00"] + x0, m["m01"] / m["m00"] + y0),
+                      orientation_deg=float(-0.5 * np.degrees(np.arctan2(2 * m["mu11"], m["mu20"] - m["mu02"]))),
+                      bbox=(int(bx + x0), int(by + y0), int(bx + bw + x0), int(by + bh + y0)),
+                      mean_a=float(mean_ab[0]), mean_b=float(mean_ab[1]), hu=log_hu(m),
+                      paper=float(paper.mean()) if ring.any() else UNREAD_PAPER, lightness=lightness)
+
+
+RECOVERY_PAIRS = 4
+"""How many candidate pairs ``recognise`` tries to complete from pixels (``recover_from_pair``) when no group
+of three or more is accepted."""
+PAIR_TILT_DEG = tuple(range(0, 180, 15))
+PAIR_FORESHORTENING = (1.0, 0.85, 0.7, 0.55, 0.4)
+"""The views ``recover_from_pair`` tries: the sheet foreshortened by each factor (the cosine of the inclination,
+0 to 66 deg) along each direction, then turned and scaled onto the pair."""
+MAX_PAIR_BOX_PX = 400
+"""A pair whose views spread the missing markers over a box wider than this (level pixels) is not completed: its
+markers are large enough for the opening to keep them."""
+
+
+def recovery_pairs(ident: Identification, regions: list[Region], geometry: Geometry) -> list[dict[int, int]]:
+    """Candidate pairs of markers (ANCHOR_PAIRS, each marker's ANCHOR_CANDIDATES best) that may be two markers
+    of the sheet: both with paper around them (MIN_BEST_PAPER, or no ring read), and areas that one view of the
+    sheet explains (each marker's area over its design area at the pair's scale within the foreshortened
+    ranges, the two within AREA_RANGE of each other); the best-surrounded pairs first, then the lowest D, each
+    two regions once (as the markers of their lowest D)."""
+    k_min = min(PAIR_FORESHORTENING)
+    lo, hi = AREA_SCALE_RANGE[0] * k_min, AREA_SCALE_RANGE[1] / k_min
+    ranked: dict[tuple[int, int], tuple[tuple[float, float], dict[int, int]]] = {}
+    anchors = [ident.any_label(r)[:ANCHOR_CANDIDATES] for r in range(6)]
+    for r1, r2 in ANCHOR_PAIRS:
+        d_design = float(np.hypot(*(geometry.centroids[r2] - geometry.centroids[r1])))
+        for i in anchors[r1]:
+            for j in anchors[r2]:
+                if i == j:
+                    continue
+                paper = min(regions[i].paper, regions[j].paper)
+                if paper < MIN_BEST_PAPER and paper != UNREAD_PAPER:
+                    continue
+                scale2 = (np.hypot(*np.subtract(regions[j].centroid, regions[i].centroid)) / d_design) ** 2
+                q1 = regions[i].area / max(scale2 * geometry.areas[r1], 1e-9)
+                q2 = regions[j].area / max(scale2 * geometry.areas[r2], 1e-9)
+                if not (lo <= q1 <= hi and lo <= q2 <= hi and 1 / AREA_RANGE[1] <= q1 / q2 <= AREA_RANGE[1]):
+                    continue
+                key = (paper, -float(ident.distance[i, r1] + ident.distance[j, r2]))
+                both = (min(i, j), max(i, j))  # two regions stand for one pair of markers: the lowest D's
+                if both not in ranked or key > ranked[both][0]:
+                    ranked[both] = (key, {r1: i, r2: j})
+    return [g for _, g in sorted(ranked.values(), key=lambda t: t[0], reverse=True)[:RECOVERY_PAIRS]]
+
+
+def _pair_views(pair: dict[int, int], regions: list[Region], design: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The affine views (n, 2, 2) and shifts (n, 2) that take the pair's design centroids onto its regions'
+    with the sheet foreshortened by each PAIR_FORESHORTENING factor along each PAIR_TILT_DEG direction."""
+    (r1, i), (r2, j) = pair.items()
+    c1, c2 = np.array(regions[i].centroid), np.array(regions[j].centroid)
+    theta = np.radians(np.array(PAIR_TILT_DEG, float))
+    k = np.array(PAIR_FORESHORTENING, float)
+    theta, k = (v.ravel() for v in np.meshgrid(theta, k))
+    u = np.stack([np.cos(theta), np.sin(theta)], axis=1)
+    squash = np.eye(2)[None] - (1 - k)[:, None, None] * u[:, :, None] * u[:, None, :]
+    v = squash @ (design[r2] - design[r1])
+    target = c2 - c1
+    scale = np.hypot(*target) / np.maximum(np.hypot(v[:, 0], v[:, 1]), 1e-12)
+    turn = np.arctan2(target[1], target[0]) - np.arctan2(v[:, 1], v[:, 0])
+    rot = np.stack([np.stack([np.cos(turn), -np.sin(turn)], 1), np.stack([np.sin(turn), np.cos(turn)], 1)], 1)
+    lin = scale[:, None, None] * rot @ squash
+    return lin, c1 - lin @ design[r1]
+
+
+def recover_from_pair(pair: dict[int, int], regions: list[Region], geometry: Geometry, profile: LandingProfile,
+                      ) -> dict[int, int] | None:
+    """The pair with the markers read from the level's pixels under its best view: a pair fixes four of an
+    affine view's six parameters, the sheet's foreshortening (direction and factor) the other two, so each of
+    ``_pair_views`` predicts the missing markers, and the view under which most of them have an 8-connected
+    piece of their colour (no opening) within AFFINE_TOLERANCE and of the area it allows gives them (fewest
+    misses, then the nearest). Such pieces are appended to ``regions``; ``recover_markers`` then reads the rest
+    through the affine view of three or more. None when no view finds one. The 3 x 3 opening removes the thin
+    bars and the nose of a far, steep view, and glare whitens others, which often leaves two (beyond the method)."""
+    sheet = geometry.sheet
+    h, w = sheet.pixels.shape
+    lin, shift = _pair_views(pair, regions, geometry.centroids)
+    det = np.linalg.det(lin)
+    missing = [r for r in range(6) if r not in pair]
+    expected = det[:, None] * geometry.areas[missing][None]
+    pred = np.einsum("vij,mj->vmi", lin, geometry.centroids[missing]) + shift[:, None]
+    tolerance = np.maximum(2.0, AFFINE_TOLERANCE * geometry.unit * np.sqrt(det))
+    usable = expected <= RECOVERY_MAX_AREA_PX
+    if not usable.any():
+        return None
+    reach = tolerance[:, None, None] + np.zeros_like(pred)
+    lo = np.floor((pred - reach)[usable].min(axis=0)).astype(int)
+    hi = np.ceil((pred + reach)[usable].max(axis=0)).astype(int) + 1
+    x0, y0 = max(0, lo[0]), max(0, lo[1])
+    x1, y1 = min(w, hi[0]), min(h, hi[1])
+    if x1 - x0 < 2 or y1 - y0 < 2 or max(x1 - x0, y1 - y0) > MAX_PAIR_BOX_PX:
+        return None
+    crop = _ColourCrop(sheet, (x0, y0, x1, y1), profile)
+    own = [np.rint(np.array(regions[i].centroid) - crop.origin).astype(int) for i in pair.values()]
+    found = {}
+    for m, r in enumerate(missing):
+        n, labels, stats, cents = crop.pieces(r)
+        keep = stats[:, cv2.CC_STAT_AREA] >= RECOVERY_MIN_PX
+        keep[0] = False
+        for x, y in own:  # the pair's own regions are no other marker
+            if 0 <= x < labels.shape[1] and 0 <= y < labels.shape[0]:
+                keep[labels[y, x]] = False
+        if keep.any():
+            found[m] = (labels, stats, np.flatnonzero(keep), cents[keep] + crop.origin,
+                        stats[keep, cv2.CC_STAT_AREA].astype(float))
+    if not found:
+        return None
+    hits = np.zeros(len(lin), int)
+    closeness = np.zeros(len(lin))
+    nearest = np.full((len(lin), len(missing)), -1)
+    for m, (_, _, ids, cents, area) in found.items():
+        d = np.hypot(*(cents[None] - pred[:, m, None]).transpose(2, 0, 1))
+        fits = ((d <= tolerance[:, None]) & (area[None] >= np.maximum(RECOVERY_MIN_PX, AREA_SCALE_RANGE[0] * expected[:, m, None]))
+                & (area[None] <= STEEP_AREA_RANGE[1] * expected[:, m, None]) & usable[:, m, None])
+        d = np.where(fits, d, np.inf)
+        k = d.argmin(axis=1)
+        ok = np.isfinite(d[np.arange(len(lin)), k])
+        hits += ok
+        closeness += np.where(ok, 1 - d[np.arange(len(lin)), k] / tolerance, 0)
+        nearest[:, m] = np.where(ok, ids[k], -1)
+    v = int(np.lexsort((-closeness, -hits))[0])
+    if hits[v] == 0:
+        return None
+    completed = dict(pair)
+    for m, r in enumerate(missing):
+        if nearest[v, m] >= 0:
+            labels, stats = found[m][0], found[m][1]
+            regions.append(crop.region(labels, stats, int(nearest[v, m])))
+            completed[r] = len(regions) - 1
+    return completed

@@ -68,6 +68,8 @@ class DesignPoints:
     cores: list[np.ndarray]
     stacked: np.ndarray
     core_rows: list[slice]
+    polygon_rows: list[slice]
+    """Each marker's whole printed polygon (``marker_cores`` unshrunk) in ``stacked``, after the cores."""
 
 
 def design_points(platform: LandingPlatform, params: SheetVerification) -> DesignPoints:
@@ -83,12 +85,14 @@ def design_points(platform: LandingPlatform, params: SheetVerification) -> Desig
     offsets = np.arange(-reach, reach + 1e-9, PROFILE_STEP_MM)
     border = np.stack([image_axes(p[:, :2] + o * p[:, 2:]) for o in offsets])
     cores = marker_cores(platform)
+    polygons = marker_cores(platform, shrink=1.0)
     start = border.shape[0] * border.shape[1]
     rows = []
-    for c in cores:
+    for c in cores + polygons:
         rows.append(slice(start, start + len(c)))
         start += len(c)
-    return DesignPoints(border, offsets, sides, cores, np.concatenate([border.reshape(-1, 2), *cores]), rows)
+    return DesignPoints(border, offsets, sides, cores, np.concatenate([border.reshape(-1, 2), *cores, *polygons]),
+                        rows[:len(cores)], rows[len(cores):])
 
 
 @dataclass
@@ -101,6 +105,11 @@ class Verification:
     within ``border_search_mm`` of the predicted outline."""
     cores: float | None
     """Mean over the found markers with enough core points in view of the share of those of the marker's colour."""
+    covered: int | None = None
+    """How many of the six markers have at least ``covered_share`` of their whole predicted polygon (points off the
+    image count as hidden) in their colour: the simulator's truth calls a marker visible where half its printed
+    area is in view and unoccluded, and a platform where three markers are. None where no polygon is in view.
+    Fewer than ``min_covered_markers`` make the factor 0."""
     factor: float = 1.0
     view: str = "affine"
     """The view that gave the factor: affine or homography, of all the markers or all but one."""
@@ -158,8 +167,12 @@ class PlatformVerifier:
             ok = seen[rows]
             if ok.sum() >= p.min_core_points:
                 shares.append(float(admits[rows.start - start:rows.stop - start, r][ok].mean()))
-        v = Verification(self._border(lab, seen, px), float(np.mean(shares)) if shares else None)
-        v.factor = evidence_factor(v, p)
+        covered = None
+        if seen[pts.polygon_rows[0].start:].any():
+            covered = sum(bool((admits[rows.start - start:rows.stop - start, r] & seen[rows]).mean() >= p.covered_share)
+                          for r, rows in enumerate(pts.polygon_rows))
+        v = Verification(self._border(lab, seen, px), float(np.mean(shares)) if shares else None, covered)
+        v.factor = evidence_factor(v, p) if covered is None or covered >= p.min_covered_markers else 0.0
         return v
 
     def _border(self, lab: np.ndarray, seen: np.ndarray, px: np.ndarray) -> float | None:
