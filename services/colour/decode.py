@@ -131,6 +131,9 @@ class DecodeConfig:
     100-187) it gave the only wrong code that passed every other former test (two mixed symbols compensating in mod 4);
     the error model does not see it."""
     max_code_error_streaked: float = 0.01
+    position_rounds: int = 3
+    """Rounds of weighing the high-order digits by the position they give (``position_likelihoods``), each around the
+    digits the last one chose, until they stay; 0: none."""
     fill_hidden_digit: bool = True
     """One hidden data LED is filled from the check digit (results.md); check_ok is then null."""
     accept_filled: bool = True
@@ -716,18 +719,22 @@ def _decode_into(
     groups = light_groups(template.xy_units(), config.error_model)
     likelihood: dict[tuple[int, ...], np.ndarray] = {}
     notes: list[str] = []
-    if roi.prior is not None and not fill:
-        likelihood = position_likelihoods(symbols, matches, template, prior_origin(roi.prior, template), code, config.verify)
     blocks = true_colour_blocks(read, errors, config.error_model, groups, likelihood)
-    moved: list[int] = []
-    for leds, joint in blocks:
-        if any(led in lk for lk in likelihood for led in leds):
-            best = np.unravel_index(int(np.argmax(joint)), joint.shape)
-            for led, value in zip(leds, best, strict=True):
-                if int(value) != symbols[led]:
-                    notes.append(f"symbol {led} read {symbols[led]}, {int(value)} by the position it gives")
-                    symbols[led] = int(value)
-                    moved.append(led)
+    # each axis's digits are weighed with the others' as they stand, so a wrong digit of one axis (the projection's
+    # errors are not independent per axis) can mislead another's: weighed again around the digits the position moved
+    for _ in range(config.position_rounds if roi.prior is not None and not fill else 0):
+        likelihood = position_likelihoods(symbols, matches, template, prior_origin(roi.prior, template), code, config.verify)
+        blocks = true_colour_blocks(read, errors, config.error_model, groups, likelihood)
+        best = list(read)
+        for leds, joint in blocks:
+            if any(led in lk for lk in likelihood for led in leds):
+                for led, value in zip(leds, np.unravel_index(int(np.argmax(joint)), joint.shape), strict=True):
+                    best[led] = int(value)
+        if best == symbols:
+            break
+        symbols[:] = best
+    moved = [led for led in indices if symbols[led] != read[led]]
+    notes += [f"symbol {led} read {read[led]}, {symbols[led]} by the position it gives" for led in moved]
     truth = true_colour_marginals(blocks)
     for led in moved:
         confidence[led] = float(truth[led][symbols[led]])
