@@ -207,7 +207,7 @@ def test_the_template_fit_drops_a_nav_light_past_an_arm_and_recovers_a_dim_led()
         roi = extract_roi(scene.frame, prior, scene.template, image=scene.image, config=config)
         return len(roi.spots), min(np.hypot(s.x - point[0], s.y - point[1]) for s in roi.spots)
 
-    no_fit = RoiConfig(detector_options={"fit_min_fraction": 2.0})  # a fit is never trusted
+    no_fit = RoiConfig(detector_options={"fit_min_fraction": 2.0, "array_candidates": 0})  # a fit is never trusted, no shape placed
     assert nearest(no_fit, nav)[1] < 0.5 and nearest(no_fit, dim)[1] > 3
     count, to_dim = nearest(RoiConfig(), dim)
     assert count == 19 and to_dim < 0.5 and nearest(RoiConfig(), nav)[1] > 3

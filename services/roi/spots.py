@@ -31,6 +31,7 @@ A learned segmenter implements ``MaskSegmenter`` (a label image per crop) and is
 
 from __future__ import annotations
 
+import itertools
 import math
 import statistics
 import threading
@@ -280,6 +281,27 @@ class ClassicalConfig:
     """After those, this many more without clipped colour beside them (a far array that does not clip), again
     winning only by their shape."""
     shape_fraction: float = 0.6
+    array_candidates: int = 3
+    """Last, this many centres where the template's whole shape, as a matched filter on the pooled contrast, fits
+    best (a far, dim array whose LEDs merge or do not clip leaves too few peaks of its own for the clusters above,
+    and their mean-shift centre lands off the array), again winning only by their shape ..."""
+    array_min_score: float = 0.8
+    """... where the filter's response is at least this (per LED: 1 for an LED on every template position and
+    nothing in the array's empty sectors; uniform texture scores about 0)."""
+    array_noise_k: float = 4.0
+    """The matched filter counts pooled contrast from this many robust sigmas of noise."""
+    array_max_spacing_px: float = 9.0
+    """Only for arrays whose LEDs lie closer than this (nearer ones are sharp LEDs of their own, and the prior's
+    shape, placed whole, misses the perspective by pixels there)."""
+    array_turns_deg: tuple[float, ...] = (-10.0, -5.0, 0.0, 5.0, 10.0)
+    """The turns of the prior's shape it tries (with a measured heading)."""
+    placement_fraction: float = 0.75
+    """Where the spots of such a window give no trusted fit, the shape placed on its contrast counts when this
+    fraction of its LEDs inside the window stand out by the window's threshold ..."""
+    placement_max_empty: float = 0.35
+    """... and the array's empty sectors and the ground past its arms' ends, on average, by at most this fraction of it,
+    and this many of its LEDs show colour (``min_chroma``)."""
+    placement_coloured: int = 3
     shape_prior_weight: float = 0.1
     """``prior_weight`` for those later candidates."""
     colour_weight: float = 2.0
@@ -370,6 +392,8 @@ class _Peaks:
     value: np.ndarray
     threshold: float
     spacing: float
+    chroma: np.ndarray
+    """The window's colourfulness (max - min channel)."""
     row_axis: np.ndarray
     """(N, 2) per seed: the unit axis of the clipped row it was cut from, zero for none (``Spot.row_axis``)."""
 
@@ -437,13 +461,19 @@ class ClassicalSpotDetector:
         best_paired = 0
         want = scale.expected_spots or 0
         shaped = scale.led_offsets_px is not None and want > 0
-        candidates = self.candidate_centres(small, scale, factor, cfg.shape_candidates if shaped else cfg.coarse_candidates)
-        for rank, ((cx, cy), prior_cost, _) in enumerate(candidates):
+        searched: list[tuple[float, float]] = []
+        candidates = ((c, False) for c in self.candidate_centres(small, scale, factor, cfg.shape_candidates if shaped else cfg.coarse_candidates))
+        if shaped:
+            candidates = itertools.chain(candidates, ((c, True) for c in self.array_centres(small, scale, factor, searched)))
+        for rank, (((cx, cy), prior_cost, _), by_shape) in enumerate(candidates):
+            searched.append((cx, cy))
+            later = by_shape or rank >= cfg.coarse_candidates
             x0, y0 = max(0, int(cx) - half), max(0, int(cy) - half)
             x1, y1 = min(w, int(cx) + half + 1), min(h, int(cy) + half + 1)
             # a later candidate wins only by its shape: a window with fewer LED candidates than that needs is skipped
-            need = 0 if rank < cfg.coarse_candidates else math.ceil(cfg.shape_fraction * want)
-            spots, paired, inside = self._detect_window(crop_bgr[y0:y1, x0:x1], scale, need, _image_edges(scale, x0, y0, x1, y1))
+            need = math.ceil(cfg.shape_fraction * want) if later and not by_shape else 0
+            place = (cx - x0, cy - y0) if by_shape else None
+            spots, paired, inside = self._detect_window(crop_bgr[y0:y1, x0:x1], scale, need, _image_edges(scale, x0, y0, x1, y1), place)
             shift = np.array([x0, y0], np.int32)
             for spot in spots:
                 spot.x += x0
@@ -463,7 +493,7 @@ class ClassicalSpotDetector:
                 # counts as the whole array seen in that proportion (else clutter in the image beats it)
                 led_like, paired = led_like * want / inside, paired * want / inside
             key = led_like + paired - cfg.extra_spot_cost * max(0, n - want - 2) * bool(want) - prior_cost
-            if key > best_key and (rank < cfg.coarse_candidates or paired >= cfg.shape_fraction * want):
+            if key > best_key and (not later or paired >= cfg.shape_fraction * want):
                 best, best_key, best_paired = spots, key, paired
             # candidates come best first: a window with (nearly) every LED on the fitted shape ends the search, and
             # so does one with (nearly) every LED clipped and most on the shape (without the shape: clipped), and
@@ -504,11 +534,7 @@ class ClassicalSpotDetector:
         h, w = small.shape[:2]
         radius = float(scale.array_radius_px or 0.0) / factor
         spacing = self._spacing(scale) / factor
-        value, chroma = brightness_and_chroma(small)
-        kernel = cv2.getStructuringElement(cv2.MORPH_RECT, (cfg.coarse_background_px, cfg.coarse_background_px))
-        contrast = cv2.max(
-            cv2.morphologyEx(value, cv2.MORPH_TOPHAT, kernel), cv2.morphologyEx(chroma, cv2.MORPH_TOPHAT, kernel)
-        )
+        value, chroma, contrast = self._coarse_contrast(small)
         threshold = max(cfg.min_contrast, _noise_threshold(contrast, cfg.noise_k))
         peaks = cv2.compare(contrast, cv2.dilate(contrast, np.ones((3, 3), np.uint8)), cv2.CMP_GE) & cv2.compare(
             contrast, threshold, cv2.CMP_GE
@@ -596,6 +622,62 @@ class ClassicalSpotDetector:
                 found += 1
                 yield (float(cx), float(cy)), float(cost), float(density[i])
 
+    def array_centres(
+        self, small: np.ndarray, scale: SpotScale, factor: int, searched: list[tuple[float, float]]
+    ) -> Iterator[tuple[tuple[float, float], float, float]]:
+        """Centres (full-resolution crop pixels) where the template's shape fits the pooled contrast best, as
+        ``candidate_centres`` yields them (with the filter's response per LED in place of the density), skipping
+        any near a centre already ``searched``; computed when first asked for.
+
+        The filter is the prior's projected shape, pooled until LEDs are about a pixel apart: +1 on every LED
+        (soft dots), and minus as much in all on the array's disc away from the LEDs, so that texture as dense
+        as the array scores nothing and a lone bright blob little; it runs on the contrast above a low noise
+        threshold, clipped (a dim LED counts as much as a clipped one), at a few turns of the prior's heading.
+        """
+        cfg = self.config
+        spacing = self._spacing(scale)
+        if scale.led_offsets_px is None or not scale.expected_spots or spacing > cfg.array_max_spacing_px:
+            return
+        _, _, contrast = self._coarse_contrast(small)
+        threshold = max(0.5 * cfg.min_contrast, _noise_threshold(contrast, cfg.array_noise_k))
+        extra = max(1, int(round(spacing / factor / 1.2)))
+        pooled = max_pool(contrast, extra)
+        level = cv2.subtract(pooled.astype(np.float32), threshold)
+        level = cv2.min(cv2.max(level, 0.0), threshold)  # (contrast - threshold) / threshold clipped to [0, 1], times threshold
+        scale_px = factor * extra
+        template = np.asarray(scale.led_offsets_px, float) / scale_px
+        reach = float(np.abs(template).max())
+        r = int(math.ceil(reach + 2.5))
+        padded = cv2.copyMakeBorder(level, r, r, r, r, cv2.BORDER_CONSTANT, value=0.0)
+        turns = cfg.array_turns_deg if scale.heading_known else tuple(range(0, 360, 15))
+        response = None
+        for kernel in _array_kernels(template, r, turns):
+            out = cv2.matchTemplate(padded, kernel, cv2.TM_CCORR)
+            response = out if response is None else cv2.max(response, out, dst=response)
+        if response is None:
+            return
+        response /= float(threshold * len(template))
+        px, py = scale.prior_xy or (small.shape[1] * factor / 2.0, small.shape[0] * factor / 2.0)
+        sigma = scale.prior_sigma_px or (small.shape[1] * factor / 6.0, small.shape[0] * factor / 6.0)
+        sx, sy = max(1.0, sigma[0]), max(1.0, sigma[1])
+        near = 0.5 * spacing
+        for _ in range(cfg.array_candidates):
+            _, best, _, (x, y) = cv2.minMaxLoc(response)
+            if best < cfg.array_min_score:
+                return
+            response[max(0, y - r):y + r + 1, max(0, x - r):x + r + 1] = -1.0
+            cx, cy = (x + 0.5) * scale_px, (y + 0.5) * scale_px
+            if any(math.hypot(cx - ax, cy - ay) <= near for ax, ay in searched):
+                continue
+            yield (cx, cy), 0.5 * ((cx - px) / sx) ** 2 + 0.5 * ((cy - py) / sy) ** 2, float(best)
+
+    def _coarse_contrast(self, small: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """A pooled crop's brightness, colourfulness and their top-hat contrast (an opening a few pooled pixels wide
+        removes roofs and the glare halo)."""
+        value, chroma = brightness_and_chroma(small)
+        kernel = cv2.getStructuringElement(cv2.MORPH_RECT, (self.config.coarse_background_px, self.config.coarse_background_px))
+        return value, chroma, cv2.max(cv2.morphologyEx(value, cv2.MORPH_TOPHAT, kernel), cv2.morphologyEx(chroma, cv2.MORPH_TOPHAT, kernel))
+
     def _peaks(self, crop_bgr: np.ndarray, scale: SpotScale) -> _Peaks:
         """LED candidates: maxima of the colour contrast matched-filtered at the spot scale.
 
@@ -644,16 +726,22 @@ class ClassicalSpotDetector:
             ranked = np.sort(strength[keep])[::-1]
             ref = float(ranked[min(len(ranked), scale.expected_spots or 19) - 1])
             keep &= strength >= cfg.rel_peak * ref
-        return _Peaks(seed_xy, strength, keep, smooth, contrast, value, threshold, spacing, row_axis)
+        return _Peaks(seed_xy, strength, keep, smooth, contrast, value, threshold, spacing, chroma, row_axis)
 
     def _detect_window(
-        self, crop_bgr: np.ndarray, scale: SpotScale, need: int = 0, edges: tuple[bool, bool, bool, bool] = (False,) * 4
+        self,
+        crop_bgr: np.ndarray,
+        scale: SpotScale,
+        need: int = 0,
+        edges: tuple[bool, bool, bool, bool] = (False,) * 4,
+        place: tuple[float, float] | None = None,
     ) -> tuple[list[Spot], int, int]:
         """The spots of one window, how many of the template's LEDs a trusted fit of its shape paired
         with a spot (0: no trusted fit) and how many of them it puts inside the image (the template's count
         without a fit); none where it has fewer than ``need`` LED candidates (a fit pairs each LED with a
         spot, each spot grows from a candidate). ``edges``: which of the window's sides (left, top, right,
-        bottom) are the image's edge."""
+        bottom) are the image's edge. ``place``: where the template's shape matched the pooled contrast (window
+        pixels), to place it on the contrast itself where the spots give no trusted fit (``_shape_placement``)."""
         cfg = self.config
         if crop_bgr.size == 0:
             return [], 0, scale.expected_spots or 0
@@ -755,6 +843,10 @@ class ClassicalSpotDetector:
         if scale.array_radius_px:
             spots = gate_to_array(spots, cfg.gate_slack * scale.array_radius_px + 2 * spacing)
             fit = self._fit_to_template(spots, scale, spacing, edges, (w, h))
+            if place is not None and (fit is None or fit[1] < cfg.shape_fraction * fit[2]):
+                placed = self._shape_placement(peaks, scale, place)
+                if placed is not None and placed[1] > (0 if fit is None else fit[1]):
+                    return placed
             if fit is None:
                 return self._trim_to_array(spots, scale), 0, scale.expected_spots or 0
             fitted, paired, inside = fit
@@ -762,6 +854,70 @@ class ClassicalSpotDetector:
             recovered = self._recover_missing(spots, fitted, peaks, spacing)
             return recovered, paired + self._recovered_support(recovered, seeded, len(spots), inside - paired), inside
         return spots, 0, scale.expected_spots or 0
+
+    def _shape_placement(self, peaks: _Peaks, scale: SpotScale, centre: tuple[float, float]) -> tuple[list[Spot], int, int] | None:
+        """The template's shape placed on the window's contrast itself, near ``centre``, where the spots give no
+        trusted fit (a far array whose LEDs merge along its arms into bars, with a peak for few of them): the turn
+        (about the prior's heading), scale and shift at which the LEDs' positions are most contrasted and the
+        array's empty sectors least, coarse then fine; one spot per LED, at its fitted position. Returns (spots,
+        LEDs standing out, LEDs inside the window), or None where the shape does not stand out."""
+        cfg = self.config
+        if scale.led_offsets_px is None:
+            return None
+        template = np.asarray(scale.led_offsets_px, float)
+        spacing, threshold = peaks.spacing, peaks.threshold
+        # contrast counts in units of half the median of the template's count of strongest candidates (a dim array's LEDs
+        # stand far above a low noise threshold, and so does the ground's texture between its arms)
+        strength = np.sort(peaks.strength[peaks.keep])[::-1]
+        if len(strength):
+            threshold = max(threshold, 0.5 * float(np.median(strength[: len(template)])))
+        empty, beyond = _empty_points(template, spacing)
+        h, w = peaks.smooth.shape
+        reach = float(np.linalg.norm(template, axis=1).max())
+
+        def score(turns: np.ndarray, sizes: np.ndarray, shifts: np.ndarray, clip: bool) -> tuple[np.ndarray, np.ndarray]:
+            # every (turn, size) x shift hypothesis: mean contrast (clipped at the threshold, as multiples of it) on the
+            # LEDs less that in the empty sectors; returns the scores and the placements' linear parts
+            c, s_ = sizes * np.cos(turns), sizes * np.sin(turns)
+            linear = np.stack([np.stack([c, -s_], -1), np.stack([s_, c], -1)], -2)
+            both = np.vstack([template, empty])
+            placed = np.einsum("hij,nj->hni", linear, both)[:, None] + np.asarray(centre) + shifts[None, :, None, :]
+            level = _sample(peaks.smooth, placed) / threshold
+            if clip:
+                level = np.minimum(level, 1.0)
+            n = len(template)
+            return level[..., :n].mean(axis=-1) - np.minimum(level[..., n:], 1.0).mean(axis=-1), linear
+
+        span = math.radians(cfg.fit_heading_deg if scale.heading_known else 180.0)
+        step = math.radians(3.0) if scale.heading_known else math.radians(6.0)
+        turns, sizes = (a.ravel() for a in np.meshgrid(np.arange(-span, span + 1e-9, step), 1.0 + np.arange(-0.1, 0.1 + 1e-9, 0.05)))
+        reach_shift = max(2.0, 0.2 * reach + 1.0)
+        grid = np.arange(-reach_shift, reach_shift + 1e-9, 1.0)
+        shifts = np.stack(np.meshgrid(grid, grid), -1).reshape(-1, 2)
+        coarse, _ = score(turns, sizes, shifts, True)
+        best_hyp, best_shift = np.unravel_index(int(np.argmax(coarse)), coarse.shape)
+        fine_turns, fine_sizes = (a.ravel() for a in np.meshgrid(turns[best_hyp] + np.radians(np.arange(-2.0, 2.1, 1.0)), sizes[best_hyp] * (1.0 + np.arange(-0.03, 0.031, 0.015))))
+        fine_grid = np.arange(-1.0, 1.01, 0.25)
+        fine_shifts = shifts[best_shift] + np.stack(np.meshgrid(fine_grid, fine_grid), -1).reshape(-1, 2)
+        fine, linear = score(fine_turns, fine_sizes, fine_shifts, False)
+        i, j = np.unravel_index(int(np.argmax(fine)), fine.shape)
+        fitted = template @ linear[i].T + np.asarray(centre) + fine_shifts[j]
+        inside = (fitted[:, 0] >= 0) & (fitted[:, 0] <= w - 1) & (fitted[:, 1] >= 0) & (fitted[:, 1] <= h - 1)
+        level = _sample(peaks.smooth, fitted[None, None])[0, 0] / threshold
+        empty_level = _sample(peaks.smooth, (empty @ linear[i].T + np.asarray(centre) + fine_shifts[j])[None, None])[0, 0] / threshold
+        on = inside & (level >= 0.5)
+        empty_level = np.minimum(empty_level, 1.0)
+        dark = max(float(empty_level[beyond].mean()) if beyond.any() else 0.0, float(empty_level[~beyond].mean()) if (~beyond).any() else 0.0)
+        # and some LEDs keep their colour (red, green, blue), where road markings, kerbs and roof edges the shape
+        # may lie along are white or grey
+        chroma = np.sort(_sample(cv2.GaussianBlur(peaks.chroma.astype(np.float32), (0, 0), 1.0), fitted[None, None])[0, 0][inside])
+        if on.sum() < cfg.placement_fraction * max(int(inside.sum()), 1) or dark > cfg.placement_max_empty or (
+            len(chroma) < cfg.placement_coloured or chroma[-cfg.placement_coloured] < cfg.min_chroma
+        ):
+            return None
+        radius = max(1.2, 0.3 * spacing)
+        spots = [sp for x, y in fitted[inside] if (sp := self._spot_near(float(x), float(y), peaks, radius, 0.5 * threshold, at_led=True)) is not None]
+        return spots, int(on.sum()), int(inside.sum())
 
     def _recovered_support(self, spots: list[Spot], seeded: set[int], seeds: int, room: int) -> int:
         """How many LEDs found by ``_recover_missing`` (the spots not in ``seeded``) count towards a window's
@@ -963,7 +1119,7 @@ class ClassicalSpotDetector:
         d = _distances(fitted, xy) if rows is None else rows.distances(fitted, xy)
         kept = [s for s, k in zip(spots, d.min(axis=0) <= tolerance, strict=True) if k]
         found = d.min(axis=1) <= tolerance
-        smooth, contrast, value = peaks.smooth, peaks.contrast, peaks.value
+        contrast = peaks.contrast
         if kept:
             # only a spot that reaches half way to its LED's nearest fitted neighbour can overlap that one's cell
             centres = np.array([[sp.x, sp.y] for sp in kept])
@@ -1002,45 +1158,53 @@ class ClassicalSpotDetector:
             found = _distances(fitted, np.array([[sp.x, sp.y] for sp in kept])).min(axis=1) <= tolerance
         if found.all() or not kept:
             return kept
-        h, w = smooth.shape
         floor = max(cfg.min_contrast, cfg.recover_rel_peak * statistics.median([s.score for s in kept]) * peaks.threshold)
         radius = max(1.5, 0.35 * spacing)
-        r = int(math.ceil(radius))
-        offsets = np.arange(-r, r + 1)
         for x, y in fitted[~found]:
-            cx, cy = int(round(x)), int(round(y))
-            if not (0 <= cx < w and 0 <= cy < h):
-                continue
-            xs = np.clip(cx + offsets, 0, w - 1)
-            ys = np.clip(cy + offsets, 0, h - 1)
-            gx, gy = np.meshgrid(xs, ys)
-            disc = (gx - x) ** 2 + (gy - y) ** 2 <= radius**2
-            px, py = gx[disc], gy[disc]
-            level = smooth[py, px]
-            best = int(np.argmax(level))
-            peak = float(level[best])
-            if peak < floor:
-                continue
+            spot = self._spot_near(float(x), float(y), peaks, radius, floor)
+            if spot is not None:
+                kept.append(spot)
+        return kept
+
+    def _spot_near(self, x: float, y: float, peaks: _Peaks, radius: float, floor: float, at_led: bool = False) -> Spot | None:
+        """A spot at the contrast maximum within ``radius`` of (x, y), None where that is below ``floor`` or (x, y)
+        is off the window: its mask the disc's pixels above a fraction of that maximum, its centre the core's
+        contrast centroid (``at_led``: (x, y) itself, where neighbours' light merges and would pull a centroid)."""
+        cfg = self.config
+        smooth, contrast, value = peaks.smooth, peaks.contrast, peaks.value
+        h, w = smooth.shape
+        cx, cy = int(round(x)), int(round(y))
+        if not (0 <= cx < w and 0 <= cy < h):
+            return None
+        offsets = np.arange(-int(math.ceil(radius)), int(math.ceil(radius)) + 1)
+        gx, gy = np.meshgrid(np.clip(cx + offsets, 0, w - 1), np.clip(cy + offsets, 0, h - 1))
+        disc = (gx - x) ** 2 + (gy - y) ** 2 <= radius**2
+        px, py = gx[disc], gy[disc]
+        level = smooth[py, px]
+        best = int(np.argmax(level))
+        peak = float(level[best])
+        if peak < floor:
+            return None
+        if at_led:
+            sx, sy = x, y
+        else:
             core = level >= 0.5 * peak
             weight = np.maximum(contrast[py, px].astype(np.float32) - cfg.centroid_level * peak, 0.0) * core
             total = float(weight.sum())
             sx, sy = (float((px * weight).sum() / total), float((py * weight).sum() / total)) if total > 0 else (float(px[best]), float(py[best]))
-            mask = level >= cfg.rel_mask * peak
-            vals = value[py[mask], px[mask]]
-            kept.append(
-                Spot(
-                    x=sx,
-                    y=sy,
-                    area=int(mask.sum()),
-                    peak=float(vals.max()),
-                    mean=float(vals.mean()),
-                    bbox=(int(px[mask].min()), int(py[mask].min()), int(px[mask].max()) + 1, int(py[mask].max()) + 1),
-                    pixels=np.column_stack([px[mask], py[mask]]).astype(np.int32),
-                    score=peak / peaks.threshold,
-                    saturated=int((vals >= 255).sum()),
-                )
-            )
-        return kept
+        mask = level >= cfg.rel_mask * peak
+        vals = value[py[mask], px[mask]]
+        return Spot(
+            x=sx,
+            y=sy,
+            area=int(mask.sum()),
+            peak=float(vals.max()),
+            mean=float(vals.mean()),
+            bbox=(int(px[mask].min()), int(py[mask].min()), int(px[mask].max()) + 1, int(py[mask].max()) + 1),
+            pixels=np.column_stack([px[mask], py[mask]]).astype(np.int32),
+            score=peak / peaks.threshold,
+            saturated=int((vals >= 255).sum()),
+        )
 
     @staticmethod
     def _nearest_is_own(pixels: np.ndarray, sizes: np.ndarray, boxes: np.ndarray, own: np.ndarray, fitted: np.ndarray) -> np.ndarray:
@@ -1223,6 +1387,63 @@ class ClassicalSpotDetector:
         root = np.sqrt(np.maximum(0.25 * (dxx - dyy) ** 2 + dxy**2, 0.0))
         strong, weak = half_trace - root, half_trace + root
         return (strong < 0) & (weak <= self.config.min_blob_ratio * strong)
+
+def _empty_points(template: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray]:
+    """Points about the array where no LED is: the LEDs turned about the centre by 30, 45 and 60 degrees (between
+    the arms) and pushed outwards by 1.5 spacings (past the arms' ends: a road marking or a roof's edge that an arm
+    happens to lie on goes on), those farther than a spacing from every LED; and which are past the ends."""
+    norm = np.maximum(np.linalg.norm(template, axis=1, keepdims=True), 1e-9)
+    points = [template * (1.0 + 1.5 * spacing / norm)]
+    for turn in (30.0, 45.0, 60.0):
+        c, s = math.cos(math.radians(turn)), math.sin(math.radians(turn))
+        points.append(template @ np.array([[c, s], [-s, c]]))
+    candidates = np.vstack(points)
+    far = _distances(candidates, template).min(axis=1) > spacing
+    beyond = np.arange(len(candidates)) < len(template)
+    return candidates[far], beyond[far]
+
+
+def _sample(image: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Bilinear samples of a float image at ``points`` (..., 2) (x, y); zero outside it."""
+    h, w = image.shape
+    x, y = points[..., 0], points[..., 1]
+    x0, y0 = np.floor(x).astype(np.int64), np.floor(y).astype(np.int64)
+    fx, fy = x - x0, y - y0
+    valid = (x0 >= 0) & (y0 >= 0) & (x0 < w - 1) & (y0 < h - 1)
+    x0, y0 = np.clip(x0, 0, w - 2), np.clip(y0, 0, h - 2)
+    flat = image.ravel()
+    i = y0 * w + x0
+    top = flat[i] * (1 - fx) + flat[i + 1] * fx
+    bottom = flat[i + w] * (1 - fx) + flat[i + w + 1] * fx
+    return np.where(valid, top * (1 - fy) + bottom * fy, 0.0)
+
+
+_ARRAY_KERNELS: dict[tuple[bytes, int, tuple[float, ...]], list[np.ndarray]] = {}
+
+
+def _array_kernels(template: np.ndarray, r: int, turns_deg: tuple[float, ...]) -> list[np.ndarray]:
+    """Matched filters of the template's shape (LED offsets in pooled pixels) turned by each of ``turns_deg``:
+    (2r + 1)^2, +1 on soft dots at the LEDs (a gaussian of 0.5 px, capped at 1), and on the array's disc (2 px
+    beyond its farthest LED) farther than 1.3 px from every LED minus as much in all as the dots weigh. Cached by shape (the prior's shape is the
+    same from frame to frame of a flight within rounding)."""
+    key = (np.round(template, 1).tobytes(), r, turns_deg)
+    kernels = _ARRAY_KERNELS.get(key)
+    if kernels is None:
+        if len(_ARRAY_KERNELS) > 64:
+            _ARRAY_KERNELS.clear()
+        yy, xx = np.mgrid[-r:r + 1, -r:r + 1].astype(float)
+        reach = float(np.linalg.norm(template, axis=1).max()) + 2.0
+        kernels = []
+        for turn in turns_deg:
+            c, s = math.cos(math.radians(turn)), math.sin(math.radians(turn))
+            leds = template @ np.array([[c, s], [-s, c]])
+            d2 = (xx[..., None] - leds[:, 0]) ** 2 + (yy[..., None] - leds[:, 1]) ** 2
+            dots = np.minimum(np.exp(-d2 / (2 * 0.5**2)).sum(axis=-1), 1.0)
+            empty = (d2.min(axis=-1) > 1.3**2) & (xx**2 + yy**2 <= reach**2)
+            kernels.append((dots - dots.sum() / max(int(empty.sum()), 1) * empty).astype(np.float32))
+        _ARRAY_KERNELS[key] = kernels
+    return kernels
+
 
 def _image_edges(scale: SpotScale, x0: int, y0: int, x1: int, y1: int) -> tuple[bool, bool, bool, bool]:
     """Which sides (left, top, right, bottom) of the crop's window [x0, x1) x [y0, y1) are the image's edge."""
