@@ -308,6 +308,16 @@ def test_failed_check_is_repaired_where_a_misreading_most_probably_happened():
     errors[3], errors[9] = 0.01, 0.06
     repaired = _repair_likeliest(list(symbols), confidence, true_colour_marginals(true_colour_blocks(symbols, errors, model)), [])
     assert repaired[9] == "3" and repaired[3] == "0"
+    # two whites leaning hard towards blue (+3 each: +2 mod 4, what the check needs) are likelier together than any
+    # single sure symbol changed alone
+    errors = {i: 1e-4 for i in range(19)}
+    errors[5] = errors[6] = 0.6
+    towards = {5: 3, 6: 3}
+    truth = true_colour_marginals(true_colour_blocks(symbols, errors, model, towards=towards))
+    failures = []
+    repaired = _repair_likeliest(list(symbols), confidence, truth, failures)
+    assert (repaired[5], repaired[6]) == ("3", "3") and len(failures) == 2, failures
+    assert sum(map(int, repaired[1:])) % 4 == int(repaired[0])
 
 
 def test_a_misread_high_order_digit_is_read_by_the_position_it_gives():

@@ -541,19 +541,37 @@ def decode_matches(
 
 
 def _repair_likeliest(symbols: list[int], confidence: list[float], truth: dict[int, np.ndarray], failures: list[str]) -> str:
-    """The sequence with the one read symbol changed that most probably explains the failed check (``symbols`` in
-    place): for each symbol, the check digit fixes the only value it could have had, and the single error "read this,
-    was that" is as likely as ``truth`` (LED -> probability of each true colour: the error model's rate spread by how
-    often a wrong reading of its colour came from each value, ``reliability.true_colour_blocks``) says against the
-    value read. A greenish white needing to be green outweighs a slightly less sure white needing to be red."""
-    data_sum = sum(symbols[1:])
+    """The sequence with the one or two read symbols changed that most probably explain the failed check (``symbols``
+    in place): each change "read this, was that" is as likely as ``truth`` (LED -> probability of each true colour: the
+    error model's rate spread by how often a wrong reading of its colour came from each value,
+    ``reliability.true_colour_blocks``) says against the value read, two changes as the product of theirs. For one
+    changed symbol the check digit fixes the only value it could have had, for two the second's given the first's. A
+    greenish white needing to be green outweighs a slightly less sure white needing to be red; two whites leaning
+    hard towards blue and green outweigh one sure symbol."""
+    leds = sorted(truth)
+    odds = {i: truth[i] / max(float(truth[i][symbols[i]]), 1e-12) for i in leds}
+    shift = (symbols[0] - sum(symbols[1:])) % 4  # what the changes must add to the data digits, less the check digit's
 
-    def needed(led: int) -> int:
-        return data_sum % 4 if led == 0 else (symbols[0] - (data_sum - symbols[led])) % 4
+    def needed(led: int, rest: int) -> int:
+        """The value of ``led`` that leaves the check passing when the other changes shift the sum by ``rest``."""
+        return (symbols[0] - shift + rest) % 4 if led == 0 else (symbols[led] + shift - rest) % 4
 
-    led = max(truth, key=lambda i: truth[i][needed(i)] / max(float(truth[i][symbols[i]]), 1e-12))
-    read, symbols[led] = symbols[led], needed(led)
-    failures.append(f"symbol {led} (confidence {confidence[led]:.2f}) repaired from {read} to {symbols[led]} by the check digit")
+    best, change = 0.0, [(leds[0], symbols[leds[0]])]
+    for k, i in enumerate(leds):
+        value = needed(i, 0)
+        if odds[i][value] > best:
+            best, change = float(odds[i][value]), [(i, value)]
+        for v in range(4):
+            if v == symbols[i]:
+                continue
+            rest = (symbols[i] - v) % 4 if i == 0 else (v - symbols[i]) % 4
+            for j in leds[k + 1 :]:
+                w = needed(j, rest)
+                if w != symbols[j] and odds[i][v] * odds[j][w] > best:
+                    best, change = float(odds[i][v] * odds[j][w]), [(i, v), (j, w)]
+    for led, value in change:
+        failures.append(f"symbol {led} (confidence {confidence[led]:.2f}) repaired from {symbols[led]} to {value} by the check digit")
+        symbols[led] = value
     return "".join(str(s) for s in symbols)
 
 
