@@ -735,6 +735,9 @@ def _decode_into(
     read = list(symbols)
     errors = _symbol_errors(matches, template, reading, config.error_model)
     groups = light_groups(template.xy_units(), config.error_model)
+    # where a wrong white's true colour lies (not in the position's weighing: there a wrong lean would outvote the
+    # position, where the plain confusion lets it decide)
+    towards = {led: reading.nearest_hue[led] for led in indices}
     likelihood: dict[tuple[int, ...], np.ndarray] = {}
     notes: list[str] = []
     blocks = true_colour_blocks(read, errors, config.error_model, groups, likelihood)
@@ -771,7 +774,6 @@ def _decode_into(
     if result.check_ok is False:
         failures.append(f"check digit mismatch (shown {symbols[0]}, data give {check_digit(sequence[1:])})")
         if config.repair_failed_check:
-            towards = {led: reading.nearest_hue[led] for led in indices}
             leaning = true_colour_marginals(true_colour_blocks(read, errors, config.error_model, groups, likelihood, towards))
             sequence = _repair_likeliest(symbols, confidence, leaning, failures)
             result.sequence = sequence
@@ -784,7 +786,9 @@ def _decode_into(
         )
     if result.check_ok is not False:
         result.code_error = round(
-            code_error(symbols, errors, filled=fill, model=config.error_model, groups=groups, likelihood=likelihood, read=read), 6
+            code_error(symbols, errors, filled=fill, model=config.error_model, groups=groups, likelihood=likelihood, read=read,
+                       towards=towards),
+            6,
         )
         streak = _light_streak_of(matches, n)
         limit = config.max_code_error if streak <= config.max_light_streak else config.max_code_error_streaked
