@@ -117,26 +117,26 @@ class ReadingModel:
 
 
 DEFAULT_READING_MODEL = ReadingModel(
-    # fitted on the hard tuning flights 100, 160-176 (the chain of session 5's end: ROI, matcher and colour stage of
-    # abb8300; 1118 in-view photos); two-fold cross-validated 191 / 0 / 19 of 210 points:
-    # python -m benchmarks.bench_gcp_chain --fit-posterior --cache C D...
+    # fitted on the hard tuning flights 100, 160-176 (the chain of session 6, 06:45 UTC: the tree of 03f3c8e with the
+    # ROI and colour helpers' edits of that hour; 1118 in-view photos); two-fold cross-validated 194 / 0 / 16 of 210
+    # points: python -m benchmarks.bench_gcp_chain --fit-posterior --cache C D...
     symbol_error={
-        "accepted": (0.0357, 0.0278, 0.0278, 0.0108, 0.01, 0.01, 0.01, 0.01),
-        "check_ok": (0.2733, 0.1907, 0.0748, 0.0621, 0.0349, 0.0164, 0.0059, 0.0387),
-        "filled": (0.4342, 0.2778, 0.233, 0.233, 0.0399, 0.0157, 0.0066, 0.0475),
-        "check_failed": (0.3769, 0.2994, 0.1717, 0.1004, 0.0609, 0.0247, 0.0122, 0.0679),
-        "partial": (0.3313, 0.1326, 0.0349, 0.0258, 0.0062, 0.0062, 0.0031, 0.0338),
+        "accepted": (0.1471, 0.0366, 0.01, 0.01, 0.01, 0.01, 0.01, 0.01),
+        "check_ok": (0.2403, 0.2349, 0.072, 0.0617, 0.0252, 0.0244, 0.0085, 0.0406),
+        "filled": (0.3857, 0.3621, 0.2647, 0.2273, 0.0285, 0.024, 0.0074, 0.0492),
+        "check_failed": (0.4209, 0.2562, 0.1721, 0.1585, 0.0657, 0.0447, 0.0219, 0.0795),
+        "partial": (0.3141, 0.1395, 0.0372, 0.0181, 0.006, 0.006, 0.0032, 0.032),
     },
-    garbage={"accepted": 0.005, "check_ok": 0.1292, "filled": 0.1526, "check_failed": 0.2749, "partial": 0.137},
+    garbage={"accepted": 0.005, "check_ok": 0.1711, "filled": 0.1378, "check_failed": 0.2309, "partial": 0.1213},
     confusion=(
-        (0.0, 0.1845, 0.4405, 0.375),
-        (0.4878, 0.0, 0.3171, 0.1951),
-        (0.463, 0.1204, 0.0, 0.4167),
-        (0.4756, 0.122, 0.4024, 0.0),
+        (0.0, 0.2116, 0.418, 0.3704),
+        (0.4867, 0.0, 0.3009, 0.2124),
+        (0.5447, 0.1382, 0.0, 0.3171),
+        (0.5789, 0.0737, 0.3474, 0.0),
     ),
     led_factor=(
-        0.294, 0.858, 1.094, 0.624, 2.126, 1.131, 0.5, 0.637, 0.623, 2.447,
-        0.768, 0.809, 0.208, 1.209, 1.254, 0.945, 0.63, 0.748, 1.998,
+        0.286, 1.034, 0.999, 0.848, 1.978, 0.815, 0.615, 0.684, 0.916, 2.396,
+        0.842, 0.868, 0.283, 1.276, 0.71, 1.104, 0.677, 0.846, 1.766,
     ),
     shared_misreading=SHARED_MISREADING,
 )
