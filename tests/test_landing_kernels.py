@@ -16,12 +16,17 @@ from services.landing.segment import (
     NEUTRAL_CLASS,
     PAPER_BRIGHTER,
     PAPER_CLIPPED,
+    SHEET_BRIGHTER,
     WASH_MIN,
     WASH_RADIUS_MIN,
+    Pixels,
+    SheetCheck,
     Ycc420Pixels,
     _class_pure_labels,
     _merge_boxes,
     admissible_colours,
+    bgr_to_lab,
+    lab_table,
     paper_counts,
 )
 
@@ -156,6 +161,51 @@ def test_half_size_bgr_from_planes_is_opencvs(shape: tuple[int, int]) -> None:
     assert np.array_equal(got, expected)
     if quarter is not None:
         assert np.array_equal(quarter, cv2.resize(expected, (w // 4, h // 4), interpolation=cv2.INTER_AREA))
+
+
+def test_lab_table_is_opencvs_conversion() -> None:
+    """Every colour's Lab from the table is OpenCV's, and lookups into windows of a mosaic equal the conversion."""
+    table = lab_table()
+    every = np.arange(1 << 24, dtype=np.uint32)
+    colours = np.stack([every >> 16, (every >> 8) & 255, every & 255], axis=1).astype(np.uint8)
+    rng = np.random.default_rng(3)
+    shuffled = rng.permutation(1 << 24)[: 1 << 20]  # another layout and order than the table was built in
+    assert np.array_equal(table[shuffled], cv2.cvtColor(colours[shuffled].reshape(512, 2048, 3), cv2.COLOR_BGR2Lab).reshape(-1, 3))
+    image = rng.integers(0, 256, (61, 83, 3), dtype=np.uint8)
+    assert np.array_equal(bgr_to_lab(image), cv2.cvtColor(image, cv2.COLOR_BGR2Lab))
+    mosaic = np.zeros((70, 90, 3), np.uint8)
+    bgr_to_lab(image[5:40, 7:50], mosaic[3:38, 20:63])
+    assert np.array_equal(mosaic[3:38, 20:63], cv2.cvtColor(np.ascontiguousarray(image[5:40, 7:50]), cv2.COLOR_BGR2Lab))
+    assert not mosaic[:3].any() and not mosaic[:, :20].any()
+
+
+def _reference_share(bgr: np.ndarray, cast: tuple[int, int], points: np.ndarray, lin: np.ndarray, shift: np.ndarray,
+                     lightness: float) -> float | None:
+    h, w = bgr.shape[:2]
+    px = np.rint(points @ lin.T + shift).astype(np.int64)
+    inside = (px[:, 0] >= 0) & (px[:, 0] < w) & (px[:, 1] >= 0) & (px[:, 1] < h)
+    if inside.sum() < 8:
+        return None
+    lab = cv2.cvtColor(bgr[px[inside, 1], px[inside, 0]].reshape(-1, 1, 3), cv2.COLOR_BGR2Lab).reshape(-1, 3).astype(np.int16)
+    paper = ((np.abs(lab[:, 1] - 128 - cast[0]) < 12) & (np.abs(lab[:, 2] - 128 - cast[1]) < 12)
+             & ((lab[:, 0] > lightness + SHEET_BRIGHTER) | (lab[:, 0] >= PAPER_CLIPPED)))
+    return float(paper.mean())
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_sheet_share_is_the_numpy_form(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    bgr = rng.integers(0, 256, (90, 120, 3), dtype=np.uint8)
+    bgr[rng.random((90, 120)) < 0.5] = (235, 238, 240)  # paper-like
+    points = rng.uniform(-60, 60, (80, 2))
+    lin, shift = rng.uniform(-1.5, 1.5, (2, 2)), rng.uniform(0, 100, 2)
+    cast, lightness = (int(rng.integers(-5, 6)), int(rng.integers(-5, 6))), float(rng.uniform(100, 220))
+    y = rng.integers(0, 256, (90, 120), dtype=np.uint8)
+    cb, cr = (rng.integers(0, 256, (45, 60), dtype=np.uint8) for _ in range(2))
+    planes = Ycc420Pixels(y, cb, cr)
+    for pixels, image in ((Pixels(bgr), bgr), (planes, planes.bgr_whole())):
+        got = SheetCheck(pixels, cast, points).share(lin, shift, lightness)
+        assert got == _reference_share(image, cast, points, lin, shift, lightness)
 
 
 def _painted_merge(boxes: np.ndarray, shape: tuple[int, int]) -> np.ndarray:

@@ -37,6 +37,7 @@ from services.landing.segment import (
     SheetCheck,
     Ycc420Pixels,
     ab_lookup_table,
+    lab_table,
     marker_windows,
     segment,
     segment_windows,
@@ -275,7 +276,8 @@ class LandingDetector:
                                  cores=marker_cores(self.platform))
         self._sheet_points = sheet_points(self.platform)
         self.verifier = PlatformVerifier(self.platform, self.profile)
-        warm_up()  # the compiled segmentation loops, loaded here rather than on the first frame
+        warm_up()  # the compiled segmentation loops and the Lab table, made here rather than on the first frame
+        lab_table()
 
     def detect(self, image: np.ndarray | bytes, camera: CameraIntrinsics | None = None) -> LandingDetection:
         """Never raises for bad image content: unusable input gives ``recognized: False`` with ``error`` set."""

@@ -133,14 +133,14 @@ def split_mixed(labels: np.ndarray, classes: np.ndarray, lab: np.ndarray, mixed:
         # the pieces, each keyed by class and first 2 x 2 block (block rows and columns from the box corner)
         n_pieces = 0
         width = x1 - x0 + 2
-        for k in range(n_runs):
-            root = _root(parent, k)
-            if root == k:
+        for k in range(n_runs):  # a run's parent precedes it (unions point the later root at the earlier)
+            if parent[k] == k:
                 piece_of[k] = n_pieces
                 key[n_pieces] = _NO_KEY
                 n_pieces += 1
-        for k in range(n_runs):
-            p = piece_of[_root(parent, k)]
+            else:
+                piece_of[k] = piece_of[parent[k]]
+            p = piece_of[k]
             key[p] = min(key[p], (run_cls[k] * (y1 - y0 + 2) + (run_y[k] - y0) // 2) * width + (run_x0[k] - x0) // 2)
         rank = _argsort(key[:n_pieces])
         final = np.empty(n_pieces, np.int64)
@@ -151,7 +151,7 @@ def split_mixed(labels: np.ndarray, classes: np.ndarray, lab: np.ndarray, mixed:
             sums[q, :] = 0.0
             boxes[q, 0], boxes[q, 1], boxes[q, 2], boxes[q, 3] = x1, y1, x0, y0
         for k in range(n_runs):
-            q = final[piece_of[_root(parent, k)]]
+            q = final[piece_of[k]]
             y, start, end = run_y[k], run_x0[k], run_x1[k]
             length = end - start
             for x in range(start, end):
@@ -364,29 +364,39 @@ def lookup(values: np.ndarray, labels: np.ndarray) -> np.ndarray:
 
 
 @njit(cache=True, nogil=True)
-def ycc420_half_bgr(y: np.ndarray, cb: np.ndarray, cr: np.ndarray, quarter: bool) -> tuple[np.ndarray, np.ndarray]:
-    """BGR at the chroma planes' size from a 4:2:0 image's planes (Y twice their size each way): the luma
-    averaged 2 x 2 and the result converted, with the arithmetic of OpenCV's ``resize`` (INTER_AREA, exact
-    halving: (sum + 2) >> 2) and ``cvtColor`` (YCrCb2BGR, 8-bit: 14-bit fixed-point coefficients), so the
-    pixels are those of the two calls; with ``quarter`` (chroma sides even) also that image halved again
-    (INTER_AREA), else an empty array."""
-    h, w = cb.shape
-    out = np.empty((h, w, 3), np.uint8)
-    small = np.empty((h // 2 if quarter else 0, w // 2, 3), np.uint8)
-    for i in range(h):
-        for j in range(w):
-            luma = (np.int64(y[2 * i, 2 * j]) + y[2 * i, 2 * j + 1] + y[2 * i + 1, 2 * j] + y[2 * i + 1, 2 * j + 1] + 2) >> 2
-            red, blue = np.int64(cr[i, j]) - 128, np.int64(cb[i, j]) - 128
-            out[i, j, 0] = min(255, max(0, luma + ((blue * 29049 + 8192) >> 14)))
-            out[i, j, 1] = min(255, max(0, luma + ((blue * -5636 + red * -11698 + 8192) >> 14)))
-            out[i, j, 2] = min(255, max(0, luma + ((red * 22987 + 8192) >> 14)))
-        if quarter and i % 2 == 1:
-            k = i // 2
-            for j in range(w // 2):
-                for c in range(3):
-                    small[k, j, c] = (np.int64(out[i - 1, 2 * j, c]) + out[i - 1, 2 * j + 1, c] + out[i, 2 * j, c]
-                                      + out[i, 2 * j + 1, c] + 2) >> 2
-    return out, small
+def lab_lookup(bgr: np.ndarray, table: np.ndarray, out: np.ndarray) -> None:
+    """``out`` (the shape of ``bgr``) = ``table``[b << 16 | g << 8 | r] per pixel of an 8-bit BGR image."""
+    h, w = bgr.shape[0], bgr.shape[1]
+    for y in range(h):
+        for x in range(w):
+            k = (np.int64(bgr[y, x, 0]) << 16) | (np.int64(bgr[y, x, 1]) << 8) | bgr[y, x, 2]
+            out[y, x, 0], out[y, x, 1], out[y, x, 2] = table[k, 0], table[k, 1], table[k, 2]
+
+
+@njit(cache=True, nogil=True)
+def gather_inside(points: np.ndarray, bgr: np.ndarray) -> np.ndarray:
+    """(k, 1, 3) pixels of ``bgr`` at those of the (n, 2) integer points (x, y) inside it, in their order."""
+    h, w = bgr.shape[0], bgr.shape[1]
+    out = np.empty((len(points), 1, 3), np.uint8)
+    k = 0
+    for i in range(len(points)):
+        x, y = points[i, 0], points[i, 1]
+        if 0 <= x < w and 0 <= y < h:
+            out[k, 0, 0], out[k, 0, 1], out[k, 0, 2] = bgr[y, x, 0], bgr[y, x, 1], bgr[y, x, 2]
+            k += 1
+    return out[:k]
+
+
+@njit(cache=True, nogil=True)
+def paper_points(lab: np.ndarray, cast_a: int, cast_b: int, chroma: int, lighter_than: float, clipped: int) -> int:
+    """How many of the (k, 1, 3) 8-bit Lab points look like paper: a* and b* within ``chroma`` of the cast, and
+    L above ``lighter_than`` or at least ``clipped``."""
+    n = 0
+    for i in range(lab.shape[0]):
+        light, a, b = np.int64(lab[i, 0, 0]), np.int64(lab[i, 0, 1]), np.int64(lab[i, 0, 2])
+        if abs(a - 128 - cast_a) < chroma and abs(b - 128 - cast_b) < chroma and (light > lighter_than or light >= clipped):
+            n += 1
+    return n
 
 
 @njit(cache=True, nogil=True)
@@ -572,7 +582,12 @@ def warm_up() -> None:
     ring_counts_in_boxes(labels, np.array([1]), np.array([[1, 1, 3, 3]]), 2, raw, lab, classes, np.zeros(2), 7, 12.0, 245)
     lookup(np.zeros(6, np.uint8), labels)
     touching_groups(np.array([[0, 0, 2, 2], [2, 0, 3, 1]], np.int64))
-    ycc420_half_bgr(np.zeros((4, 4), np.uint8), np.zeros((2, 2), np.uint8), np.zeros((2, 2), np.uint8), True)
+    paper_points(gather_inside(np.zeros((1, 2), np.int64), lab), 0, 0, 12, 25.0, 245)
+    small = np.zeros((1, 3), np.uint8)
+    small.flags.writeable = False  # as the Lab table
+    for bgr in (lab, lab[:2, :2]):  # whole images and windows: contiguous and strided
+        for out in (np.empty_like(bgr), lab.copy()[:bgr.shape[0], :bgr.shape[1]]):
+            lab_lookup(bgr, small, out)
     colour_tests(np.ones((1, 2)), np.ones((1, 6)), np.ones(6), np.ones((6, 2)), np.ones(6), np.ones(1), 0.25, 0.35, 8.0, 0.25)
     affine_fit(np.ones((6, 2)), np.ones((6, 2)))
     fill_group(np.ones((2, 2)), np.ones(2), np.array([0, 1]), np.array([0, 1, 2, 2, 2, 2, 2]), np.full(6, -1),

@@ -148,11 +148,32 @@ def neutral_cast(lab: np.ndarray) -> tuple[int, int]:
     return int(np.clip(cast[0], -MAX_CAST, MAX_CAST)), int(np.clip(cast[1], -MAX_CAST, MAX_CAST))
 
 
+@functools.cache
+def lab_table() -> np.ndarray:
+    """OpenCV's 8-bit BGR -> Lab (``cv2.COLOR_BGR2Lab``) of every colour, (2^24, 3) indexed by b << 16 | g << 8 | r:
+    the conversion is per pixel, so a lookup (``bgr_to_lab``) gives its values to the bit, in a quarter to a half
+    of the conversion's time here (the 48 MB table is built once per process: 0.2 s of CPU)."""
+    every = np.empty((256, 256, 256, 3), np.uint8)
+    ramp = np.arange(256, dtype=np.uint8)
+    every[..., 0], every[..., 1], every[..., 2] = ramp[:, None, None], ramp[None, :, None], ramp[None, None, :]
+    table = cv2.cvtColor(every.reshape(4096, 4096, 3), cv2.COLOR_BGR2Lab).reshape(-1, 3)
+    table.flags.writeable = False
+    return table
+
+
+def bgr_to_lab(bgr: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """``cv2.cvtColor(bgr, cv2.COLOR_BGR2Lab)`` of an 8-bit BGR image (into ``out`` when given) by ``lab_table``."""
+    if out is None:
+        out = np.empty(bgr.shape, np.uint8)
+    kernels.lab_lookup(bgr, lab_table(), out)
+    return out
+
+
 def segment(bgr: np.ndarray, profile: LandingProfile, table: np.ndarray, *, cast_correction: bool = True,
             cast: tuple[int, int] | None = None, **options) -> Segmentation:
     """Algorithm 1 for all markers, opening, 8-connected labelling and per-region features of a BGR image
     (``segment_lab``); ``cast`` given skips its estimation."""
-    lab = cv2.cvtColor(bgr, cv2.COLOR_BGR2Lab)
+    lab = bgr_to_lab(bgr)
     if cast is None:
         cast = neutral_cast(lab) if cast_correction else (0, 0)
     return segment_lab(lab, profile, table, cast, **options)
@@ -387,11 +408,11 @@ def marker_windows(seeds: np.ndarray, size: tuple[int, int]) -> list[tuple[int, 
     merged = _merge_boxes(boxes, (th, tw))
     w, h = size
     sx, sy = t * w / w0, t * h / h0
-    out = [(int(x0 * sx), int(y0 * sy), min(w, int(np.ceil(x1 * sx))), min(h, int(np.ceil(y1 * sy))))
-           for x0, y0, x1, y1 in merged]
-    if sum((x1 - x0) * (y1 - y0) for x0, y0, x1, y1 in out) > MAX_WINDOW_SHARE * w * h:
+    scaled = np.column_stack([merged[:, 0] * sx, merged[:, 1] * sy, np.ceil(merged[:, 2] * sx), np.ceil(merged[:, 3] * sy)])
+    out = np.minimum(scaled.astype(np.int64), [w, h, w, h])  # truncated as int() truncates
+    if ((out[:, 2] - out[:, 0]) * (out[:, 3] - out[:, 1])).sum() > MAX_WINDOW_SHARE * w * h:
         return None
-    return out
+    return [tuple(b) for b in out.tolist()]
 
 
 def _merge_boxes(boxes: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
@@ -428,6 +449,14 @@ class Pixels:
         """(n, 1, 3) BGR of the pixels (xs, ys)."""
         return self.bgr[ys, xs].reshape(-1, 1, 3)
 
+    def inside(self, points: np.ndarray) -> np.ndarray:
+        """(k, 1, 3) BGR of those of the (n, 2) integer points (x, y) that lie in the level, in their order."""
+        return kernels.gather_inside(points, self.bgr)
+
+    def lab(self, x0: int, y0: int, x1: int, y1: int, out: np.ndarray) -> None:
+        """The box's 8-bit Lab (``cv2.COLOR_BGR2Lab`` of ``crop``) into ``out``."""
+        bgr_to_lab(self.crop(x0, y0, x1, y1), out)
+
 
 class Ycc420Pixels(Pixels):
     """The native pixels of a 4:2:0 JPEG from its stored planes (``jpeg_ycc420_planes``), converted to BGR
@@ -453,19 +482,26 @@ class Ycc420Pixels(Pixels):
         ycc = np.stack([self.y[ys, xs], self.cr[ys // 2, xs // 2], self.cb[ys // 2, xs // 2]], axis=-1)
         return cv2.cvtColor(ycc.reshape(-1, 1, 3), cv2.COLOR_YCrCb2BGR)
 
+    def inside(self, points: np.ndarray) -> np.ndarray:
+        h, w = self.shape
+        xs, ys = points[:, 0], points[:, 1]
+        keep = (xs >= 0) & (xs < w) & (ys >= 0) & (ys < h)
+        return self.at(xs[keep], ys[keep])
+
     def bgr_whole(self) -> np.ndarray:
         return self.crop(0, 0, self.shape[1], self.shape[0])
 
     def bgr_half(self) -> tuple[np.ndarray, np.ndarray | None]:
         """The image at the chroma's resolution (what libjpeg's 1/2 decode gives): the stored chroma with the
-        luma averaged 2 x 2; and, where that halves exactly, at a quarter (``cv2.resize`` INTER_AREA of it), else
-        None. One compiled pass where the luma is exactly twice the chroma's size."""
+        luma averaged 2 x 2; and, where the luma is twice the chroma's size and that halves exactly, at a quarter
+        (``cv2.resize`` INTER_AREA of it), else None. OpenCV's vectorised calls: 2.6 ms at 2560 x 1944 against
+        3.6 ms for one compiled pass."""
         (h, w), (ch, cw) = self.y.shape, self.cb.shape
-        if (h, w) == (2 * ch, 2 * cw):
-            half, quarter = kernels.ycc420_half_bgr(self.y, self.cb, self.cr, ch % 2 == 0 and cw % 2 == 0)
-            return half, quarter if quarter.size else None
         y = cv2.resize(self.y, (cw, ch), interpolation=cv2.INTER_AREA)
-        return cv2.cvtColor(cv2.merge([y, self.cr, self.cb]), cv2.COLOR_YCrCb2BGR), None
+        half = cv2.cvtColor(cv2.merge([y, self.cr, self.cb]), cv2.COLOR_YCrCb2BGR)
+        if (h, w) != (2 * ch, 2 * cw) or ch % 2 or cw % 2:
+            return half, None
+        return half, cv2.resize(half, (cw // 2, ch // 2), interpolation=cv2.INTER_AREA)
 
 
 WINDOW_GAP = 8
@@ -499,7 +535,7 @@ def segment_windows(pixels: Pixels | np.ndarray, windows: list[tuple[int, int, i
     offset = np.zeros((len(windows), 2), np.int64)
     for i, (mx, my) in zip(order, places, strict=True):
         x0, y0, x1, y1 = windows[i]
-        cv2.cvtColor(pixels.crop(x0, y0, x1, y1), cv2.COLOR_BGR2Lab, dst=mosaic[my:my + y1 - y0, mx:mx + x1 - x0])
+        pixels.lab(x0, y0, x1, y1, mosaic[my:my + y1 - y0, mx:mx + x1 - x0])
         offset[i] = (x0 - mx, y0 - my)
     seg = segment_lab(mosaic, profile, table, cast, **options)
     if seg.regions:
@@ -543,16 +579,11 @@ class SheetCheck:
 
     def share(self, lin: np.ndarray, shift: np.ndarray, lightness: float) -> float | None:
         """Share of the in-view points that look like paper; None when fewer than MIN_SHEET_POINTS are in view."""
-        h, w = self.pixels.shape
-        px = np.rint(self.points @ lin.T + shift).astype(np.int64)
-        inside = (px[:, 0] >= 0) & (px[:, 0] < w) & (px[:, 1] >= 0) & (px[:, 1] < h)
-        if inside.sum() < MIN_SHEET_POINTS:
+        bgr = self.pixels.inside(np.rint(self.points @ lin.T + shift).astype(np.int64))
+        if len(bgr) < MIN_SHEET_POINTS:
             return None
-        lab = cv2.cvtColor(self.pixels.at(px[inside, 0], px[inside, 1]), cv2.COLOR_BGR2Lab).reshape(-1, 3)
-        lab = lab.astype(np.int16)
-        paper = ((np.abs(lab[:, 1] - 128 - self.cast[0]) < PAPER_CHROMA) & (np.abs(lab[:, 2] - 128 - self.cast[1]) < PAPER_CHROMA)
-                 & ((lab[:, 0] > lightness + SHEET_BRIGHTER) | (lab[:, 0] >= PAPER_CLIPPED)))
-        return float(paper.mean())
+        paper = kernels.paper_points(bgr_to_lab(bgr), self.cast[0], self.cast[1], PAPER_CHROMA, lightness + SHEET_BRIGHTER, PAPER_CLIPPED)
+        return paper / len(bgr)
 
 
 MIN_SHEET_POINTS = 8
