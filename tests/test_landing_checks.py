@@ -185,6 +185,13 @@ def test_a_lost_n_is_looked_for_where_the_view_puts_it() -> None:
     assert score(bare) == 0.0
 
 
+def _geometry(image: np.ndarray) -> Geometry:
+    """The design platform's geometry with ``image`` as the level to read (no cast)."""
+    platform = load_platform()
+    return Geometry(image_axes(platform.centroids_mm()), platform.areas_mm2(), platform.unit_a_mm,
+                    sheet=SheetCheck(image, (0, 0), sheet_points(platform)), cores=marker_cores(platform))
+
+
 def test_markers_the_opening_lost_are_read_from_the_pixels_where_the_view_puts_them() -> None:
     """Three markers found (LE, REB, M: two colour identities); the others are read from the level's pixels
     where the three's view puts them, so N makes the third identity; where the sheet is bare there, nothing."""
@@ -198,9 +205,7 @@ def test_markers_the_opening_lost_are_read_from_the_pixels_where_the_view_puts_t
 
     def recovered(image: np.ndarray) -> tuple[dict[int, int] | None, list[Region]]:
         regions = list(found)
-        geometry = Geometry(image_axes(platform.centroids_mm()), platform.areas_mm2(), platform.unit_a_mm,
-                            sheet=SheetCheck(image, (0, 0), sheet_points(platform)), cores=marker_cores(platform))
-        return recover_markers(dict(zip(codes, range(3), strict=True)), regions, geometry, profile), regions
+        return recover_markers(dict(zip(codes, range(3), strict=True)), regions, _geometry(image), profile), regions
 
     group, regions = recovered(img)
     assert group is not None and 4 in group and len(regions) == len(group)
@@ -231,9 +236,7 @@ def test_a_pair_is_completed_from_the_pixels_under_its_foreshortened_view() -> N
 
     def completed(image: np.ndarray) -> tuple[dict[int, int] | None, list[Region]]:
         regions = list(found)
-        geometry = Geometry(image_axes(platform.centroids_mm()), platform.areas_mm2(), platform.unit_a_mm,
-                            sheet=SheetCheck(image, (0, 0), sheet_points(platform)), cores=marker_cores(platform))
-        return recover_from_pair(dict(zip(codes, range(2), strict=True)), regions, geometry, profile), regions
+        return recover_from_pair(dict(zip(codes, range(2), strict=True)), regions, _geometry(image), profile), regions
 
     group, regions = completed(img)
     assert group is not None and len(group) >= 4
