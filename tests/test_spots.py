@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
-from spot_scenes import draw_spot, make_scene
+from spot_scenes import COLOURS_BGR, draw_spot, make_scene
 
 from services.roi import RoiConfig, SegmenterDetector, SpotScale, extract_roi, register_detector
 from services.roi.spots import ClassicalSpotDetector, Spot, brightness, max_pool
@@ -402,3 +402,55 @@ def test_recovered_leds_count_for_a_window_only_where_its_spots_are_on_the_shape
     # texture: 10 of its 40 seeds on a shape fitted by chance
     assert detector._recovered_support(seeded + recovered, ids, 40, 9) == 0
 
+
+
+def _far_merged_array(seed: int = 1, glints: int = 0) -> tuple[np.ndarray, SpotScale, np.ndarray, np.ndarray]:
+    """A far array (150 m, 4.5 px spacing) whose unclipped LEDs (psf 2.6 px) merge into bars along its arms, on a
+    400 x 400 photo with ``glints`` white dots: (image, the detector's scale, the LEDs' and the array's centre's pixels)."""
+    from services.roi.extract import uncertainty_for
+    from services.roi.projection import project_roi, template_shape
+
+    scene = make_scene(range_m=150.0, f=5600.0, width=400, height=400, gain=0.0, background=110, noise=4.0, seed=seed)
+    rng = np.random.default_rng(seed)
+    yy, xx = np.mgrid[0:400, 0:400]
+    glow = np.zeros((400, 400, 3))
+    for i, (x, y) in enumerate(scene.leds_px):
+        colour = 0.3 * 255 + 0.7 * np.array(COLOURS_BGR[i % 4], float)  # a little pale: far colours wash out
+        glow += 90.0 * np.exp(-((xx - x) ** 2 + (yy - y) ** 2) / (2 * 2.6**2))[..., None] * colour / 255.0
+    for x, y in rng.uniform(20, 380, (glints, 2)):
+        glow += 90.0 * np.exp(-((xx - x) ** 2 + (yy - y) ** 2) / (2 * 1.2**2))[..., None]
+    image = np.clip(scene.image + glow, 0, 255).astype(np.uint8)
+    geometry = project_roi(scene.prior, scene.frame.pose, scene.frame.camera, scene.template, uncertainty_for(scene.frame, scene.prior, RoiConfig()), 4.0)
+    scale = SpotScale(
+        spacing_px=geometry.min_spacing_px, array_radius_px=geometry.array_radius_px,
+        hub_radius_px=geometry.array_radius_px * template_shape(scene.template).hub_fraction, expected_spots=19,
+        prior_xy=tuple(geometry.center_px), prior_sigma_px=geometry.sigma_px, led_offsets_px=tuple(map(tuple, geometry.leds_offset_px.tolist())),
+    )
+    return image, scale, scene.leds_px, scene.center_px
+
+
+def test_the_template_shape_as_a_matched_filter_finds_a_far_array_among_glints() -> None:
+    image, scale, _, centre = _far_merged_array(glints=60)
+    detector = ClassicalSpotDetector()
+    found = list(detector.array_centres(max_pool(image, 2), scale, 2, []))
+    assert found and np.hypot(*(np.array(found[0][0]) - centre)) < 0.3 * scale.array_radius_px
+    assert all(score < found[0][2] for _, _, score in found[1:])
+    searched = [found[0][0]]  # a centre already searched is not offered again
+    assert all(np.hypot(*(np.array(c) - found[0][0])) > 1 for c, _, _ in detector.array_centres(max_pool(image, 2), scale, 2, searched))
+
+
+def test_a_far_array_whose_leds_merge_into_bars_is_placed_whole_and_texture_is_not() -> None:
+    image, scale, leds, centre = _far_merged_array()
+    detector = ClassicalSpotDetector()
+    x0, y0 = int(centre[0]) - 50, int(centre[1]) - 50
+    window = image[y0 : y0 + 101, x0 : x0 + 101]
+    placed = detector._shape_placement(detector._peaks(window, scale), scale, (centre[0] - x0 + 2.0, centre[1] - y0 - 2.0))
+    assert placed is not None and placed[1] == 19
+    spots = np.array([[s.x + x0, s.y + y0] for s in placed[0]])
+    assert (np.linalg.norm(leds[:, None] - spots[None], axis=2).min(axis=1) < 1.0).sum() >= 17
+    # ground with bright texture and no array: nothing is placed
+    rng = np.random.default_rng(5)
+    clutter = _canvas(110, (101, 101), 4.0, seed=5)
+    for x, y in rng.uniform(5, 96, (40, 2)):
+        draw_spot(clutter, x, y, 1.3, (255, 255, 255), 0.5)
+    assert detector._shape_placement(detector._peaks(clutter, scale), scale, (50.0, 50.0)) is None

@@ -302,6 +302,8 @@ class ClassicalConfig:
     """... and the array's empty sectors and the ground past its arms' ends, on average, by at most this fraction of it,
     and this many of its LEDs show colour (``min_chroma``)."""
     placement_coloured: int = 3
+    placement_rel_level: float = 0.6
+    """A placed LED gets a spot where its contrast reaches this fraction of the placed LEDs' median."""
     shape_prior_weight: float = 0.1
     """``prior_weight`` for those later candidates."""
     colour_weight: float = 2.0
@@ -873,31 +875,38 @@ class ClassicalSpotDetector:
             threshold = max(threshold, 0.5 * float(np.median(strength[: len(template)])))
         empty, beyond = _empty_points(template, spacing)
         h, w = peaks.smooth.shape
-        reach = float(np.linalg.norm(template, axis=1).max())
+        both = np.vstack([template, empty])
+        n = len(template)
+        clipped = np.minimum(peaks.smooth * np.float32(1.0 / threshold), np.float32(2.0))
 
-        def score(turns: np.ndarray, sizes: np.ndarray, shifts: np.ndarray, clip: bool) -> tuple[np.ndarray, np.ndarray]:
-            # every (turn, size) x shift hypothesis: mean contrast (clipped at the threshold, as multiples of it) on the
-            # LEDs less that in the empty sectors; returns the scores and the placements' linear parts
+        def score(turns: np.ndarray, sizes: np.ndarray, shifts: np.ndarray, coarse: bool) -> tuple[np.ndarray, np.ndarray]:
+            # every (turn, size) x shift hypothesis: mean contrast (as multiples of the unit) on the LEDs less that in
+            # the empty sectors (clipped); coarse: on the LEDs only, clipped, at the nearest pixel. Returns the scores
+            # and the placements' linear parts
             c, s_ = sizes * np.cos(turns), sizes * np.sin(turns)
             linear = np.stack([np.stack([c, -s_], -1), np.stack([s_, c], -1)], -2)
-            both = np.vstack([template, empty])
-            placed = np.einsum("hij,nj->hni", linear, both)[:, None] + np.asarray(centre) + shifts[None, :, None, :]
-            level = _sample(peaks.smooth, placed) / threshold
-            if clip:
-                level = np.minimum(level, 1.0)
-            n = len(template)
+            points = both
+            placed = np.einsum("hij,nj->hni", linear, points)[:, None] + np.asarray(centre) + shifts[None, :, None, :]
+            if coarse:
+                ix, iy = np.rint(placed[..., 0]).astype(np.int64), np.rint(placed[..., 1]).astype(np.int64)
+                valid = (ix >= 0) & (ix < w) & (iy >= 0) & (iy < h)
+                level = np.where(valid, clipped[np.clip(iy, 0, h - 1), np.clip(ix, 0, w - 1)], 0.0)
+            else:
+                level = _sample(peaks.smooth, placed) / threshold
             return level[..., :n].mean(axis=-1) - np.minimum(level[..., n:], 1.0).mean(axis=-1), linear
 
+        # the centre is the pooled filter's, good to a pooled pixel or two: shifts of up to 3/4 spacing, 7 x 7
         span = math.radians(cfg.fit_heading_deg if scale.heading_known else 180.0)
         step = math.radians(3.0) if scale.heading_known else math.radians(6.0)
         turns, sizes = (a.ravel() for a in np.meshgrid(np.arange(-span, span + 1e-9, step), 1.0 + np.arange(-0.1, 0.1 + 1e-9, 0.05)))
-        reach_shift = max(2.0, 0.2 * reach + 1.0)
-        grid = np.arange(-reach_shift, reach_shift + 1e-9, 1.0)
+        grid = np.arange(-max(2.0, 0.2 * float(np.linalg.norm(template, axis=1).max()) + 1.0), max(2.0, 0.2 * float(np.linalg.norm(template, axis=1).max()) + 1.0) + 1e-9, 1.0)
         shifts = np.stack(np.meshgrid(grid, grid), -1).reshape(-1, 2)
         coarse, _ = score(turns, sizes, shifts, True)
         best_hyp, best_shift = np.unravel_index(int(np.argmax(coarse)), coarse.shape)
-        fine_turns, fine_sizes = (a.ravel() for a in np.meshgrid(turns[best_hyp] + np.radians(np.arange(-2.0, 2.1, 1.0)), sizes[best_hyp] * (1.0 + np.arange(-0.03, 0.031, 0.015))))
-        fine_grid = np.arange(-1.0, 1.01, 0.25)
+        fine_turns, fine_sizes = (
+            a.ravel() for a in np.meshgrid(turns[best_hyp] + np.radians([-1.5, 0.0, 1.5]), sizes[best_hyp] * (1.0 + np.array([-0.02, 0.0, 0.02])))
+        )
+        fine_grid = np.linspace(-0.125 * spacing, 0.125 * spacing, 5)
         fine_shifts = shifts[best_shift] + np.stack(np.meshgrid(fine_grid, fine_grid), -1).reshape(-1, 2)
         fine, linear = score(fine_turns, fine_sizes, fine_shifts, False)
         i, j = np.unravel_index(int(np.argmax(fine)), fine.shape)
@@ -915,8 +924,12 @@ class ClassicalSpotDetector:
             len(chroma) < cfg.placement_coloured or chroma[-cfg.placement_coloured] < cfg.min_chroma
         ):
             return None
+        # a spot for each LED as contrasted as the others: a hidden LED inside a bar still gets its neighbours' light,
+        # about a third of a shown one's there
         radius = max(1.2, 0.3 * spacing)
-        spots = [sp for x, y in fitted[inside] if (sp := self._spot_near(float(x), float(y), peaks, radius, 0.5 * threshold, at_led=True)) is not None]
+        floor = max(0.5, cfg.placement_rel_level * float(np.median(level[inside]))) * threshold
+        shown = inside & (level * threshold >= floor)
+        spots = [sp for x, y in fitted[shown] if (sp := self._spot_near(float(x), float(y), peaks, radius, floor, at_led=True)) is not None]
         return spots, int(on.sum()), int(inside.sum())
 
     def _recovered_support(self, spots: list[Spot], seeded: set[int], seeds: int, room: int) -> int:
