@@ -49,8 +49,9 @@ def write_results(out: Path, batches: Iterable[list[DecodeResult]], total: int, 
                 counts[result.status] += 1
                 counts["accepted"] += bool(result.accepted)
             fh.flush()
-            rate = done / max(time.perf_counter() - started, 1e-9)
-            progress.update(task, advance=1, rate=f"{rate:.1f} frames/s")
+            # a run with a second pass sends each frame first as an empty list, then all the lines
+            rate = min(done, total) / max(time.perf_counter() - started, 1e-9)
+            progress.update(task, completed=min(done, total), rate=f"{rate:.1f} frames/s")
     counts["_seconds"] = round(time.perf_counter() - started, 3)  # type: ignore[assignment]
     return counts
 

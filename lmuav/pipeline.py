@@ -11,7 +11,7 @@ import multiprocessing as mp
 import os
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import cv2
@@ -19,10 +19,17 @@ import cv2
 from lmuav.datasets import FlightDataset
 from lmuav.errors import UserError
 from schemas.led_template import LedTemplate, TemplateError, load_template
-from schemas.messages import CameraFrame, DecodeResult
+from schemas.messages import CameraFrame, DecodeResult, NodeMatches
 from schemas.optical_code import CodeConfig, CodeError
 from services.colour import DecodeConfig, decode_matches
 from services.frames.images import FrameImageError, read_image_bytes
+from services.gcp_store.placement import (
+    AttitudeBias,
+    PlacementConfig,
+    View,
+    fit_attitude_bias,
+    fit_attitude_scatter,
+)
 from services.matcher.match import MatchConfig, match_roi
 from services.roi import RoiConfig, extract_roi, select_prior
 from services.roi.prior import telemetry_from_record
@@ -37,6 +44,17 @@ class ChainConfig:
     roi: RoiConfig = field(default_factory=RoiConfig)
     match: MatchConfig = field(default_factory=MatchConfig)
     decode: DecodeConfig = field(default_factory=DecodeConfig)
+    fit_attitude: bool = True
+    """After every frame is decoded, fit the observer's attitude bias and per-photo scatter from the photos whose code
+    cycle is beyond doubt even with the bias unknown (``services.gcp_store.placement``), and decode the other frames'
+    colours again with the bias taken off and the fitted scatter in the position check (one photo alone must allow
+    for an unknown bias, which costs right codes where the attitude is better than that)."""
+    min_sure_photos: int = 5
+    """Fewer such photos leave the first pass's results (the bias unknown)."""
+    attitude_floor_deg: float = 0.5
+    """Least per-photo attitude error the fitted scatter may claim: it comes from accepted photos (their projection
+    within the gate) with the bias fitted to them, so it runs low (paper tuning flights, 0.5 deg drawn: 0.3-0.55 fitted;
+    a floor of 0.3 lost 2 accepted right codes there that 0.5 keeps)."""
 
 
 def dataset_template(dataset: FlightDataset) -> LedTemplate:
@@ -87,17 +105,21 @@ class Chain:
         self.vehicles = dataset_vehicles(dataset)
         self.roi_config = RoiConfig(**{**self.config.roi.__dict__, "observer": config.observer})
 
-    def decode_vehicle(self, frame: CameraFrame, vehicle: str) -> DecodeResult:
+    def decode_vehicle(self, frame: CameraFrame, vehicle: str) -> tuple[DecodeResult, NodeMatches]:
         choice = select_prior(self.dataset.telemetry, frame.t, vehicle, self.roi_config.max_gap_s)
         prior = telemetry_from_record(choice.record) if choice.record is not None else None
         roi = extract_roi(frame, prior, self.template, config=self.roi_config, vehicle=vehicle)
         if prior is None and roi.status == "no_target":
             roi.reason = choice.reason or roi.reason
         matches = match_roi(roi, self.template, config=self.config.match)
-        return decode_matches(matches, self.template, code=self.code, config=self.config.decode)
+        return decode_matches(matches, self.template, code=self.code, config=self.config.decode), matches
 
     def process(self, index: int) -> list[DecodeResult]:
         """One result per target vehicle for frame ``index``; never raises."""
+        return [result for result, _ in self.process_keeping(index)]
+
+    def process_keeping(self, index: int) -> list[tuple[DecodeResult, NodeMatches | None]]:
+        """``process``'s results, each with the matches it was decoded from (None where it failed before)."""
         start = time.perf_counter()
         name = self.dataset.frames[index].frame
         n = self.template.n_leds
@@ -105,19 +127,20 @@ class Chain:
             # not decoded here: each target's ROI decodes only its part of the photo (services.frames.images.decode_region)
             data, encoding = read_image_bytes(self.dataset.image_path(name))
         except FrameImageError as exc:
-            return [error_result(name, v, str(exc), n, index, (time.perf_counter() - start) * 1e3) for v in self.vehicles]
+            return [(error_result(name, v, str(exc), n, index, (time.perf_counter() - start) * 1e3), None) for v in self.vehicles]
         frame = camera_frame(self.dataset, index, data, encoding, self.config.observer)
         read_ms = (time.perf_counter() - start) * 1e3
         out = []
         for vehicle in self.vehicles:
             t0 = time.perf_counter()
+            matches: NodeMatches | None = None
             try:
-                result = self.decode_vehicle(frame, vehicle)
+                result, matches = self.decode_vehicle(frame, vehicle)
             except Exception as exc:  # a bug in one stage must not end the run; the line says what happened
                 result = error_result(name, vehicle, f"{type(exc).__name__}: {exc}", n, index)
             result.stage_ms["read"] = read_ms
             result.ms = read_ms / len(self.vehicles) + (time.perf_counter() - t0) * 1e3
-            out.append(result)
+            out.append((result, matches))
         return out
 
 
@@ -139,6 +162,53 @@ def _work(index: int) -> list[DecodeResult]:
     return _WORKER.process(index)
 
 
+def _work_keeping(index: int) -> list[tuple[DecodeResult, NodeMatches | None]]:
+    assert _WORKER is not None
+    return _WORKER.process_keeping(index)
+
+
+def flight_attitude(results: list[DecodeResult], config: ChainConfig) -> tuple[AttitudeBias, float] | None:
+    """The observer's attitude bias and per-photo scatter (deg) from the accepted photos whose cycle their own view
+    places beyond doubt with the bias unknown; None with fewer than ``min_sure_photos`` of them."""
+    placement = PlacementConfig(
+        attitude_noise_deg=config.decode.verify.attitude_sigma_deg, attitude_bias_deg=config.decode.verify.attitude_bias_sigma_deg
+    )
+    samples = []
+    for r in results:
+        view = View.of(r.pose, r.camera, r.center_px) if r.accepted and r.sequence and r.lon is not None else None
+        if view is not None:
+            samples.append((view, r.sequence, (r.lon, r.lat, r.h)))
+    bias = fit_attitude_bias(samples, placement)  # type: ignore[arg-type]
+    if bias.n_photos < config.min_sure_photos:
+        return None
+    sure = [(view, position) for view, _seq, position in samples]
+    return bias, fit_attitude_scatter(sure, bias, placement, config.attitude_floor_deg)  # type: ignore[arg-type]
+
+
+def redecode_with_attitude(
+    pairs: list[tuple[DecodeResult, NodeMatches | None]], template: LedTemplate, code: CodeConfig, config: ChainConfig
+) -> list[DecodeResult]:
+    """The results with every decoded frame's colours decoded again, its position check knowing the flight's
+    attitude (``flight_attitude``); the first pass's results where that cannot be fitted."""
+    results = [r for r, _ in pairs]
+    fitted = flight_attitude(results, config) if config.fit_attitude else None
+    if fitted is None:
+        return results
+    bias, scatter = fitted
+    verify = replace(config.decode.verify, attitude_sigma_deg=scatter, attitude_bias_deg=bias.deg, attitude_bias_cov=bias.cov)
+    decode = replace(config.decode, verify=verify)
+    out = []
+    for first, matches in pairs:
+        if matches is None or first.status != "decoded":
+            out.append(first)
+            continue
+        again = decode_matches(matches, template, code=code, config=decode)
+        again.stage_ms["read"] = first.stage_ms.get("read", 0.0)
+        again.ms = first.ms + again.stage_ms["colour"]
+        out.append(again)
+    return out
+
+
 def run_chain(
     dataset: FlightDataset,
     *,
@@ -147,14 +217,36 @@ def run_chain(
 ) -> Iterator[list[DecodeResult]]:
     """Results of every frame in dataset order (one list per frame, one entry per vehicle)."""
     indices = range(len(dataset.frames))
+    if not config.fit_attitude:
+        if workers <= 1:
+            chain = Chain(dataset, config)
+            for i in indices:
+                yield chain.process(i)
+            return
+        ctx = mp.get_context("forkserver" if os.name == "posix" else "spawn")
+        with ctx.Pool(workers, initializer=_init_worker, initargs=(str(dataset.root), config)) as pool:
+            yield from pool.imap(_work, indices, chunksize=1)
+        return
+    # the second pass needs every frame's first: the first pass's frames come as empty lists (the progress), then all
+    frames: list[list[tuple[DecodeResult, NodeMatches | None]]] = []
     if workers <= 1:
         chain = Chain(dataset, config)
-        for i in indices:
-            yield chain.process(i)
-        return
-    ctx = mp.get_context("forkserver" if os.name == "posix" else "spawn")
-    with ctx.Pool(workers, initializer=_init_worker, initargs=(str(dataset.root), config)) as pool:
-        yield from pool.imap(_work, indices, chunksize=1)
+        batches: Iterator[list[tuple[DecodeResult, NodeMatches | None]]] = (chain.process_keeping(i) for i in indices)
+    else:
+        ctx = mp.get_context("forkserver" if os.name == "posix" else "spawn")
+        pool = ctx.Pool(workers, initializer=_init_worker, initargs=(str(dataset.root), config))
+        batches = pool.imap(_work_keeping, indices, chunksize=1)
+    try:
+        for batch in batches:
+            frames.append(batch)
+            yield []
+    finally:
+        if workers > 1:
+            pool.terminate()
+    pairs = [pair for batch in frames for pair in batch]
+    final = iter(redecode_with_attitude(pairs, dataset_template(dataset), dataset_code(dataset), config))
+    for batch in frames:
+        yield [next(final) for _ in batch]
 
 
 def default_workers() -> int:

@@ -81,6 +81,11 @@ class VerifyConfig:
     own error, so both widen the projection's (the hard simulator draws 1 deg of each; the GCP store estimates the
     bias per flight, ``services.gcp_store.placement``). Each angle's error is carried through the photo's projection
     (``attitude_jacobian``): at a steep gimbal pitch, yaw and roll barely move the array's image, pitch fully."""
+    attitude_bias_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """The flight's attitude bias (yaw, pitch, roll) as fitted from its photos placed beyond doubt, taken off each
+    photo's measured attitude (``lmuav.pipeline``: ``lmuav decode``'s second pass)."""
+    attitude_bias_cov: tuple[tuple[float, float, float], ...] | None = None
+    """That fit's remaining covariance (deg^2), in place of ``attitude_bias_sigma_deg``; None: the bias is unknown."""
     position_sigma_m: float = 0.05
     """Observer position uncertainty (RTK)."""
     centre_sigma_px: float = 1.0
@@ -225,11 +230,13 @@ def _position_chi2(
         failures.append("no matched array centre to verify the position against")
     else:
         enu = geodetic_to_enu(lon, lat, h, pose.lon, pose.lat, pose.h).reshape(-1, 3)
-        pred, jac = attitude_jacobian(enu, pose.yaw, pose.pitch, pose.roll)
+        bias = config.attitude_bias_deg
+        pred, jac = attitude_jacobian(enu, pose.yaw - bias[0], pose.pitch - bias[1], pose.roll - bias[2])
         k, dist = camera_matrix(camera), np.asarray(camera.dist, float)
         seen = cv2.undistortPoints(np.asarray(matches.center_px, np.float64).reshape(1, 1, 2), k, dist).reshape(2)
         rng = np.linalg.norm(enu, axis=1)
-        attitude = np.eye(3) * (config.attitude_sigma_deg**2 + config.attitude_bias_sigma_deg**2)
+        unknown = np.eye(3) * config.attitude_bias_sigma_deg**2
+        attitude = np.eye(3) * config.attitude_sigma_deg**2 + (unknown if config.attitude_bias_cov is None else np.asarray(config.attitude_bias_cov))
         iso = (config.position_sigma_m / rng) ** 2 + (config.centre_sigma_px / camera.fx) ** 2
         proj_chi = np.sqrt(attitude_chi2(pred - seen, jac, attitude, iso)[0])
         chi2 = chi2 + proj_chi**2

@@ -209,3 +209,26 @@ def fit_attitude_bias(samples: list[tuple[View, str, Position]], config: Placeme
             len(used),
         )
     return estimate
+
+
+def fit_attitude_scatter(
+    samples: list[tuple[View, Position]], bias: AttitudeBias, config: PlacementConfig, floor_deg: float = 0.3
+) -> float:
+    """The per-photo attitude error (deg, each angle) that best explains, with ``bias`` taken off, where photos of
+    known position (view, position) saw the array: maximum likelihood over 0.05 deg steps from ``floor_deg`` to
+    ``config.attitude_noise_deg`` (never more: beyond it the prior's value stands), each photo's chi-square capped at
+    ``outlier_chi2`` (a wrong code, a stray match)."""
+    if not samples:
+        return config.attitude_noise_deg
+    terms = []
+    for view, position in samples:
+        pred, jac, rng = _projection(view, np.asarray([position], float), np.asarray(bias.deg))
+        iso = (config.centre_sigma_px / view.fx) ** 2 + (config.position_sigma_m / rng) ** 2
+        terms.append((np.asarray(view.seen) - pred, jac, iso))
+    residual, jac, iso = (np.concatenate(t) for t in zip(*terms, strict=True))
+    grid = np.arange(floor_deg, config.attitude_noise_deg + 1e-9, 0.05)
+    cost = []
+    for sigma in grid:
+        chi2, det = attitude_chi2(residual, jac, np.eye(3) * sigma**2 + np.asarray(bias.cov), iso)
+        cost.append(float(np.sum(np.minimum(chi2, config.outlier_chi2) + np.log(det))))
+    return float(grid[int(np.argmin(cost))]) if np.isfinite(cost).any() else config.attitude_noise_deg
