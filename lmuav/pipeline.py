@@ -12,6 +12,7 @@ import os
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field, replace
+from multiprocessing.pool import Pool
 from pathlib import Path
 
 import cv2
@@ -157,11 +158,6 @@ def _init_worker(root: str, config: ChainConfig) -> None:
     _WORKER = Chain(FlightDataset.load(root, with_truth=False), config)
 
 
-def _work(index: int) -> list[DecodeResult]:
-    assert _WORKER is not None
-    return _WORKER.process(index)
-
-
 def _work_keeping(index: int) -> list[tuple[DecodeResult, NodeMatches | None]]:
     assert _WORKER is not None
     return _WORKER.process_keeping(index)
@@ -186,10 +182,14 @@ def flight_attitude(results: list[DecodeResult], config: ChainConfig) -> tuple[A
 
 
 def redecode_with_attitude(
-    pairs: list[tuple[DecodeResult, NodeMatches | None]], template: LedTemplate, code: CodeConfig, config: ChainConfig
+    pairs: list[tuple[DecodeResult, NodeMatches | None]],
+    template: LedTemplate,
+    code: CodeConfig,
+    config: ChainConfig,
+    pool: Pool | None = None,
 ) -> list[DecodeResult]:
     """The results with every decoded frame's colours decoded again, its position check knowing the flight's
-    attitude (``flight_attitude``); the first pass's results where that cannot be fitted."""
+    attitude (``flight_attitude``), in ``pool``'s workers when given; the first pass's results where that cannot be fitted."""
     results = [r for r, _ in pairs]
     fitted = flight_attitude(results, config) if config.fit_attitude else None
     if fitted is None:
@@ -197,16 +197,24 @@ def redecode_with_attitude(
     bias, scatter = fitted
     verify = replace(config.decode.verify, attitude_sigma_deg=scatter, attitude_bias_deg=bias.deg, attitude_bias_cov=bias.cov)
     decode = replace(config.decode, verify=verify)
-    out = []
-    for first, matches in pairs:
-        if matches is None or first.status != "decoded":
-            out.append(first)
-            continue
-        again = decode_matches(matches, template, code=code, config=decode)
-        again.stage_ms["read"] = first.stage_ms.get("read", 0.0)
-        again.ms = first.ms + again.stage_ms["colour"]
-        out.append(again)
+    todo = [i for i, (first, matches) in enumerate(pairs) if matches is not None and first.status == "decoded"]
+    jobs = [(pairs[i][1], decode) for i in todo]
+    if pool is not None:
+        again = pool.map(_redecode_in_worker, jobs, chunksize=4)
+    else:
+        again = [decode_matches(matches, template, code=code, config=job_config) for matches, job_config in jobs]
+    out = list(results)
+    for i, result in zip(todo, again, strict=True):
+        first = pairs[i][0]
+        result.stage_ms["read"] = first.stage_ms.get("read", 0.0)
+        result.ms = first.ms + result.stage_ms["colour"]
+        out[i] = result
     return out
+
+
+def _redecode_in_worker(job: tuple[NodeMatches | None, DecodeConfig]) -> DecodeResult:
+    assert _WORKER is not None and job[0] is not None
+    return decode_matches(job[0], _WORKER.template, code=_WORKER.code, config=job[1])
 
 
 def run_chain(
@@ -217,36 +225,32 @@ def run_chain(
 ) -> Iterator[list[DecodeResult]]:
     """Results of every frame in dataset order (one list per frame, one entry per vehicle)."""
     indices = range(len(dataset.frames))
-    if not config.fit_attitude:
-        if workers <= 1:
-            chain = Chain(dataset, config)
-            for i in indices:
-                yield chain.process(i)
-            return
-        ctx = mp.get_context("forkserver" if os.name == "posix" else "spawn")
-        with ctx.Pool(workers, initializer=_init_worker, initargs=(str(dataset.root), config)) as pool:
-            yield from pool.imap(_work, indices, chunksize=1)
-        return
-    # the second pass needs every frame's first: the first pass's frames come as empty lists (the progress), then all
-    frames: list[list[tuple[DecodeResult, NodeMatches | None]]] = []
+    pool = None
+    batches: Iterator[list[tuple[DecodeResult, NodeMatches | None]]]
     if workers <= 1:
         chain = Chain(dataset, config)
-        batches: Iterator[list[tuple[DecodeResult, NodeMatches | None]]] = (chain.process_keeping(i) for i in indices)
+        batches = map(chain.process_keeping, indices)
     else:
         ctx = mp.get_context("forkserver" if os.name == "posix" else "spawn")
         pool = ctx.Pool(workers, initializer=_init_worker, initargs=(str(dataset.root), config))
         batches = pool.imap(_work_keeping, indices, chunksize=1)
     try:
+        if not config.fit_attitude:
+            for batch in batches:
+                yield [result for result, _ in batch]
+            return
+        # the second pass needs every frame's first: the first pass's frames come as empty lists (the progress), then all
+        frames: list[list[tuple[DecodeResult, NodeMatches | None]]] = []
         for batch in batches:
             frames.append(batch)
             yield []
+        pairs = [pair for batch in frames for pair in batch]
+        final = iter(redecode_with_attitude(pairs, dataset_template(dataset), dataset_code(dataset), config, pool=pool))
+        for batch in frames:
+            yield [next(final) for _ in batch]
     finally:
-        if workers > 1:
+        if pool is not None:
             pool.terminate()
-    pairs = [pair for batch in frames for pair in batch]
-    final = iter(redecode_with_attitude(pairs, dataset_template(dataset), dataset_code(dataset), config))
-    for batch in frames:
-        yield [next(final) for _ in batch]
 
 
 def default_workers() -> int:
