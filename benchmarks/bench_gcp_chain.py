@@ -1,7 +1,7 @@
 """GCP consensus from the real image chain: the decode results as the bus carries them vs as results.jsonl does.
 
 ``python -m benchmarks.bench_gcp_chain DATASET... [--workers N] [--cache DIR]`` runs the observer chain in-process
-(``lmuav.pipeline.run_chain``) over each simulated flight and stores its DecodeResult messages three ways,
+(``lmuav.pipeline.decode_flight``) over each simulated flight and stores its DecodeResult messages three ways,
 each in a fresh store with the dataset's telemetry, scored against truth.jsonl (``services.gcp_store.evaluate``):
 
 - ``results.jsonl``: the spec's fields only (no symbol confidences, no partial readings), as ``lmuav gcp ingest
@@ -39,7 +39,7 @@ from rich.table import Table
 
 from lmuav.datasets import FlightDataset
 from lmuav.evaluate import NODE_TOLERANCE
-from lmuav.pipeline import ChainConfig, run_chain
+from lmuav.pipeline import ChainConfig, decode_flight
 from schemas.dataset import FlightTruth
 from schemas.messages import DecodeResult
 from services.gcp_store.consensus import ConsensusConfig
@@ -212,7 +212,7 @@ def chain_results(dataset: FlightDataset, workers: int, cache: Path | None) -> l
     path = cache / f"{dataset.root.name}.jsonl" if cache is not None else None
     if path is not None and path.exists():
         return [DecodeResult.model_validate_json(line) for line in path.read_text().splitlines() if line]
-    results = [r for batch in run_chain(dataset, workers=workers, config=ChainConfig()) for r in batch]
+    results = decode_flight(dataset, workers=workers, config=ChainConfig())
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text("".join(r.model_dump_json() + "\n" for r in results))

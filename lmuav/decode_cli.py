@@ -7,7 +7,7 @@ import time
 from collections import Counter
 from collections.abc import Iterable
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated
+from typing import TYPE_CHECKING, Annotated, TextIO
 
 import typer
 from rich.console import Console
@@ -24,35 +24,64 @@ from rich.table import Table
 from lmuav.errors import UserError
 
 if TYPE_CHECKING:  # loaded inside the command, so `lmuav --help` stays fast
+    from lmuav.pipeline import Revision
     from schemas.messages import DecodeResult
 
 console = Console(stderr=True)
 
 
-def write_results(out: Path, batches: Iterable[list[DecodeResult]], total: int, label: str) -> Counter[str]:
-    """Write each frame's lines as they arrive, with a progress bar; returns status counts (and 'accepted')."""
+def write_results(out: Path, batches: Iterable[list[DecodeResult] | Revision], total: int, label: str) -> Counter[str]:
+    """Write each frame's lines as they arrive, with a progress bar; a ``Revision`` (the decoder's second pass)
+    replaces the whole file at once. Returns status counts (and 'accepted')."""
+    from lmuav.pipeline import Revision
+
     counts: Counter[str] = Counter()
-    try:
-        fh = out.open("w", encoding="utf-8")
-    except OSError as exc:
-        raise UserError(f"{out}: cannot write the results: {exc.strerror or exc}") from exc
+    fh = _open_results(out)
     columns = (
         TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[rate]}"),
         TimeElapsedColumn(), TimeRemainingColumn(),
     )  # fmt: skip
     started = time.perf_counter()
-    with fh, Progress(*columns, console=console, transient=False) as progress:
+    with Progress(*columns, console=console, transient=False) as progress:
         task = progress.add_task(label, total=total, rate="")
-        for done, batch in enumerate(batches, start=1):
-            for result in batch:
-                fh.write(json.dumps(result.result_line(), separators=(",", ":")) + "\n")
-                counts[result.status] += 1
-                counts["accepted"] += bool(result.accepted)
-            fh.flush()
-            # a run with a second pass sends each frame first as an empty list, then all the lines
-            rate = min(done, total) / max(time.perf_counter() - started, 1e-9)
-            progress.update(task, completed=min(done, total), rate=f"{rate:.1f} frames/s")
+        try:
+            for done, batch in enumerate(batches, start=1):
+                if isinstance(batch, Revision):
+                    fh.close()
+                    counts = _replace_results(out, batch.batches)
+                    continue
+                _write_lines(fh, batch, counts)
+                rate = done / max(time.perf_counter() - started, 1e-9)
+                progress.update(task, completed=done, rate=f"{rate:.1f} frames/s")
+        finally:
+            fh.close()
     counts["_seconds"] = round(time.perf_counter() - started, 3)  # type: ignore[assignment]
+    return counts
+
+
+def _open_results(path: Path) -> TextIO:
+    try:
+        return path.open("w", encoding="utf-8")
+    except OSError as exc:
+        raise UserError(f"{path}: cannot write the results: {exc.strerror or exc}") from exc
+
+
+def _write_lines(fh: TextIO, batch: list[DecodeResult], counts: Counter[str]) -> None:
+    for result in batch:
+        fh.write(json.dumps(result.result_line(), separators=(",", ":")) + "\n")
+        counts[result.status] += 1
+        counts["accepted"] += bool(result.accepted)
+    fh.flush()
+
+
+def _replace_results(out: Path, batches: list[list[DecodeResult]]) -> Counter[str]:
+    """All the lines written to a file beside ``out`` that then takes its place, so ``out`` is never half-written."""
+    counts: Counter[str] = Counter()
+    tmp = out.with_name(out.name + ".tmp")
+    with _open_results(tmp) as fh:
+        for batch in batches:
+            _write_lines(fh, batch, counts)
+    tmp.replace(out)
     return counts
 
 

@@ -150,7 +150,12 @@ _WORKER: Chain | None = None
 
 def _init_worker(root: str, config: ChainConfig) -> None:
     global _WORKER
+    import signal
+
     from threadpoolctl import threadpool_limits
+
+    # Ctrl-C reaches the whole process group: the parent ends the pool, a worker must not print its own traceback
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
     # the processes are the parallelism; nested thread pools only fight over the cores
     threadpool_limits(1)
@@ -217,13 +222,22 @@ def _redecode_in_worker(job: tuple[NodeMatches | None, DecodeConfig]) -> DecodeR
     return decode_matches(job[0], _WORKER.template, code=_WORKER.code, config=job[1])
 
 
+@dataclass
+class Revision:
+    """Every frame's results again, after the second pass: they replace all the lists sent before."""
+
+    batches: list[list[DecodeResult]]
+
+
 def run_chain(
     dataset: FlightDataset,
     *,
     workers: int = 1,
     config: ChainConfig = ChainConfig(),
-) -> Iterator[list[DecodeResult]]:
-    """Results of every frame in dataset order (one list per frame, one entry per vehicle)."""
+) -> Iterator[list[DecodeResult] | Revision]:
+    """Results of every frame in dataset order (one list per frame, one entry per vehicle), as each frame is done;
+    with ``config.fit_attitude``, then one ``Revision`` of them all (the first pass's lines stand in for the final ones
+    until it comes, so an interrupted run keeps them)."""
     indices = range(len(dataset.frames))
     pool = None
     batches: Iterator[list[tuple[DecodeResult, NodeMatches | None]]]
@@ -239,18 +253,27 @@ def run_chain(
             for batch in batches:
                 yield [result for result, _ in batch]
             return
-        # the second pass needs every frame's first: the first pass's frames come as empty lists (the progress), then all
         frames: list[list[tuple[DecodeResult, NodeMatches | None]]] = []
         for batch in batches:
             frames.append(batch)
-            yield []
+            yield [result for result, _ in batch]
         pairs = [pair for batch in frames for pair in batch]
         final = iter(redecode_with_attitude(pairs, dataset_template(dataset), dataset_code(dataset), config, pool=pool))
-        for batch in frames:
-            yield [next(final) for _ in batch]
+        yield Revision([[next(final) for _ in batch] for batch in frames])
     finally:
         if pool is not None:
             pool.terminate()
+
+
+def decode_flight(dataset: FlightDataset, *, workers: int = 1, config: ChainConfig = ChainConfig()) -> list[DecodeResult]:
+    """``run_chain``'s final results, flat, in dataset order."""
+    batches: list[list[DecodeResult]] = []
+    for item in run_chain(dataset, workers=workers, config=config):
+        if isinstance(item, Revision):
+            batches = item.batches
+        else:
+            batches.append(item)
+    return [result for batch in batches for result in batch]
 
 
 def default_workers() -> int:

@@ -100,3 +100,25 @@ def test_decode_connects_to_services_started_by_lmuav_up(flight: Path, tmp_path:
         up.wait(15)
     proc, _ = _decode(flight, tmp_path / "none.jsonl", "--connect")
     assert proc.returncode == 2 and "--connect goes with --bus" in proc.stderr
+
+
+def test_a_revision_replaces_the_first_pass_lines_and_an_interrupted_run_keeps_them(tmp_path: Path) -> None:
+    from lmuav.decode_cli import write_results
+    from lmuav.pipeline import Revision, error_result
+
+    def line(frame: str, reason: str):
+        return error_result(frame, "lmuav-1", reason, 19)
+
+    out = tmp_path / "results.jsonl"
+    first = [[line("frames/0001.jpg", "first")], [line("frames/0002.jpg", "first")]]
+    counts = write_results(out, [*first, Revision([[line("frames/0001.jpg", "final")], [line("frames/0002.jpg", "final")]])], 2, "t")
+    assert [json.loads(x)["reason"] for x in out.read_text().splitlines()] == ["final", "final"]
+    assert counts["error"] == 2 and list(tmp_path.iterdir()) == [out]
+
+    def interrupted():
+        yield first[0]
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        write_results(out, interrupted(), 2, "t")
+    assert [json.loads(x)["reason"] for x in out.read_text().splitlines()] == ["first"]
