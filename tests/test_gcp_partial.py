@@ -135,29 +135,40 @@ def test_a_symbol_two_photos_surely_read_otherwise_than_an_accepted_photo_is_con
     assert not result.confirmed and f"symbol {a} contested: 2 photos surely read {SEQ[a]}" in (result.reason or "")
 
 
-def test_one_accepted_photo_sure_of_its_code_confirms_alone_unless_contested(tmp_path: Path) -> None:
-    """k = 1 for a decoder-accepted photo whose estimated code error is at most ``sure_code_error`` (0.001) and whose
-    code the vote gives; through the store, the estimate rides in the stored DecodeResult."""
+def test_one_accepted_photo_sure_of_its_code_confirms_with_a_backing_photo_unless_contested(tmp_path: Path) -> None:
+    """k = 1 for a decoder-accepted photo whose estimated code error is at most ``sure_code_error`` (0.001), whose
+    code the vote gives and which another photo backs (most of the symbols it reads agree): a lone photo confirms
+    nothing (on the tuning flights 2 of 241 such photos were wrong). Through the store, the estimate rides in the
+    stored DecodeResult."""
     def accepted(code_error: float | None) -> PhotoVote:
         return PhotoVote(0, "a", SEQ, 1.0, (0.99,) * 19, accepted=True, check_ok=True, lon=LON, lat=LAT, h=H,
                          cycle_posterior=1.0, code_error=code_error)
 
-    assert vote([accepted(0.0004)], ConsensusConfig(), telemetry=(LON, LAT, H)).confirmed
+    backer = _partial(5, (3, 12))
+    rules = ConsensusConfig(max_posterior_error=0.0)  # the joint posterior would confirm these two photos anyway
+    assert vote([accepted(0.0004), backer], rules, telemetry=(LON, LAT, H)).confirmed
+    alone = vote([accepted(0.0004)], ConsensusConfig(), telemetry=(LON, LAT, H))
+    assert not alone.confirmed and "19 symbols undecided" in (alone.reason or "")
+    garbage = PhotoVote(6, "g", "".join(str((int(c) + 1) % 4) for c in SEQ), 0.35, (0.95,) * 19)
+    assert not vote([accepted(0.0004), garbage], ConsensusConfig(), telemetry=(LON, LAT, H)).confirmed
     for unsure in (0.01, None):
-        result = vote([accepted(unsure)], ConsensusConfig(), telemetry=(LON, LAT, H))
-        assert not result.confirmed and "19 symbols undecided" in (result.reason or "")
+        result = vote([accepted(unsure), backer], rules, telemetry=(LON, LAT, H))
+        assert not result.confirmed and "2 symbols undecided" in (result.reason or "")
     off = "".join(str((int(c) + 1) % 4) if i == 7 else c for i, c in enumerate(SEQ))
     dissent = [PhotoVote(i, f"d{i}", off, 0.35, (0.95,) * 19) for i in (1, 2)]
-    contested = vote([accepted(0.0004), *dissent], ConsensusConfig(), telemetry=(LON, LAT, H))
+    contested = vote([accepted(0.0004), backer, *dissent], ConsensusConfig(), telemetry=(LON, LAT, H))
     assert not contested.confirmed and contested.sequence == SEQ and "symbol 7 contested" in (contested.reason or "")
 
     telemetry = [TargetTelemetry(vehicle="v", t=100 + 0.2 * i, lon=LON, lat=LAT, h=H, deployment_id="dep-1",
                                  latched=True, shown_sequence=SEQ) for i in range(30)]
+    two_off = "".join(str((int(c) + 1) % 4) if i in (3, 12) else c for i, c in enumerate(SEQ))
+    refused = DecodeResult(frame="r", vehicle="v", status="decoded", sequence=two_off, check_ok=None, accepted=False,
+                           lon=LON, lat=LAT, h=H, t=101.2, symbol_confidence=[0.95] * 19, cycle_posterior=1.0)
     for code_error, confirmed in ((0.0004, True), (0.01, False)):
         decoded = DecodeResult(frame="d", vehicle="v", status="decoded", sequence=SEQ, check_ok=True, accepted=True,
                                lon=LON, lat=LAT, h=H, t=101.0, symbol_confidence=[0.99] * 19, cycle_posterior=1.0,
                                code_error=code_error)
         with GcpStore(tmp_path / f"{code_error}.sqlite") as store:
-            store.ingest([*telemetry, decoded], "test")
+            store.ingest([*telemetry, decoded, refused], "test")
             (row,) = store.control_point_rows()
         assert row.confirmed is confirmed, row.reason

@@ -102,9 +102,10 @@ def test_a_point_whose_views_leave_the_cycle_open_is_not_confirmed() -> None:
     loose = ConsensusConfig(placement=PlacementConfig(attitude_noise_deg=3.0, attitude_bias_deg=3.0))
     photo = PhotoVote(obs_id=1, frame="f", sequence=SEQ, weight=1.0, accepted=True, check_ok=True, lon=TRUE.lon,
                       lat=TRUE.lat, h=TRUE.h, cycle_posterior=1.0, code_error=0.0001, view=view)
-    result = vote([photo], loose, telemetry=midway)
+    backer = PhotoVote(obs_id=2, frame="g", sequence=SEQ, weight=0.35, symbol_confidence=(0.95,) * 19)
+    result = vote([photo, backer], loose, telemetry=midway)
     assert not result.confirmed and "code cycle undecided" in (result.reason or "")
-    assert vote([photo], ConsensusConfig(), telemetry=midway).confirmed  # 1 deg: the view decides
+    assert vote([photo, backer], ConsensusConfig(), telemetry=midway).confirmed  # 1 deg: the view decides
 
 
 def test_the_placement_settings_survive_the_stores_json() -> None:

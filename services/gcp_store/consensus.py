@@ -10,8 +10,10 @@ photos agree with it (a symbol off, or a few the photo itself doubted; the same 
 and carry enough of the group's weight, and its position lies where the deployment's own
 telemetry put the vehicle. One agreeing photo must be accepted by the decoder, unless the
 check digit verifies the vote unaided (no symbol filled from it), every symbol won clearly
-and telemetry places it. Photos that disagree are kept but flagged as outliers with the reason; an unconfirmed
-vote is taken again without them (``revote_without_outliers``).
+and telemetry places it. A decoder-accepted photo sure of its code (``sure_code_error``) stands in for the
+second photo on each symbol when another photo backs it; a lone photo never confirms by the rules. Photos that
+disagree are kept but flagged as outliers with the reason; an unconfirmed vote is taken again without them
+(``revote_without_outliers``).
 
 Where photos carry their view of the array, the code's cycle (its position modulo ~10 m in longitude) is the one the
 telemetry and all the agreeing photos' views support together (``placement.py``), not the decoders' own choices.
@@ -75,9 +77,14 @@ class ConsensusConfig:
     confirm it (hard tuning flights: +1 point, gcp_dev100, none wrong; on 167 it gives p_wrong 0.81)."""
     sure_code_error: float = 0.001
     """A decoder-accepted photo whose estimated code error (``DecodeResult.code_error``) is at most this confirms its
-    code without a second photo (k = 1) when the vote gives its very code and nothing contests it (0: off). The
-    estimate is the colour stage's, through the check digit; on the hard tuning flights (100, 160-172) the 94 decodes
-    under 0.001 were all right, those at 0.005-0.02 were 3 of 45 wrong (bus only: results.jsonl carries none)."""
+    code without a second photo reading every symbol (k = 1) when the vote gives its very code, nothing contests it,
+    no other decoder-accepted photo reads another code, and another photo of the deployment backs it: it reads at
+    least three symbols (a partial reading, a refused or check-failed decode) and most of them as the sure photo does
+    (0: off). A lone photo, however sure, confirms nothing by this rule (the joint posterior alone may confirm it). The
+    estimate is the colour stage's, through the check digit; on the tuning flights (100, 160-172, s173-176) 2 of the
+    241 such photos were wrong (a colour cast reading several LEDs as one other colour, cancelling in mod 4), and
+    k = 1 added 5 right points in the bus variant, 7 without partial readings, none wrong (bus only: results.jsonl
+    carries none)."""
     max_posterior_error: float = 0.005
     """Where the rules leave a code unconfirmed, the joint posterior over the code from all photos
     (``posterior.py``) confirms the code it gives when that code is wrong with at most this probability (0: off),
@@ -353,9 +360,25 @@ def _vote_round(
                 read_by[i][v].append(p)
     winners = [max(range(4), key=row.__getitem__) for row in tally]
     voted = "".join(map(str, winners))
+
+    def backs(q: PhotoVote, code: str) -> bool:
+        """``q`` reads at least three symbols and most of them as ``code`` has them: some evidence for the code (a
+        garbage reading matches a quarter of its symbols, another control point's code about five of 19)."""
+        read = [i for i, c in enumerate(confidences[q.obs_id]) if c > 0.0]
+        return len(read) >= 3 and 2 * sum(q.sequence[i] != code[i] for i in read) < len(read)
+
+    def backed(p: PhotoVote) -> bool:
+        """Another photo backs ``p``'s code and no other decoder-accepted photo reads a code of its own."""
+        others = [q for q in usable if q.obs_id != p.obs_id]
+        return any(backs(q, p.sequence) for q in others) and not any(
+            q.accepted and sum(a != b for a, b in zip(q.sequence, p.sequence, strict=True)) > config.max_differing_symbols
+            for q in others
+        )
+
     sure = [
         p for p in voters
         if p.accepted and p.code_error is not None and p.code_error <= config.sure_code_error and p.sequence == voted
+        and backed(p)
     ]
     k = 1 if sure else config.min_agree
 
