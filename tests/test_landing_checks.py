@@ -18,6 +18,7 @@ from services.landing.recognize import (
     colour_identities,
     identify,
     marker_cores,
+    recognise,
     recover_from_pair,
     recover_markers,
     score_group,
@@ -218,6 +219,26 @@ def test_markers_the_opening_lost_are_read_from_the_pixels_where_the_view_puts_t
     cv2.circle(bare, (round(x), round(y)), 12, (235, 235, 235), -1)
     group, regions = recovered(bare)
     assert group is None or 4 not in group
+
+
+def test_recognise_counts_the_markers_it_read_from_the_pixels() -> None:
+    """Three segmented markers completed to six from the pixels: the score says three were recovered (the
+    sheet verification then asks such a group for the border in full); four segmented ones need none."""
+    platform = load_platform()
+    profile = load_profile("design")
+    scale = 0.3
+    img, markers, _ = platform_scene(px_per_mm=scale)
+
+    def recognised(codes: tuple[int, ...]) -> tuple[dict[int, int], int]:
+        found = [_region((profile.markers[r].a, profile.markers[r].b), profile.markers[r].hu,
+                         centroid=markers[MARKER_CODES[r]], area=scale**2 * platform.areas_mm2()[r]) for r in codes]
+        group, score, _ = recognise(found, profile, _geometry(img))
+        return group, score.recovered
+
+    group, recovered = recognised((1, 2, 5))
+    assert len(group) == 6 and recovered == 3
+    group, recovered = recognised((0, 1, 4, 5))
+    assert len(group) == 4 and recovered == 0
 
 
 def test_a_pair_is_completed_from_the_pixels_under_its_foreshortened_view() -> None:

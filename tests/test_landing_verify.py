@@ -115,6 +115,20 @@ def test_points_out_of_view_are_no_evidence(verifier: PlatformVerifier) -> None:
     assert (v.border, v.cores) == (None, None) and v.factor == 1.0
 
 
+def test_a_completed_group_needs_the_border_in_full(verifier: PlatformVerifier) -> None:
+    """A group with markers read from the pixels (Score.recovered) passes on the border alone: the recovered
+    markers' cores were picked for their colour, so a weak border with good cores is enough only for a group
+    whose markers were all segmented."""
+    full = verifier.params.border_full
+    weak = Verification(border=full - 0.05, cores=0.9, covered=3)
+    weak.factor = evidence_factor(weak, verifier.params)
+    assert weak.factor >= verifier.params.min_factor
+    assert verifier.accepts(weak) and not verifier.accepts(weak, completed=True)
+    shown = Verification(border=full, cores=0.9, covered=3)
+    assert verifier.accepts(shown, completed=True)
+    assert not verifier.accepts(Verification(border=None, cores=1.0), completed=True)
+
+
 def test_the_factor_is_a_product_of_ramps() -> None:
     p = SheetVerification()
     assert evidence_factor(Verification(border=1.0, cores=1.0), p) == 1.0

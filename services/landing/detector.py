@@ -330,7 +330,7 @@ class LandingDetector:
             if det.recognized:  # the printed sheet must be where the group's view puts it
                 check = self.verifier.check(det.markers, source.native(), seg.cast)
                 det.verification = None if check is None else check.factor
-                det.recognized = self.verifier.accepts(check)
+                det.recognized = self.verifier.accepts(check, completed=score.recovered > 0)
             det.levels_tried = n
             det.regions = len(seg.regions)
             if best is None or (det.recognized, det.score) > (best.recognized, best.score):

@@ -5,7 +5,7 @@ from __future__ import annotations
 import itertools
 import statistics
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -118,6 +118,9 @@ class Score:
     """The largest share of paper around one of the group's members (``best_paper``); None when none was read."""
     relations: float = 0.0
     """P(B) of the relations as the method reads them, before the checks of ``score_group``."""
+    recovered: int = 0
+    """How many of the group's markers were read from the level's pixels (``recover_markers``,
+    ``recover_from_pair``) rather than segmented: set by ``recognise`` on the group it returns."""
 
 
 RECTIFIED_MIN_RELATION_SCORE = 0.75
@@ -494,6 +497,7 @@ def recognise(regions: list[Region], profile: LandingProfile, geometry: Geometry
     the markers finally recognised (tMR): a marker of the chosen group whose relations fail is a stray
     region of its colour, so it is left out while that raises P_d."""
     ident = identify(regions, profile)
+    segmented = len(regions)  # recovered markers' regions are appended after these
     group = edsga(ident, regions)
     scores: dict[tuple[tuple[int, int], ...], Score] = {}  # pruning and hypotheses meet the same subgroups
 
@@ -538,7 +542,8 @@ def recognise(regions: list[Region], profile: LandingProfile, geometry: Geometry
                     best = candidate
                 if accepted(best[1], profile):
                     break
-    return best[0], best[1], ident
+    recovered = sum(i >= segmented for i in best[0].values())
+    return best[0], replace(best[1], recovered=recovered) if recovered else best[1], ident
 
 
 CONFIDENT_SCORE = 0.8

@@ -128,10 +128,18 @@ class PlatformVerifier:
         """``verify`` of a recogniser's result: its markers' native centroids (MARKER_CODES keys)."""
         return self.verify({MARKER_CODES.index(c): h.centroid_px for c, h in markers.items() if h is not None}, pixels, cast)
 
-    def accepts(self, check: Verification | None) -> bool:
+    def accepts(self, check: Verification | None, completed: bool = False) -> bool:
         """Whether a recognised group stays recognised: the check is off, could not fit a view, or reaches
-        the profile's ``min_factor``."""
-        return not self.params.enabled or check is None or check.factor >= self.params.min_factor - 1e-9
+        the profile's ``min_factor``. A ``completed`` group (``Score.recovered``: a marker read from the pixels
+        where the view of the others puts it) must also show the border in full (``border_full``): its recovered
+        pieces were picked for their colour at the predicted places, so their cores and visibility confirm the
+        view by construction and only the border is independent evidence (dev seeds 150-166: completed true
+        groups 0.60 or more, the two completed clutter groups on the tuning negatives 0.36 and 0.51)."""
+        if not self.params.enabled or check is None:
+            return True
+        if completed and (check.border is None or check.border < self.params.border_full - 1e-9):
+            return False
+        return check.factor >= self.params.min_factor - 1e-9
 
     def verify(self, centroids_px: dict[int, tuple[float, float]], pixels: Pixels,
                cast: tuple[int, int]) -> Verification | None:
