@@ -218,6 +218,17 @@ def recover_position(
     )
 
 
+def cycle_positions(
+    sequence: str, near: tuple[float, float, float], config: CodeConfig = DEFAULT_CODE, cycles: int = 1
+) -> list[tuple[float, float, float]]:
+    """(lon, lat, h) recovered around ``near`` with every axis's quotient shifted by -cycles .. cycles. Each axis's
+    shift moves only that axis, so these 2 cycles + 1 recoveries give all (2 cycles + 1)^3 candidate positions."""
+    return [
+        (r.lon, r.lat, r.h)
+        for r in (recover_position(sequence, *near, config=config, quotient_offset=(d, d, d)) for d in range(-cycles, cycles + 1))
+    ]
+
+
 def cycle_metres(lat_deg: float, config: CodeConfig = DEFAULT_CODE) -> tuple[float, float, float]:
     """Length in metres of one full code cycle (N * resolution) along lon, lat and h at a latitude."""
     if not math.isfinite(lat_deg) or abs(lat_deg) > 90:

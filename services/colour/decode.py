@@ -36,6 +36,7 @@ from lmuav.geometry import (
     enu_to_geodetic,
     geodetic_to_enu,
     project_geodetic,
+    undistort_pixels,
 )
 from schemas.led_template import LedTemplate
 from schemas.messages import DecodeResult, LightSpot, NodeMatches, TargetTelemetry
@@ -45,7 +46,7 @@ from schemas.optical_code import (
     CodeError,
     check_digit,
     cycle_metres,
-    recover_position,
+    cycle_positions,
 )
 from services.colour.classify import ClassifyConfig, classify_colours
 from services.colour.features import (
@@ -233,7 +234,7 @@ def _position_chi2(
         bias = config.attitude_bias_deg
         pred, jac = attitude_jacobian(enu, pose.yaw - bias[0], pose.pitch - bias[1], pose.roll - bias[2])
         k, dist = camera_matrix(camera), np.asarray(camera.dist, float)
-        seen = cv2.undistortPoints(np.asarray(matches.center_px, np.float64).reshape(1, 1, 2), k, dist).reshape(2)
+        seen = undistort_pixels(matches.center_px, camera).reshape(2)
         rng = np.linalg.norm(enu, axis=1)
         unknown = np.eye(3) * config.attitude_bias_sigma_deg**2
         attitude = np.eye(3) * config.attitude_sigma_deg**2 + (unknown if config.attitude_bias_cov is None else np.asarray(config.attitude_bias_cov))
@@ -245,13 +246,6 @@ def _position_chi2(
             range_chi = np.abs(observed - rng) / (config.range_rel_sigma * rng + config.position_sigma_m)
             chi2 = chi2 + range_chi**2
     return chi2, d_prior, proj_chi, range_chi, failures
-
-
-def _cycle_positions(sequence: str, prior: tuple[float, float, float], code: CodeConfig, s: int) -> np.ndarray:
-    """(2s + 1, 3): lon, lat, h recovered with every axis's quotient shifted by -s .. s. Each axis's shift moves
-    only that axis, so these 2s + 1 recoveries give all (2s + 1)^3 candidate positions."""
-    return np.array([[r.lon, r.lat, r.h] for r in (recover_position(sequence, *prior, config=code, quotient_offset=(d, d, d))
-                                                    for d in range(-s, s + 1))])  # fmt: skip
 
 
 def position_likelihoods(
@@ -284,7 +278,7 @@ def position_likelihoods(
     if not axes:
         return {}
     s = config.cycles_searched
-    cycles = _cycle_positions("".join(str(v) for v in symbols), prior, code, s)
+    cycles = np.array(cycle_positions("".join(str(v) for v in symbols), prior, code, s))
     # the other axes stay in their best cycle; each axis's own digits are tried in each of its cycles
     offsets = np.array(list(itertools.product(range(2 * s + 1), repeat=3)))
     chi2 = _position_chi2(*cycles[offsets, [0, 1, 2]].T, matches, template, prior, config)[0]
@@ -321,7 +315,7 @@ def verify_position(
     roi = matches.roi
     s = config.cycles_searched
     offsets = list(itertools.product(range(-s, s + 1), repeat=3))
-    cycles = _cycle_positions(sequence, prior, code, s)
+    cycles = np.array(cycle_positions(sequence, prior, code, s))
     lon, lat, h = (cycles[[o[axis] + s for o in offsets], axis] for axis in range(3))
     chi2, d_prior, proj_chi, range_chi, failures = _position_chi2(lon, lat, h, matches, template, prior, config)
     proj_sigma = range_sigma = reproj = None

@@ -24,7 +24,7 @@ import numpy as np
 
 from lmuav.geometry import attitude_chi2, attitude_jacobian, geodetic_to_enu, undistort_pixels
 from schemas.camera import CameraIntrinsics, CameraPose
-from schemas.optical_code import DEFAULT_CODE, CodeConfig, CodeError, recover_position
+from schemas.optical_code import DEFAULT_CODE, CodeConfig, CodeError, cycle_positions
 
 Position = tuple[float, float, float]
 
@@ -118,10 +118,7 @@ def view_chi2(view: View, positions: np.ndarray, bias: AttitudeBias, config: Pla
 
 def cycle_candidates(sequence: str, near: Position, code: CodeConfig = DEFAULT_CODE, cycles: int = 1) -> np.ndarray:
     """(n, 3): the code's positions in every combination of cycles around ``near``, the nearest first."""
-    per_axis = [
-        recover_position(sequence, *near, config=code, quotient_offset=(d, d, d)) for d in range(-cycles, cycles + 1)
-    ]
-    axes = [[(r.lon, r.lat, r.h)[a] for r in per_axis] for a in range(3)]
+    axes = list(zip(*cycle_positions(sequence, near, code, cycles), strict=True))
     order = sorted(range(2 * cycles + 1), key=lambda d: abs(d - cycles))
     return np.array([[axes[0][i], axes[1][j], axes[2][k]] for i in order for j in order for k in order])
 
