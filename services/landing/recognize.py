@@ -21,6 +21,7 @@ from services.landing.segment import (
     Region,
     SheetCheck,
     admissible_colours,
+    bgr_to_lab,
 )
 
 MAX_ALTERNATIVES = 16
@@ -669,7 +670,7 @@ class _ColourCrop:
     def __init__(self, sheet: SheetCheck, box: tuple[int, int, int, int], profile: LandingProfile) -> None:
         x0, y0, x1, y1 = box
         self.origin = np.array([x0, y0], float)
-        self.lab = cv2.cvtColor(np.ascontiguousarray(sheet.pixels.crop(x0, y0, x1, y1)), cv2.COLOR_BGR2Lab)
+        self.lab = bgr_to_lab(sheet.pixels.crop(x0, y0, x1, y1))
         self.bits = _admission_table(sheet.cast, profile)[self.lab[:, :, 1], self.lab[:, :, 2]]
         self.cast = np.asarray(sheet.cast, float)
 
