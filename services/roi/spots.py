@@ -382,6 +382,11 @@ class ClassicalConfig:
     """... and each only when it stands out by this fraction of the seeded LEDs' median."""
 
 
+Coarse = tuple[np.ndarray, np.ndarray, np.ndarray]
+"""A pooled crop's brightness, colourfulness and their top-hat contrast (``_coarse_contrast``): the centre searches
+take it computed once."""
+
+
 @dataclass
 class _Peaks:
     """LED candidates of one crop and the images they came from."""
@@ -464,9 +469,11 @@ class ClassicalSpotDetector:
         want = scale.expected_spots or 0
         shaped = scale.led_offsets_px is not None and want > 0
         searched: list[tuple[float, float]] = []
-        candidates = ((c, False) for c in self.candidate_centres(small, scale, factor, cfg.shape_candidates if shaped else cfg.coarse_candidates))
+        coarse = self._coarse_contrast(small)  # both searches read it
+        count = cfg.shape_candidates if shaped else cfg.coarse_candidates
+        candidates = ((c, False) for c in self.candidate_centres(small, scale, factor, count, coarse))
         if shaped:
-            candidates = itertools.chain(candidates, ((c, True) for c in self.array_centres(small, scale, factor, searched)))
+            candidates = itertools.chain(candidates, ((c, True) for c in self.array_centres(small, scale, factor, searched, coarse)))
         for rank, (((cx, cy), prior_cost, _), by_shape) in enumerate(candidates):
             searched.append((cx, cy))
             later = by_shape or rank >= cfg.coarse_candidates
@@ -521,7 +528,9 @@ class ClassicalSpotDetector:
         spacing = scale.spacing_px if scale.spacing_px and math.isfinite(scale.spacing_px) else self.config.default_spacing_px
         return float(min(max(spacing, 1.5), 200.0))
 
-    def candidate_centres(self, small: np.ndarray, scale: SpotScale, factor: int, count: int) -> Iterator[tuple[tuple[float, float], float, float]]:
+    def candidate_centres(
+        self, small: np.ndarray, scale: SpotScale, factor: int, count: int, coarse: Coarse | None = None
+    ) -> Iterator[tuple[tuple[float, float], float, float]]:
         """Centres (full-resolution crop pixels) of the densest clusters of LED-like peaks in a max-pooled
         crop, best first, each with its prior cost and its peak's density (weighted count of peaks around it);
         computed as they are asked for (the first window usually ends the search).
@@ -536,7 +545,7 @@ class ClassicalSpotDetector:
         h, w = small.shape[:2]
         radius = float(scale.array_radius_px or 0.0) / factor
         spacing = self._spacing(scale) / factor
-        value, chroma, contrast = self._coarse_contrast(small)
+        value, chroma, contrast = coarse or self._coarse_contrast(small)
         threshold = max(cfg.min_contrast, _noise_threshold(contrast, cfg.noise_k))
         peaks = cv2.compare(contrast, cv2.dilate(contrast, np.ones((3, 3), np.uint8)), cv2.CMP_GE) & cv2.compare(
             contrast, threshold, cv2.CMP_GE
@@ -625,7 +634,12 @@ class ClassicalSpotDetector:
                 yield (float(cx), float(cy)), float(cost), float(density[i])
 
     def array_centres(
-        self, small: np.ndarray, scale: SpotScale, factor: int, searched: list[tuple[float, float]]
+        self,
+        small: np.ndarray,
+        scale: SpotScale,
+        factor: int,
+        searched: list[tuple[float, float]],
+        coarse: Coarse | None = None,
     ) -> Iterator[tuple[tuple[float, float], float, float]]:
         """Centres (full-resolution crop pixels) where the template's shape fits the pooled contrast best, as
         ``candidate_centres`` yields them (with the filter's response per LED in place of the density), skipping
@@ -640,7 +654,7 @@ class ClassicalSpotDetector:
         spacing = self._spacing(scale)
         if scale.led_offsets_px is None or not scale.expected_spots or spacing > cfg.array_max_spacing_px:
             return
-        _, _, contrast = self._coarse_contrast(small)
+        _, _, contrast = coarse or self._coarse_contrast(small)
         threshold = max(0.5 * cfg.min_contrast, _noise_threshold(contrast, cfg.array_noise_k))
         extra = max(1, int(round(spacing / factor / 1.2)))
         pooled = max_pool(contrast, extra)
@@ -673,7 +687,7 @@ class ClassicalSpotDetector:
                 continue
             yield (cx, cy), 0.5 * ((cx - px) / sx) ** 2 + 0.5 * ((cy - py) / sy) ** 2, float(best)
 
-    def _coarse_contrast(self, small: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _coarse_contrast(self, small: np.ndarray) -> Coarse:
         """A pooled crop's brightness, colourfulness and their top-hat contrast (an opening a few pooled pixels wide
         removes roofs and the glare halo)."""
         value, chroma = brightness_and_chroma(small)
@@ -899,7 +913,8 @@ class ClassicalSpotDetector:
         span = math.radians(cfg.fit_heading_deg if scale.heading_known else 180.0)
         step = math.radians(3.0) if scale.heading_known else math.radians(6.0)
         turns, sizes = (a.ravel() for a in np.meshgrid(np.arange(-span, span + 1e-9, step), 1.0 + np.arange(-0.1, 0.1 + 1e-9, 0.05)))
-        grid = np.arange(-max(2.0, 0.2 * float(np.linalg.norm(template, axis=1).max()) + 1.0), max(2.0, 0.2 * float(np.linalg.norm(template, axis=1).max()) + 1.0) + 1e-9, 1.0)
+        reach = max(2.0, 0.2 * float(np.linalg.norm(template, axis=1).max()) + 1.0)
+        grid = np.arange(-reach, reach + 1e-9, 1.0)
         shifts = np.stack(np.meshgrid(grid, grid), -1).reshape(-1, 2)
         coarse, _ = score(turns, sizes, shifts, True)
         best_hyp, best_shift = np.unravel_index(int(np.argmax(coarse)), coarse.shape)
