@@ -18,6 +18,11 @@ in-view photos are lost (``photo_loss``: each DecodeResult's nodes and code agai
 photos and prints it, then cross-validates it: the flights split in two (alternately), each half's points voted
 with the model fitted on the other half, "bus" variant.
 
+``--wrong-cycle-beyond M`` is the stress test of the code-cycle placement: every decode with a position whose photo
+was taken from farther than M metres (truth.jsonl's range) is moved one longitude cycle (9.8 m) east or west, at
+random (seeded), with its decoder claiming a cycle posterior of 0.999, as an overconfident decoder would at long
+range; no point may then be confirmed wrong.
+
 ``--calibration`` checks that the joint posterior's estimated probability of a wrong code is honest: with the model
 fitted on the other half of the flights, every pair and every triple of each point's in-view photos, and all of
 them (the heaviest ``MAX_PHOTOS``), binned by the estimate, predicted against observed wrong codes.
@@ -42,6 +47,7 @@ from lmuav.evaluate import NODE_TOLERANCE
 from lmuav.pipeline import ChainConfig, decode_flight
 from schemas.dataset import FlightTruth
 from schemas.messages import DecodeResult
+from schemas.optical_code import recover_position
 from services.gcp_store.consensus import ConsensusConfig
 from services.gcp_store.evaluate import Evaluation, evaluate
 from services.gcp_store.posterior import (
@@ -142,8 +148,8 @@ def photo_readings(results: list[DecodeResult], truth: list[FlightTruth]) -> lis
         row = GcpStore.observation_row(r, 0, "", "fit", IngestReport())
         if row is not None:
             confidence = pydantic_core.from_json(row[7]) if row[7] else None
-            rows.append((photo_kind(bool(row[8]), None if row[9] is None else bool(row[9]), row[10] is not None),
-                         row[6], confidence, rec.sequence))
+            kind = photo_kind(bool(row[8]), None if row[9] is None else bool(row[9]), row[10] is not None, r.code_error)
+            rows.append((kind, row[6], confidence, rec.sequence))
     return rows
 
 
@@ -207,6 +213,22 @@ def fit_posterior(flights: list[tuple[FlightDataset, list[DecodeResult]]], conso
     console.print(f"cross-validated (bus): right / wrong / none = {' / '.join(map(str, totals))}")
 
 
+def in_wrong_cycles(
+    results: list[DecodeResult], truth: list[FlightTruth], beyond_m: float, rng: np.random.Generator
+) -> tuple[list[DecodeResult], int]:
+    """``results`` with every positioned decode photographed from beyond ``beyond_m`` moved one longitude cycle east or
+    west and its cycle posterior set to 0.999 (``--wrong-cycle-beyond``), and how many were moved."""
+    far = {(t.vehicle, t.frame) for t in truth if t.range_m is not None and t.range_m > beyond_m}
+    out, moved = [], 0
+    for r in results:
+        if r.sequence and r.lon is not None and r.lat is not None and r.h is not None and (r.vehicle, r.frame) in far:
+            shifted = recover_position(r.sequence, r.lon, r.lat, r.h, quotient_offset=(int(rng.choice((-1, 1))), 0, 0))
+            r = r.model_copy(update={"lon": shifted.lon, "cycle_posterior": 0.999})
+            moved += 1
+        out.append(r)
+    return out, moved
+
+
 def chain_results(dataset: FlightDataset, workers: int, cache: Path | None) -> list[DecodeResult]:
     """The chain's DecodeResults for one flight, from ``cache`` when it holds them."""
     path = cache / f"{dataset.root.name}.jsonl" if cache is not None else None
@@ -227,6 +249,8 @@ def main() -> None:
     parser.add_argument("--losses", action="store_true", help="also count where the in-view photos are lost")
     parser.add_argument("--fit-posterior", action="store_true", help="fit and cross-validate the reading model")
     parser.add_argument("--calibration", action="store_true", help="check the posterior's error estimates")
+    parser.add_argument("--wrong-cycle-beyond", type=float, metavar="M",
+                        help="stress test: decodes from beyond M metres moved one longitude cycle, claiming 0.999")
     args = parser.parse_args()
     console = Console()
     if args.calibration:
@@ -246,10 +270,15 @@ def main() -> None:
     single = [0, 0, 0]
     losses: Counter[str] = Counter()
     partial_by_loss: Counter[str] = Counter()
+    rng = np.random.default_rng(0)
+    moved = 0
     with tempfile.TemporaryDirectory() as tmp:
         for root in args.datasets:
             ds = FlightDataset.load(root, with_truth=True)
             results = chain_results(ds, args.workers, args.cache)
+            if args.wrong_cycle_beyond is not None:
+                results, n = in_wrong_cycles(results, ds.truth or [], args.wrong_cycle_beyond, rng)
+                moved += n
             evals = consensus_variants(ds, results, Path(tmp))
             by_frame = {(r.vehicle, r.frame): r for r in results}
             for rec in ds.truth or []:
@@ -272,6 +301,8 @@ def main() -> None:
     table.add_row("all", "", *(" / ".join(map(str, totals[v])) for v in VARIANTS))
     console.print(table)
     console.print(f"single photo (first accepted): right / wrong / none = {' / '.join(map(str, single))}")
+    if args.wrong_cycle_beyond is not None:
+        console.print(f"stress test: {moved} decodes from beyond {args.wrong_cycle_beyond:g} m moved one longitude cycle")
     if args.losses:
         photos = sum(losses.values())
         loss_table = Table(title=f"where the {photos} in-view photos are lost")

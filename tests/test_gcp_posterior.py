@@ -15,6 +15,7 @@ from services.gcp_store.posterior import (
     _log_code_sum,
     code_posterior,
     fit_reading_model,
+    photo_kind,
 )
 
 LON, LAT, H = 114.35, 30.52, 70.0
@@ -95,3 +96,25 @@ def test_the_reading_model_is_fitted_by_kind_and_confidence() -> None:
     assert all(a >= b for a, b in zip(rates[:7], rates[1:7], strict=False))
     assert rates[0] > 0.1 > rates[6]
     assert far_off >= 30 and abs(model.garbage["check_ok"] - (far_off + 0.5) / 331) < 1e-3
+
+
+def test_the_decoders_code_error_sorts_photos_into_kinds_that_weigh_differently() -> None:
+    """A refused photo the decoder found likely right (code_error <= 0.1) is stronger evidence than one it doubted;
+    an unknown code error (results.jsonl) counts as doubted."""
+    assert photo_kind(True, True, True, 0.001) == "accepted"
+    assert photo_kind(True, True, True, 0.01) == photo_kind(True, True, True, None) == "accepted_unsure"
+    assert photo_kind(False, True, True, 0.05) == "check_ok_likely"
+    assert photo_kind(False, True, True, 0.5) == photo_kind(False, True, True, None) == "check_ok"
+    assert photo_kind(False, None, True, 0.05) == "filled_likely" and photo_kind(False, None, False, None) == "partial"
+    assert photo_kind(False, False, True, 0.05) == "check_failed"
+    conf = [0.995] * 19
+    other = _changed(_changed(SEQ, (4,), 1), (9,), 3)
+
+    def p_wrong(readers: str, dissent: str) -> float:
+        m = DEFAULT_READING_MODEL
+        photos = [(readers, SEQ), (readers, SEQ), (dissent, other)]
+        post = code_posterior(((*m.photo_loglik(k, s, conf), m.garbage[k]) for k, s in photos), m.shared_by_led)
+        assert post is not None and post.sequence == SEQ
+        return post.p_wrong
+
+    assert p_wrong("check_ok_likely", "check_ok") < 0.3 * p_wrong("check_ok", "check_ok_likely")

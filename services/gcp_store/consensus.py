@@ -260,7 +260,7 @@ def _posterior_vote(
     n_sym = code.n_symbols
 
     def reading(p: PhotoVote) -> tuple:
-        kind = photo_kind(p.accepted, p.check_ok, p.lon is not None)
+        kind = photo_kind(p.accepted, p.check_ok, p.lon is not None, p.code_error)
         conf = _confidences(p, n_sym) if p.symbol_confidence is not None else None
         return (*model.photo_loglik(kind, p.sequence, conf), model.garbage[kind])
 

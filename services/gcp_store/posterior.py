@@ -27,9 +27,18 @@ from dataclasses import dataclass
 
 import numpy as np
 
-KINDS = ("accepted", "check_ok", "filled", "check_failed", "partial")
-"""accepted by the decoder; decoded, check digit right, refused; a hidden digit filled from the check digit,
-refused; check digit failed (the sequence as the decoder repaired it); a partial reading (too_few_leds)."""
+KINDS = ("accepted", "accepted_unsure", "check_ok_likely", "check_ok", "filled_likely", "filled", "check_failed", "partial")
+"""accepted by the decoder, its estimated code error at most ``SURE_CODE_ERROR``, and above it (or unknown);
+decoded, check digit right, refused, its code error at most ``LIKELY_CODE_ERROR``, and above it (or unknown); a
+hidden digit filled from the check digit, refused, likewise; check digit failed (the sequence as the decoder
+repaired it); a partial reading (too_few_leds)."""
+
+SURE_CODE_ERROR = 0.005
+LIKELY_CODE_ERROR = 0.1
+"""The decoder's estimated code error (``DecodeResult.code_error``) splits its photos by how often their codes are
+wrong: on the hard tuning flights (100, 160-176) accepted photos at most 0.005 had 2 of 284 codes wrong, above it 3
+of 27; refused photos with the check digit right at most 0.1 had 6 of 50 wrong, above it 42 of 61; filled ones 5 of
+31 and 56 of 71. Within a kind, symbol confidence alone did not tell these apart."""
 
 CONFIDENCE_EDGES = (0.5, 0.8, 0.9, 0.95, 0.98, 0.99)
 """Bins of a symbol's confidence: [0, 0.5), [0.5, 0.8), ..., [0.99, 1]."""
@@ -39,14 +48,17 @@ MAX_PHOTOS = 8
 judged on these."""
 
 
-def photo_kind(accepted: bool | None, check_ok: bool | None, placed: bool) -> str:
+def photo_kind(accepted: bool | None, check_ok: bool | None, placed: bool, code_error: float | None = None) -> str:
     """The photo's kind (``KINDS``) from what the store keeps of it; ``placed``: it carries a position (a partial
-    reading does not)."""
+    reading does not); ``code_error``: the decoder's estimate that its code is wrong (None: unknown, results.jsonl)."""
     if accepted:
-        return "accepted"
+        return "accepted" if code_error is not None and code_error <= SURE_CODE_ERROR else "accepted_unsure"
+    likely = code_error is not None and code_error <= LIKELY_CODE_ERROR
     if check_ok is None:
-        return "filled" if placed else "partial"
-    return "check_ok" if check_ok else "check_failed"
+        return ("filled_likely" if likely else "filled") if placed else "partial"
+    if check_ok:
+        return "check_ok_likely" if likely else "check_ok"
+    return "check_failed"
 
 
 ACCEPTED_FLOOR = 0.01
@@ -117,26 +129,31 @@ class ReadingModel:
 
 
 DEFAULT_READING_MODEL = ReadingModel(
-    # fitted on the hard tuning flights 100, 160-176 (the chain of session 6, 06:45 UTC: the tree of 03f3c8e with the
-    # ROI and colour helpers' edits of that hour; 1118 in-view photos); two-fold cross-validated 194 / 0 / 16 of 210
-    # points: python -m benchmarks.bench_gcp_chain --fit-posterior --cache C D...
+    # fitted on the hard tuning flights 100, 160-176 (the chain of session 6, 07:21 UTC; 1118 in-view photos); two-fold
+    # cross-validated 195 / 0 / 15 of 210 points: python -m benchmarks.bench_gcp_chain --fit-posterior --cache C D...
     symbol_error={
-        "accepted": (0.1471, 0.0366, 0.01, 0.01, 0.01, 0.01, 0.01, 0.01),
-        "check_ok": (0.2403, 0.2349, 0.072, 0.0617, 0.0252, 0.0244, 0.0085, 0.0406),
-        "filled": (0.3857, 0.3621, 0.2647, 0.2273, 0.0285, 0.024, 0.0074, 0.0492),
-        "check_failed": (0.4209, 0.2562, 0.1721, 0.1585, 0.0657, 0.0447, 0.0219, 0.0795),
-        "partial": (0.3141, 0.1395, 0.0372, 0.0181, 0.006, 0.006, 0.0032, 0.032),
+        "accepted": (0.05, 0.0179, 0.01, 0.01, 0.01, 0.01, 0.01, 0.01),
+        "accepted_unsure": (0.3571, 0.125, 0.05, 0.05, 0.01, 0.01, 0.01, 0.0127),
+        "check_ok_likely": (0.0833, 0.0833, 0.0833, 0.0532, 0.0191, 0.0191, 0.0027, 0.0131),
+        "check_ok": (0.3372, 0.3125, 0.0786, 0.0691, 0.0191, 0.0183, 0.0183, 0.0647),
+        "filled_likely": (0.5, 0.2143, 0.2143, 0.2059, 0.0135, 0.0068, 0.0035, 0.0098),
+        "filled": (0.4107, 0.4107, 0.2805, 0.2708, 0.0392, 0.0331, 0.0074, 0.0704),
+        "check_failed": (0.4127, 0.2401, 0.1805, 0.1446, 0.0556, 0.0438, 0.0201, 0.0756),
+        "partial": (0.3351, 0.1407, 0.0391, 0.0175, 0.0065, 0.0065, 0.0065, 0.036),
     },
-    garbage={"accepted": 0.005, "check_ok": 0.1711, "filled": 0.1378, "check_failed": 0.2309, "partial": 0.1213},
+    garbage={
+        "accepted": 0.005, "accepted_unsure": 0.0179, "check_ok_likely": 0.0098, "check_ok": 0.3306,
+        "filled_likely": 0.0156, "filled": 0.2431, "check_failed": 0.2186, "partial": 0.1318,
+    },
     confusion=(
-        (0.0, 0.2116, 0.418, 0.3704),
-        (0.4867, 0.0, 0.3009, 0.2124),
-        (0.5447, 0.1382, 0.0, 0.3171),
-        (0.5789, 0.0737, 0.3474, 0.0),
+        (0.0, 0.2151, 0.4194, 0.3656),
+        (0.4455, 0.0, 0.3267, 0.2277),
+        (0.5812, 0.1282, 0.0, 0.2906),
+        (0.5455, 0.0682, 0.3864, 0.0),
     ),
     led_factor=(
-        0.286, 1.034, 0.999, 0.848, 1.978, 0.815, 0.615, 0.684, 0.916, 2.396,
-        0.842, 0.868, 0.283, 1.276, 0.71, 1.104, 0.677, 0.846, 1.766,
+        0.302, 1.092, 1.093, 0.931, 1.936, 0.824, 0.61, 0.646, 0.819, 2.452,
+        0.65, 0.879, 0.299, 1.274, 0.712, 1.129, 0.753, 0.818, 1.713,
     ),
     shared_misreading=SHARED_MISREADING,
 )
@@ -282,7 +299,7 @@ def fit_reading_model(
                 wrong[kind][b] += w
     rates = {}
     for kind in KINDS:
-        r = np.maximum((wrong[kind] + 0.5) / (read[kind] + 1.0), accepted_floor if kind == "accepted" else floor)
+        r = np.maximum((wrong[kind] + 0.5) / (read[kind] + 1.0), accepted_floor if kind.startswith("accepted") else floor)
         binned = np.maximum.accumulate(r[:n_bins][::-1])[::-1]
         rates[kind] = tuple(round(float(v), 4) for v in (*binned, r[n_bins]))
     confusion /= confusion.sum(axis=1, keepdims=True)
