@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import cv2
 import numpy as np
 import pytest
@@ -17,6 +19,7 @@ from services.colour.decode import (
     led_features,
     position_likelihoods,
     prior_origin,
+    repair_candidates,
 )
 from services.colour.features import CHROMA, FeatureConfig
 
@@ -122,6 +125,23 @@ def test_one_hidden_data_led_is_filled_from_the_check_digit():
     assert strict.accepted is False and "code wrong with probability" in strict.reason
     unfilled = decode_matches(matches, TEMPLATE, config=DecodeConfig(fill_hidden_digit=False))
     assert unfilled.status == "too_few_leds" and unfilled.accepted is False
+
+
+def test_a_filled_code_weighs_its_high_order_digits_by_the_position_they_give():
+    _, sequence = make_matches(prior_offset_m=(1.0, -1.5, 2.0))
+    true, wrong = int(sequence[13]), (int(sequence[13]) + 2) % 4
+    # LED 13 (height's 10.24 m digit) read surely as another colour, LED 5 hidden and filled from the check digit
+    matches, _ = make_matches(prior_offset_m=(1.0, -1.5, 2.0), led_rim={13: _mix(wrong, true, 0.7)}, hidden=(5,))
+    colour_only = decode_matches(matches, TEMPLATE, config=DecodeConfig(position_rounds=0))
+    weighed = decode_matches(matches, TEMPLATE)
+    assert colour_only.check_ok is None and weighed.check_ok is None and weighed.sequence == colour_only.sequence != sequence
+    # the colour alone claims the code right; the position the digits give says otherwise
+    assert colour_only.code_error < DecodeConfig().max_code_error < weighed.code_error
+    assert weighed.accepted is False and "code wrong with probability" in weighed.reason
+    # a filled code the position agrees with stays accepted
+    clean, _ = make_matches(prior_offset_m=(1.0, -1.5, 2.0), hidden=(5,))
+    result = decode_matches(clean, TEMPLATE)
+    assert result.sequence == sequence and result.accepted is True, result.reason
 
 
 def test_hidden_check_led_or_two_hidden_leds_are_too_few():
@@ -287,8 +307,14 @@ def test_a_spot_pulled_by_a_light_beside_it_is_read_around_its_projection():
     assert classify_colours(around).symbols[k] == 2
 
 
+def _likeliest_repair(symbols: list[int], truth) -> str:
+    repaired = list(symbols)
+    for led, value in repair_candidates(symbols, truth)[0][1]:
+        repaired[led] = value
+    return "".join(map(str, repaired))
+
+
 def test_failed_check_is_repaired_where_a_misreading_most_probably_happened():
-    from services.colour.decode import _repair_likeliest
     from services.colour.reliability import SymbolErrorModel, true_colour_blocks, true_colour_marginals
 
     model = SymbolErrorModel()
@@ -296,17 +322,15 @@ def test_failed_check_is_repaired_where_a_misreading_most_probably_happened():
     symbols = [0] + [0] * 18
     symbols[9] = 1
     symbols[12] = 1  # data sum 2
-    confidence = [1.0] * 19
     errors = {i: 1e-4 for i in range(19)}
     errors[3] = 0.05  # a wrong white was green 70 % of the time on the tuning flights
     errors[9] = 0.06  # a wrong red was blue 24 % of the time: less sure, yet the less likely explanation
-    failures: list[str] = []
-    repaired = _repair_likeliest(list(symbols), confidence, true_colour_marginals(true_colour_blocks(symbols, errors, model)), failures)
-    assert repaired[3] == "2" and repaired[9] == "1", failures
+    repaired = _likeliest_repair(symbols, true_colour_marginals(true_colour_blocks(symbols, errors, model)))
+    assert repaired[3] == "2" and repaired[9] == "1", repaired
     assert sum(map(int, repaired[1:])) % 4 == int(repaired[0])
     # a much surer white gives way to the red
     errors[3], errors[9] = 0.01, 0.06
-    repaired = _repair_likeliest(list(symbols), confidence, true_colour_marginals(true_colour_blocks(symbols, errors, model)), [])
+    repaired = _likeliest_repair(symbols, true_colour_marginals(true_colour_blocks(symbols, errors, model)))
     assert repaired[9] == "3" and repaired[3] == "0"
     # two whites leaning hard towards blue (+3 each: +2 mod 4, what the check needs) are likelier together than any
     # single sure symbol changed alone
@@ -314,10 +338,33 @@ def test_failed_check_is_repaired_where_a_misreading_most_probably_happened():
     errors[5] = errors[6] = 0.6
     towards = {5: 3, 6: 3}
     truth = true_colour_marginals(true_colour_blocks(symbols, errors, model, towards=towards))
-    failures = []
-    repaired = _repair_likeliest(list(symbols), confidence, truth, failures)
-    assert (repaired[5], repaired[6]) == ("3", "3") and len(failures) == 2, failures
+    repaired = _likeliest_repair(symbols, truth)
+    assert (repaired[5], repaired[6]) == ("3", "3") and sum(a != str(b) for a, b in zip(repaired, symbols, strict=True)) == 2
     assert sum(map(int, repaired[1:])) % 4 == int(repaired[0])
+
+
+def test_a_failed_check_is_repaired_by_the_likeliest_change_whose_position_lands_on_the_array():
+    _, sequence = make_matches(prior_offset_m=(1.0, -1.5, 2.0))
+    # LED 13 (height's 10.24 m digit) read two colours off with its rim mostly the wrong colour, LED 5 slightly doubtful:
+    # without the position's weighing of the digits the likeliest repair changes a sure low-order LED instead
+    true, wrong = int(sequence[13]), (int(sequence[13]) + 2) % 4
+    five, five_wrong = int(sequence[5]), (int(sequence[5]) + 2) % 4
+    matches, _ = make_matches(prior_offset_m=(1.0, -1.5, 2.0), led_rim={13: _mix(wrong, true, 0.7), 5: _mix(five_wrong, five, 0.3)})
+    colour_only = DecodeConfig(position_rounds=0, repair_candidates=1)
+    likeliest = decode_matches(matches, TEMPLATE, config=colour_only)
+    assert likeliest.sequence != sequence and "projects" in likeliest.reason
+    result = decode_matches(matches, TEMPLATE, config=replace(colour_only, repair_candidates=8))
+    assert result.sequence == sequence and "symbol 13 (confidence" in result.reason and "projects" not in result.reason
+    assert result.check_ok is False and result.accepted is False, "a repaired code is never accepted"
+    assert _error_m(result) < 0.01
+    # a change that does not move the position keeps the likeliest's order
+    ranked = repair_candidates([int(c) for c in likeliest.sequence], {i: np.eye(4)[int(likeliest.sequence[i])] * 0.9 + 0.025 for i in range(19)}, 5)
+    assert len(ranked) == 5 and [odds for odds, _ in ranked] == sorted((odds for odds, _ in ranked), reverse=True)
+
+
+def _mix(a: int, b: int, share: float) -> tuple[int, int, int]:
+    """A rim ``share`` of colour ``a``'s and the rest colour ``b``'s."""
+    return tuple(int(share * p + (1 - share) * q) for p, q in zip(RIM_BGR[a], RIM_BGR[b], strict=True))
 
 
 def test_a_misread_high_order_digit_is_read_by_the_position_it_gives():

@@ -139,7 +139,8 @@ class DecodeConfig:
     max_code_error_streaked: float = 0.01
     position_rounds: int = 3
     """Rounds of weighing the high-order digits by the position they give (``position_likelihoods``), each around the
-    digits the last one chose, until they stay; 0: none."""
+    digits the last one chose, until they stay; 0: none. A filled decode is weighed too, its hidden digit set by the
+    check digit in each round (paper tuning flights, cached ROI + matches: accepted 681 -> 685, none wrong)."""
     fill_hidden_digit: bool = True
     """One hidden data LED is filled from the check digit (results.md); check_ok is then null."""
     accept_filled: bool = True
@@ -147,10 +148,14 @@ class DecodeConfig:
     a centimetre): it is accepted only where every symbol read is so sure that the code is right with
     ``max_code_error`` (``reliability.code_error``: any error makes it wrong)."""
     repair_failed_check: bool = True
-    """When the check digit fails, the sequence reported is the one that changes only the symbol most probably wrong
-    given the value the check then needs (``_repair_likeliest``): one wrong symbol always fails the mod-4 check.
+    """When the check digit fails, the sequence reported is the one that changes the one or two symbols most probably
+    wrong given the value the check then needs (``repair_candidates``): one wrong symbol always fails the mod-4 check.
     check_ok stays false (what was read failed) and the decode is never accepted: the check digit that would vouch
     for it has been used up."""
+    repair_candidates: int = 8
+    """Of this many likeliest repairs the first whose position passes the projection, range and prior checks is
+    reported (the likeliest where none does): a wrong change of a high-order digit lands metres off the array. Paper
+    tuning flights, cached ROI + matches: right codes 784 -> 793 of 841 (8 and 20 alike; 1: the likeliest alone)."""
     partial_min_leds: int = 14
     """A ``too_few_leds`` frame with at least this many LEDs matched sends a partial reading (``DecodeResult.symbols``,
     None for unmatched LEDs) for the GCP store to vote with; 0 sends none. A partial reading has no check digit, so
@@ -541,10 +546,10 @@ def decode_matches(
     return result
 
 
-def _repair_likeliest(symbols: list[int], confidence: list[float], truth: dict[int, np.ndarray], failures: list[str]) -> str:
-    """The sequence with the one or two read symbols changed that most probably explain the failed check (``symbols``
-    in place): each change "read this, was that" is as likely as ``truth`` (LED -> probability of each true colour: the
-    error model's rate spread by how often a wrong reading of its colour came from each value,
+def repair_candidates(symbols: list[int], truth: dict[int, np.ndarray], limit: int = 1) -> list[tuple[float, list[tuple[int, int]]]]:
+    """The ``limit`` likeliest ways to make a failed check pass by changing one or two read symbols, best first: (odds,
+    [(LED, new value), ...]). Each change "read this, was that" is as likely as ``truth`` (LED -> probability of each
+    true colour: the error model's rate spread by how often a wrong reading of its colour came from each value,
     ``reliability.true_colour_blocks``) says against the value read, two changes as the product of theirs. For one
     changed symbol the check digit fixes the only value it could have had, for two the second's given the first's. A
     greenish white needing to be green outweighs a slightly less sure white needing to be red; two whites leaning
@@ -557,23 +562,19 @@ def _repair_likeliest(symbols: list[int], confidence: list[float], truth: dict[i
         """The value of ``led`` that leaves the check passing when the other changes shift the sum by ``rest``."""
         return (symbols[0] - shift + rest) % 4 if led == 0 else (symbols[led] + shift - rest) % 4
 
-    best, change = 0.0, [(leds[0], symbols[leds[0]])]
+    found: list[tuple[float, list[tuple[int, int]]]] = []
     for k, i in enumerate(leds):
-        value = needed(i, 0)
-        if odds[i][value] > best:
-            best, change = float(odds[i][value]), [(i, value)]
+        found.append((float(odds[i][needed(i, 0)]), [(i, needed(i, 0))]))
         for v in range(4):
             if v == symbols[i]:
                 continue
             rest = (symbols[i] - v) % 4 if i == 0 else (v - symbols[i]) % 4
             for j in leds[k + 1 :]:
                 w = needed(j, rest)
-                if w != symbols[j] and odds[i][v] * odds[j][w] > best:
-                    best, change = float(odds[i][v] * odds[j][w]), [(i, v), (j, w)]
-    for led, value in change:
-        failures.append(f"symbol {led} (confidence {confidence[led]:.2f}) repaired from {symbols[led]} to {value} by the check digit")
-        symbols[led] = value
-    return "".join(str(s) for s in symbols)
+                if w != symbols[j]:
+                    found.append((float(odds[i][v] * odds[j][w]), [(i, v), (j, w)]))
+    found.sort(key=lambda c: -c[0])
+    return found[: max(limit, 1)]
 
 
 def _total_ms(ms: dict[str, float]) -> float:
@@ -744,22 +745,26 @@ def _decode_into(
     blocks = true_colour_blocks(read, errors, config.error_model, groups, likelihood)
     # each axis's digits are weighed with the others' as they stand, so a wrong digit of one axis (the projection's
     # errors are not independent per axis) can mislead another's: weighed again around the digits the position moved
-    for _ in range(config.position_rounds if roi.prior is not None and not fill else 0):
-        likelihood = position_likelihoods(symbols, matches, template, prior_origin(roi.prior, template), code, config.verify)
+    def filled(values: list[int]) -> list[int]:
+        """``values`` with the hidden LED's digit set by the check digit (where one is filled)."""
+        if fill:
+            values[hidden[0]] = (values[0] - sum(values[1:]) + values[hidden[0]]) % 4
+        return values
+
+    for _ in range(config.position_rounds if roi.prior is not None else 0):
+        likelihood = position_likelihoods(filled(symbols), matches, template, prior_origin(roi.prior, template), code, config.verify)
         blocks = true_colour_blocks(read, errors, config.error_model, groups, likelihood)
         best = list(read)
         for leds, joint in blocks:
             if any(led in lk for lk in likelihood for led in leds):
                 for led, value in zip(leds, np.unravel_index(int(np.argmax(joint)), joint.shape), strict=True):
                     best[led] = int(value)
-        if best == symbols:
+        if filled(best) == symbols:
             break
         symbols[:] = best
-    moved = [led for led in indices if symbols[led] != read[led]]
+    moved = [led for led in indices if symbols[led] != read[led] and not (fill and led == hidden[0])]
     notes += [f"symbol {led} read {read[led]}, {symbols[led]} by the position it gives" for led in moved]
     truth = true_colour_marginals(blocks)
-    for led in moved:
-        confidence[led] = float(truth[led][symbols[led]])
     if fill:
         led = hidden[0]
         others = sum(symbols[1:]) - symbols[led]
@@ -776,7 +781,22 @@ def _decode_into(
         failures.append(f"check digit mismatch (shown {symbols[0]}, data give {check_digit(sequence[1:])})")
         if config.repair_failed_check:
             leaning = true_colour_marginals(true_colour_blocks(read, errors, config.error_model, groups, likelihood, towards))
-            sequence = _repair_likeliest(symbols, confidence, leaning, failures)
+            candidates = repair_candidates(symbols, leaning, config.repair_candidates if roi.prior is not None else 1)
+            change = candidates[0][1]
+            # the likeliest repair whose position lands where the array is seen (a change of the check digit or of a
+            # low-order digit does not move it: those keep their order)
+            for _odds, trial in candidates:
+                repaired = list(symbols)
+                for led, value in trial:
+                    repaired[led] = value
+                if not verify_position("".join(map(str, repaired)), matches, template, prior_origin(roi.prior, template), code,
+                                       config.verify).failures:
+                    change = trial
+                    break
+            for led, value in change:
+                failures.append(f"symbol {led} (confidence {confidence[led]:.2f}) repaired from {symbols[led]} to {value} by the check digit")
+                symbols[led] = value
+            sequence = "".join(str(v) for v in symbols)
             result.sequence = sequence
     if fill and not config.accept_filled:
         failures.append(f"LED {hidden[0]} hidden: its digit was filled from the check digit, so nothing checks the code")
