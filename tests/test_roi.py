@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import threading
+import time
+
 import numpy as np
 import pytest
 from spot_scenes import make_scene
@@ -32,6 +35,22 @@ def test_history_matches_select_prior_for_out_of_order_records() -> None:
     for t in (2.0, 3.4, 4.6, 6.0, 8.0, 9.9):
         assert history.nearest(t, "lmuav-1", 10.0).record.t == select_prior(records, t, "lmuav-1", 10.0).record.t
     assert history.nearest(30.0, "lmuav-1", 1.0).record is None
+
+
+def test_history_waits_for_the_telemetry_a_photo_overtook() -> None:
+    history = TelemetryHistory()
+    history.add(_tel(1.0))
+    late = threading.Timer(0.2, history.add, args=(_tel(10.05),))
+    late.start()
+    started = time.monotonic()
+    choice = history.nearest(10.0, "lmuav-1", 1.0, catch_up_s=5.0)
+    assert choice.record is not None and choice.record.t == 10.05
+    assert 0.15 < time.monotonic() - started < 2.0
+    # once a record at or after the photo is in, nothing is waited for; without one, at most catch_up_s
+    started = time.monotonic()
+    assert history.nearest(5.0, "lmuav-1", 10.0, catch_up_s=5.0).record.t == 1.0
+    assert history.nearest(30.0, "lmuav-1", 1.0, catch_up_s=0.1).record is None
+    assert time.monotonic() - started < 1.0
 
 
 def test_roi_holds_the_whole_array_and_spots_are_accurate() -> None:

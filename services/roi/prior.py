@@ -17,6 +17,9 @@ from schemas.messages import TargetTelemetry
 
 DEFAULT_MAX_GAP_S = 1.0
 """Telemetry arrives at 5-10 Hz; a gap over 1 s means the link dropped and the prior is stale."""
+DEFAULT_CATCH_UP_S = 0.5
+"""How long a photo waits for its vehicle's telemetry to reach the photo's time: Zenoh delivers samples
+of different keys on their own paths, so a photo may overtake the telemetry sent before it."""
 
 
 class Timed(Protocol):
@@ -64,7 +67,7 @@ class TelemetryHistory:
         self.keep_s = keep_s
         self._times: dict[str, list[float]] = {}
         self._records: dict[str, list[TargetTelemetry]] = {}
-        self._lock = threading.Lock()
+        self._lock = threading.Condition()
 
     def add(self, record: TargetTelemetry) -> None:
         with self._lock:
@@ -76,13 +79,19 @@ class TelemetryHistory:
             cut = bisect.bisect_left(times, times[-1] - self.keep_s)
             if cut:
                 del times[:cut], records[:cut]
+            self._lock.notify_all()
 
     def vehicles(self) -> list[str]:
         with self._lock:
             return sorted(self._times)
 
-    def nearest(self, t: float, vehicle: str, max_gap_s: float = DEFAULT_MAX_GAP_S) -> PriorChoice[TargetTelemetry]:
+    def nearest(
+        self, t: float, vehicle: str, max_gap_s: float = DEFAULT_MAX_GAP_S, catch_up_s: float = 0.0
+    ) -> PriorChoice[TargetTelemetry]:
+        """The record nearest to ``t``; first waits up to ``catch_up_s`` for a record at or after ``t``, since the
+        nearest one cannot be known before the next one is in (and a replay's burst may still be arriving)."""
         with self._lock:
+            self._lock.wait_for(lambda: bool(self._times.get(vehicle)) and self._times[vehicle][-1] >= t, catch_up_s)
             times = self._times.get(vehicle, [])
             records = self._records.get(vehicle, [])
             i = bisect.bisect_left(times, t)

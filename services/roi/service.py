@@ -18,7 +18,7 @@ from schemas.led_template import LedTemplate, TemplateError, load_template
 from schemas.messages import CameraFrame, RoiResult, TargetTelemetry
 from services.frames.images import frame_is_current
 from services.roi.extract import RoiConfig, extract_roi
-from services.roi.prior import TelemetryHistory
+from services.roi.prior import DEFAULT_CATCH_UP_S, TelemetryHistory
 from services.runtime.bus import Bus
 from services.runtime.service import run_main
 from services.runtime.worker import DropOldestWorker, Subscription, run_worker_service
@@ -49,7 +49,7 @@ class RoiWorker:
         results = []
         for vehicle in vehicles:
             # each target's ROI decodes only its part of a JPEG; a raw frame in shared memory is read in place
-            choice = self.history.nearest(frame.t, vehicle, config.max_gap_s)
+            choice = self.history.nearest(frame.t, vehicle, config.max_gap_s, DEFAULT_CATCH_UP_S)
             roi = extract_roi(frame, choice.record, self.template, config=config, vehicle=vehicle)
             if choice.record is None:
                 roi.reason = choice.reason

@@ -190,7 +190,10 @@ class Bus:
     def _publisher(self, key: str) -> Any:
         pub = self._publishers.get(key)
         if pub is None:
-            pub = self.session.declare_publisher(key)
+            # Zenoh's default drops a sample when the send queue stays full for a millisecond: on a loaded host a
+            # replay lost a fifth of a telemetry burst, and frames went missing. Blocking loses nothing; the consumers
+            # that must keep up with a camera drop the oldest frames themselves, and count them.
+            pub = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
             self._publishers[key] = pub
         return pub
 
