@@ -454,3 +454,16 @@ def test_a_far_array_whose_leds_merge_into_bars_is_placed_whole_and_texture_is_n
     for x, y in rng.uniform(5, 96, (40, 2)):
         draw_spot(clutter, x, y, 1.3, (255, 255, 255), 0.5)
     assert detector._shape_placement(detector._peaks(clutter, scale), scale, (50.0, 50.0)) is None
+
+
+def test_a_cluster_window_without_a_trusted_fit_leaves_its_centre_to_the_shape_placement() -> None:
+    # the cluster search's first window lands on the far array itself, where the merged bars give no trusted fit;
+    # the matched filter's candidate at that very centre must still be searched, with the shape placed
+    for seed in (2, 5):
+        image, scale, leds, _ = _far_merged_array(seed=seed)
+        detector = ClassicalSpotDetector()
+        (centre, _, _), *_ = detector.array_centres(max_pool(image, 2), scale, 2, [])
+        detector.candidate_centres = lambda *args, centre=centre, **kwargs: iter([(centre, 0.0, 0.0)])  # type: ignore[method-assign]
+        spots = np.array([[s.x, s.y] for s in detector.detect(image, scale)])
+        assert len(spots) == 19
+        assert (np.linalg.norm(leds[:, None] - spots[None], axis=2).min(axis=1) < 1.0).sum() >= 17

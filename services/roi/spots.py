@@ -475,7 +475,6 @@ class ClassicalSpotDetector:
         if shaped:
             candidates = itertools.chain(candidates, ((c, True) for c in self.array_centres(small, scale, factor, searched, coarse)))
         for rank, (((cx, cy), prior_cost, _), by_shape) in enumerate(candidates):
-            searched.append((cx, cy))
             later = by_shape or rank >= cfg.coarse_candidates
             x0, y0 = max(0, int(cx) - half), max(0, int(cy) - half)
             x1, y1 = min(w, int(cx) + half + 1), min(h, int(cy) + half + 1)
@@ -483,6 +482,8 @@ class ClassicalSpotDetector:
             need = math.ceil(cfg.shape_fraction * want) if later and not by_shape else 0
             place = (cx - x0, cy - y0) if by_shape else None
             spots, paired, inside = self._detect_window(crop_bgr[y0:y1, x0:x1], scale, need, _image_edges(scale, x0, y0, x1, y1), place)
+            if by_shape or paired >= cfg.shape_fraction * inside:
+                searched.append((cx, cy))
             shift = np.array([x0, y0], np.int32)
             for spot in spots:
                 spot.x += x0
