@@ -160,7 +160,7 @@ def ingest_bench(n: int, repeats: int, tmp: Path) -> None:
                   f" ({statistics.median(c for _, c in runs):.0f}); runs {[round(w) for w, _ in runs]}")
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", default="1000-1009")
     parser.add_argument("--frames-per-point", type=int, default=6)
@@ -173,7 +173,7 @@ def main() -> None:
     parser.add_argument("--n", type=int, default=20000, help="decode results for the ingest benchmark")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--only", choices=("consensus", "ingest"), help="run one of the two parts")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     a, _, b = args.seeds.partition("-")
     seeds = list(range(int(a), int(b or a) + 1))
     with tempfile.TemporaryDirectory() as tmp:
@@ -182,7 +182,8 @@ def main() -> None:
                            confidences=not args.without_confidences)
         if args.only != "consensus":
             ingest_bench(args.n, args.repeats, Path(tmp))
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

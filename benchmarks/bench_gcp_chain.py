@@ -23,6 +23,11 @@ was taken from farther than M metres (truth.jsonl's range) is moved one longitud
 random (seeded), with its decoder claiming a cycle posterior of 0.999, as an overconfident decoder would at long
 range; no point may then be confirmed wrong.
 
+``--colour-service`` compares, "bus" variant, how the attitude bias is learnt: the chain's first pass (the bias
+unknown, as the colour service without its fit: ``--no-fit-attitude``), the colour service's online fit
+(``services.colour.service.FlightAttitude`` fed the first pass's matches in order, each photo's latest result kept,
+as the GCP store keeps it) and ``lmuav decode``'s two passes; with the accepted photos and the colour CPU time.
+
 ``--calibration`` checks that the joint posterior's estimated probability of a wrong code is honest: with the model
 fitted on the other half of the flights, every pair and every triple of each point's in-view photos, and all of
 them (the heaviest ``MAX_PHOTOS``), binned by the estimate, predicted against observed wrong codes.
@@ -33,8 +38,11 @@ from __future__ import annotations
 import argparse
 import itertools
 import math
+import multiprocessing as mp
 import tempfile
+import time
 from collections import Counter
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -42,12 +50,15 @@ import pydantic_core
 from rich.console import Console
 from rich.table import Table
 
+from lmuav import pipeline
 from lmuav.datasets import FlightDataset
 from lmuav.evaluate import NODE_TOLERANCE
 from lmuav.pipeline import ChainConfig, decode_flight
 from schemas.dataset import FlightTruth
 from schemas.messages import DecodeResult
 from schemas.optical_code import recover_position
+from services.colour.decode import decode_matches
+from services.colour.service import FlightAttitude
 from services.gcp_store.consensus import ConsensusConfig
 from services.gcp_store.evaluate import Evaluation, evaluate
 from services.gcp_store.posterior import (
@@ -229,6 +240,60 @@ def in_wrong_cycles(
     return out, moved
 
 
+def colour_service_variants(datasets: list[Path], workers: int, console: Console) -> None:
+    """Bus consensus with the attitude bias unknown, learnt online by the colour service, learnt by ``lmuav decode``'s
+    second pass (``--colour-service``)."""
+    names = ("first pass (bias unknown)", "colour service, online fit", "lmuav decode, two passes")
+    totals = {n: [0, 0, 0] for n in names}
+    accepted = {n: [0, 0] for n in names}
+    cpu = dict.fromkeys(names[:2], 0.0)
+    revised = 0
+    with tempfile.TemporaryDirectory() as tmp:
+        for root in datasets:
+            ds = FlightDataset.load(root, with_truth=True)
+            first_pass = replace(ChainConfig(), fit_attitude=False)
+            ctx = mp.get_context("forkserver")
+            with ctx.Pool(workers, initializer=pipeline._init_worker, initargs=(str(ds.root), first_pass)) as pool:
+                pairs = [p for batch in pool.imap(pipeline._work_keeping, range(len(ds.frames))) for p in batch]
+            template, code = pipeline.dataset_template(ds), pipeline.dataset_code(ds)
+            latest: dict[tuple[str, str], DecodeResult] = {}
+            flight = FlightAttitude(template, ChainConfig(), code)
+            c0 = time.process_time()
+            for result, matches in pairs:
+                sent = flight.decode(matches) if matches is not None else [result]
+                revised += len(sent) - 1
+                latest.update(((r.vehicle, r.frame), r) for r in sent)
+            cpu[names[1]] += time.process_time() - c0
+            c0 = time.process_time()
+            for _, matches in pairs:
+                if matches is not None:
+                    decode_matches(matches, template, code=code, config=first_pass.decode)
+            cpu[names[0]] += time.process_time() - c0
+            variants = {
+                names[0]: [r for r, _ in pairs],
+                names[1]: [latest[(r.vehicle, r.frame)] for r, _ in pairs],
+                names[2]: pipeline.redecode_with_attitude(pairs, template, code, ChainConfig()),
+            }
+            shown = {(t.vehicle, t.frame): t.sequence for t in ds.truth or [] if t.in_view and t.sequence}
+            for name, results in variants.items():
+                e = consensus_variants(ds, results, Path(tmp), ("bus",))["bus"]
+                for i, k in enumerate((e.confirmed_right, e.confirmed_wrong, e.unconfirmed)):
+                    totals[name][i] += k
+                for line in e.wrong:
+                    console.print(f"[red]{root.name} {name}: wrong {line}[/]")
+                for r in results:
+                    if r.accepted and (r.vehicle, r.frame) in shown:
+                        accepted[name][r.sequence != shown[(r.vehicle, r.frame)]] += 1
+            console.print(f"{root.name}: " + ", ".join(f"{n} {' / '.join(map(str, totals[n]))}" for n in names))
+    table = Table(title="bus consensus by how the attitude bias is learnt (control points right / wrong / none)")
+    for column in ("decodes", "control points", "accepted in-view photos: right code / wrong code", "colour CPU s"):
+        table.add_column(column, justify="left" if column == "decodes" else "right")
+    for n in names:
+        table.add_row(n, " / ".join(map(str, totals[n])), " / ".join(map(str, accepted[n])), f"{cpu[n]:.1f}" if n in cpu else "")
+    console.print(table)
+    console.print(f"colour service: {revised} revised results sent")
+
+
 def chain_results(dataset: FlightDataset, workers: int, cache: Path | None) -> list[DecodeResult]:
     """The chain's DecodeResults for one flight, from ``cache`` when it holds them."""
     path = cache / f"{dataset.root.name}.jsonl" if cache is not None else None
@@ -241,7 +306,7 @@ def chain_results(dataset: FlightDataset, workers: int, cache: Path | None) -> l
     return results
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("datasets", nargs="+", type=Path, help="simulated flights with truth.jsonl")
     parser.add_argument("--workers", type=int, default=2)
@@ -249,18 +314,23 @@ def main() -> None:
     parser.add_argument("--losses", action="store_true", help="also count where the in-view photos are lost")
     parser.add_argument("--fit-posterior", action="store_true", help="fit and cross-validate the reading model")
     parser.add_argument("--calibration", action="store_true", help="check the posterior's error estimates")
+    parser.add_argument("--colour-service", action="store_true",
+                        help="bus consensus with the attitude bias unknown, learnt online by the colour service, and by lmuav decode")
     parser.add_argument("--wrong-cycle-beyond", type=float, metavar="M",
                         help="stress test: decodes from beyond M metres moved one longitude cycle, claiming 0.999")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     console = Console()
+    if args.colour_service:
+        colour_service_variants(args.datasets, args.workers, console)
+        return 0
     if args.calibration:
         loaded = [FlightDataset.load(root, with_truth=True) for root in args.datasets]
         posterior_calibration([(ds, chain_results(ds, args.workers, args.cache)) for ds in loaded], console)
-        return
+        return 0
     if args.fit_posterior:
         loaded = [FlightDataset.load(root, with_truth=True) for root in args.datasets]
         fit_posterior([(ds, chain_results(ds, args.workers, args.cache)) for ds in loaded], console)
-        return
+        return 0
     table = Table(title="control points: consensus right / wrong / none (single photo right / wrong / none)")
     table.add_column("flight")
     table.add_column("partial readings", justify="right")
@@ -311,7 +381,8 @@ def main() -> None:
         for loss in LOSSES:
             loss_table.add_row(loss, str(losses[loss]), f"{losses[loss] / max(photos, 1):.1%}", str(partial_by_loss[loss]))
         console.print(loss_table)
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())
