@@ -31,6 +31,7 @@ from services.landing.kernels import warm_up
 from services.landing.profile import image_axes, load_profile
 from services.landing.recognize import Geometry, Identification, Score, accepted, marker_cores, recognise
 from services.landing.segment import (
+    WASHED_PIXEL_MIN,
     Pixels,
     Region,
     Segmentation,
@@ -270,6 +271,7 @@ class LandingDetector:
         self.platform = platform or load_platform()
         self.profile = profile if isinstance(profile, LandingProfile) else load_profile(profile, self.platform)
         self.table = ab_lookup_table(self.profile)
+        self.washed_table = ab_lookup_table(self.profile, WASHED_PIXEL_MIN)
         self.camera = camera
         self._design_img = image_axes(self.platform.centroids_mm())
         self.geometry = Geometry(self._design_img, self.platform.areas_mm2(), self.platform.unit_a_mm,
@@ -303,8 +305,14 @@ class LandingDetector:
         for n, size in enumerate(sizes, start=1):
             pixels = source.native() if size == (source.width, source.height) else Pixels(source.level(size))
             floor = None  # the method's 50 px, except on the half-size level: 50 native pixels there
-            if source.reduce > 1 and n == len(sizes) - 1:
+            half = source.reduce > 1 and n == len(sizes) - 1
+            if half:
                 floor = max(MIN_FLOOR_PX, round(self.profile.min_region_px / source.reduce**2))
+            # the half-size level tests washed-out colours unopened (``segment.WASHED_PIXEL_MIN``), and looks
+            # where the level below it finds such colours
+            table, washed = (self.washed_table, {"opening": False}) if half else (self.table, {})
+            if source.reduce > 1 and n == len(sizes) - 2:
+                washed = {"seed_table": self.washed_table}
             # a larger level is segmented only around the lower level's marker-colour specks on paper, or (after
             # the half-size level) around its marker candidates, with the first level's cast
             if lower is None or ident is None:
@@ -317,12 +325,12 @@ class LandingDetector:
             if windows is None and n == len(sizes) and n > 2:
                 break  # candidates all over the frame: the native level would cost a whole frame for little
             if windows is None:
-                seg = segment(source.level(size), self.profile, self.table, cast_correction=self.cast_correction,
+                seg = segment(source.level(size), self.profile, table, cast_correction=self.cast_correction,
                               cast=None if lower is None else lower.cast, min_area=floor, seeds=n < len(sizes),
-                              candidates_only=True)
+                              candidates_only=True, **washed)
             else:
-                seg = segment_windows(pixels, windows, self.profile, self.table, lower.cast, min_area=floor,
-                                      candidates_only=True)
+                seg = segment_windows(pixels, windows, self.profile, table, lower.cast, min_area=floor,
+                                      candidates_only=True, **washed)
             lower = seg
             geometry = replace(self.geometry, sheet=SheetCheck(pixels, seg.cast, self._sheet_points))
             group, score, ident = recognise(seg.regions, self.profile, geometry)

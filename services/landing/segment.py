@@ -39,20 +39,34 @@ NEUTRAL_CLASS = 7
 """Table value of a near-neutral colour that no marker's test takes (the sheet's paper, in ``paper_counts``)."""
 
 
-def ab_lookup_table(profile: LandingProfile) -> np.ndarray:
+def ab_lookup_table(profile: LandingProfile, wash_min: float = 1.0) -> np.ndarray:
     """(65536,) uint8 indexed by (a8 << 8) | b8: 1 + the marker the colour is nearest to (Dc / Tl) among
-    those whose Algorithm 1 tests pass; where none passes, NEUTRAL_CLASS within PAPER_CHROMA of grey, else 0."""
+    those whose Algorithm 1 tests pass; where none passes, NEUTRAL_CLASS within PAPER_CHROMA of grey, else 0.
+
+    With ``wash_min`` < 1 the tests are those of ``admissible_colours`` per pixel: each marker's target slides
+    towards neutral by the colour's chroma scale k on it (clipped to ``wash_min``..1), its radius with it (down to
+    WASH_RADIUS_MIN of Tl), and a colour within MIN_CHROMA of grey is no marker's (``WASHED_PIXEL_MIN``)."""
     a, b = np.meshgrid(np.arange(256) - 128.0, np.arange(256) - 128.0, indexing="ij")
     nearest = np.full((256, 256), np.inf)
     table = np.zeros((256, 256), np.uint8)
     table[(np.abs(a) < PAPER_CHROMA) & (np.abs(b) < PAPER_CHROMA)] = NEUTRAL_CLASS
+    chromatic = np.hypot(a, b) >= MIN_CHROMA if wash_min < 1 else True
     for r, m in enumerate(profile.markers):
-        da, db = np.abs(a - m.a), np.abs(b - m.b)
+        k = np.clip((a * m.a + b * m.b) / (m.a ** 2 + m.b ** 2), wash_min, 1.0)
+        radius = m.threshold * np.maximum(k, WASH_RADIUS_MIN) if wash_min < 1 else np.full_like(a, m.threshold)
+        da, db = np.abs(a - k * m.a), np.abs(b - k * m.b)
         dc = np.hypot(da, db)
-        ok = (dc < m.threshold) & (da < m.threshold) & (db < m.threshold) & (dc / m.threshold < nearest)
+        ok = (dc < radius) & (da < radius) & (db < radius) & (dc / radius < nearest) & chromatic
         table[ok] = r + 1
-        nearest[ok] = dc[ok] / m.threshold
+        nearest[ok] = dc[ok] / radius[ok]
     return table.ravel()
+
+
+WASHED_PIXEL_MIN = 0.3
+"""The least chroma scale of a pixel that the half-size level's table (``ab_lookup_table``) gives a marker.
+Beyond the method: a marker a few pixels across is blurred into the white sheet, and glare (added white light)
+or hard shadow takes its chroma too, so Algorithm 1's fixed discs lose its pixels; its hue stays. Dev seeds
+150-159: 756 -> 770 of 813 recognised, most of them far (> 8 m) and steep views."""
 
 
 def cast_table(table: np.ndarray, cast: tuple[int, int]) -> np.ndarray:
@@ -122,7 +136,8 @@ class Segmentation:
     """Foreground pixels before opening."""
     regions: list[Region]
     raw: np.ndarray | None = None
-    """Foreground before opening (uint8 0/1): where a larger level can look for markers (None from windows)."""
+    """Foreground before opening (uint8 0/1; by the seed table where one was given): where a larger level can look
+    for markers (None from windows)."""
     cast: tuple[int, int] = (0, 0)
     """The neutral cast taken off (a*, b*)."""
     lab: np.ndarray | None = field(default=None, repr=False)
@@ -181,11 +196,16 @@ def segment(bgr: np.ndarray, profile: LandingProfile, table: np.ndarray, *, cast
 
 def segment_lab(lab: np.ndarray, profile: LandingProfile, table: np.ndarray, cast: tuple[int, int], *,
                 max_regions: int = 3000, min_area: int | None = None, seeds: bool = False,
-                candidates_only: bool = False) -> Segmentation:
+                candidates_only: bool = False, opening: bool = True, seed_table: np.ndarray | None = None,
+                ) -> Segmentation:
     """``segment`` of an 8-bit Lab image with its cast. ``min_area`` replaces the profile's region floor (a
     level finer than the method's keeps the floor's size in the method's pixels); ``seeds`` keeps what
-    ``Segmentation.seeds`` needs; ``candidates_only`` drops regions that no marker's colour test admits or
-    that lack paper around them (``admissible_colours``) before their moments are computed."""
+    ``Segmentation.seeds`` needs, classed by ``seed_table`` when given (a washed ``ab_lookup_table``: a finer
+    level with that table looks where it finds colour); ``candidates_only`` drops regions that no marker's colour
+    test admits or that lack paper around them (``admissible_colours``) before their moments are computed.
+    ``opening=False`` labels the foreground unopened: at the half-size level, where the region floor is 12 px,
+    the 3 x 3 opening deletes the bars and the nose of far and steep views (2-3 px across) and the paper ring
+    test, the floor and the class-pure split already drop the specks it is there for."""
     # clipped pixels lost the cast with their clipped channels (overexposed white paper reads (0, 0)) and are
     # classed as they are: taking the cast off would move the paper onto a marker's disc (M's comes within 4
     # units of grey)
@@ -194,11 +214,13 @@ def segment_lab(lab: np.ndarray, profile: LandingProfile, table: np.ndarray, cas
     if raw_pixels == 0:
         return Segmentation(lab.shape[:2], 0, [], raw, cast)
     floor = profile.min_region_px if min_area is None else min_area
-    mask = cv2.morphologyEx(raw, cv2.MORPH_OPEN, OPENING_KERNEL)
+    mask = cv2.morphologyEx(raw, cv2.MORPH_OPEN, OPENING_KERNEL) if opening else raw
     regions = _regions(_class_pure_labels(mask, classes, lab, floor), lab, raw, classes, cast, profile.max_region_px,
                        profile if candidates_only else None)
     if len(regions) > max_regions:  # a pathological frame: keep the largest, the platform's markers are among them
         regions = sorted(regions, key=lambda r: -r.area)[:max_regions]
+    if seeds and seed_table is not None:
+        classes, raw, _ = kernels.classify(lab, cast_table(seed_table, cast), seed_table, clip_l, NEUTRAL_CLASS - 1)
     return Segmentation(lab.shape[:2], raw_pixels, regions, raw, cast, lab if seeds else None, classes if seeds else None)
 
 

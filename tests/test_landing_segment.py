@@ -1,0 +1,104 @@
+"""Segmentation of far, steep and washed-out markers: the washed per-pixel table and the unopened half-size level."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from schemas.landing_platform import MARKER_CODES
+from services.landing.detector import LandingDetector
+from services.landing.profile import load_profile
+from services.landing.segment import (
+    NEUTRAL_CLASS,
+    WASH_MIN,
+    WASHED_PIXEL_MIN,
+    ab_lookup_table,
+    admissible_colours,
+    segment,
+)
+from tests.test_landing_scenes import platform_scene
+
+PROFILE = load_profile("design")
+
+
+def _colour_grid() -> np.ndarray:
+    """Every (a*, b*) of OpenCV's 8-bit Lab, as table indices run."""
+    a, b = np.meshgrid(np.arange(256) - 128.0, np.arange(256) - 128.0, indexing="ij")
+    return np.column_stack([a.ravel(), b.ravel()])
+
+
+def test_method_table_is_algorithm_1() -> None:
+    """Each colour goes to the marker whose three tests of Algorithm 1 pass with the least Dc / Tl."""
+    ab = _colour_grid()
+    expected = np.zeros(len(ab), np.uint8)
+    neutral = (np.abs(ab) < 12).all(axis=1)
+    expected[neutral] = NEUTRAL_CLASS
+    best = np.full(len(ab), np.inf)
+    for r, m in enumerate(PROFILE.markers):
+        da, db = np.abs(ab[:, 0] - m.a), np.abs(ab[:, 1] - m.b)
+        dc = np.hypot(da, db)
+        ok = (da < m.threshold) & (db < m.threshold) & (dc < m.threshold) & (dc / m.threshold < best)
+        expected[ok], best[ok] = r + 1, dc[ok] / m.threshold
+    assert np.array_equal(ab_lookup_table(PROFILE), expected)
+
+
+def test_washed_table_admits_what_the_region_test_admits() -> None:
+    """Per pixel, the washed table is ``admissible_colours``'s test of a region with paper around it."""
+    ab = _colour_grid()
+    dca, dcb, tl, admissible = admissible_colours(ab, np.ones(len(ab)), PROFILE)
+    table = ab_lookup_table(PROFILE, WASH_MIN)
+    marker = (table >= 1) & (table <= len(MARKER_CODES))
+    assert np.array_equal(marker, admissible.any(axis=1))
+    nearest = np.argmin(np.where(admissible, np.hypot(dca, dcb) / tl, np.inf), axis=1) + 1
+    assert np.array_equal(table[marker], nearest[marker])
+
+
+def test_washed_colour_keeps_its_marker() -> None:
+    """A marker's colour at 40 % of its chroma (blurred into the paper, or under glare) is its own by the washed
+    table, while the method gives it another marker (LEB and RE: M; LE: REB) or none (N); grey stays paper."""
+    method, washed = ab_lookup_table(PROFILE), ab_lookup_table(PROFILE, WASHED_PIXEL_MIN)
+
+    def index(a: float, b: float) -> int:
+        return (int(round(a)) + 128) << 8 | (int(round(b)) + 128)
+
+    for r, m in enumerate(PROFILE.markers):
+        k = index(0.4 * m.a, 0.4 * m.b)
+        assert washed[k] == r + 1, m.code
+        if m.code not in ("REB", "M"):  # the method keeps these two
+            assert method[k] != r + 1, m.code
+    assert washed[index(0, 0)] == NEUTRAL_CLASS and washed[index(5, -4)] == NEUTRAL_CLASS
+
+
+def _found(seg, markers: dict[str, tuple[float, float]], squash: float) -> int:
+    centroids = np.array([r.centroid for r in seg.regions]).reshape(-1, 2)
+    return sum(bool((np.hypot(*(centroids - (x, y * squash)).T) < 3).any()) for x, y in markers.values())
+
+
+@pytest.mark.parametrize("glare", [0.0, 0.3])
+def test_far_steep_view_keeps_its_markers_unopened(glare: float) -> None:
+    """A sheet 150 px wide seen at 60 degrees (halved vertically) at the half-size level: its bars and nose are
+    2-3 px across. The 3 x 3 opening and the method's discs keep few of the six; the washed table unopened all."""
+    squash = 0.5
+    img, markers, _ = platform_scene(width=1280, height=972, px_per_mm=0.12, centre=(640, 486), angle_deg=20.0)
+    img = cv2.resize(img, (1280, round(972 * squash)), interpolation=cv2.INTER_AREA)
+    img = np.clip(img * (1 - glare) + 255 * glare, 0, 255).astype(np.uint8)  # white light added: glare
+    method = segment(img, PROFILE, ab_lookup_table(PROFILE), min_area=12, candidates_only=True)
+    washed = segment(img, PROFILE, ab_lookup_table(PROFILE, WASHED_PIXEL_MIN), min_area=12, candidates_only=True,
+                     opening=False)
+    assert _found(method, markers, squash) <= 4
+    assert _found(washed, markers, squash) == 6
+
+
+def test_detector_reads_a_far_steep_glared_sheet_at_half_size() -> None:
+    detector = LandingDetector("design")
+    img, markers, _ = platform_scene(width=2560, height=3888, px_per_mm=0.24, centre=(1200, 1800), angle_deg=20.0)
+    img = cv2.resize(img, (2560, 1944), interpolation=cv2.INTER_AREA)
+    img = np.clip(img * 0.7 + 255 * 0.3, 0, 255).astype(np.uint8)
+    det = detector.detect(cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 92])[1].tobytes())
+    assert det.recognized and det.resolution == (1280, 972)
+    found = [c for c, hit in det.markers.items() if hit is not None]
+    assert len(found) == 6
+    for code in found:
+        x, y = markers[code]
+        assert np.hypot(det.markers[code].centroid_px[0] - x, det.markers[code].centroid_px[1] - y / 2) < 4, code
