@@ -7,7 +7,7 @@ from dataclasses import replace
 import cv2
 import numpy as np
 import pytest
-from colour_scenes import RIM_BGR, TARGET, make_matches
+from colour_scenes import RIM_BGR, TARGET, make_matches, observer_pose
 
 from lmuav.geometry import geodetic_to_enu
 from schemas.led_template import load_template
@@ -384,3 +384,9 @@ def test_a_misread_high_order_digit_is_read_by_the_position_it_gives():
                                       DEFAULT_CODE, VerifyConfig())  # fmt: skip
     assert set(likelihood) == {(1,), (6, 7), (12, 13, 14)}
     assert all(v.max() == 1.0 and v.min() >= VerifyConfig().likelihood_floor for v in likelihood.values())
+    # from 25 m, with the flight's attitude known to half a degree, the 0.6-0.7 m digits move the image by a sigma
+    near, _ = make_matches(pose=observer_pose(altitude_m=25.0), prior_offset_m=(1.0, -1.5, 2.0))
+    fitted = VerifyConfig(attitude_sigma_deg=0.5, attitude_bias_cov=tuple(tuple(0.01 * (i == j) for j in range(3)) for i in range(3)))
+    for config, keys in ((fitted, {(1, 2), (6, 7, 8), (12, 13, 14, 15)}), (replace(fitted, likelihood_near_sigmas=0.0), set(likelihood))):
+        assert set(position_likelihoods([int(c) for c in sequence], near, TEMPLATE, prior_origin(near.roi.prior, TEMPLATE), DEFAULT_CODE,
+                                        config)) == keys  # fmt: skip

@@ -104,6 +104,13 @@ class VerifyConfig:
     likelihood_min_step_m: float = 1.0
     """Data digits that move the position by at least this much are weighed by where the position would then lie
     (``position_likelihoods``); 0 turns it off."""
+    likelihood_near_sigmas: float = 1.0
+    """...and digits stepping at least ``likelihood_near_step_m`` too where a step moves the array's image by at least this
+    many sigmas of the attitude error (range times the photo's and the bias's attitude sigma): from 30-40 m the
+    fitted 0.5 deg tells longitude's 0.61 m, latitude's 0.71 m and height's 0.64 m digits (LEDs 2, 8, 15). Paper tuning
+    flights, cached ROI + matches: accepted 685 -> 689, all four within 37 m, none wrong (0.5 m everywhere: 696 with one
+    more wrong, two greens read white at 141 m); 0 turns it off."""
+    likelihood_near_step_m: float = 0.5
     likelihood_floor: float = 1e-3
     """Least relative likelihood of a digit's value from the position: the prior or the pose may be off beyond their
     sigmas, and the colour must still be able to outweigh them."""
@@ -273,10 +280,16 @@ def position_likelihoods(
     if not config.likelihood_min_step_m or matches.roi.pose is None or matches.roi.camera is None or matches.center_px is None:
         return {}
     cycle = cycle_metres(prior[1], code)
+    least_step = config.likelihood_min_step_m
+    if config.likelihood_near_sigmas > 0:
+        pose = matches.roi.pose
+        bias = config.attitude_bias_sigma_deg**2 if config.attitude_bias_cov is None else float(np.trace(config.attitude_bias_cov)) / 3
+        reach = float(np.linalg.norm(geodetic_to_enu(*prior, pose.lon, pose.lat, pose.h))) * math.radians(math.sqrt(config.attitude_sigma_deg**2 + bias))
+        least_step = min(least_step, max(config.likelihood_near_step_m, config.likelihood_near_sigmas * reach))
     axes: list[tuple[int, tuple[int, ...], np.ndarray]] = []  # (axis, LEDs, integer step of each one's digit)
     first = 1
     for axis, n in enumerate(code.digits):
-        leds = [j for j in range(n) if cycle[axis] / 4 ** (j + 1) >= config.likelihood_min_step_m]
+        leds = [j for j in range(n) if cycle[axis] / 4 ** (j + 1) >= least_step]
         if leds:
             axes.append((axis, tuple(first + j for j in leds), np.array([4 ** (n - 1 - j) for j in leds], dtype=np.float64)))
         first += n
