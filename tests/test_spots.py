@@ -268,8 +268,8 @@ def test_a_cluster_of_clipped_highlights_at_the_prior_loses_to_the_array_by_its_
 
     roi = extract_roi(scene.frame, prior, scene.template, image=scene.image, config=config)
     assert roi.status == "ok" and len(roi.spots) == 19 and found(roi) == 19
-    # without the template's shape the densest clipped cluster nearest the prior wins
-    no_shape = RoiConfig(prior_sigma_h_m=1.5, detector_options={"fit_min_fraction": 2.0})
+    # without the template's shape (no trusted fit, no matched filter) the densest clipped cluster nearest the prior wins
+    no_shape = RoiConfig(prior_sigma_h_m=1.5, detector_options={"fit_min_fraction": 2.0, "array_candidates": 0})
     assert found(extract_roi(scene.frame, prior, scene.template, image=scene.image, config=no_shape)) == 0
 
 
