@@ -7,7 +7,7 @@ import itertools
 
 import numpy as np
 
-from schemas.optical_code import encode_position
+from schemas.optical_code import encode_position, sequence_check_ok
 from services.gcp_store.consensus import ConsensusConfig, PhotoVote, vote
 from services.gcp_store.posterior import (
     DEFAULT_READING_MODEL,
@@ -118,3 +118,22 @@ def test_the_decoders_code_error_sorts_photos_into_kinds_that_weigh_differently(
         return post.p_wrong
 
     assert p_wrong("check_ok_likely", "check_ok") < 0.3 * p_wrong("check_ok", "check_ok_likely")
+
+
+def test_a_failed_check_digits_repair_is_no_reading(tmp_path) -> None:
+    """A photo whose check digit failed votes with the code as it read it: the decoder's repair (the likeliest change
+    that restores the check) is undone, since photos that share a misreading are repaired alike."""
+    from schemas.messages import DecodeResult
+    from services.gcp_store.store import GcpStore, as_read
+
+    read = _changed(SEQ, (13,), 3)  # LED 13 misread: the check fails
+    repaired = _changed(read, (18,), 1)
+    assert not sequence_check_ok(read) and sequence_check_ok(repaired)
+    photo = DecodeResult(
+        frame="f1", vehicle="v", status="decoded", sequence=repaired, check_ok=False, lon=LON, lat=LAT, h=H, t=1.0,
+        reason=f"check digit mismatch; symbol 18 (confidence 0.66) repaired from {read[18]} to {repaired[18]} by the check digit",
+    )
+    assert as_read(photo) == read and as_read(photo.model_copy(update={"check_ok": True})) == repaired
+    with GcpStore(tmp_path / "gcp.sqlite") as store:
+        store.ingest([photo], "test")
+        assert store.conn.execute("SELECT sequence FROM observations").fetchone()[0] == read

@@ -16,6 +16,7 @@ import hashlib
 import json
 import logging
 import math
+import re
 import sqlite3
 import time
 from collections import Counter
@@ -211,6 +212,24 @@ class ControlPointRow:
     reason: str | None
     link_sequence: str | None
     revision: int
+
+
+REPAIR = re.compile(r"symbol (\d+) \(confidence [\d.]+\) repaired from ([0-3]) to ([0-3]) by the check digit")
+"""How the colour stage (``services/colour/decode.py``) names a symbol it changed to make a failed check digit pass."""
+
+
+def as_read(msg: DecodeResult) -> str | None:
+    """The code as the photo read it: a failed check digit's repairs undone. The repair is the likeliest change that
+    restores the check, the same one in photos that share a misreading, so repaired codes agree without being
+    independent readings (fresh hard flight 1806, decoded with the attitude bias unknown: two repaired photos and a
+    doubted one gave the joint posterior a wrong code at 0.002)."""
+    if msg.check_ok is not False or not msg.sequence or not msg.reason:
+        return msg.sequence
+    symbols = list(msg.sequence)
+    for led, read, _repaired in REPAIR.findall(msg.reason):
+        if int(led) < len(symbols):
+            symbols[int(led)] = read
+    return "".join(symbols)
 
 
 def _digest(message: Message) -> str:
@@ -494,7 +513,7 @@ class GcpStore:
             for i in hidden:
                 confidence[i] = 0.0
         return (
-            msg.vehicle, msg.frame, msg.observer, decode_id, digest, msg.t, msg.sequence,
+            msg.vehicle, msg.frame, msg.observer, decode_id, digest, msg.t, as_read(msg),
             pydantic_core.to_json(confidence).decode() if confidence is not None else None,
             int(msg.accepted), _opt_bool(msg.check_ok), msg.lon, msg.lat, msg.h,
             center[0] if center else None, center[1] if center else None, msg.deployment_id, source,
