@@ -11,8 +11,10 @@ from schemas.landing_platform import MARKER_CODES, load_platform
 from services.landing.detector import LandingDetector
 from services.landing.profile import image_axes, load_profile
 from services.landing.recognize import (
+    SURE_SCORE,
     Geometry,
     Score,
+    _prune,
     accepted,
     affine_view,
     colour_identities,
@@ -158,6 +160,60 @@ def test_a_group_needs_one_member_in_paper() -> None:
     assert score((0.3, 0.4, 0.45, 0.9)) > 0.5
     assert score((0.27, 0.43, 0.43, 0.49)) == 0.0
     assert score((0.5, 0.5, 0.5, 0.5)) > 0.5
+
+
+def test_a_low_scoring_group_needs_paper_around_most_members() -> None:
+    """Under SURE_SCORE, a group whose median member has ground beside it (print-coloured specks on the ground,
+    one of them by a white patch) is no platform; a higher score, or half the rings paper, is."""
+    profile = load_profile("design")
+    four = {"p_a": 4 / 6, "p_b": 5 / 6, "satisfied": (0, 0, 0), "possible": (0, 0, 0), "best_paper": 0.9}
+    low = 4 / 6 * 5 / 6
+    assert low < SURE_SCORE
+    assert not accepted(Score(score=low, **four, median_paper=0.45), profile)
+    assert accepted(Score(score=low, **four, median_paper=0.55), profile)
+    assert accepted(Score(score=low, **four), profile)  # no ring read
+    assert accepted(Score(score=0.65, **{**four, "p_b": 0.975}, median_paper=0.45), profile)
+
+
+def test_pruning_keeps_an_accepted_group_over_a_higher_unaccepted_one() -> None:
+    """A group of five with one stray member (M): its P(B) under the profile's minimum scores 0.56, its four
+    true markers, a rectified far view, 0.52 at P(B) 0.78; only the accepted four are a result (the higher
+    score alone would keep five)."""
+    profile = load_profile("design")
+
+    def scored(group: dict[int, int]) -> Score:
+        p_b = 2 / 3 if 5 in group else 0.78
+        return Score(score=len(group) / 6 * p_b, p_a=len(group) / 6, p_b=p_b, satisfied=(0, 0, 0),
+                     possible=(0, 0, 0), rectified=len(group) > 3, best_paper=1.0)
+
+    def rank(s: Score) -> tuple[bool, float]:
+        return accepted(s, profile), s.score
+
+    five = {0: 0, 1: 1, 2: 2, 4: 3, 5: 4}
+    group, score = _prune(dict(five), scored, rank)
+    assert 5 not in group and accepted(score, profile)
+    group, _ = _prune(dict(five), scored, lambda s: (False, s.score))  # the score alone, as the method
+    assert group == five
+
+
+def test_a_group_on_refused_regions_is_not_accepted() -> None:
+    """Where the sheet verification refused a group, a level's recognition runs again with its regions refused:
+    no group holding three of them (or all, for fewer) is accepted, while groups of other regions are."""
+    platform = load_platform()
+    profile = load_profile("design")
+    design = image_axes(platform.centroids_mm())
+    geometry = Geometry(design, platform.areas_mm2(), platform.unit_a_mm)
+    codes = (0, 1, 2, 4, 5)
+    found = [_region((profile.markers[r].a, profile.markers[r].b), profile.markers[r].hu,
+                     centroid=tuple(design[r] * 0.5 + 400), area=0.25 * platform.areas_mm2()[r]) for r in codes]
+    group, score, _ = recognise(list(found), profile, geometry)
+    assert accepted(score, profile) and len(group) == 5
+    _, score, _ = recognise(list(found), profile, geometry, [frozenset(range(5))])
+    assert not accepted(score, profile)
+    group, score, _ = recognise(list(found), profile, geometry, [frozenset({0, 1})])
+    assert accepted(score, profile) and not {0, 1} <= set(group.values())
+    group, score, _ = recognise(list(found), profile, geometry, [frozenset({7, 8, 9})])
+    assert accepted(score, profile) and len(group) == 5
 
 
 def test_a_lost_n_is_looked_for_where_the_view_puts_it() -> None:

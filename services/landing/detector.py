@@ -50,6 +50,10 @@ FIRST_LEVEL_LONG_SIDE = 640
 HALF_LEVEL_MIN_SIDE = 1280
 MIN_MARKERS_TO_STOP = 4
 """A level's result ends the retry when it has this many markers; a three-marker result waits for the finest level."""
+VERIFICATION_RETRIES = 2
+"""How many times a level's recognition is run again without the regions of a group the sheet verification
+refused: the best-scoring group may be clutter beside the platform (four specks at 0.56 where the platform's
+three markers score 0.50), and the completions from pixels run only where no group is accepted."""
 MIN_FLOOR_PX = 8
 """The region floor of a reduced finest level (the method's 50 px scaled to it) is never below this."""
 MAX_PIXELS = 120_000_000
@@ -333,12 +337,28 @@ class LandingDetector:
                                       candidates_only=True, **washed)
             lower = seg
             geometry = replace(self.geometry, sheet=SheetCheck(pixels, seg.cast, self._sheet_points))
-            group, score, ident = recognise(seg.regions, self.profile, geometry)
-            det = self._result(group, score, seg.regions, size, source)
-            if det.recognized:  # the printed sheet must be where the group's view puts it
+            segmented = len(seg.regions)
+            regions = seg.regions
+            refused: list[frozenset[int]] = []
+            first_refused: tuple[LandingDetection, dict[int, int]] | None = None
+            while True:
+                group, score, ident = recognise(regions, self.profile, geometry, refused)
+                det = self._result(group, score, regions, size, source)
+                if not det.recognized:
+                    break
+                # the printed sheet must be where the group's view puts it
                 check = self.verifier.check(det.markers, source.native(), seg.cast)
                 det.verification = None if check is None else check.factor
                 det.recognized = self.verifier.accepts(check, completed=score.recovered > 0)
+                if det.recognized:
+                    break
+                first_refused = first_refused or (det, group)
+                if len(refused) == VERIFICATION_RETRIES:
+                    break
+                refused.append(frozenset(i for i in group.values() if i < segmented))
+                regions = seg.regions[:segmented]  # without the refused try's recovered markers
+            if not det.recognized and first_refused is not None:
+                det, group = first_refused  # the level's result stays the best group, with the factor that refused it
             det.levels_tried = n
             det.regions = len(seg.regions)
             if best is None or (det.recognized, det.score) > (best.recognized, best.score):

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import itertools
 import statistics
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 
 import cv2
@@ -116,12 +116,16 @@ class Score:
     rectified: bool = False
     """P(B) was read through the group's plausible affine view (four markers or more, ``score_group``)."""
     best_paper: float | None = None
-    """The largest share of paper around one of the group's members (``best_paper``); None when none was read."""
+    """The largest share of paper around one of the group's members (``paper_shares``); None when none was read."""
+    median_paper: float | None = None
+    """The median share of paper around the group's members whose ring was read (``paper_shares``)."""
     relations: float = 0.0
     """P(B) of the relations as the method reads them, before the checks of ``score_group``."""
     recovered: int = 0
     """How many of the group's markers were read from the level's pixels (``recover_markers``,
     ``recover_from_pair``) rather than segmented: set by ``recognise`` on the group it returns."""
+    refused: bool = False
+    """The group stands on the regions of a group the sheet verification refused (``recognise``'s ``refused``)."""
 
 
 RECTIFIED_MIN_RELATION_SCORE = 0.75
@@ -141,7 +145,13 @@ four of the six area relations but whose positions fit an affine view lie on the
 def accepted(score: Score, profile: LandingProfile) -> bool:
     """The decision: P(A)·P(B) reaches the threshold (0.5) and P(B) the profile's minimum (for a rectified
     group whose best-surrounded member lies in paper, RECTIFIED_FLOOR_PAPER, at most
-    RECTIFIED_MIN_RELATION_SCORE)."""
+    RECTIFIED_MIN_RELATION_SCORE); under SURE_SCORE, half the members' read rings must be paper
+    (MIN_MEDIAN_PAPER)."""
+    if score.refused:
+        return False
+    if (score.median_paper is not None and score.median_paper < MIN_MEDIAN_PAPER
+            and score.score < SURE_SCORE - 1e-9):
+        return False
     floor = profile.min_relation_score
     if score.rectified and score.best_paper is not None and score.best_paper >= RECTIFIED_FLOOR_PAPER:
         floor = min(floor, RECTIFIED_MIN_RELATION_SCORE)
@@ -254,10 +264,20 @@ member's ring could be read: a printed sheet has paper all round some of its mar
 more in all 726 recognised platforms), colour fringes along the edges of a dark ground target do not (0.49)."""
 
 
-def best_paper(group: dict[int, int], regions: list[Region]) -> float | None:
-    """The largest share of paper read around one of the group's members; None when no member's ring was read."""
+MIN_MEDIAN_PAPER = 0.5
+SURE_SCORE = 0.6
+"""A group scoring under SURE_SCORE needs paper on at least MIN_MEDIAN_PAPER of the ring around its median member
+(rings read): the printed sheet is white around most of its markers (tuning positives, fp_dev seeds 163-166: 2126
+true groups of three or more, median 0.52 or more, 99 % over 0.69), while print-coloured specks on the ground
+whose view and sheet border pass the verification have paper beside one or two of them (tuning negatives: the
+four such groups over score 0.35, 0.34-0.49)."""
+
+
+def paper_shares(group: dict[int, int], regions: list[Region]) -> tuple[float, float] | None:
+    """The largest and the median share of paper read around the group's members; None when no member's ring
+    was read."""
     read = [regions[i].paper for i in group.values() if regions[i].paper != UNREAD_PAPER]
-    return max(read) if read else None
+    return (max(read), statistics.median(read)) if read else None
 
 
 CORE_SHRINK = 0.5
@@ -347,7 +367,8 @@ def score_group(group: dict[int, int], regions: list[Region], profile: LandingPr
                                          profile.angle_threshold_deg)
     relations = p_b
     rectified = False
-    paper = best_paper(group, regions)
+    shares = paper_shares(group, regions)
+    paper = None if shares is None else shares[0]
     checked = geometry is not None and len(group) >= 3
     identities = colour_identities(group, regions, profile) if checked else 0
     if checked and (identities < MIN_COLOUR_IDENTITIES - (len(group) > MIN_RECTIFIED_MARKERS)
@@ -370,7 +391,7 @@ def score_group(group: dict[int, int], regions: list[Region], profile: LandingPr
                 p_b, satisfied, possible = p_rect, sat_rect, pos_rect
     p_a = len(group) / 6.0
     return Score(score=p_a * p_b, p_a=p_a, p_b=p_b, satisfied=satisfied, possible=possible, rectified=rectified,
-                 best_paper=paper, relations=relations)
+                 best_paper=paper, median_paper=None if shares is None or not checked else shares[1], relations=relations)
 
 
 ANCHOR_PAIRS: tuple[tuple[int, int], ...] = ((0, 1), (1, 4), (4, 5), (2, 3), (3, 4), (0, 4), (2, 4), (1, 3), (0, 2),
@@ -492,11 +513,16 @@ class Geometry:
 
 
 def recognise(regions: list[Region], profile: LandingProfile, geometry: Geometry | None = None,
+              refused: Sequence[frozenset[int]] = (),
               ) -> tuple[dict[int, int], Score, Identification]:
     """Identification, EDSGA (and, when that fails or scores under CONFIDENT_SCORE and ``geometry`` is given,
     geometric hypotheses), then
     the markers finally recognised (tMR): a marker of the chosen group whose relations fail is a stray
-    region of its colour, so it is left out while that raises P_d."""
+    region of its colour, so it is left out while that raises P_d.
+
+    ``refused``: the segmented regions of groups the sheet verification refused on this level; a group holding
+    all of one's, or three of them, is never accepted (``Score.refused``), so the next best group and the
+    completions from pixels get their turn (beyond the method)."""
     ident = identify(regions, profile)
     segmented = len(regions)  # recovered markers' regions are appended after these
     group = edsga(ident, regions)
@@ -505,17 +531,24 @@ def recognise(regions: list[Region], profile: LandingProfile, geometry: Geometry
     def scored(g: dict[int, int]) -> Score:
         key = tuple(sorted(g.items()))
         if key not in scores:
-            scores[key] = score_group(g, regions, profile, geometry)
+            s = score_group(g, regions, profile, geometry)
+            members = set(g.values())
+            if any(len(members & r) >= min(3, len(r)) for r in refused):
+                s = replace(s, refused=True)
+            scores[key] = s
         return scores[key]
 
-    best = _prune(group, scored)
+    def rank(s: Score) -> tuple[bool, float]:
+        return accepted(s, profile), s.score
+
+    best = _prune(group, scored, rank)
     partial: list[dict[int, int]] = []  # refined three-marker hypotheses, for recover_markers
     # EDSGA's shortest total distance can swap a marker for a fragment of its blurred rim lying nearer the
     # others; G_B itself stays in the running, the better score decides (beyond the method)
     base_group = ident.base_group()
     if base_group != group:
-        base = _prune(base_group, scored)
-        if base[1].score > best[1].score:
+        base = _prune(base_group, scored, rank)
+        if rank(base[1]) > rank(best[1]):
             best = base
     if geometry is not None and (not accepted(best[1], profile) or best[1].score < CONFIDENT_SCORE):
         seen = {tuple(sorted(group.items()))}
@@ -524,22 +557,22 @@ def recognise(regions: list[Region], profile: LandingProfile, geometry: Geometry
             if key in seen:
                 continue
             seen.add(key)
-            candidate = _prune(g, scored)
-            if (accepted(candidate[1], profile), candidate[1].score) > (accepted(best[1], profile), best[1].score):
+            candidate = _prune(g, scored, rank)
+            if rank(candidate[1]) > rank(best[1]):
                 best = candidate
     if geometry is not None and geometry.sheet is not None and geometry.cores is not None and not accepted(best[1], profile):
         for g in recovery_candidates(scores) + partial[:RECOVERY_PARTIAL]:
             # a refined three-marker hypothesis that cannot be completed still competes as it is
-            candidate = _prune(recover_markers(g, regions, geometry, profile) or g, scored)
-            if (accepted(candidate[1], profile), candidate[1].score) > (accepted(best[1], profile), best[1].score):
+            candidate = _prune(recover_markers(g, regions, geometry, profile) or g, scored, rank)
+            if rank(candidate[1]) > rank(best[1]):
                 best = candidate
         if not accepted(best[1], profile):
             for pair in recovery_pairs(ident, regions, geometry):
                 g = recover_from_pair(pair, regions, geometry, profile)
                 if g is None:
                     continue
-                candidate = _prune(recover_markers(g, regions, geometry, profile) or g, scored)
-                if (accepted(candidate[1], profile), candidate[1].score) > (accepted(best[1], profile), best[1].score):
+                candidate = _prune(recover_markers(g, regions, geometry, profile) or g, scored, rank)
+                if rank(candidate[1]) > rank(best[1]):
                     best = candidate
                 if accepted(best[1], profile):
                     break
@@ -553,15 +586,19 @@ four strays can pass at 0.56 where the platform's five markers score 0.83 (the r
 so this changes which group is reported, never whether one is)."""
 
 
-def _prune(group: dict[int, int], scored: Callable[[dict[int, int]], Score]) -> tuple[dict[int, int], Score]:
+def _prune(group: dict[int, int], scored: Callable[[dict[int, int]], Score],
+           rank: Callable[[Score], tuple[bool, float]]) -> tuple[dict[int, int], Score]:
+    """Markers left out one at a time while that raises the group's ``rank`` (accepted first, then P_d): a
+    group of five whose stray member's relations pull P(B) under the profile's minimum scores more than its
+    accepted four (0.56 at P(B) 0.67 against 0.50 at 1.0), and only the four are a result."""
     score = scored(group)
     while len(group) > 2:
         trials = []
         for r in group:
             reduced = {k: v for k, v in group.items() if k != r}
             trials.append((scored(reduced), reduced))
-        s, reduced = max(trials, key=lambda t: t[0].score)
-        if s.score <= score.score:
+        s, reduced = max(trials, key=lambda t: rank(t[0]))
+        if rank(s) <= rank(score):
             break
         group, score = reduced, s
     return group, score
@@ -631,10 +668,18 @@ def _recovered_region(sheet: SheetCheck, box: tuple[int, int, int, int], r: int,
         return None
     d = np.hypot(cents[1:, 0] + x0 - centre[0], cents[1:, 1] + y0 - centre[1])
     area = stats[1:, cv2.CC_STAT_AREA].astype(float)
-    fits = (d <= tolerance) & (area >= max(RECOVERY_MIN_PX, AREA_SCALE_RANGE[0] * expected)) & (area <= STEEP_AREA_RANGE[1] * expected)
+    fits = _fits_view(d, area, tolerance, expected)
     if not fits.any():
         return None
     return crop.region(labels, stats, int(np.flatnonzero(fits)[np.argmin(d[fits])]) + 1)
+
+
+def _fits_view(d: np.ndarray, area: np.ndarray, tolerance: np.ndarray | float, expected: np.ndarray | float,
+               ) -> np.ndarray:
+    """Which pieces a view admits as a missing marker (broadcast): within ``tolerance`` of the predicted centroid
+    (``d``) and of an area between the view's shrunk and steep limits of the ``expected`` one."""
+    return ((d <= tolerance) & (area >= np.maximum(RECOVERY_MIN_PX, AREA_SCALE_RANGE[0] * expected))
+            & (area <= STEEP_AREA_RANGE[1] * expected))
 
 
 _ADMISSION_GRIDS: dict[tuple[tuple[float, float, float], ...], np.ndarray] = {}
@@ -807,8 +852,7 @@ def recover_from_pair(pair: dict[int, int], regions: list[Region], geometry: Geo
     nearest = np.full((len(lin), len(missing)), -1)
     for m, (_, _, ids, cents, area) in found.items():
         d = np.hypot(*(cents[None] - pred[:, m, None]).transpose(2, 0, 1))
-        fits = ((d <= tolerance[:, None]) & (area[None] >= np.maximum(RECOVERY_MIN_PX, AREA_SCALE_RANGE[0] * expected[:, m, None]))
-                & (area[None] <= STEEP_AREA_RANGE[1] * expected[:, m, None]) & usable[:, m, None])
+        fits = _fits_view(d, area[None], tolerance[:, None], expected[:, m, None]) & usable[:, m, None]
         d = np.where(fits, d, np.inf)
         k = d.argmin(axis=1)
         ok = np.isfinite(d[np.arange(len(lin)), k])
