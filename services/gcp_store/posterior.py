@@ -129,8 +129,9 @@ class ReadingModel:
 
 
 DEFAULT_READING_MODEL = ReadingModel(
-    # fitted on the hard tuning flights 100, 160-176 (the chain of session 6, 07:21 UTC; 1118 in-view photos); two-fold
-    # cross-validated 195 / 0 / 15 of 210 points: python -m benchmarks.bench_gcp_chain --fit-posterior --cache C D...
+    # fitted on the hard tuning flights 100, 160-176 (the chain of session 6, 07:21 UTC; 1118 in-view photos; check-failed
+    # photos as read, their repairs undone); two-fold cross-validated 194 / 0 / 16 of 210 points:
+    # python -m benchmarks.bench_gcp_chain --fit-posterior --cache C D...
     symbol_error={
         "accepted": (0.05, 0.0179, 0.01, 0.01, 0.01, 0.01, 0.01, 0.01),
         "accepted_unsure": (0.3571, 0.125, 0.05, 0.05, 0.01, 0.01, 0.01, 0.0127),
