@@ -378,6 +378,8 @@ def test_a_misread_high_order_digit_is_read_by_the_position_it_gives():
     result = decode_matches(matches, TEMPLATE)
     assert result.sequence == sequence and result.check_ok is True, result.reason
     assert result.accepted is True and f"symbol 13 read {wrong}, {true} by the position it gives" in result.reason
+    # its confidence is the posterior of the value the position chose, not the confidence of the colour it was read as
+    assert 0.5 < result.symbol_confidence[13] < colour_only.symbol_confidence[13]
     assert _error_m(result) < 0.01
     # the position weighs only digits that move it by metres, and never outweighs a sure colour
     likelihood = position_likelihoods([int(c) for c in sequence], matches, TEMPLATE, prior_origin(matches.roi.prior, TEMPLATE),

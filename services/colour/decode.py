@@ -778,6 +778,8 @@ def _decode_into(
     moved = [led for led in indices if symbols[led] != read[led] and not (fill and led == hidden[0])]
     notes += [f"symbol {led} read {read[led]}, {symbols[led]} by the position it gives" for led in moved]
     truth = true_colour_marginals(blocks)
+    for led in moved:
+        confidence[led] = float(truth[led][symbols[led]])
     if fill:
         led = hidden[0]
         others = sum(symbols[1:]) - symbols[led]
