@@ -228,6 +228,9 @@ class DecodeResult(Message):
     symbols: list[int | None] | None = None
     """A partial reading (status ``too_few_leds``): each symbol read (0-3), None where its LED was not matched;
     confidences in ``symbol_confidence``. The GCP store votes on the symbols read; results.md has no field for it."""
+    read_sequence: str | None = None
+    """Where a failed check digit was repaired: the code as read (``sequence`` holds the repair); None otherwise.
+    The GCP store votes with it, since photos that share a misreading get the same repair."""
     deployment_id: str | None = None
     reprojection_px: float | None = None
     code_error: float | None = None

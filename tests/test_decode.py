@@ -90,6 +90,7 @@ def test_failed_check_repairs_the_least_sure_symbol_but_never_accepts_it():
     assert result.sequence == sequence, "the check digit restores the doubtful symbol"
     assert result.check_ok is False and result.accepted is False
     assert f"symbol 5 (confidence {as_read.symbol_confidence[5]:.2f}) repaired from {wrong} to {true}" in result.reason
+    assert result.read_sequence == as_read.sequence and as_read.read_sequence is None, "the code as read is kept"
     assert _error_m(result) < 0.01, "the position is recovered from the repaired code"
 
 

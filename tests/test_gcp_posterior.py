@@ -131,7 +131,7 @@ def test_a_failed_check_digits_repair_is_no_reading(tmp_path) -> None:
     assert not sequence_check_ok(read) and sequence_check_ok(repaired)
     photo = DecodeResult(
         frame="f1", vehicle="v", status="decoded", sequence=repaired, check_ok=False, lon=LON, lat=LAT, h=H, t=1.0,
-        reason=f"check digit mismatch; symbol 18 (confidence 0.66) repaired from {read[18]} to {repaired[18]} by the check digit",
+        read_sequence=read,
     )
     assert as_read(photo) == read and as_read(photo.model_copy(update={"check_ok": True})) == repaired
     with GcpStore(tmp_path / "gcp.sqlite") as store:

@@ -808,6 +808,7 @@ def _decode_into(
                                        config.verify).failures:
                     change = trial
                     break
+            result.read_sequence = sequence
             for led, value in change:
                 failures.append(f"symbol {led} (confidence {confidence[led]:.2f}) repaired from {symbols[led]} to {value} by the check digit")
                 symbols[led] = value

@@ -16,7 +16,6 @@ import hashlib
 import json
 import logging
 import math
-import re
 import sqlite3
 import time
 from collections import Counter
@@ -214,22 +213,12 @@ class ControlPointRow:
     revision: int
 
 
-REPAIR = re.compile(r"symbol (\d+) \(confidence [\d.]+\) repaired from ([0-3]) to ([0-3]) by the check digit")
-"""How the colour stage (``services/colour/decode.py``) names a symbol it changed to make a failed check digit pass."""
-
-
 def as_read(msg: DecodeResult) -> str | None:
-    """The code as the photo read it: a failed check digit's repairs undone. The repair is the likeliest change that
+    """The code as the photo read it: a failed check digit's repairs undone (``read_sequence``). The repair is the likeliest change that
     restores the check, the same one in photos that share a misreading, so repaired codes agree without being
     independent readings (fresh hard flight 1806, decoded with the attitude bias unknown: two repaired photos and a
     doubted one gave the joint posterior a wrong code at 0.002)."""
-    if msg.check_ok is not False or not msg.sequence or not msg.reason:
-        return msg.sequence
-    symbols = list(msg.sequence)
-    for led, read, _repaired in REPAIR.findall(msg.reason):
-        if int(led) < len(symbols):
-            symbols[int(led)] = read
-    return "".join(symbols)
+    return msg.read_sequence if msg.check_ok is False and msg.read_sequence else msg.sequence
 
 
 def _digest(message: Message) -> str:
