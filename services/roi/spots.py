@@ -290,10 +290,10 @@ class ClassicalConfig:
     nothing in the array's empty sectors; uniform texture scores about 0)."""
     array_noise_k: float = 4.0
     """The matched filter counts pooled contrast from this many robust sigmas of noise."""
-    array_max_spacing_px: float = 18.0
+    array_max_spacing_px: float = 9.0
     """Only for arrays whose LEDs lie closer than this (nearer ones are sharp LEDs of their own, and the prior's
-    shape, placed whole, misses the perspective by pixels there; up to 18 px, 40-70 m on the tele camera, a
-    motion-blurred or soft array still merges into bars its cluster window cannot fit)."""
+    shape, placed whole, misses the perspective by pixels there; 18 px gained 3 of 826 hard tuning photos, blurred
+    at 40-70 m, but searched every photo without the array at those ranges with it: `lmuav decode` 40 % slower)."""
     array_turns_deg: tuple[float, ...] = (-10.0, -5.0, 0.0, 5.0, 10.0)
     """The turns of the prior's shape it tries (with a measured heading)."""
     placement_fraction: float = 0.75
