@@ -50,10 +50,12 @@ FIRST_LEVEL_LONG_SIDE = 640
 HALF_LEVEL_MIN_SIDE = 1280
 MIN_MARKERS_TO_STOP = 4
 """A level's result ends the retry when it has this many markers; a three-marker result waits for the finest level."""
-VERIFICATION_RETRIES = 2
+VERIFICATION_RETRIES = 1
 """How many times a level's recognition is run again without the regions of a group the sheet verification
 refused: the best-scoring group may be clutter beside the platform (four specks at 0.56 where the platform's
-three markers score 0.50), and the completions from pixels run only where no group is accepted."""
+three markers score 0.50), and the completions from pixels run only where no group is accepted. Once: a second
+try cost 1.8 ms per image more on the cluttered hard set 1514 (thread time; one frame 80 ms) for nothing gained
+on the tuning sets."""
 MIN_FLOOR_PX = 8
 """The region floor of a reduced finest level (the method's 50 px scaled to it) is never below this."""
 MAX_PIXELS = 120_000_000
