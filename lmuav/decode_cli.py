@@ -114,9 +114,8 @@ def decode_command(
     """
     from lmuav.datasets import FlightDataset
     from services.colour import DecodeConfig
-    from services.colour.reliability import SymbolErrorModel
 
-    decode = DecodeConfig(error_model=SymbolErrorModel.from_json(error_model)) if error_model else DecodeConfig()
+    decode = DecodeConfig.with_error_model_file(error_model)
     ds = FlightDataset.load(dataset, with_truth=False)
     if not ds.frames:
         raise UserError(f"{dataset / 'frames.jsonl'}: no frames to decode")

@@ -14,6 +14,7 @@ import pytest
 from benchmarks.bench_fit_symbol_errors import SymbolRows, fit_error_model
 from benchmarks.bench_fit_symbol_errors import main as fit_main
 from lmuav.errors import UserError
+from services.colour.decode import DecodeConfig
 from services.colour.reliability import FEATURES, N_COLOURS, SymbolErrorModel, symbol_error_features
 
 KNOWN = SymbolErrorModel(
@@ -78,6 +79,9 @@ def test_json_round_trip_and_partial_file(tmp_path: Path) -> None:
     assert SymbolErrorModel.from_json(path) == model
     path.write_text(json.dumps({"kind": "lmuav-symbol-error-model", "arm_tip": 2.0}))
     assert SymbolErrorModel.from_json(path) == replace(SymbolErrorModel(), arm_tip=2.0)
+    # what --error-model gives the decoder (lmuav decode and the colour service alike)
+    assert DecodeConfig.with_error_model_file(path) == DecodeConfig(error_model=replace(SymbolErrorModel(), arm_tip=2.0))
+    assert DecodeConfig.with_error_model_file(None) == DecodeConfig()
 
 
 @pytest.mark.parametrize(

@@ -24,6 +24,7 @@ import itertools
 import math
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -180,6 +181,12 @@ class DecodeConfig:
     partial_max_residual: float = 0.2
     """... and may depart from that predicted layout (after the best rotation, scale and shift) by at most this
     RMS fraction of the LED spacing (accepted frames: 0.16 at most)."""
+
+    @classmethod
+    def with_error_model_file(cls, path: str | Path | None) -> DecodeConfig:
+        """The defaults with the symbol error model of ``path`` (``--error-model``; None: the built-in one). A bad
+        file is a UserError naming it."""
+        return cls(error_model=SymbolErrorModel.from_json(path)) if path else cls()
 
 
 @dataclass(frozen=True)

@@ -23,7 +23,6 @@ from schemas.led_template import LedTemplate, TemplateError, load_template
 from schemas.messages import DecodeResult, NodeMatches
 from schemas.optical_code import DEFAULT_CODE, CodeConfig
 from services.colour.decode import DecodeConfig, decode_matches
-from services.colour.reliability import SymbolErrorModel
 from services.gcp_store.placement import PlacementConfig
 from services.runtime.bus import Bus
 from services.runtime.service import run_main
@@ -148,7 +147,7 @@ def main(argv: list[str] | None = None) -> int:
         log.error("%s", exc)
         return 2
     # A bad model file is a UserError: run_main prints it as one line and exits 2.
-    config = DecodeConfig(error_model=SymbolErrorModel.from_json(args.error_model)) if args.error_model else DecodeConfig()
+    config = DecodeConfig.with_error_model_file(args.error_model)
 
     def build(bus: Bus) -> tuple[DropOldestWorker[NodeMatches], list[Subscription]]:
         worker: DropOldestWorker[NodeMatches] = DropOldestWorker(bus, DecodeHandler(bus, template, config, not args.no_fit_attitude), "colour-worker")
