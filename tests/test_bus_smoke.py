@@ -50,8 +50,13 @@ def test_two_processes_exchange_typed_messages(router: str) -> None:
 BURST_SENDER = """
 from schemas import keys
 from schemas.messages import TargetTelemetry
-from services.runtime.bus import Bus
-bus = Bus()
+from services.runtime.bus import Bus, client_config
+config = client_config()
+# a send queue of one unbatched sample that may wait 1 us for room: congestion in every burst (with Zenoh's
+# default drop policy this sender lost 100-950 of the 2000 samples in each of three runs)
+config["transport"] = {"link": {"tx": {"queue": {"size": {"data": 1}, "batching": {"enabled": False},
+                                                   "congestion_control": {"drop": {"wait_before_drop": 1}}}}}}
+bus = Bus(config)
 assert bus.wait_for_subscribers(keys.telemetry("lmuav-1"), 10)
 for i in range(2000):
     bus.publish(keys.telemetry("lmuav-1"), TargetTelemetry(vehicle="lmuav-1", t=1e9 + i, lon=114, lat=30, h=50))
@@ -59,16 +64,11 @@ bus.close()
 """
 
 
-def test_a_burst_reaches_a_busy_subscriber_whole(router: str) -> None:
-    """A replay sends minutes of telemetry at once; with Zenoh's default congestion control a fifth was lost."""
+def test_a_burst_through_a_congested_link_arrives_whole(router: str) -> None:
+    """A replay sends minutes of telemetry at once; publishers block rather than drop, so none of it is lost."""
     got: list[float] = []
     with Bus() as bus:
-
-        def on_msg(_key: str, msg: TargetTelemetry) -> None:
-            got.append(msg.t)
-            time.sleep(0.0005)  # a service doing its work in the callback
-
-        bus.subscribe("lmuav/*/telemetry", on_msg)
+        bus.subscribe("lmuav/*/telemetry", lambda _key, msg: got.append(msg.t), TargetTelemetry)
         proc = subprocess.run([sys.executable, "-c", BURST_SENDER], timeout=60, capture_output=True, text=True)
         assert proc.returncode == 0, proc.stderr
         deadline = time.monotonic() + 20
