@@ -186,22 +186,27 @@ def flight_attitude(results: list[DecodeResult], config: ChainConfig) -> tuple[A
     return bias, fit_attitude_scatter(sure, bias, placement, config.attitude_floor_deg)  # type: ignore[arg-type]
 
 
-def redecode_with_attitude(
+def attitude_decode_config(results: list[DecodeResult], config: ChainConfig) -> DecodeConfig | None:
+    """``config.decode`` with the flight's attitude (``flight_attitude``) in its position check: the fitted bias taken
+    off each photo's attitude, its covariance and the fitted scatter; None where it cannot be fitted."""
+    fitted = flight_attitude(results, config)
+    if fitted is None:
+        return None
+    bias, scatter = fitted
+    verify = replace(config.decode.verify, attitude_sigma_deg=scatter, attitude_bias_deg=bias.deg, attitude_bias_cov=bias.cov)
+    return replace(config.decode, verify=verify)
+
+
+def redecode(
     pairs: list[tuple[DecodeResult, NodeMatches | None]],
     template: LedTemplate,
     code: CodeConfig,
-    config: ChainConfig,
+    decode: DecodeConfig,
     pool: Pool | None = None,
 ) -> list[DecodeResult]:
-    """The results with every decoded frame's colours decoded again, its position check knowing the flight's
-    attitude (``flight_attitude``), in ``pool``'s workers when given; the first pass's results where that cannot be fitted."""
+    """The results with every decoded frame's colours decoded again under ``decode``, in ``pool``'s workers when
+    given; the others as they were."""
     results = [r for r, _ in pairs]
-    fitted = flight_attitude(results, config) if config.fit_attitude else None
-    if fitted is None:
-        return results
-    bias, scatter = fitted
-    verify = replace(config.decode.verify, attitude_sigma_deg=scatter, attitude_bias_deg=bias.deg, attitude_bias_cov=bias.cov)
-    decode = replace(config.decode, verify=verify)
     todo = [i for i, (first, matches) in enumerate(pairs) if matches is not None and first.status == "decoded"]
     jobs = [(pairs[i][1], decode) for i in todo]
     if pool is not None:
@@ -215,6 +220,20 @@ def redecode_with_attitude(
         result.ms = first.ms + result.stage_ms["colour"]
         out[i] = result
     return out
+
+
+def redecode_with_attitude(
+    pairs: list[tuple[DecodeResult, NodeMatches | None]],
+    template: LedTemplate,
+    code: CodeConfig,
+    config: ChainConfig,
+    pool: Pool | None = None,
+) -> list[DecodeResult]:
+    """``redecode`` with the flight's attitude in the position check (``attitude_decode_config``); the first pass's
+    results where that cannot be fitted."""
+    results = [r for r, _ in pairs]
+    decode = attitude_decode_config(results, config) if config.fit_attitude else None
+    return results if decode is None else redecode(pairs, template, code, decode, pool)
 
 
 def _redecode_in_worker(job: tuple[NodeMatches | None, DecodeConfig]) -> DecodeResult:

@@ -788,10 +788,8 @@ def _decode_into(
     for led in moved:
         confidence[led] = float(truth[led][symbols[led]])
     if fill:
-        led = hidden[0]
-        others = sum(symbols[1:]) - symbols[led]
-        symbols[led] = (symbols[0] - others) % 4
-        confidence[led] = min(confidence[i] for i in indices)
+        filled(symbols)
+        confidence[hidden[0]] = min(confidence[i] for i in indices)
     sequence = "".join(str(s) for s in symbols)
     result.sequence = sequence
     result.symbol_confidence = [round(c, 4) for c in confidence]

@@ -5,7 +5,7 @@ Work runs on one thread behind a small queue, so Zenoh's callback thread never b
 behind, the oldest waiting matches are dropped and counted.
 
 Per observer, the service learns the flight's attitude bias as ``lmuav decode``'s second pass does
-(``lmuav.pipeline.flight_attitude``), online (``FlightAttitude``): once enough accepted photos place their code cycle
+(``lmuav.pipeline.attitude_decode_config``), online (``FlightAttitude``): once enough accepted photos place their code cycle
 beyond doubt, later frames are decoded with the bias taken off, and the earlier frames whose result the fit changes are
 published again (the GCP store keeps a photo's latest decode).
 """
@@ -15,9 +15,9 @@ from __future__ import annotations
 import argparse
 import logging
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
-from lmuav.pipeline import ChainConfig, flight_attitude, redecode_with_attitude
+from lmuav.pipeline import ChainConfig, attitude_decode_config, redecode
 from schemas import keys
 from schemas.led_template import LedTemplate, TemplateError, load_template
 from schemas.messages import DecodeResult, NodeMatches
@@ -83,14 +83,12 @@ class FlightAttitude:
         return [result, *self._refit()]
 
     def _refit(self) -> list[DecodeResult]:
-        results = [r for r, _ in self.kept]
-        fitted = flight_attitude(results, self.chain)
-        if fitted is None:
+        decode = attitude_decode_config([r for r, _ in self.kept], self.chain)
+        if decode is None:
             return []
-        bias, scatter = fitted
-        verify = replace(self.chain.decode.verify, attitude_sigma_deg=scatter, attitude_bias_deg=bias.deg, attitude_bias_cov=bias.cov)
-        self.decode_config = replace(self.chain.decode, verify=verify)
-        again = redecode_with_attitude(self.kept, self.template, self.code, self.chain)  # type: ignore[arg-type]
+        # one fit serves the frames to come and the kept ones
+        self.decode_config = decode
+        again = redecode(self.kept, self.template, self.code, decode)  # type: ignore[arg-type]
         changed = [new for (old, _), new in zip(self.kept, again, strict=True) if _outcome(new) != _outcome(old)]
         self.kept = [(new, matches) for new, (_, matches) in zip(again, self.kept, strict=True)]
         self.accepted = sum(r.accepted for r in again)
