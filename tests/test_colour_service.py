@@ -9,6 +9,7 @@ import threading
 import time
 
 from colour_scenes import make_matches
+from waiting import wait_until
 
 from schemas import keys
 from schemas.messages import DecodeResult, Heartbeat
@@ -24,10 +25,7 @@ def test_service_decodes_matches_rejects_garbage_and_stops_quickly(router: str) 
         with Bus() as bus:
             bus.subscribe(keys.decode("obs-7"), lambda _k, m: (results.append(m), got.set()), DecodeResult)
             bus.subscribe(keys.heartbeat("colour"), lambda _k, m: beats.append(m), Heartbeat)
-            deadline = time.monotonic() + 20
-            while not beats and time.monotonic() < deadline:
-                time.sleep(0.05)
-            assert beats, "no heartbeat from the colour service"
+            assert wait_until(lambda: beats, 20), "no heartbeat from the colour service"
             matches, sequence = make_matches()
             bus.session.put(keys.matches("obs-7"), b"not an envelope")
             bus.publish(keys.matches("obs-7"), matches)

@@ -10,6 +10,7 @@ import time
 
 import numpy as np
 from colour_scenes import TARGET, make_matches, observer_pose
+from waiting import wait_until
 
 from lmuav.geometry import enu_to_geodetic
 from schemas import keys
@@ -85,10 +86,7 @@ def test_the_colour_service_sends_the_revised_results_and_counts_them(router: st
         with Bus() as bus:
             bus.subscribe(keys.decode("obs-1"), lambda _k, m: results.append(m), DecodeResult)
             bus.subscribe(keys.heartbeat("colour"), lambda _k, m: beats.append(m), Heartbeat)
-            deadline = time.monotonic() + 20
-            while not beats and time.monotonic() < deadline:
-                time.sleep(0.05)
-            assert beats, "no heartbeat from the colour service"
+            assert wait_until(lambda: beats, 20), "no heartbeat from the colour service"
             for matches in _frames():
                 bus.publish(keys.matches("obs-1"), matches)
                 time.sleep(0.2)  # the worker drops the oldest of more than 8 waiting

@@ -14,6 +14,7 @@ import time
 
 import cv2
 import pytest
+from waiting import wait_until
 
 from lmuav.errors import UserError
 from schemas import keys
@@ -81,10 +82,7 @@ def test_service_publishes_targets_and_streams_landing_target(router: str) -> No
         with Bus() as bus:
             bus.subscribe(keys.landing_target("t1"), lambda _k, m: targets.append(m), LandingTarget)
             bus.subscribe(keys.heartbeat("landing-test"), lambda _k, m: beats.append(m), Heartbeat)
-            deadline = time.monotonic() + 20
-            while not beats and time.monotonic() < deadline:
-                time.sleep(0.1)
-            assert beats, "the service never sent a heartbeat"
+            assert wait_until(lambda: beats, 20, poll_s=0.1), "the service never sent a heartbeat"
             # 5 Hz camera: the service must still feed the flight controller at >= 10 Hz. At least 3 s of frames,
             # longer until five targets are out (a loaded CI machine slows each frame several times over)
             t_min, t_max = time.monotonic() + 3.0, time.monotonic() + 15.0

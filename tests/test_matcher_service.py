@@ -9,6 +9,7 @@ import threading
 import time
 
 import numpy as np
+from waiting import wait_until
 
 from schemas import keys
 from schemas.led_template import load_template
@@ -39,10 +40,7 @@ def test_service_matches_rois_survives_bad_input_and_stops_quickly(router: str) 
         with Bus() as bus:
             bus.subscribe(keys.matches("obs-3"), on_matches, NodeMatches)
             bus.subscribe(keys.heartbeat("matcher"), lambda _k, m: beats.append(m), Heartbeat)
-            deadline = time.monotonic() + 20
-            while not beats and time.monotonic() < deadline:
-                time.sleep(0.05)
-            assert beats, "no heartbeat from the matcher service"
+            assert wait_until(lambda: beats, 20), "no heartbeat from the matcher service"
             bus.session.put(keys.roi("obs-3"), b"not an envelope")
             bus.publish(keys.roi("obs-3"), _roi(np.array([[1.0, 2.0], [3.0, 4.0]]), "frames/bad.jpg"))
             bus.publish(keys.roi("obs-3"), _roi(view.spots_px, "frames/good.jpg"))
