@@ -30,8 +30,8 @@ import numpy as np
 KINDS = ("accepted", "accepted_unsure", "check_ok_likely", "check_ok", "filled_likely", "filled", "check_failed", "partial")
 """accepted by the decoder, its estimated code error at most ``SURE_CODE_ERROR``, and above it (or unknown);
 decoded, check digit right, refused, its code error at most ``LIKELY_CODE_ERROR``, and above it (or unknown); a
-hidden digit filled from the check digit, refused, likewise; check digit failed (the sequence as the decoder
-repaired it); a partial reading (too_few_leds)."""
+hidden digit filled from the check digit, refused, likewise; check digit failed (the sequence as read, the
+decoder's repair undone: ``store.as_read``); a partial reading (too_few_leds)."""
 
 SURE_CODE_ERROR = 0.005
 LIKELY_CODE_ERROR = 0.1
