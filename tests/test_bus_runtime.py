@@ -11,6 +11,8 @@ import threading
 import time
 from pathlib import Path
 
+from waiting import wait_until
+
 from lmuav.launcher import wait_for_endpoint
 from schemas import keys
 from schemas.base import _HEADER, MAGIC
@@ -93,9 +95,7 @@ def test_service_heartbeats_every_second_and_stops_within_2_s_of_sigterm(router:
     with Bus() as bus:
         bus.subscribe(keys.heartbeat("recorder"), lambda _k, m: beats.append(m))
         proc = _start("services.recorder.service", "--out-dir", str(tmp_path), cwd=tmp_path)
-        deadline = time.monotonic() + 15
-        while sum(b.pid == proc.pid for b in beats) < 3 and time.monotonic() < deadline:
-            time.sleep(0.05)
+        wait_until(lambda: sum(b.pid == proc.pid for b in beats) >= 3, 15)
         mine = [b for b in beats if b.pid == proc.pid]
         assert len(mine) >= 3, proc.stdout.read() if proc.poll() is not None else "no heartbeats"
         gaps = [b.t - a.t for a, b in zip(mine, mine[1:], strict=False)]
@@ -152,9 +152,7 @@ def test_frames_cross_processes_through_shared_memory_or_by_copy(router: str) ->
             proc = subprocess.run([sys.executable, "-c", FRAME_SENDER], env={**os.environ, "LMUAV_SHM_MB": shm_mb},
                                   timeout=30, capture_output=True, text=True)
             assert proc.returncode == 0, proc.stderr
-            deadline = time.monotonic() + 5
-            while len(got) < 3 and time.monotonic() < deadline:
-                time.sleep(0.05)
+            wait_until(lambda got=got: len(got) >= 3, 5)
             assert [m.image == bytes([m.index]) * 3_000_000 for m in got] == [True] * 3
             assert int(proc.stdout.split()[-1]) == (3 if expect_shm else 0)
             if expect_shm:  # by copy, zenoh may still move big payloads through its own SHM pool

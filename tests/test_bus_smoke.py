@@ -7,6 +7,8 @@ import sys
 import threading
 import time
 
+from waiting import wait_until
+
 from schemas.messages import TargetTelemetry
 from services.runtime.bus import Bus
 
@@ -71,7 +73,5 @@ def test_a_burst_through_a_congested_link_arrives_whole(router: str) -> None:
         bus.subscribe("lmuav/*/telemetry", lambda _key, msg: got.append(msg.t), TargetTelemetry)
         proc = subprocess.run([sys.executable, "-c", BURST_SENDER], timeout=60, capture_output=True, text=True)
         assert proc.returncode == 0, proc.stderr
-        deadline = time.monotonic() + 20
-        while len(got) < 2000 and time.monotonic() < deadline:
-            time.sleep(0.05)
+        wait_until(lambda: len(got) >= 2000, 20)
     assert got == [1e9 + i for i in range(2000)]

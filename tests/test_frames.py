@@ -13,6 +13,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 from spot_scenes import make_scene, write_dataset
+from waiting import wait_until
 
 from schemas.messages import CameraFrame, RoiResult
 from services.frames.sources import DatasetFrameSource, OpenCvSource
@@ -78,9 +79,7 @@ def test_frames_and_roi_services_over_the_bus(router: str, tmp_path: Path) -> No
             bad = bad.model_copy(update={"frame": "bad.jpg", "image": bad.image[:500]})
             count = len(got)
             bus.publish("observer/observer-1/frame", bad)
-            deadline = time.monotonic() + 10
-            while time.monotonic() < deadline and not any(r.frame == "bad.jpg" for r in got[count:]):
-                time.sleep(0.05)
+            wait_until(lambda: any(r.frame == "bad.jpg" for r in got[count:]), 10)
             errors = [r for r in got[count:] if r.frame == "bad.jpg"]
             assert errors and errors[0].status == "error" and "truncated JPEG" in errors[0].reason
             assert roi_proc.poll() is None

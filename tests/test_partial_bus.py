@@ -6,10 +6,10 @@ import signal
 import subprocess
 import sys
 import threading
-import time
 from pathlib import Path
 
 from colour_scenes import TARGET, make_matches
+from waiting import wait_until
 
 from schemas import keys
 from schemas.messages import ControlPoint, DecodeResult, Heartbeat, TargetTelemetry
@@ -49,10 +49,7 @@ def test_colour_service_sends_partial_readings_and_the_gcp_service_confirms_with
                     got_cp.set()
 
             bus.subscribe(keys.gcp_confirmed("st1"), on_cp, ControlPoint)
-            deadline = time.monotonic() + 20
-            while not {"colour", "gcp_store"} <= beats and time.monotonic() < deadline:
-                time.sleep(0.05)
-            assert {"colour", "gcp_store"} <= beats, f"heartbeats from {beats}"
+            assert wait_until(lambda: {"colour", "gcp_store"} <= beats, 20), f"heartbeats from {beats}"
             frames = [_frame(1, ()), _frame(2, (3, 11)), _frame(3, (5, 14))]
             sequence = frames[0][1]
             for i in range(30):
@@ -61,9 +58,8 @@ def test_colour_service_sends_partial_readings_and_the_gcp_service_confirms_with
                     deployment_id="dep-1", latched=True, shown_sequence=sequence))
             for n, (matches, _) in enumerate(frames, start=1):
                 bus.publish(keys.matches("obs-1"), matches)
-                deadline = time.monotonic() + 10  # one at a time: the colour service drops the oldest when behind
-                while len(decodes) < n and time.monotonic() < deadline:
-                    time.sleep(0.02)
+                # one at a time: the colour service drops the oldest when behind
+                wait_until(lambda n=n: len(decodes) >= n, 10, poll_s=0.02)
             assert got_cp.wait(20), f"no control point confirmed by 3 photos; got {confirmed}, decodes {decodes}"
         cp = confirmed[-1]
         assert cp.sequence == sequence and cp.confirmed and cp.gcp_id == "lmuav-1_dep-1"

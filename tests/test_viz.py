@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 import rerun as rr
 from rerun.chunk import RrdReader
+from waiting import wait_until
 
 from schemas import keys
 from schemas.camera import CameraIntrinsics, CameraPose
@@ -111,13 +112,8 @@ def test_viz_service_streams_bus_to_rrd(router: str, tmp_path: Path) -> None:
     proc = subprocess.Popen([sys.executable, "-m", "services.viz.service", "--save", str(path)])
     try:
         with Bus() as bus:
-            deadline = time.monotonic() + 20
-            seen = False
             bus.subscribe("system/viz/heartbeat", lambda k, m: None)
-            while time.monotonic() < deadline and not seen:
-                seen = bus.counters["received"] > 0
-                time.sleep(0.1)
-            assert seen, "viz service sent no heartbeat"
+            assert wait_until(lambda: bus.counters["received"] > 0, 20), "viz service sent no heartbeat"
             for key, msg in _messages():
                 bus.publish(key, msg)  # type: ignore[arg-type]
                 time.sleep(0.02)
@@ -154,10 +150,7 @@ def test_viz_service_exits_promptly_when_its_viewer_is_not_there(router: str) ->
     try:
         with Bus() as bus:
             bus.subscribe("system/viz/heartbeat", lambda k, m: None)
-            deadline = time.monotonic() + 20
-            while time.monotonic() < deadline and bus.counters["received"] == 0:
-                time.sleep(0.1)
-            assert bus.counters["received"] > 0, "viz service sent no heartbeat"
+            assert wait_until(lambda: bus.counters["received"] > 0, 20), "viz service sent no heartbeat"
         t0 = time.monotonic()
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(timeout=10) == 0
