@@ -46,6 +46,16 @@ def print_details(metrics: dict[str, Any], out: Console = console, conditions: b
         f"{pe['over_1m']} over 1 m · statuses {metrics['status_counts']} · "
         f"out of view: {metrics['out_of_view']['accepted']} accepted of {metrics['out_of_view']['n']}"
     )
+    losses = Table(title="where the in-view frames end")
+    losses.add_column("outcome")
+    losses.add_column("frames", justify="right")
+    losses.add_column("share", justify="right")
+    total = sum(metrics["losses"]["frames"].values())
+    for label, n in metrics["losses"]["frames"].items():
+        losses.add_row(label, str(n), _pct(n / total if total else None))
+    out.print(losses)
+    if metrics["losses"]["wrong_symbols_by_led"]:
+        out.print("wrong symbols of decoded wrong codes, by LED: " + ", ".join(f"{k}: {v}" for k, v in metrics["losses"]["wrong_symbols_by_led"].items()))
     tags = metrics["by_condition"].items() if conditions else ()
     for name, groups in (("range", metrics["by_range"]), *((f"tag {k}", v) for k, v in tags)):
         table = Table(title=f"by {name}")

@@ -151,6 +151,55 @@ def _error_summary(errors: list[float]) -> dict[str, float | int | None]:
     }
 
 
+REFUSAL_GATES = (
+    ("check digit mismatch", "check failed"),
+    ("code wrong with probability", "code error"),
+    ("LED match uncertain", "LED match"),
+    ("decoded position projects", "position"),
+    ("array size gives a range", "position"),
+    ("from the prior", "prior"),
+    ("code cycle ambiguous", "cycle ambiguous"),
+    ("no telemetry prior", "no prior"),
+)
+"""Phrases of lmuav's decoder in a refused frame's reason, and the gate each names (``loss_breakdown``)."""
+
+
+def loss_label(s: Scored) -> str:
+    """Where one in-view frame ends: accepted right or wrong; a right code refused, by the gates its reason names (and
+    whether its hidden digit was filled); a wrong code refused, by what its check said; not decoded, by why (two or more
+    LEDs hidden in truth bound it: the spec lets a decoder fill one)."""
+    r, t = s.result, s.truth
+    if r is None:
+        return "no result line"
+    if not s.valid:
+        hidden = sum(p is None for p in t.leds_px)
+        if r.status == "too_few_leds":
+            return "not decoded: >= 2 LEDs hidden" if hidden >= 2 else "not decoded: LEDs unmatched (spots, matcher)"
+        return f"not decoded: {r.status}"
+    if s.success:
+        if r.accepted:
+            return "accepted right"
+        gates = sorted({gate for phrase, gate in REFUSAL_GATES if phrase in (r.reason or "")}) or ["other"]
+        return "right, refused: " + " + ".join(gates) + (" (filled)" if r.check_ok is None else "")
+    if r.accepted:
+        return "ACCEPTED WRONG"
+    return "wrong, refused: " + {True: "check passed", False: "check failed", None: "filled"}[r.check_ok]
+
+
+def loss_breakdown(items: Iterable[Scored]) -> dict[str, Any]:
+    """Every in-view frame counted once by ``loss_label``; and over the decoded wrong codes, how many symbols each LED
+    (template index) had wrong."""
+    labels: dict[str, int] = defaultdict(int)
+    wrong_by_led: dict[str, int] = defaultdict(int)
+    for s in items:
+        labels[loss_label(s)] += 1
+        if s.valid and not s.success and s.result.sequence and s.truth.sequence:
+            for i, (a, b) in enumerate(zip(s.result.sequence, s.truth.sequence, strict=False)):
+                if i and a != b:
+                    wrong_by_led[str(i)] += 1
+    return {"frames": dict(sorted(labels.items())), "wrong_symbols_by_led": dict(sorted(wrong_by_led.items(), key=lambda kv: int(kv[0])))}
+
+
 def _summary(items: list[Scored]) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for gate in ("check_ok", "accepted"):
@@ -197,6 +246,7 @@ def evaluate(truth: list[FlightTruth], results: dict[tuple[str, str], DecodeResu
     metrics["missing_results"] = statuses.get("missing", 0)
     wrong_accepted = [s for s in in_view if s.passed("accepted") and not s.success]
     metrics["wrong_accepted"] = [s.truth.frame for s in wrong_accepted]
+    metrics["losses"] = loss_breakdown(in_view)
 
     by_range: dict[str, list[Scored]] = defaultdict(list)
     for s in in_view:

@@ -93,6 +93,39 @@ def test_breakdowns_by_range_and_condition(scored):
     assert scored["by_condition"]["terrain"]["urban"]["check_ok"]["counts"]["N_all"] == 7
 
 
+def test_losses_count_every_in_view_frame_once(scored):
+    assert scored["losses"]["frames"] == {
+        "accepted right": 3,
+        "no result line": 1,
+        "not decoded: LEDs unmatched (spots, matcher)": 1,
+        "right, refused: other": 1,
+        "wrong, refused: check failed": 1,
+        "wrong, refused: check passed": 1,
+    }
+    # f2's last digit and f3's digit 1 (its digit 6 is a 1 already)
+    assert scored["losses"]["wrong_symbols_by_led"] == {"1": 1, "18": 1}
+
+
+def test_losses_name_the_refusing_gates_and_hidden_leds(tmp_path: Path):
+    hidden = [None, None, *LEDS[2:]]
+    truth = [_truth("f0"), _truth("f1"), _truth("f2"), _truth("f3"), _truth("f4")]
+    truth[3]["leds_px"] = hidden
+    filled = _result("f1", check_ok=None, accepted=False)
+    filled["reason"] = "code wrong with probability 0.0300 > 0.015 (least sure: symbol 4); LED match uncertain (0.70 < 0.80)"
+    repaired = _result("f2", check_ok=False, accepted=False)
+    repaired["reason"] = "check digit mismatch (shown 0, data give 1); symbol 0 (confidence 0.40) repaired from 0 to 1"
+    wrong = _result("f4", sequence=SEQ[0] + "2" + SEQ[2:6] + "1" + SEQ[7:])
+    rows = [_result("f0"), filled, repaired, _result("f3", status="too_few_leds"), wrong]
+    metrics = evaluate(load_truth(_write(tmp_path / "t.jsonl", truth)), load_results(_write(tmp_path / "r.jsonl", rows)))
+    assert metrics["losses"]["frames"] == {
+        "ACCEPTED WRONG": 1,
+        "accepted right": 1,
+        "not decoded: >= 2 LEDs hidden": 1,
+        "right, refused: LED match + code error (filled)": 1,
+        "right, refused: check failed": 1,
+    }
+
+
 def test_eval_command_writes_metrics_and_plots(tmp_path: Path, scored):
     ds = tmp_path / "ds"
     ds.mkdir()
@@ -101,6 +134,7 @@ def test_eval_command_writes_metrics_and_plots(tmp_path: Path, scored):
     proc = subprocess.run([sys.executable, "-m", "lmuav.cli", "eval", str(ds)], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0, proc.stderr
     assert "Table 2" in proc.stdout and "Table 3" in proc.stdout and "84.44 %" in proc.stdout
+    assert "where the in-view frames end" in proc.stdout and "wrong, refused" not in proc.stdout
     metrics = json.loads((ds / "eval" / "metrics.json").read_text())
     assert metrics["check_ok"]["counts"]["N_pass"] == 1
     for png in ("accuracy_vs_range.png", "accuracy_vs_condition.png"):
