@@ -467,3 +467,40 @@ def test_a_cluster_window_without_a_trusted_fit_leaves_its_centre_to_the_shape_p
         spots = np.array([[s.x, s.y] for s in detector.detect(image, scale)])
         assert len(spots) == 19
         assert (np.linalg.norm(leds[:, None] - spots[None], axis=2).min(axis=1) < 1.0).sum() >= 17
+
+
+def _far_bars(sigma: float, gain: float) -> tuple[np.ndarray, SpotScale, np.ndarray]:
+    """A far array (150 m, 4.5 px spacing) of white LEDs drawn with ``sigma`` and ``gain`` on a 400 x 400 photo:
+    (image, the detector's scale, the LEDs' pixels)."""
+    from services.roi.extract import uncertainty_for
+    from services.roi.projection import project_roi, template_shape
+
+    scene = make_scene(range_m=150.0, f=5600.0, width=400, height=400, gain=0.0, background=110, noise=3.0, seed=3)
+    image = scene.image.copy()
+    for x, y in scene.leds_px:
+        draw_spot(image, x, y, sigma, (255, 255, 255), gain)
+    geometry = project_roi(scene.prior, scene.frame.pose, scene.frame.camera, scene.template, uncertainty_for(scene.frame, scene.prior, RoiConfig()), 4.0)
+    scale = SpotScale(
+        spacing_px=geometry.min_spacing_px, array_radius_px=geometry.array_radius_px,
+        hub_radius_px=geometry.array_radius_px * template_shape(scene.template).hub_fraction, expected_spots=19,
+        prior_xy=tuple(geometry.center_px), prior_sigma_px=geometry.sigma_px, led_offsets_px=tuple(map(tuple, geometry.leds_offset_px.tolist())),
+    )
+    return image, scale, scene.leds_px
+
+
+def test_a_fit_to_merged_bars_off_by_an_led_per_arm_is_rescaled_to_the_bars_ends() -> None:
+    # clipped LEDs merged into bars along the arms: a fit 13 % too small or 12 % too large puts the arms' LEDs up to
+    # a spacing in or out; the bars' profiles put them back, and a right fit stays where it is
+    image, scale, leds = _far_bars(sigma=1.8, gain=4.0)
+    detector = ClassicalSpotDetector()
+    peaks = detector._peaks(image, scale)
+    spacing = peaks.spacing
+    centre = leds.mean(axis=0)
+    for size in (0.87, 1.0, 1.12):
+        fitted = detector._fit_rows_to_contrast(peaks, centre + size * (leds - centre))
+        error = np.linalg.norm(fitted - leds, axis=1)
+        assert error.max() <= 0.2 * spacing, (size, round(float(error.max() / spacing), 2))
+    # LEDs of their own, dark between them: a right fit is left exactly as it is
+    image, scale, leds = _far_bars(sigma=0.8, gain=3.0)
+    peaks = detector._peaks(image, scale)
+    assert np.array_equal(detector._fit_rows_to_contrast(peaks, leds), leds)

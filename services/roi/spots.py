@@ -381,6 +381,15 @@ class ClassicalConfig:
     fraction of the window's spots lies on the fitted shape ..."""
     recovered_rel_strength: float = 0.6
     """... and each only when it stands out by this fraction of the seeded LEDs' median."""
+    rows_scale_range: float = 0.15
+    """A fit to spots cut from clipped rows is rescaled to the bars' profiles by up to this fraction either way
+    (``_fit_rows_to_contrast``; 0: off) ..."""
+    rows_min_gain: float = 0.02
+    """... where that lowers their misfit (squared, over the profiles' variance) by this much ..."""
+    rows_merged_ratio: float = 0.97
+    """... and this many arms are merged bars: as bright between their fitted LEDs as this fraction of on them (where
+    the fit is an LED off, on and between both sample the bar; LEDs of their own under a right fit dip between)."""
+    rows_min_merged_arms: int = 3
 
 
 Coarse = tuple[np.ndarray, np.ndarray, np.ndarray]
@@ -868,6 +877,8 @@ class ClassicalSpotDetector:
             if fit is None:
                 return self._trim_to_array(spots, scale), 0, scale.expected_spots or 0
             fitted, paired, inside = fit
+            if self._rows(spots) is not None:
+                fitted = self._fit_rows_to_contrast(peaks, fitted)
             seeded = {id(s) for s in spots}
             recovered = self._recover_missing(spots, fitted, peaks, spacing)
             return recovered, paired + self._recovered_support(recovered, seeded, len(spots), inside - paired), inside
@@ -948,6 +959,69 @@ class ClassicalSpotDetector:
         shown = inside & (level * threshold >= floor)
         spots = [sp for x, y in fitted[shown] if (sp := self._spot_near(float(x), float(y), peaks, radius, floor, at_led=True)) is not None]
         return spots, int(on.sum()), int(inside.sum())
+
+    def _fit_rows_to_contrast(self, peaks: _Peaks, fitted: np.ndarray) -> np.ndarray:
+        """A fit to spots cut from clipped rows of merged LEDs, rescaled about its centre to where the bars' ends put
+        the LEDs. Along such a row the seeds say little, and the fit's scale can be off by an LED per arm (every
+        arm's spots then sit a spacing in or out, the matcher assigns them all one LED off). A bar of clipped LED
+        images is the union of discs: along each arm its profile is the largest of one LED's profile about each
+        LED, and one LED's profile along an arm is the bar's cross-section across the arm most nearly
+        perpendicular to it (under motion blur the streak lengthens both alike). The scale within
+        ``rows_scale_range`` whose modelled profiles fit the window's contrast best is kept where it lowers the
+        misfit by ``rows_min_gain``; only where ``rows_min_merged_arms`` arms are merged bars (between their LEDs as
+        bright as on them: resolved LEDs, coloured ones dimmer than white, make the model wrong)."""
+        cfg = self.config
+        spacing = peaks.spacing
+        centre = fitted.mean(axis=0)
+        rel = fitted - centre
+        radius = np.linalg.norm(rel, axis=1)
+        angle = np.arctan2(rel[:, 1], rel[:, 0])
+        arms: list[np.ndarray] = []
+        taken = np.zeros(len(rel), bool)
+        for k in np.argsort(-radius):  # an arm: the LEDs within 12 degrees of the direction of its outermost one
+            if taken[k]:
+                continue
+            members = ~taken & (np.abs(np.angle(np.exp(1j * (angle - angle[k])))) < math.radians(12.0))
+            taken |= members
+            if members.sum() >= 3:
+                arms.append(np.flatnonzero(members))
+        if len(arms) < cfg.rows_min_merged_arms:
+            return fitted
+        value = peaks.value.astype(np.float32)
+        cross = np.arange(0.0, 2.5 * spacing, 0.5)
+        lines = []  # per arm: axis, its LEDs' positions along it, the offset across it
+        merged = 0
+        for arm in arms:
+            u = rel[arm[np.argmax(radius[arm])]] / radius[arm].max()
+            v = np.array([-u[1], u[0]])
+            t = np.sort(rel[arm] @ u)
+            off = float((rel[arm] @ v).mean())
+            on = _sample(value, centre + t[:, None] * u + off * v)
+            between = _sample(value, centre + (0.5 * (t[1:] + t[:-1]))[:, None] * u + off * v)
+            merged += float(np.median(between)) >= cfg.rows_merged_ratio * float(np.median(on))
+            middle = centre + 0.5 * (t[len(t) // 2] + t[(len(t) - 1) // 2]) * u + off * v
+            section = 0.5 * (_sample(peaks.smooth, middle + cross[:, None] * v) + _sample(peaks.smooth, middle - cross[:, None] * v))
+            lines.append((u, v, t, off, section.astype(float)))
+        if merged < cfg.rows_min_merged_arms:
+            return fitted
+        sizes = 1.0 + np.arange(-cfg.rows_scale_range, cfg.rows_scale_range + 1e-9, 0.025)
+        misfit = np.zeros(len(sizes))
+        spread = 0.0
+        for u, v, t, off, _ in lines:
+            along = np.arange(t.min() - spacing, (1.0 + cfg.rows_scale_range) * t.max() + 2.0 * spacing, 0.5)
+            profile = _sample(peaks.smooth, centre + along[:, None] * u + off * v).astype(float)
+            section = max(lines, key=lambda line: abs(float(u[0] * line[0][1] - u[1] * line[0][0])))[4]
+            distance = np.abs(along[None, :, None] - sizes[:, None, None] * t[None, None, :])  # (size, sample, LED)
+            model = np.interp(distance, cross, section, right=float(section[-1])).max(axis=-1)
+            misfit += ((model - profile) ** 2).sum(axis=-1)
+            spread += float(((profile - profile.mean()) ** 2).sum())
+        if spread <= 0:
+            return fitted
+        misfit /= spread
+        best = int(np.argmin(misfit))
+        if misfit[best] > misfit[int(np.argmin(np.abs(sizes - 1.0)))] - cfg.rows_min_gain:
+            return fitted
+        return centre + rel * sizes[best]
 
     def _recovered_support(self, spots: list[Spot], seeded: set[int], seeds: int, room: int) -> int:
         """How many LEDs found by ``_recover_missing`` (the spots not in ``seeded``) count towards a window's
