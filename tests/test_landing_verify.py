@@ -200,3 +200,25 @@ def test_a_platform_hidden_by_an_occluder_is_not_reported(verifier: PlatformVeri
     assert hidden is not None and hidden.covered == 2 and not verifier.accepts(hidden)
     seen = occluded(("LEB", "REB", "M"))
     assert seen is not None and seen.covered >= 3 and verifier.accepts(seen)
+
+
+def test_a_patch_of_a_markers_colour_is_no_printed_marker(verifier: PlatformVerifier) -> None:
+    """An occluder of a colour REB admits lies over REB and the paper around it, and three other markers are
+    hidden: REB's polygon is in its colour, but so is its paper ring, unchanged, so it is a flat patch and not a
+    shown marker; two whole markers are no platform. The printed REB on its paper counts."""
+    platform = load_platform()
+    img, markers, _ = platform_scene(px_per_mm=0.8, angle_deg=0.0, background=ASPHALT)
+    unit = 0.8 * platform.unit_a_mm
+    nx, ny = markers["N"]  # one occluder over N, RE and M (the sheet unturned: image x is the sheet's, y its opposite)
+    cv2.rectangle(img, (round(nx - 0.55 * unit), round(ny - 0.4 * unit)), (round(nx + 1.5 * unit), round(ny + 1.35 * unit)),
+                  ASPHALT, -1)
+    printed = verifier.verify(_centroids(markers), Pixels(img), (0, 0))
+    assert printed is not None and printed.covered == 3 and verifier.accepts(printed)
+    x, y = markers["REB"]
+    patched = img.copy()
+    colour = tuple(int(v) for v in platform.marker("REB").print_srgb[::-1])
+    cv2.rectangle(patched, (round(x - 0.7 * unit), round(y - 0.35 * unit)), (round(x + 0.7 * unit), round(y + 0.35 * unit)),
+                  colour, -1)
+    patch = verifier.verify(_centroids(markers), Pixels(patched), (0, 0))
+    assert patch is not None and patch.covered == 2 and not verifier.accepts(patch)
+

@@ -12,7 +12,10 @@ both, and the native pixels there are read:
   around print-coloured specks has no such step along most of the outline;
 - the markers' shapes: the core of each found marker (its polygon shrunk by half towards its centroid)
   should carry that marker's colour; a clutter speck whose centroid fits has the wrong shape, size or
-  orientation, so most of the predicted core lies off it.
+  orientation, so most of the predicted core lies off it;
+- the platform's visibility: three markers with half of their whole polygon in their colour and bare paper
+  around them (``Verification.covered``): a patch of one colour lying over the sheet (an occluder, or ground seen
+  through, that a marker's colour test admits) fills a hidden marker's polygon, but its paper ring too.
 
 Each cue is a share of the points in view; ``evidence_factor`` turns them into one number in 0..1 (the
 product of one linear ramp per cue: 1 at full agreement, falling to the cue's floor), and a recognised group
@@ -70,6 +73,8 @@ class DesignPoints:
     core_rows: list[slice]
     polygon_rows: list[slice]
     """Each marker's whole printed polygon (``marker_cores`` unshrunk) in ``stacked``, after the cores."""
+    ring_rows: list[slice]
+    """Each marker's paper ring (``marker_rings``) in ``stacked``, after the polygons."""
 
 
 def design_points(platform: LandingPlatform, params: SheetVerification) -> DesignPoints:
@@ -86,13 +91,44 @@ def design_points(platform: LandingPlatform, params: SheetVerification) -> Desig
     border = np.stack([image_axes(p[:, :2] + o * p[:, 2:]) for o in offsets])
     cores = marker_cores(platform)
     polygons = marker_cores(platform, shrink=1.0)
+    rings = marker_rings(platform)
     start = border.shape[0] * border.shape[1]
     rows = []
-    for c in cores + polygons:
+    for c in cores + polygons + rings:
         rows.append(slice(start, start + len(c)))
         start += len(c)
-    return DesignPoints(border, offsets, sides, cores, np.concatenate([border.reshape(-1, 2), *cores, *polygons]),
-                        rows[:len(cores)], rows[len(cores):])
+    n = len(cores)
+    return DesignPoints(border, offsets, sides, cores, np.concatenate([border.reshape(-1, 2), *cores, *polygons, *rings]),
+                        rows[:n], rows[n:2 * n], rows[2 * n:])
+
+
+RING_MM = (8.0, 20.0)
+"""``marker_rings``: the band outside each marker's printed polygon, millimetres from its outline, that is bare
+paper on the sheet (its points keep RING_MM[0] from every marker: N and M, the closest two, are 18 mm apart)."""
+RING_GRID_MM = 4.0
+MAX_RING_SHARE = 0.5
+FLAT_DELTA_E = 12.0
+"""A marker is not covered where its ring (``marker_rings``) has MAX_RING_SHARE of its in-view points in the
+marker's colour and its median colour lies within FLAT_DELTA_E (CIELAB) of the median of the polygon's points in
+that colour: the colour goes on past the printed outline unchanged, a flat patch over the sheet (an occluder, or
+ground seen through, of a colour the marker admits) rather than a printed marker on paper. Pale paper under a
+cast passes a washed-out marker's colour test too, but differs from the marker in lightness."""
+
+
+def marker_rings(platform: LandingPlatform) -> list[np.ndarray]:
+    """Per marker (MARKER_CODES order), grid points of the paper around it: RING_MM from its polygon's outline,
+    outside every marker's polygon by RING_MM[0] (zenithal image axes)."""
+    polygons = [np.asarray(m.polygon(), np.float32).reshape(-1, 1, 2) for m in platform.markers]
+    rings = []
+    for poly in polygons:
+        lo = poly.reshape(-1, 2).min(0) - RING_MM[1]
+        hi = poly.reshape(-1, 2).max(0) + RING_MM[1]
+        pts = np.array([(x, y) for y in np.arange(lo[1], hi[1] + 1e-9, RING_GRID_MM)
+                        for x in np.arange(lo[0], hi[0] + 1e-9, RING_GRID_MM)])
+        own = -np.array([cv2.pointPolygonTest(poly, (float(x), float(y)), True) for x, y in pts])
+        clear = np.array([min(-cv2.pointPolygonTest(q, (float(x), float(y)), True) for q in polygons) for x, y in pts])
+        rings.append(image_axes(pts[(own >= RING_MM[0]) & (own <= RING_MM[1]) & (clear >= RING_MM[0])]))
+    return rings
 
 
 @dataclass
@@ -108,8 +144,9 @@ class Verification:
     covered: int | None = None
     """How many of the six markers have at least ``covered_share`` of their whole predicted polygon (points off the
     image count as hidden) in their colour: the simulator's truth calls a marker visible where half its printed
-    area is in view and unoccluded, and a platform where three markers are. None where no polygon is in view.
-    Fewer than ``min_covered_markers`` make the factor 0."""
+    area is in view and unoccluded, and a platform where three markers are. A marker whose colour goes on past its
+    outline into its paper ring unchanged (``MAX_RING_SHARE``, ``FLAT_DELTA_E``) is a flat patch over the sheet and
+    does not count. None where no polygon is in view. Fewer than ``min_covered_markers`` make the factor 0."""
     factor: float = 1.0
     view: str = "affine"
     """The view that gave the factor: affine or homography, of all the markers or all but one."""
@@ -176,9 +213,10 @@ class PlatformVerifier:
             if ok.sum() >= p.min_core_points:
                 shares.append(float(admits[rows.start - start:rows.stop - start, r][ok].mean()))
         covered = None
-        if seen[pts.polygon_rows[0].start:].any():
+        if seen[pts.polygon_rows[0].start:pts.ring_rows[0].start].any():
             covered = sum(bool((admits[rows.start - start:rows.stop - start, r] & seen[rows]).mean() >= p.covered_share)
-                          for r, rows in enumerate(pts.polygon_rows))
+                          and not _flat(lab, admits[:, r], seen, rows, ring, start, p.min_core_points)
+                          for r, (rows, ring) in enumerate(zip(pts.polygon_rows, pts.ring_rows, strict=True)))
         v = Verification(self._border(lab, seen, px), float(np.mean(shares)) if shares else None, covered)
         v.factor = evidence_factor(v, p) if covered is None or covered >= p.min_covered_markers else 0.0
         return v
@@ -216,6 +254,21 @@ class PlatformVerifier:
                 line = np.median(at[on])
                 shown |= on & (np.abs(at - line) <= gap)
         return float(shown.mean())
+
+
+def _flat(lab: np.ndarray, admits: np.ndarray, seen: np.ndarray, polygon: slice, ring: slice, start: int,
+          min_points: int) -> bool:
+    """Whether a marker's colour goes on past its outline unchanged (MAX_RING_SHARE, FLAT_DELTA_E): ``lab`` (8-bit L,
+    a* and b* after the cast) and ``seen`` of all the points, ``admits`` (the marker's colour test) from row
+    ``start`` on."""
+    inside = seen[polygon] & admits[polygon.start - start:polygon.stop - start]
+    around = seen[ring]
+    if inside.sum() < min_points or around.sum() < min_points:
+        return False
+    if admits[ring.start - start:ring.stop - start][around].mean() < MAX_RING_SHARE:
+        return False
+    step = np.median(lab[polygon][inside], axis=0) - np.median(lab[ring][around], axis=0)
+    return bool(np.hypot(step[0] / 2.55, np.hypot(step[1], step[2])) < FLAT_DELTA_E)
 
 
 def evidence_factor(v: Verification, p: SheetVerification) -> float:
