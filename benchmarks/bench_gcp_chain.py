@@ -4,8 +4,8 @@
 (``lmuav.pipeline.decode_flight``) over each simulated flight and stores its DecodeResult messages three ways,
 each in a fresh store with the dataset's telemetry, scored against truth.jsonl (``services.gcp_store.evaluate``):
 
-- ``results.jsonl``: the spec's fields only (no symbol confidences, no partial readings), as ``lmuav gcp ingest
-  results.jsonl`` sees them;
+- ``results.jsonl``: the spec's fields only (no symbol confidences, no partial readings), written to a results.jsonl
+  and read back as ``lmuav gcp ingest results.jsonl --dataset`` reads it (the photos' views from frames.jsonl);
 - ``bus, no partial``: the messages with their symbol confidences, partial readings removed;
 - ``bus, rules only``: the ``bus`` messages below, voted without the joint posterior (``ConsensusConfig.max_posterior_error`` 0);
 - ``bus``: the messages as the colour service publishes them (partial readings of too_few_leds frames included).
@@ -22,6 +22,11 @@ with the model fitted on the other half, "bus" variant.
 was taken from farther than M metres (truth.jsonl's range) is moved one longitude cycle (9.8 m) east or west, at
 random (seeded), with its decoder claiming a cycle posterior of 0.999, as an overconfident decoder would at long
 range; no point may then be confirmed wrong.
+
+``--shared-misreading`` is the stress test of hard flight 1798's wrong point (``shared_misreading``): at each point an
+accepted photo reads two symbols wrong, cancelling in mod 4, and a refused photo with a hidden LED shares the
+misreading; only the other photos' readings and the photos' views of the array can tell. No point may be confirmed
+wrong.
 
 ``--colour-service`` compares, "bus" variant, how the attitude bias is learnt: the chain's first pass (the bias
 unknown, as the colour service without its fit: ``--no-fit-attitude``), the colour service's online fit
@@ -69,19 +74,17 @@ from services.gcp_store.posterior import (
     fit_reading_model,
     photo_kind,
 )
-from services.gcp_store.sources import dataset_messages
+from services.gcp_store.sources import dataset_messages, dataset_poses, results_messages
 from services.gcp_store.store import GcpStore, IngestReport
 
 VARIANTS = ("results.jsonl", "bus, no partial", "bus, rules only", "bus")
 
 
 def as_variant(result: DecodeResult, variant: str) -> DecodeResult:
-    if variant.startswith("bus") and variant != "bus, no partial":
-        return result
+    """A bus variant's message (``results.jsonl`` goes through the file itself: ``consensus_variants``)."""
     if variant == "bus, no partial":
         return result.model_copy(update={"symbols": None}) if result.symbols is not None else result
-    line = result.result_line()
-    return DecodeResult.model_validate({**line, "observer": result.observer, "t": result.t, "index": result.index})
+    return result
 
 
 LOSSES = (
@@ -142,7 +145,14 @@ def consensus_variants(
             if variant == "bus, rules only":
                 store.set_consensus_config(ConsensusConfig(max_posterior_error=0.0))
             store.ingest(list(dataset_messages(dataset)), f"dataset:{dataset.root}")
-            store.ingest([as_variant(r, variant) for r in results], "chain")
+            if variant == "results.jsonl":  # as ``lmuav gcp ingest results.jsonl --dataset`` reads it
+                lines = tmp / f"{dataset.root.name}-results.jsonl"
+                lines.write_text("".join(pydantic_core.to_json(r.result_line()).decode() + "\n" for r in results))
+                times, poses, camera = dataset_poses(dataset)
+                observer = results[0].observer if results else ""
+                store.ingest(list(results_messages(lines, times, observer, print, poses, camera)), "results.jsonl")
+            else:
+                store.ingest([as_variant(r, variant) for r in results], "chain")
             out[variant] = evaluate(store, dataset.truth)
     return out
 
@@ -240,6 +250,49 @@ def in_wrong_cycles(
     return out, moved
 
 
+def shared_misreading(
+    results: list[DecodeResult], truth: list[FlightTruth], rng: np.random.Generator
+) -> tuple[list[DecodeResult], int]:
+    """``results`` with, at every control point that has a decoder-accepted photo and another decoded one, the shared
+    misreading of hard flight 1798 (``--shared-misreading``): the first accepted photo reads longitude's two leading
+    digits (symbols 1 and 2) wrong by steps that cancel in mod 4, at code error 0.0019, its position that code's in its
+    own cycle; the next decoded photo shares the misreading of symbol 2 with LED 1 hidden, so the check digit fills
+    symbol 1 with the same wrong value (refused, code error 0.19). Their views of the array stay as they were; and how
+    many points were changed."""
+    shown = {(t.vehicle, t.frame): t.sequence for t in truth if t.in_view and t.sequence}
+    by_point: dict[tuple[str, str], list[int]] = {}
+    for i, r in enumerate(results):
+        if (seq := shown.get((r.vehicle, r.frame))) is not None and r.status == "decoded" and r.sequence and r.lon is not None:
+            by_point.setdefault((r.vehicle, seq), []).append(i)
+    out = list(results)
+    changed = 0
+    for (_vehicle, seq), indices in by_point.items():
+        first = next((i for i in indices if results[i].accepted and results[i].sequence == seq), None)
+        other = next((i for i in indices if i != first and not results[i].accepted), None)
+        if first is None or other is None:
+            continue
+        step = int(rng.integers(1, 4))
+        wrong = f"{seq[0]}{(int(seq[1]) + step) % 4}{(int(seq[2]) - step) % 4}{seq[3:]}"
+        a = results[first]
+        moved = recover_position(wrong, a.lon, a.lat, a.h)  # type: ignore[arg-type]
+        out[first] = a.model_copy(update={"sequence": wrong, "lon": moved.lon, "lat": moved.lat, "h": moved.h, "code_error": 0.0019})
+        b = results[other]
+        read = [int(c) for c in b.sequence]  # type: ignore[union-attr]
+        read[2] = int(wrong[2])
+        read[1] = (read[0] - sum(read[2:])) % 4  # the hidden LED 1 filled from the check digit
+        b_seq = "".join(map(str, read))
+        b_pos = recover_position(b_seq, b.lon, b.lat, b.h)  # type: ignore[arg-type]
+        nodes = list(b.nodes_px)
+        if len(nodes) > 1:
+            nodes[1] = None
+        out[other] = b.model_copy(update={
+            "sequence": b_seq, "read_sequence": None, "check_ok": None, "accepted": False, "code_error": 0.19,
+            "nodes_px": nodes, "lon": b_pos.lon, "lat": b_pos.lat, "h": b_pos.h,
+        })
+        changed += 1
+    return out, changed
+
+
 def colour_service_variants(datasets: list[Path], workers: int, console: Console) -> None:
     """Bus consensus with the attitude bias unknown, learnt online by the colour service, learnt by ``lmuav decode``'s
     second pass (``--colour-service``)."""
@@ -318,6 +371,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="bus consensus with the attitude bias unknown, learnt online by the colour service, and by lmuav decode")
     parser.add_argument("--wrong-cycle-beyond", type=float, metavar="M",
                         help="stress test: decodes from beyond M metres moved one longitude cycle, claiming 0.999")
+    parser.add_argument("--shared-misreading", action="store_true",
+                        help="stress test: at every point an accepted photo and a refused one share a misreading (hard flight 1798's)")
     args = parser.parse_args(argv)
     console = Console()
     if args.colour_service:
@@ -341,7 +396,7 @@ def main(argv: list[str] | None = None) -> int:
     losses: Counter[str] = Counter()
     partial_by_loss: Counter[str] = Counter()
     rng = np.random.default_rng(0)
-    moved = 0
+    moved = misread = 0
     with tempfile.TemporaryDirectory() as tmp:
         for root in args.datasets:
             ds = FlightDataset.load(root, with_truth=True)
@@ -349,6 +404,9 @@ def main(argv: list[str] | None = None) -> int:
             if args.wrong_cycle_beyond is not None:
                 results, n = in_wrong_cycles(results, ds.truth or [], args.wrong_cycle_beyond, rng)
                 moved += n
+            if args.shared_misreading:
+                results, n = shared_misreading(results, ds.truth or [], rng)
+                misread += n
             evals = consensus_variants(ds, results, Path(tmp))
             by_frame = {(r.vehicle, r.frame): r for r in results}
             for rec in ds.truth or []:
@@ -373,6 +431,8 @@ def main(argv: list[str] | None = None) -> int:
     console.print(f"single photo (first accepted): right / wrong / none = {' / '.join(map(str, single))}")
     if args.wrong_cycle_beyond is not None:
         console.print(f"stress test: {moved} decodes from beyond {args.wrong_cycle_beyond:g} m moved one longitude cycle")
+    if args.shared_misreading:
+        console.print(f"stress test: {misread} points given a shared misreading of symbols 1 and 2")
     if args.losses:
         photos = sum(losses.values())
         loss_table = Table(title=f"where the {photos} in-view photos are lost")

@@ -72,7 +72,13 @@ def ingest_command(
     from lmuav.datasets import FlightDataset
     from lmuav.mcaplog import McapFileError
     from services.gcp_store.consensus import ConsensusConfig
-    from services.gcp_store.sources import dataset_messages, find_dataset, mcap_messages, results_messages
+    from services.gcp_store.sources import (
+        dataset_messages,
+        dataset_poses,
+        find_dataset,
+        mcap_messages,
+        results_messages,
+    )
     from services.gcp_store.store import IngestReport
 
     for src in sources:
@@ -117,11 +123,13 @@ def ingest_command(
                     if root not in datasets:
                         datasets[root] = ds
                         report.merge(store.ingest(counted(dataset_messages(ds)), f"dataset:{root}"))
-                times = {f.frame: f.t for f in ds.frames} if ds is not None else {}
+                times, poses, camera = dataset_poses(ds) if ds is not None else ({}, None, None)
                 if ds is None:
                     err.print(f"[yellow]note:[/] {src}: no dataset given; photos grouped by decoded position only")
                 report.merge(
-                    store.ingest(counted(results_messages(src, times, observer, report.reject)), f"jsonl:{src}")
+                    store.ingest(
+                        counted(results_messages(src, times, observer, report.reject, poses, camera)), f"jsonl:{src}"
+                    )
                 )
         if min_agree is not None:
             store.update_consensus()

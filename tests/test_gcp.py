@@ -13,11 +13,13 @@ import re
 import sqlite3
 from pathlib import Path
 
+import numpy as np
 import pytest
 from pyproj import CRS, Transformer
 from typer.testing import CliRunner
 
 from lmuav.datasets import write_jsonl
+from lmuav.geometry import enu_to_geodetic, rotation_cam_from_enu
 from schemas.messages import DecodeResult, GcpObservation, TargetTelemetry
 from schemas.optical_code import encode_position
 from services.gcp_store import exports
@@ -437,8 +439,17 @@ def _dataset(tmp_path: Path, seed: int) -> tuple[Path, list]:
     cam = {"model": "opencv", "width": 4000, "height": 3000, "fx": 2900, "fy": 2900, "cx": 2000, "cy": 1500,
            "dist": [0, 0, 0, 0, 0]}
     (root / "dataset.json").write_text(json.dumps({"kind": "lmuav-flight", "version": 1, "camera": cam}))
-    pose = {"lon": 114.35, "lat": 30.52, "h": 200.0, "yaw": 0.0, "pitch": -90.0, "roll": 0.0}
-    write_jsonl(root / "frames.jsonl", [{"frame": f, "t": t, "camera": pose} for f, t in times.items()])
+    # each photo taken looking straight down from 100 m, from where its control point appears at its decode's centre
+    centre = {d.frame: d.center_px for d in decodes if d.center_px is not None}
+    down = rotation_cam_from_enu(0.0, -90.0, 0.0)
+    poses = {}
+    for r in truth:
+        if r.lon is not None and r.frame in centre:
+            ray = down.T @ np.array([(centre[r.frame][0] - 2000) / 2900, (centre[r.frame][1] - 1500) / 2900, 1.0])
+            lon, lat, h = enu_to_geodetic(100.0 * ray / ray[2], r.lon, r.lat, r.h)  # up 100 m, back along the ray
+            poses[r.frame] = {"lon": float(lon), "lat": float(lat), "h": float(h), "yaw": 0.0, "pitch": -90.0, "roll": 0.0}
+    far = {"lon": 114.35, "lat": 30.52, "h": 200.0, "yaw": 0.0, "pitch": -90.0, "roll": 0.0}
+    write_jsonl(root / "frames.jsonl", [{"frame": f, "t": t, "camera": poses.get(f, far)} for f, t in times.items()])
     write_jsonl(root / "telemetry.jsonl", [{"t": m.t, "vehicle": m.vehicle, "lon": m.lon, "lat": m.lat, "h": m.h,
                                             "yaw": None} for m in telemetry])
     write_jsonl(root / "truth.jsonl", truth)
@@ -465,6 +476,12 @@ def test_cli_ingest_list_export(tmp_path: Path, monkeypatch: pytest.MonkeyPatch)
         ev = evaluate(store, truth)
         assert ev.confirmed_wrong == 0 and ev.confirmed_right >= 4
         assert store.counts()["decode_results"] == len([t for t in truth if t.in_view])
+        # --dataset gives each photo its view of the array: frames.jsonl's pose and the dataset's camera
+        pose, camera = store.conn.execute(
+            "SELECT message ->> '$.pose', message ->> '$.camera' FROM decode_results WHERE source LIKE 'jsonl:%'"
+            " AND status = 'decoded' LIMIT 1"
+        ).fetchone()
+        assert json.loads(pose)["pitch"] == -90.0 and json.loads(camera)["fx"] == 2900
     listing = runner.invoke(app, ["list", "--db", str(db)], env={"COLUMNS": "250"})
     assert listing.exit_code == 0 and "lmuav-1_h001" in listing.output and "confirmed" in listing.output
     shown = runner.invoke(app, ["show", "lmuav-1_h001", "--db", str(db)], env={"COLUMNS": "250"})

@@ -155,3 +155,60 @@ def test_the_store_fits_each_flights_bias_and_places_its_far_photos(tmp_path) ->
     assert len(far) == 2
     for cp in far:
         assert cp.confirmed and abs(cp.lon - TRUE.lon) < 1e-9, (cp.gcp_id, cp.lon, TRUE.lon, east.lon)
+
+
+def _misread(seq: str, step: int) -> str:
+    """``seq`` with longitude's two leading digits (symbols 1 and 2) moved by steps that cancel in mod 4."""
+    return f"{seq[0]}{(int(seq[1]) + step) % 4}{(int(seq[2]) - step) % 4}{seq[3:]}"
+
+
+def test_the_views_likelihood_of_each_code_is_the_placements() -> None:
+    """``code_view_loglik`` (every candidate code at once, offsets in one tangent plane) against ``view_chi2`` and
+    ``_prior_chi2`` summed per cycle for each code: the same marginal over cycles, and the code two metres off where the
+    photos saw the array loses."""
+    from services.gcp_store.placement import _prior_chi2, code_view_loglik, cycle_candidates, view_chi2
+
+    rng = np.random.default_rng(11)
+    config = PlacementConfig()
+    views = [_photo(rng, r, np.zeros(3), 1.0) for r in (93.0, 140.0, 180.0, 216.0)]
+    prior = AttitudeBias.prior(config)
+    telemetry = (TRUE.lon + 1e-5, TRUE.lat - 1e-5, TRUE.h + 1.0)
+    codes = [SEQ, _misread(SEQ, 3), _misread(SEQ, 1)]
+    got = code_view_loglik(
+        np.array([[int(c) for c in s] for s in codes]), views, [prior] * len(views), telemetry, telemetry, config
+    )
+    for seq, value in zip(codes, got, strict=True):
+        cand = cycle_candidates(seq, telemetry)
+        chi2 = _prior_chi2(cand, telemetry, config) + sum(
+            np.minimum(view_chi2(v, cand, prior, config), config.view_outlier_chi2) for v in views
+        )
+        expected = -chi2.min() / 2 + np.log(np.exp(-(chi2 - chi2.min()) / 2).sum())
+        assert abs(value - expected) < 0.05, (seq, value, expected)
+    assert got[0] - got[1] > 5.0 and got[0] - got[2] > 1.0  # 4.3 m and 1.8 m off in longitude
+
+
+def test_two_photos_sharing_a_misreading_lose_to_where_the_photos_saw_the_array() -> None:
+    """Hard flight 1798's wrong point: a decoder-sure photo at 93 m reads symbols 1 and 2 wrong (cancelling in mod 4;
+    its code 1.8 m east of the array), a refused photo at 216 m with LED 1 hidden shares the misreading of symbol 2, so
+    the check digit fills symbol 1 alike; two partial readings saw other symbols. Every rule passes the wrong code
+    and the joint cycle placement is decisive; where the photos saw the array refutes the code."""
+    rng = np.random.default_rng(3)
+    wrong = _misread(SEQ, 1)
+    w = recover_position(wrong, LON, LAT, H)
+    views = [_photo(rng, r, np.zeros(3), 1.0) for r in (93.0, 216.0, 70.0, 110.0)]
+    filled = tuple(0.0 if i == 1 else 0.95 for i in range(len(SEQ)))  # LED 1 hidden: no reading of its own
+    partial = [tuple(0.95 if i >= 10 else 0.0 for i in range(len(SEQ))), tuple(0.95 if 3 <= i < 12 else 0.0 for i in range(len(SEQ)))]
+    photos = [
+        PhotoVote(1, "24", wrong, 1.0, (0.97,) * len(SEQ), accepted=True, check_ok=True, lon=w.lon, lat=w.lat, h=w.h,
+                  cycle_posterior=0.999, code_error=0.0019, view=views[0]),
+        PhotoVote(2, "23", wrong, 0.35, filled, accepted=False, check_ok=None, lon=w.lon, lat=w.lat, h=w.h,
+                  cycle_posterior=0.9, code_error=0.19, view=views[1]),
+        PhotoVote(3, "p1", SEQ, 0.35, partial[0], view=views[2]),
+        PhotoVote(4, "p2", SEQ, 0.35, partial[1], view=views[3]),
+    ]
+    telemetry = (LON + 2e-5, LAT - 1e-5, H + 1.5)
+    blind = vote(photos, ConsensusConfig(view_dispute_log_odds=0.0), telemetry=telemetry)
+    assert blind.confirmed and blind.sequence == wrong  # the rules alone: the wrong code
+    seen = vote(photos, ConsensusConfig(), telemetry=telemetry)
+    assert not seen.confirmed, seen.reason
+    assert seen.reason is not None and seen.reason.startswith("the photos' views favour"), seen.reason

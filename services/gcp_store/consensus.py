@@ -24,19 +24,30 @@ code it gives is wrong with probability at most ``max_posterior_error`` and its 
 
 from __future__ import annotations
 
+import functools
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
+
+import numpy as np
 
 from schemas.optical_code import (
     DEFAULT_CODE,
     WGS84_A,
-    WGS84_F,
     CodeConfig,
     check_digit,
     recover_position,
     sequence_check_ok,
 )
-from services.gcp_store.placement import AttitudeBias, Placement, PlacementConfig, View, place
+from services.gcp_store.placement import (
+    WGS84_E2,
+    AttitudeBias,
+    Placement,
+    PlacementConfig,
+    View,
+    code_view_loglik,
+    place,
+)
 from services.gcp_store.posterior import (
     DEFAULT_READING_MODEL,
     MAX_PHOTOS,
@@ -91,6 +102,16 @@ class ConsensusConfig:
     ``min_agree`` photos read it soundly (each more likely sound than garbage given the code), its position is carried by an accepted photo, by ``min_agree`` photos or by one sure of its code cycle, and, without
     an accepted photo, lies where telemetry put the vehicle. Cross-validated on the hard tuning flights 100, 160-172
     (the reading model fitted on half the flights, tested on the other half; see docs/benchmarks.md)."""
+    view_dispute_log_odds: float = 1.0
+    """The rules' code is not confirmed where the photos' views of the array (each candidate code's position projected
+    with the observer's pose and fitted attitude bias: ``placement.code_view_loglik``) favour another code by this
+    log-likelihood ratio and the joint posterior of the readings with the views gives that code (0: off): two photos
+    sharing a misreading of two symbols that cancel in mod 4 (hard flight 1798) pass every rule, but put the array
+    metres from where the photos saw it."""
+    view_dispute_p_wrong: float = 0.5
+    """... nor where the readings with the views leave the rules' code wrong with more than this probability and
+    more than the readings alone do (the views weigh the codes nearest the readings, ``posterior.VIEW_CANDIDATES``;
+    a code beyond them counts at their best view, so a voted code the views refute loses to the unweighed rest)."""
     min_agree_share: float = 0.5
     """Share of the group's photo weight the agreeing photos must carry."""
     revote_without_outliers: bool = True
@@ -239,13 +260,64 @@ def vote(
         result, differing = _vote_round(
             voters, usable, unusable, config, code, telemetry, max(config.min_agree_share, config.revote_agree_share)
         )
+    views = _view_loglik(usable, telemetry, config, code)
+    if result.confirmed and result.sequence is not None and views is not None and config.view_dispute_log_odds:
+        dispute = _views_dispute(result.sequence, usable, config, model, views)
+        if dispute is None:
+            return result
+        result.confirmed, result.reason = False, dispute
     if result.confirmed or not config.max_posterior_error or code.n_symbols < 2:
         return result
-    joint = _posterior_vote(usable, unusable, config, code, telemetry, model)
+    joint = _posterior_vote(usable, unusable, config, code, telemetry, model, views)
     if joint.confirmed:
         return joint
     result.reason = f"{result.reason}; {joint.reason}"
     return result
+
+
+def _readings(usable: list[PhotoVote], model: ReadingModel) -> dict[int, tuple]:
+    """Each photo's reading for the joint posterior (``ReadingModel.photo_loglik`` and its garbage prior)."""
+
+    def reading(p: PhotoVote) -> tuple:
+        kind = photo_kind(p.accepted, p.check_ok, p.lon is not None, p.code_error)
+        conf = _confidences(p, len(p.sequence)) if p.symbol_confidence is not None else None
+        return (*model.photo_loglik(kind, p.sequence, conf), model.garbage[kind])
+
+    return {p.obs_id: reading(p) for p in usable}
+
+
+def _weighed(usable: list[PhotoVote]) -> list[PhotoVote]:
+    """The photos the joint posterior weighs: the ``MAX_PHOTOS`` heaviest."""
+    return sorted(usable, key=lambda p: (-p.weight, p.obs_id))[:MAX_PHOTOS]
+
+
+def _views_dispute(
+    sequence: str, usable: list[PhotoVote], config: ConsensusConfig, model: ReadingModel, views: Callable[[np.ndarray], np.ndarray]
+) -> str | None:
+    """Why the photos' views of the array refute the rules' code (None: they do not): the joint posterior of the
+    readings and the views gives another code, and the views alone favour it by ``view_dispute_log_odds``."""
+    by_photo = _readings(usable, model)
+    readings = [by_photo[p.obs_id] for p in _weighed(usable)]
+    post = code_posterior(readings, model.shared_by_led, views)
+    if post is None:
+        return None
+    if post.sequence == sequence:
+        if post.p_wrong <= config.view_dispute_p_wrong:
+            return None
+        alone = code_posterior(readings, model.shared_by_led)
+        if alone is not None and alone.sequence == sequence and alone.p_wrong >= post.p_wrong:
+            return None
+        return (
+            f"the readings with the photos' views leave the voted code wrong with probability {post.p_wrong:.2g}"
+            f" (the readings alone {alone.p_wrong if alone is not None and alone.sequence == sequence else 1.0:.2g})"
+        )
+    own, other = views(np.array([[ord(c) - 48 for c in sequence], [ord(c) - 48 for c in post.sequence]]))
+    if not other - own >= config.view_dispute_log_odds:
+        return None
+    return (
+        f"the photos' views favour {post.sequence} over the voted code {math.exp(min(50.0, other - own)):.3g} to 1, and"
+        " the readings with the views give it"
+    )
 
 
 def _posterior_vote(
@@ -255,18 +327,13 @@ def _posterior_vote(
     code: CodeConfig,
     telemetry: Position | None,
     model: ReadingModel,
+    views: Callable[[np.ndarray], np.ndarray] | None,
 ) -> Consensus:
-    """The code the joint posterior over all photos gives, confirmed when it is sure and placed."""
-    n_sym = code.n_symbols
-
-    def reading(p: PhotoVote) -> tuple:
-        kind = photo_kind(p.accepted, p.check_ok, p.lon is not None, p.code_error)
-        conf = _confidences(p, n_sym) if p.symbol_confidence is not None else None
-        return (*model.photo_loglik(kind, p.sequence, conf), model.garbage[kind])
-
-    readings = {p.obs_id: reading(p) for p in usable}
-    weighed = sorted(usable, key=lambda p: (-p.weight, p.obs_id))[:MAX_PHOTOS]
-    post = code_posterior((readings[p.obs_id] for p in weighed), model.shared_by_led)
+    """The code the joint posterior over all photos (and their ``views`` of the array) gives, confirmed when it is
+    sure and placed."""
+    readings = _readings(usable, model)
+    weighed = _weighed(usable)
+    post = code_posterior((readings[p.obs_id] for p in weighed), model.shared_by_led, views)
     assert post is not None  # usable photos exist
     sequence = post.sequence
     outliers = dict(unusable)
@@ -329,6 +396,22 @@ def _posterior_vote(
         spread_m=_spread_m([p for p in inliers if p.obs_id in cycle_ids], position) if position is not None else 0.0,
         inliers=[p.obs_id for p in inliers],
         outliers=outliers,
+    )
+
+
+def _view_loglik(
+    photos: list[PhotoVote], telemetry: Position | None, config: ConsensusConfig, code: CodeConfig
+) -> Callable[[np.ndarray], np.ndarray] | None:
+    """log P(views, telemetry | code) of candidate codes from every photo that carries its view of the array, whatever
+    it read (``placement.code_view_loglik``); None without a view or a place to look."""
+    views = [p for p in photos if p.view is not None]
+    near = telemetry or next((pos for _, pos in _placed(photos)), None)
+    if not views or near is None:
+        return None
+    prior = AttitudeBias.prior(config.placement)
+    bias = [p.attitude_bias or prior for p in views]
+    return functools.partial(
+        code_view_loglik, views=[p.view for p in views], bias=bias, prior=telemetry, near=near, config=config.placement, code=code
     )
 
 
@@ -579,9 +662,6 @@ def _confidences(photo: PhotoVote, n_sym: int) -> tuple[float, ...]:
     return tuple(min(1.0, max(0.0, c)) if math.isfinite(c) else 0.0 for c in conf)
 
 
-_E2 = WGS84_F * (2 - WGS84_F)
-
-
 def _enu_m(p: Position, ref: Position) -> tuple[float, float, float]:
     """East, north, up metres of ``p`` from ``ref`` on the local tangent plane.
 
@@ -589,9 +669,9 @@ def _enu_m(p: Position, ref: Position) -> tuple[float, float, float]:
     telemetry), where the plane's error is far below a millimetre; pyproj's exact transform cost
     more than the rest of the vote."""
     lat = math.radians(ref[1])
-    w = 1.0 - _E2 * math.sin(lat) ** 2
+    w = 1.0 - WGS84_E2 * math.sin(lat) ** 2
     east = math.radians(p[0] - ref[0]) * (WGS84_A / math.sqrt(w) + ref[2]) * math.cos(lat)
-    north = math.radians(p[1] - ref[1]) * (WGS84_A * (1.0 - _E2) / w**1.5 + ref[2])
+    north = math.radians(p[1] - ref[1]) * (WGS84_A * (1.0 - WGS84_E2) / w**1.5 + ref[2])
     return east, north, p[2] - ref[2]
 
 

@@ -24,9 +24,12 @@ import numpy as np
 
 from lmuav.geometry import attitude_chi2, attitude_jacobian, geodetic_to_enu, undistort_pixels
 from schemas.camera import CameraIntrinsics, CameraPose
-from schemas.optical_code import DEFAULT_CODE, CodeConfig, CodeError, cycle_positions
+from schemas.optical_code import DEFAULT_CODE, WGS84_A, WGS84_F, CodeConfig, CodeError, cycle_positions
 
 Position = tuple[float, float, float]
+WGS84_E2 = WGS84_F * (2 - WGS84_F)
+"""WGS84's first eccentricity squared."""
+
 
 @dataclass(frozen=True)
 class PlacementConfig:
@@ -229,3 +232,56 @@ def fit_attitude_scatter(
         chi2, det = attitude_chi2(residual, jac, np.eye(3) * sigma**2 + np.asarray(bias.cov), iso)
         cost.append(float(np.sum(np.minimum(chi2, config.outlier_chi2) + np.log(det))))
     return float(grid[int(np.argmin(cost))]) if np.isfinite(cost).any() else config.attitude_noise_deg
+
+
+def code_view_loglik(
+    codes: np.ndarray,
+    views: list[View],
+    bias: list[AttitudeBias],
+    prior: Position | None,
+    near: Position,
+    config: PlacementConfig,
+    code: CodeConfig = DEFAULT_CODE,
+) -> np.ndarray:
+    """log P(views, telemetry | code) (m,) of each candidate code (``codes``: (m, n_symbols) symbol values, the check
+    digit first), up to one constant: ``place``'s chi-square of every cycle around ``near``, marginalised over the
+    cycles. The candidates lie metres apart and the observers a hundred or more away, so each lies at its offset from
+    ``near`` in one tangent plane (millimetres off at 20 m) and pyproj runs once per view, not once per candidate."""
+    codes = np.asarray(codes, dtype=np.int64)
+    near_units = np.asarray(near, float) / np.asarray(code.resolution)
+    spans = np.cumsum((1, *code.digits))
+    k = config.cycles_searched
+    units = []  # per axis (m, cycles): the candidate integers minus near's
+    for a, modulus in enumerate(code.moduli):
+        digits = codes[:, spans[a]:spans[a + 1]]
+        low = digits @ (4 ** np.arange(digits.shape[1] - 1, -1, -1))
+        quotient = np.round((near_units[a] - low) / modulus)
+        units.append((quotient[:, None] + np.arange(-k, k + 1)) * modulus + low[:, None] - near_units[a])
+    lat = math.radians(near[1])
+    w = 1.0 - WGS84_E2 * math.sin(lat) ** 2
+    metres = (
+        math.radians(code.resolution[0]) * (WGS84_A / math.sqrt(w) + near[2]) * math.cos(lat),
+        math.radians(code.resolution[1]) * (WGS84_A * (1.0 - WGS84_E2) / w**1.5 + near[2]),
+        code.resolution[2],
+    )
+    east, north, up = (u * m for u, m in zip(units, metres, strict=True))
+    n = 2 * k + 1
+    offsets = np.stack(np.broadcast_arrays(east[:, :, None, None], north[:, None, :, None], up[:, None, None, :]), axis=-1)
+    offsets = offsets.reshape(-1, 3)  # (m * n^3, 3) ENU metres from near
+    chi2 = np.zeros(len(offsets))
+    if prior is not None:
+        from_prior = geodetic_to_enu(*near, *prior).reshape(3) + offsets
+        chi2 += ((from_prior / np.asarray(config.prior_sigma_m)) ** 2).sum(axis=1)
+    for view, b in zip(views, bias, strict=True):
+        p = view.pose
+        enu = geodetic_to_enu(*near, p.lon, p.lat, p.h).reshape(3) + offsets
+        pred, jac = attitude_jacobian(enu, *(np.array([p.yaw, p.pitch, p.roll], float) - np.asarray(b.deg)))
+        attitude = np.eye(3) * config.attitude_noise_deg**2 + np.asarray(b.cov)
+        iso = (config.centre_sigma_px / view.fx) ** 2 + (config.position_sigma_m / np.linalg.norm(enu, axis=1)) ** 2
+        c2, det = attitude_chi2(np.asarray(view.seen) - pred, jac, attitude, iso)
+        if np.isfinite(det).all() and det.min() > 0:
+            c2 = c2 + np.log(det / det.min())
+        chi2 += np.minimum(c2, config.view_outlier_chi2)
+    chi2 = chi2.reshape(len(codes), n**3)
+    best = chi2.min(axis=1, keepdims=True)
+    return -best[:, 0] / 2 + np.log(np.exp(-(chi2 - best) / 2).sum(axis=1))

@@ -22,7 +22,7 @@ import functools
 import itertools
 import math
 from collections import Counter
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -215,11 +215,15 @@ def _with_shared_misreading(factors: np.ndarray, rho: np.ndarray) -> np.ndarray:
 
 
 def code_posterior(
-    readings: Iterable[tuple[np.ndarray, float, float]], shared_misreading: Sequence[float] | float = 0.0
+    readings: Iterable[tuple[np.ndarray, float, float]],
+    shared_misreading: Sequence[float] | float = 0.0,
+    view_loglik: Callable[[np.ndarray], np.ndarray] | None = None,
 ) -> CodePosterior | None:
     """The likeliest code and its posterior from the photos' ``(log table, log garbage likelihood, garbage prior)``
     (``ReadingModel.photo_loglik`` and ``ReadingModel.garbage``); None without a photo. ``shared_misreading``:
-    ``ReadingModel.shared_misreading``."""
+    ``ReadingModel.shared_misreading``. ``view_loglik``: log P(views | code) of candidate codes ((m, n_sym) symbol
+    values -> (m,), up to a constant), the photos' views of the array (``placement.code_view_loglik``), weighed as
+    ``_with_views`` says."""
     photos = list(readings)
     if not photos:
         return None
@@ -244,12 +248,86 @@ def code_posterior(
         ll = float(_logsumexp(terms, axis=0))
         if ll > best_ll:
             best_code, best_terms, best_ll = code, terms, ll
+    p_wrong = max(0.0, -math.expm1(best_ll - log_evidence))
+    if view_loglik is not None:
+        best_code, best_terms, p_wrong = _with_views(
+            factors, prior, log_evidence, [best_code, *(_best_valid(factors[row]) for row in dict.fromkeys(rows))],
+            view_loglik,
+        )
+        best_ll = float(_logsumexp(best_terms, axis=0))
     p_sound = (np.exp(best_terms - best_ll)[:, None] * sound).sum(axis=0)
     return CodePosterior(
         sequence="".join(map(str, best_code)),
-        p_wrong=max(0.0, -math.expm1(best_ll - log_evidence)),
+        p_wrong=p_wrong,
         p_sound=[float(p) for p in p_sound],
     )
+
+
+_PAIRS = np.array([(i, j, d) for i, j in itertools.combinations(range(64), 2) for d in (1, 2, 3)], dtype=np.int64)
+"""(symbol i, symbol j, step) of every two-symbol move that keeps the check digit: i the check digit and j a data
+symbol moved alike, or two data symbols in opposite ways (codes of up to 64 symbols)."""
+
+VIEW_CANDIDATES = 160
+"""The candidates likeliest by their readings that are weighed with their views (about 10 ms a vote); the others are
+left to the readings' remaining mass."""
+
+
+def _two_symbol_neighbours(code: tuple[int, ...], n_sym: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Every code that passes the check digit and differs from ``code`` (which does) in two symbols: the nearest
+    valid codes. As (symbol i, its value, symbol j, its value) arrays."""
+    pairs = _PAIRS[_PAIRS[:, 1] < n_sym]
+    i, j, d = pairs.T
+    base = np.asarray(code, dtype=np.int64)
+    return i, (base[i] + d) % 4, j, (base[j] + np.where(i == 0, d, -d)) % 4
+
+
+def _with_views(
+    factors: np.ndarray,
+    prior: np.ndarray,
+    log_evidence: float,
+    seeds: list[tuple[int, ...]],
+    view_loglik: Callable[[np.ndarray], np.ndarray],
+) -> tuple[tuple[int, ...], np.ndarray, float]:
+    """The likeliest code by readings and views together, its terms per garbage assignment (readings only) and its
+    probability of being wrong.
+
+    The views' likelihood hangs on the position, which no walk over the symbols sums exactly, so it is weighed
+    exactly on candidates: the ``seeds`` (the readings' likeliest codes) and every valid code two symbols from one
+    (a misreading that keeps the check digit: two photos sharing one, or an accepted photo's pair of errors), the
+    ``VIEW_CANDIDATES`` likeliest by their readings. The readings' remaining mass over all other codes
+    counts at the best view likelihood among the candidates, so the views never make a code surer than its readings
+    against codes they did not weigh."""
+    n_sym = factors.shape[1]
+    index = np.arange(n_sym)
+    codes, log_reads = [], []
+    for seed in dict.fromkeys(seeds):
+        s = np.asarray(seed, dtype=np.int64)
+        at_seed = factors[:, index, s]  # (assignments, n_sym)
+        base = prior + at_seed.sum(axis=1)
+        i, vi, j, vj = _two_symbol_neighbours(seed, n_sym)
+        terms = base[:, None] + factors[:, i, vi] - at_seed[:, i] + factors[:, j, vj] - at_seed[:, j]
+        moved = np.repeat(s[None, :], len(i), axis=0)
+        moved[np.arange(len(i)), i] = vi
+        moved[np.arange(len(i)), j] = vj
+        codes += [s[None, :], moved]
+        log_reads += [_logsumexp(base[:, None], axis=0), _logsumexp(terms, axis=0)]
+    every = np.concatenate(codes)
+    _, first = np.unique(every @ (4 ** np.arange(n_sym, dtype=np.int64)), return_index=True)  # a code as one integer
+    cands, log_read = every[first], np.concatenate(log_reads)[first]
+    kept = np.argsort(-log_read, kind="stable")[:VIEW_CANDIDATES]
+    cands, log_read = cands[kept], log_read[kept]
+    log_view = np.asarray(view_loglik(cands), dtype=float)
+    log_view = np.where(np.isfinite(log_view), log_view, -np.inf)
+    weighed = float(np.exp(_logsumexp(log_read, axis=0) - log_evidence))
+    rest = log_evidence + math.log1p(-weighed) if weighed < 1.0 else -math.inf
+    if not np.isfinite(log_view).any():  # no view places any candidate: the readings alone
+        log_view = np.zeros(len(cands))
+    joint = log_read + log_view
+    best = int(np.argmax(joint))
+    total = np.logaddexp(float(_logsumexp(joint, axis=0)), rest + float(log_view.max()))
+    code = cands[best]
+    terms = prior + factors[:, index, code].sum(axis=1)
+    return tuple(int(v) for v in code), terms, max(0.0, -math.expm1(float(joint[best]) - total))
 
 
 def sound_probability(reading: tuple[np.ndarray, float, float], sequence: str) -> float:

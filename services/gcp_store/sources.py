@@ -13,6 +13,7 @@ from lmuav.datasets import FlightDataset, describe_validation_error
 from lmuav.errors import UserError
 from lmuav.mcaplog import iter_recorded
 from schemas.base import Message
+from schemas.camera import CameraIntrinsics, CameraPose
 from schemas.messages import DecodeResult, TargetTelemetry
 from schemas.results import DecodeResultLine
 
@@ -24,6 +25,11 @@ def mcap_messages(path: Path) -> Iterator[Message]:
         yield message
 
 
+def dataset_poses(dataset: FlightDataset) -> tuple[dict[str, float], dict[str, CameraPose], CameraIntrinsics]:
+    """A dataset's frame times, observer camera poses (frames.jsonl) and camera: what ``results_messages`` needs."""
+    return {f.frame: f.t for f in dataset.frames}, {f.frame: f.camera for f in dataset.frames}, dataset.manifest.camera
+
+
 def dataset_messages(dataset: FlightDataset) -> Iterator[TargetTelemetry]:
     """The dataset's telemetry.jsonl as telemetry messages (no deployment ids: the store finds the hovers)."""
     for rec in dataset.telemetry:
@@ -33,9 +39,18 @@ def dataset_messages(dataset: FlightDataset) -> Iterator[TargetTelemetry]:
 
 
 def results_messages(
-    path: Path, frame_times: dict[str, float], observer: str, problem: Callable[[str], None]
+    path: Path,
+    frame_times: dict[str, float],
+    observer: str,
+    problem: Callable[[str], None],
+    poses: dict[str, CameraPose] | None = None,
+    camera: CameraIntrinsics | None = None,
 ) -> Iterator[DecodeResult]:
-    """Decode results from a results.jsonl (shared/spec/results.md); a bad line is reported and skipped."""
+    """Decode results from a results.jsonl (shared/spec/results.md); a bad line is reported and skipped.
+
+    ``poses`` (frame -> the observer camera's pose, the dataset's frames.jsonl) and ``camera`` (its intrinsics) give
+    each photo its view of the array, as the bus's decode messages carry it: the store then places and checks codes
+    by where the photos saw the array (``placement.py``)."""
     try:
         fh = path.open(encoding="utf-8")
     except OSError as exc:
@@ -55,6 +70,8 @@ def results_messages(
                 rec = DecodeResultLine.model_validate(data)
                 t = frame_times.get(rec.frame)
                 extra = {k: data[k] for k in ("symbol_confidence", "deployment_id") if data.get(k) is not None}
+                if poses is not None and camera is not None and (pose := poses.get(rec.frame)) is not None:
+                    extra |= {"pose": pose, "camera": camera}
                 message = DecodeResult.model_validate({**rec.__dict__, **extra, "observer": observer, "t": t or 0.0})
             except ValidationError as exc:
                 problem(f"{path}:{lineno}: {describe_validation_error(exc)}")
