@@ -987,30 +987,31 @@ class ClassicalSpotDetector:
                 arms.append(np.flatnonzero(members))
         if len(arms) < cfg.rows_min_merged_arms:
             return fitted
-        value = peaks.value.astype(np.float32)
         cross = np.arange(0.0, 2.5 * spacing, 0.5)
-        lines = []  # per arm: axis, its LEDs' positions along it, the offset across it
-        merged = 0
+        lines = []  # per arm: axis, across it, its LEDs' positions along it, the offset across it
+        points = []  # per arm: on its LEDs, between them
         for arm in arms:
             u = rel[arm[np.argmax(radius[arm])]] / radius[arm].max()
             v = np.array([-u[1], u[0]])
             t = np.sort(rel[arm] @ u)
             off = float((rel[arm] @ v).mean())
-            on = _sample(value, centre + t[:, None] * u + off * v)
-            between = _sample(value, centre + (0.5 * (t[1:] + t[:-1]))[:, None] * u + off * v)
-            merged += float(np.median(between)) >= cfg.rows_merged_ratio * float(np.median(on))
-            middle = centre + 0.5 * (t[len(t) // 2] + t[(len(t) - 1) // 2]) * u + off * v
-            section = 0.5 * (_sample(peaks.smooth, middle + cross[:, None] * v) + _sample(peaks.smooth, middle - cross[:, None] * v))
-            lines.append((u, v, t, off, section.astype(float)))
+            lines.append((u, v, t, off))
+            points += [centre + t[:, None] * u + off * v, centre + (0.5 * (t[1:] + t[:-1]))[:, None] * u + off * v]
+        levels = np.split(_sample(peaks.value, np.vstack(points)), np.cumsum([len(p) for p in points])[:-1])
+        merged = sum(float(np.median(between)) >= cfg.rows_merged_ratio * float(np.median(on)) for on, between in zip(levels[::2], levels[1::2], strict=True))
         if merged < cfg.rows_min_merged_arms:
             return fitted
+        sections = []
+        for u, v, t, off in lines:
+            middle = centre + 0.5 * (t[len(t) // 2] + t[(len(t) - 1) // 2]) * u + off * v
+            sections.append(0.5 * (_sample(peaks.smooth, middle + cross[:, None] * v) + _sample(peaks.smooth, middle - cross[:, None] * v)).astype(float))
         sizes = 1.0 + np.arange(-cfg.rows_scale_range, cfg.rows_scale_range + 1e-9, 0.025)
         misfit = np.zeros(len(sizes))
         spread = 0.0
-        for u, v, t, off, _ in lines:
+        for u, v, t, off in lines:
             along = np.arange(t.min() - spacing, (1.0 + cfg.rows_scale_range) * t.max() + 2.0 * spacing, 0.5)
             profile = _sample(peaks.smooth, centre + along[:, None] * u + off * v).astype(float)
-            section = max(lines, key=lambda line: abs(float(u[0] * line[0][1] - u[1] * line[0][0])))[4]
+            section = sections[int(np.argmax([abs(float(u[0] * w[1] - u[1] * w[0])) for w, *_ in lines]))]
             distance = np.abs(along[None, :, None] - sizes[:, None, None] * t[None, None, :])  # (size, sample, LED)
             model = np.interp(distance, cross, section, right=float(section[-1])).max(axis=-1)
             misfit += ((model - profile) ** 2).sum(axis=-1)
