@@ -134,6 +134,11 @@ def test_a_failed_check_digits_repair_is_no_reading(tmp_path) -> None:
         read_sequence=read,
     )
     assert as_read(photo) == read and as_read(photo.model_copy(update={"check_ok": True})) == repaired
+    # a results.jsonl line carries no read_sequence: the repair named in the decoder's reason is undone
+    line = photo.model_copy(update={"read_sequence": None, "reason": (
+        f"check digit mismatch (shown {read[0]}, data give 0); symbol 18 (confidence 0.91) repaired from {read[18]}"
+        f" to {repaired[18]} by the check digit")})
+    assert as_read(line) == read and as_read(line.model_copy(update={"reason": None})) == repaired
     with GcpStore(tmp_path / "gcp.sqlite") as store:
         store.ingest([photo], "test")
         assert store.conn.execute("SELECT sequence FROM observations").fetchone()[0] == read

@@ -16,6 +16,7 @@ import hashlib
 import json
 import logging
 import math
+import re
 import sqlite3
 import time
 from collections import Counter
@@ -218,7 +219,20 @@ def as_read(msg: DecodeResult) -> str | None:
     restores the check, the same one in photos that share a misreading, so repaired codes agree without being
     independent readings (fresh hard flight 1806, decoded with the attitude bias unknown: two repaired photos and a
     doubted one gave the joint posterior a wrong code at 0.002)."""
-    return msg.read_sequence if msg.check_ok is False and msg.read_sequence else msg.sequence
+    if msg.check_ok is not False or not msg.sequence:
+        return msg.sequence
+    if msg.read_sequence:
+        return msg.read_sequence
+    # a results.jsonl line has no read_sequence (results.md): the decoder's reason names each repair
+    symbols = list(msg.sequence)
+    for led, read, repaired in REPAIRED.findall(msg.reason or ""):
+        if int(led) < len(symbols) and symbols[int(led)] == repaired:
+            symbols[int(led)] = read
+    return "".join(symbols)
+
+
+REPAIRED = re.compile(r"symbol (\d+) \(confidence [0-9.]+\) repaired from ([0-3]) to ([0-3])")
+"""A repair as ``services.colour.decode`` writes it into ``DecodeResult.reason``."""
 
 
 def _digest(message: Message) -> str:
