@@ -108,10 +108,12 @@ class ConsensusConfig:
     log-likelihood ratio and the joint posterior of the readings with the views gives that code (0: off): two photos
     sharing a misreading of two symbols that cancel in mod 4 (hard flight 1798) pass every rule, but put the array
     metres from where the photos saw it."""
-    view_dispute_p_wrong: float = 0.5
+    view_dispute_p_wrong: float = 0.2
     """... nor where the readings with the views leave the rules' code wrong with more than this probability and
     more than the readings alone do (the views weigh the codes nearest the readings, ``posterior.VIEW_CANDIDATES``;
-    a code beyond them counts at their best view, so a voted code the views refute loses to the unweighed rest)."""
+    a code beyond them counts at their best view, so a voted code the views refute loses to the unweighed rest).
+    Hard tuning flights (258 points), natural / ``--shared-misreading`` wrong, results.jsonl and bus without partial
+    readings: 0.5 207 and 224 right, 5 and 8 wrong; 0.2 206 and 224, 4 and 6; 0.1 204 and 221, 3 and 4."""
     min_agree_share: float = 0.5
     """Share of the group's photo weight the agreeing photos must carry."""
     revote_without_outliers: bool = True
