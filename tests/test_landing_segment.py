@@ -7,6 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
+from lmuav.sim.common import linear_to_srgb, srgb_to_linear
 from schemas.landing_platform import MARKER_CODES
 from services.landing.detector import LandingDetector
 from services.landing.profile import load_profile
@@ -105,16 +106,6 @@ def test_detector_reads_a_far_steep_glared_sheet_at_half_size() -> None:
         assert np.hypot(det.markers[code].centroid_px[0] - x, det.markers[code].centroid_px[1] - y / 2) < 4, code
 
 
-def _linear(img: np.ndarray) -> np.ndarray:
-    x = img / 255.0
-    return np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4)
-
-
-def _srgb(x: np.ndarray) -> np.ndarray:
-    x = np.maximum(x, 0)
-    return np.clip(np.where(x <= 0.0031308, 12.92 * x, 1.055 * x ** (1 / 2.4) - 0.055) * 255, 0, 255).astype(np.uint8)
-
-
 def test_a_sheet_in_hard_shadow_seeds_the_half_size_level() -> None:
     """The sheet and the ground beside it in the shadow of a sunny frame, lit by the blue sky alone (linear BGR
     x 0.8 (1.0, 0.8, 0.72)): the shaded paper reads a*, b* about +3, -9 from the frame's neutral, which the washed
@@ -125,7 +116,7 @@ def test_a_sheet_in_hard_shadow_seeds_the_half_size_level() -> None:
     lit = np.ones(img.shape[:2])
     lit[:, :380] = 0
     lit = cv2.GaussianBlur(lit, (0, 0), 1.5)[..., None]
-    shaded = _srgb(_linear(img.astype(np.float64)) * (lit + (1 - lit) * 0.8 * np.array([1.0, 0.8, 0.72])))
+    shaded = linear_to_srgb(srgb_to_linear(img) * (lit + (1 - lit) * 0.8 * np.array([1.0, 0.8, 0.72])))
 
     def seeded(tables: tuple[np.ndarray, ...]) -> int:
         seeds = segment(shaded, PROFILE, detector.table, seeds=True, candidates_only=True, seed_tables=tables).seeds()
