@@ -1,5 +1,4 @@
-"""Segmentation of far, steep, washed-out and shaded markers: the washed per-pixel table, the unopened half-size
-level and the seeds of its windows."""
+"""Segmentation of far, steep and washed-out markers: the washed per-pixel table and the unopened half-size level."""
 
 from __future__ import annotations
 
@@ -7,7 +6,6 @@ import cv2
 import numpy as np
 import pytest
 
-from lmuav.sim.common import linear_to_srgb, srgb_to_linear
 from schemas.landing_platform import MARKER_CODES
 from services.landing.detector import LandingDetector
 from services.landing.profile import load_profile
@@ -104,23 +102,3 @@ def test_detector_reads_a_far_steep_glared_sheet_at_half_size() -> None:
     for code in found:
         x, y = markers[code]
         assert np.hypot(det.markers[code].centroid_px[0] - x, det.markers[code].centroid_px[1] - y / 2) < 4, code
-
-
-def test_a_sheet_in_hard_shadow_seeds_the_half_size_level() -> None:
-    """The sheet and the ground beside it in the shadow of a sunny frame, lit by the blue sky alone (linear BGR
-    x 0.8 (1.0, 0.8, 0.72)): the shaded paper reads a*, b* about +3, -9 from the frame's neutral, which the washed
-    table gives to N, so sheet, markers and shaded ground are one component with no paper around it. The first
-    level's seeds of the washed table alone miss every marker; with the higher-chroma seed table all six seed."""
-    detector = LandingDetector("design")
-    img, markers, _ = platform_scene(width=640, height=486, px_per_mm=0.12, centre=(300, 240), angle_deg=20.0)
-    lit = np.ones(img.shape[:2])
-    lit[:, :380] = 0
-    lit = cv2.GaussianBlur(lit, (0, 0), 1.5)[..., None]
-    shaded = linear_to_srgb(srgb_to_linear(img) * (lit + (1 - lit) * 0.8 * np.array([1.0, 0.8, 0.72])))
-
-    def seeded(tables: tuple[np.ndarray, ...]) -> int:
-        seeds = segment(shaded, PROFILE, detector.table, seeds=True, candidates_only=True, seed_tables=tables).seeds()
-        return sum(bool(seeds[int(y) - 1:int(y) + 2, int(x) - 1:int(x) + 2].any()) for x, y in markers.values())
-
-    assert seeded((detector.washed_table,)) == 0
-    assert seeded(detector.seed_tables) == 6

@@ -31,7 +31,6 @@ from services.landing.kernels import warm_up
 from services.landing.profile import image_axes, load_profile
 from services.landing.recognize import Geometry, Identification, Score, accepted, marker_cores, recognise
 from services.landing.segment import (
-    SEED_SPLIT_CHROMA,
     WASHED_PIXEL_MIN,
     Pixels,
     Region,
@@ -279,7 +278,6 @@ class LandingDetector:
         self.profile = profile if isinstance(profile, LandingProfile) else load_profile(profile, self.platform)
         self.table = ab_lookup_table(self.profile)
         self.washed_table = ab_lookup_table(self.profile, WASHED_PIXEL_MIN)
-        self.seed_tables = (self.washed_table, ab_lookup_table(self.profile, WASHED_PIXEL_MIN, SEED_SPLIT_CHROMA))
         self.camera = camera
         self._design_img = image_axes(self.platform.centroids_mm())
         self.geometry = Geometry(self._design_img, self.platform.areas_mm2(), self.platform.unit_a_mm,
@@ -320,7 +318,7 @@ class LandingDetector:
             # where the level below it finds such colours
             table, washed = (self.washed_table, {"opening": False}) if half else (self.table, {})
             if source.reduce > 1 and n == len(sizes) - 2:
-                washed = {"seed_tables": self.seed_tables}
+                washed = {"seed_table": self.washed_table}
             # a larger level is segmented only around the lower level's marker-colour specks on paper, or (after
             # the half-size level) around its marker candidates, with the first level's cast
             if lower is None or ident is None:

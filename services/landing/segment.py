@@ -39,19 +39,18 @@ NEUTRAL_CLASS = 7
 """Table value of a near-neutral colour that no marker's test takes (the sheet's paper, in ``paper_counts``)."""
 
 
-def ab_lookup_table(profile: LandingProfile, wash_min: float = 1.0, min_chroma: float | None = None) -> np.ndarray:
+def ab_lookup_table(profile: LandingProfile, wash_min: float = 1.0) -> np.ndarray:
     """(65536,) uint8 indexed by (a8 << 8) | b8: 1 + the marker the colour is nearest to (Dc / Tl) among
     those whose Algorithm 1 tests pass; where none passes, NEUTRAL_CLASS within PAPER_CHROMA of grey, else 0.
 
     With ``wash_min`` < 1 the tests are those of ``admissible_colours`` per pixel: each marker's target slides
     towards neutral by the colour's chroma scale k on it (clipped to ``wash_min``..1), its radius with it (down to
-    WASH_RADIUS_MIN of Tl), and a colour within ``min_chroma`` (default MIN_CHROMA) of grey is no marker's
-    (``WASHED_PIXEL_MIN``)."""
+    WASH_RADIUS_MIN of Tl), and a colour within MIN_CHROMA of grey is no marker's (``WASHED_PIXEL_MIN``)."""
     a, b = np.meshgrid(np.arange(256) - 128.0, np.arange(256) - 128.0, indexing="ij")
     nearest = np.full((256, 256), np.inf)
     table = np.zeros((256, 256), np.uint8)
     table[(np.abs(a) < PAPER_CHROMA) & (np.abs(b) < PAPER_CHROMA)] = NEUTRAL_CLASS
-    chromatic = np.hypot(a, b) >= (MIN_CHROMA if min_chroma is None else min_chroma) if wash_min < 1 else True
+    chromatic = np.hypot(a, b) >= MIN_CHROMA if wash_min < 1 else True
     for r, m in enumerate(profile.markers):
         k = np.clip((a * m.a + b * m.b) / (m.a ** 2 + m.b ** 2), wash_min, 1.0)
         radius = m.threshold * np.maximum(k, WASH_RADIUS_MIN) if wash_min < 1 else np.full_like(a, m.threshold)
@@ -68,16 +67,6 @@ WASHED_PIXEL_MIN = 0.3
 Beyond the method: a marker a few pixels across is blurred into the white sheet, and glare (added white light)
 or hard shadow takes its chroma too, so Algorithm 1's fixed discs lose its pixels; its hue stays. Dev seeds
 150-159: 756 -> 770 of 813 recognised, most of them far (> 8 m) and steep views."""
-SEED_SPLIT_CHROMA = 16.0
-"""The least chroma of the second washed table whose specks also seed the half-size level's windows (``seeds``).
-Paper in hard shadow takes the sky's blue (a*, b* about +3, -10 from the frame's neutral): the washed table gives
-it to N, so the shaded sheet, its markers and the shadow on the ground form one component, with no paper
-around it, that seeds no window. Without the pale blue the markers are specks of their own on that paper; the
-first table's specks are kept, since a far marker blurred into the paper has no more chroma than the shade."""
-SEED_SPLIT_PAPER_SHARE = 0.7
-"""The share of paper a speck of the second seed table needs around it (read, not unknown): the shaded markers
-of dev 157/00004 show 0.78-0.89, the extra clutter specks of the negative fp_neg 184/00058 0.25-0.68 (at 0.25 it
-gave a false positive)."""
 
 
 def cast_table(table: np.ndarray, cast: tuple[int, int]) -> np.ndarray:
@@ -154,18 +143,12 @@ class Segmentation:
     lab: np.ndarray | None = field(default=None, repr=False)
     classes: np.ndarray | None = field(default=None, repr=False)
     """The frame's 8-bit Lab and table classes, kept where a finer level may need ``seeds``."""
-    more_seeds: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list, repr=False)
-    """Foreground and classes of further seed tables (``segment_lab``'s ``seed_tables``)."""
 
     def seeds(self) -> np.ndarray | None:
-        """Marker-colour specks that touch paper-like pixels (``paper_seeds``), where a finer level can look: those
-        of the first seed table, and those of the others with SEED_SPLIT_PAPER_SHARE of paper around them."""
+        """Marker-colour specks that touch paper-like pixels (``paper_seeds``), where a finer level can look."""
         if self.lab is None or self.classes is None or self.raw is None:
             return None
-        mask = paper_seeds(self.raw, self.lab, self.classes)
-        for raw, classes in self.more_seeds:
-            mask |= paper_seeds(raw, self.lab, classes, SEED_SPLIT_PAPER_SHARE, unread=False)
-        return mask
+        return paper_seeds(self.raw, self.lab, self.classes)
 
 
 def neutral_cast(lab: np.ndarray) -> tuple[int, int]:
@@ -213,12 +196,12 @@ def segment(bgr: np.ndarray, profile: LandingProfile, table: np.ndarray, *, cast
 
 def segment_lab(lab: np.ndarray, profile: LandingProfile, table: np.ndarray, cast: tuple[int, int], *,
                 max_regions: int = 3000, min_area: int | None = None, seeds: bool = False,
-                candidates_only: bool = False, opening: bool = True, seed_tables: tuple[np.ndarray, ...] = (),
+                candidates_only: bool = False, opening: bool = True, seed_table: np.ndarray | None = None,
                 ) -> Segmentation:
     """``segment`` of an 8-bit Lab image with its cast. ``min_area`` replaces the profile's region floor (a
     level finer than the method's keeps the floor's size in the method's pixels); ``seeds`` keeps what
-    ``Segmentation.seeds`` needs, classed by each of ``seed_tables`` when given (washed ``ab_lookup_table``s: a
-    finer level with such a table looks where they find colour); ``candidates_only`` drops regions that no marker's colour
+    ``Segmentation.seeds`` needs, classed by ``seed_table`` when given (a washed ``ab_lookup_table``: a finer
+    level with that table looks where it finds colour); ``candidates_only`` drops regions that no marker's colour
     test admits or that lack paper around them (``admissible_colours``) before their moments are computed.
     ``opening=False`` labels the foreground unopened: at the half-size level, where the region floor is 12 px,
     the 3 x 3 opening deletes the bars and the nose of far and steep views (2-3 px across) and the paper ring
@@ -236,25 +219,15 @@ def segment_lab(lab: np.ndarray, profile: LandingProfile, table: np.ndarray, cas
                        profile if candidates_only else None)
     if len(regions) > max_regions:  # a pathological frame: keep the largest, the platform's markers are among them
         regions = sorted(regions, key=lambda r: -r.area)[:max_regions]
-    more_seeds = []
-    if seeds:
-        for i, seed_table in enumerate(seed_tables):
-            seed_classes, seed_raw, _ = kernels.classify(lab, cast_table(seed_table, cast), seed_table, clip_l, NEUTRAL_CLASS - 1)
-            if i == 0:
-                classes, raw = seed_classes, seed_raw
-            else:
-                more_seeds.append((seed_raw, seed_classes))
-    return Segmentation(lab.shape[:2], raw_pixels, regions, raw, cast, lab if seeds else None, classes if seeds else None,
-                        more_seeds)
+    if seeds and seed_table is not None:
+        classes, raw, _ = kernels.classify(lab, cast_table(seed_table, cast), seed_table, clip_l, NEUTRAL_CLASS - 1)
+    return Segmentation(lab.shape[:2], raw_pixels, regions, raw, cast, lab if seeds else None, classes if seeds else None)
 
 
-def paper_seeds(raw: np.ndarray, lab: np.ndarray, classes: np.ndarray, share: float | None = None,
-                unread: bool = True) -> np.ndarray:
-    """The marker-colour specks of at least MIN_SEED_PX pixels with at least ``share`` of paper-like pixels around
-    them (or, with ``unread``, none readable), as a uint8 mask: a marker too small for this level still shows a
-    speck on the sheet, while most colour specks of vegetation and clutter lie on the ground. ``share`` defaults
-    to SEED_PAPER_SHARE."""
-    share = SEED_PAPER_SHARE if share is None else share
+def paper_seeds(raw: np.ndarray, lab: np.ndarray, classes: np.ndarray) -> np.ndarray:
+    """The marker-colour specks of at least MIN_SEED_PX pixels with at least one paper-like pixel around them
+    (or none readable), as a uint8 mask: a marker too small for this level still shows a speck on the sheet,
+    while most colour specks of vegetation and clutter lie on the ground."""
     n, labels = cv2.connectedComponents(raw, connectivity=8, ltype=cv2.CV_32S)
     counts, box, sums = kernels.label_stats(labels, classes, lab, n)
     area = counts.sum(axis=1)
@@ -262,7 +235,7 @@ def paper_seeds(raw: np.ndarray, lab: np.ndarray, classes: np.ndarray, share: fl
     mean_l = sums[:, 2] / np.maximum(area, 1)
     ids = np.flatnonzero(wanted[1:]) + 1
     paper, ring = paper_counts(labels, raw, lab, classes, mean_l, ids, box[ids])
-    keep = wanted & ((paper >= share * ring) & (ring > 0) | (unread & (ring == 0)))
+    keep = wanted & ((paper >= SEED_PAPER_SHARE * ring) | (ring == 0))
     keep[0] = False
     return kernels.lookup(keep.view(np.uint8), labels)
 
