@@ -33,19 +33,18 @@ import numpy as np
 
 from schemas.optical_code import (
     DEFAULT_CODE,
-    WGS84_A,
     CodeConfig,
     check_digit,
     recover_position,
     sequence_check_ok,
 )
 from services.gcp_store.placement import (
-    WGS84_E2,
     AttitudeBias,
     Placement,
     PlacementConfig,
     View,
     code_view_loglik,
+    metres_per_radian,
     place,
 )
 from services.gcp_store.posterior import (
@@ -670,11 +669,8 @@ def _enu_m(p: Position, ref: Position) -> tuple[float, float, float]:
     The positions compared here lie metres apart at most (photos of one code, a code against its
     telemetry), where the plane's error is far below a millimetre; pyproj's exact transform cost
     more than the rest of the vote."""
-    lat = math.radians(ref[1])
-    w = 1.0 - WGS84_E2 * math.sin(lat) ** 2
-    east = math.radians(p[0] - ref[0]) * (WGS84_A / math.sqrt(w) + ref[2]) * math.cos(lat)
-    north = math.radians(p[1] - ref[1]) * (WGS84_A * (1.0 - WGS84_E2) / w**1.5 + ref[2])
-    return east, north, p[2] - ref[2]
+    east_m, north_m = metres_per_radian(ref)
+    return math.radians(p[0] - ref[0]) * east_m, math.radians(p[1] - ref[1]) * north_m, p[2] - ref[2]
 
 
 def _offset_m(p: Position, ref: Position) -> tuple[float, float]:

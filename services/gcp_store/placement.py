@@ -103,6 +103,12 @@ def _projection(view: View, positions: np.ndarray, bias_deg: np.ndarray) -> tupl
     measured attitude, their derivatives by yaw, pitch and roll (k, 2, 3, per degree) and the ranges (k,)."""
     p = view.pose
     enu = geodetic_to_enu(positions[:, 0], positions[:, 1], positions[:, 2], p.lon, p.lat, p.h).reshape(-1, 3)
+    return _projection_enu(view, enu, bias_deg)
+
+
+def _projection_enu(view: View, enu: np.ndarray, bias_deg: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``_projection`` of positions given as (k, 3) ENU metres from the observer."""
+    p = view.pose
     pred, jac = attitude_jacobian(enu, *(np.array([p.yaw, p.pitch, p.roll], float) - bias_deg))
     return pred, jac, np.linalg.norm(enu, axis=1)
 
@@ -111,7 +117,14 @@ def view_chi2(view: View, positions: np.ndarray, bias: AttitudeBias, config: Pla
     """Chi-square (k,) of each candidate array position against where the photo saw the array: the residual's
     covariance is the attitude noise and the bias's uncertainty carried through the projection, plus the centre's
     and the observer position's share."""
-    pred, jac, rng = _projection(view, positions, np.asarray(bias.deg))
+    return _chi2_of_projection(view, _projection(view, positions, np.asarray(bias.deg)), bias, config)
+
+
+def _chi2_of_projection(
+    view: View, projection: tuple[np.ndarray, np.ndarray, np.ndarray], bias: AttitudeBias, config: PlacementConfig
+) -> np.ndarray:
+    """``view_chi2`` from the candidates' ``_projection``."""
+    pred, jac, rng = projection
     attitude = np.eye(3) * config.attitude_noise_deg**2 + np.asarray(bias.cov)
     iso = (config.centre_sigma_px / view.fx) ** 2 + (config.position_sigma_m / rng) ** 2
     chi2, det = attitude_chi2(np.asarray(view.seen) - pred, jac, attitude, iso)
@@ -234,6 +247,14 @@ def fit_attitude_scatter(
     return float(grid[int(np.argmin(cost))]) if np.isfinite(cost).any() else config.attitude_noise_deg
 
 
+def metres_per_radian(at: Position) -> tuple[float, float]:
+    """East and north metres per radian of longitude and latitude on the tangent plane at ``at`` (WGS84's radii of
+    curvature at its height): within a millimetre over the tens of metres a code's cycles and a hover span."""
+    lat = math.radians(at[1])
+    w = 1.0 - WGS84_E2 * math.sin(lat) ** 2
+    return (WGS84_A / math.sqrt(w) + at[2]) * math.cos(lat), WGS84_A * (1.0 - WGS84_E2) / w**1.5 + at[2]
+
+
 def code_view_loglik(
     codes: np.ndarray,
     views: list[View],
@@ -257,13 +278,8 @@ def code_view_loglik(
         low = digits @ (4 ** np.arange(digits.shape[1] - 1, -1, -1))
         quotient = np.round((near_units[a] - low) / modulus)
         units.append((quotient[:, None] + np.arange(-k, k + 1)) * modulus + low[:, None] - near_units[a])
-    lat = math.radians(near[1])
-    w = 1.0 - WGS84_E2 * math.sin(lat) ** 2
-    metres = (
-        math.radians(code.resolution[0]) * (WGS84_A / math.sqrt(w) + near[2]) * math.cos(lat),
-        math.radians(code.resolution[1]) * (WGS84_A * (1.0 - WGS84_E2) / w**1.5 + near[2]),
-        code.resolution[2],
-    )
+    east_m, north_m = metres_per_radian(near)
+    metres = (math.radians(code.resolution[0]) * east_m, math.radians(code.resolution[1]) * north_m, code.resolution[2])
     east, north, up = (u * m for u, m in zip(units, metres, strict=True))
     n = 2 * k + 1
     offsets = np.stack(np.broadcast_arrays(east[:, :, None, None], north[:, None, :, None], up[:, None, None, :]), axis=-1)
@@ -275,13 +291,8 @@ def code_view_loglik(
     for view, b in zip(views, bias, strict=True):
         p = view.pose
         enu = geodetic_to_enu(*near, p.lon, p.lat, p.h).reshape(3) + offsets
-        pred, jac = attitude_jacobian(enu, *(np.array([p.yaw, p.pitch, p.roll], float) - np.asarray(b.deg)))
-        attitude = np.eye(3) * config.attitude_noise_deg**2 + np.asarray(b.cov)
-        iso = (config.centre_sigma_px / view.fx) ** 2 + (config.position_sigma_m / np.linalg.norm(enu, axis=1)) ** 2
-        c2, det = attitude_chi2(np.asarray(view.seen) - pred, jac, attitude, iso)
-        if np.isfinite(det).all() and det.min() > 0:
-            c2 = c2 + np.log(det / det.min())
-        chi2 += np.minimum(c2, config.view_outlier_chi2)
+        projection = _projection_enu(view, enu, np.asarray(b.deg))
+        chi2 += np.minimum(_chi2_of_projection(view, projection, b, config), config.view_outlier_chi2)
     chi2 = chi2.reshape(len(codes), n**3)
     best = chi2.min(axis=1, keepdims=True)
     return -best[:, 0] / 2 + np.log(np.exp(-(chi2 - best) / 2).sum(axis=1))
