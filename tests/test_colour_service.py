@@ -33,9 +33,7 @@ def test_service_decodes_matches_rejects_garbage_and_stops_quickly(router: str) 
             result = results[0]
             assert result.sequence == sequence and result.accepted and result.frame == matches.roi.frame
             n_beats = len(beats)
-            deadline = time.monotonic() + 5
-            while time.monotonic() < deadline and not (len(beats) > n_beats and beats[-1].counters.get("rejected")):
-                time.sleep(0.05)
+            wait_until(lambda: len(beats) > n_beats and beats[-1].counters.get("rejected"), 5)
             assert beats[-1].counters.get("rejected") == 1
             assert beats[-1].counters.get("decode_decoded") == 1
         start = time.monotonic()

@@ -90,9 +90,7 @@ def test_the_colour_service_sends_the_revised_results_and_counts_them(router: st
             for matches in _frames():
                 bus.publish(keys.matches("obs-1"), matches)
                 time.sleep(0.2)  # the worker drops the oldest of more than 8 waiting
-            deadline = time.monotonic() + 60
-            while time.monotonic() < deadline and not (beats[-1].counters.get("decode_revised") and len(results) >= 9):
-                time.sleep(0.1)
+            wait_until(lambda: beats[-1].counters.get("decode_revised") and len(results) >= 9, 60, poll_s=0.1)
             latest = {r.frame: r for r in results}
             assert len(latest) == 7 and all(r.accepted for r in latest.values()), [r.reason for r in latest.values()]
             assert len(results) - 7 == beats[-1].counters.get("decode_revised", 0) >= 2

@@ -10,6 +10,8 @@ import threading
 import time
 from pathlib import Path
 
+from waiting import wait_until
+
 from schemas import keys
 from schemas.messages import ControlPoint, DecodeResult, TargetTelemetry
 from schemas.optical_code import encode_position
@@ -61,9 +63,7 @@ def test_service_stores_decodes_and_publishes_confirmed_points(router: str, tmp_
             assert done.wait(20), f"no confirmed control point with 5 photos; got {got}"
             # observations travel on their own key: they may arrive after the control point that followed them
             frames = {f"frames/{i:04d}.jpg" for i in range(5)}
-            deadline = time.monotonic() + 10
-            while {o.frame for o in observed} != frames and time.monotonic() < deadline:
-                time.sleep(0.05)
+            wait_until(lambda: {o.frame for o in observed} == frames, 10)
         cp = got[-1]
         assert cp.gcp_id == "lmuav-1_dep-3" and cp.sequence == seq and cp.confirmed
         assert [o.frame for o in cp.outliers] == ["frames/0002.jpg"] and cp.n_agree == 4

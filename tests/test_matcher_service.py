@@ -50,9 +50,7 @@ def test_service_matches_rois_survives_bad_input_and_stops_quickly(router: str) 
             assert good.status == "ok"
             assert good.spot_of_led == [int(j) for j in view.truth_spot_of]
             assert np.hypot(*(np.array(good.center_px) - view.center_px)) < 0.5
-            deadline = time.monotonic() + 5
-            while time.monotonic() < deadline and not beats[-1].counters.get("match_ok"):
-                time.sleep(0.05)
+            wait_until(lambda: beats[-1].counters.get("match_ok"), 5)
             counters = beats[-1].counters
             assert counters.get("rejected") == 1
             assert counters.get("match_ok") == 1 and counters.get("match_too_few_leds") == 1
