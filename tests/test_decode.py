@@ -56,16 +56,22 @@ def test_projection_picks_the_cycle_when_the_prior_is_off_by_more_than_half_a_cy
     assert _error_m(result) < 0.01
 
 
-def test_check_digit_failure_is_reported_and_never_accepted():
+def _misread(led: int):
+    """A scene whose LED ``led`` has its rim painted one colour on: its check digit fails."""
     matches, sequence = make_matches()
-    wrong = (int(sequence[5]) + 1) % 4
-    spot = matches.roi.spots[matches.spot_of_led[5]]
+    wrong = (int(sequence[led]) + 1) % 4
+    spot = matches.roi.spots[matches.spot_of_led[led]]
     crop = np.frombuffer(matches.roi.crop, np.uint8).reshape(matches.roi.crop_height, matches.roi.crop_width, 3).copy()
     ox, oy = matches.roi.crop_origin
     for x, y in spot.pixels:
         if tuple(crop[y - oy, x - ox]) != (255, 255, 255):
             crop[y - oy, x - ox] = RIM_BGR[wrong]
     matches.roi.crop = crop.tobytes()
+    return matches, wrong
+
+
+def test_check_digit_failure_is_reported_and_never_accepted():
+    matches, wrong = _misread(5)
     as_read = decode_matches(matches, TEMPLATE, config=DecodeConfig(repair_failed_check=False))
     assert as_read.status == "decoded" and as_read.sequence[5] == str(wrong)
     assert as_read.check_ok is False and as_read.accepted is False
@@ -74,6 +80,16 @@ def test_check_digit_failure_is_reported_and_never_accepted():
     result = decode_matches(matches, TEMPLATE)
     assert result.check_ok is False and result.accepted is False and "repaired" in result.reason
     assert sum(a != b for a, b in zip(result.sequence, as_read.sequence, strict=True)) == 1
+    assert sum(map(int, result.sequence[1:])) % 4 == int(result.sequence[0])
+
+
+def test_failed_check_without_a_prior_is_repaired_by_the_colours_alone():
+    # no telemetry: no position to choose among repairs by, and nothing to recover the position with
+    matches, _ = _misread(5)
+    matches.roi.prior = None
+    result = decode_matches(matches, TEMPLATE)
+    assert result.status == "decoded" and result.check_ok is False and result.accepted is False
+    assert "repaired" in result.reason and "no telemetry prior" in result.reason
     assert sum(map(int, result.sequence[1:])) % 4 == int(result.sequence[0])
 
 

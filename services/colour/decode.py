@@ -803,16 +803,18 @@ def _decode_into(
             leaning = true_colour_marginals(true_colour_blocks(read, errors, config.error_model, groups, likelihood, towards))
             candidates = repair_candidates(symbols, leaning, config.repair_candidates if roi.prior is not None else 1)
             change = candidates[0][1]
-            # the likeliest repair whose position lands where the array is seen (a change of the check digit or of a
-            # low-order digit does not move it: those keep their order)
-            for _odds, trial in candidates:
-                repaired = list(symbols)
-                for led, value in trial:
-                    repaired[led] = value
-                if not verify_position("".join(map(str, repaired)), matches, template, prior_origin(roi.prior, template), code,
-                                       config.verify).failures:
-                    change = trial
-                    break
+            if roi.prior is not None and len(candidates) > 1:
+                # the likeliest repair whose position lands where the array is seen (a change of the check digit or of
+                # a low-order digit does not move it: those keep their order)
+                origin = prior_origin(roi.prior, template)
+
+                def lands(trial: list[tuple[int, int]]) -> bool:
+                    repaired = list(symbols)
+                    for led, value in trial:
+                        repaired[led] = value
+                    return not verify_position("".join(map(str, repaired)), matches, template, origin, code, config.verify).failures
+
+                change = next((trial for _odds, trial in candidates if lands(trial)), change)
             result.read_sequence = sequence
             for led, value in change:
                 failures.append(f"symbol {led} (confidence {confidence[led]:.2f}) repaired from {symbols[led]} to {value} by the check digit")
