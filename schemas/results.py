@@ -2,11 +2,25 @@
 
 from __future__ import annotations
 
+import re
 from typing import Literal
 
 from pydantic import BaseModel, ConfigDict
 
 Point = tuple[float, float]
+
+_REPAIR = re.compile(r"symbol (\d+) \(confidence [0-9.]+\) repaired from ([0-3]) to ([0-3])")
+
+
+def repair_note(led: int, confidence: float, read: int, repaired: int) -> str:
+    """How lmuav's decoder names, in a line's ``reason``, one symbol it changed to repair a failed check digit
+    (results.md has no field for the code as read; ``repairs_in`` reads the note back)."""
+    return f"symbol {led} (confidence {confidence:.2f}) repaired from {read} to {repaired} by the check digit"
+
+
+def repairs_in(reason: str | None) -> list[tuple[int, int, int]]:
+    """(symbol, value read, value repaired) of every ``repair_note`` in ``reason``."""
+    return [(int(led), int(read), int(repaired)) for led, read, repaired in _REPAIR.findall(reason or "")]
 
 
 class DecodeResultLine(BaseModel):

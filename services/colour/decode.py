@@ -49,6 +49,7 @@ from schemas.optical_code import (
     cycle_metres,
     cycle_positions,
 )
+from schemas.results import repair_note
 from services.colour.classify import ClassifyConfig, classify_colours
 from services.colour.features import (
     N_FEATURES,
@@ -817,7 +818,7 @@ def _decode_into(
                 change = next((trial for _odds, trial in candidates if lands(trial)), change)
             result.read_sequence = sequence
             for led, value in change:
-                failures.append(f"symbol {led} (confidence {confidence[led]:.2f}) repaired from {symbols[led]} to {value} by the check digit")
+                failures.append(repair_note(led, confidence[led], symbols[led], value))
                 symbols[led] = value
             sequence = "".join(str(v) for v in symbols)
             result.sequence = sequence

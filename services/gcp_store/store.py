@@ -16,7 +16,6 @@ import hashlib
 import json
 import logging
 import math
-import re
 import sqlite3
 import time
 from collections import Counter
@@ -33,6 +32,7 @@ from schemas.base import Message
 from schemas.camera import CameraIntrinsics, CameraPose
 from schemas.messages import ControlPoint, DecodeResult, GcpObservation, TargetTelemetry
 from schemas.optical_code import DEFAULT_CODE, CodeError, validate_sequence
+from schemas.results import repairs_in
 from services.gcp_store.consensus import ConsensusConfig, PhotoVote, vote
 from services.gcp_store.grouping import GroupingConfig, PhotoRef, TelemetryTrack, assign_groups
 from services.gcp_store.placement import AttitudeBias, PlacementConfig, View, fit_attitude_bias
@@ -225,14 +225,10 @@ def as_read(msg: DecodeResult) -> str | None:
         return msg.read_sequence
     # a results.jsonl line has no read_sequence (results.md): the decoder's reason names each repair
     symbols = list(msg.sequence)
-    for led, read, repaired in REPAIRED.findall(msg.reason or ""):
-        if int(led) < len(symbols) and symbols[int(led)] == repaired:
-            symbols[int(led)] = read
+    for led, read, repaired in repairs_in(msg.reason):
+        if led < len(symbols) and symbols[led] == str(repaired):
+            symbols[led] = str(read)
     return "".join(symbols)
-
-
-REPAIRED = re.compile(r"symbol (\d+) \(confidence [0-9.]+\) repaired from ([0-3]) to ([0-3])")
-"""A repair as ``services.colour.decode`` writes it into ``DecodeResult.reason``."""
 
 
 def _digest(message: Message) -> str:
