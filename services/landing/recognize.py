@@ -541,15 +541,18 @@ def recognise(regions: list[Region], profile: LandingProfile, geometry: Geometry
     def rank(s: Score) -> tuple[bool, float]:
         return accepted(s, profile), s.score
 
+    def better(best: tuple[dict[int, int], Score], g: dict[int, int]) -> tuple[dict[int, int], Score]:
+        """``g`` pruned where it outranks ``best``; ``best`` on a tie."""
+        candidate = _prune(g, scored, rank)
+        return candidate if rank(candidate[1]) > rank(best[1]) else best
+
     best = _prune(group, scored, rank)
     partial: list[dict[int, int]] = []  # refined three-marker hypotheses, for recover_markers
     # EDSGA's shortest total distance can swap a marker for a fragment of its blurred rim lying nearer the
     # others; G_B itself stays in the running, the better score decides (beyond the method)
     base_group = ident.base_group()
     if base_group != group:
-        base = _prune(base_group, scored, rank)
-        if rank(base[1]) > rank(best[1]):
-            best = base
+        best = better(best, base_group)
     if geometry is not None and (not accepted(best[1], profile) or best[1].score < CONFIDENT_SCORE):
         seen = {tuple(sorted(group.items()))}
         for g in hypothesis_groups(ident, regions, geometry.centroids, geometry.areas, geometry.unit, partial):
@@ -557,23 +560,17 @@ def recognise(regions: list[Region], profile: LandingProfile, geometry: Geometry
             if key in seen:
                 continue
             seen.add(key)
-            candidate = _prune(g, scored, rank)
-            if rank(candidate[1]) > rank(best[1]):
-                best = candidate
+            best = better(best, g)
     if geometry is not None and geometry.sheet is not None and geometry.cores is not None and not accepted(best[1], profile):
         for g in recovery_candidates(scores) + partial[:RECOVERY_PARTIAL]:
             # a refined three-marker hypothesis that cannot be completed still competes as it is
-            candidate = _prune(recover_markers(g, regions, geometry, profile) or g, scored, rank)
-            if rank(candidate[1]) > rank(best[1]):
-                best = candidate
+            best = better(best, recover_markers(g, regions, geometry, profile) or g)
         if not accepted(best[1], profile):
             for pair in recovery_pairs(ident, regions, geometry):
                 g = recover_from_pair(pair, regions, geometry, profile)
                 if g is None:
                     continue
-                candidate = _prune(recover_markers(g, regions, geometry, profile) or g, scored, rank)
-                if rank(candidate[1]) > rank(best[1]):
-                    best = candidate
+                best = better(best, recover_markers(g, regions, geometry, profile) or g)
                 if accepted(best[1], profile):
                     break
     recovered = sum(i >= segmented for i in best[0].values())
