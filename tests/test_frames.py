@@ -111,4 +111,7 @@ def test_jpeg_region_decode_equals_the_full_decode() -> None:
         assert np.array_equal(cut, full[y0:y1, x0:x1]), box
     small = decode_region(frame, (101, 77, 333, 260))
     assert not small.whole and small.pixels.shape[0] * small.pixels.shape[1] < 0.25 * 808 * 600
+    # 600 x 808 ends in a partial MCU row and column: boxes on those edges are cut too, not decoded whole
+    assert not decode_region(frame, (500, 560, 600, 600)).whole
+    assert not decode_region(frame, (700, 10, 808, 90)).whole
     assert decode_region(frame, (0, 0, 808, 600)).whole

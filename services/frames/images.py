@@ -193,11 +193,14 @@ def decode_region(frame: CameraFrame, box: tuple[int, int, int, int]) -> Region:
             y0 = max(0, (box[1] // mcu_h - 1) * mcu_h)
             x1 = min(width, (-(-box[2] // mcu_w) + 1) * mcu_w)
             y1 = min(height, (-(-box[3] // mcu_h) + 1) * mcu_h)
-            # a cut of most of the frame costs more than decoding it whole
-            region = tj.decode(tj.crop(frame.image, x0, y0, x1 - x0, y1 - y0)) if (x1 - x0) * (y1 - y0) < 0.4 * width * height else None
+            # a cut of most of the frame costs more than decoding it whole; crop_multiple, not crop: crop
+            # clips the cut to whole MCUs, which drops the image's partial last MCU row or column (3000 = 187.5
+            # MCUs of 16), and every box touching that edge was then decoded whole, 2-4 times the time
+            cut = tj.crop_multiple(frame.image, [(x0, y0, x1 - x0, y1 - y0)])[0] if (x1 - x0) * (y1 - y0) < 0.4 * width * height else None
+            region = None if cut is None else tj.decode(cut)
         except OSError:
             region = None  # e.g. a progressive or arithmetic-coded file: decode it whole below
-        if region is not None and region.shape[:2] == (y1 - y0, x1 - x0):  # PyTurboJPEG 1.x drops a partial last MCU row
+        if region is not None and region.shape[:2] == (y1 - y0, x1 - x0):
             return Region(region, x0, y0, False)
     return Region(decode_frame(frame), 0, 0, True)
 
