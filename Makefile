@@ -3,11 +3,12 @@ SHELL := /bin/bash
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
-DEB_PACKAGES := gcc-avr avr-libc binutils-avr simavr libsimavr-dev libelf-dev pkg-config proj-data libturbojpeg0
+DEB_PACKAGES := gcc-avr avr-libc binutils-avr simavr libsimavr-dev libelf-dev pkg-config proj-data libturbojpeg0 gcc libjpeg62-turbo-dev
+JPEG_REGION := services/frames/_jpeg_region.so
 
 .PHONY: setup demo test lint bench debs
 
-setup: $(STAMP)
+setup: $(STAMP) $(JPEG_REGION)
 
 debs:
 	@missing=""; for p in $(DEB_PACKAGES); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
@@ -23,6 +24,11 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q -e '.[dev]'
 	@touch $(STAMP)
+
+# the ROI's partial JPEG decoding (services/frames/jpeg_region.py); without it regions are cut losslessly
+$(JPEG_REGION): services/frames/jpeg_region.c
+	@$(MAKE) --no-print-directory debs
+	cc -O2 -Wall -shared -fPIC -o $@ $< -ljpeg
 
 demo: setup
 	$(VENV)/bin/lmuav demo

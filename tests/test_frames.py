@@ -12,6 +12,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import pytest
 from spot_scenes import make_scene, write_dataset
 from waiting import wait_until
 
@@ -115,3 +116,31 @@ def test_jpeg_region_decode_equals_the_full_decode() -> None:
     assert not decode_region(frame, (500, 560, 600, 600)).whole
     assert not decode_region(frame, (700, 10, 808, 90)).whole
     assert decode_region(frame, (0, 0, 808, 600)).whole
+
+
+def test_partial_jpeg_decoding_equals_libjpeg_turbos_full_decode_and_refuses_bad_data() -> None:
+    from turbojpeg import TurboJPEG
+
+    from services.frames import jpeg_region
+    from services.frames.images import encode_jpeg
+
+    assert jpeg_region.available(), "make builds services/frames/_jpeg_region.so"
+    rng = np.random.default_rng(8)
+    image = cv2.GaussianBlur(rng.integers(0, 255, (1000, 1208, 3), np.uint8), (0, 0), 1.5)
+    data = encode_jpeg(image, 92)
+    full = TurboJPEG().decode(data)
+    boxes = [(0, 0, 1208, 16), (0, 984, 1208, 1000), (1200, 0, 1208, 1000), (16, 16, 1192, 984)]
+    for _ in range(40):
+        x0, y0 = int(rng.integers(0, 1150)) // 16 * 16, int(rng.integers(0, 950))
+        boxes.append((x0, y0, int(rng.integers(x0 + 8, 1209)), int(rng.integers(y0 + 1, 1001))))
+    for x0, y0, x1, y1 in boxes:
+        pixels = jpeg_region.region(data, x0, y0, x1, y1, 16)
+        assert pixels is not None and pixels.shape == (y1 - y0, x1 - x0, 3)
+        # rows are exact; only the cut's first and last columns may differ (their chroma neighbours are cut off)
+        inner = slice(1 if x0 > 0 else 0, -1 if x1 < 1208 else None)
+        assert np.array_equal(pixels[:, inner], full[y0:y1, x0:x1][:, inner]), (x0, y0, x1, y1)
+    for bad in (data[: len(data) // 2] + b"\xff\xd9", b"\xff\xd8" + bytes(200)):  # truncated; no header
+        with pytest.raises(jpeg_region.JpegRegionError):
+            jpeg_region.region(bad, 0, 800, 64, 900, 16)
+    with pytest.raises(jpeg_region.JpegRegionError, match="outside"):
+        jpeg_region.region(data, 0, 990, 64, 1010, 16)

@@ -16,6 +16,7 @@ import cv2
 import numpy as np
 
 from schemas.messages import RAW_CHANNELS, CameraFrame
+from services.frames import jpeg_region
 from services.runtime.frame_ring import SharedFrameError, shared_reader
 
 ENCODING_OF_SUFFIX = {".jpg": "jpeg", ".jpeg": "jpeg", ".png": "png"}
@@ -174,11 +175,12 @@ class Region(NamedTuple):
 def decode_region(frame: CameraFrame, box: tuple[int, int, int, int]) -> Region:
     """BGR pixels covering ``box`` (x0, y0, x1, y1, exclusive, inside the image).
 
-    A JPEG is cut losslessly to the MCUs around the box plus one MCU of margin (libjpeg-turbo's
-    transform: entropy decoding of the whole file, but colour conversion and inverse DCT only of
-    the cut, ~40 % less time for a 4000x3000 photo), so the box's pixels equal a full decode's: the
-    margin keeps chroma upsampling at the cut's edge out of the box. Other encodings, or a JPEG the
-    transform refuses, are decoded whole and sliced.
+    A JPEG is decoded only in the MCUs around the box plus one MCU of margin, so the box's pixels
+    equal a full decode's (the margin keeps chroma upsampling at the cut's edge out of the box): by
+    libjpeg-turbo's partial decompression (``jpeg_region``: entropy decoding down to the box's last
+    row, inverse DCT and colour conversion only of the box) or, without it or for a progressive
+    file, its lossless cut (entropy decoding of the whole file, then of the cut again). Other
+    encodings, or a JPEG both refuse, are decoded whole and sliced.
     """
     tj = _turbojpeg() if frame.encoding == "jpeg" else None
     if tj is not None:
@@ -193,13 +195,17 @@ def decode_region(frame: CameraFrame, box: tuple[int, int, int, int]) -> Region:
             y0 = max(0, (box[1] // mcu_h - 1) * mcu_h)
             x1 = min(width, (-(-box[2] // mcu_w) + 1) * mcu_w)
             y1 = min(height, (-(-box[3] // mcu_h) + 1) * mcu_h)
-            # a cut of most of the frame costs more than decoding it whole; crop_multiple, not crop: crop
-            # clips the cut to whole MCUs, which drops the image's partial last MCU row or column (3000 = 187.5
-            # MCUs of 16), and every box touching that edge was then decoded whole, 2-4 times the time
-            cut = tj.crop_multiple(frame.image, [(x0, y0, x1 - x0, y1 - y0)])[0] if (x1 - x0) * (y1 - y0) < 0.4 * width * height else None
-            region = None if cut is None else tj.decode(cut)
+            try:
+                region = jpeg_region.region(frame.image, x0, y0, x1, y1, mcu_w) if (x1 - x0) * (y1 - y0) < width * height else None
+            except jpeg_region.JpegRegionError:
+                region = None  # e.g. a progressive file: the lossless cut below takes those
+            if region is None and (x1 - x0) * (y1 - y0) < 0.4 * width * height:
+                # a cut of most of the frame costs more than decoding it whole; crop_multiple, not crop: crop
+                # clips the cut to whole MCUs, which drops the image's partial last MCU row or column (3000 =
+                # 187.5 MCUs of 16), and every box touching that edge was then decoded whole
+                region = tj.decode(tj.crop_multiple(frame.image, [(x0, y0, x1 - x0, y1 - y0)])[0])
         except OSError:
-            region = None  # e.g. a progressive or arithmetic-coded file: decode it whole below
+            region = None  # e.g. an arithmetic-coded file: decode it whole below
         if region is not None and region.shape[:2] == (y1 - y0, x1 - x0):
             return Region(region, x0, y0, False)
     return Region(decode_frame(frame), 0, 0, True)
