@@ -267,6 +267,19 @@ def test_relation_hits_are_numpys(seed: int) -> None:
         assert (rate, ok.tolist(), read.tolist()) == _reference_hit_rate(cents, areas, profile, dt, agt, art)
 
 
+def test_signed_degrees_is_pythons_modulo() -> None:
+    """The relation angles' wrap without the float modulo: the same bits as ``(x + 180) % 360 - 180`` at the
+    boundaries, across [-360, 360] (differences of two atan2 angles) and beyond (the modulo's fallback)."""
+    rng = np.random.default_rng(0)
+    edges = [0.0, -0.0, 180.0, -180.0, 360.0, -360.0, 540.0, -540.0, 720.0, 179.99999999999997, -180.00000000000003,
+             539.9999999999999, -359.99999999999994, 1e-300, -1e-300, 1e300, -1e300, np.inf, -np.inf, np.nan]
+    values = np.concatenate([edges, rng.uniform(-360, 360, 20000), rng.uniform(-5000, 5000, 2000),
+                             np.nextafter(np.array([180.0, -180.0, 540.0, -540.0]), 0), rng.normal(0, 1e-3, 100)])
+    for x in values.tolist():
+        got, want = kernels._signed_degrees(x), (x + 180.0) % 360.0 - 180.0
+        assert (np.isnan(got) and np.isnan(want)) or (got == want and np.signbit(got) == np.signbit(want)), x
+
+
 def _reference_colours(ab: np.ndarray, paper: np.ndarray, profile):
     """Eq. 2 against the washed-out targets the numpy way."""
     targets = np.array([(m.a, m.b) for m in profile.markers])

@@ -427,6 +427,21 @@ def touching_groups(boxes: np.ndarray) -> np.ndarray:
     return group
 
 
+@njit(cache=True, nogil=True)
+def _signed_degrees(x: float) -> float:
+    """``(x + 180.0) % 360.0 - 180.0`` to the bit, without the float modulo where x + 180 lies in [-360, 720)
+    (relation angles always do): Python's modulo there is x + 180 itself, or minus 360 (exact: Sterbenz), or
+    plus 360 (the modulo's own correction), and NaN stays NaN; numba's float modulo cost 80 % of ``relation_hits``."""
+    y = x + 180.0
+    if 360.0 <= y < 720.0:
+        y -= 360.0
+    elif -360.0 < y < 0.0:
+        y += 360.0
+    elif not 0.0 <= y < 360.0 and not np.isnan(y):
+        y %= 360.0
+    return y - 180.0
+
+
 @njit(cache=True, nogil=True, error_model="numpy")
 def relation_hits(cents: np.ndarray, areas: np.ndarray, area_exp: np.ndarray, dist_exp: np.ndarray, ang_exp: np.ndarray,
                   art: np.ndarray, dt: float, agt: float) -> tuple[float, np.ndarray, np.ndarray]:
@@ -457,10 +472,10 @@ def relation_hits(cents: np.ndarray, areas: np.ndarray, area_exp: np.ndarray, di
             if not np.isnan(ratio):
                 read[1] += 1
                 ok[1] += abs(ratio - dist_exp[k]) <= dist_exp[k] * dt
-            diff = (ang[p] - ang[q] + 180.0) % 360.0 - 180.0
+            diff = _signed_degrees(ang[p] - ang[q])
             if not np.isnan(diff):
                 read[2] += 1
-                ok[2] += abs((diff - ang_exp[k] + 180.0) % 360.0 - 180.0) <= agt
+                ok[2] += abs(_signed_degrees(diff - ang_exp[k])) <= agt
             k += 1
     total, kinds = 0.0, 0
     for c in range(3):
