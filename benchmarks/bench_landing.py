@@ -5,11 +5,14 @@ Times are the calling thread's CPU time (``time.thread_time``, OpenCV on one thr
 inflates less than wall time.
 
     python -m benchmarks landing -- [--dataset DIR] [--count N] [--seed 1000] [--difficulty hard] [--against TREE]
+                                    [--stages]
 
 Without --dataset a set is simulated into a temporary folder (seed 1000 by default: no test or tuning used it).
 With --against (a checkout of other code, e.g. a ``git worktree`` of an older commit) the recogniser of this
 tree and of TREE run side by side in two worker processes, image by image, alternating which goes first, and
 the load average is printed before and after: before/after figures from one run on the same machine state.
+With --stages, where this tree's time goes: thread CPU per image of each stage the detector calls (timed where
+``services.landing.detector`` calls them), and the rest (its own Python, results, the levels' sheet checks).
 """
 
 from __future__ import annotations
@@ -26,6 +29,55 @@ import cv2
 import numpy as np
 
 from benchmarks.side_by_side import SideBySide
+
+STAGES = {
+    "decode to planes": ("jpeg_ycc420_planes", None),
+    "levels from planes (half, 640)": ("Ycc420Pixels", "bgr_half"),
+    "segment, whole level": ("segment", None),
+    "segment, windows": ("segment_windows", None),
+    "paper seeds (640 level)": ("Segmentation", "seeds"),
+    "window boxes": ("marker_windows", None),
+    "recognise (all tries)": ("recognise", None),
+    "sheet verification": ("PlatformVerifier", "check"),
+}
+"""Stages by the name under which ``services.landing.detector`` calls them (a function, or a class and method)."""
+
+
+def stage_times(det, blobs: list[bytes]) -> dict[str, list[float]]:
+    """Thread CPU (ms) per image of each of STAGES and in total, the detector's calls wrapped with timers."""
+    import services.landing.detector as detector_module
+
+    spent = dict.fromkeys(STAGES, 0.0)
+    restore = []
+
+    def timed(stage: str, fn):
+        def call(*args, **kwargs):
+            t0 = time.thread_time()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                spent[stage] += (time.thread_time() - t0) * 1000
+        return call
+
+    for stage, (name, method) in STAGES.items():
+        owner = detector_module if method is None else getattr(detector_module, name)
+        attr = name if method is None else method
+        restore.append((owner, attr, getattr(owner, attr)))
+        setattr(owner, attr, timed(stage, getattr(owner, attr)))
+    per_image: dict[str, list[float]] = {k: [] for k in [*STAGES, "total"]}
+    try:
+        for blob in blobs:
+            for k in spent:
+                spent[k] = 0.0
+            t0 = time.thread_time()
+            det.detect(blob)
+            per_image["total"].append((time.thread_time() - t0) * 1000)
+            for k, v in spent.items():
+                per_image[k].append(v)
+    finally:
+        for owner, attr, fn in restore:
+            setattr(owner, attr, fn)
+    return per_image
 
 
 def _stats(ms: list[float]) -> str:
@@ -76,6 +128,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=1000)
     parser.add_argument("--difficulty", default="hard")
     parser.add_argument("--against", type=Path, help="another checkout to time side by side with this one")
+    parser.add_argument("--stages", action="store_true", help="thread CPU per image of each detector stage")
     args = parser.parse_args(argv)
     cv2.setNumThreads(1)  # one core, as the target says
 
@@ -95,6 +148,16 @@ def main(argv: list[str] | None = None) -> int:
     visible = {t.image: t.visible for t in ds.truth or []}
     det = LandingDetector()
     det.detect(blobs[0])  # warm caches (profile, tables)
+    if args.stages:
+        per_image = stage_times(det, blobs)
+        total = statistics.fmean(per_image["total"])
+        print(f"landing stages, {len(blobs)} images from {root}, thread CPU per image, 1 thread; load {os.getloadavg()}")
+        per_image["rest"] = [t - sum(v[i] for k, v in per_image.items() if k != "total")
+                             for i, t in enumerate(per_image["total"])]
+        for k, v in per_image.items():
+            print(f"  {k:32s} mean {statistics.fmean(v):6.2f} ms  ({100 * statistics.fmean(v) / total:4.1f} %)  "
+                  f"max {max(v):6.1f} ms")
+        return 0
 
     runs: dict[str, list[float]] = {"jpeg bytes (planes decode)": [], "jpeg, full decode first": [], "decoded array": []}
     by_levels: dict[int, list[float]] = {}
