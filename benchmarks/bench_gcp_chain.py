@@ -15,7 +15,7 @@ so store changes are compared on the very same chain output (and in minutes less
 in-view photos are lost (``photo_loss``: each DecodeResult's nodes and code against truth.jsonl).
 
 ``--fit-posterior`` fits the consensus's reading model (``services.gcp_store.posterior``) on the flights' in-view
-photos and prints it, then cross-validates it: the flights split in two (alternately), each half's points voted
+photos, its range bands' error factors and shared misreading included (``fitted_model``), and prints it, then cross-validates it: the flights split in two (alternately), each half's points voted
 with the model fitted on the other half, "bus" variant.
 
 ``--wrong-cycle-beyond M`` is the stress test of the code-cycle placement: every decode with a position whose photo
@@ -27,6 +27,12 @@ range; no point may then be confirmed wrong.
 accepted photo reads two symbols wrong, cancelling in mod 4, and a refused photo with a hidden LED shares the
 misreading; only the other photos' readings and the photos' views of the array can tell. No point may be confirmed
 wrong.
+
+``--far-misreading M`` is the stress test of fresh hard flight 1816's wrong point (``far_misreading``): at each point
+with two or more decoded photos taken from beyond M metres, all of them read LEDs 4 and 9 (a 5-LED and a 4-LED arm's
+tip, beside the navigation lights) wrong by steps that cancel in mod 4, each at confidence 0.95-0.97, the first of
+them accepted at code error 0.0004; the nearer photos keep their own readings. The code moves by about as little
+as 1816's (0.5 m), which the views cannot tell, so only nearer photos' readings can; no point may be confirmed wrong.
 
 ``--colour-service`` compares, "bus" variant, how the attitude bias is learnt: the chain's first pass (the bias
 unknown, as the colour service without its fit: ``--no-fit-attitude``), the colour service's online fit
@@ -69,9 +75,12 @@ from services.gcp_store.evaluate import Evaluation, evaluate
 from services.gcp_store.posterior import (
     DEFAULT_READING_MODEL,
     MAX_PHOTOS,
+    Photo,
     ReadingModel,
     code_posterior,
+    fit_range_factor,
     fit_reading_model,
+    fit_shared_misreading,
     photo_kind,
 )
 from services.gcp_store.sources import dataset_messages, dataset_poses, results_messages
@@ -157,9 +166,9 @@ def consensus_variants(
     return out
 
 
-def photo_readings(results: list[DecodeResult], truth: list[FlightTruth]) -> list[tuple[str, str, list | None, str]]:
-    """Each in-view photo's reading as the store keeps it (``GcpStore.observation_row``) with its true code:
-    ``fit_reading_model``'s input."""
+def ranged_readings(results: list[DecodeResult], truth: list[FlightTruth]) -> list[tuple[Photo, float]]:
+    """Each in-view photo's reading as the store keeps it (``GcpStore.observation_row``) with its true code
+    (``fit_reading_model``'s input), and its range."""
     by_frame = {(r.vehicle, r.frame): r for r in results}
     rows = []
     for rec in truth:
@@ -170,8 +179,20 @@ def photo_readings(results: list[DecodeResult], truth: list[FlightTruth]) -> lis
         if row is not None:
             confidence = pydantic_core.from_json(row[7]) if row[7] else None
             kind = photo_kind(bool(row[8]), None if row[9] is None else bool(row[9]), row[10] is not None, r.code_error)
-            rows.append((kind, row[6], confidence, rec.sequence))
+            rows.append(((kind, row[6], confidence, rec.sequence), rec.range_m if rec.range_m is not None else math.inf))
     return rows
+
+
+def fitted_model(flights: list[tuple[FlightDataset, list[DecodeResult]]]) -> ReadingModel:
+    """The reading model fitted on ``flights``' in-view photos, its shared misreading by range included."""
+    ranged = [(ds.root.name, row) for ds, results in flights for row in ranged_readings(results, ds.truth or [])]
+    model = fit_reading_model(photo for _, (photo, _) in ranged)
+    points: dict[tuple[str, str], list[tuple[Photo, float]]] = {}
+    for flight, row in ranged:
+        points.setdefault((flight, row[0][3]), []).append(row)
+    model = replace(model, range_factor=fit_range_factor((row for _, row in ranged), model))
+    rho, follow, unknown = fit_shared_misreading(points.values(), model)
+    return replace(model, shared_misreading=rho, follow_by_range=follow, follow_unknown=unknown)
 
 
 CALIBRATION_EDGES = (0.0, 1e-4, 1e-3, 5e-3, 1e-2, 2e-2, 5e-2, 0.1, 0.3, 1.0)
@@ -182,15 +203,15 @@ def posterior_calibration(flights: list[tuple[FlightDataset, list[DecodeResult]]
     sizes = ("2 photos", "3 photos", "all photos")
     tally = {size: [[0, 0.0, 0] for _ in CALIBRATION_EDGES[1:]] for size in sizes}  # n, predicted, observed
     for fold in (0, 1):
-        model = fit_reading_model(
-            row for i, (ds, results) in enumerate(flights) if i % 2 != fold for row in photo_readings(results, ds.truth or [])
-        )
+        model = fitted_model([f for i, f in enumerate(flights) if i % 2 != fold])
         for i, (ds, results) in enumerate(flights):
             if i % 2 != fold:
                 continue
             points: dict[str, list[tuple]] = {}
-            for kind, sequence, confidence, truth in photo_readings(results, ds.truth or []):
-                points.setdefault(truth, []).append((*model.photo_loglik(kind, sequence, confidence), model.garbage[kind]))
+            for (kind, sequence, confidence, truth), range_m in ranged_readings(results, ds.truth or []):
+                points.setdefault(truth, []).append(
+                    ((*model.photo_loglik(kind, sequence, confidence, range_m), model.garbage[kind]), model.follow(range_m))
+                )
             for truth, readings in points.items():
                 subsets = {
                     "2 photos": itertools.combinations(readings, 2),
@@ -199,7 +220,7 @@ def posterior_calibration(flights: list[tuple[FlightDataset, list[DecodeResult]]
                 }
                 for size, chosen in subsets.items():
                     for subset in chosen:
-                        post = code_posterior(subset, model.shared_by_led)
+                        post = code_posterior([r for r, _ in subset], model.shared_by_led, follow=[f for _, f in subset])
                         if post is None:
                             continue
                         b = min(len(CALIBRATION_EDGES) - 2, max(0, np.searchsorted(CALIBRATION_EDGES, post.p_wrong, "right") - 1))
@@ -217,13 +238,13 @@ def posterior_calibration(flights: list[tuple[FlightDataset, list[DecodeResult]]
 
 def fit_posterior(flights: list[tuple[FlightDataset, list[DecodeResult]]], console: Console) -> None:
     """The reading model on all flights, then two-fold cross-validated counts of control points."""
-    model = fit_reading_model(row for ds, results in flights for row in photo_readings(results, ds.truth or []))
+    model = fitted_model(flights)
     print(model)  # plain: pasted as services.gcp_store.posterior.DEFAULT_READING_MODEL
     totals = [0, 0, 0]
     with tempfile.TemporaryDirectory() as tmp:
         for fold in (0, 1):
             train = [f for i, f in enumerate(flights) if i % 2 != fold]
-            fitted = fit_reading_model(row for ds, results in train for row in photo_readings(results, ds.truth or []))
+            fitted = fitted_model(train)
             for i, (ds, results) in enumerate(flights):
                 if i % 2 == fold:
                     e = consensus_variants(ds, results, Path(tmp), ("bus",), fitted)["bus"]
@@ -291,6 +312,64 @@ def shared_misreading(
         })
         changed += 1
     return out, changed
+
+
+FAR_MISREAD_LEDS = (4, 9)
+"""The LEDs hard flight 1816's far photos misread alike (the arm tips beside the navigation lights)."""
+
+
+def far_misreading(
+    results: list[DecodeResult], truth: list[FlightTruth], beyond_m: float, rng: np.random.Generator
+) -> tuple[list[DecodeResult], int, int]:
+    """``results`` with, at every control point that has two or more decoded photos taken from beyond ``beyond_m``
+    (truth.jsonl's range) that read both of ``FAR_MISREAD_LEDS``, the shared far misreading of fresh hard flight 1816
+    (``--far-misreading``): every such photo reads the first LED ``step`` up and the second ``step`` down (the check
+    digit still passes or fails as before) at confidence 0.97 and 0.95, its position that code's in its own cycle, the
+    first of them accepted at code error 0.0004 (the others keep their status); and how many points were changed, and
+    how many of them no nearer decoded photo reads both LEDs of (no reading can tell those)."""
+    shown = {(t.vehicle, t.frame): (t.sequence, t.range_m) for t in truth if t.in_view and t.sequence}
+    a, b = FAR_MISREAD_LEDS
+    by_point: dict[tuple[str, str], list[int]] = {}
+    near: set[tuple[str, str]] = set()
+    for i, r in enumerate(results):
+        seq, range_m = shown.get((r.vehicle, r.frame), (None, None))
+        conf = r.symbol_confidence
+        reads_both = conf is None or (len(conf) > b and conf[a] > 0.0 and conf[b] > 0.0)
+        if seq is None or range_m is None or not r.sequence or not reads_both or r.status not in ("decoded", "too_few_leds"):
+            continue
+        if range_m <= beyond_m:
+            near.add((r.vehicle, seq))
+        elif r.status == "decoded":
+            by_point.setdefault((r.vehicle, seq), []).append(i)
+    out = list(results)
+    changed = untellable = 0
+    for point, indices in by_point.items():
+        if len(indices) < 2:
+            continue
+        seq = point[1]
+        untellable += point not in near
+        step = int(rng.integers(1, 4))
+        wrong = {a: str((int(seq[a]) + step) % 4), b: str((int(seq[b]) - step) % 4)}
+
+        def misread(s: str | None, wrong: dict[int, str] = wrong) -> str | None:
+            return "".join(wrong.get(i, c) for i, c in enumerate(s)) if s else s
+
+        first = next((i for i in indices if results[i].accepted), indices[0])
+        for i in indices:
+            r = results[i]
+            update: dict = {"sequence": misread(r.sequence), "read_sequence": misread(r.read_sequence)}
+            if r.symbol_confidence is not None:
+                conf = list(r.symbol_confidence)
+                conf[a], conf[b] = 0.97, 0.95
+                update["symbol_confidence"] = conf
+            if r.lon is not None and r.lat is not None and r.h is not None:
+                moved = recover_position(update["sequence"], r.lon, r.lat, r.h)
+                update |= {"lon": moved.lon, "lat": moved.lat, "h": moved.h}
+            if i == first:
+                update |= {"accepted": True, "check_ok": True, "code_error": 0.0004, "reason": None}
+            out[i] = r.model_copy(update=update)
+        changed += 1
+    return out, changed, untellable
 
 
 def colour_service_variants(datasets: list[Path], workers: int, console: Console) -> None:
@@ -371,6 +450,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="bus consensus with the attitude bias unknown, learnt online by the colour service, and by lmuav decode")
     parser.add_argument("--wrong-cycle-beyond", type=float, metavar="M",
                         help="stress test: decodes from beyond M metres moved one longitude cycle, claiming 0.999")
+    parser.add_argument("--far-misreading", type=float, metavar="M",
+                        help="stress test: at every point the photos from beyond M metres misread LEDs 4 and 9 alike (fresh flight 1816's)")
     parser.add_argument("--shared-misreading", action="store_true",
                         help="stress test: at every point an accepted photo and a refused one share a misreading (hard flight 1798's)")
     args = parser.parse_args(argv)
@@ -396,7 +477,7 @@ def main(argv: list[str] | None = None) -> int:
     losses: Counter[str] = Counter()
     partial_by_loss: Counter[str] = Counter()
     rng = np.random.default_rng(0)
-    moved = misread = 0
+    moved = misread = far_misread = untellable = 0
     with tempfile.TemporaryDirectory() as tmp:
         for root in args.datasets:
             ds = FlightDataset.load(root, with_truth=True)
@@ -407,6 +488,10 @@ def main(argv: list[str] | None = None) -> int:
             if args.shared_misreading:
                 results, n = shared_misreading(results, ds.truth or [], rng)
                 misread += n
+            if args.far_misreading is not None:
+                results, n, m = far_misreading(results, ds.truth or [], args.far_misreading, rng)
+                far_misread += n
+                untellable += m
             evals = consensus_variants(ds, results, Path(tmp))
             by_frame = {(r.vehicle, r.frame): r for r in results}
             for rec in ds.truth or []:
@@ -433,6 +518,11 @@ def main(argv: list[str] | None = None) -> int:
         console.print(f"stress test: {moved} decodes from beyond {args.wrong_cycle_beyond:g} m moved one longitude cycle")
     if args.shared_misreading:
         console.print(f"stress test: {misread} points given a shared misreading of symbols 1 and 2")
+    if args.far_misreading is not None:
+        console.print(
+            f"stress test: {far_misread} points' photos from beyond {args.far_misreading:g} m misread LEDs 4 and 9 alike"
+            f" ({untellable} with no nearer photo reading both)"
+        )
     if args.losses:
         photos = sum(losses.values())
         loss_table = Table(title=f"where the {photos} in-view photos are lost")

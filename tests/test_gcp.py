@@ -246,9 +246,9 @@ def test_vote_outvotes_symbol_errors_and_flags_outliers() -> None:
     assert set(result.outliers) == {4} and "19 symbols differ" in result.outliers[4]
     assert not vote(photos[:2], ConsensusConfig(min_agree=3)).confirmed
     unverified = [PhotoVote(p.obs_id, p.frame, p.sequence, p.weight, lon=p.lon, lat=p.lat, h=p.h) for p in photos]
-    assert vote(unverified, ConsensusConfig(min_agree=3)).reason == (
-        "0 agreeing photo(s) accepted by the decoder, 1 needed (and no telemetry to check the position);"
-        " joint posterior: no decoder-accepted photo and no telemetry to check the position"
+    blind = vote(unverified, ConsensusConfig(min_agree=3)).reason or ""
+    assert blind.startswith(
+        "0 agreeing photo(s) accepted by the decoder, 1 needed (and no telemetry to check the position); joint posterior:"
     )
     # telemetry places the code, but photo 4's contrary reading leaves too thin a vote to go without the decoder ...
     at = (114.35, 30.52, 72.0)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 from typer.testing import CliRunner
 
 from lmuav.gcp_cli import app
@@ -11,6 +12,7 @@ from schemas.messages import DecodeResult, TargetTelemetry
 from schemas.optical_code import encode_position, recover_position
 from services.gcp_store.consensus import ConsensusConfig, PhotoVote, vote
 from services.gcp_store.store import GcpStore
+from tests.test_gcp_placement import CAMERA, _photo
 
 LON, LAT, H = 114.35, 30.52, 70.0
 SEQ = encode_position(LON, LAT, H)
@@ -130,7 +132,8 @@ def test_a_symbol_two_photos_surely_read_otherwise_than_an_accepted_photo_is_con
     filled = PhotoVote(1, "fill", wrong, 0.35, tuple(0.0 if i == 3 else 0.85 for i in range(19)), lon=LON, lat=LAT, h=H)
     partials = [_partial(2, (b,)), _partial(3, (b, 12))]
     votes = [accepted, filled, *partials]
-    assert vote(votes, ConsensusConfig(contested_by=0), telemetry=(LON, LAT, H)).confirmed  # the wrong point
+    unruled = ConsensusConfig(contested_by=0, max_rules_posterior_error=0.0)  # nor the joint posterior's veto
+    assert vote(votes, unruled, telemetry=(LON, LAT, H)).confirmed  # the wrong point
     result = vote(votes, ConsensusConfig(), telemetry=(LON, LAT, H))
     assert not result.confirmed and f"symbol {a} contested: 2 photos surely read {SEQ[a]}" in (result.reason or "")
 
@@ -139,10 +142,13 @@ def test_one_accepted_photo_sure_of_its_code_confirms_with_a_backing_photo_unles
     """k = 1 for a decoder-accepted photo whose estimated code error is at most ``sure_code_error`` (0.001), whose
     code the vote gives and which another photo backs (most of the symbols it reads agree): a lone photo confirms
     nothing (on the tuning flights 2 of 241 such photos were wrong). Through the store, the estimate rides in the
-    stored DecodeResult."""
+    stored DecodeResult; the photo was taken from 60 m (beyond ``sure_range_m`` or of unknown range it would not
+    stand alone: test_gcp_range)."""
+    view = _photo(np.random.default_rng(2), 60.0, np.zeros(3), 0.5)
+
     def accepted(code_error: float | None) -> PhotoVote:
         return PhotoVote(0, "a", SEQ, 1.0, (0.99,) * 19, accepted=True, check_ok=True, lon=LON, lat=LAT, h=H,
-                         cycle_posterior=1.0, code_error=code_error)
+                         cycle_posterior=1.0, code_error=code_error, view=view)
 
     backer = _partial(5, (3, 12))
     rules = ConsensusConfig(max_posterior_error=0.0)  # the joint posterior would confirm these two photos anyway
@@ -156,7 +162,7 @@ def test_one_accepted_photo_sure_of_its_code_confirms_with_a_backing_photo_unles
         assert not result.confirmed and "2 symbols undecided" in (result.reason or "")
     off = "".join(str((int(c) + 1) % 4) if i == 7 else c for i, c in enumerate(SEQ))
     dissent = [PhotoVote(i, f"d{i}", off, 0.35, (0.95,) * 19) for i in (1, 2)]
-    contested = vote([accepted(0.0004), backer, *dissent], ConsensusConfig(), telemetry=(LON, LAT, H))
+    contested = vote([accepted(0.0004), backer, *dissent], rules, telemetry=(LON, LAT, H))
     assert not contested.confirmed and contested.sequence == SEQ and "symbol 7 contested" in (contested.reason or "")
 
     telemetry = [TargetTelemetry(vehicle="v", t=100 + 0.2 * i, lon=LON, lat=LAT, h=H, deployment_id="dep-1",
@@ -167,8 +173,10 @@ def test_one_accepted_photo_sure_of_its_code_confirms_with_a_backing_photo_unles
     for code_error, confirmed in ((0.0004, True), (0.01, False)):
         decoded = DecodeResult(frame="d", vehicle="v", status="decoded", sequence=SEQ, check_ok=True, accepted=True,
                                lon=LON, lat=LAT, h=H, t=101.0, symbol_confidence=[0.99] * 19, cycle_posterior=1.0,
-                               code_error=code_error)
+                               code_error=code_error, pose=view.pose, camera=CAMERA, center_px=(
+                                   view.seen[0] * CAMERA.fx + CAMERA.cx, view.seen[1] * CAMERA.fy + CAMERA.cy))
         with GcpStore(tmp_path / f"{code_error}.sqlite") as store:
+            store.set_consensus_config(rules)  # at 60 m the joint posterior confirms the unsure photo's code too
             store.ingest([*telemetry, decoded, refused], "test")
             (row,) = store.control_point_rows()
         assert row.confirmed is confirmed, row.reason

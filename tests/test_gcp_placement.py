@@ -207,7 +207,7 @@ def test_two_photos_sharing_a_misreading_lose_to_where_the_photos_saw_the_array(
         PhotoVote(4, "p2", SEQ, 0.35, partial[1], view=views[3]),
     ]
     telemetry = (LON + 2e-5, LAT - 1e-5, H + 1.5)
-    blind = vote(photos, ConsensusConfig(view_dispute_log_odds=0.0), telemetry=telemetry)
+    blind = vote(photos, ConsensusConfig(view_dispute_log_odds=0.0, max_rules_posterior_error=0.0), telemetry=telemetry)
     assert blind.confirmed and blind.sequence == wrong  # the rules alone: the wrong code
     seen = vote(photos, ConsensusConfig(), telemetry=telemetry)
     assert not seen.confirmed, seen.reason

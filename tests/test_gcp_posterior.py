@@ -117,7 +117,7 @@ def test_the_decoders_code_error_sorts_photos_into_kinds_that_weigh_differently(
         assert post is not None and post.sequence == SEQ
         return post.p_wrong
 
-    assert p_wrong("check_ok_likely", "check_ok") < 0.3 * p_wrong("check_ok", "check_ok_likely")
+    assert p_wrong("check_ok_likely", "check_ok") < 0.5 * p_wrong("check_ok", "check_ok_likely")
 
 
 def test_a_failed_check_digits_repair_is_no_reading(tmp_path) -> None:

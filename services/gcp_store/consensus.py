@@ -95,6 +95,11 @@ class ConsensusConfig:
     241 such photos were wrong (a colour cast reading several LEDs as one other colour, cancelling in mod 4), and
     k = 1 added 5 right points in the bus variant, 7 without partial readings, none wrong (bus only: results.jsonl
     carries none)."""
+    sure_range_m: float = 100.0
+    """... and only when it was taken from nearer than this (its view's observer to the array; unknown: never): the
+    code error is the decoder's, and beyond 100 m it is overconfident. Hard tuning flights (22, 258 points), accepted
+    photos at most 0.001: wrong 0 of 171 nearer than 100 m, 1 of 72 at 100-150 m, 1 of 27 at 150-200 m (fresh hard
+    flight 1816: a photo at 213 m, 0.0004, wrong with two others as far that shared its misreading)."""
     max_posterior_error: float = 0.005
     """Where the rules leave a code unconfirmed, the joint posterior over the code from all photos
     (``posterior.py``) confirms the code it gives when that code is wrong with at most this probability (0: off),
@@ -113,6 +118,11 @@ class ConsensusConfig:
     a code beyond them counts at their best view, so a voted code the views refute loses to the unweighed rest).
     Hard tuning flights (258 points), natural / ``--shared-misreading`` wrong, results.jsonl and bus without partial
     readings: 0.5 207 and 224 right, 5 and 8 wrong; 0.2 206 and 224, 4 and 6; 0.1 204 and 221, 3 and 4."""
+    max_rules_posterior_error: float = 0.02
+    """Nor is the rules' code confirmed where the joint posterior (the readings, with the photos' views where they
+    have them) leaves it wrong with more than this probability (0: off): photos from beyond 150 m misread an LED alike
+    far more often than near ones (``posterior.FOLLOW_BY_RANGE``), so three far photos agreeing, one of them
+    decoder-sure, can pass every rule with a code that nearer photos' readings refute (fresh hard flight 1816)."""
     min_agree_share: float = 0.5
     """Share of the group's photo weight the agreeing photos must carry."""
     revote_without_outliers: bool = True
@@ -262,8 +272,8 @@ def vote(
             voters, usable, unusable, config, code, telemetry, max(config.min_agree_share, config.revote_agree_share)
         )
     views = _view_loglik(usable, telemetry, config, code)
-    if result.confirmed and result.sequence is not None and views is not None and config.view_dispute_log_odds:
-        dispute = _views_dispute(result.sequence, usable, config, model, views)
+    if result.confirmed and result.sequence is not None and code.n_symbols >= 2:
+        dispute = _dispute(result.sequence, usable, config, model, views, telemetry)
         if dispute is None:
             return result
         result.confirmed, result.reason = False, dispute
@@ -276,13 +286,13 @@ def vote(
     return result
 
 
-def _readings(usable: list[PhotoVote], model: ReadingModel) -> dict[int, tuple]:
-    """Each photo's reading for the joint posterior (``ReadingModel.photo_loglik`` and its garbage prior)."""
+def _readings(usable: list[PhotoVote], model: ReadingModel, telemetry: Position | None) -> dict[int, tuple]:
+    """Each photo's reading for the joint posterior (``ReadingModel.photo_loglik`` at its range and its garbage prior)."""
 
     def reading(p: PhotoVote) -> tuple:
         kind = photo_kind(p.accepted, p.check_ok, p.lon is not None, p.code_error)
         conf = _confidences(p, len(p.sequence)) if p.symbol_confidence is not None else None
-        return (*model.photo_loglik(kind, p.sequence, conf), model.garbage[kind])
+        return (*model.photo_loglik(kind, p.sequence, conf, range_m(p, telemetry)), model.garbage[kind])
 
     return {p.obs_id: reading(p) for p in usable}
 
@@ -292,29 +302,62 @@ def _weighed(usable: list[PhotoVote]) -> list[PhotoVote]:
     return sorted(usable, key=lambda p: (-p.weight, p.obs_id))[:MAX_PHOTOS]
 
 
-def _views_dispute(
-    sequence: str, usable: list[PhotoVote], config: ConsensusConfig, model: ReadingModel, views: Callable[[np.ndarray], np.ndarray]
+def range_m(photo: PhotoVote, telemetry: Position | None) -> float | None:
+    """The photo's range (metres from its observer to the array: the telemetry's position, else its own), None
+    without a view."""
+    at = telemetry or (None if photo.lon is None or photo.lat is None or photo.h is None else (photo.lon, photo.lat, photo.h))
+    if photo.view is None or at is None:
+        return None
+    pose = photo.view.pose
+    return math.dist(_enu_m(at, (pose.lon, pose.lat, pose.h)), (0.0, 0.0, 0.0))
+
+
+def _follows(photos: list[PhotoVote], telemetry: Position | None, model: ReadingModel) -> list[float]:
+    """Per photo, how likely it sees the deployment's shared misreading (``ReadingModel.follow`` of its range)."""
+    return [model.follow(range_m(p, telemetry)) for p in photos]
+
+
+def _dispute(
+    sequence: str,
+    usable: list[PhotoVote],
+    config: ConsensusConfig,
+    model: ReadingModel,
+    views: Callable[[np.ndarray], np.ndarray] | None,
+    telemetry: Position | None,
 ) -> str | None:
-    """Why the photos' views of the array refute the rules' code (None: they do not): the joint posterior of the
-    readings and the views gives another code, and the views alone favour it by ``view_dispute_log_odds``."""
-    by_photo = _readings(usable, model)
-    readings = [by_photo[p.obs_id] for p in _weighed(usable)]
-    post = code_posterior(readings, model.shared_by_led, views)
+    """Why the joint posterior refutes the rules' code (None: it does not): with the photos' views of the array, it
+    gives another code that the views alone favour by ``view_dispute_log_odds``, or leaves the code wrong with more
+    than ``view_dispute_p_wrong`` and more than the readings alone do; or it leaves the code wrong with more than
+    ``max_rules_posterior_error``."""
+    by_photo = _readings(usable, model, telemetry)
+    weighed = _weighed(usable)
+    readings = [by_photo[p.obs_id] for p in weighed]
+    follow = _follows(weighed, telemetry, model)
+    with_views = views is not None and bool(config.view_dispute_log_odds)
+    post = code_posterior(readings, model.shared_by_led, views if with_views else None, follow)
     if post is None:
         return None
+    p_wrong = post.p_wrong if post.sequence == sequence else 1.0
+    general = (
+        f"the joint posterior{' with the views' if with_views else ''} leaves the voted code wrong with probability"
+        f" {p_wrong:.2g} > {config.max_rules_posterior_error:g}" + (f" (it gives {post.sequence})" if post.sequence != sequence else "")
+        if config.max_rules_posterior_error and p_wrong > config.max_rules_posterior_error else None
+    )
+    if not with_views:
+        return general
     if post.sequence == sequence:
         if post.p_wrong <= config.view_dispute_p_wrong:
-            return None
-        alone = code_posterior(readings, model.shared_by_led)
+            return general
+        alone = code_posterior(readings, model.shared_by_led, follow=follow)
         if alone is not None and alone.sequence == sequence and alone.p_wrong >= post.p_wrong:
-            return None
+            return general
         return (
             f"the readings with the photos' views leave the voted code wrong with probability {post.p_wrong:.2g}"
             f" (the readings alone {alone.p_wrong if alone is not None and alone.sequence == sequence else 1.0:.2g})"
         )
-    own, other = views(np.array([[ord(c) - 48 for c in sequence], [ord(c) - 48 for c in post.sequence]]))
+    own, other = views(np.array([[ord(c) - 48 for c in sequence], [ord(c) - 48 for c in post.sequence]]))  # type: ignore[misc]
     if not other - own >= config.view_dispute_log_odds:
-        return None
+        return general
     return (
         f"the photos' views favour {post.sequence} over the voted code {math.exp(min(50.0, other - own)):.3g} to 1, and"
         " the readings with the views give it"
@@ -332,9 +375,11 @@ def _posterior_vote(
 ) -> Consensus:
     """The code the joint posterior over all photos (and their ``views`` of the array) gives, confirmed when it is
     sure and placed."""
-    readings = _readings(usable, model)
+    readings = _readings(usable, model, telemetry)
     weighed = _weighed(usable)
-    post = code_posterior((readings[p.obs_id] for p in weighed), model.shared_by_led, views)
+    post = code_posterior(
+        (readings[p.obs_id] for p in weighed), model.shared_by_led, views, _follows(weighed, telemetry, model)
+    )
     assert post is not None  # usable photos exist
     sequence = post.sequence
     outliers = dict(unusable)
@@ -462,7 +507,7 @@ def _vote_round(
     sure = [
         p for p in voters
         if p.accepted and p.code_error is not None and p.code_error <= config.sure_code_error and p.sequence == voted
-        and backed(p)
+        and (r := range_m(p, telemetry)) is not None and r < config.sure_range_m and backed(p)
     ]
     k = 1 if sure else config.min_agree
 

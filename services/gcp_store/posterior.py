@@ -23,9 +23,10 @@ import itertools
 import math
 from collections import Counter
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
+from scipy.optimize import minimize
 
 KINDS = ("accepted", "accepted_unsure", "check_ok_likely", "check_ok", "filled_likely", "filled", "check_failed", "partial")
 """accepted by the decoder, its estimated code error at most ``SURE_CODE_ERROR``, and above it (or unknown);
@@ -69,11 +70,30 @@ that a hundred times rarer. At 0.01 a given pair of errors is about as likely as
 137 points, none wrong at either)."""
 
 
-SHARED_MISREADING = 0.004
-"""``ReadingModel.shared_misreading`` as measured on the hard tuning flights: of 2923 (control point, LED) pairs read
-by two or more sound photos, 19 had two photos reading the same wrong value where the fitted independent error rates
-expect about 6 (mostly the arm tips 4, 9, 18 beside the navigation lights): 13 / 2923. Without it the posterior of
-two or three photos was ten times too sure below 0.01 (cross-validated, every combination of a point's photos)."""
+SHARED_MISREADING = 0.0107
+"""``ReadingModel.shared_misreading`` as measured on the hard tuning flights (``fit_shared_misreading``, 26 flights):
+the rate at which an LED of a deployment looks like another colour to photos from beyond 200 m alike (those nearer see
+it less: ``FOLLOW_BY_RANGE``), mostly the arm tips 4, 9, 18 beside the navigation lights. A single rate for photos at
+every range (0.004, session 7) left two or three photos ten times too sure below 0.01 beyond 150 m and near ones'
+dissent unheard."""
+
+RANGE_EDGES_M = (100.0, 150.0, 200.0)
+"""Bands of a photo's range (observer to array): [0, 100), [100, 150), [150, 200), [200, inf) metres."""
+
+
+FOLLOW_BY_RANGE = (0.111, 0.491, 0.659, 1.0)
+"""``ReadingModel.follow_by_range`` fitted on the hard tuning flights (``fit_shared_misreading``, 26 flights): of 4064
+(point, LED) pairs read by two sound photos nearer than 100 m none read the same wrong value (22 flights), against
+0.4 % of the pairs at 100-150 m and 0.7-1.1 % beyond 150 m, so near photos' readings of an LED are nearly independent
+where far photos misread it alike. Two-fold fits: (0.166, 0.575, 0.821, 1) and (0.065, 0.429, 0.5, 1)."""
+
+FOLLOW_UNKNOWN = 0.426
+"""``ReadingModel.follow_unknown`` fitted on the same flights: two photos of unknown range share a misreading of an LED
+at 0.0107 * 0.426^2 = 0.0019, the tuning pairs' excess over independent errors pooled over every range."""
+
+RANGE_FACTOR = (0.452, 0.838, 0.974, 0.977)
+"""``ReadingModel.range_factor`` fitted on the same flights (``fit_range_factor``): photos nearer than 100 m misread a
+symbol at 0.45 of what their kind and confidence say (accepted ones: none of 4137 symbols, 22 flights)."""
 
 
 @dataclass(frozen=True)
@@ -90,11 +110,36 @@ class ReadingModel:
     """Per LED, how much more often than on average its symbol is read wrong (the arm tips beside the navigation
     lights: about 3 times); empty: 1 each."""
     shared_misreading: float = 0.0
-    """Probability that one LED of a deployment looks like another colour to every photo alike (a light beside it,
-    the view of the hover), so that the photos' readings of it err together rather than independently."""
+    """Probability that one LED of a deployment looks like another colour to the photos alike (a light beside it,
+    the view of the hover), so that their readings of it err together rather than independently."""
+    follow_by_range: tuple[float, ...] = ()
+    """Per range band (``RANGE_EDGES_M``), the probability that a photo taken from there sees such a shared
+    misreading (``fit_shared_misreading``); empty: 1, every photo alike."""
+    follow_unknown: float = 1.0
+    """... and a photo of unknown range (no view: results.jsonl without its dataset): the rate pooled over every
+    range, so that two such photos share a misreading as often as two tuning photos did on average."""
 
-    def photo_loglik(self, kind: str, sequence: str, confidence: Sequence[float] | None) -> tuple[np.ndarray, float]:
-        """(log P(read | true) per symbol and true value [n_sym, 4], log P(readings | garbage)).
+    range_factor: tuple[float, ...] = ()
+    """Per range band (``RANGE_EDGES_M``), how much more often than its kind and confidence say a photo's symbol is
+    read wrong (``fit_range_factor``); empty, or a photo of unknown range: 1."""
+
+    def follow(self, range_m: float | None) -> float:
+        """How likely a photo taken from ``range_m`` metres (None: unknown) sees the deployment's shared misreading."""
+        if range_m is None and self.follow_by_range:
+            return self.follow_unknown
+        return self._band_value(self.follow_by_range, range_m)
+
+    @staticmethod
+    def _band_value(values: tuple[float, ...], range_m: float | None) -> float:
+        if range_m is None or not values or not math.isfinite(range_m):
+            return 1.0
+        return values[min(len(values) - 1, int(np.searchsorted(RANGE_EDGES_M, range_m, "right")))]
+
+    def photo_loglik(
+        self, kind: str, sequence: str, confidence: Sequence[float] | None, range_m: float | None = None
+    ) -> tuple[np.ndarray, float]:
+        """(log P(read | true) per symbol and true value [n_sym, 4], log P(readings | garbage)) of a photo taken from
+        ``range_m`` metres (None: unknown).
 
         A symbol with confidence 0 is no reading (an unmatched LED, a digit filled from the check digit)."""
         n = len(sequence)
@@ -108,6 +153,7 @@ class ReadingModel:
             e = errors[np.searchsorted(CONFIDENCE_EDGES, conf, side="right")]
         if self.led_factor:
             e = np.minimum(0.75, e * np.asarray(self.led_factor[:n]))
+        e = np.minimum(0.75, e * self._band_value(self.range_factor, range_m))
         values = np.frombuffer(sequence.encode(), dtype=np.uint8) - 48
         table = self._log_wrong[values] + np.log(e)[:, None]
         table[np.arange(n), values] = np.log1p(-e)
@@ -129,34 +175,37 @@ class ReadingModel:
 
 
 DEFAULT_READING_MODEL = ReadingModel(
-    # fitted on the hard tuning flights 100, 160-176 (the chain of session 6, 07:21 UTC; 1118 in-view photos; check-failed
-    # photos as read, their repairs undone); two-fold cross-validated 194 / 0 / 16 of 210 points:
-    # python -m benchmarks.bench_gcp_chain --fit-posterior --cache C D...
+    # fitted on the hard tuning flights 100, 160-176, store8_s142-145, store9_s146-149 (26 flights, 306 points; the
+    # chains of sessions 6-9; check-failed photos as read, their repairs undone), with the range bands' factors and
+    # shared misreading: python -m benchmarks.bench_gcp_chain --fit-posterior --cache C D...
     symbol_error={
-        "accepted": (0.05, 0.0179, 0.01, 0.01, 0.01, 0.01, 0.01, 0.01),
-        "accepted_unsure": (0.3571, 0.125, 0.05, 0.05, 0.01, 0.01, 0.01, 0.0127),
-        "check_ok_likely": (0.0833, 0.0833, 0.0833, 0.0532, 0.0191, 0.0191, 0.0027, 0.0131),
-        "check_ok": (0.3372, 0.3125, 0.0786, 0.0691, 0.0191, 0.0183, 0.0183, 0.0647),
-        "filled_likely": (0.5, 0.2143, 0.2143, 0.2059, 0.0135, 0.0068, 0.0035, 0.0098),
-        "filled": (0.4107, 0.4107, 0.2805, 0.2708, 0.0392, 0.0331, 0.0074, 0.0704),
-        "check_failed": (0.4846, 0.3036, 0.1848, 0.1223, 0.0633, 0.0274, 0.0183, 0.0771),
-        "partial": (0.3351, 0.1407, 0.0391, 0.0175, 0.0065, 0.0065, 0.0065, 0.036),
+        "accepted": (0.0294, 0.0135, 0.01, 0.01, 0.01, 0.01, 0.01, 0.01),
+        "accepted_unsure": (0.1923, 0.0938, 0.0333, 0.0333, 0.01, 0.01, 0.01, 0.01),
+        "check_ok_likely": (0.0648, 0.0648, 0.0648, 0.0373, 0.0138, 0.0138, 0.002, 0.0095),
+        "check_ok": (0.375, 0.2448, 0.0991, 0.0777, 0.0174, 0.0159, 0.0159, 0.0685),
+        "filled_likely": (0.5, 0.1875, 0.1875, 0.1591, 0.0109, 0.0054, 0.0029, 0.008),
+        "filled": (0.4271, 0.3298, 0.2971, 0.2682, 0.0449, 0.0283, 0.0096, 0.0746),
+        "check_failed": (0.5138, 0.303, 0.1863, 0.123, 0.0548, 0.0307, 0.0205, 0.0782),
+        "partial": (0.3098, 0.1327, 0.0409, 0.0174, 0.0132, 0.0132, 0.0068, 0.0379),
     },
     garbage={
-        "accepted": 0.005, "accepted_unsure": 0.0179, "check_ok_likely": 0.0098, "check_ok": 0.3306,
-        "filled_likely": 0.0156, "filled": 0.2431, "check_failed": 0.2316, "partial": 0.1318,
+        "accepted": 0.005, "accepted_unsure": 0.0104, "check_ok_likely": 0.0211, "check_ok": 0.3011,
+        "filled_likely": 0.0128, "filled": 0.2748, "check_failed": 0.2071, "partial": 0.1463,
     },
     confusion=(
-        (0.0, 0.239, 0.4146, 0.3463),
-        (0.4762, 0.0, 0.3048, 0.219),
-        (0.4949, 0.1212, 0.0, 0.3838),
-        (0.5119, 0.0476, 0.4405, 0.0),
+        (0.0, 0.2007, 0.4572, 0.3421),
+        (0.503, 0.0, 0.2727, 0.2242),
+        (0.5442, 0.1088, 0.0, 0.3469),
+        (0.5259, 0.0517, 0.4224, 0.0),
     ),
     led_factor=(
-        0.188, 0.928, 1.091, 0.669, 1.672, 0.449, 0.609, 0.796, 0.706, 2.965,
-        0.689, 0.992, 0.261, 1.346, 0.523, 1.127, 0.601, 0.779, 2.527,
+        0.229, 0.909, 1.17, 0.678, 1.955, 0.454, 0.469, 0.766, 0.753, 2.98,
+        0.603, 0.926, 0.252, 1.21, 0.481, 0.984, 0.637, 0.678, 2.746,
     ),
     shared_misreading=SHARED_MISREADING,
+    follow_by_range=FOLLOW_BY_RANGE,
+    follow_unknown=FOLLOW_UNKNOWN,
+    range_factor=RANGE_FACTOR,
 )
 
 
@@ -202,26 +251,42 @@ def _best_valid(factors: np.ndarray) -> tuple[int, ...]:
     return tuple(int(v) for v in best)
 
 
-def _with_shared_misreading(factors: np.ndarray, rho: np.ndarray) -> np.ndarray:
-    """Per symbol and true value, the photos' joint reading likelihood when with probability ``rho`` (per symbol)
-    the LED looks like one of the other three values to all of them: (1 - rho) L(t) + rho mean over v != t of L(v)."""
+def _with_shared_misreading(
+    sound: np.ndarray, tables: np.ndarray, factors: np.ndarray, rho: np.ndarray, follow: np.ndarray
+) -> np.ndarray:
+    """Per garbage assignment (``sound``: rows of 1 where a photo is sound), symbol and true value, the photos' joint
+    reading likelihood when with probability ``rho`` (per symbol) the LED looks like one of the other three values,
+    and each sound photo then sees that value with its probability ``follow`` (its range's susceptibility) and the
+    LED's own otherwise: (1 - rho) prod_p L_p(t) + rho mean over v != t of prod_p (f_p L_p(v) + (1 - f_p) L_p(t)).
+    ``factors``: the independent term's log, sum_p log L_p(t). With every ``follow`` 1 the photos see the other
+    value all alike."""
     if not rho.any():
         return factors
-    rho = rho[:, None]
-    scale = factors.max(axis=-1, keepdims=True)
-    like = np.exp(factors - scale)
-    mixed = (1.0 - rho) * like + rho * (like.sum(axis=-1, keepdims=True) - like) / 3.0
-    return np.log(mixed) + scale
+    f = follow[:, None, None, None]
+    # mix[p, i, t, v] = log(f_p L_p(i, v) + (1 - f_p) L_p(i, t)); an unread symbol (a row of zeros) gives 0
+    mix = np.logaddexp(np.log(f) + tables[:, :, None, :], np.log1p(-np.minimum(f, 1.0 - 1e-12)) + tables[:, :, :, None])
+    if (follow >= 1.0).all():
+        mix = np.broadcast_to(tables[:, :, None, :], mix.shape)
+    shared = np.einsum("an,nitv->aitv", sound, mix)
+    off = ~np.eye(4, dtype=bool)
+    shared = np.where(off, shared, -np.inf)
+    with np.errstate(divide="ignore"):
+        return np.logaddexp(
+            np.log1p(-rho)[:, None] + factors,
+            np.log(rho / 3.0)[:, None] + _logsumexp(shared, axis=-1),
+        )
 
 
 def code_posterior(
     readings: Iterable[tuple[np.ndarray, float, float]],
     shared_misreading: Sequence[float] | float = 0.0,
     view_loglik: Callable[[np.ndarray], np.ndarray] | None = None,
+    follow: Sequence[float] | None = None,
 ) -> CodePosterior | None:
     """The likeliest code and its posterior from the photos' ``(log table, log garbage likelihood, garbage prior)``
     (``ReadingModel.photo_loglik`` and ``ReadingModel.garbage``); None without a photo. ``shared_misreading``:
-    ``ReadingModel.shared_misreading``. ``view_loglik``: log P(views | code) of candidate codes ((m, n_sym) symbol
+    ``ReadingModel.shared_by_led``; ``follow``: per photo, how likely it sees a shared misreading
+    (``ReadingModel.follow`` of its range; None: every photo 1). ``view_loglik``: log P(views | code) of candidate codes ((m, n_sym) symbol
     values -> (m,), up to a constant), the photos' views of the array (``placement.code_view_loglik``), weighed as
     ``_with_views`` says."""
     photos = list(readings)
@@ -233,7 +298,8 @@ def code_posterior(
     log_garbage = np.log(np.array([g for _, _, g in photos])) + np.array([u for _, u, _ in photos])
     sound = np.array(list(itertools.product((1, 0), repeat=n)), dtype=float)  # row 0: every photo sound
     rho = np.broadcast_to(np.asarray(shared_misreading, dtype=float), (n_sym,))
-    factors = _with_shared_misreading(np.einsum("an,nij->aij", sound, tables), rho)
+    follows = np.ones(n) if follow is None else np.asarray(follow, dtype=float)
+    factors = _with_shared_misreading(sound, tables, np.einsum("an,nij->aij", sound, tables), rho, follows)
     prior = sound @ log_sound + (1 - sound) @ log_garbage
     log_evidence = float(_logsumexp(prior + _log_code_sum(factors), axis=0))
     # candidates: the best code with every photo sound, with each photo alone sound, and with each left out
@@ -394,3 +460,83 @@ def fit_reading_model(
         led_factor=led_factor,
         shared_misreading=shared_misreading,
     )
+
+
+Photo = tuple[str, str, Sequence[float] | None, str]
+"""(kind, sequence read, confidences or None, true sequence): a photo of a known code, ``fit_reading_model``'s input."""
+
+
+def fit_shared_misreading(
+    points: Iterable[Sequence[tuple[Photo, float]]], model: ReadingModel, garbage_errors: int = 4
+) -> tuple[float, tuple[float, ...], float]:
+    """``(shared_misreading, follow_by_range, follow_unknown)`` from control points of known codes: each point's photos with their
+    ranges (metres). Every pair of a point's sound photos (fewer than ``garbage_errors`` symbols wrong) that both read
+    an LED counts, by the two photos' range bands: how often they read the same wrong value, against how often
+    ``model``'s independent errors would (each photo's error rate times the chance both pick the same wrong value).
+    The excess of band pair (a, b) is ``shared_misreading * led_factor * follow_a * follow_b`` per pair and LED, fitted
+    by Poisson maximum likelihood; the most susceptible band follows with probability 1, the others never more than a
+    farther band. ``follow_unknown`` is the rate of every pair pooled, over the most susceptible band's."""
+    n_band = len(RANGE_EDGES_M) + 1
+    confusion = np.asarray(model.confusion, dtype=float)
+    pick = confusion / confusion.sum(axis=0, keepdims=True)  # pick[v, t]: P(read v | true t, read wrong)
+    same = (pick**2).sum(axis=0)  # P(two independent errors pick the same value | true t)
+    led = np.asarray(model.led_factor) if model.led_factor else None
+    observed = np.zeros((n_band, n_band))
+    expected = np.zeros((n_band, n_band))
+    exposure = np.zeros((n_band, n_band))
+    for photos in points:
+        sound = []
+        for (kind, sequence, confidence, truth), range_m in photos:
+            read = np.array([c > 0.0 for c in confidence]) if confidence is not None else np.ones(len(sequence), bool)
+            wrong = np.array([a != b for a, b in zip(sequence, truth, strict=True)]) & read
+            if wrong.sum() >= garbage_errors:
+                continue
+            table, _ = model.photo_loglik(kind, sequence, confidence, range_m)
+            values = np.frombuffer(sequence.encode(), dtype=np.uint8) - 48
+            error = 1.0 - np.exp(table[np.arange(len(sequence)), values])
+            band = int(np.searchsorted(RANGE_EDGES_M, range_m, "right"))
+            sound.append((read, wrong, values, error, band))
+        t = None
+        for (ra, wa, va, ea, ba), (rb, wb, vb, eb, bb) in itertools.combinations(sound, 2):
+            both = ra & rb
+            if t is None:
+                t = np.frombuffer(photos[0][0][3].encode(), dtype=np.uint8) - 48
+            lo, hi = sorted((ba, bb))
+            observed[lo, hi] += int((both & wa & wb & (va == vb)).sum())
+            expected[lo, hi] += float((ea * eb * same[t])[both].sum())
+            exposure[lo, hi] += float(led[: len(both)][both].sum() if led is not None else both.sum())
+    cells = exposure > 0
+
+    def loss(log_r: np.ndarray) -> float:
+        r = np.exp(log_r)
+        mu = expected + exposure * np.outer(r, r) + 1e-12
+        return float(-(observed * np.log(mu) - mu)[cells].sum())
+
+    start = np.full(n_band, math.log(math.sqrt(0.004)))
+    fit = minimize(loss, start, method="Nelder-Mead", options={"xatol": 1e-4, "fatol": 1e-6, "maxiter": 4000})
+    r = np.exp(np.clip(fit.x, -12.0, 0.0))
+    r = np.maximum.accumulate(r)  # a farther photo is never less susceptible
+    rho = float(r.max() ** 2)
+    pooled = max(0.0, float(observed.sum() - expected.sum())) / max(float(exposure.sum()), 1.0)
+    return round(rho, 5), tuple(round(float(v / r.max()), 3) for v in r), round(min(1.0, math.sqrt(pooled / rho)), 3)
+
+
+def fit_range_factor(photos: Iterable[tuple[Photo, float]], model: ReadingModel, garbage_errors: int = 4) -> tuple[float, ...]:
+    """``ReadingModel.range_factor`` from photos of known codes with their ranges (metres): per range band, the
+    sound photos' wrong symbols over what ``model`` (without a range factor) expects of them, with one error of prior
+    each way."""
+    plain = replace(model, range_factor=())
+    n_band = len(RANGE_EDGES_M) + 1
+    observed = np.zeros(n_band)
+    expected = np.zeros(n_band)
+    for (kind, sequence, confidence, truth), range_m in photos:
+        read = np.array([c > 0.0 for c in confidence]) if confidence is not None else np.ones(len(sequence), bool)
+        wrong = np.array([a != b for a, b in zip(sequence, truth, strict=True)]) & read
+        if wrong.sum() >= garbage_errors:
+            continue
+        table, _ = plain.photo_loglik(kind, sequence, confidence)
+        values = np.frombuffer(sequence.encode(), dtype=np.uint8) - 48
+        band = int(np.searchsorted(RANGE_EDGES_M, range_m, "right"))
+        observed[band] += wrong.sum()
+        expected[band] += float((1.0 - np.exp(table[np.arange(len(sequence)), values]))[read].sum())
+    return tuple(round(float(v), 3) for v in (observed + 1.0) / (expected + 1.0))
