@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 from spot_scenes import COLOURS_BGR, draw_spot, make_scene
 
@@ -504,3 +506,20 @@ def test_a_fit_to_merged_bars_off_by_an_led_per_arm_is_rescaled_to_the_bars_ends
     image, scale, leds = _far_bars(sigma=0.8, gain=3.0)
     peaks = detector._peaks(image, scale)
     assert np.array_equal(detector._fit_rows_to_contrast(peaks, leds), leds)
+
+
+def test_the_shape_is_placed_by_the_candidates_on_the_arrays_disc_not_the_windows_noise() -> None:
+    # a far array with few maxima of its own (9: its LEDs merged into bars) in a window whose other candidates are
+    # the ground's noise: counted over the whole window, the noise sets the contrast unit and the empty sectors'
+    # halo fails the darkness check; on the array's disc the unit is the array's own
+    image, scale, _, centre = _far_merged_array()
+    detector = ClassicalSpotDetector()
+    x0, y0 = int(centre[0]) - 50, int(centre[1]) - 50
+    peaks = detector._peaks(image[y0 : y0 + 101, x0 : x0 + 101], scale)
+    local = np.array([centre[0] - x0, centre[1] - y0])
+    near = np.hypot(*(peaks.xy - local).T) <= 35.0
+    keep = peaks.keep & ~near
+    keep[np.flatnonzero(peaks.keep & near)[np.argsort(-peaks.strength[peaks.keep & near])][:9]] = True
+    assert (keep & ~near).sum() >= 100  # the noise's candidates elsewhere in the window
+    placed = detector._shape_placement(replace(peaks, keep=keep), scale, tuple(local))
+    assert placed is not None and placed[1] == 19

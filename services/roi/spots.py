@@ -476,6 +476,7 @@ class ClassicalSpotDetector:
         best: list[Spot] = []
         best_key = -math.inf
         best_paired = 0
+        best_later = False
         want = scale.expected_spots or 0
         shaped = scale.led_offsets_px is not None and want > 0
         searched: list[tuple[float, float]] = []
@@ -484,7 +485,10 @@ class ClassicalSpotDetector:
         candidates = ((c, False) for c in self.candidate_centres(small, scale, factor, count, coarse))
         if shaped:
             candidates = itertools.chain(candidates, ((c, True) for c in self.array_centres(small, scale, factor, searched, coarse)))
+        to_filter = False
         for rank, (((cx, cy), prior_cost, _), by_shape) in enumerate(candidates):
+            if to_filter and not by_shape:
+                continue
             later = by_shape or rank >= cfg.coarse_candidates
             x0, y0 = max(0, int(cx) - half), max(0, int(cy) - half)
             x1, y1 = min(w, int(cx) + half + 1), min(h, int(cy) + half + 1)
@@ -514,7 +518,7 @@ class ClassicalSpotDetector:
                 led_like, paired = led_like * want / inside, paired * want / inside
             key = led_like + paired - cfg.extra_spot_cost * max(0, n - want - 2) * bool(want) - prior_cost
             if key > best_key and (not later or paired >= cfg.shape_fraction * want):
-                best, best_key, best_paired = spots, key, paired
+                best, best_key, best_paired, best_later = spots, key, paired, later
             # candidates come best first: a window with (nearly) every LED on the fitted shape ends the search, and
             # so does one with (nearly) every LED clipped and most on the shape (without the shape: clipped), and
             # after the first candidates, a shaped one
@@ -522,7 +526,11 @@ class ClassicalSpotDetector:
             if want and (paired >= confident or (led_like >= confident and (paired >= cfg.shape_fraction * want or not shaped))):
                 break
             if rank + 1 >= cfg.coarse_candidates and best_paired >= cfg.shape_fraction * want:
-                break
+                if by_shape or not best_later or not shaped:
+                    break
+                # a later cluster's shape (clutter can pair as many LEDs by chance as a far array's spots do): the
+                # matched filter's centres are still searched, the other clusters not
+                to_filter = True
         return self._cut_array_check(best, best_paired, any(_image_edges(scale, 0, 0, w, h)), scale)
 
     @staticmethod
@@ -897,9 +905,14 @@ class ClassicalSpotDetector:
         spacing, threshold = peaks.spacing, peaks.threshold
         # contrast counts in units of half the median of the template's count of strongest candidates (a dim array's LEDs
         # stand far above a low noise threshold, and so does the ground's texture between its arms)
-        strength = np.sort(peaks.strength[peaks.keep])[::-1]
-        if len(strength):
-            threshold = max(threshold, 0.5 * float(np.median(strength[: len(template)])))
+        # ... among the candidates on the array's disc about the centre: those at the window's edges come and go as the
+        # window moves by a pixel, and the median of a far array's few strong and many weak candidates jumps with them
+        reach = float(np.linalg.norm(template, axis=1).max()) + spacing
+        local = peaks.keep & (((peaks.xy - np.asarray(centre)) ** 2).sum(axis=1) <= reach * reach)
+        for kept in (peaks.keep, local):
+            strength = np.sort(peaks.strength[kept])[::-1]
+            if len(strength):
+                threshold = max(threshold, 0.5 * float(np.median(strength[: len(template)])))
         empty, beyond = _empty_points(template, spacing)
         h, w = peaks.smooth.shape
         both = np.vstack([template, empty])
