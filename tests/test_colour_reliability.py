@@ -110,7 +110,8 @@ def test_error_rates_fall_with_confidence_and_are_highest_for_white_readings_tha
     assert by_colour[2] == by_colour.min()
     leaning = MODEL.rates(symbol_error_features(np.zeros(3, int), np.full(3, 0.99), np.ones(3, bool), np.zeros(3, bool), 6.0,
                                                 model=MODEL, radius=np.array([0.0, 0.35, 0.35]), nearest_hue=np.array([2, 3, 2])))  # fmt: skip
-    assert leaning[0] == by_colour[0] and leaning[1] > by_colour.max(), "a white that leans towards a colour is doubtful"
+    whites = symbol_error_rates(np.zeros(3, int), np.full(3, 0.99), np.ones(3, bool), np.zeros(3, bool), 6.0)
+    assert leaning[0] == whites[0] and leaning[1] > whites.max(), "a white that leans towards a colour is doubtful"
     assert leaning[2] > 3 * leaning[1], "far greens wash out to white most"
     tip = symbol_error_rates(np.zeros(2, int), np.full(2, 0.99), np.ones(2, bool), np.array([False, True]), 6.0)
     beside = symbol_error_rates(np.zeros(2, int), np.full(2, 0.99), np.ones(2, bool), np.array([False, True]), 6.0, True)
@@ -172,3 +173,21 @@ def test_a_wrong_white_is_mostly_the_colour_it_leans_towards():
     assert leaning[1][3] == pytest.approx(0.3 * (MODEL.white_towards + (1 - MODEL.white_towards) * MODEL.confusion[0][3]))
     assert leaning[1][3] > leaning[1][2] and leaning[2][2] > plain[2][2]
     assert leaning[1][0] == plain[1][0] == pytest.approx(0.7), "the lean moves where the error goes, not how likely it is"
+
+
+def test_far_washed_out_streaked_readings_and_readings_lacking_a_colour_are_doubtful():
+    def rates(symbols: list[int], spacing: float = 6.0, **kw: object) -> np.ndarray:
+        n = len(symbols)
+        return MODEL.rates(symbol_error_features(np.array(symbols), np.full(n, 0.99), np.ones(n, bool), np.zeros(n, bool), spacing,
+                                                 model=MODEL, **kw))  # fmt: skip
+
+    code = [0, 1, 2, 3, 0, 1, 2, 3]
+    near, far = rates(code, 8.0), rates(code, 3.5)
+    assert (far > 1.5 * near).all(), "the same reading is less sure at a third of the LED spacing (hard tuning flights: 1.5 -> 12.8 % wrong)"
+    assert (rates(code, streak=0.4) > rates(code)).all(), "motion blur mixes adjacent LEDs"
+    washed = rates(code, radius=np.array([0.0, 1.0, 0.5, 1.0, 0.0, 1.0, 1.0, 1.0]))
+    assert washed[2] > rates(code)[2] and washed[1] == rates(code)[1], "a colour read off a nearly white rim is doubtful"
+    no_white = [1, 1, 2, 3, 2, 1, 2, 3]
+    radius = np.array([1.0, 1.0, 0.5, 1.0, 0.5, 1.0, 1.0, 1.0])
+    assert rates(no_white, radius=radius)[4] > rates([0, *no_white[1:]], radius=radius)[4], "whites with no white cluster take a hue"
+    assert (rates([1, 1, 2, 2, 1, 1, 2, 2]) > rates([1, 1, 2, 3, 1, 1, 2, 3])[[0, 1, 2, 2, 4, 5, 6, 6]]).all(), "lacking colours"

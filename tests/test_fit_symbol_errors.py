@@ -29,6 +29,10 @@ KNOWN = SymbolErrorModel(
     white_glow=3.0,
     white_radius=2.0,
     white_radius_green=3.0,
+    streak=0.8,
+    coloured_washout=1.5,
+    washout_without_white=1.0,
+    colours_missing=0.4,
     confusion=((0.0, 0.2, 0.6, 0.2), (0.4, 0.0, 0.4, 0.2), (0.5, 0.1, 0.0, 0.4), (0.3, 0.2, 0.5, 0.0)),
 )
 
@@ -38,12 +42,12 @@ def simulated_rows(model: SymbolErrorModel, frames: int, seed: int) -> SymbolRow
     rng = np.random.default_rng(seed)
     parts = []
     for k in range(frames):
-        read = rng.integers(0, N_COLOURS, 19)
+        read = rng.integers(0, N_COLOURS, 19) if rng.random() < 0.8 else rng.integers(1, N_COLOURS, 19)  # some lack white
         confidence = 1.0 - rng.beta(0.6, 3.0, 19)
         tip = np.isin(np.arange(19), (4, 5, 9, 13, 14, 18))
         features = symbol_error_features(
             read, confidence, rng.random(19) < 0.7, tip, float(rng.uniform(3.0, 40.0)), bool(rng.random() < 0.3), model,
-            float(rng.uniform(0.0, 0.4)), rng.uniform(0.0, 1.0, 19), rng.integers(1, 4, 19),
+            float(rng.uniform(0.0, 0.4)), rng.uniform(0.0, 1.0, 19), rng.integers(1, 4, 19), float(rng.uniform(0.0, 0.5)),
         )
         wrong = rng.random(19) < model.rates(features)
         true = read.copy()

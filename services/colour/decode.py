@@ -124,12 +124,13 @@ class DecodeConfig:
     classify: ClassifyConfig = field(default_factory=ClassifyConfig)
     verify: VerifyConfig = field(default_factory=VerifyConfig)
     error_model: SymbolErrorModel = field(default_factory=SymbolErrorModel)
-    max_code_error: float = 0.015
+    max_code_error: float = 0.02
     """Largest probability that the code read is wrong (``reliability.code_error``) of an accepted decode. Tuning flights
-    (seeds 100-199, 26 paper flights, 928 decoded by the chain of session 5, colour stage on cached ROI + matches;
-    model fitted on 16 and tested on the other 10, then the other way round): 0.015 accepts 731 with 1 wrong, 0.02 741
-    with 2, 0.01 713 with 1. The wrong one left (two whites read red at 33 m under 10 px motion blur, 0.001) passes
-    every threshold; the other lies at 0.016 (two washed-out greens read white at 147 m)."""
+    (seeds 100-199; 18 paper and 17 hard flights, cached ROI + matches), each half decoded with the error model fitted on
+    the other: 0.02 accepts 525 paper (1 wrong) and 284 hard (1 wrong) codes, 0.015 517 (1) and 273 (1), 0.03 542 (2)
+    and 302 (3). The paper flights' wrong one (two whites read red at 33 m under 10 px motion blur, 0.003) passes every
+    threshold; the hard one (161 m, two reds buried white by the navigation lights at the arm tips, a blue read red) is
+    at 0.005."""
     consistent_fraction: float = 0.5
     """A matched spot lies on the refined homography when it is within this fraction of the LED spacing
     of its LED's projection and every other spot is at least 1/fraction times as far from it."""
@@ -708,6 +709,7 @@ def _symbol_error_inputs(matches: NodeMatches, template: LedTemplate, reading: _
         glow,
         np.array([reading.radius[i] for i in indices]),
         np.array([reading.nearest_hue[i] for i in indices]),
+        _light_streak_of(matches, template.n_leds) if nodes else 0.0,
     )
 
 

@@ -41,30 +41,47 @@ class SymbolErrorModel:
     """P(symbol wrong) = logistic(w . x) with x: one-hot read colour (W, R, G, B); the same times -log(1 - confidence);
     log LED spacing (px); arm-tip LED; arm-tip x log spacing; the LED's own hue names its cluster's colour; the number
     of the frame's other symbols below ``weak_confidence``; a white arm tip beside a light; a white reading times the
-    frame's halo glow; a white reading's radius in the hue plane, and again where it leans towards green. Fitted on
-    tuning seeds 100-199 (26 flights, the chain of session 6 on cached ROI + matches: 928 decoded frames, 17,467 symbols
-    judged on their true LED, 181 wrong; the fit of ``python -m benchmarks fit_symbol_errors``)."""
+    frame's halo glow; a white reading's radius in the hue plane, and again where it leans towards green; the frame's
+    motion streak; a coloured reading's washout (one less its radius), and again where the frame reads no white; the
+    colours the reading lacks. Fitted on tuning seeds 100-199, paper and hard flights together (18 paper flights
+    col7_dev_s180-187, col8_dev_s188-199 and 17 hard GCP flights gcp_dev160-172_hard, gcpc_dev_s173-176, cached ROI +
+    matches: 1,369 decoded frames, 25,168 symbols judged on their true LED, 744 wrong). The paper flights alone (the
+    model of session 6) knew no range: on the hard flights symbols read wrong 1.5 / 5.0 / 7.0 / 12.8 % of the time at
+    < 100 / 100-150 / 150-200 / >= 200 m, and sure ones (confidence >= 0.95) at 150-200 m 77 times where it predicted 35;
+    fitted on one half of the flights (by parity) and tested on the other, the refit predicts 69 of 79 there, and its
+    held-out log loss is 1847 against 2067.
+    Confusion, ``white_towards`` and ``shared_light`` are the paper flights' of session 6."""
 
-    intercept: tuple[float, float, float, float] = (-3.657, 1.1796, -2.0832, 1.5926)
-    confidence_slope: tuple[float, float, float, float] = (-0.4315, -1.3706, -1.0396, -1.6452)
-    log_spacing: float = 0.1093
-    arm_tip: float = 2.2936
-    arm_tip_log_spacing: float = -0.7766
-    hue_agrees: float = -1.0753
-    weak_others: float = 0.0409
-    white_tip_beside_light: float = 0.3614
+    intercept: tuple[float, float, float, float] = (-1.7399, 1.1775, -0.8164, 1.3394)
+    confidence_slope: tuple[float, float, float, float] = (-0.2992, -0.7866, -0.5826, -0.9831)
+    log_spacing: float = -0.9685
+    arm_tip: float = 1.3373
+    arm_tip_log_spacing: float = -0.4087
+    hue_agrees: float = -0.6968
+    weak_others: float = 0.0283
+    white_tip_beside_light: float = 0.9334
     """Added for a white reading at an arm tip in a frame where a light beside the arm tips is seen (``lights_seen``):
     the airframe's white rear navigation lights sit there, and a green or blue LED buried under one reads white."""
-    white_glow: float = 6.1131
+    white_glow: float = 4.1112
     """Times the frame's ``features.halo_glow`` (the LEDs' glare filling the gaps between them), for a white reading: a
     green rim flooded by its neighbours' white light reads white."""
-    white_radius: float = 5.247
+    white_radius: float = 4.212
     """Times a white reading's distance from the hue plane's centre (``classify.ColourLabels.radius``): a white that
     leans towards a colour is more often that colour washed out (tuning flights: 0.4 % of whites within 0.1 were wrong,
     15 % at 0.3-0.45; beside the white rear lights 80 %)..."""
-    white_radius_green: float = 7.2548
+    white_radius_green: float = 5.5287
     """...and once more where the colour it leans towards is green (far greens wash out to white most: 73 of the 181
     wrong symbols); held out, the two take the model's log loss from 546 to 494 over 17,467 symbols."""
+    streak: float = 0.9498
+    """Times the frame's ``features.light_streak`` (motion blur mixing adjacent LEDs' light), for every reading."""
+    coloured_washout: float = 3.2204
+    """Times one less a coloured reading's radius in the hue plane: a colour read off a rim that is nearly white..."""
+    washout_without_white: float = 3.932
+    """...and once more where the frame reads no white at all: its whites, tinted by the white balance or their
+    neighbours' glow, then have no white cluster to join and take the hue they lean towards."""
+    colours_missing: float = 0.3111
+    """Times the number of the four colours the frame's reading lacks, for every reading: a code lacking a colour is
+    rare by chance (1.7 % of random codes), so a reading that lacks one has often merged two colours."""
     weak_confidence: float = 0.9
     confidence_range: tuple[float, float] = (1e-3, 0.9995)
     arm_tip_radius: float = 0.8
@@ -97,7 +114,8 @@ class SymbolErrorModel:
         """The regression's coefficients in the order of ``FEATURES``."""
         return np.array([*self.intercept, *self.confidence_slope, self.log_spacing, self.arm_tip, self.arm_tip_log_spacing,
                          self.hue_agrees, self.weak_others, self.white_tip_beside_light, self.white_glow, self.white_radius,
-                         self.white_radius_green], dtype=np.float64)  # fmt: skip
+                         self.white_radius_green, self.streak, self.coloured_washout,
+                         self.washout_without_white, self.colours_missing], dtype=np.float64)  # fmt: skip
 
     def rates(self, features: np.ndarray) -> np.ndarray:
         """(n,) P(wrong) of each row of ``symbol_error_features``."""
@@ -109,7 +127,8 @@ class SymbolErrorModel:
         if len(c) != len(FEATURES):
             raise ValueError(f"{len(c)} coefficients, the model has {len(FEATURES)}")
         names = ("log_spacing", "arm_tip", "arm_tip_log_spacing", "hue_agrees", "weak_others", "white_tip_beside_light", "white_glow",
-                 "white_radius", "white_radius_green")
+                 "white_radius", "white_radius_green", "streak", "coloured_washout",
+                 "washout_without_white", "colours_missing")
         return replace(self, intercept=tuple(c[0:4]), confidence_slope=tuple(c[4:8]), **dict(zip(names, c[8:], strict=True)))
 
     def to_json(self) -> str:
@@ -163,7 +182,8 @@ FEATURES = (
     "intercept.W", "intercept.R", "intercept.G", "intercept.B",
     "confidence_slope.W", "confidence_slope.R", "confidence_slope.G", "confidence_slope.B",
     "log_spacing", "arm_tip", "arm_tip_log_spacing", "hue_agrees", "weak_others", "white_tip_beside_light", "white_glow",
-    "white_radius", "white_radius_green",
+    "white_radius", "white_radius_green", "streak", "coloured_washout",
+    "washout_without_white", "colours_missing",
 )  # fmt: skip
 """Columns of ``symbol_error_features``, named by the ``SymbolErrorModel`` field (and colour) each coefficient sits in."""
 
@@ -179,6 +199,7 @@ def symbol_error_features(
     glow: float = 0.0,
     radius: np.ndarray | None = None,
     nearest_hue: np.ndarray | None = None,
+    streak: float = 0.0,
 ) -> np.ndarray:
     """(n, len(FEATURES)) the regression's inputs of each read symbol (all arrays (n,), over the LEDs read): the error
     model's logit is these rows times ``model.coefficients()``; ``benchmarks/bench_fit_symbol_errors.py`` fits them."""
@@ -188,7 +209,9 @@ def symbol_error_features(
     tip = np.asarray(arm_tip, dtype=np.float64)
     weak = np.asarray(confidence) < model.weak_confidence
     log_sp = np.full(len(symbols), np.log(max(spacing_px, 1.0)))
-    white_radius = (symbols == 0) * (np.zeros(len(symbols)) if radius is None else np.asarray(radius, dtype=np.float64))
+    all_radius = np.ones(len(symbols)) if radius is None else np.asarray(radius, dtype=np.float64)
+    white_radius = (symbols == 0) * (0.0 if radius is None else all_radius)
+    coloured = symbols != 0
     towards_green = np.zeros(len(symbols)) if nearest_hue is None else np.asarray(nearest_hue) == 2
     return np.column_stack([
         one_hot,
@@ -202,6 +225,10 @@ def symbol_error_features(
         glow * (symbols == 0),
         white_radius,
         white_radius * towards_green,
+        np.full(len(symbols), float(streak)),
+        (1.0 - np.minimum(all_radius, 1.0)) * coloured,
+        (1.0 - np.minimum(all_radius, 1.0)) * coloured * (not (symbols == 0).any()),
+        np.full(len(symbols), float(N_COLOURS - len(set(symbols.tolist())))),
     ]).reshape(len(symbols), len(FEATURES))  # fmt: skip
 
 

@@ -96,9 +96,11 @@ class FlightAttitude:
 
 
 def _outcome(result: DecodeResult) -> tuple:
-    """What a decode result decides (a revision that changes only its projection residual or cycle posterior is not
-    sent again: every frame's would, at every refit)."""
-    return result.status, result.sequence, result.accepted, result.check_ok, result.lon, result.lat, result.h, result.code_error
+    """What a decode result decides (a revision that changes only its projection residual or cycle posterior, or its
+    code error by less than 1e-4, is not sent again: every frame's would, at every refit; the gates read the code error
+    at 0.001 and above)."""
+    code_error = None if result.code_error is None else round(result.code_error, 4)
+    return result.status, result.sequence, result.accepted, result.check_ok, result.lon, result.lat, result.h, code_error
 
 
 class DecodeHandler:
