@@ -666,9 +666,12 @@ class _Reading:
     """The colour whose hue lies nearest the LED's (classify.ColourLabels.nearest_hue)."""
 
 
-def _symbol_errors(matches: NodeMatches, template: LedTemplate, reading: _Reading, model: SymbolErrorModel) -> dict[int, float]:
-    """Each read LED's probability of being wrong (reliability.SymbolErrorModel), by LED index."""
-    rates = model.rates(_symbol_error_inputs(matches, template, reading, model))
+def _symbol_errors(
+    matches: NodeMatches, template: LedTemplate, reading: _Reading, model: SymbolErrorModel, streak: float
+) -> dict[int, float]:
+    """Each read LED's probability of being wrong (reliability.SymbolErrorModel), by LED index (``streak``: the frame's
+    ``features.light_streak``)."""
+    rates = model.rates(_symbol_error_inputs(matches, template, reading, model, streak))
     return dict(zip(reading.indices, rates.tolist(), strict=True))
 
 
@@ -680,11 +683,13 @@ def symbol_error_rows(
     (``benchmarks/bench_fit_symbol_errors.py``) learns from."""
     spot_of_led = (list(matches.spot_of_led) + [None] * template.n_leds)[: template.n_leds]
     reading = _read_symbols(matches, template, spot_of_led, config)
-    features = _symbol_error_inputs(matches, template, reading, config.error_model)
+    features = _symbol_error_inputs(matches, template, reading, config.error_model, _light_streak_of(matches, template.n_leds))
     return reading.indices, [reading.symbols[i] for i in reading.indices], features
 
 
-def _symbol_error_inputs(matches: NodeMatches, template: LedTemplate, reading: _Reading, model: SymbolErrorModel) -> np.ndarray:
+def _symbol_error_inputs(
+    matches: NodeMatches, template: LedTemplate, reading: _Reading, model: SymbolErrorModel, streak: float
+) -> np.ndarray:
     indices = reading.indices
     nodes = [tuple(matches.nodes_px[i]) for i in indices if i < len(matches.nodes_px) and matches.nodes_px[i] is not None]
     spacing = node_spacing_px(nodes)
@@ -709,7 +714,7 @@ def _symbol_error_inputs(matches: NodeMatches, template: LedTemplate, reading: _
         glow,
         np.array([reading.radius[i] for i in indices]),
         np.array([reading.nearest_hue[i] for i in indices]),
-        _light_streak_of(matches, template.n_leds) if nodes else 0.0,
+        streak,
     )
 
 
@@ -758,7 +763,8 @@ def _decode_into(
     indices, symbols, confidence = reading.indices, reading.symbols, reading.confidence
     colour_conf, match_conf = reading.colour_confidence, reading.match_confidence
     read = list(symbols)
-    errors = _symbol_errors(matches, template, reading, config.error_model)
+    streak = _light_streak_of(matches, n)
+    errors = _symbol_errors(matches, template, reading, config.error_model, streak)
     groups = light_groups(template.xy_units(), config.error_model)
     # where a wrong white's true colour lies (not in the position's weighing: there a wrong lean would outvote the
     # position, where the plain confusion lets it decide)
@@ -837,7 +843,6 @@ def _decode_into(
                        towards=towards),
             6,
         )
-        streak = _light_streak_of(matches, n)
         limit = config.max_code_error if streak <= config.max_light_streak else config.max_code_error_streaked
         if result.code_error > limit:
             weakest = min(truth, key=lambda i: truth[i][symbols[i]])
