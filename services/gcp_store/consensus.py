@@ -272,7 +272,9 @@ def vote(
             voters, usable, unusable, config, code, telemetry, max(config.min_agree_share, config.revote_agree_share)
         )
     views = _view_loglik(usable, telemetry, config, code)
-    if result.confirmed and result.sequence is not None and code.n_symbols >= 2:
+    if result.confirmed and result.sequence is not None and views is not None and code.n_symbols >= 2:
+        # without views the photos' ranges are unknown (results.jsonl alone) and the rules stand as they are: a joint
+        # posterior for every confirmed vote would cost the ingest four fifths of its speed
         dispute = _dispute(result.sequence, usable, config, model, views, telemetry)
         if dispute is None:
             return result
