@@ -19,18 +19,18 @@ import cv2
 
 from lmuav.datasets import FlightDataset
 from lmuav.errors import UserError
-from schemas.led_template import LedTemplate, TemplateError, load_template
-from schemas.messages import CameraFrame, DecodeResult, NodeMatches
-from schemas.optical_code import CodeConfig, CodeError
-from services.colour import DecodeConfig, decode_matches
-from services.frames.images import FrameImageError, read_image_bytes
-from services.gcp_store.placement import (
+from lmuav.placement import (
     AttitudeBias,
     PlacementConfig,
     View,
     fit_attitude_bias,
     fit_attitude_scatter,
 )
+from schemas.led_template import LedTemplate, TemplateError, load_template
+from schemas.messages import CameraFrame, DecodeResult, NodeMatches
+from schemas.optical_code import CodeConfig, CodeError
+from services.colour import DecodeConfig, decode_matches
+from services.frames.images import FrameImageError, read_image_bytes
 from services.matcher.match import MatchConfig, match_roi
 from services.roi import RoiConfig, extract_roi, select_prior
 from services.roi.prior import telemetry_from_record
@@ -47,7 +47,7 @@ class ChainConfig:
     decode: DecodeConfig = field(default_factory=DecodeConfig)
     fit_attitude: bool = True
     """After every frame is decoded, fit the observer's attitude bias and per-photo scatter from the photos whose code
-    cycle is beyond doubt even with the bias unknown (``services.gcp_store.placement``), and decode the other frames'
+    cycle is beyond doubt even with the bias unknown (``lmuav.placement``), and decode the other frames'
     colours again with the bias taken off and the fitted scatter in the position check (one photo alone must allow
     for an unknown bias, which costs right codes where the attitude is better than that)."""
     min_sure_photos: int = 5

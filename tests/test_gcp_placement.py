@@ -10,11 +10,11 @@ import math
 import numpy as np
 
 from lmuav.geometry import enu_to_geodetic, project_geodetic, rotation_cam_from_enu
+from lmuav.placement import AttitudeBias, PlacementConfig, View, fit_attitude_bias, place
 from schemas.camera import CameraIntrinsics, CameraPose
 from schemas.messages import DecodeResult, TargetTelemetry
 from schemas.optical_code import encode_position, recover_position
 from services.gcp_store.consensus import ConsensusConfig, PhotoVote, vote
-from services.gcp_store.placement import AttitudeBias, PlacementConfig, View, fit_attitude_bias, place
 from services.gcp_store.store import GcpStore
 
 LON, LAT, H = 114.35, 30.52, 70.0
@@ -166,7 +166,7 @@ def test_the_views_likelihood_of_each_code_is_the_placements() -> None:
     """``code_view_loglik`` (every candidate code at once, offsets in one tangent plane) against ``view_chi2`` and
     ``_prior_chi2`` summed per cycle for each code: the same marginal over cycles, and the code two metres off where the
     photos saw the array loses."""
-    from services.gcp_store.placement import _prior_chi2, code_view_loglik, cycle_candidates, view_chi2
+    from lmuav.placement import _prior_chi2, code_view_loglik, cycle_candidates, view_chi2
 
     rng = np.random.default_rng(11)
     config = PlacementConfig()

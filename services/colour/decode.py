@@ -82,7 +82,7 @@ class VerifyConfig:
     attitude_bias_sigma_deg: float = 1.0
     """The observer's attitude bias, the same in every photo of a flight, each angle: one photo cannot tell it from its
     own error, so both widen the projection's (the hard simulator draws 1 deg of each; the GCP store estimates the
-    bias per flight, ``services.gcp_store.placement``). Each angle's error is carried through the photo's projection
+    bias per flight, ``lmuav.placement``). Each angle's error is carried through the photo's projection
     (``attitude_jacobian``): at a steep gimbal pitch, yaw and roll barely move the array's image, pitch fully."""
     attitude_bias_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
     """The flight's attitude bias (yaw, pitch, roll) as fitted from its photos placed beyond doubt, taken off each

@@ -18,12 +18,12 @@ import math
 from dataclasses import dataclass
 
 from lmuav.pipeline import ChainConfig, attitude_decode_config, redecode
+from lmuav.placement import PlacementConfig
 from schemas import keys
 from schemas.led_template import LedTemplate, TemplateError, load_template
 from schemas.messages import DecodeResult, NodeMatches
 from schemas.optical_code import DEFAULT_CODE, CodeConfig
 from services.colour.decode import DecodeConfig, decode_matches
-from services.gcp_store.placement import PlacementConfig
 from services.runtime.bus import Bus
 from services.runtime.service import run_main
 from services.runtime.worker import DropOldestWorker, Subscription, run_worker_service

@@ -31,14 +31,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from schemas.optical_code import (
-    DEFAULT_CODE,
-    CodeConfig,
-    check_digit,
-    recover_position,
-    sequence_check_ok,
-)
-from services.gcp_store.placement import (
+from lmuav.placement import (
     AttitudeBias,
     Placement,
     PlacementConfig,
@@ -46,6 +39,13 @@ from services.gcp_store.placement import (
     code_view_loglik,
     metres_per_radian,
     place,
+)
+from schemas.optical_code import (
+    DEFAULT_CODE,
+    CodeConfig,
+    check_digit,
+    recover_position,
+    sequence_check_ok,
 )
 from services.gcp_store.posterior import (
     DEFAULT_READING_MODEL,

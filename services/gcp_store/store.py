@@ -28,6 +28,7 @@ import numpy as np
 import pydantic_core
 
 from lmuav.errors import UserError
+from lmuav.placement import AttitudeBias, PlacementConfig, View, fit_attitude_bias
 from schemas.base import Message
 from schemas.camera import CameraIntrinsics, CameraPose
 from schemas.messages import ControlPoint, DecodeResult, GcpObservation, TargetTelemetry
@@ -35,7 +36,6 @@ from schemas.optical_code import DEFAULT_CODE, CodeError, validate_sequence
 from schemas.results import repairs_in
 from services.gcp_store.consensus import ConsensusConfig, PhotoVote, vote
 from services.gcp_store.grouping import GroupingConfig, PhotoRef, TelemetryTrack, assign_groups
-from services.gcp_store.placement import AttitudeBias, PlacementConfig, View, fit_attitude_bias
 from services.gcp_store.posterior import DEFAULT_READING_MODEL, ReadingModel
 
 log = logging.getLogger("lmuav.gcp_store")
