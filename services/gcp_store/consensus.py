@@ -50,6 +50,7 @@ from schemas.optical_code import (
 from services.gcp_store.posterior import (
     DEFAULT_READING_MODEL,
     MAX_PHOTOS,
+    CodePosterior,
     ReadingModel,
     code_posterior,
     photo_kind,
@@ -272,36 +273,62 @@ def vote(
             voters, usable, unusable, config, code, telemetry, max(config.min_agree_share, config.revote_agree_share)
         )
     views = _view_loglik(usable, telemetry, config, code)
+    joint_posterior = _JointPosterior(usable, model, telemetry, views)
     if result.confirmed and result.sequence is not None and views is not None and code.n_symbols >= 2:
         # without views the photos' ranges are unknown (results.jsonl alone) and the rules stand as they are: a joint
         # posterior for every confirmed vote would cost the ingest four fifths of its speed
-        dispute = _dispute(result.sequence, usable, config, model, views, telemetry)
+        dispute = _dispute(result.sequence, joint_posterior, config)
         if dispute is None:
             return result
         result.confirmed, result.reason = False, dispute
     if result.confirmed or not config.max_posterior_error or code.n_symbols < 2:
         return result
-    joint = _posterior_vote(usable, unusable, config, code, telemetry, model, views)
+    joint = _posterior_vote(joint_posterior, unusable, config, code)
     if joint.confirmed:
         return joint
     result.reason = f"{result.reason}; {joint.reason}"
     return result
 
 
-def _readings(usable: list[PhotoVote], model: ReadingModel, telemetry: Position | None) -> dict[int, tuple]:
-    """Each photo's reading for the joint posterior (``ReadingModel.photo_loglik`` at its range and its garbage prior)."""
+@dataclass
+class _JointPosterior:
+    """The joint posterior of one deployment's photos, worked out once and only when asked: the rules' check
+    (``_dispute``) and the posterior's own vote (``_posterior_vote``) weigh the same readings with the same views."""
 
-    def reading(p: PhotoVote) -> tuple:
-        kind = photo_kind(p.accepted, p.check_ok, p.lon is not None, p.code_error)
-        conf = _confidences(p, len(p.sequence)) if p.symbol_confidence is not None else None
-        return (*model.photo_loglik(kind, p.sequence, conf, range_m(p, telemetry)), model.garbage[kind])
+    usable: list[PhotoVote]
+    model: ReadingModel
+    telemetry: Position | None
+    views: Callable[[np.ndarray], np.ndarray] | None
 
-    return {p.obs_id: reading(p) for p in usable}
+    @functools.cached_property
+    def readings(self) -> dict[int, tuple]:
+        """Each photo's reading (``ReadingModel.photo_loglik`` at its range, and its garbage prior)."""
 
+        def reading(p: PhotoVote) -> tuple:
+            kind = photo_kind(p.accepted, p.check_ok, p.lon is not None, p.code_error)
+            conf = _confidences(p, len(p.sequence)) if p.symbol_confidence is not None else None
+            return (*self.model.photo_loglik(kind, p.sequence, conf, range_m(p, self.telemetry)), self.model.garbage[kind])
 
-def _weighed(usable: list[PhotoVote]) -> list[PhotoVote]:
-    """The photos the joint posterior weighs: the ``MAX_PHOTOS`` heaviest."""
-    return sorted(usable, key=lambda p: (-p.weight, p.obs_id))[:MAX_PHOTOS]
+        return {p.obs_id: reading(p) for p in self.usable}
+
+    @functools.cached_property
+    def weighed(self) -> list[PhotoVote]:
+        """The photos the posterior weighs: the ``MAX_PHOTOS`` heaviest."""
+        return sorted(self.usable, key=lambda p: (-p.weight, p.obs_id))[:MAX_PHOTOS]
+
+    def _code_posterior(self, views: Callable[[np.ndarray], np.ndarray] | None) -> CodePosterior | None:
+        # each weighed photo sees the deployment's shared misreading by its range (``ReadingModel.follow``)
+        follow = [self.model.follow(range_m(p, self.telemetry)) for p in self.weighed]
+        return code_posterior([self.readings[p.obs_id] for p in self.weighed], self.model.shared_by_led, views, follow)
+
+    @functools.cached_property
+    def with_views(self) -> CodePosterior | None:
+        """The code posterior with the photos' views (the readings alone where there are none)."""
+        return self._code_posterior(self.views)
+
+    @functools.cached_property
+    def readings_alone(self) -> CodePosterior | None:
+        return self.with_views if self.views is None else self._code_posterior(None)
 
 
 def range_m(photo: PhotoVote, telemetry: Position | None) -> float | None:
@@ -314,29 +341,14 @@ def range_m(photo: PhotoVote, telemetry: Position | None) -> float | None:
     return math.dist(_enu_m(at, (pose.lon, pose.lat, pose.h)), (0.0, 0.0, 0.0))
 
 
-def _follows(photos: list[PhotoVote], telemetry: Position | None, model: ReadingModel) -> list[float]:
-    """Per photo, how likely it sees the deployment's shared misreading (``ReadingModel.follow`` of its range)."""
-    return [model.follow(range_m(p, telemetry)) for p in photos]
-
-
-def _dispute(
-    sequence: str,
-    usable: list[PhotoVote],
-    config: ConsensusConfig,
-    model: ReadingModel,
-    views: Callable[[np.ndarray], np.ndarray] | None,
-    telemetry: Position | None,
-) -> str | None:
+def _dispute(sequence: str, joint: _JointPosterior, config: ConsensusConfig) -> str | None:
     """Why the joint posterior refutes the rules' code (None: it does not): with the photos' views of the array, it
     gives another code that the views alone favour by ``view_dispute_log_odds``, or leaves the code wrong with more
     than ``view_dispute_p_wrong`` and more than the readings alone do; or it leaves the code wrong with more than
     ``max_rules_posterior_error``."""
-    by_photo = _readings(usable, model, telemetry)
-    weighed = _weighed(usable)
-    readings = [by_photo[p.obs_id] for p in weighed]
-    follow = _follows(weighed, telemetry, model)
+    views = joint.views
     with_views = views is not None and bool(config.view_dispute_log_odds)
-    post = code_posterior(readings, model.shared_by_led, views if with_views else None, follow)
+    post = joint.with_views if with_views else joint.readings_alone
     if post is None:
         return None
     p_wrong = post.p_wrong if post.sequence == sequence else 1.0
@@ -350,7 +362,7 @@ def _dispute(
     if post.sequence == sequence:
         if post.p_wrong <= config.view_dispute_p_wrong:
             return general
-        alone = code_posterior(readings, model.shared_by_led, follow=follow)
+        alone = joint.readings_alone
         if alone is not None and alone.sequence == sequence and alone.p_wrong >= post.p_wrong:
             return general
         return (
@@ -366,22 +378,11 @@ def _dispute(
     )
 
 
-def _posterior_vote(
-    usable: list[PhotoVote],
-    unusable: dict[int, str],
-    config: ConsensusConfig,
-    code: CodeConfig,
-    telemetry: Position | None,
-    model: ReadingModel,
-    views: Callable[[np.ndarray], np.ndarray] | None,
-) -> Consensus:
-    """The code the joint posterior over all photos (and their ``views`` of the array) gives, confirmed when it is
-    sure and placed."""
-    readings = _readings(usable, model, telemetry)
-    weighed = _weighed(usable)
-    post = code_posterior(
-        (readings[p.obs_id] for p in weighed), model.shared_by_led, views, _follows(weighed, telemetry, model)
-    )
+def _posterior_vote(joint: _JointPosterior, unusable: dict[int, str], config: ConsensusConfig, code: CodeConfig) -> Consensus:
+    """The code the joint posterior over all photos (and their views of the array) gives, confirmed when it is sure
+    and placed."""
+    usable, telemetry = joint.usable, joint.telemetry
+    readings, weighed, post = joint.readings, joint.weighed, joint.with_views
     assert post is not None  # usable photos exist
     sequence = post.sequence
     outliers = dict(unusable)
