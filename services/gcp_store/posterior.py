@@ -81,6 +81,11 @@ RANGE_EDGES_M = (100.0, 150.0, 200.0)
 """Bands of a photo's range (observer to array): [0, 100), [100, 150), [150, 200), [200, inf) metres."""
 
 
+def range_band(range_m: float) -> int:
+    """The index of ``range_m``'s band in ``RANGE_EDGES_M`` (infinity: the last)."""
+    return int(np.searchsorted(RANGE_EDGES_M, range_m, "right"))
+
+
 FOLLOW_BY_RANGE = (0.111, 0.491, 0.659, 1.0)
 """``ReadingModel.follow_by_range`` fitted on the hard tuning flights (``fit_shared_misreading``, 26 flights): of 4064
 (point, LED) pairs read by two sound photos nearer than 100 m none read the same wrong value (22 flights), against
@@ -133,7 +138,7 @@ class ReadingModel:
     def _band_value(values: tuple[float, ...], range_m: float | None) -> float:
         if range_m is None or not values or not math.isfinite(range_m):
             return 1.0
-        return values[min(len(values) - 1, int(np.searchsorted(RANGE_EDGES_M, range_m, "right")))]
+        return values[min(len(values) - 1, range_band(range_m))]
 
     def photo_loglik(
         self, kind: str, sequence: str, confidence: Sequence[float] | None, range_m: float | None = None
@@ -262,11 +267,12 @@ def _with_shared_misreading(
     value all alike."""
     if not rho.any():
         return factors
-    f = follow[:, None, None, None]
     # mix[p, i, t, v] = log(f_p L_p(i, v) + (1 - f_p) L_p(i, t)); an unread symbol (a row of zeros) gives 0
-    mix = np.logaddexp(np.log(f) + tables[:, :, None, :], np.log1p(-np.minimum(f, 1.0 - 1e-12)) + tables[:, :, :, None])
     if (follow >= 1.0).all():
-        mix = np.broadcast_to(tables[:, :, None, :], mix.shape)
+        mix = np.broadcast_to(tables[:, :, None, :], (*tables.shape[:2], 4, 4))
+    else:
+        f = follow[:, None, None, None]
+        mix = np.logaddexp(np.log(f) + tables[:, :, None, :], np.log1p(-np.minimum(f, 1.0 - 1e-12)) + tables[:, :, :, None])
     shared = np.einsum("an,nitv->aitv", sound, mix)
     off = ~np.eye(4, dtype=bool)
     shared = np.where(off, shared, -np.inf)
@@ -466,6 +472,21 @@ Photo = tuple[str, str, Sequence[float] | None, str]
 """(kind, sequence read, confidences or None, true sequence): a photo of a known code, ``fit_reading_model``'s input."""
 
 
+def _judged(
+    photo: Photo, model: ReadingModel, garbage_errors: int, range_m: float | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+    """A sound photo of a known code (fewer than ``garbage_errors`` of its read symbols wrong) as the fits count it:
+    (read, wrong, values read, ``model``'s error rate) per symbol, the rate at ``range_m``; None for a garbage one."""
+    kind, sequence, confidence, truth = photo
+    read = np.array([c > 0.0 for c in confidence]) if confidence is not None else np.ones(len(sequence), bool)
+    wrong = np.array([a != b for a, b in zip(sequence, truth, strict=True)]) & read
+    if wrong.sum() >= garbage_errors:
+        return None
+    table, _ = model.photo_loglik(kind, sequence, confidence, range_m)
+    values = np.frombuffer(sequence.encode(), dtype=np.uint8) - 48
+    return read, wrong, values, 1.0 - np.exp(table[np.arange(len(sequence)), values])
+
+
 def fit_shared_misreading(
     points: Iterable[Sequence[tuple[Photo, float]]], model: ReadingModel, garbage_errors: int = 4
 ) -> tuple[float, tuple[float, ...], float]:
@@ -485,22 +506,16 @@ def fit_shared_misreading(
     expected = np.zeros((n_band, n_band))
     exposure = np.zeros((n_band, n_band))
     for photos in points:
-        sound = []
-        for (kind, sequence, confidence, truth), range_m in photos:
-            read = np.array([c > 0.0 for c in confidence]) if confidence is not None else np.ones(len(sequence), bool)
-            wrong = np.array([a != b for a, b in zip(sequence, truth, strict=True)]) & read
-            if wrong.sum() >= garbage_errors:
-                continue
-            table, _ = model.photo_loglik(kind, sequence, confidence, range_m)
-            values = np.frombuffer(sequence.encode(), dtype=np.uint8) - 48
-            error = 1.0 - np.exp(table[np.arange(len(sequence)), values])
-            band = int(np.searchsorted(RANGE_EDGES_M, range_m, "right"))
-            sound.append((read, wrong, values, error, band))
-        t = None
+        sound = [
+            (*judged, range_band(range_m))
+            for photo, range_m in photos
+            if (judged := _judged(photo, model, garbage_errors, range_m)) is not None
+        ]
+        if len(sound) < 2:
+            continue
+        t = np.frombuffer(photos[0][0][3].encode(), dtype=np.uint8) - 48  # the point's true code
         for (ra, wa, va, ea, ba), (rb, wb, vb, eb, bb) in itertools.combinations(sound, 2):
             both = ra & rb
-            if t is None:
-                t = np.frombuffer(photos[0][0][3].encode(), dtype=np.uint8) - 48
             lo, hi = sorted((ba, bb))
             observed[lo, hi] += int((both & wa & wb & (va == vb)).sum())
             expected[lo, hi] += float((ea * eb * same[t])[both].sum())
@@ -529,14 +544,11 @@ def fit_range_factor(photos: Iterable[tuple[Photo, float]], model: ReadingModel,
     n_band = len(RANGE_EDGES_M) + 1
     observed = np.zeros(n_band)
     expected = np.zeros(n_band)
-    for (kind, sequence, confidence, truth), range_m in photos:
-        read = np.array([c > 0.0 for c in confidence]) if confidence is not None else np.ones(len(sequence), bool)
-        wrong = np.array([a != b for a, b in zip(sequence, truth, strict=True)]) & read
-        if wrong.sum() >= garbage_errors:
+    for photo, range_m in photos:
+        if (judged := _judged(photo, plain, garbage_errors)) is None:
             continue
-        table, _ = plain.photo_loglik(kind, sequence, confidence)
-        values = np.frombuffer(sequence.encode(), dtype=np.uint8) - 48
-        band = int(np.searchsorted(RANGE_EDGES_M, range_m, "right"))
+        read, wrong, _values, error = judged
+        band = range_band(range_m)
         observed[band] += wrong.sum()
-        expected[band] += float((1.0 - np.exp(table[np.arange(len(sequence)), values]))[read].sum())
+        expected[band] += float(error[read].sum())
     return tuple(round(float(v), 3) for v in (observed + 1.0) / (expected + 1.0))
