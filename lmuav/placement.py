@@ -113,6 +113,12 @@ def _projection_enu(view: View, enu: np.ndarray, bias_deg: np.ndarray) -> tuple[
     return pred, jac, np.linalg.norm(enu, axis=1)
 
 
+def _centre_variance(view: View, rng: np.ndarray | float, config: PlacementConfig) -> np.ndarray | float:
+    """The part of a view's residual variance (normalised image units squared) that is the same in every direction:
+    the array centre's pixel error and the observer's position error at range ``rng``."""
+    return (config.centre_sigma_px / view.fx) ** 2 + (config.position_sigma_m / rng) ** 2
+
+
 def view_chi2(view: View, positions: np.ndarray, bias: AttitudeBias, config: PlacementConfig) -> np.ndarray:
     """Chi-square (k,) of each candidate array position against where the photo saw the array: the residual's
     covariance is the attitude noise and the bias's uncertainty carried through the projection, plus the centre's
@@ -126,7 +132,7 @@ def _chi2_of_projection(
     """``view_chi2`` from the candidates' ``_projection``."""
     pred, jac, rng = projection
     attitude = np.eye(3) * config.attitude_noise_deg**2 + np.asarray(bias.cov)
-    iso = (config.centre_sigma_px / view.fx) ** 2 + (config.position_sigma_m / rng) ** 2
+    iso = _centre_variance(view, rng, config)
     chi2, det = attitude_chi2(np.asarray(view.seen) - pred, jac, attitude, iso)
     # the normalising term of each candidate's Gaussian: the covariance barely differs between cycles metres apart
     return chi2 + np.log(det / det.min()) if np.isfinite(det).all() and det.min() > 0 else chi2
@@ -202,7 +208,7 @@ def fit_attitude_bias(samples: list[tuple[View, str, Position]], config: Placeme
                 continue
             view = samples[i][0]
             pred, jac, rng = _projection(view, cand[:1], b0)
-            iso = (config.centre_sigma_px / view.fx) ** 2 + (config.position_sigma_m / rng[0]) ** 2
+            iso = _centre_variance(view, rng[0], config)
             terms.append((jac[0], np.linalg.inv(jac[0] @ noise @ jac[0].T + np.eye(2) * iso), np.asarray(view.seen) - pred[0]))
         if not terms:
             return estimate
@@ -236,7 +242,7 @@ def fit_attitude_scatter(
     terms = []
     for view, position in samples:
         pred, jac, rng = _projection(view, np.asarray([position], float), np.asarray(bias.deg))
-        iso = (config.centre_sigma_px / view.fx) ** 2 + (config.position_sigma_m / rng) ** 2
+        iso = _centre_variance(view, rng, config)
         terms.append((np.asarray(view.seen) - pred, jac, iso))
     residual, jac, iso = (np.concatenate(t) for t in zip(*terms, strict=True))
     grid = np.arange(floor_deg, config.attitude_noise_deg + 1e-9, 0.05)

@@ -210,8 +210,9 @@ def symbol_error_features(
     weak = np.asarray(confidence) < model.weak_confidence
     log_sp = np.full(len(symbols), np.log(max(spacing_px, 1.0)))
     all_radius = np.ones(len(symbols)) if radius is None else np.asarray(radius, dtype=np.float64)
-    white_radius = (symbols == 0) * (0.0 if radius is None else all_radius)
-    coloured = symbols != 0
+    white = symbols == 0
+    white_radius = white * (0.0 if radius is None else all_radius)
+    washout = (1.0 - np.minimum(all_radius, 1.0)) * ~white
     towards_green = np.zeros(len(symbols)) if nearest_hue is None else np.asarray(nearest_hue) == 2
     return np.column_stack([
         one_hot,
@@ -221,13 +222,13 @@ def symbol_error_features(
         tip * log_sp,
         np.asarray(hue_agrees, dtype=np.float64),
         weak.sum() - weak,
-        float(lights_beside_tips) * tip * (symbols == 0),
-        glow * (symbols == 0),
+        float(lights_beside_tips) * tip * white,
+        glow * white,
         white_radius,
         white_radius * towards_green,
         np.full(len(symbols), float(streak)),
-        (1.0 - np.minimum(all_radius, 1.0)) * coloured,
-        (1.0 - np.minimum(all_radius, 1.0)) * coloured * (not (symbols == 0).any()),
+        washout,
+        washout * (not white.any()),
         np.full(len(symbols), float(N_COLOURS - len(set(symbols.tolist())))),
     ]).reshape(len(symbols), len(FEATURES))  # fmt: skip
 
