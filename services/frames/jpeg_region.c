@@ -40,47 +40,42 @@ int lmuav_jpeg_region(const unsigned char *data, unsigned long size, unsigned in
     err.pub.emit_message = region_warning;
     err.message = message;
     err.message_size = message_size;
-    if (setjmp(err.jump)) {
-        jpeg_destroy_decompress(&cinfo);
-        return -1;
-    }
+    if (setjmp(err.jump))
+        goto refuse;  /* libjpeg's error (region_error_exit wrote the message) */
     jpeg_create_decompress(&cinfo);
     jpeg_mem_src(&cinfo, data, size);
     jpeg_read_header(&cinfo, TRUE);
     if (cinfo.progressive_mode) {
         snprintf(message, message_size, "progressive JPEG");
-        jpeg_destroy_decompress(&cinfo);
-        return -1;
+        goto refuse;
     }
     cinfo.out_color_space = JCS_EXT_BGR;
     jpeg_start_decompress(&cinfo);
     if (y0 + height > cinfo.output_height || *x_start + *width > cinfo.output_width) {
         snprintf(message, message_size, "box outside the %ux%u image", cinfo.output_width, cinfo.output_height);
-        jpeg_destroy_decompress(&cinfo);
-        return -1;
+        goto refuse;
     }
     jpeg_crop_scanline(&cinfo, x_start, width);
     if ((unsigned long)*width * 3 > out_stride || height > out_rows) {
         snprintf(message, message_size, "output buffer too small for %u columns", *width);
-        jpeg_destroy_decompress(&cinfo);
-        return -1;
+        goto refuse;
     }
     if (y0 > 0 && jpeg_skip_scanlines(&cinfo, y0) != y0) {
         snprintf(message, message_size, "could not skip to row %u", y0);
-        jpeg_destroy_decompress(&cinfo);
-        return -1;
+        goto refuse;
     }
     for (unsigned int row = 0; row < height;) {
         JSAMPROW line = out + (unsigned long)row * out_stride;
         JDIMENSION got = jpeg_read_scanlines(&cinfo, &line, 1);
         if (got == 0) {
             snprintf(message, message_size, "no data at row %u", y0 + row);
-            jpeg_destroy_decompress(&cinfo);
-            return -1;
+            goto refuse;
         }
         row += got;
     }
-    jpeg_abort_decompress(&cinfo);
-    jpeg_destroy_decompress(&cinfo);
+    jpeg_destroy_decompress(&cinfo);  /* also ends the decompression the rows below the box leave open */
     return 0;
+refuse:
+    jpeg_destroy_decompress(&cinfo);
+    return -1;
 }
