@@ -23,12 +23,17 @@ import platform
 import statistics
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import cv2
 import numpy as np
 
 from benchmarks.side_by_side import SideBySide
+
+if TYPE_CHECKING:
+    from services.landing.detector import LandingDetector
 
 STAGES = {
     "decode to planes": ("jpeg_ycc420_planes", None),
@@ -43,15 +48,15 @@ STAGES = {
 """Stages by the name under which ``services.landing.detector`` calls them (a function, or a class and method)."""
 
 
-def stage_times(det, blobs: list[bytes]) -> dict[str, list[float]]:
+def stage_times(det: LandingDetector, blobs: list[bytes]) -> dict[str, list[float]]:
     """Thread CPU (ms) per image of each of STAGES and in total, the detector's calls wrapped with timers."""
     import services.landing.detector as detector_module
 
     spent = dict.fromkeys(STAGES, 0.0)
     restore = []
 
-    def timed(stage: str, fn):
-        def call(*args, **kwargs):
+    def timed(stage: str, fn: Callable[..., Any]) -> Callable[..., Any]:
+        def call(*args: Any, **kwargs: Any) -> Any:
             t0 = time.thread_time()
             try:
                 return fn(*args, **kwargs)
