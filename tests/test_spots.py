@@ -523,3 +523,31 @@ def test_the_shape_is_placed_by_the_candidates_on_the_arrays_disc_not_the_window
     assert (keep & ~near).sum() >= 100  # the noise's candidates elsewhere in the window
     placed = detector._shape_placement(replace(peaks, keep=keep), scale, tuple(local))
     assert placed is not None and placed[1] == 19
+
+
+def test_soft_bright_leds_wider_than_the_width_limit_are_found_by_a_second_look() -> None:
+    # overexposed LEDs on bright ground (a roof at 40-140 m, psf ~2 px): clipped discs of 10 px at 10.8 px
+    # spacing, wider at half maximum than 0.8 spacing + 4 px, which took every one of them for a body light
+    import cv2
+
+    scene = make_scene(range_m=40.0, f=3600.0, width=1200, height=900, background=175, hidden=tuple(range(19)))
+    disc = np.zeros(scene.image.shape[:2], np.float32)
+    colour = np.zeros(scene.image.shape, np.float32)
+    for i, (x, y) in enumerate(scene.leds_px):
+        one = np.zeros_like(disc)
+        cv2.circle(one, (round(x * 8), round(y * 8)), 40, 1.0, -1, shift=3)
+        disc = np.maximum(disc, one)
+        colour += one[..., None] * np.array(COLOURS_BGR[i % 4], np.float32)
+    light = 255 * 1.6 * cv2.GaussianBlur(disc, (0, 0), 1.5)[..., None] + 0.6 * cv2.GaussianBlur(colour, (0, 0), 2.5)
+    image = np.clip(scene.image + light, 0, 255).astype(np.uint8)
+    spacing = float(np.linalg.norm(scene.leds_px[:, None] - scene.leds_px[None], axis=-1)[np.triu_indices(19, 1)].min())
+
+    def found(options: dict) -> tuple[int, int]:
+        roi = extract_roi(scene.frame, scene.prior, scene.template, image=image, config=RoiConfig(detector_options=options))
+        xy = np.array([[s.x, s.y] for s in roi.spots]).reshape(-1, 2)
+        if not len(xy):
+            return 0, 0
+        return len(xy), int((np.linalg.norm(scene.leds_px[:, None] - xy[None], axis=-1).min(axis=1) <= 0.35 * spacing).sum())
+
+    assert found({"wide_spot_spacings": 0.0})[1] < 4
+    assert found({}) == (19, 19)

@@ -36,7 +36,7 @@ import math
 import statistics
 import threading
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Protocol
 
 import cv2
@@ -268,7 +268,13 @@ class ClassicalConfig:
     """The array's centre is estimated only from this many spots on."""
     max_spot_spacings: float = 0.8
     """A spot wider at half maximum than this many spacings (plus 4 px of blur) is not an LED
-    (the body's lights and glare patches are)."""
+    (the body's lights and glare patches are) ..."""
+    wide_spot_spacings: float = 1.2
+    """... except where a window's spots give no trusted fit and about ``wide_min_fraction`` of the template's LEDs
+    were dropped so: the window is then detected again with this limit, and that kept where its fit pairs more LEDs
+    and ``confident_fraction`` of them (soft, overexposed LED images on bright ground, psf ~2 px, are wider than
+    0.8 spacing + 4 px at 40-220 m: every LED of an array plain to see went as a body light; 0: no second look)."""
+    wide_min_fraction: float = 0.3
     coarse_area_ratio: float = 2.0
     """Crops larger than this many candidate windows are searched coarse to fine: find the array's cluster
     on a max-pooled image, then detect spots at full resolution in a window around each candidate."""
@@ -413,6 +419,9 @@ class _Peaks:
     """The window's colourfulness (max - min channel)."""
     row_axis: np.ndarray
     """(N, 2) per seed: the unit axis of the clipped row it was cut from, zero for none (``Spot.row_axis``)."""
+    too_wide: int = 0
+    """About how many LED images the width limit (``max_spot_spacings``) took out: seeds on bright bodies and the
+    LEDs a plateau wider than an LED image but no longer than an arm would hold."""
 
 
 @dataclass(frozen=True)
@@ -457,6 +466,8 @@ class ClassicalSpotDetector:
 
     def __init__(self, config: ClassicalConfig | None = None, **options: Any) -> None:
         self.config = config or ClassicalConfig(**options)
+        self._wide: ClassicalSpotDetector | None = None
+        """The same detector with ``wide_spot_spacings`` as its LEDs' width limit (made when first needed)."""
 
     def detect(self, crop_bgr: np.ndarray, scale: SpotScale) -> list[Spot]:
         h, w = crop_bgr.shape[:2]
@@ -747,7 +758,7 @@ class ClassicalSpotDetector:
             seed_xy = seed_xy[smooth[ix[:, 1], ix[:, 0]] >= threshold]
         max_extent = cfg.max_spot_spacings * spacing + 4
         plateau_level = min(float(cfg.saturation), cfg.plateau_fraction * float(value.max()))
-        seed_xy, from_plateau, row_axis = self._plateau_seeds(value, contrast, seed_xy, spacing, max_extent, plateau_level, threshold)
+        seed_xy, from_plateau, row_axis, too_wide = self._plateau_seeds(value, contrast, seed_xy, spacing, max_extent, plateau_level, threshold)
         chroma_xy = self._chroma_seeds(chroma, smooth, seed_xy, spacing, sigma, nb, threshold)
         seed_xy = np.vstack([seed_xy, chroma_xy])
         from_plateau = np.concatenate([from_plateau, np.ones(len(chroma_xy), bool)])
@@ -755,13 +766,15 @@ class ClassicalSpotDetector:
         seed_ix = np.rint(seed_xy).astype(int).reshape(-1, 2)
         strength = smooth[seed_ix[:, 1], seed_ix[:, 0]]
         keep = (from_plateau | self._is_blob(smooth, seed_ix)) & (strength >= threshold)
-        keep &= ~(self._on_bright_body(value, seed_ix, plateau_level, max_extent) & (chroma[seed_ix[:, 1], seed_ix[:, 0]] < cfg.min_chroma))
+        on_body = self._on_bright_body(value, seed_ix, plateau_level, max_extent) & (chroma[seed_ix[:, 1], seed_ix[:, 0]] < cfg.min_chroma)
+        too_wide += int((keep & on_body).sum())
+        keep &= ~on_body
         if keep.any():
             # an LED is among the most contrasted things in the ROI: relative to the template's count of strongest peaks
             ranked = np.sort(strength[keep])[::-1]
             ref = float(ranked[min(len(ranked), scale.expected_spots or 19) - 1])
             keep &= strength >= cfg.rel_peak * ref
-        return _Peaks(seed_xy, strength, keep, smooth, contrast, value, threshold, spacing, chroma, row_axis)
+        return _Peaks(seed_xy, strength, keep, smooth, contrast, value, threshold, spacing, chroma, row_axis, too_wide)
 
     def _detect_window(
         self,
@@ -776,13 +789,38 @@ class ClassicalSpotDetector:
         without a fit); none where it has fewer than ``need`` LED candidates (a fit pairs each LED with a
         spot, each spot grows from a candidate). ``edges``: which of the window's sides (left, top, right,
         bottom) are the image's edge. ``place``: where the template's shape matched the pooled contrast (window
-        pixels), to place it on the contrast itself where the spots give no trusted fit (``_shape_placement``)."""
+        pixels), to place it on the contrast itself where the spots give no trusted fit (``_shape_placement``).
+        Where the fit is not trusted because LED-like spots were too wide, the window is looked at again with
+        ``wide_spot_spacings`` (``_window_spots``)."""
         cfg = self.config
+        spots, paired, inside, wide = self._window_spots(crop_bgr, scale, need, edges, place)
+        if cfg.wide_spot_spacings <= cfg.max_spot_spacings or paired >= cfg.shape_fraction * inside:
+            return spots, paired, inside
+        if wide < cfg.wide_min_fraction * (scale.expected_spots or 0):
+            return spots, paired, inside
+        if self._wide is None:
+            self._wide = ClassicalSpotDetector(replace(cfg, max_spot_spacings=cfg.wide_spot_spacings, wide_spot_spacings=0.0))
+        again = self._wide._window_spots(crop_bgr, scale, need, edges, place)
+        return again[:3] if again[1] > paired and again[1] >= cfg.confident_fraction * again[2] else (spots, paired, inside)
+
+    def _window_spots(
+        self,
+        crop_bgr: np.ndarray,
+        scale: SpotScale,
+        need: int,
+        edges: tuple[bool, bool, bool, bool],
+        place: tuple[float, float] | None,
+    ) -> tuple[list[Spot], int, int, int]:
+        """``_detect_window``'s spots, pairs and LEDs inside, with about how many LED images were dropped as wider than
+        ``max_spot_spacings`` allows (``_Peaks.too_wide`` and the spots wider at half maximum)."""
+        cfg = self.config
+        wide = 0
         if crop_bgr.size == 0:
-            return [], 0, scale.expected_spots or 0
+            return [], 0, scale.expected_spots or 0, wide
         peaks = self._peaks(crop_bgr, scale)
+        wide = peaks.too_wide
         if int(peaks.keep.sum()) < max(need, 1):
-            return [], 0, scale.expected_spots or 0
+            return [], 0, scale.expected_spots or 0, wide
         spacing = peaks.spacing
         smooth, contrast, value, seed_xy, seed_peak = peaks.smooth, peaks.contrast, peaks.value, peaks.xy, peaks.strength
         threshold = peaks.threshold
@@ -859,6 +897,7 @@ class ClassicalSpotDetector:
             pixels = np.column_stack([xs, ys]).astype(np.int32)
             # wider at half maximum than an LED image: a body light or a glare patch
             led = np.flatnonzero(core_width <= max_extent)
+            wide += len(core_width) - len(led)
             columns = (
                 cx[led], cy[led], starts[led], ends[led], vmax[led], vsum[led], xmin[led], ymin[led], xmax[led], ymax[led], nsat[led], peaks.row_axis[seeds[led]]
             )
@@ -881,16 +920,16 @@ class ClassicalSpotDetector:
             if place is not None and (fit is None or fit[1] < cfg.shape_fraction * fit[2]):
                 placed = self._shape_placement(peaks, scale, place)
                 if placed is not None and placed[1] > (0 if fit is None else fit[1]):
-                    return placed
+                    return (*placed, wide)
             if fit is None:
-                return self._trim_to_array(spots, scale), 0, scale.expected_spots or 0
+                return self._trim_to_array(spots, scale), 0, scale.expected_spots or 0, wide
             fitted, paired, inside = fit
             if self._rows(spots) is not None:
                 fitted = self._fit_rows_to_contrast(peaks, fitted)
             seeded = {id(s) for s in spots}
             recovered = self._recover_missing(spots, fitted, peaks, spacing)
-            return recovered, paired + self._recovered_support(recovered, seeded, len(spots), inside - paired), inside
-        return spots, 0, scale.expected_spots or 0
+            return recovered, paired + self._recovered_support(recovered, seeded, len(spots), inside - paired), inside, wide
+        return spots, 0, scale.expected_spots or 0, wide
 
     def _shape_placement(self, peaks: _Peaks, scale: SpotScale, centre: tuple[float, float]) -> tuple[list[Spot], int, int] | None:
         """The template's shape placed on the window's contrast itself, near ``centre``, where the spots give no
@@ -1389,7 +1428,8 @@ class ClassicalSpotDetector:
         range): one seed per spacing along its axis. A plateau wider than an LED (a body light, a glare
         patch) or longer than an arm (a bright edge) gets none, and the maxima inside it are dropped.
         Only pixels standing above their background count: clipped ground is no plateau.
-        Returns (seeds, from_plateau flags, per seed the unit axis of the row it was cut from or zero).
+        Returns (seeds, from_plateau flags, per seed the unit axis of the row it was cut from or zero, and about how
+        many LEDs the plateaus wider than ``max_extent`` would hold).
         """
         sat = cv2.compare(value, level, cv2.CMP_GE) & cv2.compare(contrast, threshold, cv2.CMP_GE)
         labels, area, mx, my, width, length, angle = _shapes(sat)
@@ -1416,6 +1456,8 @@ class ClassicalSpotDetector:
                 plateau[0] = False
             elongation = length - width - (streak[0] - (len(kernel) - 1)) * np.abs(np.cos(angle - streak[1]))
         row = plateau & (width <= max_extent) & (elongation <= self.config.max_row_leds * spacing)
+        wide = plateau & (width > max_extent) & (elongation <= self.config.max_row_leds * spacing)
+        too_wide = int(np.sum(1 + np.rint(np.maximum(0.0, elongation[wide]) / spacing)))
         rows = np.flatnonzero(row)
         count_c = 1 + np.rint(np.maximum(0.0, elongation[rows]) / spacing).astype(int)
         step = np.where(count_c > 1, elongation[rows] / np.maximum(count_c - 1, 1), 0.0)
@@ -1431,7 +1473,7 @@ class ClassicalSpotDetector:
         h, w = value.shape
         seeds[:, 0] = np.clip(seeds[:, 0], 0, w - 1)
         seeds[:, 1] = np.clip(seeds[:, 1], 0, h - 1)
-        return seeds, flags, row_axis
+        return seeds, flags, row_axis, too_wide
 
     def _streak(self, elongation: np.ndarray, angle: np.ndarray, candidate: np.ndarray, spacing: float) -> tuple[float, float] | None:
         """The motion streak every LED shares (elongation in pixels, axis angle), measured from the LED-wide
