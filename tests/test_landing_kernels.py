@@ -16,7 +16,6 @@ from services.landing.segment import (
     NEUTRAL_CLASS,
     PAPER_BRIGHTER,
     PAPER_CLIPPED,
-    SHEET_BRIGHTER,
     WASH_MIN,
     WASH_RADIUS_MIN,
     Pixels,
@@ -28,6 +27,7 @@ from services.landing.segment import (
     bgr_to_lab,
     lab_table,
     paper_counts,
+    sheet_margin,
 )
 
 
@@ -188,7 +188,7 @@ def _reference_share(bgr: np.ndarray, cast: tuple[int, int], points: np.ndarray,
         return None
     lab = cv2.cvtColor(bgr[px[inside, 1], px[inside, 0]].reshape(-1, 1, 3), cv2.COLOR_BGR2Lab).reshape(-1, 3).astype(np.int16)
     paper = ((np.abs(lab[:, 1] - 128 - cast[0]) < 12) & (np.abs(lab[:, 2] - 128 - cast[1]) < 12)
-             & ((lab[:, 0] > lightness + SHEET_BRIGHTER) | (lab[:, 0] >= PAPER_CLIPPED)))
+             & ((lab[:, 0] > lightness + sheet_margin(lightness)) | (lab[:, 0] >= PAPER_CLIPPED)))
     return float(paper.mean())
 
 

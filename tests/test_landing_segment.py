@@ -9,13 +9,19 @@ import pytest
 from schemas.landing_platform import MARKER_CODES
 from services.landing.detector import LandingDetector
 from services.landing.profile import load_profile
+from services.landing.recognize import affine_view
 from services.landing.segment import (
     NEUTRAL_CLASS,
+    SHEET_BRIGHTER,
+    SHEET_MARGIN_MIN,
     WASH_MIN,
     WASHED_PIXEL_MIN,
+    SheetCheck,
     ab_lookup_table,
     admissible_colours,
     segment,
+    sheet_margin,
+    sheet_points,
 )
 from tests.test_landing_scenes import platform_scene
 
@@ -102,3 +108,41 @@ def test_detector_reads_a_far_steep_glared_sheet_at_half_size() -> None:
     for code in found:
         x, y = markers[code]
         assert np.hypot(det.markers[code].centroid_px[0] - x, det.markers[code].centroid_px[1] - y / 2) < 4, code
+
+
+def test_sheet_margin_keeps_the_papers_luminance_ratio() -> None:
+    """25 units over the lightest markers (8-bit L 209) in full light; a fixed share of L* + 16 below that (one
+    luminance ratio), never under the floor; never more than 25 over lighter (glared) markers."""
+    assert sheet_margin(209.0) == pytest.approx(SHEET_BRIGHTER, abs=0.05)
+    assert sheet_margin(250.0) == SHEET_BRIGHTER
+    assert sheet_margin(160.0) == pytest.approx(0.1 * (160 + 40.8))
+    assert sheet_margin(60.0) == SHEET_MARGIN_MIN
+    lightness = np.linspace(0, 255, 256)
+    assert (np.diff([sheet_margin(v) for v in lightness]) >= 0).all()
+
+
+def _shaded(img: np.ndarray, light: float) -> np.ndarray:
+    """The scene under ``light`` of the light (sRGB decoded, scaled, encoded): a hard shadow over it."""
+    lin = (img / 255.0) ** 2.2 * light
+    return np.clip(255 * lin ** (1 / 2.2), 0, 255).astype(np.uint8)
+
+
+def test_shaded_sheet_is_paper_a_little_over_its_markers() -> None:
+    """An eighth of the light (hard shadow): the sheet's paper reads about 8-bit L 106. Small markers blurred into
+    it read nearly as light (the dev sets' shaded misses: markers 134, paper 150-160), so the paper stands 20
+    over them: paper for the proportional margin, not for 25. Twelve over them (dark ground around dark
+    clutter) is no paper, nor is the ground around the markers cut out of the sheet."""
+    detector = LandingDetector("design")
+    img, markers, _ = platform_scene(px_per_mm=0.8, background=(118, 124, 121))
+    img = _shaded(img, 1 / 8)
+    lab = cv2.cvtColor(img, cv2.COLOR_BGR2Lab)
+    paper_l = float(np.median(lab[:, :, 0][lab[:, :, 0] > 100]))
+    assert 100 < paper_l < 112
+    view = affine_view(np.array([markers[c] for c in MARKER_CODES]), detector.geometry.centroids)
+    check = SheetCheck(img, (0, 0), sheet_points(detector.platform))
+    assert check.share(*view, paper_l - 20) > 0.9
+    assert sheet_margin(paper_l - 20) < 20 < SHEET_BRIGHTER
+    assert check.share(*view, paper_l - 12) < 0.1
+    cut = img.copy()
+    cut[(lab[:, :, 0] > 100) & (np.abs(lab[:, :, 1].astype(int) - 128) < 10)] = (40, 44, 42)  # shaded asphalt
+    assert SheetCheck(cut, (0, 0), sheet_points(detector.platform)).share(*view, paper_l - 20) < 0.05

@@ -604,11 +604,26 @@ class SheetCheck:
         bgr = self.pixels.inside(np.rint(self.points @ lin.T + shift).astype(np.int64))
         if len(bgr) < MIN_SHEET_POINTS:
             return None
-        paper = kernels.paper_points(bgr_to_lab(bgr), self.cast[0], self.cast[1], PAPER_CHROMA, lightness + SHEET_BRIGHTER, PAPER_CLIPPED)
+        paper = kernels.paper_points(bgr_to_lab(bgr), self.cast[0], self.cast[1], PAPER_CHROMA,
+                                     lightness + sheet_margin(lightness), PAPER_CLIPPED)
         return paper / len(bgr)
 
 
 MIN_SHEET_POINTS = 8
 SHEET_BRIGHTER = 25
 """8-bit L units (about 10 L*) by which the paper outshines the median of a group's markers (the lightest,
-LE and REB, print at L* 80-82 against the paper's 95-100)."""
+LE and REB, print at L* 80-82 against the paper's 95-100), in full light."""
+SHEET_MARGIN_SCALE = 0.1
+SHEET_MARGIN_OFFSET = 40.8
+"""``sheet_margin``'s proportional form: 0.1 (L + 40.8) is SHEET_BRIGHTER at the lightest markers' 8-bit L (209)."""
+SHEET_MARGIN_MIN = 18
+"""The least margin, whatever the markers' lightness: dark ground under dark clutter (8-bit L 30-60) is no sheet
+(at 12 a tuning negative's clutter group in shadow, fp_neg 188/00069, passed)."""
+
+
+def sheet_margin(lightness: float) -> float:
+    """How much lighter (8-bit L) than a group's markers the sheet's paper must be. Light falling on sheet and markers
+    alike scales both reflectances by one factor, so the paper keeps its luminance ratio to the markers; L* is a
+    cube root of luminance (plus 16), so a fixed ratio is a fixed share of L* + 16: in shade (an eighth of the
+    light) the paper is about 13 units over the lightest markers, not 25. Between SHEET_MARGIN_MIN and SHEET_BRIGHTER."""
+    return min(SHEET_BRIGHTER, max(SHEET_MARGIN_MIN, SHEET_MARGIN_SCALE * (lightness + SHEET_MARGIN_OFFSET)))
