@@ -157,6 +157,27 @@ def test_the_store_fits_each_flights_bias_and_places_its_far_photos(tmp_path) ->
         assert cp.confirmed and abs(cp.lon - TRUE.lon) < 1e-9, (cp.gcp_id, cp.lon, TRUE.lon, east.lon)
 
 
+def test_an_observer_with_no_accepted_photo_yet_is_voted_with_the_prior_bias(tmp_path) -> None:
+    """The first photos of a flight, all refused by the decoder but carrying their views: no attitude bias can be
+    fitted yet, so the vote takes the prior (it crashed on the missing bias)."""
+    rng = np.random.default_rng(3)
+    refused = [
+        _decode(f"r{i}", 10.0 + 2 * i, _photo(rng, 150.0, np.zeros(3), 0.5), (TRUE.lon, TRUE.lat, TRUE.h), 0.999)
+        .model_copy(update={"accepted": False, "code_error": 0.2})
+        for i in range(3)
+    ]
+    telemetry = [
+        TargetTelemetry(vehicle="v", t=5.0 + 0.5 * j, lon=TRUE.lon, lat=TRUE.lat, h=TRUE.h, deployment_id="d",
+                        latched=True, shown_sequence=SEQ)
+        for j in range(30)
+    ]
+    with GcpStore(tmp_path / "g.sqlite") as store:
+        store.ingest([*telemetry, *refused], "test")
+        (row,) = store.control_point_rows()
+        assert store.check() == []
+    assert row.n_photos == 3 and row.sequence == SEQ
+
+
 def _misread(seq: str, step: int) -> str:
     """``seq`` with longitude's two leading digits (symbols 1 and 2) moved by steps that cancel in mod 4."""
     return f"{seq[0]}{(int(seq[1]) + step) % 4}{(int(seq[2]) - step) % 4}{seq[3:]}"

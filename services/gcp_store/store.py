@@ -681,7 +681,7 @@ class GcpStore:
                 inputs = hashlib.blake2b(
                     pydantic_core.to_json([group.kind, group.deployment_id, group.link_sequence, settings, model,
                                            [(r[0], r[12]) for r in obs], prior,
-                                           sorted({biases[r[0]].deg for r in obs if r[0] in biases})]),
+                                           sorted({b.deg for r in obs if (b := biases.get(r[0])) is not None})]),
                     digest_size=16,
                 ).hexdigest()
                 if gcp_id in existing and existing[gcp_id][2] == inputs:
