@@ -12,11 +12,14 @@ from services.frames.images import jpeg_ycc420_planes
 from services.landing.detector import ImageSource, LandingDetector
 from services.landing.profile import load_profile
 from services.landing.recognize import (
+    ANCHOR_CANDIDATES,
     SMALL_MARKER_PX,
     Geometry,
     Identification,
+    accepted,
     hypothesis_groups,
     identify,
+    recognise,
     score_group,
     small_marker_area_threshold,
 )
@@ -171,3 +174,31 @@ def test_three_markers_with_interchangeable_colours_are_no_platform() -> None:
     le, reb, n, leb = 1, 2, 4, 0
     assert score_group({le: le, reb: reb, n: n}, regions, profile, geometry).p_b == 0.0
     assert score_group({leb: leb, le: le, n: n}, regions, profile, geometry).score == pytest.approx(0.5)
+
+
+def test_three_paper_surrounded_markers_of_the_magenta_family_are_found_behind_clutter() -> None:
+    """A far view keeps LEB, RE and M (the magenta family, which the anchor pairs leave out), in paper, behind
+    seven better-coloured strays of every marker on the ground: the anchors by D are all strays, and only the
+    paper seeds over every marker pair form the platform's three."""
+    profile = load_profile("design")
+    platform = load_platform()
+    geometry = Geometry(platform.centroids_mm() * [1.0, -1.0], platform.areas_mm2(), platform.unit_a_mm)
+    cents = geometry.centroids * 0.1 + [400.0, 300.0]
+    areas = geometry.areas * 0.01
+
+    def region(r: int, centroid: np.ndarray, paper: float, shift_ab: float = 0.0) -> Region:
+        m = profile.markers[r]
+        return Region(area=float(areas[r]), centroid=(float(centroid[0]), float(centroid[1])), orientation_deg=0.0,
+                      bbox=(0, 0, 1, 1), mean_a=m.a + shift_ab, mean_b=m.b, hu=np.asarray(m.hu), paper=paper)
+
+    rng = np.random.default_rng(5)
+    true = {r: region(r, cents[r], 1.0, shift_ab=5.0) for r in (0, 3, 5)}
+    strays = [region(r, rng.uniform([800.0, 600.0], [1800.0, 1400.0]), 0.8) for r in range(6) for _ in range(7)]
+    regions = strays + list(true.values())
+    want = {r: len(strays) + k for k, r in enumerate(true)}
+    ident = identify(regions, profile)
+    assert all(want[r] not in ident.any_label(r)[:ANCHOR_CANDIDATES] for r in want)
+    first = hypothesis_groups(ident, regions, geometry.centroids, geometry.areas, geometry.unit)
+    assert not any(all(g.get(r) == i for r, i in want.items()) for g in first)
+    group, score, _ = recognise(regions, profile, geometry)
+    assert group == want and accepted(score, profile)

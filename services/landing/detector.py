@@ -344,7 +344,9 @@ class LandingDetector:
             refused: list[frozenset[int]] = []
             first_refused: tuple[LandingDetection, dict[int, int]] | None = None
             while True:
-                group, score, ident = recognise(regions, self.profile, geometry, refused)
+                # hypotheses seeded again from paper-surrounded candidates on the finest level read whole only
+                group, score, ident = recognise(regions, self.profile, geometry, refused,
+                                                reseed=n == len(sizes) - (source.reduce > 1))
                 det = self._result(group, score, regions, size, source)
                 if not det.recognized:
                     break

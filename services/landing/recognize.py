@@ -414,7 +414,8 @@ MIN_HYPOTHESIS_MARKERS = 3
 
 def hypothesis_groups(ident: Identification, regions: list[Region], design_img: np.ndarray,
                       design_area: np.ndarray, unit: float, partial: list[dict[int, int]] | None = None,
-                      ) -> list[dict[int, int]]:
+                      anchors: list[list[int]] | None = None, pairs: Sequence[tuple[int, int]] = ANCHOR_PAIRS,
+                      tried: list[list[int]] | None = None) -> list[dict[int, int]]:
     """Groups seeded from pairs of candidates of two markers: the similarity taking the two markers'
     design centroids onto the pair predicts where the others lie and how large they are, and each marker
     takes its nearest candidate that fits. Only groups of three or more markers are kept.
@@ -427,14 +428,18 @@ def hypothesis_groups(ident: Identification, regions: list[Region], design_img: 
     This extends EDSGA for frames where colour clutter gives most markers a better-D stray region than
     the real one, so that G_B shares too few members with the platform for EDSGA to recover it. A region
     may stand for any marker its colour admits (``Identification.any_label``), not only its own label.
+    ``anchors`` (per marker) and ``pairs`` replace the seeds: by default each marker's best candidates by D
+    and its next best in paper (``first_anchors``), over ANCHOR_PAIRS; a pair of ANCHOR_PAIRS whose two regions
+    are both among ``tried`` (per marker) is skipped, its groups found before.
     """
     cents = np.array([r.centroid for r in regions]) if regions else np.zeros((0, 2))
     areas = np.array([r.area for r in regions]) if regions else np.zeros(0)
     any_label = [ident.any_label(r) for r in range(6)]
     cand = np.array([i for c in any_label for i in c], np.int64)  # each marker's, from starts[r] on
     starts = np.cumsum([0] + [len(c) for c in any_label])
-    anchors = [c[:ANCHOR_CANDIDATES] + [i for i in c[ANCHOR_CANDIDATES:] if regions[i].paper >= ANCHOR_PAPER][:PAPER_ANCHORS]
-               for c in any_label]
+    if anchors is None:
+        anchors = first_anchors(any_label, regions)
+    tried_sets = None if tried is None else [set(t) for t in tried]
 
     def fill(group: dict[int, int], predicted: np.ndarray, tolerance_px: float, area_lo: np.ndarray,
              area_hi: np.ndarray) -> dict[int, int]:
@@ -445,14 +450,17 @@ def hypothesis_groups(ident: Identification, regions: list[Region], design_img: 
         return group
 
     groups = []
-    for r1, r2 in ANCHOR_PAIRS:
+    for r1, r2 in pairs:
         c1, c2 = anchors[r1], anchors[r2]
         if not c1 or not c2:
             continue
         d_vec = design_img[r2] - design_img[r1]
         d_len = float(np.hypot(*d_vec))
+        skip = tried_sets is not None and (r1, r2) in ANCHOR_PAIRS
         for i in c1:
             for j in c2:
+                if skip and i in tried_sets[r1] and j in tried_sets[r2]:
+                    continue
                 i_vec = cents[j] - cents[i]
                 scale = float(np.hypot(*i_vec)) / d_len
                 if scale <= 0:
@@ -491,6 +499,32 @@ def hypothesis_groups(ident: Identification, regions: list[Region], design_img: 
     return groups
 
 
+SEED_PAPER = 0.9
+PAPER_SEEDS = 4
+SEED_PAIRS = tuple(itertools.combinations(range(6), 2))
+"""Where no hypothesis is accepted, each marker's PAPER_SEEDS candidates of lowest D with SEED_PAPER of paper around
+them (``paper_seeds``) seed hypotheses again, over every pair of markers: in clutter of the markers' colours a far,
+steep view's markers lie in paper but rank 10th to 70th by D, so the first pass pairs at most PAPER_ANCHORS of them
+per marker, with the clutter ranked best, and the markers segmented may be of the magenta family only (LEB, RE,
+M), whose pairs ANCHOR_PAIRS leaves out. Only the finest level read whole (``recognise``'s ``reseed``: the half-size
+level of a large image), where far markers are segmented, and only without an accepted group pays for it: the
+native level's windows of a cluttered frame cost 5 % more time on the hard set 1514 (side by side, means) for one
+tuning image gained there (beyond the method)."""
+
+
+def first_anchors(any_label: list[list[int]], regions: list[Region]) -> list[list[int]]:
+    """Per marker, the regions that seed ``hypothesis_groups`` by default: its ANCHOR_CANDIDATES best candidates
+    by D (``any_label``: each marker's, best first), then its PAPER_ANCHORS next best with ANCHOR_PAPER of paper."""
+    return [c[:ANCHOR_CANDIDATES] + [i for i in c[ANCHOR_CANDIDATES:] if regions[i].paper >= ANCHOR_PAPER][:PAPER_ANCHORS]
+            for c in any_label]
+
+
+def paper_seeds(ident: Identification, regions: list[Region]) -> list[list[int]]:
+    """Per marker, its PAPER_SEEDS candidates of lowest D (``Identification.any_label``) with SEED_PAPER of paper
+    around them."""
+    return [[i for i in ident.any_label(r) if regions[i].paper >= SEED_PAPER][:PAPER_SEEDS] for r in range(6)]
+
+
 STEEP_TOLERANCE = 1.0
 STEEP_AREA_RANGE = (0.1, 8.0)
 """The loose group of a steep view: candidates within a platform unit of the similarity's prediction, areas
@@ -513,16 +547,17 @@ class Geometry:
 
 
 def recognise(regions: list[Region], profile: LandingProfile, geometry: Geometry | None = None,
-              refused: Sequence[frozenset[int]] = (),
+              refused: Sequence[frozenset[int]] = (), reseed: bool = True,
               ) -> tuple[dict[int, int], Score, Identification]:
     """Identification, EDSGA (and, when that fails or scores under CONFIDENT_SCORE and ``geometry`` is given,
-    geometric hypotheses), then
+    geometric hypotheses, seeded again from ``paper_seeds`` where none is accepted), then
     the markers finally recognised (tMR): a marker of the chosen group whose relations fail is a stray
     region of its colour, so it is left out while that raises P_d.
 
     ``refused``: the segmented regions of groups the sheet verification refused on this level; a group holding
     all of one's, or three of them, is never accepted (``Score.refused``), so the next best group and the
-    completions from pixels get their turn (beyond the method)."""
+    completions from pixels get their turn (beyond the method). ``reseed``: whether hypotheses are seeded again
+    from ``paper_seeds`` where none is accepted."""
     ident = identify(regions, profile)
     segmented = len(regions)  # recovered markers' regions are appended after these
     group = edsga(ident, regions)
@@ -553,14 +588,22 @@ def recognise(regions: list[Region], profile: LandingProfile, geometry: Geometry
     base_group = ident.base_group()
     if base_group != group:
         best = better(best, base_group)
-    if geometry is not None and (not accepted(best[1], profile) or best[1].score < CONFIDENT_SCORE):
-        seen = {tuple(sorted(group.items()))}
-        for g in hypothesis_groups(ident, regions, geometry.centroids, geometry.areas, geometry.unit, partial):
+    seen = {tuple(sorted(group.items()))}
+
+    def hypotheses(**seeds: object) -> tuple[dict[int, int], Score]:
+        found = best
+        for g in hypothesis_groups(ident, regions, geometry.centroids, geometry.areas, geometry.unit, partial, **seeds):
             key = tuple(sorted(g.items()))
-            if key in seen:
-                continue
-            seen.add(key)
-            best = better(best, g)
+            if key not in seen:
+                seen.add(key)
+                found = better(found, g)
+        return found
+
+    if geometry is not None and (not accepted(best[1], profile) or best[1].score < CONFIDENT_SCORE):
+        best = hypotheses()
+        if reseed and not accepted(best[1], profile):
+            best = hypotheses(anchors=paper_seeds(ident, regions), pairs=SEED_PAIRS,
+                              tried=first_anchors([ident.any_label(r) for r in range(6)], regions))
     if geometry is not None and geometry.sheet is not None and geometry.cores is not None and not accepted(best[1], profile):
         for g in recovery_candidates(scores) + partial[:RECOVERY_PARTIAL]:
             # a refined three-marker hypothesis that cannot be completed still competes as it is
