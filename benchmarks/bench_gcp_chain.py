@@ -34,6 +34,12 @@ tip, beside the navigation lights) wrong by steps that cancel in mod 4, each at 
 them accepted at code error 0.0004; the nearer photos keep their own readings. The code moves by about as little
 as 1816's (0.5 m), which the views cannot tell, so only nearer photos' readings can; no point may be confirmed wrong.
 
+``--nav-misreading M`` is the stress test of fresh hard flight 1830's wrong point (``nav_misreading``): at each point
+with two or more decoded photos from beyond M metres, no photo is accepted and those far ones read LED 18 (beside the
+red navigation light) and LED 9 (beside a white one) wrong by steps that cancel in mod 4, LED 18 surely, LED 9
+doubtfully, but for one of them that reads LED 9 right (its check digit failing). Only nearer photos, that one's
+reading and the model of how the arm tips are misread can tell; no point may be confirmed wrong.
+
 ``--colour-service`` compares, "bus" variant, how the attitude bias is learnt: the chain's first pass (the bias
 unknown, as the colour service without its fit: ``--no-fit-attitude``), the colour service's online fit
 (``services.colour.service.FlightAttitude`` fed the first pass's matches in order, each photo's latest result kept,
@@ -372,6 +378,77 @@ def far_misreading(
     return out, changed, untellable
 
 
+NAV_MISREAD_LEDS = (9, 18)
+"""The LEDs fresh hard flight 1830's refused photos misread alike: the rear right and front left arm tips, beside the
+white and the red navigation light."""
+
+
+def nav_misreading(
+    results: list[DecodeResult], truth: list[FlightTruth], beyond_m: float, rng: np.random.Generator
+) -> tuple[list[DecodeResult], int, int]:
+    """``results`` with, at every control point that has two or more decoded photos taken from beyond ``beyond_m``
+    (truth.jsonl's range) reading both of ``NAV_MISREAD_LEDS``, fresh hard flight 1830's misreading
+    (``--nav-misreading``): no photo of the point accepted (an accepted one refused at code error 0.12), each of those
+    far photos reading LED 18 ``step`` up at confidence 0.93-0.99 and LED 9 ``step`` down at 0.26-0.83 (cancelling in
+    mod 4; the step makes LED 18 read red, the light beside it, where it is not red, else LED 9 white), except one of
+    them, at random, that reads LED 9 right at 0.55 (its check digit then fails), their positions that code's in their
+    own cycle; nearer photos keep their readings. And how many points were changed, and how many of them no nearer
+    photo (decoded or partial) reads both LEDs of."""
+    shown = {(t.vehicle, t.frame): (t.sequence, t.range_m) for t in truth if t.in_view and t.sequence}
+    a, b = NAV_MISREAD_LEDS
+    far: dict[tuple[str, str], list[int]] = {}
+    decoded: dict[tuple[str, str], list[int]] = {}
+    near: set[tuple[str, str]] = set()
+    for i, r in enumerate(results):
+        seq, range_m = shown.get((r.vehicle, r.frame), (None, None))
+        conf = r.symbol_confidence
+        reads_both = conf is None or (len(conf) > b and conf[a] > 0.0 and conf[b] > 0.0)
+        if seq is None or range_m is None or not r.sequence or r.status not in ("decoded", "too_few_leds"):
+            continue
+        if r.status == "decoded":
+            decoded.setdefault((r.vehicle, seq), []).append(i)
+        if reads_both and range_m <= beyond_m:
+            near.add((r.vehicle, seq))
+        elif reads_both and r.status == "decoded":
+            far.setdefault((r.vehicle, seq), []).append(i)
+    out = list(results)
+    changed = untellable = 0
+    for point, indices in far.items():
+        if len(indices) < 2:
+            continue
+        seq = point[1]
+        untellable += point not in near
+        t9, t18 = int(seq[a]), int(seq[b])
+        step = (1 - t18) % 4 if t18 != 1 else t9 if t9 != 0 else int(rng.integers(1, 4))
+        wrong = {a: str((t9 - step) % 4), b: str((t18 + step) % 4)}
+        right_at_9 = int(rng.choice(indices))
+        for i in decoded[point]:
+            r = out[i]
+            if r.accepted:
+                out[i] = r = r.model_copy(update={"accepted": False, "code_error": max(r.code_error or 0.0, 0.12), "reason": "refused"})
+            if i not in indices:
+                continue
+            misread = dict(wrong) if i != right_at_9 else {b: wrong[b]}
+
+            def read(s: str | None, misread: dict[int, str] = misread) -> str | None:
+                return "".join(misread.get(j, c) for j, c in enumerate(s)) if s else s
+
+            update: dict = {"sequence": read(r.sequence), "read_sequence": read(r.read_sequence)}
+            if r.symbol_confidence is not None:
+                conf = list(r.symbol_confidence)
+                conf[b] = float(rng.uniform(0.93, 0.99))
+                conf[a] = 0.55 if i == right_at_9 else float(rng.uniform(0.26, 0.83))
+                update["symbol_confidence"] = conf
+            if i == right_at_9 and r.check_ok is not False:  # LED 18 alone misread: the check digit fails, as read
+                update |= {"check_ok": False, "read_sequence": update["sequence"], "code_error": None, "reason": "check digit failed"}
+            if r.lon is not None and r.lat is not None and r.h is not None:
+                moved = recover_position(update["sequence"], r.lon, r.lat, r.h)
+                update |= {"lon": moved.lon, "lat": moved.lat, "h": moved.h}
+            out[i] = r.model_copy(update=update)
+        changed += 1
+    return out, changed, untellable
+
+
 def colour_service_variants(datasets: list[Path], workers: int, console: Console) -> None:
     """Bus consensus with the attitude bias unknown, learnt online by the colour service, learnt by ``lmuav decode``'s
     second pass (``--colour-service``)."""
@@ -452,6 +529,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="stress test: decodes from beyond M metres moved one longitude cycle, claiming 0.999")
     parser.add_argument("--far-misreading", type=float, metavar="M",
                         help="stress test: at every point the photos from beyond M metres misread LEDs 4 and 9 alike (fresh flight 1816's)")
+    parser.add_argument("--nav-misreading", type=float, metavar="M",
+                        help="stress test: no photo accepted, those from beyond M metres misreading LEDs 9 and 18 alike (fresh flight 1830's)")
     parser.add_argument("--shared-misreading", action="store_true",
                         help="stress test: at every point an accepted photo and a refused one share a misreading (hard flight 1798's)")
     args = parser.parse_args(argv)
@@ -477,7 +556,7 @@ def main(argv: list[str] | None = None) -> int:
     losses: Counter[str] = Counter()
     partial_by_loss: Counter[str] = Counter()
     rng = np.random.default_rng(0)
-    moved = misread = far_misread = untellable = 0
+    moved = misread = far_misread = untellable = nav_misread = nav_untellable = 0
     with tempfile.TemporaryDirectory() as tmp:
         for root in args.datasets:
             ds = FlightDataset.load(root, with_truth=True)
@@ -488,6 +567,10 @@ def main(argv: list[str] | None = None) -> int:
             if args.shared_misreading:
                 results, n = shared_misreading(results, ds.truth or [], rng)
                 misread += n
+            if args.nav_misreading is not None:
+                results, n, m = nav_misreading(results, ds.truth or [], args.nav_misreading, rng)
+                nav_misread += n
+                nav_untellable += m
             if args.far_misreading is not None:
                 results, n, m = far_misreading(results, ds.truth or [], args.far_misreading, rng)
                 far_misread += n
@@ -518,6 +601,11 @@ def main(argv: list[str] | None = None) -> int:
         console.print(f"stress test: {moved} decodes from beyond {args.wrong_cycle_beyond:g} m moved one longitude cycle")
     if args.shared_misreading:
         console.print(f"stress test: {misread} points given a shared misreading of symbols 1 and 2")
+    if args.nav_misreading is not None:
+        console.print(
+            f"stress test: {nav_misread} points' decoded photos refused, those from beyond {args.nav_misreading:g} m"
+            f" misreading LEDs 9 and 18 alike ({nav_untellable} with no nearer photo reading both)"
+        )
     if args.far_misreading is not None:
         console.print(
             f"stress test: {far_misread} points' photos from beyond {args.far_misreading:g} m misread LEDs 4 and 9 alike"

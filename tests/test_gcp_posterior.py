@@ -6,6 +6,7 @@ from __future__ import annotations
 import itertools
 
 import numpy as np
+import pytest
 
 from schemas.optical_code import encode_position, sequence_check_ok
 from services.gcp_store.consensus import ConsensusConfig, PhotoVote, vote
@@ -142,3 +143,18 @@ def test_a_failed_check_digits_repair_is_no_reading(tmp_path) -> None:
     with GcpStore(tmp_path / "gcp.sqlite") as store:
         store.ingest([photo], "test")
         assert store.conn.execute("SELECT sequence FROM observations").fetchone()[0] == read
+
+
+def test_by_value_an_arm_tip_read_as_its_navigation_lights_colour_is_doubted_more() -> None:
+    """LED 9 (rear right arm tip, beside the white navigation light): read white, its reading is far likelier wrong by
+    value than by LED alone; read blue, likelier right. Other LEDs' readings keep about their LED's rate."""
+    from services.gcp_store.posterior import DEFAULT_READING_MODEL as m
+
+    def p_wrong(sequence: str, i: int, by_value: bool) -> float:
+        table, _ = m.photo_loglik("check_ok", sequence, (0.95,) * 19, 150.0, by_value)
+        return 1.0 - float(np.exp(table[i, ord(sequence[i]) - 48]))
+
+    white, blue = "0" * 19, "0" * 9 + "3" + "0" * 9
+    assert p_wrong(white, 9, True) > 2 * p_wrong(white, 9, False)
+    assert p_wrong(blue, 9, True) < p_wrong(blue, 9, False) / 2
+    assert p_wrong(white, 5, True) == pytest.approx(p_wrong(white, 5, False), rel=0.5)

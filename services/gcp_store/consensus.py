@@ -124,6 +124,14 @@ class ConsensusConfig:
     have them) leaves it wrong with more than this probability (0: off): photos from beyond 150 m misread an LED alike
     far more often than near ones (``posterior.FOLLOW_BY_RANGE``), so three far photos agreeing, one of them
     decoder-sure, can pass every rule with a code that nearer photos' readings refute (fresh hard flight 1816)."""
+    max_unverified_posterior_error: float = 0.005
+    """Where no agreeing photo was accepted by the decoder (the rules' unverified path: the check digit and the
+    symbols' shares alone) and the photos carry views, the joint posterior with each reading's error rate by its LED
+    and the value read (``ReadingModel.led_value_factor``) must leave the rules' code wrong with at most this (0:
+    off): refused photos reading the arm tips beside the navigation lights as the lights' colours agree without
+    being right (fresh hard flight 1830: four refused photos at 61-178 m read LED 18 red and LED 9 white, cancelling
+    in mod 4; 0.02 by value, 0.0009 by LED alone). The hard tuning flights' unverified points, all right, are
+    wrong with at most 0.0035 by value."""
     min_agree_share: float = 0.5
     """Share of the group's photo weight the agreeing photos must carry."""
     revote_without_outliers: bool = True
@@ -277,13 +285,15 @@ def vote(
     if result.confirmed and result.sequence is not None and views is not None and code.n_symbols >= 2:
         # without views the photos' ranges are unknown (results.jsonl alone) and the rules stand as they are: a joint
         # posterior for every confirmed vote would cost the ingest four fifths of its speed
-        dispute = _dispute(result.sequence, joint_posterior, config)
+        dispute = _dispute(result.sequence, joint_posterior, config) or _unverified_doubt(result, joint_posterior, config)
         if dispute is None:
             return result
         result.confirmed, result.reason = False, dispute
     if result.confirmed or not config.max_posterior_error or code.n_symbols < 2:
         return result
     joint = _posterior_vote(joint_posterior, unusable, config, code)
+    if joint.confirmed and views is not None:
+        joint.confirmed, joint.reason = (doubt := _unverified_doubt(joint, joint_posterior, config)) is None, doubt
     if joint.confirmed:
         return joint
     result.reason = f"{result.reason}; {joint.reason}"
@@ -299,6 +309,8 @@ class _JointPosterior:
     model: ReadingModel
     telemetry: Position | None
     views: Callable[[np.ndarray], np.ndarray] | None
+    by_value: bool = False
+    """Each reading's error rates by its LED and the value read (``ReadingModel.photo_loglik``), else by its LED."""
 
     @functools.cached_property
     def readings(self) -> dict[int, tuple]:
@@ -307,7 +319,8 @@ class _JointPosterior:
         def reading(p: PhotoVote) -> tuple:
             kind = photo_kind(p.accepted, p.check_ok, p.lon is not None, p.code_error)
             conf = _confidences(p, len(p.sequence)) if p.symbol_confidence is not None else None
-            return (*self.model.photo_loglik(kind, p.sequence, conf, range_m(p, self.telemetry)), self.model.garbage[kind])
+            loglik = self.model.photo_loglik(kind, p.sequence, conf, range_m(p, self.telemetry), self.by_value)
+            return (*loglik, self.model.garbage[kind])
 
         return {p.obs_id: reading(p) for p in self.usable}
 
@@ -375,6 +388,29 @@ def _dispute(sequence: str, joint: _JointPosterior, config: ConsensusConfig) -> 
     return (
         f"the photos' views favour {post.sequence} over the voted code {math.exp(min(50.0, other - own)):.3g} to 1, and"
         " the readings with the views give it"
+    )
+
+
+def _unverified_doubt(result: Consensus, joint: _JointPosterior, config: ConsensusConfig) -> str | None:
+    """Why a code that no agreeing photo accepted by the decoder carries is not confirmed (None: it is, or some
+    agreeing photo was accepted): the joint posterior with each reading's error rate by the value read leaves it wrong
+    with more than ``max_unverified_posterior_error``."""
+    inliers = set(result.inliers)
+    if (
+        not config.max_unverified_posterior_error
+        or any(p.accepted for p in joint.usable if p.obs_id in inliers)
+        or all(p.symbol_confidence is None for p in joint.usable)
+    ):
+        return None
+    post = replace(joint, by_value=True).with_views
+    if post is None:
+        return None
+    p_wrong = post.p_wrong if post.sequence == result.sequence else 1.0
+    if p_wrong <= config.max_unverified_posterior_error:
+        return None
+    return (
+        "no agreeing photo accepted by the decoder, and the joint posterior by the values read leaves the voted code"
+        f" wrong with probability {p_wrong:.2g} > {config.max_unverified_posterior_error:g}"
     )
 
 

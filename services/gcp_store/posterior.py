@@ -113,7 +113,14 @@ class ReadingModel:
     kinds."""
     led_factor: tuple[float, ...] = ()
     """Per LED, how much more often than on average its symbol is read wrong (the arm tips beside the navigation
-    lights: about 3 times); empty: 1 each."""
+    lights: about 3 times); empty: 1 each. It scales the shared misreading (``shared_by_led``) and the symbol error
+    rates (those of a reading ``by_value``: ``led_value_factor``)."""
+    led_value_factor: tuple[tuple[float, ...], ...] = ()
+    """Per LED and value read, how much more often than on average that reading is wrong: an arm tip beside a
+    navigation light reads as the light's colour when it is not (LED 9, rear right, white: 26 % of its white readings
+    wrong on the hard tuning flights against 2-5 % of its other values; LED 18, front left, red: 19 % of its red
+    readings), so photos reading the light's colour there agree on it far less than on another value. Used where a
+    reading is weighed ``by_value`` (``photo_loglik``); empty: ``led_factor`` for every value."""
     shared_misreading: float = 0.0
     """Probability that one LED of a deployment looks like another colour to the photos alike (a light beside it,
     the view of the hover), so that their readings of it err together rather than independently."""
@@ -141,10 +148,12 @@ class ReadingModel:
         return values[min(len(values) - 1, range_band(range_m))]
 
     def photo_loglik(
-        self, kind: str, sequence: str, confidence: Sequence[float] | None, range_m: float | None = None
+        self, kind: str, sequence: str, confidence: Sequence[float] | None, range_m: float | None = None,
+        by_value: bool = False,
     ) -> tuple[np.ndarray, float]:
         """(log P(read | true) per symbol and true value [n_sym, 4], log P(readings | garbage)) of a photo taken from
-        ``range_m`` metres (None: unknown).
+        ``range_m`` metres (None: unknown); ``by_value``: each symbol's error rate by its LED and the value read
+        (``led_value_factor``), else by its LED alone.
 
         A symbol with confidence 0 is no reading (an unmatched LED, a digit filled from the check digit)."""
         n = len(sequence)
@@ -156,10 +165,12 @@ class ReadingModel:
             conf = np.asarray(confidence, dtype=float)
             read = conf > 0.0
             e = errors[np.searchsorted(CONFIDENCE_EDGES, conf, side="right")]
-        if self.led_factor:
+        values = np.frombuffer(sequence.encode(), dtype=np.uint8) - 48
+        if by_value and self.led_value_factor:
+            e = np.minimum(0.75, e * self._value_factor[np.arange(n), values])
+        elif self.led_factor:
             e = np.minimum(0.75, e * np.asarray(self.led_factor[:n]))
         e = np.minimum(0.75, e * self._band_value(self.range_factor, range_m))
-        values = np.frombuffer(sequence.encode(), dtype=np.uint8) - 48
         table = self._log_wrong[values] + np.log(e)[:, None]
         table[np.arange(n), values] = np.log1p(-e)
         table[~read] = 0.0
@@ -172,6 +183,10 @@ class ReadingModel:
         if not self.led_factor:
             return self.shared_misreading
         return tuple(min(0.5, self.shared_misreading * f) for f in self.led_factor)
+
+    @functools.cached_property
+    def _value_factor(self) -> np.ndarray:
+        return np.asarray(self.led_value_factor, dtype=float)
 
     @functools.cached_property
     def _log_wrong(self) -> np.ndarray:
@@ -206,6 +221,15 @@ DEFAULT_READING_MODEL = ReadingModel(
     led_factor=(
         0.229, 0.909, 1.17, 0.678, 1.955, 0.454, 0.469, 0.766, 0.753, 2.98,
         0.603, 0.926, 0.252, 1.21, 0.481, 0.984, 0.637, 0.678, 2.746,
+    ),
+    led_value_factor=(  # per LED, the value read white / red / green / blue (fitted with the rest; used by_value)
+        (0.295, 0.139, 0.066, 0.398), (1.756, 0.657, 0.431, 0.86), (2.265, 0.947, 0.619, 0.81),
+        (0.454, 0.87, 0.897, 0.451), (1.558, 1.203, 3.207, 1.579), (0.576, 0.444, 0.488, 0.256),
+        (0.835, 0.494, 0.159, 0.435), (1.103, 0.701, 0.95, 0.384), (0.468, 0.777, 0.629, 1.197),
+        (7.771, 2.04, 1.032, 0.783), (0.754, 0.323, 0.536, 0.726), (0.825, 1.057, 1.349, 0.512),
+        (0.5, 0.052, 0.13, 0.849), (1.473, 1.063, 1.618, 0.618), (1.009, 0.279, 0.323, 0.313),
+        (1.886, 0.708, 0.508, 0.83), (1.421, 0.329, 0.28, 0.542), (0.892, 0.743, 0.309, 0.825),
+        (3.631, 5.66, 1.043, 0.656),
     ),
     shared_misreading=SHARED_MISREADING,
     follow_by_range=FOLLOW_BY_RANGE,
@@ -422,7 +446,8 @@ def fit_reading_model(
     A photo with ``garbage_errors`` or more symbols wrong counts as garbage; the others' symbols give each
     confidence bin's error rate (half a count of prior each way, at least ``floor``, never rising with confidence),
     and the last rate, for readings without confidences, is their overall one. Each LED's factor is its error rate
-    over the overall one (one error and the mean rate's reads of prior); ``shared_misreading`` is kept as given."""
+    over the overall one (one error and the mean rate's reads of prior), and each (LED, value read)'s its error rate
+    over the overall one (one error and the LED's rate's reads of prior); ``shared_misreading`` is kept as given."""
     n_bins = len(CONFIDENCE_EDGES) + 1
     wrong = {k: np.zeros(n_bins + 1) for k in KINDS}
     read = {k: np.zeros(n_bins + 1) for k in KINDS}
@@ -431,6 +456,8 @@ def fit_reading_model(
     confusion = np.ones((4, 4)) - np.eye(4)  # one count of prior on each error
     led_wrong: Counter[int] = Counter()
     led_read: Counter[int] = Counter()
+    value_wrong: Counter[tuple[int, int]] = Counter()
+    value_read: Counter[tuple[int, int]] = Counter()
     for kind, sequence, confidence, truth in photos:
         conf = confidence if confidence is not None else (1.0,) * len(sequence)
         symbols = [(i, ch != truth[i]) for i, ch in enumerate(sequence) if conf[i] > 0.0]
@@ -443,6 +470,8 @@ def fit_reading_model(
         for i, w in symbols:
             led_read[i] += 1
             led_wrong[i] += w
+            value_read[i, ord(sequence[i]) - 48] += 1
+            value_wrong[i, ord(sequence[i]) - 48] += w
             if w:
                 confusion[ord(sequence[i]) - 48, ord(truth[i]) - 48] += 1
             for b in (sum(conf[i] >= edge for edge in CONFIDENCE_EDGES), n_bins):
@@ -456,14 +485,21 @@ def fit_reading_model(
     confusion /= confusion.sum(axis=1, keepdims=True)
     mean = sum(led_wrong.values()) / max(1, sum(led_read.values()))
     n_led = max(led_read, default=-1) + 1
-    led_factor = tuple(
-        round((led_wrong[i] + 1.0) / (led_read[i] + 1.0 / max(mean, 1e-6)) / max(mean, 1e-6), 3) for i in range(n_led)
+    mean = max(mean, 1e-6)
+    led_factor = tuple(round((led_wrong[i] + 1.0) / (led_read[i] + 1.0 / mean) / mean, 3) for i in range(n_led))
+    led_value_factor = tuple(
+        tuple(
+            round((value_wrong[i, v] + 1.0) / (value_read[i, v] + 1.0 / (mean * led_factor[i])) / mean, 3)
+            for v in range(4)
+        )
+        for i in range(n_led)
     )
     return ReadingModel(
         symbol_error=rates,
         garbage={k: round(max((garbage[k] + 0.5) / (total[k] + 1.0), 0.005), 4) for k in KINDS},
         confusion=tuple(tuple(round(float(v), 4) for v in row) for row in confusion),
         led_factor=led_factor,
+        led_value_factor=led_value_factor,
         shared_misreading=shared_misreading,
     )
 
