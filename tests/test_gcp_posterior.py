@@ -3,6 +3,7 @@ each other, refused photos counting as evidence, and the reading model's fit."""
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 
 import numpy as np
@@ -158,3 +159,27 @@ def test_by_value_an_arm_tip_read_as_its_navigation_lights_colour_is_doubted_mor
     assert p_wrong(white, 9, True) > 2 * p_wrong(white, 9, False)
     assert p_wrong(blue, 9, True) < p_wrong(blue, 9, False) / 2
     assert p_wrong(white, 5, True) == pytest.approx(p_wrong(white, 5, False), rel=0.5)
+
+
+def test_a_symbol_only_a_misreading_photo_read_against_another_is_not_confirmed_unverified() -> None:
+    """Fresh hard flight 1842 h003 from results.jsonl: no photo accepted; two refused photos read LED 9 wrong alike,
+    the nearer left LED 10 to its check digit, the farther (misreading LEDs 14 and 16 too) read LED 10 wrong with it,
+    and a check-failed photo read LED 10 right. The joint posterior is sure of the wrong code; the one photo reading
+    its LED 10, misreading others, against another photo's reading, is not enough. Read right by a photo that reads
+    the whole code as it is, the same symbol stands."""
+    wrong = "2211022211102021022"  # the truth reads 2 and 0 at 9 and 10
+    lon = 114.3124562
+    photos = [
+        PhotoVote(0, "91 m", wrong, 0.35, tuple(0.0 if i == 10 else 1.0 for i in range(19)), lon=lon, lat=30.5842772, h=87.78),
+        PhotoVote(1, "211 m", "2211020211102031122", 0.35, tuple(0.0 if i == 6 else 1.0 for i in range(19)),
+                  lon=lon, lat=30.584482, h=90.5),
+        PhotoVote(2, "128 m", "2211022210002021021", 0.2, check_ok=False, lon=lon, lat=30.5842752, h=87.76),
+    ]
+    at = (114.312466341, 30.584269001, 88.404)
+    looser = ConsensusConfig(max_posterior_error=0.1)  # without views nor ranges 0.062 (with the views: 0.0035)
+    unchecked = vote(photos, dataclasses.replace(looser, unverified_symbol_readers=0), telemetry=at)
+    assert unchecked.confirmed and unchecked.sequence == wrong, unchecked.reason
+    refused = vote(photos, looser, telemetry=at)
+    assert not refused.confirmed and "symbol 10 is read as the code has it by 1 photo(s)" in (refused.reason or "")
+    clean = [photos[0], dataclasses.replace(photos[1], sequence=wrong), photos[2]]
+    assert vote(clean, looser, telemetry=at).confirmed

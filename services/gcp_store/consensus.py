@@ -132,6 +132,13 @@ class ConsensusConfig:
     being right (fresh hard flight 1830: four refused photos at 61-178 m read LED 18 red and LED 9 white, cancelling
     in mod 4; 0.02 by value, 0.0009 by LED alone). The hard tuning flights' unverified points, all right, are
     wrong with at most 0.0035 by value."""
+    unverified_symbol_readers: int = 2
+    """Where no agreeing photo was accepted by the decoder, each symbol of the joint posterior's code must be read as
+    the code has it by this many photos, or by one that no photo reads otherwise, or by one that reads the whole
+    code as it is wherever it read (0: off): a symbol that only a photo misreading other symbols read, another
+    photo against it, is the check digit's choice (fresh hard flight 1842 h003, results.jsonl: refused photos at
+    90 and 211 m read LED 9 red, the nearer one left LED 10 to its check digit, the 211 m one, misreading LEDs 14
+    and 16 too, read it red, a check-failed 128 m photo white, as it was)."""
     min_agree_share: float = 0.5
     """Share of the group's photo weight the agreeing photos must carry."""
     revote_without_outliers: bool = True
@@ -295,6 +302,8 @@ def vote(
     if joint.confirmed and views is not None:
         joint.confirmed, joint.reason = (doubt := _unverified_doubt(joint, joint_posterior, config)) is None, doubt
     if joint.confirmed:
+        joint.confirmed, joint.reason = (thin := _thinly_read(joint, usable, config)) is None, thin
+    if joint.confirmed:
         return joint
     result.reason = f"{result.reason}; {joint.reason}"
     return result
@@ -412,6 +421,27 @@ def _unverified_doubt(result: Consensus, joint: _JointPosterior, config: Consens
         "no agreeing photo accepted by the decoder, and the joint posterior by the values read leaves the voted code"
         f" wrong with probability {p_wrong:.2g} > {config.max_unverified_posterior_error:g}"
     )
+
+
+def _thinly_read(result: Consensus, usable: list[PhotoVote], config: ConsensusConfig) -> str | None:
+    """Why a code that no agreeing decoder-accepted photo carries is not confirmed (None: it is, or some agreeing
+    photo was accepted): a symbol read as the code has it by fewer than ``unverified_symbol_readers`` photos, none of
+    them reading the whole code as it is, and otherwise by another."""
+    code = result.sequence
+    inliers = set(result.inliers)
+    if not config.unverified_symbol_readers or code is None or any(p.accepted for p in usable if p.obs_id in inliers):
+        return None
+    readings = [(p.sequence, _confidences(p, len(code))) for p in usable]
+    for i, value in enumerate(code):
+        agree = [(seq, conf) for seq, conf in readings if conf[i] > 0.0 and seq[i] == value]
+        against = sum(1 for seq, conf in readings if conf[i] > 0.0 and seq[i] != value)
+        exact = any(all(c == v or r <= 0.0 for c, v, r in zip(seq, code, conf, strict=True)) for seq, conf in agree)
+        if against and len(agree) < config.unverified_symbol_readers and not exact:
+            return (
+                f"no agreeing photo accepted by the decoder, and symbol {i} is read as the code has it by {len(agree)}"
+                f" photo(s) that misread others, otherwise by {against}"
+            )
+    return None
 
 
 def _posterior_vote(joint: _JointPosterior, unusable: dict[int, str], config: ConsensusConfig, code: CodeConfig) -> Consensus:
