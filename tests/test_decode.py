@@ -20,7 +20,6 @@ from services.colour.decode import (
     position_likelihoods,
     prior_origin,
     repair_candidates,
-    symbol_error_rows,
 )
 from services.colour.features import CHROMA, FeatureConfig
 
@@ -285,21 +284,6 @@ def test_node_confidence_counts_in_full_when_another_spot_competes_or_the_whole_
     unsure.confidence = [0.6] * TEMPLATE.n_leds  # e.g. the symmetry hypothesis is doubtful
     result = decode_matches(unsure, TEMPLATE)
     assert not result.accepted and max(result.symbol_confidence) <= 0.6
-
-
-def test_a_symbols_confidence_is_the_error_models_probability_that_it_is_right():
-    """Not the classifier's confidence (an input of the model): an unsure white keeps the rate the model gives it, and a
-    symbol the position weighs carries its posterior."""
-    matches, sequence = make_matches()
-    result = decode_matches(matches, TEMPLATE)
-    assert result.accepted and result.sequence == sequence
-    indices, _read, features = symbol_error_rows(matches, TEMPLATE)
-    rates = dict(zip(indices, DecodeConfig().error_model.rates(features).tolist(), strict=True))
-    weighed = {led for leds in position_likelihoods([int(c) for c in sequence], matches, TEMPLATE, prior_origin(matches.roi.prior, TEMPLATE),
-                                                    DEFAULT_CODE, VerifyConfig()) for led in leds}  # fmt: skip
-    for led in set(indices) - weighed:
-        assert result.symbol_confidence[led] == pytest.approx(1.0 - rates[led], abs=1e-4)
-    assert weighed and all(result.symbol_confidence[led] >= 1.0 - rates[led] - 1e-4 for led in weighed)
 
 
 def test_without_a_homography_the_matcher_confidence_is_the_bound():

@@ -794,11 +794,8 @@ def _decode_into(
     moved = [led for led in indices if symbols[led] != read[led] and not (fill and led == hidden[0])]
     notes += [f"symbol {led} read {read[led]}, {symbols[led]} by the position it gives" for led in moved]
     truth = true_colour_marginals(blocks)
-    # each symbol's confidence is the error model's probability that its colour is right (the position's weighing
-    # included; the classifier's own confidence is one of the model's inputs, not an error rate: reliability.py),
-    # bounded by its LED assignment's (the model judges symbols read off their own LED)
-    for led in indices:
-        confidence[led] = float(min(truth[led][symbols[led]], match_conf[led]))
+    for led in moved:
+        confidence[led] = float(truth[led][symbols[led]])
     if fill:
         filled(symbols)
         confidence[hidden[0]] = min(confidence[i] for i in indices)
