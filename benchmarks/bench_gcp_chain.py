@@ -324,6 +324,14 @@ FAR_MISREAD_LEDS = (4, 9)
 """The LEDs hard flight 1816's far photos misread alike (the arm tips beside the navigation lights)."""
 
 
+def _position_of(sequence: str | None, result: DecodeResult) -> dict:
+    """The position ``sequence`` gives in ``result``'s own code cycle, as DecodeResult fields (none without one)."""
+    if sequence is None or result.lon is None or result.lat is None or result.h is None:
+        return {}
+    moved = recover_position(sequence, result.lon, result.lat, result.h)
+    return {"lon": moved.lon, "lat": moved.lat, "h": moved.h}
+
+
 def far_misreading(
     results: list[DecodeResult], truth: list[FlightTruth], beyond_m: float, rng: np.random.Generator
 ) -> tuple[list[DecodeResult], int, int]:
@@ -368,9 +376,7 @@ def far_misreading(
                 conf = list(r.symbol_confidence)
                 conf[a], conf[b] = 0.97, 0.95
                 update["symbol_confidence"] = conf
-            if r.lon is not None and r.lat is not None and r.h is not None:
-                moved = recover_position(update["sequence"], r.lon, r.lat, r.h)
-                update |= {"lon": moved.lon, "lat": moved.lat, "h": moved.h}
+            update |= _position_of(update["sequence"], r)
             if i == first:
                 update |= {"accepted": True, "check_ok": True, "code_error": 0.0004, "reason": None}
             out[i] = r.model_copy(update=update)
@@ -441,9 +447,7 @@ def nav_misreading(
                 update["symbol_confidence"] = conf
             if i == right_at_9 and r.check_ok is not False:  # LED 18 alone misread: the check digit fails, as read
                 update |= {"check_ok": False, "read_sequence": update["sequence"], "code_error": None, "reason": "check digit failed"}
-            if r.lon is not None and r.lat is not None and r.h is not None:
-                moved = recover_position(update["sequence"], r.lon, r.lat, r.h)
-                update |= {"lon": moved.lon, "lat": moved.lat, "h": moved.h}
+            update |= _position_of(update["sequence"], r)
             out[i] = r.model_copy(update=update)
         changed += 1
     return out, changed, untellable
