@@ -352,6 +352,12 @@ class _JointPosterior:
     def readings_alone(self) -> CodePosterior | None:
         return self.with_views if self.views is None else self._code_posterior(None)
 
+    @functools.cached_property
+    def by_value_with_views(self) -> CodePosterior | None:
+        """``with_views`` with each reading's error rates by its LED and the value read (``_unverified_doubt`` asks for
+        it on the rules' code and again on the posterior's own)."""
+        return self.with_views if self.by_value else replace(self, by_value=True).with_views
+
 
 def range_m(photo: PhotoVote, telemetry: Position | None) -> float | None:
     """The photo's range (metres from its observer to the array: the telemetry's position, else its own), None
@@ -404,14 +410,13 @@ def _unverified_doubt(result: Consensus, joint: _JointPosterior, config: Consens
     """Why a code that no agreeing photo accepted by the decoder carries is not confirmed (None: it is, or some
     agreeing photo was accepted): the joint posterior with each reading's error rate by the value read leaves it wrong
     with more than ``max_unverified_posterior_error``."""
-    inliers = set(result.inliers)
     if (
         not config.max_unverified_posterior_error
-        or any(p.accepted for p in joint.usable if p.obs_id in inliers)
+        or _accepted_agrees(result, joint.usable)
         or all(p.symbol_confidence is None for p in joint.usable)
     ):
         return None
-    post = replace(joint, by_value=True).with_views
+    post = joint.by_value_with_views
     if post is None:
         return None
     p_wrong = post.p_wrong if post.sequence == result.sequence else 1.0
@@ -423,13 +428,18 @@ def _unverified_doubt(result: Consensus, joint: _JointPosterior, config: Consens
     )
 
 
+def _accepted_agrees(result: Consensus, usable: list[PhotoVote]) -> bool:
+    """Whether a photo the decoder accepted is among those agreeing with ``result``'s code (its inliers)."""
+    inliers = set(result.inliers)
+    return any(p.accepted for p in usable if p.obs_id in inliers)
+
+
 def _thinly_read(result: Consensus, usable: list[PhotoVote], config: ConsensusConfig) -> str | None:
     """Why a code that no agreeing decoder-accepted photo carries is not confirmed (None: it is, or some agreeing
     photo was accepted): a symbol read as the code has it by fewer than ``unverified_symbol_readers`` photos, none of
     them reading the whole code as it is, and otherwise by another."""
     code = result.sequence
-    inliers = set(result.inliers)
-    if not config.unverified_symbol_readers or code is None or any(p.accepted for p in usable if p.obs_id in inliers):
+    if not config.unverified_symbol_readers or code is None or _accepted_agrees(result, usable):
         return None
     readings = [(p.sequence, _confidences(p, len(code))) for p in usable]
     for i, value in enumerate(code):
