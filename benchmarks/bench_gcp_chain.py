@@ -277,6 +277,14 @@ def in_wrong_cycles(
     return out, moved
 
 
+def _position_of(sequence: str | None, result: DecodeResult) -> dict:
+    """The position ``sequence`` gives in ``result``'s own code cycle, as DecodeResult fields (none without one)."""
+    if sequence is None or result.lon is None or result.lat is None or result.h is None:
+        return {}
+    moved = recover_position(sequence, result.lon, result.lat, result.h)
+    return {"lon": moved.lon, "lat": moved.lat, "h": moved.h}
+
+
 def shared_misreading(
     results: list[DecodeResult], truth: list[FlightTruth], rng: np.random.Generator
 ) -> tuple[list[DecodeResult], int]:
@@ -301,20 +309,18 @@ def shared_misreading(
         step = int(rng.integers(1, 4))
         wrong = f"{seq[0]}{(int(seq[1]) + step) % 4}{(int(seq[2]) - step) % 4}{seq[3:]}"
         a = results[first]
-        moved = recover_position(wrong, a.lon, a.lat, a.h)  # type: ignore[arg-type]
-        out[first] = a.model_copy(update={"sequence": wrong, "lon": moved.lon, "lat": moved.lat, "h": moved.h, "code_error": 0.0019})
+        out[first] = a.model_copy(update={"sequence": wrong, **_position_of(wrong, a), "code_error": 0.0019})
         b = results[other]
         read = [int(c) for c in b.sequence]  # type: ignore[union-attr]
         read[2] = int(wrong[2])
         read[1] = (read[0] - sum(read[2:])) % 4  # the hidden LED 1 filled from the check digit
         b_seq = "".join(map(str, read))
-        b_pos = recover_position(b_seq, b.lon, b.lat, b.h)  # type: ignore[arg-type]
         nodes = list(b.nodes_px)
         if len(nodes) > 1:
             nodes[1] = None
         out[other] = b.model_copy(update={
             "sequence": b_seq, "read_sequence": None, "check_ok": None, "accepted": False, "code_error": 0.19,
-            "nodes_px": nodes, "lon": b_pos.lon, "lat": b_pos.lat, "h": b_pos.h,
+            "nodes_px": nodes, **_position_of(b_seq, b),
         })
         changed += 1
     return out, changed
@@ -322,14 +328,6 @@ def shared_misreading(
 
 FAR_MISREAD_LEDS = (4, 9)
 """The LEDs hard flight 1816's far photos misread alike (the arm tips beside the navigation lights)."""
-
-
-def _position_of(sequence: str | None, result: DecodeResult) -> dict:
-    """The position ``sequence`` gives in ``result``'s own code cycle, as DecodeResult fields (none without one)."""
-    if sequence is None or result.lon is None or result.lat is None or result.h is None:
-        return {}
-    moved = recover_position(sequence, result.lon, result.lat, result.h)
-    return {"lon": moved.lon, "lat": moved.lat, "h": moved.h}
 
 
 def far_misreading(
