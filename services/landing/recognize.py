@@ -503,7 +503,7 @@ SEED_PAPER = 0.9
 PAPER_SEEDS = 4
 SEED_PAIRS = tuple(itertools.combinations(range(6), 2))
 """Where no hypothesis is accepted, each marker's PAPER_SEEDS candidates of lowest D with SEED_PAPER of paper around
-them (``paper_seeds``) seed hypotheses again, over every pair of markers: in clutter of the markers' colours a far,
+them (``paper_anchors``) seed hypotheses again, over every pair of markers: in clutter of the markers' colours a far,
 steep view's markers lie in paper but rank 10th to 70th by D, so the first pass pairs at most PAPER_ANCHORS of them
 per marker, with the clutter ranked best, and the markers segmented may be of the magenta family only (LEB, RE,
 M), whose pairs ANCHOR_PAIRS leaves out. Only the finest level read whole (``recognise``'s ``reseed``: the half-size
@@ -519,10 +519,10 @@ def first_anchors(any_label: list[list[int]], regions: list[Region]) -> list[lis
             for c in any_label]
 
 
-def paper_seeds(ident: Identification, regions: list[Region]) -> list[list[int]]:
-    """Per marker, its PAPER_SEEDS candidates of lowest D (``Identification.any_label``) with SEED_PAPER of paper
-    around them."""
-    return [[i for i in ident.any_label(r) if regions[i].paper >= SEED_PAPER][:PAPER_SEEDS] for r in range(6)]
+def paper_anchors(any_label: list[list[int]], regions: list[Region]) -> list[list[int]]:
+    """Per marker, the regions that seed ``hypothesis_groups`` again: its PAPER_SEEDS candidates of lowest D
+    (``any_label``: each marker's, best first) with SEED_PAPER of paper around them."""
+    return [[i for i in c if regions[i].paper >= SEED_PAPER][:PAPER_SEEDS] for c in any_label]
 
 
 STEEP_TOLERANCE = 1.0
@@ -550,14 +550,14 @@ def recognise(regions: list[Region], profile: LandingProfile, geometry: Geometry
               refused: Sequence[frozenset[int]] = (), reseed: bool = True,
               ) -> tuple[dict[int, int], Score, Identification]:
     """Identification, EDSGA (and, when that fails or scores under CONFIDENT_SCORE and ``geometry`` is given,
-    geometric hypotheses, seeded again from ``paper_seeds`` where none is accepted), then
+    geometric hypotheses, seeded again from ``paper_anchors`` where none is accepted), then
     the markers finally recognised (tMR): a marker of the chosen group whose relations fail is a stray
     region of its colour, so it is left out while that raises P_d.
 
     ``refused``: the segmented regions of groups the sheet verification refused on this level; a group holding
     all of one's, or three of them, is never accepted (``Score.refused``), so the next best group and the
     completions from pixels get their turn (beyond the method). ``reseed``: whether hypotheses are seeded again
-    from ``paper_seeds`` where none is accepted."""
+    from ``paper_anchors`` where none is accepted."""
     ident = identify(regions, profile)
     segmented = len(regions)  # recovered markers' regions are appended after these
     group = edsga(ident, regions)
@@ -602,8 +602,9 @@ def recognise(regions: list[Region], profile: LandingProfile, geometry: Geometry
     if geometry is not None and (not accepted(best[1], profile) or best[1].score < CONFIDENT_SCORE):
         best = hypotheses()
         if reseed and not accepted(best[1], profile):
-            best = hypotheses(anchors=paper_seeds(ident, regions), pairs=SEED_PAIRS,
-                              tried=first_anchors([ident.any_label(r) for r in range(6)], regions))
+            any_label = [ident.any_label(r) for r in range(6)]
+            best = hypotheses(anchors=paper_anchors(any_label, regions), pairs=SEED_PAIRS,
+                              tried=first_anchors(any_label, regions))
     if geometry is not None and geometry.sheet is not None and geometry.cores is not None and not accepted(best[1], profile):
         for g in recovery_candidates(scores) + partial[:RECOVERY_PARTIAL]:
             # a refined three-marker hypothesis that cannot be completed still competes as it is
