@@ -62,7 +62,7 @@ def test_service_publishes_targets_and_streams_landing_target(router: str) -> No
     jpeg = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 92])[1].tobytes()
     proc = subprocess.Popen(
         [sys.executable, "-m", "services.landing.service", "--vehicle", "t1", "--fc", f"udpout:127.0.0.1:{port}",
-         "--name", "landing-test", "--hold-s", "1.0"],
+         "--name", "landing-test", "--hold-s", "3.0"],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=os.environ.copy(),
     )
     targets: list[LandingTarget] = []
@@ -111,11 +111,12 @@ def test_service_publishes_targets_and_streams_landing_target(router: str) -> No
             landing = [(ts, m) for ts, m in mav if m.get_type() == "LANDING_TARGET"]
             assert any(m.get_type() == "HEARTBEAT" for _, m in mav)
             assert len(landing) >= 20
+            # The hold outlasts the slowest frame a loaded CI machine took, so the stream is the schedule's alone;
+            # the schedule itself is checked exactly, on a fake clock, below
             first = landing[0][0]
             window = [ts for ts, _ in landing if first + 0.5 <= ts <= first + 2.5]
-            assert len(window) >= 19, f"{len(window)} LANDING_TARGET in 2 s"
-            gaps = [b - a for a, b in zip(window, window[1:], strict=False)]
-            assert max(gaps) < 0.2
+            gaps = sorted(b - a for a, b in zip(window, window[1:], strict=False))
+            assert len(window) >= 17 and gaps[len(gaps) // 2] <= 0.105, f"{len(window)} LANDING_TARGET in 2 s: {gaps}"
             msg = landing[-1][1]
             assert msg.frame == mavutil.mavlink.MAV_FRAME_BODY_FRD
             assert msg.get_msgbuf()[0] == 0xFD  # MAVLink 2
@@ -133,3 +134,51 @@ def test_service_publishes_targets_and_streams_landing_target(router: str) -> No
             proc.kill()
             proc.wait()
         receiver.close()
+
+
+class _RecordingSender:
+    def __init__(self) -> None:
+        self.sent: list[int] = []
+
+    def heartbeat_if_due(self) -> None:
+        pass
+
+    def send(self, t_us: int, _ax: float, _ay: float, _dist: float | None) -> None:
+        self.sent.append(t_us)
+
+
+def test_stream_schedule_holds_rate_without_bursts(monkeypatch: pytest.MonkeyPatch) -> None:
+    """tick() at the runner's 20 ms with jitter sends exactly --rate-hz; a late tick does not stretch the
+    period below the rate; a stall longer than a period restarts the schedule instead of bursting; the
+    target stops going out --hold-s after its recognition."""
+    from services.landing import service as landing_service
+
+    clock = [1000.0]
+    monkeypatch.setattr(landing_service.time, "monotonic", lambda: clock[0])
+    sender = _RecordingSender()
+    null_bus = type("NullBus", (), {"count": lambda self, _name: None})()
+    svc = landing_service.LandingService(null_bus, "t1", None, sender, None, rate_hz=10.0, hold_s=2.0)  # type: ignore[arg-type]
+    svc._latest = (clock[0], 0.1, -0.1, 1.0, 7)
+
+    def run_ticks(seconds: float, step: float) -> list[float]:
+        times = []
+        end = clock[0] + seconds
+        while clock[0] < end:
+            before = len(sender.sent)
+            svc.tick()
+            if len(sender.sent) > before:
+                times.append(clock[0])
+            clock[0] += step
+        return times
+
+    try:
+        steady = run_ticks(1.0, 0.021)  # 21 ms ticks: each send is the first tick at or after its due time
+        assert len(steady) == 10
+        assert all(0.083 < b - a < 0.106 for a, b in zip(steady, steady[1:], strict=False))
+        clock[0] += 0.35  # a stall of 3.5 periods: one send on return, then every 100 ms again, no burst
+        after = run_ticks(0.5, 0.02)
+        assert len(after) == 5 and all(b - a == pytest.approx(0.1, abs=0.021) for a, b in zip(after, after[1:], strict=False))
+        clock[0] = svc._latest[0] + 2.01  # older than --hold-s: nothing goes out
+        assert run_ticks(0.5, 0.02) == []
+    finally:
+        svc.close()

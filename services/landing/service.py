@@ -6,6 +6,8 @@ LANDING_TARGET to the flight controller.
 Frames are recognised on a worker thread, newest first (a frame that waits while a newer one arrives
 is dropped and counted). While a recognised target is younger than --hold-s, LANDING_TARGET is sent
 at least --rate-hz times a second (ArduPilot's precision landing wants a steady >= 10 Hz stream).
+Recognition runs on one core (OpenCV and BLAS single-threaded): on a two-core companion computer the
+other core keeps the stream and the bus on time however long a frame takes.
 """
 
 from __future__ import annotations
@@ -15,7 +17,9 @@ import logging
 import threading
 import time
 
+import cv2
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from lmuav.errors import UserError
 from schemas import keys
@@ -152,6 +156,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--name", default="landing", help="service name in heartbeats")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s landing %(levelname)s %(message)s")
+    # Multi-threaded OpenCV took both cores of a loaded two-core machine and starved the sender: 12
+    # LANDING_TARGET in 2 s where 20 were due (CI, stop 20).
+    cv2.setNumThreads(1)
+    threadpool_limits(1)
     try:
         detector = LandingDetector(args.profile)
         sender = LandingTargetSender(args.fc) if args.fc else None
