@@ -121,10 +121,12 @@ def test_error_that_passes_mod4_is_caught_by_projection_and_range():
     matches, _ = make_matches(wrong)
     matches_true, _ = make_matches(true_seq)
     matches.center_px, matches.nodes_px = matches_true.center_px, matches_true.nodes_px
-    result = decode_matches(matches, TEMPLATE)
-    assert result.sequence == wrong and result.check_ok is True
-    assert result.accepted is False
-    assert "projects" in result.reason or "range" in result.reason or "prior" in result.reason
+    as_read = decode_matches(matches, TEMPLATE, config=DecodeConfig(position_rounds=0))
+    assert as_read.sequence == wrong and as_read.check_ok is True
+    # with the position's weighing too (which may move a digit of the wrong code, then repaired back): never accepted
+    for result in (as_read, decode_matches(matches, TEMPLATE)):
+        assert result.accepted is False
+        assert "projects" in result.reason or "range" in result.reason or "prior" in result.reason
 
 
 def test_one_hidden_data_led_is_filled_from_the_check_digit():
@@ -382,6 +384,23 @@ def test_a_failed_check_is_repaired_by_the_likeliest_change_whose_position_lands
 def _mix(a: int, b: int, share: float) -> tuple[int, int, int]:
     """A rim ``share`` of colour ``a``'s and the rest colour ``b``'s."""
     return tuple(int(share * p + (1 - share) * q) for p, q in zip(RIM_BGR[a], RIM_BGR[b], strict=True))
+
+
+@pytest.mark.parametrize("led", [6, 12])
+def test_a_top_digit_misread_by_half_a_cycle_is_read_by_the_position_it_gives(led):
+    # latitude's top digit steps 11.4 m of a 45.5 m cycle, height's 41 m of 164 m: read two colours on, the code lands
+    # half a cycle off, where the other axes' best cycles no longer hold; the position weighs each axis's digits in
+    # every combination of the axes' cycles (with only the others' best cycle it did not read them back)
+    pose = observer_pose(altitude_m=70.0)
+    _, sequence = make_matches(pose=pose)
+    true, wrong = int(sequence[led]), (int(sequence[led]) + 2) % 4
+    matches, _ = make_matches(pose=pose, prior_offset_m=(0.0, 2.0, 1.0), led_rim={led: _mix(wrong, true, 0.6)})
+    colour_only = decode_matches(matches, TEMPLATE, config=DecodeConfig(position_rounds=0, repair_failed_check=False))
+    assert colour_only.sequence[led] == str(wrong) and colour_only.check_ok is False
+    result = decode_matches(matches, TEMPLATE)
+    assert result.sequence == sequence and result.check_ok is True and result.accepted is True, result.reason
+    assert f"symbol {led} read {wrong}, {true} by the position it gives" in result.reason
+    assert _error_m(result) < 0.01
 
 
 def test_a_misread_high_order_digit_is_read_by_the_position_it_gives():

@@ -279,7 +279,7 @@ def position_likelihoods(
 ) -> dict[tuple[int, ...], np.ndarray]:
     """For the data LEDs of each axis whose digits move the position by at least ``likelihood_min_step_m``, the
     likelihood ((4,) per LED, jointly) of their values given where the position would then lie (prior, projection,
-    array size: ``_position_chi2``, best over the neighbouring code cycles), relative to the best and floored at
+    array size: ``_position_chi2``, best over every combination of the axes' neighbouring code cycles), relative to the best and floored at
     ``likelihood_floor``.
 
     The high-order digits of each axis step by metres (latitude's first 11 m, height's first two 41 and 10 m) while the
@@ -306,20 +306,22 @@ def position_likelihoods(
         return {}
     s = config.cycles_searched
     cycles = np.array(cycle_positions("".join(str(v) for v in symbols), prior, code, s))
-    # the other axes stay in their best cycle; each axis's own digits are tried in each of its cycles
+    # each axis's digits are tried in every combination of the three axes' cycles, not only in the others' best one: a
+    # misread digit of one axis (height's 10 m) can move another's best cycle (longitude's is 10 m long), and the right
+    # digits would then be judged in the wrong cycle (paper tuning flight 111 frame 16: a right latitude digit and a
+    # right height digit moved to compensate for a misread one, the code then passing its check, accepted and wrong)
     offsets = np.array(list(itertools.product(range(2 * s + 1), repeat=3)))
-    chi2 = _position_chi2(*cycles[offsets, [0, 1, 2]].T, matches, template, prior, config)[0]
-    best_cycle = cycles[offsets[int(np.nanargmin(chi2))], [0, 1, 2]] if np.isfinite(chi2).any() else cycles[s]
+    combos = cycles[offsets, [0, 1, 2]]  # (combinations, 3)
     points, sizes = [], []
     for axis, leds, steps in axes:
         values = np.array(list(itertools.product(range(4), repeat=len(leds))), dtype=np.float64)  # (4**k, k)
         move = ((values - [symbols[led] for led in leds]) @ steps) * code.resolution[axis]
-        trial = np.repeat(best_cycle[None], len(values) * len(cycles), axis=0).reshape(len(values), len(cycles), 3)
-        trial[:, :, axis] = move[:, None] + cycles[None, :, axis]
+        trial = np.repeat(combos[None], len(values), axis=0)  # (4**k, combinations, 3)
+        trial[:, :, axis] += move[:, None]
         points.append(trial.reshape(-1, 3))
         sizes.append(len(values))
     chi2 = _position_chi2(*np.concatenate(points).T, matches, template, prior, config)[0]
-    best = np.nanmin(chi2.reshape(-1, len(cycles)), axis=1)
+    best = np.nanmin(chi2.reshape(-1, len(combos)), axis=1)
     out: dict[tuple[int, ...], np.ndarray] = {}
     start = 0
     for (_axis, leds, _steps), size in zip(axes, sizes, strict=True):
