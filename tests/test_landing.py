@@ -7,12 +7,14 @@ import json
 import re
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 
+import services.landing.detector as detector_module
 from schemas.landing_platform import MARKER_CODES, PlatformError, load_platform
 from schemas.results import LandingResultLine
 from services.landing.detector import LandingDetector, level_sizes
@@ -149,6 +151,31 @@ def test_far_platform_needs_a_larger_level(detector: LandingDetector) -> None:
     img, _, _ = platform_scene(width=2560, height=1944, px_per_mm=0.22, centre=(1200, 900))
     det = detector.detect(cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 95])[1].tobytes())
     assert det.recognized and det.levels_tried >= 2 and det.resolution != (640, 486)
+
+
+@pytest.mark.parametrize(("later_score", "want_first"), [(None, False), (0.52, True)])
+def test_a_low_scoring_first_level_result_waits_for_the_next_level(
+        detector: LandingDetector, monkeypatch: pytest.MonkeyPatch, later_score: float | None, want_first: bool) -> None:
+    """A four-or-more group of the 640 level under COARSE_STOP_SCORE (here its score lowered to 0.55) does not end the
+    retry: the half-size level's result replaces it where it scores higher (1.0), not where it scores lower."""
+    img, _, _ = platform_scene(width=2560, height=1944, px_per_mm=0.9, centre=(1200, 900))
+    jpeg = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 95])[1].tobytes()
+    plain = detector.detect(jpeg)
+    assert plain.recognized and plain.resolution == (640, 486) and plain.score >= detector_module.COARSE_STOP_SCORE
+    real = detector_module.recognise
+    levels: list[int] = []
+
+    def lowered(regions, profile, geometry=None, refused=(), reseed=True):
+        group, score, ident = real(regions, profile, geometry, refused, reseed)
+        levels.append(geometry.sheet.pixels.shape[1])
+        lower = 0.55 if len(levels) == 1 else later_score
+        return group, score if lower is None else replace(score, score=lower), ident
+
+    monkeypatch.setattr(detector_module, "recognise", lowered)
+    det = detector.detect(jpeg)
+    assert det.recognized and levels[:2] == [640, 1280]
+    assert (det.resolution == (640, 486)) == want_first
+    assert det.score == pytest.approx(0.55 if want_first else 1.0)
 
 
 def _region_keys(seg) -> list[tuple[float, float, float]]:

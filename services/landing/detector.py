@@ -50,6 +50,11 @@ FIRST_LEVEL_LONG_SIDE = 640
 HALF_LEVEL_MIN_SIDE = 1280
 MIN_MARKERS_TO_STOP = 4
 """A level's result ends the retry when it has this many markers; a three-marker result waits for the finest level."""
+COARSE_STOP_SCORE = 0.6
+"""The first (640) level's result ends the retry only from this score: there a far sheet's markers are 5-8 px
+and four specks of clutter can pass at 0.54 (tuning 120/00013, verified at 0.75) where the half-size level
+finds the platform itself; a lower-scoring first-level group waits for the next level and stays the result
+unless that scores higher."""
 VERIFICATION_RETRIES = 1
 """How many times a level's recognition is run again without the regions of a group the sheet verification
 refused: the best-scoring group may be clutter beside the platform (four specks at 0.56 where the platform's
@@ -308,6 +313,7 @@ class LandingDetector:
         sizes = level_sizes(source.width, source.height)
         lower: Segmentation | None = None
         ident: Identification | None = None
+        deferred: LandingDetection | None = None  # a first-level result under COARSE_STOP_SCORE
         for n, size in enumerate(sizes, start=1):
             pixels = source.native() if size == (source.width, source.height) else Pixels(source.level(size))
             floor = None  # the method's 50 px, except on the half-size level: 50 native pixels there
@@ -370,7 +376,10 @@ class LandingDetector:
             # three markers (the method's "half") at a coarse level may be three clutter regions: the finer
             # level decides unless it finds nothing better
             if det.recognized and len(group) > MIN_MARKERS_TO_STOP - 1:
-                return det
+                if n == 1 and n < len(sizes) and det.score < COARSE_STOP_SCORE - 1e-9:
+                    deferred = det
+                else:
+                    return deferred if deferred is not None and deferred.score > det.score else det
             if seg.raw_pixels == 0:  # no pixel of any marker colour: a larger level cannot find one either
                 break
         assert best is not None
