@@ -406,19 +406,20 @@ def test_recovered_leds_count_for_a_window_only_where_its_spots_are_on_the_shape
 
 
 
-def _far_merged_array(seed: int = 1, glints: int = 0) -> tuple[np.ndarray, SpotScale, np.ndarray, np.ndarray]:
-    """A far array (150 m, 4.5 px spacing) whose unclipped LEDs (psf 2.6 px) merge into bars along its arms, on a
-    400 x 400 photo with ``glints`` white dots: (image, the detector's scale, the LEDs' and the array's centre's pixels)."""
+def _far_merged_array(seed: int = 1, glints: int = 0, gain: float = 90.0, noise: float = 4.0) -> tuple[np.ndarray, SpotScale, np.ndarray, np.ndarray]:
+    """A far array (150 m, 4.5 px spacing) whose unclipped LEDs (psf 2.6 px, peak ``gain``) merge into bars along its
+    arms, on a 400 x 400 photo (grey ground, ``noise`` sigma) with ``glints`` white dots: (image, the detector's scale,
+    the LEDs' and the array's centre's pixels)."""
     from services.roi.extract import uncertainty_for
     from services.roi.projection import project_roi, template_shape
 
-    scene = make_scene(range_m=150.0, f=5600.0, width=400, height=400, gain=0.0, background=110, noise=4.0, seed=seed)
+    scene = make_scene(range_m=150.0, f=5600.0, width=400, height=400, gain=0.0, background=110, noise=noise, seed=seed)
     rng = np.random.default_rng(seed)
     yy, xx = np.mgrid[0:400, 0:400]
     glow = np.zeros((400, 400, 3))
     for i, (x, y) in enumerate(scene.leds_px):
         colour = 0.3 * 255 + 0.7 * np.array(COLOURS_BGR[i % 4], float)  # a little pale: far colours wash out
-        glow += 90.0 * np.exp(-((xx - x) ** 2 + (yy - y) ** 2) / (2 * 2.6**2))[..., None] * colour / 255.0
+        glow += gain * np.exp(-((xx - x) ** 2 + (yy - y) ** 2) / (2 * 2.6**2))[..., None] * colour / 255.0
     for x, y in rng.uniform(20, 380, (glints, 2)):
         glow += 90.0 * np.exp(-((xx - x) ** 2 + (yy - y) ** 2) / (2 * 1.2**2))[..., None]
     image = np.clip(scene.image + glow, 0, 255).astype(np.uint8)
@@ -439,6 +440,16 @@ def test_the_template_shape_as_a_matched_filter_finds_a_far_array_among_glints()
     assert all(score < found[0][2] for _, _, score in found[1:])
     searched = [found[0][0]]  # a centre already searched is not offered again
     assert all(np.hypot(*(np.array(c) - found[0][0])) > 1 for c, _, _ in detector.array_centres(max_pool(image, 2), scale, 2, searched))
+
+
+def test_the_matched_filter_finds_a_far_array_too_dim_for_the_plain_contrast_on_it_smoothed() -> None:
+    # soft LED images (psf 2.6 px at 4.5 px spacing) 30 grey levels above noisy ground: their peaks stand barely above
+    # the filter's noise threshold, but smoothed at about half a spacing, the array stands out and the noise does not
+    for seed in (1, 2, 3):
+        image, scale, _, centre = _far_merged_array(seed=seed, glints=30, gain=30.0)
+        assert not list(ClassicalSpotDetector(array_smooth_px=0.0).array_centres(max_pool(image, 2), scale, 2, []))
+        found = list(ClassicalSpotDetector().array_centres(max_pool(image, 2), scale, 2, []))
+        assert found and np.hypot(*(np.array(found[0][0]) - centre)) < 0.3 * scale.array_radius_px
 
 
 def test_a_far_array_whose_leds_merge_into_bars_is_placed_whole_and_texture_is_not() -> None:

@@ -295,7 +295,11 @@ class ClassicalConfig:
     """... where the filter's response is at least this (per LED: 1 for an LED on every template position and
     nothing in the array's empty sectors; uniform texture scores about 0)."""
     array_noise_k: float = 4.0
-    """The matched filter counts pooled contrast from this many robust sigmas of noise."""
+    """The matched filter counts pooled contrast from this many robust sigmas of noise ..."""
+    array_smooth_px: float = 1.0
+    """... and, after its best centres on the pooled contrast as it is, those on it smoothed by a gaussian this wide
+    (pooled pixels, about half a spacing): a soft LED image (psf ~2 px at 4 px spacing) is dim at its peak but wide,
+    pixel noise is not (0: no smoothed pass)."""
     array_max_spacing_px: float = 9.0
     """Only for arrays whose LEDs lie closer than this (nearer ones are sharp LEDs of their own, and the prior's
     shape, placed whole, misses the perspective by pixels there; 18 px gained 3 of 826 hard tuning photos, blurred
@@ -678,15 +682,43 @@ class ClassicalSpotDetector:
         The filter is the prior's projected shape, pooled until LEDs are about a pixel apart: +1 on every LED
         (soft dots), and minus as much in all on the array's disc away from the LEDs, so that texture as dense
         as the array scores nothing and a lone bright blob little; it runs on the contrast above a low noise
-        threshold, clipped (a dim LED counts as much as a clipped one), at a few turns of the prior's heading.
+        threshold, clipped (a dim LED counts as much as a clipped one), at a few turns of the prior's heading; first on
+        the contrast as it is, then on it smoothed (``array_smooth_px``).
         """
         cfg = self.config
         spacing = self._spacing(scale)
         if scale.led_offsets_px is None or not scale.expected_spots or spacing > cfg.array_max_spacing_px:
             return
         _, _, contrast = coarse or self._coarse_contrast(small)
+        px, py = scale.prior_xy or (small.shape[1] * factor / 2.0, small.shape[0] * factor / 2.0)
+        sigma = scale.prior_sigma_px or (small.shape[1] * factor / 6.0, small.shape[0] * factor / 6.0)
+        sx, sy = max(1.0, sigma[0]), max(1.0, sigma[1])
+        near = 0.5 * spacing
+        # the contrast as it is, then smoothed (a soft LED image is dim at its peak but wide, pixel noise is not): the
+        # smoothed filter's centres come after the plain one's, which place the shape more exactly where both find it
+        for smooth in (0.0, cfg.array_smooth_px) if cfg.array_smooth_px > 0 else (0.0,):
+            found = self._array_response(contrast, scale, factor, smooth)
+            if found is None:
+                continue
+            response, scale_px, r = found
+            for _ in range(cfg.array_candidates):
+                _, best, _, (x, y) = cv2.minMaxLoc(response)
+                if best < cfg.array_min_score:
+                    break
+                response[max(0, y - r):y + r + 1, max(0, x - r):x + r + 1] = -1.0
+                cx, cy = (x + 0.5) * scale_px, (y + 0.5) * scale_px
+                if any(math.hypot(cx - ax, cy - ay) <= near for ax, ay in searched):
+                    continue
+                yield (cx, cy), 0.5 * ((cx - px) / sx) ** 2 + 0.5 * ((cy - py) / sy) ** 2, float(best)
+
+    def _array_response(self, contrast: np.ndarray, scale: SpotScale, factor: int, smooth: float) -> tuple[np.ndarray, int, int] | None:
+        """``array_centres``' filter response per LED on the pooled ``contrast`` smoothed by a gaussian ``smooth`` pooled
+        pixels wide (0: as it is), the response's pixel in crop pixels and the filter's reach in its pixels."""
+        cfg = self.config
+        if smooth > 0:
+            contrast = cv2.GaussianBlur(contrast.astype(np.float32), (0, 0), smooth)
         threshold = max(0.5 * cfg.min_contrast, _noise_threshold(contrast, cfg.array_noise_k))
-        extra = max(1, int(round(spacing / factor / 1.2)))
+        extra = max(1, int(round(self._spacing(scale) / factor / 1.2)))
         pooled = max_pool(contrast, extra)
         level = cv2.subtract(pooled.astype(np.float32), threshold)
         level = cv2.min(cv2.max(level, 0.0), threshold)  # (contrast - threshold) / threshold clipped to [0, 1], times threshold
@@ -701,21 +733,9 @@ class ClassicalSpotDetector:
             out = cv2.matchTemplate(padded, kernel, cv2.TM_CCORR)
             response = out if response is None else cv2.max(response, out, dst=response)
         if response is None:
-            return
+            return None
         response /= float(threshold * len(template))
-        px, py = scale.prior_xy or (small.shape[1] * factor / 2.0, small.shape[0] * factor / 2.0)
-        sigma = scale.prior_sigma_px or (small.shape[1] * factor / 6.0, small.shape[0] * factor / 6.0)
-        sx, sy = max(1.0, sigma[0]), max(1.0, sigma[1])
-        near = 0.5 * spacing
-        for _ in range(cfg.array_candidates):
-            _, best, _, (x, y) = cv2.minMaxLoc(response)
-            if best < cfg.array_min_score:
-                return
-            response[max(0, y - r):y + r + 1, max(0, x - r):x + r + 1] = -1.0
-            cx, cy = (x + 0.5) * scale_px, (y + 0.5) * scale_px
-            if any(math.hypot(cx - ax, cy - ay) <= near for ax, ay in searched):
-                continue
-            yield (cx, cy), 0.5 * ((cx - px) / sx) ** 2 + 0.5 * ((cy - py) / sy) ** 2, float(best)
+        return response, scale_px, r
 
     def _coarse_contrast(self, small: np.ndarray) -> Coarse:
         """A pooled crop's brightness, colourfulness and their top-hat contrast (an opening a few pooled pixels wide
