@@ -170,7 +170,7 @@ def test_hidden_check_led_or_two_hidden_leds_are_too_few():
         assert result.status == "too_few_leds" and result.sequence is None and not result.accepted
 
 
-def test_motion_blur_longer_than_the_led_spacing_needs_a_surer_code():
+def test_motion_blur_longer_than_the_led_spacing_raises_the_code_error_through_the_error_model():
     matches, sequence = make_matches(yaw=10.0)
     roi = matches.roi
     crop = np.frombuffer(roi.crop, np.uint8).reshape(roi.crop_height, roi.crop_width, 3)
@@ -178,12 +178,16 @@ def test_motion_blur_longer_than_the_led_spacing_needs_a_surer_code():
     streak[7, :] = 1.0 / 15  # a horizontal streak of 15 px: the LED spacing is 9 px here
     blurred = cv2.filter2D(crop, -1, streak)
     blurred_matches = matches.model_copy(update={"roi": roi.model_copy(update={"crop": blurred.tobytes()})})
-    strict = DecodeConfig(max_code_error_streaked=0.0)
-    result = decode_matches(blurred_matches, TEMPLATE, config=strict)
-    assert result.status == "decoded" and result.accepted is False
-    assert "motion blur" in result.reason and "code wrong with probability" in result.reason
-    sharp = decode_matches(matches, TEMPLATE, config=strict)
-    assert sharp.accepted, sharp.reason
+    sharp, result = decode_matches(matches, TEMPLATE), decode_matches(blurred_matches, TEMPLATE)
+    assert sharp.accepted and result.sequence == sequence and result.accepted, result.reason
+    assert result.code_error > 100 * sharp.code_error
+    # the streak is the error model's input: without it the blurred frame's code error is lower
+    unstreaked = DecodeConfig(error_model=replace(DecodeConfig().error_model, streak=0.0))
+    assert decode_matches(blurred_matches, TEMPLATE, config=unstreaked).code_error < result.code_error
+    # and no surer limit of its own: a streaked code whose error is 1-2 % (a model weighing the streak more) is accepted
+    heavier = DecodeConfig(error_model=replace(DecodeConfig().error_model, streak=3.75))
+    doubtful = decode_matches(blurred_matches, TEMPLATE, config=heavier)
+    assert 0.01 < doubtful.code_error < heavier.max_code_error and doubtful.accepted, doubtful.reason
 
 
 def test_one_doubtful_symbol_the_check_digit_vouches_for_is_accepted():

@@ -142,11 +142,11 @@ class DecodeConfig:
     makes errors in pairs (two swapped LEDs shift the check sum by +d and -d and always pass), which the error model's
     independent symbols do not cover (on the tuning flights 8 of 17,487 symbols were below it)."""
     max_light_streak: float = 0.25
-    """``features.light_streak`` (motion blur reaching half an LED spacing) beyond which a decode needs
-    ``max_code_error_streaked``: a streak that long mixes adjacent LEDs' light along it, and on the tuning flights (seeds
-    100-187) it gave the only wrong code that passed every other former test (two mixed symbols compensating in mod 4);
-    the error model does not see it."""
-    max_code_error_streaked: float = 0.01
+    """``features.light_streak`` (motion blur reaching half an LED spacing) beyond which a frame sends no partial reading:
+    a streak that long mixes adjacent LEDs' light along it. A full decode's code error weighs the streak itself (an input
+    of the error model); a surer code error that full decodes needed beyond it (0.01) refused right codes only (tuning
+    flights 110-119 and the 17 hard gcp_dev160-172_hard, gcpc_dev_s173-176, cached ROI + matches: accepted 299 -> 301
+    paper and 298 -> 300 hard codes without it, the wrong ones the same 0 and 3)."""
     position_rounds: int = 3
     """Rounds of weighing the high-order digits by the position they give (``position_likelihoods``), each around the
     digits the last one chose, until they stay; 0: none. A filled decode is weighed too, its hidden digit set by the
@@ -845,13 +845,11 @@ def _decode_into(
                        towards=towards),
             6,
         )
-        limit = config.max_code_error if streak <= config.max_light_streak else config.max_code_error_streaked
-        if result.code_error > limit:
+        if result.code_error > config.max_code_error:
             weakest = min(truth, key=lambda i: truth[i][symbols[i]])
             doubt = "LED match uncertain" if match_conf[weakest] < colour_conf[weakest] else "colour unclear"
-            blur = f", motion blur {streak:.2f} > {config.max_light_streak:.2f}" if limit < config.max_code_error else ""
             failures.append(
-                f"code wrong with probability {result.code_error:.4f} > {limit}{blur} (least sure: symbol {weakest}, "
+                f"code wrong with probability {result.code_error:.4f} > {config.max_code_error} (least sure: symbol {weakest}, "
                 f"{doubt}, confidence {confidence[weakest]:.2f})"
             )
     if roi.prior is None:
