@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from schemas.optical_code import encode_position, sequence_check_ok
-from services.gcp_store.consensus import ConsensusConfig, PhotoVote, vote
+from services.gcp_store.consensus import Consensus, ConsensusConfig, PhotoVote, _thinly_read, vote
 from services.gcp_store.posterior import (
     DEFAULT_READING_MODEL,
     KINDS,
@@ -183,3 +183,27 @@ def test_a_symbol_only_a_misreading_photo_read_against_another_is_not_confirmed_
     assert not refused.confirmed and "symbol 10 is read as the code has it by 1 photo(s)" in (refused.reason or "")
     clean = [photos[0], dataclasses.replace(photos[1], sequence=wrong), photos[2]]
     assert vote(clean, looser, telemetry=at).confirmed
+
+
+def test_a_symbol_read_against_only_by_doubted_readings_or_by_a_photo_doubting_its_misreadings_stands() -> None:
+    """Hard tuning flight s175 h012 (bus without partial readings): no photo accepted; a check-failed photo misreads
+    symbol 13 surely, a refused one reads 13 right but symbols 6 and 18 wrong, each at 0.30. Each symbol the code has
+    is read so by one photo against the other's reading; the refused photo's misreadings are ones it doubted, so it
+    reads the code as it is wherever it was sure, and its doubted readings of 6 and 18 contradict nothing. Sure of
+    them, it would misread others against the first photo's sure readings: not confirmed."""
+    code = SEQ
+    assert sequence_check_ok(code)
+    at = (LON, LAT, H)
+    sure = tuple(0.99 for _ in code)
+    doubting = tuple(0.3 if i in (6, 18) else 0.99 for i in range(len(code)))
+    photos = [
+        PhotoVote(0, "119 m", _changed(code, (13,)), 0.2, sure, check_ok=False, lon=LON, lat=LAT, h=H),
+        PhotoVote(1, "118 m", _changed(code, (6, 18)), 0.35, doubting, lon=LON, lat=LAT, h=H),
+    ]
+    looser = ConsensusConfig(max_posterior_error=0.1)
+    unchecked = vote(photos, dataclasses.replace(looser, unverified_symbol_readers=0), telemetry=at)
+    assert unchecked.confirmed and unchecked.sequence == code, unchecked.reason
+    assert vote(photos, looser, telemetry=at).confirmed
+    surer = [photos[0], dataclasses.replace(photos[1], symbol_confidence=sure)]
+    surely = _thinly_read(Consensus(code, True, None, inliers=[0, 1]), surer, looser)
+    assert surely is not None and "symbol 6 is read as the code has it by 1 photo(s)" in surely

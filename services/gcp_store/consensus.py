@@ -134,11 +134,13 @@ class ConsensusConfig:
     wrong with at most 0.0035 by value."""
     unverified_symbol_readers: int = 2
     """Where no agreeing photo was accepted by the decoder, each symbol of the joint posterior's code must be read as
-    the code has it by this many photos, or by one that no photo reads otherwise, or by one that reads the whole
-    code as it is wherever it read (0: off): a symbol that only a photo misreading other symbols read, another
-    photo against it, is the check digit's choice (fresh hard flight 1842 h003, results.jsonl: refused photos at
-    90 and 211 m read LED 9 red, the nearer one left LED 10 to its check digit, the 211 m one, misreading LEDs 14
-    and 16 too, read it red, a check-failed 128 m photo white, as it was)."""
+    the code has it by this many photos, or by one that no photo surely reads otherwise, or by one that reads the
+    whole code as it is wherever it surely read (0: off; surely: confidence at least ``doubtful_confidence``): a
+    symbol that only a photo misreading other symbols read, another photo against it, is the check digit's choice
+    (fresh hard flight 1842 h003, results.jsonl: refused photos at 90 and 211 m read LED 9 red, the nearer one left
+    LED 10 to its check digit, the 211 m one, misreading LEDs 14 and 16 too, read it red, a check-failed 128 m
+    photo white, as it was). A reading the photo doubted is neither: hard tuning flight s175 h012, two photos each
+    reading right what the other misread, one of them doubting both its misreadings (0.30)."""
     min_agree_share: float = 0.5
     """Share of the group's photo weight the agreeing photos must carry."""
     revote_without_outliers: bool = True
@@ -437,15 +439,19 @@ def _accepted_agrees(result: Consensus, usable: list[PhotoVote]) -> bool:
 def _thinly_read(result: Consensus, usable: list[PhotoVote], config: ConsensusConfig) -> str | None:
     """Why a code that no agreeing decoder-accepted photo carries is not confirmed (None: it is, or some agreeing
     photo was accepted): a symbol read as the code has it by fewer than ``unverified_symbol_readers`` photos, none of
-    them reading the whole code as it is, and otherwise by another."""
+    them reading the whole code as it is wherever it was sure, and otherwise by another photo sure of its reading."""
     code = result.sequence
     if not config.unverified_symbol_readers or code is None or _accepted_agrees(result, usable):
         return None
     readings = [(p.sequence, _confidences(p, len(code))) for p in usable]
     for i, value in enumerate(code):
         agree = [(seq, conf) for seq, conf in readings if conf[i] > 0.0 and seq[i] == value]
-        against = sum(1 for seq, conf in readings if conf[i] > 0.0 and seq[i] != value)
-        exact = any(all(c == v or r <= 0.0 for c, v, r in zip(seq, code, conf, strict=True)) for seq, conf in agree)
+        # a reading the photo doubted (confidence under ``doubtful_confidence``) neither contradicts the code nor makes
+        # the photo a misreader: it flagged that colour as unclear itself
+        against = sum(1 for seq, conf in readings if conf[i] >= config.doubtful_confidence and seq[i] != value)
+        exact = any(
+            all(c == v or r < config.doubtful_confidence for c, v, r in zip(seq, code, conf, strict=True)) for seq, conf in agree
+        )
         if against and len(agree) < config.unverified_symbol_readers and not exact:
             return (
                 f"no agreeing photo accepted by the decoder, and symbol {i} is read as the code has it by {len(agree)}"
