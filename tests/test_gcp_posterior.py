@@ -181,8 +181,15 @@ def test_a_symbol_only_a_misreading_photo_read_against_another_is_not_confirmed_
     assert unchecked.confirmed and unchecked.sequence == wrong, unchecked.reason
     refused = vote(photos, looser, telemetry=at)
     assert not refused.confirmed and "symbol 10 is read as the code has it by 1 photo(s)" in (refused.reason or "")
-    clean = [photos[0], dataclasses.replace(photos[1], sequence=wrong), photos[2]]
+    # read whole by a photo whose own check passed (refused for another reason), the same symbol stands; by a filled
+    # one that results.jsonl alone describes, it does not: its check was spent on the fill and its known digits' 1.0
+    # are the store's, not the decoder's (fresh11 1854 h006)
+    clean = [photos[0], dataclasses.replace(photos[1], sequence=wrong, check_ok=True), photos[2]]
     assert vote(clean, looser, telemetry=at).confirmed
+    filled = [photos[0], dataclasses.replace(photos[1], sequence=wrong), photos[2]]
+    assert not vote(filled, looser, telemetry=at).confirmed
+    measured = [photos[0], dataclasses.replace(photos[1], sequence=wrong, code_error=0.3), photos[2]]
+    assert vote(measured, looser, telemetry=at).confirmed
 
 
 def test_a_symbol_read_against_only_by_doubted_readings_or_by_a_photo_doubting_its_misreadings_stands() -> None:
@@ -198,7 +205,7 @@ def test_a_symbol_read_against_only_by_doubted_readings_or_by_a_photo_doubting_i
     doubting = tuple(0.3 if i in (6, 18) else 0.99 for i in range(len(code)))
     photos = [
         PhotoVote(0, "119 m", _changed(code, (13,)), 0.2, sure, check_ok=False, lon=LON, lat=LAT, h=H),
-        PhotoVote(1, "118 m", _changed(code, (6, 18)), 0.35, doubting, lon=LON, lat=LAT, h=H),
+        PhotoVote(1, "118 m", _changed(code, (6, 18)), 0.35, doubting, lon=LON, lat=LAT, h=H, code_error=0.3),
     ]
     looser = ConsensusConfig(max_posterior_error=0.1)
     unchecked = vote(photos, dataclasses.replace(looser, unverified_symbol_readers=0), telemetry=at)
@@ -207,3 +214,27 @@ def test_a_symbol_read_against_only_by_doubted_readings_or_by_a_photo_doubting_i
     surer = [photos[0], dataclasses.replace(photos[1], symbol_confidence=sure)]
     surely = _thinly_read(Consensus(code, True, None, inliers=[0, 1]), surer, looser)
     assert surely is not None and "symbol 6 is read as the code has it by 1 photo(s)" in surely
+
+
+def test_decoder_accepted_photos_reading_two_codes_are_not_settled_by_the_rules_majority() -> None:
+    """Fresh hard flight 1867 h003 (bus): two decoder-accepted photos (46 and 118 m) read the arm tips 9 and 18 green
+    as white alike, cancelling mod 4; a third accepted photo (138 m, surer) and a check-failed one read them right.
+    The rules' majority of accepted weight gave the wrong code. Accepted photos that read two codes leave it to the
+    joint posterior, which confirms no wrong code here."""
+    wrong = _changed(SEQ, (9, 18), by=2)
+    assert sequence_check_ok(wrong) and wrong != SEQ
+    at = (LON, LAT, H)
+    sure = (0.99,) * 19
+    photos = [
+        PhotoVote(0, "118 m", wrong, 1.0, sure, accepted=True, check_ok=True, lon=LON, lat=LAT, h=H, code_error=0.005),
+        PhotoVote(1, "46 m", wrong, 1.0, sure, accepted=True, check_ok=True, lon=LON, lat=LAT, h=H, code_error=0.009),
+        PhotoVote(2, "138 m", SEQ, 1.0, sure, accepted=True, check_ok=True, lon=LON, lat=LAT, h=H, code_error=0.0006),
+        PhotoVote(3, "112 m", _changed(SEQ, (16,)), 0.2, sure, check_ok=False, lon=LON, lat=LAT, h=H),
+    ]
+    rules = vote(photos, ConsensusConfig(max_posterior_error=0), telemetry=at)
+    assert not rules.confirmed and "decoder-accepted photos read two codes (138 m another, 2 this one)" in (rules.reason or "")
+    result = vote(photos, ConsensusConfig(), telemetry=at)
+    assert not (result.confirmed and result.sequence == wrong), result.reason
+    # accepted photos that all read one code are confirmed by the rules as before
+    agreeing = [photos[0], photos[1], dataclasses.replace(photos[2], sequence=wrong)]
+    assert vote(agreeing, ConsensusConfig(max_posterior_error=0), telemetry=at).confirmed

@@ -443,14 +443,21 @@ def _thinly_read(result: Consensus, usable: list[PhotoVote], config: ConsensusCo
     code = result.sequence
     if not config.unverified_symbol_readers or code is None or _accepted_agrees(result, usable):
         return None
-    readings = [(p.sequence, _confidences(p, len(code))) for p in usable]
+    # a filled photo known only from results.jsonl (no code error, its known digits given confidence 1.0 by the
+    # store) reads a code its own check never tested, and nothing says where it was unsure: it cannot read the code
+    # whole (fresh11 1854 h006: LEDs 3 and 4 misread alike, cancelling mod 4, beside a filled hidden LED 17)
+    readings = [
+        (p.sequence, _confidences(p, len(code)), not (p.check_ok is None and p.lon is not None and p.code_error is None))
+        for p in usable
+    ]
     for i, value in enumerate(code):
-        agree = [(seq, conf) for seq, conf in readings if conf[i] > 0.0 and seq[i] == value]
+        agree = [(seq, conf, whole) for seq, conf, whole in readings if conf[i] > 0.0 and seq[i] == value]
         # a reading the photo doubted (confidence under ``doubtful_confidence``) neither contradicts the code nor makes
         # the photo a misreader: it flagged that colour as unclear itself
-        against = sum(1 for seq, conf in readings if conf[i] >= config.doubtful_confidence and seq[i] != value)
+        against = sum(1 for seq, conf, _ in readings if conf[i] >= config.doubtful_confidence and seq[i] != value)
         exact = any(
-            all(c == v or r < config.doubtful_confidence for c, v, r in zip(seq, code, conf, strict=True)) for seq, conf in agree
+            whole and all(c == v or r < config.doubtful_confidence for c, v, r in zip(seq, code, conf, strict=True))
+            for seq, conf, whole in agree
         )
         if against and len(agree) < config.unverified_symbol_readers and not exact:
             return (
@@ -661,12 +668,15 @@ def _vote_round(
 
     agreeing: list[PhotoVote] = []
     differing: set[int] = set()
+    rebutting: list[PhotoVote] = []
     for p in usable:
         if diff := differs(p):
             left_out = "" if p.obs_id in voter_ids else ", left out of the re-vote"
             outliers[p.obs_id] = f"{len(diff)} symbols differ (at {','.join(map(str, diff))}){left_out}"
             if lone(p, diff):
                 differing.add(p.obs_id)
+            if p.accepted:
+                rebutting.append(p)
         else:
             agreeing.append(p)
     exact = [p for p in agreeing if p.sequence == sequence]
@@ -696,6 +706,11 @@ def _vote_round(
     elif contested:
         n_dissent, value = sure_dissent(i := contested[0])
         reason = f"symbol {i} contested: {n_dissent} photos surely read {value}, the vote {winners[i]}"
+    elif rebutting and 2 * len(rebutting) >= n_accepted:
+        # decoder-accepted photos that read two codes, neither clearly more often: two arm tips beside the navigation
+        # lights misread alike by two accepted photos outvoted a third accepted one reading them right (fresh 1867
+        # h003); one accepted photo of another code among several agreeing ones (a latched code changing) is outvoted
+        reason = f"decoder-accepted photos read two codes ({rebutting[0].frame} another, {n_accepted} this one)"
     elif sure and sequence != voted:
         reason = f"symbol {filled} was set by the check digit beside a decoder-sure photo, which reads otherwise"
     elif len(inliers) < k:
