@@ -97,7 +97,8 @@ def test_kill_9_then_recover_keeps_all_but_the_last_second(router: str, tmp_path
         _wait_recording(bus, proc)
         t_end = time.monotonic() + 2.5
         i = 0
-        while time.monotonic() < t_end:
+        # at least 2.5 s and 200 messages: on a loaded machine the 10 ms sleeps stretch (84 in the window, load 15)
+        while time.monotonic() < t_end or i < 200:
             bus.publish(keys.telemetry("lmuav-1"), _telemetry(i))
             sent_at.append(time.monotonic())
             i += 1
