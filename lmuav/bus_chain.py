@@ -21,13 +21,16 @@ from rich.console import Console
 
 from lmuav.datasets import FlightDataset
 from lmuav.errors import UserError
-from lmuav.launcher import ROUTER, Launcher, ServiceSpec, services_for_role
+from lmuav.launcher import ROUTER, Launcher, ServiceSpec, services_for_role, wait_for_endpoint
 from lmuav.pipeline import camera_frame, dataset_template, dataset_vehicles, error_result
 from schemas import keys
 from schemas.messages import DecodeResult, Heartbeat
 from services.frames.images import FrameImageError, read_image_bytes
 from services.roi.prior import telemetry_from_record
 from services.runtime.bus import ENV_ROUTER, Bus, client_config, router_endpoint
+
+ROUTER_WAIT_S = 10.0
+"""With --connect: how long to wait for the router to listen before opening the session."""
 
 CHAIN = ("roi", "matcher", "colour")
 RECORDER_DRAIN_S = 2.0
@@ -111,6 +114,10 @@ def run_over_bus(
         if launcher is not None:
             launcher.start()
             threading.Thread(target=_watch, args=(launcher, stop), daemon=True).start()
+        else:
+            # `lmuav up` started a moment ago may not listen yet (CI: decode connected first and failed); without a
+            # router at all the session's own error says so after these seconds
+            wait_for_endpoint(endpoint, ROUTER_WAIT_S)
         bus = Bus(client_config(endpoint), name="decode")
         bus.subscribe(keys.decode(observer), collector.on_decode, DecodeResult)
         bus.subscribe("system/*/heartbeat", collector.on_beat, Heartbeat)
