@@ -330,6 +330,42 @@ FAR_MISREAD_LEDS = (4, 9)
 """The LEDs hard flight 1816's far photos misread alike (the arm tips beside the navigation lights)."""
 
 
+Point = tuple[str, str]
+"""(vehicle, the code it showed): one control point of a flight's truth."""
+
+
+def _stressed_points(
+    results: list[DecodeResult], truth: list[FlightTruth], leds: tuple[int, int], beyond_m: float
+) -> tuple[dict[Point, list[int]], int, dict[Point, list[int]]]:
+    """The control points with two or more decoded photos taken from beyond ``beyond_m`` (truth.jsonl's range) that
+    read both ``leds``, each with those photos; how many of those points no nearer photo, decoded or partial, reads
+    both of; and every decoded photo per point."""
+    shown = {(t.vehicle, t.frame): (t.sequence, t.range_m) for t in truth if t.in_view and t.sequence}
+    a, b = leds
+    far: dict[Point, list[int]] = {}
+    near: set[Point] = set()
+    decoded: dict[Point, list[int]] = {}
+    for i, r in enumerate(results):
+        seq, range_m = shown.get((r.vehicle, r.frame), (None, None))
+        if seq is None or range_m is None or not r.sequence or r.status not in ("decoded", "too_few_leds"):
+            continue
+        conf = r.symbol_confidence
+        reads_both = conf is None or (len(conf) > b and conf[a] > 0.0 and conf[b] > 0.0)
+        if r.status == "decoded":
+            decoded.setdefault((r.vehicle, seq), []).append(i)
+        if reads_both and range_m <= beyond_m:
+            near.add((r.vehicle, seq))
+        elif reads_both and r.status == "decoded":
+            far.setdefault((r.vehicle, seq), []).append(i)
+    stressed = {point: indices for point, indices in far.items() if len(indices) >= 2}
+    return stressed, sum(point not in near for point in stressed), decoded
+
+
+def _read_as(s: str | None, wrong: dict[int, str]) -> str | None:
+    """``s`` with the symbols ``wrong`` names read as it gives them."""
+    return "".join(wrong.get(i, c) for i, c in enumerate(s)) if s else s
+
+
 def far_misreading(
     results: list[DecodeResult], truth: list[FlightTruth], beyond_m: float, rng: np.random.Generator
 ) -> tuple[list[DecodeResult], int, int]:
@@ -339,37 +375,16 @@ def far_misreading(
     digit still passes or fails as before) at confidence 0.97 and 0.95, its position that code's in its own cycle, the
     first of them accepted at code error 0.0004 (the others keep their status); and how many points were changed, and
     how many of them no nearer decoded photo reads both LEDs of (no reading can tell those)."""
-    shown = {(t.vehicle, t.frame): (t.sequence, t.range_m) for t in truth if t.in_view and t.sequence}
     a, b = FAR_MISREAD_LEDS
-    by_point: dict[tuple[str, str], list[int]] = {}
-    near: set[tuple[str, str]] = set()
-    for i, r in enumerate(results):
-        seq, range_m = shown.get((r.vehicle, r.frame), (None, None))
-        conf = r.symbol_confidence
-        reads_both = conf is None or (len(conf) > b and conf[a] > 0.0 and conf[b] > 0.0)
-        if seq is None or range_m is None or not r.sequence or not reads_both or r.status not in ("decoded", "too_few_leds"):
-            continue
-        if range_m <= beyond_m:
-            near.add((r.vehicle, seq))
-        elif r.status == "decoded":
-            by_point.setdefault((r.vehicle, seq), []).append(i)
+    stressed, untellable, _decoded = _stressed_points(results, truth, FAR_MISREAD_LEDS, beyond_m)
     out = list(results)
-    changed = untellable = 0
-    for point, indices in by_point.items():
-        if len(indices) < 2:
-            continue
-        seq = point[1]
-        untellable += point not in near
+    for (_vehicle, seq), indices in stressed.items():
         step = int(rng.integers(1, 4))
         wrong = {a: str((int(seq[a]) + step) % 4), b: str((int(seq[b]) - step) % 4)}
-
-        def misread(s: str | None, wrong: dict[int, str] = wrong) -> str | None:
-            return "".join(wrong.get(i, c) for i, c in enumerate(s)) if s else s
-
         first = next((i for i in indices if results[i].accepted), indices[0])
         for i in indices:
             r = results[i]
-            update: dict = {"sequence": misread(r.sequence), "read_sequence": misread(r.read_sequence)}
+            update: dict = {"sequence": _read_as(r.sequence, wrong), "read_sequence": _read_as(r.read_sequence, wrong)}
             if r.symbol_confidence is not None:
                 conf = list(r.symbol_confidence)
                 conf[a], conf[b] = 0.97, 0.95
@@ -378,8 +393,7 @@ def far_misreading(
             if i == first:
                 update |= {"accepted": True, "check_ok": True, "code_error": 0.0004, "reason": None}
             out[i] = r.model_copy(update=update)
-        changed += 1
-    return out, changed, untellable
+    return out, len(stressed), untellable
 
 
 NAV_MISREAD_LEDS = (9, 18)
@@ -398,30 +412,11 @@ def nav_misreading(
     them, at random, that reads LED 9 right at 0.55 (its check digit then fails), their positions that code's in their
     own cycle; nearer photos keep their readings. And how many points were changed, and how many of them no nearer
     photo (decoded or partial) reads both LEDs of."""
-    shown = {(t.vehicle, t.frame): (t.sequence, t.range_m) for t in truth if t.in_view and t.sequence}
     a, b = NAV_MISREAD_LEDS
-    far: dict[tuple[str, str], list[int]] = {}
-    decoded: dict[tuple[str, str], list[int]] = {}
-    near: set[tuple[str, str]] = set()
-    for i, r in enumerate(results):
-        seq, range_m = shown.get((r.vehicle, r.frame), (None, None))
-        conf = r.symbol_confidence
-        reads_both = conf is None or (len(conf) > b and conf[a] > 0.0 and conf[b] > 0.0)
-        if seq is None or range_m is None or not r.sequence or r.status not in ("decoded", "too_few_leds"):
-            continue
-        if r.status == "decoded":
-            decoded.setdefault((r.vehicle, seq), []).append(i)
-        if reads_both and range_m <= beyond_m:
-            near.add((r.vehicle, seq))
-        elif reads_both and r.status == "decoded":
-            far.setdefault((r.vehicle, seq), []).append(i)
+    stressed, untellable, decoded = _stressed_points(results, truth, NAV_MISREAD_LEDS, beyond_m)
     out = list(results)
-    changed = untellable = 0
-    for point, indices in far.items():
-        if len(indices) < 2:
-            continue
+    for point, indices in stressed.items():
         seq = point[1]
-        untellable += point not in near
         t9, t18 = int(seq[a]), int(seq[b])
         step = (1 - t18) % 4 if t18 != 1 else t9 if t9 != 0 else int(rng.integers(1, 4))
         wrong = {a: str((t9 - step) % 4), b: str((t18 + step) % 4)}
@@ -433,11 +428,7 @@ def nav_misreading(
             if i not in indices:
                 continue
             misread = dict(wrong) if i != right_at_9 else {b: wrong[b]}
-
-            def read(s: str | None, misread: dict[int, str] = misread) -> str | None:
-                return "".join(misread.get(j, c) for j, c in enumerate(s)) if s else s
-
-            update: dict = {"sequence": read(r.sequence), "read_sequence": read(r.read_sequence)}
+            update: dict = {"sequence": _read_as(r.sequence, misread), "read_sequence": _read_as(r.read_sequence, misread)}
             if r.symbol_confidence is not None:
                 conf = list(r.symbol_confidence)
                 conf[b] = float(rng.uniform(0.93, 0.99))
@@ -447,8 +438,7 @@ def nav_misreading(
                 update |= {"check_ok": False, "read_sequence": update["sequence"], "code_error": None, "reason": "check digit failed"}
             update |= _position_of(update["sequence"], r)
             out[i] = r.model_copy(update=update)
-        changed += 1
-    return out, changed, untellable
+    return out, len(stressed), untellable
 
 
 def colour_service_variants(datasets: list[Path], workers: int, console: Console) -> None:
