@@ -21,12 +21,10 @@ import os
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-import cv2
 import numpy as np
 from rich.console import Console
 from rich.table import Table
 from sklearn.linear_model import LogisticRegression
-from threadpoolctl import threadpool_limits
 
 from lmuav.datasets import FlightDataset
 from lmuav.errors import UserError
@@ -39,6 +37,7 @@ from services.frames.images import read_image_bytes
 from services.matcher.match import match_roi
 from services.roi import extract_roi, select_prior
 from services.roi.prior import telemetry_from_record
+from services.runtime.service import compute_on_one_core
 
 COLOURS = "WRGB"
 CONFUSION_PRIOR_COUNT = 0.5
@@ -181,8 +180,7 @@ _TOLERANCE = 0.5
 def _init_worker(roots: list[str], tolerance: float) -> None:
     global _TOLERANCE
 
-    threadpool_limits(1)  # the processes are the parallelism
-    cv2.setNumThreads(1)
+    compute_on_one_core()  # the processes are the parallelism
     _ROOTS[:] = roots
     _TOLERANCE = tolerance
 

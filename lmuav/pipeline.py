@@ -15,8 +15,6 @@ from dataclasses import dataclass, field, replace
 from multiprocessing.pool import Pool
 from pathlib import Path
 
-import cv2
-
 from lmuav.datasets import FlightDataset
 from lmuav.errors import UserError
 from lmuav.placement import (
@@ -152,14 +150,12 @@ def _init_worker(root: str, config: ChainConfig) -> None:
     global _WORKER
     import signal
 
-    from threadpoolctl import threadpool_limits
+    from services.runtime.service import compute_on_one_core
 
     # Ctrl-C reaches the whole process group: the parent ends the pool, a worker must not print its own traceback
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
-    # the processes are the parallelism; nested thread pools only fight over the cores
-    threadpool_limits(1)
-    cv2.setNumThreads(1)
+    compute_on_one_core()  # the processes are the parallelism
     _WORKER = Chain(FlightDataset.load(root, with_truth=False), config)
 
 

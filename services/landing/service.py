@@ -17,9 +17,7 @@ import logging
 import threading
 import time
 
-import cv2
 import numpy as np
-from threadpoolctl import threadpool_limits
 
 from lmuav.errors import UserError
 from schemas import keys
@@ -28,7 +26,7 @@ from schemas.messages import CameraFrame, LandingTarget
 from services.landing.detector import LandingDetection, LandingDetector
 from services.landing.mavlink import LandingTargetSender, angles
 from services.runtime.bus import Bus, load_config
-from services.runtime.service import ServiceRunner, run_main
+from services.runtime.service import ServiceRunner, compute_on_one_core, run_main
 
 log = logging.getLogger("lmuav.landing")
 
@@ -158,8 +156,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s landing %(levelname)s %(message)s")
     # Multi-threaded OpenCV took both cores of a loaded two-core machine and starved the sender: 12
     # LANDING_TARGET in 2 s where 20 were due (CI, stop 20).
-    cv2.setNumThreads(1)
-    threadpool_limits(1)
+    compute_on_one_core()
     try:
         detector = LandingDetector(args.profile)
         sender = LandingTargetSender(args.fc) if args.fc else None

@@ -116,6 +116,17 @@ class ServiceRunner:
                 self.bus.publish(key, self.heartbeat("stopping"), count=False)
 
 
+def compute_on_one_core() -> None:
+    """OpenCV and the BLAS / OpenMP pools single-threaded for the rest of the process: where processes are the
+    parallelism nested thread pools only fight over the cores, and a service's compute thread must leave a core to
+    its bus and its output stream."""
+    import cv2
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(1)
+    cv2.setNumThreads(1)
+
+
 def run_main(main: Callable[[], int | None]) -> NoReturn:
     """``python -m services.<name>.service``: a user mistake (bad option, config file, path) is one line on
     stderr and exit status 2, never a traceback."""
