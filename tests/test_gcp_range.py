@@ -3,6 +3,8 @@ near ones nearly independently; the decoder's code error is trusted alone only n
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from schemas.optical_code import recover_position
@@ -124,3 +126,28 @@ def test_the_shared_misreading_and_range_factor_fits_recover_what_made_the_photo
     # no shared misreading at all: a rate near zero
     clean = [_point_photos(rng, 0.0, (1.0,) * 4, 0.02) for _ in range(200)]
     assert fit_shared_misreading(clean, fit_reading_model(p for point in clean for p, _ in point))[0] < 0.003
+
+
+def test_decoder_accepted_photos_reading_two_codes_are_settled_by_the_joint_posterior_with_views() -> None:
+    """Two near decoder-accepted photos (60 and 70 m) and a far one (215 m) that misreads LEDs 4 and 9 alike
+    (``--far-misreading``): every rule passes the near photos' code, but the accepted photos read two codes. The rules
+    leave that to the joint posterior with the views, which is sure of the near photos' code here; without views
+    (results.jsonl alone) or with ``rebutted_posterior_error`` 0 nothing is confirmed."""
+    rng = np.random.default_rng(8)
+    wrong = _shared(SEQ)
+    w = recover_position(wrong, LON, LAT, H)
+    sure = (0.99,) * len(SEQ)
+    views = [_photo(rng, r, np.zeros(3), 1.0) for r in (60.0, 70.0, 215.0)]
+    photos = [
+        *(PhotoVote(i, f"near{i}", SEQ, 1.0, sure, accepted=True, check_ok=True, lon=LON, lat=LAT, h=H, cycle_posterior=1.0,
+                    code_error=0.0004, view=views[i]) for i in (0, 1)),
+        PhotoVote(2, "far", wrong, 1.0, sure, accepted=True, check_ok=True, lon=w.lon, lat=w.lat, h=w.h, cycle_posterior=1.0,
+                  code_error=0.0004, view=views[2]),
+    ]
+    rules_only = ConsensusConfig(max_posterior_error=0.0)
+    result = vote(photos, rules_only, telemetry=TELEMETRY)
+    assert result.confirmed and result.sequence == SEQ, result.reason
+    never = vote(photos, dataclasses.replace(rules_only, rebutted_posterior_error=0.0), telemetry=TELEMETRY)
+    assert not never.confirmed and "decoder-accepted photos read two codes (far another, 2 this one)" in (never.reason or "")
+    blind = vote([dataclasses.replace(p, view=None) for p in photos], rules_only, telemetry=TELEMETRY)
+    assert not blind.confirmed and "read two codes" in (blind.reason or "")

@@ -132,6 +132,13 @@ class ConsensusConfig:
     being right (fresh hard flight 1830: four refused photos at 61-178 m read LED 18 red and LED 9 white, cancelling
     in mod 4; 0.02 by value, 0.0009 by LED alone). The hard tuning flights' unverified points, all right, are
     wrong with at most 0.0035 by value."""
+    rebutted_posterior_error: float = 0.005
+    """Where every rule passes but decoder-accepted photos read two codes (beyond the agreement rule), those reading
+    another code at least half as many as those agreeing, the rules' code is confirmed only when the joint posterior
+    with the photos' views gives it, wrong with at most this (0: never; without views never): two accepted photos
+    misreading the arm tips 9 and 18 alike outvoted a third accepted one (fresh hard flight 1867 h003), where a far
+    photo's shared misreading, decoder-accepted, beside nearer accepted ones reading right, is outvoted by the
+    readings (``--far-misreading``, ``--shared-misreading``)."""
     unverified_symbol_readers: int = 2
     """Where no agreeing photo was accepted by the decoder, each symbol of the joint posterior's code must be read as
     the code has it by this many photos, or by one that no photo surely reads otherwise, or by one that reads the
@@ -247,6 +254,8 @@ class Consensus:
     inliers: list[int] = field(default_factory=list)
     outliers: dict[int, str] = field(default_factory=dict)
     """obs_id -> why the photo is an outlier."""
+    rebutted: bool = False
+    """Every rule passed but decoder-accepted photos read two codes (``ConsensusConfig.rebutted_posterior_error``)."""
 
     @property
     def n_agree(self) -> int:
@@ -291,6 +300,8 @@ def vote(
         )
     views = _view_loglik(usable, telemetry, config, code)
     joint_posterior = _JointPosterior(usable, model, telemetry, views)
+    if result.rebutted and views is not None and _gives(joint_posterior.with_views, result.sequence, config.rebutted_posterior_error):
+        result.confirmed, result.reason = True, None
     if result.confirmed and result.sequence is not None and views is not None and code.n_symbols >= 2:
         # without views the photos' ranges are unknown (results.jsonl alone) and the rules stand as they are: a joint
         # posterior for every confirmed vote would cost the ingest four fifths of its speed
@@ -406,6 +417,11 @@ def _dispute(sequence: str, joint: _JointPosterior, config: ConsensusConfig) -> 
         f"the photos' views favour {post.sequence} over the voted code {math.exp(min(50.0, other - own)):.3g} to 1, and"
         " the readings with the views give it"
     )
+
+
+def _gives(post: CodePosterior | None, sequence: str | None, max_error: float) -> bool:
+    """Whether the posterior ``post`` gives ``sequence``, wrong with at most ``max_error``."""
+    return post is not None and post.sequence == sequence and post.p_wrong <= max_error
 
 
 def _unverified_doubt(result: Consensus, joint: _JointPosterior, config: ConsensusConfig) -> str | None:
@@ -706,11 +722,6 @@ def _vote_round(
     elif contested:
         n_dissent, value = sure_dissent(i := contested[0])
         reason = f"symbol {i} contested: {n_dissent} photos surely read {value}, the vote {winners[i]}"
-    elif rebutting and 2 * len(rebutting) >= n_accepted:
-        # decoder-accepted photos that read two codes, neither clearly more often: two arm tips beside the navigation
-        # lights misread alike by two accepted photos outvoted a third accepted one reading them right (fresh 1867
-        # h003); one accepted photo of another code among several agreeing ones (a latched code changing) is outvoted
-        reason = f"decoder-accepted photos read two codes ({rebutting[0].frame} another, {n_accepted} this one)"
     elif sure and sequence != voted:
         reason = f"symbol {filled} was set by the check digit beside a decoder-sure photo, which reads otherwise"
     elif len(inliers) < k:
@@ -746,6 +757,13 @@ def _vote_round(
             " the telemetry's"
             f" ({config.telemetry_horizontal_m:g} and {config.telemetry_vertical_m:g} m allowed)"
         )
+    rebutted = reason is None and bool(rebutting) and 2 * len(rebutting) >= n_accepted
+    if rebutted:
+        # decoder-accepted photos that read two codes, neither clearly more often: two arm tips beside the navigation
+        # lights misread alike by two accepted photos outvoted a third accepted one reading them right (fresh 1867
+        # h003); one accepted photo of another code among several agreeing ones (a latched code changing) is outvoted.
+        # Only the joint posterior may settle it (``rebutted_posterior_error``)
+        reason = f"decoder-accepted photos read two codes ({rebutting[0].frame} another, {n_accepted} this one)"
 
     lon, lat, h = position if position is not None else (None, None, None)
     spread = _spread_m([p for p in inliers if p.obs_id in cycle_ids], position) if position is not None else 0.0
@@ -760,6 +778,7 @@ def _vote_round(
         symbol_share=shares,
         inliers=[p.obs_id for p in inliers],
         outliers=outliers,
+        rebutted=rebutted,
     ), frozenset(differing)
 
 
