@@ -469,6 +469,28 @@ def test_a_far_array_whose_leds_merge_into_bars_is_placed_whole_and_texture_is_n
     assert detector._shape_placement(detector._peaks(clutter, scale), scale, (50.0, 50.0)) is None
 
 
+def test_at_the_matched_filters_centre_glints_around_the_array_do_not_refuse_its_recovered_leds() -> None:
+    # a far array with ten glints in a ring just off its disc, in the window: the spots give a fit pairing about half
+    # the LEDs, the rest recovered at their fitted places; counted against every seed in the window (the glints
+    # too) the recovered LEDs are refused, counted against the seeds on the fitted disc they are the array's (the
+    # placement on the contrast is left out here: no colour asked of it)
+    detector = ClassicalSpotDetector(placement_coloured=100)
+    for seed in (1, 3):
+        image, scale, leds, centre = _far_merged_array(seed=seed)
+        radius = scale.array_radius_px
+        for a in 0.3 + 2 * np.pi * np.arange(10) / 10:
+            draw_spot(image, centre[0] + 1.3 * radius * np.cos(a), centre[1] + 1.3 * radius * np.sin(a), 1.2, (255, 255, 255), 1.5)
+        half = int(np.ceil(1.1 * radius + 2 * scale.spacing_px + 4))
+        x0, y0 = int(centre[0]) - half, int(centre[1]) - half
+        window = image[y0 : y0 + 2 * half + 1, x0 : x0 + 2 * half + 1]
+        spots, paired, inside, _, on_disc = detector._window_spots(window, scale, 0, (False,) * 4, (centre[0] - x0, centre[1] - y0))
+        assert paired < detector.config.shape_fraction * inside <= on_disc == 19
+        found = np.array([[s.x + x0, s.y + y0] for s in spots])
+        assert (np.linalg.norm(leds[:, None] - found[None], axis=2).min(axis=1) < 1.0).sum() >= 17
+        # a cluster's window (no matched filter's centre): the seeds in all the window count, as before
+        assert detector._window_spots(window, scale, 0, (False,) * 4, None)[4] == paired
+
+
 def test_a_cluster_window_without_a_trusted_fit_leaves_its_centre_to_the_shape_placement() -> None:
     # the cluster search's first window lands on the far array itself, where the merged bars give no trusted fit;
     # the matched filter's candidate at that very centre must still be searched, with the shape placed

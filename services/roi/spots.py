@@ -811,17 +811,17 @@ class ClassicalSpotDetector:
         bottom) are the image's edge. ``place``: where the template's shape matched the pooled contrast (window
         pixels), to place it on the contrast itself where the spots give no trusted fit (``_shape_placement``).
         Where the fit is not trusted because LED-like spots were too wide, the window is looked at again with
-        ``wide_spot_spacings`` (``_window_spots``)."""
+        ``wide_spot_spacings`` (``_window_spots``); the look kept counts its LEDs as ``_window_spots``' ``on_disc`` does."""
         cfg = self.config
-        spots, paired, inside, wide = self._window_spots(crop_bgr, scale, need, edges, place)
+        spots, paired, inside, wide, on_disc = self._window_spots(crop_bgr, scale, need, edges, place)
         if cfg.wide_spot_spacings <= cfg.max_spot_spacings or paired >= cfg.shape_fraction * inside:
-            return spots, paired, inside
+            return spots, on_disc, inside
         if wide < cfg.wide_min_fraction * (scale.expected_spots or 0):
-            return spots, paired, inside
+            return spots, on_disc, inside
         if self._wide is None:
             self._wide = ClassicalSpotDetector(replace(cfg, max_spot_spacings=cfg.wide_spot_spacings, wide_spot_spacings=0.0))
         again = self._wide._window_spots(crop_bgr, scale, need, edges, place)
-        return again[:3] if again[1] > paired and again[1] >= cfg.confident_fraction * again[2] else (spots, paired, inside)
+        return (again[0], again[4], again[2]) if again[1] > paired and again[1] >= cfg.confident_fraction * again[2] else (spots, on_disc, inside)
 
     def _window_spots(
         self,
@@ -830,17 +830,20 @@ class ClassicalSpotDetector:
         need: int,
         edges: tuple[bool, bool, bool, bool],
         place: tuple[float, float] | None,
-    ) -> tuple[list[Spot], int, int, int]:
+    ) -> tuple[list[Spot], int, int, int, int]:
         """``_detect_window``'s spots, pairs and LEDs inside, with about how many LED images were dropped as wider than
-        ``max_spot_spacings`` allows (``_Peaks.too_wide`` and the spots wider at half maximum)."""
+        ``max_spot_spacings`` allows (``_Peaks.too_wide`` and the spots wider at half maximum), and the pairs again with
+        the recovered LEDs' support judged against the seeds on the fitted array's disc only where ``place`` is given
+        (the matched filter's centre, where the array's shape stood out: the seeds off its disc are the ground around
+        it, not evidence against the fit; the pairs themselves decide the second look, ``_detect_window``)."""
         cfg = self.config
         wide = 0
         if crop_bgr.size == 0:
-            return [], 0, scale.expected_spots or 0, wide
+            return [], 0, scale.expected_spots or 0, wide, 0
         peaks = self._peaks(crop_bgr, scale)
         wide = peaks.too_wide
         if int(peaks.keep.sum()) < max(need, 1):
-            return [], 0, scale.expected_spots or 0, wide
+            return [], 0, scale.expected_spots or 0, wide, 0
         spacing = peaks.spacing
         smooth, contrast, value, seed_xy, seed_peak = peaks.smooth, peaks.contrast, peaks.value, peaks.xy, peaks.strength
         threshold = peaks.threshold
@@ -940,16 +943,18 @@ class ClassicalSpotDetector:
             if place is not None and (fit is None or fit[1] < cfg.shape_fraction * fit[2]):
                 placed = self._shape_placement(peaks, scale, place)
                 if placed is not None and placed[1] > (0 if fit is None else fit[1]):
-                    return (*placed, wide)
+                    return (*placed, wide, placed[1])
             if fit is None:
-                return self._trim_to_array(spots, scale), 0, scale.expected_spots or 0, wide
+                return self._trim_to_array(spots, scale), 0, scale.expected_spots or 0, wide, 0
             fitted, paired, inside = fit
             if self._rows(spots) is not None:
                 fitted = self._fit_rows_to_contrast(peaks, fitted)
             seeded = {id(s) for s in spots}
             recovered = self._recover_missing(spots, fitted, peaks, spacing)
-            return recovered, paired + self._recovered_support(recovered, seeded, len(spots), inside - paired), inside, wide
-        return spots, 0, scale.expected_spots or 0, wide
+            support = self._recovered_support(recovered, seeded, len(spots), inside - paired)
+            on_disc = support if place is None else self._recovered_support(recovered, seeded, _on_disc(spots, fitted, 0.5 * spacing), inside - paired)
+            return recovered, paired + support, inside, wide, paired + on_disc
+        return spots, 0, scale.expected_spots or 0, wide, 0
 
     def _shape_placement(self, peaks: _Peaks, scale: SpotScale, centre: tuple[float, float]) -> tuple[list[Spot], int, int] | None:
         """The template's shape placed on the window's contrast itself, near ``centre``, where the spots give no
@@ -1581,6 +1586,16 @@ def _empty_points(template: np.ndarray, spacing: float) -> tuple[np.ndarray, np.
     far = _distances(candidates, template).min(axis=1) > spacing
     beyond = np.arange(len(candidates)) < len(template)
     return candidates[far], beyond[far]
+
+
+def _on_disc(spots: list[Spot], fitted: np.ndarray, margin: float) -> int:
+    """How many ``spots`` lie on the fitted array's disc (its LEDs' reach from their mean, plus ``margin``)."""
+    if not spots:
+        return 0
+    centre = fitted.mean(axis=0)
+    reach = float(np.linalg.norm(fitted - centre, axis=1).max()) + margin
+    xy = np.array([[s.x, s.y] for s in spots])
+    return int((np.linalg.norm(xy - centre, axis=1) <= reach).sum())
 
 
 def _sample(image: np.ndarray, points: np.ndarray) -> np.ndarray:
