@@ -146,3 +146,41 @@ def test_shaded_sheet_is_paper_a_little_over_its_markers() -> None:
     cut = img.copy()
     cut[(lab[:, :, 0] > 100) & (np.abs(lab[:, :, 1].astype(int) - 128) < 10)] = (40, 44, 42)  # shaded asphalt
     assert SheetCheck(cut, (0, 0), sheet_points(detector.platform)).share(*view, paper_l - 20) < 0.05
+
+
+def _smeared_glared_sheet() -> tuple[bytes, dict[str, tuple[float, float]]]:
+    """A far sheet (0.25 px/mm) smeared by 30 px of horizontal motion blur under a quarter of white glare: the
+    smear mixes each marker with the paper, several down to a fifth or a quarter of their chroma."""
+    img, markers, _ = platform_scene(width=2560, height=1944, px_per_mm=0.25, centre=(1200, 900), angle_deg=20.0)
+    streak = np.zeros((30, 30), np.float32)
+    streak[15, :] = 1 / 30
+    img = np.clip(cv2.filter2D(img, -1, streak) * 0.75 + 255 * 0.25, 0, 255).astype(np.uint8)
+    return cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 85])[1].tobytes(), markers
+
+
+def test_washed_retry_reads_a_smeared_sheet_the_levels_miss() -> None:
+    """No level recognises the smeared sheet; the half-size level read again with colours washed to RETRY_PIXEL_MIN
+    does, with the markers where they are."""
+    data, markers = _smeared_glared_sheet()
+    detector = LandingDetector("design")
+    without = LandingDetector("design")
+    without.retry_table = without.washed_table  # the retry reads what the half-size level read
+    assert not without.detect(data).recognized
+    det = detector.detect(data)
+    assert det.recognized and det.resolution == (1280, 972) and det.levels_tried == 4
+    found = [c for c, hit in det.markers.items() if hit is not None]
+    assert len(found) >= 4
+    for code in found:
+        assert np.hypot(*np.subtract(det.markers[code].centroid_px, markers[code])) < 8, code
+
+
+def test_washed_retry_runs_only_where_nothing_is_recognised(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Images a level recognises never pay for the retry (their results stay those of the levels)."""
+    detector = LandingDetector("design")
+    calls = []
+    retry = detector._washed_retry
+    monkeypatch.setattr(detector, "_washed_retry", lambda *args: calls.append(1) or retry(*args))
+    img, _, _ = platform_scene(width=2560, height=1944, px_per_mm=0.5, centre=(1200, 900))
+    assert detector.detect(cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 92])[1].tobytes()).recognized
+    assert not calls  # recognised on a level: the retry never runs
+    assert detector.detect(_smeared_glared_sheet()[0]).recognized and calls == [1]

@@ -29,7 +29,15 @@ from schemas.results import LandingMarkerResult, LandingResultLine
 from services.frames.images import jpeg_ycc420_planes
 from services.landing.kernels import warm_up
 from services.landing.profile import image_axes, load_profile
-from services.landing.recognize import Geometry, Identification, Score, accepted, marker_cores, recognise
+from services.landing.recognize import (
+    SURE_SCORE,
+    Geometry,
+    Identification,
+    Score,
+    accepted,
+    marker_cores,
+    recognise,
+)
 from services.landing.segment import (
     WASHED_PIXEL_MIN,
     Pixels,
@@ -61,6 +69,17 @@ refused: the best-scoring group may be clutter beside the platform (four specks 
 three markers score 0.50), and the completions from pixels run only where no group is accepted. Once: a second
 try cost 1.8 ms per image more on the cluttered hard set 1514 (thread time; one frame 80 ms) for nothing gained
 on the tuning sets."""
+RETRY_PIXEL_MIN = 0.2
+"""The least chroma scale of a pixel that ``LandingDetector._washed_retry`` gives a marker (the half-size level's
+is ``segment.WASHED_PIXEL_MIN``)."""
+RETRY_MARGIN = 4.0
+"""``_washed_retry`` reads boxes this many times the square root of a candidate's area beyond the half-size level's
+candidates with RETRY_PAPER around them: the whole sheet (2.5 a, a = 1.6 sqrt(LE's area)) around any marker found
+there."""
+RETRY_PAPER = 0.9
+"""The share of paper around a half-size candidate that ``_washed_retry`` reads around: the smeared sheet keeps one
+or two strong markers lying in paper, while boxes around every candidate cover most of a cluttered frame (tuning:
+no gain left); the half-size level's own windows cost half as much again per negative for one gain fewer."""
 MIN_FLOOR_PX = 8
 """The region floor of a reduced finest level (the method's 50 px scaled to it) is never below this."""
 MAX_PIXELS = 120_000_000
@@ -283,6 +302,7 @@ class LandingDetector:
         self.profile = profile if isinstance(profile, LandingProfile) else load_profile(profile, self.platform)
         self.table = ab_lookup_table(self.profile)
         self.washed_table = ab_lookup_table(self.profile, WASHED_PIXEL_MIN)
+        self.retry_table = ab_lookup_table(self.profile, RETRY_PIXEL_MIN)
         self.camera = camera
         self._design_img = image_axes(self.platform.centroids_mm())
         self.geometry = Geometry(self._design_img, self.platform.areas_mm2(), self.platform.unit_a_mm,
@@ -314,6 +334,7 @@ class LandingDetector:
         lower: Segmentation | None = None
         ident: Identification | None = None
         deferred: LandingDetection | None = None  # a first-level result under COARSE_STOP_SCORE
+        retry: tuple | None = None  # the half-size level's size, pixels, floor, segmentation and candidates
         for n, size in enumerate(sizes, start=1):
             pixels = source.native() if size == (source.width, source.height) else Pixels(source.level(size))
             floor = None  # the method's 50 px, except on the half-size level: 50 native pixels there
@@ -344,31 +365,11 @@ class LandingDetector:
                 seg = segment_windows(pixels, windows, self.profile, table, lower.cast, min_area=floor,
                                       candidates_only=True, **washed)
             lower = seg
-            geometry = replace(self.geometry, sheet=SheetCheck(pixels, seg.cast, self._sheet_points))
-            segmented = len(seg.regions)
-            regions = seg.regions
-            refused: list[frozenset[int]] = []
-            first_refused: tuple[LandingDetection, dict[int, int]] | None = None
-            while True:
-                # hypotheses seeded again from paper-surrounded candidates on the finest level read whole only
-                group, score, ident = recognise(regions, self.profile, geometry, refused,
-                                                reseed=n == len(sizes) - (source.reduce > 1))
-                det = self._result(group, score, regions, size, source)
-                if not det.recognized:
-                    break
-                # the printed sheet must be where the group's view puts it
-                check = self.verifier.check(det.markers, source.native(), seg.cast)
-                det.verification = None if check is None else check.factor
-                det.recognized = self.verifier.accepts(check, completed=score.recovered > 0)
-                if det.recognized:
-                    break
-                first_refused = first_refused or (det, group)
-                if len(refused) == VERIFICATION_RETRIES:
-                    break
-                refused.append(frozenset(i for i in group.values() if i < segmented))
-                regions = seg.regions[:segmented]  # without the refused try's recovered markers
-            if not det.recognized and first_refused is not None:
-                det, group = first_refused  # the level's result stays the best group, with the factor that refused it
+            # hypotheses seeded again from paper-surrounded candidates on the finest level read whole only
+            det, group, ident = self._recognise_level(seg, pixels, size, source,
+                                                      reseed=n == len(sizes) - (source.reduce > 1))
+            if half:
+                retry = (size, pixels, floor, seg, ident)
             det.levels_tried = n
             det.regions = len(seg.regions)
             if best is None or (det.recognized, det.score) > (best.recognized, best.score):
@@ -384,7 +385,63 @@ class LandingDetector:
                 break
         assert best is not None
         best.levels_tried = n
+        if not best.recognized and retry is not None:
+            return self._washed_retry(source, best, *retry)
         return best
+
+    def _washed_retry(self, source: ImageSource, best: LandingDetection, size: tuple[int, int], pixels: Pixels,
+                      floor: int | None, level: Segmentation, ident: Identification) -> LandingDetection:
+        """The half-size level once more, around its candidates lying in paper, with colours washed further
+        (RETRY_PIXEL_MIN), for an image where no level recognised the platform (beyond the method): a far marker
+        smeared by motion blur into the white sheet, or under glare, keeps its hue at a fifth of its chroma
+        (tuning: 2 of the 3 gains had 18-24 px of motion blur). Only unrecognised images pay for it; a group
+        found here passes every check and the sheet verification as any other, and must score SURE_SCORE: the
+        wider colours confuse the magenta family (tuning 136/00053, far and steep: the true LEB, RE and N read as
+        M, LEB and N with a clutter REB, 0.50). Recognition runs only where the wider colours give a region the
+        level did not have."""
+        windows = marker_windows(candidate_seeds(level.regions, ident, level.shape, RETRY_MARGIN, RETRY_PAPER), size)
+        if windows is None:
+            return best
+        seg = segment_windows(pixels, windows, self.profile, self.retry_table, level.cast, min_area=floor,
+                              candidates_only=True, opening=False)
+        known = {(r.bbox, r.area) for r in level.regions}
+        if all((r.bbox, r.area) in known for r in seg.regions):
+            return best
+        det, _, _ = self._recognise_level(seg, pixels, size, source, reseed=True)
+        if not det.recognized or det.score < SURE_SCORE - 1e-9:
+            return best
+        det.levels_tried = best.levels_tried + 1
+        det.regions = len(seg.regions)
+        return det
+
+    def _recognise_level(self, seg: Segmentation, pixels: Pixels, size: tuple[int, int], source: ImageSource,
+                         reseed: bool) -> tuple[LandingDetection, dict[int, int], Identification]:
+        """One level's recognition and sheet verification, run again once without a refused group's regions
+        (VERIFICATION_RETRIES); the level's best group where none is accepted."""
+        geometry = replace(self.geometry, sheet=SheetCheck(pixels, seg.cast, self._sheet_points))
+        segmented = len(seg.regions)
+        regions = seg.regions
+        refused: list[frozenset[int]] = []
+        first_refused: tuple[LandingDetection, dict[int, int]] | None = None
+        while True:
+            group, score, ident = recognise(regions, self.profile, geometry, refused, reseed=reseed)
+            det = self._result(group, score, regions, size, source)
+            if not det.recognized:
+                break
+            # the printed sheet must be where the group's view puts it
+            check = self.verifier.check(det.markers, source.native(), seg.cast)
+            det.verification = None if check is None else check.factor
+            det.recognized = self.verifier.accepts(check, completed=score.recovered > 0)
+            if det.recognized:
+                break
+            first_refused = first_refused or (det, group)
+            if len(refused) == VERIFICATION_RETRIES:
+                break
+            refused.append(frozenset(i for i in group.values() if i < segmented))
+            regions = seg.regions[:segmented]  # without the refused try's recovered markers
+        if not det.recognized and first_refused is not None:
+            det, group = first_refused  # the level's result stays the best group, with the factor that refused it
+        return det, group, ident
 
     def _result(self, group: dict[int, int], score: Score, regions, size: tuple[int, int], source: ImageSource) -> LandingDetection:
         sx, sy = source.width / size[0], source.height / size[1]
@@ -442,13 +499,17 @@ CANDIDATE_MARGIN = 2.0
 to take in a neighbouring marker the lower level missed (the sheet spans about 2.5 a, a = 1.6 sqrt(LE's area))."""
 
 
-def candidate_seeds(regions: list[Region], ident: Identification, shape: tuple[int, int]) -> np.ndarray:
-    """A seed mask (uint8, ``shape``) of boxes around the regions that are some marker's candidate."""
+def candidate_seeds(regions: list[Region], ident: Identification, shape: tuple[int, int],
+                    margin: float = CANDIDATE_MARGIN, min_paper: float = 0.0) -> np.ndarray:
+    """A seed mask (uint8, ``shape``) of boxes around the regions that are some marker's candidate (with at least
+    ``min_paper`` of paper around them)."""
     seeds = np.zeros(shape, np.uint8)
     h, w = shape
     for i in np.flatnonzero(np.isfinite(ident.distance).any(axis=1)):
+        if regions[i].paper < min_paper:
+            continue
         x0, y0, x1, y1 = regions[i].bbox
-        m = int(np.ceil(CANDIDATE_MARGIN * np.sqrt(regions[i].area)))
+        m = int(np.ceil(margin * np.sqrt(regions[i].area)))
         seeds[max(0, y0 - m):min(h, y1 + m), max(0, x0 - m):min(w, x1 + m)] = 1
     return seeds
 
