@@ -491,6 +491,28 @@ def test_at_the_matched_filters_centre_glints_around_the_array_do_not_refuse_its
         assert detector._window_spots(window, scale, 0, (False,) * 4, None)[4] == paired
 
 
+def test_motion_streaks_into_the_empty_sectors_are_excused_and_even_light_is_not() -> None:
+    # the placement's empty points (between the arms, past their ends) beside a far array blurred by 3 spacings: its
+    # LEDs' streaks light those beside them along the blur, too bright for the plain check; under that streak the rest
+    # are dark. Light spread evenly over them (texture, glare) is no streak's
+    from services.roi.spots import ClassicalConfig, _empty_points, _streaked_dark
+
+    _, scale, _, _ = _far_merged_array()
+    template, spacing = np.asarray(scale.led_offsets_px, float), scale.spacing_px
+    empty, beyond = _empty_points(template, spacing)
+    config = ClassicalConfig()
+    for angle in (45.0, 135.0):
+        u = np.array([np.cos(np.radians(angle)), np.sin(np.radians(angle))])
+        d = empty[:, None] - template[None]
+        along, across = np.abs(d @ u), np.abs(d @ np.array([-u[1], u[0]]))
+        light = (np.exp(-(across**2) / (2 * (0.25 * spacing) ** 2)) * (along <= 1.5 * spacing)).sum(axis=1)
+        level = np.minimum(0.1 + 2.0 * light, 1.0)
+        assert max(level[beyond].mean(), level[~beyond].mean()) > config.placement_max_empty
+        assert _streaked_dark(template, empty, level, beyond, spacing, config.placement_streak_spacings) < 0.2
+    for even in (0.45, 0.6):
+        assert _streaked_dark(template, empty, np.full(len(empty), even), beyond, spacing, config.placement_streak_spacings) >= even
+
+
 def test_a_cluster_window_without_a_trusted_fit_leaves_its_centre_to_the_shape_placement() -> None:
     # the cluster search's first window lands on the far array itself, where the merged bars give no trusted fit;
     # the matched filter's candidate at that very centre must still be searched, with the shape placed

@@ -313,6 +313,11 @@ class ClassicalConfig:
     """... and the array's empty sectors and the ground past its arms' ends, on average, by at most this fraction of it,
     and this many of its LEDs show colour (``min_chroma``)."""
     placement_coloured: int = 3
+    placement_streak_spacings: tuple[float, ...] = (1.0, 2.0, 3.0)
+    """Where the empty sectors are too bright, the streak lengths (in spacings; at every 15 degrees of direction) whose
+    light is excused from them: motion blur draws each LED as a streak into the sectors beside it (far arrays at 3-5
+    px spacing blurred by 6-14 px: the placement's dark 0.35-0.65); the others must still be dark (``_streaked_dark``;
+    (): no such excuse)."""
     placement_rel_level: float = 0.6
     """A placed LED gets a spot where its contrast reaches this fraction of the placed LEDs' median."""
     shape_prior_weight: float = 0.1
@@ -1018,10 +1023,13 @@ class ClassicalSpotDetector:
         fitted = template @ linear[i].T + np.asarray(centre) + fine_shifts[j]
         inside = (fitted[:, 0] >= 0) & (fitted[:, 0] <= w - 1) & (fitted[:, 1] >= 0) & (fitted[:, 1] <= h - 1)
         level = _sample(peaks.smooth, fitted[None, None])[0, 0] / threshold
-        empty_level = _sample(peaks.smooth, (empty @ linear[i].T + np.asarray(centre) + fine_shifts[j])[None, None])[0, 0] / threshold
+        placed_empty = empty @ linear[i].T + np.asarray(centre) + fine_shifts[j]
+        empty_level = _sample(peaks.smooth, placed_empty[None, None])[0, 0] / threshold
         on = inside & (level >= 0.5)
         empty_level = np.minimum(empty_level, 1.0)
         dark = max(float(empty_level[beyond].mean()) if beyond.any() else 0.0, float(empty_level[~beyond].mean()) if (~beyond).any() else 0.0)
+        if dark > cfg.placement_max_empty and cfg.placement_streak_spacings:
+            dark = min(dark, _streaked_dark(fitted, placed_empty, empty_level, beyond, spacing, cfg.placement_streak_spacings))
         # and some LEDs keep their colour (red, green, blue), where road markings, kerbs and roof edges the shape
         # may lie along are white or grey
         chroma = np.sort(_sample(cv2.GaussianBlur(peaks.chroma.astype(np.float32), (0, 0), 1.0), fitted[None, None])[0, 0][inside])
@@ -1586,6 +1594,28 @@ def _empty_points(template: np.ndarray, spacing: float) -> tuple[np.ndarray, np.
     far = _distances(candidates, template).min(axis=1) > spacing
     beyond = np.arange(len(candidates)) < len(template)
     return candidates[far], beyond[far]
+
+
+def _streaked_dark(
+    fitted: np.ndarray, empty: np.ndarray, level: np.ndarray, beyond: np.ndarray, spacing: float, lengths: tuple[float, ...]
+) -> float:
+    """``_shape_placement``'s darkness of the empty points (``level``, clipped at 1; ``beyond``: past the arms' ends)
+    under the motion streak that leaves them darkest: a streak of a given length and direction lights the points within
+    half its length (plus half a spacing) along it and half a spacing across it of an LED; those are excused where they
+    are lit (mean level 0.5 or more: the streak is seen), and at least 40 % of the points, some of either kind, must be
+    left. No streak that qualifies: 1 (not dark)."""
+    d = empty[:, None, :] - fitted[None, :, :]
+    best = 1.0
+    for angle in np.radians(np.arange(0.0, 180.0, 15.0)):
+        ux, uy = math.cos(angle), math.sin(angle)
+        along, across = np.abs(d[..., 0] * ux + d[..., 1] * uy), np.abs(d[..., 1] * ux - d[..., 0] * uy)
+        for length in lengths:
+            lit = ((along <= (0.5 * length + 0.5) * spacing) & (across <= 0.5 * spacing)).any(axis=1)
+            left = ~lit
+            if not lit.any() or level[lit].mean() < 0.5 or left.sum() < 0.4 * len(level) or not (left & beyond).any() or not (left & ~beyond).any():
+                continue
+            best = min(best, max(float(level[left & beyond].mean()), float(level[left & ~beyond].mean())))
+    return best
 
 
 def _on_disc(spots: list[Spot], fitted: np.ndarray, margin: float) -> int:
