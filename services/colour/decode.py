@@ -52,11 +52,13 @@ from schemas.optical_code import (
 from schemas.results import repair_note
 from services.colour.classify import ClassifyConfig, classify_colours
 from services.colour.features import (
+    CHROMA,
     N_FEATURES,
     FeatureConfig,
     SpotPixelsError,
     halo_glow,
     light_streak,
+    median,
     node_features,
     row_end_directions,
     spot_colour,
@@ -71,6 +73,7 @@ from services.colour.reliability import (
     true_colour_blocks,
     true_colour_marginals,
 )
+from services.colour.unmix import UnmixConfig, lights_removed, navigation_lights
 from services.matcher import homography as hg
 
 
@@ -124,6 +127,11 @@ class DecodeConfig:
     classify: ClassifyConfig = field(default_factory=ClassifyConfig)
     verify: VerifyConfig = field(default_factory=VerifyConfig)
     error_model: SymbolErrorModel = field(default_factory=SymbolErrorModel)
+    unmix: UnmixConfig = field(default_factory=UnmixConfig)
+    """Where navigation lights are seen (``reliability.lights_seen``), the tips beside them are read again with each
+    light's fitted share taken out of the crop (``unmix.lights_removed``). Tuning flights (cached ROI + matches; paper
+    col11_tune_s110-s119, hard gcp_dev160-167_hard and gcpc_dev_s173-176): accepted right / wrong 301 / 0 -> 306 / 0
+    paper, 202 / 2 -> 206 / 2 hard."""
     max_code_error: float = 0.02
     """Largest probability that the code read is wrong (``reliability.code_error``) of an accepted decode. Tuning flights
     (seeds 100-199; 18 paper and 17 hard flights, cached ROI + matches), each half decoded with the error model fitted on
@@ -721,8 +729,62 @@ def _symbol_error_inputs(
 
 
 def _read_symbols(matches: NodeMatches, template: LedTemplate, spot_of_led: list[int | None], config: DecodeConfig) -> _Reading:
+    matches = matches.model_copy(update={"spot_of_led": spot_of_led})
+    indices, feats = led_features(matches, config.features, template)
+    reading = _reading_of(matches, template, indices, feats, config)
+    if not config.unmix.enabled or config.features.light_radius_m <= 0 or not _lights_seen_in(matches, template, config):
+        return reading
+    crop = np.frombuffer(matches.roi.crop, np.uint8).reshape(matches.roi.crop_height, matches.roi.crop_width, 3)
+    spots = matches.roi.spots
+    chroma = feats[:, CHROMA]
+    whites = chroma[np.linalg.norm(chroma - 1 / 3, axis=1) < config.classify.white_shift]
+    cleaned = lights_removed(
+        crop,
+        matches.roi.crop_origin,
+        np.asarray(matches.homography, dtype=np.float64),
+        template,
+        {i: np.array([spots[spot_of_led[i]].x, spots[spot_of_led[i]].y]) for i in indices},
+        node_spacing_px([tuple(p) for p in hg.apply(np.asarray(matches.homography, dtype=np.float64), template.xy_units())]),
+        median(whites) if len(whites) else np.full(3, 1 / 3),
+        config.features.light_radius_m,
+        config.unmix,
+    )
+    unmixed = matches.model_copy(update={"roi": matches.roi.model_copy(update={"crop": cleaned.tobytes()})})
+    new = _reading_of(unmixed, template, *led_features(unmixed, config.features, template), config)
+    # only the tips beside the lights are read again (the other LEDs' readings and confidences stay the plain ones,
+    # which the error model and the GCP store are fitted on); the fit cannot vouch for a tip it leaves as read, so
+    # its confidence stays the plain reading's at most (a surer wrong tip accepted a wrong code on the hard flights)
+    for tip, _place, _colour in navigation_lights(template, config.features.light_radius_m, config.unmix):
+        if tip not in indices:
+            continue
+        if new.symbols[tip] == reading.symbols[tip]:
+            new.confidence[tip] = min(new.confidence[tip], reading.confidence[tip])
+            new.colour_confidence[tip] = min(new.colour_confidence[tip], reading.colour_confidence[tip])
+        for values, unmixed_values in zip(_per_led_fields(reading), _per_led_fields(new), strict=True):
+            values[tip] = unmixed_values[tip]
+    return reading
+
+
+def _per_led_fields(reading: _Reading) -> list[list]:
+    """The reading's per-LED lists (the LED assignment's confidence left out: reading again does not move it)."""
+    return [reading.symbols, reading.confidence, reading.colour_confidence, reading.hue_agrees, reading.radius, reading.nearest_hue]
+
+
+def _lights_seen_in(matches: NodeMatches, template: LedTemplate, config: DecodeConfig) -> bool:
+    """``reliability.lights_seen`` of a frame with a finite homography."""
+    if matches.homography is None:
+        return False
+    predicted = hg.apply(np.asarray(matches.homography, dtype=np.float64), template.xy_units())
+    if not np.isfinite(predicted).all():
+        return False
+    spots = np.array([(s.x, s.y) for s in matches.roi.spots], dtype=np.float64)
+    tips = arm_tips(template.xy_units(), config.error_model)
+    spacing = node_spacing_px([tuple(p) for p in predicted])
+    return lights_seen(spots, list(matches.spot_of_led), predicted, tips, spacing, config.error_model)
+
+
+def _reading_of(matches: NodeMatches, template: LedTemplate, indices: list[int], feats: np.ndarray, config: DecodeConfig) -> _Reading:
     n = template.n_leds
-    indices, feats = led_features(matches.model_copy(update={"spot_of_led": spot_of_led}), config.features, template)
     labels = classify_colours(feats, config.classify)
     reading = _Reading(
         indices, [0] * n, [0.0] * n, [0.0] * n, assignment_confidence(matches, template, config), [False] * n, [0.0] * n, [1] * n
