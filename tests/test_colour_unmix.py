@@ -17,7 +17,11 @@ PSF = (1.6, 3.5, 0.12)
 
 
 def _frame(
-    light_flux: float, spacing_px: float = SPACING_PX, spread: tuple[float, float, float] = PSF, seed: int = 3
+    light_flux: float,
+    spacing_px: float = SPACING_PX,
+    spread: tuple[float, float, float] = PSF,
+    seed: int = 3,
+    lit_tips: tuple[int, ...] = (4, 9, 13, 18),
 ) -> tuple[NodeMatches, list[int | None]]:
     template = load_template()
     rng = np.random.default_rng(seed)
@@ -27,7 +31,9 @@ def _frame(
     lin = np.full((h, w, 3), 0.04) + rng.normal(0, 0.003, (h, w, 3))
     for led, p in enumerate(xy):
         lin += 25.0 * psf(xs + ORIGIN[0], ys + ORIGIN[1], p, *spread)[..., None] * np.asarray(LINEAR_RGB[int(SEQUENCE[led])])
-    for _tip, place, colour in navigation_lights(template, DecodeConfig().features.light_radius_m):
+    for tip, place, colour in navigation_lights(template, DecodeConfig().features.light_radius_m):
+        if tip not in lit_tips:
+            continue
         p = place * spacing_px + ORIGIN + 40.0
         lin += light_flux * psf(xs + ORIGIN[0], ys + ORIGIN[1], p, *spread)[..., None] * colour
     x = np.clip(lin, 0, 1)
@@ -62,6 +68,17 @@ def test_a_green_tip_merged_with_a_white_light_reads_green_once_the_light_is_tak
     for tip in (4, 13, 18):
         if unmixed.symbols[tip] == plain.symbols[tip]:
             assert unmixed.confidence[tip] <= plain.confidence[tip]
+
+
+def test_one_light_alone_is_not_taken_for_a_lit_airframe():
+    # the detector fires (every tip's spot pulled), but only the light beside LED 9 shines: an airframe's lights are
+    # on together, so a frame with one clear light is read as it is
+    matches, spot_of_led = _frame(light_flux=50.0, lit_tips=(9,))
+    template = load_template()
+    plain = _read_symbols(matches, template, spot_of_led, DecodeConfig(unmix=UnmixConfig(enabled=False)))
+    assert _read_symbols(matches, template, spot_of_led, DecodeConfig()) == plain
+    one_arm = _read_symbols(matches, template, spot_of_led, DecodeConfig(unmix=UnmixConfig(lit_arms=1)))
+    assert (plain.symbols[9], one_arm.symbols[9]) == (0, 2), "a gate of one arm takes this light out"
 
 
 def test_no_lights_seen_reads_as_before():

@@ -131,7 +131,8 @@ class DecodeConfig:
     """Where navigation lights are seen (``reliability.lights_seen``), the tips beside them are read again with each
     light's fitted share taken out of the crop (``unmix.lights_removed``). Tuning flights (cached ROI + matches; paper
     col11_tune_s110-s119, hard gcp_dev160-167_hard and gcpc_dev_s173-176): accepted right / wrong 301 / 0 -> 306 / 0
-    paper, 202 / 2 -> 206 / 2 hard."""
+    paper, 202 / 2 -> 206 / 2 hard; and only where two lights are fitted clearly (``UnmixConfig.lit_arms``): 306 / 0
+    and 206 / 2 -> 207 / 2, tips of flagged unlit frames read wrong 37 -> 36."""
     max_code_error: float = 0.02
     """Largest probability that the code read is wrong (``reliability.code_error``) of an accepted decode. Tuning flights
     (seeds 100-199; 18 paper and 17 hard flights, cached ROI + matches), each half decoded with the error model fitted on
@@ -749,6 +750,8 @@ def _read_symbols(matches: NodeMatches, template: LedTemplate, spot_of_led: list
         config.features.light_radius_m,
         config.unmix,
     )
+    if cleaned is None:
+        return reading
     unmixed = matches.model_copy(update={"roi": matches.roi.model_copy(update={"crop": cleaned.tobytes()})})
     new = _reading_of(unmixed, template, *led_features(unmixed, config.features, template), config)
     # only the tips beside the lights are read again (the other LEDs' readings and confidences stay the plain ones,

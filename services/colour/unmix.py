@@ -54,6 +54,12 @@ class UnmixConfig:
     from its tip (or one the detector saw where there is none) is left in."""
     subtract_within_halos: float = 4.0
     """The light's model is subtracted out to this many halo widths from it."""
+    lit_arms: int = 2
+    lit_significance: float = 4.0
+    """The frame is unmixed only where at least ``lit_arms`` of its lights are fitted at more than
+    ``lit_significance`` standard errors: an airframe's lights are on together, and ``lights_seen`` also fires on
+    frames without them (tuning flights, frames it flags: the second-strongest light's significance has median 12-17
+    with lights, 1.6-2.9 without), where a fitted "light" takes the tip's own light away."""
 
 
 def psf(
@@ -187,8 +193,9 @@ def lights_removed(
     white_chroma: np.ndarray,
     light_radius_m: float,
     config: UnmixConfig = UnmixConfig(),
-) -> np.ndarray:
-    """The BGR crop less each navigation light's fitted light (clipped pixels kept as they are).
+) -> np.ndarray | None:
+    """The BGR crop less each navigation light's fitted light (clipped pixels kept as they are); None where too few
+    lights are fitted clearly for the frame to be lit (``UnmixConfig.lit_arms``).
 
     ``spot_xy``: the matched LEDs' spot centroids by LED index; ``white_chroma``: the frame's white LEDs' linear
     chromaticity (a rear light is white, the front ones red at the left and green at the right, each seen through the
@@ -199,8 +206,8 @@ def lights_removed(
     radius = np.linalg.norm(xy, axis=1)
     inner = [i for i in sorted(spot_xy) if 0 < radius[i] < config.inner_radius * radius.max()][: config.psf_leds]
     pars = fit_psf(crop, origin, [spot_xy[i] for i in inner], spacing, config)
-    share = np.zeros(crop.shape, dtype=np.float64)
     balance = np.asarray(white_chroma, dtype=np.float64) * 3
+    fitted = []
     for tip, place, colour in navigation_lights(template, light_radius_m, config):
         light = hg.apply(homography, place[None])[0]
         dist = np.linalg.norm(proj - light, axis=1)
@@ -212,9 +219,14 @@ def lights_removed(
         reach = max(config.blob_window_sigmas * pars[0], config.blob_window_spacing * spacing)
         xs, ys, rgb = _window(crop, origin, (proj[tip] + light) / 2, reach)
         fit = light_amplitude(xs, ys, rgb, proj[tip], light, colour, others, pars, config.clip_level)
-        if fit is None or fit[0] <= config.min_significance * fit[1]:
+        if fit is not None:
+            fitted.append((light, colour, *fit))
+    if sum(amplitude > config.lit_significance * error for _l, _c, amplitude, error in fitted) < config.lit_arms:
+        return None
+    share = np.zeros(crop.shape, dtype=np.float64)
+    for light, colour, amplitude, error in fitted:
+        if amplitude <= config.min_significance * error:
             continue
-        amplitude = fit[0]
         gx, gy, _ = _window(crop, origin, light, config.subtract_within_halos * pars[0] * pars[1])
         cols, rows = (gx - origin[0]).astype(int), (gy - origin[1]).astype(int)
         share[rows, cols] += amplitude * psf(gx, gy, light, *pars)[:, None] * colour[None, :]
