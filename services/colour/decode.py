@@ -705,12 +705,8 @@ def _symbol_error_inputs(
     nodes = [tuple(matches.nodes_px[i]) for i in indices if i < len(matches.nodes_px) and matches.nodes_px[i] is not None]
     spacing = node_spacing_px(nodes)
     tips = arm_tips(template.xy_units(), model)
-    beside = False
-    if matches.homography is not None:
-        predicted = hg.apply(np.asarray(matches.homography, dtype=np.float64), template.xy_units())
-        if np.isfinite(predicted).all():
-            spots = np.array([(s.x, s.y) for s in matches.roi.spots], dtype=np.float64)
-            beside = lights_seen(spots, list(matches.spot_of_led), predicted, tips, spacing, model)
+    predicted = _predicted_leds(matches, template)
+    beside = predicted is not None and _lights_beside(matches, predicted, tips, spacing, model)
     roi = matches.roi
     crop = np.frombuffer(roi.crop, np.uint8).reshape(roi.crop_height, roi.crop_width, 3)
     glow = halo_glow(crop, roi.crop_origin, np.array(nodes, dtype=np.float64), spacing) if nodes else 0.0
@@ -733,7 +729,14 @@ def _read_symbols(matches: NodeMatches, template: LedTemplate, spot_of_led: list
     matches = matches.model_copy(update={"spot_of_led": spot_of_led})
     indices, feats = led_features(matches, config.features, template)
     reading = _reading_of(matches, template, indices, feats, config)
-    if not config.unmix.enabled or config.features.light_radius_m <= 0 or not _lights_seen_in(matches, template, config):
+    if not config.unmix.enabled or config.features.light_radius_m <= 0:
+        return reading
+    predicted = _predicted_leds(matches, template)
+    if predicted is None:
+        return reading
+    spacing = node_spacing_px([tuple(p) for p in predicted])
+    tips = arm_tips(template.xy_units(), config.error_model)
+    if not _lights_beside(matches, predicted, tips, spacing, config.error_model):
         return reading
     crop = np.frombuffer(matches.roi.crop, np.uint8).reshape(matches.roi.crop_height, matches.roi.crop_width, 3)
     spots = matches.roi.spots
@@ -745,7 +748,7 @@ def _read_symbols(matches: NodeMatches, template: LedTemplate, spot_of_led: list
         np.asarray(matches.homography, dtype=np.float64),
         template,
         {i: np.array([spots[spot_of_led[i]].x, spots[spot_of_led[i]].y]) for i in indices},
-        node_spacing_px([tuple(p) for p in hg.apply(np.asarray(matches.homography, dtype=np.float64), template.xy_units())]),
+        spacing,
         median(whites) if len(whites) else np.full(3, 1 / 3),
         config.features.light_radius_m,
         config.unmix,
@@ -773,17 +776,21 @@ def _per_led_fields(reading: _Reading) -> list[list]:
     return [reading.symbols, reading.confidence, reading.colour_confidence, reading.hue_agrees, reading.radius, reading.nearest_hue]
 
 
-def _lights_seen_in(matches: NodeMatches, template: LedTemplate, config: DecodeConfig) -> bool:
-    """``reliability.lights_seen`` of a frame with a finite homography."""
+def _predicted_leds(matches: NodeMatches, template: LedTemplate) -> np.ndarray | None:
+    """The template's LEDs in the image under the frame's homography (None: no homography, or one sending some LED
+    to infinity)."""
     if matches.homography is None:
-        return False
+        return None
     predicted = hg.apply(np.asarray(matches.homography, dtype=np.float64), template.xy_units())
-    if not np.isfinite(predicted).all():
-        return False
+    return predicted if np.isfinite(predicted).all() else None
+
+
+def _lights_beside(
+    matches: NodeMatches, predicted: np.ndarray, tips: np.ndarray, spacing: float, model: SymbolErrorModel
+) -> bool:
+    """``reliability.lights_seen`` of the frame's spots and LED assignment (``predicted``: ``_predicted_leds``)."""
     spots = np.array([(s.x, s.y) for s in matches.roi.spots], dtype=np.float64)
-    tips = arm_tips(template.xy_units(), config.error_model)
-    spacing = node_spacing_px([tuple(p) for p in predicted])
-    return lights_seen(spots, list(matches.spot_of_led), predicted, tips, spacing, config.error_model)
+    return lights_seen(spots, list(matches.spot_of_led), predicted, tips, spacing, model)
 
 
 def _reading_of(matches: NodeMatches, template: LedTemplate, indices: list[int], feats: np.ndarray, config: DecodeConfig) -> _Reading:

@@ -303,6 +303,12 @@ def srgb_to_linear(srgb: np.ndarray) -> np.ndarray:
 _LINEAR = srgb_to_linear(np.arange(256, dtype=np.float64))
 
 
+def linear_to_srgb(linear: np.ndarray) -> np.ndarray:
+    """Linear light 0..1 (clipped) -> sRGB-encoded 0..255 as float, the inverse of ``srgb_to_linear``."""
+    x = np.clip(linear, 0.0, 1.0)
+    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * x ** (1 / 2.4) - 0.055) * 255
+
+
 def _added_light(bgr: np.ndarray, background: np.ndarray | None, config: FeatureConfig) -> np.ndarray:
     """RGB (n, 3) the LED adds over ``background``, linear light where configured."""
     if config.linear:

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from schemas.led_template import LedTemplate
-from services.colour.features import srgb_to_linear
+from services.colour.features import linear_to_srgb, srgb_to_linear
 from services.matcher import homography as hg
 
 
@@ -160,11 +160,6 @@ def light_amplitude(
     return float(solution[0]), float(np.sqrt(max(variance * inverse[0, 0], 0.0)))
 
 
-def _to_srgb(linear: np.ndarray) -> np.ndarray:
-    x = np.clip(linear, 0.0, 1.0)
-    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * x ** (1 / 2.4) - 0.055) * 255
-
-
 def navigation_lights(template: LedTemplate, light_radius_m: float, config: UnmixConfig = UnmixConfig()) -> list[tuple[int, np.ndarray, np.ndarray]]:
     """Each arm's light: the LED nearest it (the tip it buries), its place in template units and its linear RGB
     before white balance (white at the rear, red at the front left, green at the front right)."""
@@ -202,10 +197,9 @@ def lights_removed(
     frame's white balance); the lights sit at ``light_radius_m`` along each arm (under ``homography``)."""
     xy = template.xy_units()
     proj = hg.apply(homography, xy)
-    spacing = spacing_px
     radius = np.linalg.norm(xy, axis=1)
     inner = [i for i in sorted(spot_xy) if 0 < radius[i] < config.inner_radius * radius.max()][: config.psf_leds]
-    pars = fit_psf(crop, origin, [spot_xy[i] for i in inner], spacing, config)
+    pars = fit_psf(crop, origin, [spot_xy[i] for i in inner], spacing_px, config)
     balance = np.asarray(white_chroma, dtype=np.float64) * 3
     fitted = []
     for tip, place, colour in navigation_lights(template, light_radius_m, config):
@@ -215,8 +209,8 @@ def lights_removed(
             continue
         colour = colour * balance
         colour = colour / colour.sum()
-        others = [spot_xy.get(i, proj[i]) for i in range(len(xy)) if i != tip and dist[i] < config.neighbour_reach * spacing]
-        reach = max(config.blob_window_sigmas * pars[0], config.blob_window_spacing * spacing)
+        others = [spot_xy.get(i, proj[i]) for i in range(len(xy)) if i != tip and dist[i] < config.neighbour_reach * spacing_px]
+        reach = max(config.blob_window_sigmas * pars[0], config.blob_window_spacing * spacing_px)
         xs, ys, rgb = _window(crop, origin, (proj[tip] + light) / 2, reach)
         fit = light_amplitude(xs, ys, rgb, proj[tip], light, colour, others, pars, config.clip_level)
         if fit is not None:
@@ -234,6 +228,6 @@ def lights_removed(
     lit = share.any(axis=2)
     rgb = crop[lit][:, ::-1]
     lin = srgb_to_linear(rgb)
-    out[lit] = np.round(_to_srgb(np.where(rgb >= config.clip_level, lin, np.maximum(lin - share[lit], 0.0)))[:, ::-1]).astype(np.uint8)
+    out[lit] = np.round(linear_to_srgb(np.where(rgb >= config.clip_level, lin, np.maximum(lin - share[lit], 0.0)))[:, ::-1]).astype(np.uint8)
     return out
 
